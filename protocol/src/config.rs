@@ -1,0 +1,346 @@
+//! The configuration file of the system (`config/rehabexos.toml`): actuation groups and the
+//! joints that use them. Typed, `deny_unknown_fields` everywhere (a typo is an error, not a
+//! silent default), SI units with the unit in each field name, and validated on load so an
+//! error names the table, the field and the value.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::validate::{self, ValueError};
+
+/// Where a set of parameter values comes from. The paper gives AG1; anything else is an
+/// assumption and is reported as such wherever it is used.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Provenance {
+    /// Identified on the RehabExos test rig and published in the paper.
+    Paper,
+    /// Not published: a plausible value chosen for this project.
+    Assumed,
+}
+
+/// LQG tuning knobs (model.md sections 3-4).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TuningConfig {
+    /// Weight on `(tau_s - tau_s^D)^2` in the LQ cost, 1/(Nm)^2 relative to `tau_m^2`.
+    pub q1: f64,
+    /// Weight on `tau_s'^2` in the LQ cost.
+    pub q2: f64,
+    /// Variance `V` of the Wiener-process model of the lumped disturbance, Nm^2/s.
+    pub disturbance_variance_nm2_per_s: f64,
+}
+
+/// Smoothed Coulomb friction on the motor side, the shape identified on the rig (eq. 5):
+/// `tau_d = -coulomb_nm * sign(w) * (1 + tanh(|w| / velocity_scale_rad_per_s - onset)) / 2`,
+/// `w` the motor velocity reduced to the output.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FrictionConfig {
+    pub coulomb_nm: f64,
+    pub velocity_scale_rad_per_s: f64,
+    pub onset: f64,
+}
+
+/// One actuation group (motor, Harmonic Drive, torque sensor), reduced to the output shaft.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActuatorConfig {
+    pub provenance: Provenance,
+    /// Motor-side inertia (rotor, gear, sensor hub) reduced to the output.
+    pub jm_kg_m2: f64,
+    /// Link-side inertia the controller is designed for (the test rig's link by default).
+    pub jl_kg_m2: f64,
+    /// Torsional stiffness of the joint (sensor plus gear).
+    pub k_nm_per_rad: f64,
+    /// Joint damping.
+    pub c_nms_per_rad: f64,
+    /// Variance `W` of the torque-sensor noise (motor driver on).
+    pub sensor_noise_variance_nm2: f64,
+    /// Torque-sensor measuring range, symmetric; the hub meets its mechanical stop beyond it.
+    pub sensor_range_nm: f64,
+    pub gear_ratio: f64,
+    /// Largest motor torque at the output (stall torque times the gear ratio).
+    pub motor_torque_max_nm: f64,
+    /// Largest rate of change of the commanded motor torque.
+    pub motor_torque_rate_max_nm_per_s: f64,
+    /// Largest motor speed at the output.
+    pub motor_speed_max_rad_per_s: f64,
+    /// Encoder resolution on the motor side.
+    pub encoder_pulses_per_rev: u32,
+    pub tuning: TuningConfig,
+    /// Friction model the controller may cancel (law 5); absent: none is known.
+    pub friction: Option<FrictionConfig>,
+}
+
+/// One actuated joint of the exoskeleton.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JointConfig {
+    /// Key into [`SystemConfig::actuators`].
+    pub actuator: String,
+}
+
+/// The whole configuration file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SystemConfig {
+    pub actuators: BTreeMap<String, ActuatorConfig>,
+    pub joints: BTreeMap<String, JointConfig>,
+}
+
+/// Why a configuration could not be used.
+#[derive(Debug, Error)]
+pub enum ConfigError {
+    #[error("cannot read configuration {path}: {source}")]
+    Read {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("configuration {origin} is not valid TOML for this schema: {message}")]
+    Parse { origin: String, message: String },
+    #[error("configuration {origin}: {context}: {source}")]
+    Value {
+        origin: String,
+        context: String,
+        #[source]
+        source: ValueError,
+    },
+    #[error(
+        "configuration {origin}: joint {joint} names actuator {actuator:?}, which is not defined (defined: {defined})"
+    )]
+    UnknownActuator {
+        origin: String,
+        joint: String,
+        actuator: String,
+        defined: String,
+    },
+    #[error("configuration {origin}: no actuator named {name:?} (defined: {defined})")]
+    NoSuchActuator {
+        origin: String,
+        name: String,
+        defined: String,
+    },
+    #[error("configuration {origin}: no joint named {name:?} (defined: {defined})")]
+    NoSuchJoint {
+        origin: String,
+        name: String,
+        defined: String,
+    },
+}
+
+/// The configuration shipped in the repository, compiled in so every binary has working
+/// defaults wherever it is started from.
+pub const EMBEDDED_CONFIG_TOML: &str = include_str!("../../config/rehabexos.toml");
+
+/// Name used in errors for the embedded configuration.
+pub const EMBEDDED_ORIGIN: &str = "<embedded config/rehabexos.toml>";
+
+impl TuningConfig {
+    pub fn validate(&self) -> Result<(), ValueError> {
+        validate::positive("tuning.q1", self.q1)?;
+        validate::positive("tuning.q2", self.q2)?;
+        validate::positive(
+            "tuning.disturbance_variance_nm2_per_s",
+            self.disturbance_variance_nm2_per_s,
+        )?;
+        Ok(())
+    }
+}
+
+impl FrictionConfig {
+    pub fn validate(&self) -> Result<(), ValueError> {
+        validate::non_negative("friction.coulomb_nm", self.coulomb_nm)?;
+        validate::positive(
+            "friction.velocity_scale_rad_per_s",
+            self.velocity_scale_rad_per_s,
+        )?;
+        validate::finite("friction.onset", self.onset)?;
+        Ok(())
+    }
+}
+
+impl ActuatorConfig {
+    /// Every field checked; the first bad one is reported by its key.
+    pub fn validate(&self) -> Result<(), ValueError> {
+        validate::positive("jm_kg_m2", self.jm_kg_m2)?;
+        validate::positive("jl_kg_m2", self.jl_kg_m2)?;
+        validate::positive("k_nm_per_rad", self.k_nm_per_rad)?;
+        validate::non_negative("c_nms_per_rad", self.c_nms_per_rad)?;
+        validate::positive("sensor_noise_variance_nm2", self.sensor_noise_variance_nm2)?;
+        validate::positive("sensor_range_nm", self.sensor_range_nm)?;
+        validate::positive("gear_ratio", self.gear_ratio)?;
+        validate::positive("motor_torque_max_nm", self.motor_torque_max_nm)?;
+        validate::positive(
+            "motor_torque_rate_max_nm_per_s",
+            self.motor_torque_rate_max_nm_per_s,
+        )?;
+        validate::positive("motor_speed_max_rad_per_s", self.motor_speed_max_rad_per_s)?;
+        if self.encoder_pulses_per_rev == 0 {
+            return Err(ValueError::new(
+                "encoder_pulses_per_rev",
+                0.0,
+                "must be at least 1",
+            ));
+        }
+        self.tuning.validate()?;
+        if let Some(friction) = &self.friction {
+            friction.validate()?;
+        }
+        Ok(())
+    }
+}
+
+impl SystemConfig {
+    /// Parses and validates a configuration held in memory; `origin` names it in errors.
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        let config: SystemConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            origin: origin.to_owned(),
+            message: e.to_string(),
+        })?;
+        config.validate(origin)?;
+        Ok(config)
+    }
+
+    /// Reads, parses and validates a configuration file.
+    pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        Self::from_toml_str(&text, &path.display().to_string())
+    }
+
+    /// The configuration shipped with the repository.
+    pub fn embedded() -> Result<Self, ConfigError> {
+        Self::from_toml_str(EMBEDDED_CONFIG_TOML, EMBEDDED_ORIGIN)
+    }
+
+    /// A file if given, else the embedded defaults.
+    pub fn load(path: Option<&Path>) -> Result<Self, ConfigError> {
+        match path {
+            Some(path) => Self::from_file(path),
+            None => Self::embedded(),
+        }
+    }
+
+    fn validate(&self, origin: &str) -> Result<(), ConfigError> {
+        for (name, actuator) in &self.actuators {
+            actuator.validate().map_err(|source| ConfigError::Value {
+                origin: origin.to_owned(),
+                context: format!("[actuators.{name}]"),
+                source,
+            })?;
+        }
+        for (joint, config) in &self.joints {
+            if !self.actuators.contains_key(&config.actuator) {
+                return Err(ConfigError::UnknownActuator {
+                    origin: origin.to_owned(),
+                    joint: joint.clone(),
+                    actuator: config.actuator.clone(),
+                    defined: self.actuator_names(),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    fn actuator_names(&self) -> String {
+        self.actuators
+            .keys()
+            .cloned()
+            .collect::<Vec<_>>()
+            .join(", ")
+    }
+
+    /// The actuator with this name.
+    pub fn actuator(&self, name: &str) -> Result<&ActuatorConfig, ConfigError> {
+        self.actuators
+            .get(name)
+            .ok_or_else(|| ConfigError::NoSuchActuator {
+                origin: String::from("(loaded)"),
+                name: name.to_owned(),
+                defined: self.actuator_names(),
+            })
+    }
+
+    /// The actuator that drives this joint.
+    pub fn joint_actuator(&self, joint: &str) -> Result<&ActuatorConfig, ConfigError> {
+        let config = self
+            .joints
+            .get(joint)
+            .ok_or_else(|| ConfigError::NoSuchJoint {
+                origin: String::from("(loaded)"),
+                name: joint.to_owned(),
+                defined: self.joints.keys().cloned().collect::<Vec<_>>().join(", "),
+            })?;
+        self.actuator(&config.actuator)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn embedded_config_loads_with_paper_ag1_and_assumed_ag2() {
+        let config = SystemConfig::embedded().unwrap();
+        let ag1 = config.actuator("ag1").unwrap();
+        assert_eq!(ag1.provenance, Provenance::Paper);
+        assert_eq!(ag1.jm_kg_m2, 2.5);
+        assert_eq!(ag1.jl_kg_m2, 0.7);
+        assert_eq!(ag1.k_nm_per_rad, 6300.0);
+        assert_eq!(ag1.c_nms_per_rad, 11.8);
+        assert_eq!(ag1.sensor_noise_variance_nm2, 0.12);
+        assert_eq!(ag1.tuning.q1, 500.0);
+        assert_eq!(ag1.tuning.q2, 0.1);
+        assert_eq!(ag1.tuning.disturbance_variance_nm2_per_s, 1e4);
+        assert_eq!(
+            config.actuator("ag2").unwrap().provenance,
+            Provenance::Assumed
+        );
+        for joint in ["J1", "J2", "J4"] {
+            assert_eq!(config.joints[joint].actuator, "ag1");
+        }
+        assert_eq!(config.joints["J3"].actuator, "ag2");
+        assert!(config.joint_actuator("J3").is_ok());
+    }
+
+    #[test]
+    fn unknown_field_is_rejected_by_name() {
+        let text = EMBEDDED_CONFIG_TOML.replace("jm_kg_m2 = 2.5", "jm_kgm2 = 2.5");
+        let err = SystemConfig::from_toml_str(&text, "test").unwrap_err();
+        assert!(err.to_string().contains("jm_kgm2"), "{err}");
+    }
+
+    #[test]
+    fn bad_value_names_table_field_and_value() {
+        let text = EMBEDDED_CONFIG_TOML.replace("k_nm_per_rad = 6300.0", "k_nm_per_rad = -6300.0");
+        let err = SystemConfig::from_toml_str(&text, "test")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("[actuators.ag1]"), "{err}");
+        assert!(err.contains("k_nm_per_rad = -6300"), "{err}");
+    }
+
+    #[test]
+    fn joint_with_undefined_actuator_is_rejected() {
+        let text = EMBEDDED_CONFIG_TOML.replace("actuator = \"ag2\"", "actuator = \"ag9\"");
+        let err = SystemConfig::from_toml_str(&text, "test")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("ag9") && err.contains("J3"), "{err}");
+    }
+
+    #[test]
+    fn lookups_of_missing_names_list_what_exists() {
+        let config = SystemConfig::embedded().unwrap();
+        let err = config.actuator("ag7").unwrap_err().to_string();
+        assert!(err.contains("ag1, ag2"), "{err}");
+        assert!(config.joint_actuator("J9").is_err());
+    }
+}

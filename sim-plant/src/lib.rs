@@ -1,0 +1,1 @@
+//! Simulated RehabExos plant (filled by the sim-plant work).

@@ -1,0 +1,1 @@
+//! Integration tests and in-process scenarios (issue 3 onwards).
