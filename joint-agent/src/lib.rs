@@ -1,1 +1,27 @@
-//! placeholder
+//! One flexible joint's LQG torque controller (the control heart of rehabexos-control).
+//!
+//! Pure library code: every function takes its inputs (and time, where it matters) as
+//! arguments and does no I/O, so the same code runs in the agent process, in the
+//! in-process scenarios and in the reports.
+//!
+//! - [`model`]: the joint as the controller believes it, its tuning and friction model.
+//! - [`riccati`]: CARE/DARE/Lyapunov/Sylvester solvers with residual checks (no LAPACK).
+//! - [`design`]: continuous (paper) and discrete (run-time) LQ + Kalman designs, the laws
+//!   JTF1..JTF3 and their variants, reported in the paper's k1..k4, L convention.
+//! - [`regulator`]: the allocation-free step run once per control period.
+//! - [`analysis`]: the sampled closed loop's spectral radius and delay margin.
+//! - [`report`]: the design as the JSON that `joint-agent design` prints.
+
+pub mod analysis;
+pub mod design;
+pub mod model;
+pub mod regulator;
+pub mod report;
+pub mod riccati;
+
+pub use design::{
+    ContinuousDesign, DesignError, DiscreteDesign, Exo, FeedForward, Law, LawSpec, PaperGains,
+    design_continuous, design_discrete,
+};
+pub use model::{FrictionModel, JointModel, Tuning};
+pub use regulator::{Regulator, RegulatorState, StepInput, StepOutput, TorqueLimits};

@@ -1,17 +1,51 @@
-//! Everything the rehabexos-control processes share: the typed configuration files
-//! (actuators, joints) and, in later modules, the wire format and the key expressions.
+//! Everything the rehabexos-control processes share: the typed configuration files, the
+//! wire format of every message, the key expressions, and the Zenoh session setup.
 //!
 //! Layout:
 //! - [`config`]: the TOML configuration, parsed into typed structs that reject unknown
 //!   fields, with units in every field name and validation that names the bad field.
 //! - [`validate`]: the small checks (finite, positive, ...) shared by every loader, so that
 //!   an error message always has the same shape: `field = value: reason`.
+//! - [`joint`]: [`JointId`], `J1` .. `J32`.
+//! - Wire types, one module per direction: [`plant_to_agent`], [`agent_to_plant`],
+//!   [`supervisor_to_agent`], [`agent_to_supervisor`], and [`plant_truth`] (ground truth
+//!   for evaluation). [`faults`] holds the fault bitset the agents report.
+//! - [`wire`]: the one encode and the one decode of all of them (postcard in a versioned
+//!   envelope). Field order is part of the protocol; `tests/wire_format.rs` pins the bytes.
+//! - [`keys`]: every key expression, built from one prefix.
+//! - [`session`]: the shared Zenoh CLI flags ([`ZenohArgs`]) and the session config built
+//!   from them; [`qos`]: the priority, congestion control and express choice per traffic.
 
+pub mod agent_to_plant;
+pub mod agent_to_supervisor;
 pub mod config;
+pub mod faults;
+pub mod joint;
+pub mod keys;
+pub mod plant_to_agent;
+pub mod plant_truth;
+pub mod qos;
+pub mod session;
+pub mod supervisor_to_agent;
 pub mod validate;
+pub mod wire;
 
+pub use agent_to_plant::MotorCommand;
+pub use agent_to_supervisor::{JointState, LoopTiming};
 pub use config::{
     ActuatorConfig, ConfigError, FrictionConfig, JointConfig, Provenance, SystemConfig,
     TuningConfig,
 };
+pub use faults::Faults;
+pub use joint::{JointId, JointIdError};
+pub use keys::{DEFAULT_PREFIX, JointKeys, JointLeaf, KeyError, Keys};
+pub use plant_to_agent::SensorSample;
+pub use plant_truth::JointTruth;
+pub use qos::{Pacing, PublisherQos, Traffic, publisher_qos};
+pub use session::{DEFAULT_HUB_ENDPOINT, Mode, Role, SessionError, ZenohArgs};
+pub use supervisor_to_agent::{Command, Setpoint, SupervisorCommand};
 pub use validate::ValueError;
+pub use wire::{
+    AnyMessage, Encoder, MAX_ENCODED_LEN, MessageKind, WireError, WireMessage, decode, decode_any,
+    encode, encode_into, encode_to_vec,
+};

@@ -1,0 +1,423 @@
+//! The run-time LQG step: one call per control period, no I/O, no clock, no allocation.
+//!
+//! The observer keeps the estimate `x = [tau_s, tau_s', d, (d')]` (padded to four states so
+//! one fixed-size type serves every law). Each step
+//! 1. predicts from the last estimate and the torque the motor actually produced,
+//! 2. corrects with the measured sensor torque,
+//! 3. evaluates the law, cancels the modelled friction if asked (paper eq. 5),
+//! 4. saturates the command in magnitude and rate, and remembers the saturated value, so
+//!    the observer is fed what was applied and the disturbance estimate does not wind up.
+//!
+//! The general update `x+ = Phi x + Gamma u + M (y - C (Phi x + Gamma u)) + Lx (y - C x)`
+//! covers both the discrete current estimator (`Lx = 0`) and a naive forward-Euler
+//! integration of the continuous observer (`Phi = I + A T`, `Gamma = B T`, `M = 0`,
+//! `Lx = L T`), kept for comparison with the paper's continuous design.
+
+use nalgebra::{Matrix4, Vector4};
+use protocol::validate::{self, ValueError};
+use serde::{Deserialize, Serialize};
+
+use crate::design::{ContinuousDesign, DiscreteDesign, Exo, ObserverModel};
+use crate::model::FrictionModel;
+
+/// Motor-torque limits enforced inside the step.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TorqueLimits {
+    pub tau_max_nm: f64,
+    pub rate_max_nm_per_s: f64,
+}
+
+impl TorqueLimits {
+    pub fn new(tau_max_nm: f64, rate_max_nm_per_s: f64) -> Result<Self, ValueError> {
+        Ok(Self {
+            tau_max_nm: validate::positive("motor_torque_max_nm", tau_max_nm)?,
+            rate_max_nm_per_s: validate::positive(
+                "motor_torque_rate_max_nm_per_s",
+                rate_max_nm_per_s,
+            )?,
+        })
+    }
+}
+
+/// What one step needs.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StepInput {
+    /// Measured sensor torque.
+    pub tau_s_measured_nm: f64,
+    /// Motor velocity at the output (for the friction model).
+    pub motor_velocity_rad_per_s: f64,
+    /// Desired sensor torque `tau_s^D`.
+    pub tau_s_d_nm: f64,
+    /// Its derivative, where known (zero otherwise).
+    pub tau_s_d_rate_nm_per_s: f64,
+}
+
+/// What one step produced.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StepOutput {
+    /// The motor torque to apply (already limited).
+    pub tau_m_nm: f64,
+    /// The law's unlimited value.
+    pub tau_m_unlimited_nm: f64,
+    pub torque_limited: bool,
+    pub rate_limited: bool,
+}
+
+/// Everything that evolves, so a regulator can be frozen and restored (replay, bumpless
+/// restart).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct RegulatorState {
+    /// Current estimate `[tau_s, tau_s', d, d']`.
+    pub x_hat: [f64; 4],
+    /// Torque applied over the last period (after limits).
+    pub tau_m_applied_nm: f64,
+    /// Motor-side torque the observer believes acted (applied + modelled friction).
+    pub tau_m_observer_nm: f64,
+    /// Friction estimate of the last step.
+    pub tau_d_hat_nm: f64,
+}
+
+/// Gains of a law in the form the step evaluates.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LawGains {
+    pub k: [f64; 2],
+    pub kw: Exo,
+}
+
+/// A ready-to-run LQG regulator.
+#[derive(Debug, Clone)]
+pub struct Regulator {
+    gains: LawGains,
+    phi: Matrix4<f64>,
+    gamma: Vector4<f64>,
+    m: Vector4<f64>,
+    lx: Vector4<f64>,
+    period_s: f64,
+    limits: TorqueLimits,
+    friction: Option<FrictionModel>,
+    state: RegulatorState,
+}
+
+fn pad_matrix(m: &nalgebra::DMatrix<f64>) -> Matrix4<f64> {
+    let mut out = Matrix4::zeros();
+    for i in 0..m.nrows().min(4) {
+        for j in 0..m.ncols().min(4) {
+            out[(i, j)] = m[(i, j)];
+        }
+    }
+    out
+}
+
+fn pad_vector(v: &[f64]) -> Vector4<f64> {
+    let mut out = Vector4::zeros();
+    for (o, x) in out.iter_mut().zip(v) {
+        *o = *x;
+    }
+    out
+}
+
+impl Regulator {
+    /// The default run-time regulator: the discrete design.
+    pub fn from_discrete(
+        design: &DiscreteDesign,
+        limits: TorqueLimits,
+        friction: Option<FrictionModel>,
+    ) -> Self {
+        Self {
+            gains: LawGains {
+                k: design.k,
+                kw: design.kw,
+            },
+            phi: pad_matrix(&design.phi),
+            gamma: pad_vector(design.gamma.as_slice()),
+            m: pad_vector(&design.m),
+            lx: Vector4::zeros(),
+            period_s: design.period_s,
+            limits,
+            friction,
+            state: RegulatorState::default(),
+        }
+    }
+
+    /// The paper's continuous gains run naively at `period_s`: the observer integrated by
+    /// forward Euler and the continuous gains applied to the sampled estimate.
+    pub fn from_continuous_naive(
+        design: &ContinuousDesign,
+        period_s: f64,
+        limits: TorqueLimits,
+        friction: Option<FrictionModel>,
+    ) -> Result<Self, ValueError> {
+        let period_s = validate::positive("period", period_s)?;
+        let obs = ObserverModel::new(&design.model, design.spec.disturbance_rate);
+        let n = obs.states();
+        let phi = nalgebra::DMatrix::<f64>::identity(n, n) + &obs.a * period_s;
+        let gamma = &obs.b * period_s;
+        let lx: Vec<f64> = design.l.iter().map(|l| l * period_s).collect();
+        Ok(Self {
+            gains: LawGains {
+                k: design.k,
+                kw: design.kw,
+            },
+            phi: pad_matrix(&phi),
+            gamma: pad_vector(gamma.as_slice()),
+            m: Vector4::zeros(),
+            lx: pad_vector(&lx),
+            period_s,
+            limits,
+            friction,
+            state: RegulatorState::default(),
+        })
+    }
+
+    pub fn period_s(&self) -> f64 {
+        self.period_s
+    }
+    pub fn gains(&self) -> &LawGains {
+        &self.gains
+    }
+    pub fn limits(&self) -> &TorqueLimits {
+        &self.limits
+    }
+    pub fn friction(&self) -> Option<&FrictionModel> {
+        self.friction.as_ref()
+    }
+
+    /// Starts the estimate at a known sensor torque (e.g. the first sample), with no
+    /// motion and the disturbance that balances it, so the first command does not kick.
+    pub fn initialise(&mut self, tau_s_nm: f64) {
+        self.state = RegulatorState {
+            x_hat: [tau_s_nm, 0.0, 0.0, 0.0],
+            ..RegulatorState::default()
+        };
+    }
+
+    /// Removes the torque limits (for linear analysis only).
+    pub fn set_unlimited(&mut self) {
+        self.limits = TorqueLimits {
+            tau_max_nm: f64::INFINITY,
+            rate_max_nm_per_s: f64::INFINITY,
+        };
+    }
+
+    pub fn state(&self) -> RegulatorState {
+        self.state
+    }
+    pub fn restore(&mut self, state: RegulatorState) {
+        self.state = state;
+    }
+
+    pub fn tau_s_hat_nm(&self) -> f64 {
+        self.state.x_hat[0]
+    }
+    pub fn tau_s_rate_hat_nm_per_s(&self) -> f64 {
+        self.state.x_hat[1]
+    }
+    /// `tau_lgd^`, or `tau_lg^` when the friction model is used.
+    pub fn disturbance_hat_nm(&self) -> f64 {
+        self.state.x_hat[2]
+    }
+
+    /// The law on given states (the exact-state studies of Fig. 7 bypass the observer).
+    #[inline]
+    pub fn law_nm(&self, x: &[f64; 4], tau_s_d_nm: f64, tau_s_d_rate_nm_per_s: f64) -> f64 {
+        let g = &self.gains;
+        -(g.k[0] * x[0]
+            + g.k[1] * x[1]
+            + g.kw.disturbance * x[2]
+            + g.kw.disturbance_rate * x[3]
+            + g.kw.setpoint * tau_s_d_nm
+            + g.kw.setpoint_rate * tau_s_d_rate_nm_per_s)
+    }
+
+    #[inline]
+    fn limit(&self, tau_cmd_nm: f64) -> StepOutput {
+        let max_step = self.limits.rate_max_nm_per_s * self.period_s;
+        let prev = self.state.tau_m_applied_nm;
+        let mut tau = tau_cmd_nm;
+        // A non-finite command never leaves the step: hold the last applied torque.
+        if !tau.is_finite() {
+            tau = prev;
+        }
+        let mut rate_limited = false;
+        if tau > prev + max_step {
+            tau = prev + max_step;
+            rate_limited = true;
+        } else if tau < prev - max_step {
+            tau = prev - max_step;
+            rate_limited = true;
+        }
+        let mut torque_limited = false;
+        if tau > self.limits.tau_max_nm {
+            tau = self.limits.tau_max_nm;
+            torque_limited = true;
+        } else if tau < -self.limits.tau_max_nm {
+            tau = -self.limits.tau_max_nm;
+            torque_limited = true;
+        }
+        StepOutput {
+            tau_m_nm: tau,
+            tau_m_unlimited_nm: tau_cmd_nm,
+            torque_limited,
+            rate_limited,
+        }
+    }
+
+    /// Applies the law to a state (estimated or exact), friction compensation and limits,
+    /// and records what the observer must be told.
+    #[inline]
+    fn act(&mut self, x: &[f64; 4], input: &StepInput) -> StepOutput {
+        let tau_law = self.law_nm(x, input.tau_s_d_nm, input.tau_s_d_rate_nm_per_s);
+        let tau_d_hat = match &self.friction {
+            Some(f) => f.torque_nm(input.motor_velocity_rad_per_s),
+            None => 0.0,
+        };
+        let out = self.limit(tau_law - tau_d_hat);
+        self.state.tau_m_applied_nm = out.tau_m_nm;
+        self.state.tau_m_observer_nm = out.tau_m_nm + tau_d_hat;
+        self.state.tau_d_hat_nm = tau_d_hat;
+        out
+    }
+
+    /// One control period with the Kalman filter.
+    #[inline]
+    pub fn step(&mut self, input: &StepInput) -> StepOutput {
+        let x = Vector4::from(self.state.x_hat);
+        let y = input.tau_s_measured_nm;
+        let x_prior = self.phi * x + self.gamma * self.state.tau_m_observer_nm;
+        let x_post = x_prior + self.m * (y - x_prior[0]) + self.lx * (y - x[0]);
+        // A non-finite measurement must not poison the estimate: keep the prediction.
+        let x_new = if x_post.iter().all(|v| v.is_finite()) {
+            x_post
+        } else if x_prior.iter().all(|v| v.is_finite()) {
+            x_prior
+        } else {
+            x
+        };
+        self.state.x_hat = [x_new[0], x_new[1], x_new[2], x_new[3]];
+        let xh = self.state.x_hat;
+        self.act(&xh, input)
+    }
+
+    /// One control period on exact states `[tau_s, tau_s', d, d']`, bypassing the observer
+    /// (which is still advanced so a later switch to estimates is bumpless).
+    #[inline]
+    pub fn step_exact(&mut self, x_true: &[f64; 4], input: &StepInput) -> StepOutput {
+        self.state.x_hat = *x_true;
+        self.act(x_true, input)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::design::{Law, design_continuous, design_discrete};
+    use crate::model::{JointModel, Tuning};
+    use protocol::SystemConfig;
+
+    fn ag1_regulator() -> (Regulator, JointModel) {
+        let cfg = SystemConfig::embedded().unwrap();
+        let a = cfg.actuator("ag1").unwrap();
+        let model = JointModel::from_actuator(a).unwrap();
+        let tuning = Tuning::from_actuator(a).unwrap();
+        let d = design_discrete(&model, &tuning, &Law::Jtf1.spec(), 1e-3).unwrap();
+        let limits = TorqueLimits::new(200.0, 20000.0).unwrap();
+        (Regulator::from_discrete(&d, limits, None), model)
+    }
+
+    #[test]
+    fn torque_and_rate_limits_hold_and_observer_sees_applied_torque() {
+        let (mut reg, _) = ag1_regulator();
+        let input = StepInput {
+            tau_s_measured_nm: 0.0,
+            tau_s_d_nm: 1e6,
+            ..StepInput::default()
+        };
+        let out = reg.step(&input);
+        assert!(out.rate_limited);
+        assert!((out.tau_m_nm.abs() - 20.0).abs() < 1e-9, "{out:?}");
+        assert_eq!(reg.state().tau_m_observer_nm, out.tau_m_nm);
+        for _ in 0..100 {
+            let out = reg.step(&input);
+            assert!(out.tau_m_nm.abs() <= 200.0);
+        }
+        assert!(reg.step(&input).torque_limited);
+    }
+
+    #[test]
+    fn nan_measurement_never_reaches_the_estimate_or_the_command() {
+        let (mut reg, _) = ag1_regulator();
+        reg.initialise(5.0);
+        let out = reg.step(&StepInput {
+            tau_s_measured_nm: f64::NAN,
+            tau_s_d_nm: 5.0,
+            ..StepInput::default()
+        });
+        assert!(out.tau_m_nm.is_finite());
+        assert!(reg.state().x_hat.iter().all(|v| v.is_finite()));
+        let out = reg.step(&StepInput {
+            tau_s_measured_nm: 5.0,
+            tau_s_d_nm: f64::INFINITY,
+            ..StepInput::default()
+        });
+        assert!(out.tau_m_nm.is_finite());
+    }
+
+    #[test]
+    fn state_save_and_restore_reproduces_the_trajectory() {
+        let (mut a, _) = ag1_regulator();
+        let inputs: Vec<StepInput> = (0..50)
+            .map(|i| StepInput {
+                tau_s_measured_nm: (i as f64 * 0.1).sin() * 3.0,
+                tau_s_d_nm: 2.0,
+                ..StepInput::default()
+            })
+            .collect();
+        for i in &inputs[..20] {
+            a.step(i);
+        }
+        let saved = a.state();
+        let mut b = a.clone();
+        b.restore(RegulatorState::default());
+        b.restore(saved);
+        for i in &inputs[20..] {
+            assert_eq!(a.step(i), b.step(i));
+        }
+    }
+
+    #[test]
+    fn friction_compensation_adds_the_modelled_friction() {
+        let (reg, _) = ag1_regulator();
+        let friction = FrictionModel {
+            coulomb_nm: 13.7,
+            velocity_scale_rad_per_s: 2.0_f64.to_radians(),
+            onset: 4.0,
+        };
+        let mut with = reg.clone();
+        with.friction = Some(friction);
+        let mut without = reg;
+        let input = StepInput {
+            tau_s_measured_nm: 0.0,
+            motor_velocity_rad_per_s: 0.5,
+            tau_s_d_nm: 0.0,
+            ..StepInput::default()
+        };
+        let a = with.step(&input);
+        let b = without.step(&input);
+        assert!((a.tau_m_nm - b.tau_m_nm - 13.7).abs() < 1e-6, "{a:?} {b:?}");
+        // The observer is told the torque the law meant (applied plus modelled friction).
+        assert!((with.state().tau_m_observer_nm - b.tau_m_nm).abs() < 1e-6);
+    }
+
+    #[test]
+    fn naive_continuous_regulator_builds() {
+        let cfg = SystemConfig::embedded().unwrap();
+        let a = cfg.actuator("ag1").unwrap();
+        let model = JointModel::from_actuator(a).unwrap();
+        let tuning = Tuning::from_actuator(a).unwrap();
+        let c = design_continuous(&model, &tuning, &Law::Jtf1.spec()).unwrap();
+        let limits = TorqueLimits::new(200.0, 20000.0).unwrap();
+        let reg = Regulator::from_continuous_naive(&c, 1e-3, limits, None).unwrap();
+        assert_eq!(reg.gains().k, c.k);
+        assert!(Regulator::from_continuous_naive(&c, -1.0, limits, None).is_err());
+    }
+}

@@ -1,0 +1,112 @@
+//! The Zenoh quality of service of every kind of traffic, chosen in one place.
+//!
+//! | traffic | priority | congestion | express | why |
+//! |---|---|---|---|---|
+//! | [`Traffic::Control`] real time: sensor samples, motor commands, setpoints | RealTime | Drop | yes | the loop must never block on the network; a late sample is worthless and the receiver counts the gap (seq) |
+//! | [`Traffic::Control`] lockstep | RealTime | Block | yes | the plant waits for every command anyway; a dropped sample would break bit-for-bit repeatability |
+//! | [`Traffic::SafetyCommand`]: e-stop, reset, protective stop | InteractiveHigh | Block | yes | must not be lost; one below RealTime so a blocking put cannot stall the Drop control queue (zenoh #2584) |
+//! | [`Traffic::Telemetry`]: joint state, JSON status | DataLow | Drop | no | for people and logs; may batch and be lost under load |
+//! | [`Traffic::Truth`] real time / lockstep | Data | Drop / Block | no | evaluation data: complete in lockstep, never slows a real-time plant |
+//!
+//! Express sends each message in a batch of its own, with the lowest latency; several
+//! express puts per tick need a RealTime queue deeper than zenoh's default two batches,
+//! which [`crate::session`] configures. Reliability is zenoh's default (reliable).
+
+use zenoh::Session;
+use zenoh::Wait;
+use zenoh::bytes::Encoding;
+use zenoh::pubsub::Publisher;
+use zenoh::qos::{CongestionControl, Priority};
+
+/// The QoS of one publisher.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PublisherQos {
+    pub priority: Priority,
+    pub congestion_control: CongestionControl,
+    pub express: bool,
+}
+
+/// Kinds of traffic, each with its QoS.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Traffic {
+    /// Sensor samples, motor commands, setpoints.
+    Control,
+    /// Supervisor commands (e-stop, reset, protective stop).
+    SafetyCommand,
+    /// Joint state reports and JSON status.
+    Telemetry,
+    /// Plant ground truth.
+    Truth,
+}
+
+/// How the plant is paced, which decides whether control traffic may be dropped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pacing {
+    RealTime,
+    Lockstep,
+}
+
+impl Pacing {
+    const fn congestion_control(self) -> CongestionControl {
+        match self {
+            Pacing::RealTime => CongestionControl::Drop,
+            Pacing::Lockstep => CongestionControl::Block,
+        }
+    }
+}
+
+/// The QoS of `traffic` under `pacing` (see the table in the module documentation).
+pub const fn publisher_qos(traffic: Traffic, pacing: Pacing) -> PublisherQos {
+    match traffic {
+        Traffic::Control => PublisherQos {
+            priority: Priority::RealTime,
+            congestion_control: pacing.congestion_control(),
+            express: true,
+        },
+        Traffic::SafetyCommand => PublisherQos {
+            priority: Priority::InteractiveHigh,
+            congestion_control: CongestionControl::Block,
+            express: true,
+        },
+        Traffic::Telemetry => PublisherQos {
+            priority: Priority::DataLow,
+            congestion_control: CongestionControl::Drop,
+            express: false,
+        },
+        Traffic::Truth => PublisherQos {
+            priority: Priority::Data,
+            congestion_control: pacing.congestion_control(),
+            express: false,
+        },
+    }
+}
+
+/// Encoding announced with postcard wire messages: `application/octet-stream` with the
+/// schema `rehabexos-wire-v1`, so tools can tell them from other binary payloads.
+pub fn wire_encoding() -> Encoding {
+    Encoding::APPLICATION_OCTET_STREAM.with_schema(WIRE_SCHEMA)
+}
+
+/// The schema part of [`wire_encoding`].
+pub const WIRE_SCHEMA: &str = "rehabexos-wire-v1";
+
+/// Encoding of the JSON status and queryable replies, so the REST plugin shows text.
+pub fn json_encoding() -> Encoding {
+    Encoding::APPLICATION_JSON
+}
+
+/// Declares a publisher on `key` with this QoS and encoding.
+pub fn declare_publisher(
+    session: &Session,
+    key: String,
+    qos: PublisherQos,
+    encoding: Encoding,
+) -> zenoh::Result<Publisher<'static>> {
+    session
+        .declare_publisher(key)
+        .priority(qos.priority)
+        .congestion_control(qos.congestion_control)
+        .express(qos.express)
+        .encoding(encoding)
+        .wait()
+}

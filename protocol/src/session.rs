@@ -1,0 +1,308 @@
+//! One place that turns the shared command-line flags of every binary into a Zenoh
+//! session configuration.
+//!
+//! Every binary flattens [`ZenohArgs`] into its own `clap` parser
+//! (`#[command(flatten)] zenoh: ZenohArgs`) and calls [`ZenohArgs::to_config`] with its
+//! [`Role`].
+//!
+//! # Default topology: a mesh around one known endpoint
+//!
+//! Peers that only connect to a hub and do not listen receive nothing from each other
+//! (zenoh-notes.md). So, with no flags, every process runs in peer mode and listens, and
+//! all of them meet at one known endpoint, [`DEFAULT_HUB_ENDPOINT`]
+//! (`tcp/127.0.0.1:7448`):
+//!
+//! - the hub ([`Role::Hub`], the plant) listens on `DEFAULT_HUB_ENDPOINT`;
+//! - every other process ([`Role::Member`]: agents, supervisor, tools) listens on
+//!   [`DEFAULT_MEMBER_LISTEN`] (`tcp/127.0.0.1:0`, a free port) and connects to
+//!   `DEFAULT_HUB_ENDPOINT`; gossip through the hub then builds a direct mesh, so
+//!   sensor samples and commands go straight from process to process.
+//!
+//! The port is 7448, not zenoh's usual 7447, so that a `zenohd` (with its REST plugin)
+//! can run beside the system on its own default port: `zenohd -e tcp/127.0.0.1:7448`.
+//! A member started before the hub keeps retrying in the background (every 100 ms at
+//! first, at most every 1 s), so start order does not matter.
+//!
+//! Multicast scouting is off (explicit endpoints only; on a shared network it would join
+//! strangers' sessions). `--multicast-scouting` turns it on.
+//!
+//! The link lease is [`DEFAULT_LEASE_MS`] = 2000 ms instead of zenoh's 10 s, so a hung
+//! process's liveliness token disappears in about 2 s rather than 9 s, while a busy
+//! 2-vCPU CI machine still has ample margin for the keep-alives (every 500 ms). It is
+//! not a safety watchdog: agents and the supervisor keep their own deadlines in periods.
+//!
+//! The RealTime transmit queue is [`DEFAULT_REAL_TIME_QUEUE_BATCHES`] = 8 batches deep
+//! instead of 2: an express message takes a batch of its own, and the plant (four sensor
+//! samples per tick) and the supervisor (four setpoints per tick) make several express
+//! puts per tick, which a two-batch queue drops (zenoh-notes.md).
+//!
+//! # Overrides
+//!
+//! `-c FILE` loads a zenoh JSON5 configuration and takes it as authoritative: the
+//! defaults above are then not applied, only the explicit flags (`--mode`, `-l`, `-e`,
+//! `--multicast-scouting`, `--zenoh-lease-ms`) override the file. Without `-c`, each flag
+//! replaces the corresponding default. In client mode the process does not listen (zenoh
+//! clients cannot) and connects to the hub endpoint or to `-e`, typically a `zenohd`.
+
+use std::path::PathBuf;
+
+use thiserror::Error;
+use zenoh::Wait;
+use zenoh::config::EndPoint;
+
+use crate::keys::{KeyError, Keys};
+
+/// Where the hub listens and the members connect by default.
+pub const DEFAULT_HUB_ENDPOINT: &str = "tcp/127.0.0.1:7448";
+
+/// Where members listen by default: loopback, any free port.
+pub const DEFAULT_MEMBER_LISTEN: &str = "tcp/127.0.0.1:0";
+
+/// Link lease set by default, milliseconds (zenoh's own default is 10000).
+pub const DEFAULT_LEASE_MS: u64 = 2000;
+
+/// Depth of the RealTime transmit queue set by default, in batches (zenoh: 2, max 16).
+pub const DEFAULT_REAL_TIME_QUEUE_BATCHES: u32 = 8;
+
+/// First and largest delay between a member's attempts to connect, milliseconds.
+pub const CONNECT_RETRY_INIT_MS: u64 = 100;
+pub const CONNECT_RETRY_MAX_MS: u64 = 1000;
+
+/// Zenoh session mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Mode {
+    Peer,
+    Client,
+    Router,
+}
+
+impl Mode {
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            Mode::Peer => "peer",
+            Mode::Client => "client",
+            Mode::Router => "router",
+        }
+    }
+}
+
+/// A process's place in the default topology (see the module documentation).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    /// Listens on [`DEFAULT_HUB_ENDPOINT`]; connects nowhere by default (the plant).
+    Hub,
+    /// Listens on a free loopback port and connects to [`DEFAULT_HUB_ENDPOINT`].
+    Member,
+}
+
+/// The Zenoh flags shared by every binary.
+#[derive(Debug, Clone, PartialEq, Eq, clap::Args)]
+pub struct ZenohArgs {
+    /// Zenoh configuration file (JSON5); when given, the built-in defaults are not
+    /// applied and only explicit flags override it.
+    #[arg(short = 'c', long = "zenoh-config", value_name = "FILE")]
+    pub zenoh_config: Option<PathBuf>,
+
+    /// Endpoint to listen on, e.g. tcp/127.0.0.1:7448 (repeatable). Default: the hub
+    /// endpoint for the plant, tcp/127.0.0.1:0 for every other process.
+    #[arg(short = 'l', long = "listen", value_name = "ENDPOINT")]
+    pub listen: Vec<String>,
+
+    /// Endpoint to connect to (repeatable). Default: tcp/127.0.0.1:7448, except for the
+    /// plant, which connects nowhere.
+    #[arg(short = 'e', long = "connect", value_name = "ENDPOINT")]
+    pub connect: Vec<String>,
+
+    /// Zenoh session mode. Default: peer.
+    #[arg(long, value_enum, value_name = "MODE")]
+    pub mode: Option<Mode>,
+
+    /// Enable multicast scouting (off by default: explicit endpoints only).
+    #[arg(long)]
+    pub multicast_scouting: bool,
+
+    /// Link lease in milliseconds (default 2000; zenoh's own is 10000).
+    #[arg(long = "zenoh-lease-ms", value_name = "MS")]
+    pub lease_ms: Option<u64>,
+
+    /// Prefix of every key expression.
+    #[arg(long, value_name = "PREFIX", default_value = crate::keys::DEFAULT_PREFIX)]
+    pub prefix: String,
+}
+
+impl Default for ZenohArgs {
+    fn default() -> Self {
+        Self {
+            zenoh_config: None,
+            listen: Vec::new(),
+            connect: Vec::new(),
+            mode: None,
+            multicast_scouting: false,
+            lease_ms: None,
+            prefix: crate::keys::DEFAULT_PREFIX.to_owned(),
+        }
+    }
+}
+
+/// Why a Zenoh configuration or session could not be made.
+#[derive(Debug, Error)]
+pub enum SessionError {
+    #[error("cannot load zenoh configuration {path}: {message}")]
+    ConfigFile { path: PathBuf, message: String },
+    #[error("{flag} {value:?} is not a valid zenoh endpoint: {message}")]
+    BadEndpoint {
+        flag: &'static str,
+        value: String,
+        message: String,
+    },
+    #[error("--zenoh-lease-ms {0}: must be at least 1")]
+    BadLease(u64),
+    #[error("cannot set zenoh configuration {key} = {value}: {message}")]
+    Setting {
+        key: &'static str,
+        value: String,
+        message: String,
+    },
+    #[error("cannot open the zenoh session: {0}")]
+    Open(String),
+    #[error(transparent)]
+    Prefix(#[from] KeyError),
+}
+
+fn parse_endpoints(flag: &'static str, values: &[String]) -> Result<Vec<String>, SessionError> {
+    values
+        .iter()
+        .map(|value| {
+            value
+                .parse::<EndPoint>()
+                .map(|endpoint| endpoint.to_string())
+                .map_err(|e| SessionError::BadEndpoint {
+                    flag,
+                    value: value.clone(),
+                    message: e.to_string(),
+                })
+        })
+        .collect()
+}
+
+fn set(config: &mut zenoh::Config, key: &'static str, value: String) -> Result<(), SessionError> {
+    config
+        .insert_json5(key, &value)
+        .map_err(|e| SessionError::Setting {
+            key,
+            value,
+            message: e.to_string(),
+        })
+}
+
+fn json_list(items: &[String]) -> String {
+    // A list of strings is always serialisable; the fallback is never taken.
+    serde_json::to_string(items).unwrap_or_else(|_| String::from("[]"))
+}
+
+impl ZenohArgs {
+    /// The key expressions under `--prefix`.
+    pub fn keys(&self) -> Result<Keys, KeyError> {
+        Keys::new(&self.prefix)
+    }
+
+    /// The session configuration for a process in `role` (see the module documentation
+    /// for the defaults and how flags and a file combine).
+    pub fn to_config(&self, role: Role) -> Result<zenoh::Config, SessionError> {
+        let listen = parse_endpoints("--listen", &self.listen)?;
+        let connect = parse_endpoints("--connect", &self.connect)?;
+        if self.lease_ms == Some(0) {
+            return Err(SessionError::BadLease(0));
+        }
+        let from_file = self.zenoh_config.is_some();
+        let mut config = match &self.zenoh_config {
+            Some(path) => zenoh::Config::from_file(path).map_err(|e| SessionError::ConfigFile {
+                path: path.clone(),
+                message: e.to_string(),
+            })?,
+            None => zenoh::Config::default(),
+        };
+
+        let mode = match (self.mode, from_file) {
+            (Some(mode), _) => Some(mode),
+            (None, false) => Some(Mode::Peer),
+            (None, true) => None,
+        };
+        if let Some(mode) = mode {
+            set(&mut config, "mode", format!("{:?}", mode.as_str()))?;
+        }
+        // The mode that will be in force, for the defaults below (a file's own mode only
+        // matters when no defaults are applied).
+        let effective_mode = mode.unwrap_or(Mode::Peer);
+
+        let listen = if !listen.is_empty() || from_file {
+            listen
+        } else {
+            match (effective_mode, role) {
+                (Mode::Client, _) => Vec::new(),
+                (_, Role::Hub) => vec![DEFAULT_HUB_ENDPOINT.to_owned()],
+                (_, Role::Member) => vec![DEFAULT_MEMBER_LISTEN.to_owned()],
+            }
+        };
+        let connect = if !connect.is_empty() || from_file {
+            connect
+        } else {
+            match (effective_mode, role) {
+                (Mode::Client, _) | (_, Role::Member) => vec![DEFAULT_HUB_ENDPOINT.to_owned()],
+                (_, Role::Hub) => Vec::new(),
+            }
+        };
+        // With a file, empty lists mean "not given": the file's endpoints stay.
+        if !listen.is_empty() || !from_file {
+            set(&mut config, "listen/endpoints", json_list(&listen))?;
+        }
+        if !connect.is_empty() || !from_file {
+            set(&mut config, "connect/endpoints", json_list(&connect))?;
+        }
+
+        if self.multicast_scouting || !from_file {
+            set(
+                &mut config,
+                "scouting/multicast/enabled",
+                self.multicast_scouting.to_string(),
+            )?;
+        }
+
+        let lease_ms = match (self.lease_ms, from_file) {
+            (Some(ms), _) => Some(ms),
+            (None, false) => Some(DEFAULT_LEASE_MS),
+            (None, true) => None,
+        };
+        if let Some(ms) = lease_ms {
+            set(&mut config, "transport/link/tx/lease", ms.to_string())?;
+        }
+
+        if !from_file {
+            set(
+                &mut config,
+                "transport/link/tx/queue/size/real_time",
+                DEFAULT_REAL_TIME_QUEUE_BATCHES.to_string(),
+            )?;
+            set(
+                &mut config,
+                "connect/retry/period_init_ms",
+                CONNECT_RETRY_INIT_MS.to_string(),
+            )?;
+            set(
+                &mut config,
+                "connect/retry/period_max_ms",
+                CONNECT_RETRY_MAX_MS.to_string(),
+            )?;
+        }
+        Ok(config)
+    }
+
+    /// Opens a session with [`Self::to_config`] (synchronous; do not call it from inside
+    /// a tokio current-thread runtime).
+    pub fn open(&self, role: Role) -> Result<zenoh::Session, SessionError> {
+        let config = self.to_config(role)?;
+        zenoh::open(config)
+            .wait()
+            .map_err(|e| SessionError::Open(e.to_string()))
+    }
+}
