@@ -13,6 +13,7 @@
 //! - [`report`]: the design as the JSON that `joint-agent design` prints.
 
 pub mod analysis;
+pub mod cli;
 pub mod design;
 pub mod model;
 pub mod regulator;

@@ -239,6 +239,7 @@ impl<'de> Visitor<'de> for NamesVisitor {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 

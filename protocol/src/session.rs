@@ -285,13 +285,10 @@ impl ZenohArgs {
             )?;
             set(
                 &mut config,
-                "connect/retry/period_init_ms",
-                CONNECT_RETRY_INIT_MS.to_string(),
-            )?;
-            set(
-                &mut config,
-                "connect/retry/period_max_ms",
-                CONNECT_RETRY_MAX_MS.to_string(),
+                "connect/retry",
+                format!(
+                    "{{ period_init_ms: {CONNECT_RETRY_INIT_MS}, period_max_ms: {CONNECT_RETRY_MAX_MS}, period_increase_factor: 2 }}"
+                ),
             )?;
         }
         Ok(config)

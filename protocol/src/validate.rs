@@ -53,6 +53,7 @@ pub fn finite(field: &str, value: f64) -> Result<f64, ValueError> {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 

@@ -392,6 +392,7 @@ pub fn decode_any(bytes: &[u8]) -> Result<AnyMessage, WireError> {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 

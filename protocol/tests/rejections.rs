@@ -1,4 +1,5 @@
 //! Decoding rejects every malformed input with a specific error and never panics.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod common;
 
@@ -179,12 +180,12 @@ fn patch_f64(bytes: &mut [u8], marker: f64, value: f64) {
     bytes[at..at + 8].copy_from_slice(&value.to_le_bytes());
 }
 
+/// A float field's name and a function that sets it.
+type FieldSetter<T> = (&'static str, fn(&mut T, f64));
+
 /// For each float field (set through `setters`), a non-finite value is refused by
 /// `encode` and, patched into valid bytes, by `decode`, both naming the field.
-fn check_non_finite<T: WireMessage + Clone + std::fmt::Debug>(
-    base: T,
-    setters: &[(&str, fn(&mut T, f64))],
-) {
+fn check_non_finite<T: WireMessage + Clone + std::fmt::Debug>(base: T, setters: &[FieldSetter<T>]) {
     const MARKER: f64 = 12345.678;
     for (field, set) in setters {
         for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {

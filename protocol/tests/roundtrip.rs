@@ -1,6 +1,7 @@
 //! Property tests: every message survives encode/decode unchanged, with no bytes left
 //! over, through every encoding path; bit-exact for floats (including -0.0 and
 //! subnormals), because lockstep runs must be bit-for-bit repeatable.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod common;
 

@@ -4,6 +4,7 @@
 //! Reading aid: byte 0 is the version, byte 1 the kind; integers are LEB128 varints
 //! (300 = ac 02, 1_000_000_000 = 80 94 eb dc 03); f64 are 8 little-endian bytes
 //! (1.5 = 00 00 00 00 00 00 f8 3f); `Option` is 00 (None) or 01 then the value.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod common;
 

@@ -13,6 +13,24 @@
 //! from a seeded generator written out in [`rng`], so the same seed, set-up calls and
 //! inputs give the same samples bit for bit.
 //!
+//! ```
+//! use sim_plant::{LinkScript, Motion, ParamMismatch, Plant, PlantOptions};
+//! # fn main() -> Result<(), Box<dyn std::error::Error>> {
+//! let config = protocol::SystemConfig::embedded()?;
+//! let mut rig = Plant::rig_from_actuator(
+//!     config.actuator("ag1")?,
+//!     &ParamMismatch::default(),
+//!     PlantOptions { seed: 42, ..PlantOptions::default() },
+//! )?;
+//! rig.set_script(0, LinkScript::Prescribed(Motion::fig7()))?;
+//! let sample = rig.step(&[0.0], 1e-3)?;
+//! let measured_nm = sample.sensors[0].tau_s_nm; // what the controller sees
+//! let true_nm = sample.truth[0].tau_s_nm; // what it is measured against
+//! assert!((measured_nm - true_nm).abs() < 2.0);
+//! # Ok(())
+//! # }
+//! ```
+//!
 //! Layout:
 //! - [`params`]: per-joint physical parameters ([`FlexibleJointParams`], friction, sensor,
 //!   encoder, passive joints, end stops) and [`ParamMismatch`] against the configuration.
@@ -21,7 +39,7 @@
 //! - [`plant`]: the [`Plant`] itself, its RK4 integration under a zero-order hold, and the
 //!   [`PlantSample`] of sensor readings and ground truth each step produces.
 //! - [`rng`]: SplitMix64, xoshiro256** and Box-Muller.
-//! - [`error`]: [`PlantError`].
+//! - [`error`]: the crate's error type, [`PlantError`].
 
 pub mod error;
 pub mod params;

@@ -443,6 +443,8 @@ impl JointStopParams {
 }
 
 #[cfg(test)]
+// Tests fail loudly on a broken fixture; that is what unwrap is for there.
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use protocol::SystemConfig;

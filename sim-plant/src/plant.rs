@@ -822,9 +822,9 @@ impl Model {
                         ws.tau_l[j] += tau;
                     }
                 }
-                for j in 0..n {
+                for (j, &limits) in limits_rad.iter().enumerate() {
                     ws.tau_stop[j] = match &self.joint_stops {
-                        Some(stops) => stop_torque_nm(stops, limits_rad[j], ws.q[j], ws.qd[j]),
+                        Some(stops) => stop_torque_nm(stops, limits, ws.q[j], ws.qd[j]),
                         None => 0.0,
                     };
                 }
@@ -954,6 +954,8 @@ fn cholesky_solve_in_place(a: &mut DMatrix<f64>, n: usize, b: &mut [f64]) -> boo
 }
 
 #[cfg(test)]
+// Tests fail loudly on a broken fixture; that is what unwrap is for there.
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 

@@ -91,6 +91,8 @@ impl Gaussian {
 }
 
 #[cfg(test)]
+// Tests fail loudly on a broken fixture; that is what unwrap is for there.
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 

@@ -261,10 +261,11 @@ fn smoothstep(time_s: f64, ramp_s: f64) -> (f64, f64, f64) {
 }
 
 /// What acts on one link.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, rename_all = "snake_case")]
 pub enum LinkScript {
     /// Nothing touches the link: `tau_l = 0`.
+    #[default]
     Free,
     /// The link is held at `theta_l_rad`; the clamp supplies whatever torque that takes.
     Clamped { theta_l_rad: f64 },
@@ -275,12 +276,6 @@ pub enum LinkScript {
     Torque(Profile),
     /// A person moving the link through a compliant grip.
     Grip(HumanGrip),
-}
-
-impl Default for LinkScript {
-    fn default() -> Self {
-        LinkScript::Free
-    }
 }
 
 /// What a script asks of the plant at one instant.
@@ -354,6 +349,8 @@ impl ContactForce {
 }
 
 #[cfg(test)]
+// Tests fail loudly on a broken fixture; that is what unwrap is for there.
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 

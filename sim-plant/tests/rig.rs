@@ -1,5 +1,8 @@
 //! The single-joint test rig against the analytic two-mass model (model.md section 1).
 
+// Tests fail loudly on a broken fixture; that is what unwrap is for here.
+#![allow(clippy::unwrap_used)]
+
 use protocol::{ActuatorConfig, SystemConfig};
 use sim_plant::{
     FlexibleJointParams, HumanGrip, LinkScript, Motion, ParamMismatch, Plant, PlantOptions,
@@ -88,9 +91,12 @@ fn free_response_matches_the_two_mass_resonance_and_decay() {
     let analytic_zeta = params.damping_ratio(JL_KG_M2);
     let analytic_damped_hz = analytic_natural_hz * (1.0 - analytic_zeta.powi(2)).sqrt();
     println!(
-        "free response: damped {damped_hz:.4} Hz (analytic {analytic_damped_hz:.4}), \
-         natural {natural_hz:.4} Hz (analytic {analytic_natural_hz:.4}), \
-         zeta {zeta:.5} (analytic {analytic_zeta:.5})"
+        "free response: damped {damped_hz:.5} Hz (analytic {analytic_damped_hz:.5}, rel {:+.2e}), \
+         natural {natural_hz:.5} Hz (analytic {analytic_natural_hz:.5}, rel {:+.2e}), \
+         zeta {zeta:.6} (analytic {analytic_zeta:.6}, rel {:+.2e})",
+        damped_hz / analytic_damped_hz - 1.0,
+        natural_hz / analytic_natural_hz - 1.0,
+        zeta / analytic_zeta - 1.0,
     );
     assert!((analytic_natural_hz - 17.1).abs() < 0.05);
     assert!((damped_hz / analytic_damped_hz - 1.0).abs() < 0.01);

@@ -1,4 +1,5 @@
 //! Fixtures and proptest strategies shared by the protocol tests.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 #![allow(dead_code)]
 
 use proptest::prelude::*;

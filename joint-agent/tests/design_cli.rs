@@ -1,0 +1,108 @@
+//! `joint-agent design` as a user runs it: the JSON fields, and one-line errors that name
+//! the bad parameter.
+
+use std::process::Command;
+
+fn design(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_joint-agent"))
+        .arg("design")
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn prints_paper_gains_and_discrete_design_as_json() {
+    let out = design(&["--actuator", "ag1"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let close = |key: &str, paper: f64, tol: f64| {
+        let got = v[key].as_f64().unwrap();
+        assert!(
+            ((got - paper) / paper).abs() < tol,
+            "{key}: {got} vs {paper}"
+        );
+    };
+    close("k1", -18.3, 0.02);
+    close("k2", -0.33, 0.02);
+    close("k3", -2.81, 0.02);
+    close("k4", 3.62, 0.02);
+    let l = v["L"].as_array().unwrap();
+    for (got, paper) in l.iter().zip([199.0, 19854.0, 289.0]) {
+        assert!(((got.as_f64().unwrap() - paper) / paper).abs() < 0.01);
+    }
+    assert_eq!(v["closed_loop_poles"].as_array().unwrap().len(), 2);
+    assert_eq!(v["observer_poles"].as_array().unwrap().len(), 3);
+    assert_eq!(v["observer_poles"][0].as_array().unwrap().len(), 2);
+    let d = &v["discrete"];
+    assert_eq!(d["period_s"].as_f64().unwrap(), 1e-3);
+    assert_eq!(d["K"].as_array().unwrap().len(), 2);
+    assert_eq!(d["Kw"].as_array().unwrap().len(), 2);
+    assert_eq!(d["L"].as_array().unwrap().len(), 3);
+}
+
+#[test]
+fn overrides_change_the_design() {
+    let base: serde_json::Value = serde_json::from_slice(&design(&[]).stdout).unwrap();
+    let out = design(&[
+        "--jm",
+        "2.0",
+        "--jl",
+        "1.0",
+        "--k",
+        "5000",
+        "--c",
+        "10",
+        "--q1",
+        "2000",
+        "--q2",
+        "0.2",
+        "--w",
+        "0.2",
+        "--v",
+        "1e5",
+        "--period",
+        "5e-4",
+        "--actuator",
+        "ag2",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["jm_kg_m2"], 2.0);
+    assert_eq!(v["q1"], 2000.0);
+    assert_eq!(v["discrete"]["period_s"], 5e-4);
+    assert_ne!(v["k1"], base["k1"]);
+}
+
+#[test]
+fn non_physical_input_fails_with_one_line_naming_the_parameter() {
+    for (args, name) in [
+        (vec!["--jm", "-1"], "--jm"),
+        (vec!["--jl", "0"], "--jl"),
+        (vec!["--k", "nan"], "--k"),
+        (vec!["--c", "-0.5"], "--c"),
+        (vec!["--q1", "-3"], "--q1"),
+        (vec!["--q2", "inf"], "--q2"),
+        (vec!["--w", "0"], "--w"),
+        (vec!["--v", "-1e4"], "--v"),
+        (vec!["--period", "0"], "--period"),
+    ] {
+        let out = design(&args);
+        assert!(!out.status.success(), "{args:?} accepted");
+        let err = String::from_utf8(out.stderr).unwrap();
+        assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+        assert!(err.contains(name), "{args:?}: {err}");
+        assert!(out.stdout.is_empty());
+    }
+    let out = design(&["--actuator", "ag9"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("ag9"));
+}
