@@ -10,6 +10,7 @@
 //!   JTF1..JTF3 and their variants, reported in the paper's k1..k4, L convention.
 //! - [`regulator`]: the allocation-free step run once per control period.
 //! - [`analysis`]: the sampled closed loop's spectral radius and delay margin.
+//! - [`setpoint`]: local setpoint profiles (commissioning, scenarios).
 //! - [`report`]: the design as the JSON that `joint-agent design` prints.
 
 pub mod analysis;
@@ -19,6 +20,7 @@ pub mod model;
 pub mod regulator;
 pub mod report;
 pub mod riccati;
+pub mod setpoint;
 
 pub use design::{
     ContinuousDesign, DesignError, DiscreteDesign, Exo, FeedForward, Law, LawSpec, PaperGains,
