@@ -6,6 +6,8 @@ use thiserror::Error;
 
 #[derive(Debug, Error)]
 pub enum PlantError {
+    #[error("unknown scenario {name:?} (known: {known})")]
+    UnknownScenario { name: String, known: String },
     /// A physical parameter, option or input that failed validation.
     #[error("{context}: {source}")]
     Value {
