@@ -1,6 +1,9 @@
 //! Costs of the regulator: one control step (goal: under 100 ns) and one full design
 //! (continuous and discrete, as done at start-up). `cargo bench -p joint-agent`.
 
+// A benchmark that cannot set up has nothing to measure: failing loudly is right.
+#![allow(clippy::expect_used)]
+
 use divan::black_box;
 use joint_agent::{
     JointModel, Law, Regulator, StepInput, TorqueLimits, Tuning, design_continuous, design_discrete,

@@ -66,9 +66,7 @@ pub fn closed_loop_matrix(
         next[2..6].copy_from_slice(xh.as_slice());
         next[6] = reg.state().tau_m_applied_nm;
         if delay_periods > 0 {
-            for i in 0..delay_periods - 1 {
-                next[7 + i] = z[8 + i];
-            }
+            next[7..7 + delay_periods - 1].copy_from_slice(&z[8..8 + delay_periods - 1]);
             next[7 + delay_periods - 1] = cmd;
         }
         for (row, v) in next.iter().enumerate() {
@@ -117,6 +115,7 @@ pub fn delay_margin_periods(
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use crate::design::{Law, design_continuous, design_discrete};

@@ -1,13 +1,16 @@
 //! Command-line pieces of the agent binary that are worth testing without a process:
-//! turning `--actuator` plus per-parameter overrides into a validated model and tuning.
+//! turning `--actuator` plus per-parameter overrides into a validated model and tuning
+//! (`design`), and the flags of `run` into [`AgentParams`].
 
 use std::path::PathBuf;
 
 use clap::Args;
 use protocol::{ActuatorConfig, SystemConfig};
 
+use crate::agent::{AgentParams, DesignKind, SetpointSource, TimingMode};
 use crate::design::Law;
 use crate::model::{JointModel, Tuning};
+use crate::setpoint::SetpointProfile;
 
 /// The actuator and every parameter override (SI units, as in model.md).
 #[derive(Debug, Clone, Args)]
@@ -104,4 +107,106 @@ pub fn resolve(args: &ParamArgs) -> anyhow::Result<Resolved> {
         model,
         tuning,
     })
+}
+
+/// `joint-agent run`: one joint's control process.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RunArgs {
+    /// The joint this agent controls (J1 .. J4 in the shipped configuration).
+    #[arg(long)]
+    pub joint: protocol::JointId,
+    /// Configuration file (default: the embedded config/rehabexos.toml).
+    #[arg(long, value_name = "PATH")]
+    pub config: Option<PathBuf>,
+    /// Control law: jtf1 (the paper's), jtf2, jtf3, jtf1-rate.
+    #[arg(long, default_value = "jtf1", value_parser = parse_law)]
+    pub law: Law,
+    /// Regulator design: discrete (for the period) or the paper's continuous gains.
+    #[arg(long, value_enum, default_value_t = DesignKind::Discrete)]
+    pub design: DesignKind,
+    /// Cancel the configured friction model (paper eq. 5).
+    #[arg(long)]
+    pub friction_model: bool,
+    /// Control period, s (the plant's period).
+    #[arg(long, default_value_t = 1e-3, allow_hyphen_values = true)]
+    pub period: f64,
+    /// How the plant is paced: realtime or lockstep.
+    #[arg(long, value_enum, default_value_t = TimingMode::Realtime)]
+    pub timing: TimingMode,
+    /// Local setpoint profile instead of the supervisor's setpoints: paper, const:V,
+    /// sine:A:F[:OFFSET], step:V:T (Nm, Hz, s; as a function of plant time).
+    #[arg(long, value_name = "PROFILE", allow_hyphen_values = true)]
+    pub setpoint: Option<SetpointProfile>,
+    /// Sensor stale after this many periods without a sample (real time; in lockstep a
+    /// tick gap of this size).
+    #[arg(long, default_value_t = 5)]
+    pub sensor_timeout_periods: u32,
+    /// Lockstep: sensor or setpoint stale after this long without one on the wall clock.
+    #[arg(long, default_value_t = 2000)]
+    pub lockstep_timeout_ms: u64,
+    /// Setpoint stale after this many periods without one.
+    #[arg(long, default_value_t = 20)]
+    pub setpoint_timeout_periods: u32,
+    /// Protective stop: ramp time of the interaction term to zero, s.
+    #[arg(long, default_value_t = 0.5, allow_hyphen_values = true)]
+    pub ramp_s: f64,
+    /// Protective stop: torque off if still in force after this long, s.
+    #[arg(long, default_value_t = 2.0, allow_hyphen_values = true)]
+    pub protective_torque_off_s: f64,
+    /// Publish the binary JointState every N samples.
+    #[arg(long, default_value_t = 4)]
+    pub state_every: u32,
+    /// Rate of the JSON status, Hz.
+    #[arg(long, default_value_t = 10.0, allow_hyphen_values = true)]
+    pub status_hz: f64,
+    /// Stop after this many seconds.
+    #[arg(long, value_name = "S")]
+    pub duration: Option<f64>,
+    /// Stop after this many sensor samples (for tests).
+    #[arg(long, value_name = "N")]
+    pub max_samples: Option<u64>,
+    /// Print a one-line JSON summary on stdout at exit.
+    #[arg(long)]
+    pub summary: bool,
+    #[command(flatten)]
+    pub zenoh: protocol::ZenohArgs,
+}
+
+impl RunArgs {
+    /// The agent's parameters from the flags.
+    pub fn params(&self) -> AgentParams {
+        AgentParams {
+            joint: self.joint,
+            law: self.law,
+            design: self.design,
+            friction_model: self.friction_model,
+            period_s: self.period,
+            timing: self.timing,
+            setpoint: match self.setpoint {
+                Some(profile) => SetpointSource::Local(profile),
+                None => SetpointSource::Supervisor,
+            },
+            sensor_timeout_periods: self.sensor_timeout_periods,
+            lockstep_timeout_ms: self.lockstep_timeout_ms,
+            setpoint_timeout_periods: self.setpoint_timeout_periods,
+            ramp_s: self.ramp_s,
+            protective_torque_off_s: self.protective_torque_off_s,
+        }
+    }
+
+    /// Checks the flags the agent core does not see.
+    pub fn validate_shell(&self) -> Result<(), protocol::ValueError> {
+        protocol::validate::positive("--status-hz", self.status_hz)?;
+        if self.state_every == 0 {
+            return Err(protocol::ValueError::new(
+                "--state-every",
+                0.0,
+                "must be at least 1",
+            ));
+        }
+        if let Some(d) = self.duration {
+            protocol::validate::positive("--duration", d)?;
+        }
+        Ok(())
+    }
 }

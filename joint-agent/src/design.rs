@@ -562,6 +562,7 @@ pub fn map_poles_to_z(poles: &[[f64; 2]], period_s: f64) -> Vec<[f64; 2]> {
 pub use riccati::RESIDUAL_TOLERANCE;
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use proptest::prelude::*;

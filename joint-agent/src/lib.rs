@@ -12,19 +12,33 @@
 //! - [`analysis`]: the sampled closed loop's spectral radius and delay margin.
 //! - [`setpoint`]: local setpoint profiles (commissioning, scenarios).
 //! - [`report`]: the design as the JSON that `joint-agent design` prints.
+//! - [`agent`]: the agent's core: the regulator inside its local safety rules (stale
+//!   sensor and setpoint, range, NaN, e-stop, protective stop, latched faults, reset),
+//!   driven by events with the time passed in.
+//! - [`timing`]: loop timing statistics (jitter histogram, late and missed samples).
+//! - [`io`]: the joint I/O trait and its Zenoh implementation for sim-plant, the one
+//!   module that does I/O.
+//! - [`cli`]: the flags of `joint-agent design` and `joint-agent run`.
 
+pub mod agent;
 pub mod analysis;
 pub mod cli;
 pub mod design;
+pub mod io;
 pub mod model;
 pub mod regulator;
 pub mod report;
 pub mod riccati;
 pub mod setpoint;
+pub mod timing;
 
+pub use agent::{
+    AgentCore, AgentError, AgentParams, DesignKind, Mode, Rejection, SetpointSource, TimingMode,
+};
 pub use design::{
     ContinuousDesign, DesignError, DiscreteDesign, Exo, FeedForward, Law, LawSpec, PaperGains,
     design_continuous, design_discrete,
 };
+pub use io::{IoError, JointIo, ZenohJointIo};
 pub use model::{FrictionModel, JointModel, Tuning};
 pub use regulator::{Regulator, RegulatorState, StepInput, StepOutput, TorqueLimits};

@@ -1,11 +1,33 @@
-//! `joint-agent`: the per-joint controller process and its offline design command.
+//! `joint-agent`: the per-joint controller process (`run`) and its offline design
+//! command (`design`).
+//!
+//! `run` is a thin shell around [`joint_agent::AgentCore`]: it opens the Zenoh session,
+//! declares the agent's keys, and runs one named control thread that feeds the core what
+//! arrives (sensor samples, setpoints, supervisor commands, clock ticks) and publishes what
+//! it returns. Nothing in the loop waits on the network beyond the sensor receive timeout
+//! (one period at most); a failed put is counted, not fatal.
 
 use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
+use anyhow::{Context, anyhow};
 use clap::{Parser, Subcommand};
-use joint_agent::cli::{ParamArgs, resolve};
+use joint_agent::cli::{ParamArgs, RunArgs, resolve};
+use joint_agent::io::{IoError, JointIo, ZenohJointIo};
 use joint_agent::report::DesignReport;
-use joint_agent::{design_continuous, design_discrete};
+use joint_agent::{AgentCore, design_continuous, design_discrete};
+use protocol::qos::{declare_publisher, json_encoding, wire_encoding};
+use protocol::{
+    Encoder, MotorCommand, Role, Setpoint, SupervisorCommand, SystemConfig, Traffic, WireMessage,
+    publisher_qos,
+};
+use serde_json::json;
+use zenoh::Wait;
+use zenoh::handlers::{FifoChannel, FifoChannelHandler};
+use zenoh::pubsub::{Publisher, Subscriber};
+use zenoh::sample::Sample;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -22,6 +44,8 @@ struct Cli {
 enum Command {
     /// Print the regulator design (continuous, paper convention, and discrete) as JSON.
     Design(ParamArgs),
+    /// Run the joint's control process over Zenoh.
+    Run(Box<RunArgs>),
 }
 
 fn design(args: &ParamArgs) -> anyhow::Result<()> {
@@ -34,10 +58,328 @@ fn design(args: &ParamArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Zenoh errors are boxed trait objects; give them the context anyhow would.
+fn zenoh_ctx<T>(result: zenoh::Result<T>, what: &str) -> anyhow::Result<T> {
+    result.map_err(|e| anyhow!("{what}: {e}"))
+}
+
+/// Depth of the setpoint and supervisor-command queues (drained every period).
+const CONTROL_QUEUE_DEPTH: usize = 64;
+
+/// Counts of what the shell saw that the core does not.
+#[derive(Debug, Default, serde::Serialize)]
+struct ShellCounters {
+    command_put_errors: u64,
+    state_put_errors: u64,
+    status_put_errors: u64,
+    sensor_decode_errors: u64,
+    setpoint_decode_errors: u64,
+    command_decode_errors: u64,
+    sensor_skipped_newer_queued: u64,
+}
+
+/// Everything the control thread owns.
+struct ControlLoop {
+    core: AgentCore,
+    io: ZenohJointIo,
+    setpoints: Subscriber<FifoChannelHandler<Sample>>,
+    commands: Subscriber<FifoChannelHandler<Sample>>,
+    state_pub: Publisher<'static>,
+    status_pub: Publisher<'static>,
+    info: Arc<Mutex<String>>,
+    stop: Arc<AtomicBool>,
+    encoder: Encoder,
+    counters: ShellCounters,
+    start: Instant,
+    state_every: u32,
+    status_interval: Duration,
+    deadline: Option<Instant>,
+    max_samples: Option<u64>,
+}
+
+fn decode<T: WireMessage>(sample: &Sample) -> Result<T, protocol::WireError> {
+    protocol::decode(&sample.payload().to_bytes())
+}
+
+impl ControlLoop {
+    fn now_ns(&self) -> u64 {
+        u64::try_from(self.start.elapsed().as_nanos()).unwrap_or(u64::MAX)
+    }
+
+    fn send(&mut self, command: &MotorCommand) {
+        if self.io.send_command(command).is_err() {
+            self.counters.command_put_errors += 1;
+        }
+    }
+
+    /// Applies every queued supervisor command and setpoint (commands first, so an
+    /// e-stop is never delayed behind setpoints).
+    fn drain_supervisor(&mut self) {
+        while let Ok(Some(sample)) = self.commands.try_recv() {
+            match decode::<SupervisorCommand>(&sample) {
+                Ok(command) => {
+                    let now = self.now_ns();
+                    if let Ok(Some(zero)) = self.core.on_command(&command, now) {
+                        self.send(&zero);
+                    }
+                }
+                Err(_) => self.counters.command_decode_errors += 1,
+            }
+        }
+        while let Ok(Some(sample)) = self.setpoints.try_recv() {
+            match decode::<Setpoint>(&sample) {
+                Ok(setpoint) => {
+                    let now = self.now_ns();
+                    // Rejections are counted by the core.
+                    let _ = self.core.on_setpoint(&setpoint, now);
+                }
+                Err(_) => self.counters.setpoint_decode_errors += 1,
+            }
+        }
+    }
+
+    fn publish_state(&mut self) {
+        let state = self.core.next_state_report();
+        let ok = match self.encoder.encode(&state) {
+            Ok(bytes) => self.state_pub.put(bytes).wait().is_ok(),
+            Err(_) => false,
+        };
+        if !ok {
+            self.counters.state_put_errors += 1;
+        }
+    }
+
+    fn publish_status(&mut self) {
+        let status = self.core.status_json().to_string();
+        if self.status_pub.put(status).wait().is_err() {
+            self.counters.status_put_errors += 1;
+        }
+        let info = self.core.info_json().to_string();
+        if let Ok(mut slot) = self.info.lock() {
+            *slot = info;
+        }
+    }
+
+    fn run(&mut self, receive_timeout: Duration) -> anyhow::Result<()> {
+        let mut samples_since_state = 0u32;
+        let mut last_status = Instant::now();
+        loop {
+            if self.stop.load(Ordering::Relaxed)
+                || self.deadline.is_some_and(|d| Instant::now() >= d)
+            {
+                return Ok(());
+            }
+            self.drain_supervisor();
+            match self.io.recv_sensor(receive_timeout) {
+                Ok(Some(sample)) => {
+                    // What arrived while waiting applies to this step.
+                    self.drain_supervisor();
+                    let now = self.now_ns();
+                    if let Ok(command) = self.core.on_sensor(&sample, now) {
+                        self.send(&command);
+                        samples_since_state += 1;
+                        if samples_since_state >= self.state_every {
+                            samples_since_state = 0;
+                            self.publish_state();
+                        }
+                    }
+                    if self
+                        .max_samples
+                        .is_some_and(|max| self.core.counters().samples >= max)
+                    {
+                        return Ok(());
+                    }
+                }
+                Ok(None) => {}
+                Err(IoError::Closed(reason)) => {
+                    return Err(anyhow!("sensor subscription closed: {reason}"));
+                }
+                Err(e) => {
+                    self.counters.sensor_decode_errors += 1;
+                    if e.is_not_finite_sample() {
+                        let now = self.now_ns();
+                        if let Some(zero) = self.core.on_sensor_not_finite(now) {
+                            self.send(&zero);
+                        }
+                    }
+                }
+            }
+            let now = self.now_ns();
+            if let Some(zero) = self.core.on_tick(now) {
+                self.send(&zero);
+            }
+            if last_status.elapsed() >= self.status_interval {
+                last_status = Instant::now();
+                self.publish_status();
+            }
+        }
+    }
+}
+
+fn run(args: &RunArgs) -> anyhow::Result<()> {
+    args.validate_shell()?;
+    let joint = args.joint;
+    let config = SystemConfig::load(args.config.as_deref()).context("loading configuration")?;
+    let joint_name = joint.to_string();
+    let actuator = config.joint_actuator(&joint_name)?;
+    let actuator_name = config
+        .joints
+        .get(&joint_name)
+        .map_or("?", |j| j.actuator.as_str());
+    let params = args.params();
+    let core = AgentCore::new(actuator, params)?;
+    let info = core.info_json();
+    let gains = &info["gains_in_force"];
+    eprintln!(
+        "joint-agent {joint}: actuator {actuator_name} ({}), law {}, {} design at {:.0} Hz{}, \
+         K = {}, L = {}, k1..k4 = {:.3} {:.3} {:.3} {:.3}, closed-loop spectral radius {:.6}; \
+         setpoint {}, timing {}",
+        format!("{:?}", actuator.provenance).to_lowercase(),
+        params.law.name(),
+        params.design.name(),
+        1.0 / params.period_s,
+        if params.friction_model {
+            " with friction compensation"
+        } else {
+            ""
+        },
+        gains["K"],
+        gains["L"],
+        gains["paper"]["k1"].as_f64().unwrap_or(f64::NAN),
+        gains["paper"]["k2"].as_f64().unwrap_or(f64::NAN),
+        gains["paper"]["k3"].as_f64().unwrap_or(f64::NAN),
+        gains["paper"]["k4"].as_f64().unwrap_or(f64::NAN),
+        info["closed_loop_spectral_radius"]
+            .as_f64()
+            .unwrap_or(f64::NAN),
+        info["setpoint_source"],
+        params.timing.name(),
+    );
+
+    let keys = args.zenoh.keys()?;
+    let jk = keys.joint(joint);
+    let pacing = params.timing.pacing();
+    let session = args
+        .zenoh
+        .open(Role::Member)
+        .context("opening the zenoh session")?;
+    let token = zenoh_ctx(
+        session.liveliness().declare_token(jk.alive.clone()).wait(),
+        "declaring the liveliness token",
+    )?;
+    let io = zenoh_ctx(
+        ZenohJointIo::new(&session, &keys, joint, pacing),
+        "declaring the sensor subscriber and command publisher",
+    )?;
+    let setpoints = zenoh_ctx(
+        session
+            .declare_subscriber(jk.setpoint.clone())
+            .with(FifoChannel::new(CONTROL_QUEUE_DEPTH))
+            .wait(),
+        "subscribing to setpoints",
+    )?;
+    let commands = zenoh_ctx(
+        session
+            .declare_subscriber(keys.supervisor_command())
+            .with(FifoChannel::new(CONTROL_QUEUE_DEPTH))
+            .wait(),
+        "subscribing to supervisor commands",
+    )?;
+    let telemetry = publisher_qos(Traffic::Telemetry, pacing);
+    let state_pub = zenoh_ctx(
+        declare_publisher(&session, jk.state.clone(), telemetry, wire_encoding()),
+        "declaring the state publisher",
+    )?;
+    let status_pub = zenoh_ctx(
+        declare_publisher(&session, jk.status.clone(), telemetry, json_encoding()),
+        "declaring the status publisher",
+    )?;
+    let info_text = Arc::new(Mutex::new(info.to_string()));
+    let info_key = jk.info.clone();
+    let queryable = {
+        let info_text = Arc::clone(&info_text);
+        let reply_key = info_key.clone();
+        zenoh_ctx(
+            session
+                .declare_queryable(info_key)
+                .callback(move |query| {
+                    let text = info_text.lock().map(|t| t.clone()).unwrap_or_default();
+                    // Reply on the concrete key so replies of several agents stay apart.
+                    // A failed reply only affects the tool that asked.
+                    let _ = query
+                        .reply(reply_key.clone(), text)
+                        .encoding(json_encoding())
+                        .wait();
+                })
+                .wait(),
+            "declaring the info queryable",
+        )?
+    };
+
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = Arc::clone(&stop);
+        ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed))
+            .context("installing the SIGINT/SIGTERM handler")?;
+    }
+
+    let start = Instant::now();
+    let mut control = ControlLoop {
+        core,
+        io,
+        setpoints,
+        commands,
+        state_pub,
+        status_pub,
+        info: info_text,
+        stop,
+        encoder: Encoder::new(),
+        counters: ShellCounters::default(),
+        start,
+        state_every: args.state_every,
+        status_interval: Duration::from_secs_f64(1.0 / args.status_hz),
+        deadline: args.duration.map(|s| start + Duration::from_secs_f64(s)),
+        max_samples: args.max_samples,
+    };
+    // One period at most, so deadlines are checked every period even with no samples.
+    let receive_timeout = Duration::from_secs_f64(params.period_s.clamp(1e-4, 1e-2));
+    let summary = args.summary;
+    let handle = std::thread::Builder::new()
+        .name(format!("control-{joint}"))
+        .spawn(move || {
+            let result = control.run(receive_timeout);
+            // Leave the plant with zero torque, not the last command held.
+            let now = control.now_ns();
+            if let Some(zero) = control.core.on_exit(now) {
+                control.send(&zero);
+            }
+            control.publish_status();
+            control.counters.sensor_skipped_newer_queued = control.io.skipped();
+            let mut line = control.core.summary_json();
+            if let Some(map) = line.as_object_mut() {
+                map.insert("shell".to_owned(), json!(control.counters));
+            }
+            (result, line)
+        })
+        .context("starting the control thread")?;
+    let (result, line) = handle
+        .join()
+        .map_err(|_| anyhow!("the control thread panicked"))?;
+    // The token goes first, so the supervisor sees this agent gone at once.
+    let _ = token.undeclare().wait();
+    let _ = queryable.undeclare().wait();
+    let _ = session.close().wait();
+    if summary {
+        println!("{line}");
+    }
+    result
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Design(args) => design(args),
+        Command::Run(args) => run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -151,6 +151,7 @@ impl FrictionModel {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use protocol::SystemConfig;

@@ -281,8 +281,33 @@ impl Regulator {
     /// One control period with the Kalman filter.
     #[inline]
     pub fn step(&mut self, input: &StepInput) -> StepOutput {
+        self.observe(input.tau_s_measured_nm);
+        let xh = self.state.x_hat;
+        self.act(&xh, input)
+    }
+
+    /// One control period with the motor torque off: the observer still follows the
+    /// sensor (so the estimate is current when the torque comes back), and it is told that
+    /// exactly zero was applied, which is what the drive does with the torque off.
+    #[inline]
+    pub fn step_torque_off(&mut self, tau_s_measured_nm: f64) {
+        self.observe(tau_s_measured_nm);
+        self.set_torque_off();
+    }
+
+    /// Records that the motor torque was switched off between steps (e-stop, stale
+    /// sensor): the next prediction uses zero, and the rate limit ramps up from zero.
+    #[inline]
+    pub fn set_torque_off(&mut self) {
+        self.state.tau_m_applied_nm = 0.0;
+        self.state.tau_m_observer_nm = 0.0;
+        self.state.tau_d_hat_nm = 0.0;
+    }
+
+    /// Predict with the torque that acted over the last period, correct with `y`.
+    #[inline]
+    fn observe(&mut self, y: f64) {
         let x = Vector4::from(self.state.x_hat);
-        let y = input.tau_s_measured_nm;
         let x_prior = self.phi * x + self.gamma * self.state.tau_m_observer_nm;
         let x_post = x_prior + self.m * (y - x_prior[0]) + self.lx * (y - x[0]);
         // A non-finite measurement must not poison the estimate: keep the prediction.
@@ -294,8 +319,6 @@ impl Regulator {
             x
         };
         self.state.x_hat = [x_new[0], x_new[1], x_new[2], x_new[3]];
-        let xh = self.state.x_hat;
-        self.act(&xh, input)
     }
 
     /// One control period on exact states `[tau_s, tau_s', d, d']`, bypassing the observer
@@ -308,6 +331,7 @@ impl Regulator {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use crate::design::{Law, design_continuous, design_discrete};

@@ -522,6 +522,7 @@ pub fn eigenvalue_pairs(m: &DMatrix<f64>) -> Vec<[f64; 2]> {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use proptest::prelude::*;

@@ -1,6 +1,8 @@
 //! `joint-agent design` as a user runs it: the JSON fields, and one-line errors that name
 //! the bad parameter.
 
+#![allow(clippy::unwrap_used)]
+
 use std::process::Command;
 
 fn design(args: &[&str]) -> std::process::Output {

@@ -1,0 +1,1542 @@
+//! The agent's core: one joint's regulator wrapped in its local safety rules, driven by
+//! events (a sensor sample, a setpoint, a supervisor command, a clock tick) with the time
+//! passed in. No I/O and no clock of its own, so every fault path is a unit test; the
+//! `joint-agent run` binary only feeds it what arrives and sends what it returns.
+//!
+//! # Clocks
+//! - `now_ns` is the agent's monotonic wall clock. It judges staleness in real time and
+//!   stamps what the agent sends.
+//! - Plant time `t = tick * period` (from the sensor sample) drives everything that must
+//!   be repeatable: local setpoint profiles, the protective-stop ramp and its torque-off
+//!   timer. In lockstep it is simulated time, in real time it advances with the clock, so
+//!   both modes run the same code.
+//! - In lockstep, staleness is judged by gaps in the plant's ticks (deterministic), plus
+//!   a generous wall-clock timeout that catches a plant or supervisor that stopped.
+//!
+//! # Modes and faults
+//! The mode follows from the latched faults (see [`Mode`]):
+//!
+//! | fault | raised when | effect | cleared by a reset when |
+//! |---|---|---|---|
+//! | `StaleSensor` | no sample for `sensor_timeout_periods` (real time, wall clock) or a tick gap larger than that / no sample for `lockstep_timeout_ms` (lockstep) | torque off | a fresh sample arrived |
+//! | `SensorOutOfRange` | `|tau_s| >= sensor_range_nm` (the hub is on its stop) | torque off | the last sample is in range |
+//! | `SensorNotFinite` | a sensor field is NaN or infinite (also when the wire decoder rejected a sample for it) | torque off | the last sample is finite |
+//! | `EStop` | an `EStop` command | torque off at once | always (the operator's reset is the cause going away) |
+//! | `StaleSetpoint` | no supervisor setpoint for `setpoint_timeout_periods` (after the first one) | protective stop | a fresh setpoint (or a local profile) |
+//! | `ProtectiveStop` | a `ProtectiveStop` command; also active during a stale-setpoint stop | protective stop | always |
+//! | `MotorTorqueLimited`, `TorqueRateLimited` | the regulator clamped the command this step | none (reported, counted) | not latched |
+//!
+//! A protective stop holds the last gravity term, ramps the interaction term linearly to
+//! zero over `ramp_s`, and switches the torque off if it is still in force
+//! `protective_torque_off_s` after it started. A stop that starts while the torque is
+//! already off keeps it off. Nothing ever restarts by itself: only a `Reset` clears
+//! latched faults, one by one, each only if its cause is gone.
+//!
+//! Every fault has a count of occurrences (rising edges of its condition). Replayed or
+//! out-of-order sequence numbers and messages for another joint are rejected and counted.
+
+use protocol::{
+    ActuatorConfig, Command, Faults, JointId, JointState, MotorCommand, SensorSample, Setpoint,
+    SupervisorCommand,
+};
+use serde::Serialize;
+use serde_json::{Value, json};
+use thiserror::Error;
+
+use crate::analysis::{StateSource, closed_loop_radius};
+use crate::design::{DesignError, Law, design_continuous, design_discrete};
+use crate::model::{FrictionModel, JointModel, Tuning};
+use crate::regulator::{Regulator, StepInput, TorqueLimits};
+use crate::report::DesignReport;
+use crate::setpoint::SetpointProfile;
+use crate::timing::TimingStats;
+use protocol::validate::{self, ValueError};
+
+/// Which design the regulator runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum DesignKind {
+    /// The discrete-time LQG design for the loop period (default).
+    Discrete,
+    /// The paper's continuous gains run naively at the period, for comparison.
+    Continuous,
+}
+
+impl DesignKind {
+    pub const fn name(self) -> &'static str {
+        match self {
+            DesignKind::Discrete => "discrete",
+            DesignKind::Continuous => "continuous",
+        }
+    }
+}
+
+/// How the plant is paced (decides how staleness is judged and the control QoS).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum TimingMode {
+    Realtime,
+    Lockstep,
+}
+
+impl TimingMode {
+    pub const fn name(self) -> &'static str {
+        match self {
+            TimingMode::Realtime => "realtime",
+            TimingMode::Lockstep => "lockstep",
+        }
+    }
+
+    pub const fn pacing(self) -> protocol::Pacing {
+        match self {
+            TimingMode::Realtime => protocol::Pacing::RealTime,
+            TimingMode::Lockstep => protocol::Pacing::Lockstep,
+        }
+    }
+}
+
+/// Where `tau_s^D` comes from.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SetpointSource {
+    /// The supervisor's [`Setpoint`] messages.
+    Supervisor,
+    /// A local profile of plant time (commissioning and tests). It is taken as the
+    /// interaction term, with no gravity term.
+    Local(SetpointProfile),
+}
+
+/// Everything that configures an agent besides its actuator.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AgentParams {
+    pub joint: JointId,
+    pub law: Law,
+    pub design: DesignKind,
+    /// Cancel the configured friction model (paper eq. 5).
+    pub friction_model: bool,
+    pub period_s: f64,
+    pub timing: TimingMode,
+    pub setpoint: SetpointSource,
+    pub sensor_timeout_periods: u32,
+    pub lockstep_timeout_ms: u64,
+    pub setpoint_timeout_periods: u32,
+    pub ramp_s: f64,
+    pub protective_torque_off_s: f64,
+}
+
+impl AgentParams {
+    /// The defaults of `joint-agent run` for `joint`.
+    pub fn new(joint: JointId) -> Self {
+        Self {
+            joint,
+            law: Law::Jtf1,
+            design: DesignKind::Discrete,
+            friction_model: false,
+            period_s: 1e-3,
+            timing: TimingMode::Realtime,
+            setpoint: SetpointSource::Supervisor,
+            sensor_timeout_periods: 5,
+            lockstep_timeout_ms: 2000,
+            setpoint_timeout_periods: 20,
+            ramp_s: 0.5,
+            protective_torque_off_s: 2.0,
+        }
+    }
+}
+
+/// Why an agent could not be built. The binary refuses to start on any of these.
+#[derive(Debug, Error)]
+pub enum AgentError {
+    #[error(transparent)]
+    Value(#[from] ValueError),
+    #[error("--friction-model: the actuator of {joint} has no friction model in the configuration")]
+    NoFrictionModel { joint: JointId },
+    #[error("design rejected for {joint} ({law}, {design})")]
+    Design {
+        joint: JointId,
+        law: &'static str,
+        design: &'static str,
+        #[source]
+        source: DesignError,
+    },
+}
+
+/// Why a message was not used.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Error)]
+pub enum Rejection {
+    #[error("message for joint {got}, this agent is {expected}")]
+    WrongJoint { expected: JointId, got: JointId },
+    #[error("sequence number {seq} is not after the last one seen ({last})")]
+    Replayed { seq: u64, last: u64 },
+    #[error("command addressed to another joint")]
+    NotAddressed,
+    #[error("setpoint ignored: this agent follows a local profile")]
+    LocalProfile,
+    #[error("setpoint has a non-finite value")]
+    NotFinite,
+}
+
+/// What the joint is doing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Mode {
+    /// No setpoint yet (or no sensor sample yet): torque off, not a fault.
+    Idle,
+    /// Following the setpoint.
+    Running,
+    /// Holding gravity while the interaction term ramps to zero.
+    ProtectiveStop,
+    /// Motor torque exactly zero until a reset.
+    TorqueOff,
+}
+
+impl Mode {
+    pub const fn name(self) -> &'static str {
+        match self {
+            Mode::Idle => "idle",
+            Mode::Running => "running",
+            Mode::ProtectiveStop => "protective-stop",
+            Mode::TorqueOff => "torque-off",
+        }
+    }
+}
+
+/// Faults that switch the torque off.
+pub const TORQUE_OFF_FAULTS: Faults = Faults::STALE_SENSOR
+    .union(Faults::SENSOR_OUT_OF_RANGE)
+    .union(Faults::SENSOR_NOT_FINITE)
+    .union(Faults::E_STOP);
+/// Faults that put the joint in its protective stop.
+pub const STOP_FAULTS: Faults = Faults::STALE_SETPOINT.union(Faults::PROTECTIVE_STOP);
+/// Conditions judged anew on every sample.
+const PER_SAMPLE: Faults = Faults::SENSOR_OUT_OF_RANGE
+    .union(Faults::SENSOR_NOT_FINITE)
+    .union(Faults::MOTOR_TORQUE_LIMITED)
+    .union(Faults::TORQUE_RATE_LIMITED);
+/// Conditions that latch.
+const LATCHING: Faults = TORQUE_OFF_FAULTS.union(STOP_FAULTS);
+
+/// Counts of the events that are not faults.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct Counters {
+    /// Sensor samples the regulator stepped on.
+    pub samples: u64,
+    pub setpoints: u64,
+    pub commands: u64,
+    pub sensor_wrong_joint: u64,
+    pub sensor_replayed: u64,
+    /// Samples the wire decoder rejected for a non-finite field.
+    pub sensor_rejected_not_finite: u64,
+    pub setpoint_wrong_joint: u64,
+    pub setpoint_replayed: u64,
+    pub setpoint_not_finite: u64,
+    pub setpoint_ignored_local_profile: u64,
+    pub command_replayed: u64,
+    /// Commands addressed to other joints (normal traffic, ignored).
+    pub command_not_addressed: u64,
+    pub resets_accepted: u64,
+    /// Resets that left some fault latched because its cause was still there.
+    pub resets_refused: u64,
+    /// Steps the regulator clamped the torque at its limit.
+    pub torque_limited_steps: u64,
+    /// Steps the regulator clamped the torque rate.
+    pub rate_limited_steps: u64,
+}
+
+/// The supervisor setpoint in use.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct HeldSetpoint {
+    seq: u64,
+    tau_l_d_nm: f64,
+    tau_g_nm: f64,
+    tau_s_d_rate_nm_per_s: Option<f64>,
+    received_ns: u64,
+    /// Tick of the last sample when it arrived (lockstep staleness).
+    received_tick: u64,
+}
+
+/// A protective stop in progress.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Stop {
+    /// Plant time at which it started.
+    start_s: f64,
+    tau_l_d_start_nm: f64,
+    tau_g_hold_nm: f64,
+    /// The torque is off for the rest of the stop (timer expired, or it was off already).
+    torque_off: bool,
+}
+
+/// One joint's agent: regulator, setpoint handling and local safety.
+#[derive(Debug, Clone)]
+pub struct AgentCore {
+    params: AgentParams,
+    sensor_range_nm: f64,
+    regulator: Regulator,
+    info_static: Value,
+    last_sample: Option<SensorSample>,
+    last_sample_ns: u64,
+    setpoint: Option<HeldSetpoint>,
+    last_command_seq: Option<u64>,
+    stop: Option<Stop>,
+    active: Faults,
+    latched: Faults,
+    fault_counts: [u64; Faults::NAMED.len()],
+    counters: Counters,
+    timing: TimingStats,
+    command_seq: u64,
+    state_seq: u64,
+    last_event_ns: u64,
+    tau_m_nm: f64,
+    tau_l_d_nm: f64,
+    tau_g_nm: f64,
+}
+
+fn positive_periods(flag: &str, periods: u32) -> Result<u32, ValueError> {
+    if periods == 0 {
+        Err(ValueError::new(flag, 0.0, "must be at least 1"))
+    } else {
+        Ok(periods)
+    }
+}
+
+impl AgentCore {
+    /// Designs the regulator for `actuator` and checks the sampled closed loop (estimated
+    /// states, no delay) is stable; any rejection is an error.
+    pub fn new(actuator: &ActuatorConfig, params: AgentParams) -> Result<Self, AgentError> {
+        validate::positive("--period", params.period_s)?;
+        validate::positive("--ramp-s", params.ramp_s)?;
+        validate::non_negative("--protective-torque-off-s", params.protective_torque_off_s)?;
+        positive_periods("--sensor-timeout-periods", params.sensor_timeout_periods)?;
+        positive_periods(
+            "--setpoint-timeout-periods",
+            params.setpoint_timeout_periods,
+        )?;
+        if params.lockstep_timeout_ms == 0 {
+            return Err(ValueError::new("--lockstep-timeout-ms", 0.0, "must be at least 1").into());
+        }
+        let joint = params.joint;
+        let rejected = |source: DesignError| AgentError::Design {
+            joint,
+            law: params.law.name(),
+            design: params.design.name(),
+            source,
+        };
+        let model = JointModel::from_actuator(actuator).map_err(|e| rejected(e.into()))?;
+        let tuning = Tuning::from_actuator(actuator).map_err(|e| rejected(e.into()))?;
+        let limits = TorqueLimits::new(
+            actuator.motor_torque_max_nm,
+            actuator.motor_torque_rate_max_nm_per_s,
+        )?;
+        let friction = if params.friction_model {
+            let config = actuator
+                .friction
+                .as_ref()
+                .ok_or(AgentError::NoFrictionModel { joint })?;
+            Some(FrictionModel::from_config(config)?)
+        } else {
+            None
+        };
+        let spec = params.law.spec();
+        let continuous = design_continuous(&model, &tuning, &spec);
+        let discrete = design_discrete(&model, &tuning, &spec, params.period_s);
+        let (regulator, in_force) = match params.design {
+            DesignKind::Discrete => {
+                let d = discrete.as_ref().map_err(|e| rejected(e.clone()))?;
+                let g = d.paper_gains();
+                let in_force = json!({
+                    "paper": g,
+                    "K": d.k,
+                    "Kw": d.kw,
+                    "L": d.m,
+                });
+                (Regulator::from_discrete(d, limits, friction), in_force)
+            }
+            DesignKind::Continuous => {
+                let c = continuous.as_ref().map_err(|e| rejected(e.clone()))?;
+                let reg = Regulator::from_continuous_naive(c, params.period_s, limits, friction)
+                    .map_err(|e| rejected(e.into()))?;
+                let in_force = json!({
+                    "paper": c.paper_gains(),
+                    "K": c.k,
+                    "Kw": c.kw,
+                    "L": c.l,
+                });
+                (reg, in_force)
+            }
+        };
+        // The continuous gains run naively can be unstable at a long period even though
+        // each design on its own passed: check the loop that will actually run.
+        let radius = closed_loop_radius(&regulator, &model, 0, StateSource::Estimated);
+        // Written so that a NaN radius is rejected too.
+        if radius.is_nan() || radius >= 1.0 {
+            return Err(rejected(DesignError::Unstable {
+                what: "sampled closed loop of the regulator in force",
+                measure: "spectral radius",
+                value: radius,
+            }));
+        }
+        let design_report = match (&continuous, &discrete) {
+            (Ok(c), Ok(d)) => serde_json::to_value(DesignReport::new(params.law.name(), c, d))
+                .unwrap_or(Value::Null),
+            _ => Value::Null,
+        };
+        let setpoint_source = match params.setpoint {
+            SetpointSource::Supervisor => json!("supervisor"),
+            SetpointSource::Local(profile) => json!({ "local": profile }),
+        };
+        let info_static = json!({
+            "joint": joint,
+            "actuator": actuator,
+            "law": params.law.name(),
+            "design": params.design.name(),
+            "friction_model": friction,
+            "period_s": params.period_s,
+            "timing": params.timing.name(),
+            "setpoint_source": setpoint_source,
+            "gains_in_force": in_force,
+            "closed_loop_spectral_radius": radius,
+            "limits": {
+                "motor_torque_max_nm": limits.tau_max_nm,
+                "motor_torque_rate_max_nm_per_s": limits.rate_max_nm_per_s,
+                "sensor_range_nm": actuator.sensor_range_nm,
+            },
+            "safety": {
+                "sensor_timeout_periods": params.sensor_timeout_periods,
+                "lockstep_timeout_ms": params.lockstep_timeout_ms,
+                "setpoint_timeout_periods": params.setpoint_timeout_periods,
+                "ramp_s": params.ramp_s,
+                "protective_torque_off_s": params.protective_torque_off_s,
+            },
+            "design_report": design_report,
+        });
+        Ok(Self {
+            params,
+            sensor_range_nm: actuator.sensor_range_nm,
+            regulator,
+            info_static,
+            last_sample: None,
+            last_sample_ns: 0,
+            setpoint: None,
+            last_command_seq: None,
+            stop: None,
+            active: Faults::NONE,
+            latched: Faults::NONE,
+            fault_counts: [0; Faults::NAMED.len()],
+            counters: Counters::default(),
+            timing: TimingStats::new(params.period_s),
+            command_seq: 0,
+            state_seq: 0,
+            last_event_ns: 0,
+            tau_m_nm: 0.0,
+            tau_l_d_nm: 0.0,
+            tau_g_nm: 0.0,
+        })
+    }
+
+    pub fn params(&self) -> &AgentParams {
+        &self.params
+    }
+    pub fn regulator(&self) -> &Regulator {
+        &self.regulator
+    }
+    pub fn counters(&self) -> &Counters {
+        &self.counters
+    }
+    pub fn faults_active(&self) -> Faults {
+        self.active
+    }
+    pub fn faults_latched(&self) -> Faults {
+        self.latched
+    }
+    /// Occurrences of `fault` (a single named fault) since start.
+    pub fn fault_count(&self, fault: Faults) -> u64 {
+        Faults::NAMED
+            .iter()
+            .position(|(f, _)| *f == fault)
+            .map_or(0, |i| self.fault_counts[i])
+    }
+    /// The motor torque last commanded.
+    pub fn tau_m_nm(&self) -> f64 {
+        self.tau_m_nm
+    }
+    pub fn timing(&self) -> protocol::LoopTiming {
+        self.timing.snapshot()
+    }
+
+    fn period_ns(&self) -> u64 {
+        (self.params.period_s * 1e9).round() as u64
+    }
+
+    fn periods_ns(&self, periods: u32) -> u64 {
+        self.period_ns().saturating_mul(u64::from(periods))
+    }
+
+    fn lockstep_timeout_ns(&self) -> u64 {
+        self.params.lockstep_timeout_ms.saturating_mul(1_000_000)
+    }
+
+    fn plant_time_s(&self) -> f64 {
+        self.last_sample
+            .map_or(0.0, |s| s.tick as f64 * self.params.period_s)
+    }
+
+    /// Raises a condition: counts it if it was not already present, latches it if it
+    /// latches.
+    fn raise(&mut self, faults: Faults) {
+        for (i, (fault, _)) in Faults::NAMED.iter().enumerate() {
+            if faults.contains(*fault) && !self.active.contains(*fault) {
+                self.fault_counts[i] += 1;
+            }
+        }
+        self.active.insert(faults);
+        self.latched.insert(faults & LATCHING);
+    }
+
+    /// Raises per-sample conditions, counting those not present in `before`.
+    fn raise_per_sample(&mut self, conditions: Faults, before: Faults) {
+        let counted = self.active;
+        // Pretend the ones present last sample are still there, so they are not counted.
+        self.active.insert(before & conditions);
+        self.raise(conditions);
+        self.active = counted | conditions;
+    }
+
+    /// The mode the latched faults and the inputs put the joint in.
+    pub fn mode(&self) -> Mode {
+        if self.latched.intersects(TORQUE_OFF_FAULTS) {
+            return Mode::TorqueOff;
+        }
+        if self.latched.intersects(STOP_FAULTS) {
+            return match self.stop {
+                Some(stop) if !stop.torque_off => Mode::ProtectiveStop,
+                _ => Mode::TorqueOff,
+            };
+        }
+        let have_setpoint = match self.params.setpoint {
+            SetpointSource::Local(_) => true,
+            SetpointSource::Supervisor => self.setpoint.is_some(),
+        };
+        if self.last_sample.is_some() && have_setpoint {
+            Mode::Running
+        } else {
+            Mode::Idle
+        }
+    }
+
+    /// Enters the protective stop from the current terms (no-op if already stopping).
+    fn begin_stop(&mut self) {
+        if self.stop.is_some() {
+            return;
+        }
+        // A stop never switches the torque on: from idle or torque-off it stays off.
+        let torque_was_on = matches!(self.mode_before_stop(), Mode::Running);
+        self.stop = Some(Stop {
+            start_s: self.plant_time_s(),
+            tau_l_d_start_nm: self.tau_l_d_nm,
+            tau_g_hold_nm: self.tau_g_nm,
+            torque_off: !torque_was_on,
+        });
+    }
+
+    /// The mode ignoring the stop faults (what the joint was doing when a stop begins).
+    fn mode_before_stop(&self) -> Mode {
+        if self.latched.intersects(TORQUE_OFF_FAULTS) {
+            return Mode::TorqueOff;
+        }
+        match self.stop {
+            Some(stop) if stop.torque_off => Mode::TorqueOff,
+            Some(_) => Mode::ProtectiveStop,
+            None => {
+                let have_setpoint = match self.params.setpoint {
+                    SetpointSource::Local(_) => true,
+                    SetpointSource::Supervisor => self.setpoint.is_some(),
+                };
+                if self.last_sample.is_some() && have_setpoint {
+                    Mode::Running
+                } else {
+                    Mode::Idle
+                }
+            }
+        }
+    }
+
+    fn raise_stale_setpoint(&mut self) {
+        if !self.active.contains(Faults::STALE_SETPOINT) {
+            // The stop is counted as in force too, so the supervisor and the logs see why
+            // the joint is ramping.
+            self.raise(Faults::STALE_SETPOINT | Faults::PROTECTIVE_STOP);
+            self.latched.remove(Faults::PROTECTIVE_STOP);
+            self.latched.insert(Faults::STALE_SETPOINT);
+            self.begin_stop();
+        }
+    }
+
+    /// Whether the setpoint is too old; `tick` is the current sample's (lockstep), `None`
+    /// between samples (then only the wall-clock timeout applies in lockstep).
+    fn setpoint_stale(&self, now_ns: u64, tick: Option<u64>) -> bool {
+        let Some(sp) = self.setpoint else {
+            return false;
+        };
+        let wall_age_ns = now_ns.saturating_sub(sp.received_ns);
+        match self.params.timing {
+            TimingMode::Realtime => {
+                wall_age_ns > self.periods_ns(self.params.setpoint_timeout_periods)
+            }
+            TimingMode::Lockstep => {
+                let tick_age = tick.map_or(0, |t| t.saturating_sub(sp.received_tick));
+                tick_age > u64::from(self.params.setpoint_timeout_periods)
+                    || wall_age_ns > self.lockstep_timeout_ns()
+            }
+        }
+    }
+
+    fn check_setpoint_age(&mut self, now_ns: u64, tick: Option<u64>) {
+        if self.setpoint_stale(now_ns, tick) {
+            self.raise_stale_setpoint();
+        }
+    }
+
+    /// Switches the torque off between samples: returns the zero command to send now
+    /// (echoing the last sample) if the torque was not already zero.
+    fn torque_off_now(&mut self, now_ns: u64) -> Option<MotorCommand> {
+        self.regulator.set_torque_off();
+        if self.tau_m_nm == 0.0 {
+            return None;
+        }
+        self.tau_m_nm = 0.0;
+        Some(self.command(now_ns))
+    }
+
+    fn command(&mut self, now_ns: u64) -> MotorCommand {
+        self.command_seq += 1;
+        let (sensor_seq, sensor_tick, sensor_timestamp_ns) = self
+            .last_sample
+            .map_or((0, 0, 0), |s| (s.seq, s.tick, s.timestamp_ns));
+        MotorCommand {
+            joint: self.params.joint,
+            seq: self.command_seq,
+            timestamp_ns: now_ns,
+            tau_m_nm: self.tau_m_nm,
+            sensor_seq,
+            sensor_tick,
+            sensor_timestamp_ns,
+        }
+    }
+
+    /// One control step on a sensor sample: exactly one regulator step, and the command
+    /// that answers the sample. Rejected samples (wrong joint, replayed) get no answer.
+    pub fn on_sensor(
+        &mut self,
+        sample: &SensorSample,
+        now_ns: u64,
+    ) -> Result<MotorCommand, Rejection> {
+        if sample.joint != self.params.joint {
+            self.counters.sensor_wrong_joint += 1;
+            return Err(Rejection::WrongJoint {
+                expected: self.params.joint,
+                got: sample.joint,
+            });
+        }
+        let previous = self.last_sample;
+        if let Some(last) = previous
+            && sample.seq <= last.seq
+        {
+            self.counters.sensor_replayed += 1;
+            return Err(Rejection::Replayed {
+                seq: sample.seq,
+                last: last.seq,
+            });
+        }
+        self.last_event_ns = now_ns;
+        self.counters.samples += 1;
+
+        // Timing and sensor staleness.
+        let mut tick_gap_stale = false;
+        if let Some(last) = previous {
+            let tick_gap = sample.tick.saturating_sub(last.tick);
+            self.timing.record_missed(tick_gap.saturating_sub(1));
+            match self.params.timing {
+                TimingMode::Realtime => self
+                    .timing
+                    .record_interval(now_ns.saturating_sub(self.last_sample_ns)),
+                // Samples were lost: the estimate ran open for that long.
+                TimingMode::Lockstep => {
+                    tick_gap_stale = tick_gap > u64::from(self.params.sensor_timeout_periods);
+                }
+            }
+        }
+        if tick_gap_stale {
+            self.raise(Faults::STALE_SENSOR);
+        } else {
+            // A sample arrived in time: the condition is gone (the latch stays until a reset).
+            self.active.remove(Faults::STALE_SENSOR);
+        }
+
+        // Sensor validity.
+        let finite = sample.tau_s_nm.is_finite()
+            && sample.theta_m_rad.is_finite()
+            && sample.theta_m_dot_rad_per_s.is_finite()
+            && sample.theta_l_rad.is_finite();
+        let mut conditions = Faults::NONE;
+        if !finite {
+            conditions.insert(Faults::SENSOR_NOT_FINITE);
+        } else if sample.tau_s_nm.abs() >= self.sensor_range_nm {
+            conditions.insert(Faults::SENSOR_OUT_OF_RANGE);
+        }
+        if previous.is_none() && sample.tau_s_nm.is_finite() {
+            // Start the estimate at the first measurement so nothing kicks.
+            self.regulator.initialise(sample.tau_s_nm);
+        }
+        self.last_sample = Some(*sample);
+        self.last_sample_ns = now_ns;
+
+        // Setpoint staleness and the protective stop's timer, on plant time.
+        if self.params.setpoint == SetpointSource::Supervisor {
+            self.check_setpoint_age(now_ns, Some(sample.tick));
+        }
+        let t_s = sample.tick as f64 * self.params.period_s;
+        // Half a period of slack, so a timer of a whole number of periods expires on the
+        // tick it names despite rounding in `tick * period`.
+        if let Some(stop) = &mut self.stop
+            && !stop.torque_off
+            && t_s - stop.start_s
+                >= self.params.protective_torque_off_s - 0.5 * self.params.period_s
+        {
+            stop.torque_off = true;
+        }
+
+        // The per-sample conditions are judged anew: forget last sample's, raise this
+        // sample's (counted only where they were not present on the last sample).
+        let before = self.active;
+        self.active.remove(PER_SAMPLE);
+        self.raise_per_sample(conditions, before);
+
+        let mode = self.mode();
+        let mut limited = Faults::NONE;
+        match mode {
+            Mode::Idle | Mode::TorqueOff => {
+                self.regulator.step_torque_off(sample.tau_s_nm);
+                self.tau_m_nm = 0.0;
+                if mode == Mode::Idle {
+                    self.tau_l_d_nm = 0.0;
+                    self.tau_g_nm = 0.0;
+                }
+            }
+            Mode::Running | Mode::ProtectiveStop => {
+                let (tau_l_d, tau_g, rate) = if mode == Mode::Running {
+                    self.running_terms(t_s)
+                } else {
+                    self.stop_terms(t_s)
+                };
+                self.tau_l_d_nm = tau_l_d;
+                self.tau_g_nm = tau_g;
+                let out = self.regulator.step(&StepInput {
+                    tau_s_measured_nm: sample.tau_s_nm,
+                    motor_velocity_rad_per_s: sample.theta_m_dot_rad_per_s,
+                    tau_s_d_nm: tau_l_d + tau_g,
+                    tau_s_d_rate_nm_per_s: rate,
+                });
+                self.tau_m_nm = out.tau_m_nm;
+                if out.torque_limited {
+                    limited.insert(Faults::MOTOR_TORQUE_LIMITED);
+                    self.counters.torque_limited_steps += 1;
+                }
+                if out.rate_limited {
+                    limited.insert(Faults::TORQUE_RATE_LIMITED);
+                    self.counters.rate_limited_steps += 1;
+                }
+            }
+        }
+        self.raise_per_sample(limited, before);
+        if self.latched.contains(Faults::PROTECTIVE_STOP) || self.stop.is_some() {
+            self.active.insert(Faults::PROTECTIVE_STOP);
+        }
+        Ok(self.command(now_ns))
+    }
+
+    /// `(tau_l^D, tau_g, tau_s^D')` while running.
+    fn running_terms(&self, t_s: f64) -> (f64, f64, f64) {
+        match self.params.setpoint {
+            SetpointSource::Local(profile) => {
+                (profile.value_nm(t_s), 0.0, profile.rate_nm_per_s(t_s))
+            }
+            SetpointSource::Supervisor => self.setpoint.map_or((0.0, 0.0, 0.0), |sp| {
+                (
+                    sp.tau_l_d_nm,
+                    sp.tau_g_nm,
+                    sp.tau_s_d_rate_nm_per_s.unwrap_or(0.0),
+                )
+            }),
+        }
+    }
+
+    /// `(tau_l^D, tau_g, tau_s^D')` during a protective stop: gravity held, interaction
+    /// ramped linearly to zero.
+    fn stop_terms(&self, t_s: f64) -> (f64, f64, f64) {
+        let Some(stop) = self.stop else {
+            return (0.0, self.tau_g_nm, 0.0);
+        };
+        let progress = ((t_s - stop.start_s) / self.params.ramp_s).clamp(0.0, 1.0);
+        let tau_l_d = stop.tau_l_d_start_nm * (1.0 - progress);
+        let rate = if progress < 1.0 {
+            -stop.tau_l_d_start_nm / self.params.ramp_s
+        } else {
+            0.0
+        };
+        (tau_l_d, stop.tau_g_hold_nm, rate)
+    }
+
+    /// The agent is stopping: switch the torque off and return the zero command to send,
+    /// so the plant's zero-order hold does not keep the last torque.
+    pub fn on_exit(&mut self, now_ns: u64) -> Option<MotorCommand> {
+        self.torque_off_now(now_ns)
+    }
+
+    /// A sample the wire decoder rejected because a field was not finite: the sensor is
+    /// as bad as a NaN, so the same fault and the torque off.
+    pub fn on_sensor_not_finite(&mut self, now_ns: u64) -> Option<MotorCommand> {
+        self.counters.sensor_rejected_not_finite += 1;
+        self.raise(Faults::SENSOR_NOT_FINITE);
+        self.torque_off_now(now_ns)
+    }
+
+    /// A supervisor setpoint.
+    pub fn on_setpoint(&mut self, setpoint: &Setpoint, now_ns: u64) -> Result<(), Rejection> {
+        if setpoint.joint != self.params.joint {
+            self.counters.setpoint_wrong_joint += 1;
+            return Err(Rejection::WrongJoint {
+                expected: self.params.joint,
+                got: setpoint.joint,
+            });
+        }
+        if let Some(last) = self.setpoint
+            && setpoint.seq <= last.seq
+        {
+            self.counters.setpoint_replayed += 1;
+            return Err(Rejection::Replayed {
+                seq: setpoint.seq,
+                last: last.seq,
+            });
+        }
+        let finite = setpoint.tau_l_d_nm.is_finite()
+            && setpoint.tau_g_nm.is_finite()
+            && setpoint.tau_s_d_dot_nm_per_s.is_none_or(f64::is_finite);
+        if !finite {
+            self.counters.setpoint_not_finite += 1;
+            return Err(Rejection::NotFinite);
+        }
+        if let SetpointSource::Local(_) = self.params.setpoint {
+            self.counters.setpoint_ignored_local_profile += 1;
+            return Err(Rejection::LocalProfile);
+        }
+        self.counters.setpoints += 1;
+        self.setpoint = Some(HeldSetpoint {
+            seq: setpoint.seq,
+            tau_l_d_nm: setpoint.tau_l_d_nm,
+            tau_g_nm: setpoint.tau_g_nm,
+            tau_s_d_rate_nm_per_s: setpoint.tau_s_d_dot_nm_per_s,
+            received_ns: now_ns,
+            received_tick: self.last_sample.map_or(0, |s| s.tick),
+        });
+        // Fresh again: the condition is gone; a latched StaleSetpoint still needs a reset.
+        self.active.remove(Faults::STALE_SETPOINT);
+        Ok(())
+    }
+
+    /// A supervisor command. An e-stop returns the zero command to send at once.
+    pub fn on_command(
+        &mut self,
+        command: &SupervisorCommand,
+        now_ns: u64,
+    ) -> Result<Option<MotorCommand>, Rejection> {
+        if !command.addresses(self.params.joint) {
+            self.counters.command_not_addressed += 1;
+            return Err(Rejection::NotAddressed);
+        }
+        if let Some(last) = self.last_command_seq
+            && command.seq <= last
+        {
+            self.counters.command_replayed += 1;
+            return Err(Rejection::Replayed {
+                seq: command.seq,
+                last,
+            });
+        }
+        self.last_command_seq = Some(command.seq);
+        self.counters.commands += 1;
+        match command.command {
+            Command::EStop => {
+                self.raise(Faults::E_STOP);
+                Ok(self.torque_off_now(now_ns))
+            }
+            Command::ProtectiveStop => {
+                self.begin_stop();
+                self.raise(Faults::PROTECTIVE_STOP);
+                Ok(None)
+            }
+            Command::Reset => {
+                self.reset(now_ns);
+                Ok(None)
+            }
+        }
+    }
+
+    /// Clears each latched fault whose cause is gone.
+    fn reset(&mut self, now_ns: u64) {
+        let was_off = matches!(self.mode(), Mode::TorqueOff | Mode::Idle);
+        let sensor_faults_were_latched = self.latched.intersects(
+            Faults::STALE_SENSOR | Faults::SENSOR_OUT_OF_RANGE | Faults::SENSOR_NOT_FINITE,
+        );
+        let sensor_fresh = self.last_sample.is_some_and(|_| {
+            let age = now_ns.saturating_sub(self.last_sample_ns);
+            match self.params.timing {
+                TimingMode::Realtime => age <= self.periods_ns(self.params.sensor_timeout_periods),
+                TimingMode::Lockstep => age <= self.lockstep_timeout_ns(),
+            }
+        });
+        let sample_good = self.last_sample.is_some_and(|s| {
+            s.tau_s_nm.is_finite()
+                && s.theta_m_rad.is_finite()
+                && s.theta_m_dot_rad_per_s.is_finite()
+                && s.theta_l_rad.is_finite()
+        }) && !self.active.contains(Faults::SENSOR_NOT_FINITE);
+        let in_range = sample_good
+            && self
+                .last_sample
+                .is_some_and(|s| s.tau_s_nm.abs() < self.sensor_range_nm);
+        let setpoint_fresh = match self.params.setpoint {
+            SetpointSource::Local(_) => true,
+            SetpointSource::Supervisor => {
+                self.setpoint.is_some()
+                    && !self.active.contains(Faults::STALE_SETPOINT)
+                    && !self.setpoint_stale(now_ns, self.last_sample.map(|s| s.tick))
+            }
+        };
+        let mut cleared = Faults::NONE;
+        let gone = [
+            (Faults::STALE_SENSOR, sensor_fresh),
+            (Faults::SENSOR_NOT_FINITE, sample_good),
+            (Faults::SENSOR_OUT_OF_RANGE, in_range),
+            (Faults::STALE_SETPOINT, setpoint_fresh),
+            (Faults::E_STOP, true),
+            (Faults::PROTECTIVE_STOP, true),
+        ];
+        for (fault, cause_gone) in gone {
+            if self.latched.contains(fault) && cause_gone {
+                cleared.insert(fault);
+            }
+        }
+        self.latched.remove(cleared);
+        self.active
+            .remove(cleared & (Faults::E_STOP | Faults::PROTECTIVE_STOP));
+        if self.latched.is_empty() {
+            self.counters.resets_accepted += 1;
+        } else {
+            self.counters.resets_refused += 1;
+        }
+        if !self.latched.intersects(STOP_FAULTS) && self.stop.take().is_some() {
+            self.active.remove(Faults::PROTECTIVE_STOP);
+        }
+        let now_on = matches!(self.mode(), Mode::Running);
+        if was_off && now_on {
+            // Bumpless: the rate limit ramps from the zero actually applied. The observer
+            // kept following a healthy sensor with the torque off, so its estimate is
+            // current; after a sensor fault it may have been fed nothing or garbage, so it
+            // starts again at the last (good) measurement.
+            self.regulator.set_torque_off();
+            if sensor_faults_were_latched && let Some(s) = self.last_sample {
+                self.regulator.initialise(s.tau_s_nm);
+            }
+        }
+    }
+
+    /// Deadline checks between samples. Returns the zero command to send now if a fault
+    /// switched the torque off.
+    pub fn on_tick(&mut self, now_ns: u64) -> Option<MotorCommand> {
+        // Nothing measured yet, nothing commanded: waiting for the plant is not a fault.
+        self.last_sample?;
+        let age_ns = now_ns.saturating_sub(self.last_sample_ns);
+        let limit_ns = match self.params.timing {
+            TimingMode::Realtime => self.periods_ns(self.params.sensor_timeout_periods),
+            TimingMode::Lockstep => self.lockstep_timeout_ns(),
+        };
+        if age_ns > limit_ns && !self.active.contains(Faults::STALE_SENSOR) {
+            self.raise(Faults::STALE_SENSOR);
+        }
+        if self.params.setpoint == SetpointSource::Supervisor {
+            // In lockstep only the wall-clock part applies here: ticks have not moved.
+            self.check_setpoint_age(now_ns, None);
+        }
+        if self.mode() == Mode::TorqueOff {
+            self.torque_off_now(now_ns)
+        } else {
+            None
+        }
+    }
+
+    /// The state as reported to the supervisor, without taking a report number.
+    pub fn state(&self) -> JointState {
+        let last = self.last_sample;
+        JointState {
+            joint: self.params.joint,
+            seq: self.state_seq,
+            timestamp_ns: self.last_event_ns,
+            sensor_seq: last.map_or(0, |s| s.seq),
+            sensor_tick: last.map_or(0, |s| s.tick),
+            setpoint_seq: self.setpoint.map(|s| s.seq),
+            theta_l_rad: finite_or_zero(last.map_or(0.0, |s| s.theta_l_rad)),
+            tau_s_nm: finite_or_zero(last.map_or(0.0, |s| s.tau_s_nm)),
+            tau_s_hat_nm: finite_or_zero(self.regulator.tau_s_hat_nm()),
+            tau_s_dot_hat_nm_per_s: finite_or_zero(self.regulator.tau_s_rate_hat_nm_per_s()),
+            tau_lg_hat_nm: finite_or_zero(self.regulator.disturbance_hat_nm()),
+            tau_l_d_nm: self.tau_l_d_nm,
+            tau_g_nm: self.tau_g_nm,
+            tau_m_nm: self.tau_m_nm,
+            faults_active: self.active,
+            faults_latched: self.latched,
+            timing: self.timing.snapshot(),
+        }
+    }
+
+    /// The next state report (numbered).
+    pub fn next_state_report(&mut self) -> JointState {
+        self.state_seq += 1;
+        self.state()
+    }
+
+    /// Fault counts by name.
+    pub fn fault_counts_json(&self) -> Value {
+        let map: serde_json::Map<String, Value> = Faults::NAMED
+            .iter()
+            .zip(self.fault_counts)
+            .map(|((_, name), count)| ((*name).to_owned(), json!(count)))
+            .collect();
+        Value::Object(map)
+    }
+
+    /// Human-readable status (the `.status` key and the `status` of `.info`).
+    pub fn status_json(&self) -> Value {
+        let s = self.state();
+        json!({
+            "joint": self.params.joint,
+            "status": self.mode().name(),
+            "law": self.params.law.name(),
+            "design": self.params.design.name(),
+            "timing_mode": self.params.timing.name(),
+            "sensor_seq": s.sensor_seq,
+            "sensor_tick": s.sensor_tick,
+            "plant_time_s": self.plant_time_s(),
+            "setpoint_seq": s.setpoint_seq,
+            "theta_l_rad": s.theta_l_rad,
+            "tau_s_nm": s.tau_s_nm,
+            "tau_s_hat_nm": s.tau_s_hat_nm,
+            "tau_s_dot_hat_nm_per_s": s.tau_s_dot_hat_nm_per_s,
+            "tau_lg_hat_nm": s.tau_lg_hat_nm,
+            "tau_l_d_nm": s.tau_l_d_nm,
+            "tau_g_nm": s.tau_g_nm,
+            "tau_s_d_nm": s.tau_l_d_nm + s.tau_g_nm,
+            "tau_m_nm": s.tau_m_nm,
+            "faults_active": s.faults_active,
+            "faults_latched": s.faults_latched,
+            "fault_counts": self.fault_counts_json(),
+            "counters": self.counters,
+            "loop_timing": s.timing,
+        })
+    }
+
+    /// Parameters, gains in force, limits and status (the `.info` queryable).
+    pub fn info_json(&self) -> Value {
+        let mut info = self.info_static.clone();
+        if let Value::Object(map) = &mut info {
+            map.insert("status".to_owned(), self.status_json());
+        }
+        info
+    }
+
+    /// The one-line summary `joint-agent run --summary` prints at exit.
+    pub fn summary_json(&self) -> Value {
+        json!({
+            "joint": self.params.joint,
+            "samples": self.counters.samples,
+            "status": self.mode().name(),
+            "faults": self.fault_counts_json(),
+            "faults_latched": self.latched,
+            "timing": self.timing.snapshot(),
+            "counters": self.counters,
+        })
+    }
+}
+
+fn finite_or_zero(v: f64) -> f64 {
+    if v.is_finite() { v } else { 0.0 }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use protocol::SystemConfig;
+
+    const MS: u64 = 1_000_000;
+
+    fn j(name: &str) -> JointId {
+        name.parse().unwrap()
+    }
+
+    fn core_with(edit: impl FnOnce(&mut AgentParams)) -> AgentCore {
+        let cfg = SystemConfig::embedded().unwrap();
+        let mut p = AgentParams::new(j("J1"));
+        edit(&mut p);
+        AgentCore::new(cfg.joint_actuator("J1").unwrap(), p).unwrap()
+    }
+
+    fn local(profile: &str) -> impl FnOnce(&mut AgentParams) {
+        let profile: SetpointProfile = profile.parse().unwrap();
+        move |p| p.setpoint = SetpointSource::Local(profile)
+    }
+
+    fn sample(tick: u64, tau_s_nm: f64) -> SensorSample {
+        SensorSample {
+            joint: j("J1"),
+            seq: tick + 1,
+            timestamp_ns: tick * MS,
+            tick,
+            tau_s_nm,
+            theta_m_rad: 0.0,
+            theta_m_dot_rad_per_s: 0.0,
+            theta_l_rad: 0.1,
+        }
+    }
+
+    fn setpoint(seq: u64, tau_l_d_nm: f64, tau_g_nm: f64) -> Setpoint {
+        Setpoint {
+            joint: j("J1"),
+            seq,
+            timestamp_ns: seq * MS,
+            tau_l_d_nm,
+            tau_g_nm,
+            tau_s_d_dot_nm_per_s: None,
+        }
+    }
+
+    fn command(seq: u64, command: Command) -> SupervisorCommand {
+        SupervisorCommand {
+            joint: None,
+            seq,
+            timestamp_ns: 0,
+            command,
+        }
+    }
+
+    /// Steps ticks `from..to` at 1 ms of wall clock each, measuring `tau_s`; returns the
+    /// last command.
+    fn run(core: &mut AgentCore, from: u64, to: u64, tau_s: f64) -> MotorCommand {
+        let mut last = None;
+        for tick in from..to {
+            last = Some(core.on_sensor(&sample(tick, tau_s), tick * MS).unwrap());
+        }
+        last.unwrap()
+    }
+
+    /// Like [`run`] with a fresh supervisor setpoint before every sample.
+    fn run_with_setpoints(core: &mut AgentCore, from: u64, to: u64, sp: (f64, f64)) {
+        for tick in from..to {
+            core.on_setpoint(&setpoint(tick + 1, sp.0, sp.1), tick * MS)
+                .unwrap();
+            core.on_sensor(&sample(tick, sp.0 + sp.1), tick * MS)
+                .unwrap();
+        }
+    }
+
+    #[test]
+    fn idle_with_torque_off_until_the_first_setpoint() {
+        let mut core = core_with(|_| {});
+        let cmd = run(&mut core, 0, 20, 3.0);
+        assert_eq!(cmd.tau_m_nm, 0.0);
+        assert_eq!(core.mode(), Mode::Idle);
+        assert_eq!(core.status_json()["status"], "idle");
+        assert!(core.faults_latched().is_empty() && core.faults_active().is_empty());
+        // Waiting for a supervisor that has not spoken yet is not a stale setpoint.
+        assert_eq!(core.on_tick(20 * MS), None);
+        core.on_setpoint(&setpoint(1, 10.0, 0.0), 20 * MS).unwrap();
+        let cmd = core.on_sensor(&sample(20, 3.0), 20 * MS).unwrap();
+        assert_eq!(core.mode(), Mode::Running);
+        assert!(cmd.tau_m_nm != 0.0);
+        assert_eq!(cmd.sensor_tick, 20);
+        assert_eq!(cmd.sensor_seq, 21);
+        assert_eq!(core.state().setpoint_seq, Some(1));
+    }
+
+    #[test]
+    fn local_profile_follows_plant_time_not_the_wall_clock() {
+        let mut a = core_with(local("sine:5:2"));
+        let mut b = core_with(local("sine:5:2"));
+        let profile: SetpointProfile = "sine:5:2".parse().unwrap();
+        for tick in 0..300u64 {
+            let s = sample(tick, (tick as f64 * 0.01).sin());
+            // b's wall clock is irregular (but within the sensor timeout).
+            let ca = a.on_sensor(&s, tick * MS).unwrap();
+            let cb = b.on_sensor(&s, tick * MS + (tick % 3) * MS / 2).unwrap();
+            assert_eq!(ca.tau_m_nm, cb.tau_m_nm, "tick {tick}");
+            assert_eq!(a.state().tau_l_d_nm, profile.value_nm(tick as f64 * 1e-3));
+        }
+        assert_eq!(a.mode(), Mode::Running);
+    }
+
+    #[test]
+    fn stale_sensor_in_real_time_switches_the_torque_off_and_latches() {
+        let mut core = core_with(local("const:10"));
+        let cmd = run(&mut core, 0, 10, 0.0);
+        assert!(cmd.tau_m_nm != 0.0);
+        // Last sample at 9 ms; the limit is 5 periods.
+        assert_eq!(core.on_tick(14 * MS), None);
+        let zero = core.on_tick(14 * MS + 1).unwrap();
+        assert_eq!(zero.tau_m_nm, 0.0);
+        assert_eq!(zero.sensor_tick, 9, "echoes the last sample");
+        assert!(zero.seq > cmd.seq);
+        assert!(core.faults_latched().contains(Faults::STALE_SENSOR));
+        assert_eq!(core.mode(), Mode::TorqueOff);
+        assert_eq!(core.regulator().state().tau_m_applied_nm, 0.0);
+        assert_eq!(core.regulator().state().tau_m_observer_nm, 0.0);
+        // Sent once, not every tick.
+        assert_eq!(core.on_tick(15 * MS), None);
+        // Samples coming back do not restart anything.
+        let cmd = run(&mut core, 15, 30, 0.0);
+        assert_eq!(cmd.tau_m_nm, 0.0);
+        assert_eq!(core.mode(), Mode::TorqueOff);
+        assert!(!core.faults_active().contains(Faults::STALE_SENSOR));
+        assert_eq!(core.fault_count(Faults::STALE_SENSOR), 1);
+    }
+
+    #[test]
+    fn stale_sensor_in_lockstep_is_a_tick_gap_or_a_long_wall_clock_wait() {
+        let mut core = core_with(|p| {
+            p.timing = TimingMode::Lockstep;
+            p.setpoint = SetpointSource::Local(SetpointProfile::Constant { value_nm: 10.0 });
+        });
+        run(&mut core, 0, 10, 0.0);
+        // A slow machine: one second of wall clock between samples is fine in lockstep.
+        core.on_sensor(&sample(10, 0.0), 1000 * MS).unwrap();
+        assert_eq!(core.on_tick(1500 * MS), None);
+        assert!(core.faults_latched().is_empty());
+        // 5 periods without a sample are tolerated, 6 are not.
+        let cmd = core.on_sensor(&sample(15, 0.0), 1501 * MS).unwrap();
+        assert!(cmd.tau_m_nm != 0.0);
+        let cmd = core.on_sensor(&sample(21, 0.0), 1502 * MS).unwrap();
+        assert_eq!(cmd.tau_m_nm, 0.0);
+        assert!(core.faults_latched().contains(Faults::STALE_SENSOR));
+        assert_eq!(core.timing().missed_count, 4 + 5);
+
+        let mut core = core_with(|p| {
+            p.timing = TimingMode::Lockstep;
+            p.setpoint = SetpointSource::Local(SetpointProfile::Constant { value_nm: 10.0 });
+        });
+        run(&mut core, 0, 10, 0.0);
+        assert_eq!(core.on_tick(9 * MS + 2000 * MS), None);
+        let zero = core.on_tick(9 * MS + 2000 * MS + 1).unwrap();
+        assert_eq!(zero.tau_m_nm, 0.0);
+        assert!(core.faults_latched().contains(Faults::STALE_SENSOR));
+    }
+
+    #[test]
+    fn sensor_at_its_range_means_the_hub_is_on_its_stop() {
+        let mut core = core_with(local("const:10"));
+        run(&mut core, 0, 5, 100.0);
+        let cmd = core.on_sensor(&sample(5, -120.0), 5 * MS).unwrap();
+        assert_eq!(cmd.tau_m_nm, 0.0);
+        assert!(core.faults_latched().contains(Faults::SENSOR_OUT_OF_RANGE));
+        assert!(core.faults_active().contains(Faults::SENSOR_OUT_OF_RANGE));
+        // Back in range: the condition is gone, the latch stays.
+        let cmd = core.on_sensor(&sample(6, 0.0), 6 * MS).unwrap();
+        assert_eq!(cmd.tau_m_nm, 0.0);
+        assert!(!core.faults_active().contains(Faults::SENSOR_OUT_OF_RANGE));
+        assert_eq!(core.mode(), Mode::TorqueOff);
+    }
+
+    #[test]
+    fn non_finite_sensor_values_switch_the_torque_off() {
+        for bad in [f64::NAN, f64::INFINITY] {
+            let mut core = core_with(local("const:10"));
+            run(&mut core, 0, 5, 0.0);
+            let mut s = sample(5, 0.0);
+            s.theta_m_dot_rad_per_s = bad;
+            let cmd = core.on_sensor(&s, 5 * MS).unwrap();
+            assert_eq!(cmd.tau_m_nm, 0.0);
+            assert!(core.faults_latched().contains(Faults::SENSOR_NOT_FINITE));
+            let s = sample(6, bad);
+            assert_eq!(core.on_sensor(&s, 6 * MS).unwrap().tau_m_nm, 0.0);
+            let state = core.state();
+            assert!(state.tau_s_hat_nm.is_finite() && state.tau_s_nm.is_finite());
+            // The report still encodes (the wire rejects non-finite fields).
+            assert!(protocol::encode(&state).is_ok());
+        }
+        // What the wire decoder rejected is the same fault.
+        let mut core = core_with(local("const:10"));
+        run(&mut core, 0, 5, 0.0);
+        let zero = core.on_sensor_not_finite(5 * MS).unwrap();
+        assert_eq!(zero.tau_m_nm, 0.0);
+        assert!(core.faults_latched().contains(Faults::SENSOR_NOT_FINITE));
+        assert_eq!(core.counters().sensor_rejected_not_finite, 1);
+    }
+
+    #[test]
+    fn stale_setpoint_holds_gravity_and_ramps_the_interaction_term_to_zero() {
+        let mut core = core_with(|_| {});
+        run_with_setpoints(&mut core, 0, 50, (10.0, 5.0));
+        assert_eq!(core.mode(), Mode::Running);
+        // Last setpoint at 49 ms; stale after 20 periods.
+        run(&mut core, 50, 70, 15.0);
+        assert!(core.faults_latched().is_empty());
+        run(&mut core, 70, 71, 15.0);
+        assert!(core.faults_latched().contains(Faults::STALE_SETPOINT));
+        assert!(core.faults_active().contains(Faults::PROTECTIVE_STOP));
+        assert_eq!(core.mode(), Mode::ProtectiveStop);
+        let start = 70u64;
+        let mut tick = 71;
+        // Halfway through the 0.5 s ramp.
+        run(&mut core, tick, start + 250 + 1, 10.0);
+        tick = start + 251;
+        let s = core.state();
+        assert_eq!(s.tau_g_nm, 5.0);
+        assert!((s.tau_l_d_nm - 5.0).abs() < 1e-9, "{}", s.tau_l_d_nm);
+        let cmd = run(&mut core, tick, start + 600, 5.0);
+        tick = start + 600;
+        let s = core.state();
+        assert_eq!(s.tau_l_d_nm, 0.0);
+        assert_eq!(s.tau_g_nm, 5.0);
+        assert!(cmd.tau_m_nm != 0.0, "gravity is still held");
+        // Still stopped 2 s after the start: torque off.
+        run(&mut core, tick, start + 1999, 5.0);
+        assert_eq!(core.mode(), Mode::ProtectiveStop);
+        let cmd = run(&mut core, start + 1999, start + 2001, 5.0);
+        assert_eq!(cmd.tau_m_nm, 0.0);
+        assert_eq!(core.mode(), Mode::TorqueOff);
+        assert_eq!(core.fault_count(Faults::STALE_SETPOINT), 1);
+    }
+
+    #[test]
+    fn e_stop_switches_the_torque_off_in_the_same_call() {
+        let mut core = core_with(local("const:10"));
+        let cmd = run(&mut core, 0, 10, 0.0);
+        assert!(cmd.tau_m_nm != 0.0);
+        let zero = core
+            .on_command(&command(1, Command::EStop), 9 * MS + 1)
+            .unwrap()
+            .unwrap();
+        assert_eq!(zero.tau_m_nm, 0.0);
+        assert_eq!(zero.sensor_tick, 9);
+        assert_eq!(core.regulator().state().tau_m_applied_nm, 0.0);
+        assert!(core.faults_latched().contains(Faults::E_STOP));
+        assert_eq!(run(&mut core, 10, 20, 0.0).tau_m_nm, 0.0);
+        assert_eq!(core.status_json()["status"], "torque-off");
+    }
+
+    #[test]
+    fn protective_stop_holds_gravity_then_switches_the_torque_off() {
+        let mut core = core_with(|_| {});
+        run_with_setpoints(&mut core, 0, 50, (8.0, -4.0));
+        core.on_command(&command(1, Command::ProtectiveStop), 50 * MS)
+            .unwrap();
+        assert_eq!(core.mode(), Mode::ProtectiveStop);
+        // The supervisor keeps sending other setpoints: the stop's terms do not follow.
+        run_with_setpoints(&mut core, 50, 550, (20.0, 9.0));
+        let s = core.state();
+        assert_eq!(s.tau_g_nm, -4.0);
+        assert_eq!(s.tau_l_d_nm, 0.0);
+        assert!(s.tau_m_nm != 0.0);
+        run_with_setpoints(&mut core, 550, 2052, (20.0, 9.0));
+        assert_eq!(core.mode(), Mode::TorqueOff);
+        assert_eq!(core.state().tau_m_nm, 0.0);
+        assert!(core.faults_latched().contains(Faults::PROTECTIVE_STOP));
+        assert!(!core.faults_latched().contains(Faults::STALE_SETPOINT));
+    }
+
+    #[test]
+    fn a_stop_never_switches_the_torque_on() {
+        let mut core = core_with(|_| {});
+        run(&mut core, 0, 10, 2.0);
+        core.on_command(&command(1, Command::ProtectiveStop), 10 * MS)
+            .unwrap();
+        core.on_setpoint(&setpoint(1, 10.0, 5.0), 10 * MS).unwrap();
+        assert_eq!(run(&mut core, 10, 20, 2.0).tau_m_nm, 0.0);
+        assert_eq!(core.mode(), Mode::TorqueOff);
+    }
+
+    #[test]
+    fn reset_clears_only_faults_whose_cause_is_gone_and_is_bumpless() {
+        let mut core = core_with(local("const:30"));
+        run(&mut core, 0, 200, 30.0);
+        core.on_tick(199 * MS + 6 * MS).unwrap();
+        assert!(core.faults_latched().contains(Faults::STALE_SENSOR));
+        // Still no sample: refused.
+        core.on_command(&command(1, Command::Reset), 300 * MS)
+            .unwrap();
+        assert!(core.faults_latched().contains(Faults::STALE_SENSOR));
+        assert_eq!(core.counters().resets_refused, 1);
+        // Samples again, torque still off until the reset.
+        assert_eq!(run(&mut core, 300, 310, 30.0).tau_m_nm, 0.0);
+        core.on_command(&command(2, Command::Reset), 309 * MS + 1)
+            .unwrap();
+        assert!(core.faults_latched().is_empty());
+        assert_eq!(core.counters().resets_accepted, 1);
+        assert_eq!(core.mode(), Mode::Running);
+        // From zero, within the rate limit: no kick.
+        let cmd = run(&mut core, 310, 311, 30.0);
+        assert!(cmd.tau_m_nm.abs() <= 20000.0 * 1e-3 + 1e-9, "{cmd:?}");
+
+        // Out of range: refused while the last sample is out of range.
+        let mut core = core_with(local("const:10"));
+        run(&mut core, 0, 5, 130.0);
+        core.on_command(&command(1, Command::Reset), 5 * MS)
+            .unwrap();
+        assert_eq!(core.mode(), Mode::TorqueOff);
+        run(&mut core, 5, 6, 10.0);
+        core.on_command(&command(2, Command::Reset), 5 * MS)
+            .unwrap();
+        assert_eq!(core.mode(), Mode::Running);
+
+        // Stale setpoint: refused until a fresh setpoint arrives.
+        let mut core = core_with(|_| {});
+        run_with_setpoints(&mut core, 0, 10, (5.0, 1.0));
+        run(&mut core, 10, 40, 6.0);
+        assert!(core.faults_latched().contains(Faults::STALE_SETPOINT));
+        core.on_command(&command(1, Command::Reset), 40 * MS)
+            .unwrap();
+        assert!(core.faults_latched().contains(Faults::STALE_SETPOINT));
+        core.on_setpoint(&setpoint(100, 5.0, 1.0), 40 * MS).unwrap();
+        core.on_command(&command(2, Command::Reset), 40 * MS)
+            .unwrap();
+        assert!(core.faults_latched().is_empty());
+        assert_eq!(core.mode(), Mode::Running);
+        assert!(!core.faults_active().contains(Faults::PROTECTIVE_STOP));
+
+        // E-stop: the operator's reset is enough.
+        let mut core = core_with(local("const:10"));
+        run(&mut core, 0, 5, 10.0);
+        core.on_command(&command(1, Command::EStop), 5 * MS)
+            .unwrap();
+        core.on_command(&command(2, Command::Reset), 5 * MS)
+            .unwrap();
+        assert_eq!(core.mode(), Mode::Running);
+    }
+
+    #[test]
+    fn replayed_and_out_of_order_sequence_numbers_are_rejected() {
+        let mut core = core_with(|_| {});
+        run(&mut core, 0, 3, 0.0);
+        assert!(matches!(
+            core.on_sensor(&sample(1, 0.0), 3 * MS),
+            Err(Rejection::Replayed { seq: 2, last: 3 })
+        ));
+        core.on_setpoint(&setpoint(5, 1.0, 0.0), 0).unwrap();
+        assert!(core.on_setpoint(&setpoint(5, 9.0, 0.0), 0).is_err());
+        assert!(core.on_setpoint(&setpoint(4, 9.0, 0.0), 0).is_err());
+        core.on_command(&command(7, Command::EStop), 0).unwrap();
+        assert!(core.on_command(&command(7, Command::Reset), 0).is_err());
+        assert!(core.on_command(&command(2, Command::Reset), 0).is_err());
+        assert!(core.faults_latched().contains(Faults::E_STOP));
+        let c = core.counters();
+        assert_eq!(
+            (c.sensor_replayed, c.setpoint_replayed, c.command_replayed),
+            (1, 2, 2)
+        );
+        assert_eq!(core.state().setpoint_seq, Some(5));
+    }
+
+    #[test]
+    fn messages_for_other_joints_are_rejected() {
+        let mut core = core_with(|_| {});
+        let mut s = sample(0, 0.0);
+        s.joint = j("J2");
+        assert!(matches!(
+            core.on_sensor(&s, 0),
+            Err(Rejection::WrongJoint { .. })
+        ));
+        let mut sp = setpoint(1, 1.0, 0.0);
+        sp.joint = j("J2");
+        assert!(core.on_setpoint(&sp, 0).is_err());
+        let mut c = command(1, Command::EStop);
+        c.joint = Some(j("J2"));
+        assert_eq!(core.on_command(&c, 0), Err(Rejection::NotAddressed));
+        assert!(core.faults_latched().is_empty());
+        c.joint = Some(j("J1"));
+        assert!(core.on_command(&c, 0).is_ok());
+        let n = core.counters();
+        assert_eq!(
+            (
+                n.sensor_wrong_joint,
+                n.setpoint_wrong_joint,
+                n.command_not_addressed
+            ),
+            (1, 1, 1)
+        );
+        assert_eq!(n.samples, 0);
+    }
+
+    #[test]
+    fn torque_limits_are_reported_and_counted() {
+        let mut core = core_with(local("const:1000"));
+        run(&mut core, 0, 3, 0.0);
+        assert!(core.faults_active().contains(Faults::TORQUE_RATE_LIMITED));
+        run(&mut core, 3, 40, 0.0);
+        assert!(core.faults_active().contains(Faults::MOTOR_TORQUE_LIMITED));
+        assert_eq!(core.state().tau_m_nm.abs(), 200.0);
+        assert!(core.counters().rate_limited_steps >= 3);
+        assert_eq!(core.fault_count(Faults::MOTOR_TORQUE_LIMITED), 1);
+        // Limits do not latch.
+        assert!(core.faults_latched().is_empty());
+    }
+
+    #[test]
+    fn designs_are_checked_at_start_up() {
+        let cfg = SystemConfig::embedded().unwrap();
+        let ag1 = cfg.joint_actuator("J1").unwrap();
+        let mut p = AgentParams::new(j("J1"));
+        p.design = DesignKind::Continuous;
+        assert!(AgentCore::new(ag1, p).is_ok());
+        p.period_s = 0.02;
+        let err = AgentCore::new(ag1, p).unwrap_err();
+        assert!(matches!(err, AgentError::Design { .. }), "{err}");
+        p = AgentParams::new(j("J3"));
+        p.friction_model = true;
+        let ag2 = cfg.joint_actuator("J3").unwrap();
+        assert!(matches!(
+            AgentCore::new(ag2, p),
+            Err(AgentError::NoFrictionModel { .. })
+        ));
+        p.joint = j("J1");
+        assert!(AgentCore::new(ag1, p).is_ok());
+        p.ramp_s = 0.0;
+        assert!(matches!(AgentCore::new(ag1, p), Err(AgentError::Value(_))));
+        for law in Law::ALL {
+            let mut p = AgentParams::new(j("J1"));
+            p.law = law;
+            assert!(AgentCore::new(ag1, p).is_ok(), "{}", law.name());
+        }
+    }
+
+    #[test]
+    fn info_and_status_are_json_a_tool_can_read() {
+        let mut core = core_with(local("paper"));
+        run(&mut core, 0, 10, 0.0);
+        let info = core.info_json();
+        assert_eq!(info["joint"], "J1");
+        assert_eq!(info["law"], "jtf1");
+        assert_eq!(info["design"], "discrete");
+        for k in ["k1", "k2", "k3", "k4"] {
+            assert!(info["gains_in_force"]["paper"][k].is_f64(), "{k}");
+        }
+        assert_eq!(info["gains_in_force"]["K"].as_array().unwrap().len(), 2);
+        assert_eq!(info["gains_in_force"]["L"].as_array().unwrap().len(), 3);
+        assert_eq!(info["limits"]["motor_torque_max_nm"], 200.0);
+        assert_eq!(info["actuator"]["k_nm_per_rad"], 6300.0);
+        assert_eq!(info["status"]["status"], "running");
+        assert_eq!(info["status"]["sensor_tick"], 9);
+        let status = core.status_json();
+        assert!(status["fault_counts"]["StaleSensor"].is_u64());
+        assert!(status["faults_latched"].as_array().unwrap().is_empty());
+        let summary = core.summary_json();
+        assert_eq!(summary["samples"], 10);
+        let first = core.next_state_report();
+        assert_eq!(core.next_state_report().seq, first.seq + 1);
+    }
+}

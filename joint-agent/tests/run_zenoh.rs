@@ -1,0 +1,269 @@
+//! `joint-agent run` as a process on a loopback Zenoh session: a test session plays the
+//! plant (hub), sends sensor samples and gets motor commands back for the same ticks,
+//! sees the agent's liveliness token and state reports, and asks its `.info` queryable.
+//! Every wait is bounded; the process is killed if it does not stop on its own.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::io::Read;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use protocol::{
+    JointId, JointState, Keys, MotorCommand, Role, SensorSample, ZenohArgs, decode, encode,
+};
+use zenoh::Wait;
+use zenoh::handlers::FifoChannel;
+
+/// Generous: a loaded 2-core CI machine may take seconds to start a debug binary.
+const WAIT: Duration = Duration::from_secs(30);
+
+fn free_port() -> u16 {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    listener.local_addr().unwrap().port()
+}
+
+/// Kills the child when the test ends early (a failed assertion).
+struct Reaper(Option<Child>);
+
+impl Drop for Reaper {
+    fn drop(&mut self) {
+        if let Some(child) = &mut self.0 {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}
+
+fn sample(joint: JointId, tick: u64) -> SensorSample {
+    SensorSample {
+        joint,
+        seq: tick + 1,
+        timestamp_ns: tick * 1_000_000,
+        tick,
+        tau_s_nm: 0.5,
+        theta_m_rad: 0.0,
+        theta_m_dot_rad_per_s: 0.0,
+        theta_l_rad: 0.2,
+    }
+}
+
+#[test]
+fn agent_answers_samples_announces_itself_and_answers_queries() {
+    let port = free_port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let hub_args = ZenohArgs {
+        listen: vec![endpoint.clone()],
+        ..ZenohArgs::default()
+    };
+    let session = hub_args.open(Role::Hub).unwrap();
+    let keys = Keys::default();
+    let j1: JointId = "J1".parse().unwrap();
+    let commands = session
+        .declare_subscriber(keys.command(j1))
+        .with(FifoChannel::new(1024))
+        .wait()
+        .unwrap();
+    let states = session
+        .declare_subscriber(keys.state(j1))
+        .with(FifoChannel::new(1024))
+        .wait()
+        .unwrap();
+    let sensor = session.declare_publisher(keys.sensor(j1)).wait().unwrap();
+
+    let max_samples = 40u64;
+    let child = Command::new(env!("CARGO_BIN_EXE_joint-agent"))
+        .args(["run", "--joint", "J1", "--timing", "lockstep"])
+        .args(["--setpoint", "const:5", "--summary"])
+        .args(["--max-samples", &max_samples.to_string()])
+        .args(["-e", &endpoint])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut agent = Reaper(Some(child));
+
+    // The liveliness token shows the agent is up.
+    let deadline = Instant::now() + WAIT;
+    loop {
+        let replies = session
+            .liveliness()
+            .get(keys.alive_all())
+            .timeout(Duration::from_millis(500))
+            .wait()
+            .unwrap();
+        let alive: Vec<String> =
+            std::iter::from_fn(|| replies.recv_timeout(Duration::from_secs(2)).ok().flatten())
+                .filter_map(|r| r.result().ok().map(|s| s.key_expr().to_string()))
+                .collect();
+        if alive.contains(&keys.alive_agent(j1)) {
+            break;
+        }
+        if let Some(status) = agent.0.as_mut().unwrap().try_wait().unwrap() {
+            panic!("agent exited early: {status}");
+        }
+        assert!(
+            Instant::now() < deadline,
+            "no liveliness token; saw {alive:?}"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+
+    // Samples published before the agent's subscription has reached us are lost: repeat
+    // fresh ticks until one is answered, then every tick must be answered in order.
+    let wait_for_tick = |tick: u64, within: Duration| -> Option<MotorCommand> {
+        let until = Instant::now() + within;
+        while Instant::now() < until {
+            if let Ok(Some(s)) = commands.recv_timeout(Duration::from_millis(50)) {
+                let cmd: MotorCommand = decode(&s.payload().to_bytes()).unwrap();
+                if cmd.sensor_tick == tick {
+                    return Some(cmd);
+                }
+            }
+        }
+        None
+    };
+    let mut tick = 0u64;
+    let deadline = Instant::now() + WAIT;
+    let first = loop {
+        sensor
+            .put(encode(&sample(j1, tick)).unwrap())
+            .wait()
+            .unwrap();
+        if let Some(cmd) = wait_for_tick(tick, Duration::from_millis(300)) {
+            break cmd;
+        }
+        assert!(Instant::now() < deadline, "no motor command came back");
+        tick += 1;
+    };
+    assert_eq!(first.joint, j1);
+    assert_eq!(first.sensor_seq, tick + 1);
+    for _ in 0..10 {
+        tick += 1;
+        sensor
+            .put(encode(&sample(j1, tick)).unwrap())
+            .wait()
+            .unwrap();
+        let cmd = wait_for_tick(tick, WAIT).expect("every tick is answered");
+        assert_eq!(cmd.sensor_timestamp_ns, tick * 1_000_000);
+        assert!(cmd.tau_m_nm.is_finite() && cmd.tau_m_nm != 0.0, "{cmd:?}");
+        assert!(cmd.seq > first.seq);
+    }
+
+    // The queryable answers JSON on its own key.
+    let replies = session
+        .get(keys.info(j1))
+        .timeout(Duration::from_secs(10))
+        .wait()
+        .unwrap();
+    let reply = replies.recv_timeout(WAIT).unwrap().expect("an .info reply");
+    let info_sample = reply.result().unwrap();
+    assert_eq!(info_sample.key_expr().as_str(), keys.info(j1));
+    assert_eq!(
+        info_sample.encoding(),
+        &zenoh::bytes::Encoding::APPLICATION_JSON
+    );
+    let info: serde_json::Value =
+        serde_json::from_slice(&info_sample.payload().to_bytes()).unwrap();
+    assert_eq!(info["joint"], "J1");
+    assert_eq!(info["law"], "jtf1");
+    assert_eq!(info["timing"], "lockstep");
+    assert!(info["gains_in_force"]["paper"]["k1"].is_f64(), "{info}");
+    assert!(info["status"]["status"].is_string(), "{info}");
+
+    // State reports arrive (binary, every 4 samples).
+    let state = states
+        .recv_timeout(WAIT)
+        .unwrap()
+        .expect("a JointState report");
+    let state: JointState = decode(&state.payload().to_bytes()).unwrap();
+    assert_eq!(state.joint, j1);
+
+    // Up to --max-samples, then the agent stops by itself and prints its summary.
+    while tick + 1 < max_samples + 5 {
+        tick += 1;
+        sensor
+            .put(encode(&sample(j1, tick)).unwrap())
+            .wait()
+            .unwrap();
+        if agent.0.as_mut().unwrap().try_wait().unwrap().is_some() {
+            break;
+        }
+        let _ = wait_for_tick(tick, Duration::from_secs(2));
+    }
+    let deadline = Instant::now() + WAIT;
+    let mut child = agent.0.take().unwrap();
+    let status = loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            break status;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("agent did not stop after --max-samples");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let mut stdout = String::new();
+    child
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut stdout)
+        .unwrap();
+    let mut stderr = String::new();
+    child
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut stderr)
+        .unwrap();
+    assert!(status.success(), "{status}: {stderr}");
+    assert!(stderr.contains("joint-agent J1: actuator ag1"), "{stderr}");
+    let summary: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    assert_eq!(summary["samples"], max_samples, "{summary}");
+    assert_eq!(summary["faults"]["StaleSensor"], 0, "{summary}");
+
+    // Its token is gone once it has exited.
+    let deadline = Instant::now() + WAIT;
+    loop {
+        let replies = session
+            .liveliness()
+            .get(keys.alive_agent(j1))
+            .timeout(Duration::from_millis(500))
+            .wait()
+            .unwrap();
+        if replies
+            .recv_timeout(Duration::from_secs(2))
+            .ok()
+            .flatten()
+            .is_none()
+        {
+            break;
+        }
+        assert!(Instant::now() < deadline, "token still there");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    session.close().wait().unwrap();
+}
+
+#[test]
+fn a_rejected_design_refuses_to_start_with_one_line() {
+    let out = Command::new(env!("CARGO_BIN_EXE_joint-agent"))
+        .args([
+            "run",
+            "--joint",
+            "J1",
+            "--design",
+            "continuous",
+            "--period",
+            "0.02",
+        ])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
+    assert!(stderr.contains("design rejected for J1"), "{stderr}");
+    assert!(stderr.contains("unstable"), "{stderr}");
+}
