@@ -263,10 +263,6 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
         .zenoh
         .open(Role::Member)
         .context("opening the zenoh session")?;
-    let token = zenoh_ctx(
-        session.liveliness().declare_token(jk.alive.clone()).wait(),
-        "declaring the liveliness token",
-    )?;
     let io = zenoh_ctx(
         ZenohJointIo::new(&session, &keys, joint, pacing),
         "declaring the sensor subscriber and command publisher",
@@ -315,6 +311,13 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
             "declaring the info queryable",
         )?
     };
+
+    // Announce ourselves only once every subscriber is in place: the plant starts its
+    // lockstep ticks when it sees the token, and must not publish tick 0 into the void.
+    let token = zenoh_ctx(
+        session.liveliness().declare_token(jk.alive.clone()).wait(),
+        "declaring the liveliness token",
+    )?;
 
     let stop = Arc::new(AtomicBool::new(false));
     {

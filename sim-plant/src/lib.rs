@@ -36,18 +36,38 @@
 //!   encoder, passive joints, end stops) and [`ParamMismatch`] against the configuration.
 //! - [`script`]: what acts on each link ([`LinkScript`]: free, clamped, prescribed motion,
 //!   torque profiles, a person's compliant grip) and known contact forces.
+//! - [`scenario`]: named scenarios (fig7, fig8, ...) shared by exo-lab and the plant process.
 //! - [`plant`]: the [`Plant`] itself, its RK4 integration under a zero-order hold, and the
 //!   [`PlantSample`] of sensor readings and ground truth each step produces.
 //! - [`rng`]: SplitMix64, xoshiro256** and Box-Muller.
+//!
+//! For the plant process (`sim-plant run`, `src/main.rs`, a thin shell over Zenoh):
+//! - [`gate`]: the [`TickGate`] that collects each tick's motor commands, decides when a
+//!   lockstep tick may step and counts misses, late, duplicate, ahead and foreign commands.
+//! - [`messages`]: library samples to the wire's sensor and truth messages.
+//! - [`latency`]: the fixed-bucket [`LatencyHistogram`] of loop latency.
+//! - [`pacing`]: run length and the real-time loop's adaptive [`SpinMargin`].
+//! - [`status`]: the JSON status, info answer and exit summary.
+//! - [`trace`]: the per-tick CSV trace shared with in-process runs.
 //! - [`error`]: the crate's error type, [`PlantError`].
 
 pub mod error;
+pub mod gate;
+pub mod latency;
+pub mod messages;
+pub mod pacing;
 pub mod params;
 pub mod plant;
 pub mod rng;
+pub mod scenario;
 pub mod script;
+pub mod status;
+pub mod trace;
 
 pub use error::PlantError;
+pub use gate::{JointCounters, TickGate, TimingMode, Verdict};
+pub use latency::{LatencyHistogram, LatencySummary};
+pub use pacing::{SpinMargin, planned_ticks};
 pub use params::{
     EncoderParams, FlexibleJointParams, FrictionParams, JointStopParams, ParamMismatch,
     PassiveJointParams, SmoothedCoulomb, TorqueSensorParams,
@@ -55,4 +75,7 @@ pub use params::{
 pub use plant::{
     JointDrive, JointTruth, Plant, PlantOptions, PlantSample, PlantState, SensorSample,
 };
+pub use scenario::{ControllerSettings, SCENARIO_NAMES, Scenario, ScenarioOptions};
 pub use script::{ContactForce, HumanGrip, Kinematics, LinkScript, Motion, Profile};
+pub use status::{PlantInfo, PlantStatus, RunState, RunSummary, StopReason};
+pub use trace::{TRACE_CSV_HEADER, TraceRow, TraceWriter};

@@ -102,9 +102,9 @@ impl Scenario {
                 let joint = crate::params::FlexibleJointParams::from_actuator(ag1, m)?
                     .without_friction()
                     .without_noise();
-                Plant::rig(joint, ag1.jl_kg_m2 * m.jl_scale, plant_options.clone())
+                Plant::rig(joint, ag1.jl_kg_m2 * m.jl_scale, plant_options)
             } else {
-                Plant::rig_from_actuator(ag1, m, plant_options.clone())
+                Plant::rig_from_actuator(ag1, m, plant_options)
             }
         };
         let (name, description, plant, duration_s, controller) = match name {
@@ -204,6 +204,7 @@ impl Scenario {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
 

@@ -3,5 +3,9 @@
 //! multi-process integration tests that start the real binaries.
 //!
 //! - [`inprocess`]: one scenario run, lockstep by construction, with its trace and metrics.
+//! - [`launch`]: tracking statistics and the live view of `exo-lab launch`.
+//! - [`procs`]: the real binaries, started on free loopback ports for multi-process tests.
 
 pub mod inprocess;
+pub mod launch;
+pub mod procs;

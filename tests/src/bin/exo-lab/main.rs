@@ -1,5 +1,6 @@
 //! `exo-lab`: the project's laboratory. `exo-lab scenario NAME ...` steps the real
-//! regulator against the real plant in one process, with no network.
+//! regulator against the real plant in one process, with no network; `exo-lab launch`
+//! starts the real processes over Zenoh.
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -10,6 +11,8 @@ use clap::{Parser, Subcommand, ValueEnum};
 use joint_agent::Law;
 use protocol::SystemConfig;
 use rehabexos_tests::inprocess::{DesignKind, RunSpec, States, TraceRow, run};
+
+mod launch_cmd;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -95,6 +98,9 @@ struct ScenarioArgs {
 enum Command {
     /// Run one scenario in process and print its tracking figures.
     Scenario(ScenarioArgs),
+    /// Start sim-plant and the scenario's joint-agents as real processes over Zenoh on
+    /// this machine, show them live, stop them and summarise.
+    Launch(launch_cmd::LaunchArgs),
 }
 
 fn scenario(args: &ScenarioArgs) -> anyhow::Result<()> {
@@ -168,6 +174,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Scenario(args) => scenario(args),
+        Command::Launch(args) => launch_cmd::launch(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

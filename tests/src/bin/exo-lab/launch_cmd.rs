@@ -1,0 +1,320 @@
+//! The `launch` subcommand of exo-lab: the real processes of a scenario on this machine.
+
+use std::io::{BufRead, BufReader, Read};
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use protocol::agent_to_supervisor::JointState;
+use protocol::keys::JointLeaf;
+use protocol::session::{Role, ZenohArgs};
+use protocol::{JointId, SystemConfig};
+use rehabexos_tests::launch::Tracking;
+use rehabexos_tests::procs::try_binary;
+use sim_plant::{Scenario, ScenarioOptions};
+use zenoh::Wait;
+
+#[derive(Debug, clap::Args)]
+pub struct LaunchArgs {
+    /// Scenario the plant runs: fig7, fig8, rig-clamped, rig-free, rig-pulse.
+    pub name: String,
+    /// Run length, s (default: the scenario's).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Control law of every agent.
+    #[arg(long, default_value = "jtf1")]
+    pub law: String,
+    /// Control period, s.
+    #[arg(long, default_value_t = 1e-3)]
+    pub period: f64,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Port of the plant's Zenoh endpoint on loopback (the hub every process connects to).
+    #[arg(long, default_value_t = 7448)]
+    pub hub_port: u16,
+    /// Configuration file (default: the embedded one).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Seconds between live lines.
+    #[arg(long, default_value_t = 1.0)]
+    pub every: f64,
+    /// Print the final summary as JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+struct Running {
+    name: String,
+    child: Child,
+    last_err: Arc<Mutex<String>>,
+    stdout: Arc<Mutex<String>>,
+}
+
+fn spawn(name: &str, mut cmd: Command) -> anyhow::Result<Running> {
+    cmd.stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    let mut child = cmd.spawn().with_context(|| format!("starting {name}"))?;
+    let last_err = Arc::new(Mutex::new(String::new()));
+    let stdout = Arc::new(Mutex::new(String::new()));
+    if let Some(err) = child.stderr.take() {
+        let last = Arc::clone(&last_err);
+        let tag = name.to_owned();
+        std::thread::Builder::new()
+            .name(format!("{name}-stderr"))
+            .spawn(move || {
+                for line in BufReader::new(err).lines().map_while(Result::ok) {
+                    eprintln!("[{tag}] {line}");
+                    if let Ok(mut l) = last.lock() {
+                        *l = line;
+                    }
+                }
+            })
+            .context("starting a reader thread")?;
+    }
+    if let Some(mut out) = child.stdout.take() {
+        let sink = Arc::clone(&stdout);
+        std::thread::Builder::new()
+            .name(format!("{name}-stdout"))
+            .spawn(move || {
+                let mut text = String::new();
+                let _ = out.read_to_string(&mut text);
+                if let Ok(mut s) = sink.lock() {
+                    *s = text;
+                }
+            })
+            .context("starting a reader thread")?;
+    }
+    eprintln!("[launch] started {name} (pid {})", child.id());
+    Ok(Running {
+        name: name.to_owned(),
+        child,
+        last_err,
+        stdout,
+    })
+}
+
+/// Asks a child to stop cleanly (SIGTERM), as Ctrl-C would.
+fn terminate(p: &mut Running) {
+    if matches!(p.child.try_wait(), Ok(None)) {
+        let _ = Command::new("kill")
+            .args(["-TERM", &p.child.id().to_string()])
+            .status();
+    }
+}
+
+fn wait_all(procs: &mut [Running], timeout: Duration) {
+    let deadline = Instant::now() + timeout;
+    for p in procs.iter_mut() {
+        loop {
+            match p.child.try_wait() {
+                Ok(Some(_)) => break,
+                Ok(None) if Instant::now() < deadline => {
+                    std::thread::sleep(Duration::from_millis(20))
+                }
+                _ => {
+                    eprintln!("[launch] {} did not stop in time: killed", p.name);
+                    let _ = p.child.kill();
+                    let _ = p.child.wait();
+                    break;
+                }
+            }
+        }
+    }
+}
+
+pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
+    let config = SystemConfig::load(args.config.as_deref()).context("loading configuration")?;
+    let scenario = Scenario::build(
+        &args.name,
+        &config,
+        &ScenarioOptions {
+            seed: args.seed,
+            ..ScenarioOptions::default()
+        },
+    )?;
+    let duration_s = args.duration.unwrap_or(scenario.duration_s);
+    protocol::validate::positive("--duration", duration_s)?;
+    let joints: Vec<JointId> = scenario
+        .joints
+        .iter()
+        .map(|j| j.parse::<JointId>())
+        .collect::<Result<_, _>>()
+        .context("scenario joint names")?;
+    let hub = format!("tcp/127.0.0.1:{}", args.hub_port);
+    eprintln!(
+        "[launch] scenario {} ({}), {} s, joints {}, hub {hub}",
+        scenario.name,
+        scenario.description,
+        duration_s,
+        scenario.joints.join(", ")
+    );
+    eprintln!("[launch] building the binaries if needed...");
+    let plant_bin = try_binary("sim-plant").map_err(anyhow::Error::msg)?;
+    let agent_bin = try_binary("joint-agent").map_err(anyhow::Error::msg)?;
+
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = Arc::clone(&stop);
+        ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed))
+            .context("installing the Ctrl-C handler")?;
+    }
+
+    let mut procs = Vec::new();
+    let mut plant = Command::new(&plant_bin);
+    plant.args([
+        "run",
+        "--scenario",
+        &args.name,
+        "--timing",
+        "realtime",
+        "--summary",
+    ]);
+    plant.args([
+        "--seed",
+        &args.seed.to_string(),
+        "--period",
+        &args.period.to_string(),
+    ]);
+    plant.args(["--duration", &duration_s.to_string(), "-l", &hub]);
+    if let Some(c) = &args.config {
+        plant.arg("--config").arg(c);
+    }
+    procs.push(spawn("sim-plant", plant)?);
+    for j in &joints {
+        let mut agent = Command::new(&agent_bin);
+        agent.args([
+            "run",
+            "--joint",
+            &j.to_string(),
+            "--timing",
+            "realtime",
+            "--summary",
+        ]);
+        agent.args(["--law", &args.law, "--period", &args.period.to_string()]);
+        agent.args(["--setpoint", scenario.controller.setpoint]);
+        if scenario.controller.friction_model {
+            agent.arg("--friction-model");
+        }
+        // The agents outlive the plant a little, so the plant ends the run.
+        agent.args(["--duration", &(duration_s + 15.0).to_string(), "-e", &hub]);
+        if let Some(c) = &args.config {
+            agent.arg("--config").arg(c);
+        }
+        procs.push(spawn(&j.to_string(), agent)?);
+    }
+
+    let zargs = ZenohArgs {
+        connect: vec![hub.clone()],
+        ..ZenohArgs::default()
+    };
+    let keys = zargs.keys()?;
+    let session = zargs
+        .open(Role::Member)
+        .context("opening the launcher's zenoh session")?;
+    let states = session
+        .declare_subscriber(keys.every_joint(JointLeaf::State))
+        .with(zenoh::handlers::FifoChannel::new(4096))
+        .wait()
+        .map_err(|e| anyhow::anyhow!("subscribing to joint states: {e}"))?;
+    let mut tracking = Tracking::new(args.period, 2.0_f64.min(duration_s / 2.0), &joints);
+    let mut next_line = Instant::now() + Duration::from_secs_f64(args.every);
+    let start = Instant::now();
+    let hard_limit = Duration::from_secs_f64(duration_s + 60.0);
+    let mut failure: Option<String> = None;
+    loop {
+        if let Ok(Some(sample)) = states.recv_timeout(Duration::from_millis(50)) {
+            let bytes = sample.payload().to_bytes();
+            if let Ok(state) = protocol::wire::decode::<JointState>(&bytes) {
+                tracking.add(&state);
+            }
+        }
+        if Instant::now() >= next_line {
+            next_line += Duration::from_secs_f64(args.every);
+            for line in tracking.lines() {
+                eprintln!("[live] {line}");
+            }
+        }
+        if stop.load(Ordering::Relaxed) {
+            eprintln!("[launch] Ctrl-C: stopping every process");
+            break;
+        }
+        // The plant ending is the normal end; any other exit first is a failure.
+        let mut plant_done = false;
+        for p in procs.iter_mut() {
+            if let Ok(Some(status)) = p.child.try_wait() {
+                if p.name == "sim-plant" && status.success() {
+                    plant_done = true;
+                } else if !status.success() || p.name != "sim-plant" {
+                    let last = p.last_err.lock().map(|l| l.clone()).unwrap_or_default();
+                    failure = Some(format!("{} exited early ({status}): {last}", p.name));
+                }
+            }
+        }
+        if failure.is_some() || plant_done || start.elapsed() > hard_limit {
+            break;
+        }
+    }
+    // Drain what is still queued, then stop everyone cleanly.
+    while let Ok(Some(sample)) = states.try_recv() {
+        if let Ok(state) = protocol::wire::decode::<JointState>(&sample.payload().to_bytes()) {
+            tracking.add(&state);
+        }
+    }
+    for p in procs.iter_mut() {
+        terminate(p);
+    }
+    wait_all(&mut procs, Duration::from_secs(10));
+    // Give the reader threads a moment to collect the summaries.
+    std::thread::sleep(Duration::from_millis(200));
+    drop(states);
+    let _ = session.close().wait();
+
+    let mut summaries = serde_json::Map::new();
+    for p in &procs {
+        let text = p.stdout.lock().map(|s| s.clone()).unwrap_or_default();
+        let value = text
+            .lines()
+            .rev()
+            .find_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            .unwrap_or(serde_json::Value::Null);
+        summaries.insert(p.name.clone(), value);
+    }
+    eprintln!(
+        "[launch] summary (errors after {:.1} s, outside faults):",
+        tracking.warmup_s
+    );
+    for (name, t) in &tracking.joints {
+        eprintln!(
+            "[summary] {name}: {} state reports, max |e| {:.3} Nm, rms e {:.3} Nm, peak tau_m {:.1} Nm, faults [{}], jitter p99 {:.0} us, late {}, missed {}",
+            t.reports,
+            t.max_abs_error_nm,
+            t.rms_error_nm(),
+            t.peak_motor_torque_nm,
+            t.faults_seen.join(","),
+            t.worst_jitter_p99_us,
+            t.late,
+            t.missed
+        );
+    }
+    if let Some(plant) = summaries.get("sim-plant") {
+        eprintln!("[summary] sim-plant: {plant}");
+    }
+    if args.json {
+        let out = serde_json::json!({
+            "scenario": args.name,
+            "duration_s": duration_s,
+            "tracking": tracking,
+            "summaries": summaries,
+            "failure": failure,
+        });
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    }
+    if let Some(f) = failure {
+        bail!("{f}");
+    }
+    Ok(())
+}

@@ -1,0 +1,171 @@
+//! `exo-lab launch`: starts sim-plant and the joint-agents of a scenario as real processes
+//! on this machine (peer mode on loopback, no router), shows what they do while they run,
+//! stops them, and summarises. The pure parts live here (tracking statistics from the
+//! agents' state reports, the status line); the process handling is in the binary.
+
+use std::collections::BTreeMap;
+
+use protocol::JointId;
+use protocol::agent_to_supervisor::JointState;
+use serde::Serialize;
+
+/// Tracking figures of one joint, from its agent's state reports.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct JointTracking {
+    pub reports: u64,
+    /// Reports counted in the error figures (after the warm-up, while running).
+    pub counted: u64,
+    pub max_abs_error_nm: f64,
+    sum_error2: f64,
+    pub peak_motor_torque_nm: f64,
+    pub last: Option<LastState>,
+    /// Names of every fault seen latched.
+    pub faults_seen: Vec<String>,
+    pub worst_jitter_p99_us: f64,
+    pub late: u64,
+    pub missed: u64,
+}
+
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct LastState {
+    pub tick: u64,
+    pub tau_s_nm: f64,
+    pub tau_s_d_nm: f64,
+    pub tau_m_nm: f64,
+    pub theta_l_rad: f64,
+    pub tau_lg_hat_nm: f64,
+}
+
+impl JointTracking {
+    pub fn rms_error_nm(&self) -> f64 {
+        if self.counted == 0 {
+            f64::NAN
+        } else {
+            (self.sum_error2 / self.counted as f64).sqrt()
+        }
+    }
+}
+
+/// Per-joint tracking over a run.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Tracking {
+    pub period_s: f64,
+    pub warmup_s: f64,
+    pub joints: BTreeMap<String, JointTracking>,
+}
+
+impl Tracking {
+    pub fn new(period_s: f64, warmup_s: f64, joints: &[JointId]) -> Self {
+        Self {
+            period_s,
+            warmup_s,
+            joints: joints
+                .iter()
+                .map(|j| (j.to_string(), JointTracking::default()))
+                .collect(),
+        }
+    }
+
+    /// Takes one state report. The error is the measured sensor torque against the
+    /// setpoint in use; reports during a fault or before the warm-up are not counted.
+    pub fn add(&mut self, state: &JointState) {
+        let Some(t) = self.joints.get_mut(&state.joint.to_string()) else {
+            return;
+        };
+        t.reports += 1;
+        let tau_s_d = state.tau_l_d_nm + state.tau_g_nm;
+        t.last = Some(LastState {
+            tick: state.sensor_tick,
+            tau_s_nm: state.tau_s_nm,
+            tau_s_d_nm: tau_s_d,
+            tau_m_nm: state.tau_m_nm,
+            theta_l_rad: state.theta_l_rad,
+            tau_lg_hat_nm: state.tau_lg_hat_nm,
+        });
+        for name in state.faults_latched.names() {
+            if !t.faults_seen.iter().any(|n| n == name) {
+                t.faults_seen.push(name.to_owned());
+            }
+        }
+        t.peak_motor_torque_nm = t.peak_motor_torque_nm.max(state.tau_m_nm.abs());
+        t.worst_jitter_p99_us = t.worst_jitter_p99_us.max(state.timing.period_jitter_p99_us);
+        t.late = t.late.max(state.timing.late_count);
+        t.missed = t.missed.max(state.timing.missed_count);
+        let time_s = state.sensor_tick as f64 * self.period_s;
+        if time_s >= self.warmup_s && state.faults_latched.is_empty() {
+            let e = state.tau_s_nm - tau_s_d;
+            t.counted += 1;
+            t.max_abs_error_nm = t.max_abs_error_nm.max(e.abs());
+            t.sum_error2 += e * e;
+        }
+    }
+
+    /// One line per joint for the live view.
+    pub fn lines(&self) -> Vec<String> {
+        self.joints
+            .iter()
+            .map(|(name, t)| match t.last {
+                Some(l) => format!(
+                    "{name}  t {:7.2} s  tau_s {:8.2}  tau_s^D {:8.2}  err {:+7.3}  tau_m {:8.2}  theta_l {:+7.1} deg  tau_lg^ {:+7.2}  rms err {:.3}  faults [{}]  jitter p99 {:.0} us",
+                    l.tick as f64 * self.period_s,
+                    l.tau_s_nm,
+                    l.tau_s_d_nm,
+                    l.tau_s_nm - l.tau_s_d_nm,
+                    l.tau_m_nm,
+                    l.theta_l_rad.to_degrees(),
+                    l.tau_lg_hat_nm,
+                    t.rms_error_nm(),
+                    t.faults_seen.join(","),
+                    t.worst_jitter_p99_us,
+                ),
+                None => format!("{name}  (no state yet)"),
+            })
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use protocol::Faults;
+    use protocol::agent_to_supervisor::LoopTiming;
+
+    fn state(tick: u64, tau_s: f64, setpoint: f64, faults: Faults) -> JointState {
+        JointState {
+            joint: JointId::new(1).unwrap(),
+            seq: tick,
+            timestamp_ns: 0,
+            sensor_seq: tick,
+            sensor_tick: tick,
+            setpoint_seq: None,
+            theta_l_rad: 0.0,
+            tau_s_nm: tau_s,
+            tau_s_hat_nm: tau_s,
+            tau_s_dot_hat_nm_per_s: 0.0,
+            tau_lg_hat_nm: 0.0,
+            tau_l_d_nm: setpoint,
+            tau_g_nm: 0.0,
+            tau_m_nm: -setpoint,
+            faults_active: faults,
+            faults_latched: faults,
+            timing: LoopTiming::default(),
+        }
+    }
+
+    #[test]
+    fn counts_errors_after_warmup_and_outside_faults() {
+        let j1 = JointId::new(1).unwrap();
+        let mut t = Tracking::new(1e-3, 1.0, &[j1]);
+        t.add(&state(10, 5.0, 0.0, Faults::NONE)); // warm-up: not counted
+        t.add(&state(1500, 1.5, 1.0, Faults::NONE));
+        t.add(&state(1600, 0.5, 1.0, Faults::NONE));
+        t.add(&state(1700, 50.0, 1.0, Faults::E_STOP)); // fault: not counted
+        let j = &t.joints["J1"];
+        assert_eq!(j.reports, 4);
+        assert_eq!(j.counted, 2);
+        assert!((j.max_abs_error_nm - 0.5).abs() < 1e-12);
+        assert!((j.rms_error_nm() - 0.5).abs() < 1e-12);
+        assert_eq!(j.faults_seen, vec!["EStop".to_owned()]);
+        assert_eq!(t.lines().len(), 1);
+    }
+}
