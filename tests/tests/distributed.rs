@@ -1,0 +1,165 @@
+//! The distributed loop against the in-process one: sim-plant and a joint-agent as real
+//! processes over Zenoh on free loopback ports, in lockstep, must produce the same
+//! trajectory as `exo-lab scenario` for the same seed, bit for bit: the same regulator
+//! code fed the same samples (f64 survives postcard exactly), the same plant.
+
+use std::process::Command;
+use std::time::Duration;
+
+use joint_agent::Law;
+use joint_agent::setpoint::SetpointProfile;
+use protocol::SystemConfig;
+use rehabexos_tests::inprocess::{RunSpec, TraceRow, measure, run};
+use rehabexos_tests::procs::{Proc, binary, free_port};
+
+struct PlantRow {
+    tick: u64,
+    tau_s_true_nm: f64,
+    tau_m_cmd_nm: f64,
+}
+
+fn read_plant_csv(path: &std::path::Path) -> Vec<PlantRow> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let (tick, tau_s, tau_m) = (col("tick"), col("tau_s_true_nm"), col("tau_m_cmd_nm"));
+    lines
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            PlantRow {
+                tick: f[tick].parse().unwrap(),
+                tau_s_true_nm: f[tau_s].parse().unwrap(),
+                tau_m_cmd_nm: f[tau_m].parse().unwrap(),
+            }
+        })
+        .collect()
+}
+
+fn distributed_matches_in_process(scenario: &str, friction_model: bool, seed: u64) {
+    let duration_s = 3.0;
+    let ticks = 3000;
+    let dir =
+        std::env::temp_dir().join(format!("rehabexos-dist-{scenario}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let csv = dir.join("plant.csv");
+    let port = free_port();
+    let hub = format!("tcp/127.0.0.1:{port}");
+    // A prefix of our own, so concurrent tests never hear each other.
+    let prefix = format!("rxtest{port}");
+
+    let mut plant = Command::new(binary("sim-plant"));
+    plant
+        .args([
+            "run",
+            "--scenario",
+            scenario,
+            "--timing",
+            "lockstep",
+            "--summary",
+        ])
+        .args([
+            "--seed",
+            &seed.to_string(),
+            "--duration",
+            &duration_s.to_string(),
+        ])
+        .args([
+            "-l",
+            &hub,
+            "--prefix",
+            &prefix,
+            "--lockstep-timeout-ms",
+            "5000",
+        ])
+        .arg("--trace-csv")
+        .arg(&csv);
+    let plant = Proc::spawn("sim-plant", plant);
+    let mut agent = Command::new(binary("joint-agent"));
+    agent
+        .args([
+            "run",
+            "--joint",
+            "J1",
+            "--timing",
+            "lockstep",
+            "--setpoint",
+            "paper",
+        ])
+        .args([
+            "--law",
+            "jtf1",
+            "-e",
+            &hub,
+            "--prefix",
+            &prefix,
+            "--summary",
+        ])
+        .args(["--max-samples", &ticks.to_string()]);
+    if friction_model {
+        agent.arg("--friction-model");
+    }
+    let agent = Proc::spawn("joint-agent", agent);
+
+    let (status, out, err) = plant.wait(Duration::from_secs(120));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "sim-plant failed: {err}"
+    );
+    let summary: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    assert_eq!(summary["ticks"], ticks);
+    assert_eq!(summary["joints"][0]["misses"], 0, "{summary}");
+    let (_, _, agent_err) = agent.wait(Duration::from_secs(30));
+
+    let mut spec = RunSpec::new(scenario, Law::Jtf1);
+    spec.seed = seed;
+    spec.duration_s = Some(duration_s);
+    spec.friction_model = Some(friction_model);
+    let local = run(&spec, &SystemConfig::embedded().unwrap()).unwrap();
+    let remote = read_plant_csv(&csv);
+    assert_eq!(remote.len(), local.trace.len(), "agent: {agent_err}");
+    for (i, (r, l)) in remote.iter().zip(&local.trace).enumerate() {
+        assert_eq!(r.tick, i as u64);
+        assert_eq!(
+            r.tau_s_true_nm.to_bits(),
+            l.tau_s_nm.to_bits(),
+            "tick {i}: tau_s {} (distributed) vs {} (in-process)",
+            r.tau_s_true_nm,
+            l.tau_s_nm
+        );
+        assert_eq!(
+            r.tau_m_cmd_nm.to_bits(),
+            l.tau_m_nm.to_bits(),
+            "tick {i}: tau_m"
+        );
+    }
+    // Hence the same tracking figures.
+    let profile = SetpointProfile::PAPER;
+    let rows: Vec<TraceRow> = remote
+        .iter()
+        .zip(&local.trace)
+        .map(|(r, l)| TraceRow {
+            tau_s_nm: r.tau_s_true_nm,
+            error_nm: r.tau_s_true_nm - profile.value_nm(l.time_s),
+            ..*l
+        })
+        .collect();
+    let a = measure(&rows, spec.metrics_from_s, false);
+    assert_eq!(a.max_abs_error_nm, local.metrics.max_abs_error_nm);
+    assert_eq!(a.rms_error_nm, local.metrics.rms_error_nm);
+    eprintln!(
+        "{scenario}: distributed == in-process, max |e| {:.4} Nm",
+        a.max_abs_error_nm
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn fig7_distributed_lockstep_equals_in_process() {
+    distributed_matches_in_process("fig7", false, 1);
+}
+
+#[test]
+fn fig8_distributed_lockstep_equals_in_process() {
+    distributed_matches_in_process("fig8", true, 5);
+}
