@@ -125,6 +125,7 @@ impl Tracking {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use protocol::Faults;

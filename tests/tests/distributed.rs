@@ -3,6 +3,8 @@
 //! trajectory as `exo-lab scenario` for the same seed, bit for bit: the same regulator
 //! code fed the same samples (f64 survives postcard exactly), the same plant.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::process::Command;
 use std::time::Duration;
 

@@ -1,5 +1,7 @@
 //! In-process scenarios: the real regulator against the real plant, no network.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use joint_agent::analysis::{StateSource, closed_loop_radius};
 use joint_agent::{JointModel, Law};
 use protocol::SystemConfig;
