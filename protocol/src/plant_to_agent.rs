@@ -16,7 +16,8 @@ pub struct SensorSample {
     pub joint: JointId,
     /// Per-joint sequence number of this publisher, +1 per sample; a gap is a lost sample.
     pub seq: u64,
-    /// Sender's clock at the sample instant, nanoseconds (in lockstep, simulated time).
+    /// Sender's monotonic clock when the sample was published, nanoseconds, in both timing
+    /// modes (the plant measures loop latency against it); simulated time is `tick * period`.
     pub timestamp_ns: u64,
     /// Plant tick (steps since the plant started). In lockstep the agent answers with it
     /// in [`crate::agent_to_plant::MotorCommand::sensor_tick`].

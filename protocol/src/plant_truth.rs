@@ -17,7 +17,8 @@ pub struct JointTruth {
     pub joint: JointId,
     /// Per-joint sequence number of the truth publisher.
     pub seq: u64,
-    /// Plant clock at the sample instant, nanoseconds (simulated time in lockstep).
+    /// Plant's monotonic clock when the truth was published, nanoseconds, in both timing
+    /// modes; simulated time is `tick * period`.
     pub timestamp_ns: u64,
     /// Plant tick; equal to the `tick` of the sensor sample taken at the same instant.
     pub tick: u64,

@@ -50,6 +50,9 @@ pub enum Verdict {
     /// For a tick already stepped. `applied` only in real time, when it is newer than
     /// what the joint held.
     Stale { applied: bool },
+    /// A newer answer (higher `seq`) to the tick whose torque the joint holds: it
+    /// replaces the held torque (the agent switched the torque off between samples).
+    Revised,
     /// A second answer to a tick this joint has already answered; ignored.
     Duplicate,
     /// For a tick not opened yet; ignored.
@@ -82,6 +85,8 @@ pub struct JointCounters {
     pub stale: u64,
     pub duplicates: u64,
     pub ahead: u64,
+    /// Newer answers to the held tick that replaced the held torque.
+    pub revised: u64,
 }
 
 impl JointCounters {
@@ -97,6 +102,10 @@ struct Slot {
     held_nm: f64,
     /// `sensor_tick` of the command held; `None` before the first.
     held_tick: Option<u64>,
+    /// `seq` of the command held: an agent may revise its answer to a tick (it sends a
+    /// zero torque with a newer `seq` when it switches the torque off between samples),
+    /// and that revision must win.
+    held_seq: u64,
     /// Answered the open tick.
     answered: bool,
     counters: JointCounters,
@@ -185,7 +194,12 @@ impl TickGate {
         let tick = command.sensor_tick;
         match tick {
             _ if tick == next_tick && is_open => {
-                if slot.answered {
+                if slot.answered && command.seq > slot.held_seq {
+                    slot.held_nm = command.tau_m_nm;
+                    slot.held_seq = command.seq;
+                    slot.counters.revised += 1;
+                    Verdict::Revised
+                } else if slot.answered {
                     slot.counters.duplicates += 1;
                     Verdict::Duplicate
                 } else {
@@ -193,9 +207,21 @@ impl TickGate {
                     self.pending -= 1;
                     slot.held_nm = command.tau_m_nm;
                     slot.held_tick = Some(tick);
+                    slot.held_seq = command.seq;
                     slot.counters.applied += 1;
                     Verdict::Accepted
                 }
+            }
+            _ if tick < next_tick
+                && slot.held_tick == Some(tick)
+                && command.seq > slot.held_seq =>
+            {
+                // A revision of the held answer (e.g. the agent's torque-off): it wins in
+                // both modes, since it is the agent's latest word for this period.
+                slot.held_nm = command.tau_m_nm;
+                slot.held_seq = command.seq;
+                slot.counters.revised += 1;
+                Verdict::Revised
             }
             _ if tick < next_tick => {
                 slot.counters.stale += 1;
@@ -208,6 +234,7 @@ impl TickGate {
                     TimingMode::RealTime if newer => {
                         slot.held_nm = command.tau_m_nm;
                         slot.held_tick = Some(tick);
+                        slot.held_seq = command.seq;
                         slot.counters.applied += 1;
                         Verdict::Stale { applied: true }
                     }
@@ -427,5 +454,45 @@ mod tests {
         // Real time never waits, so it never misses; J1 skipped tick 2, J3 ticks 0 and 1.
         assert_eq!((j1.misses, j1.late, j1.stale), (0, 1, 0));
         assert_eq!((j3.misses, j3.late, j3.stale, j3.applied), (0, 2, 2, 2));
+    }
+
+    #[test]
+    fn a_revised_answer_to_the_held_tick_replaces_the_torque_in_both_modes() {
+        for mode in [TimingMode::Lockstep, TimingMode::RealTime] {
+            let j1 = JointId::new(1).unwrap();
+            let mut gate = TickGate::new(mode, &[j1]);
+            gate.open(0);
+            let mut cmd = MotorCommand {
+                joint: j1,
+                seq: 1,
+                timestamp_ns: 0,
+                tau_m_nm: 30.0,
+                sensor_seq: 0,
+                sensor_tick: 0,
+                sensor_timestamp_ns: 0,
+            };
+            assert_eq!(gate.offer(&cmd), Verdict::Accepted);
+            // Torque off before the tick closes...
+            cmd.seq = 2;
+            cmd.tau_m_nm = 0.0;
+            assert_eq!(gate.offer(&cmd), Verdict::Revised);
+            assert_eq!(gate.close(), &[0.0]);
+            // ... and after it closed.
+            gate.open(1);
+            cmd.seq = 3;
+            cmd.tau_m_nm = 10.0;
+            cmd.sensor_tick = 1;
+            assert_eq!(gate.offer(&cmd), Verdict::Accepted);
+            gate.close();
+            cmd.seq = 4;
+            cmd.tau_m_nm = 0.0;
+            assert_eq!(gate.offer(&cmd), Verdict::Revised);
+            gate.open(2);
+            assert_eq!(gate.close(), &[0.0], "{mode:?}");
+            // An old seq never wins.
+            cmd.seq = 3;
+            cmd.tau_m_nm = 99.0;
+            assert_ne!(gate.offer(&cmd), Verdict::Revised);
+        }
     }
 }
