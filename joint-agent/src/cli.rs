@@ -138,8 +138,9 @@ pub struct RunArgs {
     #[arg(long, value_name = "PROFILE", allow_hyphen_values = true)]
     pub setpoint: Option<SetpointProfile>,
     /// Sensor stale after this many periods without a sample (real time; in lockstep a
-    /// tick gap of this size).
-    #[arg(long, default_value_t = 5)]
+    /// tick gap of this size). 20 ms at 1 kHz: on a loaded 2-core VM the sample arrival
+    /// jitter's p99 reached 6-8 ms, so 5 periods latched torque-off on healthy runs.
+    #[arg(long, default_value_t = 20)]
     pub sensor_timeout_periods: u32,
     /// Lockstep: sensor or setpoint stale after this long without one on the wall clock.
     #[arg(long, default_value_t = 2000)]
