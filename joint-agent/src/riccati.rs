@@ -208,11 +208,15 @@ fn care_residual(a: &DMatrix<f64>, g: &DMatrix<f64>, q: &DMatrix<f64>, p: &DMatr
     let atp = a.transpose() * p;
     let pgp = p * g * p;
     let res = &atp + atp.transpose() - &pgp + q;
-    let scale = 2.0 * atp.norm() + pgp.norm() + q.norm();
+    relative(res.norm(), 2.0 * atp.norm() + pgp.norm() + q.norm())
+}
+
+/// A residual's norm over the sum of the norms of the equation's terms.
+fn relative(residual: f64, scale: f64) -> f64 {
     if scale > 0.0 {
-        res.norm() / scale
+        residual / scale
     } else {
-        res.norm()
+        residual
     }
 }
 
@@ -387,12 +391,10 @@ fn dare_residual(
     let term = &atpb * s.lu().solve(&atpb.transpose())?;
     let atpa = a.transpose() * p * a;
     let res = &atpa - &term + q - p;
-    let scale = atpa.norm() + term.norm() + q.norm() + p.norm();
-    Some(if scale > 0.0 {
-        res.norm() / scale
-    } else {
-        res.norm()
-    })
+    Some(relative(
+        res.norm(),
+        atpa.norm() + term.norm() + q.norm() + p.norm(),
+    ))
 }
 
 /// Stabilising solution of the discrete algebraic Riccati equation
