@@ -76,12 +76,64 @@ pub struct ActuatorConfig {
     pub friction: Option<FrictionConfig>,
 }
 
+/// The supervisor's safety envelope of one joint. The angle limits must lie inside the
+/// kinematic model's hard limits (checked by the supervisor, which has the model); the
+/// range-of-motion walls are stiff springs that start `wall_margin_rad` inside them.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnvelopeConfig {
+    /// Largest `|tau_s^D|` the supervisor sends.
+    pub tau_s_d_max_nm: f64,
+    /// Largest rate of change of `tau_s^D`.
+    pub tau_s_d_rate_max_nm_per_s: f64,
+    /// Range of motion allowed to the exercise.
+    pub angle_min_rad: f64,
+    pub angle_max_rad: f64,
+    /// Largest joint speed; beyond it no exercise torque may push the joint faster.
+    pub velocity_max_rad_per_s: f64,
+    /// Distance inside the angle limits where the soft wall starts.
+    pub wall_margin_rad: f64,
+    pub wall_stiffness_nm_per_rad: f64,
+    pub wall_damping_nms_per_rad: f64,
+}
+
 /// One actuated joint of the exoskeleton.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct JointConfig {
     /// Key into [`SystemConfig::actuators`].
     pub actuator: String,
+    /// Required by the supervisor for every joint it drives; agents do not read it.
+    pub envelope: Option<EnvelopeConfig>,
+}
+
+/// The supervisor's outer loop and the limits that are not per joint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SupervisorConfig {
+    /// Period of the outer loop in real time; in lockstep the supervisor runs on the
+    /// agents' state reports instead (every `agent_state_every` plant ticks).
+    pub period_s: f64,
+    /// A joint agent or the plant silent for this many supervisor periods is lost, and
+    /// every joint goes to its protective stop.
+    pub liveness_timeout_periods: u32,
+    /// Duration of the bumpless crossfade between exercises (and at start-up).
+    pub exercise_ramp_s: f64,
+    /// Force budget at the handle (the paper's 100 N).
+    pub handle_force_max_n: f64,
+    /// Largest joint-space exercise stiffness and damping an operator may ask for.
+    pub joint_stiffness_max_nm_per_rad: f64,
+    pub joint_damping_max_nms_per_rad: f64,
+    /// Largest handle-space exercise stiffness and damping.
+    pub handle_stiffness_max_n_per_m: f64,
+    pub handle_damping_max_ns_per_m: f64,
+    /// Largest reference amplitude and frequency of an exercise.
+    pub reference_amplitude_max_rad: f64,
+    pub reference_amplitude_max_m: f64,
+    pub reference_frequency_max_hz: f64,
+    /// Angle assumed for each unactuated, unmeasured joint of the model (J5), for the
+    /// gravity and Jacobian computations.
+    pub passive_joint_angles_rad: BTreeMap<String, f64>,
 }
 
 /// The whole configuration file.
@@ -90,6 +142,8 @@ pub struct JointConfig {
 pub struct SystemConfig {
     pub actuators: BTreeMap<String, ActuatorConfig>,
     pub joints: BTreeMap<String, JointConfig>,
+    /// Required by the supervisor; agents and the plant do not read it.
+    pub supervisor: Option<SupervisorConfig>,
 }
 
 /// Why a configuration could not be used.
@@ -195,6 +249,91 @@ impl ActuatorConfig {
     }
 }
 
+impl EnvelopeConfig {
+    pub fn validate(&self) -> Result<(), ValueError> {
+        validate::positive("envelope.tau_s_d_max_nm", self.tau_s_d_max_nm)?;
+        validate::positive(
+            "envelope.tau_s_d_rate_max_nm_per_s",
+            self.tau_s_d_rate_max_nm_per_s,
+        )?;
+        validate::finite("envelope.angle_min_rad", self.angle_min_rad)?;
+        validate::finite("envelope.angle_max_rad", self.angle_max_rad)?;
+        validate::positive(
+            "envelope.velocity_max_rad_per_s",
+            self.velocity_max_rad_per_s,
+        )?;
+        validate::non_negative("envelope.wall_margin_rad", self.wall_margin_rad)?;
+        validate::positive(
+            "envelope.wall_stiffness_nm_per_rad",
+            self.wall_stiffness_nm_per_rad,
+        )?;
+        validate::non_negative(
+            "envelope.wall_damping_nms_per_rad",
+            self.wall_damping_nms_per_rad,
+        )?;
+        if 2.0 * self.wall_margin_rad >= self.angle_max_rad - self.angle_min_rad {
+            return Err(ValueError::new(
+                "envelope.angle_max_rad",
+                self.angle_max_rad,
+                "must exceed angle_min_rad by more than twice wall_margin_rad",
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl SupervisorConfig {
+    pub fn validate(&self) -> Result<(), ValueError> {
+        validate::positive("supervisor.period_s", self.period_s)?;
+        if self.liveness_timeout_periods == 0 {
+            return Err(ValueError::new(
+                "supervisor.liveness_timeout_periods",
+                0.0,
+                "must be at least 1",
+            ));
+        }
+        validate::positive("supervisor.exercise_ramp_s", self.exercise_ramp_s)?;
+        let positives = [
+            ("supervisor.handle_force_max_n", self.handle_force_max_n),
+            (
+                "supervisor.joint_stiffness_max_nm_per_rad",
+                self.joint_stiffness_max_nm_per_rad,
+            ),
+            (
+                "supervisor.joint_damping_max_nms_per_rad",
+                self.joint_damping_max_nms_per_rad,
+            ),
+            (
+                "supervisor.handle_stiffness_max_n_per_m",
+                self.handle_stiffness_max_n_per_m,
+            ),
+            (
+                "supervisor.handle_damping_max_ns_per_m",
+                self.handle_damping_max_ns_per_m,
+            ),
+            (
+                "supervisor.reference_amplitude_max_rad",
+                self.reference_amplitude_max_rad,
+            ),
+            (
+                "supervisor.reference_amplitude_max_m",
+                self.reference_amplitude_max_m,
+            ),
+            (
+                "supervisor.reference_frequency_max_hz",
+                self.reference_frequency_max_hz,
+            ),
+        ];
+        for (field, value) in positives {
+            validate::positive(field, value)?;
+        }
+        for (joint, angle) in &self.passive_joint_angles_rad {
+            validate::finite(&format!("supervisor.passive_joint_angles_rad.{joint}"), *angle)?;
+        }
+        Ok(())
+    }
+}
+
 impl SystemConfig {
     /// Parses and validates a configuration held in memory; `origin` names it in errors.
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
@@ -237,6 +376,13 @@ impl SystemConfig {
             })?;
         }
         for (joint, config) in &self.joints {
+            if let Some(envelope) = &config.envelope {
+                envelope.validate().map_err(|source| ConfigError::Value {
+                    origin: origin.to_owned(),
+                    context: format!("[joints.{joint}]"),
+                    source,
+                })?;
+            }
             if !self.actuators.contains_key(&config.actuator) {
                 return Err(ConfigError::UnknownActuator {
                     origin: origin.to_owned(),
@@ -245,6 +391,13 @@ impl SystemConfig {
                     defined: self.actuator_names(),
                 });
             }
+        }
+        if let Some(supervisor) = &self.supervisor {
+            supervisor.validate().map_err(|source| ConfigError::Value {
+                origin: origin.to_owned(),
+                context: String::from("[supervisor]"),
+                source,
+            })?;
         }
         Ok(())
     }

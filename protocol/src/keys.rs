@@ -14,6 +14,8 @@
 //! <prefix>/supervisor/command      SupervisorCommand                       (postcard)
 //! <prefix>/supervisor/status       supervisor status (JSON)
 //! <prefix>/supervisor/info         supervisor queryable (JSON)
+//! <prefix>/supervisor/tick         SupervisorTick supervisor -> plant, lockstep (postcard)
+//! <prefix>/supervisor/operator     supervisor queryable: OperatorRequest payload, JSON reply
 //! <prefix>/alive/<process>         liveliness tokens: J1.., plant, supervisor, tools
 //! ```
 //!
@@ -179,6 +181,16 @@ impl Keys {
     /// `<prefix>/supervisor/status` (JSON)
     pub fn supervisor_status(&self) -> String {
         format!("{}/supervisor/status", self.prefix)
+    }
+
+    /// `<prefix>/supervisor/tick` (lockstep: the supervisor's setpoints are out)
+    pub fn supervisor_tick(&self) -> String {
+        format!("{}/supervisor/tick", self.prefix)
+    }
+
+    /// `<prefix>/supervisor/operator` (queryable: [`crate::OperatorRequest`] in, JSON out)
+    pub fn supervisor_operator(&self) -> String {
+        format!("{}/supervisor/operator", self.prefix)
     }
 
     /// `<prefix>/supervisor/info` (queryable, JSON)

@@ -8,8 +8,9 @@
 //!   an error message always has the same shape: `field = value: reason`.
 //! - [`joint`]: [`JointId`], `J1` .. `J32`.
 //! - Wire types, one module per direction: [`plant_to_agent`], [`agent_to_plant`],
-//!   [`supervisor_to_agent`], [`agent_to_supervisor`], and [`plant_truth`] (ground truth
-//!   for evaluation). [`faults`] holds the fault bitset the agents report.
+//!   [`supervisor_to_agent`], [`agent_to_supervisor`], [`supervisor_to_plant`] (the
+//!   lockstep tick), [`operator`] (operator requests to the supervisor) and
+//!   [`plant_truth`] (ground truth for evaluation). [`faults`] holds the fault bitset the agents report.
 //! - [`wire`]: the one encode and the one decode of all of them (postcard in a versioned
 //!   envelope). Field order is part of the protocol; `tests/wire_format.rs` pins the bytes.
 //! - [`keys`]: every key expression, built from one prefix.
@@ -22,19 +23,21 @@ pub mod config;
 pub mod faults;
 pub mod joint;
 pub mod keys;
+pub mod operator;
 pub mod plant_to_agent;
 pub mod plant_truth;
 pub mod qos;
 pub mod session;
 pub mod supervisor_to_agent;
+pub mod supervisor_to_plant;
 pub mod validate;
 pub mod wire;
 
 pub use agent_to_plant::MotorCommand;
 pub use agent_to_supervisor::{JointState, LoopTiming};
 pub use config::{
-    ActuatorConfig, ConfigError, FrictionConfig, JointConfig, Provenance, SystemConfig,
-    TuningConfig,
+    ActuatorConfig, ConfigError, EnvelopeConfig, FrictionConfig, JointConfig, Provenance,
+    SupervisorConfig, SystemConfig, TuningConfig,
 };
 pub use faults::Faults;
 pub use joint::{JointId, JointIdError};
@@ -43,7 +46,11 @@ pub use plant_to_agent::SensorSample;
 pub use plant_truth::JointTruth;
 pub use qos::{Pacing, PublisherQos, Traffic, publisher_qos};
 pub use session::{DEFAULT_HUB_ENDPOINT, Mode, Role, SessionError, ZenohArgs};
+pub use operator::{
+    Direction, ExerciseSpec, HandleReference, JointReference, OperatorAction, OperatorRequest,
+};
 pub use supervisor_to_agent::{Command, Setpoint, SupervisorCommand};
+pub use supervisor_to_plant::SupervisorTick;
 pub use validate::ValueError;
 pub use wire::{
     AnyMessage, Encoder, MAX_ENCODED_LEN, MessageKind, WireError, WireMessage, decode, decode_any,

@@ -39,7 +39,9 @@ use crate::agent_to_supervisor::JointState;
 use crate::faults::Faults;
 use crate::plant_to_agent::SensorSample;
 use crate::plant_truth::JointTruth;
+use crate::operator::OperatorRequest;
 use crate::supervisor_to_agent::{Setpoint, SupervisorCommand};
+use crate::supervisor_to_plant::SupervisorTick;
 
 /// The wire format version this build writes and the only one it reads.
 pub const FORMAT_VERSION: u8 = 1;
@@ -67,16 +69,22 @@ pub enum MessageKind {
     JointState = 5,
     /// [`JointTruth`]: plant ground truth, for evaluation.
     JointTruth = 6,
+    /// [`SupervisorTick`]: supervisor to plant, lockstep only.
+    SupervisorTick = 7,
+    /// [`OperatorRequest`]: operator tool to supervisor (query payload).
+    OperatorRequest = 8,
 }
 
 impl MessageKind {
-    pub const ALL: [MessageKind; 6] = [
+    pub const ALL: [MessageKind; 8] = [
         MessageKind::SensorSample,
         MessageKind::MotorCommand,
         MessageKind::Setpoint,
         MessageKind::SupervisorCommand,
         MessageKind::JointState,
         MessageKind::JointTruth,
+        MessageKind::SupervisorTick,
+        MessageKind::OperatorRequest,
     ];
 
     /// The kind with this tag byte.
@@ -97,6 +105,8 @@ impl MessageKind {
             MessageKind::SupervisorCommand => "SupervisorCommand",
             MessageKind::JointState => "JointState",
             MessageKind::JointTruth => "JointTruth",
+            MessageKind::SupervisorTick => "SupervisorTick",
+            MessageKind::OperatorRequest => "OperatorRequest",
         }
     }
 }
@@ -183,6 +193,8 @@ wire_message!(Setpoint, MessageKind::Setpoint);
 wire_message!(SupervisorCommand, MessageKind::SupervisorCommand);
 wire_message!(JointState, MessageKind::JointState);
 wire_message!(JointTruth, MessageKind::JointTruth);
+wire_message!(SupervisorTick, MessageKind::SupervisorTick);
+wire_message!(OperatorRequest, MessageKind::OperatorRequest);
 
 /// Checks that each named value is finite; used by the messages' `validate_fields`.
 pub(crate) fn check_finite(
@@ -352,6 +364,8 @@ pub enum AnyMessage {
     SupervisorCommand(SupervisorCommand),
     JointState(JointState),
     JointTruth(JointTruth),
+    SupervisorTick(SupervisorTick),
+    OperatorRequest(OperatorRequest),
 }
 
 impl AnyMessage {
@@ -363,6 +377,8 @@ impl AnyMessage {
             AnyMessage::SupervisorCommand(_) => MessageKind::SupervisorCommand,
             AnyMessage::JointState(_) => MessageKind::JointState,
             AnyMessage::JointTruth(_) => MessageKind::JointTruth,
+            AnyMessage::SupervisorTick(_) => MessageKind::SupervisorTick,
+            AnyMessage::OperatorRequest(_) => MessageKind::OperatorRequest,
         }
     }
 
@@ -375,6 +391,8 @@ impl AnyMessage {
             AnyMessage::SupervisorCommand(m) => serde_json::to_string(m),
             AnyMessage::JointState(m) => serde_json::to_string(m),
             AnyMessage::JointTruth(m) => serde_json::to_string(m),
+            AnyMessage::SupervisorTick(m) => serde_json::to_string(m),
+            AnyMessage::OperatorRequest(m) => serde_json::to_string(m),
         }
     }
 }
@@ -388,6 +406,8 @@ pub fn decode_any(bytes: &[u8]) -> Result<AnyMessage, WireError> {
         MessageKind::SupervisorCommand => AnyMessage::SupervisorCommand(decode(bytes)?),
         MessageKind::JointState => AnyMessage::JointState(decode(bytes)?),
         MessageKind::JointTruth => AnyMessage::JointTruth(decode(bytes)?),
+        MessageKind::SupervisorTick => AnyMessage::SupervisorTick(decode(bytes)?),
+        MessageKind::OperatorRequest => AnyMessage::OperatorRequest(decode(bytes)?),
     })
 }
 
@@ -402,7 +422,7 @@ mod tests {
             assert_eq!(MessageKind::from_tag(kind.tag()), Some(kind));
         }
         assert_eq!(MessageKind::from_tag(0), None);
-        assert_eq!(MessageKind::from_tag(7), None);
+        assert_eq!(MessageKind::from_tag(9), None);
     }
 
     #[test]

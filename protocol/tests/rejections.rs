@@ -78,6 +78,14 @@ fn all_fixtures() -> Vec<(MessageKind, Vec<u8>)> {
         ),
         (MessageKind::JointState, encode(&joint_state()).unwrap()),
         (MessageKind::JointTruth, encode(&joint_truth()).unwrap()),
+        (
+            MessageKind::SupervisorTick,
+            encode(&supervisor_tick()).unwrap(),
+        ),
+        (
+            MessageKind::OperatorRequest,
+            encode(&operator_joint_assist()).unwrap(),
+        ),
     ]
 }
 
@@ -89,6 +97,8 @@ fn decode_as(kind: MessageKind, bytes: &[u8]) -> Result<(), WireError> {
         MessageKind::SupervisorCommand => decode::<SupervisorCommand>(bytes).map(drop),
         MessageKind::JointState => decode::<JointState>(bytes).map(drop),
         MessageKind::JointTruth => decode::<JointTruth>(bytes).map(drop),
+        MessageKind::SupervisorTick => decode::<protocol::SupervisorTick>(bytes).map(drop),
+        MessageKind::OperatorRequest => decode::<protocol::OperatorRequest>(bytes).map(drop),
     }
 }
 
@@ -379,4 +389,18 @@ fn small_buffers_are_refused_not_overrun() {
     }
     let mut exact = vec![0u8; len];
     assert_eq!(encode_into(&msg, &mut exact).unwrap().len(), len);
+}
+
+#[test]
+fn operator_request_with_non_finite_stiffness_is_rejected_by_name() {
+    let mut msg = operator_joint_assist();
+    if let protocol::OperatorAction::SetExercise(protocol::ExerciseSpec::Joint {
+        stiffness_nm_per_rad,
+        ..
+    }) = &mut msg.action
+    {
+        *stiffness_nm_per_rad = f64::NAN;
+    }
+    let err = encode(&msg).unwrap_err().to_string();
+    assert!(err.contains("stiffness_nm_per_rad"), "{err}");
 }

@@ -55,6 +55,20 @@ proptest! {
     }
 
     #[test]
+    fn round_trip_supervisor_tick(msg in any_supervisor_tick()) {
+        prop_assert_eq!(round_trip(&msg), msg);
+        let any = decode_any(&encode(&msg).unwrap()).unwrap();
+        prop_assert_eq!(any, AnyMessage::SupervisorTick(msg));
+    }
+
+    #[test]
+    fn round_trip_operator_request(msg in any_operator_request()) {
+        prop_assert_eq!(round_trip(&msg), msg);
+        let any = decode_any(&encode(&msg).unwrap()).unwrap();
+        prop_assert_eq!(any, AnyMessage::OperatorRequest(msg));
+    }
+
+    #[test]
     fn round_trip_joint_state(msg in any_joint_state()) {
         prop_assert_eq!(round_trip(&msg), msg);
         let any = decode_any(&encode(&msg).unwrap()).unwrap();

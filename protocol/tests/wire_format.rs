@@ -174,6 +174,46 @@ fn joint_truth_bytes() {
     check_pin(&joint_truth(), &expected);
 }
 
+#[test]
+fn supervisor_tick_bytes() {
+    #[rustfmt::skip]
+    let expected = [
+        0x01, 0x07, // version 1, SupervisorTick
+        0x03,       // seq 3
+        0x07,       // timestamp_ns 7
+        0xac, 0x02, // tick 300
+    ];
+    check_pin(&supervisor_tick(), &expected);
+}
+
+#[test]
+fn operator_request_bytes() {
+    #[rustfmt::skip]
+    let estop = [
+        0x01, 0x08, // version 1, OperatorRequest
+        0x01,       // seq 1
+        0x02,       // timestamp_ns 2
+        0x00,       // OperatorAction::EStop
+    ];
+    check_pin(&operator_estop(), &estop);
+
+    #[rustfmt::skip]
+    let joint_resist = [
+        0x01, 0x08,
+        0x04,       // seq 4
+        0x05,       // timestamp_ns 5
+        0x02,       // OperatorAction::SetExercise
+        0x01,       // ExerciseSpec::Joint
+        0x01,       // Direction::Resist
+        0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0xf8, 0x3f, // stiffness 1.5
+        0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x40, // damping 2.0
+        0x01, 0x02, // reference.joint: Some(J2)
+        0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0xc0, 0x3f, // amplitude 0.125
+        0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0xd0, 0xbf, // frequency -0.25
+    ];
+    check_pin(&operator_joint_assist(), &joint_resist);
+}
+
 /// Every message at its largest (maximal varints, every option present, every fault
 /// set) fits in MAX_ENCODED_LEN.
 #[test]
@@ -238,6 +278,29 @@ fn largest_messages_fit_the_fixed_buffer() {
             timestamp_ns: big,
             tick: big,
             ..joint_truth()
+        })
+        .unwrap()
+        .len(),
+        encode(&protocol::SupervisorTick {
+            seq: big,
+            timestamp_ns: big,
+            tick: big,
+        })
+        .unwrap()
+        .len(),
+        encode(&protocol::OperatorRequest {
+            seq: big,
+            timestamp_ns: big,
+            action: protocol::OperatorAction::SetExercise(protocol::ExerciseSpec::Handle {
+                direction: protocol::Direction::Resist,
+                stiffness_n_per_m: 1.0,
+                damping_ns_per_m: 1.0,
+                reference: protocol::HandleReference {
+                    axis: [1.0; 3],
+                    amplitude_m: 1.0,
+                    frequency_hz: 1.0,
+                },
+            }),
         })
         .unwrap()
         .len(),

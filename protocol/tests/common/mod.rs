@@ -4,8 +4,9 @@
 
 use proptest::prelude::*;
 use protocol::{
-    Command, Faults, JointId, JointState, JointTruth, LoopTiming, MotorCommand, SensorSample,
-    Setpoint, SupervisorCommand,
+    Command, Direction, ExerciseSpec, Faults, HandleReference, JointId, JointReference,
+    JointState, JointTruth, LoopTiming, MotorCommand, OperatorAction, OperatorRequest,
+    SensorSample, Setpoint, SupervisorCommand, SupervisorTick,
 };
 
 pub fn j(n: u8) -> JointId {
@@ -288,5 +289,112 @@ pub fn any_joint_truth() -> impl Strategy<Value = JointTruth> {
             tau_d_nm: f[6],
             tau_l_nm: f[7],
             tau_g_nm: f[8],
+        })
+}
+
+pub fn supervisor_tick() -> SupervisorTick {
+    SupervisorTick {
+        seq: 3,
+        timestamp_ns: 7,
+        tick: 300,
+    }
+}
+
+pub fn operator_estop() -> OperatorRequest {
+    OperatorRequest {
+        seq: 1,
+        timestamp_ns: 2,
+        action: OperatorAction::EStop,
+    }
+}
+
+pub fn operator_joint_assist() -> OperatorRequest {
+    OperatorRequest {
+        seq: 4,
+        timestamp_ns: 5,
+        action: OperatorAction::SetExercise(ExerciseSpec::Joint {
+            direction: Direction::Resist,
+            stiffness_nm_per_rad: 1.5,
+            damping_nms_per_rad: 2.0,
+            reference: JointReference {
+                joint: Some(j(2)),
+                amplitude_rad: 0.125,
+                frequency_hz: -0.25,
+            },
+        }),
+    }
+}
+
+pub fn any_supervisor_tick() -> impl Strategy<Value = SupervisorTick> {
+    (any::<u64>(), any::<u64>(), any::<u64>()).prop_map(|(seq, timestamp_ns, tick)| {
+        SupervisorTick {
+            seq,
+            timestamp_ns,
+            tick,
+        }
+    })
+}
+
+pub fn any_direction() -> impl Strategy<Value = Direction> {
+    prop_oneof![Just(Direction::Assist), Just(Direction::Resist)]
+}
+
+pub fn any_exercise() -> impl Strategy<Value = ExerciseSpec> {
+    prop_oneof![
+        Just(ExerciseSpec::Transparent),
+        (
+            any_direction(),
+            finite(),
+            finite(),
+            proptest::option::of(any_joint()),
+            finite(),
+            finite()
+        )
+            .prop_map(|(direction, k, c, joint, a, f)| ExerciseSpec::Joint {
+                direction,
+                stiffness_nm_per_rad: k,
+                damping_nms_per_rad: c,
+                reference: JointReference {
+                    joint,
+                    amplitude_rad: a,
+                    frequency_hz: f,
+                },
+            }),
+        (
+            any_direction(),
+            finite(),
+            finite(),
+            [finite(), finite(), finite()],
+            finite(),
+            finite()
+        )
+            .prop_map(|(direction, k, c, axis, a, f)| ExerciseSpec::Handle {
+                direction,
+                stiffness_n_per_m: k,
+                damping_ns_per_m: c,
+                reference: HandleReference {
+                    axis,
+                    amplitude_m: a,
+                    frequency_hz: f,
+                },
+            }),
+    ]
+}
+
+pub fn any_operator_request() -> impl Strategy<Value = OperatorRequest> {
+    (
+        any::<u64>(),
+        any::<u64>(),
+        prop_oneof![
+            Just(OperatorAction::EStop),
+            Just(OperatorAction::Reset),
+            Just(OperatorAction::ProtectiveStop),
+            any_exercise().prop_map(OperatorAction::SetExercise),
+        ],
+    )
+        .prop_map(|(seq, timestamp_ns, action)| OperatorRequest {
+            seq,
+            timestamp_ns,
+            action,
         })
 }
