@@ -1,1 +1,23 @@
-//! Supervisor: gravity, exercises and the safety envelope (issue 5; not built yet).
+//! The supervisor of rehabexos-control: the outer loop of the paper's section III. For
+//! each joint it commands `tau_s^D = tau_l^D + tau_g(theta)`, sending the two terms
+//! separately, and it is the one place that sees the whole arm.
+//!
+//! - [`model`]: the URDF arm model restricted to the actuated joints: gravity, handle
+//!   position and Jacobian.
+//! - [`exercise`]: transparent, joint and handle assist/resist, the bumpless crossfade.
+//! - [`envelope`]: range-of-motion walls and the per-joint limits on `tau_s^D`, its rate,
+//!   the angle and the speed.
+//! - [`core`]: the state machine (waiting, running, protective stop, e-stop, reset),
+//!   liveness of every agent and of the plant, operator requests.
+//! - [`view`]: the terminal status view.
+//!
+//! All of it is pure; the `supervisor` binary wires it to Zenoh, a clock and a CLI.
+
+pub mod core;
+pub mod envelope;
+pub mod exercise;
+pub mod model;
+pub mod view;
+
+pub use crate::core::{Cause, Mode, OperatorError, Pacing, Settings, SetupError, SupervisorCore};
+pub use model::{ExoModel, HANDLE_FRAME, ModelError};

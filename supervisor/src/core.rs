@@ -1,0 +1,1131 @@
+//! The supervisor's state machine: joint states and liveliness in, setpoints and safety
+//! commands out. Pure: the binary passes the clock (`now_ns`, its monotonic wall clock)
+//! and the decoded messages; nothing here does I/O.
+//!
+//! Life of a run:
+//! - `waiting`: until every joint agent has reported. No setpoint is sent (the agents
+//!   stay idle, torque off).
+//! - `running`: every period, for each joint, `tau_g(q)` from the model and `tau_l^D`
+//!   from the exercise, through the envelope, sent as a [`Setpoint`]. Entering running
+//!   starts a ramp from what each joint's sensor reads to the exercise's setpoint, so
+//!   the setpoint never jumps.
+//! - `protective-stop`: a joint agent or the plant was lost, an agent latched a fault,
+//!   or the operator asked. Every joint is sent [`Command::ProtectiveStop`] (hold
+//!   gravity, ramp the interaction to zero, then torque off: the agents' own timers);
+//!   setpoints keep flowing with `tau_l^D = 0`.
+//! - `e-stop`: the operator's e-stop; every joint is sent [`Command::EStop`] at once.
+//! - `resetting`: after an operator reset, until every agent reports no latched fault
+//!   (then running, from transparent, through the start-up ramp) or the reset is refused
+//!   (back to the stop it came from, with the reason). Nothing restarts by itself.
+//!
+//! Lost means: a liveliness token seen and then gone (a process that exits or is killed
+//! loses it at once), or no state report for `liveness_timeout_periods` supervisor
+//! periods (a hung process or a partition, which Zenoh's seconds-long lease would take
+//! far too long to notice). In lockstep the wall-clock silence allowed is the lockstep
+//! timeout instead, since a lockstep run may be slow without anything being wrong.
+
+use std::collections::BTreeMap;
+
+use protocol::{
+    Command, EnvelopeConfig, ExerciseSpec, Faults, JointId, JointState, OperatorAction, Setpoint,
+    SupervisorCommand, SupervisorConfig,
+};
+use serde::Serialize;
+use serde_json::{Value, json};
+use thiserror::Error;
+
+use crate::envelope::{self, Limited};
+use crate::exercise::{self, Crossfade, Exercise, ExerciseError};
+use crate::model::{ExoModel, ModelError};
+
+/// Agent faults the supervisor itself causes (not a reason to stop the others).
+const SUPERVISOR_CAUSED: Faults = Faults::E_STOP.union(Faults::PROTECTIVE_STOP);
+/// State reports a joint may send after a reset while still showing latched faults
+/// before the reset is refused (the first may predate the reset).
+const RESET_GRACE_REPORTS: u32 = 5;
+
+#[derive(Debug, Error)]
+pub enum SetupError {
+    #[error("the configuration has no [supervisor] section")]
+    NoSupervisorConfig,
+    #[error("[joints.{joint}] has no envelope table: the supervisor needs one for every joint")]
+    NoEnvelope { joint: JointId },
+    #[error(
+        "[joints.{joint}.envelope] angle range [{min}, {max}] rad is not inside the model's hard limits [{lower}, {upper}] rad"
+    )]
+    EnvelopeOutsideModel {
+        joint: JointId,
+        min: f64,
+        max: f64,
+        lower: f64,
+        upper: f64,
+    },
+    #[error("plant period {0} s must be finite and > 0")]
+    PlantPeriod(f64),
+}
+
+/// Why an operator request was refused.
+#[derive(Debug, Error)]
+pub enum OperatorError {
+    #[error("exercise refused: {0}")]
+    Exercise(#[from] ExerciseError),
+    #[error("exercise refused: the supervisor is {mode}; exercises can change only while running")]
+    NotRunning { mode: &'static str },
+    #[error("reset refused: {0}")]
+    Reset(String),
+    #[error("model: {0}")]
+    Model(#[from] ModelError),
+}
+
+/// How the run is paced.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Pacing {
+    RealTime,
+    Lockstep,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Mode {
+    Waiting,
+    Running,
+    ProtectiveStop,
+    EStop,
+    Resetting,
+}
+
+impl Mode {
+    pub const fn name(self) -> &'static str {
+        match self {
+            Mode::Waiting => "waiting",
+            Mode::Running => "running",
+            Mode::ProtectiveStop => "protective-stop",
+            Mode::EStop => "e-stop",
+            Mode::Resetting => "resetting",
+        }
+    }
+}
+
+/// Why the supervisor stopped the arm.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+#[serde(tag = "cause", rename_all = "kebab-case")]
+pub enum Cause {
+    JointLost { joint: JointId, how: &'static str },
+    PlantLost,
+    JointFault { joint: JointId, faults: String },
+    Operator,
+    EStop,
+}
+
+impl std::fmt::Display for Cause {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Cause::JointLost { joint, how } => write!(f, "joint agent {joint} lost ({how})"),
+            Cause::PlantLost => write!(f, "plant lost (liveliness token gone)"),
+            Cause::JointFault { joint, faults } => write!(f, "{joint} latched {faults}"),
+            Cause::Operator => write!(f, "operator protective stop"),
+            Cause::EStop => write!(f, "operator e-stop"),
+        }
+    }
+}
+
+/// Everything the core needs besides the model.
+#[derive(Debug, Clone)]
+pub struct Settings {
+    pub config: SupervisorConfig,
+    pub envelopes: Vec<EnvelopeConfig>,
+    pub pacing: Pacing,
+    /// The plant's (and agents') period: joint states carry ticks of it.
+    pub plant_period_s: f64,
+    /// Lockstep: wall-clock silence allowed before a joint counts as lost.
+    pub lockstep_timeout_ns: u64,
+}
+
+/// A detection the supervisor made, for the status and the run's summary.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Detection {
+    pub cause: Cause,
+    /// Wall-clock time from the lost party's last report to the stop command, ms.
+    pub silence_ms: Option<f64>,
+    /// Plant tick of the newest joint state when the stop was sent.
+    pub tick: u64,
+}
+
+#[derive(Debug, Clone)]
+struct JointTrack {
+    state: Option<JointState>,
+    last_state_ns: u64,
+    /// Liveliness token: None = never seen.
+    token: Option<bool>,
+    lost: bool,
+    velocity_rad_per_s: f64,
+    previous_sent_tau_s_d_nm: Option<f64>,
+    last_clamped: Option<envelope::Clamped>,
+    limit_events: u64,
+    reports_since_reset: u32,
+    seq: u64,
+}
+
+/// The exercise output blended in during a switch.
+#[derive(Debug, Clone)]
+enum Source {
+    /// Start-up: what the sensors read minus gravity, decaying to the exercise.
+    Offset(Vec<f64>),
+    Exercise(Exercise),
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct Counters {
+    pub steps: u64,
+    pub states: u64,
+    pub states_replayed: u64,
+    pub states_unknown_joint: u64,
+    pub setpoints: u64,
+    pub commands: u64,
+    pub limit_events: u64,
+    pub exercise_changes: u64,
+    pub operator_refused: u64,
+}
+
+#[derive(Debug, Clone)]
+pub struct SupervisorCore {
+    model: ExoModel,
+    settings: Settings,
+    joints: Vec<JointId>,
+    tracks: Vec<JointTrack>,
+    plant_token: Option<bool>,
+    mode: Mode,
+    /// The stop mode a reset returns to if refused.
+    stopped_mode: Mode,
+    causes: Vec<Cause>,
+    detections: Vec<Detection>,
+    exercise: Option<Exercise>,
+    fade: Option<(Source, Crossfade)>,
+    pending: Vec<SupervisorCommand>,
+    setpoints: Vec<Setpoint>,
+    command_seq: u64,
+    last_step_tick: Option<u64>,
+    counters: Counters,
+    // Per-step scratch, allocated once.
+    q: Vec<f64>,
+    qd: Vec<f64>,
+    tau_new: Vec<f64>,
+    tau_old: Vec<f64>,
+    last_tau_g: Vec<f64>,
+    /// The exercise's blended `tau_l^D` of the last step (walls not included).
+    last_exercise: Vec<f64>,
+    force_limited: bool,
+}
+
+impl SupervisorCore {
+    pub fn new(model: ExoModel, settings: Settings) -> Result<Self, SetupError> {
+        if !(settings.plant_period_s.is_finite() && settings.plant_period_s > 0.0) {
+            return Err(SetupError::PlantPeriod(settings.plant_period_s));
+        }
+        let joints = model.joints().to_vec();
+        for (i, (&joint, e)) in joints.iter().zip(&settings.envelopes).enumerate() {
+            let (lower, upper) = model.limits_rad(i);
+            if e.angle_min_rad < lower || e.angle_max_rad > upper {
+                return Err(SetupError::EnvelopeOutsideModel {
+                    joint,
+                    min: e.angle_min_rad,
+                    max: e.angle_max_rad,
+                    lower,
+                    upper,
+                });
+            }
+        }
+        let n = joints.len();
+        let track = JointTrack {
+            state: None,
+            last_state_ns: 0,
+            token: None,
+            lost: false,
+            velocity_rad_per_s: 0.0,
+            previous_sent_tau_s_d_nm: None,
+            last_clamped: None,
+            limit_events: 0,
+            reports_since_reset: 0,
+            seq: 0,
+        };
+        Ok(Self {
+            model,
+            settings,
+            tracks: vec![track; n],
+            joints,
+            plant_token: None,
+            mode: Mode::Waiting,
+            stopped_mode: Mode::ProtectiveStop,
+            causes: Vec::new(),
+            detections: Vec::new(),
+            exercise: None,
+            fade: None,
+            pending: Vec::with_capacity(4),
+            setpoints: Vec::with_capacity(n),
+            command_seq: 0,
+            last_step_tick: None,
+            counters: Counters::default(),
+            q: vec![0.0; n],
+            qd: vec![0.0; n],
+            tau_new: vec![0.0; n],
+            tau_old: vec![0.0; n],
+            last_tau_g: vec![0.0; n],
+            last_exercise: vec![0.0; n],
+            force_limited: false,
+        })
+    }
+
+    pub fn joints(&self) -> &[JointId] {
+        &self.joints
+    }
+
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+
+    pub fn causes(&self) -> &[Cause] {
+        &self.causes
+    }
+
+    pub fn detections(&self) -> &[Detection] {
+        &self.detections
+    }
+
+    pub fn counters(&self) -> &Counters {
+        &self.counters
+    }
+
+    pub fn model(&self) -> &ExoModel {
+        &self.model
+    }
+
+    /// The supervisor period in nanoseconds.
+    pub fn period_ns(&self) -> u64 {
+        (self.settings.config.period_s * 1e9).round() as u64
+    }
+
+    fn timeout_ns(&self) -> u64 {
+        match self.settings.pacing {
+            Pacing::RealTime => {
+                u64::from(self.settings.config.liveness_timeout_periods) * self.period_ns()
+            }
+            Pacing::Lockstep => self.settings.lockstep_timeout_ns,
+        }
+    }
+
+    /// Commands to publish now (safety commands go out at once, not at the next period).
+    pub fn take_commands(&mut self) -> std::vec::Drain<'_, SupervisorCommand> {
+        self.pending.drain(..)
+    }
+
+    fn command(&mut self, command: Command, now_ns: u64) {
+        self.command_seq += 1;
+        self.counters.commands += 1;
+        self.pending.push(SupervisorCommand {
+            joint: None,
+            seq: self.command_seq,
+            timestamp_ns: now_ns,
+            command,
+        });
+    }
+
+    fn newest_tick(&self) -> u64 {
+        self.tracks
+            .iter()
+            .filter_map(|t| t.state.map(|s| s.sensor_tick))
+            .max()
+            .unwrap_or(0)
+    }
+
+    /// Plant time of the newest joint state.
+    pub fn time_s(&self) -> f64 {
+        self.newest_tick() as f64 * self.settings.plant_period_s
+    }
+
+    /// Stops everything for `cause` (no-op for a cause already recorded).
+    fn stop(&mut self, cause: Cause, silence_ms: Option<f64>, now_ns: u64) {
+        if self.causes.contains(&cause) {
+            return;
+        }
+        let estop = cause == Cause::EStop;
+        self.detections.push(Detection {
+            cause: cause.clone(),
+            silence_ms,
+            tick: self.newest_tick(),
+        });
+        self.causes.push(cause);
+        if estop {
+            self.command(Command::EStop, now_ns);
+            self.mode = Mode::EStop;
+            self.stopped_mode = Mode::EStop;
+        } else if self.mode != Mode::EStop {
+            self.command(Command::ProtectiveStop, now_ns);
+            self.mode = Mode::ProtectiveStop;
+            self.stopped_mode = Mode::ProtectiveStop;
+        }
+        self.fade = None;
+        self.exercise = None;
+    }
+
+    /// A joint agent's state report.
+    pub fn on_state(&mut self, state: &JointState, now_ns: u64) {
+        let Some(i) = self.joints.iter().position(|&j| j == state.joint) else {
+            self.counters.states_unknown_joint += 1;
+            return;
+        };
+        let track = &mut self.tracks[i];
+        if let Some(previous) = track.state {
+            if state.sensor_tick <= previous.sensor_tick && state.seq <= previous.seq {
+                self.counters.states_replayed += 1;
+                return;
+            }
+            let dticks = state.sensor_tick.saturating_sub(previous.sensor_tick);
+            if dticks > 0 {
+                let dt_s = dticks as f64 * self.settings.plant_period_s;
+                let raw = (state.theta_l_rad - previous.theta_l_rad) / dt_s;
+                // First-order low-pass, 10 ms: the encoder's quantisation differentiated
+                // at 250 Hz is noisy, and the walls' dampers act on this.
+                let alpha = dt_s / (0.01 + dt_s);
+                track.velocity_rad_per_s += alpha * (raw - track.velocity_rad_per_s);
+            }
+        }
+        track.state = Some(*state);
+        track.last_state_ns = now_ns;
+        track.reports_since_reset = track.reports_since_reset.saturating_add(1);
+        self.counters.states += 1;
+        let mut faults = state.faults_latched;
+        faults.remove(SUPERVISOR_CAUSED);
+        match self.mode {
+            Mode::Waiting => {
+                if self.tracks.iter().all(|t| t.state.is_some()) && self.causes.is_empty() {
+                    self.begin_running();
+                }
+            }
+            Mode::Running if !faults.is_empty() => {
+                let joint = state.joint;
+                self.stop(
+                    Cause::JointFault {
+                        joint,
+                        faults: faults.to_string(),
+                    },
+                    None,
+                    now_ns,
+                );
+            }
+            Mode::Resetting => self.check_reset(now_ns),
+            _ => {}
+        }
+    }
+
+    /// A liveliness token of a joint agent appeared (`alive`) or went away.
+    pub fn on_agent_liveliness(&mut self, joint: JointId, alive: bool, now_ns: u64) {
+        let Some(i) = self.joints.iter().position(|&j| j == joint) else {
+            return;
+        };
+        let was = self.tracks[i].token;
+        self.tracks[i].token = Some(alive);
+        if !alive && was == Some(true) {
+            let silence = now_ns.saturating_sub(self.tracks[i].last_state_ns) as f64 / 1e6;
+            self.lose(i, "liveliness token gone", Some(silence), now_ns);
+        }
+    }
+
+    /// The plant's liveliness token appeared or went away.
+    pub fn on_plant_liveliness(&mut self, alive: bool, now_ns: u64) {
+        let was = self.plant_token;
+        self.plant_token = Some(alive);
+        if !alive && was == Some(true) {
+            self.stop(Cause::PlantLost, None, now_ns);
+        }
+    }
+
+    fn lose(&mut self, i: usize, how: &'static str, silence_ms: Option<f64>, now_ns: u64) {
+        self.tracks[i].lost = true;
+        let joint = self.joints[i];
+        self.stop(Cause::JointLost { joint, how }, silence_ms, now_ns);
+    }
+
+    /// Deadline checks; call at least once per period.
+    pub fn check_deadlines(&mut self, now_ns: u64) {
+        if self.mode == Mode::Waiting {
+            return;
+        }
+        let timeout = self.timeout_ns();
+        for i in 0..self.tracks.len() {
+            let t = &self.tracks[i];
+            if t.lost || t.state.is_none() {
+                continue;
+            }
+            let silence = now_ns.saturating_sub(t.last_state_ns);
+            if silence > timeout {
+                self.lose(i, "no state report", Some(silence as f64 / 1e6), now_ns);
+            }
+        }
+    }
+
+    /// Lockstep: the newest tick every joint not lost has reported and no step has
+    /// used yet, if any.
+    pub fn lockstep_tick_ready(&self) -> Option<u64> {
+        let mut tick: Option<u64> = None;
+        for t in &self.tracks {
+            if t.lost {
+                continue;
+            }
+            let s = t.state?;
+            tick = Some(tick.map_or(s.sensor_tick, |m| m.min(s.sensor_tick)));
+        }
+        let tick = tick?;
+        match self.last_step_tick {
+            Some(last) if tick <= last => None,
+            _ => Some(tick),
+        }
+    }
+
+    fn begin_running(&mut self) {
+        self.load_measurements();
+        let t = self.time_s();
+        let offsets = match self.model.gravity_torques_nm(&self.q) {
+            Ok(tau_g) => self
+                .tracks
+                .iter()
+                .zip(tau_g)
+                .map(|(tr, g)| tr.state.map_or(0.0, |s| s.tau_s_nm) - g)
+                .collect(),
+            Err(_) => vec![0.0; self.joints.len()],
+        };
+        self.exercise = Exercise::start(ExerciseSpec::Transparent, t, &self.q, &self.model).ok();
+        self.fade = Some((
+            Source::Offset(offsets),
+            Crossfade::new(t, self.settings.config.exercise_ramp_s),
+        ));
+        for tr in &mut self.tracks {
+            tr.previous_sent_tau_s_d_nm = None;
+        }
+        self.mode = Mode::Running;
+    }
+
+    fn load_measurements(&mut self) {
+        for (i, tr) in self.tracks.iter().enumerate() {
+            self.q[i] = tr.state.map_or(0.0, |s| s.theta_l_rad);
+            self.qd[i] = tr.velocity_rad_per_s;
+        }
+    }
+
+    /// One period of the outer loop: the setpoints to publish (none while waiting).
+    pub fn step(&mut self, now_ns: u64) -> &[Setpoint] {
+        self.setpoints.clear();
+        self.last_step_tick = Some(self.newest_tick());
+        if self.mode == Mode::Waiting {
+            return &self.setpoints;
+        }
+        self.counters.steps += 1;
+        self.load_measurements();
+        let t = self.time_s();
+        let Ok(tau_g) = self.model.gravity_torques_nm(&self.q) else {
+            return &self.setpoints;
+        };
+        self.last_tau_g.copy_from_slice(&tau_g);
+        // The exercise's tau_l^D, blended with what it replaces.
+        self.tau_new.iter_mut().for_each(|v| *v = 0.0);
+        self.force_limited = false;
+        if self.mode == Mode::Running {
+            if let Some(ex) = &self.exercise
+                && let Ok(report) = ex.torques(
+                    t,
+                    &self.q,
+                    &self.qd,
+                    &self.model,
+                    self.settings.config.handle_force_max_n,
+                    &mut self.tau_new,
+                )
+            {
+                self.force_limited = report.force_limited;
+            }
+            let mut fade_done = false;
+            if let Some((source, fade)) = &self.fade {
+                match source {
+                    Source::Offset(offsets) => self.tau_old.copy_from_slice(offsets),
+                    Source::Exercise(old) => {
+                        let _ = old.torques(
+                            t,
+                            &self.q,
+                            &self.qd,
+                            &self.model,
+                            self.settings.config.handle_force_max_n,
+                            &mut self.tau_old,
+                        );
+                    }
+                }
+                let w = fade.weight(t);
+                for (new, old) in self.tau_new.iter_mut().zip(&self.tau_old) {
+                    *new = w * *new + (1.0 - w) * old;
+                }
+                fade_done = fade.done(t);
+            }
+            if fade_done {
+                self.fade = None;
+            }
+        }
+        self.last_exercise.copy_from_slice(&self.tau_new);
+        let dt_s = self.settings.config.period_s;
+        let stopped = self.mode != Mode::Running;
+        for i in 0..self.joints.len() {
+            let envelope = self.settings.envelopes[i];
+            let track = &mut self.tracks[i];
+            let clamped = if stopped {
+                // Gravity only: the agents hold it while they ramp down.
+                envelope::clamp(
+                    &envelope,
+                    0.0,
+                    tau_g[i],
+                    self.q[i],
+                    0.0,
+                    track.previous_sent_tau_s_d_nm,
+                    dt_s,
+                )
+            } else {
+                envelope::clamp(
+                    &envelope,
+                    self.tau_new[i],
+                    tau_g[i],
+                    self.q[i],
+                    self.qd[i],
+                    track.previous_sent_tau_s_d_nm,
+                    dt_s,
+                )
+            };
+            if clamped.limited.any_limit() {
+                let was = track.last_clamped.is_some_and(|c| c.limited.any_limit());
+                if !was {
+                    track.limit_events += 1;
+                    self.counters.limit_events += 1;
+                }
+            }
+            track.previous_sent_tau_s_d_nm = Some(clamped.tau_s_d_nm());
+            track.last_clamped = Some(clamped);
+            track.seq += 1;
+            self.setpoints.push(Setpoint {
+                joint: self.joints[i],
+                seq: track.seq,
+                timestamp_ns: now_ns,
+                tau_l_d_nm: clamped.tau_l_d_nm,
+                tau_g_nm: clamped.tau_g_nm,
+                tau_s_d_dot_nm_per_s: None,
+            });
+        }
+        self.counters.setpoints += self.setpoints.len() as u64;
+        &self.setpoints
+    }
+
+    /// An operator request; `Ok` carries what was done, for the reply.
+    pub fn on_operator(
+        &mut self,
+        action: &OperatorAction,
+        now_ns: u64,
+    ) -> Result<Value, OperatorError> {
+        let result = self.operator(action, now_ns);
+        if result.is_err() {
+            self.counters.operator_refused += 1;
+        }
+        result
+    }
+
+    fn operator(&mut self, action: &OperatorAction, now_ns: u64) -> Result<Value, OperatorError> {
+        match action {
+            OperatorAction::EStop => {
+                self.stop(Cause::EStop, None, now_ns);
+                Ok(json!({"done": "e-stop sent to every joint", "mode": self.mode.name()}))
+            }
+            OperatorAction::ProtectiveStop => {
+                self.stop(Cause::Operator, None, now_ns);
+                Ok(json!({"done": "protective stop sent to every joint", "mode": self.mode.name()}))
+            }
+            OperatorAction::Reset => {
+                if let Some(i) = self
+                    .tracks
+                    .iter()
+                    .position(|t| t.lost || t.token == Some(false))
+                {
+                    return Err(OperatorError::Reset(format!(
+                        "joint agent {} is not running",
+                        self.joints[i]
+                    )));
+                }
+                if self.plant_token == Some(false) {
+                    return Err(OperatorError::Reset(String::from(
+                        "the plant is not running",
+                    )));
+                }
+                if matches!(self.mode, Mode::Running | Mode::Waiting) {
+                    return Ok(json!({"done": "nothing to reset", "mode": self.mode.name()}));
+                }
+                self.command(Command::Reset, now_ns);
+                for t in &mut self.tracks {
+                    t.reports_since_reset = 0;
+                }
+                self.mode = Mode::Resetting;
+                Ok(
+                    json!({"done": "reset sent; running again once every agent reports no latched fault", "mode": self.mode.name()}),
+                )
+            }
+            OperatorAction::SetExercise(spec) => {
+                if self.mode != Mode::Running {
+                    return Err(OperatorError::NotRunning {
+                        mode: self.mode.name(),
+                    });
+                }
+                exercise::validate(spec, &self.settings.config, &self.joints)?;
+                self.load_measurements();
+                let t = self.time_s();
+                let new = Exercise::start(*spec, t, &self.q, &self.model)?;
+                // Crossfade from what is being sent now: the old exercise, or the blend
+                // in progress frozen at its current output (as an offset).
+                let old = match (self.fade.take(), self.exercise.take()) {
+                    (None, Some(old)) => Source::Exercise(old),
+                    _ => Source::Offset(self.last_exercise.clone()),
+                };
+                self.fade = Some((old, Crossfade::new(t, self.settings.config.exercise_ramp_s)));
+                self.exercise = Some(new);
+                self.counters.exercise_changes += 1;
+                Ok(
+                    json!({"done": format!("exercise {} starting (ramp {} s)", spec.name(), self.settings.config.exercise_ramp_s), "mode": self.mode.name()}),
+                )
+            }
+        }
+    }
+
+    fn check_reset(&mut self, now_ns: u64) {
+        let mut all_clear = true;
+        for (i, t) in self.tracks.iter().enumerate() {
+            let Some(s) = t.state else {
+                all_clear = false;
+                continue;
+            };
+            if t.reports_since_reset == 0 || !s.faults_latched.is_empty() {
+                all_clear = false;
+                if t.reports_since_reset > RESET_GRACE_REPORTS {
+                    let joint = self.joints[i];
+                    let faults = s.faults_latched.to_string();
+                    self.mode = self.stopped_mode;
+                    self.detections.push(Detection {
+                        cause: Cause::JointFault {
+                            joint,
+                            faults: format!("{faults} (reset refused)"),
+                        },
+                        silence_ms: None,
+                        tick: self.newest_tick(),
+                    });
+                    let _ = now_ns;
+                    return;
+                }
+            }
+        }
+        if all_clear {
+            self.causes.clear();
+            self.begin_running();
+        }
+    }
+
+    /// The status as JSON: mode, causes, exercise, and per joint what the status view
+    /// shows.
+    pub fn status_json(&self) -> Value {
+        let mut joints = BTreeMap::new();
+        for (i, (joint, t)) in self.joints.iter().zip(&self.tracks).enumerate() {
+            let s = t.state;
+            let c = t.last_clamped;
+            let tau_s_d = c.map(|c| c.tau_s_d_nm());
+            joints.insert(
+                joint.to_string(),
+                json!({
+                    "alive": !t.lost && t.token != Some(false),
+                    "theta_l_rad": s.map(|s| s.theta_l_rad),
+                    "theta_l_dot_rad_per_s": t.velocity_rad_per_s,
+                    "tau_s_nm": s.map(|s| s.tau_s_nm),
+                    "tau_s_hat_nm": s.map(|s| s.tau_s_hat_nm),
+                    "tau_lg_hat_nm": s.map(|s| s.tau_lg_hat_nm),
+                    "tau_m_nm": s.map(|s| s.tau_m_nm),
+                    "tau_s_d_nm": tau_s_d,
+                    "tau_l_d_nm": c.map(|c| c.tau_l_d_nm),
+                    "tau_g_nm": self.last_tau_g.get(i).copied(),
+                    "error_nm": s.zip(tau_s_d).map(|(s, d)| s.tau_s_hat_nm - d),
+                    "limited": c.map_or_else(Vec::new, |c| c.limited.names()),
+                    "limit_events": t.limit_events,
+                    "faults_active": s.map(|s| s.faults_active.to_string()),
+                    "faults_latched": s.map(|s| s.faults_latched.to_string()),
+                    "sensor_tick": s.map(|s| s.sensor_tick),
+                    "jitter_p99_us": s.map(|s| s.timing.period_jitter_p99_us),
+                    "late": s.map(|s| s.timing.late_count),
+                    "missed": s.map(|s| s.timing.missed_count),
+                }),
+            );
+        }
+        json!({
+            "mode": self.mode.name(),
+            "pacing": self.settings.pacing,
+            "time_s": self.time_s(),
+            "exercise": self.exercise.as_ref().map(|e| e.spec().name()),
+            "ramping": self.fade.is_some(),
+            "handle_force_limited": self.force_limited,
+            "causes": self.causes.iter().map(ToString::to_string).collect::<Vec<_>>(),
+            "detections": self.detections,
+            "plant_alive": self.plant_token != Some(false),
+            "joints": joints,
+            "counters": self.counters,
+        })
+    }
+
+    /// The last clamped setpoint of joint `i` (tests and the summary).
+    pub fn last_limited(&self, i: usize) -> Option<Limited> {
+        self.tracks.get(i)?.last_clamped.map(|c| c.limited)
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use protocol::{Direction, JointReference, LoopTiming, SystemConfig};
+
+    const PERIOD_NS: u64 = 4_000_000;
+    const Q: [f64; 4] = [0.3, 0.4, 0.2, 0.9];
+
+    fn core(pacing: Pacing) -> SupervisorCore {
+        let config = SystemConfig::embedded().unwrap();
+        let joints: Vec<JointId> = ["J1", "J2", "J3", "J4"]
+            .iter()
+            .map(|n| n.parse().unwrap())
+            .collect();
+        let sup = config.supervisor.clone().unwrap();
+        let model = ExoModel::load(None, &joints, &sup.passive_joint_angles_rad).unwrap();
+        let envelopes = joints
+            .iter()
+            .map(|j| config.joints[&j.to_string()].envelope.unwrap())
+            .collect();
+        SupervisorCore::new(
+            model,
+            Settings {
+                config: sup,
+                envelopes,
+                pacing,
+                plant_period_s: 1e-3,
+                lockstep_timeout_ns: 2_000_000_000,
+            },
+        )
+        .unwrap()
+    }
+
+    fn state(joint: usize, tick: u64, q: f64, tau_s: f64, latched: Faults) -> JointState {
+        JointState {
+            joint: JointId::from_index(joint).unwrap(),
+            seq: tick,
+            timestamp_ns: 0,
+            sensor_seq: tick,
+            sensor_tick: tick,
+            setpoint_seq: None,
+            theta_l_rad: q,
+            tau_s_nm: tau_s,
+            tau_s_hat_nm: tau_s,
+            tau_s_dot_hat_nm_per_s: 0.0,
+            tau_lg_hat_nm: tau_s,
+            tau_l_d_nm: 0.0,
+            tau_g_nm: 0.0,
+            tau_m_nm: tau_s,
+            faults_active: Faults::NONE,
+            faults_latched: latched,
+            timing: LoopTiming::default(),
+        }
+    }
+
+    /// Every joint reports at `tick` with the arm at Q and each sensor reading `tau_s`.
+    fn report_all(c: &mut SupervisorCore, tick: u64, tau_s: &[f64], now_ns: u64) {
+        for i in 0..4 {
+            c.on_state(&state(i, tick, Q[i], tau_s[i], Faults::NONE), now_ns);
+        }
+    }
+
+    fn gravity() -> Vec<f64> {
+        core(Pacing::RealTime)
+            .model()
+            .gravity_torques_nm(&Q)
+            .unwrap()
+    }
+
+    fn commands(c: &mut SupervisorCore) -> Vec<Command> {
+        c.take_commands().map(|c| c.command).collect()
+    }
+
+    #[test]
+    fn starts_bumpless_from_the_sensor_and_ramps_to_gravity() {
+        let mut c = core(Pacing::RealTime);
+        assert!(
+            c.step(0).is_empty(),
+            "no setpoint before every joint reports"
+        );
+        for i in 0..3 {
+            c.on_state(&state(i, 0, Q[i], 0.0, Faults::NONE), 0);
+        }
+        assert_eq!(c.mode(), Mode::Waiting);
+        let g = gravity();
+        let read: Vec<f64> = g.iter().map(|g| g - 3.0).collect();
+        report_all(&mut c, 1, &read, 0);
+        assert_eq!(c.mode(), Mode::Running);
+        let first = c.step(0).to_vec();
+        for (sp, want) in first.iter().zip(&read) {
+            assert!((sp.tau_s_d_nm() - want).abs() < 1e-9, "{sp:?}");
+            assert!((sp.tau_g_nm - g[sp.joint.index()]).abs() < 1e-12);
+        }
+        // Through the 1 s ramp, never a jump, then exactly gravity (transparent).
+        let mut last = first;
+        for k in 1..=300u64 {
+            report_all(&mut c, 4 * k, &read, k * PERIOD_NS);
+            let now = c.step(k * PERIOD_NS).to_vec();
+            for (a, b) in now.iter().zip(&last) {
+                assert!((a.tau_s_d_nm() - b.tau_s_d_nm()).abs() < 0.05, "step {k}");
+                assert_eq!(a.seq, b.seq + 1);
+            }
+            last = now;
+        }
+        for sp in &last {
+            assert!(sp.tau_l_d_nm.abs() < 1e-12, "{sp:?}");
+        }
+        assert!(commands(&mut c).is_empty());
+    }
+
+    fn running() -> SupervisorCore {
+        let mut c = core(Pacing::RealTime);
+        report_all(&mut c, 0, &gravity(), 0);
+        for i in 0..4 {
+            c.on_agent_liveliness(JointId::from_index(i).unwrap(), true, 0);
+        }
+        c.on_plant_liveliness(true, 0);
+        c.step(0);
+        c
+    }
+
+    #[test]
+    fn a_lost_token_stops_every_joint_at_once() {
+        let mut c = running();
+        c.on_agent_liveliness("J3".parse().unwrap(), false, 1_000_000);
+        assert_eq!(c.mode(), Mode::ProtectiveStop);
+        assert_eq!(commands(&mut c), vec![Command::ProtectiveStop]);
+        assert!(c.causes()[0].to_string().contains("J3"));
+        // Setpoints keep flowing, gravity only.
+        let g = gravity();
+        for sp in c.step(PERIOD_NS) {
+            assert!((sp.tau_g_nm - g[sp.joint.index()]).abs() < 1e-12);
+            assert!(sp.tau_l_d_nm.abs() < 1e-9);
+        }
+        // Not twice for the same cause.
+        c.on_agent_liveliness("J3".parse().unwrap(), false, 2_000_000);
+        assert!(commands(&mut c).is_empty());
+        let err = c
+            .on_operator(&OperatorAction::Reset, 3_000_000)
+            .unwrap_err();
+        assert!(err.to_string().contains("J3"), "{err}");
+    }
+
+    #[test]
+    fn silence_is_detected_after_the_configured_periods_not_before() {
+        let mut c = running();
+        let timeout = 10 * PERIOD_NS;
+        for i in [0, 1, 3] {
+            c.on_state(&state(i, 40, Q[i], gravity()[i], Faults::NONE), timeout);
+        }
+        c.check_deadlines(timeout);
+        assert_eq!(c.mode(), Mode::Running);
+        c.check_deadlines(timeout + 1);
+        assert_eq!(c.mode(), Mode::ProtectiveStop);
+        let d = &c.detections()[0];
+        assert_eq!(
+            d.cause,
+            Cause::JointLost {
+                joint: "J3".parse().unwrap(),
+                how: "no state report"
+            }
+        );
+        assert!((d.silence_ms.unwrap() - 40.0).abs() < 1e-3);
+    }
+
+    #[test]
+    fn plant_loss_and_agent_faults_stop_everything() {
+        let mut c = running();
+        c.on_plant_liveliness(false, 1);
+        assert_eq!(c.mode(), Mode::ProtectiveStop);
+        assert_eq!(c.causes(), &[Cause::PlantLost]);
+
+        let mut c = running();
+        c.on_state(&state(1, 4, Q[1], 0.0, Faults::STALE_SENSOR), 1);
+        assert_eq!(c.mode(), Mode::ProtectiveStop);
+        assert!(c.causes()[0].to_string().contains("J2 latched StaleSensor"));
+        // The stop the supervisor itself caused is not a new fault.
+        let mut c = running();
+        c.on_state(&state(1, 4, Q[1], 0.0, Faults::PROTECTIVE_STOP), 1);
+        assert_eq!(c.mode(), Mode::Running);
+    }
+
+    #[test]
+    fn estop_then_reset_needs_every_agent_clear() {
+        let mut c = running();
+        c.on_operator(&OperatorAction::EStop, 10).unwrap();
+        assert_eq!(c.mode(), Mode::EStop);
+        assert_eq!(commands(&mut c), vec![Command::EStop]);
+        let err = c
+            .on_operator(&OperatorAction::SetExercise(ExerciseSpec::Transparent), 11)
+            .unwrap_err();
+        assert!(err.to_string().contains("e-stop"), "{err}");
+        c.on_operator(&OperatorAction::Reset, 12).unwrap();
+        assert_eq!(commands(&mut c), vec![Command::Reset]);
+        assert_eq!(c.mode(), Mode::Resetting);
+        // One joint still latched: waits, then gives up and says why.
+        let g = gravity();
+        for k in 1..=10 {
+            for i in 0..4 {
+                let f = if i == 2 { Faults::E_STOP } else { Faults::NONE };
+                c.on_state(&state(i, 4 * k, Q[i], g[i], f), 12 + k);
+            }
+        }
+        assert_eq!(c.mode(), Mode::EStop);
+        assert!(
+            c.detections()
+                .last()
+                .unwrap()
+                .cause
+                .to_string()
+                .contains("reset refused")
+        );
+        // A clean reset: running again, from transparent, through the start-up ramp.
+        c.on_operator(&OperatorAction::Reset, 100).unwrap();
+        report_all(&mut c, 100, &g, 101);
+        assert_eq!(c.mode(), Mode::Running);
+        assert!(c.causes().is_empty());
+    }
+
+    #[test]
+    fn exercise_switch_is_bumpless() {
+        let mut c = running();
+        let g = gravity();
+        let mut clock = (0u64, 0u64);
+        let advance = |c: &mut SupervisorCore, q: &[f64; 4], clock: &mut (u64, u64)| {
+            clock.0 += 4;
+            clock.1 += PERIOD_NS;
+            for i in 0..4 {
+                c.on_state(&state(i, clock.0, q[i], g[i], Faults::NONE), clock.1);
+            }
+            c.step(clock.1).to_vec()
+        };
+        for _ in 0..300 {
+            advance(&mut c, &Q, &mut clock);
+        }
+        let spec = ExerciseSpec::Joint {
+            direction: Direction::Assist,
+            stiffness_nm_per_rad: 100.0,
+            damping_nms_per_rad: 0.0,
+            reference: JointReference {
+                joint: Some("J2".parse().unwrap()),
+                amplitude_rad: 0.2,
+                frequency_hz: 0.5,
+            },
+        };
+        c.on_operator(&OperatorAction::SetExercise(spec), clock.1)
+            .unwrap();
+        let mut last = advance(&mut c, &Q, &mut clock);
+        let mut largest: f64 = 0.0;
+        let mut j2_peak: f64 = 0.0;
+        for k in 0..500 {
+            let sp = advance(&mut c, &Q, &mut clock);
+            for (a, b) in sp.iter().zip(&last) {
+                largest = largest.max((a.tau_s_d_nm() - b.tau_s_d_nm()).abs());
+            }
+            if k > 250 {
+                j2_peak = j2_peak.max(sp[1].tau_l_d_nm.abs());
+            }
+            last = sp;
+        }
+        // d(w x)/dt <= w' |x| + |x'|: the crossfade's 1.5/ramp of the 20 Nm amplitude
+        // (30 Nm/s) plus the spring's 100 Nm/rad x 0.2 rad x pi rad/s (62.8 Nm/s), at most
+        // 0.37 Nm per 4 ms period. A jump would be the whole 20 Nm.
+        assert!(largest < 0.38, "largest step {largest}");
+        // After the ramp the exercise acts: J2's reference moves, the arm stays at Q.
+        // 100 Nm/rad x 0.2 rad.
+        assert!((j2_peak - 20.0).abs() < 0.1, "{j2_peak}");
+        assert!(
+            last[0].tau_l_d_nm.abs() < 1e-9,
+            "J1's reference holds still"
+        );
+        let refused = ExerciseSpec::Joint {
+            direction: Direction::Assist,
+            stiffness_nm_per_rad: 1e6,
+            damping_nms_per_rad: 0.0,
+            reference: JointReference {
+                joint: None,
+                amplitude_rad: 0.0,
+                frequency_hz: 0.0,
+            },
+        };
+        assert!(
+            c.on_operator(&OperatorAction::SetExercise(refused), clock.1)
+                .is_err()
+        );
+        assert_eq!(c.counters().operator_refused, 1);
+    }
+
+    #[test]
+    fn lockstep_steps_once_per_complete_tick() {
+        let mut c = core(Pacing::Lockstep);
+        assert_eq!(c.lockstep_tick_ready(), None);
+        report_all(&mut c, 0, &gravity(), 0);
+        assert_eq!(c.lockstep_tick_ready(), Some(0));
+        c.step(0);
+        assert_eq!(c.lockstep_tick_ready(), None);
+        for i in 0..3 {
+            c.on_state(&state(i, 4, Q[i], 0.0, Faults::NONE), 1);
+        }
+        assert_eq!(c.lockstep_tick_ready(), None, "J4 has not reported tick 4");
+        c.on_state(&state(3, 4, Q[3], 0.0, Faults::NONE), 1);
+        assert_eq!(c.lockstep_tick_ready(), Some(4));
+        // A lost joint is not waited for.
+        c.on_agent_liveliness("J4".parse().unwrap(), true, 1);
+        c.step(1);
+        for i in 0..3 {
+            c.on_state(&state(i, 8, Q[i], 0.0, Faults::NONE), 2);
+        }
+        c.on_agent_liveliness("J4".parse().unwrap(), false, 2);
+        assert_eq!(c.lockstep_tick_ready(), Some(8));
+    }
+
+    #[test]
+    fn envelope_outside_the_model_is_refused() {
+        let config = SystemConfig::embedded().unwrap();
+        let joints: Vec<JointId> = vec!["J4".parse().unwrap()];
+        let sup = config.supervisor.clone().unwrap();
+        let model = ExoModel::load(
+            None,
+            &joints,
+            &BTreeMap::from([
+                (String::from("J1"), 0.0),
+                (String::from("J2"), 0.0),
+                (String::from("J3"), 0.0),
+                (String::from("J5"), 0.0),
+            ]),
+        )
+        .unwrap();
+        let mut e = config.joints["J4"].envelope.unwrap();
+        e.angle_max_rad = 3.0;
+        let err = SupervisorCore::new(
+            model,
+            Settings {
+                config: sup,
+                envelopes: vec![e],
+                pacing: Pacing::RealTime,
+                plant_period_s: 1e-3,
+                lockstep_timeout_ns: 1,
+            },
+        )
+        .unwrap_err();
+        assert!(
+            err.to_string().contains("J4") && err.to_string().contains("2.3"),
+            "{err}"
+        );
+    }
+}
