@@ -397,10 +397,10 @@ impl SupervisorCore {
         let mut faults = state.faults_latched;
         faults.remove(SUPERVISOR_CAUSED);
         match self.mode {
-            Mode::Waiting => {
-                if self.tracks.iter().all(|t| t.state.is_some()) && self.causes.is_empty() {
-                    self.begin_running();
-                }
+            Mode::Waiting
+                if self.tracks.iter().all(|t| t.state.is_some()) && self.causes.is_empty() =>
+            {
+                self.begin_running();
             }
             Mode::Running if !faults.is_empty() => {
                 let joint = state.joint;
@@ -570,6 +570,8 @@ impl SupervisorCore {
         self.last_exercise.copy_from_slice(&self.tau_new);
         let dt_s = self.settings.config.period_s;
         let stopped = self.mode != Mode::Running;
+        // Several parallel per-joint arrays: an index reads clearer than a zip of five.
+        #[allow(clippy::needless_range_loop)]
         for i in 0..self.joints.len() {
             let envelope = self.settings.envelopes[i];
             let track = &mut self.tracks[i];
@@ -782,7 +784,7 @@ impl SupervisorCore {
 }
 
 #[cfg(test)]
-#[allow(clippy::unwrap_used)]
+#[allow(clippy::unwrap_used, clippy::needless_range_loop)]
 mod tests {
     use super::*;
     use protocol::{Direction, JointReference, LoopTiming, SystemConfig};

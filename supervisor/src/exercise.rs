@@ -132,7 +132,7 @@ pub fn validate(
                 "reference_frequency_max_hz",
             )?;
             let axis = Vector3::from(reference.axis);
-            if !(axis.norm() > 1e-9) {
+            if axis.norm().is_nan() || axis.norm() <= 1e-9 {
                 return Err(ExerciseError::ZeroAxis);
             }
             Ok(())

@@ -1,0 +1,823 @@
+//! `supervisor`: the outer-loop process (`run`), the model check (`gravity`) and the
+//! operator's commands (`status`, `watch`, `estop`, `reset`, `protective-stop`,
+//! `exercise`), which talk to a running supervisor over Zenoh.
+//!
+//! `run` is a thin shell around [`supervisor::SupervisorCore`]: one thread drains what
+//! arrived (joint states, liveliness changes, operator queries), publishes the safety
+//! commands the core asks for at once, and steps the core every period (real time) or
+//! on every complete set of joint states (lockstep), publishing the setpoints and, in
+//! lockstep, the tick that lets the plant go on.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, anyhow, bail};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use protocol::qos::{declare_publisher, json_encoding, wire_encoding};
+use protocol::{
+    Direction, Encoder, ExerciseSpec, HandleReference, JointId, JointReference, JointState,
+    OperatorAction, OperatorRequest, Role, SupervisorTick, SystemConfig, Traffic, ZenohArgs,
+    publisher_qos,
+};
+use serde_json::{Value, json};
+use supervisor::{ExoModel, Pacing, Settings, SupervisorCore};
+use zenoh::Wait;
+use zenoh::handlers::FifoChannel;
+use zenoh::sample::SampleKind;
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "supervisor",
+    version,
+    about = "RehabExos supervisor: gravity, exercises, safety envelope, operator commands"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run the supervisor process.
+    Run(Box<RunArgs>),
+    /// Print the gravity torques tau_g(q) of the model at a pose.
+    Gravity(GravityArgs),
+    /// Print the running supervisor's status once.
+    Status(ClientArgs),
+    /// Show the running supervisor's status live (Ctrl-C to leave).
+    Watch(WatchArgs),
+    /// E-stop: every joint to torque-off at once.
+    Estop(ClientArgs),
+    /// Clear latched faults; motion restarts from the transparent exercise via a ramp.
+    Reset(ClientArgs),
+    /// Every joint to its protective stop (hold gravity, ramp down, torque off).
+    ProtectiveStop(ClientArgs),
+    /// Change the exercise (bumpless, through the configured ramp).
+    Exercise(ExerciseArgs),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum Timing {
+    Realtime,
+    Lockstep,
+}
+
+#[derive(Debug, Args)]
+struct ModelArgs {
+    /// Configuration file (TOML). Default: the embedded config/rehabexos.toml.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// URDF of exoskeleton plus arm. Default: the embedded config/rehabexos_right_arm.urdf.
+    #[arg(long, value_name = "FILE")]
+    urdf: Option<PathBuf>,
+}
+
+#[derive(Debug, Args)]
+struct RunArgs {
+    #[command(flatten)]
+    model: ModelArgs,
+    /// How the plant is paced: realtime (own clock, default) or lockstep (the plant
+    /// waits for this supervisor's tick; start the plant with --supervisor-every 4).
+    #[arg(long, value_enum, default_value = "realtime")]
+    timing: Timing,
+    /// The plant's and agents' period; joint states carry its ticks.
+    #[arg(long = "plant-period", value_name = "S", default_value_t = 1e-3)]
+    plant_period_s: f64,
+    /// Lockstep: wall-clock silence of an agent before it counts as lost.
+    #[arg(long, value_name = "MS", default_value_t = 2000)]
+    lockstep_timeout_ms: u64,
+    /// Rate of the JSON status on <prefix>/supervisor/status.
+    #[arg(long, value_name = "HZ", default_value_t = 10.0)]
+    status_hz: f64,
+    /// Stop after this many seconds of wall-clock time.
+    #[arg(long, value_name = "S")]
+    duration: Option<f64>,
+    /// Print a JSON summary line on exit.
+    #[arg(long)]
+    summary: bool,
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+}
+
+#[derive(Debug, Args)]
+struct GravityArgs {
+    #[command(flatten)]
+    model: ModelArgs,
+    /// Joint angles, rad: J1=0.3,J2=0.4,J3=0.2,J4=0.9 (every actuated joint; J5 may be
+    /// given too, else the configured passive angle).
+    #[arg(long, value_name = "J=RAD,...")]
+    q: String,
+    /// Print JSON ({"J1": Nm, ...}) instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
+struct ClientArgs {
+    /// How long to wait for the supervisor's answer.
+    #[arg(long, value_name = "MS", default_value_t = 2000)]
+    timeout_ms: u64,
+    /// Print the raw JSON answer.
+    #[arg(long)]
+    json: bool,
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+}
+
+#[derive(Debug, Args)]
+struct WatchArgs {
+    /// Leave after this many seconds.
+    #[arg(long, value_name = "S")]
+    duration: Option<f64>,
+    /// Print each table below the last instead of redrawing the screen.
+    #[arg(long)]
+    plain: bool,
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum ExerciseKind {
+    Transparent,
+    JointAssist,
+    JointResist,
+    HandleAssist,
+    HandleResist,
+}
+
+#[derive(Debug, Args)]
+struct ExerciseArgs {
+    kind: ExerciseKind,
+    /// Spring stiffness: Nm/rad (joint) or N/m (handle).
+    #[arg(long, default_value_t = 0.0)]
+    stiffness: f64,
+    /// Damping: Nm s/rad (joint) or N s/m (handle).
+    #[arg(long, default_value_t = 0.0)]
+    damping: f64,
+    /// Joint exercises: the joint whose reference moves (none: hold the start pose).
+    #[arg(long)]
+    joint: Option<JointId>,
+    /// Handle exercises: direction of the reference's motion, base frame: X,Y,Z.
+    #[arg(long, default_value = "0,0,1")]
+    axis: String,
+    /// Reference amplitude: rad (joint) or m (handle); 0 holds the start pose.
+    #[arg(long, default_value_t = 0.0)]
+    amplitude: f64,
+    /// Reference frequency, Hz.
+    #[arg(long, default_value_t = 0.0)]
+    frequency: f64,
+    #[command(flatten)]
+    client: ClientArgs,
+}
+
+/// Zenoh errors are boxed trait objects; give them the context anyhow would.
+fn zenoh_ctx<T>(result: zenoh::Result<T>, what: &str) -> anyhow::Result<T> {
+    result.map_err(|e| anyhow!("{what}: {e}"))
+}
+
+/// Loads the configuration, the model and the envelopes of every configured joint.
+fn load(
+    args: &ModelArgs,
+) -> anyhow::Result<(SystemConfig, ExoModel, Vec<protocol::EnvelopeConfig>)> {
+    let config = SystemConfig::load(args.config.as_deref()).context("loading configuration")?;
+    let sup = config
+        .supervisor
+        .as_ref()
+        .ok_or(supervisor::SetupError::NoSupervisorConfig)?;
+    let mut joints = Vec::new();
+    let mut envelopes = Vec::new();
+    for (name, joint) in &config.joints {
+        let id: JointId = name
+            .parse()
+            .with_context(|| format!("[joints.{name}] is not a joint name"))?;
+        let envelope = joint
+            .envelope
+            .ok_or(supervisor::SetupError::NoEnvelope { joint: id })?;
+        joints.push(id);
+        envelopes.push(envelope);
+    }
+    let model = ExoModel::load(args.urdf.as_deref(), &joints, &sup.passive_joint_angles_rad)
+        .context("loading the arm model")?;
+    Ok((config, model, envelopes))
+}
+
+/// `J1=0.3,J2=0.4` into a map; every name must be a joint of the model.
+fn parse_pose(text: &str) -> anyhow::Result<BTreeMap<String, f64>> {
+    let mut pose = BTreeMap::new();
+    for part in text.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        let (name, value) = part
+            .split_once('=')
+            .ok_or_else(|| anyhow!("--q: {part:?} is not JOINT=RAD"))?;
+        let angle: f64 = value
+            .trim()
+            .parse()
+            .with_context(|| format!("--q: {name}={value}: not a number"))?;
+        if !angle.is_finite() {
+            bail!("--q: {name} = {angle}: must be finite");
+        }
+        if pose.insert(name.trim().to_owned(), angle).is_some() {
+            bail!("--q: {name} given twice");
+        }
+    }
+    Ok(pose)
+}
+
+fn gravity(args: &GravityArgs) -> anyhow::Result<()> {
+    let (config, model, _) = load(&args.model)?;
+    let mut pose = parse_pose(&args.q)?;
+    let mut passive = config
+        .supervisor
+        .map(|s| s.passive_joint_angles_rad)
+        .unwrap_or_default();
+    for name in model.arm().joint_names() {
+        if passive.contains_key(name)
+            && let Some(angle) = pose.remove(name)
+        {
+            passive.insert(name.clone(), angle);
+        }
+    }
+    let model = ExoModel::new(model.arm().clone(), model.joints(), &passive)?;
+    let mut q = Vec::with_capacity(model.joints().len());
+    for joint in model.joints() {
+        let name = joint.to_string();
+        q.push(
+            pose.remove(&name)
+                .ok_or_else(|| anyhow!("--q: no angle for {name} (need every actuated joint)"))?,
+        );
+    }
+    if let Some(extra) = pose.keys().next() {
+        bail!(
+            "--q: {extra} is not a joint of the model (joints: {})",
+            model.arm().joint_names().join(", ")
+        );
+    }
+    let tau = model.gravity_torques_nm(&q)?;
+    if args.json {
+        let map: BTreeMap<String, f64> = model
+            .joints()
+            .iter()
+            .map(JointId::to_string)
+            .zip(tau.iter().copied())
+            .collect();
+        println!("{}", serde_json::to_string(&map)?);
+    } else {
+        println!("joint  q_rad     tau_g_Nm");
+        for ((joint, q), t) in model.joints().iter().zip(&q).zip(&tau) {
+            println!("{:<6} {q:>8.4}  {t:>9.4}", joint.to_string());
+        }
+    }
+    Ok(())
+}
+
+fn now_ns(start: Instant) -> u64 {
+    u64::try_from(start.elapsed().as_nanos()).unwrap_or(u64::MAX)
+}
+
+fn run(args: &RunArgs) -> anyhow::Result<()> {
+    if !(args.status_hz.is_finite() && args.status_hz > 0.0) {
+        bail!("--status-hz = {}: must be finite and > 0", args.status_hz);
+    }
+    let (config, model, envelopes) = load(&args.model)?;
+    let sup = config
+        .supervisor
+        .clone()
+        .ok_or(supervisor::SetupError::NoSupervisorConfig)?;
+    let pacing = match args.timing {
+        Timing::Realtime => Pacing::RealTime,
+        Timing::Lockstep => Pacing::Lockstep,
+    };
+    let period = Duration::from_secs_f64(sup.period_s);
+    let mut core = SupervisorCore::new(
+        model,
+        Settings {
+            config: sup.clone(),
+            envelopes,
+            pacing,
+            plant_period_s: args.plant_period_s,
+            lockstep_timeout_ns: args.lockstep_timeout_ms.saturating_mul(1_000_000),
+        },
+    )?;
+    let joints = core.joints().to_vec();
+    eprintln!(
+        "supervisor: joints {}, {} at {:.0} Hz, liveness timeout {} periods ({:.0} ms), exercise ramp {} s, handle force budget {} N",
+        joints
+            .iter()
+            .map(JointId::to_string)
+            .collect::<Vec<_>>()
+            .join(" "),
+        match pacing {
+            Pacing::RealTime => "real time",
+            Pacing::Lockstep => "lockstep",
+        },
+        1.0 / sup.period_s,
+        sup.liveness_timeout_periods,
+        f64::from(sup.liveness_timeout_periods) * sup.period_s * 1e3,
+        sup.exercise_ramp_s,
+        sup.handle_force_max_n,
+    );
+
+    let keys = args.zenoh.keys()?;
+    let wire_pacing = match pacing {
+        Pacing::RealTime => protocol::Pacing::RealTime,
+        Pacing::Lockstep => protocol::Pacing::Lockstep,
+    };
+    let session = args
+        .zenoh
+        .open(Role::Member)
+        .context("opening the zenoh session")?;
+    let control = publisher_qos(Traffic::Control, wire_pacing);
+    let mut setpoint_pubs = BTreeMap::new();
+    for &joint in &joints {
+        setpoint_pubs.insert(
+            joint,
+            zenoh_ctx(
+                declare_publisher(&session, keys.setpoint(joint), control, wire_encoding()),
+                "declaring a setpoint publisher",
+            )?,
+        );
+    }
+    let command_pub = zenoh_ctx(
+        declare_publisher(
+            &session,
+            keys.supervisor_command(),
+            publisher_qos(Traffic::SafetyCommand, wire_pacing),
+            wire_encoding(),
+        ),
+        "declaring the command publisher",
+    )?;
+    let tick_pub = zenoh_ctx(
+        declare_publisher(&session, keys.supervisor_tick(), control, wire_encoding()),
+        "declaring the tick publisher",
+    )?;
+    let status_pub = zenoh_ctx(
+        declare_publisher(
+            &session,
+            keys.supervisor_status(),
+            publisher_qos(Traffic::Telemetry, wire_pacing),
+            json_encoding(),
+        ),
+        "declaring the status publisher",
+    )?;
+    let states = zenoh_ctx(
+        session
+            .declare_subscriber(keys.every_joint(protocol::JointLeaf::State))
+            .with(FifoChannel::new(1024))
+            .wait(),
+        "subscribing to joint states",
+    )?;
+    let alive = zenoh_ctx(
+        session
+            .liveliness()
+            .declare_subscriber(keys.alive_all())
+            .history(true)
+            .with(FifoChannel::new(256))
+            .wait(),
+        "subscribing to liveliness",
+    )?;
+    let operator = zenoh_ctx(
+        session
+            .declare_queryable(keys.supervisor_operator())
+            .with(FifoChannel::new(64))
+            .wait(),
+        "declaring the operator queryable",
+    )?;
+    let info = zenoh_ctx(
+        session
+            .declare_queryable(keys.supervisor_info())
+            .with(FifoChannel::new(64))
+            .wait(),
+        "declaring the info queryable",
+    )?;
+    let token = zenoh_ctx(
+        session
+            .liveliness()
+            .declare_token(keys.alive_supervisor())
+            .wait(),
+        "declaring the liveliness token",
+    )?;
+
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = Arc::clone(&stop);
+        ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed))
+            .context("installing the SIGINT/SIGTERM handler")?;
+    }
+    let start = Instant::now();
+    let deadline = args.duration.map(|s| start + Duration::from_secs_f64(s));
+    let status_interval = Duration::from_secs_f64(1.0 / args.status_hz);
+    let mut last_status = start;
+    let mut next_step = start;
+    let mut encoder = Encoder::new();
+    let mut tick_seq = 0u64;
+    let mut put_errors = 0u64;
+    let mut decode_errors = 0u64;
+    let mut last_mode = core.mode();
+
+    let publish_commands = |core: &mut SupervisorCore, encoder: &mut Encoder, errors: &mut u64| {
+        for command in core.take_commands() {
+            eprintln!(
+                "supervisor: sending {:?} to {}",
+                command.command,
+                command
+                    .joint
+                    .map_or("every joint".to_owned(), |j| j.to_string())
+            );
+            let ok = encoder
+                .encode(&command)
+                .ok()
+                .is_some_and(|bytes| command_pub.put(bytes.to_vec()).wait().is_ok());
+            if !ok {
+                *errors += 1;
+            }
+        }
+    };
+
+    while !stop.load(Ordering::Relaxed) && deadline.is_none_or(|d| Instant::now() < d) {
+        // Liveliness first: a lost agent must stop the others before anything else.
+        while let Ok(Some(sample)) = alive.try_recv() {
+            let put = sample.kind() == SampleKind::Put;
+            let key = sample.key_expr().as_str();
+            let now = now_ns(start);
+            match keys.parse_alive(key) {
+                Some(protocol::keys::PLANT_PROCESS) => core.on_plant_liveliness(put, now),
+                Some(name) => {
+                    if let Ok(joint) = name.parse::<JointId>() {
+                        core.on_agent_liveliness(joint, put, now);
+                    }
+                }
+                None => {}
+            }
+            if !put {
+                eprintln!("supervisor: liveliness token gone: {key}");
+            }
+        }
+        publish_commands(&mut core, &mut encoder, &mut put_errors);
+        while let Ok(Some(query)) = operator.try_recv() {
+            let now = now_ns(start);
+            let reply = match query
+                .payload()
+                .map(|p| protocol::decode::<OperatorRequest>(&p.to_bytes()))
+            {
+                None => {
+                    json!({"ok": false, "error": "the query carries no OperatorRequest payload"})
+                }
+                Some(Err(e)) => json!({"ok": false, "error": format!("malformed request: {e}")}),
+                Some(Ok(request)) => match core.on_operator(&request.action, now) {
+                    Ok(done) => {
+                        eprintln!(
+                            "supervisor: operator {:?}: {}",
+                            request.action, done["done"]
+                        );
+                        json!({"ok": true, "result": done})
+                    }
+                    Err(e) => {
+                        eprintln!("supervisor: operator {:?} refused: {e}", request.action);
+                        json!({"ok": false, "error": e.to_string()})
+                    }
+                },
+            };
+            publish_commands(&mut core, &mut encoder, &mut put_errors);
+            let _ = query
+                .reply(keys.supervisor_operator(), reply.to_string())
+                .encoding(json_encoding())
+                .wait();
+        }
+        while let Ok(Some(query)) = info.try_recv() {
+            let _ = query
+                .reply(keys.supervisor_info(), core.status_json().to_string())
+                .encoding(json_encoding())
+                .wait();
+        }
+        // States: wait for them up to the next step (real time) or a short slice
+        // (lockstep), so the loop sleeps when nothing happens.
+        let wait = match pacing {
+            Pacing::RealTime => next_step.saturating_duration_since(Instant::now()),
+            Pacing::Lockstep => Duration::from_millis(1),
+        }
+        .min(Duration::from_millis(5));
+        let mut first = states.recv_timeout(wait).ok().flatten();
+        while let Some(sample) = first.take().or_else(|| states.try_recv().ok().flatten()) {
+            match protocol::decode::<JointState>(&sample.payload().to_bytes()) {
+                Ok(state) => core.on_state(&state, now_ns(start)),
+                Err(e) => {
+                    decode_errors += 1;
+                    if decode_errors <= 5 {
+                        eprintln!("supervisor: rejected a state on {}: {e}", sample.key_expr());
+                    }
+                }
+            }
+        }
+        let now = now_ns(start);
+        core.check_deadlines(now);
+        publish_commands(&mut core, &mut encoder, &mut put_errors);
+        let publish_setpoints = |core: &mut SupervisorCore, encoder: &mut Encoder| {
+            let mut errors = 0u64;
+            for sp in core.step(now_ns(start)) {
+                let ok = setpoint_pubs.get(&sp.joint).is_some_and(|p| {
+                    encoder
+                        .encode(sp)
+                        .ok()
+                        .is_some_and(|bytes| p.put(bytes.to_vec()).wait().is_ok())
+                });
+                if !ok {
+                    errors += 1;
+                }
+            }
+            errors
+        };
+        match pacing {
+            Pacing::RealTime => {
+                if Instant::now() >= next_step {
+                    put_errors += publish_setpoints(&mut core, &mut encoder);
+                    next_step += period;
+                    // After a stall, do not burst to catch up.
+                    if next_step < Instant::now() {
+                        next_step = Instant::now() + period;
+                    }
+                }
+            }
+            Pacing::Lockstep => {
+                while let Some(tick) = core.lockstep_tick_ready() {
+                    put_errors += publish_setpoints(&mut core, &mut encoder);
+                    tick_seq += 1;
+                    let msg = SupervisorTick {
+                        seq: tick_seq,
+                        timestamp_ns: now_ns(start),
+                        tick,
+                    };
+                    let ok = encoder
+                        .encode(&msg)
+                        .ok()
+                        .is_some_and(|bytes| tick_pub.put(bytes.to_vec()).wait().is_ok());
+                    if !ok {
+                        put_errors += 1;
+                    }
+                }
+            }
+        }
+        if core.mode() != last_mode {
+            eprintln!(
+                "supervisor: {} -> {}{}",
+                last_mode.name(),
+                core.mode().name(),
+                if core.causes().is_empty() {
+                    String::new()
+                } else {
+                    format!(
+                        " ({})",
+                        core.causes()
+                            .iter()
+                            .map(ToString::to_string)
+                            .collect::<Vec<_>>()
+                            .join("; ")
+                    )
+                }
+            );
+            last_mode = core.mode();
+        }
+        if last_status.elapsed() >= status_interval {
+            last_status = Instant::now();
+            if status_pub
+                .put(core.status_json().to_string())
+                .wait()
+                .is_err()
+            {
+                put_errors += 1;
+            }
+        }
+    }
+    let status = core.status_json();
+    let _ = status_pub.put(status.to_string()).wait();
+    let _ = token.undeclare().wait();
+    let _ = session.close().wait();
+    if args.summary {
+        let mut line = status;
+        if let Some(map) = line.as_object_mut() {
+            map.insert(
+                "shell".to_owned(),
+                json!({"put_errors": put_errors, "state_decode_errors": decode_errors}),
+            );
+        }
+        println!("{line}");
+    }
+    Ok(())
+}
+
+/// Sends one query to the running supervisor and returns its JSON answer.
+fn ask(args: &ClientArgs, key: &str, payload: Option<Vec<u8>>) -> anyhow::Result<Value> {
+    let session = args
+        .zenoh
+        .open(Role::Member)
+        .context("opening the zenoh session")?;
+    let timeout = Duration::from_millis(args.timeout_ms);
+    // A fresh peer needs a moment to learn the supervisor's queryable through gossip.
+    let give_up = Instant::now() + timeout;
+    let answer = loop {
+        let mut get = session
+            .get(key)
+            .timeout(timeout.min(Duration::from_millis(500)));
+        if let Some(bytes) = &payload {
+            get = get.payload(bytes.clone());
+        }
+        let replies = zenoh_ctx(get.wait(), "sending the query")?;
+        // The first reply is the supervisor's (one supervisor per prefix).
+        let answer = match replies.recv() {
+            Ok(reply) => match reply.result() {
+                Ok(sample) => {
+                    let text = sample
+                        .payload()
+                        .try_to_string()
+                        .map_err(|e| anyhow!("the supervisor's answer is not text: {e}"))?;
+                    Some(
+                        serde_json::from_str::<Value>(&text)
+                            .context("the supervisor's answer is not JSON")?,
+                    )
+                }
+                Err(e) => bail!(
+                    "the supervisor answered with an error: {}",
+                    e.payload().try_to_string().unwrap_or_default()
+                ),
+            },
+            Err(_) => None,
+        };
+        if let Some(answer) = answer {
+            break answer;
+        }
+        if Instant::now() >= give_up {
+            let _ = session.close().wait();
+            bail!(
+                "no supervisor answered on {key} within {} ms: is `supervisor run` running, with the same --prefix and endpoints?",
+                args.timeout_ms
+            );
+        }
+    };
+    let _ = session.close().wait();
+    Ok(answer)
+}
+
+fn operator(args: &ClientArgs, action: OperatorAction) -> anyhow::Result<()> {
+    let keys = args.zenoh.keys()?;
+    let request = OperatorRequest {
+        seq: 1,
+        timestamp_ns: std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)),
+        action,
+    };
+    let bytes = protocol::encode(&request).context("encoding the request")?;
+    let answer = ask(args, &keys.supervisor_operator(), Some(bytes))?;
+    if args.json {
+        println!("{answer}");
+    }
+    if answer["ok"] == json!(true) {
+        if !args.json {
+            println!(
+                "{} (supervisor now {})",
+                answer["result"]["done"].as_str().unwrap_or("done"),
+                answer["result"]["mode"].as_str().unwrap_or("?")
+            );
+        }
+        Ok(())
+    } else {
+        bail!(
+            "{}",
+            answer["error"].as_str().unwrap_or("the supervisor refused")
+        )
+    }
+}
+
+fn exercise(args: &ExerciseArgs) -> anyhow::Result<()> {
+    let axis: Vec<f64> = args
+        .axis
+        .split(',')
+        .map(|v| v.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("--axis {:?}: expected X,Y,Z", args.axis))?;
+    let axis: [f64; 3] = axis
+        .try_into()
+        .map_err(|_| anyhow!("--axis {:?}: expected three numbers X,Y,Z", args.axis))?;
+    let joint = |direction| ExerciseSpec::Joint {
+        direction,
+        stiffness_nm_per_rad: args.stiffness,
+        damping_nms_per_rad: args.damping,
+        reference: JointReference {
+            joint: args.joint,
+            amplitude_rad: args.amplitude,
+            frequency_hz: args.frequency,
+        },
+    };
+    let handle = |direction| ExerciseSpec::Handle {
+        direction,
+        stiffness_n_per_m: args.stiffness,
+        damping_ns_per_m: args.damping,
+        reference: HandleReference {
+            axis,
+            amplitude_m: args.amplitude,
+            frequency_hz: args.frequency,
+        },
+    };
+    let spec = match args.kind {
+        ExerciseKind::Transparent => ExerciseSpec::Transparent,
+        ExerciseKind::JointAssist => joint(Direction::Assist),
+        ExerciseKind::JointResist => joint(Direction::Resist),
+        ExerciseKind::HandleAssist => handle(Direction::Assist),
+        ExerciseKind::HandleResist => handle(Direction::Resist),
+    };
+    operator(&args.client, OperatorAction::SetExercise(spec))
+}
+
+fn status(args: &ClientArgs) -> anyhow::Result<()> {
+    let keys = args.zenoh.keys()?;
+    let answer = ask(args, &keys.supervisor_info(), None)?;
+    if args.json {
+        println!("{answer}");
+    } else {
+        print!("{}", supervisor::view::render(&answer));
+    }
+    Ok(())
+}
+
+fn watch(args: &WatchArgs) -> anyhow::Result<()> {
+    let keys = args.zenoh.keys()?;
+    let session = args
+        .zenoh
+        .open(Role::Member)
+        .context("opening the zenoh session")?;
+    let subscriber = zenoh_ctx(
+        session
+            .declare_subscriber(keys.supervisor_status())
+            .with(FifoChannel::new(16))
+            .wait(),
+        "subscribing to the supervisor status",
+    )?;
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = Arc::clone(&stop);
+        ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed))
+            .context("installing the SIGINT handler")?;
+    }
+    let start = Instant::now();
+    let mut last_seen = Instant::now();
+    let mut warned = false;
+    while !stop.load(Ordering::Relaxed)
+        && args
+            .duration
+            .is_none_or(|d| start.elapsed().as_secs_f64() < d)
+    {
+        match subscriber.recv_timeout(Duration::from_millis(200)) {
+            Ok(Some(sample)) => {
+                last_seen = Instant::now();
+                warned = false;
+                let text = sample.payload().try_to_string().unwrap_or_default();
+                let Ok(status) = serde_json::from_str::<Value>(&text) else {
+                    eprintln!(
+                        "supervisor watch: a status that is not JSON on {}",
+                        sample.key_expr()
+                    );
+                    continue;
+                };
+                if !args.plain {
+                    // Clear the screen and go home: a redrawn table, not a scroll.
+                    print!("\x1b[2J\x1b[H");
+                }
+                println!("{}", supervisor::view::render(&status));
+            }
+            _ => {
+                if !warned && last_seen.elapsed() > Duration::from_secs(2) {
+                    eprintln!(
+                        "supervisor watch: no status on {} for 2 s: is `supervisor run` running, with the same --prefix and endpoints?",
+                        keys.supervisor_status()
+                    );
+                    warned = true;
+                }
+            }
+        }
+    }
+    let _ = session.close().wait();
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match &cli.command {
+        Command::Run(args) => run(args),
+        Command::Gravity(args) => gravity(args),
+        Command::Status(args) => status(args),
+        Command::Watch(args) => watch(args),
+        Command::Estop(args) => operator(args, OperatorAction::EStop),
+        Command::Reset(args) => operator(args, OperatorAction::Reset),
+        Command::ProtectiveStop(args) => operator(args, OperatorAction::ProtectiveStop),
+        Command::Exercise(args) => exercise(args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("supervisor: {err:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,92 @@
+//! The `supervisor` binary's offline commands, run as a user would.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::process::Command;
+
+use arm_model::ArmModel;
+
+fn supervisor(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_supervisor"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+/// `supervisor gravity --json` agrees with an independent computation: minus the
+/// gradient of the model's potential energy, by central differences.
+#[test]
+fn gravity_json_matches_the_energy_gradient() {
+    let out = supervisor(&["gravity", "--q", "J1=0.3,J2=0.4,J3=0.2,J4=0.9", "--json"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let arm = ArmModel::embedded_right_arm().unwrap();
+    let q = [0.3, 0.4, 0.2, 0.9, 0.0];
+    let h = 1e-6;
+    for (i, joint) in ["J1", "J2", "J3", "J4"].iter().enumerate() {
+        let (mut plus, mut minus) = (q, q);
+        plus[i] += h;
+        minus[i] -= h;
+        let want = -(arm.potential_energy_j(&plus) - arm.potential_energy_j(&minus)) / (2.0 * h);
+        let got = json[joint].as_f64().unwrap();
+        assert!((got - want).abs() < 1e-5, "{joint}: {got} vs {want}");
+    }
+    assert_eq!(json.as_object().unwrap().len(), 4);
+}
+
+#[test]
+fn gravity_takes_the_passive_joint_when_given() {
+    let a = supervisor(&[
+        "gravity",
+        "--q",
+        "J1=0.3,J2=0.4,J3=0.2,J4=0.9,J5=0.0",
+        "--json",
+    ]);
+    let b = supervisor(&[
+        "gravity",
+        "--q",
+        "J1=0.3,J2=0.4,J3=0.2,J4=0.9,J5=1.0",
+        "--json",
+    ]);
+    assert!(a.status.success() && b.status.success());
+    let a: serde_json::Value = serde_json::from_slice(&a.stdout).unwrap();
+    let b: serde_json::Value = serde_json::from_slice(&b.stdout).unwrap();
+    // The handle's offset from the pronation axis moves with J5.
+    assert_ne!(a["J4"], b["J4"]);
+}
+
+#[test]
+fn bad_poses_are_refused_by_name() {
+    for (q, needle) in [
+        ("J1=0,J2=0,J3=0", "J4"),
+        ("J1=0,J2=0,J3=0,J4=0,J7=1", "J7"),
+        ("J1=0,J2=x,J3=0,J4=0", "J2=x"),
+        ("J1=0,J2=NaN,J3=0,J4=0", "J2"),
+        ("J1=0,J1=1,J2=0,J3=0,J4=0", "twice"),
+    ] {
+        let out = supervisor(&["gravity", "--q", q, "--json"]);
+        assert!(!out.status.success(), "{q}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(needle), "{q}: {err}");
+    }
+}
+
+#[test]
+fn operator_command_without_a_supervisor_says_so() {
+    // A prefix nobody uses, so a supervisor of another test cannot answer.
+    let out = supervisor(&[
+        "estop",
+        "--timeout-ms",
+        "300",
+        "--prefix",
+        "rehabexos-cli-test-nobody",
+        "-e",
+        "tcp/127.0.0.1:1",
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("no supervisor answered"), "{err}");
+}
