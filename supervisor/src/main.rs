@@ -96,6 +96,10 @@ struct RunArgs {
     /// Stop after this many seconds of wall-clock time.
     #[arg(long, value_name = "S")]
     duration: Option<f64>,
+    /// Lockstep: exit after stepping on the joint states of this plant tick (a run of
+    /// the plant's `--duration` ends at its last tick).
+    #[arg(long, value_name = "TICK")]
+    until_tick: Option<u64>,
     /// Print a JSON summary line on exit.
     #[arg(long)]
     summary: bool,
@@ -416,6 +420,7 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
     let mut put_errors = 0u64;
     let mut decode_errors = 0u64;
     let mut last_mode = core.mode();
+    let mut done = false;
 
     let publish_commands = |core: &mut SupervisorCore, encoder: &mut Encoder, errors: &mut u64| {
         for command in core.take_commands() {
@@ -436,7 +441,7 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
         }
     };
 
-    while !stop.load(Ordering::Relaxed) && deadline.is_none_or(|d| Instant::now() < d) {
+    while !done && !stop.load(Ordering::Relaxed) && deadline.is_none_or(|d| Instant::now() < d) {
         // Liveliness first: a lost agent must stop the others before anything else.
         while let Ok(Some(sample)) = alive.try_recv() {
             let put = sample.kind() == SampleKind::Put;
@@ -555,6 +560,10 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
                         .is_some_and(|bytes| tick_pub.put(bytes.to_vec()).wait().is_ok());
                     if !ok {
                         put_errors += 1;
+                    }
+                    if args.until_tick.is_some_and(|until| tick >= until) {
+                        done = true;
+                        break;
                     }
                 }
             }

@@ -20,7 +20,7 @@ fn bin_dir() -> PathBuf {
     dir
 }
 
-/// Builds `joint-agent` and `sim-plant` once per process (in the profile of the running
+/// Builds `joint-agent`, `sim-plant` and `supervisor` once per process (in the profile of the running
 /// executable) and returns the path of `name`. Cargo makes this a no-op when they are up
 /// to date.
 pub fn try_binary(name: &str) -> Result<PathBuf, String> {
@@ -29,7 +29,16 @@ pub fn try_binary(name: &str) -> Result<PathBuf, String> {
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| String::from("cargo"));
         let profile_release = bin_dir().ends_with("release");
         let mut cmd = Command::new(cargo);
-        cmd.args(["build", "--bins", "-p", "joint-agent", "-p", "sim-plant"]);
+        cmd.args([
+            "build",
+            "--bins",
+            "-p",
+            "joint-agent",
+            "-p",
+            "sim-plant",
+            "-p",
+            "supervisor",
+        ]);
         if profile_release {
             cmd.arg("--release");
         }
