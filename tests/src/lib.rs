@@ -5,7 +5,9 @@
 //! - [`inprocess`]: one scenario run, lockstep by construction, with its trace and metrics.
 //! - [`launch`]: tracking statistics and the live view of `exo-lab launch`.
 //! - [`procs`]: the real binaries, started on free loopback ports for multi-process tests.
+//! - [`system`]: the whole supervised system (plant, agents, supervisor) as processes.
 
 pub mod inprocess;
 pub mod launch;
 pub mod procs;
+pub mod system;

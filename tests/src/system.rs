@@ -1,0 +1,247 @@
+//! The supervised system as real processes, for the multi-process tests: sim-plant, one
+//! joint-agent per joint of the scenario and the supervisor, on a free loopback port with
+//! a prefix of their own (so concurrent tests never hear each other), in lockstep or
+//! real time. Every child is killed when the [`System`] is dropped.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Duration;
+
+use crate::procs::{Proc, binary, free_port};
+
+/// How the processes are paced.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Timing {
+    Lockstep,
+    Realtime,
+}
+
+impl Timing {
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            Timing::Lockstep => "lockstep",
+            Timing::Realtime => "realtime",
+        }
+    }
+}
+
+/// What to start.
+#[derive(Debug, Clone)]
+pub struct SystemSpec {
+    pub scenario: String,
+    pub joints: Vec<String>,
+    pub timing: Timing,
+    /// Simulated (lockstep) or wall-clock (real time) seconds the plant runs.
+    pub duration_s: f64,
+    pub seed: u64,
+    /// The plant's trace, if wanted.
+    pub trace_csv: Option<PathBuf>,
+    /// Plant ticks per supervisor step in lockstep (the agents' `--state-every`).
+    pub state_every: u32,
+}
+
+impl SystemSpec {
+    pub fn new(scenario: &str, timing: Timing, duration_s: f64) -> Self {
+        Self {
+            scenario: scenario.to_owned(),
+            joints: ["J1", "J2", "J3", "J4"].map(String::from).to_vec(),
+            timing,
+            duration_s,
+            seed: 1,
+            trace_csv: None,
+            state_every: 4,
+        }
+    }
+
+    /// Plant ticks of the run at 1 kHz.
+    pub fn ticks(&self) -> u64 {
+        (self.duration_s * 1000.0).round() as u64
+    }
+}
+
+/// The running processes.
+pub struct System {
+    pub hub: String,
+    pub prefix: String,
+    pub plant: Option<Proc>,
+    /// Agents in the order of [`SystemSpec::joints`].
+    pub agents: Vec<(String, Option<Proc>)>,
+    pub supervisor: Option<Proc>,
+}
+
+impl System {
+    /// Starts the supervisor first (the plant waits for it in lockstep), then the agents,
+    /// then the plant.
+    pub fn start(spec: &SystemSpec) -> System {
+        let port = free_port();
+        let hub = format!("tcp/127.0.0.1:{port}");
+        let prefix = format!("rxsys{port}");
+        let timing = spec.timing.as_str();
+        let zenoh = |cmd: &mut Command, listen: bool| {
+            cmd.args([if listen { "-l" } else { "-e" }, &hub, "--prefix", &prefix]);
+        };
+
+        let mut plant = Command::new(binary("sim-plant"));
+        plant
+            .args(["run", "--scenario", &spec.scenario, "--timing", timing])
+            .args(["--seed", &spec.seed.to_string()])
+            .args(["--duration", &spec.duration_s.to_string(), "--summary"])
+            .args([
+                "--lockstep-timeout-ms",
+                "5000",
+                "--wait-for-agents-ms",
+                "30000",
+            ]);
+        if spec.timing == Timing::Lockstep {
+            plant.args(["--supervisor-every", &spec.state_every.to_string()]);
+        }
+        if let Some(csv) = &spec.trace_csv {
+            plant.arg("--trace-csv").arg(csv);
+        }
+        zenoh(&mut plant, true);
+        let plant = Proc::spawn("sim-plant", plant);
+
+        let mut supervisor = Command::new(binary("supervisor"));
+        supervisor
+            .args(["run", "--timing", timing, "--summary"])
+            .args(["--lockstep-timeout-ms", "5000"]);
+        match spec.timing {
+            Timing::Lockstep => {
+                let last = (spec.ticks().saturating_sub(1) / u64::from(spec.state_every))
+                    * u64::from(spec.state_every);
+                supervisor.args(["--until-tick", &last.to_string()]);
+            }
+            Timing::Realtime => {
+                supervisor.args(["--duration", &(spec.duration_s + 2.0).to_string()]);
+            }
+        }
+        zenoh(&mut supervisor, false);
+        let supervisor = Proc::spawn("supervisor", supervisor);
+
+        let agents = spec
+            .joints
+            .iter()
+            .map(|joint| {
+                let mut agent = Command::new(binary("joint-agent"));
+                agent
+                    .args(["run", "--joint", joint, "--timing", timing, "--summary"])
+                    .args(["--state-every", &spec.state_every.to_string()]);
+                match spec.timing {
+                    Timing::Lockstep => {
+                        agent.args(["--max-samples", &spec.ticks().to_string()]);
+                        agent.args(["--lockstep-timeout-ms", "5000"]);
+                    }
+                    Timing::Realtime => {
+                        agent.args(["--duration", &(spec.duration_s + 2.0).to_string()]);
+                    }
+                }
+                zenoh(&mut agent, false);
+                (
+                    joint.clone(),
+                    Some(Proc::spawn(&format!("joint-agent {joint}"), agent)),
+                )
+            })
+            .collect();
+        System {
+            hub,
+            prefix,
+            plant: Some(plant),
+            agents,
+            supervisor: Some(supervisor),
+        }
+    }
+
+    /// Runs `supervisor <args>` against this system (an operator command).
+    pub fn operator(&self, args: &[&str]) -> (bool, String, String) {
+        let out = Command::new(binary("supervisor"))
+            .args(args)
+            .args(["-e", &self.hub, "--prefix", &self.prefix])
+            .output();
+        match out {
+            Ok(o) => (
+                o.status.success(),
+                String::from_utf8_lossy(&o.stdout).into_owned(),
+                String::from_utf8_lossy(&o.stderr).into_owned(),
+            ),
+            Err(e) => (false, String::new(), e.to_string()),
+        }
+    }
+}
+
+/// The last line of a process's stdout as JSON (the `--summary` line).
+pub fn summary_line(stdout: &str) -> Option<serde_json::Value> {
+    stdout
+        .lines()
+        .rev()
+        .find_map(|l| serde_json::from_str(l).ok())
+}
+
+/// Waits for a process and returns its summary, panicking with its stderr if it failed.
+pub fn finish(proc: Proc, timeout: Duration) -> (serde_json::Value, String) {
+    let name = proc.name.clone();
+    let (status, out, err) = proc.wait(timeout);
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "{name} did not exit cleanly ({status:?}): {err}"
+    );
+    let summary = summary_line(&out).unwrap_or_else(|| panic!("{name} printed no summary: {err}"));
+    (summary, err)
+}
+
+/// One row of the plant's trace CSV, the columns the system tests use.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlantRow {
+    pub tick: u64,
+    pub joint: String,
+    pub tau_s_true_nm: f64,
+    pub theta_l_rad: f64,
+    pub tau_m_cmd_nm: f64,
+    pub tau_l_nm: f64,
+    pub tau_g_nm: f64,
+}
+
+/// Reads the plant's trace (see `sim_plant::trace` for the columns).
+pub fn read_trace(path: &Path) -> Result<Vec<PlantRow>, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().ok_or("empty trace")?.split(',').collect();
+    let col = |name: &str| {
+        header
+            .iter()
+            .position(|h| *h == name)
+            .ok_or(format!("trace has no column {name}"))
+    };
+    let (tick, joint, tau_s, theta, tau_m, tau_l, tau_g) = (
+        col("tick")?,
+        col("joint")?,
+        col("tau_s_true_nm")?,
+        col("theta_l_rad")?,
+        col("tau_m_cmd_nm")?,
+        col("tau_l_nm")?,
+        col("tau_g_nm")?,
+    );
+    let num = |f: &[&str], i: usize| -> Result<f64, String> {
+        f.get(i)
+            .ok_or("short row")?
+            .parse::<f64>()
+            .map_err(|e| e.to_string())
+    };
+    lines
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            Ok(PlantRow {
+                tick: f
+                    .get(tick)
+                    .ok_or("short row")?
+                    .parse()
+                    .map_err(|e: std::num::ParseIntError| e.to_string())?,
+                joint: (*f.get(joint).ok_or("short row")?).to_owned(),
+                tau_s_true_nm: num(&f, tau_s)?,
+                theta_l_rad: num(&f, theta)?,
+                tau_m_cmd_nm: num(&f, tau_m)?,
+                tau_l_nm: num(&f, tau_l)?,
+                tau_g_nm: num(&f, tau_g)?,
+            })
+        })
+        .collect()
+}

@@ -1,0 +1,260 @@
+//! The supervised system as real processes: sim-plant with the four-joint arm, four
+//! joint-agents (J1, J2, J4 on AG1; J3 on AG2) and the supervisor, over Zenoh on a free
+//! loopback port, in lockstep (the plant waits for every agent's command and for the
+//! supervisor's tick, so the figures do not depend on how loaded the machine is).
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use rehabexos_tests::system::{PlantRow, System, SystemSpec, Timing, finish, read_trace};
+
+fn temp_csv(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("rehabexos-sup-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join("plant.csv")
+}
+
+fn by_joint(rows: &[PlantRow]) -> BTreeMap<String, Vec<&PlantRow>> {
+    let mut map: BTreeMap<String, Vec<&PlantRow>> = BTreeMap::new();
+    for r in rows {
+        map.entry(r.joint.clone()).or_default().push(r);
+    }
+    map
+}
+
+/// Runs the whole system to the end; returns the trace and the summaries.
+fn run_to_end(
+    spec: &SystemSpec,
+) -> (Vec<PlantRow>, serde_json::Value, serde_json::Value, Vec<serde_json::Value>) {
+    let mut system = System::start(spec);
+    let timeout = Duration::from_secs(240);
+    let (plant, plant_err) = finish(system.plant.take().unwrap(), timeout);
+    let (sup, sup_err) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
+    let agents = system
+        .agents
+        .iter_mut()
+        .map(|(_, p)| finish(p.take().unwrap(), Duration::from_secs(30)).0)
+        .collect();
+    eprintln!("plant: {plant_err}\nsupervisor: {sup_err}");
+    let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
+    (trace, plant, sup, agents)
+}
+
+/// Transparency: the scripted user holds the arm at a pose through a compliant grip and
+/// pushes it slowly about it; with the transparent exercise the exoskeleton carries the
+/// arm's weight (`tau_s^D = tau_g(q)`), so the torque the user exerts on each joint,
+/// the plant's true `tau_l`, stays near zero while gravity torques are tens of Nm.
+#[test]
+fn transparent_arm_is_weightless_under_a_pushing_user() {
+    let mut spec = SystemSpec::new("arm-hold", Timing::Lockstep, 6.0);
+    spec.trace_csv = Some(temp_csv("hold"));
+    let (trace, plant, sup, agents) = run_to_end(&spec);
+    assert_eq!(plant["ticks"], spec.ticks(), "{plant}");
+    assert_eq!(sup["mode"], "running", "{sup}");
+    for agent in &agents {
+        assert_eq!(agent["faults_latched"], serde_json::json!([]), "{agent}");
+    }
+    // After the supervisor's 1 s start-up ramp and the user's ramp-in.
+    let from_tick = 2000;
+    let mut report = Vec::new();
+    for (joint, rows) in by_joint(&trace) {
+        let rows: Vec<_> = rows.into_iter().filter(|r| r.tick >= from_tick).collect();
+        let max_tau_l = rows.iter().map(|r| r.tau_l_nm.abs()).fold(0.0, f64::max);
+        let rms_tau_l =
+            (rows.iter().map(|r| r.tau_l_nm.powi(2)).sum::<f64>() / rows.len() as f64).sqrt();
+        let max_tau_g = rows.iter().map(|r| r.tau_g_nm.abs()).fold(0.0, f64::max);
+        report.push(format!(
+            "{joint}: |tau_l| max {max_tau_l:.3} rms {rms_tau_l:.3} Nm, |tau_g| max {max_tau_g:.2} Nm"
+        ));
+        // Bound: the user's torque in a transparent exoskeleton is the arm's inertia
+        // times the user's accelerations plus the torque loop's error (about 0.5 Nm of
+        // sensor noise); the arm's weight, which it would otherwise carry, is tau_g.
+        assert!(max_tau_l < 3.0, "{joint}: max |tau_l| {max_tau_l}");
+        assert!(rms_tau_l < 1.0, "{joint}: rms tau_l {rms_tau_l}");
+    }
+    eprintln!("{}", report.join("\n"));
+    std::fs::remove_dir_all(spec.trace_csv.unwrap().parent().unwrap()).ok();
+}
+
+/// A range-of-motion wall: the user pushes the elbow (J4) past the wall at 2.15 rad
+/// (`angle_max_rad` 2.25 minus `wall_margin_rad` 0.1); the wall (1000 Nm/rad) stops it
+/// short of the angle limit, near where the user's grip (300 Nm/rad toward 2.4 rad)
+/// and the wall balance.
+#[test]
+fn elbow_stops_at_its_wall() {
+    let mut spec = SystemSpec::new("arm-wall", Timing::Lockstep, 8.0);
+    spec.trace_csv = Some(temp_csv("wall"));
+    let (trace, plant, sup, _) = run_to_end(&spec);
+    assert_eq!(plant["ticks"], spec.ticks(), "{plant}");
+    assert_eq!(sup["mode"], "running", "{sup}");
+    let j4 = &by_joint(&trace)["J4"];
+    let max_angle = j4.iter().map(|r| r.theta_l_rad).fold(f64::MIN, f64::max);
+    let last = j4.last().unwrap();
+    let wall = 2.15;
+    let (k_user, k_wall, target) = (300.0, 1000.0, 2.4);
+    let balance = wall + k_user * (target - wall) / (k_user + k_wall);
+    eprintln!(
+        "J4: max {max_angle:.4} rad, final {:.4} rad, static balance {balance:.4} rad, user torque {:.2} Nm",
+        last.theta_l_rad, last.tau_l_nm
+    );
+    assert!(max_angle < 2.25, "J4 passed its angle limit: {max_angle}");
+    assert!(max_angle > wall, "the user never reached the wall: {max_angle}");
+    assert!(
+        (last.theta_l_rad - balance).abs() < 0.03,
+        "J4 settles at {} rad, the wall and the user balance at {balance}",
+        last.theta_l_rad
+    );
+    // The user is pushing hard against it (without the wall J4 would go to 2.4 rad).
+    assert!(last.tau_l_nm > 40.0, "user torque {}", last.tau_l_nm);
+    std::fs::remove_dir_all(spec.trace_csv.unwrap().parent().unwrap()).ok();
+}
+
+/// Killing one agent: the supervisor sees its liveliness token go and puts the other
+/// three joints into the protective stop; counted in plant ticks, within the configured
+/// detection time (`liveness_timeout_periods` = 10 supervisor periods = 40 ticks).
+#[test]
+fn killing_an_agent_stops_the_other_joints() {
+    let mut spec = SystemSpec::new("arm-hold", Timing::Lockstep, 5.0);
+    spec.trace_csv = Some(temp_csv("kill"));
+    let mut system = System::start(&spec);
+    // Let it run: wait until the supervisor reports more than 1.5 s of plant time.
+    let give_up = Instant::now() + Duration::from_secs(120);
+    loop {
+        let (ok, out, _) = system.operator(&["status", "--json", "--timeout-ms", "1000"]);
+        if ok {
+            let status: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+            if status["time_s"].as_f64().unwrap_or(0.0) > 1.5 {
+                assert_eq!(status["mode"], "running", "{status}");
+                break;
+            }
+        }
+        assert!(Instant::now() < give_up, "the system never got going");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let j3 = system.agents.iter_mut().find(|(j, _)| j == "J3").unwrap();
+    j3.1.as_mut().unwrap().kill();
+
+    let (plant, _) = finish(system.plant.take().unwrap(), Duration::from_secs(240));
+    let (sup, sup_err) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
+    assert_eq!(plant["ticks"], spec.ticks(), "{plant}");
+    assert_eq!(sup["mode"], "protective-stop", "{sup}\n{sup_err}");
+    let detection = &sup["detections"][0];
+    assert_eq!(detection["cause"], "joint-lost", "{sup}");
+    assert_eq!(detection["joint"], "J3", "{sup}");
+    let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
+    let joints = by_joint(&trace);
+    // The last tick J3 answered: its command is held after that, so find the last tick
+    // whose command differs from the one before.
+    let j3_rows = &joints["J3"];
+    let last_answer = j3_rows
+        .windows(2)
+        .filter(|w| w[1].tau_m_cmd_nm != w[0].tau_m_cmd_nm)
+        .map(|w| w[1].tick)
+        .max()
+        .unwrap();
+    let detected = detection["tick"].as_u64().unwrap();
+    eprintln!(
+        "J3 last answered tick {last_answer}, stop sent at tick {detected} ({} ticks), silence {} ms",
+        detected.saturating_sub(last_answer),
+        detection["silence_ms"]
+    );
+    assert!(
+        detected <= last_answer + 40,
+        "detected at tick {detected}, J3's last answer at {last_answer}"
+    );
+    for (name, p) in system.agents.iter_mut().filter(|(j, _)| j != "J3") {
+        let (summary, _) = finish(p.take().unwrap(), Duration::from_secs(30));
+        let counts = &summary["faults"];
+        assert!(
+            counts["ProtectiveStop"].as_u64().unwrap_or(0) >= 1,
+            "{name}: {summary}"
+        );
+        // Gravity held, then the torque off: the agents' own 2 s timer.
+        let rows = &joints[name.as_str()];
+        let off_from = detected + 2000 + 2 * u64::from(spec.state_every) + 10;
+        for r in rows.iter().filter(|r| r.tick > off_from) {
+            assert_eq!(r.tau_m_cmd_nm, 0.0, "{name} tick {}", r.tick);
+        }
+    }
+    std::fs::remove_dir_all(spec.trace_csv.unwrap().parent().unwrap()).ok();
+}
+
+/// The operator's e-stop reaches every joint within one supervisor period (4 ticks, plus
+/// one for the command to overtake the next sample), and a reset brings the supervisor
+/// back to running only once every agent is clear.
+#[test]
+fn estop_switches_every_joint_off_and_reset_needs_the_operator() {
+    let mut spec = SystemSpec::new("arm-hold", Timing::Lockstep, 6.0);
+    spec.trace_csv = Some(temp_csv("estop"));
+    let mut system = System::start(&spec);
+    let give_up = Instant::now() + Duration::from_secs(120);
+    loop {
+        let (ok, out, _) = system.operator(&["status", "--json", "--timeout-ms", "1000"]);
+        if ok {
+            let status: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+            if status["time_s"].as_f64().unwrap_or(0.0) > 1.5 {
+                break;
+            }
+        }
+        assert!(Instant::now() < give_up, "the system never got going");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let (ok, out, err) = system.operator(&["estop"]);
+    assert!(ok, "{out} {err}");
+    assert!(out.contains("e-stop"), "{out}");
+    // Exercises are refused while stopped, with the reason.
+    let (ok, _, err) = system.operator(&["exercise", "transparent"]);
+    assert!(!ok && err.contains("e-stop"), "{err}");
+    std::thread::sleep(Duration::from_millis(300));
+    let (ok, out, err) = system.operator(&["reset"]);
+    assert!(ok, "{out} {err}");
+    let mut running_again = false;
+    let give_up = Instant::now() + Duration::from_secs(60);
+    while Instant::now() < give_up {
+        let (ok, out, _) = system.operator(&["status", "--json", "--timeout-ms", "1000"]);
+        if ok {
+            let status: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+            if status["mode"] == "running" {
+                running_again = true;
+                break;
+            }
+            if status["time_s"].as_f64().unwrap_or(0.0) > spec.duration_s - 0.5 {
+                break;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let (plant, _) = finish(system.plant.take().unwrap(), Duration::from_secs(240));
+    let (sup, _) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
+    assert_eq!(plant["ticks"], spec.ticks(), "{plant}");
+    assert!(running_again, "the reset did not bring the system back: {sup}");
+    let estop = sup["detections"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|d| d["cause"] == "e-stop")
+        .unwrap();
+    let at = estop["tick"].as_u64().unwrap();
+    let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
+    for (joint, rows) in by_joint(&trace) {
+        // From one supervisor period (plus one tick) after the e-stop left, zero torque
+        // until the reset.
+        let first_zero = rows
+            .iter()
+            .find(|r| r.tick > at && r.tau_m_cmd_nm == 0.0)
+            .map(|r| r.tick)
+            .unwrap();
+        eprintln!("{joint}: e-stop sent at tick {at}, torque zero from tick {first_zero}");
+        assert!(
+            first_zero <= at + u64::from(spec.state_every) + 1,
+            "{joint}: zero from tick {first_zero}, e-stop at {at}"
+        );
+    }
+    for (_, p) in system.agents.iter_mut() {
+        let (summary, _) = finish(p.take().unwrap(), Duration::from_secs(30));
+        assert!(summary["faults"]["EStop"].as_u64().unwrap_or(0) >= 1, "{summary}");
+    }
+    std::fs::remove_dir_all(spec.trace_csv.unwrap().parent().unwrap()).ok();
+}
