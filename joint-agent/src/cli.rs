@@ -154,7 +154,9 @@ pub struct RunArgs {
     /// Protective stop: torque off if still in force after this long, s.
     #[arg(long, default_value_t = 2.0, allow_hyphen_values = true)]
     pub protective_torque_off_s: f64,
-    /// Publish the binary JointState every N samples.
+    /// Publish the binary JointState every N samples (real time, counted from the start);
+    /// in lockstep after every sample whose plant tick is a multiple of N, so every agent
+    /// reports the ticks the supervisor waits for.
     #[arg(long, default_value_t = 4)]
     pub state_every: u32,
     /// Rate of the JSON status, Hz.

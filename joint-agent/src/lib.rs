@@ -15,6 +15,8 @@
 //! - [`agent`]: the agent's core: the regulator inside its local safety rules (stale
 //!   sensor and setpoint, range, NaN, e-stop, protective stop, latched faults, reset),
 //!   driven by events with the time passed in.
+//! - [`cadence`]: when the agent publishes its state (every N samples in real time, on
+//!   plant ticks that are multiples of N in lockstep).
 //! - [`timing`]: loop timing statistics (jitter histogram, late and missed samples).
 //! - [`io`]: the joint I/O trait and its Zenoh implementation for sim-plant, the one
 //!   module that does I/O.
@@ -22,6 +24,7 @@
 
 pub mod agent;
 pub mod analysis;
+pub mod cadence;
 pub mod cli;
 pub mod design;
 pub mod io;

@@ -14,6 +14,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, anyhow};
 use clap::{Parser, Subcommand};
+use joint_agent::cadence::StateCadence;
 use joint_agent::cli::{ParamArgs, RunArgs, resolve};
 use joint_agent::io::{IoError, JointIo, ZenohJointIo};
 use joint_agent::report::DesignReport;
@@ -91,7 +92,7 @@ struct ControlLoop {
     encoder: Encoder,
     counters: ShellCounters,
     start: Instant,
-    state_every: u32,
+    state_cadence: StateCadence,
     status_interval: Duration,
     deadline: Option<Instant>,
     max_samples: Option<u64>,
@@ -161,7 +162,6 @@ impl ControlLoop {
     }
 
     fn run(&mut self, receive_timeout: Duration) -> anyhow::Result<()> {
-        let mut samples_since_state = 0u32;
         let mut last_status = Instant::now();
         loop {
             if self.stop.load(Ordering::Relaxed)
@@ -176,10 +176,9 @@ impl ControlLoop {
                     self.drain_supervisor();
                     let now = self.now_ns();
                     if let Ok(command) = self.core.on_sensor(&sample, now) {
+                        // The command first (latency), then the state of this sample.
                         self.send(&command);
-                        samples_since_state += 1;
-                        if samples_since_state >= self.state_every {
-                            samples_since_state = 0;
+                        if self.state_cadence.on_stepped(sample.tick) {
                             self.publish_state();
                         }
                     }
@@ -339,7 +338,7 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
         encoder: Encoder::new(),
         counters: ShellCounters::default(),
         start,
-        state_every: args.state_every,
+        state_cadence: StateCadence::new(params.timing, args.state_every),
         status_interval: Duration::from_secs_f64(1.0 / args.status_hz),
         deadline: args.duration.map(|s| start + Duration::from_secs_f64(s)),
         max_samples: args.max_samples,
