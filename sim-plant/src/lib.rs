@@ -35,8 +35,10 @@
 //! - [`params`]: per-joint physical parameters ([`FlexibleJointParams`], friction, sensor,
 //!   encoder, passive joints, end stops) and [`ParamMismatch`] against the configuration.
 //! - [`script`]: what acts on each link ([`LinkScript`]: free, clamped, prescribed motion,
-//!   torque profiles, a person's compliant grip) and known contact forces.
-//! - [`scenario`]: named scenarios (fig7, fig8, ...) shared by exo-lab and the plant process.
+//!   torque profiles, a person's compliant grip, a push into a wall) and known contact
+//!   forces.
+//! - [`scenario`]: named scenarios (the rig's fig7, fig8, ...; the arm's arm-hold, arm-wall)
+//!   shared by exo-lab and the plant process.
 //! - [`plant`]: the [`Plant`] itself, its RK4 integration under a zero-order hold, and the
 //!   [`PlantSample`] of sensor readings and ground truth each step produces.
 //! - [`rng`]: SplitMix64, xoshiro256** and Box-Muller.
@@ -44,6 +46,9 @@
 //! For the plant process (`sim-plant run`, `src/main.rs`, a thin shell over Zenoh):
 //! - [`gate`]: the [`TickGate`] that collects each tick's motor commands, decides when a
 //!   lockstep tick may step and counts misses, late, duplicate, ahead and foreign commands.
+//! - [`supervisor_gate`]: the [`SupervisorGate`] that, with `--supervisor-every N`, holds
+//!   every N-th lockstep tick until the supervisor acknowledges it (its outer loop inside
+//!   the lockstep), and counts its misses.
 //! - [`messages`]: library samples to the wire's sensor and truth messages.
 //! - [`latency`]: the fixed-bucket [`LatencyHistogram`] of loop latency.
 //! - [`pacing`]: run length and the real-time loop's adaptive [`SpinMargin`].
@@ -62,6 +67,7 @@ pub mod rng;
 pub mod scenario;
 pub mod script;
 pub mod status;
+pub mod supervisor_gate;
 pub mod trace;
 
 pub use error::PlantError;
@@ -76,6 +82,9 @@ pub use plant::{
     JointDrive, JointTruth, Plant, PlantOptions, PlantSample, PlantState, SensorSample,
 };
 pub use scenario::{ControllerSettings, SCENARIO_NAMES, Scenario, ScenarioOptions};
-pub use script::{ContactForce, HumanGrip, Kinematics, LinkScript, Motion, Profile};
+pub use script::{ContactForce, HumanGrip, Kinematics, LinkScript, Motion, Profile, RampGrip};
 pub use status::{PlantInfo, PlantStatus, RunState, RunSummary, StopReason};
+pub use supervisor_gate::{
+    Liveness, SupervisorCounters, SupervisorGate, SupervisorReport, SupervisorVerdict,
+};
 pub use trace::{TRACE_CSV_HEADER, TraceRow, TraceWriter};

@@ -12,11 +12,18 @@
 //! `--lockstep-timeout-ms`, counting a miss); real time steps at each period's deadline on
 //! the monotonic clock with whatever has arrived.
 //!
+//! With `--supervisor-every N` (lockstep only), every tick `n` with `n % N == 0` also
+//! waits for the supervisor's `SupervisorTick { tick: n }` (its setpoints from the joint
+//! states of tick `n` are out), under the same timeout, counting a supervisor miss;
+//! [`sim_plant::SupervisorGate`] decides. The plant then also waits for the supervisor's
+//! liveliness token at start, and stops waiting for its ticks while the token is gone.
+//!
 //! Keys (under `--prefix`, default `rehabexos`):
 //! - publishes `<prefix>/<J>/sensor` (postcard SensorSample, control QoS),
 //!   `<prefix>/plant/truth/<J>` (postcard JointTruth), `<prefix>/plant/status` (JSON);
-//! - subscribes `<prefix>/*/command` (postcard MotorCommand) and the liveliness tokens
-//!   `<prefix>/alive/*`;
+//! - subscribes `<prefix>/*/command` (postcard MotorCommand), the liveliness tokens
+//!   `<prefix>/alive/*` and, with `--supervisor-every`, `<prefix>/supervisor/tick`
+//!   (postcard SupervisorTick);
 //! - answers `<prefix>/plant/info` (JSON) and holds the token `<prefix>/alive/plant`.
 //!
 //! Threads: the main thread runs the loop; zenoh's own threads run the callbacks, which
@@ -34,16 +41,18 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
+use protocol::keys::SUPERVISOR_PROCESS;
 use protocol::qos::{declare_publisher, json_encoding, wire_encoding};
 use protocol::{
-    Encoder, JointId, JointLeaf, Keys, MotorCommand, Pacing, Role, SystemConfig, Traffic,
-    ZenohArgs, publisher_qos,
+    Encoder, JointId, JointLeaf, Keys, MotorCommand, Pacing, Role, SupervisorTick, SystemConfig,
+    Traffic, ZenohArgs, publisher_qos,
 };
 use sim_plant::messages::{Stamp, sensor_message, truth_message};
 use sim_plant::status::{InputCounters, StatusInputs};
 use sim_plant::{
-    LatencyHistogram, PlantInfo, PlantSample, PlantStatus, RunState, RunSummary, Scenario,
-    ScenarioOptions, SpinMargin, StopReason, TickGate, TimingMode, TraceWriter, planned_ticks,
+    LatencyHistogram, Liveness, PlantInfo, PlantSample, PlantStatus, RunState, RunSummary,
+    Scenario, ScenarioOptions, SpinMargin, StopReason, SupervisorGate, TickGate, TimingMode,
+    TraceWriter, planned_ticks,
 };
 use zenoh::Wait;
 use zenoh::pubsub::Publisher;
@@ -97,7 +106,7 @@ enum Timing {
 
 #[derive(Debug, Args)]
 struct RunArgs {
-    /// Scenario (fig7, fig8, rig-clamped, rig-free, rig-pulse).
+    /// Scenario (fig7, fig8, rig-clamped, rig-free, rig-pulse, arm-hold, arm-wall).
     #[arg(long)]
     scenario: String,
     /// System configuration (TOML); default: the embedded config/rehabexos.toml.
@@ -124,13 +133,24 @@ struct RunArgs {
         default_value_t = 1000
     )]
     lockstep_timeout_ms: u64,
-    /// How long to wait for every joint's agent liveliness token before tick 0.
+    /// How long to wait for every joint's agent liveliness token (and, with
+    /// --supervisor-every, the supervisor's) before tick 0.
     #[arg(
         long = "wait-for-agents-ms",
         value_name = "MS",
         default_value_t = 10_000
     )]
     wait_for_agents_ms: u64,
+    /// Lockstep: put the supervisor's outer loop in the gate. The plant steps past a tick
+    /// n with n % N == 0 only after the supervisor's SupervisorTick { tick: n } on
+    /// <prefix>/supervisor/tick (or at --lockstep-timeout-ms, counting a supervisor
+    /// miss), so it never runs ahead of the supervisor; use the agents' --state-every.
+    /// The plant waits for the token <prefix>/alive/supervisor at start (the supervisor
+    /// declares it once it subscribes to the states) and stops waiting for the ticks
+    /// while that token is gone. 0: no supervisor in the gate. Real time: accepted and
+    /// ignored.
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    supervisor_every: u64,
     /// Publish ground truth every N ticks (0: never).
     #[arg(long, value_name = "N", default_value_t = 1)]
     truth_every: u64,
@@ -183,26 +203,41 @@ impl Clock {
     }
 }
 
-/// A command as the receive callback hands it to the loop.
+/// What the receive callbacks hand to the loop, through one channel so that one wait
+/// covers both.
 #[derive(Debug)]
-struct Incoming {
-    received_ns: u64,
-    /// The joint named by the key it arrived on.
-    key_joint: Option<JointId>,
-    command: Result<MotorCommand, protocol::WireError>,
+enum Incoming {
+    Command {
+        received_ns: u64,
+        /// The joint named by the key it arrived on.
+        key_joint: Option<JointId>,
+        command: Result<MotorCommand, protocol::WireError>,
+    },
+    SupervisorTick(Result<SupervisorTick, protocol::WireError>),
 }
 
-/// Which agents hold a liveliness token, updated by zenoh's liveliness callback.
+/// Which agents (and whether the supervisor) hold a liveliness token, updated by zenoh's
+/// liveliness callback.
 #[derive(Debug)]
 struct AliveSet {
     by_joint: Vec<AtomicBool>,
+    supervisor: AtomicBool,
 }
 
 impl AliveSet {
     fn new() -> Self {
         Self {
             by_joint: (0..JointId::MAX).map(|_| AtomicBool::new(false)).collect(),
+            supervisor: AtomicBool::new(false),
         }
+    }
+
+    fn set_supervisor(&self, alive: bool) {
+        self.supervisor.store(alive, Ordering::Relaxed);
+    }
+
+    fn is_supervisor_alive(&self) -> bool {
+        self.supervisor.load(Ordering::Relaxed)
     }
 
     fn set(&self, joint: JointId, alive: bool) {
@@ -329,6 +364,9 @@ struct Runner<'a> {
     actuated: Vec<usize>,
     ticks_planned: u64,
     gate: TickGate,
+    supervisor: SupervisorGate,
+    warned_supervisor_miss: bool,
+    warned_malformed_tick: bool,
     latency: LatencyHistogram,
     lateness: LatencyHistogram,
     overruns: u64,
@@ -355,6 +393,7 @@ struct Runner<'a> {
     // Held so that zenoh keeps them declared for the whole run.
     _token: zenoh::liveliness::LivelinessToken,
     _command_subscriber: zenoh::pubsub::Subscriber<()>,
+    _tick_subscriber: Option<zenoh::pubsub::Subscriber<()>>,
     _alive_subscriber: zenoh::pubsub::Subscriber<()>,
     _info_queryable: zenoh::query::Queryable<()>,
 }
@@ -418,6 +457,33 @@ impl<'a> Runner<'a> {
         let (tx, commands) = mpsc::sync_channel(COMMAND_QUEUE_LEN);
         let queue_overflow = Arc::new(AtomicU64::new(0));
         let command_key = keys.every_joint(JointLeaf::Command);
+        // The supervisor joins the gate in lockstep only; real time never waits.
+        let supervisor_every = match mode {
+            TimingMode::Lockstep => args.supervisor_every,
+            TimingMode::RealTime => 0,
+        };
+        if mode == TimingMode::RealTime && args.supervisor_every > 0 {
+            eprintln!("sim-plant: --supervisor-every is ignored in real time");
+        }
+        let tick_subscriber = if supervisor_every > 0 {
+            let tick_key = keys.supervisor_tick();
+            let tx = tx.clone();
+            let overflow = Arc::clone(&queue_overflow);
+            Some(
+                session
+                    .declare_subscriber(tick_key.clone())
+                    .callback(move |sample: Sample| {
+                        let ack = protocol::decode::<SupervisorTick>(&sample.payload().to_bytes());
+                        if tx.try_send(Incoming::SupervisorTick(ack)).is_err() {
+                            overflow.fetch_add(1, Ordering::Relaxed);
+                        }
+                    })
+                    .wait()
+                    .map_err(zenoh_err(format!("subscribing {tick_key}")))?,
+            )
+        } else {
+            None
+        };
         let command_subscriber = session
             .declare_subscriber(command_key.clone())
             .callback(command_callback(
@@ -440,8 +506,12 @@ impl<'a> Runner<'a> {
                 // Tokens declared before this subscriber are reported too.
                 .history(true)
                 .callback(move |sample: Sample| {
-                    if let Some(joint) = keys.joint_of(sample.key_expr().as_str()) {
-                        alive.set(joint, sample.kind() == SampleKind::Put);
+                    let key = sample.key_expr().as_str();
+                    let present = sample.kind() == SampleKind::Put;
+                    if let Some(joint) = keys.joint_of(key) {
+                        alive.set(joint, present);
+                    } else if keys.parse_alive(key) == Some(SUPERVISOR_PROCESS) {
+                        alive.set_supervisor(present);
                     }
                 })
                 .wait()
@@ -491,6 +561,9 @@ impl<'a> Runner<'a> {
             keys,
             clock,
             gate: TickGate::new(mode, &joints),
+            supervisor: SupervisorGate::new(supervisor_every),
+            warned_supervisor_miss: false,
+            warned_malformed_tick: false,
             before: scenario.plant.sample().clone(),
             scenario,
             joints,
@@ -519,6 +592,7 @@ impl<'a> Runner<'a> {
             refresh_every,
             _token: token,
             _command_subscriber: command_subscriber,
+            _tick_subscriber: tick_subscriber,
             _alive_subscriber: alive_subscriber,
             _info_queryable: info_queryable,
         };
@@ -536,8 +610,16 @@ impl<'a> Runner<'a> {
             return Ok(StopReason::Signal);
         }
         self.state = RunState::Running;
+        let supervised = if self.supervisor.is_enabled() {
+            format!(
+                ", waiting for the supervisor every {} ticks",
+                self.supervisor.every_ticks()
+            )
+        } else {
+            String::new()
+        };
         eprintln!(
-            "sim-plant: {} in {} mode: {} ticks of {} s for {}",
+            "sim-plant: {} in {} mode: {} ticks of {} s for {}{supervised}",
             self.scenario.name,
             self.gate.mode().as_str(),
             self.ticks_planned,
@@ -577,7 +659,9 @@ impl<'a> Runner<'a> {
                     no_subscriber.push(joint);
                 }
             }
-            if no_token.is_empty() && no_subscriber.is_empty() {
+            self.poll_supervisor_liveness();
+            let no_supervisor = self.supervisor.is_enabled() && !self.supervisor.is_alive();
+            if no_token.is_empty() && no_subscriber.is_empty() && !no_supervisor {
                 return Ok(true);
             }
             if self.stopping() {
@@ -606,9 +690,21 @@ impl<'a> Runner<'a> {
                         keys.join(", ")
                     ));
                 }
+                if no_supervisor {
+                    problems.push(format!(
+                        "no supervisor (liveliness token {} not seen; start the supervisor \
+                         against this plant's endpoint, or run without --supervisor-every)",
+                        self.keys.alive_supervisor()
+                    ));
+                }
                 bail!(
-                    "after waiting {} ms for the agents: {}",
+                    "after waiting {} ms for the agents{}: {}",
                     self.args.wait_for_agents_ms,
+                    if self.supervisor.is_enabled() {
+                        " and the supervisor"
+                    } else {
+                        ""
+                    },
                     problems.join("; ")
                 );
             }
@@ -632,18 +728,31 @@ impl<'a> Runner<'a> {
             }
             self.publish_samples(Instant::now())?;
             self.gate.open(tick);
+            self.supervisor.open(tick);
             let deadline = Instant::now() + timeout;
-            while !self.gate.is_complete() {
+            loop {
                 if self.stopping() {
                     return Ok(false);
                 }
-                // An agent whose token is gone will not answer: do not wait the timeout
-                // for it every tick (its misses are still counted).
-                if self.gate.missing().all(|j| !self.alive.is_alive(j)) {
+                // An agent (or a supervisor) whose token is gone will not answer: do not
+                // wait the timeout for it every tick (its misses are still counted).
+                self.poll_supervisor_liveness();
+                let commands_in =
+                    self.gate.is_complete() || self.gate.missing().all(|j| !self.alive.is_alive(j));
+                if commands_in && !self.supervisor.is_waiting() {
                     break;
                 }
                 let now = Instant::now();
                 if now >= deadline {
+                    if self.supervisor.is_waiting() && !self.warned_supervisor_miss {
+                        self.warned_supervisor_miss = true;
+                        eprintln!(
+                            "sim-plant: warning: no SupervisorTick for tick {tick} within \
+                             {} ms: stepped without it (a supervisor miss; further ones are \
+                             counted silently)",
+                            self.args.lockstep_timeout_ms
+                        );
+                    }
                     break;
                 }
                 match self.commands.recv_timeout(WAIT_SLICE.min(deadline - now)) {
@@ -743,8 +852,63 @@ impl<'a> Runner<'a> {
         }
     }
 
+    /// Brings the supervisor gate's view of the supervisor's token up to date, and says
+    /// so once when it is first lost (and when it returns).
+    fn poll_supervisor_liveness(&mut self) {
+        if !self.supervisor.is_enabled() {
+            return;
+        }
+        let tick = self.scenario.plant.sample().step_index;
+        match self.supervisor.set_alive(self.alive.is_supervisor_alive()) {
+            Some(Liveness::Lost { first: true })
+                if !self.supervisor.awaits_more_before(self.ticks_planned) =>
+            {
+                // A supervisor run to the plant's last gated tick (`--until-tick`) leaves.
+                eprintln!(
+                    "sim-plant: the supervisor's liveliness token is gone at tick {tick}, \
+                     after the run's last tick it gates"
+                );
+            }
+            Some(Liveness::Lost { first: true }) => eprintln!(
+                "sim-plant: warning: the supervisor's liveliness token {} is gone at tick \
+                 {tick}: no longer waiting for its ticks while it is (they count as \
+                 supervisor misses)",
+                self.keys.alive_supervisor()
+            ),
+            Some(Liveness::Returned) => eprintln!(
+                "sim-plant: the supervisor's liveliness token is back at tick {tick}: \
+                 waiting for its ticks again"
+            ),
+            Some(Liveness::Appeared | Liveness::Lost { first: false }) | None => {}
+        }
+    }
+
     fn handle(&mut self, incoming: Incoming) {
-        let command = match incoming.command {
+        let (received_ns, key_joint, command) = match incoming {
+            Incoming::Command {
+                received_ns,
+                key_joint,
+                command,
+            } => (received_ns, key_joint, command),
+            Incoming::SupervisorTick(Ok(ack)) => {
+                // Late, duplicate and ahead answers are counted by the gate.
+                self.supervisor.offer(&ack);
+                return;
+            }
+            Incoming::SupervisorTick(Err(error)) => {
+                self.supervisor.count_malformed();
+                if !self.warned_malformed_tick {
+                    self.warned_malformed_tick = true;
+                    eprintln!(
+                        "sim-plant: warning: undecodable SupervisorTick on {} (counted; \
+                         further ones silently): {error}",
+                        self.keys.supervisor_tick()
+                    );
+                }
+                return;
+            }
+        };
+        let command = match command {
             Ok(command) => command,
             Err(error) => {
                 self.input.undecodable += 1;
@@ -757,15 +921,15 @@ impl<'a> Runner<'a> {
                 return;
             }
         };
-        if incoming.key_joint != Some(command.joint) {
+        if key_joint != Some(command.joint) {
             self.input.key_mismatch += 1;
             return;
         }
         let verdict = self.gate.offer(&command);
         // Only our own samples' timestamps are on our clock.
-        if verdict.answers_our_sample() && command.sensor_timestamp_ns <= incoming.received_ns {
+        if verdict.answers_our_sample() && command.sensor_timestamp_ns <= received_ns {
             self.latency
-                .record_ns(incoming.received_ns - command.sensor_timestamp_ns);
+                .record_ns(received_ns - command.sensor_timestamp_ns);
         }
     }
 
@@ -830,6 +994,7 @@ impl<'a> Runner<'a> {
             // clone_from reuses the buffers: no allocation per tick.
             self.before.clone_from(self.scenario.plant.sample());
         }
+        self.supervisor.close();
         let held = self.gate.close();
         let after = self
             .scenario
@@ -866,6 +1031,7 @@ impl<'a> Runner<'a> {
             latency: &self.latency,
             lateness: Some(&self.lateness),
             overruns: self.overruns,
+            supervisor: self.supervisor.report(),
         })
     }
 
@@ -945,7 +1111,7 @@ fn command_callback(
         let received_ns = clock.now_ns();
         let key_joint = keys.joint_of(sample.key_expr().as_str());
         let command = protocol::decode::<MotorCommand>(&sample.payload().to_bytes());
-        let incoming = Incoming {
+        let incoming = Incoming::Command {
             received_ns,
             key_joint,
             command,

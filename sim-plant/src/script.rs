@@ -2,7 +2,7 @@
 //! time `t` with the link's current state.
 //!
 //! A script either applies a torque `tau_l` to the link ([`LinkScript::Free`],
-//! [`LinkScript::Torque`], [`LinkScript::Grip`]) or imposes the link's motion
+//! [`LinkScript::Torque`], [`LinkScript::Grip`], [`LinkScript::RampGrip`]) or imposes the link's motion
 //! ([`LinkScript::Clamped`], [`LinkScript::Prescribed`]); then the plant computes the
 //! `tau_l` the environment must supply from the link equation, so the motor side still
 //! sees the spring.
@@ -228,9 +228,13 @@ impl HumanGrip {
 
     /// The torque the hand applies to a link at `theta_l_rad`, `omega_l_rad_per_s`.
     pub fn torque_nm(&self, time_s: f64, theta_l_rad: f64, omega_l_rad_per_s: f64) -> f64 {
-        let r = self.reference_at(time_s);
-        self.stiffness_nm_per_rad * (r.theta_rad - theta_l_rad)
-            + self.damping_nms_per_rad * (r.omega_rad_per_s - omega_l_rad_per_s)
+        grip_torque_nm(
+            self.stiffness_nm_per_rad,
+            self.damping_nms_per_rad,
+            &self.reference_at(time_s),
+            theta_l_rad,
+            omega_l_rad_per_s,
+        )
     }
 
     pub fn validate(&self) -> Result<(), ValueError> {
@@ -242,6 +246,71 @@ impl HumanGrip {
         validate::non_negative("grip.damping_nms_per_rad", self.damping_nms_per_rad)?;
         Ok(())
     }
+}
+
+/// A person pushing the link from one angle to another through the same compliant grip
+/// as [`HumanGrip`], then holding it there: the reference rests at `from_rad` until
+/// `start_s`, moves to `to_rad` along a smoothstep over `ramp_s` (starting and ending at
+/// rest), and stays at `to_rad`. Used to push a joint into its range-of-motion wall.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RampGrip {
+    pub from_rad: f64,
+    pub to_rad: f64,
+    pub start_s: f64,
+    pub ramp_s: f64,
+    pub stiffness_nm_per_rad: f64,
+    pub damping_nms_per_rad: f64,
+}
+
+impl RampGrip {
+    /// The hand's reference angle, velocity and acceleration.
+    pub fn reference_at(&self, time_s: f64) -> Kinematics {
+        let span_rad = self.to_rad - self.from_rad;
+        let (e, de, dde) = if time_s < self.start_s {
+            (0.0, 0.0, 0.0)
+        } else {
+            smoothstep(time_s - self.start_s, self.ramp_s)
+        };
+        Kinematics {
+            theta_rad: self.from_rad + span_rad * e,
+            omega_rad_per_s: span_rad * de,
+            alpha_rad_per_s2: span_rad * dde,
+        }
+    }
+
+    /// The torque the hand applies to a link at `theta_l_rad`, `omega_l_rad_per_s`.
+    pub fn torque_nm(&self, time_s: f64, theta_l_rad: f64, omega_l_rad_per_s: f64) -> f64 {
+        grip_torque_nm(
+            self.stiffness_nm_per_rad,
+            self.damping_nms_per_rad,
+            &self.reference_at(time_s),
+            theta_l_rad,
+            omega_l_rad_per_s,
+        )
+    }
+
+    pub fn validate(&self) -> Result<(), ValueError> {
+        validate::finite("ramp_grip.from_rad", self.from_rad)?;
+        validate::finite("ramp_grip.to_rad", self.to_rad)?;
+        validate::finite("ramp_grip.start_s", self.start_s)?;
+        validate::non_negative("ramp_grip.ramp_s", self.ramp_s)?;
+        validate::non_negative("ramp_grip.stiffness_nm_per_rad", self.stiffness_nm_per_rad)?;
+        validate::non_negative("ramp_grip.damping_nms_per_rad", self.damping_nms_per_rad)?;
+        Ok(())
+    }
+}
+
+/// A compliant grip's torque towards its reference: `k (ref - thl) + c (ref' - thl')`.
+fn grip_torque_nm(
+    stiffness_nm_per_rad: f64,
+    damping_nms_per_rad: f64,
+    reference: &Kinematics,
+    theta_l_rad: f64,
+    omega_l_rad_per_s: f64,
+) -> f64 {
+    stiffness_nm_per_rad * (reference.theta_rad - theta_l_rad)
+        + damping_nms_per_rad * (reference.omega_rad_per_s - omega_l_rad_per_s)
 }
 
 /// `3s^2 - 2s^3` of `s = t / ramp` clamped to [0, 1], with its first two time derivatives.
@@ -276,6 +345,8 @@ pub enum LinkScript {
     Torque(Profile),
     /// A person moving the link through a compliant grip.
     Grip(HumanGrip),
+    /// A person pushing the link from one angle to another through a compliant grip.
+    RampGrip(RampGrip),
 }
 
 /// What a script asks of the plant at one instant.
@@ -304,6 +375,9 @@ impl LinkScript {
             LinkScript::Grip(grip) => {
                 LinkAction::Torque(grip.torque_nm(time_s, theta_l_rad, omega_l_rad_per_s))
             }
+            LinkScript::RampGrip(grip) => {
+                LinkAction::Torque(grip.torque_nm(time_s, theta_l_rad, omega_l_rad_per_s))
+            }
         }
     }
 
@@ -324,6 +398,7 @@ impl LinkScript {
             LinkScript::Prescribed(motion) => motion.validate(),
             LinkScript::Torque(profile) => profile.validate(),
             LinkScript::Grip(grip) => grip.validate(),
+            LinkScript::RampGrip(grip) => grip.validate(),
         }
     }
 }
@@ -406,5 +481,55 @@ mod tests {
         approx::assert_relative_eq!(peak, 60f64.to_radians(), max_relative = 1e-4);
         // The user pulls towards the reference and brakes relative motion.
         assert!(g.torque_nm(3.0, g.reference_at(3.0).theta_rad - 0.1, 0.0) > 0.0);
+    }
+
+    #[test]
+    fn ramp_grip_rests_moves_smoothly_and_holds_the_target() {
+        let g = RampGrip {
+            from_rad: 0.9,
+            to_rad: 2.4,
+            start_s: 1.0,
+            ramp_s: 4.0,
+            stiffness_nm_per_rad: 300.0,
+            damping_nms_per_rad: 10.0,
+        };
+        // At rest at the start angle before and at start_s, at the target from the end on.
+        for t in [0.0, 0.5, 1.0] {
+            let k = g.reference_at(t);
+            assert_eq!((k.theta_rad, k.omega_rad_per_s), (0.9, 0.0), "t = {t}");
+        }
+        for t in [5.0, 6.0, 100.0] {
+            let k = g.reference_at(t);
+            assert_eq!((k.theta_rad, k.omega_rad_per_s), (2.4, 0.0), "t = {t}");
+        }
+        approx::assert_relative_eq!(g.reference_at(3.0).theta_rad, 1.65, epsilon = 1e-12);
+        // Velocity and acceleration are the derivatives, and the reference is monotonic
+        // with the smoothstep's peak speed 1.5 (to - from) / ramp in the middle.
+        let h = 1e-6;
+        for t in [1.3, 2.0, 3.0, 4.4] {
+            let k = g.reference_at(t);
+            let num_w =
+                (g.reference_at(t + h).theta_rad - g.reference_at(t - h).theta_rad) / (2.0 * h);
+            let num_a = (g.reference_at(t + h).omega_rad_per_s
+                - g.reference_at(t - h).omega_rad_per_s)
+                / (2.0 * h);
+            approx::assert_relative_eq!(k.omega_rad_per_s, num_w, epsilon = 1e-6);
+            approx::assert_relative_eq!(k.alpha_rad_per_s2, num_a, epsilon = 1e-4);
+            assert!(k.omega_rad_per_s > 0.0);
+        }
+        approx::assert_relative_eq!(
+            g.reference_at(3.0).omega_rad_per_s,
+            1.5 * 1.5 / 4.0,
+            epsilon = 1e-12
+        );
+        // It pushes the link towards the target: on the link at the target, no torque.
+        assert!(g.torque_nm(3.0, 1.0, 0.0) > 0.0);
+        assert_eq!(g.torque_nm(6.0, 2.4, 0.0), 0.0);
+        assert!(g.torque_nm(6.0, 2.3, 0.0) > 0.0);
+        let script = LinkScript::RampGrip(g);
+        assert!(script.validate().is_ok());
+        assert_eq!(script.imposed_at(2.0), None);
+        let bad = LinkScript::RampGrip(RampGrip { ramp_s: -1.0, ..g });
+        assert!(bad.validate().is_err());
     }
 }

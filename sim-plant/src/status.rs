@@ -11,6 +11,7 @@ use crate::gate::{JointCounters, TickGate, TimingMode};
 use crate::latency::{LatencyHistogram, LatencySummary};
 use crate::plant::PlantSample;
 use crate::scenario::ControllerSettings;
+use crate::supervisor_gate::SupervisorReport;
 
 /// Where the run is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -87,6 +88,8 @@ pub struct PlantStatus {
     pub tick_lateness_us: Option<LatencySummary>,
     /// Real time only: steps that started more than one period late.
     pub overruns: u64,
+    /// Lockstep with `--supervisor-every N > 0` only: the supervisor's acknowledgements.
+    pub supervisor: Option<SupervisorReport>,
 }
 
 /// What [`PlantStatus::build`] reads.
@@ -105,6 +108,8 @@ pub struct StatusInputs<'a> {
     pub latency: &'a LatencyHistogram,
     pub lateness: Option<&'a LatencyHistogram>,
     pub overruns: u64,
+    /// The supervisor gate's report, if the gate is on.
+    pub supervisor: Option<SupervisorReport>,
 }
 
 impl PlantStatus {
@@ -147,6 +152,7 @@ impl PlantStatus {
                 TimingMode::Lockstep => None,
             },
             overruns: inputs.overruns,
+            supervisor: inputs.supervisor,
         }
     }
 }
@@ -188,6 +194,7 @@ pub struct RunSummary {
     pub loop_latency_us: LatencySummary,
     pub tick_lateness_us: Option<LatencySummary>,
     pub overruns: u64,
+    pub supervisor: Option<SupervisorReport>,
     /// Rows written to `--trace-csv` (header not counted).
     pub trace_rows: Option<u64>,
 }
@@ -216,6 +223,7 @@ impl RunSummary {
             loop_latency_us: status.loop_latency_us,
             tick_lateness_us: status.tick_lateness_us,
             overruns: status.overruns,
+            supervisor: status.supervisor,
             trace_rows,
         }
     }
@@ -262,6 +270,7 @@ mod tests {
             latency: &latency,
             lateness: None,
             overruns: 0,
+            supervisor: None,
         });
         let json: serde_json::Value = serde_json::to_value(&status).unwrap();
         assert_eq!(json["state"], "running");
@@ -275,6 +284,7 @@ mod tests {
         assert_eq!(json["joints"][0]["rejected"], 0);
         assert_eq!(json["loop_latency_us"]["p50_us"], 250.0);
         assert!(json["tick_lateness_us"].is_null());
+        assert!(json["supervisor"].is_null(), "no supervisor in the gate");
 
         let summary = RunSummary::from_status(status, 1, StopReason::MaxTicks, Some(1));
         let json: serde_json::Value = serde_json::to_value(&summary).unwrap();
@@ -282,5 +292,33 @@ mod tests {
         assert_eq!(json["ticks"], 1);
         assert_eq!(json["trace_rows"], 1);
         assert_eq!(json["undecodable"], 0);
+
+        // With the supervisor in the gate, its counts are in both.
+        let mut supervisor = crate::SupervisorGate::new(4);
+        supervisor.set_alive(true);
+        supervisor.open(0);
+        supervisor.close();
+        let status = PlantStatus::build(&StatusInputs {
+            state: RunState::Running,
+            scenario: s.name,
+            period_s: 1e-3,
+            ticks_planned: 10,
+            wall_s: 0.5,
+            gate: &gate,
+            sample: s.plant.sample(),
+            actuated: s.plant.actuated_joints(),
+            input: InputCounters::default(),
+            latency: &latency,
+            lateness: None,
+            overruns: 0,
+            supervisor: supervisor.report(),
+        });
+        let json: serde_json::Value = serde_json::to_value(&status).unwrap();
+        assert_eq!(json["supervisor"]["every_ticks"], 4);
+        assert_eq!(json["supervisor"]["misses"], 1);
+        let summary = RunSummary::from_status(status, 1, StopReason::MaxTicks, None);
+        let json: serde_json::Value = serde_json::to_value(&summary).unwrap();
+        assert_eq!(json["supervisor"]["misses"], 1);
+        assert!(json["supervisor"]["lost_at_tick"].is_null());
     }
 }

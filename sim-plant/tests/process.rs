@@ -15,7 +15,8 @@ use std::time::{Duration, Instant};
 
 use protocol::qos::{declare_publisher, wire_encoding};
 use protocol::{
-    JointId, Keys, MotorCommand, Pacing, Role, SensorSample, Traffic, ZenohArgs, publisher_qos,
+    JointId, Keys, MotorCommand, Pacing, Role, SensorSample, SupervisorTick, Traffic, ZenohArgs,
+    publisher_qos,
 };
 use zenoh::Wait;
 
@@ -311,6 +312,216 @@ fn without_an_agent_the_plant_names_the_missing_joint_and_exits() {
     assert!(!ok, "must fail without an agent; stdout: {stdout}");
     assert!(stderr.contains("J1"), "{stderr}");
     assert!(stderr.contains(&format!("{prefix}/alive/J1")), "{stderr}");
+}
+
+/// The fake supervisor: for every J1 sample of a tick `n` with `n % every == 0`, waits
+/// `delay` (on its own thread, as a supervisor computing would) and acknowledges it with
+/// a `SupervisorTick`; before the first acknowledgement it sends one malformed payload.
+/// With `lose_token_at = Some(m)` it undeclares its liveliness token on tick `m`'s sample
+/// instead of acknowledging it, and acknowledges nothing from then on.
+struct FakeSupervisor {
+    subscriber: zenoh::pubsub::Subscriber<()>,
+    worker: std::thread::JoinHandle<()>,
+    acked: Arc<AtomicU64>,
+}
+
+fn fake_supervisor(
+    session: &zenoh::Session,
+    keys: &Keys,
+    every: u64,
+    delay: Duration,
+    lose_token_at: Option<u64>,
+) -> FakeSupervisor {
+    let j1: JointId = "J1".parse().unwrap();
+    let publisher = session
+        .declare_publisher(keys.supervisor_tick())
+        .wait()
+        .unwrap();
+    let (tx, rx) = std::sync::mpsc::channel::<u64>();
+    let subscriber = session
+        .declare_subscriber(keys.sensor(j1))
+        .callback(move |sample| {
+            let sensor: SensorSample = protocol::decode(&sample.payload().to_bytes()).unwrap();
+            if sensor.tick.is_multiple_of(every) {
+                // The receiver ends with the test; nothing to do then.
+                let _ = tx.send(sensor.tick);
+            }
+        })
+        .wait()
+        .unwrap();
+    // Declared once subscribed, as the plant expects of a supervisor.
+    let token = session
+        .liveliness()
+        .declare_token(keys.alive_supervisor())
+        .wait()
+        .unwrap();
+    let acked = Arc::new(AtomicU64::new(0));
+    let count = Arc::clone(&acked);
+    let worker = std::thread::Builder::new()
+        .name(String::from("fake-supervisor"))
+        .spawn(move || {
+            let mut token = Some(token);
+            let mut seq = 0;
+            publisher.put(vec![0xffu8, 0x00, 0x13]).wait().unwrap();
+            // Ends when the subscriber (and with it the sender) is dropped.
+            while let Ok(tick) = rx.recv() {
+                if lose_token_at.is_some_and(|m| tick >= m) {
+                    if let Some(token) = token.take() {
+                        token.undeclare().wait().unwrap();
+                    }
+                    continue;
+                }
+                std::thread::sleep(delay);
+                seq += 1;
+                let ack = SupervisorTick {
+                    seq,
+                    timestamp_ns: 0,
+                    tick,
+                };
+                publisher
+                    .put(protocol::encode(&ack).unwrap())
+                    .wait()
+                    .unwrap();
+                count.fetch_add(1, Ordering::Relaxed);
+            }
+        })
+        .unwrap();
+    FakeSupervisor {
+        subscriber,
+        worker,
+        acked,
+    }
+}
+
+impl FakeSupervisor {
+    fn stop(self) -> u64 {
+        self.subscriber.undeclare().wait().unwrap();
+        self.worker.join().unwrap();
+        self.acked.load(Ordering::Relaxed)
+    }
+}
+
+#[test]
+fn lockstep_waits_for_the_supervisor_on_every_nth_tick() {
+    let port = free_port();
+    let prefix = unique("supervised");
+    let keys = Keys::new(&prefix).unwrap();
+    let child = spawn_plant(
+        port,
+        &prefix,
+        &[
+            "--max-ticks",
+            "200",
+            "--supervisor-every",
+            "4",
+            "--status-hz",
+            "0",
+        ],
+    );
+    let session = member_session(port, &prefix);
+    // The agent answers at once; the supervisor 5 ms later. A plant that did not wait
+    // for it would step on and count its answers late and its ticks missed.
+    let supervisor = fake_supervisor(&session, &keys, 4, Duration::from_millis(5), None);
+    let _agent = fake_agent(&session, &keys, u64::MAX, false);
+    let (ok, stdout, stderr) = wait_child(child);
+    assert!(ok, "sim-plant failed: {stderr}");
+    let summary = summary_of(&stdout);
+    assert_eq!(summary["ticks"], 200, "{summary}");
+    assert_eq!(summary["joints"][0]["misses"], 0, "{summary}");
+    let s = &summary["supervisor"];
+    assert_eq!(s["every_ticks"], 4, "{summary}");
+    assert_eq!(s["gated_ticks"], 50, "{summary}");
+    assert_eq!(s["acknowledged"], 50, "{summary}");
+    assert_eq!(s["misses"], 0, "{summary}");
+    assert_eq!(s["late"], 0, "{summary}");
+    assert_eq!(s["malformed"], 1, "{summary}");
+    assert!(s["lost_at_tick"].is_null(), "{summary}");
+    assert!(stderr.contains("undecodable SupervisorTick"), "{stderr}");
+    assert_eq!(supervisor.stop(), 50);
+    session.close().wait().unwrap();
+}
+
+#[test]
+fn lockstep_stops_waiting_for_a_supervisor_whose_token_is_gone() {
+    let port = free_port();
+    let prefix = unique("lost");
+    let keys = Keys::new(&prefix).unwrap();
+    // A long timeout: were the plant to keep waiting for the lost supervisor, its 39
+    // remaining gated ticks would take over three minutes, past the child's timeout.
+    let child = spawn_plant(
+        port,
+        &prefix,
+        &[
+            "--max-ticks",
+            "200",
+            "--supervisor-every",
+            "4",
+            "--lockstep-timeout-ms",
+            "5000",
+            "--status-hz",
+            "0",
+        ],
+    );
+    let session = member_session(port, &prefix);
+    let supervisor = fake_supervisor(&session, &keys, 4, Duration::ZERO, Some(44));
+    let _agent = fake_agent(&session, &keys, u64::MAX, false);
+    let (ok, stdout, stderr) = wait_child(child);
+    assert!(ok, "sim-plant failed: {stderr}");
+    let summary = summary_of(&stdout);
+    assert_eq!(summary["ticks"], 200, "{summary}");
+    let s = &summary["supervisor"];
+    // Ticks 0, 4, .., 40 acknowledged; 44, .., 196 stepped without.
+    assert_eq!(s["acknowledged"], 11, "{summary}");
+    assert_eq!(s["misses"], 39, "{summary}");
+    assert_eq!(s["alive"], false, "{summary}");
+    assert_eq!(s["lost_at_tick"], 44, "{summary}");
+    assert_eq!(stderr.matches("is gone at tick").count(), 1, "{stderr}");
+    assert_eq!(supervisor.stop(), 11);
+    session.close().wait().unwrap();
+}
+
+#[test]
+fn without_a_supervisor_the_lockstep_plant_names_its_token_and_exits() {
+    let port = free_port();
+    let prefix = unique("nosupervisor");
+    let keys = Keys::new(&prefix).unwrap();
+    let child = spawn_plant(
+        port,
+        &prefix,
+        &["--supervisor-every", "4", "--wait-for-agents-ms", "1500"],
+    );
+    let session = member_session(port, &prefix);
+    let _agent = fake_agent(&session, &keys, u64::MAX, false);
+    let (ok, stdout, stderr) = wait_child(child);
+    assert!(!ok, "must fail without a supervisor; stdout: {stdout}");
+    assert!(stderr.contains(&keys.alive_supervisor()), "{stderr}");
+    assert!(
+        !stderr.contains("no agent"),
+        "the agent was there: {stderr}"
+    );
+    session.close().wait().unwrap();
+}
+
+#[test]
+fn real_time_accepts_and_ignores_supervisor_every() {
+    let port = free_port();
+    let prefix = unique("rtsupervisor");
+    let keys = Keys::new(&prefix).unwrap();
+    let child = spawn_plant_timed(
+        port,
+        &prefix,
+        "realtime",
+        &["--max-ticks", "100", "--supervisor-every", "4"],
+    );
+    let session = member_session(port, &prefix);
+    let _agent = fake_agent(&session, &keys, u64::MAX, false);
+    let (ok, stdout, stderr) = wait_child(child);
+    assert!(ok, "sim-plant failed: {stderr}");
+    let summary = summary_of(&stdout);
+    assert_eq!(summary["ticks"], 100, "{summary}");
+    assert!(summary["supervisor"].is_null(), "{summary}");
+    assert!(stderr.contains("--supervisor-every is ignored"), "{stderr}");
+    session.close().wait().unwrap();
 }
 
 /// Not a check: prints the figures of a longer lockstep and real-time run with the fake

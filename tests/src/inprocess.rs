@@ -150,6 +150,8 @@ pub enum RunError {
     Value(#[from] protocol::ValueError),
     #[error("{0}")]
     Setpoint(String),
+    #[error("{0}")]
+    Unsupported(String),
 }
 
 /// A finished run.
@@ -204,6 +206,15 @@ pub fn run(spec: &RunSpec, config: &SystemConfig) -> Result<RunResult, RunError>
         ..ScenarioOptions::default()
     };
     let mut scenario = Scenario::build(&spec.scenario, config, &options)?;
+    if scenario.joints.len() != 1 {
+        return Err(RunError::Unsupported(format!(
+            "scenario {} has {} joints and takes its setpoints from the supervisor; the \
+             in-process runner steps one joint with a local profile (run the plant, the \
+             agents and the supervisor as processes instead)",
+            scenario.name,
+            scenario.joints.len()
+        )));
+    }
     let actuator = config.actuator(&scenario.actuators[0])?.clone();
     let friction_model = spec
         .friction_model
@@ -211,7 +222,13 @@ pub fn run(spec: &RunSpec, config: &SystemConfig) -> Result<RunResult, RunError>
     let profile: SetpointProfile = spec
         .setpoint
         .as_deref()
-        .unwrap_or(scenario.controller.setpoint)
+        .or(scenario.controller.setpoint)
+        .ok_or_else(|| {
+            RunError::Setpoint(format!(
+                "scenario {} has no local setpoint profile: pass one",
+                scenario.name
+            ))
+        })?
         .parse()
         .map_err(RunError::Setpoint)?;
     let mut regulator = build_regulator(spec, &actuator, friction_model)?;

@@ -19,7 +19,8 @@ use zenoh::Wait;
 
 #[derive(Debug, clap::Args)]
 pub struct LaunchArgs {
-    /// Scenario the plant runs: fig7, fig8, rig-clamped, rig-free, rig-pulse.
+    /// Scenario the plant runs: fig7, fig8, rig-clamped, rig-free, rig-pulse, arm-hold,
+    /// arm-wall (the arm's agents wait for a supervisor's setpoints).
     pub name: String,
     /// Run length, s (default: the scenario's).
     #[arg(long)]
@@ -195,7 +196,9 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
             "--summary",
         ]);
         agent.args(["--law", &args.law, "--period", &args.period.to_string()]);
-        agent.args(["--setpoint", scenario.controller.setpoint]);
+        if let Some(setpoint) = scenario.controller.setpoint {
+            agent.args(["--setpoint", setpoint]);
+        }
         if scenario.controller.friction_model {
             agent.arg("--friction-model");
         }
