@@ -127,6 +127,11 @@ pub struct RunArgs {
     /// Cancel the configured friction model (paper eq. 5).
     #[arg(long)]
     pub friction_model: bool,
+    /// Link inertia the regulator is designed for, kg m^2. Default: the joint's
+    /// `design_jl_kg_m2` in the configuration (its smallest inertia in the arm), else its
+    /// actuator's `jl_kg_m2` (the test rig's link). The rig scenarios pass the rig's.
+    #[arg(long = "jl", value_name = "KG_M2", allow_hyphen_values = true)]
+    pub design_jl_kg_m2: Option<f64>,
     /// Control period, s (the plant's period).
     #[arg(long, default_value_t = 1e-3, allow_hyphen_values = true)]
     pub period: f64,

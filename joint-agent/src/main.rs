@@ -220,7 +220,11 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
     let joint = args.joint;
     let config = SystemConfig::load(args.config.as_deref()).context("loading configuration")?;
     let joint_name = joint.to_string();
-    let actuator = config.joint_actuator(&joint_name)?;
+    let mut actuator = config.joint_design_actuator(&joint_name)?;
+    if let Some(jl) = args.design_jl_kg_m2 {
+        actuator.jl_kg_m2 = protocol::validate::positive("--jl", jl)?;
+    }
+    let actuator = &actuator;
     let actuator_name = config
         .joints
         .get(&joint_name)
@@ -230,10 +234,11 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
     let info = core.info_json();
     let gains = &info["gains_in_force"];
     eprintln!(
-        "joint-agent {joint}: actuator {actuator_name} ({}), law {}, {} design at {:.0} Hz{}, \
+        "joint-agent {joint}: actuator {actuator_name} ({}), designed for a {} kg m^2 link, law {}, {} design at {:.0} Hz{}, \
          K = {}, L = {}, k1..k4 = {:.3} {:.3} {:.3} {:.3}, closed-loop spectral radius {:.6}; \
          setpoint {}, timing {}",
         format!("{:?}", actuator.provenance).to_lowercase(),
+        actuator.jl_kg_m2,
         params.law.name(),
         params.design.name(),
         1.0 / params.period_s,

@@ -103,6 +103,10 @@ pub struct EnvelopeConfig {
 pub struct JointConfig {
     /// Key into [`SystemConfig::actuators`].
     pub actuator: String,
+    /// Link inertia this joint's controller is designed for, overriding the actuator's
+    /// `jl_kg_m2` (the rig's). In the arm a joint sees a pose-dependent inertia; a design
+    /// for the smallest is robust to larger ones, the reverse is not (README).
+    pub design_jl_kg_m2: Option<f64>,
     /// Required by the supervisor for every joint it drives; agents do not read it.
     pub envelope: Option<EnvelopeConfig>,
 }
@@ -328,7 +332,10 @@ impl SupervisorConfig {
             validate::positive(field, value)?;
         }
         for (joint, angle) in &self.passive_joint_angles_rad {
-            validate::finite(&format!("supervisor.passive_joint_angles_rad.{joint}"), *angle)?;
+            validate::finite(
+                &format!("supervisor.passive_joint_angles_rad.{joint}"),
+                *angle,
+            )?;
         }
         Ok(())
     }
@@ -376,6 +383,13 @@ impl SystemConfig {
             })?;
         }
         for (joint, config) in &self.joints {
+            if let Some(jl) = config.design_jl_kg_m2 {
+                validate::positive("design_jl_kg_m2", jl).map_err(|source| ConfigError::Value {
+                    origin: origin.to_owned(),
+                    context: format!("[joints.{joint}]"),
+                    source,
+                })?;
+            }
             if let Some(envelope) = &config.envelope {
                 envelope.validate().map_err(|source| ConfigError::Value {
                     origin: origin.to_owned(),
@@ -421,6 +435,16 @@ impl SystemConfig {
             })
     }
 
+    /// The actuator of this joint as its controller is designed: the actuator's values
+    /// with the joint's `design_jl_kg_m2`, if it has one.
+    pub fn joint_design_actuator(&self, joint: &str) -> Result<ActuatorConfig, ConfigError> {
+        let mut actuator = self.joint_actuator(joint)?.clone();
+        if let Some(jl) = self.joints.get(joint).and_then(|j| j.design_jl_kg_m2) {
+            actuator.jl_kg_m2 = jl;
+        }
+        Ok(actuator)
+    }
+
     /// The actuator that drives this joint.
     pub fn joint_actuator(&self, joint: &str) -> Result<&ActuatorConfig, ConfigError> {
         let config = self
@@ -462,6 +486,11 @@ mod tests {
         }
         assert_eq!(config.joints["J3"].actuator, "ag2");
         assert!(config.joint_actuator("J3").is_ok());
+        // The elbow's controller is designed for the elbow's link, not the rig's.
+        let j4 = config.joint_design_actuator("J4").unwrap();
+        assert_eq!(j4.jl_kg_m2, 0.186);
+        assert_eq!(j4.k_nm_per_rad, ag1.k_nm_per_rad);
+        assert_eq!(config.joint_design_actuator("J2").unwrap().jl_kg_m2, 0.7);
     }
 
     #[test]

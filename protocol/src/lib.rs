@@ -42,13 +42,13 @@ pub use config::{
 pub use faults::Faults;
 pub use joint::{JointId, JointIdError};
 pub use keys::{DEFAULT_PREFIX, JointKeys, JointLeaf, KeyError, Keys};
+pub use operator::{
+    Direction, ExerciseSpec, HandleReference, JointReference, OperatorAction, OperatorRequest,
+};
 pub use plant_to_agent::SensorSample;
 pub use plant_truth::JointTruth;
 pub use qos::{Pacing, PublisherQos, Traffic, publisher_qos};
 pub use session::{DEFAULT_HUB_ENDPOINT, Mode, Role, SessionError, ZenohArgs};
-pub use operator::{
-    Direction, ExerciseSpec, HandleReference, JointReference, OperatorAction, OperatorRequest,
-};
 pub use supervisor_to_agent::{Command, Setpoint, SupervisorCommand};
 pub use supervisor_to_plant::SupervisorTick;
 pub use validate::ValueError;

@@ -37,9 +37,9 @@ use thiserror::Error;
 use crate::agent_to_plant::MotorCommand;
 use crate::agent_to_supervisor::JointState;
 use crate::faults::Faults;
+use crate::operator::OperatorRequest;
 use crate::plant_to_agent::SensorSample;
 use crate::plant_truth::JointTruth;
-use crate::operator::OperatorRequest;
 use crate::supervisor_to_agent::{Setpoint, SupervisorCommand};
 use crate::supervisor_to_plant::SupervisorTick;
 

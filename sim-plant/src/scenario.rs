@@ -97,6 +97,10 @@ pub struct ControllerSettings {
     pub setpoint: Option<&'static str>,
     /// Whether the controller uses the friction model (paper eq. 5).
     pub friction_model: bool,
+    /// The link inertia the agents design for (`joint-agent run --jl`): the rig's link
+    /// in the rig scenarios; `None` on the arm, where each joint's configured
+    /// `design_jl_kg_m2` applies.
+    pub design_jl_kg_m2: Option<f64>,
 }
 
 /// Options that vary a scenario without changing what it is.
@@ -151,6 +155,8 @@ impl Scenario {
             substeps_per_period: options.substeps_per_period,
             ..PlantOptions::default()
         };
+        // The rig scenarios' agents design for the rig's link (the actuator's jl).
+        let rig_jl_kg_m2 = config.actuator("ag1").ok().map(|a| a.jl_kg_m2);
         let mismatch = ParamMismatch {
             jl_scale: options.jl_scale,
             k_scale: options.k_scale,
@@ -159,6 +165,7 @@ impl Scenario {
         let paper = ControllerSettings {
             setpoint: Some("paper"),
             friction_model: false,
+            design_jl_kg_m2: rig_jl_kg_m2,
         };
         let rig = |m: &ParamMismatch, quiet: bool| -> Result<Plant, PlantError> {
             let ag1 = config.actuator("ag1").map_err(|e| PlantError::Value {
@@ -185,6 +192,7 @@ impl Scenario {
         let supervised = ControllerSettings {
             setpoint: None,
             friction_model: false,
+            design_jl_kg_m2: None,
         };
         let (name, description, plant, layout, duration_s, controller) = match name {
             "fig7" => {
@@ -223,6 +231,7 @@ impl Scenario {
                     ControllerSettings {
                         setpoint: Some("paper"),
                         friction_model: true,
+                        design_jl_kg_m2: rig_jl_kg_m2,
                     },
                 )
             }
@@ -249,6 +258,7 @@ impl Scenario {
                     ControllerSettings {
                         setpoint: Some("const:0"),
                         friction_model: true,
+                        design_jl_kg_m2: rig_jl_kg_m2,
                     },
                 )
             }
@@ -271,6 +281,7 @@ impl Scenario {
                     ControllerSettings {
                         setpoint: Some("const:0"),
                         friction_model: true,
+                        design_jl_kg_m2: rig_jl_kg_m2,
                     },
                 )
             }

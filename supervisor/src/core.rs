@@ -43,6 +43,9 @@ const SUPERVISOR_CAUSED: Faults = Faults::E_STOP.union(Faults::PROTECTIVE_STOP);
 /// State reports a joint may send after a reset while still showing latched faults
 /// before the reset is refused (the first may predate the reset).
 const RESET_GRACE_REPORTS: u32 = 5;
+/// Lockstep, while waiting for every agent: how long a tick waits for the joints that
+/// have not reported yet.
+pub const STARTUP_GRACE_NS: u64 = 500_000_000;
 
 #[derive(Debug, Error)]
 pub enum SetupError {
@@ -145,6 +148,7 @@ pub struct Settings {
 /// A detection the supervisor made, for the status and the run's summary.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Detection {
+    #[serde(flatten)]
     pub cause: Cause,
     /// Wall-clock time from the lost party's last report to the stop command, ms.
     pub silence_ms: Option<f64>,
@@ -206,6 +210,8 @@ pub struct SupervisorCore {
     setpoints: Vec<Setpoint>,
     command_seq: u64,
     last_step_tick: Option<u64>,
+    /// Lockstep, waiting: the tick held back for missing joints, and since when.
+    waiting_since: Option<(u64, u64)>,
     counters: Counters,
     // Per-step scratch, allocated once.
     q: Vec<f64>,
@@ -265,6 +271,7 @@ impl SupervisorCore {
             setpoints: Vec::with_capacity(n),
             command_seq: 0,
             last_step_tick: None,
+            waiting_since: None,
             counters: Counters::default(),
             q: vec![0.0; n],
             qd: vec![0.0; n],
@@ -384,9 +391,10 @@ impl SupervisorCore {
             if dticks > 0 {
                 let dt_s = dticks as f64 * self.settings.plant_period_s;
                 let raw = (state.theta_l_rad - previous.theta_l_rad) / dt_s;
-                // First-order low-pass, 10 ms: the encoder's quantisation differentiated
-                // at 250 Hz is noisy, and the walls' dampers act on this.
-                let alpha = dt_s / (0.01 + dt_s);
+                // First-order low-pass, 2 ms: it takes the edge off the encoder's
+                // quantisation, and no more, since the walls' dampers act on this and a
+                // 10 ms lag made a 1000 Nm/rad elbow wall limit-cycle (README).
+                let alpha = dt_s / (0.002 + dt_s);
                 track.velocity_rad_per_s += alpha * (raw - track.velocity_rad_per_s);
             }
         }
@@ -464,22 +472,46 @@ impl SupervisorCore {
         }
     }
 
-    /// Lockstep: the newest tick every joint not lost has reported and no step has
-    /// used yet, if any.
-    pub fn lockstep_tick_ready(&self) -> Option<u64> {
-        let mut tick: Option<u64> = None;
-        for t in &self.tracks {
-            if t.lost {
-                continue;
+    /// Lockstep: the tick to step on now, if any: the newest tick every joint not lost
+    /// has reported and no step has used yet. While waiting for the system, a joint
+    /// whose states cannot reach the supervisor yet (Zenoh's peers learn of each other
+    /// over a few milliseconds) must not hold the plant back for good: a tick some joint
+    /// has reported is released after [`STARTUP_GRACE_NS`] without the others (no
+    /// setpoint is sent while waiting, so nothing depends on it).
+    pub fn lockstep_tick_ready(&mut self, now_ns: u64) -> Option<u64> {
+        let unused = |tick: u64| self.last_step_tick.is_none_or(|last| tick > last);
+        let mut complete: Option<u64> = None;
+        let mut all = true;
+        for t in self.tracks.iter().filter(|t| !t.lost) {
+            match t.state {
+                Some(s) => {
+                    complete = Some(complete.map_or(s.sensor_tick, |m| m.min(s.sensor_tick)));
+                }
+                None => all = false,
             }
-            let s = t.state?;
-            tick = Some(tick.map_or(s.sensor_tick, |m| m.min(s.sensor_tick)));
         }
-        let tick = tick?;
-        match self.last_step_tick {
-            Some(last) if tick <= last => None,
-            _ => Some(tick),
+        if all && let Some(tick) = complete.filter(|&t| unused(t)) {
+            self.waiting_since = None;
+            return Some(tick);
         }
+        if self.mode != Mode::Waiting {
+            return None;
+        }
+        let newest = self.newest_tick();
+        if !self.tracks.iter().any(|t| t.state.is_some()) || !unused(newest) {
+            return None;
+        }
+        let since = match self.waiting_since {
+            Some((tick, since)) if tick == newest => since,
+            _ => {
+                self.waiting_since = Some((newest, now_ns));
+                now_ns
+            }
+        };
+        (now_ns.saturating_sub(since) > STARTUP_GRACE_NS).then(|| {
+            self.waiting_since = None;
+            newest
+        })
     }
 
     fn begin_running(&mut self) {
@@ -1075,17 +1107,19 @@ mod tests {
     #[test]
     fn lockstep_steps_once_per_complete_tick() {
         let mut c = core(Pacing::Lockstep);
-        assert_eq!(c.lockstep_tick_ready(), None);
+        assert_eq!(c.lockstep_tick_ready(0), None);
         report_all(&mut c, 0, &gravity(), 0);
-        assert_eq!(c.lockstep_tick_ready(), Some(0));
+        assert_eq!(c.lockstep_tick_ready(0), Some(0));
         c.step(0);
-        assert_eq!(c.lockstep_tick_ready(), None);
+        assert_eq!(c.lockstep_tick_ready(0), None);
         for i in 0..3 {
             c.on_state(&state(i, 4, Q[i], 0.0, Faults::NONE), 1);
         }
-        assert_eq!(c.lockstep_tick_ready(), None, "J4 has not reported tick 4");
+        // Running: a joint's state is waited for (until the liveness timeout).
+        assert_eq!(c.lockstep_tick_ready(1), None, "J4 has not reported tick 4");
+        assert_eq!(c.lockstep_tick_ready(STARTUP_GRACE_NS * 2), None);
         c.on_state(&state(3, 4, Q[3], 0.0, Faults::NONE), 1);
-        assert_eq!(c.lockstep_tick_ready(), Some(4));
+        assert_eq!(c.lockstep_tick_ready(1), Some(4));
         // A lost joint is not waited for.
         c.on_agent_liveliness("J4".parse().unwrap(), true, 1);
         c.step(1);
@@ -1093,7 +1127,23 @@ mod tests {
             c.on_state(&state(i, 8, Q[i], 0.0, Faults::NONE), 2);
         }
         c.on_agent_liveliness("J4".parse().unwrap(), false, 2);
-        assert_eq!(c.lockstep_tick_ready(), Some(8));
+        assert_eq!(c.lockstep_tick_ready(2), Some(8));
+    }
+
+    #[test]
+    fn lockstep_start_up_does_not_wait_for_ever_for_a_silent_joint() {
+        let mut c = core(Pacing::Lockstep);
+        for i in 0..3 {
+            c.on_state(&state(i, 0, Q[i], 0.0, Faults::NONE), 0);
+        }
+        assert_eq!(c.lockstep_tick_ready(0), None);
+        assert_eq!(c.lockstep_tick_ready(STARTUP_GRACE_NS), None);
+        assert_eq!(c.lockstep_tick_ready(STARTUP_GRACE_NS + 1), Some(0));
+        assert!(
+            c.step(STARTUP_GRACE_NS + 1).is_empty(),
+            "no setpoints while waiting"
+        );
+        assert_eq!(c.mode(), Mode::Waiting);
     }
 
     #[test]

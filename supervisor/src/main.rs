@@ -546,7 +546,7 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
                 }
             }
             Pacing::Lockstep => {
-                while let Some(tick) = core.lockstep_tick_ready() {
+                while let Some(tick) = core.lockstep_tick_ready(now_ns(start)) {
                     put_errors += publish_setpoints(&mut core, &mut encoder);
                     tick_seq += 1;
                     let msg = SupervisorTick {

@@ -38,6 +38,9 @@ pub struct SystemSpec {
     pub trace_csv: Option<PathBuf>,
     /// Plant ticks per supervisor step in lockstep (the agents' `--state-every`).
     pub state_every: u32,
+    /// The agents whose actuator has a friction model in the configuration cancel it
+    /// (paper eq. 5); AG2's friction is not known, so J3 runs without.
+    pub friction_model: bool,
 }
 
 impl SystemSpec {
@@ -50,6 +53,7 @@ impl SystemSpec {
             seed: 1,
             trace_csv: None,
             state_every: 4,
+            friction_model: true,
         }
     }
 
@@ -118,6 +122,13 @@ impl System {
         zenoh(&mut supervisor, false);
         let supervisor = Proc::spawn("supervisor", supervisor);
 
+        let config = protocol::SystemConfig::embedded().ok();
+        let has_friction = |joint: &str| {
+            config
+                .as_ref()
+                .and_then(|c| c.joint_actuator(joint).ok())
+                .is_some_and(|a| a.friction.is_some())
+        };
         let agents = spec
             .joints
             .iter()
@@ -126,6 +137,9 @@ impl System {
                 agent
                     .args(["run", "--joint", joint, "--timing", timing, "--summary"])
                     .args(["--state-every", &spec.state_every.to_string()]);
+                if spec.friction_model && has_friction(joint) {
+                    agent.arg("--friction-model");
+                }
                 match spec.timing {
                     Timing::Lockstep => {
                         agent.args(["--max-samples", &spec.ticks().to_string()]);

@@ -38,6 +38,11 @@ fn read_plant_csv(path: &std::path::Path) -> Vec<PlantRow> {
         .collect()
 }
 
+fn rig_jl_kg_m2() -> String {
+    let config = SystemConfig::embedded().unwrap();
+    config.actuator("ag1").unwrap().jl_kg_m2.to_string()
+}
+
 fn distributed_matches_in_process(scenario: &str, friction_model: bool, seed: u64) {
     let duration_s = 3.0;
     let ticks = 3000;
@@ -88,6 +93,8 @@ fn distributed_matches_in_process(scenario: &str, friction_model: bool, seed: u6
             "--setpoint",
             "paper",
         ])
+        // The rig's link, as the in-process run believes.
+        .args(["--jl", &rig_jl_kg_m2()])
         .args([
             "--law",
             "jtf1",

@@ -90,6 +90,14 @@ fn python_client_sees_status_info_and_liveliness_of_plant_and_agent() {
         "--setpoint",
         "paper",
         "--friction-model",
+        // The rig's link (fig8), not the arm's.
+        "--jl",
+        &protocol::SystemConfig::embedded()
+            .unwrap()
+            .actuator("ag1")
+            .unwrap()
+            .jl_kg_m2
+            .to_string(),
         "--timing",
         "realtime",
         "-e",

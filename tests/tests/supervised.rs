@@ -27,7 +27,12 @@ fn by_joint(rows: &[PlantRow]) -> BTreeMap<String, Vec<&PlantRow>> {
 /// Runs the whole system to the end; returns the trace and the summaries.
 fn run_to_end(
     spec: &SystemSpec,
-) -> (Vec<PlantRow>, serde_json::Value, serde_json::Value, Vec<serde_json::Value>) {
+) -> (
+    Vec<PlantRow>,
+    serde_json::Value,
+    serde_json::Value,
+    Vec<serde_json::Value>,
+) {
     let mut system = System::start(spec);
     let timeout = Duration::from_secs(240);
     let (plant, plant_err) = finish(system.plant.take().unwrap(), timeout);
@@ -92,15 +97,28 @@ fn elbow_stops_at_its_wall() {
     let j4 = &by_joint(&trace)["J4"];
     let max_angle = j4.iter().map(|r| r.theta_l_rad).fold(f64::MIN, f64::max);
     let last = j4.last().unwrap();
-    let wall = 2.15;
-    let (k_user, k_wall, target) = (300.0, 1000.0, 2.4);
+    let config = protocol::SystemConfig::embedded().unwrap();
+    let envelope = config.joints["J4"].envelope.unwrap();
+    let wall = envelope.angle_max_rad - envelope.wall_margin_rad;
+    // The scenario's user: a 300 Nm/rad grip toward 2.4 rad (sim-plant arm-wall).
+    let (k_user, target) = (
+        sim_plant::scenario::ARM_GRIP_STIFFNESS_NM_PER_RAD,
+        sim_plant::scenario::ARM_WALL_TARGET_RAD,
+    );
+    let k_wall = envelope.wall_stiffness_nm_per_rad;
     let balance = wall + k_user * (target - wall) / (k_user + k_wall);
     eprintln!(
         "J4: max {max_angle:.4} rad, final {:.4} rad, static balance {balance:.4} rad, user torque {:.2} Nm",
         last.theta_l_rad, last.tau_l_nm
     );
-    assert!(max_angle < 2.25, "J4 passed its angle limit: {max_angle}");
-    assert!(max_angle > wall, "the user never reached the wall: {max_angle}");
+    assert!(
+        max_angle < envelope.angle_max_rad,
+        "J4 passed its angle limit: {max_angle}"
+    );
+    assert!(
+        max_angle > wall,
+        "the user never reached the wall: {max_angle}"
+    );
     assert!(
         (last.theta_l_rad - balance).abs() < 0.03,
         "J4 settles at {} rad, the wall and the user balance at {balance}",
@@ -229,7 +247,10 @@ fn estop_switches_every_joint_off_and_reset_needs_the_operator() {
     let (plant, _) = finish(system.plant.take().unwrap(), Duration::from_secs(240));
     let (sup, _) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
     assert_eq!(plant["ticks"], spec.ticks(), "{plant}");
-    assert!(running_again, "the reset did not bring the system back: {sup}");
+    assert!(
+        running_again,
+        "the reset did not bring the system back: {sup}"
+    );
     let estop = sup["detections"]
         .as_array()
         .unwrap()
@@ -254,7 +275,10 @@ fn estop_switches_every_joint_off_and_reset_needs_the_operator() {
     }
     for (_, p) in system.agents.iter_mut() {
         let (summary, _) = finish(p.take().unwrap(), Duration::from_secs(30));
-        assert!(summary["faults"]["EStop"].as_u64().unwrap_or(0) >= 1, "{summary}");
+        assert!(
+            summary["faults"]["EStop"].as_u64().unwrap_or(0) >= 1,
+            "{summary}"
+        );
     }
     std::fs::remove_dir_all(spec.trace_csv.unwrap().parent().unwrap()).ok();
 }

@@ -4,9 +4,9 @@
 
 use proptest::prelude::*;
 use protocol::{
-    Command, Direction, ExerciseSpec, Faults, HandleReference, JointId, JointReference,
-    JointState, JointTruth, LoopTiming, MotorCommand, OperatorAction, OperatorRequest,
-    SensorSample, Setpoint, SupervisorCommand, SupervisorTick,
+    Command, Direction, ExerciseSpec, Faults, HandleReference, JointId, JointReference, JointState,
+    JointTruth, LoopTiming, MotorCommand, OperatorAction, OperatorRequest, SensorSample, Setpoint,
+    SupervisorCommand, SupervisorTick,
 };
 
 pub fn j(n: u8) -> JointId {

@@ -202,6 +202,9 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
         if scenario.controller.friction_model {
             agent.arg("--friction-model");
         }
+        if let Some(jl) = scenario.controller.design_jl_kg_m2 {
+            agent.args(["--jl", &jl.to_string()]);
+        }
         // The agents outlive the plant a little, so the plant ends the run.
         agent.args(["--duration", &(duration_s + 15.0).to_string(), "-e", &hub]);
         if let Some(c) = &args.config {
