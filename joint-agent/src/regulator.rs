@@ -183,10 +183,13 @@ impl Regulator {
     }
 
     /// Starts the estimate at a known sensor torque (e.g. the first sample), with no
-    /// motion and the disturbance that balances it, so the first command does not kick.
+    /// motion and the disturbance that balances it (link at rest: `Jl thl'' = tau_lg -
+    /// tau_s = 0`, so `d = tau_s`), so the first command does not kick. Starting `d` at
+    /// zero instead made an arm joint holding 18 Nm of gravity kick its motor to 180 Nm
+    /// while the estimate caught up.
     pub fn initialise(&mut self, tau_s_nm: f64) {
         self.state = RegulatorState {
-            x_hat: [tau_s_nm, 0.0, 0.0, 0.0],
+            x_hat: [tau_s_nm, 0.0, tau_s_nm, 0.0],
             ..RegulatorState::default()
         };
     }

@@ -95,7 +95,8 @@ pub struct ControllerSettings {
     /// Local setpoint profile in the agent's text form (`paper` = `20 sin(0.4 pi t)` Nm);
     /// `None`: the agents follow the supervisor's setpoints (no `--setpoint` flag).
     pub setpoint: Option<&'static str>,
-    /// Whether the controller uses the friction model (paper eq. 5).
+    /// Whether the controllers use the friction model (paper eq. 5), on the joints whose
+    /// actuator has one in the configuration (AG2's is not known).
     pub friction_model: bool,
     /// The link inertia the agents design for (`joint-agent run --jl`): the rig's link
     /// in the rig scenarios; `None` on the arm, where each joint's configured
@@ -191,7 +192,7 @@ impl Scenario {
         // `--friction-model` then); the disturbance estimate carries AG1's friction.
         let supervised = ControllerSettings {
             setpoint: None,
-            friction_model: false,
+            friction_model: true,
             design_jl_kg_m2: None,
         };
         let (name, description, plant, layout, duration_s, controller) = match name {

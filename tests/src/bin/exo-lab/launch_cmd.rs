@@ -45,6 +45,33 @@ pub struct LaunchArgs {
     /// Print the final summary as JSON on stdout.
     #[arg(long)]
     pub json: bool,
+    /// Keep every joint's signals at full rate in DIR: `plant.csv` (the plant's trace,
+    /// every tick) and `states.csv` (every agent's state after every sample: setpoint
+    /// terms, measured and estimated torques, angle, motor torque, faults).
+    #[arg(long, value_name = "DIR")]
+    pub record: Option<PathBuf>,
+}
+
+/// The header of `states.csv` written by `--record`.
+pub const STATES_CSV_HEADER: &str = "joint,sensor_tick,theta_l_rad,tau_s_nm,tau_s_hat_nm,tau_s_dot_hat_nm_per_s,tau_lg_hat_nm,tau_l_d_nm,tau_g_nm,tau_s_d_nm,tau_m_nm,faults_active,faults_latched";
+
+fn state_csv_row(s: &JointState) -> String {
+    format!(
+        "{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+        s.joint,
+        s.sensor_tick,
+        s.theta_l_rad,
+        s.tau_s_nm,
+        s.tau_s_hat_nm,
+        s.tau_s_dot_hat_nm_per_s,
+        s.tau_lg_hat_nm,
+        s.tau_l_d_nm,
+        s.tau_g_nm,
+        s.tau_l_d_nm + s.tau_g_nm,
+        s.tau_m_nm,
+        s.faults_active.to_string().replace(',', "|"),
+        s.faults_latched.to_string().replace(',', "|"),
+    )
 }
 
 struct Running {
@@ -156,6 +183,29 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
     eprintln!("[launch] building the binaries if needed...");
     let plant_bin = try_binary("sim-plant").map_err(anyhow::Error::msg)?;
     let agent_bin = try_binary("joint-agent").map_err(anyhow::Error::msg)?;
+    let supervised = scenario.controller.setpoint.is_none();
+    let supervisor_bin = if supervised {
+        Some(try_binary("supervisor").map_err(anyhow::Error::msg)?)
+    } else {
+        None
+    };
+    let mut states_csv = match &args.record {
+        Some(dir) => {
+            std::fs::create_dir_all(dir)
+                .with_context(|| format!("creating the record directory {}", dir.display()))?;
+            let path = dir.join("states.csv");
+            let mut file = std::io::BufWriter::new(
+                std::fs::File::create(&path)
+                    .with_context(|| format!("creating {}", path.display()))?,
+            );
+            use std::io::Write;
+            writeln!(file, "{STATES_CSV_HEADER}")
+                .with_context(|| format!("writing {}", path.display()))?;
+            eprintln!("[launch] recording to {}", dir.display());
+            Some(file)
+        }
+        None => None,
+    };
 
     let stop = Arc::new(AtomicBool::new(false));
     {
@@ -184,7 +234,20 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
     if let Some(c) = &args.config {
         plant.arg("--config").arg(c);
     }
+    if let Some(dir) = &args.record {
+        plant.arg("--trace-csv").arg(dir.join("plant.csv"));
+    }
     procs.push(spawn("sim-plant", plant)?);
+    if let Some(bin) = &supervisor_bin {
+        let mut supervisor = Command::new(bin);
+        supervisor.args(["run", "--timing", "realtime", "--summary"]);
+        supervisor.args(["--plant-period", &args.period.to_string()]);
+        supervisor.args(["--duration", &(duration_s + 15.0).to_string(), "-e", &hub]);
+        if let Some(c) = &args.config {
+            supervisor.arg("--config").arg(c);
+        }
+        procs.push(spawn("supervisor", supervisor)?);
+    }
     for j in &joints {
         let mut agent = Command::new(&agent_bin);
         agent.args([
@@ -199,8 +262,14 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
         if let Some(setpoint) = scenario.controller.setpoint {
             agent.args(["--setpoint", setpoint]);
         }
-        if scenario.controller.friction_model {
+        let has_friction = config
+            .joint_actuator(&j.to_string())
+            .is_ok_and(|a| a.friction.is_some());
+        if scenario.controller.friction_model && has_friction {
             agent.arg("--friction-model");
+        }
+        if args.record.is_some() {
+            agent.args(["--state-every", "1"]);
         }
         if let Some(jl) = scenario.controller.design_jl_kg_m2 {
             agent.args(["--jl", &jl.to_string()]);
@@ -226,22 +295,46 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
         .with(zenoh::handlers::FifoChannel::new(4096))
         .wait()
         .map_err(|e| anyhow::anyhow!("subscribing to joint states: {e}"))?;
+    let supervisor_status = session
+        .declare_subscriber(keys.supervisor_status())
+        .with(zenoh::handlers::FifoChannel::new(16))
+        .wait()
+        .map_err(|e| anyhow::anyhow!("subscribing to the supervisor status: {e}"))?;
+    let mut last_supervisor: Option<serde_json::Value> = None;
     let mut tracking = Tracking::new(args.period, 2.0_f64.min(duration_s / 2.0), &joints);
     let mut next_line = Instant::now() + Duration::from_secs_f64(args.every);
     let start = Instant::now();
     let hard_limit = Duration::from_secs_f64(duration_s + 60.0);
     let mut failure: Option<String> = None;
     loop {
-        if let Ok(Some(sample)) = states.recv_timeout(Duration::from_millis(50)) {
+        let mut first = states
+            .recv_timeout(Duration::from_millis(50))
+            .ok()
+            .flatten();
+        while let Some(sample) = first.take().or_else(|| states.try_recv().ok().flatten()) {
             let bytes = sample.payload().to_bytes();
             if let Ok(state) = protocol::wire::decode::<JointState>(&bytes) {
                 tracking.add(&state);
+                if let Some(file) = states_csv.as_mut() {
+                    use std::io::Write;
+                    file.write_all(state_csv_row(&state).as_bytes())
+                        .context("writing states.csv")?;
+                }
+            }
+        }
+        while let Ok(Some(sample)) = supervisor_status.try_recv() {
+            let text = sample.payload().try_to_string().unwrap_or_default();
+            if let Ok(value) = serde_json::from_str(&text) {
+                last_supervisor = Some(value);
             }
         }
         if Instant::now() >= next_line {
             next_line += Duration::from_secs_f64(args.every);
             for line in tracking.lines() {
                 eprintln!("[live] {line}");
+            }
+            if let Some(status) = &last_supervisor {
+                eprintln!("[live] {}", supervisor_line(status));
             }
         }
         if stop.load(Ordering::Relaxed) {
@@ -268,7 +361,16 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
     while let Ok(Some(sample)) = states.try_recv() {
         if let Ok(state) = protocol::wire::decode::<JointState>(&sample.payload().to_bytes()) {
             tracking.add(&state);
+            if let Some(file) = states_csv.as_mut() {
+                use std::io::Write;
+                file.write_all(state_csv_row(&state).as_bytes())
+                    .context("writing states.csv")?;
+            }
         }
+    }
+    if let Some(mut file) = states_csv.take() {
+        use std::io::Write;
+        file.flush().context("writing states.csv")?;
     }
     for p in procs.iter_mut() {
         terminate(p);
@@ -309,6 +411,14 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
     if let Some(plant) = summaries.get("sim-plant") {
         eprintln!("[summary] sim-plant: {plant}");
     }
+    if let Some(sup) = summaries.get("supervisor").filter(|s| !s.is_null()) {
+        eprintln!("[summary] {}", supervisor_line(sup));
+        if let Some(detections) = sup["detections"].as_array() {
+            for d in detections {
+                eprintln!("[summary] supervisor detection: {d}");
+            }
+        }
+    }
     if args.json {
         let out = serde_json::json!({
             "scenario": args.name,
@@ -323,4 +433,33 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
         bail!("{f}");
     }
     Ok(())
+}
+
+/// One line of the supervisor's status: mode, exercise, causes, limits in force.
+fn supervisor_line(status: &serde_json::Value) -> String {
+    let causes: Vec<&str> = status["causes"]
+        .as_array()
+        .map(|c| c.iter().filter_map(|v| v.as_str()).collect())
+        .unwrap_or_default();
+    let mut limited = Vec::new();
+    if let Some(joints) = status["joints"].as_object() {
+        for (name, j) in joints {
+            if let Some(l) = j["limited"].as_array().filter(|l| !l.is_empty()) {
+                let names: Vec<&str> = l.iter().filter_map(|v| v.as_str()).collect();
+                limited.push(format!("{name} {}", names.join("+")));
+            }
+        }
+    }
+    format!(
+        "supervisor: {} | exercise {} | t {:.2} s | limits [{}]{}",
+        status["mode"].as_str().unwrap_or("?"),
+        status["exercise"].as_str().unwrap_or("-"),
+        status["time_s"].as_f64().unwrap_or(0.0),
+        limited.join(", "),
+        if causes.is_empty() {
+            String::new()
+        } else {
+            format!(" | stopped: {}", causes.join("; "))
+        }
+    )
 }
