@@ -8,6 +8,8 @@
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
+use zenoh::Wait;
+
 use rehabexos_tests::system::{PlantRow, System, SystemSpec, Timing, finish, read_trace};
 
 fn temp_csv(name: &str) -> std::path::PathBuf {
@@ -70,9 +72,15 @@ fn transparent_arm_is_weightless_under_a_pushing_user() {
         let rms_tau_l =
             (rows.iter().map(|r| r.tau_l_nm.powi(2)).sum::<f64>() / rows.len() as f64).sqrt();
         let max_tau_g = rows.iter().map(|r| r.tau_g_nm.abs()).fold(0.0, f64::max);
+        // Tracking: in transparency tau_s^D = tau_g(q), and the model is the plant's.
+        let max_e = rows
+            .iter()
+            .map(|r| (r.tau_s_true_nm - r.tau_g_nm).abs())
+            .fold(0.0, f64::max);
         report.push(format!(
-            "{joint}: |tau_l| max {max_tau_l:.3} rms {rms_tau_l:.3} Nm, |tau_g| max {max_tau_g:.2} Nm"
+            "{joint}: |tau_l| max {max_tau_l:.3} rms {rms_tau_l:.3} Nm, |tau_g| max {max_tau_g:.2} Nm, |tau_s - tau_g| max {max_e:.3} Nm"
         ));
+        assert!(max_e < 3.0, "{joint}: tracking error {max_e}");
         // Bound: the user's torque in a transparent exoskeleton is the arm's inertia
         // times the user's accelerations plus the torque loop's error (about 0.5 Nm of
         // sensor noise); the arm's weight, which it would otherwise carry, is tau_g.
@@ -281,4 +289,55 @@ fn estop_switches_every_joint_off_and_reset_needs_the_operator() {
         );
     }
     std::fs::remove_dir_all(spec.trace_csv.unwrap().parent().unwrap()).ok();
+}
+
+/// The same system in real time at 1 kHz, as a user runs it. Only what a loaded two-core
+/// machine can honestly hold is asserted (no deadlines: those are benchmarks): every
+/// process comes up, the supervisor runs the arm with no stop and every joint alive, and
+/// the plant runs its planned ticks.
+#[test]
+fn realtime_system_runs_without_a_stop() {
+    let spec = SystemSpec::new("arm-hold", Timing::Realtime, 5.0);
+    let mut system = System::start(&spec);
+    // One subscriber in this process: starting an operator CLI every poll would load the
+    // machine the test is about.
+    let zargs = protocol::ZenohArgs {
+        connect: vec![system.hub.clone()],
+        prefix: system.prefix.clone(),
+        ..protocol::ZenohArgs::default()
+    };
+    let keys = zargs.keys().unwrap();
+    let session = zargs.open(protocol::Role::Member).unwrap();
+    let statuses = session
+        .declare_subscriber(keys.supervisor_status())
+        .with(zenoh::handlers::FifoChannel::new(64))
+        .wait()
+        .unwrap();
+    let give_up = Instant::now() + Duration::from_secs(60);
+    let mut seen: Option<serde_json::Value> = None;
+    while Instant::now() < give_up {
+        if let Ok(Some(sample)) = statuses.recv_timeout(Duration::from_millis(200)) {
+            let text = sample.payload().try_to_string().unwrap().to_string();
+            let status: serde_json::Value = serde_json::from_str(&text).unwrap();
+            if status["time_s"].as_f64().unwrap_or(0.0) > 3.0 {
+                seen = Some(status);
+                break;
+            }
+        }
+    }
+    drop(statuses);
+    let _ = session.close().wait();
+    let status = seen.expect("the real-time system never reached 3 s of plant time");
+    assert_eq!(status["mode"], "running", "{status}");
+    assert_eq!(status["causes"], serde_json::json!([]), "{status}");
+    for (joint, j) in status["joints"].as_object().unwrap() {
+        assert_eq!(j["alive"], true, "{joint}: {status}");
+        eprintln!(
+            "{joint}: error {} Nm, jitter p99 {} us, late {}, missed {}",
+            j["error_nm"], j["jitter_p99_us"], j["late"], j["missed"]
+        );
+    }
+    let (plant, _) = finish(system.plant.take().unwrap(), Duration::from_secs(60));
+    assert_eq!(plant["ticks"], spec.ticks(), "{plant}");
+    eprintln!("plant loop latency: {}", plant["loop_latency_us"]);
 }
