@@ -341,3 +341,114 @@ fn realtime_system_runs_without_a_stop() {
     assert_eq!(plant["ticks"], spec.ticks(), "{plant}");
     eprintln!("plant loop latency: {}", plant["loop_latency_us"]);
 }
+
+/// An operator switches the running system from transparent to a joint-space assist
+/// exercise on J2: the switch is bumpless (the sensor torque never jumps), and once the
+/// crossfade is done the exoskeleton pulls J2 along its moving reference while the
+/// scripted user holds the pose, so the user's torque on J2 grows toward the spring's
+/// `stiffness x amplitude`.
+#[test]
+fn exercise_switch_is_bumpless_and_acts() {
+    let mut spec = SystemSpec::new("arm-hold", Timing::Lockstep, 7.0);
+    spec.trace_csv = Some(temp_csv("exercise"));
+    let mut system = System::start(&spec);
+    let give_up = Instant::now() + Duration::from_secs(120);
+    let switched_at = loop {
+        let (ok, out, _) = system.operator(&["status", "--json", "--timeout-ms", "1000"]);
+        if ok {
+            let status: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+            let t = status["time_s"].as_f64().unwrap_or(0.0);
+            if t > 2.0 && status["ramping"] == false {
+                break t;
+            }
+        }
+        assert!(Instant::now() < give_up, "the system never got going");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    let (ok, out, err) = system.operator(&[
+        "exercise",
+        "joint-assist",
+        "--stiffness",
+        "50",
+        "--damping",
+        "2",
+        "--joint",
+        "J2",
+        "--amplitude",
+        "0.2",
+        "--frequency",
+        "0.25",
+    ]);
+    assert!(ok, "{out} {err}");
+    assert!(out.contains("joint-assist"), "{out}");
+    // Out of the configured limits: refused with the field and the limit named.
+    let (ok, _, err) = system.operator(&["exercise", "joint-assist", "--stiffness", "5000"]);
+    assert!(!ok, "a 5000 Nm/rad spring was accepted");
+    assert!(
+        err.contains("stiffness_nm_per_rad") && err.contains("200"),
+        "{err}"
+    );
+
+    let (plant, _) = finish(system.plant.take().unwrap(), Duration::from_secs(240));
+    let (sup, _) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
+    assert_eq!(plant["ticks"], spec.ticks(), "{plant}");
+    assert_eq!(sup["mode"], "running", "{sup}");
+    assert_eq!(sup["exercise"], "joint-assist", "{sup}");
+    assert_eq!(sup["counters"]["exercise_changes"], 1, "{sup}");
+    let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
+    let joints = by_joint(&trace);
+    let from = (switched_at * 1000.0) as u64;
+    for (joint, rows) in &joints {
+        let largest_step = rows
+            .windows(2)
+            .filter(|w| w[0].tick >= from.saturating_sub(500))
+            .map(|w| (w[1].tau_s_true_nm - w[0].tau_s_true_nm).abs())
+            .fold(0.0, f64::max);
+        eprintln!("{joint}: largest tau_s change per tick after the switch {largest_step:.3} Nm");
+        // 50 Nm/rad x 0.2 rad x 2 pi 0.25 Hz = 15.7 Nm/s plus the crossfade: far under
+        // 0.5 Nm per 1 ms tick. A jump would be the whole 10 Nm.
+        assert!(
+            largest_step < 0.5,
+            "{joint}: tau_s stepped {largest_step} Nm"
+        );
+    }
+    // After the 1 s crossfade, two springs act on each joint: the user's grip (300 Nm/rad
+    // toward the user's moving reference) and the exercise's (50 Nm/rad toward the pose
+    // at the switch, J2's moving 0.2 rad). The user then carries
+    // k_u k_e / (k_u + k_e) = 42.9 Nm/rad times the distance between the references:
+    // at most (the user's offset at the switch + the user's amplitude + the exercise's).
+    let (k_user, k_ex) = (sim_plant::scenario::ARM_GRIP_STIFFNESS_NM_PER_RAD, 50.0);
+    let series = k_user * k_ex / (k_user + k_ex);
+    for (i, joint) in ["J1", "J2", "J3", "J4"].iter().enumerate() {
+        let user_amplitude = sim_plant::scenario::ARM_HOLD_PUSHES[i].0;
+        let exercise_amplitude = if *joint == "J2" { 0.2 } else { 0.0 };
+        let bound = series * (2.0 * user_amplitude + exercise_amplitude);
+        let peak = joints[*joint]
+            .iter()
+            .filter(|r| r.tick > from + 1500)
+            .map(|r| r.tau_l_nm.abs())
+            .fold(0.0, f64::max);
+        eprintln!("{joint}: user torque up to {peak:.2} Nm (two-spring bound {bound:.2} Nm)");
+        // 1 Nm for what the static bound leaves out (inertia, dampers, torque loop).
+        assert!(
+            peak < bound + 1.0,
+            "{joint}: {peak} Nm over the bound {bound}"
+        );
+        if *joint == "J2" {
+            // Transparent, it was under 1 Nm: the exercise is acting.
+            assert!(
+                peak > 0.3 * bound,
+                "J2: the exercise does not act ({peak} Nm)"
+            );
+        }
+    }
+    for (_, p) in system.agents.iter_mut() {
+        let (summary, _) = finish(p.take().unwrap(), Duration::from_secs(30));
+        assert_eq!(
+            summary["faults_latched"],
+            serde_json::json!([]),
+            "{summary}"
+        );
+    }
+    std::fs::remove_dir_all(spec.trace_csv.unwrap().parent().unwrap()).ok();
+}
