@@ -400,6 +400,12 @@ impl SupervisorCore {
         }
         track.state = Some(*state);
         track.last_state_ns = now_ns;
+        // A lost agent that reports again with its token back (restarted) is back; its
+        // loss stays a latched cause until the operator's reset. A report still in flight
+        // from an agent whose token is gone does not bring it back.
+        if track.token != Some(false) {
+            track.lost = false;
+        }
         track.reports_since_reset = track.reports_since_reset.saturating_add(1);
         self.counters.states += 1;
         let mut faults = state.faults_latched;
@@ -957,6 +963,22 @@ mod tests {
             .on_operator(&OperatorAction::Reset, 3_000_000)
             .unwrap_err();
         assert!(err.to_string().contains("J3"), "{err}");
+    }
+
+    #[test]
+    fn a_restarted_agent_can_be_reset_but_nothing_restarts_by_itself() {
+        let mut c = running();
+        let j3: JointId = "J3".parse().unwrap();
+        c.on_agent_liveliness(j3, false, 10);
+        assert_eq!(c.mode(), Mode::ProtectiveStop);
+        // The agent comes back: still stopped.
+        c.on_agent_liveliness(j3, true, 20);
+        let g = gravity();
+        c.on_state(&state(2, 8, Q[2], g[2], Faults::NONE), 21);
+        assert_eq!(c.mode(), Mode::ProtectiveStop);
+        c.on_operator(&OperatorAction::Reset, 30).unwrap();
+        report_all(&mut c, 12, &g, 31);
+        assert_eq!(c.mode(), Mode::Running);
     }
 
     #[test]
