@@ -411,12 +411,28 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
     if let Some(plant) = summaries.get("sim-plant") {
         eprintln!("[summary] sim-plant: {plant}");
     }
+    if let Some(status) = &last_supervisor {
+        eprintln!("[summary] during the run: {}", supervisor_line(status));
+    }
     if let Some(sup) = summaries.get("supervisor").filter(|s| !s.is_null()) {
-        eprintln!("[summary] {}", supervisor_line(sup));
+        // The plant ends the run: what the supervisor detects from its last ticks on is
+        // the shutdown, not a fault of the run.
+        let end_tick = (duration_s / args.period).round() as u64;
+        let shutdown_from = end_tick.saturating_sub(10);
+        let mut shutdown = 0;
         if let Some(detections) = sup["detections"].as_array() {
             for d in detections {
-                eprintln!("[summary] supervisor detection: {d}");
+                if d["tick"].as_u64().is_some_and(|t| t >= shutdown_from) {
+                    shutdown += 1;
+                } else {
+                    eprintln!("[summary] supervisor detection during the run: {d}");
+                }
             }
+        }
+        if shutdown > 0 {
+            eprintln!(
+                "[summary] supervisor: {shutdown} detection(s) at the end of the run (the plant stopped, then the agents), as expected"
+            );
         }
     }
     if args.json {
