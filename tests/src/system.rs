@@ -1,8 +1,12 @@
 //! The supervised system as real processes, for the multi-process tests: sim-plant, one
-//! joint-agent per joint of the scenario and the supervisor, on a free loopback port with
-//! a prefix of their own (so concurrent tests never hear each other), in lockstep or
-//! real time. Every child is killed when the [`System`] is dropped.
+//! joint-agent per joint of the scenario and the supervisor, in lockstep or real time,
+//! with a prefix of their own (so concurrent tests never hear each other). Where each
+//! process runs and which endpoints it uses is a [`Placement`]: by default every process
+//! on this machine's loopback around a free port ([`Placement::loopback`]); a test may
+//! put each process in a network namespace of its own, listening on that namespace's
+//! address ([`Node`]). Every child is killed when the [`System`] is dropped.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
@@ -63,10 +67,91 @@ impl SystemSpec {
     }
 }
 
+/// Where one process runs: in a network namespace (`ip netns exec NETNS`) or in this
+/// one, and the endpoint it listens on besides its role's default.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Node {
+    /// The network namespace to run in; `None`: the test's own.
+    pub netns: Option<String>,
+    /// `-l ENDPOINT` for the process, e.g. `tcp/10.213.0.3:0`: the plant listens on it
+    /// as well as on the hub; every other process listens on it instead of its default
+    /// (`tcp/127.0.0.1:0`). In a namespace of its own a process must listen on an
+    /// address the others can reach, or the gossip cannot build the direct mesh.
+    pub listen: Option<String>,
+}
+
+impl Node {
+    /// A process in network namespace `netns` listening on `listen`.
+    pub fn in_netns(netns: &str, listen: &str) -> Node {
+        Node {
+            netns: Some(netns.to_owned()),
+            listen: Some(listen.to_owned()),
+        }
+    }
+
+    /// A command that runs `program` on this node.
+    pub fn command(&self, program: &Path) -> Command {
+        match &self.netns {
+            Some(netns) => {
+                // `ip netns exec` execs the program (no fork), so killing the child kills
+                // the program itself.
+                let mut cmd = Command::new("ip");
+                cmd.args(["netns", "exec", netns]).arg(program);
+                cmd
+            }
+            None => Command::new(program),
+        }
+    }
+
+    fn listen_args(&self, cmd: &mut Command) {
+        if let Some(listen) = &self.listen {
+            cmd.args(["-l", listen]);
+        }
+    }
+}
+
+/// Where every process of the system runs and how they meet: the plant listens on
+/// `hub`, every other process connects to it.
+#[derive(Debug, Clone)]
+pub struct Placement {
+    /// The plant's endpoint, e.g. `tcp/127.0.0.1:PORT`.
+    pub hub: String,
+    /// The key-expression prefix of every process.
+    pub prefix: String,
+    pub plant: Node,
+    pub supervisor: Node,
+    /// The agents' nodes by joint name; a joint not in the map runs on the default node.
+    pub agents: BTreeMap<String, Node>,
+    /// Where [`System::operator`] runs its supervisor commands.
+    pub operator: Node,
+}
+
+impl Placement {
+    /// Every process on this machine's loopback, the plant on a free port, the others on
+    /// their default listen endpoint; the prefix is made from the port.
+    pub fn loopback() -> Placement {
+        let port = free_port();
+        Placement {
+            hub: format!("tcp/127.0.0.1:{port}"),
+            prefix: format!("rxsys{port}"),
+            plant: Node::default(),
+            supervisor: Node::default(),
+            agents: BTreeMap::new(),
+            operator: Node::default(),
+        }
+    }
+
+    /// The node of `joint`'s agent.
+    pub fn agent(&self, joint: &str) -> Node {
+        self.agents.get(joint).cloned().unwrap_or_default()
+    }
+}
+
 /// The running processes.
 pub struct System {
     pub hub: String,
     pub prefix: String,
+    pub placement: Placement,
     pub plant: Option<Proc>,
     /// Agents in the order of [`SystemSpec::joints`].
     pub agents: Vec<(String, Option<Proc>)>,
@@ -74,18 +159,23 @@ pub struct System {
 }
 
 impl System {
-    /// Starts the supervisor first (the plant waits for it in lockstep), then the agents,
-    /// then the plant.
+    /// [`System::start_at`] on loopback ([`Placement::loopback`]).
     pub fn start(spec: &SystemSpec) -> System {
-        let port = free_port();
-        let hub = format!("tcp/127.0.0.1:{port}");
-        let prefix = format!("rxsys{port}");
+        System::start_at(spec, Placement::loopback())
+    }
+
+    /// Starts the plant, the supervisor and the agents where `placement` puts them (the
+    /// plant waits for the others in lockstep, and the others retry connecting to it, so
+    /// the order does not matter).
+    pub fn start_at(spec: &SystemSpec, placement: Placement) -> System {
+        let hub = placement.hub.clone();
+        let prefix = placement.prefix.clone();
         let timing = spec.timing.as_str();
         let zenoh = |cmd: &mut Command, listen: bool| {
             cmd.args([if listen { "-l" } else { "-e" }, &hub, "--prefix", &prefix]);
         };
 
-        let mut plant = Command::new(binary("sim-plant"));
+        let mut plant = placement.plant.command(&binary("sim-plant"));
         plant
             .args(["run", "--scenario", &spec.scenario, "--timing", timing])
             .args(["--seed", &spec.seed.to_string()])
@@ -103,9 +193,10 @@ impl System {
             plant.arg("--trace-csv").arg(csv);
         }
         zenoh(&mut plant, true);
+        placement.plant.listen_args(&mut plant);
         let plant = Proc::spawn("sim-plant", plant);
 
-        let mut supervisor = Command::new(binary("supervisor"));
+        let mut supervisor = placement.supervisor.command(&binary("supervisor"));
         supervisor
             .args(["run", "--timing", timing, "--summary"])
             .args(["--lockstep-timeout-ms", "5000"]);
@@ -120,6 +211,7 @@ impl System {
             }
         }
         zenoh(&mut supervisor, false);
+        placement.supervisor.listen_args(&mut supervisor);
         let supervisor = Proc::spawn("supervisor", supervisor);
 
         let config = protocol::SystemConfig::embedded().ok();
@@ -133,7 +225,8 @@ impl System {
             .joints
             .iter()
             .map(|joint| {
-                let mut agent = Command::new(binary("joint-agent"));
+                let node = placement.agent(joint);
+                let mut agent = node.command(&binary("joint-agent"));
                 agent
                     .args(["run", "--joint", joint, "--timing", timing, "--summary"])
                     .args(["--state-every", &spec.state_every.to_string()]);
@@ -150,6 +243,7 @@ impl System {
                     }
                 }
                 zenoh(&mut agent, false);
+                node.listen_args(&mut agent);
                 (
                     joint.clone(),
                     Some(Proc::spawn(&format!("joint-agent {joint}"), agent)),
@@ -159,18 +253,22 @@ impl System {
         System {
             hub,
             prefix,
+            placement,
             plant: Some(plant),
             agents,
             supervisor: Some(supervisor),
         }
     }
 
-    /// Runs `supervisor <args>` against this system (an operator command).
+    /// Runs `supervisor <args>` against this system (an operator command), on the
+    /// placement's operator node.
     pub fn operator(&self, args: &[&str]) -> (bool, String, String) {
-        let out = Command::new(binary("supervisor"))
-            .args(args)
-            .args(["-e", &self.hub, "--prefix", &self.prefix])
-            .output();
+        let node = &self.placement.operator;
+        let mut cmd = node.command(&binary("supervisor"));
+        cmd.args(args)
+            .args(["-e", &self.hub, "--prefix", &self.prefix]);
+        node.listen_args(&mut cmd);
+        let out = cmd.output();
         match out {
             Ok(o) => (
                 o.status.success(),

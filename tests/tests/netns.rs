@@ -1,0 +1,439 @@
+//! The same binaries across machines, by configuration alone: the supervised arm
+//! (sim-plant, four joint-agents, the supervisor) with every process in a network
+//! namespace of its own, standing for a compute node, joined by veth links to a Linux
+//! bridge in a separate "switch" namespace:
+//!
+//! ```text
+//!   plant 10.213.0.1   J1 10.213.0.11   J2 .12   J3 .13   J4 .14   supervisor 10.213.0.2
+//!      eth0               eth0           eth0     eth0     eth0        eth0
+//!       |                  |              |        |        |           |
+//!   ----+------------------+--------------+--------+--------+-----------+----
+//!                       br0 in the switch namespace (no address)
+//! ```
+//!
+//! Each node has only its loopback and its `eth0` in 10.213.0.0/24, and no route
+//! elsewhere: the processes can reach each other only over the veth links, not over
+//! loopback nor through the test's own namespace. The plant listens on
+//! `tcp/10.213.0.1:7448`; every other process connects to it and listens on its own
+//! node's address (`-l tcp/<node>:0`), so gossip builds the direct mesh; multicast
+//! scouting is off (the default). Checked: every process exits cleanly, the plant runs
+//! every tick with no miss (before the last, see [`run_checked`]), the supervisor stays
+//! running, no agent latches a fault, `ss` in the nodes shows the direct TCP links
+//! between node addresses and nothing else, the transparency figures of `supervised.rs`
+//! hold, and the trajectory is the one the same run gives on loopback.
+//!
+//! Needs root (`ip netns add`). If the namespaces cannot be made, the test fails with
+//! the reason, unless `REHABEXOS_SKIP_NETNS=1` is set; then it says so and returns.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::PathBuf;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use rehabexos_tests::system::{
+    Node, Placement, PlantRow, System, SystemSpec, Timing, finish, read_trace,
+};
+
+/// The plant's port on its node (the binaries' default hub port).
+const HUB_PORT: u16 = 7448;
+
+/// Runs `ip ARGS`; the error names the command, its exit status and its stderr.
+fn ip(args: &[&str]) -> Result<String, String> {
+    let line = format!("ip {}", args.join(" "));
+    let out = Command::new("ip")
+        .args(args)
+        .output()
+        .map_err(|e| format!("cannot run `{line}`: {e}"))?;
+    if out.status.success() {
+        Ok(String::from_utf8_lossy(&out.stdout).into_owned())
+    } else {
+        Err(format!(
+            "`{line}` failed ({}): {}",
+            out.status,
+            String::from_utf8_lossy(&out.stderr).trim()
+        ))
+    }
+}
+
+/// One compute node: its name, namespace and address.
+struct NetNode {
+    name: &'static str,
+    netns: String,
+    addr: String,
+}
+
+/// The namespaces of one run; dropping it (also when the test panics) deletes them, and
+/// with them the veth pairs and the bridge.
+struct Net {
+    switch: String,
+    nodes: Vec<NetNode>,
+    /// Every namespace made so far, deleted on drop even if making the rest failed.
+    created: Vec<String>,
+}
+
+impl Net {
+    /// Makes the switch namespace with its bridge and one namespace per `(name, host)`
+    /// node at `10.213.0.<host>/24`, linked to the bridge. Names carry the pid and the
+    /// clock, so concurrent or left-over runs never collide.
+    fn create(nodes: &[(&'static str, u8)]) -> Result<Net, String> {
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.subsec_nanos())
+            .unwrap_or(0);
+        let tag = format!("rexo-{}-{:05x}", std::process::id(), nanos & 0xfffff);
+        let mut net = Net {
+            switch: format!("{tag}-switch"),
+            nodes: Vec::new(),
+            created: Vec::new(),
+        };
+        ip(&["netns", "add", &net.switch])?;
+        net.created.push(net.switch.clone());
+        let sw = net.switch.clone();
+        ip(&["-n", &sw, "link", "set", "lo", "up"])?;
+        ip(&["-n", &sw, "link", "add", "br0", "type", "bridge"])?;
+        ip(&["-n", &sw, "link", "set", "br0", "up"])?;
+        for &(name, host) in nodes {
+            let netns = format!("{tag}-{name}");
+            let addr = format!("10.213.0.{host}");
+            ip(&["netns", "add", &netns])?;
+            net.created.push(netns.clone());
+            // Both ends are made in their namespaces: no name in the test's namespace.
+            let port = format!("v-{name}");
+            ip(&[
+                "-n", &sw, "link", "add", &port, "type", "veth", "peer", "name", "eth0", "netns",
+                &netns,
+            ])?;
+            ip(&["-n", &sw, "link", "set", &port, "master", "br0"])?;
+            ip(&["-n", &sw, "link", "set", &port, "up"])?;
+            ip(&[
+                "-n",
+                &netns,
+                "addr",
+                "add",
+                &format!("{addr}/24"),
+                "dev",
+                "eth0",
+            ])?;
+            ip(&["-n", &netns, "link", "set", "eth0", "up"])?;
+            ip(&["-n", &netns, "link", "set", "lo", "up"])?;
+            net.nodes.push(NetNode { name, netns, addr });
+        }
+        Ok(net)
+    }
+
+    fn node(&self, name: &str) -> &NetNode {
+        self.nodes.iter().find(|n| n.name == name).unwrap()
+    }
+
+    /// A process on node `name`, listening on its address (any free port).
+    fn member(&self, name: &str) -> Node {
+        let n = self.node(name);
+        Node::in_netns(&n.netns, &format!("tcp/{}:0", n.addr))
+    }
+}
+
+impl Drop for Net {
+    fn drop(&mut self) {
+        for netns in self.created.iter().rev() {
+            if let Err(e) = ip(&["netns", "del", netns]) {
+                eprintln!("netns cleanup: {e}");
+            }
+        }
+    }
+}
+
+/// The namespaces, or why they cannot be made here: a failure unless
+/// `REHABEXOS_SKIP_NETNS=1`, then `None` after saying so.
+fn net_or_skip(nodes: &[(&'static str, u8)]) -> Option<Net> {
+    let why = match Net::create(nodes) {
+        Ok(net) => return Some(net),
+        Err(why) => why,
+    };
+    // /proc/self belongs to the process's effective user.
+    let uid = std::fs::metadata("/proc/self").map_or_else(
+        |_| String::from("unknown"),
+        |m| std::os::unix::fs::MetadataExt::uid(&m).to_string(),
+    );
+    let message = format!(
+        "the network-namespace test cannot run here: {why}. It makes network namespaces, \
+         veth pairs and a bridge with iproute2's `ip`, which needs root (running as uid \
+         {uid}) and a kernel with network namespaces, veth and bridge support"
+    );
+    if std::env::var("REHABEXOS_SKIP_NETNS").is_ok_and(|v| v == "1") {
+        eprintln!("SKIPPED (REHABEXOS_SKIP_NETNS=1): {message}");
+        None
+    } else {
+        panic!("{message}. Set REHABEXOS_SKIP_NETNS=1 to skip it.");
+    }
+}
+
+/// The established TCP connections in `netns`, as (local, peer) `address:port`.
+fn established(netns: &str) -> Vec<(String, String)> {
+    let out = ip(&["netns", "exec", netns, "ss", "-tnH", "state", "established"])
+        .unwrap_or_else(|e| panic!("{e}"));
+    out.lines()
+        .filter_map(|line| {
+            let mut ends = line.split_whitespace().filter(|f| f.contains(':'));
+            Some((ends.next()?.to_owned(), ends.next()?.to_owned()))
+        })
+        .collect()
+}
+
+fn host(end: &str) -> &str {
+    end.rsplit_once(':').map_or(end, |(h, _)| h)
+}
+
+/// What `ss` showed in the nodes while the system ran: the node pairs with a TCP
+/// connection between their addresses, and every connection that was not between two
+/// node addresses (loopback, or anything else).
+#[derive(Default)]
+struct Links {
+    pairs: BTreeSet<(String, String)>,
+    foreign: BTreeSet<String>,
+}
+
+/// Polls `ss` in every node (every 100 ms, at most `timeout`) until every pair in
+/// `expected` has been seen connected.
+fn watch_links(net: &Net, expected: &BTreeSet<(String, String)>, timeout: Duration) -> Links {
+    let by_addr: BTreeMap<&str, &str> = net
+        .nodes
+        .iter()
+        .map(|n| (n.addr.as_str(), n.name))
+        .collect();
+    let mut links = Links::default();
+    let deadline = Instant::now() + timeout;
+    while Instant::now() < deadline && !expected.is_subset(&links.pairs) {
+        for node in &net.nodes {
+            for (local, peer) in established(&node.netns) {
+                match (by_addr.get(host(&local)), by_addr.get(host(&peer))) {
+                    (Some(a), Some(b)) => {
+                        links.pairs.insert(pair(a, b));
+                    }
+                    _ => {
+                        links
+                            .foreign
+                            .insert(format!("{}: {local} <-> {peer}", node.name));
+                    }
+                }
+            }
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    links
+}
+
+fn pair(a: &str, b: &str) -> (String, String) {
+    if a < b {
+        (a.to_owned(), b.to_owned())
+    } else {
+        (b.to_owned(), a.to_owned())
+    }
+}
+
+/// Runs the system to the end (`run` names it in messages), calling `during` once it has
+/// started; checks that every process exited cleanly, the plant ran every tick with no
+/// miss before the last, the supervisor is still running and no agent latched a fault.
+/// Returns the trace, the wall time from the start to the plant's exit, and what
+/// `during` returned.
+fn run_checked<T>(
+    run: &str,
+    spec: &SystemSpec,
+    placement: Placement,
+    during: impl FnOnce() -> T,
+) -> (Vec<PlantRow>, Duration, T) {
+    let started = Instant::now();
+    let mut system = System::start_at(spec, placement);
+    let seen = during();
+    let (plant, plant_err) = finish(system.plant.take().unwrap(), Duration::from_secs(120));
+    let wall = started.elapsed();
+    let (sup, sup_err) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
+    for (joint, proc) in &mut system.agents {
+        let (agent, agent_err) = finish(proc.take().unwrap(), Duration::from_secs(30));
+        assert_eq!(
+            agent["faults_latched"],
+            serde_json::json!([]),
+            "{joint}: {agent}\n{agent_err}"
+        );
+    }
+    assert_eq!(plant["ticks"], spec.ticks(), "{plant}\n{plant_err}");
+    assert_eq!(plant["supervisor"]["misses"], 0, "{plant}\n{plant_err}");
+    assert_eq!(sup["mode"], "running", "{sup}\n{sup_err}");
+    let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
+    let joints = plant["joints"].as_array().unwrap();
+    assert_eq!(joints.len(), spec.joints.len(), "{plant}");
+    let last = spec.ticks() - 1;
+    for report in joints {
+        let joint = report["joint"].as_str().unwrap();
+        let misses = report["misses"].as_u64().unwrap();
+        let held = held_ticks(&trace, joint);
+        // No miss before the last tick. At the last tick an agent that has answered
+        // its last sample and exits can lose the race between its command and its
+        // liveliness token: the plant then steps without waiting (one miss, the command
+        // held). That race is in the agents' shutdown, on loopback too.
+        assert!(
+            held.iter().all(|t| *t == last) && misses == held.len() as u64,
+            "{joint}: {misses} misses, commands held at ticks {held:?} (last tick {last})\n{plant}\n{plant_err}"
+        );
+        if misses > 0 {
+            eprintln!(
+                "{run}: {joint}'s command for the last tick ({last}) came after its token went"
+            );
+        }
+    }
+    (trace, wall, seen)
+}
+
+/// The ticks at which the trace shows `joint`'s command held from the tick before, which
+/// is what a miss does (a running regulator fed a noisy sensor never repeats a nonzero
+/// torque exactly).
+fn held_ticks(trace: &[PlantRow], joint: &str) -> Vec<u64> {
+    let rows: Vec<&PlantRow> = trace.iter().filter(|r| r.joint == joint).collect();
+    rows.windows(2)
+        .filter(|w| w[1].tau_m_cmd_nm == w[0].tau_m_cmd_nm && w[1].tau_m_cmd_nm != 0.0)
+        .map(|w| w[1].tick)
+        .collect()
+}
+
+#[test]
+fn supervised_arm_runs_across_network_namespaces() {
+    let nodes = [
+        ("plant", 1),
+        ("supervisor", 2),
+        ("j1", 11),
+        ("j2", 12),
+        ("j3", 13),
+        ("j4", 14),
+    ];
+    // Outlives every system below: the processes are killed before their namespaces go.
+    let Some(net) = net_or_skip(&nodes) else {
+        return;
+    };
+    for node in &net.nodes {
+        // Nothing but loopback and the link to the switch.
+        let links = ip(&["-n", &node.netns, "-o", "link"]).unwrap();
+        let names: Vec<&str> = links
+            .lines()
+            .filter_map(|l| l.split(':').nth(1))
+            .map(|n| n.trim().split('@').next().unwrap_or(""))
+            .collect();
+        assert_eq!(names, ["lo", "eth0"], "{}: {links}", node.name);
+    }
+
+    let dir = std::env::temp_dir().join(format!("rehabexos-netns-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let csv = |name: &str| -> PathBuf { dir.join(name) };
+    let mut spec = SystemSpec::new("arm-hold", Timing::Lockstep, 4.0);
+    spec.trace_csv = Some(csv("netns.csv"));
+
+    let plant = net.node("plant");
+    let hub = format!("tcp/{}:{HUB_PORT}", plant.addr);
+    let agents: BTreeMap<String, Node> = spec
+        .joints
+        .iter()
+        .map(|j| (j.clone(), net.member(&j.to_lowercase())))
+        .collect();
+    let placement = Placement {
+        hub,
+        prefix: format!("rxnet{}", std::process::id()),
+        plant: Node {
+            netns: Some(plant.netns.clone()),
+            listen: None,
+        },
+        supervisor: net.member("supervisor"),
+        agents,
+        operator: net.member("supervisor"),
+    };
+
+    // The pairs that must talk directly: the plant with everyone (samples, commands,
+    // ticks), the supervisor with every agent (setpoints, states).
+    let mut expected = BTreeSet::new();
+    for node in nodes.iter().map(|n| n.0).filter(|n| *n != "plant") {
+        expected.insert(pair("plant", node));
+        if node != "supervisor" {
+            expected.insert(pair("supervisor", node));
+        }
+    }
+
+    let (trace, netns_wall, links) = run_checked("namespaces", &spec, placement, || {
+        watch_links(&net, &expected, Duration::from_secs(30))
+    });
+    let pairs: Vec<String> = links
+        .pairs
+        .iter()
+        .map(|(a, b)| format!("{a}-{b}"))
+        .collect();
+    eprintln!("direct TCP links seen: {}", pairs.join(", "));
+    assert!(
+        links.foreign.is_empty(),
+        "connections not between node addresses: {:?}",
+        links.foreign
+    );
+    let missing: Vec<_> = expected.difference(&links.pairs).collect();
+    assert!(missing.is_empty(), "no direct link between {missing:?}");
+
+    // The physics: the transparency figures of supervised.rs, after the supervisor's
+    // 1 s start-up ramp and the user's ramp-in.
+    let from_tick = 2000;
+    for joint in &spec.joints {
+        let rows: Vec<_> = trace
+            .iter()
+            .filter(|r| &r.joint == joint && r.tick >= from_tick)
+            .collect();
+        assert!(!rows.is_empty(), "{joint}: no rows after tick {from_tick}");
+        let max_tau_l = rows.iter().map(|r| r.tau_l_nm.abs()).fold(0.0, f64::max);
+        let rms_tau_l =
+            (rows.iter().map(|r| r.tau_l_nm.powi(2)).sum::<f64>() / rows.len() as f64).sqrt();
+        let max_tau_g = rows.iter().map(|r| r.tau_g_nm.abs()).fold(0.0, f64::max);
+        let max_e = rows
+            .iter()
+            .map(|r| (r.tau_s_true_nm - r.tau_g_nm).abs())
+            .fold(0.0, f64::max);
+        eprintln!(
+            "{joint}: |tau_l| max {max_tau_l:.3} rms {rms_tau_l:.3} Nm, |tau_g| max {max_tau_g:.2} Nm, |tau_s - tau_g| max {max_e:.3} Nm"
+        );
+        assert!(max_e < 3.0, "{joint}: tracking error {max_e}");
+        assert!(max_tau_l < 3.0, "{joint}: max |tau_l| {max_tau_l}");
+        assert!(rms_tau_l < 1.0, "{joint}: rms tau_l {rms_tau_l}");
+    }
+
+    // The same spec on loopback. Lockstep makes the run independent of the network,
+    // nearly: a setpoint goes from the supervisor to its agent directly while the plant
+    // waits for the supervisor's tick, so now and then it arrives one sample later than
+    // in another run, and the last tick depends on the order the agents leave in. So
+    // the trajectories are compared within a bound, not bit for bit.
+    let mut loopback = spec.clone();
+    loopback.trace_csv = Some(csv("loopback.csv"));
+    let (loop_trace, loop_wall, ()) =
+        run_checked("loopback", &loopback, Placement::loopback(), || ());
+    eprintln!(
+        "wall time for {} s of plant time (start to the plant's exit): namespaces {:.2} s, loopback {:.2} s",
+        spec.duration_s,
+        netns_wall.as_secs_f64(),
+        loop_wall.as_secs_f64()
+    );
+    assert_eq!(trace.len(), loop_trace.len());
+    let last = spec.ticks() - 1;
+    let (mut identical, mut compared, mut max_tau_l, mut max_theta) = (0, 0, 0.0_f64, 0.0_f64);
+    for (a, b) in trace.iter().zip(&loop_trace).filter(|(a, _)| a.tick < last) {
+        assert_eq!((a.tick, &a.joint), (b.tick, &b.joint));
+        compared += 1;
+        identical += usize::from(a == b);
+        max_tau_l = max_tau_l.max((a.tau_l_nm - b.tau_l_nm).abs());
+        max_theta = max_theta.max((a.theta_l_rad - b.theta_l_rad).abs());
+    }
+    eprintln!(
+        "against loopback (ticks before the last): {identical} of {compared} rows bit for bit the same, \
+         |tau_l| differs by at most {max_tau_l:.2e} Nm, theta_l by {max_theta:.2e} rad"
+    );
+    assert!(
+        max_tau_l < 0.05,
+        "tau_l differs from loopback by {max_tau_l} Nm"
+    );
+    assert!(
+        max_theta < 1e-4,
+        "theta_l differs from loopback by {max_theta} rad"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
