@@ -357,3 +357,67 @@ pub fn read_trace(path: &Path) -> Result<Vec<PlantRow>, String> {
         })
         .collect()
 }
+
+/// The supervisor's JSON status, watched from the test process with one Zenoh
+/// subscriber (loopback placements only): much lighter than starting an operator CLI
+/// per poll, which on two cores slowed the very runs the tests time.
+pub struct StatusWatch {
+    session: zenoh::Session,
+    subscriber:
+        zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+}
+
+impl StatusWatch {
+    pub fn open(system: &System) -> Result<StatusWatch, String> {
+        use zenoh::Wait;
+        let zargs = protocol::ZenohArgs {
+            connect: vec![system.hub.clone()],
+            prefix: system.prefix.clone(),
+            ..protocol::ZenohArgs::default()
+        };
+        let keys = zargs.keys().map_err(|e| e.to_string())?;
+        let session = zargs
+            .open(protocol::Role::Member)
+            .map_err(|e| e.to_string())?;
+        let subscriber = session
+            .declare_subscriber(keys.supervisor_status())
+            .with(zenoh::handlers::FifoChannel::new(64))
+            .wait()
+            .map_err(|e| e.to_string())?;
+        Ok(StatusWatch {
+            session,
+            subscriber,
+        })
+    }
+
+    /// The first status within `timeout` for which `done` holds.
+    pub fn wait_for(
+        &self,
+        timeout: Duration,
+        done: impl Fn(&serde_json::Value) -> bool,
+    ) -> Option<serde_json::Value> {
+        let give_up = std::time::Instant::now() + timeout;
+        while std::time::Instant::now() < give_up {
+            if let Ok(Some(sample)) = self.subscriber.recv_timeout(Duration::from_millis(200)) {
+                let text = sample.payload().try_to_string().ok()?.to_string();
+                if let Ok(status) = serde_json::from_str::<serde_json::Value>(&text)
+                    && done(&status)
+                {
+                    return Some(status);
+                }
+            }
+        }
+        None
+    }
+
+    /// The plant time the supervisor has reached, in its status.
+    pub fn time_s(status: &serde_json::Value) -> f64 {
+        status["time_s"].as_f64().unwrap_or(0.0)
+    }
+
+    pub fn close(self) {
+        use zenoh::Wait;
+        drop(self.subscriber);
+        let _ = self.session.close().wait();
+    }
+}

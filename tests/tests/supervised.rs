@@ -6,11 +6,11 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::collections::BTreeMap;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use zenoh::Wait;
-
-use rehabexos_tests::system::{PlantRow, System, SystemSpec, Timing, finish, read_trace};
+use rehabexos_tests::system::{
+    PlantRow, StatusWatch, System, SystemSpec, Timing, finish, read_trace,
+};
 
 fn temp_csv(name: &str) -> std::path::PathBuf {
     let dir = std::env::temp_dir().join(format!("rehabexos-sup-{name}-{}", std::process::id()));
@@ -145,20 +145,13 @@ fn killing_an_agent_stops_the_other_joints() {
     let mut spec = SystemSpec::new("arm-hold", Timing::Lockstep, 5.0);
     spec.trace_csv = Some(temp_csv("kill"));
     let mut system = System::start(&spec);
-    // Let it run: wait until the supervisor reports more than 1.5 s of plant time.
-    let give_up = Instant::now() + Duration::from_secs(120);
-    loop {
-        let (ok, out, _) = system.operator(&["status", "--json", "--timeout-ms", "1000"]);
-        if ok {
-            let status: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
-            if status["time_s"].as_f64().unwrap_or(0.0) > 1.5 {
-                assert_eq!(status["mode"], "running", "{status}");
-                break;
-            }
-        }
-        assert!(Instant::now() < give_up, "the system never got going");
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    // Let it run past the start-up ramp, well before the end.
+    let watch = StatusWatch::open(&system).unwrap();
+    let status = watch
+        .wait_for(Duration::from_secs(120), |s| StatusWatch::time_s(s) > 1.5)
+        .expect("the system never got going");
+    watch.close();
+    assert_eq!(status["mode"], "running", "{status}");
     let j3 = system.agents.iter_mut().find(|(j, _)| j == "J3").unwrap();
     j3.1.as_mut().unwrap().kill();
 
@@ -212,21 +205,15 @@ fn killing_an_agent_stops_the_other_joints() {
 /// back to running only once every agent is clear.
 #[test]
 fn estop_switches_every_joint_off_and_reset_needs_the_operator() {
-    let mut spec = SystemSpec::new("arm-hold", Timing::Lockstep, 6.0);
+    // Long enough for three operator commands (each a process that opens a Zenoh
+    // session) and the reset while the lockstep plant races on.
+    let mut spec = SystemSpec::new("arm-hold", Timing::Lockstep, 12.0);
     spec.trace_csv = Some(temp_csv("estop"));
     let mut system = System::start(&spec);
-    let give_up = Instant::now() + Duration::from_secs(120);
-    loop {
-        let (ok, out, _) = system.operator(&["status", "--json", "--timeout-ms", "1000"]);
-        if ok {
-            let status: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
-            if status["time_s"].as_f64().unwrap_or(0.0) > 1.5 {
-                break;
-            }
-        }
-        assert!(Instant::now() < give_up, "the system never got going");
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    let watch = StatusWatch::open(&system).unwrap();
+    watch
+        .wait_for(Duration::from_secs(120), |s| StatusWatch::time_s(s) > 1.5)
+        .expect("the system never got going");
     let (ok, out, err) = system.operator(&["estop"]);
     assert!(ok, "{out} {err}");
     assert!(out.contains("e-stop"), "{out}");
@@ -236,22 +223,12 @@ fn estop_switches_every_joint_off_and_reset_needs_the_operator() {
     std::thread::sleep(Duration::from_millis(300));
     let (ok, out, err) = system.operator(&["reset"]);
     assert!(ok, "{out} {err}");
-    let mut running_again = false;
-    let give_up = Instant::now() + Duration::from_secs(60);
-    while Instant::now() < give_up {
-        let (ok, out, _) = system.operator(&["status", "--json", "--timeout-ms", "1000"]);
-        if ok {
-            let status: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
-            if status["mode"] == "running" {
-                running_again = true;
-                break;
-            }
-            if status["time_s"].as_f64().unwrap_or(0.0) > spec.duration_s - 0.5 {
-                break;
-            }
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    let running_again = watch
+        .wait_for(Duration::from_secs(60), |s| {
+            s["mode"] == "running" || StatusWatch::time_s(s) > spec.duration_s - 0.2
+        })
+        .is_some_and(|s| s["mode"] == "running");
+    watch.close();
     let (plant, _) = finish(system.plant.take().unwrap(), Duration::from_secs(240));
     let (sup, _) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
     assert_eq!(plant["ticks"], spec.ticks(), "{plant}");
@@ -303,32 +280,9 @@ fn realtime_system_runs_and_stops_only_for_timing() {
     let mut system = System::start(&spec);
     // One subscriber in this process: starting an operator CLI every poll would load the
     // machine the test is about.
-    let zargs = protocol::ZenohArgs {
-        connect: vec![system.hub.clone()],
-        prefix: system.prefix.clone(),
-        ..protocol::ZenohArgs::default()
-    };
-    let keys = zargs.keys().unwrap();
-    let session = zargs.open(protocol::Role::Member).unwrap();
-    let statuses = session
-        .declare_subscriber(keys.supervisor_status())
-        .with(zenoh::handlers::FifoChannel::new(64))
-        .wait()
-        .unwrap();
-    let give_up = Instant::now() + Duration::from_secs(60);
-    let mut seen: Option<serde_json::Value> = None;
-    while Instant::now() < give_up {
-        if let Ok(Some(sample)) = statuses.recv_timeout(Duration::from_millis(200)) {
-            let text = sample.payload().try_to_string().unwrap().to_string();
-            let status: serde_json::Value = serde_json::from_str(&text).unwrap();
-            if status["time_s"].as_f64().unwrap_or(0.0) > 3.0 {
-                seen = Some(status);
-                break;
-            }
-        }
-    }
-    drop(statuses);
-    let _ = session.close().wait();
+    let watch = StatusWatch::open(&system).unwrap();
+    let seen = watch.wait_for(Duration::from_secs(60), |s| StatusWatch::time_s(s) > 3.0);
+    watch.close();
     let status = seen.expect("the real-time system never reached 3 s of plant time");
     let causes: Vec<String> = status["causes"]
         .as_array()
@@ -368,22 +322,17 @@ fn realtime_system_runs_and_stops_only_for_timing() {
 /// `stiffness x amplitude`.
 #[test]
 fn exercise_switch_is_bumpless_and_acts() {
-    let mut spec = SystemSpec::new("arm-hold", Timing::Lockstep, 7.0);
+    let mut spec = SystemSpec::new("arm-hold", Timing::Lockstep, 10.0);
     spec.trace_csv = Some(temp_csv("exercise"));
     let mut system = System::start(&spec);
-    let give_up = Instant::now() + Duration::from_secs(120);
-    let switched_at = loop {
-        let (ok, out, _) = system.operator(&["status", "--json", "--timeout-ms", "1000"]);
-        if ok {
-            let status: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
-            let t = status["time_s"].as_f64().unwrap_or(0.0);
-            if t > 2.0 && status["ramping"] == false {
-                break t;
-            }
-        }
-        assert!(Instant::now() < give_up, "the system never got going");
-        std::thread::sleep(Duration::from_millis(100));
-    };
+    let watch = StatusWatch::open(&system).unwrap();
+    let switched_at = watch
+        .wait_for(Duration::from_secs(120), |s| {
+            StatusWatch::time_s(s) > 2.0 && s["ramping"] == false
+        })
+        .map(|s| StatusWatch::time_s(&s))
+        .expect("the system never got going");
+    watch.close();
     let (ok, out, err) = system.operator(&[
         "exercise",
         "joint-assist",
@@ -431,7 +380,8 @@ fn exercise_switch_is_bumpless_and_acts() {
             "{joint}: tau_s stepped {largest_step} Nm"
         );
     }
-    // After the 1 s crossfade, two springs act on each joint: the user's grip (300 Nm/rad
+    // From 3 s after the status that preceded the request (the request itself is a
+    // process starting, and the crossfade lasts 1 s), two springs act on each joint: the user's grip (300 Nm/rad
     // toward the user's moving reference) and the exercise's (50 Nm/rad toward the pose
     // at the switch, J2's moving 0.2 rad). The user then carries
     // k_u k_e / (k_u + k_e) = 42.9 Nm/rad times the distance between the references:
@@ -444,7 +394,7 @@ fn exercise_switch_is_bumpless_and_acts() {
         let bound = series * (2.0 * user_amplitude + exercise_amplitude);
         let peak = joints[*joint]
             .iter()
-            .filter(|r| r.tick > from + 1500)
+            .filter(|r| r.tick > from + 3000)
             .map(|r| r.tau_l_nm.abs())
             .fold(0.0, f64::max);
         eprintln!("{joint}: user torque up to {peak:.2} Nm (two-spring bound {bound:.2} Nm)");
