@@ -19,8 +19,8 @@ use zenoh::handlers::FifoChannel;
 const WAIT: Duration = Duration::from_secs(30);
 
 fn free_port() -> u16 {
-    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-    listener.local_addr().unwrap().port()
+    // Below the ephemeral range: see protocol::free_loopback_port.
+    protocol::free_loopback_port().unwrap()
 }
 
 /// Kills the child when the test ends early (a failed assertion).

@@ -48,7 +48,7 @@ pub use operator::{
 pub use plant_to_agent::SensorSample;
 pub use plant_truth::JointTruth;
 pub use qos::{Pacing, PublisherQos, Traffic, publisher_qos};
-pub use session::{DEFAULT_HUB_ENDPOINT, Mode, Role, SessionError, ZenohArgs};
+pub use session::{DEFAULT_HUB_ENDPOINT, Mode, Role, SessionError, ZenohArgs, free_loopback_port};
 pub use supervisor_to_agent::{Command, Setpoint, SupervisorCommand};
 pub use supervisor_to_plant::SupervisorTick;
 pub use validate::ValueError;

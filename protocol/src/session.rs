@@ -303,3 +303,37 @@ impl ZenohArgs {
             .map_err(|e| SessionError::Open(e.to_string()))
     }
 }
+
+/// A free TCP port on 127.0.0.1 for a hub endpoint, chosen **below the kernel's
+/// ephemeral range** (`/proc/sys/net/ipv4/ip_local_port_range`, 32768-60999 by default).
+/// A port bound at `:0` and released comes from that range, and before the child that is
+/// meant to take it binds it, the kernel may hand it to any other process's outgoing
+/// connection or `:0` listener (every Zenoh member listens on `:0`): on a busy machine
+/// the hub then cannot bind. Ports below the range are never handed out that way.
+pub fn free_loopback_port() -> std::io::Result<u16> {
+    let low = std::fs::read_to_string("/proc/sys/net/ipv4/ip_local_port_range")
+        .ok()
+        .and_then(|text| text.split_whitespace().next()?.parse::<u16>().ok())
+        .unwrap_or(32768);
+    let (first, last) = (10_000u16, low.saturating_sub(1).max(10_001));
+    let span = u64::from(last - first);
+    // A different start per process and call, so concurrent callers rarely meet.
+    let seed = u64::from(std::process::id())
+        ^ std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| u64::from(d.subsec_nanos()));
+    let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    for _ in 0..256 {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        let port = first + u16::try_from(x % span).unwrap_or(0);
+        if std::net::TcpListener::bind(("127.0.0.1", port)).is_ok() {
+            return Ok(port);
+        }
+    }
+    Err(std::io::Error::new(
+        std::io::ErrorKind::AddrInUse,
+        format!("no free TCP port on 127.0.0.1 in {first}..{last} after 256 tries"),
+    ))
+}

@@ -218,3 +218,16 @@ fn members_retry_the_hub_quickly() {
     assert_eq!(retry["period_init_ms"], 100, "{retry}");
     assert_eq!(retry["period_max_ms"], 1000, "{retry}");
 }
+
+#[test]
+fn free_loopback_port_is_bindable_and_below_the_ephemeral_range() {
+    let low = std::fs::read_to_string("/proc/sys/net/ipv4/ip_local_port_range")
+        .ok()
+        .and_then(|t| t.split_whitespace().next()?.parse::<u16>().ok())
+        .unwrap_or(32768);
+    for _ in 0..20 {
+        let port = protocol::free_loopback_port().unwrap();
+        assert!((10_000..low).contains(&port), "{port}");
+        assert!(std::net::TcpListener::bind(("127.0.0.1", port)).is_ok());
+    }
+}

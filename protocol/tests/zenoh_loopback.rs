@@ -2,7 +2,6 @@
 //! through `ZenohArgs` exactly as the binaries build them. Every wait has a deadline.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::net::TcpListener;
 use std::time::{Duration, Instant};
 
 use protocol::qos::{Pacing, Traffic, declare_publisher, publisher_qos, wire_encoding};
@@ -14,11 +13,8 @@ const DEADLINE: Duration = Duration::from_secs(15);
 /// A loopback port that was free a moment ago (zenoh's listen port cannot be read back
 /// through the stable API, so the test picks it).
 fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
+    // Below the ephemeral range: see protocol::free_loopback_port.
+    protocol::free_loopback_port().unwrap()
 }
 
 /// A prefix no other test or running system uses.

@@ -6,7 +6,6 @@
 //! timing.
 
 use std::io::Read;
-use std::net::TcpListener;
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
@@ -23,8 +22,8 @@ use zenoh::Wait;
 const CHILD_TIMEOUT: Duration = Duration::from_secs(120);
 
 fn free_port() -> u16 {
-    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
-    listener.local_addr().unwrap().port()
+    // Below the ephemeral range: see protocol::free_loopback_port.
+    protocol::free_loopback_port().unwrap()
 }
 
 fn unique(name: &str) -> String {

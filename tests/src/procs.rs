@@ -3,7 +3,6 @@
 //! child killed when its handle is dropped.
 
 use std::io::Read;
-use std::net::TcpListener;
 use std::path::PathBuf;
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::OnceLock;
@@ -62,12 +61,11 @@ pub fn binary(name: &str) -> PathBuf {
     try_binary(name).unwrap_or_else(|e| panic!("{e}"))
 }
 
-/// A free TCP port on loopback (bound, then released for the child to take).
+/// A free TCP port on loopback for a child to listen on, below the kernel's ephemeral
+/// range so no other process is handed it meanwhile (0 if none is free).
 pub fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .unwrap_or(0)
+    // Below the ephemeral range: see protocol::free_loopback_port.
+    protocol::free_loopback_port().unwrap_or(0)
 }
 
 /// A child process that is killed if the test ends before it does.
