@@ -427,7 +427,7 @@ impl SupervisorCore {
                     now_ns,
                 );
             }
-            Mode::Resetting => self.check_reset(now_ns),
+            Mode::Resetting => self.check_reset(),
             _ => {}
         }
     }
@@ -735,7 +735,7 @@ impl SupervisorCore {
         }
     }
 
-    fn check_reset(&mut self, now_ns: u64) {
+    fn check_reset(&mut self) {
         let mut all_clear = true;
         for (i, t) in self.tracks.iter().enumerate() {
             let Some(s) = t.state else {
@@ -756,7 +756,6 @@ impl SupervisorCore {
                         silence_ms: None,
                         tick: self.newest_tick(),
                     });
-                    let _ = now_ns;
                     return;
                 }
             }

@@ -421,3 +421,53 @@ impl StatusWatch {
         let _ = self.session.close().wait();
     }
 }
+
+/// The rows of a trace grouped by joint, in tick order.
+pub fn by_joint(rows: &[PlantRow]) -> std::collections::BTreeMap<String, Vec<&PlantRow>> {
+    let mut map: std::collections::BTreeMap<String, Vec<&PlantRow>> =
+        std::collections::BTreeMap::new();
+    for r in rows {
+        map.entry(r.joint.clone()).or_default().push(r);
+    }
+    map
+}
+
+/// How transparent one joint was from `from_tick` on: the user's torque on it (the
+/// plant's true `tau_l`), the gravity it would otherwise carry, and how far the sensor
+/// torque was from `tau_g` (the transparent setpoint, the model being the plant's).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Transparency {
+    pub max_tau_l_nm: f64,
+    pub rms_tau_l_nm: f64,
+    pub max_tau_g_nm: f64,
+    pub max_tracking_error_nm: f64,
+}
+
+impl Transparency {
+    /// `None` if the joint has no row from `from_tick` on.
+    pub fn of(rows: &[&PlantRow], from_tick: u64) -> Option<Transparency> {
+        let rows: Vec<&&PlantRow> = rows.iter().filter(|r| r.tick >= from_tick).collect();
+        if rows.is_empty() {
+            return None;
+        }
+        let max = |f: &dyn Fn(&PlantRow) -> f64| rows.iter().map(|r| f(r)).fold(0.0, f64::max);
+        Some(Transparency {
+            max_tau_l_nm: max(&|r| r.tau_l_nm.abs()),
+            rms_tau_l_nm: (rows.iter().map(|r| r.tau_l_nm.powi(2)).sum::<f64>()
+                / rows.len() as f64)
+                .sqrt(),
+            max_tau_g_nm: max(&|r| r.tau_g_nm.abs()),
+            max_tracking_error_nm: max(&|r| (r.tau_s_true_nm - r.tau_g_nm).abs()),
+        })
+    }
+}
+
+impl std::fmt::Display for Transparency {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "|tau_l| max {:.3} rms {:.3} Nm, |tau_g| max {:.2} Nm, |tau_s - tau_g| max {:.3} Nm",
+            self.max_tau_l_nm, self.rms_tau_l_nm, self.max_tau_g_nm, self.max_tracking_error_nm
+        )
+    }
+}

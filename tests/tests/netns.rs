@@ -33,7 +33,8 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 
 use rehabexos_tests::system::{
-    Node, Placement, PlantRow, System, SystemSpec, Timing, finish, read_trace,
+    Node, Placement, PlantRow, System, SystemSpec, Timing, Transparency, by_joint, finish,
+    read_trace,
 };
 
 /// The plant's port on its node (the binaries' default hub port).
@@ -376,26 +377,28 @@ fn supervised_arm_runs_across_network_namespaces() {
     // The physics: the transparency figures of supervised.rs, after the supervisor's
     // 1 s start-up ramp and the user's ramp-in.
     let from_tick = 2000;
+    let joints = by_joint(&trace);
     for joint in &spec.joints {
-        let rows: Vec<_> = trace
-            .iter()
-            .filter(|r| &r.joint == joint && r.tick >= from_tick)
-            .collect();
-        assert!(!rows.is_empty(), "{joint}: no rows after tick {from_tick}");
-        let max_tau_l = rows.iter().map(|r| r.tau_l_nm.abs()).fold(0.0, f64::max);
-        let rms_tau_l =
-            (rows.iter().map(|r| r.tau_l_nm.powi(2)).sum::<f64>() / rows.len() as f64).sqrt();
-        let max_tau_g = rows.iter().map(|r| r.tau_g_nm.abs()).fold(0.0, f64::max);
-        let max_e = rows
-            .iter()
-            .map(|r| (r.tau_s_true_nm - r.tau_g_nm).abs())
-            .fold(0.0, f64::max);
-        eprintln!(
-            "{joint}: |tau_l| max {max_tau_l:.3} rms {rms_tau_l:.3} Nm, |tau_g| max {max_tau_g:.2} Nm, |tau_s - tau_g| max {max_e:.3} Nm"
+        let t = joints
+            .get(joint)
+            .and_then(|rows| Transparency::of(rows, from_tick))
+            .unwrap_or_else(|| panic!("{joint}: no rows after tick {from_tick}"));
+        eprintln!("{joint}: {t}");
+        assert!(
+            t.max_tracking_error_nm < 3.0,
+            "{joint}: tracking error {}",
+            t.max_tracking_error_nm
         );
-        assert!(max_e < 3.0, "{joint}: tracking error {max_e}");
-        assert!(max_tau_l < 3.0, "{joint}: max |tau_l| {max_tau_l}");
-        assert!(rms_tau_l < 1.0, "{joint}: rms tau_l {rms_tau_l}");
+        assert!(
+            t.max_tau_l_nm < 3.0,
+            "{joint}: max |tau_l| {}",
+            t.max_tau_l_nm
+        );
+        assert!(
+            t.rms_tau_l_nm < 1.0,
+            "{joint}: rms tau_l {}",
+            t.rms_tau_l_nm
+        );
     }
 
     // The same spec on loopback. Lockstep makes the run independent of the network,

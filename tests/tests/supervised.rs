@@ -5,25 +5,16 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::collections::BTreeMap;
 use std::time::Duration;
 
 use rehabexos_tests::system::{
-    PlantRow, StatusWatch, System, SystemSpec, Timing, finish, read_trace,
+    PlantRow, StatusWatch, System, SystemSpec, Timing, Transparency, by_joint, finish, read_trace,
 };
 
 fn temp_csv(name: &str) -> std::path::PathBuf {
     let dir = std::env::temp_dir().join(format!("rehabexos-sup-{name}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     dir.join("plant.csv")
-}
-
-fn by_joint(rows: &[PlantRow]) -> BTreeMap<String, Vec<&PlantRow>> {
-    let mut map: BTreeMap<String, Vec<&PlantRow>> = BTreeMap::new();
-    for r in rows {
-        map.entry(r.joint.clone()).or_default().push(r);
-    }
-    map
 }
 
 /// Runs the whole system to the end; returns the trace and the summaries.
@@ -67,32 +58,33 @@ fn transparent_arm_is_weightless_under_a_pushing_user() {
     let from_tick = 2000;
     let mut report = Vec::new();
     for (joint, rows) in by_joint(&trace) {
-        let rows: Vec<_> = rows.into_iter().filter(|r| r.tick >= from_tick).collect();
-        let max_tau_l = rows.iter().map(|r| r.tau_l_nm.abs()).fold(0.0, f64::max);
-        let rms_tau_l =
-            (rows.iter().map(|r| r.tau_l_nm.powi(2)).sum::<f64>() / rows.len() as f64).sqrt();
-        let max_tau_g = rows.iter().map(|r| r.tau_g_nm.abs()).fold(0.0, f64::max);
-        // Tracking: in transparency tau_s^D = tau_g(q), and the model is the plant's.
-        let max_e = rows
-            .iter()
-            .map(|r| (r.tau_s_true_nm - r.tau_g_nm).abs())
-            .fold(0.0, f64::max);
-        report.push(format!(
-            "{joint}: |tau_l| max {max_tau_l:.3} rms {rms_tau_l:.3} Nm, |tau_g| max {max_tau_g:.2} Nm, |tau_s - tau_g| max {max_e:.3} Nm"
-        ));
-        assert!(max_e < 3.0, "{joint}: tracking error {max_e}");
+        let t = Transparency::of(&rows, from_tick).unwrap();
+        report.push(format!("{joint}: {t}"));
+        assert!(
+            t.max_tracking_error_nm < 3.0,
+            "{joint}: tracking error {}",
+            t.max_tracking_error_nm
+        );
         // Bound: the user's torque in a transparent exoskeleton is the arm's inertia
         // times the user's accelerations plus the torque loop's error (about 0.5 Nm of
         // sensor noise); the arm's weight, which it would otherwise carry, is tau_g.
-        assert!(max_tau_l < 3.0, "{joint}: max |tau_l| {max_tau_l}");
-        assert!(rms_tau_l < 1.0, "{joint}: rms tau_l {rms_tau_l}");
+        assert!(
+            t.max_tau_l_nm < 3.0,
+            "{joint}: max |tau_l| {}",
+            t.max_tau_l_nm
+        );
+        assert!(
+            t.rms_tau_l_nm < 1.0,
+            "{joint}: rms tau_l {}",
+            t.rms_tau_l_nm
+        );
     }
     eprintln!("{}", report.join("\n"));
     std::fs::remove_dir_all(spec.trace_csv.unwrap().parent().unwrap()).ok();
 }
 
 /// A range-of-motion wall: the user pushes the elbow (J4) past the wall at 2.15 rad
-/// (`angle_max_rad` 2.25 minus `wall_margin_rad` 0.1); the wall (1000 Nm/rad) stops it
+/// (`angle_max_rad` 2.25 minus `wall_margin_rad` 0.1); the configured wall stops it
 /// short of the angle limit, near where the user's grip (300 Nm/rad toward 2.4 rad)
 /// and the wall balance.
 #[test]
