@@ -321,7 +321,7 @@ impl AgentCore {
             source,
         };
         let model = JointModel::from_actuator(actuator).map_err(|e| rejected(e.into()))?;
-        let tuning = Tuning::from_actuator(actuator).map_err(|e| rejected(e.into()))?;
+        let tuning = Tuning::for_law(actuator, params.law).map_err(|e| rejected(e.into()))?;
         let limits = TorqueLimits::new(
             actuator.motor_torque_max_nm,
             actuator.motor_torque_rate_max_nm_per_s,
@@ -1512,6 +1512,23 @@ mod tests {
             p.law = law;
             assert!(AgentCore::new(ag1, p).is_ok(), "{}", law.name());
         }
+        // AG2 has no lqg_hi_tuning table: the agent refuses the law and says why.
+        let mut p = AgentParams::new(j("J3"));
+        p.law = Law::LqgHi;
+        let err = AgentCore::new(ag2, p).unwrap_err();
+        assert!(matches!(err, AgentError::Design { .. }), "{err}");
+        assert!(
+            format!("{err:#}").contains("lqg_hi_tuning") || {
+                let mut src: Option<&dyn std::error::Error> = std::error::Error::source(&err);
+                let mut found = false;
+                while let Some(e) = src {
+                    found |= e.to_string().contains("lqg_hi_tuning");
+                    src = e.source();
+                }
+                found
+            },
+            "{err}"
+        );
     }
 
     #[test]

@@ -48,7 +48,7 @@ pub struct ParamArgs {
     /// Control period, s.
     #[arg(long, default_value_t = 1e-3, allow_hyphen_values = true)]
     pub period: f64,
-    /// Control law: jtf1 (the paper's), jtf2, jtf3, jtf1-rate.
+    /// Control law: jtf1 (the paper's), jtf2, jtf3, jtf1-rate, lqg-hi.
     #[arg(long, default_value = "jtf1", value_parser = parse_law)]
     pub law: Law,
 }
@@ -84,10 +84,20 @@ pub fn resolve(args: &ParamArgs) -> anyhow::Result<Resolved> {
     let jl = pick("jl", args.jl, actuator.jl_kg_m2)?;
     let k = pick("k", args.k, actuator.k_nm_per_rad)?;
     let c = pick("c", args.c, actuator.c_nms_per_rad)?;
-    let q1 = pick("q1", args.q1, actuator.tuning.q1)?;
-    let q2 = pick("q2", args.q2, actuator.tuning.q2)?;
+    let base = match args.law {
+        Law::LqgHi => actuator.lqg_hi_tuning.ok_or_else(|| {
+            anyhow::anyhow!(
+                "actuator {}: law lqg-hi needs an [actuators.{}.lqg_hi_tuning] table",
+                args.actuator,
+                args.actuator
+            )
+        })?,
+        _ => actuator.tuning,
+    };
+    let q1 = pick("q1", args.q1, base.q1)?;
+    let q2 = pick("q2", args.q2, base.q2)?;
     let w = pick("w", args.w, actuator.sensor_noise_variance_nm2)?;
-    let v = pick("v", args.v, actuator.tuning.disturbance_variance_nm2_per_s)?;
+    let v = pick("v", args.v, base.disturbance_variance_nm2_per_s)?;
     let named = |field: &str, e: protocol::ValueError| {
         let flag = match field {
             "jm_kg_m2" => "jm",
@@ -118,9 +128,10 @@ pub struct RunArgs {
     /// Configuration file (default: the embedded config/rehabexos.toml).
     #[arg(long, value_name = "PATH")]
     pub config: Option<PathBuf>,
-    /// Control law: jtf1 (the paper's), jtf2, jtf3, jtf1-rate.
-    #[arg(long, default_value = "jtf1", value_parser = parse_law)]
-    pub law: Law,
+    /// Control law: jtf1 (the paper's), jtf2, jtf3, jtf1-rate, lqg-hi. Default: the
+    /// joint's `law` in the configuration, else jtf1.
+    #[arg(long, value_parser = parse_law)]
+    pub law: Option<Law>,
     /// Regulator design: discrete (for the period) or the paper's continuous gains.
     #[arg(long, value_enum, default_value_t = DesignKind::Discrete)]
     pub design: DesignKind,
@@ -181,11 +192,12 @@ pub struct RunArgs {
 }
 
 impl RunArgs {
-    /// The agent's parameters from the flags.
-    pub fn params(&self) -> AgentParams {
+    /// The agent's parameters from the flags; `configured_law` is the joint's law in the
+    /// configuration, used when `--law` is not given.
+    pub fn params(&self, configured_law: Option<Law>) -> AgentParams {
         AgentParams {
             joint: self.joint,
-            law: self.law,
+            law: self.law.or(configured_law).unwrap_or(Law::Jtf1),
             design: self.design,
             friction_model: self.friction_model,
             period_s: self.period,

@@ -119,10 +119,14 @@ pub enum Law {
     Jtf3,
     /// JTF1 plus the setpoint-derivative feed-forward.
     Jtf1Rate,
+    /// The paper's law with the actuator's `lqg_hi_tuning`: stiffer weights chosen by the
+    /// reproduction study (`exo-lab reproduce`, README) for tracking within the effort,
+    /// delay and noise budgets.
+    LqgHi,
 }
 
 impl Law {
-    pub const ALL: [Law; 4] = [Law::Jtf1, Law::Jtf2, Law::Jtf3, Law::Jtf1Rate];
+    pub const ALL: [Law; 5] = [Law::Jtf1, Law::Jtf2, Law::Jtf3, Law::Jtf1Rate, Law::LqgHi];
 
     pub fn spec(self) -> LawSpec {
         let base = LawSpec {
@@ -131,7 +135,7 @@ impl Law {
             disturbance_rate: false,
         };
         match self {
-            Law::Jtf1 => base,
+            Law::Jtf1 | Law::LqgHi => base,
             Law::Jtf2 => LawSpec {
                 feed_forward: FeedForward::FreeLink,
                 ..base
@@ -153,6 +157,7 @@ impl Law {
             Law::Jtf2 => "jtf2",
             Law::Jtf3 => "jtf3",
             Law::Jtf1Rate => "jtf1-rate",
+            Law::LqgHi => "lqg-hi",
         }
     }
 

@@ -229,7 +229,18 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
         .joints
         .get(&joint_name)
         .map_or("?", |j| j.actuator.as_str());
-    let params = args.params();
+    let configured_law = match config
+        .joints
+        .get(&joint_name)
+        .and_then(|j| j.law.as_deref())
+    {
+        Some(name) => Some(
+            joint_agent::cli::parse_law(name)
+                .map_err(|e| anyhow::anyhow!("configuration: joints.{joint_name}.law: {e}"))?,
+        ),
+        None => None,
+    };
+    let params = args.params(configured_law);
     let core = AgentCore::new(actuator, params)?;
     let info = core.info_json();
     let gains = &info["gains_in_force"];

@@ -109,11 +109,34 @@ impl Tuning {
     }
 
     pub fn from_actuator(a: &ActuatorConfig) -> Result<Self, ValueError> {
+        Self::from_config(a, &a.tuning)
+    }
+
+    /// The tuning `law` runs with on actuator `a`: its `lqg_hi_tuning` for
+    /// [`Law::LqgHi`](crate::Law::LqgHi) (an error naming the missing table if the actuator
+    /// has none), its `tuning` for every other law.
+    pub fn for_law(a: &ActuatorConfig, law: crate::Law) -> Result<Self, ValueError> {
+        match law {
+            crate::Law::LqgHi => {
+                let hi = a.lqg_hi_tuning.as_ref().ok_or_else(|| {
+                    ValueError::new(
+                        "lqg_hi_tuning",
+                        f64::NAN,
+                        "law lqg-hi needs an [actuators.<name>.lqg_hi_tuning] table",
+                    )
+                })?;
+                Self::from_config(a, hi)
+            }
+            _ => Self::from_actuator(a),
+        }
+    }
+
+    fn from_config(a: &ActuatorConfig, t: &protocol::TuningConfig) -> Result<Self, ValueError> {
         Self::new(
-            a.tuning.q1,
-            a.tuning.q2,
+            t.q1,
+            t.q2,
             a.sensor_noise_variance_nm2,
-            a.tuning.disturbance_variance_nm2_per_s,
+            t.disturbance_variance_nm2_per_s,
         )
     }
 }

@@ -108,3 +108,30 @@ fn non_physical_input_fails_with_one_line_naming_the_parameter() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("ag9"));
 }
+
+/// `lqg-hi` designs with the actuator's `lqg_hi_tuning` (a larger k1 than the paper's
+/// q1 = 500 gives), and an actuator without that table is refused by name.
+#[test]
+fn lqg_hi_uses_its_own_tuning_table_and_names_a_missing_one() {
+    let paper = design(&["--actuator", "ag1"]);
+    let hi = design(&["--actuator", "ag1", "--law", "lqg-hi"]);
+    assert!(
+        hi.status.success(),
+        "{}",
+        String::from_utf8_lossy(&hi.stderr)
+    );
+    let k1 = |o: &std::process::Output| {
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        v["k1"].as_f64().unwrap()
+    };
+    assert!(
+        k1(&hi).abs() > 1.5 * k1(&paper).abs(),
+        "{} vs {}",
+        k1(&hi),
+        k1(&paper)
+    );
+    let out = design(&["--actuator", "ag2", "--law", "lqg-hi"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("lqg_hi_tuning"), "{err}");
+}

@@ -72,6 +72,10 @@ pub struct ActuatorConfig {
     /// Encoder resolution on the motor side.
     pub encoder_pulses_per_rev: u32,
     pub tuning: TuningConfig,
+    /// The tuning of the `lqg-hi` law (the paper's law with weights chosen by
+    /// `exo-lab reproduce`'s study); absent: the actuator cannot run `lqg-hi`.
+    #[serde(default)]
+    pub lqg_hi_tuning: Option<TuningConfig>,
     /// Friction model the controller may cancel (law 5); absent: none is known.
     pub friction: Option<FrictionConfig>,
 }
@@ -109,6 +113,10 @@ pub struct JointConfig {
     pub design_jl_kg_m2: Option<f64>,
     /// Required by the supervisor for every joint it drives; agents do not read it.
     pub envelope: Option<EnvelopeConfig>,
+    /// The control law this joint's agent runs unless `--law` says otherwise
+    /// (`jtf1` when absent). Checked by the agent, which knows the laws.
+    #[serde(default)]
+    pub law: Option<String>,
 }
 
 /// The supervisor's outer loop and the limits that are not per joint.
@@ -200,10 +208,15 @@ pub const EMBEDDED_ORIGIN: &str = "<embedded config/rehabexos.toml>";
 
 impl TuningConfig {
     pub fn validate(&self) -> Result<(), ValueError> {
-        validate::positive("tuning.q1", self.q1)?;
-        validate::positive("tuning.q2", self.q2)?;
+        self.validate_as("tuning")
+    }
+
+    /// Validates, naming the fields under `table` (`tuning`, `lqg_hi_tuning`).
+    pub fn validate_as(&self, table: &str) -> Result<(), ValueError> {
+        validate::positive(&format!("{table}.q1"), self.q1)?;
+        validate::positive(&format!("{table}.q2"), self.q2)?;
         validate::positive(
-            "tuning.disturbance_variance_nm2_per_s",
+            &format!("{table}.disturbance_variance_nm2_per_s"),
             self.disturbance_variance_nm2_per_s,
         )?;
         Ok(())
@@ -246,6 +259,9 @@ impl ActuatorConfig {
             ));
         }
         self.tuning.validate()?;
+        if let Some(hi) = &self.lqg_hi_tuning {
+            hi.validate_as("lqg_hi_tuning")?;
+        }
         if let Some(friction) = &self.friction {
             friction.validate()?;
         }

@@ -168,7 +168,7 @@ pub fn build_regulator(
     friction_model: bool,
 ) -> Result<Regulator, RunError> {
     let model = JointModel::from_actuator(actuator)?;
-    let base = Tuning::from_actuator(actuator)?;
+    let base = Tuning::for_law(actuator, spec.law)?;
     let tuning = Tuning::new(
         spec.q1.unwrap_or(base.q1),
         spec.q2.unwrap_or(base.q2),

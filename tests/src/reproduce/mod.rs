@@ -1,3 +1,883 @@
-//! `exo-lab reproduce`: the paper's figures re-run, and where the design stops.
+//! `exo-lab reproduce --out DIR`: the paper's identification, Fig. 7 and Fig. 8 re-run
+//! with the real regulator against the real plant, the paper's tuning claims as sweeps,
+//! the delay margin, robustness to plant mismatch, and the search for a better design;
+//! written as `report.md`, `metrics.json` and PNG plots. Every number in the report is
+//! computed by this run.
+
 pub mod identification;
 pub mod plot;
+pub mod studies;
+
+use std::fmt::Write as _;
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::Context;
+use joint_agent::Law;
+use protocol::SystemConfig;
+use serde_json::{Value, json};
+
+use crate::inprocess::{Metrics, States};
+use plot::{Chart, Scale, Series, decimate, line_chart};
+use studies::{Beyond, DelayMargin, Fig7, Fig8, Robustness, SweepPoint, Tuning3};
+
+/// Everything the report holds.
+pub struct Report {
+    pub identification: identification::IdentificationStudy,
+    pub jm_kg_m2: f64,
+    pub fig7: Fig7,
+    pub fig8: Fig8,
+    pub tuning: Tuning3,
+    pub delay: Vec<DelayMargin>,
+    pub robustness: Vec<Robustness>,
+    pub beyond: Beyond,
+    pub seconds: Vec<(&'static str, f64)>,
+}
+
+fn timed<T>(
+    name: &'static str,
+    seconds: &mut Vec<(&'static str, f64)>,
+    progress: &mut dyn FnMut(&str),
+    f: impl FnOnce() -> anyhow::Result<T>,
+) -> anyhow::Result<T> {
+    let t0 = Instant::now();
+    let out = f().with_context(|| format!("study {name}"))?;
+    let s = t0.elapsed().as_secs_f64();
+    seconds.push((name, s));
+    progress(&format!("{name}: done in {s:.1} s"));
+    Ok(out)
+}
+
+/// Runs every study; `progress` gets one line per study.
+pub fn run_all(config: &SystemConfig, progress: &mut dyn FnMut(&str)) -> anyhow::Result<Report> {
+    let mut seconds = Vec::new();
+    let (identification, jm_kg_m2) = timed("identification", &mut seconds, progress, || {
+        identification::run(config, 1)
+    })?;
+    let fig7 = timed("fig7", &mut seconds, progress, || studies::fig7(config))?;
+    let fig8 = timed("fig8", &mut seconds, progress, || studies::fig8(config))?;
+    let tuning = timed("tuning", &mut seconds, progress, || studies::tuning(config))?;
+    let delay = timed("delay-margin", &mut seconds, progress, || {
+        studies::delay_margins(config)
+    })?;
+    let robustness = timed("robustness", &mut seconds, progress, || {
+        studies::robustness(config)
+    })?;
+    let beyond = timed("beyond", &mut seconds, progress, || studies::beyond(config))?;
+    Ok(Report {
+        identification,
+        jm_kg_m2,
+        fig7,
+        fig8,
+        tuning,
+        delay,
+        robustness,
+        beyond,
+        seconds,
+    })
+}
+
+fn metrics_json(m: &Metrics) -> Value {
+    json!({
+        "max_abs_error_nm": m.max_abs_error_nm,
+        "rms_error_nm": m.rms_error_nm,
+        "peak_motor_torque_nm": m.peak_motor_torque_nm,
+        "rms_motor_torque_nm": m.rms_motor_torque_nm,
+        "max_abs_tau_l_estimate_error_nm": m.max_abs_tau_l_estimate_error_nm,
+        "rms_tau_l_estimate_error_nm": m.rms_tau_l_estimate_error_nm,
+        "diverged": m.diverged,
+    })
+}
+
+/// `metrics.json`: the figures under the names the issue gives
+/// (`identification.natural_frequency_hz`, `fig7.<law>.<states>.max_abs_error_nm`, ...).
+pub fn metrics(r: &Report) -> Value {
+    let id = &r.identification;
+    let mut fig7 = serde_json::Map::new();
+    for (law, ee) in &r.fig7.laws {
+        fig7.insert(
+            law.name().to_owned(),
+            json!({ "exact": metrics_json(&ee.exact), "estimated": metrics_json(&ee.estimated) }),
+        );
+    }
+    let mut fig8 = serde_json::Map::new();
+    for (law, m) in &r.fig8.laws {
+        fig8.insert(law.name().to_owned(), metrics_json(m));
+    }
+    fig8.insert("paper".into(), json!(studies::FIG8_PAPER));
+    json!({
+        "identification": {
+            "natural_frequency_hz": id.estimate.natural_frequency_hz,
+            "c_nms_per_rad": id.estimate.c_nms_per_rad,
+            "k_nm_per_rad": id.estimate.k_nm_per_rad,
+            "damping_ratio": id.estimate.damping_ratio,
+            "peak_frequency_hz": id.estimate.peak_frequency_hz,
+            "half_power_bandwidth_hz": id.estimate.half_power_bandwidth_hz,
+            "true": id.truth,
+            "frequency_error_pct": id.frequency_error_pct,
+            "damping_error_pct": id.damping_error_pct,
+            "stiffness_error_pct": id.stiffness_error_pct,
+        },
+        "fig7": fig7,
+        "fig8": fig8,
+        "tuning": r.tuning,
+        "delay_margin": r.delay,
+        "robustness": r.robustness,
+        "beyond": r.beyond,
+        "study_seconds": r.seconds.iter().map(|(n, s)| ((*n).to_owned(), json!(s))).collect::<serde_json::Map<_, _>>(),
+    })
+}
+
+fn states_name(s: States) -> &'static str {
+    match s {
+        States::Exact => "exact",
+        States::Estimated => "estimated",
+    }
+}
+
+fn sweep_series(name: &str, pts: &[SweepPoint], y: impl Fn(&SweepPoint) -> f64) -> Series {
+    Series::new(name, pts.iter().map(|p| (p.value, y(p))).collect())
+}
+
+fn extra(p: &SweepPoint, key: &str) -> f64 {
+    p.extra.get(key).and_then(Value::as_f64).unwrap_or(f64::NAN)
+}
+
+fn chart<'a>(title: &'a str, x: &'a str, y: &'a str, xs: Scale, ys: Scale) -> Chart<'a> {
+    Chart {
+        title,
+        x_label: x,
+        y_label: y,
+        x_scale: xs,
+        y_scale: ys,
+    }
+}
+
+/// Writes the PNG plots into `dir`.
+pub fn plots(r: &Report, dir: &Path) -> anyhow::Result<()> {
+    let png = |name: &str, c: &Chart<'_>, s: &[Series]| -> anyhow::Result<()> {
+        line_chart(&dir.join(name), c, s).map_err(|e| anyhow::anyhow!("plot {name}: {e}"))
+    };
+    let lin = Scale::Linear;
+    let log = Scale::Log;
+    // Identification.
+    let id = &r.identification;
+    let measured: Vec<(f64, f64)> = id
+        .frf
+        .iter()
+        .map(|p| (p.frequency_hz, p.magnitude))
+        .collect();
+    let model: Vec<(f64, f64)> = id
+        .frf
+        .iter()
+        .map(|p| {
+            (
+                p.frequency_hz,
+                identification::model_magnitude(&id.truth, r.jm_kg_m2, p.frequency_hz),
+            )
+        })
+        .collect();
+    png(
+        "identification_bode.png",
+        &chart(
+            "Identification: |tau_s / tau_m| from a 10 Nm chirp (noise, friction)",
+            "frequency (Hz)",
+            "magnitude",
+            log,
+            log,
+        ),
+        &[
+            Series::new("estimated from the samples", measured),
+            Series::new("true plant (linear model)", model),
+        ],
+    )?;
+    // Fig. 7 error traces.
+    for states in [States::Exact, States::Estimated] {
+        let series: Vec<Series> = r
+            .fig7
+            .runs
+            .iter()
+            .filter(|(_, s, _)| *s == states)
+            .map(|(law, _, res)| {
+                Series::new(
+                    law.name(),
+                    decimate(res.trace.iter().map(|t| (t.time_s, t.error_nm)), 5),
+                )
+            })
+            .collect();
+        let title = format!(
+            "Fig. 7: tracking error tau_s - tau_s^D, {} states",
+            states_name(states)
+        );
+        png(
+            &format!("fig7_error_{}.png", states_name(states)),
+            &chart(&title, "time (s)", "error (Nm)", lin, lin),
+            &series,
+        )?;
+    }
+    // Fig. 8.
+    if let Some((_, jtf1)) = r.fig8.runs.iter().find(|(l, _)| *l == Law::Jtf1) {
+        let t = &jtf1.trace;
+        let window = |f: &dyn Fn(&crate::inprocess::TraceRow) -> f64| {
+            decimate(
+                t.iter()
+                    .filter(|x| (10.0..12.0).contains(&x.time_s))
+                    .map(|x| (x.time_s, f(x))),
+                2,
+            )
+        };
+        png(
+            "fig8_tau_s.png",
+            &chart(
+                "Fig. 8 (JTF1): tau_s measured vs estimated, 10-12 s",
+                "time (s)",
+                "Nm",
+                lin,
+                lin,
+            ),
+            &[
+                Series::new("measured", window(&|x| x.tau_s_measured_nm)),
+                Series::new("estimated", window(&|x| x.tau_s_hat_nm)),
+                Series::new("true", window(&|x| x.tau_s_nm)),
+            ],
+        )?;
+        png(
+            "fig8_tau_l.png",
+            &chart(
+                "Fig. 8 (JTF1): tau_l true vs estimated",
+                "time (s)",
+                "Nm",
+                lin,
+                lin,
+            ),
+            &[
+                Series::new(
+                    "true tau_l + tau_g",
+                    decimate(t.iter().map(|x| (x.time_s, x.tau_lg_nm)), 10),
+                ),
+                Series::new(
+                    "estimate",
+                    decimate(t.iter().map(|x| (x.time_s, x.disturbance_hat_nm)), 10),
+                ),
+            ],
+        )?;
+        png(
+            "fig8_tau_m.png",
+            &chart("Fig. 8 (JTF1): motor torque", "time (s)", "Nm", lin, lin),
+            &[Series::new(
+                "tau_m",
+                decimate(t.iter().map(|x| (x.time_s, x.tau_m_nm)), 10),
+            )],
+        )?;
+    }
+    let errors: Vec<Series> = r
+        .fig8
+        .runs
+        .iter()
+        .filter(|(l, _)| matches!(l, Law::Jtf1 | Law::LqgHi))
+        .map(|(l, res)| {
+            Series::new(
+                l.name(),
+                decimate(res.trace.iter().map(|x| (x.time_s, x.error_nm)), 5),
+            )
+        })
+        .collect();
+    png(
+        "fig8_error.png",
+        &chart(
+            "Fig. 8: tracking error tau_s - tau_s^D",
+            "time (s)",
+            "error (Nm)",
+            lin,
+            lin,
+        ),
+        &errors,
+    )?;
+    // Tuning.
+    let tu = &r.tuning;
+    png(
+        "tuning_q1.png",
+        &chart(
+            "Larger q1: smaller error (Fig. 7, q2 = 0.1)",
+            "q1",
+            "max |e| (Nm)",
+            log,
+            log,
+        ),
+        &[
+            sweep_series("exact states", &tu.q1_exact, |p| p.max_abs_error_nm),
+            sweep_series("estimated states", &tu.q1_estimated, |p| p.max_abs_error_nm),
+        ],
+    )?;
+    png(
+        "tuning_q1_effort.png",
+        &chart(
+            "Effort against q1 (Fig. 7, estimated)",
+            "q1",
+            "Nm",
+            log,
+            lin,
+        ),
+        &[
+            sweep_series("peak tau_m", &tu.q1_estimated, |p| p.peak_motor_torque_nm),
+            sweep_series("rms tau_m", &tu.q1_estimated, |p| p.rms_motor_torque_nm),
+        ],
+    )?;
+    png(
+        "tuning_q2_over_q1.png",
+        &chart(
+            "Larger q2/q1: a better damped loop (q1 = 500)",
+            "q2 / q1",
+            "",
+            log,
+            lin,
+        ),
+        &[
+            sweep_series("closed-loop min damping ratio", &tu.q2_over_q1, |p| {
+                extra(p, "closed_loop_min_damping_ratio")
+            }),
+            sweep_series("Fig. 7 max |e| (Nm)", &tu.q2_over_q1, |p| {
+                p.max_abs_error_nm
+            }),
+        ],
+    )?;
+    png(
+        "tuning_v_over_w.png",
+        &chart(
+            "Larger V/W: faster but noisier estimates (Fig. 8)",
+            "V / W",
+            "",
+            log,
+            log,
+        ),
+        &[
+            sweep_series("observer time constant (ms)", &tu.v_over_w, |p| {
+                extra(p, "observer_time_constant_ms")
+            }),
+            sweep_series("rms tau_s estimate error (Nm)", &tu.v_over_w, |p| {
+                extra(p, "rms_tau_s_estimate_error_nm")
+            }),
+            sweep_series("max |e| (Nm)", &tu.v_over_w, |p| p.max_abs_error_nm),
+        ],
+    )?;
+    // Delay.
+    let delay_series = |f: &dyn Fn(&DelayMargin) -> &Vec<f64>| -> Vec<Series> {
+        r.delay
+            .iter()
+            .map(|d| {
+                Series::new(
+                    d.law,
+                    studies::DELAYS
+                        .iter()
+                        .zip(f(d))
+                        .filter(|(_, e)| e.is_finite())
+                        .map(|(&k, &e)| (k as f64, e))
+                        .collect(),
+                )
+            })
+            .collect()
+    };
+    png(
+        "delay_fig7.png",
+        &chart(
+            "Fig. 7 (estimated): max |e| against transport delay",
+            "delay (periods of 1 ms)",
+            "max |e| (Nm)",
+            lin,
+            log,
+        ),
+        &delay_series(&|d| &d.fig7_max_error_by_delay_nm),
+    )?;
+    png(
+        "delay_fig8.png",
+        &chart(
+            "Fig. 8: max |e| against transport delay",
+            "delay (periods of 1 ms)",
+            "max |e| (Nm)",
+            lin,
+            log,
+        ),
+        &delay_series(&|d| &d.fig8_max_error_by_delay_nm),
+    )?;
+    // Robustness.
+    png(
+        "robustness_jl.png",
+        &chart(
+            "Fig. 8 against link-inertia mismatch",
+            "plant Jl / design Jl",
+            "max |e| (Nm)",
+            log,
+            log,
+        ),
+        &r.robustness
+            .iter()
+            .map(|x| {
+                sweep_series(x.law, &x.jl_scale, |p| {
+                    if p.diverged {
+                        f64::NAN
+                    } else {
+                        p.max_abs_error_nm
+                    }
+                })
+            })
+            .collect::<Vec<_>>(),
+    )?;
+    png(
+        "robustness_k.png",
+        &chart(
+            "Fig. 8 against stiffness mismatch",
+            "plant k / design k",
+            "max |e| (Nm)",
+            lin,
+            log,
+        ),
+        &r.robustness
+            .iter()
+            .map(|x| {
+                sweep_series(x.law, &x.k_scale, |p| {
+                    if p.diverged {
+                        f64::NAN
+                    } else {
+                        p.max_abs_error_nm
+                    }
+                })
+            })
+            .collect::<Vec<_>>(),
+    )?;
+    Ok(())
+}
+
+fn f(v: f64, digits: usize) -> String {
+    if v.is_finite() {
+        format!("{v:.digits$}")
+    } else {
+        String::from("diverged")
+    }
+}
+
+fn opt_periods(p: Option<usize>, max: usize) -> String {
+    match p {
+        None => String::from("unstable at 0"),
+        Some(p) if p >= max => format!(">= {max}"),
+        Some(p) => p.to_string(),
+    }
+}
+
+/// `report.md`.
+pub fn markdown(r: &Report) -> String {
+    let mut s = String::new();
+    let id = &r.identification;
+    let b = &r.beyond;
+    let total: f64 = r.seconds.iter().map(|(_, t)| t).sum();
+    let _ = writeln!(s, "# The paper reproduced, tuned and stretched\n");
+    let _ = writeln!(
+        s,
+        "Generated by `exo-lab reproduce` in {total:.1} s of studies. Every figure below was \
+         computed by this run: the real regulator (`joint-agent`'s library) against the \
+         simulated plant (`sim-plant`'s library), lockstep at 1 kHz, seed 1. Metrics skip \
+         the first 2 s (the paper's transient); peak motor torque covers the whole run. \
+         `metrics.json` holds the same figures.\n"
+    );
+    // Identification.
+    let _ = writeln!(s, "## Identification (Fig. 5)\n");
+    let _ = writeln!(
+        s,
+        "A {} Nm chirp from {} to {} Hz over {} s on the motor torque of the simulated rig \
+         (free link, its friction and sensor noise W = 0.12 Nm^2), the response \
+         `tau_s / tau_m` estimated from the samples (whole-record Y/U, smoothed over \
+         +-0.1 Hz), the damping from the half-power bandwidth and `k` from the frequency, \
+         with `J = Jm Jl / (Jm + Jl)` = {:.4} kg m^2. The same code runs on a recording: \
+         `exo-lab identify --csv FILE` (columns `tau_m_nm`, `tau_s_nm`, `time_s`).\n",
+        identification::STUDY_CHIRP.amplitude_nm,
+        identification::STUDY_CHIRP.f0_hz,
+        identification::STUDY_CHIRP.f1_hz,
+        identification::STUDY_CHIRP.duration_s,
+        id.truth.j_eff_kg_m2
+    );
+    let _ = writeln!(
+        s,
+        "| | identified | true plant | error |\n|---|---|---|---|"
+    );
+    let _ = writeln!(
+        s,
+        "| natural frequency (Hz) | {:.3} | {:.3} | {:+.2}% |",
+        id.estimate.natural_frequency_hz, id.truth.natural_frequency_hz, id.frequency_error_pct
+    );
+    let _ = writeln!(
+        s,
+        "| damping c (Nm s/rad) | {:.2} | {:.2} | {:+.1}% |",
+        id.estimate.c_nms_per_rad, id.truth.c_nms_per_rad, id.damping_error_pct
+    );
+    let _ = writeln!(
+        s,
+        "| stiffness k (Nm/rad) | {:.0} | {:.0} | {:+.2}% |",
+        id.estimate.k_nm_per_rad, id.truth.k_nm_per_rad, id.stiffness_error_pct
+    );
+    let _ = writeln!(
+        s,
+        "| damping ratio | {:.4} | {:.4} | |\n\nPeak at {:.3} Hz, half-power width {:.3} Hz. \
+         The paper: about 17 Hz, c = 11.8 Nm s/rad.\n\n![Bode](identification_bode.png)\n",
+        id.estimate.damping_ratio,
+        id.truth.damping_ratio,
+        id.estimate.peak_frequency_hz,
+        id.estimate.half_power_bandwidth_hz
+    );
+    // Fig. 7.
+    let _ = writeln!(s, "## Fig. 7: the paper's simulation\n");
+    let _ = writeln!(
+        s,
+        "`tau_s^D = 20 sin(0.4 pi t)` Nm, the link moved along `20 sin(2 pi t)` deg, no \
+         friction, gravity or noise. Exact states feed the law the plant's true `tau_s`, \
+         `tau_s'` and lumped disturbance; estimated states come from the Kalman filter. \
+         The paper reports `|e| <= 0.3 Nm` for JTF1 and larger errors for JTF2 and JTF3. \
+         `lqg-hi` is the improved design (section Beyond the paper).\n"
+    );
+    let _ = writeln!(
+        s,
+        "| law | states | max abs e (Nm) | rms e (Nm) | peak tau_m (Nm) | rms tau_m (Nm) |\n|---|---|---|---|---|---|"
+    );
+    for (law, ee) in &r.fig7.laws {
+        for (name, m) in [("exact", &ee.exact), ("estimated", &ee.estimated)] {
+            let _ = writeln!(
+                s,
+                "| {} | {name} | {} | {} | {:.1} | {:.1} |",
+                law.name(),
+                f(m.max_abs_error_nm, 3),
+                f(m.rms_error_nm, 3),
+                m.peak_motor_torque_nm,
+                m.rms_motor_torque_nm
+            );
+        }
+    }
+    let _ = writeln!(
+        s,
+        "\n![Fig. 7 exact](fig7_error_exact.png)\n![Fig. 7 estimated](fig7_error_estimated.png)\n"
+    );
+    // Fig. 8.
+    let _ = writeln!(s, "## Fig. 8: the experiment-like scenario\n");
+    let p = studies::FIG8_PAPER;
+    let _ = writeln!(
+        s,
+        "Vertical axis, law (5) with the identified friction model (the plant's friction \
+         is 10% stronger plus 2 Nm s/rad viscous, so the model is not exact), sensor noise, \
+         a person moving the handle over +-60 deg through a compliant grip. The paper: \
+         error within +-{} Nm, `tau_l^` within +-{} Nm of the handle's force sensor, \
+         `tau_m` within +-{} Nm (the paper's figures).\n",
+        p.error_band_nm, p.tau_l_estimate_band_nm, p.motor_torque_band_nm
+    );
+    let _ = writeln!(
+        s,
+        "| law | max abs e (Nm) | rms e (Nm) | max abs tau_l^ error (Nm) | rms tau_l^ error (Nm) | peak tau_m (Nm) |\n|---|---|---|---|---|---|"
+    );
+    for (law, m) in &r.fig8.laws {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {:.1} |",
+            law.name(),
+            f(m.max_abs_error_nm, 3),
+            f(m.rms_error_nm, 3),
+            f(m.max_abs_tau_l_estimate_error_nm, 2),
+            f(m.rms_tau_l_estimate_error_nm, 2),
+            m.peak_motor_torque_nm
+        );
+    }
+    let _ = writeln!(
+        s,
+        "| paper (quoted) | +-{} | | +-{} (vs its force sensor) | | +-{} |\n",
+        p.error_band_nm, p.tau_l_estimate_band_nm, p.motor_torque_band_nm
+    );
+    let _ = writeln!(
+        s,
+        "![tau_s](fig8_tau_s.png)\n![tau_l](fig8_tau_l.png)\n![error](fig8_error.png)\n![tau_m](fig8_tau_m.png)\n"
+    );
+    // Tuning.
+    let tu = &r.tuning;
+    let _ = writeln!(s, "## Tuning: the paper's three claims\n");
+    let _ = writeln!(
+        s,
+        "**Larger q1: smaller error** (Fig. 7, q2 = 0.1, discrete design at 1 kHz).\n"
+    );
+    let _ = writeln!(
+        s,
+        "| q1 | max abs e exact (Nm) | max abs e estimated (Nm) | peak tau_m (Nm) | rms tau_m (Nm) |\n|---|---|---|---|---|"
+    );
+    for (a, e) in tu.q1_exact.iter().zip(&tu.q1_estimated) {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {:.1} | {:.1} |",
+            a.value,
+            f(a.max_abs_error_nm, 3),
+            f(e.max_abs_error_nm, 3),
+            e.peak_motor_torque_nm,
+            e.rms_motor_torque_nm
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\n![q1](tuning_q1.png)\n![effort](tuning_q1_effort.png)\n"
+    );
+    let _ = writeln!(
+        s,
+        "**Larger q2/q1: more stability** (q1 = 500, Fig. 7 estimated): the closed loop's \
+         smallest damping ratio and its delay margin, with the error it costs.\n"
+    );
+    let _ = writeln!(
+        s,
+        "| q2/q1 | min damping ratio | spectral radius | delay margin (periods) | max abs e (Nm) | rms tau_m (Nm) |\n|---|---|---|---|---|---|"
+    );
+    for p in &tu.q2_over_q1 {
+        let dm = extra(p, "delay_margin_periods");
+        let _ = writeln!(
+            s,
+            "| {} | {:.3} | {:.4} | {} | {} | {:.1} |",
+            p.value,
+            extra(p, "closed_loop_min_damping_ratio"),
+            extra(p, "closed_loop_radius"),
+            if dm < 0.0 {
+                String::from("unstable")
+            } else {
+                format!("{dm:.0}")
+            },
+            f(p.max_abs_error_nm, 3),
+            p.rms_motor_torque_nm
+        );
+    }
+    let _ = writeln!(s, "\n![q2/q1](tuning_q2_over_q1.png)\n");
+    let _ = writeln!(
+        s,
+        "**Larger V/W: faster but noisier estimates** (Fig. 8, q1 = 500, q2 = 0.1): the \
+         observer's slowest time constant, the rms error of `tau_s^` against the true \
+         `tau_s` (the noise the estimate passes on) and of `tau_l^`.\n"
+    );
+    let _ = writeln!(
+        s,
+        "| V/W | observer time constant (ms) | rms tau_s^ error (Nm) | rms tau_l^ error (Nm) | max abs e (Nm) | peak tau_m (Nm) |\n|---|---|---|---|---|---|"
+    );
+    for p in &tu.v_over_w {
+        let _ = writeln!(
+            s,
+            "| {:.0} | {:.1} | {:.3} | {:.3} | {} | {:.1} |",
+            p.value,
+            extra(p, "observer_time_constant_ms"),
+            extra(p, "rms_tau_s_estimate_error_nm"),
+            extra(p, "rms_tau_l_estimate_error_nm"),
+            f(p.max_abs_error_nm, 3),
+            p.peak_motor_torque_nm
+        );
+    }
+    let _ = writeln!(s, "\n![V/W](tuning_v_over_w.png)\n");
+    // Delay.
+    let _ = writeln!(s, "## Delay margin\n");
+    let _ = writeln!(
+        s,
+        "The largest pure transport delay between the sensor sample and the applied torque \
+         for which the sampled loop (plant, Kalman filter, law, in-flight commands) stays \
+         stable, from the eigenvalues of its one-period map; then the tracking error with \
+         that delay injected in the lockstep runs. Across compute nodes the delay is the \
+         network round trip: at 1 kHz a 1 ms round trip is one period. The loop is \
+         analysed against both extremes of the environment: the free link the design \
+         assumes and a clamped link (a stiff grip or a prescribed motion, as in Fig. 7), \
+         whose torque the observer lumps into its disturbance estimate; the margin is the \
+         smaller of the two.\n"
+    );
+    let _ = writeln!(
+        s,
+        "| law | margin (periods) | margin (ms at 1 kHz) | free / clamped link | exact-state margin | radius at 0/1/2/3/4, free link | clamped link | Fig. 7 max abs e at 0/1/2/3 | Fig. 8 max abs e at 0/1/2/3 |\n|---|---|---|---|---|---|---|---|---|"
+    );
+    let join = |v: &[f64], d: usize| v.iter().map(|x| f(*x, d)).collect::<Vec<_>>().join(" / ");
+    for d in &r.delay {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} / {} | {} | {} | {} | {} | {} |",
+            d.law,
+            opt_periods(d.periods, 20),
+            d.ms.map_or(String::from("-"), |m| format!("{m:.0}")),
+            opt_periods(d.free_link_periods, 20),
+            opt_periods(d.clamped_link_periods, 20),
+            opt_periods(d.exact_periods, 20),
+            join(&d.radius_by_delay_free, 3),
+            join(&d.radius_by_delay_clamped, 3),
+            join(&d.fig7_max_error_by_delay_nm, 2),
+            join(&d.fig8_max_error_by_delay_nm, 2)
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\n![delay fig7](delay_fig7.png)\n![delay fig8](delay_fig8.png)\n"
+    );
+    // Robustness.
+    let _ = writeln!(s, "## Robustness to plant mismatch (Fig. 8)\n");
+    let _ = writeln!(
+        s,
+        "The plant's link inertia and stiffness scaled against what the controller was \
+         designed for; the spectral radius is of the nominal free-link loop with the \
+         mismatched plant.\n"
+    );
+    for x in &r.robustness {
+        let _ = writeln!(
+            s,
+            "**{}**\n\n| mismatch | max abs e (Nm) | rms e (Nm) | peak tau_m (Nm) | radius |\n|---|---|---|---|---|",
+            x.law
+        );
+        for (label, pts) in [("Jl x", &x.jl_scale), ("k x", &x.k_scale)] {
+            for p in pts {
+                let _ = writeln!(
+                    s,
+                    "| {label}{} | {} | {} | {:.1} | {:.4} |",
+                    p.value,
+                    if p.diverged {
+                        String::from("diverged")
+                    } else {
+                        f(p.max_abs_error_nm, 3)
+                    },
+                    if p.diverged {
+                        String::from("-")
+                    } else {
+                        f(p.rms_error_nm, 3)
+                    },
+                    p.peak_motor_torque_nm,
+                    extra(p, "closed_loop_radius")
+                );
+            }
+        }
+        let _ = writeln!(s);
+    }
+    let _ = writeln!(s, "![Jl](robustness_jl.png)\n![k](robustness_k.png)\n");
+    // Beyond.
+    let _ = writeln!(s, "## Beyond the paper\n");
+    let _ = writeln!(
+        s,
+        "**What `|e| <= {}` Nm on Fig. 7 takes.** The paper's continuous gains applied at \
+         1 kHz give {} Nm with exact states ({} Nm estimated); the discrete design for \
+         1 kHz with the same weights gives {} Nm. So the stated gains do not reach the \
+         claim on this model. With exact states, q1 >= {} (q2 = 0.1) does; with estimated \
+         states {}. The paper's setpoint-derivative variant (`jtf1-rate`) with its weights \
+         gives {} Nm with exact states.\n",
+        b.paper_claim_nm,
+        f(b.paper_gains_fig7_exact_nm, 3),
+        f(b.paper_gains_fig7_estimated_nm, 3),
+        f(b.discrete_fig7_exact_nm, 3),
+        b.q1_for_claim_exact
+            .map_or(String::from("(none up to 1e5)"), |q| format!("{q:.0}")),
+        b.q1_for_claim_estimated
+            .map_or(String::from("no q1 up to 1e5 gets there"), |q| format!(
+                "q1 >= {q:.0} does"
+            )),
+        f(b.jtf1_rate_fig7_exact_nm, 3),
+    );
+    let im = &b.improved;
+    let _ = writeln!(
+        s,
+        "**The improved design, `lqg-hi`** (`[actuators.ag1.lqg_hi_tuning]`: q1 = {}, q2 = {}, \
+         V = {}; the agent runs it with `--law lqg-hi` or `law = \"lqg-hi\"` in a joint's \
+         configuration). Goals: at least 2x smaller max error than JTF1 on Fig. 7 and \
+         Fig. 8 at 1 kHz, at most 10% more peak motor torque, stable with one period of \
+         transport delay.\n",
+        im.q1, im.q2, im.v
+    );
+    let yes = |b: bool| if b { "**met**" } else { "**not met**" };
+    let _ = writeln!(
+        s,
+        "| | JTF1 | lqg-hi | factor / ratio | goal |\n|---|---|---|---|---|\n\
+         | Fig. 7 max abs e, estimated (Nm) | {} | {} | {:.2}x | {} |\n\
+         | Fig. 7 max abs e, exact (Nm) | {} | {} | {:.2}x | (paper's condition) |\n\
+         | Fig. 8 max abs e (Nm) | {} | {} | {:.2}x | {} |\n\
+         | peak tau_m Fig. 7 / Fig. 8 | | | {:.3} / {:.3} | {} |\n\
+         | delay margin (periods) | | {} | | {} |\n",
+        f(b.jtf1_fig7_estimated_nm, 3),
+        f(im.fig7_max_error_nm, 3),
+        im.fig7_factor,
+        yes(b.goal_fig7_factor_2),
+        f(b.jtf1_fig7_exact_nm, 3),
+        f(b.improved_fig7_exact_nm, 3),
+        b.jtf1_fig7_exact_nm / b.improved_fig7_exact_nm,
+        f(b.jtf1_fig8_nm, 3),
+        f(im.fig8_max_error_nm, 3),
+        im.fig8_factor,
+        yes(b.goal_fig8_factor_2),
+        im.fig7_peak_ratio,
+        im.fig8_peak_ratio,
+        yes(b.goal_peak_within_10pct),
+        opt_periods(im.delay_margin_periods, 20),
+        yes(b.goal_stable_with_one_period_delay),
+    );
+    let _ = writeln!(
+        s,
+        "The search behind it: every combination of q1 in {:?}, q2 in {:?}, V in {:?} \
+         (JTF1's structure, discrete design, estimated states), ranked by the geometric \
+         mean of its Fig. 7 and Fig. 8 factors among those within the budgets: at most 10% more peak \
+         motor torque, and a delay margin of at least {} periods in both environments \
+         (one more than the goal: with a margin of exactly one, a stiffly held link and a \
+         1 ms delay leave a spectral radius near 1, a barely damped ring). Best ten:\n",
+        studies::SEARCH_Q1,
+        studies::SEARCH_Q2,
+        studies::SEARCH_V,
+        studies::SEARCH_MARGIN_PERIODS
+    );
+    let _ = writeln!(
+        s,
+        "| q1 | q2 | V | Fig. 7 factor | Fig. 8 factor | peak ratio 7 / 8 | delay margin | within budgets |\n|---|---|---|---|---|---|---|---|"
+    );
+    for c in b.search.iter().take(10) {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {:.2} | {:.2} | {:.3} / {:.3} | {} | {} |",
+            c.q1,
+            c.q2,
+            c.v,
+            c.fig7_factor,
+            c.fig8_factor,
+            c.fig7_peak_ratio,
+            c.fig8_peak_ratio,
+            opt_periods(c.delay_margin_periods, 20),
+            if c.feasible { "yes" } else { "no" }
+        );
+    }
+    let best8 = b
+        .search
+        .iter()
+        .filter(|c| c.feasible)
+        .map(|c| c.fig8_factor)
+        .fold(0.0, f64::max);
+    let _ = writeln!(
+        s,
+        "\nThe best Fig. 8 factor of any design within the budgets is {best8:.2}x. With \
+         exact states Fig. 8 gives {} Nm for JTF1, {} Nm for `lqg-hi` and {} Nm for \
+         JTF1's structure at q1 = {} (q2 = 0.1, {:.1}x better than JTF1), so what stops a \
+         2x gain on Fig. 8 is the estimate, not the law: the torque sensor's noise \
+         (W = 0.12 Nm^2 per sample, 0.35 Nm rms) has to be filtered, and the disturbance \
+         estimate then lags the person's torque. What would get there: a second \
+         measurement of the link side. The link encoder's angle, twice differentiated \
+         inside the filter, sees the link-side disturbance with {:.0}x the torque sensor's \
+         signal-to-noise ratio (quantisation against sensor noise, through `1/Jl` and \
+         `k/Jl`), but it needs the link inertia, which changes with the arm's pose; or a \
+         quieter torque sensor.\n",
+        f(b.jtf1_fig8_exact_nm, 3),
+        f(b.improved_fig8_exact_nm, 3),
+        f(b.high_q1_fig8_exact_nm, 3),
+        studies::HIGH_Q1,
+        b.jtf1_fig8_nm / b.high_q1_fig8_exact_nm,
+        b.link_encoder_snr_gain
+    );
+    s
+}
+
+/// Runs everything and writes `report.md`, `metrics.json` and the plots into `dir`.
+pub fn write(
+    config: &SystemConfig,
+    dir: &Path,
+    progress: &mut dyn FnMut(&str),
+) -> anyhow::Result<Report> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let report = run_all(config, progress)?;
+    plots(&report, dir)?;
+    progress("plots: written");
+    let m = metrics(&report);
+    let path = dir.join("metrics.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&m)?)
+        .with_context(|| format!("writing {}", path.display()))?;
+    let path = dir.join("report.md");
+    std::fs::write(&path, markdown(&report))
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(report)
+}

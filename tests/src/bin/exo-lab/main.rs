@@ -1,6 +1,7 @@
 //! `exo-lab`: the project's laboratory. `exo-lab scenario NAME ...` steps the real
 //! regulator against the real plant in one process, with no network; `exo-lab launch`
-//! starts the real processes over Zenoh.
+//! starts the real processes over Zenoh; `exo-lab reproduce` writes the reproduction
+//! report; `exo-lab identify` identifies a recorded joint.
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -47,7 +48,7 @@ enum OnOff {
 struct ScenarioArgs {
     /// Scenario: fig7, fig8, rig-clamped, rig-free, rig-pulse.
     name: String,
-    /// Control law: jtf1, jtf2, jtf3, jtf1-rate.
+    /// Control law: jtf1, jtf2, jtf3, jtf1-rate, lqg-hi.
     #[arg(long, default_value = "jtf1", value_parser = joint_agent::cli::parse_law)]
     law: Law,
     #[arg(long, value_enum, default_value = "estimated")]
@@ -101,6 +102,100 @@ enum Command {
     /// Start sim-plant and the scenario's joint-agents as real processes over Zenoh on
     /// this machine, show them live, stop them and summarise.
     Launch(launch_cmd::LaunchArgs),
+    /// Reproduce the paper (identification, Fig. 7, Fig. 8), sweep its tuning, measure
+    /// the delay margin and robustness, search for a better design; write report.md,
+    /// metrics.json and PNG plots into DIR.
+    Reproduce(ReproduceArgs),
+    /// Identify the joint's resonance, damping and stiffness from a recording (CSV with
+    /// columns tau_m_nm, tau_s_nm and time_s): the same code as the report's Fig. 5 study.
+    Identify(IdentifyArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct ReproduceArgs {
+    /// Directory for report.md, metrics.json and the plots (created if missing).
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Configuration file (default: the embedded one).
+    #[arg(long)]
+    config: Option<PathBuf>,
+}
+
+#[derive(Debug, clap::Args)]
+struct IdentifyArgs {
+    /// The recording.
+    #[arg(long, value_name = "PATH")]
+    csv: PathBuf,
+    /// Sample period, s, when the CSV has no time_s column.
+    #[arg(long)]
+    period: Option<f64>,
+    /// Actuator whose jm_kg_m2 and jl_kg_m2 scale the figures (J = Jm Jl / (Jm + Jl)).
+    #[arg(long, default_value = "ag1")]
+    actuator: String,
+    /// Band searched for the resonance, Hz.
+    #[arg(long, num_args = 2, value_names = ["LO", "HI"], default_values_t = [5.0, 35.0])]
+    band: Vec<f64>,
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+fn reproduce(args: &ReproduceArgs) -> anyhow::Result<()> {
+    let config = SystemConfig::load(args.config.as_deref()).context("loading configuration")?;
+    let t0 = std::time::Instant::now();
+    let mut progress = |line: &str| eprintln!("exo-lab reproduce: {line}");
+    let report = rehabexos_tests::reproduce::write(&config, &args.out, &mut progress)?;
+    let b = &report.beyond;
+    println!(
+        "wrote {} (report.md, metrics.json, plots) in {:.1} s; identification {:+.2}% frequency, {:+.1}% damping; \
+         lqg-hi vs jtf1: Fig. 7 {:.2}x, Fig. 8 {:.2}x",
+        args.out.display(),
+        t0.elapsed().as_secs_f64(),
+        report.identification.frequency_error_pct,
+        report.identification.damping_error_pct,
+        b.improved.fig7_factor,
+        b.improved.fig8_factor
+    );
+    Ok(())
+}
+
+fn identify(args: &IdentifyArgs) -> anyhow::Result<()> {
+    use rehabexos_tests::ident;
+    let config = SystemConfig::load(args.config.as_deref()).context("loading configuration")?;
+    let a = config.actuator(&args.actuator)?;
+    let text = std::fs::read_to_string(&args.csv)
+        .with_context(|| format!("reading {}", args.csv.display()))?;
+    let rec = ident::read_csv(&text, args.period)
+        .with_context(|| format!("parsing {}", args.csv.display()))?;
+    let j = a.jm_kg_m2 * a.jl_kg_m2 / (a.jm_kg_m2 + a.jl_kg_m2);
+    let (lo, hi) = (args.band[0], args.band[1]);
+    if !(lo > 0.0 && hi > lo) {
+        anyhow::bail!("--band {lo} {hi}: need 0 < LO < HI");
+    }
+    let (_, id) = ident::identify_recording(&rec, j, lo, hi)
+        .with_context(|| format!("identifying {}", args.csv.display()))?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&id)?);
+    } else {
+        println!(
+            "{}: {} samples at {} s; peak {:.3} Hz, natural frequency {:.3} Hz, half-power width {:.3} Hz, \
+             damping ratio {:.4}, c {:.2} Nm s/rad, k {:.0} Nm/rad (J = {:.4} kg m^2 from {})",
+            args.csv.display(),
+            rec.tau_m_nm.len(),
+            rec.period_s,
+            id.peak_frequency_hz,
+            id.natural_frequency_hz,
+            id.half_power_bandwidth_hz,
+            id.damping_ratio,
+            id.c_nms_per_rad,
+            id.k_nm_per_rad,
+            j,
+            args.actuator
+        );
+    }
+    Ok(())
 }
 
 fn scenario(args: &ScenarioArgs) -> anyhow::Result<()> {
@@ -175,6 +270,8 @@ fn main() -> ExitCode {
     let result = match &cli.command {
         Command::Scenario(args) => scenario(args),
         Command::Launch(args) => launch_cmd::launch(args),
+        Command::Reproduce(args) => reproduce(args),
+        Command::Identify(args) => identify(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

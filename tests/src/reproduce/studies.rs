@@ -1,0 +1,719 @@
+//! The studies of the reproduction report, each a function from the configuration to
+//! serialisable figures (and the traces its plots need). Every figure comes from runs of
+//! the real regulator against the real plant ([`crate::inprocess`]) or from the real
+//! design and closed-loop analysis (`joint_agent`); nothing here is typed in except the
+//! paper's own quoted figures, which are labelled as the paper's.
+
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use joint_agent::analysis::{StateSource, closed_loop_radius, delay_margin_periods};
+use joint_agent::{JointModel, Law, Tuning, design_discrete};
+use protocol::SystemConfig;
+use serde::Serialize;
+
+use crate::inprocess::{
+    DesignKind, Metrics, RunError, RunResult, RunSpec, States, build_regulator, run,
+};
+
+/// The laws the figures compare: the paper's three and the improved one.
+pub const LAWS: [Law; 4] = [Law::Jtf1, Law::Jtf2, Law::Jtf3, Law::LqgHi];
+
+/// Runs `specs` on up to two threads (this machine has two cores); results in order.
+/// Traces are dropped unless `keep_trace(i)` says otherwise, to bound memory.
+pub fn run_many(
+    specs: &[RunSpec],
+    config: &SystemConfig,
+    keep_trace: &(dyn Fn(usize) -> bool + Sync),
+) -> Vec<Result<RunResult, RunError>> {
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<Result<RunResult, RunError>>>> =
+        Mutex::new((0..specs.len()).map(|_| None).collect());
+    let workers = std::thread::available_parallelism()
+        .map_or(1, usize::from)
+        .clamp(1, 2);
+    std::thread::scope(|s| {
+        for _ in 0..workers {
+            s.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    let Some(spec) = specs.get(i) else { break };
+                    let mut r = run(spec, config);
+                    if let Ok(res) = &mut r
+                        && !keep_trace(i)
+                    {
+                        res.trace = Vec::new();
+                    }
+                    if let Ok(mut slots) = results.lock() {
+                        slots[i] = Some(r);
+                    }
+                }
+            });
+        }
+    });
+    results
+        .into_inner()
+        .unwrap_or_else(|p| p.into_inner())
+        .into_iter()
+        .map(|r| r.unwrap_or_else(|| Err(RunError::Unsupported("run did not finish".into()))))
+        .collect()
+}
+
+fn spec(scenario: &str, law: Law, states: States) -> RunSpec {
+    let mut s = RunSpec::new(scenario, law);
+    s.states = states;
+    s
+}
+
+fn ok(results: Vec<Result<RunResult, RunError>>) -> anyhow::Result<Vec<RunResult>> {
+    results
+        .into_iter()
+        .map(|r| r.map_err(anyhow::Error::from))
+        .collect()
+}
+
+/// A law's figures with exact and with estimated states.
+#[derive(Debug, Clone, Serialize)]
+pub struct ExactEstimated {
+    pub exact: Metrics,
+    pub estimated: Metrics,
+}
+
+/// Fig. 7: the paper's simulation, each law with exact and with estimated states.
+pub struct Fig7 {
+    pub laws: Vec<(Law, ExactEstimated)>,
+    /// Traces for the plots: (law, states, result).
+    pub runs: Vec<(Law, States, RunResult)>,
+}
+
+pub fn fig7(config: &SystemConfig) -> anyhow::Result<Fig7> {
+    let mut specs = Vec::new();
+    for law in LAWS {
+        for states in [States::Exact, States::Estimated] {
+            specs.push(spec("fig7", law, states));
+        }
+    }
+    let results = ok(run_many(&specs, config, &|_| true))?;
+    let mut laws = Vec::new();
+    let mut runs = Vec::new();
+    for (i, law) in LAWS.into_iter().enumerate() {
+        laws.push((
+            law,
+            ExactEstimated {
+                exact: results[2 * i].metrics,
+                estimated: results[2 * i + 1].metrics,
+            },
+        ));
+    }
+    for (s, r) in specs.iter().zip(results) {
+        runs.push((s.law, s.states, r));
+    }
+    Ok(Fig7 { laws, runs })
+}
+
+/// Fig. 8: the experiment-like scenario (law 5 with the friction model, noise, a person
+/// moving the handle), estimated states as on the rig.
+pub struct Fig8 {
+    pub laws: Vec<(Law, Metrics)>,
+    pub runs: Vec<(Law, RunResult)>,
+}
+
+/// What the paper quotes for its Fig. 8 experiment (labelled as the paper's figures).
+pub const FIG8_PAPER: Fig8Paper = Fig8Paper {
+    error_band_nm: 0.5,
+    tau_l_estimate_band_nm: 3.0,
+    motor_torque_band_nm: 40.0,
+};
+
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Fig8Paper {
+    pub error_band_nm: f64,
+    pub tau_l_estimate_band_nm: f64,
+    pub motor_torque_band_nm: f64,
+}
+
+pub fn fig8(config: &SystemConfig) -> anyhow::Result<Fig8> {
+    let specs: Vec<RunSpec> = LAWS
+        .iter()
+        .map(|&l| spec("fig8", l, States::Estimated))
+        .collect();
+    let results = ok(run_many(&specs, config, &|_| true))?;
+    Ok(Fig8 {
+        laws: LAWS
+            .iter()
+            .zip(&results)
+            .map(|(&l, r)| (l, r.metrics))
+            .collect(),
+        runs: LAWS.iter().copied().zip(results).collect(),
+    })
+}
+
+/// One point of a sweep.
+#[derive(Debug, Clone, Serialize)]
+pub struct SweepPoint {
+    pub value: f64,
+    pub max_abs_error_nm: f64,
+    pub rms_error_nm: f64,
+    pub peak_motor_torque_nm: f64,
+    pub rms_motor_torque_nm: f64,
+    pub diverged: bool,
+    /// Extra figures of the sweep (named in the report).
+    #[serde(flatten)]
+    pub extra: serde_json::Map<String, serde_json::Value>,
+}
+
+impl SweepPoint {
+    fn new(value: f64, m: &Metrics) -> Self {
+        Self {
+            value,
+            max_abs_error_nm: m.max_abs_error_nm,
+            rms_error_nm: m.rms_error_nm,
+            peak_motor_torque_nm: m.peak_motor_torque_nm,
+            rms_motor_torque_nm: m.rms_motor_torque_nm,
+            diverged: m.diverged,
+            extra: serde_json::Map::new(),
+        }
+    }
+
+    fn with(mut self, key: &str, v: f64) -> Self {
+        self.extra.insert(key.to_owned(), serde_json::json!(v));
+        self
+    }
+}
+
+/// Smallest damping ratio of discrete poles `z` (as continuous poles `ln z / T`).
+pub fn min_damping_ratio(poles_z: &[[f64; 2]], period_s: f64) -> f64 {
+    poles_z
+        .iter()
+        .map(|&[re, im]| {
+            let (mag, arg) = (re.hypot(im), im.atan2(re));
+            let (sr, si) = (mag.ln() / period_s, arg / period_s);
+            -sr / sr.hypot(si)
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// The tuning sweeps of the paper's claims.
+#[derive(Debug, Clone, Serialize)]
+pub struct Tuning3 {
+    /// q1 with q2 = 0.1, on Fig. 7 (exact and estimated states).
+    pub q1_exact: Vec<SweepPoint>,
+    pub q1_estimated: Vec<SweepPoint>,
+    /// q2/q1 with q1 = 500, on Fig. 7 (estimated), with the closed loop's damping.
+    pub q2_over_q1: Vec<SweepPoint>,
+    /// V/W, on Fig. 8, with the observer's time constant and estimate noise.
+    pub v_over_w: Vec<SweepPoint>,
+}
+
+pub const Q1_SWEEP: [f64; 8] = [
+    100.0, 200.0, 500.0, 1000.0, 2000.0, 5000.0, 10000.0, 20000.0,
+];
+pub const Q2_OVER_Q1_SWEEP: [f64; 6] = [1e-5, 1e-4, 2e-4, 1e-3, 3e-3, 1e-2];
+pub const V_SWEEP: [f64; 6] = [1e2, 1e3, 1e4, 3e4, 1e5, 1e6];
+
+pub fn tuning(config: &SystemConfig) -> anyhow::Result<Tuning3> {
+    let ag1 = config.actuator("ag1")?;
+    let base = Tuning::from_actuator(ag1)?;
+    let model = JointModel::from_actuator(ag1)?;
+    let mut specs = Vec::new();
+    for &q1 in &Q1_SWEEP {
+        for states in [States::Exact, States::Estimated] {
+            let mut s = spec("fig7", Law::Jtf1, states);
+            s.q1 = Some(q1);
+            specs.push(s);
+        }
+    }
+    let n_q1 = specs.len();
+    for &r in &Q2_OVER_Q1_SWEEP {
+        let mut s = spec("fig7", Law::Jtf1, States::Estimated);
+        s.q2 = Some(r * base.q1);
+        specs.push(s);
+    }
+    let n_q2 = specs.len();
+    for &v in &V_SWEEP {
+        let mut s = spec("fig8", Law::Jtf1, States::Estimated);
+        s.v = Some(v);
+        specs.push(s);
+    }
+    // The V/W sweep needs its traces for the estimate-noise figure.
+    let results = ok(run_many(&specs, config, &|i| i >= n_q2))?;
+    let mut q1_exact = Vec::new();
+    let mut q1_estimated = Vec::new();
+    for (i, &q1) in Q1_SWEEP.iter().enumerate() {
+        q1_exact.push(SweepPoint::new(q1, &results[2 * i].metrics));
+        q1_estimated.push(SweepPoint::new(q1, &results[2 * i + 1].metrics));
+    }
+    let period = 1e-3;
+    let mut q2_over_q1 = Vec::new();
+    for (r, res) in Q2_OVER_Q1_SWEEP.iter().zip(&results[n_q1..n_q2]) {
+        let t = Tuning::new(base.q1, r * base.q1, base.w_nm2, base.v)?;
+        let d = design_discrete(&model, &t, &Law::Jtf1.spec(), period)?;
+        let mut s = specs[n_q1].clone();
+        s.q2 = Some(r * base.q1);
+        let reg = build_regulator(&s, ag1, false)?;
+        let margin = robust_delay_margin(&reg, &model, StateSource::Estimated, 10)?;
+        q2_over_q1.push(
+            SweepPoint::new(*r, &res.metrics)
+                .with(
+                    "closed_loop_min_damping_ratio",
+                    min_damping_ratio(&d.closed_loop_poles, period),
+                )
+                .with("closed_loop_radius", d.closed_loop_radius)
+                .with("delay_margin_periods", margin.map_or(-1.0, |m| m as f64)),
+        );
+    }
+    let mut v_over_w = Vec::new();
+    for (v, res) in V_SWEEP.iter().zip(&results[n_q2..]) {
+        let t = Tuning::new(base.q1, base.q2, base.w_nm2, *v)?;
+        let d = design_discrete(&model, &t, &Law::Jtf1.spec(), period)?;
+        let tau_ms = -period / d.observer_radius.ln() * 1e3;
+        let from = res.trace.iter().filter(|r| r.time_s >= 2.0);
+        let (mut s2, mut n) = (0.0, 0usize);
+        for r in from {
+            let e = r.tau_s_hat_nm - r.tau_s_nm;
+            s2 += e * e;
+            n += 1;
+        }
+        let noise = if n > 0 {
+            (s2 / n as f64).sqrt()
+        } else {
+            f64::NAN
+        };
+        v_over_w.push(
+            SweepPoint::new(v / base.w_nm2, &res.metrics)
+                .with("observer_time_constant_ms", tau_ms)
+                .with("rms_tau_s_estimate_error_nm", noise)
+                .with(
+                    "rms_tau_l_estimate_error_nm",
+                    res.metrics.rms_tau_l_estimate_error_nm,
+                ),
+        );
+    }
+    Ok(Tuning3 {
+        q1_exact,
+        q1_estimated,
+        q2_over_q1,
+        v_over_w,
+    })
+}
+
+/// The joint's two extreme environments for the closed-loop analysis: the free link the
+/// design assumes, and the link held by a stiff environment (a clamp, a prescribed
+/// motion as in Fig. 7, a firm grip), modelled by a link inertia a million times larger.
+/// The observer lumps the difference into its disturbance estimate, which closes a loop
+/// through the environment that the free-link analysis does not see.
+pub fn environments(nominal: &JointModel) -> anyhow::Result<[(&'static str, JointModel); 2]> {
+    Ok([
+        ("free link", *nominal),
+        (
+            "clamped link",
+            JointModel::new(
+                nominal.jm_kg_m2(),
+                nominal.jl_kg_m2() * 1e6,
+                nominal.k_nm_per_rad(),
+                nominal.c_nms_per_rad(),
+            )?,
+        ),
+    ])
+}
+
+/// The delay margin over both environments (the smaller), or `None` if either loop is
+/// unstable without delay.
+pub fn robust_delay_margin(
+    reg: &joint_agent::Regulator,
+    nominal: &JointModel,
+    source: StateSource,
+    max_periods: usize,
+) -> anyhow::Result<Option<usize>> {
+    let mut worst: Option<usize> = Some(max_periods);
+    for (_, plant) in environments(nominal)? {
+        let m = delay_margin_periods(reg, &plant, source, max_periods);
+        worst = match (worst, m) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            _ => None,
+        };
+    }
+    Ok(worst)
+}
+
+/// One design's delay margin and its tracking against injected delay.
+#[derive(Debug, Clone, Serialize)]
+pub struct DelayMargin {
+    pub law: &'static str,
+    /// Largest stable delay, estimated states (the loop as it runs), in periods at 1 kHz,
+    /// the smaller of the free- and clamped-link loops.
+    pub periods: Option<usize>,
+    pub ms: Option<f64>,
+    pub free_link_periods: Option<usize>,
+    pub clamped_link_periods: Option<usize>,
+    /// The same with exact states (both environments).
+    pub exact_periods: Option<usize>,
+    /// Spectral radius of the sampled loop at 0..=4 periods of delay, free / clamped link.
+    pub radius_by_delay_free: Vec<f64>,
+    pub radius_by_delay_clamped: Vec<f64>,
+    /// Fig. 7 (estimated) and Fig. 8 max |e| at 0..=3 periods of injected delay.
+    pub fig7_max_error_by_delay_nm: Vec<f64>,
+    pub fig8_max_error_by_delay_nm: Vec<f64>,
+}
+
+pub const DELAYS: [usize; 4] = [0, 1, 2, 3];
+
+pub fn delay_margins(config: &SystemConfig) -> anyhow::Result<Vec<DelayMargin>> {
+    let ag1 = config.actuator("ag1")?;
+    let model = JointModel::from_actuator(ag1)?;
+    let laws = [Law::Jtf1, Law::Jtf2, Law::Jtf3, Law::Jtf1Rate, Law::LqgHi];
+    let mut specs = Vec::new();
+    for law in laws {
+        for sc in ["fig7", "fig8"] {
+            for d in DELAYS {
+                let mut s = spec(sc, law, States::Estimated);
+                s.delay_periods = d;
+                specs.push(s);
+            }
+        }
+    }
+    let results = ok(run_many(&specs, config, &|_| false))?;
+    let mut out = Vec::new();
+    for (li, law) in laws.into_iter().enumerate() {
+        let s = spec("fig7", law, States::Estimated);
+        let reg = build_regulator(&s, ag1, false)?;
+        let [(_, free), (_, clamped)] = environments(&model)?;
+        let periods = robust_delay_margin(&reg, &model, StateSource::Estimated, 20)?;
+        let exact_periods = robust_delay_margin(&reg, &model, StateSource::Exact, 20)?;
+        let radii = |plant: &JointModel| -> Vec<f64> {
+            (0..=4)
+                .map(|d| closed_loop_radius(&reg, plant, d, StateSource::Estimated))
+                .collect()
+        };
+        let base = li * 2 * DELAYS.len();
+        let err = |off: usize| -> Vec<f64> {
+            (0..DELAYS.len())
+                .map(|k| {
+                    let m = &results[base + off + k].metrics;
+                    if m.diverged {
+                        f64::INFINITY
+                    } else {
+                        m.max_abs_error_nm
+                    }
+                })
+                .collect()
+        };
+        out.push(DelayMargin {
+            law: law.name(),
+            periods,
+            ms: periods.map(|p| p as f64 * s.period_s * 1e3),
+            free_link_periods: delay_margin_periods(&reg, &free, StateSource::Estimated, 20),
+            clamped_link_periods: delay_margin_periods(&reg, &clamped, StateSource::Estimated, 20),
+            exact_periods,
+            radius_by_delay_free: radii(&free),
+            radius_by_delay_clamped: radii(&clamped),
+            fig7_max_error_by_delay_nm: err(0),
+            fig8_max_error_by_delay_nm: err(DELAYS.len()),
+        });
+    }
+    Ok(out)
+}
+
+/// Error and stability against plant mismatch, on Fig. 8.
+#[derive(Debug, Clone, Serialize)]
+pub struct Robustness {
+    pub law: &'static str,
+    pub jl_scale: Vec<SweepPoint>,
+    pub k_scale: Vec<SweepPoint>,
+}
+
+pub const JL_SCALES: [f64; 6] = [0.5, 0.7, 1.0, 1.5, 2.0, 3.0];
+pub const K_SCALES: [f64; 5] = [0.7, 0.85, 1.0, 1.15, 1.3];
+
+pub fn robustness(config: &SystemConfig) -> anyhow::Result<Vec<Robustness>> {
+    let ag1 = config.actuator("ag1")?;
+    let laws = [Law::Jtf1, Law::LqgHi];
+    let mut specs = Vec::new();
+    for law in laws {
+        for &j in &JL_SCALES {
+            let mut s = spec("fig8", law, States::Estimated);
+            s.jl_scale = j;
+            specs.push(s);
+        }
+        for &k in &K_SCALES {
+            let mut s = spec("fig8", law, States::Estimated);
+            s.k_scale = k;
+            specs.push(s);
+        }
+    }
+    let results = ok(run_many(&specs, config, &|_| false))?;
+    let per = JL_SCALES.len() + K_SCALES.len();
+    let mut out = Vec::new();
+    for (li, law) in laws.into_iter().enumerate() {
+        let reg = build_regulator(&spec("fig8", law, States::Estimated), ag1, false)?;
+        let nominal = JointModel::from_actuator(ag1)?;
+        let radius = |jl: f64, k: f64| -> anyhow::Result<f64> {
+            let plant = JointModel::new(
+                nominal.jm_kg_m2(),
+                nominal.jl_kg_m2() * jl,
+                nominal.k_nm_per_rad() * k,
+                nominal.c_nms_per_rad(),
+            )?;
+            Ok(closed_loop_radius(&reg, &plant, 0, StateSource::Estimated))
+        };
+        let mut jl_scale = Vec::new();
+        for (i, &j) in JL_SCALES.iter().enumerate() {
+            let m = &results[li * per + i].metrics;
+            jl_scale.push(SweepPoint::new(j, m).with("closed_loop_radius", radius(j, 1.0)?));
+        }
+        let mut k_scale = Vec::new();
+        for (i, &k) in K_SCALES.iter().enumerate() {
+            let m = &results[li * per + JL_SCALES.len() + i].metrics;
+            k_scale.push(SweepPoint::new(k, m).with("closed_loop_radius", radius(1.0, k)?));
+        }
+        out.push(Robustness {
+            law: law.name(),
+            jl_scale,
+            k_scale,
+        });
+    }
+    Ok(out)
+}
+
+/// A candidate of the improved-design search.
+#[derive(Debug, Clone, Serialize)]
+pub struct Candidate {
+    pub q1: f64,
+    pub q2: f64,
+    pub v: f64,
+    pub fig7_max_error_nm: f64,
+    pub fig8_max_error_nm: f64,
+    pub fig7_peak_motor_torque_nm: f64,
+    pub fig8_peak_motor_torque_nm: f64,
+    /// JTF1's max error over this one's (the goal is 2 on both).
+    pub fig7_factor: f64,
+    pub fig8_factor: f64,
+    pub fig7_peak_ratio: f64,
+    pub fig8_peak_ratio: f64,
+    pub delay_margin_periods: Option<usize>,
+    /// Within 10% more peak motor torque on both, and a delay margin of at least
+    /// [`SEARCH_MARGIN_PERIODS`] in both environments.
+    pub feasible: bool,
+}
+
+/// The beyond-the-paper study.
+#[derive(Debug, Clone, Serialize)]
+pub struct Beyond {
+    /// Fig. 7, exact states: the paper's claim `|e| <= 0.3 Nm` for JTF1.
+    pub paper_claim_nm: f64,
+    /// The paper's continuous gains applied at 1 kHz (what the paper ran), Fig. 7.
+    pub paper_gains_fig7_exact_nm: f64,
+    pub paper_gains_fig7_estimated_nm: f64,
+    /// The discrete design for 1 kHz with the paper's weights.
+    pub discrete_fig7_exact_nm: f64,
+    /// Smallest q1 (q2 = 0.1, discrete design) for which Fig. 7 with exact states stays
+    /// within the claim, by bisection; and the same with estimated states if any q1 up
+    /// to 1e5 reaches it.
+    pub q1_for_claim_exact: Option<f64>,
+    pub q1_for_claim_estimated: Option<f64>,
+    pub jtf1_rate_fig7_exact_nm: f64,
+    /// JTF1 (the paper's weights) figures the improvement is measured against.
+    pub jtf1_fig7_estimated_nm: f64,
+    pub jtf1_fig7_exact_nm: f64,
+    pub jtf1_fig8_nm: f64,
+    /// The configured `lqg-hi` design.
+    pub improved: Candidate,
+    pub improved_fig7_exact_nm: f64,
+    /// Fig. 8 with exact states: what the law would do with a perfect estimate.
+    pub jtf1_fig8_exact_nm: f64,
+    pub improved_fig8_exact_nm: f64,
+    /// Fig. 8 with exact states, JTF1's structure at q1 = [`HIGH_Q1`], q2 = 0.1.
+    pub high_q1_fig8_exact_nm: f64,
+    /// How much better a link encoder sees the link-side disturbance than the torque
+    /// sensor does: `sigma_sensor / (k * encoder_step / sqrt(12))` (both turned into the
+    /// disturbance's units through their double-integrator gains `k/Jl` and `1/Jl`).
+    pub link_encoder_snr_gain: f64,
+    /// The search over the LQG weights, best first (feasible ones by the geometric mean
+    /// of their two factors).
+    pub search: Vec<Candidate>,
+    /// Goals of the issue, measured.
+    pub goal_fig7_factor_2: bool,
+    pub goal_fig8_factor_2: bool,
+    pub goal_peak_within_10pct: bool,
+    pub goal_stable_with_one_period_delay: bool,
+}
+
+/// The delay margin the search demands: one period more than the goal's one period of
+/// delay, because a design with a margin of exactly one rings with a spectral radius
+/// near 1 when a stiff environment holds the link and a 1 ms delay is present (see the
+/// delay-margin table), which is no design to hand a patient.
+pub const SEARCH_MARGIN_PERIODS: usize = 2;
+
+/// The stiffest weight of the search, used to show what perfect states would allow.
+pub const HIGH_Q1: f64 = 20000.0;
+
+pub const SEARCH_Q1: [f64; 5] = [1000.0, 2000.0, 5000.0, 10000.0, 20000.0];
+pub const SEARCH_Q2: [f64; 4] = [0.1, 0.3, 1.0, 2.0];
+pub const SEARCH_V: [f64; 3] = [5e3, 1e4, 2e4];
+
+fn max_error(r: &RunResult) -> f64 {
+    if r.metrics.diverged {
+        f64::INFINITY
+    } else {
+        r.metrics.max_abs_error_nm
+    }
+}
+
+pub fn beyond(config: &SystemConfig) -> anyhow::Result<Beyond> {
+    let ag1 = config.actuator("ag1")?;
+    let model = JointModel::from_actuator(ag1)?;
+    let claim = 0.3;
+    let one = |s: RunSpec| -> anyhow::Result<RunResult> { Ok(run(&s, config)?) };
+    let mut paper = spec("fig7", Law::Jtf1, States::Exact);
+    paper.design = DesignKind::Continuous;
+    let paper_exact = max_error(&one(paper.clone())?);
+    paper.states = States::Estimated;
+    let paper_est = max_error(&one(paper)?);
+
+    let fig7_q1 = |q1: f64, states: States| -> anyhow::Result<f64> {
+        let mut s = spec("fig7", Law::Jtf1, states);
+        s.q1 = Some(q1);
+        Ok(max_error(&one(s)?))
+    };
+    let bisect = |states: States| -> anyhow::Result<Option<f64>> {
+        let (mut lo, mut hi) = (500f64, 1e5f64);
+        if fig7_q1(hi, states)? > claim {
+            return Ok(None);
+        }
+        if fig7_q1(lo, states)? <= claim {
+            return Ok(Some(lo));
+        }
+        for _ in 0..14 {
+            let mid = (lo * hi).sqrt();
+            if fig7_q1(mid, states)? <= claim {
+                hi = mid;
+            } else {
+                lo = mid;
+            }
+        }
+        Ok(Some(hi))
+    };
+    let (q1_for_claim_exact, q1_for_claim_estimated) = std::thread::scope(|sc| {
+        let exact = sc.spawn(|| bisect(States::Exact));
+        let estimated = bisect(States::Estimated);
+        let exact = exact
+            .join()
+            .unwrap_or_else(|_| Err(anyhow::anyhow!("the bisection thread panicked")));
+        (exact, estimated)
+    });
+    let (q1_for_claim_exact, q1_for_claim_estimated) =
+        (q1_for_claim_exact?, q1_for_claim_estimated?);
+
+    let base_specs = vec![
+        spec("fig7", Law::Jtf1, States::Estimated),
+        spec("fig8", Law::Jtf1, States::Estimated),
+        spec("fig7", Law::Jtf1, States::Exact),
+        spec("fig7", Law::Jtf1Rate, States::Exact),
+        spec("fig7", Law::LqgHi, States::Estimated),
+        spec("fig8", Law::LqgHi, States::Estimated),
+        spec("fig7", Law::LqgHi, States::Exact),
+        spec("fig8", Law::Jtf1, States::Exact),
+        spec("fig8", Law::LqgHi, States::Exact),
+        {
+            let mut s = spec("fig8", Law::Jtf1, States::Exact);
+            s.q1 = Some(HIGH_Q1);
+            s
+        },
+    ];
+    let base = ok(run_many(&base_specs, config, &|_| false))?;
+    let (j7, j8) = (&base[0], &base[1]);
+    let candidate = |q1: f64, q2: f64, v: f64, r7: &RunResult, r8: &RunResult, law: Law| {
+        let mut s = spec("fig7", law, States::Estimated);
+        if law == Law::Jtf1 {
+            s.q1 = Some(q1);
+            s.q2 = Some(q2);
+            s.v = Some(v);
+        }
+        let margin = build_regulator(&s, ag1, false).ok().and_then(|reg| {
+            robust_delay_margin(&reg, &model, StateSource::Estimated, 20)
+                .ok()
+                .flatten()
+        });
+        let c = Candidate {
+            q1,
+            q2,
+            v,
+            fig7_max_error_nm: max_error(r7),
+            fig8_max_error_nm: max_error(r8),
+            fig7_peak_motor_torque_nm: r7.metrics.peak_motor_torque_nm,
+            fig8_peak_motor_torque_nm: r8.metrics.peak_motor_torque_nm,
+            fig7_factor: max_error(j7) / max_error(r7),
+            fig8_factor: max_error(j8) / max_error(r8),
+            fig7_peak_ratio: r7.metrics.peak_motor_torque_nm / j7.metrics.peak_motor_torque_nm,
+            fig8_peak_ratio: r8.metrics.peak_motor_torque_nm / j8.metrics.peak_motor_torque_nm,
+            delay_margin_periods: margin,
+            feasible: false,
+        };
+        Candidate {
+            feasible: c.fig7_peak_ratio <= 1.1
+                && c.fig8_peak_ratio <= 1.1
+                && margin.is_some_and(|m| m >= SEARCH_MARGIN_PERIODS),
+            ..c
+        }
+    };
+    let hi = Tuning::for_law(ag1, Law::LqgHi)?;
+    let improved = candidate(hi.q1, hi.q2, hi.v, &base[4], &base[5], Law::LqgHi);
+
+    let mut grid = Vec::new();
+    let mut specs = Vec::new();
+    for &q1 in &SEARCH_Q1 {
+        for &q2 in &SEARCH_Q2 {
+            for &v in &SEARCH_V {
+                grid.push((q1, q2, v));
+                for sc in ["fig7", "fig8"] {
+                    let mut s = spec(sc, Law::Jtf1, States::Estimated);
+                    s.q1 = Some(q1);
+                    s.q2 = Some(q2);
+                    s.v = Some(v);
+                    specs.push(s);
+                }
+            }
+        }
+    }
+    let results = run_many(&specs, config, &|_| false);
+    let mut search = Vec::new();
+    for (i, &(q1, q2, v)) in grid.iter().enumerate() {
+        // A design the agent would reject (unstable) is left out of the search.
+        if let (Ok(r7), Ok(r8)) = (&results[2 * i], &results[2 * i + 1]) {
+            search.push(candidate(q1, q2, v, r7, r8, Law::Jtf1));
+        }
+    }
+    // Feasible first, then by the geometric mean of the two factors: the goal is a gain
+    // on both, and the worse factor alone cannot tell 1.39 x 1.19 from 1.80 x 1.18.
+    search.sort_by(|a, b| {
+        let key = |c: &Candidate| (!c.feasible, -(c.fig7_factor * c.fig8_factor).sqrt());
+        let (ka, kb) = (key(a), key(b));
+        ka.0.cmp(&kb.0).then(ka.1.total_cmp(&kb.1))
+    });
+    Ok(Beyond {
+        paper_claim_nm: claim,
+        paper_gains_fig7_exact_nm: paper_exact,
+        paper_gains_fig7_estimated_nm: paper_est,
+        discrete_fig7_exact_nm: max_error(&base[2]),
+        q1_for_claim_exact,
+        q1_for_claim_estimated,
+        jtf1_rate_fig7_exact_nm: max_error(&base[3]),
+        jtf1_fig7_estimated_nm: max_error(j7),
+        jtf1_fig7_exact_nm: max_error(&base[2]),
+        jtf1_fig8_nm: max_error(j8),
+        goal_fig7_factor_2: improved.fig7_factor >= 2.0,
+        goal_fig8_factor_2: improved.fig8_factor >= 2.0,
+        goal_peak_within_10pct: improved.fig7_peak_ratio <= 1.1 && improved.fig8_peak_ratio <= 1.1,
+        goal_stable_with_one_period_delay: improved.delay_margin_periods.is_some_and(|m| m >= 1),
+        improved_fig7_exact_nm: max_error(&base[6]),
+        jtf1_fig8_exact_nm: max_error(&base[7]),
+        improved_fig8_exact_nm: max_error(&base[8]),
+        high_q1_fig8_exact_nm: max_error(&base[9]),
+        link_encoder_snr_gain: ag1.sensor_noise_variance_nm2.sqrt()
+            / (ag1.k_nm_per_rad * std::f64::consts::TAU
+                / (f64::from(ag1.encoder_pulses_per_rev) * ag1.gear_ratio)
+                / 12f64.sqrt()),
+        improved,
+        search,
+    })
+}

@@ -1,0 +1,182 @@
+//! `exo-lab reproduce` as a user runs it: every file written, the metrics under the names
+//! the issue gives, and the report's figures equal to an independent run of the same
+//! scenario (the report is computed, never typed in).
+
+#![allow(clippy::unwrap_used)]
+
+use std::process::Command;
+
+use joint_agent::Law;
+use protocol::SystemConfig;
+use rehabexos_tests::inprocess::{RunSpec, States, run};
+
+#[test]
+fn reproduce_writes_the_report_and_its_figures_come_from_the_runs() {
+    let dir = std::env::temp_dir().join(format!("rehabexos-reproduce-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let out = Command::new(env!("CARGO_BIN_EXE_exo-lab"))
+        .args(["reproduce", "--out"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    for study in [
+        "identification",
+        "fig7",
+        "fig8",
+        "tuning",
+        "delay-margin",
+        "robustness",
+        "beyond",
+    ] {
+        assert!(
+            stderr.contains(&format!("{study}: done")),
+            "no progress line for {study}: {stderr}"
+        );
+    }
+    for png in [
+        "identification_bode.png",
+        "fig7_error_exact.png",
+        "fig7_error_estimated.png",
+        "fig8_tau_s.png",
+        "fig8_tau_l.png",
+        "fig8_error.png",
+        "fig8_tau_m.png",
+        "tuning_q1.png",
+        "tuning_q2_over_q1.png",
+        "tuning_v_over_w.png",
+        "delay_fig7.png",
+        "delay_fig8.png",
+        "robustness_jl.png",
+        "robustness_k.png",
+    ] {
+        let bytes = std::fs::read(dir.join(png)).unwrap();
+        assert_eq!(&bytes[1..4], b"PNG", "{png}");
+    }
+    let report = std::fs::read_to_string(dir.join("report.md")).unwrap();
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("metrics.json")).unwrap()).unwrap();
+    for key in ["natural_frequency_hz", "c_nms_per_rad", "k_nm_per_rad"] {
+        let v = m["identification"][key].as_f64().unwrap();
+        assert!(v.is_finite() && v > 0.0, "{key}: {v}");
+    }
+    assert!(
+        m["identification"]["frequency_error_pct"]
+            .as_f64()
+            .unwrap()
+            .abs()
+            < 2.0
+    );
+    assert!(
+        m["identification"]["damping_error_pct"]
+            .as_f64()
+            .unwrap()
+            .abs()
+            < 10.0
+    );
+
+    // The same runs, made here independently, give the report's numbers.
+    let config = SystemConfig::embedded().unwrap();
+    for law in [Law::Jtf1, Law::Jtf2, Law::Jtf3, Law::LqgHi] {
+        for (states, name) in [(States::Exact, "exact"), (States::Estimated, "estimated")] {
+            let mut spec = RunSpec::new("fig7", law);
+            spec.states = states;
+            let r = run(&spec, &config).unwrap();
+            let got = m["fig7"][law.name()][name]["max_abs_error_nm"]
+                .as_f64()
+                .unwrap();
+            assert_eq!(
+                got,
+                r.metrics.max_abs_error_nm,
+                "fig7 {} {name}",
+                law.name()
+            );
+            let rms = m["fig7"][law.name()][name]["rms_error_nm"]
+                .as_f64()
+                .unwrap();
+            assert_eq!(rms, r.metrics.rms_error_nm);
+            assert!(
+                report.contains(&format!("{:.3}", r.metrics.max_abs_error_nm)),
+                "report lacks fig7 {} {name} = {:.3}",
+                law.name(),
+                r.metrics.max_abs_error_nm
+            );
+        }
+    }
+    let r = run(&RunSpec::new("fig8", Law::Jtf1), &config).unwrap();
+    assert_eq!(
+        m["fig8"]["jtf1"]["max_abs_error_nm"].as_f64().unwrap(),
+        r.metrics.max_abs_error_nm
+    );
+    // The improved design the report judges is the configured one.
+    let hi = config.actuator("ag1").unwrap().lqg_hi_tuning.unwrap();
+    assert_eq!(m["beyond"]["improved"]["q1"].as_f64().unwrap(), hi.q1);
+    assert_eq!(
+        m["beyond"]["improved"]["v"].as_f64().unwrap(),
+        hi.disturbance_variance_nm2_per_s
+    );
+    for goal in [
+        "goal_fig7_factor_2",
+        "goal_fig8_factor_2",
+        "goal_peak_within_10pct",
+        "goal_stable_with_one_period_delay",
+    ] {
+        assert!(m["beyond"][goal].is_boolean(), "{goal}");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn identify_reads_a_recording_and_refuses_a_broken_one() {
+    let dir = std::env::temp_dir().join(format!("rehabexos-identify-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    // A recording of the simulated rig, written as a user's CSV.
+    let config = SystemConfig::embedded().unwrap();
+    let (rec, truth, _) = rehabexos_tests::reproduce::identification::simulate(
+        &config,
+        7,
+        &rehabexos_tests::reproduce::identification::STUDY_CHIRP,
+        1e-3,
+    )
+    .unwrap();
+    let mut csv = String::from("time_s,tau_m_nm,tau_s_nm\n");
+    for (i, (u, y)) in rec.tau_m_nm.iter().zip(&rec.tau_s_nm).enumerate() {
+        csv.push_str(&format!("{},{u},{y}\n", i as f64 * 1e-3));
+    }
+    let path = dir.join("rig.csv");
+    std::fs::write(&path, csv).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_exo-lab"))
+        .args(["identify", "--json", "--csv"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let f = v["natural_frequency_hz"].as_f64().unwrap();
+    assert!(
+        (f - truth.natural_frequency_hz).abs() / truth.natural_frequency_hz < 0.02,
+        "{f}"
+    );
+    let c = v["c_nms_per_rad"].as_f64().unwrap();
+    assert!(
+        (c - truth.c_nms_per_rad).abs() / truth.c_nms_per_rad < 0.10,
+        "{c}"
+    );
+
+    let bad = dir.join("bad.csv");
+    std::fs::write(&bad, "time_s,tau_m_nm,tau_s_nm\n0,1,2\n0.001,1,oops\n").unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_exo-lab"))
+        .args(["identify", "--csv"])
+        .arg(&bad)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("line 3") && err.contains("tau_s_nm"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
