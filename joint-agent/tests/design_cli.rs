@@ -135,3 +135,47 @@ fn lqg_hi_uses_its_own_tuning_table_and_names_a_missing_one() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("lqg_hi_tuning"), "{err}");
 }
+
+fn config_with_j1_law(law: &str) -> std::path::PathBuf {
+    let text = protocol::config::EMBEDDED_CONFIG_TOML
+        .replace("[joints.J1]\n", &format!("[joints.J1]\nlaw = \"{law}\"\n"));
+    assert_ne!(
+        text,
+        protocol::config::EMBEDDED_CONFIG_TOML,
+        "no [joints.J1] table to edit"
+    );
+    let path =
+        std::env::temp_dir().join(format!("rehabexos-law-{law}-{}.toml", std::process::id()));
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// A joint's `law` in the configuration is what its agent runs when `--law` is not
+/// given; an unknown name is refused at start-up, naming the key and the known laws.
+#[test]
+fn run_takes_its_law_from_the_joint_configuration() {
+    let port = protocol::free_loopback_port().unwrap();
+    let path = config_with_j1_law("lqg-hi");
+    let out = Command::new(env!("CARGO_BIN_EXE_joint-agent"))
+        .args(["run", "--joint", "J1", "--duration", "0.2", "--config"])
+        .arg(&path)
+        .args(["-l", &format!("tcp/127.0.0.1:{port}")])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("law lqg-hi"), "{err}");
+    let bad = config_with_j1_law("jtf9");
+    let out = Command::new(env!("CARGO_BIN_EXE_joint-agent"))
+        .args(["run", "--joint", "J1", "--duration", "0.2", "--config"])
+        .arg(&bad)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("joints.J1.law") && err.contains("lqg-hi"),
+        "{err}"
+    );
+    std::fs::remove_file(path).unwrap();
+    std::fs::remove_file(bad).unwrap();
+}
