@@ -81,6 +81,28 @@ fn range(values: impl Iterator<Item = f64>, log: bool) -> (f64, f64) {
     }
 }
 
+/// Tick labels short enough for the axis (plotters prints log-axis ticks at full
+/// floating-point precision otherwise).
+fn tick(v: &f64) -> String {
+    let a = v.abs();
+    let text = if a == 0.0 {
+        String::from("0")
+    } else if a >= 1e5 || a < 1e-3 {
+        format!("{v:.0e}")
+    } else if a >= 100.0 {
+        format!("{v:.0}")
+    } else if a >= 1.0 {
+        format!("{v:.2}")
+    } else {
+        format!("{v:.3}")
+    };
+    if text.contains('.') && !text.contains('e') {
+        text.trim_end_matches('0').trim_end_matches('.').to_owned()
+    } else {
+        text
+    }
+}
+
 type DrawResult<T> = Result<T, Box<dyn std::error::Error>>;
 
 fn draw_series<'a, DB: DrawingBackend + 'a, X, Y>(
@@ -138,6 +160,8 @@ pub fn line_chart(path: &Path, chart: &Chart<'_>, series: &[Series]) -> DrawResu
                 .x_desc(chart.x_label)
                 .y_desc(chart.y_label)
                 .label_style(("sans-serif", 13))
+                .x_label_formatter(&tick)
+                .y_label_formatter(&tick)
                 .draw()?;
             draw_series(&mut c, series)?;
         }
@@ -147,6 +171,8 @@ pub fn line_chart(path: &Path, chart: &Chart<'_>, series: &[Series]) -> DrawResu
                 .x_desc(chart.x_label)
                 .y_desc(chart.y_label)
                 .label_style(("sans-serif", 13))
+                .x_label_formatter(&tick)
+                .y_label_formatter(&tick)
                 .draw()?;
             draw_series(&mut c, series)?;
         }
@@ -156,6 +182,8 @@ pub fn line_chart(path: &Path, chart: &Chart<'_>, series: &[Series]) -> DrawResu
                 .x_desc(chart.x_label)
                 .y_desc(chart.y_label)
                 .label_style(("sans-serif", 13))
+                .x_label_formatter(&tick)
+                .y_label_formatter(&tick)
                 .draw()?;
             draw_series(&mut c, series)?;
         }
@@ -165,6 +193,8 @@ pub fn line_chart(path: &Path, chart: &Chart<'_>, series: &[Series]) -> DrawResu
                 .x_desc(chart.x_label)
                 .y_desc(chart.y_label)
                 .label_style(("sans-serif", 13))
+                .x_label_formatter(&tick)
+                .y_label_formatter(&tick)
                 .draw()?;
             draw_series(&mut c, series)?;
         }
