@@ -87,7 +87,7 @@ fn tick(v: &f64) -> String {
     let a = v.abs();
     let text = if a == 0.0 {
         String::from("0")
-    } else if a >= 1e5 || a < 1e-3 {
+    } else if !(1e-3..1e5).contains(&a) {
         format!("{v:.0e}")
     } else if a >= 100.0 {
         format!("{v:.0}")
