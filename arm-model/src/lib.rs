@@ -6,7 +6,8 @@
 //! ([`ArmModel::gravity_torques_nm`], model.md section 7) and handle Jacobians. The paper
 //! gives no masses or lengths: they live, marked as assumptions, in
 //! `config/rehabexos_right_arm.urdf`, which is compiled in ([`RIGHT_ARM_URDF`]). No
-//! right-arm constant is in the Rust code; a mirrored left arm is just another URDF.
+//! right-arm constant is in the Rust code; the left arm is the right one mirrored
+//! ([`ArmModel::mirrored`], [`Side`]).
 //!
 //! Layout:
 //! - [`model`]: the public API, [`ArmModel`] (loading, kinematics, dynamics, energies).
@@ -31,7 +32,7 @@ pub mod model;
 mod tests;
 
 pub use error::ArmModelError;
-pub use model::{ArmModel, STANDARD_GRAVITY_M_S2};
+pub use model::{ArmModel, STANDARD_GRAVITY_M_S2, Side};
 
 /// The RehabExos joints, in chain order from the shoulder: J1-J3 shoulder (active),
 /// J4 elbow (active), J5 wrist pronation/supination (passive). Left and right arms share

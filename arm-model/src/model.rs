@@ -9,6 +9,17 @@ use crate::dynamics::{self, WorldBody};
 use crate::load::{self, Body, Frame};
 use crate::{ArmModelError, EXOSKELETON_JOINT_NAMES, JointLimits, RIGHT_ARM_URDF, TEST_RIG_URDF};
 
+/// Which of the patient's arms the exoskeleton is on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Side {
+    /// The shipped URDF's arm.
+    #[default]
+    Right,
+    /// Its mirror image ([`ArmModel::mirrored`]).
+    Left,
+}
+
 /// Standard gravity, m/s^2.
 pub const STANDARD_GRAVITY_M_S2: f64 = 9.806_65;
 
@@ -45,6 +56,72 @@ impl ArmModel {
     /// The shipped right-arm model, `config/rehabexos_right_arm.urdf`, compiled in.
     pub fn embedded_right_arm() -> Result<Self, ArmModelError> {
         Self::from_urdf_str(RIGHT_ARM_URDF)
+    }
+
+    /// The shipped model for `side`: the right-arm file as it is, or mirrored
+    /// ([`ArmModel::mirrored`]) for the left arm.
+    pub fn embedded(side: Side) -> Result<Self, ArmModelError> {
+        let right = Self::embedded_right_arm()?;
+        Ok(match side {
+            Side::Right => right,
+            Side::Left => right.mirrored(),
+        })
+    }
+
+    /// The mirror image of this chain in the base frame's sagittal (x-z) plane: every
+    /// position, centre of mass and frame reflected (`y -> -y`), every joint axis mapped
+    /// as the pseudo-vector it is (`a -> -M a`, so the J1 abduction and J3 rotation axes
+    /// flip and the flexion axes stay), inertias reflected (`M I M`). A joint angle then
+    /// means the same anatomical motion on both sides: the mirrored chain at `q` is the
+    /// mirror image of this one at `q`, its gravity torques are equal to this one's
+    /// (gravity lies in the mirror plane), and its point Jacobians are `M J`. Joint
+    /// limits and contact points carry over unchanged.
+    pub fn mirrored(&self) -> Self {
+        let m = nalgebra::Matrix3::from_diagonal(&Vector3::new(1.0, -1.0, 1.0));
+        let reflect_iso = |iso: &Isometry3<f64>| -> Isometry3<f64> {
+            // M R M for a rotation R is the rotation about -M axis (a pseudo-vector) by
+            // the same angle: with quaternion (w, v), that is (w, -M v).
+            let q = iso.rotation.quaternion();
+            let v = -(m * q.vector());
+            let rotation = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                q.w, v.x, v.y, v.z,
+            ));
+            Isometry3::from_parts(
+                nalgebra::Translation3::from(m * iso.translation.vector),
+                rotation,
+            )
+        };
+        let bodies = self
+            .bodies
+            .iter()
+            .map(|b| Body {
+                parent_from_body_at_zero: reflect_iso(&b.parent_from_body_at_zero),
+                axis: nalgebra::Unit::new_normalize(-(m * b.axis.into_inner())),
+                com_m: m * b.com_m,
+                inertia_com_kg_m2: m * b.inertia_com_kg_m2 * m,
+                ..b.clone()
+            })
+            .collect();
+        let frames = self
+            .frames
+            .iter()
+            .map(|(name, f)| {
+                (
+                    name.clone(),
+                    Frame {
+                        body: f.body,
+                        body_from_frame: reflect_iso(&f.body_from_frame),
+                    },
+                )
+            })
+            .collect();
+        Self {
+            bodies,
+            joint_names: self.joint_names.clone(),
+            frames,
+            contact_points: self.contact_points.clone(),
+            gravity_m_s2: m * self.gravity_m_s2,
+        }
     }
 
     /// The shipped single-joint AG1 test rig, `config/test_rig.urdf` (one joint, `J1`,

@@ -687,3 +687,61 @@ fn bad_urdfs_are_rejected_with_errors_naming_the_problem() {
     assert!(matches!(err, ArmModelError::InvalidField { .. }), "{msg}");
     assert!(msg.contains("J5") && msg.contains("<limit>"), "{msg}");
 }
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(64))]
+
+    /// The left arm is the right one's mirror image: at the same joint angles (the same
+    /// anatomical pose) every contact point is reflected in the sagittal plane, the point
+    /// Jacobians are reflected (`M J`), and gravity, mass matrix and kinetic energy are
+    /// equal, since gravity lies in the mirror plane.
+    #[test]
+    fn left_arm_mirrors_the_right_one(
+        fractions in proptest::collection::vec(0.0f64..1.0, 5),
+        qd in proptest::collection::vec(-1.0f64..1.0, 5),
+    ) {
+        let right = arm();
+        let left = crate::ArmModel::embedded(crate::Side::Left).unwrap();
+        let q = pose_in_limits(&right, &fractions);
+        let m = nalgebra::Matrix3::from_diagonal(&Vector3::new(1.0, -1.0, 1.0));
+        for point in right.contact_points() {
+            let pr = right.frame_pose(&q, point).unwrap().translation.vector;
+            let pl = left.frame_pose(&q, point).unwrap().translation.vector;
+            prop_assert!((pl - m * pr).norm() < 1e-12, "{point}: {pl:?} vs {pr:?}");
+            let jr = right.point_jacobian(&q, point).unwrap();
+            let jl = left.point_jacobian(&q, point).unwrap();
+            prop_assert!((jl - m * jr).norm() < 1e-12, "{point}");
+        }
+        let (gr, gl) = (right.gravity_torques_nm(&q), left.gravity_torques_nm(&q));
+        prop_assert!((gr - gl).norm() < 1e-9);
+        prop_assert!((right.mass_matrix(&q) - left.mass_matrix(&q)).norm() < 1e-9);
+        prop_assert!((right.kinetic_energy_j(&q, &qd) - left.kinetic_energy_j(&q, &qd)).abs() < 1e-9);
+    }
+}
+
+/// The mirror flips exactly the axes the URDF's header says a left arm flips: J1
+/// (abduction, about the anterior axis) and J3 (rotation about the arm), and it is an
+/// involution (mirroring twice gives the right arm back).
+#[test]
+fn mirroring_flips_the_abduction_and_rotation_axes_and_is_an_involution() {
+    let right = arm();
+    let left = right.mirrored();
+    let back = left.mirrored();
+    let q = vec![0.4, 0.3, 0.2, 0.9, 0.1];
+    // Moving J1 positively takes the right hand towards -y (out to the right), the left
+    // hand towards +y (out to the left).
+    let mut q1 = q.clone();
+    q1[0] += 0.01;
+    let dy = |m: &ArmModel| {
+        m.frame_pose(&q1, "handle").unwrap().translation.y
+            - m.frame_pose(&q, "handle").unwrap().translation.y
+    };
+    assert!(dy(&right) * dy(&left) < 0.0);
+    assert_relative_eq!(dy(&right), -dy(&left), epsilon = 1e-12);
+    for point in right.contact_points() {
+        let a = right.frame_pose(&q, point).unwrap();
+        let b = back.frame_pose(&q, point).unwrap();
+        assert!((a.translation.vector - b.translation.vector).norm() < 1e-12);
+        assert!(a.rotation.angle_to(&b.rotation) < 1e-12);
+    }
+}

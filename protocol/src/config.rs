@@ -156,6 +156,37 @@ pub struct SystemConfig {
     pub joints: BTreeMap<String, JointConfig>,
     /// Required by the supervisor; agents and the plant do not read it.
     pub supervisor: Option<SupervisorConfig>,
+    /// Which arm the exoskeleton is on (the supervisor's model and the simulated arm
+    /// follow it); absent: the right arm, as the shipped URDF.
+    #[serde(default)]
+    pub exoskeleton: ExoskeletonConfig,
+}
+
+/// The exoskeleton as a whole.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExoskeletonConfig {
+    /// `right` (the shipped URDF) or `left` (its mirror image in the sagittal plane).
+    #[serde(default)]
+    pub side: ArmSide,
+}
+
+/// Which of the patient's arms the exoskeleton is on.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ArmSide {
+    #[default]
+    Right,
+    Left,
+}
+
+impl ArmSide {
+    pub fn name(self) -> &'static str {
+        match self {
+            ArmSide::Right => "right",
+            ArmSide::Left => "left",
+        }
+    }
 }
 
 /// Why a configuration could not be used.

@@ -36,8 +36,8 @@ pub mod wire;
 pub use agent_to_plant::MotorCommand;
 pub use agent_to_supervisor::{JointState, LoopTiming};
 pub use config::{
-    ActuatorConfig, ConfigError, EnvelopeConfig, FrictionConfig, JointConfig, Provenance,
-    SupervisorConfig, SystemConfig, TuningConfig,
+    ActuatorConfig, ArmSide, ConfigError, EnvelopeConfig, ExoskeletonConfig, FrictionConfig,
+    JointConfig, Provenance, SupervisorConfig, SystemConfig, TuningConfig,
 };
 pub use faults::Faults;
 pub use joint::{JointId, JointIdError};

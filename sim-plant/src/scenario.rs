@@ -394,7 +394,10 @@ fn arm(
     options: PlantOptions,
     scripts: [LinkScript; 5],
 ) -> Result<(Plant, Layout), PlantError> {
-    let model = ArmModel::embedded_right_arm()?;
+    let model = match config.exoskeleton.side {
+        protocol::ArmSide::Right => ArmModel::embedded_right_arm()?,
+        protocol::ArmSide::Left => ArmModel::embedded_right_arm()?.mirrored(),
+    };
     // What `Plant::exoskeleton` makes flexible: the model's joints the configuration names.
     let (joints, actuators): (Vec<String>, Vec<String>) = model
         .joint_names()

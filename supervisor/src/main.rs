@@ -204,8 +204,14 @@ fn load(
         joints.push(id);
         envelopes.push(envelope);
     }
-    let model = ExoModel::load(args.urdf.as_deref(), &joints, &sup.passive_joint_angles_rad)
-        .context("loading the arm model")?;
+    let side = config.exoskeleton.side;
+    let model = ExoModel::load_side(
+        args.urdf.as_deref(),
+        side,
+        &joints,
+        &sup.passive_joint_angles_rad,
+    )
+    .with_context(|| format!("loading the {} arm's model", side.name()))?;
     Ok((config, model, envelopes))
 }
 

@@ -117,9 +117,23 @@ impl ExoModel {
         joints: &[JointId],
         passive_angles_rad: &BTreeMap<String, f64>,
     ) -> Result<Self, ModelError> {
-        let arm = match urdf {
+        Self::load_side(urdf, protocol::ArmSide::Right, joints, passive_angles_rad)
+    }
+
+    /// The shipped URDF (or the file at `urdf`, a right arm), mirrored for the left arm.
+    pub fn load_side(
+        urdf: Option<&Path>,
+        side: protocol::ArmSide,
+        joints: &[JointId],
+        passive_angles_rad: &BTreeMap<String, f64>,
+    ) -> Result<Self, ModelError> {
+        let right = match urdf {
             Some(path) => ArmModel::from_urdf_file(path)?,
             None => ArmModel::embedded_right_arm()?,
+        };
+        let arm = match side {
+            protocol::ArmSide::Right => right,
+            protocol::ArmSide::Left => right.mirrored(),
         };
         Self::new(arm, joints, passive_angles_rad)
     }

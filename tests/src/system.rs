@@ -45,9 +45,18 @@ pub struct SystemSpec {
     /// The agents whose actuator has a friction model in the configuration cancel it
     /// (paper eq. 5); AG2's friction is not known, so J3 runs without.
     pub friction_model: bool,
+    /// A configuration file for every process (default: the embedded one).
+    pub config: Option<PathBuf>,
 }
 
 impl SystemSpec {
+    fn config_args(&self) -> Vec<std::ffi::OsString> {
+        match &self.config {
+            Some(path) => vec!["--config".into(), path.clone().into_os_string()],
+            None => Vec::new(),
+        }
+    }
+
     pub fn new(scenario: &str, timing: Timing, duration_s: f64) -> Self {
         Self {
             scenario: scenario.to_owned(),
@@ -58,6 +67,7 @@ impl SystemSpec {
             trace_csv: None,
             state_every: 4,
             friction_model: true,
+            config: None,
         }
     }
 
@@ -178,6 +188,7 @@ impl System {
         let mut plant = placement.plant.command(&binary("sim-plant"));
         plant
             .args(["run", "--scenario", &spec.scenario, "--timing", timing])
+            .args(spec.config_args())
             .args(["--seed", &spec.seed.to_string()])
             .args(["--duration", &spec.duration_s.to_string(), "--summary"])
             .args([
@@ -199,7 +210,8 @@ impl System {
         let mut supervisor = placement.supervisor.command(&binary("supervisor"));
         supervisor
             .args(["run", "--timing", timing, "--summary"])
-            .args(["--lockstep-timeout-ms", "5000"]);
+            .args(["--lockstep-timeout-ms", "5000"])
+            .args(spec.config_args());
         match spec.timing {
             Timing::Lockstep => {
                 let last = (spec.ticks().saturating_sub(1) / u64::from(spec.state_every))
@@ -229,6 +241,7 @@ impl System {
                 let mut agent = node.command(&binary("joint-agent"));
                 agent
                     .args(["run", "--joint", joint, "--timing", timing, "--summary"])
+                    .args(spec.config_args())
                     .args(["--state-every", &spec.state_every.to_string()]);
                 if spec.friction_model && has_friction(joint) {
                     agent.arg("--friction-model");

@@ -83,6 +83,44 @@ fn transparent_arm_is_weightless_under_a_pushing_user() {
     std::fs::remove_dir_all(spec.trace_csv.unwrap().parent().unwrap()).ok();
 }
 
+/// The left arm: one configuration switch (`[exoskeleton] side = "left"`) mirrors the
+/// plant's arm and the supervisor's model together; the same joint-space exercise then
+/// behaves as on the right arm (gravity is mirror-symmetric, so the joint torques at the
+/// same anatomical pose are equal), and the user still carries nothing.
+#[test]
+fn left_arm_is_as_transparent_as_the_right() {
+    let csv = temp_csv("left");
+    let config = csv.with_file_name("left.toml");
+    let text =
+        protocol::config::EMBEDDED_CONFIG_TOML.replace(r#"side = "right""#, r#"side = "left""#);
+    assert!(text.contains(r#"side = "left""#));
+    std::fs::write(&config, text).unwrap();
+    let mut spec = SystemSpec::new("arm-hold", Timing::Lockstep, 6.0);
+    spec.trace_csv = Some(csv);
+    spec.config = Some(config);
+    let (trace, plant, sup, agents) = run_to_end(&spec);
+    assert_eq!(plant["ticks"], spec.ticks(), "{plant}");
+    assert_eq!(sup["mode"], "running", "{sup}");
+    for agent in &agents {
+        assert_eq!(agent["faults_latched"], serde_json::json!([]), "{agent}");
+    }
+    let arm = arm_model::ArmModel::embedded(arm_model::Side::Left).unwrap();
+    let right = arm_model::ArmModel::embedded_right_arm().unwrap();
+    for (joint, rows) in by_joint(&trace) {
+        let t = Transparency::of(&rows, 2000).unwrap();
+        eprintln!("left {joint}: {t}");
+        assert!(t.max_tracking_error_nm < 3.0, "{joint}: {t}");
+        assert!(t.max_tau_l_nm < 3.0 && t.rms_tau_l_nm < 1.0, "{joint}: {t}");
+    }
+    // The plant really is the mirrored arm: the same joint angles put the handle on the
+    // other side of the sagittal plane.
+    let q = sim_plant::scenario::ARM_START_POSE_RAD;
+    let yl = arm.frame_pose(&q, "handle").unwrap().translation.y;
+    let yr = right.frame_pose(&q, "handle").unwrap().translation.y;
+    assert!((yl + yr).abs() < 1e-12 && yl.abs() > 0.01, "{yl} {yr}");
+    std::fs::remove_dir_all(spec.trace_csv.unwrap().parent().unwrap()).ok();
+}
+
 /// A range-of-motion wall: the user pushes the elbow (J4) past the wall at 2.15 rad
 /// (`angle_max_rad` 2.25 minus `wall_margin_rad` 0.1); the configured wall stops it
 /// short of the angle limit, near where the user's grip (300 Nm/rad toward 2.4 rad)
