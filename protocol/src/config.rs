@@ -133,6 +133,10 @@ pub struct SupervisorConfig {
     pub exercise_ramp_s: f64,
     /// Force budget at the handle (the paper's 100 N).
     pub handle_force_max_n: f64,
+    /// Force budgets at the other contact points, by URDF frame (`forearm_cuff`,
+    /// `upper_arm_cuff`), N; a Cartesian exercise at a point without one is refused.
+    #[serde(default)]
+    pub contact_force_max_n: BTreeMap<String, f64>,
     /// Largest joint-space exercise stiffness and damping an operator may ask for.
     pub joint_stiffness_max_nm_per_rad: f64,
     pub joint_damping_max_nms_per_rad: f64,
@@ -377,6 +381,9 @@ impl SupervisorConfig {
         ];
         for (field, value) in positives {
             validate::positive(field, value)?;
+        }
+        for (point, value) in &self.contact_force_max_n {
+            validate::positive(&format!("supervisor.contact_force_max_n.{point}"), *value)?;
         }
         for (joint, angle) in &self.passive_joint_angles_rad {
             validate::finite(

@@ -43,7 +43,8 @@ pub use faults::Faults;
 pub use joint::{JointId, JointIdError};
 pub use keys::{DEFAULT_PREFIX, JointKeys, JointLeaf, KeyError, Keys};
 pub use operator::{
-    Direction, ExerciseSpec, HandleReference, JointReference, OperatorAction, OperatorRequest,
+    ContactPoint, Direction, ExerciseSpec, HandleReference, JointReference, OperatorAction,
+    OperatorRequest,
 };
 pub use plant_to_agent::SensorSample;
 pub use plant_truth::JointTruth;

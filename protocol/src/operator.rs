@@ -46,6 +46,41 @@ pub struct HandleReference {
     pub frequency_hz: f64,
 }
 
+/// A point where the patient is strapped to the exoskeleton (a massless contact frame of
+/// the URDF model).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ContactPoint {
+    /// The hand handle (with its force sensor on the rig).
+    Handle,
+    /// The forearm cuff.
+    ForearmCuff,
+    /// The upper-arm cuff.
+    UpperArmCuff,
+}
+
+impl ContactPoint {
+    pub const ALL: [ContactPoint; 3] = [
+        ContactPoint::Handle,
+        ContactPoint::ForearmCuff,
+        ContactPoint::UpperArmCuff,
+    ];
+
+    /// The URDF frame of the point.
+    pub const fn frame(self) -> &'static str {
+        match self {
+            ContactPoint::Handle => "handle",
+            ContactPoint::ForearmCuff => "forearm_cuff",
+            ContactPoint::UpperArmCuff => "upper_arm_cuff",
+        }
+    }
+
+    pub fn parse(name: &str) -> Option<ContactPoint> {
+        let name = name.replace('-', "_");
+        Self::ALL.into_iter().find(|p| p.frame() == name)
+    }
+}
+
 /// The exercise that gives `tau_l^D`. The range-of-motion walls act in every exercise.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -66,9 +101,29 @@ pub enum ExerciseSpec {
         damping_ns_per_m: f64,
         reference: HandleReference,
     },
+    /// A spring-damper at any contact point, mapped to joint torques by that point's
+    /// Jacobian transpose, within that point's force budget. (`Handle` is this at the
+    /// handle; it keeps its own variant so older requests decode unchanged.)
+    Point {
+        point: ContactPoint,
+        direction: Direction,
+        stiffness_n_per_m: f64,
+        damping_ns_per_m: f64,
+        /// Where the point was at the start, moving along the axis.
+        reference: HandleReference,
+    },
 }
 
 impl ExerciseSpec {
+    /// The contact point a Cartesian exercise acts at; `None` for joint space.
+    pub const fn contact_point(&self) -> Option<ContactPoint> {
+        match self {
+            ExerciseSpec::Handle { .. } => Some(ContactPoint::Handle),
+            ExerciseSpec::Point { point, .. } => Some(*point),
+            _ => None,
+        }
+    }
+
     pub const fn name(&self) -> &'static str {
         match self {
             ExerciseSpec::Transparent => "transparent",
@@ -79,6 +134,16 @@ impl ExerciseSpec {
             ExerciseSpec::Handle { direction, .. } => match direction {
                 Direction::Assist => "handle-assist",
                 Direction::Resist => "handle-resist",
+            },
+            ExerciseSpec::Point {
+                point, direction, ..
+            } => match (point, direction) {
+                (ContactPoint::Handle, Direction::Assist) => "handle-assist",
+                (ContactPoint::Handle, Direction::Resist) => "handle-resist",
+                (ContactPoint::ForearmCuff, Direction::Assist) => "forearm-cuff-assist",
+                (ContactPoint::ForearmCuff, Direction::Resist) => "forearm-cuff-resist",
+                (ContactPoint::UpperArmCuff, Direction::Assist) => "upper-arm-cuff-assist",
+                (ContactPoint::UpperArmCuff, Direction::Resist) => "upper-arm-cuff-resist",
             },
         }
     }
@@ -128,12 +193,20 @@ impl OperatorRequest {
                     ("reference.frequency_hz", reference.frequency_hz),
                 ],
             ),
-            OperatorAction::SetExercise(ExerciseSpec::Handle {
-                stiffness_n_per_m,
-                damping_ns_per_m,
-                reference,
-                ..
-            }) => check_finite(
+            OperatorAction::SetExercise(
+                ExerciseSpec::Handle {
+                    stiffness_n_per_m,
+                    damping_ns_per_m,
+                    reference,
+                    ..
+                }
+                | ExerciseSpec::Point {
+                    stiffness_n_per_m,
+                    damping_ns_per_m,
+                    reference,
+                    ..
+                },
+            ) => check_finite(
                 kind,
                 &[
                     ("stiffness_n_per_m", stiffness_n_per_m),

@@ -212,6 +212,40 @@ fn operator_request_bytes() {
         0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0xd0, 0xbf, // frequency -0.25
     ];
     check_pin(&operator_joint_assist(), &joint_resist);
+
+    #[rustfmt::skip]
+    let cuff = [
+        0x01, 0x08,
+        0x06,       // seq 6
+        0x07,       // timestamp_ns 7
+        0x02,       // OperatorAction::SetExercise
+        0x03,       // ExerciseSpec::Point (appended after Handle)
+        0x01,       // ContactPoint::ForearmCuff
+        0x00,       // Direction::Assist
+        0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x69, 0x40, // stiffness 200
+        0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x24, 0x40, // damping 10
+        0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, // axis x 0
+        0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, // axis y 0
+        0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0xf0, 0x3f, // axis z 1
+        0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, // amplitude 0
+        0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, // frequency 0
+    ];
+    let request = protocol::OperatorRequest {
+        seq: 6,
+        timestamp_ns: 7,
+        action: protocol::OperatorAction::SetExercise(protocol::ExerciseSpec::Point {
+            point: protocol::ContactPoint::ForearmCuff,
+            direction: protocol::Direction::Assist,
+            stiffness_n_per_m: 200.0,
+            damping_ns_per_m: 10.0,
+            reference: protocol::HandleReference {
+                axis: [0.0, 0.0, 1.0],
+                amplitude_m: 0.0,
+                frequency_hz: 0.0,
+            },
+        }),
+    };
+    check_pin(&request, &cuff);
 }
 
 /// Every message at its largest (maximal varints, every option present, every fault

@@ -41,7 +41,7 @@ use crate::plant::{Plant, PlantOptions};
 use crate::script::{HumanGrip, LinkScript, Motion, Profile, RampGrip};
 
 /// Names accepted by [`Scenario::build`].
-pub const SCENARIO_NAMES: [&str; 7] = [
+pub const SCENARIO_NAMES: [&str; 8] = [
     "fig7",
     "fig8",
     "rig-clamped",
@@ -49,7 +49,15 @@ pub const SCENARIO_NAMES: [&str; 7] = [
     "rig-pulse",
     "arm-hold",
     "arm-wall",
+    "arm-force",
 ];
+
+/// `arm-force`: the known force the scripted patient applies at the handle (base frame,
+/// N) from [`ARM_FORCE_START_S`] on; the arm is otherwise free (no grip on J1..J4), so
+/// the whole interaction is this force. ASSUMED values: a moderate push forward, inward
+/// and up, 20.8 N in all, a fifth of the paper's 100 N budget.
+pub const ARM_FORCE_N: [f64; 3] = [12.0, -8.0, 15.0];
+pub const ARM_FORCE_START_S: f64 = 4.0;
 
 /// The arm scenarios' start pose, J1..J5, rad: mid-range on every joint, inside each
 /// joint's envelope, elbow bent 0.9 rad. J5 (passive) nominally at 0, where the
@@ -304,6 +312,30 @@ impl Scenario {
                     plant,
                     layout,
                     10.0,
+                    supervised,
+                )
+            }
+            "arm-force" => {
+                let mut scripts = arm_hold_scripts();
+                for script in scripts.iter_mut().take(ARM_ELBOW + 1) {
+                    *script = LinkScript::Free;
+                }
+                let (mut plant, layout) = arm(config, &mismatch, plant_options, scripts)?;
+                plant.set_contact_forces(vec![crate::script::ContactForce {
+                    frame: String::from("handle"),
+                    force_world_n: ARM_FORCE_N,
+                    scale: Profile::Step {
+                        time_s: ARM_FORCE_START_S,
+                        before: 0.0,
+                        after: 1.0,
+                    },
+                }])?;
+                (
+                    "arm-force",
+                    "patient-force test: the arm free but for the wrist, at rest at the mid-range pose; from 4 s the patient pushes the handle with a known 20.8 N force (ARM_FORCE_N); run the supervisor with a handle spring (--start-exercise) to hold the arm against it and compare its force estimate",
+                    plant,
+                    layout,
+                    9.0,
                     supervised,
                 )
             }

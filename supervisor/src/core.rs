@@ -27,8 +27,8 @@
 use std::collections::BTreeMap;
 
 use protocol::{
-    Command, EnvelopeConfig, ExerciseSpec, Faults, JointId, JointState, OperatorAction, Setpoint,
-    SupervisorCommand, SupervisorConfig,
+    Command, ContactPoint, EnvelopeConfig, ExerciseSpec, Faults, JointId, JointState,
+    OperatorAction, Setpoint, SupervisorCommand, SupervisorConfig,
 };
 use serde::Serialize;
 use serde_json::{Value, json};
@@ -36,6 +36,7 @@ use thiserror::Error;
 
 use crate::envelope::{self, Limited};
 use crate::exercise::{self, Crossfade, Exercise, ExerciseError};
+use crate::force::{ForceEstimate, MIN_SINGULAR_VALUE_M};
 use crate::model::{ExoModel, ModelError};
 
 /// Agent faults the supervisor itself causes (not a reason to stop the others).
@@ -65,6 +66,10 @@ pub enum SetupError {
     },
     #[error("plant period {0} s must be finite and > 0")]
     PlantPeriod(f64),
+    #[error("start exercise refused: {0}")]
+    InitialExercise(#[from] ExerciseError),
+    #[error("the model has no contact frame {0:?} for the force estimate")]
+    NoContactFrame(&'static str),
 }
 
 /// Why an operator request was refused.
@@ -143,6 +148,11 @@ pub struct Settings {
     pub plant_period_s: f64,
     /// Lockstep: wall-clock silence allowed before a joint counts as lost.
     pub lockstep_timeout_ns: u64,
+    /// The exercise the first start-up ramps into (transparent unless the operator
+    /// started the supervisor with one); after a reset it is always transparent.
+    pub initial_exercise: ExerciseSpec,
+    /// Where the patient's force is estimated.
+    pub force_point: ContactPoint,
 }
 
 /// A detection the supervisor made, for the status and the run's summary.
@@ -222,7 +232,19 @@ pub struct SupervisorCore {
     /// The exercise's blended `tau_l^D` of the last step (walls not included).
     last_exercise: Vec<f64>,
     force_limited: bool,
+    /// The first start has happened (later starts, after a reset, are transparent).
+    started_once: bool,
+    /// `tau_lg^ - tau_g(q)` per joint, and the patient's force from it.
+    tau_l_hat: Vec<f64>,
+    force_estimate: Option<ForceEstimate>,
+    /// The estimate low-passed over [`FORCE_FILTER_S`] (what the view shows).
+    force_filtered_n: Option<[f64; 3]>,
 }
+
+/// Time constant of the patient-force display filter: the raw estimate carries the
+/// torque sensors' noise through the filters and the Jacobian (several N rms per 4 ms
+/// step at the handle); 0.1 s takes most of it out and still follows a person's push.
+pub const FORCE_FILTER_S: f64 = 0.1;
 
 impl SupervisorCore {
     pub fn new(model: ExoModel, settings: Settings) -> Result<Self, SetupError> {
@@ -230,6 +252,10 @@ impl SupervisorCore {
             return Err(SetupError::PlantPeriod(settings.plant_period_s));
         }
         let joints = model.joints().to_vec();
+        exercise::validate(&settings.initial_exercise, &settings.config, &joints)?;
+        if !model.arm().has_frame(settings.force_point.frame()) {
+            return Err(SetupError::NoContactFrame(settings.force_point.frame()));
+        }
         for (i, (&joint, e)) in joints.iter().zip(&settings.envelopes).enumerate() {
             let (lower, upper) = model.limits_rad(i);
             if e.angle_min_rad < lower || e.angle_max_rad > upper {
@@ -280,6 +306,10 @@ impl SupervisorCore {
             last_tau_g: vec![0.0; n],
             last_exercise: vec![0.0; n],
             force_limited: false,
+            started_once: false,
+            tau_l_hat: vec![0.0; n],
+            force_estimate: None,
+            force_filtered_n: None,
         })
     }
 
@@ -532,7 +562,17 @@ impl SupervisorCore {
                 .collect(),
             Err(_) => vec![0.0; self.joints.len()],
         };
-        self.exercise = Exercise::start(ExerciseSpec::Transparent, t, &self.q, &self.model).ok();
+        let spec = if self.started_once {
+            ExerciseSpec::Transparent
+        } else {
+            self.settings.initial_exercise
+        };
+        self.started_once = true;
+        let budget = spec
+            .contact_point()
+            .and_then(|p| exercise::force_budget_n(&self.settings.config, p).ok())
+            .unwrap_or(self.settings.config.handle_force_max_n);
+        self.exercise = Exercise::start(spec, t, &self.q, &self.model, budget).ok();
         self.fade = Some((
             Source::Offset(offsets),
             Crossfade::new(t, self.settings.config.exercise_ramp_s),
@@ -541,6 +581,42 @@ impl SupervisorCore {
             tr.previous_sent_tau_s_d_nm = None;
         }
         self.mode = Mode::Running;
+    }
+
+    /// The patient's force at the configured point from the agents' `tau_lg^` (needs
+    /// every joint's state; none until then).
+    fn estimate_force(&mut self) {
+        let mut complete = true;
+        for (i, tr) in self.tracks.iter().enumerate() {
+            match tr.state {
+                Some(s) => self.tau_l_hat[i] = s.tau_lg_hat_nm - self.last_tau_g[i],
+                None => complete = false,
+            }
+        }
+        self.force_estimate = if complete {
+            self.model
+                .point_jacobian(&self.q, self.settings.force_point.frame())
+                .ok()
+                .and_then(|j| crate::force::estimate(&j, &self.tau_l_hat, MIN_SINGULAR_VALUE_M))
+        } else {
+            None
+        };
+        let alpha = (self.settings.config.period_s / FORCE_FILTER_S).min(1.0);
+        self.force_filtered_n = match (self.force_estimate, self.force_filtered_n) {
+            (Some(e), Some(f)) => Some([0, 1, 2].map(|k| f[k] + alpha * (e.force_n[k] - f[k]))),
+            (Some(e), None) => Some(e.force_n),
+            (None, _) => None,
+        };
+    }
+
+    /// The patient's force low-passed over [`FORCE_FILTER_S`].
+    pub fn force_filtered_n(&self) -> Option<[f64; 3]> {
+        self.force_filtered_n
+    }
+
+    /// The latest estimate of the patient's force (see [`crate::force`]).
+    pub fn force_estimate(&self) -> Option<&ForceEstimate> {
+        self.force_estimate.as_ref()
     }
 
     fn load_measurements(&mut self) {
@@ -564,19 +640,13 @@ impl SupervisorCore {
             return &self.setpoints;
         };
         self.last_tau_g.copy_from_slice(&tau_g);
+        self.estimate_force();
         // The exercise's tau_l^D, blended with what it replaces.
         self.tau_new.iter_mut().for_each(|v| *v = 0.0);
         self.force_limited = false;
         if self.mode == Mode::Running {
             if let Some(ex) = &self.exercise
-                && let Ok(report) = ex.torques(
-                    t,
-                    &self.q,
-                    &self.qd,
-                    &self.model,
-                    self.settings.config.handle_force_max_n,
-                    &mut self.tau_new,
-                )
+                && let Ok(report) = ex.torques(t, &self.q, &self.qd, &self.model, &mut self.tau_new)
             {
                 self.force_limited = report.force_limited;
             }
@@ -585,14 +655,7 @@ impl SupervisorCore {
                 match source {
                     Source::Offset(offsets) => self.tau_old.copy_from_slice(offsets),
                     Source::Exercise(old) => {
-                        let _ = old.torques(
-                            t,
-                            &self.q,
-                            &self.qd,
-                            &self.model,
-                            self.settings.config.handle_force_max_n,
-                            &mut self.tau_old,
-                        );
+                        let _ = old.torques(t, &self.q, &self.qd, &self.model, &mut self.tau_old);
                     }
                 }
                 let w = fade.weight(t);
@@ -716,9 +779,13 @@ impl SupervisorCore {
                     });
                 }
                 exercise::validate(spec, &self.settings.config, &self.joints)?;
+                let budget = match spec.contact_point() {
+                    Some(point) => exercise::force_budget_n(&self.settings.config, point)?,
+                    None => self.settings.config.handle_force_max_n,
+                };
                 self.load_measurements();
                 let t = self.time_s();
-                let new = Exercise::start(*spec, t, &self.q, &self.model)?;
+                let new = Exercise::start(*spec, t, &self.q, &self.model, budget)?;
                 // Crossfade from what is being sent now: the old exercise, or the blend
                 // in progress frozen at its current output (as an offset).
                 let old = match (self.fade.take(), self.exercise.take()) {
@@ -783,6 +850,7 @@ impl SupervisorCore {
                     "tau_s_nm": s.map(|s| s.tau_s_nm),
                     "tau_s_hat_nm": s.map(|s| s.tau_s_hat_nm),
                     "tau_lg_hat_nm": s.map(|s| s.tau_lg_hat_nm),
+                    "tau_l_hat_nm": s.map(|_| self.tau_l_hat[i]),
                     "tau_m_nm": s.map(|s| s.tau_m_nm),
                     "tau_s_d_nm": tau_s_d,
                     "tau_l_d_nm": c.map(|c| c.tau_l_d_nm),
@@ -806,6 +874,17 @@ impl SupervisorCore {
             "exercise": self.exercise.as_ref().map(|e| e.spec().name()),
             "ramping": self.fade.is_some(),
             "handle_force_limited": self.force_limited,
+            "patient_force": self.force_estimate.map(|e| json!({
+                "point": self.settings.force_point.frame(),
+                "force_n": self.force_filtered_n,
+                "magnitude_n": self.force_filtered_n.map(|f| f.iter().map(|v| v * v).sum::<f64>().sqrt()),
+                "filter_s": FORCE_FILTER_S,
+                "force_raw_n": e.force_n,
+                "observable_directions": e.observable_directions,
+                "min_singular_value_m": e.min_singular_value_m,
+                "residual_nm": e.residual_nm,
+                "unobservable_direction": (e.observable_directions < 3).then_some(e.weakest_direction),
+            })),
             "causes": self.causes.iter().map(ToString::to_string).collect::<Vec<_>>(),
             "detections": self.detections,
             "plant_alive": self.plant_token != Some(false),
@@ -849,6 +928,8 @@ mod tests {
                 pacing,
                 plant_period_s: 1e-3,
                 lockstep_timeout_ns: 2_000_000_000,
+                initial_exercise: ExerciseSpec::Transparent,
+                force_point: ContactPoint::Handle,
             },
         )
         .unwrap()
@@ -1193,6 +1274,8 @@ mod tests {
                 pacing: Pacing::RealTime,
                 plant_period_s: 1e-3,
                 lockstep_timeout_ns: 1,
+                initial_exercise: ExerciseSpec::Transparent,
+                force_point: ContactPoint::Handle,
             },
         )
         .unwrap_err();

@@ -18,7 +18,7 @@
 use std::f64::consts::TAU;
 
 use nalgebra::{DVector, Vector3};
-use protocol::{Direction, ExerciseSpec, JointId, SupervisorConfig};
+use protocol::{ContactPoint, Direction, ExerciseSpec, JointId, SupervisorConfig};
 use thiserror::Error;
 
 use crate::model::{ExoModel, HANDLE_FRAME, ModelError};
@@ -35,6 +35,10 @@ pub enum ExerciseError {
     UnknownJoint { joint: JointId, known: String },
     #[error("reference.axis is zero: a handle reference needs a direction")]
     ZeroAxis,
+    #[error(
+        "no force budget for contact point {point}: add it to [supervisor] contact_force_max_n"
+    )]
+    NoForceBudget { point: &'static str },
 }
 
 fn within(field: &'static str, value: f64, max: f64, max_key: &str) -> Result<(), ExerciseError> {
@@ -106,7 +110,16 @@ pub fn validate(
             damping_ns_per_m,
             reference,
             ..
+        }
+        | ExerciseSpec::Point {
+            stiffness_n_per_m,
+            damping_ns_per_m,
+            reference,
+            ..
         } => {
+            if let Some(point) = spec.contact_point() {
+                force_budget_n(config, point)?;
+            }
             within(
                 "stiffness_n_per_m",
                 stiffness_n_per_m,
@@ -140,13 +153,35 @@ pub fn validate(
     }
 }
 
+/// The force budget of a Cartesian exercise at `point`: the paper's handle budget at the
+/// handle, the configured `contact_force_max_n` elsewhere (an error if there is none).
+pub fn force_budget_n(
+    config: &SupervisorConfig,
+    point: ContactPoint,
+) -> Result<f64, ExerciseError> {
+    match point {
+        ContactPoint::Handle => Ok(config.handle_force_max_n),
+        other => config
+            .contact_force_max_n
+            .get(other.frame())
+            .copied()
+            .ok_or(ExerciseError::NoForceBudget {
+                point: other.frame(),
+            }),
+    }
+}
+
 /// A running exercise: the spec and where the arm was when it started.
 #[derive(Debug, Clone)]
 pub struct Exercise {
     spec: ExerciseSpec,
     start_s: f64,
     q0_rad: Vec<f64>,
-    handle0_m: Vector3<f64>,
+    /// Where the exercise's contact point was at the start (the handle's for
+    /// joint-space exercises, unused there).
+    point0_m: Vector3<f64>,
+    /// The force budget at that point, N.
+    force_max_n: f64,
     /// Index of the reference joint, if the reference moves one.
     moving_joint: Option<usize>,
 }
@@ -154,7 +189,7 @@ pub struct Exercise {
 /// What an exercise produced besides the torques.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct ExerciseReport {
-    /// The handle force before the budget, N (0 for joint-space exercises).
+    /// The contact point's force before the budget, N (0 for joint-space exercises).
     pub handle_force_n: f64,
     /// The budget scaled the force down.
     pub force_limited: bool,
@@ -167,8 +202,12 @@ impl Exercise {
         t_s: f64,
         q_rad: &[f64],
         model: &ExoModel,
+        force_max_n: f64,
     ) -> Result<Self, ModelError> {
-        let handle0_m = model.point_m(q_rad, HANDLE_FRAME)?;
+        let frame = spec
+            .contact_point()
+            .map_or(HANDLE_FRAME, ContactPoint::frame);
+        let point0_m = model.point_m(q_rad, frame)?;
         let moving_joint = match spec {
             ExerciseSpec::Joint { reference, .. } => reference
                 .joint
@@ -179,7 +218,8 @@ impl Exercise {
             spec,
             start_s: t_s,
             q0_rad: q_rad.to_vec(),
-            handle0_m,
+            point0_m,
+            force_max_n,
             moving_joint,
         })
     }
@@ -202,7 +242,6 @@ impl Exercise {
         q_rad: &[f64],
         qd_rad_per_s: &[f64],
         model: &ExoModel,
-        handle_force_max_n: f64,
         out: &mut [f64],
     ) -> Result<ExerciseReport, ModelError> {
         out.iter_mut().for_each(|v| *v = 0.0);
@@ -235,13 +274,25 @@ impl Exercise {
                 stiffness_n_per_m: k,
                 damping_ns_per_m: d,
                 reference,
+            }
+            | ExerciseSpec::Point {
+                direction,
+                stiffness_n_per_m: k,
+                damping_ns_per_m: d,
+                reference,
+                ..
             } => {
+                let frame = self
+                    .spec
+                    .contact_point()
+                    .map_or(HANDLE_FRAME, ContactPoint::frame);
+                let handle_force_max_n = self.force_max_n;
                 let axis = Vector3::from(reference.axis).normalize();
                 let (offset, rate) = self.sine(t_s, reference.amplitude_m, reference.frequency_hz);
-                let p_ref = self.handle0_m + axis * offset;
+                let p_ref = self.point0_m + axis * offset;
                 let v_ref = axis * rate;
-                let p = model.point_m(q_rad, HANDLE_FRAME)?;
-                let jacobian = model.point_jacobian(q_rad, HANDLE_FRAME)?;
+                let p = model.point_m(q_rad, frame)?;
+                let jacobian = model.point_jacobian(q_rad, frame)?;
                 let v = &jacobian * DVector::from_column_slice(qd_rad_per_s);
                 let mut force = match direction {
                     Direction::Assist => k * (p_ref - p) + d * (v_ref - v),
@@ -331,17 +382,17 @@ mod tests {
     #[test]
     fn transparent_asks_for_nothing() {
         let (model, cfg) = setup();
-        let ex = Exercise::start(ExerciseSpec::Transparent, 0.0, &Q, &model).unwrap();
-        let mut out = [1.0; 4];
-        ex.torques(
-            1.0,
-            &[0.5; 4],
-            &[1.0; 4],
+        let ex = Exercise::start(
+            ExerciseSpec::Transparent,
+            0.0,
+            &Q,
             &model,
             cfg.handle_force_max_n,
-            &mut out,
         )
         .unwrap();
+        let mut out = [1.0; 4];
+        ex.torques(1.0, &[0.5; 4], &[1.0; 4], &model, &mut out)
+            .unwrap();
         assert_eq!(out, [0.0; 4]);
     }
 
@@ -353,16 +404,28 @@ mod tests {
         let mut out = [0.0; 4];
         let mut q = Q;
         q[1] += 0.1;
-        let assist =
-            Exercise::start(joint_spring(Direction::Assist, 100.0), 0.0, &Q, &model).unwrap();
+        let assist = Exercise::start(
+            joint_spring(Direction::Assist, 100.0),
+            0.0,
+            &Q,
+            &model,
+            cfg.handle_force_max_n,
+        )
+        .unwrap();
         assist
-            .torques(0.5, &q, &[0.0; 4], &model, cfg.handle_force_max_n, &mut out)
+            .torques(0.5, &q, &[0.0; 4], &model, &mut out)
             .unwrap();
         assert!((out[1] - 10.0).abs() < 1e-12 && out[0] == 0.0, "{out:?}");
-        let resist =
-            Exercise::start(joint_spring(Direction::Resist, 100.0), 0.0, &Q, &model).unwrap();
+        let resist = Exercise::start(
+            joint_spring(Direction::Resist, 100.0),
+            0.0,
+            &Q,
+            &model,
+            cfg.handle_force_max_n,
+        )
+        .unwrap();
         resist
-            .torques(0.5, &q, &[0.0; 4], &model, cfg.handle_force_max_n, &mut out)
+            .torques(0.5, &q, &[0.0; 4], &model, &mut out)
             .unwrap();
         assert!((out[1] + 10.0).abs() < 1e-12, "{out:?}");
     }
@@ -380,12 +443,11 @@ mod tests {
                 frequency_hz: 0.2,
             },
         };
-        let ex = Exercise::start(spec, 0.0, &Q, &model).unwrap();
+        let ex = Exercise::start(spec, 0.0, &Q, &model, cfg.handle_force_max_n).unwrap();
         let mut out = [0.0; 4];
         for (t, qd) in [(0.1, 0.5), (1.3, -0.7), (2.2, 0.2)] {
             let qd = [qd; 4];
-            ex.torques(t, &Q, &qd, &model, cfg.handle_force_max_n, &mut out)
-                .unwrap();
+            ex.torques(t, &Q, &qd, &model, &mut out).unwrap();
             for i in 0..4 {
                 // Power delivered by the exoskeleton: (-tau_l^D) qd <= 0.
                 assert!(-out[i] * qd[i] <= 0.0, "t {t} joint {i}");
@@ -406,13 +468,11 @@ mod tests {
                 frequency_hz: 0.0,
             },
         };
-        let ex = Exercise::start(spec, 0.0, &Q, &model).unwrap();
+        let ex = Exercise::start(spec, 0.0, &Q, &model, cfg.handle_force_max_n).unwrap();
         let mut q = Q;
         q[3] += 0.02;
         let mut out = [0.0; 4];
-        let report = ex
-            .torques(0.0, &q, &[0.0; 4], &model, cfg.handle_force_max_n, &mut out)
-            .unwrap();
+        let report = ex.torques(0.0, &q, &[0.0; 4], &model, &mut out).unwrap();
         let p0 = model.point_m(&Q, HANDLE_FRAME).unwrap();
         let p = model.point_m(&q, HANDLE_FRAME).unwrap();
         let force = 1000.0 * (p0 - p);
@@ -424,9 +484,7 @@ mod tests {
         }
         // Far away: the force is scaled to the budget.
         q[3] += 0.5;
-        let report = ex
-            .torques(0.0, &q, &[0.0; 4], &model, cfg.handle_force_max_n, &mut out)
-            .unwrap();
+        let report = ex.torques(0.0, &q, &[0.0; 4], &model, &mut out).unwrap();
         assert!(report.force_limited && report.handle_force_n > 100.0);
         let jac = model.point_jacobian(&q, HANDLE_FRAME).unwrap();
         // The joint torques are those of a force of exactly the budget's size.
@@ -494,5 +552,52 @@ mod tests {
             assert!(w >= last && w - last <= 1.5 / 2.0 * 0.01 + 1e-12);
             last = w;
         }
+    }
+
+    /// A spring at the forearm cuff acts through the cuff's own Jacobian, within the
+    /// cuff's configured budget (not the handle's); a point without a budget is refused.
+    #[test]
+    fn cuff_spring_uses_the_cuffs_jacobian_and_budget() {
+        let (model, mut cfg) = setup();
+        let spec = ExerciseSpec::Point {
+            point: ContactPoint::ForearmCuff,
+            direction: Direction::Assist,
+            stiffness_n_per_m: 1000.0,
+            damping_ns_per_m: 0.0,
+            reference: HandleReference {
+                axis: [0.0, 0.0, 1.0],
+                amplitude_m: 0.0,
+                frequency_hz: 0.0,
+            },
+        };
+        let joints = model.joints().to_vec();
+        validate(&spec, &cfg, &joints).unwrap();
+        let budget = force_budget_n(&cfg, ContactPoint::ForearmCuff).unwrap();
+        assert_eq!(budget, cfg.contact_force_max_n["forearm_cuff"]);
+        assert!(budget < cfg.handle_force_max_n);
+        let ex = Exercise::start(spec, 0.0, &Q, &model, budget).unwrap();
+        let mut q = Q;
+        q[3] += 0.02;
+        let mut out = [0.0; 4];
+        let report = ex.torques(0.0, &q, &[0.0; 4], &model, &mut out).unwrap();
+        assert!(!report.force_limited);
+        let p0 = model.point_m(&Q, "forearm_cuff").unwrap();
+        let p = model.point_m(&q, "forearm_cuff").unwrap();
+        let jac = model.point_jacobian(&q, "forearm_cuff").unwrap();
+        let want = -(jac.transpose() * (1000.0 * (p0 - p)));
+        for i in 0..4 {
+            assert!((out[i] - want[i]).abs() < 1e-9, "{out:?} vs {want:?}");
+        }
+        // The forearm cuff is beyond the elbow: moving J4 moves it, unlike the upper-arm
+        // cuff, whose Jacobian has no J4 column.
+        let jac_upper = model.point_jacobian(&q, "upper_arm_cuff").unwrap();
+        assert!(jac_upper.column(3).norm() < 1e-12);
+        assert!(jac.column(3).norm() > 0.05);
+        q[3] += 0.6;
+        let report = ex.torques(0.0, &q, &[0.0; 4], &model, &mut out).unwrap();
+        assert!(report.force_limited && report.handle_force_n > budget);
+        cfg.contact_force_max_n.remove("forearm_cuff");
+        let err = validate(&spec, &cfg, &joints).unwrap_err();
+        assert!(err.to_string().contains("forearm_cuff"), "{err}");
     }
 }

@@ -16,6 +16,7 @@
 pub mod core;
 pub mod envelope;
 pub mod exercise;
+pub mod force;
 pub mod model;
 pub mod view;
 

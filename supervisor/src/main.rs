@@ -19,9 +19,9 @@ use anyhow::{Context, anyhow, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use protocol::qos::{declare_publisher, json_encoding, wire_encoding};
 use protocol::{
-    Direction, Encoder, ExerciseSpec, HandleReference, JointId, JointReference, JointState,
-    OperatorAction, OperatorRequest, Role, SupervisorTick, SystemConfig, Traffic, ZenohArgs,
-    publisher_qos,
+    ContactPoint, Direction, Encoder, ExerciseSpec, HandleReference, JointId, JointReference,
+    JointState, OperatorAction, OperatorRequest, Role, SupervisorTick, SystemConfig, Traffic,
+    ZenohArgs, publisher_qos,
 };
 use serde_json::{Value, json};
 use supervisor::{ExoModel, Pacing, Settings, SupervisorCore};
@@ -78,6 +78,16 @@ struct ModelArgs {
 
 #[derive(Debug, Args)]
 struct RunArgs {
+    /// The exercise the first start-up ramps into instead of transparent, as the JSON of
+    /// an exercise, e.g. '{"point":{"point":"handle","direction":"assist",
+    /// "stiffness_n_per_m":800,"damping_ns_per_m":60,"reference":{"axis":[0,0,1],
+    /// "amplitude_m":0,"frequency_hz":0}}}'. Checked against the operator limits.
+    #[arg(long, value_name = "JSON", value_parser = parse_exercise_json)]
+    start_exercise: Option<ExerciseSpec>,
+    /// Contact point of the patient-force estimate in the status: handle, forearm-cuff,
+    /// upper-arm-cuff.
+    #[arg(long, default_value = "handle", value_parser = parse_point)]
+    force_point: ContactPoint,
     #[command(flatten)]
     model: ModelArgs,
     /// How the plant is paced: realtime (own clock, default) or lockstep (the plant
@@ -151,11 +161,17 @@ enum ExerciseKind {
     JointResist,
     HandleAssist,
     HandleResist,
+    /// A spring-damper at the contact point `--point` (its own force budget).
+    PointAssist,
+    PointResist,
 }
 
 #[derive(Debug, Args)]
 struct ExerciseArgs {
     kind: ExerciseKind,
+    /// Point exercises: handle, forearm-cuff or upper-arm-cuff.
+    #[arg(long, default_value = "handle", value_parser = parse_point)]
+    point: ContactPoint,
     /// Spring stiffness: Nm/rad (joint) or N/m (handle).
     #[arg(long, default_value_t = 0.0)]
     stiffness: f64,
@@ -176,6 +192,16 @@ struct ExerciseArgs {
     frequency: f64,
     #[command(flatten)]
     client: ClientArgs,
+}
+
+fn parse_exercise_json(s: &str) -> Result<ExerciseSpec, String> {
+    serde_json::from_str(s).map_err(|e| format!("not an exercise: {e}"))
+}
+
+fn parse_point(s: &str) -> Result<ContactPoint, String> {
+    ContactPoint::parse(s).ok_or_else(|| {
+        format!("unknown contact point {s:?} (known: handle, forearm-cuff, upper-arm-cuff)")
+    })
 }
 
 /// Zenoh errors are boxed trait objects; give them the context anyhow would.
@@ -309,6 +335,8 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
             pacing,
             plant_period_s: args.plant_period_s,
             lockstep_timeout_ns: args.lockstep_timeout_ms.saturating_mul(1_000_000),
+            initial_exercise: args.start_exercise.unwrap_or(ExerciseSpec::Transparent),
+            force_point: args.force_point,
         },
     )?;
     let joints = core.joints().to_vec();
@@ -741,6 +769,21 @@ fn exercise(args: &ExerciseArgs) -> anyhow::Result<()> {
         ExerciseKind::JointResist => joint(Direction::Resist),
         ExerciseKind::HandleAssist => handle(Direction::Assist),
         ExerciseKind::HandleResist => handle(Direction::Resist),
+        ExerciseKind::PointAssist | ExerciseKind::PointResist => ExerciseSpec::Point {
+            point: args.point,
+            direction: if args.kind == ExerciseKind::PointAssist {
+                Direction::Assist
+            } else {
+                Direction::Resist
+            },
+            stiffness_n_per_m: args.stiffness,
+            damping_ns_per_m: args.damping,
+            reference: HandleReference {
+                axis,
+                amplitude_m: args.amplitude,
+                frequency_hz: args.frequency,
+            },
+        },
     };
     operator(&args.client, OperatorAction::SetExercise(spec))
 }

@@ -96,6 +96,32 @@ pub fn render(status: &Value) -> String {
             ));
         }
     }
+    if let Some(f) = status.get("patient_force").filter(|f| !f.is_null()) {
+        let v: Vec<f64> = f
+            .get("force_n")
+            .and_then(Value::as_array)
+            .map(|a| a.iter().filter_map(Value::as_f64).collect())
+            .unwrap_or_default();
+        if v.len() == 3 {
+            let observable = f
+                .get("observable_directions")
+                .and_then(Value::as_u64)
+                .unwrap_or(0);
+            out.push_str(&format!(
+                "patient force at {}: [{:+.1}, {:+.1}, {:+.1}] N, |F| {:.1} N{}\n",
+                text(f, "point"),
+                v[0],
+                v[1],
+                v[2],
+                f.get("magnitude_n").and_then(Value::as_f64).unwrap_or(0.0),
+                if observable < 3 {
+                    format!(" ({observable} of 3 directions observable at this pose)")
+                } else {
+                    String::new()
+                }
+            ));
+        }
+    }
     out
 }
 
@@ -125,5 +151,20 @@ mod tests {
         assert!(lines[2].starts_with("J1") && lines[2].contains("28.65"));
         assert!(lines[2].contains("wall") && lines[2].contains("latched ProtectiveStop"));
         assert!(lines[3].contains("LOST"));
+    }
+
+    #[test]
+    fn shows_the_patient_force_and_what_it_cannot_see() {
+        let status = json!({
+            "mode": "running", "time_s": 3.0, "exercise": "handle-assist", "ramping": false,
+            "plant_alive": true, "causes": [], "joints": {},
+            "patient_force": {"point": "upper_arm_cuff", "force_n": [1.0, -2.5, 0.0],
+                "magnitude_n": 2.69, "observable_directions": 2}
+        });
+        let text = render(&status);
+        assert!(
+            text.contains("patient force at upper_arm_cuff: [+1.0, -2.5, +0.0] N, |F| 2.7 N (2 of 3 directions observable"),
+            "{text}"
+        );
     }
 }

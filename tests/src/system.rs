@@ -47,6 +47,8 @@ pub struct SystemSpec {
     pub friction_model: bool,
     /// A configuration file for every process (default: the embedded one).
     pub config: Option<PathBuf>,
+    /// Extra flags for `supervisor run` (e.g. `--start-exercise`).
+    pub supervisor_args: Vec<String>,
 }
 
 impl SystemSpec {
@@ -68,6 +70,7 @@ impl SystemSpec {
             state_every: 4,
             friction_model: true,
             config: None,
+            supervisor_args: Vec::new(),
         }
     }
 
@@ -211,7 +214,8 @@ impl System {
         supervisor
             .args(["run", "--timing", timing, "--summary"])
             .args(["--lockstep-timeout-ms", "5000"])
-            .args(spec.config_args());
+            .args(spec.config_args())
+            .args(&spec.supervisor_args);
         match spec.timing {
             Timing::Lockstep => {
                 let last = (spec.ticks().saturating_sub(1) / u64::from(spec.state_every))

@@ -121,6 +121,83 @@ fn left_arm_is_as_transparent_as_the_right() {
     std::fs::remove_dir_all(spec.trace_csv.unwrap().parent().unwrap()).ok();
 }
 
+/// The patient's force, estimated: the scripted patient pushes the handle with a known
+/// force (sim-plant `arm-force`, 20.8 N from 4 s) while a handle spring holds the arm;
+/// the supervisor's estimate from the agents' `tau_lg^` minus modelled gravity, through
+/// the handle Jacobian, matches the applied force.
+///
+/// The bound: at rest the friction model and the plant's friction are both zero, so
+/// what is left is (a) sensor noise through the Kalman filter, measured here as the
+/// spread of the (0.1 s filtered) estimates, of which the mean's 3-sigma counts with
+/// one independent sample per two filter time constants, and (b) model error:
+/// the supervisor takes the passive wrist J5 at 0 rad, but the push turns it against the
+/// patient's 20 Nm/rad wrist hold, which moves the handle's lever arms by about 2% of
+/// their length (0.5 N at 20.8 N). Together: 3 sigma/sqrt(n) + 0.05 |F| + 0.2 N.
+#[test]
+fn patient_force_at_the_handle_is_estimated_from_the_joint_torques() {
+    let mut spec = SystemSpec::new("arm-force", Timing::Lockstep, 9.0);
+    spec.trace_csv = Some(temp_csv("force"));
+    spec.supervisor_args = vec![
+        "--start-exercise".into(),
+        serde_json::json!({"point": {
+            "point": "handle", "direction": "assist",
+            "stiffness_n_per_m": 800.0, "damping_ns_per_m": 60.0,
+            "reference": {"axis": [0.0, 0.0, 1.0], "amplitude_m": 0.0, "frequency_hz": 0.0}
+        }})
+        .to_string(),
+    ];
+    let mut system = System::start(&spec);
+    let watch = StatusWatch::open(&system).unwrap();
+    let mut samples: Vec<[f64; 3]> = Vec::new();
+    let mut last_t = 0.0;
+    while last_t < spec.duration_s - 0.3 {
+        let Some(status) = watch.wait_for(Duration::from_secs(120), |s| {
+            StatusWatch::time_s(s) > last_t + 0.02
+        }) else {
+            break;
+        };
+        last_t = StatusWatch::time_s(&status);
+        if last_t >= 6.5 {
+            let f = &status["patient_force"]["force_n"];
+            if let Some(a) = f.as_array() {
+                let v: Vec<f64> = a.iter().filter_map(serde_json::Value::as_f64).collect();
+                samples.push([v[0], v[1], v[2]]);
+            }
+        }
+    }
+    watch.close();
+    let (plant, _) = finish(system.plant.take().unwrap(), Duration::from_secs(240));
+    let (sup, sup_err) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
+    for (_, p) in system.agents.iter_mut() {
+        finish(p.take().unwrap(), Duration::from_secs(30));
+    }
+    assert_eq!(plant["ticks"], spec.ticks(), "{plant}");
+    assert_eq!(sup["mode"], "running", "{sup}\n{sup_err}");
+    assert!(samples.len() >= 5, "only {} force samples", samples.len());
+    let n = samples.len() as f64;
+    let span_s = last_t - 6.5;
+    let n_eff = n
+        .min(span_s / (2.0 * supervisor::core::FORCE_FILTER_S))
+        .max(1.0);
+    let applied = sim_plant::scenario::ARM_FORCE_N;
+    let magnitude = applied.iter().map(|v| v * v).sum::<f64>().sqrt();
+    let mut report = Vec::new();
+    for k in 0..3 {
+        let mean = samples.iter().map(|s| s[k]).sum::<f64>() / n;
+        let var = samples.iter().map(|s| (s[k] - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+        let bound = 3.0 * var.sqrt() / n_eff.sqrt() + 0.05 * magnitude + 0.2;
+        report.push(format!(
+            "axis {k}: applied {:+.2} N, estimated {mean:+.2} N (sd {:.2} N over {n} samples), error {:+.2} N, bound {bound:.2} N",
+            applied[k],
+            var.sqrt(),
+            mean - applied[k]
+        ));
+        assert!((mean - applied[k]).abs() <= bound, "{}", report.join("\n"));
+    }
+    eprintln!("{}", report.join("\n"));
+    std::fs::remove_dir_all(spec.trace_csv.unwrap().parent().unwrap()).ok();
+}
+
 /// A range-of-motion wall: the user pushes the elbow (J4) past the wall at 2.15 rad
 /// (`angle_max_rad` 2.25 minus `wall_margin_rad` 0.1); the configured wall stops it
 /// short of the angle limit, near where the user's grip (300 Nm/rad toward 2.4 rad)

@@ -4,9 +4,9 @@
 
 use proptest::prelude::*;
 use protocol::{
-    Command, Direction, ExerciseSpec, Faults, HandleReference, JointId, JointReference, JointState,
-    JointTruth, LoopTiming, MotorCommand, OperatorAction, OperatorRequest, SensorSample, Setpoint,
-    SupervisorCommand, SupervisorTick,
+    Command, ContactPoint, Direction, ExerciseSpec, Faults, HandleReference, JointId,
+    JointReference, JointState, JointTruth, LoopTiming, MotorCommand, OperatorAction,
+    OperatorRequest, SensorSample, Setpoint, SupervisorCommand, SupervisorTick,
 };
 
 pub fn j(n: u8) -> JointId {
@@ -369,6 +369,26 @@ pub fn any_exercise() -> impl Strategy<Value = ExerciseSpec> {
             finite()
         )
             .prop_map(|(direction, k, c, axis, a, f)| ExerciseSpec::Handle {
+                direction,
+                stiffness_n_per_m: k,
+                damping_ns_per_m: c,
+                reference: HandleReference {
+                    axis,
+                    amplitude_m: a,
+                    frequency_hz: f,
+                },
+            }),
+        (
+            proptest::sample::select(ContactPoint::ALL.to_vec()),
+            any_direction(),
+            finite(),
+            finite(),
+            [finite(), finite(), finite()],
+            finite(),
+            finite()
+        )
+            .prop_map(|(point, direction, k, c, axis, a, f)| ExerciseSpec::Point {
+                point,
                 direction,
                 stiffness_n_per_m: k,
                 damping_ns_per_m: c,
