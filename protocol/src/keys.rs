@@ -21,7 +21,9 @@
 //!
 //! `<joint>` is a [`JointId`] name (`J1`); the other second-level chunks (`plant`,
 //! `supervisor`, `alive`) can never be joint names, so `<prefix>/*/sensor` is exactly
-//! the sensor keys of all joints.
+//! the sensor keys of all joints. The exception is `command`: `<prefix>/*/command` also
+//! matches `<prefix>/supervisor/command`, so a subscriber to every joint's motor command
+//! must skip that key.
 //!
 //! No chunk starts with `@`. Zenoh treats such a chunk as verbatim: no wildcard matches
 //! it, so a liveliness token `rehabexos/@alive/J1` would be invisible to

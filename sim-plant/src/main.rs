@@ -1109,7 +1109,13 @@ fn command_callback(
 ) -> impl Fn(Sample) + Send + Sync + 'static {
     move |sample: Sample| {
         let received_ns = clock.now_ns();
-        let key_joint = keys.joint_of(sample.key_expr().as_str());
+        let key = sample.key_expr().as_str();
+        // `<prefix>/*/command` also matches the supervisor's `<prefix>/supervisor/command`
+        // (its e-stop and reset, for the agents): not a motor command, and not bad input.
+        if key == keys.supervisor_command() {
+            return;
+        }
+        let key_joint = keys.joint_of(key);
         let command = protocol::decode::<MotorCommand>(&sample.payload().to_bytes());
         let incoming = Incoming::Command {
             received_ns,

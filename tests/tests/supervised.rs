@@ -336,9 +336,15 @@ fn estop_switches_every_joint_off_and_reset_needs_the_operator() {
         })
         .is_some_and(|s| s["mode"] == "running");
     watch.close();
-    let (plant, _) = finish(system.plant.take().unwrap(), Duration::from_secs(240));
+    let (plant, plant_err) = finish(system.plant.take().unwrap(), Duration::from_secs(240));
     let (sup, _) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
     assert_eq!(plant["ticks"], spec.ticks(), "{plant}");
+    // The supervisor's e-stop travels on <prefix>/supervisor/command, which the plant's
+    // <prefix>/*/command subscription also matches: it must not count as bad input.
+    assert!(
+        !plant_err.contains("SupervisorCommand"),
+        "the plant took the e-stop for a motor command: {plant_err}"
+    );
     assert!(
         running_again,
         "the reset did not bring the system back: {sup}"
