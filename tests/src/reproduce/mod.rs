@@ -78,15 +78,7 @@ pub fn run_all(config: &SystemConfig, progress: &mut dyn FnMut(&str)) -> anyhow:
 }
 
 fn metrics_json(m: &Metrics) -> Value {
-    json!({
-        "max_abs_error_nm": m.max_abs_error_nm,
-        "rms_error_nm": m.rms_error_nm,
-        "peak_motor_torque_nm": m.peak_motor_torque_nm,
-        "rms_motor_torque_nm": m.rms_motor_torque_nm,
-        "max_abs_tau_l_estimate_error_nm": m.max_abs_tau_l_estimate_error_nm,
-        "rms_tau_l_estimate_error_nm": m.rms_tau_l_estimate_error_nm,
-        "diverged": m.diverged,
-    })
+    json!(m)
 }
 
 /// `metrics.json`: the figures under the names the issue gives

@@ -138,6 +138,27 @@ where
     Ok(())
 }
 
+/// Axes, labels and the curves on a built chart of any scale.
+fn mesh_and_series<'a, DB: DrawingBackend + 'a, X, Y>(
+    mut c: ChartContext<'a, DB, Cartesian2d<X, Y>>,
+    chart: &Chart<'_>,
+    series: &[Series],
+) -> DrawResult<()>
+where
+    X: Ranged<ValueType = f64> + plotters::coord::ranged1d::ValueFormatter<f64>,
+    Y: Ranged<ValueType = f64> + plotters::coord::ranged1d::ValueFormatter<f64>,
+    DB::ErrorType: 'static,
+{
+    c.configure_mesh()
+        .x_desc(chart.x_label)
+        .y_desc(chart.y_label)
+        .label_style(("sans-serif", 13))
+        .x_label_formatter(&tick)
+        .y_label_formatter(&tick)
+        .draw()?;
+    draw_series(&mut c, series)
+}
+
 /// Writes `series` as a PNG line chart at `path` (900 x 480 pixels).
 pub fn line_chart(path: &Path, chart: &Chart<'_>, series: &[Series]) -> DrawResult<()> {
     ensure_font();
@@ -155,49 +176,23 @@ pub fn line_chart(path: &Path, chart: &Chart<'_>, series: &[Series]) -> DrawResu
         .y_label_area_size(64);
     match (chart.x_scale, chart.y_scale) {
         (Scale::Linear, Scale::Linear) => {
-            let mut c = builder.build_cartesian_2d(x0..x1, y0..y1)?;
-            c.configure_mesh()
-                .x_desc(chart.x_label)
-                .y_desc(chart.y_label)
-                .label_style(("sans-serif", 13))
-                .x_label_formatter(&tick)
-                .y_label_formatter(&tick)
-                .draw()?;
-            draw_series(&mut c, series)?;
+            mesh_and_series(builder.build_cartesian_2d(x0..x1, y0..y1)?, chart, series)?
         }
-        (Scale::Log, Scale::Linear) => {
-            let mut c = builder.build_cartesian_2d((x0..x1).log_scale(), y0..y1)?;
-            c.configure_mesh()
-                .x_desc(chart.x_label)
-                .y_desc(chart.y_label)
-                .label_style(("sans-serif", 13))
-                .x_label_formatter(&tick)
-                .y_label_formatter(&tick)
-                .draw()?;
-            draw_series(&mut c, series)?;
-        }
-        (Scale::Linear, Scale::Log) => {
-            let mut c = builder.build_cartesian_2d(x0..x1, (y0..y1).log_scale())?;
-            c.configure_mesh()
-                .x_desc(chart.x_label)
-                .y_desc(chart.y_label)
-                .label_style(("sans-serif", 13))
-                .x_label_formatter(&tick)
-                .y_label_formatter(&tick)
-                .draw()?;
-            draw_series(&mut c, series)?;
-        }
-        (Scale::Log, Scale::Log) => {
-            let mut c = builder.build_cartesian_2d((x0..x1).log_scale(), (y0..y1).log_scale())?;
-            c.configure_mesh()
-                .x_desc(chart.x_label)
-                .y_desc(chart.y_label)
-                .label_style(("sans-serif", 13))
-                .x_label_formatter(&tick)
-                .y_label_formatter(&tick)
-                .draw()?;
-            draw_series(&mut c, series)?;
-        }
+        (Scale::Log, Scale::Linear) => mesh_and_series(
+            builder.build_cartesian_2d((x0..x1).log_scale(), y0..y1)?,
+            chart,
+            series,
+        )?,
+        (Scale::Linear, Scale::Log) => mesh_and_series(
+            builder.build_cartesian_2d(x0..x1, (y0..y1).log_scale())?,
+            chart,
+            series,
+        )?,
+        (Scale::Log, Scale::Log) => mesh_and_series(
+            builder.build_cartesian_2d((x0..x1).log_scale(), (y0..y1).log_scale())?,
+            chart,
+            series,
+        )?,
     }
     root.present()?;
     Ok(())
