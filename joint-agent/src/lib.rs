@@ -11,6 +11,8 @@
 //! - [`regulator`]: the allocation-free step run once per control period.
 //! - [`analysis`]: the sampled closed loop's spectral radius and delay margin.
 //! - [`setpoint`]: local setpoint profiles (commissioning, scenarios).
+//! - [`shaping`]: the paper's three ways to set `tau_s^D` (simple, with the link
+//!   acceleration, with an outer interaction-torque loop).
 //! - [`report`]: the design as the JSON that `joint-agent design` prints.
 //! - [`agent`]: the agent's core: the regulator inside its local safety rules (stale
 //!   sensor and setpoint, range, NaN, e-stop, protective stop, latched faults, reset),
@@ -33,6 +35,7 @@ pub mod regulator;
 pub mod report;
 pub mod riccati;
 pub mod setpoint;
+pub mod shaping;
 pub mod timing;
 
 pub use agent::{
