@@ -1,6 +1,7 @@
-//! The plant: link-side rigid-body dynamics (the single-joint rig or the URDF arm), one
-//! flexible motor side per actuated joint, the scripted environment, and the sensors;
-//! integrated by RK4 sub-steps under a zero-order hold of the motor command.
+//! The plant: link-side rigid-body dynamics (the single-joint rig, a bank of independent
+//! rigs, or the URDF arm), one flexible motor side per actuated joint, the scripted
+//! environment, and the sensors; integrated by RK4 sub-steps under a zero-order hold of
+//! the motor command.
 //!
 //! Equations (model.md section 1, extended to the multibody link side):
 //!
@@ -134,8 +135,10 @@ pub struct PlantState {
 }
 
 enum LinkModel {
-    /// The paper's test rig: one link of fixed inertia on a vertical axis.
-    Rig { jl_kg_m2: f64 },
+    /// The paper's test rig: links of fixed inertia on vertical axes, one per joint,
+    /// independent of each other (one for the rig itself; several for a bank of rigs, as
+    /// the loop benchmark runs). The mass matrix is diagonal.
+    Rig { jl_kg_m2: Vec<f64> },
     /// The URDF chain, with each joint's (lower, upper) limit.
     Arm {
         model: Box<ArmModel>,
@@ -240,13 +243,32 @@ impl Plant {
         jl_kg_m2: f64,
         options: PlantOptions,
     ) -> Result<Self, PlantError> {
-        validate::positive("jl_kg_m2", jl_kg_m2)
-            .map_err(|e| PlantError::value("rig link inertia", e))?;
-        Self::build(
-            LinkModel::Rig { jl_kg_m2 },
-            vec![JointDrive::Flexible(joint)],
-            options,
-        )
+        Self::rig_bank(vec![(joint, jl_kg_m2)], options)
+    }
+
+    /// A bank of independent test rigs, one per `(joint, link inertia)`, in command
+    /// order: each behaves exactly as [`Plant::rig`] with that joint would, except that
+    /// each rig's noise stream is the bank's next one (the first rig's is
+    /// [`Plant::rig`]'s). For benchmarks with more joints than the arm has.
+    pub fn rig_bank(
+        rigs: Vec<(FlexibleJointParams, f64)>,
+        options: PlantOptions,
+    ) -> Result<Self, PlantError> {
+        if rigs.is_empty() {
+            return Err(PlantError::value(
+                "rig bank",
+                ValueError::new("rigs", 0.0, "must hold at least one rig"),
+            ));
+        }
+        let mut jl_kg_m2 = Vec::with_capacity(rigs.len());
+        let mut drives = Vec::with_capacity(rigs.len());
+        for (joint, jl) in rigs {
+            validate::positive("jl_kg_m2", jl)
+                .map_err(|e| PlantError::value("rig link inertia", e))?;
+            jl_kg_m2.push(jl);
+            drives.push(JointDrive::Flexible(joint));
+        }
+        Self::build(LinkModel::Rig { jl_kg_m2 }, drives, options)
     }
 
     /// The test rig as an actuator configuration describes it (its `jl_kg_m2` is the
@@ -569,7 +591,11 @@ impl Plant {
         let n = self.dof();
         let (q, qd) = (&self.x[..n], &self.x[n..2 * n]);
         let mut energy_j = match &self.model.link {
-            LinkModel::Rig { jl_kg_m2 } => 0.5 * jl_kg_m2 * qd[0] * qd[0],
+            LinkModel::Rig { jl_kg_m2 } => jl_kg_m2
+                .iter()
+                .zip(qd)
+                .map(|(jl, w)| 0.5 * jl * w * w)
+                .sum(),
             LinkModel::Arm { model, limits_rad } => {
                 let mut e = model.kinetic_energy_j(q, qd) + model.potential_energy_j(q);
                 if let Some(stops) = &self.model.joint_stops {
@@ -796,10 +822,12 @@ impl Model {
         // Rigid-body terms of the link side.
         match &self.link {
             LinkModel::Rig { jl_kg_m2 } => {
-                ws.m[(0, 0)] = *jl_kg_m2;
-                ws.cqd[0] = 0.0;
-                ws.tau_g[0] = 0.0;
-                ws.tau_stop[0] = 0.0;
+                for (j, &jl) in jl_kg_m2.iter().enumerate() {
+                    ws.m[(j, j)] = jl;
+                    ws.cqd[j] = 0.0;
+                    ws.tau_g[j] = 0.0;
+                    ws.tau_stop[j] = 0.0;
+                }
             }
             LinkModel::Arm { model, limits_rad } => {
                 // ArmModel returns fresh vectors; copied into the preallocated buffers.
@@ -853,37 +881,55 @@ impl Model {
             ws.rhs[j] = ws.tau_l[j] + ws.tau_g[j] + ws.tau_stop[j] - ws.tau_joint[j] - ws.cqd[j];
         }
 
-        // Free joints' accelerations with the imposed ones known:
-        // M_ff qdd_f = rhs_f - M_fi qdd_i.
-        ws.free.clear();
-        ws.free.extend((0..n).filter(|&j| !ws.imposed[j]));
-        let nf = ws.free.len();
-        for (a, &fa) in ws.free.iter().enumerate() {
-            let mut b = ws.rhs[fa];
+        if matches!(self.link, LinkModel::Rig { .. }) {
+            // Independent rigs: a diagonal mass matrix, solved link by link in O(n). The
+            // same arithmetic as the Cholesky solve below on a diagonal matrix (divide
+            // twice by the root), so one rig gives the same numbers bit for bit.
+            for j in 0..n {
+                let m_jj = ws.m[(j, j)];
+                if ws.imposed[j] {
+                    ws.tau_l[j] += m_jj * ws.qdd[j] - ws.rhs[j];
+                } else {
+                    let d = m_jj.sqrt();
+                    if !(d > 0.0 && d.is_finite()) {
+                        return Err(PlantError::MassMatrix { time_s });
+                    }
+                    ws.qdd[j] = ws.rhs[j] / d / d;
+                }
+            }
+        } else {
+            // Free joints' accelerations with the imposed ones known:
+            // M_ff qdd_f = rhs_f - M_fi qdd_i.
+            ws.free.clear();
+            ws.free.extend((0..n).filter(|&j| !ws.imposed[j]));
+            let nf = ws.free.len();
+            for (a, &fa) in ws.free.iter().enumerate() {
+                let mut b = ws.rhs[fa];
+                for j in 0..n {
+                    if ws.imposed[j] {
+                        b -= ws.m[(fa, j)] * ws.qdd[j];
+                    }
+                }
+                ws.b[a] = b;
+                for (c, &fc) in ws.free.iter().enumerate() {
+                    ws.chol[(a, c)] = ws.m[(fa, fc)];
+                }
+            }
+            if !cholesky_solve_in_place(&mut ws.chol, nf, &mut ws.b[..nf]) {
+                return Err(PlantError::MassMatrix { time_s });
+            }
+            for (a, &fa) in ws.free.iter().enumerate() {
+                ws.qdd[fa] = ws.b[a];
+            }
+            // The torque an imposing environment supplies closes that joint's equation.
             for j in 0..n {
                 if ws.imposed[j] {
-                    b -= ws.m[(fa, j)] * ws.qdd[j];
+                    let mut m_qdd = 0.0;
+                    for c in 0..n {
+                        m_qdd += ws.m[(j, c)] * ws.qdd[c];
+                    }
+                    ws.tau_l[j] += m_qdd - ws.rhs[j];
                 }
-            }
-            ws.b[a] = b;
-            for (c, &fc) in ws.free.iter().enumerate() {
-                ws.chol[(a, c)] = ws.m[(fa, fc)];
-            }
-        }
-        if !cholesky_solve_in_place(&mut ws.chol, nf, &mut ws.b[..nf]) {
-            return Err(PlantError::MassMatrix { time_s });
-        }
-        for (a, &fa) in ws.free.iter().enumerate() {
-            ws.qdd[fa] = ws.b[a];
-        }
-        // The torque an imposing environment supplies closes that joint's equation.
-        for j in 0..n {
-            if ws.imposed[j] {
-                let mut m_qdd = 0.0;
-                for c in 0..n {
-                    m_qdd += ws.m[(j, c)] * ws.qdd[c];
-                }
-                ws.tau_l[j] += m_qdd - ws.rhs[j];
             }
         }
 
@@ -974,6 +1020,51 @@ mod tests {
         }
         let mut not_pd = DMatrix::from_row_slice(2, 2, &[1.0, 2.0, 2.0, 1.0]);
         assert!(!cholesky_solve_in_place(&mut not_pd, 2, &mut [1.0, 1.0]));
+    }
+
+    #[test]
+    fn a_rig_bank_is_independent_rigs_bit_for_bit() {
+        let config = SystemConfig::embedded().unwrap();
+        let ag1 = FlexibleJointParams::from_actuator(
+            config.actuator("ag1").unwrap(),
+            &ParamMismatch::default(),
+        )
+        .unwrap();
+        let options = PlantOptions::default();
+        // Three rigs: a noisy one first (the bank's first noise stream is the single
+        // rig's), then two noiseless ones, one clamped, with different inertias.
+        let rigs = [
+            (ag1, 0.7, LinkScript::Free),
+            (ag1.without_noise(), 0.3, LinkScript::Free),
+            (
+                ag1.without_noise(),
+                0.5,
+                LinkScript::Clamped { theta_l_rad: 0.1 },
+            ),
+        ];
+        let mut bank =
+            Plant::rig_bank(rigs.iter().map(|&(p, jl, _)| (p, jl)).collect(), options).unwrap();
+        let mut singles: Vec<Plant> = rigs
+            .iter()
+            .map(|&(p, jl, _)| Plant::rig(p, jl, options).unwrap())
+            .collect();
+        for (j, &(_, _, script)) in rigs.iter().enumerate() {
+            bank.set_script(j, script).unwrap();
+            singles[j].set_script(0, script).unwrap();
+        }
+        for tick in 0..500 {
+            let t = f64::from(tick) * 1e-3;
+            let commands = [20.0 * t.sin(), -15.0 * (3.0 * t).cos(), 40.0 * t];
+            let sample = bank.step(&commands, 1e-3).unwrap().clone();
+            for (j, single) in singles.iter_mut().enumerate() {
+                let one = single.step(&commands[j..=j], 1e-3).unwrap();
+                assert_eq!(sample.sensors[j], one.sensors[0], "tick {tick} joint {j}");
+                assert_eq!(sample.truth[j], one.truth[0], "tick {tick} joint {j}");
+            }
+        }
+        let energy: f64 = singles.iter().map(|p| p.energy_j().unwrap()).sum();
+        approx::assert_relative_eq!(bank.energy_j().unwrap(), energy, max_relative = 1e-12);
+        assert!(Plant::rig_bank(Vec::new(), options).is_err());
     }
 
     #[test]

@@ -30,6 +30,12 @@
 //!   2.25 rad with a 0.1 rad wall margin, so its wall begins at 2.15 rad; the target is
 //!   past it (and past the URDF's 2.3 rad hard limit, where the plant's end stop acts), so
 //!   the wall must resist the push.
+//!
+//! For the loop benchmark (`exo-lab bench-loop`), which needs any number of joints:
+//! - `bench`: one test rig per joint of the configuration (`[joints.*]`, in joint-number
+//!   order), each with its joint's actuator, link clamped, the paper's setpoint. N joints
+//!   are a configuration with N joints; `exo-lab bench-loop` writes one with every joint
+//!   on AG1.
 
 use arm_model::ArmModel;
 use protocol::SystemConfig;
@@ -41,7 +47,7 @@ use crate::plant::{Plant, PlantOptions};
 use crate::script::{HumanGrip, LinkScript, Motion, Profile, RampGrip};
 
 /// Names accepted by [`Scenario::build`].
-pub const SCENARIO_NAMES: [&str; 7] = [
+pub const SCENARIO_NAMES: [&str; 8] = [
     "fig7",
     "fig8",
     "rig-clamped",
@@ -49,6 +55,7 @@ pub const SCENARIO_NAMES: [&str; 7] = [
     "rig-pulse",
     "arm-hold",
     "arm-wall",
+    "bench",
 ];
 
 /// The arm scenarios' start pose, J1..J5, rad: mid-range on every joint, inside each
@@ -327,6 +334,23 @@ impl Scenario {
                     supervised,
                 )
             }
+            "bench" => {
+                let (plant, layout) = rig_bank(config, &mismatch, plant_options)?;
+                (
+                    "bench",
+                    "loop benchmark: one clamped test rig per configured joint, each with its joint's actuator, the paper's setpoint",
+                    plant,
+                    layout,
+                    10.0,
+                    ControllerSettings {
+                        setpoint: Some("paper"),
+                        friction_model: true,
+                        // Each joint's configured design (the link is clamped: its
+                        // inertia does not enter the loop).
+                        design_jl_kg_m2: None,
+                    },
+                )
+            }
             other => {
                 return Err(PlantError::UnknownScenario {
                     name: other.to_owned(),
@@ -350,6 +374,45 @@ impl Scenario {
 struct Layout {
     joints: Vec<String>,
     actuators: Vec<String>,
+}
+
+/// One clamped rig per configured joint, in joint-number order, each with its joint's
+/// actuator (moved by `mismatch`).
+fn rig_bank(
+    config: &SystemConfig,
+    mismatch: &ParamMismatch,
+    options: PlantOptions,
+) -> Result<(Plant, Layout), PlantError> {
+    let mut named: Vec<(protocol::JointId, &str)> = Vec::with_capacity(config.joints.len());
+    for (name, joint) in &config.joints {
+        let id = name
+            .parse::<protocol::JointId>()
+            .map_err(|e| PlantError::Value {
+                context: format!("scenario bench: joint {name}: {e}"),
+                source: protocol::ValueError::new("joint", f64::NAN, "must be J1 .. J32"),
+            })?;
+        named.push((id, joint.actuator.as_str()));
+    }
+    named.sort_by_key(|(id, _)| *id);
+    let mut rigs = Vec::with_capacity(named.len());
+    for (id, _) in &named {
+        let actuator = config
+            .joint_actuator(&id.to_string())
+            .map_err(|e| PlantError::Config(Box::new(e)))?;
+        rigs.push((
+            crate::params::FlexibleJointParams::from_actuator(actuator, mismatch)?,
+            actuator.jl_kg_m2 * mismatch.jl_scale,
+        ));
+    }
+    let mut plant = Plant::rig_bank(rigs, options)?;
+    for j in 0..named.len() {
+        plant.set_script(j, LinkScript::Clamped { theta_l_rad: 0.0 })?;
+    }
+    let layout = Layout {
+        joints: named.iter().map(|(id, _)| id.to_string()).collect(),
+        actuators: named.iter().map(|(_, a)| (*a).to_owned()).collect(),
+    };
+    Ok((plant, layout))
 }
 
 /// The user holding every arm joint still at [`ARM_START_POSE_RAD`]: a grip with no
@@ -449,6 +512,27 @@ fn arm(
 #[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn bench_has_one_rig_per_configured_joint_in_number_order() {
+        let mut config = SystemConfig::embedded().unwrap();
+        let s = Scenario::build("bench", &config, &ScenarioOptions::default()).unwrap();
+        assert_eq!(s.joints, ["J1", "J2", "J3", "J4"]);
+        assert_eq!(s.actuators, ["ag1", "ag1", "ag2", "ag1"]);
+        assert_eq!(s.controller.setpoint, Some("paper"));
+        // Twelve joints: J10..J12 sort after J9, not after J1.
+        let j2 = config.joints["J2"].clone();
+        for n in 5..=12 {
+            config.joints.insert(format!("J{n}"), j2.clone());
+        }
+        let mut s = Scenario::build("bench", &config, &ScenarioOptions::default()).unwrap();
+        let expected: Vec<String> = (1..=12).map(|n| format!("J{n}")).collect();
+        assert_eq!(s.joints, expected);
+        assert_eq!(s.plant.actuated_joints().len(), 12);
+        let sample = s.plant.step(&[1.0; 12], 1e-3).unwrap();
+        // Clamped links: they stay where the script holds them.
+        assert!(sample.truth.iter().all(|t| t.theta_l_rad == 0.0));
+    }
 
     #[test]
     fn every_named_scenario_builds_and_steps() {

@@ -3,10 +3,12 @@
 //! multi-process integration tests that start the real binaries.
 //!
 //! - [`inprocess`]: one scenario run, lockstep by construction, with its trace and metrics.
+//! - [`bench`]: the pure parts of `exo-lab bench-loop` (`/proc` parsing, the report).
 //! - [`launch`]: tracking statistics and the live view of `exo-lab launch`.
 //! - [`procs`]: the real binaries, started on free loopback ports for multi-process tests.
 //! - [`system`]: the whole supervised system (plant, agents, supervisor) as processes.
 
+pub mod bench;
 pub mod inprocess;
 pub mod launch;
 pub mod procs;

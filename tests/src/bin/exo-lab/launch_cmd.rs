@@ -74,14 +74,16 @@ fn state_csv_row(s: &JointState) -> String {
     )
 }
 
-struct Running {
-    name: String,
-    child: Child,
-    last_err: Arc<Mutex<String>>,
-    stdout: Arc<Mutex<String>>,
+pub(crate) struct Running {
+    pub(crate) name: String,
+    pub(crate) child: Child,
+    pub(crate) last_err: Arc<Mutex<String>>,
+    pub(crate) stdout: Arc<Mutex<String>>,
 }
 
-fn spawn(name: &str, mut cmd: Command) -> anyhow::Result<Running> {
+/// Starts a child whose stdout is kept and whose stderr is shown line by line, tagged
+/// with its name (`quiet`: only its last line is kept, for the failure message).
+pub(crate) fn spawn(name: &str, mut cmd: Command, quiet: bool) -> anyhow::Result<Running> {
     cmd.stdin(Stdio::null())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped());
@@ -95,7 +97,9 @@ fn spawn(name: &str, mut cmd: Command) -> anyhow::Result<Running> {
             .name(format!("{name}-stderr"))
             .spawn(move || {
                 for line in BufReader::new(err).lines().map_while(Result::ok) {
-                    eprintln!("[{tag}] {line}");
+                    if !quiet {
+                        eprintln!("[{tag}] {line}");
+                    }
                     if let Ok(mut l) = last.lock() {
                         *l = line;
                     }
@@ -116,7 +120,9 @@ fn spawn(name: &str, mut cmd: Command) -> anyhow::Result<Running> {
             })
             .context("starting a reader thread")?;
     }
-    eprintln!("[launch] started {name} (pid {})", child.id());
+    if !quiet {
+        eprintln!("[launch] started {name} (pid {})", child.id());
+    }
     Ok(Running {
         name: name.to_owned(),
         child,
@@ -126,7 +132,7 @@ fn spawn(name: &str, mut cmd: Command) -> anyhow::Result<Running> {
 }
 
 /// Asks a child to stop cleanly (SIGTERM), as Ctrl-C would.
-fn terminate(p: &mut Running) {
+pub(crate) fn terminate(p: &mut Running) {
     if matches!(p.child.try_wait(), Ok(None)) {
         let _ = Command::new("kill")
             .args(["-TERM", &p.child.id().to_string()])
@@ -134,7 +140,7 @@ fn terminate(p: &mut Running) {
     }
 }
 
-fn wait_all(procs: &mut [Running], timeout: Duration) {
+pub(crate) fn wait_all(procs: &mut [Running], timeout: Duration) {
     let deadline = Instant::now() + timeout;
     for p in procs.iter_mut() {
         loop {
@@ -237,7 +243,7 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
     if let Some(dir) = &args.record {
         plant.arg("--trace-csv").arg(dir.join("plant.csv"));
     }
-    procs.push(spawn("sim-plant", plant)?);
+    procs.push(spawn("sim-plant", plant, false)?);
     if let Some(bin) = &supervisor_bin {
         let mut supervisor = Command::new(bin);
         supervisor.args(["run", "--timing", "realtime", "--summary"]);
@@ -246,7 +252,7 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
         if let Some(c) = &args.config {
             supervisor.arg("--config").arg(c);
         }
-        procs.push(spawn("supervisor", supervisor)?);
+        procs.push(spawn("supervisor", supervisor, false)?);
     }
     for j in &joints {
         let mut agent = Command::new(&agent_bin);
@@ -279,7 +285,7 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
         if let Some(c) = &args.config {
             agent.arg("--config").arg(c);
         }
-        procs.push(spawn(&j.to_string(), agent)?);
+        procs.push(spawn(&j.to_string(), agent, false)?);
     }
 
     let zargs = ZenohArgs {

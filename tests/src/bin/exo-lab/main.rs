@@ -1,6 +1,8 @@
 //! `exo-lab`: the project's laboratory. `exo-lab scenario NAME ...` steps the real
 //! regulator against the real plant in one process, with no network; `exo-lab launch`
-//! starts the real processes over Zenoh.
+//! starts the real processes over Zenoh; `exo-lab bench-loop` measures the distributed
+//! loop against a raw-UDP floor and a plain zenoh ping-pong (with the hidden helpers
+//! `udp-echo` and `zenoh-echo`, started as its child processes).
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -12,6 +14,7 @@ use joint_agent::Law;
 use protocol::SystemConfig;
 use rehabexos_tests::inprocess::{DesignKind, RunSpec, States, TraceRow, run};
 
+mod bench_cmd;
 mod launch_cmd;
 
 #[derive(Debug, Parser)]
@@ -101,6 +104,16 @@ enum Command {
     /// Start sim-plant and the scenario's joint-agents as real processes over Zenoh on
     /// this machine, show them live, stop them and summarise.
     Launch(launch_cmd::LaunchArgs),
+    /// Measure the distributed loop (sim-plant and N joint-agents in real time): loop
+    /// latency, jitter, CPU and memory, against a raw-UDP floor and a plain zenoh
+    /// ping-pong measured just before.
+    BenchLoop(bench_cmd::BenchArgs),
+    /// bench-loop's floor: answer UDP pings (started by bench-loop).
+    #[command(hide = true)]
+    UdpEcho(bench_cmd::UdpEchoArgs),
+    /// bench-loop's baselines: answer zenoh pings (started by bench-loop).
+    #[command(hide = true)]
+    ZenohEcho(bench_cmd::ZenohEchoArgs),
 }
 
 fn scenario(args: &ScenarioArgs) -> anyhow::Result<()> {
@@ -175,6 +188,9 @@ fn main() -> ExitCode {
     let result = match &cli.command {
         Command::Scenario(args) => scenario(args),
         Command::Launch(args) => launch_cmd::launch(args),
+        Command::BenchLoop(args) => bench_cmd::bench_loop(args),
+        Command::UdpEcho(args) => bench_cmd::udp_echo(args),
+        Command::ZenohEcho(args) => bench_cmd::zenoh_echo(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

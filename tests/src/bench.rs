@@ -1,0 +1,726 @@
+//! `exo-lab bench-loop`: the pure parts of the loop benchmark. Parsing what `/proc` says
+//! about a process (CPU time, resident memory) and the machine (load average), the
+//! configuration with N joints the benchmark runs, the echo payloads of the floor and
+//! baseline round trips, and the report. The processes, clocks and sockets are in the
+//! binary (`tests/src/bin/exo-lab/bench_cmd.rs`).
+
+use std::collections::BTreeMap;
+
+use protocol::{JointConfig, JointId, MotorCommand, SensorSample, SystemConfig};
+use serde::Serialize;
+use sim_plant::LatencySummary;
+use thiserror::Error;
+
+/// What can go wrong in the pure parts.
+#[derive(Debug, Error, PartialEq)]
+pub enum BenchError {
+    #[error("cannot parse {what}: {reason}")]
+    Parse { what: &'static str, reason: String },
+    #[error("--joints {0}: must be 1 ..= {max}", max = JointId::MAX)]
+    Joints(usize),
+    #[error("the configuration has no actuator {0:?} for the benchmark's joints")]
+    NoActuator(String),
+    #[error("encoding a reference message: {0}")]
+    Encode(String),
+}
+
+fn parse_error(what: &'static str, reason: impl Into<String>) -> BenchError {
+    BenchError::Parse {
+        what,
+        reason: reason.into(),
+    }
+}
+
+/// CPU time a process has used, in clock ticks (`/proc/PID/stat` fields 14 and 15).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub struct CpuTicks {
+    pub user_ticks: u64,
+    pub system_ticks: u64,
+}
+
+impl CpuTicks {
+    pub fn total_ticks(self) -> u64 {
+        self.user_ticks + self.system_ticks
+    }
+}
+
+/// Parses `/proc/PID/stat`. The command name (field 2) is in parentheses and may hold
+/// spaces and parentheses itself, so the fields are counted from the last `)`.
+pub fn parse_proc_stat(text: &str) -> Result<CpuTicks, BenchError> {
+    const WHAT: &str = "/proc/PID/stat";
+    let close = text
+        .rfind(')')
+        .ok_or_else(|| parse_error(WHAT, "no ')' after the command name"))?;
+    // After ") ": field 3 (state) is index 0, so field 14 (utime) is index 11.
+    let fields: Vec<&str> = text[close + 1..].split_whitespace().collect();
+    let field = |index: usize, name: &str| -> Result<u64, BenchError> {
+        fields
+            .get(index)
+            .ok_or_else(|| parse_error(WHAT, format!("no {name} field")))?
+            .parse::<u64>()
+            .map_err(|e| parse_error(WHAT, format!("{name}: {e}")))
+    };
+    Ok(CpuTicks {
+        user_ticks: field(11, "utime")?,
+        system_ticks: field(12, "stime")?,
+    })
+}
+
+/// Resident memory of a process, KiB (`/proc/PID/status`: `VmRSS` now, `VmHWM` its peak).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub struct Memory {
+    pub rss_kib: u64,
+    pub hwm_kib: u64,
+}
+
+/// Parses `VmRSS` and `VmHWM` out of `/proc/PID/status` (`VmRSS:\t  1234 kB`).
+pub fn parse_proc_status_memory(text: &str) -> Result<Memory, BenchError> {
+    const WHAT: &str = "/proc/PID/status";
+    let value = |key: &str| -> Result<u64, BenchError> {
+        let line = text
+            .lines()
+            .find_map(|l| l.strip_prefix(key)?.strip_prefix(':'))
+            .ok_or_else(|| parse_error(WHAT, format!("no {key} line")))?;
+        let mut parts = line.split_whitespace();
+        let number = parts
+            .next()
+            .ok_or_else(|| parse_error(WHAT, format!("{key} has no value")))?
+            .parse::<u64>()
+            .map_err(|e| parse_error(WHAT, format!("{key}: {e}")))?;
+        match parts.next() {
+            Some("kB") => Ok(number),
+            other => Err(parse_error(
+                WHAT,
+                format!("{key}: unit {other:?}, expected kB"),
+            )),
+        }
+    };
+    Ok(Memory {
+        rss_kib: value("VmRSS")?,
+        hwm_kib: value("VmHWM")?,
+    })
+}
+
+/// The machine's load average (`/proc/loadavg`): runnable tasks over 1, 5 and 15 minutes.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+pub struct LoadAverage {
+    pub one: f64,
+    pub five: f64,
+    pub fifteen: f64,
+}
+
+pub fn parse_loadavg(text: &str) -> Result<LoadAverage, BenchError> {
+    const WHAT: &str = "/proc/loadavg";
+    let mut fields = text.split_whitespace().map(|f| {
+        f.parse::<f64>()
+            .map_err(|e| parse_error(WHAT, format!("{f:?}: {e}")))
+    });
+    let mut next = || {
+        fields
+            .next()
+            .unwrap_or_else(|| Err(parse_error(WHAT, "too short")))
+    };
+    Ok(LoadAverage {
+        one: next()?,
+        five: next()?,
+        fifteen: next()?,
+    })
+}
+
+/// CPU seconds per second of wall time between two readings of one process.
+pub fn cpu_s_per_s(start: CpuTicks, end: CpuTicks, ticks_per_s: u64, wall_s: f64) -> Option<f64> {
+    if ticks_per_s == 0 || !(wall_s > 0.0) {
+        return None;
+    }
+    let used_ticks = end.total_ticks().checked_sub(start.total_ticks())?;
+    Some(used_ticks as f64 / ticks_per_s as f64 / wall_s)
+}
+
+/// The actuator every benchmark joint uses (the issue: extra joints are copies of AG1).
+pub const BENCH_ACTUATOR: &str = "ag1";
+
+/// `base` with exactly the joints `J1 .. J<joints>`, every one on [`BENCH_ACTUATOR`] with
+/// no design override (the `bench` scenario clamps the links, so the design inertia is
+/// the actuator's rig link) and no envelope (no supervisor in the benchmark).
+pub fn bench_config(base: &SystemConfig, joints: usize) -> Result<SystemConfig, BenchError> {
+    if joints == 0 || joints > usize::from(JointId::MAX) {
+        return Err(BenchError::Joints(joints));
+    }
+    if base.actuator(BENCH_ACTUATOR).is_err() {
+        return Err(BenchError::NoActuator(BENCH_ACTUATOR.to_owned()));
+    }
+    let mut config = base.clone();
+    config.joints = (0..joints)
+        .filter_map(|i| JointId::from_index(i).ok())
+        .map(|id| {
+            (
+                id.to_string(),
+                JointConfig {
+                    actuator: BENCH_ACTUATOR.to_owned(),
+                    design_jl_kg_m2: None,
+                    envelope: None,
+                },
+            )
+        })
+        .collect();
+    Ok(config)
+}
+
+/// Encoded sizes of the loop's two messages as they travel in a run (postcard varints
+/// grow with the values, so representative values: a few seconds into a run at 1 kHz).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct PayloadBytes {
+    pub sensor: usize,
+    pub command: usize,
+}
+
+pub fn loop_payload_bytes() -> Result<PayloadBytes, BenchError> {
+    let joint = JointId::new(1).map_err(|e| BenchError::Encode(e.to_string()))?;
+    let sensor = SensorSample {
+        joint,
+        seq: 5_000,
+        timestamp_ns: 5_000_123_456,
+        tick: 5_000,
+        tau_s_nm: 12.345,
+        theta_m_rad: 0.1234,
+        theta_m_dot_rad_per_s: 0.5,
+        theta_l_rad: 0.1,
+    };
+    let command = MotorCommand {
+        joint,
+        seq: 5_000,
+        timestamp_ns: 5_000_234_567,
+        tau_m_nm: -23.4,
+        sensor_seq: 5_000,
+        sensor_tick: 5_000,
+        sensor_timestamp_ns: 5_000_123_456,
+    };
+    let encode_len = |r: Result<Vec<u8>, protocol::WireError>| {
+        r.map(|v| v.len())
+            .map_err(|e| BenchError::Encode(e.to_string()))
+    };
+    Ok(PayloadBytes {
+        sensor: encode_len(protocol::encode(&sensor))?,
+        command: encode_len(protocol::encode(&command))?,
+    })
+}
+
+/// Bytes that identify an echo message: its sequence number, little endian.
+pub const ECHO_SEQ_BYTES: usize = 8;
+
+/// Writes an echo message of `len` bytes (at least [`ECHO_SEQ_BYTES`]) carrying `seq`.
+pub fn echo_message(seq: u64, len: usize, out: &mut Vec<u8>) {
+    out.clear();
+    out.extend_from_slice(&seq.to_le_bytes());
+    out.resize(len.max(ECHO_SEQ_BYTES), 0xA5);
+}
+
+/// The sequence number an echo message carries.
+pub fn echo_seq(bytes: &[u8]) -> Option<u64> {
+    let head: [u8; ECHO_SEQ_BYTES] = bytes.get(..ECHO_SEQ_BYTES)?.try_into().ok()?;
+    Some(u64::from_le_bytes(head))
+}
+
+/// The sequence number that tells an echo process to exit.
+pub const ECHO_STOP_SEQ: u64 = u64::MAX;
+
+/// Latency figures in the report, microseconds (`None`: nothing was measured).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Figures {
+    pub count: u64,
+    pub mean: Option<f64>,
+    pub p50: Option<f64>,
+    pub p99: Option<f64>,
+    pub p999: Option<f64>,
+    pub max: Option<f64>,
+}
+
+impl From<LatencySummary> for Figures {
+    fn from(s: LatencySummary) -> Self {
+        Self {
+            count: s.count,
+            mean: s.mean_us,
+            p50: s.p50_us,
+            p99: s.p99_us,
+            p999: s.p999_us,
+            max: s.max_us,
+        }
+    }
+}
+
+/// `a / b` when both are known and `b` is positive.
+pub fn ratio(a: Option<f64>, b: Option<f64>) -> Option<f64> {
+    match (a, b) {
+        (Some(a), Some(b)) if b > 0.0 && a.is_finite() && b.is_finite() => Some(a / b),
+        _ => None,
+    }
+}
+
+/// One agent's figures at the end of the run, from its summary line and its status
+/// reports during the run.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+pub struct AgentFigures {
+    pub samples: u64,
+    /// Arrival intervals over 1.5 periods, over the run.
+    pub late_periods: u64,
+    /// Samples that never arrived (gaps in the plant's ticks), over the run.
+    pub missed_periods: u64,
+    /// The worst of the agent's 1-2 s windows of arrival jitter seen during the run.
+    pub jitter_p99_us: f64,
+    pub jitter_max_us: f64,
+}
+
+impl AgentFigures {
+    /// Takes the `loop_timing` (status) or `timing` (summary) object of an agent's JSON.
+    pub fn take_timing(&mut self, timing: &serde_json::Value) {
+        let f = |k: &str| timing[k].as_f64().filter(|v| v.is_finite()).unwrap_or(0.0);
+        let u = |k: &str| timing[k].as_u64().unwrap_or(0);
+        self.jitter_p99_us = self.jitter_p99_us.max(f("period_jitter_p99_us"));
+        self.jitter_max_us = self.jitter_max_us.max(f("period_jitter_max_us"));
+        self.late_periods = self.late_periods.max(u("late_count"));
+        self.missed_periods = self.missed_periods.max(u("missed_count"));
+    }
+
+    /// Takes an agent's summary line (`joint-agent run --summary`).
+    pub fn take_summary(&mut self, summary: &serde_json::Value) {
+        self.take_timing(&summary["timing"]);
+        self.samples = self.samples.max(summary["samples"].as_u64().unwrap_or(0));
+    }
+}
+
+/// What one process used over the measured window.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+pub struct ProcessUse {
+    pub cpu_s_per_s: Option<f64>,
+    pub rss_kib: Option<u64>,
+    pub hwm_kib: Option<u64>,
+}
+
+/// Everything [`BenchReport::build`] reads.
+#[derive(Debug, Clone)]
+pub struct ReportInputs {
+    pub joints: usize,
+    pub rate_hz: f64,
+    pub duration_s: f64,
+    pub baseline_duration_s: f64,
+    pub payload: PayloadBytes,
+    /// The plant's summary line (`sim-plant run --summary`).
+    pub plant_summary: serde_json::Value,
+    pub agents: BTreeMap<String, AgentFigures>,
+    /// By process name: `sim-plant`, `J1`, ...
+    pub processes: BTreeMap<String, ProcessUse>,
+    pub measured_wall_s: f64,
+    pub floor: LatencySummary,
+    pub naive: LatencySummary,
+    pub project: Option<LatencySummary>,
+    pub load_before: LoadAverage,
+    pub load_after: LoadAverage,
+    pub settings: BTreeMap<String, String>,
+}
+
+/// The benchmark's report (`exo-lab bench-loop --json`).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct BenchReport {
+    pub joints: usize,
+    pub rate_hz: f64,
+    pub period_us: f64,
+    pub duration_s: f64,
+    pub baseline_duration_s: f64,
+    /// How the three measurements were placed: one after the other, never concurrently.
+    pub order: &'static str,
+    pub payload_bytes: PayloadBytes,
+    /// The plant's loop latency: sensor sample published to the command answering it
+    /// received, every joint, every tick.
+    pub latency_us: Figures,
+    /// Raw UDP round trip between two processes, same payloads and pacing.
+    pub floor_us: Figures,
+    /// Plain zenoh ping-pong, default settings, same payloads and pacing.
+    pub naive_us: Figures,
+    /// The same ping-pong with the project's session settings and control QoS.
+    pub project_us: Option<Figures>,
+    pub ratio_p99_vs_floor: Option<f64>,
+    pub ratio_p999_vs_floor: Option<f64>,
+    pub naive_ratio_p99_vs_floor: Option<f64>,
+    /// Sum over the agents: sample intervals over 1.5 periods.
+    pub late_periods: u64,
+    /// Sum over the agents: samples that never arrived.
+    pub missed_periods: u64,
+    /// Sum over the plant's joints: ticks whose command had not arrived by the next
+    /// deadline (the plant held the previous one).
+    pub plant_late_commands: u64,
+    /// Plant steps that started more than one period late.
+    pub plant_overruns: u64,
+    pub plant_tick_lateness_us: Option<Figures>,
+    pub plant_ticks: u64,
+    /// The worst agent's jitter of sample arrival (1-2 s windows), us.
+    pub jitter_p99_us: f64,
+    pub jitter_max_us: f64,
+    pub agents: BTreeMap<String, AgentFigures>,
+    /// CPU seconds per second of the measured window, per process and summed.
+    pub cpu_s_per_s: BTreeMap<String, Option<f64>>,
+    pub rss_kib: BTreeMap<String, Option<u64>>,
+    pub hwm_kib: BTreeMap<String, Option<u64>>,
+    pub measured_wall_s: f64,
+    pub load_before: LoadAverage,
+    pub load_after: LoadAverage,
+    pub settings: BTreeMap<String, String>,
+}
+
+/// Name of the summed CPU entries in [`BenchReport::cpu_s_per_s`].
+pub const ALL_AGENTS: &str = "agents_total";
+pub const PER_AGENT_MEAN: &str = "agent_mean";
+pub const ALL_PROCESSES: &str = "total";
+
+fn summary_figures(value: &serde_json::Value) -> Option<LatencySummary> {
+    let f = |k: &str| value[k].as_f64();
+    Some(LatencySummary {
+        count: value["count"].as_u64()?,
+        mean_us: f("mean_us"),
+        p50_us: f("p50_us"),
+        p99_us: f("p99_us"),
+        p999_us: f("p999_us"),
+        max_us: f("max_us"),
+    })
+}
+
+impl BenchReport {
+    pub fn build(inputs: ReportInputs) -> Self {
+        let plant = &inputs.plant_summary;
+        let empty = LatencySummary {
+            count: 0,
+            mean_us: None,
+            p50_us: None,
+            p99_us: None,
+            p999_us: None,
+            max_us: None,
+        };
+        let latency: Figures = summary_figures(&plant["loop_latency_us"])
+            .unwrap_or(empty)
+            .into();
+        let floor: Figures = inputs.floor.into();
+        let naive: Figures = inputs.naive.into();
+        let plant_late_commands = plant["joints"]
+            .as_array()
+            .map(|joints| joints.iter().filter_map(|j| j["late"].as_u64()).sum())
+            .unwrap_or(0);
+        let agents = inputs.agents;
+        let mut cpu_s_per_s: BTreeMap<String, Option<f64>> = inputs
+            .processes
+            .iter()
+            .map(|(name, p)| (name.clone(), p.cpu_s_per_s))
+            .collect();
+        let agent_cpu: Vec<f64> = inputs
+            .processes
+            .iter()
+            .filter(|(name, _)| agents.contains_key(*name))
+            .filter_map(|(_, p)| p.cpu_s_per_s)
+            .collect();
+        let all_known = inputs.processes.values().all(|p| p.cpu_s_per_s.is_some());
+        let agents_total = (!agent_cpu.is_empty()).then(|| agent_cpu.iter().sum::<f64>());
+        cpu_s_per_s.insert(ALL_AGENTS.to_owned(), agents_total);
+        cpu_s_per_s.insert(
+            PER_AGENT_MEAN.to_owned(),
+            agents_total.map(|t| t / agent_cpu.len() as f64),
+        );
+        cpu_s_per_s.insert(
+            ALL_PROCESSES.to_owned(),
+            all_known.then(|| {
+                inputs
+                    .processes
+                    .values()
+                    .filter_map(|p| p.cpu_s_per_s)
+                    .sum()
+            }),
+        );
+        Self {
+            joints: inputs.joints,
+            rate_hz: inputs.rate_hz,
+            period_us: 1e6 / inputs.rate_hz,
+            duration_s: inputs.duration_s,
+            baseline_duration_s: inputs.baseline_duration_s,
+            order: "floor (UDP), then naive zenoh, then the project's zenoh ping-pong, then the system run; one after the other",
+            payload_bytes: inputs.payload,
+            ratio_p99_vs_floor: ratio(latency.p99, floor.p99),
+            ratio_p999_vs_floor: ratio(latency.p999, floor.p999),
+            naive_ratio_p99_vs_floor: ratio(naive.p99, floor.p99),
+            latency_us: latency,
+            floor_us: floor,
+            naive_us: naive,
+            project_us: inputs.project.map(Figures::from),
+            late_periods: agents.values().map(|a| a.late_periods).sum(),
+            missed_periods: agents.values().map(|a| a.missed_periods).sum(),
+            plant_late_commands,
+            plant_overruns: plant["overruns"].as_u64().unwrap_or(0),
+            plant_tick_lateness_us: summary_figures(&plant["tick_lateness_us"]).map(Figures::from),
+            plant_ticks: plant["ticks"].as_u64().unwrap_or(0),
+            jitter_p99_us: agents.values().map(|a| a.jitter_p99_us).fold(0.0, f64::max),
+            jitter_max_us: agents.values().map(|a| a.jitter_max_us).fold(0.0, f64::max),
+            agents,
+            cpu_s_per_s,
+            rss_kib: inputs
+                .processes
+                .iter()
+                .map(|(n, p)| (n.clone(), p.rss_kib))
+                .collect(),
+            hwm_kib: inputs
+                .processes
+                .iter()
+                .map(|(n, p)| (n.clone(), p.hwm_kib))
+                .collect(),
+            measured_wall_s: inputs.measured_wall_s,
+            load_before: inputs.load_before,
+            load_after: inputs.load_after,
+            settings: inputs.settings,
+        }
+    }
+
+    /// The human-readable summary.
+    pub fn lines(&self) -> Vec<String> {
+        let us = |v: Option<f64>| v.map_or_else(|| String::from("-"), |v| format!("{v:.0}"));
+        let fig = |f: &Figures| {
+            format!(
+                "p50 {} / p99 {} / p99.9 {} / max {} us ({} samples)",
+                us(f.p50),
+                us(f.p99),
+                us(f.p999),
+                us(f.max),
+                f.count
+            )
+        };
+        let x = |v: Option<f64>| v.map_or_else(|| String::from("-"), |v| format!("{v:.2}x"));
+        let cpu = |k: &str| {
+            self.cpu_s_per_s
+                .get(k)
+                .copied()
+                .flatten()
+                .map_or_else(|| String::from("-"), |v| format!("{:.1}%", v * 100.0))
+        };
+        let mut lines = vec![
+            format!(
+                "{} joints at {} Hz, {} s (baselines {} s each, before the system run); payloads {} / {} bytes",
+                self.joints,
+                self.rate_hz,
+                self.duration_s,
+                self.baseline_duration_s,
+                self.payload_bytes.sensor,
+                self.payload_bytes.command
+            ),
+            format!("loop latency (plant): {}", fig(&self.latency_us)),
+            format!("floor (raw UDP):      {}", fig(&self.floor_us)),
+            format!("naive zenoh:          {}", fig(&self.naive_us)),
+        ];
+        if let Some(p) = &self.project_us {
+            lines.push(format!("project zenoh:        {}", fig(p)));
+        }
+        lines.push(format!(
+            "ratio to floor: loop p99 {}, p99.9 {}; naive p99 {}",
+            x(self.ratio_p99_vs_floor),
+            x(self.ratio_p999_vs_floor),
+            x(self.naive_ratio_p99_vs_floor)
+        ));
+        lines.push(format!(
+            "agents: late {} missed {}; jitter p99 {:.0} us, max {:.0} us (worst agent); plant: late commands {}, overruns {}, {} ticks",
+            self.late_periods,
+            self.missed_periods,
+            self.jitter_p99_us,
+            self.jitter_max_us,
+            self.plant_late_commands,
+            self.plant_overruns,
+            self.plant_ticks
+        ));
+        lines.push(format!(
+            "CPU per second of run: plant {}, agents {} (mean {} each), all {}; RSS plant {} KiB, agent J1 {} KiB",
+            cpu("sim-plant"),
+            cpu(ALL_AGENTS),
+            cpu(PER_AGENT_MEAN),
+            cpu(ALL_PROCESSES),
+            self.rss_kib
+                .get("sim-plant")
+                .copied()
+                .flatten()
+                .map_or_else(|| String::from("-"), |v| v.to_string()),
+            self.rss_kib
+                .get("J1")
+                .copied()
+                .flatten()
+                .map_or_else(|| String::from("-"), |v| v.to_string()),
+        ));
+        lines.push(format!(
+            "load average before {:.2} {:.2} {:.2}, after {:.2} {:.2} {:.2}",
+            self.load_before.one,
+            self.load_before.five,
+            self.load_before.fifteen,
+            self.load_after.one,
+            self.load_after.five,
+            self.load_after.fifteen
+        ));
+        lines
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use sim_plant::LatencyHistogram;
+
+    #[test]
+    fn proc_stat_fields_count_from_the_last_parenthesis() {
+        // A command name with spaces and a ')' of its own.
+        let text = "4242 (exo lab) x) S 1 4242 4242 0 -1 4194304 120 0 0 0 731 52 0 0 20 0 9 0 100 1000 200 18446744073709551615";
+        let cpu = parse_proc_stat(text).unwrap();
+        assert_eq!(
+            cpu,
+            CpuTicks {
+                user_ticks: 731,
+                system_ticks: 52
+            }
+        );
+        assert_eq!(cpu.total_ticks(), 783);
+        assert!(parse_proc_stat("4242 (exo S 1").is_err());
+        assert!(parse_proc_stat("4242 (exo) S 1 2").is_err());
+        assert!(parse_proc_stat("1 (a) S 1 1 1 0 -1 0 0 0 0 0 x 5").is_err());
+    }
+
+    #[test]
+    fn proc_status_memory_in_kib() {
+        let text = "Name:\tsim-plant\nVmPeak:\t  900000 kB\nVmHWM:\t   23456 kB\nVmRSS:\t   20480 kB\nThreads:\t9\n";
+        assert_eq!(
+            parse_proc_status_memory(text).unwrap(),
+            Memory {
+                rss_kib: 20480,
+                hwm_kib: 23456
+            }
+        );
+        assert!(parse_proc_status_memory("Name:\tx\nVmRSS:\t1 kB\n").is_err());
+        assert!(parse_proc_status_memory("VmRSS:\t1 MB\nVmHWM:\t1 kB\n").is_err());
+        // A zombie has no Vm lines.
+        assert!(parse_proc_status_memory("Name:\tx\nState:\tZ (zombie)\n").is_err());
+    }
+
+    #[test]
+    fn loadavg_and_cpu_rate() {
+        let load = parse_loadavg("0.34 1.51 2.12 1/234 5678\n").unwrap();
+        assert_eq!(load.one, 0.34);
+        assert_eq!(load.fifteen, 2.12);
+        assert!(parse_loadavg("0.3").is_err());
+        let start = CpuTicks {
+            user_ticks: 100,
+            system_ticks: 20,
+        };
+        let end = CpuTicks {
+            user_ticks: 160,
+            system_ticks: 40,
+        };
+        // 80 ticks at 100 Hz over 4 s: 0.2 CPU seconds per second.
+        let rate = cpu_s_per_s(start, end, 100, 4.0).unwrap();
+        assert!((rate - 0.2).abs() < 1e-12);
+        assert_eq!(cpu_s_per_s(end, start, 100, 4.0), None);
+        assert_eq!(cpu_s_per_s(start, end, 100, 0.0), None);
+    }
+
+    #[test]
+    fn bench_config_has_n_ag1_joints_and_survives_toml() {
+        let base = SystemConfig::embedded().unwrap();
+        let config = bench_config(&base, 12).unwrap();
+        assert_eq!(config.joints.len(), 12);
+        assert!(config.joints.values().all(|j| j.actuator == "ag1"));
+        assert!(config.joints.contains_key("J12"));
+        let text = toml::to_string(&config).unwrap();
+        let back = SystemConfig::from_toml_str(&text, "bench").unwrap();
+        assert_eq!(back, config);
+        assert!(matches!(bench_config(&base, 0), Err(BenchError::Joints(0))));
+        assert!(bench_config(&base, 33).is_err());
+        assert!(bench_config(&base, 32).is_ok());
+    }
+
+    #[test]
+    fn echo_messages_carry_their_sequence_number() {
+        let payload = loop_payload_bytes().unwrap();
+        assert!(payload.sensor > ECHO_SEQ_BYTES && payload.command > ECHO_SEQ_BYTES);
+        let mut buf = Vec::new();
+        echo_message(77, payload.sensor, &mut buf);
+        assert_eq!(buf.len(), payload.sensor);
+        assert_eq!(echo_seq(&buf), Some(77));
+        echo_message(ECHO_STOP_SEQ, 2, &mut buf);
+        assert_eq!(buf.len(), ECHO_SEQ_BYTES);
+        assert_eq!(echo_seq(&buf), Some(ECHO_STOP_SEQ));
+        assert_eq!(echo_seq(&[1, 2, 3]), None);
+    }
+
+    fn summary_of(values_us: &[u64]) -> LatencySummary {
+        let mut h = LatencyHistogram::new();
+        for &v in values_us {
+            h.record_ns(v * 1_000 + 500);
+        }
+        h.summary()
+    }
+
+    #[test]
+    fn report_sums_agents_and_processes_and_takes_ratios() {
+        let floor = summary_of(&[50; 100]);
+        let naive = summary_of(&[300; 100]);
+        let plant = serde_json::json!({
+            "ticks": 1000,
+            "overruns": 1,
+            "loop_latency_us": {"count": 2000, "mean_us": 90.0, "p50_us": 80.0, "p99_us": 102.0, "p999_us": 300.0, "max_us": 400.0},
+            "tick_lateness_us": {"count": 1000, "mean_us": 2.0, "p50_us": 1.0, "p99_us": 12.0, "p999_us": 40.0, "max_us": 90.0},
+            "joints": [{"joint": "J1", "late": 2}, {"joint": "J2", "late": 3}],
+        });
+        let mut agents = BTreeMap::new();
+        for (name, late, jitter) in [("J1", 1, 30.0), ("J2", 4, 55.0)] {
+            let mut a = AgentFigures::default();
+            a.take_timing(&serde_json::json!({"period_jitter_p99_us": jitter, "period_jitter_max_us": 2.0 * jitter, "late_count": late, "missed_count": 1}));
+            // A later, smaller window does not lower the worst seen.
+            a.take_summary(&serde_json::json!({"samples": 1000, "timing": {"period_jitter_p99_us": 1.0, "late_count": late, "missed_count": 1}}));
+            agents.insert(name.to_owned(), a);
+        }
+        let process = |cpu: f64| ProcessUse {
+            cpu_s_per_s: Some(cpu),
+            rss_kib: Some(20_000),
+            hwm_kib: Some(21_000),
+        };
+        let processes: BTreeMap<String, ProcessUse> = [
+            ("sim-plant".to_owned(), process(0.3)),
+            ("J1".to_owned(), process(0.1)),
+            ("J2".to_owned(), process(0.2)),
+        ]
+        .into();
+        let report = BenchReport::build(ReportInputs {
+            joints: 2,
+            rate_hz: 1000.0,
+            duration_s: 1.0,
+            baseline_duration_s: 1.0,
+            payload: loop_payload_bytes().unwrap(),
+            plant_summary: plant,
+            agents,
+            processes,
+            measured_wall_s: 0.8,
+            floor,
+            naive,
+            project: None,
+            load_before: LoadAverage::default(),
+            load_after: LoadAverage::default(),
+            settings: BTreeMap::new(),
+        });
+        assert_eq!(report.latency_us.p99, Some(102.0));
+        assert_eq!(report.floor_us.p99, Some(50.5));
+        assert!((report.ratio_p99_vs_floor.unwrap() - 102.0 / 50.5).abs() < 1e-12);
+        assert!((report.naive_ratio_p99_vs_floor.unwrap() - 300.5 / 50.5).abs() < 1e-12);
+        assert_eq!(report.late_periods, 5);
+        assert_eq!(report.missed_periods, 2);
+        assert_eq!(report.plant_late_commands, 5);
+        assert_eq!(report.jitter_p99_us, 55.0);
+        assert_eq!(report.jitter_max_us, 110.0);
+        let cpu = |k: &str| report.cpu_s_per_s[k].unwrap();
+        assert!((cpu(ALL_AGENTS) - 0.3).abs() < 1e-12);
+        assert!((cpu(PER_AGENT_MEAN) - 0.15).abs() < 1e-12);
+        assert!((cpu(ALL_PROCESSES) - 0.6).abs() < 1e-12);
+        let json = serde_json::to_value(&report).unwrap();
+        assert_eq!(json["latency_us"]["p999"], 300.0);
+        assert_eq!(json["rss_kib"]["sim-plant"], 20_000);
+        assert!(report.lines().len() >= 7);
+        assert_eq!(ratio(Some(1.0), Some(0.0)), None);
+        assert_eq!(ratio(None, Some(1.0)), None);
+    }
+}
