@@ -247,9 +247,9 @@ impl Plant {
     }
 
     /// A bank of independent test rigs, one per `(joint, link inertia)`, in command
-    /// order: each behaves exactly as [`Plant::rig`] with that joint would, except that
-    /// each rig's noise stream is the bank's next one (the first rig's is
-    /// [`Plant::rig`]'s). For benchmarks with more joints than the arm has.
+    /// order: each behaves exactly as [`Plant::rig`] with that joint would, except for
+    /// its sensor noise, which is drawn from the bank's own independent streams. For
+    /// benchmarks with more joints than the arm has.
     pub fn rig_bank(
         rigs: Vec<(FlexibleJointParams, f64)>,
         options: PlantOptions,
@@ -1031,10 +1031,10 @@ mod tests {
         )
         .unwrap();
         let options = PlantOptions::default();
-        // Three rigs: a noisy one first (the bank's first noise stream is the single
-        // rig's), then two noiseless ones, one clamped, with different inertias.
+        // Three noiseless rigs (noise streams are the bank's own), one clamped, with
+        // different inertias.
         let rigs = [
-            (ag1, 0.7, LinkScript::Free),
+            (ag1.without_noise(), 0.7, LinkScript::Free),
             (ag1.without_noise(), 0.3, LinkScript::Free),
             (
                 ag1.without_noise(),

@@ -129,7 +129,7 @@ pub fn parse_loadavg(text: &str) -> Result<LoadAverage, BenchError> {
 
 /// CPU seconds per second of wall time between two readings of one process.
 pub fn cpu_s_per_s(start: CpuTicks, end: CpuTicks, ticks_per_s: u64, wall_s: f64) -> Option<f64> {
-    if ticks_per_s == 0 || !(wall_s > 0.0) {
+    if ticks_per_s == 0 || wall_s.is_nan() || wall_s <= 0.0 {
         return None;
     }
     let used_ticks = end.total_ticks().checked_sub(start.total_ticks())?;

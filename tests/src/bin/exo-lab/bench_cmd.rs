@@ -16,7 +16,7 @@
 
 use std::collections::BTreeMap;
 use std::net::UdpSocket;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, TryRecvError};
 use std::time::{Duration, Instant};
@@ -442,7 +442,6 @@ fn pace(link: &mut dyn EchoLink, period: Duration, ticks: u64) -> anyhow::Result
         let reply = link.recv(remaining)?;
         take(reply, &mut sent_at);
     }
-    drop(take);
     Ok(histogram.summary())
 }
 
@@ -675,8 +674,8 @@ fn run(
     args: &BenchArgs,
     env: &[(String, String)],
     config_path: &Path,
-    plant_bin: &PathBuf,
-    agent_bin: &PathBuf,
+    plant_bin: &Path,
+    agent_bin: &Path,
     payload: PayloadBytes,
     period: Duration,
     baseline_s: f64,
