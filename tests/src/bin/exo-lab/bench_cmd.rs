@@ -81,7 +81,8 @@ pub struct BenchArgs {
     /// CPUs for the plant and the echo processes (taskset list, e.g. `0`).
     #[arg(long, value_name = "LIST")]
     pub plant_cpus: Option<String>,
-    /// CPUs for the agents and the pinging side of the baselines (taskset list).
+    /// CPUs for the agents and the pinging side of the baselines (taskset list). This pins
+    /// exo-lab itself, so children started without a CPU list inherit it.
     #[arg(long, value_name = "LIST")]
     pub agent_cpus: Option<String>,
     /// Extra argument for sim-plant run (repeatable), e.g. `--plant-arg=--spin-max-us=0`.
