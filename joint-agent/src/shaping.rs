@@ -109,7 +109,7 @@ impl LinkAccelerationEstimator {
 
     /// One sample; returns the acceleration estimate.
     pub fn update(&mut self, theta_l_rad: f64, period_s: f64) -> f64 {
-        if !theta_l_rad.is_finite() || !(period_s.is_finite() && period_s > 0.0) {
+        if !(theta_l_rad.is_finite() && period_s.is_finite() && period_s > 0.0) {
             return self.acceleration_rad_per_s2;
         }
         if !self.initialised {

@@ -1,7 +1,9 @@
 //! `exo-lab`: the project's laboratory. `exo-lab scenario NAME ...` steps the real
 //! regulator against the real plant in one process, with no network; `exo-lab launch`
 //! starts the real processes over Zenoh; `exo-lab reproduce` writes the reproduction
-//! report; `exo-lab identify` identifies a recorded joint.
+//! report; `exo-lab identify` identifies a recorded joint; `exo-lab bench-loop` measures
+//! the distributed loop against a raw-UDP floor and a plain zenoh ping-pong (with the
+//! hidden helpers `udp-echo` and `zenoh-echo`, started as its child processes).
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -13,6 +15,7 @@ use joint_agent::Law;
 use protocol::SystemConfig;
 use rehabexos_tests::inprocess::{DesignKind, RunSpec, States, TraceRow, run};
 
+mod bench_cmd;
 mod launch_cmd;
 
 #[derive(Debug, Parser)]
@@ -109,6 +112,16 @@ enum Command {
     /// Identify the joint's resonance, damping and stiffness from a recording (CSV with
     /// columns tau_m_nm, tau_s_nm and time_s): the same code as the report's Fig. 5 study.
     Identify(IdentifyArgs),
+    /// Measure the distributed loop (sim-plant and N joint-agents in real time): loop
+    /// latency, jitter, CPU and memory, against a raw-UDP floor and a plain zenoh
+    /// ping-pong measured just before.
+    BenchLoop(bench_cmd::BenchArgs),
+    /// bench-loop's floor: answer UDP pings (started by bench-loop).
+    #[command(hide = true)]
+    UdpEcho(bench_cmd::UdpEchoArgs),
+    /// bench-loop's baselines: answer zenoh pings (started by bench-loop).
+    #[command(hide = true)]
+    ZenohEcho(bench_cmd::ZenohEchoArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -272,6 +285,9 @@ fn main() -> ExitCode {
         Command::Launch(args) => launch_cmd::launch(args),
         Command::Reproduce(args) => reproduce(args),
         Command::Identify(args) => identify(args),
+        Command::BenchLoop(args) => bench_cmd::bench_loop(args),
+        Command::UdpEcho(args) => bench_cmd::udp_echo(args),
+        Command::ZenohEcho(args) => bench_cmd::zenoh_echo(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
