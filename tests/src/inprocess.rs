@@ -4,6 +4,7 @@
 //! so the two can be compared number for number.
 
 use joint_agent::setpoint::SetpointProfile;
+use joint_agent::shaping::{LinkAccelerationEstimator, Shaping};
 use joint_agent::{
     FrictionModel, JointModel, Law, Regulator, StepInput, TorqueLimits, Tuning, design_continuous,
     design_discrete,
@@ -60,7 +61,17 @@ pub struct RunSpec {
     pub duration_s: Option<f64>,
     /// Start of the window the error metrics cover (the paper's transient is excluded).
     pub metrics_from_s: f64,
+    /// How `tau_s^D` is set from `tau_l^D` (the profile minus gravity) and `tau_g`:
+    /// the paper's three ways (section III).
+    pub shaping: Shaping,
+    /// Noise of the handle's force sensor as an interaction torque, Nm rms (ASSUMED;
+    /// the interaction loop reads it).
+    pub handle_sensor_noise_nm: f64,
 }
+
+/// ASSUMED: a handle force/torque sensor's noise as a joint torque (about 0.5 N rms at
+/// a 0.3 m lever arm; the paper quotes none).
+pub const HANDLE_SENSOR_NOISE_NM: f64 = 0.15;
 
 impl RunSpec {
     pub fn new(scenario: &str, law: Law) -> Self {
@@ -81,6 +92,8 @@ impl RunSpec {
             delay_periods: 0,
             duration_s: None,
             metrics_from_s: 2.0,
+            shaping: Shaping::Simple,
+            handle_sensor_noise_nm: HANDLE_SENSOR_NOISE_NM,
         }
     }
 }
@@ -99,14 +112,17 @@ pub struct TraceRow {
     pub tau_m_nm: f64,
     pub theta_l_rad: f64,
     pub error_nm: f64,
+    /// The desired interaction torque `tau_l^D` and the true one, `tau_l`.
+    pub tau_l_d_nm: f64,
+    pub tau_l_nm: f64,
 }
 
 impl TraceRow {
-    pub const CSV_HEADER: &'static str = "time_s,tau_s_d_nm,tau_s_nm,tau_s_measured_nm,tau_s_hat_nm,disturbance_hat_nm,tau_lg_nm,tau_m_nm,theta_l_rad,error_nm";
+    pub const CSV_HEADER: &'static str = "time_s,tau_s_d_nm,tau_s_nm,tau_s_measured_nm,tau_s_hat_nm,disturbance_hat_nm,tau_lg_nm,tau_m_nm,theta_l_rad,error_nm,tau_l_d_nm,tau_l_nm";
 
     pub fn csv(&self) -> String {
         format!(
-            "{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{}",
             self.time_s,
             self.tau_s_d_nm,
             self.tau_s_nm,
@@ -116,7 +132,9 @@ impl TraceRow {
             self.tau_lg_nm,
             self.tau_m_nm,
             self.theta_l_rad,
-            self.error_nm
+            self.error_nm,
+            self.tau_l_d_nm,
+            self.tau_l_nm
         )
     }
 }
@@ -133,6 +151,9 @@ pub struct Metrics {
     /// `max |d^ - (tau_l + tau_g)|`: the interaction-torque estimate's error.
     pub max_abs_tau_l_estimate_error_nm: f64,
     pub rms_tau_l_estimate_error_nm: f64,
+    /// `max |tau_l - tau_l^D|`: what the user feels against what the exercise asks.
+    pub max_abs_interaction_error_nm: f64,
+    pub rms_interaction_error_nm: f64,
     /// A non-finite value or a sensor on its stop: the loop did not hold.
     pub diverged: bool,
     pub ticks: u64,
@@ -245,6 +266,11 @@ pub fn run(spec: &RunSpec, config: &SystemConfig) -> Result<RunResult, RunError>
     let mut in_flight = std::collections::VecDeque::from(vec![0.0; spec.delay_periods]);
     let mut diverged = false;
 
+    spec.shaping.validate()?;
+    let mut link_acceleration =
+        LinkAccelerationEstimator::new(joint_agent::shaping::DEFAULT_BANDWIDTH_HZ)?;
+    // The handle sensor's own noise stream, apart from the plant's.
+    let mut handle_noise = sim_plant::rng::Gaussian::new(spec.seed ^ 0x4841_4e44_4c45);
     let first = scenario.plant.sample().sensors[0].tau_s_nm;
     regulator.initialise(first);
     let sensor_range = actuator.sensor_range_nm;
@@ -253,7 +279,14 @@ pub fn run(spec: &RunSpec, config: &SystemConfig) -> Result<RunResult, RunError>
         let sample = scenario.plant.sample();
         let sensor = sample.sensors[0];
         let truth = sample.truth[0];
-        let tau_s_d_nm = profile.value_nm(time_s);
+        // The profile is the simple law's tau_l^D + tau_g.
+        let tau_l_d_nm = profile.value_nm(time_s) - truth.tau_g_nm;
+        let acceleration = link_acceleration.update(sensor.theta_l_rad, spec.period_s);
+        let handle_sensor_nm =
+            truth.tau_l_nm + spec.handle_sensor_noise_nm * handle_noise.next_standard();
+        let tau_s_d_nm =
+            spec.shaping
+                .tau_s_d_nm(tau_l_d_nm, truth.tau_g_nm, acceleration, handle_sensor_nm);
         let input = StepInput {
             tau_s_measured_nm: sensor.tau_s_nm,
             motor_velocity_rad_per_s: sensor.omega_m_rad_per_s,
@@ -295,6 +328,8 @@ pub fn run(spec: &RunSpec, config: &SystemConfig) -> Result<RunResult, RunError>
             tau_m_nm: out.tau_m_nm,
             theta_l_rad: truth.theta_l_rad,
             error_nm,
+            tau_l_d_nm,
+            tau_l_nm: truth.tau_l_nm,
         });
         if !error_nm.is_finite() || truth.tau_s_nm.abs() >= sensor_range {
             diverged = true;
@@ -315,6 +350,8 @@ pub fn measure(trace: &[TraceRow], from_s: f64, diverged: bool) -> Metrics {
     let mut n = 0usize;
     let mut peak_m: f64 = 0.0;
     let mut sum_m2 = 0.0;
+    let mut max_i: f64 = 0.0;
+    let mut sum_i2 = 0.0;
     for row in trace {
         peak_m = peak_m.max(row.tau_m_nm.abs());
         sum_m2 += row.tau_m_nm * row.tau_m_nm;
@@ -325,6 +362,9 @@ pub fn measure(trace: &[TraceRow], from_s: f64, diverged: bool) -> Metrics {
             let le = row.disturbance_hat_nm - row.tau_lg_nm;
             max_l = max_l.max(le.abs());
             sum_l2 += le * le;
+            let ie = row.tau_l_nm - row.tau_l_d_nm;
+            max_i = max_i.max(ie.abs());
+            sum_i2 += ie * ie;
         }
     }
     let rms = |s: f64, n: usize| {
@@ -341,6 +381,8 @@ pub fn measure(trace: &[TraceRow], from_s: f64, diverged: bool) -> Metrics {
         rms_motor_torque_nm: rms(sum_m2, trace.len()),
         max_abs_tau_l_estimate_error_nm: if n > 0 { max_l } else { f64::NAN },
         rms_tau_l_estimate_error_nm: rms(sum_l2, n),
+        max_abs_interaction_error_nm: if n > 0 { max_i } else { f64::NAN },
+        rms_interaction_error_nm: rms(sum_i2, n),
         diverged,
         ticks: trace.len() as u64,
     }

@@ -124,6 +124,20 @@ fn reproduce_writes_the_report_and_its_figures_come_from_the_runs() {
     ] {
         assert!(m["beyond"][goal].is_boolean(), "{goal}");
     }
+    // The paper's refinement with a handle force sensor: its outer loop reduces the
+    // interaction-torque error the simple law leaves (the link's inertia, friction).
+    let ways = m["three_ways"].as_array().unwrap();
+    let err = |name: &str| {
+        ways.iter()
+            .find(|w| w["shaping"].as_str().unwrap().starts_with(name))
+            .unwrap()["metrics"]["max_abs_interaction_error_nm"]
+            .as_f64()
+            .unwrap()
+    };
+    assert!(
+        err("interaction-loop k = 3") < 0.5 * err("simple"),
+        "{ways:?}"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

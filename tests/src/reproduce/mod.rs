@@ -31,6 +31,7 @@ pub struct Report {
     pub delay: Vec<DelayMargin>,
     pub robustness: Vec<Robustness>,
     pub beyond: Beyond,
+    pub three_ways: Vec<studies::ThreeWays>,
     pub seconds: Vec<(&'static str, f64)>,
 }
 
@@ -64,6 +65,9 @@ pub fn run_all(config: &SystemConfig, progress: &mut dyn FnMut(&str)) -> anyhow:
         studies::robustness(config)
     })?;
     let beyond = timed("beyond", &mut seconds, progress, || studies::beyond(config))?;
+    let three_ways = timed("three-ways", &mut seconds, progress, || {
+        studies::three_ways(config)
+    })?;
     Ok(Report {
         identification,
         jm_kg_m2,
@@ -73,6 +77,7 @@ pub fn run_all(config: &SystemConfig, progress: &mut dyn FnMut(&str)) -> anyhow:
         delay,
         robustness,
         beyond,
+        three_ways,
         seconds,
     })
 }
@@ -116,6 +121,7 @@ pub fn metrics(r: &Report) -> Value {
         "delay_margin": r.delay,
         "robustness": r.robustness,
         "beyond": r.beyond,
+        "three_ways": r.three_ways,
         "study_seconds": r.seconds.iter().map(|(n, s)| ((*n).to_owned(), json!(s))).collect::<serde_json::Map<_, _>>(),
     })
 }
@@ -851,6 +857,61 @@ pub fn markdown(r: &Report) -> String {
         b.jtf1_fig8_nm / b.high_q1_fig8_exact_nm,
         b.link_encoder_snr_gain
     );
+    let _ = writeln!(
+        s,
+        "## The paper's three ways to set the joint torque (section III)\n"
+    );
+    let _ = writeln!(
+        s,
+        "On Fig. 8 (JTF1, estimated states), the desired interaction torque `tau_l^D` (the \
+         paper's sine) set three ways: `simple` `tau_s^D = tau_l^D + tau_g`; \
+         `acceleration` `tau_s^D = tau_l^D + tau_g - Jl thl''` with `thl''` from the \
+         quantised link encoder through a {} Hz tracking filter and the rig's Jl; \
+         `interaction-loop` `tau_s^D = tau_l^D + tau_g + k (tau_l^D - tau_l)` on the \
+         simulated handle force sensor ({} Nm rms noise, ASSUMED). The figure that \
+         matters is the interaction error `tau_l - tau_l^D`, what the user feels against \
+         what the exercise asks.\n",
+        joint_agent::shaping::DEFAULT_BANDWIDTH_HZ,
+        crate::inprocess::HANDLE_SENSOR_NOISE_NM
+    );
+    let _ = writeln!(
+        s,
+        "| setpoint law | max abs tau_l - tau_l^D (Nm) | rms (Nm) | max abs tau_s - tau_s^D (Nm) | peak tau_m (Nm) |\n|---|---|---|---|---|"
+    );
+    for w in &r.three_ways {
+        let m = &w.metrics;
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {:.1} |",
+            w.shaping,
+            f(m.max_abs_interaction_error_nm, 3),
+            f(m.rms_interaction_error_nm, 3),
+            f(m.max_abs_error_nm, 3),
+            m.peak_motor_torque_nm
+        );
+    }
+    let full = r
+        .three_ways
+        .iter()
+        .find(|w| w.shaping.starts_with("acceleration"))
+        .map(|w| w.metrics);
+    if let Some(m) = full
+        && (m.diverged || m.max_abs_interaction_error_nm > 10.0)
+    {
+        let _ = writeln!(
+            s,
+            "\nWith the full link inertia the acceleration law does not hold, and this is \
+             physics, not tuning: cancelling `Jl thl''` with an estimate that lags (any \
+             filter that makes an acceleration out of an encoder does) leaves \
+             `Jl (1 - H(s)) s^2`, which for a tracking filter of bandwidth w is about \
+             `(3 Jl / w) s^3` at low frequency: a negative damping growing with \
+             frequency, which beats the grip's damping above a few Hz. A fraction of \
+             `Jl` (a tenth here) keeps the loop stable and buys a little; the outer \
+             interaction loop on a force sensor buys far more. The paper gives no \
+             figure for either refinement."
+        );
+    }
+    let _ = writeln!(s);
     s
 }
 

@@ -717,3 +717,57 @@ pub fn beyond(config: &SystemConfig) -> anyhow::Result<Beyond> {
         search,
     })
 }
+
+/// The paper's three ways to set `tau_s^D` (section III), on Fig. 8: what each buys in
+/// the interaction torque the user feels, `tau_l - tau_l^D`.
+#[derive(Debug, Clone, Serialize)]
+pub struct ThreeWays {
+    pub shaping: String,
+    pub metrics: Metrics,
+}
+
+/// Gains of the interaction loop shown.
+pub const K_TAU_L: [f64; 2] = [1.0, 3.0];
+
+pub fn three_ways(config: &SystemConfig) -> anyhow::Result<Vec<ThreeWays>> {
+    use joint_agent::shaping::Shaping;
+    let ag1 = config.actuator("ag1")?;
+    // The paper's full `Jl`, and a tenth of it (partial inertia compensation).
+    let mut shapings = vec![
+        Shaping::Simple,
+        Shaping::Acceleration {
+            jl_kg_m2: ag1.jl_kg_m2,
+        },
+        Shaping::Acceleration {
+            jl_kg_m2: 0.1 * ag1.jl_kg_m2,
+        },
+    ];
+    shapings.extend(
+        K_TAU_L
+            .iter()
+            .map(|&k| Shaping::InteractionLoop { k_tau_l: k }),
+    );
+    let specs: Vec<RunSpec> = shapings
+        .iter()
+        .map(|&sh| {
+            let mut s = spec("fig8", Law::Jtf1, States::Estimated);
+            s.shaping = sh;
+            s
+        })
+        .collect();
+    let results = ok(run_many(&specs, config, &|_| false))?;
+    Ok(shapings
+        .iter()
+        .zip(results)
+        .map(|(sh, r)| ThreeWays {
+            shaping: match sh {
+                Shaping::InteractionLoop { k_tau_l } => format!("interaction-loop k = {k_tau_l}"),
+                Shaping::Acceleration { jl_kg_m2 } => {
+                    format!("acceleration Jl = {jl_kg_m2:.3} kg m^2")
+                }
+                other => other.name().to_owned(),
+            },
+            metrics: r.metrics,
+        })
+        .collect())
+}
