@@ -8,6 +8,7 @@
 //! <prefix>/<joint>/state           JointState     agent -> supervisor      (postcard)
 //! <prefix>/<joint>/status          agent status, human-readable JSON, ~10 Hz
 //! <prefix>/<joint>/info            agent queryable: parameters, gains, status (JSON)
+//! <prefix>/<joint>/tune            agent queryable: TuneRequest payload, JSON reply
 //! <prefix>/plant/truth/<joint>     JointTruth     plant ground truth       (postcard)
 //! <prefix>/plant/status            plant status (JSON)
 //! <prefix>/plant/info              plant queryable (JSON)
@@ -153,6 +154,13 @@ impl Keys {
         self.joint_key(joint, "info")
     }
 
+    /// `<prefix>/<joint>/tune` (queryable: [`crate::TuneRequest`] in, JSON out): live
+    /// tuning of that joint's regulator. The reply says whether the new design was
+    /// accepted (and is in force) or why it was refused, with the gains in force.
+    pub fn tune(&self, joint: JointId) -> String {
+        self.joint_key(joint, "tune")
+    }
+
     /// `<prefix>/plant/truth/<joint>`
     pub fn plant_truth(&self, joint: JointId) -> String {
         format!("{}/plant/truth/{joint}", self.prefix)
@@ -274,6 +282,7 @@ impl Keys {
             state: self.state(joint),
             status: self.status(joint),
             info: self.info(joint),
+            tune: self.tune(joint),
             truth: self.plant_truth(joint),
             alive: self.alive_agent(joint),
         }
@@ -289,6 +298,7 @@ pub enum JointLeaf {
     State,
     Status,
     Info,
+    Tune,
 }
 
 impl JointLeaf {
@@ -300,6 +310,7 @@ impl JointLeaf {
             JointLeaf::State => "state",
             JointLeaf::Status => "status",
             JointLeaf::Info => "info",
+            JointLeaf::Tune => "tune",
         }
     }
 }
@@ -314,6 +325,7 @@ pub struct JointKeys {
     pub state: String,
     pub status: String,
     pub info: String,
+    pub tune: String,
     pub truth: String,
     pub alive: String,
 }

@@ -9,7 +9,8 @@
 //! - [`joint`]: [`JointId`], `J1` .. `J32`.
 //! - Wire types, one module per direction: [`plant_to_agent`], [`agent_to_plant`],
 //!   [`supervisor_to_agent`], [`agent_to_supervisor`], [`supervisor_to_plant`] (the
-//!   lockstep tick), [`operator`] (operator requests to the supervisor) and
+//!   lockstep tick), [`operator`] (operator requests to the supervisor),
+//!   [`operator_to_agent`] (live tuning of one agent) and
 //!   [`plant_truth`] (ground truth for evaluation). [`faults`] holds the fault bitset the agents report.
 //! - [`wire`]: the one encode and the one decode of all of them (postcard in a versioned
 //!   envelope). Field order is part of the protocol; `tests/wire_format.rs` pins the bytes.
@@ -24,6 +25,7 @@ pub mod faults;
 pub mod joint;
 pub mod keys;
 pub mod operator;
+pub mod operator_to_agent;
 pub mod plant_to_agent;
 pub mod plant_truth;
 pub mod qos;
@@ -45,6 +47,7 @@ pub use keys::{DEFAULT_PREFIX, JointKeys, JointLeaf, KeyError, Keys};
 pub use operator::{
     Direction, ExerciseSpec, HandleReference, JointReference, OperatorAction, OperatorRequest,
 };
+pub use operator_to_agent::TuneRequest;
 pub use plant_to_agent::SensorSample;
 pub use plant_truth::JointTruth;
 pub use qos::{Pacing, PublisherQos, Traffic, publisher_qos};

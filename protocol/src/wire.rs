@@ -17,7 +17,8 @@
 //! [`decode`] rejects, each with its own [`WireError`]: an unknown version (naming the
 //! version received and expected), a message of another kind, empty or truncated input,
 //! trailing bytes, malformed bodies (bad joint id, unknown enum variant, overlong
-//! varint), NaN or infinite floats (naming the field), and fault bits that have no name.
+//! varint), NaN or infinite floats (naming the field), values that must be positive and
+//! are not (naming the field), and fault bits that have no name.
 //! [`encode`] refuses non-finite floats too, so a sender learns at the source: a sender
 //! that has no finite value to report sends a finite stand-in with a fault flag set.
 //!
@@ -38,6 +39,7 @@ use crate::agent_to_plant::MotorCommand;
 use crate::agent_to_supervisor::JointState;
 use crate::faults::Faults;
 use crate::operator::OperatorRequest;
+use crate::operator_to_agent::TuneRequest;
 use crate::plant_to_agent::SensorSample;
 use crate::plant_truth::JointTruth;
 use crate::supervisor_to_agent::{Setpoint, SupervisorCommand};
@@ -73,10 +75,12 @@ pub enum MessageKind {
     SupervisorTick = 7,
     /// [`OperatorRequest`]: operator tool to supervisor (query payload).
     OperatorRequest = 8,
+    /// [`TuneRequest`]: operator tool to one agent (query payload on `<joint>/tune`).
+    TuneRequest = 9,
 }
 
 impl MessageKind {
-    pub const ALL: [MessageKind; 8] = [
+    pub const ALL: [MessageKind; 9] = [
         MessageKind::SensorSample,
         MessageKind::MotorCommand,
         MessageKind::Setpoint,
@@ -85,6 +89,7 @@ impl MessageKind {
         MessageKind::JointTruth,
         MessageKind::SupervisorTick,
         MessageKind::OperatorRequest,
+        MessageKind::TuneRequest,
     ];
 
     /// The kind with this tag byte.
@@ -107,6 +112,7 @@ impl MessageKind {
             MessageKind::JointTruth => "JointTruth",
             MessageKind::SupervisorTick => "SupervisorTick",
             MessageKind::OperatorRequest => "OperatorRequest",
+            MessageKind::TuneRequest => "TuneRequest",
         }
     }
 }
@@ -134,6 +140,12 @@ pub enum WireError {
     TrailingBytes { kind: MessageKind, count: usize },
     #[error("{kind}.{field} = {value}: must be finite")]
     NonFinite {
+        kind: MessageKind,
+        field: &'static str,
+        value: f64,
+    },
+    #[error("{kind}.{field} = {value}: must be greater than zero")]
+    NotPositive {
         kind: MessageKind,
         field: &'static str,
         value: f64,
@@ -195,6 +207,7 @@ wire_message!(JointState, MessageKind::JointState);
 wire_message!(JointTruth, MessageKind::JointTruth);
 wire_message!(SupervisorTick, MessageKind::SupervisorTick);
 wire_message!(OperatorRequest, MessageKind::OperatorRequest);
+wire_message!(TuneRequest, MessageKind::TuneRequest);
 
 /// Checks that each named value is finite; used by the messages' `validate_fields`.
 pub(crate) fn check_finite(
@@ -366,6 +379,7 @@ pub enum AnyMessage {
     JointTruth(JointTruth),
     SupervisorTick(SupervisorTick),
     OperatorRequest(OperatorRequest),
+    TuneRequest(TuneRequest),
 }
 
 impl AnyMessage {
@@ -379,6 +393,7 @@ impl AnyMessage {
             AnyMessage::JointTruth(_) => MessageKind::JointTruth,
             AnyMessage::SupervisorTick(_) => MessageKind::SupervisorTick,
             AnyMessage::OperatorRequest(_) => MessageKind::OperatorRequest,
+            AnyMessage::TuneRequest(_) => MessageKind::TuneRequest,
         }
     }
 
@@ -393,6 +408,7 @@ impl AnyMessage {
             AnyMessage::JointTruth(m) => serde_json::to_string(m),
             AnyMessage::SupervisorTick(m) => serde_json::to_string(m),
             AnyMessage::OperatorRequest(m) => serde_json::to_string(m),
+            AnyMessage::TuneRequest(m) => serde_json::to_string(m),
         }
     }
 }
@@ -408,6 +424,7 @@ pub fn decode_any(bytes: &[u8]) -> Result<AnyMessage, WireError> {
         MessageKind::JointTruth => AnyMessage::JointTruth(decode(bytes)?),
         MessageKind::SupervisorTick => AnyMessage::SupervisorTick(decode(bytes)?),
         MessageKind::OperatorRequest => AnyMessage::OperatorRequest(decode(bytes)?),
+        MessageKind::TuneRequest => AnyMessage::TuneRequest(decode(bytes)?),
     })
 }
 
@@ -422,7 +439,10 @@ mod tests {
             assert_eq!(MessageKind::from_tag(kind.tag()), Some(kind));
         }
         assert_eq!(MessageKind::from_tag(0), None);
-        assert_eq!(MessageKind::from_tag(9), None);
+        assert_eq!(MessageKind::from_tag(10), None);
+        // Kinds are only ever appended: the existing tags keep their numbers.
+        assert_eq!(MessageKind::OperatorRequest.tag(), 8);
+        assert_eq!(MessageKind::TuneRequest.tag(), 9);
     }
 
     #[test]

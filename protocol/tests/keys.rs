@@ -24,6 +24,7 @@ fn all_concrete_keys(keys: &Keys) -> Vec<String> {
             jk.state,
             jk.status,
             jk.info,
+            jk.tune,
             jk.truth,
             jk.alive,
         ]);
@@ -52,6 +53,9 @@ fn default_layout() {
     assert_eq!(keys.state(j1), "rehabexos/J1/state");
     assert_eq!(keys.status(j1), "rehabexos/J1/status");
     assert_eq!(keys.info(j1), "rehabexos/J1/info");
+    assert_eq!(keys.tune(j1), "rehabexos/J1/tune");
+    assert_eq!(keys.joint(j1).tune, keys.tune(j1));
+    assert_eq!(keys.every_joint(JointLeaf::Tune), "rehabexos/*/tune");
     assert_eq!(keys.plant_truth(j1), "rehabexos/plant/truth/J1");
     assert_eq!(keys.plant_truth_all(), "rehabexos/plant/truth/*");
     assert_eq!(keys.plant_status(), "rehabexos/plant/status");

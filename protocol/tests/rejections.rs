@@ -21,6 +21,9 @@ fn decode_with_all(bytes: &[u8]) -> usize {
         decode::<SupervisorCommand>(bytes).is_ok(),
         decode::<JointState>(bytes).is_ok(),
         decode::<JointTruth>(bytes).is_ok(),
+        decode::<protocol::SupervisorTick>(bytes).is_ok(),
+        decode::<protocol::OperatorRequest>(bytes).is_ok(),
+        decode::<protocol::TuneRequest>(bytes).is_ok(),
     ];
     let _ = decode_any(bytes);
     let _ = peek_kind(bytes);
@@ -38,7 +41,7 @@ proptest! {
     /// Random bodies behind a valid envelope reach the body parser of each kind.
     #[test]
     fn random_bodies_never_panic(
-        tag in 1u8..=6,
+        tag in 1u8..=9,
         body in proptest::collection::vec(any::<u8>(), 0..200),
     ) {
         let mut bytes = vec![FORMAT_VERSION, tag];
@@ -86,6 +89,7 @@ fn all_fixtures() -> Vec<(MessageKind, Vec<u8>)> {
             MessageKind::OperatorRequest,
             encode(&operator_joint_assist()).unwrap(),
         ),
+        (MessageKind::TuneRequest, encode(&tune_request()).unwrap()),
     ]
 }
 
@@ -99,6 +103,7 @@ fn decode_as(kind: MessageKind, bytes: &[u8]) -> Result<(), WireError> {
         MessageKind::JointTruth => decode::<JointTruth>(bytes).map(drop),
         MessageKind::SupervisorTick => decode::<protocol::SupervisorTick>(bytes).map(drop),
         MessageKind::OperatorRequest => decode::<protocol::OperatorRequest>(bytes).map(drop),
+        MessageKind::TuneRequest => decode::<protocol::TuneRequest>(bytes).map(drop),
     }
 }
 
@@ -403,4 +408,57 @@ fn operator_request_with_non_finite_stiffness_is_rejected_by_name() {
     }
     let err = encode(&msg).unwrap_err().to_string();
     assert!(err.contains("stiffness_nm_per_rad"), "{err}");
+}
+
+/// A tune request carries weights and a bandwidth: NaN, infinite, zero and negative
+/// values are refused by the decoder (and the encoder), each naming its field.
+#[test]
+fn tune_request_with_bad_values_is_rejected_by_field() {
+    let base = protocol::TuneRequest {
+        q1: Some(2000.0),
+        q2: Some(0.5),
+        v_over_w: Some(0.125),
+        ..tune_request()
+    };
+    let good = encode(&base).unwrap();
+    for (field, marker) in [("q1", 2000.0), ("q2", 0.5), ("v_over_w", 0.125)] {
+        for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY, 0.0, -0.0, -1.0] {
+            let mut bytes = good.clone();
+            patch_f64(&mut bytes, marker, bad);
+            let err = decode::<protocol::TuneRequest>(&bytes).unwrap_err();
+            let expected = if bad.is_finite() {
+                matches!(err, WireError::NotPositive { kind: MessageKind::TuneRequest, field: f, .. } if f == field)
+            } else {
+                matches!(err, WireError::NonFinite { kind: MessageKind::TuneRequest, field: f, .. } if f == field)
+            };
+            assert!(expected, "{field} = {bad}: {err:?}");
+            assert!(err.to_string().contains(&format!("TuneRequest.{field}")), "{err}");
+            let mut msg = base;
+            match field {
+                "q1" => msg.q1 = Some(bad),
+                "q2" => msg.q2 = Some(bad),
+                _ => msg.v_over_w = Some(bad),
+            }
+            // (Compared as text: a NaN value is not equal to itself.)
+            assert_eq!(encode(&msg).unwrap_err().to_string(), err.to_string());
+        }
+    }
+    assert_eq!(
+        WireError::NotPositive {
+            kind: MessageKind::TuneRequest,
+            field: "q2",
+            value: -1.0
+        }
+        .to_string(),
+        "TuneRequest.q2 = -1: must be greater than zero"
+    );
+    // Absent values are no change, and valid.
+    let none = protocol::TuneRequest {
+        q1: None,
+        q2: None,
+        v_over_w: None,
+        ..tune_request()
+    };
+    assert!(!none.changes_anything());
+    assert_eq!(decode::<protocol::TuneRequest>(&encode(&none).unwrap()), Ok(none));
 }

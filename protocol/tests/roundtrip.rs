@@ -69,6 +69,13 @@ proptest! {
     }
 
     #[test]
+    fn round_trip_tune_request(msg in any_tune_request()) {
+        prop_assert_eq!(round_trip(&msg), msg);
+        let any = decode_any(&encode(&msg).unwrap()).unwrap();
+        prop_assert_eq!(any, AnyMessage::TuneRequest(msg));
+    }
+
+    #[test]
     fn round_trip_joint_state(msg in any_joint_state()) {
         prop_assert_eq!(round_trip(&msg), msg);
         let any = decode_any(&encode(&msg).unwrap()).unwrap();

@@ -214,6 +214,23 @@ fn operator_request_bytes() {
     check_pin(&operator_joint_assist(), &joint_resist);
 }
 
+#[test]
+fn tune_request_bytes() {
+    #[rustfmt::skip]
+    let expected = [
+        0x01, 0x09,                                     // version 1, TuneRequest
+        0x03,                                           // seq 3
+        0x80, 0x94, 0xeb, 0xdc, 0x03,                   // timestamp_ns 1e9
+        0x01,                                           // joint J1
+        0x01,                                           // q1: Some
+        0x00, 0x00, 0x00, 0x00, 0x00, 0x40, 0x9f, 0x40, // 2000.0
+        0x00,                                           // q2: None
+        0x01,                                           // v_over_w: Some
+        0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0xc0, 0x3f, // 0.125
+    ];
+    check_pin(&tune_request(), &expected);
+}
+
 /// Every message at its largest (maximal varints, every option present, every fault
 /// set) fits in MAX_ENCODED_LEN.
 #[test]
@@ -301,6 +318,16 @@ fn largest_messages_fit_the_fixed_buffer() {
                     frequency_hz: 1.0,
                 },
             }),
+        })
+        .unwrap()
+        .len(),
+        encode(&protocol::TuneRequest {
+            seq: big,
+            timestamp_ns: big,
+            joint: j32,
+            q1: Some(1.0),
+            q2: Some(1.0),
+            v_over_w: Some(1.0),
         })
         .unwrap()
         .len(),

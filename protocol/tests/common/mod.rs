@@ -6,7 +6,7 @@ use proptest::prelude::*;
 use protocol::{
     Command, Direction, ExerciseSpec, Faults, HandleReference, JointId, JointReference, JointState,
     JointTruth, LoopTiming, MotorCommand, OperatorAction, OperatorRequest, SensorSample, Setpoint,
-    SupervisorCommand, SupervisorTick,
+    SupervisorCommand, SupervisorTick, TuneRequest,
 };
 
 pub fn j(n: u8) -> JointId {
@@ -396,5 +396,46 @@ pub fn any_operator_request() -> impl Strategy<Value = OperatorRequest> {
             seq,
             timestamp_ns,
             action,
+        })
+}
+
+pub fn tune_request() -> TuneRequest {
+    TuneRequest {
+        seq: 3,
+        timestamp_ns: 1_000_000_000,
+        joint: j(1),
+        q1: Some(2000.0),
+        q2: None,
+        v_over_w: Some(0.125),
+    }
+}
+
+/// Positive finite values (what a tune request may carry).
+pub fn positive() -> impl Strategy<Value = f64> {
+    prop_oneof![
+        proptest::num::f64::POSITIVE | proptest::num::f64::NORMAL,
+        Just(f64::MAX),
+        Just(f64::MIN_POSITIVE),
+        Just(5e-324),
+    ]
+    .prop_filter("positive and finite", |v| v.is_finite() && *v > 0.0)
+}
+
+pub fn any_tune_request() -> impl Strategy<Value = TuneRequest> {
+    (
+        any::<u64>(),
+        any::<u64>(),
+        any_joint(),
+        proptest::option::of(positive()),
+        proptest::option::of(positive()),
+        proptest::option::of(positive()),
+    )
+        .prop_map(|(seq, timestamp_ns, joint, q1, q2, v_over_w)| TuneRequest {
+            seq,
+            timestamp_ns,
+            joint,
+            q1,
+            q2,
+            v_over_w,
         })
 }
