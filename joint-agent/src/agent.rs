@@ -43,11 +43,10 @@ use serde::Serialize;
 use serde_json::{Value, json};
 use thiserror::Error;
 
-use crate::analysis::{StateSource, closed_loop_radius};
-use crate::design::{DesignError, Law, design_continuous, design_discrete};
+use crate::design::{DesignError, Law};
 use crate::model::{FrictionModel, JointModel, Tuning};
 use crate::regulator::{Regulator, StepInput, TorqueLimits};
-use crate::report::DesignReport;
+use crate::retune::{self, Candidate, DesignInputs, TuneRules};
 use crate::setpoint::SetpointProfile;
 use crate::timing::TimingStats;
 use protocol::validate::{self, ValueError};
@@ -121,9 +120,23 @@ pub struct AgentParams {
     pub setpoint_timeout_periods: u32,
     pub ramp_s: f64,
     pub protective_torque_off_s: f64,
+    /// Live tuning: the smallest delay margin (periods, free and clamped link) a new
+    /// design must keep to be accepted.
+    pub tune_min_delay_margin_periods: usize,
+    /// Live tuning: time constant with which the old law's torque fades into the new
+    /// one's after a swap, s (0: switch the law at once, the rate limit only).
+    pub retune_transfer_s: f64,
 }
 
 impl AgentParams {
+    /// The acceptance rules of a retune.
+    pub fn tune_rules(&self) -> TuneRules {
+        TuneRules {
+            min_delay_margin_periods: self.tune_min_delay_margin_periods,
+            ..TuneRules::default()
+        }
+    }
+
     /// The defaults of `joint-agent run` for `joint`.
     pub fn new(joint: JointId) -> Self {
         Self {
@@ -139,6 +152,8 @@ impl AgentParams {
             setpoint_timeout_periods: 20,
             ramp_s: 0.5,
             protective_torque_off_s: 2.0,
+            tune_min_delay_margin_periods: 1,
+            retune_transfer_s: 0.05,
         }
     }
 }
@@ -271,6 +286,16 @@ pub struct AgentCore {
     params: AgentParams,
     sensor_range_nm: f64,
     regulator: Regulator,
+    /// What the regulator in force was designed from.
+    inputs: DesignInputs,
+    /// Its delay margins (None: it fails the retune rules, shown as null).
+    margins: Option<retune::Margins>,
+    retuned_count: u64,
+    /// The last sample's tick when the last retune was installed (the new regulator ran
+    /// from the next sample on).
+    retuned_after_tick: Option<u64>,
+    /// `tau_s^D'` of the last step (for the bumpless transfer of a retune).
+    tau_s_d_rate_nm_per_s: f64,
     info_static: Value,
     last_sample: Option<SensorSample>,
     last_sample_ns: u64,
@@ -305,6 +330,7 @@ impl AgentCore {
         validate::positive("--period", params.period_s)?;
         validate::positive("--ramp-s", params.ramp_s)?;
         validate::non_negative("--protective-torque-off-s", params.protective_torque_off_s)?;
+        validate::non_negative("--retune-transfer-s", params.retune_transfer_s)?;
         positive_periods("--sensor-timeout-periods", params.sensor_timeout_periods)?;
         positive_periods(
             "--setpoint-timeout-periods",
@@ -335,50 +361,21 @@ impl AgentCore {
         } else {
             None
         };
-        let spec = params.law.spec();
-        let continuous = design_continuous(&model, &tuning, &spec);
-        let discrete = design_discrete(&model, &tuning, &spec, params.period_s);
-        let (regulator, in_force) = match params.design {
-            DesignKind::Discrete => {
-                let d = discrete.as_ref().map_err(|e| rejected(e.clone()))?;
-                let g = d.paper_gains();
-                let in_force = json!({
-                    "paper": g,
-                    "K": d.k,
-                    "Kw": d.kw,
-                    "L": d.m,
-                });
-                (Regulator::from_discrete(d, limits, friction), in_force)
-            }
-            DesignKind::Continuous => {
-                let c = continuous.as_ref().map_err(|e| rejected(e.clone()))?;
-                let reg = Regulator::from_continuous_naive(c, params.period_s, limits, friction)
-                    .map_err(|e| rejected(e.into()))?;
-                let in_force = json!({
-                    "paper": c.paper_gains(),
-                    "K": c.k,
-                    "Kw": c.kw,
-                    "L": c.l,
-                });
-                (reg, in_force)
-            }
+        let inputs = DesignInputs {
+            model,
+            tuning,
+            law: params.law,
+            design: params.design,
+            period_s: params.period_s,
+            limits,
+            friction,
         };
-        // The continuous gains run naively can be unstable at a long period even though
-        // each design on its own passed: check the loop that will actually run.
-        let radius = closed_loop_radius(&regulator, &model, 0, StateSource::Estimated);
-        // Written so that a NaN radius is rejected too.
-        if radius.is_nan() || radius >= 1.0 {
-            return Err(rejected(DesignError::Unstable {
-                what: "sampled closed loop of the regulator in force",
-                measure: "spectral radius",
-                value: radius,
-            }));
-        }
-        let design_report = match (&continuous, &discrete) {
-            (Ok(c), Ok(d)) => serde_json::to_value(DesignReport::new(params.law.name(), c, d))
-                .unwrap_or(Value::Null),
-            _ => Value::Null,
-        };
+        let built = retune::build(&inputs).map_err(rejected)?;
+        let rules = params.tune_rules();
+        // Shown, not enforced at start-up (the configured design is the commissioned one);
+        // a retune must keep it.
+        let margins = retune::check_margins(&built.regulator, &model, &rules).ok();
+        let radius = built.closed_loop_radius;
         let setpoint_source = match params.setpoint {
             SetpointSource::Supervisor => json!("supervisor"),
             SetpointSource::Local(profile) => json!({ "local": profile }),
@@ -392,7 +389,7 @@ impl AgentCore {
             "period_s": params.period_s,
             "timing": params.timing.name(),
             "setpoint_source": setpoint_source,
-            "gains_in_force": in_force,
+            "gains_in_force": built.gains,
             "closed_loop_spectral_radius": radius,
             "limits": {
                 "motor_torque_max_nm": limits.tau_max_nm,
@@ -406,12 +403,17 @@ impl AgentCore {
                 "ramp_s": params.ramp_s,
                 "protective_torque_off_s": params.protective_torque_off_s,
             },
-            "design_report": design_report,
+            "design_report": built.design_report,
         });
         Ok(Self {
             params,
             sensor_range_nm: actuator.sensor_range_nm,
-            regulator,
+            regulator: built.regulator,
+            inputs,
+            margins,
+            retuned_count: 0,
+            retuned_after_tick: None,
+            tau_s_d_rate_nm_per_s: 0.0,
             info_static,
             last_sample: None,
             last_sample_ns: 0,
@@ -729,6 +731,7 @@ impl AgentCore {
                 };
                 self.tau_l_d_nm = tau_l_d;
                 self.tau_g_nm = tau_g;
+                self.tau_s_d_rate_nm_per_s = rate;
                 let out = self.regulator.step(&StepInput {
                     tau_s_measured_nm: sample.tau_s_nm,
                     motor_velocity_rad_per_s: sample.theta_m_dot_rad_per_s,
@@ -1043,10 +1046,69 @@ impl AgentCore {
         })
     }
 
-    /// Parameters, gains in force, limits and status (the `.info` queryable).
+    /// What the regulator in force was designed from (a retune starts from it).
+    pub fn design_inputs(&self) -> &DesignInputs {
+        &self.inputs
+    }
+
+    /// How many retunes were installed.
+    pub fn retuned_count(&self) -> u64 {
+        self.retuned_count
+    }
+
+    /// Installs a validated retune ([`retune::design_candidate`]) between two steps,
+    /// bumplessly: the estimate, the torque applied and the rate limit's starting point
+    /// carry over, and while the torque is on the old law's torque fades into the new
+    /// one's over `retune_transfer_s` (see [`Regulator::take_over`]), so the next command
+    /// continues from the last. Safety state (faults, stop, setpoint) is untouched.
+    /// Call it only between steps (the binary does, from the control thread).
+    pub fn install(&mut self, candidate: Candidate) {
+        let Candidate {
+            inputs,
+            built,
+            margins,
+        } = candidate;
+        let mut regulator = built.regulator;
+        let torque_on = matches!(self.mode(), Mode::Running | Mode::ProtectiveStop);
+        regulator.take_over(
+            &self.regulator,
+            self.tau_l_d_nm + self.tau_g_nm,
+            self.tau_s_d_rate_nm_per_s,
+            torque_on,
+            self.params.retune_transfer_s,
+        );
+        self.regulator = regulator;
+        self.inputs = inputs;
+        self.margins = Some(margins);
+        self.retuned_count += 1;
+        self.retuned_after_tick = Some(self.last_sample.map_or(0, |s| s.tick));
+        if let Value::Object(map) = &mut self.info_static {
+            map.insert("gains_in_force".to_owned(), built.gains);
+            map.insert(
+                "closed_loop_spectral_radius".to_owned(),
+                json!(built.closed_loop_radius),
+            );
+            map.insert("design_report".to_owned(), built.design_report);
+        }
+    }
+
+    /// The `tuning` of the info: weights, variances, V/W, margins, retunes.
+    pub fn tuning_json(&self) -> Value {
+        retune::tuning_json(
+            &self.inputs.tuning,
+            self.margins,
+            &self.params.tune_rules(),
+            self.retuned_count,
+            self.retuned_after_tick,
+        )
+    }
+
+    /// Parameters, gains in force, tuning, limits and status (the `.info` queryable).
     pub fn info_json(&self) -> Value {
         let mut info = self.info_static.clone();
         if let Value::Object(map) = &mut info {
+            map.insert("tuning".to_owned(), self.tuning_json());
+            map.insert("retune_transfer_s".to_owned(), json!(self.params.retune_transfer_s));
             map.insert("status".to_owned(), self.status_json());
         }
         info
@@ -1555,5 +1617,112 @@ mod tests {
         assert_eq!(summary["samples"], 10);
         let first = core.next_state_report();
         assert_eq!(core.next_state_report().seq, first.seq + 1);
+    }
+
+    /// A sampled free-link joint (the design's own model, exact zero-order hold) in
+    /// lockstep with an agent: returns the command of every step. `retune` is called
+    /// between steps `at - 1` and `at`.
+    fn lockstep(
+        core: &mut AgentCore,
+        steps: u64,
+        at: u64,
+        mut retune: impl FnMut(&mut AgentCore),
+    ) -> Vec<f64> {
+        let model = JointModel::from_actuator(
+            SystemConfig::embedded().unwrap().actuator("ag1").unwrap(),
+        )
+        .unwrap();
+        let (ad, bd) = crate::design::zoh(&model.a(), &model.b(), 1e-3);
+        let mut e = nalgebra::DVector::from_column_slice(&[0.0, 0.0]);
+        let mut out = Vec::new();
+        for tick in 0..steps {
+            if tick == at {
+                retune(core);
+            }
+            let cmd = core.on_sensor(&sample(tick, e[0]), tick * MS).unwrap();
+            out.push(cmd.tau_m_nm);
+            e = &ad * &e + &bd * cmd.tau_m_nm;
+        }
+        out
+    }
+
+    fn candidate(core: &AgentCore, q1: f64) -> Candidate {
+        let change = retune::TuneChange {
+            q1: Some(q1),
+            ..retune::TuneChange::default()
+        };
+        retune::design_candidate(core.design_inputs(), &change, &core.params().tune_rules())
+            .unwrap()
+    }
+
+    #[test]
+    fn a_retune_swaps_in_bumplessly_at_a_step_boundary() {
+        // The paper's setpoint, 20 sin(0.4 pi t) Nm; the swap at t = 1.25 s, where the
+        // setpoint moves fastest.
+        let steps = 3000;
+        let at = 1250;
+        let make = || {
+            core_with(|p| {
+                p.timing = TimingMode::Lockstep;
+                p.setpoint = SetpointSource::Local("paper".parse().unwrap());
+            })
+        };
+        let old = lockstep(&mut make(), steps, at, |_| {});
+        let mut info_before = Value::Null;
+        let mut info_after = Value::Null;
+        let new = lockstep(&mut make(), steps, at, |core| {
+            info_before = core.info_json();
+            let c = candidate(core, 2000.0);
+            core.install(c);
+            info_after = core.info_json();
+        });
+        let naive = lockstep(&mut make(), steps, at, |core| {
+            let c = candidate(core, 2000.0);
+            core.params.retune_transfer_s = 0.0;
+            core.install(c);
+        });
+        let i = at as usize;
+        // Identical up to the swap.
+        assert_eq!(old[..i], new[..i]);
+        let before = new[i - 1];
+        let old_step = (old[i] - before).abs();
+        let new_step = (new[i] - before).abs();
+        let naive_step = (naive[i] - before).abs();
+        let largest_old_step = old.windows(2).skip(100).map(|w| (w[1] - w[0]).abs()).fold(0.0, f64::max);
+        eprintln!(
+            "at the swap: last command {before:.4} Nm; next step of the old regulator {old_step:.4} Nm, \
+             of the retuned one {new_step:.4} Nm (without the transfer {naive_step:.4} Nm); \
+             largest step of the old regulator over the run {largest_old_step:.4} Nm"
+        );
+        // The first command after the swap moves no more than the old regulator's own
+        // next step would have (to within 1 mNm: the two observers' corrections differ).
+        assert!(new_step <= old_step + 1e-3, "{new_step} vs {old_step}");
+        // And the torque stays smooth while the old law fades out: no step over the
+        // transfer is larger than the old regulator's largest step over the run.
+        let transfer = &new[i - 1..i + 300];
+        let largest_new_step = transfer.windows(2).map(|w| (w[1] - w[0]).abs()).fold(0.0, f64::max);
+        assert!(largest_new_step <= largest_old_step, "{largest_new_step} vs {largest_old_step}");
+        // The info shows what is in force.
+        assert_eq!(info_before["tuning"]["q1"], 500.0);
+        assert_eq!(info_before["tuning"]["retuned_count"], 0);
+        assert_eq!(info_after["tuning"]["q1"], 2000.0);
+        assert_eq!(info_after["tuning"]["retuned_count"], 1);
+        assert_eq!(info_after["tuning"]["retuned_after_tick"], at - 1);
+        assert_ne!(info_before["gains_in_force"], info_after["gains_in_force"]);
+        assert!(info_after["tuning"]["delay_margin_periods"]["clamped_link_periods"].as_u64().unwrap() >= 1);
+    }
+
+    #[test]
+    fn a_retune_with_the_torque_off_adds_no_transfer_and_keeps_the_faults() {
+        let mut core = core_with(local("const:10"));
+        run(&mut core, 0, 5, 0.0);
+        core.on_command(&command(1, Command::EStop), 5 * MS).unwrap();
+        let c = candidate(&core, 2000.0);
+        core.install(c);
+        assert_eq!(core.regulator().transfer_nm(), 0.0);
+        assert_eq!(core.mode(), Mode::TorqueOff);
+        assert_eq!(run(&mut core, 5, 10, 0.0).tau_m_nm, 0.0);
+        assert_eq!(core.retuned_count(), 1);
+        assert_eq!(core.design_inputs().tuning.q1, 2000.0);
     }
 }

@@ -8,6 +8,8 @@
 
 use nalgebra::{DMatrix, Vector4};
 
+use protocol::validate::ValueError;
+
 use crate::design::zoh;
 use crate::model::JointModel;
 use crate::regulator::{Regulator, RegulatorState, StepInput};
@@ -47,6 +49,7 @@ pub fn closed_loop_matrix(
             tau_m_applied_nm: z[6],
             tau_m_observer_nm: z[6],
             tau_d_hat_nm: 0.0,
+            transfer_nm: 0.0,
         });
         let input = StepInput {
             tau_s_measured_nm: z[0],
@@ -112,6 +115,45 @@ pub fn delay_margin_periods(
         }
     }
     margin
+}
+
+/// The joint's two extreme environments for the closed-loop analysis: the free link the
+/// design assumes, and the link held by a stiff environment (a clamp, a prescribed
+/// motion as in Fig. 7, a firm grip), modelled by a link inertia a million times larger.
+/// The observer lumps the difference into its disturbance estimate, which closes a loop
+/// through the environment that the free-link analysis does not see.
+pub fn environments(nominal: &JointModel) -> Result<[(&'static str, JointModel); 2], ValueError> {
+    Ok([
+        ("free link", *nominal),
+        (
+            "clamped link",
+            JointModel::new(
+                nominal.jm_kg_m2(),
+                nominal.jl_kg_m2() * 1e6,
+                nominal.k_nm_per_rad(),
+                nominal.c_nms_per_rad(),
+            )?,
+        ),
+    ])
+}
+
+/// The delay margin over both [`environments`] (the smaller), or `None` if either loop is
+/// unstable without delay.
+pub fn robust_delay_margin(
+    reg: &Regulator,
+    nominal: &JointModel,
+    source: StateSource,
+    max_periods: usize,
+) -> Result<Option<usize>, ValueError> {
+    let mut worst: Option<usize> = Some(max_periods);
+    for (_, plant) in environments(nominal)? {
+        let m = delay_margin_periods(reg, &plant, source, max_periods);
+        worst = match (worst, m) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            _ => None,
+        };
+    }
+    Ok(worst)
 }
 
 #[cfg(test)]

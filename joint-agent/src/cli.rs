@@ -170,6 +170,14 @@ pub struct RunArgs {
     /// Protective stop: torque off if still in force after this long, s.
     #[arg(long, default_value_t = 2.0, allow_hyphen_values = true)]
     pub protective_torque_off_s: f64,
+    /// Live tuning: refuse a new design whose delay margin (periods, against the free and
+    /// the clamped link) is below this.
+    #[arg(long, default_value_t = 1)]
+    pub tune_min_delay_margin_periods: usize,
+    /// Live tuning: time constant, s, with which the old law's torque fades into the new
+    /// one's after a swap (0: switch at once, bounded by the rate limit only).
+    #[arg(long, default_value_t = 0.05, allow_hyphen_values = true)]
+    pub retune_transfer_s: f64,
     /// Publish the binary JointState every N samples (real time, counted from the start);
     /// in lockstep after every sample whose plant tick is a multiple of N, so every agent
     /// reports the ticks the supervisor waits for.
@@ -211,6 +219,8 @@ impl RunArgs {
             setpoint_timeout_periods: self.setpoint_timeout_periods,
             ramp_s: self.ramp_s,
             protective_torque_off_s: self.protective_torque_off_s,
+            tune_min_delay_margin_periods: self.tune_min_delay_margin_periods,
+            retune_transfer_s: self.retune_transfer_s,
         }
     }
 

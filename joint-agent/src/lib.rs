@@ -9,7 +9,10 @@
 //! - [`design`]: continuous (paper) and discrete (run-time) LQ + Kalman designs, the laws
 //!   JTF1..JTF3 and their variants, reported in the paper's k1..k4, L convention.
 //! - [`regulator`]: the allocation-free step run once per control period.
-//! - [`analysis`]: the sampled closed loop's spectral radius and delay margin.
+//! - [`analysis`]: the sampled closed loop's spectral radius and delay margin (free and
+//!   clamped link).
+//! - [`retune`]: live tuning, pure: a requested q1/q2/V-W change to a validated candidate
+//!   regulator or the reason it is refused.
 //! - [`setpoint`]: local setpoint profiles (commissioning, scenarios).
 //! - [`report`]: the design as the JSON that `joint-agent design` prints.
 //! - [`agent`]: the agent's core: the regulator inside its local safety rules (stale
@@ -31,6 +34,7 @@ pub mod io;
 pub mod model;
 pub mod regulator;
 pub mod report;
+pub mod retune;
 pub mod riccati;
 pub mod setpoint;
 pub mod timing;

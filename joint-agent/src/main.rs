@@ -6,28 +6,37 @@
 //! arrives (sensor samples, setpoints, supervisor commands, clock ticks) and publishes what
 //! it returns. Nothing in the loop waits on the network beyond the sensor receive timeout
 //! (one period at most); a failed put is counted, not fatal.
+//!
+//! Live tuning: a named designer thread answers the `<joint>/tune` queryable. It designs
+//! and validates the requested regulator ([`joint_agent::retune::design_candidate`]) and
+//! hands an accepted one to the control thread over a channel; the control thread picks
+//! it up between two steps without blocking (`try_recv`), installs it bumplessly and
+//! tells the designer, which then answers the query. `tune` is the operator's client.
 
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError, sync_channel};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, anyhow};
+use anyhow::{Context, anyhow, bail};
 use clap::{Parser, Subcommand};
 use joint_agent::cadence::StateCadence;
 use joint_agent::cli::{ParamArgs, RunArgs, resolve};
 use joint_agent::io::{IoError, JointIo, ZenohJointIo};
 use joint_agent::report::DesignReport;
+use joint_agent::retune::{Candidate, DesignInputs, TuneChange, TuneRules, design_candidate};
 use joint_agent::{AgentCore, design_continuous, design_discrete};
 use protocol::qos::{declare_publisher, json_encoding, wire_encoding};
 use protocol::{
-    Encoder, MotorCommand, Role, Setpoint, SupervisorCommand, SystemConfig, Traffic, WireMessage,
-    publisher_qos,
+    Encoder, JointId, MotorCommand, Role, Setpoint, SupervisorCommand, SystemConfig, Traffic,
+    TuneRequest, WireMessage, publisher_qos,
 };
-use serde_json::json;
+use serde_json::{Value, json};
 use zenoh::Wait;
 use zenoh::handlers::{FifoChannel, FifoChannelHandler};
 use zenoh::pubsub::{Publisher, Subscriber};
+use zenoh::query::{Query, Queryable};
 use zenoh::sample::Sample;
 
 #[derive(Debug, Parser)]
@@ -47,6 +56,29 @@ enum Command {
     Design(ParamArgs),
     /// Run the joint's control process over Zenoh.
     Run(Box<RunArgs>),
+    /// Retune a running agent's regulator (q1, q2, V/W) and print its answer.
+    Tune(TuneArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct TuneArgs {
+    /// The joint whose agent to retune.
+    #[arg(long)]
+    joint: protocol::JointId,
+    /// New LQ weight on (tau_s - tau_s^D)^2.
+    #[arg(long, allow_hyphen_values = true)]
+    q1: Option<f64>,
+    /// New LQ weight on tau_s'^2.
+    #[arg(long, allow_hyphen_values = true)]
+    q2: Option<f64>,
+    /// New V/W (the observer's bandwidth knob, 1/s; W stays the sensor's).
+    #[arg(long = "v-over-w", allow_hyphen_values = true)]
+    v_over_w: Option<f64>,
+    /// How long to wait for the agent's answer.
+    #[arg(long, value_name = "MS", default_value_t = 5000)]
+    timeout_ms: u64,
+    #[command(flatten)]
+    zenoh: protocol::ZenohArgs,
 }
 
 fn design(args: &ParamArgs) -> anyhow::Result<()> {
@@ -96,6 +128,10 @@ struct ControlLoop {
     status_interval: Duration,
     deadline: Option<Instant>,
     max_samples: Option<u64>,
+    /// Accepted retunes from the designer thread.
+    candidates: Receiver<Candidate>,
+    /// The info after each install, back to the designer (it answers the query).
+    installed: SyncSender<Value>,
 }
 
 fn decode<T: WireMessage>(sample: &Sample) -> Result<T, protocol::WireError> {
@@ -155,9 +191,25 @@ impl ControlLoop {
         if self.status_pub.put(status).wait().is_err() {
             self.counters.status_put_errors += 1;
         }
-        let info = self.core.info_json().to_string();
+        self.refresh_info();
+    }
+
+    fn refresh_info(&mut self) -> Value {
+        let info = self.core.info_json();
         if let Ok(mut slot) = self.info.lock() {
-            *slot = info;
+            *slot = info.to_string();
+        }
+        info
+    }
+
+    /// Between two steps: installs a finished retune, if one is waiting (never blocks).
+    fn pick_up_retune(&mut self) {
+        if let Ok(candidate) = self.candidates.try_recv() {
+            self.core.install(candidate);
+            // The info queryable shows the new gains at once.
+            let info = self.refresh_info();
+            // The designer waits for this to answer; if it gave up, nobody is told.
+            let _ = self.installed.try_send(info);
         }
     }
 
@@ -169,6 +221,7 @@ impl ControlLoop {
             {
                 return Ok(());
             }
+            self.pick_up_retune();
             self.drain_supervisor();
             match self.io.recv_sensor(receive_timeout) {
                 Ok(Some(sample)) => {
@@ -327,6 +380,33 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
         )?
     };
 
+    let tune_queryable = zenoh_ctx(
+        session
+            .declare_queryable(jk.tune.clone())
+            .with(FifoChannel::new(16))
+            .wait(),
+        "declaring the tune queryable",
+    )?;
+    let (candidate_tx, candidate_rx) = sync_channel::<Candidate>(1);
+    let (installed_tx, installed_rx) = sync_channel::<Value>(1);
+    let control_done = Arc::new(AtomicBool::new(false));
+    let designer = {
+        let mut designer = Designer {
+            joint,
+            reply_key: jk.tune.clone(),
+            in_force: *core.design_inputs(),
+            in_force_info: core.info_json(),
+            rules: params.tune_rules(),
+            candidates: candidate_tx,
+            installed: installed_rx,
+            done: Arc::clone(&control_done),
+        };
+        std::thread::Builder::new()
+            .name(format!("designer-{joint}"))
+            .spawn(move || designer.run(&tune_queryable))
+            .context("starting the designer thread")?
+    };
+
     // Announce ourselves only once every subscriber is in place: the plant starts its
     // lockstep ticks when it sees the token, and must not publish tick 0 into the void.
     let token = zenoh_ctx(
@@ -358,6 +438,8 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
         status_interval: Duration::from_secs_f64(1.0 / args.status_hz),
         deadline: args.duration.map(|s| start + Duration::from_secs_f64(s)),
         max_samples: args.max_samples,
+        candidates: candidate_rx,
+        installed: installed_tx,
     };
     // One period at most, so deadlines are checked every period even with no samples.
     let receive_timeout = Duration::from_secs_f64(params.period_s.clamp(1e-4, 1e-2));
@@ -380,9 +462,12 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
             (result, line)
         })
         .context("starting the control thread")?;
-    let (result, line) = handle
-        .join()
-        .map_err(|_| anyhow!("the control thread panicked"))?;
+    let joined = handle.join();
+    control_done.store(true, Ordering::Relaxed);
+    let (result, line) = joined.map_err(|_| anyhow!("the control thread panicked"))?;
+    if designer.join().is_err() {
+        eprintln!("joint-agent {joint}: the designer thread panicked");
+    }
     // The token goes first, so the supervisor sees this agent gone at once.
     let _ = token.undeclare().wait();
     let _ = queryable.undeclare().wait();
@@ -393,11 +478,202 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
     result
 }
 
+/// The designer thread: answers tune queries, designs off the control thread.
+struct Designer {
+    joint: JointId,
+    reply_key: String,
+    /// What the regulator in force was designed from (as the designer last installed it).
+    in_force: DesignInputs,
+    in_force_info: Value,
+    rules: TuneRules,
+    candidates: SyncSender<Candidate>,
+    installed: Receiver<Value>,
+    done: Arc<AtomicBool>,
+}
+
+/// How long the designer waits for the control thread to install a candidate: it picks
+/// one up every period, so this only runs out if the control loop has stopped.
+const INSTALL_TIMEOUT: Duration = Duration::from_secs(2);
+
+impl Designer {
+    fn run(&mut self, queryable: &Queryable<FifoChannelHandler<Query>>) {
+        while !self.done.load(Ordering::Relaxed) {
+            match queryable.recv_timeout(Duration::from_millis(100)) {
+                Ok(Some(query)) => {
+                    let answer = self.answer(&query);
+                    // A failed reply only affects the tool that asked.
+                    let _ = query
+                        .reply(self.reply_key.clone(), answer.to_string())
+                        .encoding(json_encoding())
+                        .wait();
+                }
+                Ok(None) => {}
+                Err(_) => return,
+            }
+        }
+    }
+
+    fn refused(&self, reason: String) -> Value {
+        eprintln!("joint-agent {}: retune refused: {reason}", self.joint);
+        json!({
+            "accepted": false,
+            "reason": reason,
+            "joint": self.joint,
+            "gains_in_force": self.in_force_info["gains_in_force"],
+            "tuning": self.in_force_info["tuning"],
+        })
+    }
+
+    fn answer(&mut self, query: &Query) -> Value {
+        let request = match query
+            .payload()
+            .map(|p| protocol::decode::<TuneRequest>(&p.to_bytes()))
+        {
+            None => return self.refused("the query carries no TuneRequest payload".into()),
+            Some(Err(e)) => return self.refused(format!("malformed request: {e}")),
+            Some(Ok(request)) => request,
+        };
+        if request.joint != self.joint {
+            return self.refused(format!(
+                "request for joint {}, this agent is {}",
+                request.joint, self.joint
+            ));
+        }
+        let started = Instant::now();
+        let candidate = match design_candidate(
+            &self.in_force,
+            &TuneChange::from_request(&request),
+            &self.rules,
+        ) {
+            Ok(c) => c,
+            Err(e) => return self.refused(e.to_string()),
+        };
+        let design_us = started.elapsed().as_secs_f64() * 1e6;
+        let inputs = candidate.inputs;
+        match self.candidates.try_send(candidate) {
+            Ok(()) => {}
+            Err(TrySendError::Full(_)) => {
+                return self.refused("another retune is being installed".into());
+            }
+            Err(TrySendError::Disconnected(_)) => {
+                return self.refused("the control loop has stopped".into());
+            }
+        }
+        match self.installed.recv_timeout(INSTALL_TIMEOUT) {
+            Ok(info) => {
+                self.in_force = inputs;
+                self.in_force_info = info;
+                let tuning = &self.in_force_info["tuning"];
+                eprintln!(
+                    "joint-agent {}: retuned (q1 {}, q2 {}, V/W {}) after tick {}, k1..k4 = {}, designed in {design_us:.0} us",
+                    self.joint,
+                    tuning["q1"],
+                    tuning["q2"],
+                    tuning["v_over_w_per_s"],
+                    tuning["retuned_after_tick"],
+                    self.in_force_info["gains_in_force"]["paper"],
+                );
+                json!({
+                    "accepted": true,
+                    "reason": null,
+                    "joint": self.joint,
+                    "gains_in_force": self.in_force_info["gains_in_force"],
+                    "tuning": self.in_force_info["tuning"],
+                    "closed_loop_spectral_radius": self.in_force_info["closed_loop_spectral_radius"],
+                    "design_us": design_us,
+                })
+            }
+            Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => {
+                self.refused("the control loop did not pick the design up (is it stopping?)".into())
+            }
+        }
+    }
+}
+
+/// `joint-agent tune`: sends one TuneRequest and prints the agent's answer.
+fn tune(args: &TuneArgs) -> anyhow::Result<()> {
+    let keys = args.zenoh.keys()?;
+    let request = TuneRequest {
+        seq: 1,
+        timestamp_ns: std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)),
+        joint: args.joint,
+        q1: args.q1,
+        q2: args.q2,
+        v_over_w: args.v_over_w,
+    };
+    if !request.changes_anything() {
+        bail!("nothing to change: give --q1, --q2 or --v-over-w");
+    }
+    // The same checks the agent makes, so a typo fails here, naming the flag.
+    let bytes = protocol::encode(&request).context("the request")?;
+    let key = keys.tune(args.joint);
+    let session = args
+        .zenoh
+        .open(Role::Member)
+        .context("opening the zenoh session")?;
+    let timeout = Duration::from_millis(args.timeout_ms);
+    // A fresh peer needs a moment to learn the agent's queryable through gossip.
+    let give_up = Instant::now() + timeout;
+    let answer = loop {
+        let replies = zenoh_ctx(
+            session
+                .get(&key)
+                .payload(bytes.clone())
+                .timeout(timeout.min(Duration::from_millis(3000)))
+                .wait(),
+            "sending the query",
+        )?;
+        let answer = match replies.recv() {
+            Ok(reply) => match reply.result() {
+                Ok(sample) => {
+                    let text = sample
+                        .payload()
+                        .try_to_string()
+                        .map_err(|e| anyhow!("the agent's answer is not text: {e}"))?;
+                    Some(
+                        serde_json::from_str::<Value>(&text)
+                            .context("the agent's answer is not JSON")?,
+                    )
+                }
+                Err(e) => bail!(
+                    "the agent answered with an error: {}",
+                    e.payload().try_to_string().unwrap_or_default()
+                ),
+            },
+            Err(_) => None,
+        };
+        if let Some(answer) = answer {
+            break answer;
+        }
+        if Instant::now() >= give_up {
+            let _ = session.close().wait();
+            bail!(
+                "no agent answered on {key} within {} ms: is `joint-agent run --joint {}` running, with the same --prefix and endpoints?",
+                args.timeout_ms,
+                args.joint
+            );
+        }
+    };
+    let _ = session.close().wait();
+    println!("{answer}");
+    if answer["accepted"] == json!(true) {
+        Ok(())
+    } else {
+        bail!(
+            "retune refused: {}",
+            answer["reason"].as_str().unwrap_or("no reason given")
+        )
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Design(args) => design(args),
         Command::Run(args) => run(args),
+        Command::Tune(args) => tune(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

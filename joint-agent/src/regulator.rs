@@ -75,6 +75,10 @@ pub struct RegulatorState {
     pub tau_m_observer_nm: f64,
     /// Friction estimate of the last step.
     pub tau_d_hat_nm: f64,
+    /// Bumpless-transfer offset added to the law's output after a retune (see
+    /// [`Regulator::take_over`]); decays to zero, is zero otherwise.
+    #[serde(default)]
+    pub transfer_nm: f64,
 }
 
 /// Gains of a law in the form the step evaluates.
@@ -95,6 +99,8 @@ pub struct Regulator {
     period_s: f64,
     limits: TorqueLimits,
     friction: Option<FrictionModel>,
+    /// Per-step factor of the bumpless-transfer offset (0: no transfer in progress).
+    transfer_decay: f64,
     state: RegulatorState,
 }
 
@@ -135,6 +141,7 @@ impl Regulator {
             period_s: design.period_s,
             limits,
             friction,
+            transfer_decay: 0.0,
             state: RegulatorState::default(),
         }
     }
@@ -165,6 +172,7 @@ impl Regulator {
             period_s,
             limits,
             friction,
+            transfer_decay: 0.0,
             state: RegulatorState::default(),
         })
     }
@@ -204,6 +212,48 @@ impl Regulator {
 
     pub fn state(&self) -> RegulatorState {
         self.state
+    }
+
+    /// Takes over from `old` between two steps, bumplessly (live tuning). The estimate,
+    /// the torque applied over the last period (so the rate limit ramps from it) and what
+    /// the observer was told carry over unchanged: the observer states mean the same in
+    /// every design of one law and model. The two laws differ on the same estimate,
+    /// though, and a step change of gains would step the torque; so, while the torque is
+    /// on, the difference `old law - new law` on the current estimate and setpoint is
+    /// added to the new law's output and fades out with time constant
+    /// `transfer_time_constant_s`. The first command is then the one the old regulator
+    /// would have given on the same estimate, the loop is the new one's, and the offset is
+    /// a decaying input the new loop absorbs. With the torque off, or a time constant of
+    /// zero, nothing is added.
+    pub fn take_over(
+        &mut self,
+        old: &Regulator,
+        tau_s_d_nm: f64,
+        tau_s_d_rate_nm_per_s: f64,
+        torque_on: bool,
+        transfer_time_constant_s: f64,
+    ) {
+        let mut state = old.state;
+        let x = state.x_hat;
+        let offset = old.law_nm(&x, tau_s_d_nm, tau_s_d_rate_nm_per_s) + state.transfer_nm
+            - self.law_nm(&x, tau_s_d_nm, tau_s_d_rate_nm_per_s);
+        let transfer = torque_on
+            && transfer_time_constant_s.is_finite()
+            && transfer_time_constant_s > 0.0
+            && offset.is_finite();
+        if transfer {
+            state.transfer_nm = offset;
+            self.transfer_decay = (-self.period_s / transfer_time_constant_s).exp();
+        } else {
+            state.transfer_nm = 0.0;
+            self.transfer_decay = 0.0;
+        }
+        self.state = state;
+    }
+
+    /// The bumpless-transfer offset still being added (zero when none is in progress).
+    pub fn transfer_nm(&self) -> f64 {
+        self.state.transfer_nm
     }
     pub fn restore(&mut self, state: RegulatorState) {
         self.state = state;
@@ -274,7 +324,8 @@ impl Regulator {
             Some(f) => f.torque_nm(input.motor_velocity_rad_per_s),
             None => 0.0,
         };
-        let out = self.limit(tau_law - tau_d_hat);
+        let out = self.limit(tau_law + self.state.transfer_nm - tau_d_hat);
+        self.state.transfer_nm *= self.transfer_decay;
         self.state.tau_m_applied_nm = out.tau_m_nm;
         self.state.tau_m_observer_nm = out.tau_m_nm + tau_d_hat;
         self.state.tau_d_hat_nm = tau_d_hat;
@@ -305,6 +356,8 @@ impl Regulator {
         self.state.tau_m_applied_nm = 0.0;
         self.state.tau_m_observer_nm = 0.0;
         self.state.tau_d_hat_nm = 0.0;
+        // The torque comes back through the rate limit from zero: no transfer to finish.
+        self.state.transfer_nm = 0.0;
     }
 
     /// Predict with the torque that acted over the last period, correct with `y`.

@@ -297,43 +297,26 @@ pub fn tuning(config: &SystemConfig) -> anyhow::Result<Tuning3> {
     })
 }
 
-/// The joint's two extreme environments for the closed-loop analysis: the free link the
-/// design assumes, and the link held by a stiff environment (a clamp, a prescribed
-/// motion as in Fig. 7, a firm grip), modelled by a link inertia a million times larger.
-/// The observer lumps the difference into its disturbance estimate, which closes a loop
-/// through the environment that the free-link analysis does not see.
+/// The free and clamped link of the closed-loop analysis (now in
+/// [`joint_agent::analysis::environments`], which the agent's live tuning uses too).
 pub fn environments(nominal: &JointModel) -> anyhow::Result<[(&'static str, JointModel); 2]> {
-    Ok([
-        ("free link", *nominal),
-        (
-            "clamped link",
-            JointModel::new(
-                nominal.jm_kg_m2(),
-                nominal.jl_kg_m2() * 1e6,
-                nominal.k_nm_per_rad(),
-                nominal.c_nms_per_rad(),
-            )?,
-        ),
-    ])
+    Ok(joint_agent::analysis::environments(nominal)?)
 }
 
 /// The delay margin over both environments (the smaller), or `None` if either loop is
-/// unstable without delay.
+/// unstable without delay ([`joint_agent::analysis::robust_delay_margin`]).
 pub fn robust_delay_margin(
     reg: &joint_agent::Regulator,
     nominal: &JointModel,
     source: StateSource,
     max_periods: usize,
 ) -> anyhow::Result<Option<usize>> {
-    let mut worst: Option<usize> = Some(max_periods);
-    for (_, plant) in environments(nominal)? {
-        let m = delay_margin_periods(reg, &plant, source, max_periods);
-        worst = match (worst, m) {
-            (Some(a), Some(b)) => Some(a.min(b)),
-            _ => None,
-        };
-    }
-    Ok(worst)
+    Ok(joint_agent::analysis::robust_delay_margin(
+        reg,
+        nominal,
+        source,
+        max_periods,
+    )?)
 }
 
 /// One design's delay margin and its tracking against injected delay.
