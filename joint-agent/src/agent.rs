@@ -123,8 +123,8 @@ pub struct AgentParams {
     /// Live tuning: the smallest delay margin (periods, free and clamped link) a new
     /// design must keep to be accepted.
     pub tune_min_delay_margin_periods: usize,
-    /// Live tuning: time constant with which the old law's torque fades into the new
-    /// one's after a swap, s (0: switch the law at once, the rate limit only).
+    /// Live tuning: how long the old law's torque takes to fade into the new one's after
+    /// a swap, s (smoothstep; 0: switch the law at once, the rate limit only).
     pub retune_transfer_s: f64,
 }
 
@@ -153,7 +153,7 @@ impl AgentParams {
             ramp_s: 0.5,
             protective_torque_off_s: 2.0,
             tune_min_delay_margin_periods: 1,
-            retune_transfer_s: 0.05,
+            retune_transfer_s: 0.5,
         }
     }
 }
@@ -294,8 +294,6 @@ pub struct AgentCore {
     /// The last sample's tick when the last retune was installed (the new regulator ran
     /// from the next sample on).
     retuned_after_tick: Option<u64>,
-    /// `tau_s^D'` of the last step (for the bumpless transfer of a retune).
-    tau_s_d_rate_nm_per_s: f64,
     info_static: Value,
     last_sample: Option<SensorSample>,
     last_sample_ns: u64,
@@ -373,8 +371,12 @@ impl AgentCore {
         let built = retune::build(&inputs).map_err(rejected)?;
         let rules = params.tune_rules();
         // Shown, not enforced at start-up (the configured design is the commissioned one);
-        // a retune must keep it.
-        let margins = retune::check_margins(&built.regulator, &model, &rules).ok();
+        // a retune must keep the configured minimum.
+        let shown = TuneRules {
+            min_delay_margin_periods: 0,
+            ..rules
+        };
+        let margins = retune::check_margins(&built.regulator, &model, &shown).ok();
         let radius = built.closed_loop_radius;
         let setpoint_source = match params.setpoint {
             SetpointSource::Supervisor => json!("supervisor"),
@@ -413,7 +415,6 @@ impl AgentCore {
             margins,
             retuned_count: 0,
             retuned_after_tick: None,
-            tau_s_d_rate_nm_per_s: 0.0,
             info_static,
             last_sample: None,
             last_sample_ns: 0,
@@ -731,7 +732,6 @@ impl AgentCore {
                 };
                 self.tau_l_d_nm = tau_l_d;
                 self.tau_g_nm = tau_g;
-                self.tau_s_d_rate_nm_per_s = rate;
                 let out = self.regulator.step(&StepInput {
                     tau_s_measured_nm: sample.tau_s_nm,
                     motor_velocity_rad_per_s: sample.theta_m_dot_rad_per_s,
@@ -1058,9 +1058,9 @@ impl AgentCore {
 
     /// Installs a validated retune ([`retune::design_candidate`]) between two steps,
     /// bumplessly: the estimate, the torque applied and the rate limit's starting point
-    /// carry over, and while the torque is on the old law's torque fades into the new
-    /// one's over `retune_transfer_s` (see [`Regulator::take_over`]), so the next command
-    /// continues from the last. Safety state (faults, stop, setpoint) is untouched.
+    /// carry over, the next command is the one the old law would have given, and the
+    /// difference fades out over `retune_transfer_s` (see [`Regulator::take_over`]).
+    /// Safety state (faults, stop, setpoint) is untouched.
     /// Call it only between steps (the binary does, from the control thread).
     pub fn install(&mut self, candidate: Candidate) {
         let Candidate {
@@ -1069,14 +1069,7 @@ impl AgentCore {
             margins,
         } = candidate;
         let mut regulator = built.regulator;
-        let torque_on = matches!(self.mode(), Mode::Running | Mode::ProtectiveStop);
-        regulator.take_over(
-            &self.regulator,
-            self.tau_l_d_nm + self.tau_g_nm,
-            self.tau_s_d_rate_nm_per_s,
-            torque_on,
-            self.params.retune_transfer_s,
-        );
+        regulator.take_over(&self.regulator, self.params.retune_transfer_s);
         self.regulator = regulator;
         self.inputs = inputs;
         self.margins = Some(margins);
@@ -1108,7 +1101,10 @@ impl AgentCore {
         let mut info = self.info_static.clone();
         if let Value::Object(map) = &mut info {
             map.insert("tuning".to_owned(), self.tuning_json());
-            map.insert("retune_transfer_s".to_owned(), json!(self.params.retune_transfer_s));
+            map.insert(
+                "retune_transfer_s".to_owned(),
+                json!(self.params.retune_transfer_s),
+            );
             map.insert("status".to_owned(), self.status_json());
         }
         info
@@ -1628,11 +1624,11 @@ mod tests {
         at: u64,
         mut retune: impl FnMut(&mut AgentCore),
     ) -> Vec<f64> {
-        let model = JointModel::from_actuator(
-            SystemConfig::embedded().unwrap().actuator("ag1").unwrap(),
-        )
-        .unwrap();
+        let model =
+            JointModel::from_actuator(SystemConfig::embedded().unwrap().actuator("ag1").unwrap())
+                .unwrap();
         let (ad, bd) = crate::design::zoh(&model.a(), &model.b(), 1e-3);
+        let bd = bd.column(0).into_owned();
         let mut e = nalgebra::DVector::from_column_slice(&[0.0, 0.0]);
         let mut out = Vec::new();
         for tick in 0..steps {
@@ -1657,10 +1653,10 @@ mod tests {
 
     #[test]
     fn a_retune_swaps_in_bumplessly_at_a_step_boundary() {
-        // The paper's setpoint, 20 sin(0.4 pi t) Nm; the swap at t = 1.25 s, where the
+        // The paper's setpoint, 20 sin(0.4 pi t) Nm; the swap at t = 2.5 s, where the
         // setpoint moves fastest.
-        let steps = 3000;
-        let at = 1250;
+        let steps = 4000;
+        let at = 2500;
         let make = || {
             core_with(|p| {
                 p.timing = TimingMode::Lockstep;
@@ -1688,20 +1684,40 @@ mod tests {
         let old_step = (old[i] - before).abs();
         let new_step = (new[i] - before).abs();
         let naive_step = (naive[i] - before).abs();
-        let largest_old_step = old.windows(2).skip(100).map(|w| (w[1] - w[0]).abs()).fold(0.0, f64::max);
+        let largest_old_step = old
+            .windows(2)
+            .skip(100)
+            .map(|w| (w[1] - w[0]).abs())
+            .fold(0.0, f64::max);
         eprintln!(
             "at the swap: last command {before:.4} Nm; next step of the old regulator {old_step:.4} Nm, \
              of the retuned one {new_step:.4} Nm (without the transfer {naive_step:.4} Nm); \
              largest step of the old regulator over the run {largest_old_step:.4} Nm"
         );
-        // The first command after the swap moves no more than the old regulator's own
-        // next step would have (to within 1 mNm: the two observers' corrections differ).
-        assert!(new_step <= old_step + 1e-3, "{new_step} vs {old_step}");
-        // And the torque stays smooth while the old law fades out: no step over the
-        // transfer is larger than the old regulator's largest step over the run.
-        let transfer = &new[i - 1..i + 300];
-        let largest_new_step = transfer.windows(2).map(|w| (w[1] - w[0]).abs()).fold(0.0, f64::max);
-        assert!(largest_new_step <= largest_old_step, "{largest_new_step} vs {largest_old_step}");
+        // The first command after the swap is the old law's on the same estimate (here
+        // the observer is the same, only q1 changed): it moves exactly as far as the old
+        // regulator's own next step.
+        assert!((new[i] - old[i]).abs() < 1e-9, "{} vs {}", new[i], old[i]);
+        // The fade adds at most 1.5 |offset| / steps per step (smoothstep's steepest
+        // slope) to the new loop's own steps; the offset is about the naive jump.
+        let fade_steps = (0.5f64 / 1e-3).round();
+        let fade_bound = 1.5 * naive_step / fade_steps;
+        let transfer = &new[i - 1..i + 600];
+        let largest_new_step = transfer
+            .windows(2)
+            .map(|w| (w[1] - w[0]).abs())
+            .fold(0.0, f64::max);
+        eprintln!(
+            "largest step over the fade {largest_new_step:.4} Nm (the fade's own slope at most {fade_bound:.4} Nm per step)"
+        );
+        assert!(
+            largest_new_step <= 2.0 * largest_old_step,
+            "{largest_new_step} vs {largest_old_step}"
+        );
+        assert!(
+            naive_step > 10.0 * largest_old_step,
+            "the test would not show a bump"
+        );
         // The info shows what is in force.
         assert_eq!(info_before["tuning"]["q1"], 500.0);
         assert_eq!(info_before["tuning"]["retuned_count"], 0);
@@ -1709,14 +1725,20 @@ mod tests {
         assert_eq!(info_after["tuning"]["retuned_count"], 1);
         assert_eq!(info_after["tuning"]["retuned_after_tick"], at - 1);
         assert_ne!(info_before["gains_in_force"], info_after["gains_in_force"]);
-        assert!(info_after["tuning"]["delay_margin_periods"]["clamped_link_periods"].as_u64().unwrap() >= 1);
+        assert!(
+            info_after["tuning"]["delay_margin_periods"]["clamped_link_periods"]
+                .as_u64()
+                .unwrap()
+                >= 1
+        );
     }
 
     #[test]
     fn a_retune_with_the_torque_off_adds_no_transfer_and_keeps_the_faults() {
         let mut core = core_with(local("const:10"));
         run(&mut core, 0, 5, 0.0);
-        core.on_command(&command(1, Command::EStop), 5 * MS).unwrap();
+        core.on_command(&command(1, Command::EStop), 5 * MS)
+            .unwrap();
         let c = candidate(&core, 2000.0);
         core.install(c);
         assert_eq!(core.regulator().transfer_nm(), 0.0);

@@ -49,7 +49,7 @@ pub fn closed_loop_matrix(
             tau_m_applied_nm: z[6],
             tau_m_observer_nm: z[6],
             tau_d_hat_nm: 0.0,
-            transfer_nm: 0.0,
+            ..RegulatorState::default()
         });
         let input = StepInput {
             tau_s_measured_nm: z[0],

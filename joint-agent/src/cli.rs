@@ -174,9 +174,9 @@ pub struct RunArgs {
     /// the clamped link) is below this.
     #[arg(long, default_value_t = 1)]
     pub tune_min_delay_margin_periods: usize,
-    /// Live tuning: time constant, s, with which the old law's torque fades into the new
-    /// one's after a swap (0: switch at once, bounded by the rate limit only).
-    #[arg(long, default_value_t = 0.05, allow_hyphen_values = true)]
+    /// Live tuning: how long, s, the old law's torque takes to fade into the new one's
+    /// after a swap (smoothstep; 0: switch at once, bounded by the rate limit only).
+    #[arg(long, default_value_t = 0.5, allow_hyphen_values = true)]
     pub retune_transfer_s: f64,
     /// Publish the binary JointState every N samples (real time, counted from the start);
     /// in lockstep after every sample whose plant tick is a multiple of N, so every agent

@@ -619,7 +619,7 @@ fn tune(args: &TuneArgs) -> anyhow::Result<()> {
     let answer = loop {
         let replies = zenoh_ctx(
             session
-                .get(&key)
+                .get(key.as_str())
                 .payload(bytes.clone())
                 .timeout(timeout.min(Duration::from_millis(3000)))
                 .wait(),

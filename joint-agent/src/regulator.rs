@@ -75,10 +75,37 @@ pub struct RegulatorState {
     pub tau_m_observer_nm: f64,
     /// Friction estimate of the last step.
     pub tau_d_hat_nm: f64,
-    /// Bumpless-transfer offset added to the law's output after a retune (see
-    /// [`Regulator::take_over`]); decays to zero, is zero otherwise.
+    /// A bumpless transfer after a retune, in progress or pending (see
+    /// [`Regulator::take_over`]).
     #[serde(default)]
-    pub transfer_nm: f64,
+    pub transfer: Transfer,
+}
+
+/// The fade from the old law's torque to the new one's after a retune: `offset_nm`
+/// (the old law minus the new on the first step after the swap) is added to the new
+/// law's output, scaled by `1 - smoothstep(step / steps)`, so the torque's rate has no
+/// kink at either end.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Transfer {
+    /// The old law, until the first step after the swap has evaluated it.
+    pub old_gains: Option<LawGains>,
+    /// The old regulator's own transfer offset still to be carried (two quick retunes).
+    pub carried_nm: f64,
+    pub offset_nm: f64,
+    /// Steps of the fade done, and in all (0: none in progress).
+    pub step: u32,
+    pub steps: u32,
+}
+
+impl Transfer {
+    /// The offset to add this step.
+    fn current_nm(&self) -> f64 {
+        if self.steps == 0 || self.step >= self.steps {
+            return 0.0;
+        }
+        let u = f64::from(self.step) / f64::from(self.steps);
+        self.offset_nm * (1.0 - u * u * (3.0 - 2.0 * u))
+    }
 }
 
 /// Gains of a law in the form the step evaluates.
@@ -99,9 +126,17 @@ pub struct Regulator {
     period_s: f64,
     limits: TorqueLimits,
     friction: Option<FrictionModel>,
-    /// Per-step factor of the bumpless-transfer offset (0: no transfer in progress).
-    transfer_decay: f64,
     state: RegulatorState,
+}
+
+#[inline]
+fn law(g: &LawGains, x: &[f64; 4], tau_s_d_nm: f64, tau_s_d_rate_nm_per_s: f64) -> f64 {
+    -(g.k[0] * x[0]
+        + g.k[1] * x[1]
+        + g.kw.disturbance * x[2]
+        + g.kw.disturbance_rate * x[3]
+        + g.kw.setpoint * tau_s_d_nm
+        + g.kw.setpoint_rate * tau_s_d_rate_nm_per_s)
 }
 
 fn pad_matrix(m: &nalgebra::DMatrix<f64>) -> Matrix4<f64> {
@@ -141,7 +176,6 @@ impl Regulator {
             period_s: design.period_s,
             limits,
             friction,
-            transfer_decay: 0.0,
             state: RegulatorState::default(),
         }
     }
@@ -172,7 +206,6 @@ impl Regulator {
             period_s,
             limits,
             friction,
-            transfer_decay: 0.0,
             state: RegulatorState::default(),
         })
     }
@@ -218,43 +251,38 @@ impl Regulator {
     /// the torque applied over the last period (so the rate limit ramps from it) and what
     /// the observer was told carry over unchanged: the observer states mean the same in
     /// every design of one law and model. The two laws differ on the same estimate,
-    /// though, and a step change of gains would step the torque; so, while the torque is
-    /// on, the difference `old law - new law` on the current estimate and setpoint is
-    /// added to the new law's output and fades out with time constant
-    /// `transfer_time_constant_s`. The first command is then the one the old regulator
-    /// would have given on the same estimate, the loop is the new one's, and the offset is
-    /// a decaying input the new loop absorbs. With the torque off, or a time constant of
-    /// zero, nothing is added.
-    pub fn take_over(
-        &mut self,
-        old: &Regulator,
-        tau_s_d_nm: f64,
-        tau_s_d_rate_nm_per_s: f64,
-        torque_on: bool,
-        transfer_time_constant_s: f64,
-    ) {
+    /// though, and a step change of gains would step the torque (17 Nm measured for q1
+    /// 500 to 2000 while tracking the paper's setpoint). So the first step after the swap
+    /// evaluates both laws on its estimate and setpoint and commands the old law's torque;
+    /// the difference then fades out along a smoothstep over `transfer_s` (zero: switch at
+    /// once, bounded by the rate limit only). The loop is the new one's from the first
+    /// step; the fading offset is an input it absorbs. A torque-off step cancels the fade
+    /// (the torque comes back through the rate limit from zero).
+    pub fn take_over(&mut self, old: &Regulator, transfer_s: f64) {
         let mut state = old.state;
-        let x = state.x_hat;
-        let offset = old.law_nm(&x, tau_s_d_nm, tau_s_d_rate_nm_per_s) + state.transfer_nm
-            - self.law_nm(&x, tau_s_d_nm, tau_s_d_rate_nm_per_s);
-        let transfer = torque_on
-            && transfer_time_constant_s.is_finite()
-            && transfer_time_constant_s > 0.0
-            && offset.is_finite();
-        if transfer {
-            state.transfer_nm = offset;
-            self.transfer_decay = (-self.period_s / transfer_time_constant_s).exp();
+        let steps = if transfer_s.is_finite() && transfer_s > 0.0 {
+            (transfer_s / self.period_s)
+                .round()
+                .clamp(1.0, f64::from(u32::MAX))
         } else {
-            state.transfer_nm = 0.0;
-            self.transfer_decay = 0.0;
-        }
+            0.0
+        };
+        state.transfer = Transfer {
+            old_gains: (steps > 0.0).then_some(old.gains),
+            carried_nm: old.state.transfer.current_nm(),
+            offset_nm: 0.0,
+            step: 0,
+            // Whole steps, at most u32::MAX (clamped above).
+            steps: steps as u32,
+        };
         self.state = state;
     }
 
-    /// The bumpless-transfer offset still being added (zero when none is in progress).
+    /// The bumpless-transfer offset the next step adds (zero when none is in progress).
     pub fn transfer_nm(&self) -> f64 {
-        self.state.transfer_nm
+        self.state.transfer.current_nm()
     }
+
     pub fn restore(&mut self, state: RegulatorState) {
         self.state = state;
     }
@@ -273,13 +301,7 @@ impl Regulator {
     /// The law on given states (the exact-state studies of Fig. 7 bypass the observer).
     #[inline]
     pub fn law_nm(&self, x: &[f64; 4], tau_s_d_nm: f64, tau_s_d_rate_nm_per_s: f64) -> f64 {
-        let g = &self.gains;
-        -(g.k[0] * x[0]
-            + g.k[1] * x[1]
-            + g.kw.disturbance * x[2]
-            + g.kw.disturbance_rate * x[3]
-            + g.kw.setpoint * tau_s_d_nm
-            + g.kw.setpoint_rate * tau_s_d_rate_nm_per_s)
+        law(&self.gains, x, tau_s_d_nm, tau_s_d_rate_nm_per_s)
     }
 
     #[inline]
@@ -324,8 +346,19 @@ impl Regulator {
             Some(f) => f.torque_nm(input.motor_velocity_rad_per_s),
             None => 0.0,
         };
-        let out = self.limit(tau_law + self.state.transfer_nm - tau_d_hat);
-        self.state.transfer_nm *= self.transfer_decay;
+        let transfer = &mut self.state.transfer;
+        if let Some(old) = transfer.old_gains.take() {
+            // The first step after a retune: start the fade from the old law's torque.
+            let old_law = law(&old, x, input.tau_s_d_nm, input.tau_s_d_rate_nm_per_s);
+            let offset = old_law + transfer.carried_nm - tau_law;
+            transfer.offset_nm = if offset.is_finite() { offset } else { 0.0 };
+            transfer.step = 0;
+        }
+        let offset = transfer.current_nm();
+        if transfer.step < transfer.steps {
+            transfer.step += 1;
+        }
+        let out = self.limit(tau_law + offset - tau_d_hat);
         self.state.tau_m_applied_nm = out.tau_m_nm;
         self.state.tau_m_observer_nm = out.tau_m_nm + tau_d_hat;
         self.state.tau_d_hat_nm = tau_d_hat;
@@ -357,7 +390,7 @@ impl Regulator {
         self.state.tau_m_observer_nm = 0.0;
         self.state.tau_d_hat_nm = 0.0;
         // The torque comes back through the rate limit from zero: no transfer to finish.
-        self.state.transfer_nm = 0.0;
+        self.state.transfer = Transfer::default();
     }
 
     /// Predict with the torque that acted over the last period, correct with `y`.

@@ -330,7 +330,12 @@ mod tests {
         let old = build(&current).unwrap();
         // A stiffer weight on the error: a larger |k1|.
         let k1 = |b: &Built| b.gains["paper"]["k1"].as_f64().unwrap();
-        assert!(k1(&c.built).abs() > k1(&old).abs(), "{} {}", k1(&c.built), k1(&old));
+        assert!(
+            k1(&c.built).abs() > k1(&old).abs(),
+            "{} {}",
+            k1(&c.built),
+            k1(&old)
+        );
         assert!(c.margins.free_link_periods >= 1 && c.margins.clamped_link_periods >= 1);
         // What is built is what the agent builds from the same inputs.
         assert_eq!(c.built.gains, build(&c.inputs).unwrap().gains);
@@ -361,29 +366,80 @@ mod tests {
             ..TuneChange::default()
         };
         let err = design_candidate(&current, &bad, &rules).unwrap_err();
-        assert!(matches!(&err, TuneRejection::Value(v) if v.field == "q2"), "{err}");
+        assert!(
+            matches!(&err, TuneRejection::Value(v) if v.field == "q2"),
+            "{err}"
+        );
         let bad = TuneChange {
             v_over_w: Some(f64::NAN),
             ..TuneChange::default()
         };
         let err = design_candidate(&current, &bad, &rules).unwrap_err();
-        assert!(matches!(&err, TuneRejection::Value(v) if v.field == "v_over_w"), "{err}");
-        // A very stiff q1 with a small q2 keeps a free-link margin but loses the
-        // clamped-link one: the rule that catches what the free-link analysis misses.
-        let stiff = TuneChange {
-            q1: Some(1e7),
-            ..TuneChange::default()
-        };
-        let err = design_candidate(&current, &stiff, &rules).unwrap_err();
-        eprintln!("q1 = 1e7: {err}");
         assert!(
-            matches!(
-                err,
-                TuneRejection::DelayMargin { .. } | TuneRejection::Unstable { .. }
-            ),
+            matches!(&err, TuneRejection::Value(v) if v.field == "v_over_w"),
             "{err}"
         );
-        assert!(err.to_string().contains("link"), "{err}");
+        // A very fast observer keeps one period against the free link but none against
+        // the clamped one: the rule that catches what the free-link analysis misses.
+        let fast = TuneChange {
+            v_over_w: Some(1e9),
+            ..TuneChange::default()
+        };
+        let err = design_candidate(&current, &fast, &rules).unwrap_err();
+        eprintln!("V/W = 1e9: {err}");
+        assert_eq!(
+            err,
+            TuneRejection::DelayMargin {
+                environment: "clamped link",
+                periods: 0,
+                required: 1
+            }
+        );
+        // A slow one (ten times below the paper's, where Fig. 8 loses stability) is
+        // stable on the free link and unstable on the clamped one even without delay; its
+        // design alone (discrete loop and observer) is fine, so only this check refuses it.
+        let slow = TuneChange {
+            v_over_w: Some(1e4),
+            ..TuneChange::default()
+        };
+        let err = design_candidate(&current, &slow, &rules).unwrap_err();
+        eprintln!("V/W = 1e4: {err}");
+        assert!(
+            matches!(err, TuneRejection::Unstable { environment: "clamped link", radius } if radius > 1.0),
+            "{err}"
+        );
+        let inputs = DesignInputs {
+            tuning: slow.apply(&current.tuning).unwrap(),
+            ..current
+        };
+        let built = build(&inputs).unwrap();
+        assert!(built.closed_loop_radius < 1.0);
+    }
+
+    /// The discrete LQ design keeps its margins however stiff q1 gets or however small
+    /// q2: the observer's bandwidth (V/W) is what costs delay margin.
+    #[test]
+    fn stiff_weights_alone_keep_the_margins() {
+        let current = inputs();
+        for (q1, q2) in [
+            (1e4, 0.1),
+            (1e6, 0.1),
+            (1e9, 0.1),
+            (500.0, 1e-12),
+            (1e9, 1e-12),
+        ] {
+            let change = TuneChange {
+                q1: Some(q1),
+                q2: Some(q2),
+                v_over_w: None,
+            };
+            let c = design_candidate(&current, &change, &TuneRules::default()).unwrap();
+            assert!(
+                c.margins.free_link_periods >= 3 && c.margins.clamped_link_periods >= 1,
+                "q1 {q1} q2 {q2}: {:?}",
+                c.margins
+            );
+        }
     }
 
     #[test]

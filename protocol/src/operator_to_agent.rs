@@ -49,8 +49,8 @@ impl TuneRequest {
             if !value.is_finite() {
                 return Err(WireError::NonFinite { kind, field, value });
             }
-            // Written so that anything not greater than zero is refused.
-            if !(value > 0.0) {
+            // NaN is refused above, so this refuses everything not greater than zero.
+            if value <= 0.0 {
                 return Err(WireError::NotPositive { kind, field, value });
             }
         }

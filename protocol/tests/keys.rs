@@ -110,7 +110,7 @@ fn wildcards_select_exactly_what_they_say() {
     assert_eq!(matching(&keys.every_joint(JointLeaf::Status)).len(), 5 + 2);
     // A wildcard over one joint's keys does not reach another joint's.
     let j1_keys = matching("rehabexos/J1/*");
-    assert_eq!(j1_keys.len(), 6);
+    assert_eq!(j1_keys.len(), 7);
     assert!(j1_keys.iter().all(|k| k.starts_with("rehabexos/J1/")));
 }
 

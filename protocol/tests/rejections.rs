@@ -432,7 +432,10 @@ fn tune_request_with_bad_values_is_rejected_by_field() {
                 matches!(err, WireError::NonFinite { kind: MessageKind::TuneRequest, field: f, .. } if f == field)
             };
             assert!(expected, "{field} = {bad}: {err:?}");
-            assert!(err.to_string().contains(&format!("TuneRequest.{field}")), "{err}");
+            assert!(
+                err.to_string().contains(&format!("TuneRequest.{field}")),
+                "{err}"
+            );
             let mut msg = base;
             match field {
                 "q1" => msg.q1 = Some(bad),
@@ -460,5 +463,8 @@ fn tune_request_with_bad_values_is_rejected_by_field() {
         ..tune_request()
     };
     assert!(!none.changes_anything());
-    assert_eq!(decode::<protocol::TuneRequest>(&encode(&none).unwrap()), Ok(none));
+    assert_eq!(
+        decode::<protocol::TuneRequest>(&encode(&none).unwrap()),
+        Ok(none)
+    );
 }
