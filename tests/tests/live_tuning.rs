@@ -125,17 +125,15 @@ fn retune_mid_run_is_bumpless_and_a_refused_one_changes_nothing() {
     assert_eq!(after["gains_in_force"], gains);
     assert_eq!(after["tuning"]["q1"], 2000.0);
 
-    // Refused: an observer so fast it keeps one period of delay margin against the free
-    // link but none against the clamped one; one so slow the clamped loop is unstable
-    // without delay; and a zero q2 (the client refuses it before sending, naming it).
+    // Refused: an observer so fast the loop keeps no period of delay margin (with q1
+    // 2000 already against the free link; with the paper's q1 against the clamped one);
+    // one so slow the clamped loop is unstable without delay; and a zero q2 (the client
+    // refuses it before sending, naming it).
     let (ok, answer, err) = tune(&hub, &prefix, &["--v-over-w", "1e9"]);
     assert!(!ok, "{answer}");
     assert_eq!(answer["accepted"], false, "{answer} {err}");
     let reason = answer["reason"].as_str().unwrap();
-    assert!(
-        reason.contains("delay margin against the clamped link"),
-        "{reason}"
-    );
+    assert!(reason.contains("delay margin against the"), "{reason}");
     assert!(err.contains(reason), "{err}");
     assert_eq!(answer["gains_in_force"], gains, "{answer}");
     eprintln!("refused: V/W 1e9: {reason}");
