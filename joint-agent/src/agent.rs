@@ -152,7 +152,7 @@ impl AgentParams {
             setpoint_timeout_periods: 20,
             ramp_s: 0.5,
             protective_torque_off_s: 2.0,
-            tune_min_delay_margin_periods: 1,
+            tune_min_delay_margin_periods: 2,
             retune_transfer_s: 0.5,
         }
     }

@@ -171,8 +171,9 @@ pub struct RunArgs {
     #[arg(long, default_value_t = 2.0, allow_hyphen_values = true)]
     pub protective_torque_off_s: f64,
     /// Live tuning: refuse a new design whose delay margin (periods, against the free and
-    /// the clamped link) is below this.
-    #[arg(long, default_value_t = 1)]
+    /// the clamped link) is below this. 2 by default: with a margin of exactly one a
+    /// stiffly held link and a 1 ms delay leave a barely damped ring (exo-lab reproduce).
+    #[arg(long, default_value_t = 2)]
     pub tune_min_delay_margin_periods: usize,
     /// Live tuning: how long, s, the old law's torque takes to fade into the new one's
     /// after a swap (smoothstep; 0: switch at once, bounded by the rate limit only).
