@@ -614,46 +614,26 @@ fn tune(args: &TuneArgs) -> anyhow::Result<()> {
         .open(Role::Member)
         .context("opening the zenoh session")?;
     let timeout = Duration::from_millis(args.timeout_ms);
-    // A fresh peer needs a moment to learn the agent's queryable through gossip.
-    let give_up = Instant::now() + timeout;
-    let answer = loop {
-        let replies = zenoh_ctx(
-            session
-                .get(key.as_str())
-                .payload(bytes.clone())
-                .timeout(timeout.min(Duration::from_millis(3000)))
-                .wait(),
-            "sending the query",
-        )?;
-        let answer = match replies.recv() {
-            Ok(reply) => match reply.result() {
-                Ok(sample) => {
-                    let text = sample
-                        .payload()
-                        .try_to_string()
-                        .map_err(|e| anyhow!("the agent's answer is not text: {e}"))?;
-                    Some(
-                        serde_json::from_str::<Value>(&text)
-                            .context("the agent's answer is not JSON")?,
-                    )
-                }
-                Err(e) => bail!(
-                    "the agent answered with an error: {}",
-                    e.payload().try_to_string().unwrap_or_default()
-                ),
-            },
-            Err(_) => None,
-        };
-        if let Some(answer) = answer {
-            break answer;
-        }
-        if Instant::now() >= give_up {
+    let answer = protocol::session::ask_json(
+        &session,
+        &key,
+        Some(&bytes),
+        timeout,
+        Duration::from_millis(3000),
+        "agent",
+    );
+    let answer = match answer {
+        Ok(answer) => answer,
+        Err(e @ protocol::session::AskError::NoAnswer { .. }) => {
             let _ = session.close().wait();
             bail!(
-                "no agent answered on {key} within {} ms: is `joint-agent run --joint {}` running, with the same --prefix and endpoints?",
-                args.timeout_ms,
+                "{e}: is `joint-agent run --joint {}` running, with the same --prefix and endpoints?",
                 args.joint
             );
+        }
+        Err(e) => {
+            let _ = session.close().wait();
+            return Err(e.into());
         }
     };
     let _ = session.close().wait();

@@ -337,3 +337,93 @@ pub fn free_loopback_port() -> std::io::Result<u16> {
         format!("no free TCP port on 127.0.0.1 in {first}..{last} after 256 tries"),
     ))
 }
+
+/// Why [`ask_json`] got no answer.
+#[derive(Debug, Error)]
+pub enum AskError {
+    #[error("sending the query on {key}: {message}")]
+    Query { key: String, message: String },
+    #[error("the {who}'s answer on {key} is not text: {message}")]
+    NotText {
+        who: String,
+        key: String,
+        message: String,
+    },
+    #[error("the {who}'s answer on {key} is not JSON: {source}")]
+    NotJson {
+        who: String,
+        key: String,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("the {who} answered on {key} with an error: {message}")]
+    Refused {
+        who: String,
+        key: String,
+        message: String,
+    },
+    #[error("no {who} answered on {key} within {timeout_ms} ms")]
+    NoAnswer {
+        who: String,
+        key: String,
+        timeout_ms: u128,
+    },
+}
+
+/// Queries `key` (with `payload`, if any) until the first JSON answer, retrying in
+/// slices of at most `slice` until `timeout`: a fresh peer needs a moment to learn the
+/// queryable through gossip. `who` names the answering process in errors. The operator
+/// tools (`supervisor status`, `joint-agent tune`, ...) use it.
+pub fn ask_json(
+    session: &zenoh::Session,
+    key: &str,
+    payload: Option<&[u8]>,
+    timeout: std::time::Duration,
+    slice: std::time::Duration,
+    who: &str,
+) -> Result<serde_json::Value, AskError> {
+    let give_up = std::time::Instant::now() + timeout;
+    loop {
+        let mut get = session.get(key).timeout(timeout.min(slice));
+        if let Some(bytes) = payload {
+            get = get.payload(bytes.to_vec());
+        }
+        let replies = get.wait().map_err(|e| AskError::Query {
+            key: key.to_owned(),
+            message: e.to_string(),
+        })?;
+        if let Ok(reply) = replies.recv() {
+            match reply.result() {
+                Ok(sample) => {
+                    let text = sample
+                        .payload()
+                        .try_to_string()
+                        .map_err(|e| AskError::NotText {
+                            who: who.to_owned(),
+                            key: key.to_owned(),
+                            message: e.to_string(),
+                        })?;
+                    return serde_json::from_str(&text).map_err(|source| AskError::NotJson {
+                        who: who.to_owned(),
+                        key: key.to_owned(),
+                        source,
+                    });
+                }
+                Err(e) => {
+                    return Err(AskError::Refused {
+                        who: who.to_owned(),
+                        key: key.to_owned(),
+                        message: e.payload().try_to_string().unwrap_or_default().into_owned(),
+                    });
+                }
+            }
+        }
+        if std::time::Instant::now() >= give_up {
+            return Err(AskError::NoAnswer {
+                who: who.to_owned(),
+                key: key.to_owned(),
+                timeout_ms: timeout.as_millis(),
+            });
+        }
+    }
+}

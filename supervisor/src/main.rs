@@ -657,45 +657,24 @@ fn ask(args: &ClientArgs, key: &str, payload: Option<Vec<u8>>) -> anyhow::Result
         .open(Role::Member)
         .context("opening the zenoh session")?;
     let timeout = Duration::from_millis(args.timeout_ms);
-    // A fresh peer needs a moment to learn the supervisor's queryable through gossip.
-    let give_up = Instant::now() + timeout;
-    let answer = loop {
-        let mut get = session
-            .get(key)
-            .timeout(timeout.min(Duration::from_millis(500)));
-        if let Some(bytes) = &payload {
-            get = get.payload(bytes.clone());
-        }
-        let replies = zenoh_ctx(get.wait(), "sending the query")?;
-        // The first reply is the supervisor's (one supervisor per prefix).
-        let answer = match replies.recv() {
-            Ok(reply) => match reply.result() {
-                Ok(sample) => {
-                    let text = sample
-                        .payload()
-                        .try_to_string()
-                        .map_err(|e| anyhow!("the supervisor's answer is not text: {e}"))?;
-                    Some(
-                        serde_json::from_str::<Value>(&text)
-                            .context("the supervisor's answer is not JSON")?,
-                    )
-                }
-                Err(e) => bail!(
-                    "the supervisor answered with an error: {}",
-                    e.payload().try_to_string().unwrap_or_default()
-                ),
-            },
-            Err(_) => None,
-        };
-        if let Some(answer) = answer {
-            break answer;
-        }
-        if Instant::now() >= give_up {
+    // The first reply is the supervisor's (one supervisor per prefix).
+    let answer = protocol::session::ask_json(
+        &session,
+        key,
+        payload.as_deref(),
+        timeout,
+        Duration::from_millis(500),
+        "supervisor",
+    );
+    let answer = match answer {
+        Ok(answer) => answer,
+        Err(e @ protocol::session::AskError::NoAnswer { .. }) => {
             let _ = session.close().wait();
-            bail!(
-                "no supervisor answered on {key} within {} ms: is `supervisor run` running, with the same --prefix and endpoints?",
-                args.timeout_ms
-            );
+            bail!("{e}: is `supervisor run` running, with the same --prefix and endpoints?");
+        }
+        Err(e) => {
+            let _ = session.close().wait();
+            return Err(e.into());
         }
     };
     let _ = session.close().wait();
