@@ -19,7 +19,10 @@
 //!   sensor samples and commands go straight from process to process.
 //!
 //! The port is 7448, not zenoh's usual 7447, so that a `zenohd` (with its REST plugin)
-//! can run beside the system on its own default port: `zenohd -e tcp/127.0.0.1:7448`.
+//! can run beside the system on its own default port. Run it in peer mode
+//! (`zenohd --cfg='mode:"peer"' -e tcp/127.0.0.1:7448 ...`, docs/monitoring.md): a
+//! router does not connect to the peers it learns of by gossip, so it would see only
+//! the plant, not the agents.
 //! A member started before the hub keeps retrying in the background (every 100 ms at
 //! first, at most every 1 s), so start order does not matter.
 //!
