@@ -622,21 +622,14 @@ fn tune(args: &TuneArgs) -> anyhow::Result<()> {
         Duration::from_millis(3000),
         "agent",
     );
-    let answer = match answer {
-        Ok(answer) => answer,
-        Err(e @ protocol::session::AskError::NoAnswer { .. }) => {
-            let _ = session.close().wait();
-            bail!(
-                "{e}: is `joint-agent run --joint {}` running, with the same --prefix and endpoints?",
-                args.joint
-            );
-        }
-        Err(e) => {
-            let _ = session.close().wait();
-            return Err(e.into());
-        }
-    };
     let _ = session.close().wait();
+    let answer = answer.map_err(|e| match e {
+        protocol::session::AskError::NoAnswer { .. } => anyhow!(
+            "{e}: is `joint-agent run --joint {}` running, with the same --prefix and endpoints?",
+            args.joint
+        ),
+        e => e.into(),
+    })?;
     println!("{answer}");
     if answer["accepted"] == json!(true) {
         Ok(())

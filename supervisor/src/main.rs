@@ -666,19 +666,13 @@ fn ask(args: &ClientArgs, key: &str, payload: Option<Vec<u8>>) -> anyhow::Result
         Duration::from_millis(500),
         "supervisor",
     );
-    let answer = match answer {
-        Ok(answer) => answer,
-        Err(e @ protocol::session::AskError::NoAnswer { .. }) => {
-            let _ = session.close().wait();
-            bail!("{e}: is `supervisor run` running, with the same --prefix and endpoints?");
-        }
-        Err(e) => {
-            let _ = session.close().wait();
-            return Err(e.into());
-        }
-    };
     let _ = session.close().wait();
-    Ok(answer)
+    answer.map_err(|e| match e {
+        protocol::session::AskError::NoAnswer { .. } => {
+            anyhow!("{e}: is `supervisor run` running, with the same --prefix and endpoints?")
+        }
+        e => e.into(),
+    })
 }
 
 fn operator(args: &ClientArgs, action: OperatorAction) -> anyhow::Result<()> {

@@ -461,6 +461,28 @@ pub struct Transparency {
 }
 
 impl Transparency {
+    /// The transparency bounds every supervised-arm test holds a joint to. The user's
+    /// torque in a transparent exoskeleton is the arm's inertia times the user's
+    /// accelerations plus the torque loop's error (about 0.5 Nm of sensor noise); the
+    /// arm's weight, which it would otherwise carry, is tau_g. Panics naming the joint.
+    pub fn assert_transparent(&self, joint: &str) {
+        assert!(
+            self.max_tracking_error_nm < 3.0,
+            "{joint}: tracking error {}",
+            self.max_tracking_error_nm
+        );
+        assert!(
+            self.max_tau_l_nm < 3.0,
+            "{joint}: max |tau_l| {}",
+            self.max_tau_l_nm
+        );
+        assert!(
+            self.rms_tau_l_nm < 1.0,
+            "{joint}: rms tau_l {}",
+            self.rms_tau_l_nm
+        );
+    }
+
     /// `None` if the joint has no row from `from_tick` on.
     pub fn of(rows: &[&PlantRow], from_tick: u64) -> Option<Transparency> {
         let rows: Vec<&&PlantRow> = rows.iter().filter(|r| r.tick >= from_tick).collect();

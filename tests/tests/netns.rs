@@ -384,21 +384,7 @@ fn supervised_arm_runs_across_network_namespaces() {
             .and_then(|rows| Transparency::of(rows, from_tick))
             .unwrap_or_else(|| panic!("{joint}: no rows after tick {from_tick}"));
         eprintln!("{joint}: {t}");
-        assert!(
-            t.max_tracking_error_nm < 3.0,
-            "{joint}: tracking error {}",
-            t.max_tracking_error_nm
-        );
-        assert!(
-            t.max_tau_l_nm < 3.0,
-            "{joint}: max |tau_l| {}",
-            t.max_tau_l_nm
-        );
-        assert!(
-            t.rms_tau_l_nm < 1.0,
-            "{joint}: rms tau_l {}",
-            t.rms_tau_l_nm
-        );
+        t.assert_transparent(joint);
     }
 
     // The same spec on loopback. Lockstep makes the run independent of the network,

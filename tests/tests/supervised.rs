@@ -60,24 +60,7 @@ fn transparent_arm_is_weightless_under_a_pushing_user() {
     for (joint, rows) in by_joint(&trace) {
         let t = Transparency::of(&rows, from_tick).unwrap();
         report.push(format!("{joint}: {t}"));
-        assert!(
-            t.max_tracking_error_nm < 3.0,
-            "{joint}: tracking error {}",
-            t.max_tracking_error_nm
-        );
-        // Bound: the user's torque in a transparent exoskeleton is the arm's inertia
-        // times the user's accelerations plus the torque loop's error (about 0.5 Nm of
-        // sensor noise); the arm's weight, which it would otherwise carry, is tau_g.
-        assert!(
-            t.max_tau_l_nm < 3.0,
-            "{joint}: max |tau_l| {}",
-            t.max_tau_l_nm
-        );
-        assert!(
-            t.rms_tau_l_nm < 1.0,
-            "{joint}: rms tau_l {}",
-            t.rms_tau_l_nm
-        );
+        t.assert_transparent(&joint);
     }
     eprintln!("{}", report.join("\n"));
     std::fs::remove_dir_all(spec.trace_csv.unwrap().parent().unwrap()).ok();
@@ -109,8 +92,7 @@ fn left_arm_is_as_transparent_as_the_right() {
     for (joint, rows) in by_joint(&trace) {
         let t = Transparency::of(&rows, 2000).unwrap();
         eprintln!("left {joint}: {t}");
-        assert!(t.max_tracking_error_nm < 3.0, "{joint}: {t}");
-        assert!(t.max_tau_l_nm < 3.0 && t.rms_tau_l_nm < 1.0, "{joint}: {t}");
+        t.assert_transparent(&joint);
     }
     // The plant really is the mirrored arm: the same joint angles put the handle on the
     // other side of the sagittal plane.

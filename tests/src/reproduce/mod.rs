@@ -397,7 +397,21 @@ pub fn plots(r: &Report, dir: &Path) -> anyhow::Result<()> {
         ),
         &delay_series(&|d| &d.fig8_max_error_by_delay_nm),
     )?;
-    // Robustness.
+    // Robustness: one curve per law, a diverged run left out.
+    let robustness = |pick: &dyn Fn(&Robustness) -> &Vec<SweepPoint>| -> Vec<Series> {
+        r.robustness
+            .iter()
+            .map(|x| {
+                sweep_series(x.law, pick(x), |p| {
+                    if p.diverged {
+                        f64::NAN
+                    } else {
+                        p.max_abs_error_nm
+                    }
+                })
+            })
+            .collect()
+    };
     png(
         "robustness_jl.png",
         &chart(
@@ -407,18 +421,7 @@ pub fn plots(r: &Report, dir: &Path) -> anyhow::Result<()> {
             log,
             log,
         ),
-        &r.robustness
-            .iter()
-            .map(|x| {
-                sweep_series(x.law, &x.jl_scale, |p| {
-                    if p.diverged {
-                        f64::NAN
-                    } else {
-                        p.max_abs_error_nm
-                    }
-                })
-            })
-            .collect::<Vec<_>>(),
+        &robustness(&|x| &x.jl_scale),
     )?;
     png(
         "robustness_k.png",
@@ -429,18 +432,7 @@ pub fn plots(r: &Report, dir: &Path) -> anyhow::Result<()> {
             lin,
             log,
         ),
-        &r.robustness
-            .iter()
-            .map(|x| {
-                sweep_series(x.law, &x.k_scale, |p| {
-                    if p.diverged {
-                        f64::NAN
-                    } else {
-                        p.max_abs_error_nm
-                    }
-                })
-            })
-            .collect::<Vec<_>>(),
+        &robustness(&|x| &x.k_scale),
     )?;
     Ok(())
 }
