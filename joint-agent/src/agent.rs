@@ -25,6 +25,7 @@
 //! | `StaleSetpoint` | no supervisor setpoint for `setpoint_timeout_periods` (after the first one) | protective stop | a fresh setpoint (or a local profile) |
 //! | `ProtectiveStop` | a `ProtectiveStop` command; also active during a stale-setpoint stop | protective stop | always |
 //! | `MotorTorqueLimited`, `TorqueRateLimited` | the regulator clamped the command this step | none (reported, counted) | not latched |
+//! | `StaleInteractionSensor` | the shaping is `interaction-loop` and no handle-sensor sample is fresh (within `sensor_timeout_periods`, by ticks in lockstep, by the wall clock in real time) | `tau_s^D = tau_l^D + tau_g` this step (reported, counted) | not latched |
 //!
 //! A protective stop holds the last gravity term, ramps the interaction term linearly to
 //! zero over `ramp_s`, and switches the torque off if it is still in force
@@ -34,10 +35,18 @@
 //!
 //! Every fault has a count of occurrences (rising edges of its condition). Replayed or
 //! out-of-order sequence numbers and messages for another joint are rejected and counted.
+//!
+//! # Setpoint shaping
+//! `tau_s^D` comes from the terms in force (`tau_l^D`, `tau_g`, from the supervisor, a
+//! local profile or the stop's ramp) by the joint's [`Shaping`]: the paper's simple law,
+//! the link-acceleration law (a [`LinkAccelerationEstimator`] on the link encoder runs on
+//! every sample) or the interaction-torque loop on the handle sensor's
+//! [`InteractionSample`]s, which the binary hands in before the sensor sample of the same
+//! tick.
 
 use protocol::{
-    ActuatorConfig, Command, Faults, JointId, JointState, MotorCommand, SensorSample, Setpoint,
-    SupervisorCommand,
+    ActuatorConfig, Command, Faults, InteractionSample, JointId, JointState, MotorCommand,
+    SensorSample, Setpoint, SupervisorCommand,
 };
 use serde::Serialize;
 use serde_json::{Value, json};
@@ -48,6 +57,7 @@ use crate::model::{FrictionModel, JointModel, Tuning};
 use crate::regulator::{Regulator, StepInput, TorqueLimits};
 use crate::retune::{self, Candidate, DesignInputs, TuneRules};
 use crate::setpoint::SetpointProfile;
+use crate::shaping::{self, LinkAccelerationEstimator, Shaping};
 use crate::timing::TimingStats;
 use protocol::validate::{self, ValueError};
 
@@ -126,6 +136,10 @@ pub struct AgentParams {
     /// Live tuning: how long the old law's torque takes to fade into the new one's after
     /// a swap, s (smoothstep; 0: switch the law at once, the rate limit only).
     pub retune_transfer_s: f64,
+    /// How `tau_s^D` is set from `tau_l^D` and `tau_g` (the paper's three ways).
+    pub shaping: Shaping,
+    /// Bandwidth of the link-acceleration estimate the `acceleration` shaping uses, Hz.
+    pub link_acceleration_bandwidth_hz: f64,
 }
 
 impl AgentParams {
@@ -154,6 +168,8 @@ impl AgentParams {
             protective_torque_off_s: 2.0,
             tune_min_delay_margin_periods: 2,
             retune_transfer_s: 0.5,
+            shaping: Shaping::Simple,
+            link_acceleration_bandwidth_hz: shaping::DEFAULT_BANDWIDTH_HZ,
         }
     }
 }
@@ -188,6 +204,8 @@ pub enum Rejection {
     LocalProfile,
     #[error("setpoint has a non-finite value")]
     NotFinite,
+    #[error("interaction sample ignored: this joint's shaping does not read a handle sensor")]
+    NoInteractionLoop,
 }
 
 /// What the joint is doing.
@@ -226,7 +244,8 @@ pub const STOP_FAULTS: Faults = Faults::STALE_SETPOINT.union(Faults::PROTECTIVE_
 const PER_SAMPLE: Faults = Faults::SENSOR_OUT_OF_RANGE
     .union(Faults::SENSOR_NOT_FINITE)
     .union(Faults::MOTOR_TORQUE_LIMITED)
-    .union(Faults::TORQUE_RATE_LIMITED);
+    .union(Faults::TORQUE_RATE_LIMITED)
+    .union(Faults::STALE_INTERACTION_SENSOR);
 /// Conditions that latch.
 const LATCHING: Faults = TORQUE_OFF_FAULTS.union(STOP_FAULTS);
 
@@ -255,6 +274,14 @@ pub struct Counters {
     pub torque_limited_steps: u64,
     /// Steps the regulator clamped the torque rate.
     pub rate_limited_steps: u64,
+    /// Handle-sensor samples taken.
+    pub interactions: u64,
+    pub interaction_wrong_joint: u64,
+    pub interaction_replayed: u64,
+    /// Handle-sensor samples for a joint whose shaping does not read them.
+    pub interaction_ignored: u64,
+    /// Steps the interaction loop fell back to the simple law for want of a fresh sample.
+    pub interaction_stale_steps: u64,
 }
 
 /// The supervisor setpoint in use.
@@ -267,6 +294,15 @@ struct HeldSetpoint {
     received_ns: u64,
     /// Tick of the last sample when it arrived (lockstep staleness).
     received_tick: u64,
+}
+
+/// The handle sensor's latest sample.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct HeldInteraction {
+    seq: u64,
+    tick: u64,
+    tau_l_nm: f64,
+    received_ns: u64,
 }
 
 /// A protective stop in progress.
@@ -311,6 +347,10 @@ pub struct AgentCore {
     tau_m_nm: f64,
     tau_l_d_nm: f64,
     tau_g_nm: f64,
+    /// The desired sensor torque of the last step (after shaping).
+    tau_s_d_nm: f64,
+    link_acceleration: LinkAccelerationEstimator,
+    interaction: Option<HeldInteraction>,
 }
 
 fn positive_periods(flag: &str, periods: u32) -> Result<u32, ValueError> {
@@ -337,6 +377,9 @@ impl AgentCore {
         if params.lockstep_timeout_ms == 0 {
             return Err(ValueError::new("--lockstep-timeout-ms", 0.0, "must be at least 1").into());
         }
+        params.shaping.validate()?;
+        let link_acceleration =
+            LinkAccelerationEstimator::new(params.link_acceleration_bandwidth_hz)?;
         let joint = params.joint;
         let rejected = |source: DesignError| AgentError::Design {
             joint,
@@ -406,6 +449,8 @@ impl AgentCore {
                 "protective_torque_off_s": params.protective_torque_off_s,
             },
             "design_report": built.design_report,
+            "shaping": params.shaping,
+            "link_acceleration_bandwidth_hz": params.link_acceleration_bandwidth_hz,
         });
         Ok(Self {
             params,
@@ -432,6 +477,9 @@ impl AgentCore {
             tau_m_nm: 0.0,
             tau_l_d_nm: 0.0,
             tau_g_nm: 0.0,
+            tau_s_d_nm: 0.0,
+            link_acceleration,
+            interaction: None,
         })
     }
 
@@ -689,6 +737,16 @@ impl AgentCore {
             // Start the estimate at the first measurement so nothing kicks.
             self.regulator.initialise(sample.tau_s_nm);
         }
+        // On every sample, whatever the mode, so the estimate is settled when it is used
+        // (a non-finite angle leaves it as it was).
+        let link_acceleration = self
+            .link_acceleration
+            .update(sample.theta_l_rad, self.params.period_s);
+        let tau_l_measured_nm = self.fresh_interaction_nm(sample.tick, now_ns);
+        if self.params.shaping.needs_interaction_sensor() && tau_l_measured_nm.is_none() {
+            conditions.insert(Faults::STALE_INTERACTION_SENSOR);
+            self.counters.interaction_stale_steps += 1;
+        }
         self.last_sample = Some(*sample);
         self.last_sample_ns = now_ns;
 
@@ -722,6 +780,7 @@ impl AgentCore {
                 if mode == Mode::Idle {
                     self.tau_l_d_nm = 0.0;
                     self.tau_g_nm = 0.0;
+                    self.tau_s_d_nm = 0.0;
                 }
             }
             Mode::Running | Mode::ProtectiveStop => {
@@ -732,10 +791,17 @@ impl AgentCore {
                 };
                 self.tau_l_d_nm = tau_l_d;
                 self.tau_g_nm = tau_g;
+                self.tau_s_d_nm = shaping::tau_s_d_nm(
+                    self.params.shaping,
+                    tau_l_d,
+                    tau_g,
+                    link_acceleration,
+                    tau_l_measured_nm.unwrap_or(f64::NAN),
+                );
                 let out = self.regulator.step(&StepInput {
                     tau_s_measured_nm: sample.tau_s_nm,
                     motor_velocity_rad_per_s: sample.theta_m_dot_rad_per_s,
-                    tau_s_d_nm: tau_l_d + tau_g,
+                    tau_s_d_nm: self.tau_s_d_nm,
                     tau_s_d_rate_nm_per_s: rate,
                 });
                 self.tau_m_nm = out.tau_m_nm;
@@ -754,6 +820,63 @@ impl AgentCore {
             self.active.insert(Faults::PROTECTIVE_STOP);
         }
         Ok(self.command(now_ns))
+    }
+
+    /// The handle sensor's reading if one is fresh for the sample of `tick`: within
+    /// `sensor_timeout_periods` ticks of it in lockstep, received within that many
+    /// periods of wall clock in real time (the sensor may be a device of its own).
+    fn fresh_interaction_nm(&self, tick: u64, now_ns: u64) -> Option<f64> {
+        let held = self.interaction?;
+        let fresh = match self.params.timing {
+            TimingMode::Lockstep => {
+                tick.saturating_sub(held.tick) <= u64::from(self.params.sensor_timeout_periods)
+            }
+            TimingMode::Realtime => {
+                now_ns.saturating_sub(held.received_ns)
+                    <= self.periods_ns(self.params.sensor_timeout_periods)
+            }
+        };
+        fresh.then_some(held.tau_l_nm)
+    }
+
+    /// A handle-sensor sample (the wire decoder has checked it is finite). Takes it only
+    /// if this joint's shaping reads it; hand it in before the sensor sample of its tick.
+    pub fn on_interaction(
+        &mut self,
+        sample: &InteractionSample,
+        now_ns: u64,
+    ) -> Result<(), Rejection> {
+        if sample.joint != self.params.joint {
+            self.counters.interaction_wrong_joint += 1;
+            return Err(Rejection::WrongJoint {
+                expected: self.params.joint,
+                got: sample.joint,
+            });
+        }
+        if let Some(last) = self.interaction
+            && sample.seq <= last.seq
+        {
+            self.counters.interaction_replayed += 1;
+            return Err(Rejection::Replayed {
+                seq: sample.seq,
+                last: last.seq,
+            });
+        }
+        if !sample.tau_l_nm.is_finite() {
+            return Err(Rejection::NotFinite);
+        }
+        if !self.params.shaping.needs_interaction_sensor() {
+            self.counters.interaction_ignored += 1;
+            return Err(Rejection::NoInteractionLoop);
+        }
+        self.counters.interactions += 1;
+        self.interaction = Some(HeldInteraction {
+            seq: sample.seq,
+            tick: sample.tick,
+            tau_l_nm: sample.tau_l_nm,
+            received_ns: now_ns,
+        });
+        Ok(())
     }
 
     /// `(tau_l^D, tau_g, tau_s^D')` while running.
@@ -1036,7 +1159,10 @@ impl AgentCore {
             "tau_lg_hat_nm": s.tau_lg_hat_nm,
             "tau_l_d_nm": s.tau_l_d_nm,
             "tau_g_nm": s.tau_g_nm,
-            "tau_s_d_nm": s.tau_l_d_nm + s.tau_g_nm,
+            "tau_s_d_nm": self.tau_s_d_nm,
+            "shaping": self.params.shaping.name(),
+            "link_acceleration_rad_per_s2": finite_or_zero(self.link_acceleration.acceleration_rad_per_s2()),
+            "tau_l_measured_nm": self.interaction.map(|i| i.tau_l_nm),
             "tau_m_nm": s.tau_m_nm,
             "faults_active": s.faults_active,
             "faults_latched": s.faults_latched,
@@ -1193,6 +1319,131 @@ mod tests {
             last = Some(core.on_sensor(&sample(tick, tau_s), tick * MS).unwrap());
         }
         last.unwrap()
+    }
+
+    fn interaction(tick: u64, tau_l_nm: f64) -> InteractionSample {
+        InteractionSample {
+            joint: j("J1"),
+            seq: tick + 1,
+            timestamp_ns: tick * MS,
+            tick,
+            tau_l_nm,
+        }
+    }
+
+    /// The interaction loop reads the handle sensor of the sample's tick; without a fresh
+    /// one it falls back to the simple law, says so (a counted, unlatched fault) and
+    /// recovers when samples come back. Foreign and replayed samples are refused.
+    #[test]
+    fn interaction_loop_uses_fresh_handle_samples_and_falls_back_without_them() {
+        let mut core = core_with(|p| {
+            p.shaping = Shaping::InteractionLoop { k_tau_l: 2.0 };
+            p.timing = TimingMode::Lockstep;
+        });
+        // tau_l^D = 4, tau_g = 1, the handle reads 3: tau_s^D = 5 + 2 (4 - 3) = 7.
+        for tick in 0..10 {
+            core.on_setpoint(&setpoint(tick + 1, 4.0, 1.0), tick * MS)
+                .unwrap();
+            core.on_interaction(&interaction(tick, 3.0), tick * MS)
+                .unwrap();
+            core.on_sensor(&sample(tick, 5.0), tick * MS).unwrap();
+        }
+        assert_eq!(core.status_json()["tau_s_d_nm"], 7.0);
+        assert!(core.faults_active().is_empty(), "{}", core.faults_active());
+        assert_eq!(core.counters().interactions, 10);
+        // The sensor goes quiet: within sensor_timeout_periods (20) ticks it still holds.
+        let timeout = u64::from(core.params().sensor_timeout_periods);
+        for tick in 10..10 + timeout {
+            core.on_setpoint(&setpoint(tick + 1, 4.0, 1.0), tick * MS)
+                .unwrap();
+            core.on_sensor(&sample(tick, 5.0), tick * MS).unwrap();
+        }
+        assert_eq!(core.status_json()["tau_s_d_nm"], 7.0);
+        let tick = 10 + timeout;
+        core.on_setpoint(&setpoint(tick + 1, 4.0, 1.0), tick * MS)
+            .unwrap();
+        core.on_sensor(&sample(tick, 5.0), tick * MS).unwrap();
+        assert_eq!(core.status_json()["tau_s_d_nm"], 5.0);
+        assert!(
+            core.faults_active()
+                .contains(Faults::STALE_INTERACTION_SENSOR)
+        );
+        assert_eq!(core.mode(), Mode::Running, "not a stop: only a fallback");
+        assert_eq!(core.fault_count(Faults::STALE_INTERACTION_SENSOR), 1);
+        // Refused: another joint's, a replayed one.
+        let mut foreign = interaction(tick, 9.0);
+        foreign.joint = j("J2");
+        assert!(matches!(
+            core.on_interaction(&foreign, tick * MS),
+            Err(Rejection::WrongJoint { .. })
+        ));
+        assert!(matches!(
+            core.on_interaction(&interaction(3, 9.0), tick * MS),
+            Err(Rejection::Replayed { .. })
+        ));
+        assert_eq!(core.counters().interaction_wrong_joint, 1);
+        assert_eq!(core.counters().interaction_replayed, 1);
+        // Back: the loop acts again and the condition is gone (never latched).
+        let tick = tick + 1;
+        core.on_setpoint(&setpoint(tick + 1, 4.0, 1.0), tick * MS)
+            .unwrap();
+        core.on_interaction(&interaction(tick, 5.0), tick * MS)
+            .unwrap();
+        core.on_sensor(&sample(tick, 5.0), tick * MS).unwrap();
+        assert_eq!(core.status_json()["tau_s_d_nm"], 3.0);
+        assert!(
+            !core
+                .faults_active()
+                .contains(Faults::STALE_INTERACTION_SENSOR)
+        );
+        assert!(core.faults_latched().is_empty());
+    }
+
+    /// A joint on the simple law takes no handle samples; the acceleration law subtracts
+    /// `Jl thl''` from an estimate that is zero for a link at rest.
+    #[test]
+    fn simple_and_acceleration_laws_in_the_core() {
+        let mut simple = core_with(|_| {});
+        assert_eq!(
+            simple.on_interaction(&interaction(0, 1.0), 0),
+            Err(Rejection::NoInteractionLoop)
+        );
+        assert_eq!(simple.counters().interaction_ignored, 1);
+        let mut acc = core_with(|p| p.shaping = Shaping::Acceleration { jl_kg_m2: 0.07 });
+        run_with_setpoints(&mut acc, 0, 50, (2.0, 1.0));
+        assert_eq!(acc.status_json()["tau_s_d_nm"], 3.0);
+        // A link swinging +-0.5 rad at 0.5 Hz: the desired torque is the simple one
+        // minus Jl times the estimator's output on the same encoder angles.
+        let mut acc = core_with(|p| p.shaping = Shaping::Acceleration { jl_kg_m2: 0.07 });
+        let mut estimator = LinkAccelerationEstimator::new(shaping::DEFAULT_BANDWIDTH_HZ).unwrap();
+        let mut estimate = 0.0;
+        for tick in 0..3000u64 {
+            let t = tick as f64 * 1e-3;
+            acc.on_setpoint(&setpoint(tick + 1, 2.0, 1.0), tick * MS)
+                .unwrap();
+            let mut s = sample(tick, 3.0);
+            s.theta_l_rad = 0.5 * (std::f64::consts::PI * t).sin();
+            estimate = estimator.update(s.theta_l_rad, 1e-3);
+            acc.on_sensor(&s, tick * MS).unwrap();
+        }
+        let tau_s_d = acc.status_json()["tau_s_d_nm"].as_f64().unwrap();
+        assert_eq!(tau_s_d, 3.0 - 0.07 * estimate);
+        // The true acceleration at 3 s is 0 (the sine crosses zero) and changing at
+        // 0.5 pi^3 = 15.5 rad/s^3; the filter lags by 3 / (2 pi 10 Hz) = 48 ms: 0.74.
+        assert!(estimate.abs() < 0.8, "{estimate}");
+        assert!(
+            AgentCore::new(
+                SystemConfig::embedded()
+                    .unwrap()
+                    .joint_actuator("J1")
+                    .unwrap(),
+                AgentParams {
+                    shaping: Shaping::Acceleration { jl_kg_m2: -1.0 },
+                    ..AgentParams::new(j("J1"))
+                }
+            )
+            .is_err()
+        );
     }
 
     /// Like [`run`] with a fresh supervisor setpoint before every sample.

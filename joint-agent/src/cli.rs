@@ -11,6 +11,7 @@ use crate::agent::{AgentParams, DesignKind, SetpointSource, TimingMode};
 use crate::design::Law;
 use crate::model::{JointModel, Tuning};
 use crate::setpoint::SetpointProfile;
+use crate::shaping::Shaping;
 
 /// The actuator and every parameter override (SI units, as in model.md).
 #[derive(Debug, Clone, Args)]
@@ -179,6 +180,16 @@ pub struct RunArgs {
     /// after a swap (smoothstep; 0: switch at once, bounded by the rate limit only).
     #[arg(long, default_value_t = 0.5, allow_hyphen_values = true)]
     pub retune_transfer_s: f64,
+    /// How tau_s^D is set (the paper's section III): simple (tau_l^D + tau_g),
+    /// acceleration:JL (minus JL kg m^2 times the estimated link acceleration) or
+    /// interaction-loop:K (plus K (tau_l^D - tau_l) on the handle sensor's tau_l, read
+    /// from <prefix>/<joint>/interaction). Default: the joint's `shaping` in the
+    /// configuration, else simple.
+    #[arg(long, value_name = "LAW", value_parser = parse_shaping)]
+    pub shaping: Option<Shaping>,
+    /// Bandwidth of the link-acceleration estimate the acceleration shaping uses, Hz.
+    #[arg(long, default_value_t = crate::shaping::DEFAULT_BANDWIDTH_HZ, allow_hyphen_values = true)]
+    pub link_acceleration_bandwidth_hz: f64,
     /// Publish the binary JointState every N samples (real time, counted from the start);
     /// in lockstep after every sample whose plant tick is a multiple of N, so every agent
     /// reports the ticks the supervisor waits for.
@@ -200,10 +211,44 @@ pub struct RunArgs {
     pub zenoh: protocol::ZenohArgs,
 }
 
+/// Parses `--shaping`: `simple`, `acceleration:JL_KG_M2`, `interaction-loop:K`.
+pub fn parse_shaping(s: &str) -> Result<Shaping, String> {
+    let (name, value) = match s.split_once(':') {
+        Some((name, value)) => (name, Some(value)),
+        None => (s, None),
+    };
+    let number = |what: &str| -> Result<f64, String> {
+        let text = value.ok_or_else(|| format!("{name} needs its {what}: {name}:VALUE"))?;
+        text.parse::<f64>()
+            .map_err(|e| format!("{name}: {what} {text:?}: {e}"))
+    };
+    let shaping = match name {
+        "simple" if value.is_none() => Shaping::Simple,
+        "simple" => return Err(String::from("simple takes no value")),
+        "acceleration" => Shaping::Acceleration {
+            jl_kg_m2: number("link inertia (kg m^2)")?,
+        },
+        "interaction-loop" => Shaping::InteractionLoop {
+            k_tau_l: number("gain k_tau_l")?,
+        },
+        other => {
+            return Err(format!(
+                "unknown shaping {other:?} (known: simple, acceleration:JL_KG_M2, interaction-loop:K)"
+            ));
+        }
+    };
+    shaping.validate().map_err(|e| e.to_string())?;
+    Ok(shaping)
+}
+
 impl RunArgs {
-    /// The agent's parameters from the flags; `configured_law` is the joint's law in the
-    /// configuration, used when `--law` is not given.
-    pub fn params(&self, configured_law: Option<Law>) -> AgentParams {
+    /// The agent's parameters from the flags; `configured_law` and `configured_shaping`
+    /// are the joint's in the configuration, used when `--law` / `--shaping` are not given.
+    pub fn params(
+        &self,
+        configured_law: Option<Law>,
+        configured_shaping: Option<Shaping>,
+    ) -> AgentParams {
         AgentParams {
             joint: self.joint,
             law: self.law.or(configured_law).unwrap_or(Law::Jtf1),
@@ -222,6 +267,11 @@ impl RunArgs {
             protective_torque_off_s: self.protective_torque_off_s,
             tune_min_delay_margin_periods: self.tune_min_delay_margin_periods,
             retune_transfer_s: self.retune_transfer_s,
+            shaping: self
+                .shaping
+                .or(configured_shaping)
+                .unwrap_or(Shaping::Simple),
+            link_acceleration_bandwidth_hz: self.link_acceleration_bandwidth_hz,
         }
     }
 
@@ -239,5 +289,35 @@ impl RunArgs {
             protocol::validate::positive("--duration", d)?;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shaping_flags_parse_and_bad_ones_say_why() {
+        assert_eq!(parse_shaping("simple"), Ok(Shaping::Simple));
+        assert_eq!(
+            parse_shaping("acceleration:0.07"),
+            Ok(Shaping::Acceleration { jl_kg_m2: 0.07 })
+        );
+        assert_eq!(
+            parse_shaping("interaction-loop:3"),
+            Ok(Shaping::InteractionLoop { k_tau_l: 3.0 })
+        );
+        for (bad, says) in [
+            ("interaction-loop", "needs its gain"),
+            ("acceleration:-1", "jl_kg_m2"),
+            ("acceleration:NaN", "jl_kg_m2"),
+            ("interaction-loop:x", "\"x\""),
+            ("simple:1", "no value"),
+            ("feedforward", "unknown shaping"),
+        ] {
+            let err = parse_shaping(bad).unwrap_err();
+            assert!(err.contains(says), "{bad}: {err}");
+        }
     }
 }

@@ -29,8 +29,8 @@ use joint_agent::retune::{Candidate, DesignInputs, TuneChange, TuneRules, design
 use joint_agent::{AgentCore, design_continuous, design_discrete};
 use protocol::qos::{declare_publisher, json_encoding, wire_encoding};
 use protocol::{
-    Encoder, JointId, MotorCommand, Role, Setpoint, SupervisorCommand, SystemConfig, Traffic,
-    TuneRequest, WireMessage, publisher_qos,
+    Encoder, InteractionSample, JointId, MotorCommand, Role, Setpoint, SupervisorCommand,
+    SystemConfig, Traffic, TuneRequest, WireMessage, publisher_qos,
 };
 use serde_json::{Value, json};
 use zenoh::Wait;
@@ -106,6 +106,7 @@ struct ShellCounters {
     state_put_errors: u64,
     status_put_errors: u64,
     sensor_decode_errors: u64,
+    interaction_decode_errors: u64,
     setpoint_decode_errors: u64,
     command_decode_errors: u64,
     sensor_skipped_newer_queued: u64,
@@ -117,6 +118,8 @@ struct ControlLoop {
     io: ZenohJointIo,
     setpoints: Subscriber<FifoChannelHandler<Sample>>,
     commands: Subscriber<FifoChannelHandler<Sample>>,
+    /// The handle sensor, when the joint's shaping reads one.
+    interactions: Option<Subscriber<FifoChannelHandler<Sample>>>,
     state_pub: Publisher<'static>,
     status_pub: Publisher<'static>,
     info: Arc<Mutex<String>>,
@@ -175,6 +178,25 @@ impl ControlLoop {
         }
     }
 
+    /// Hands every queued handle-sensor sample to the core, oldest first (the plant
+    /// publishes a tick's before its sensor sample, so after the sensor sample arrived
+    /// this tick's is here).
+    fn drain_interactions(&mut self) {
+        let Some(subscriber) = &self.interactions else {
+            return;
+        };
+        while let Ok(Some(sample)) = subscriber.try_recv() {
+            match decode::<InteractionSample>(&sample) {
+                Ok(interaction) => {
+                    let now = self.now_ns();
+                    // Rejections are counted by the core.
+                    let _ = self.core.on_interaction(&interaction, now);
+                }
+                Err(_) => self.counters.interaction_decode_errors += 1,
+            }
+        }
+    }
+
     fn publish_state(&mut self) {
         let state = self.core.next_state_report();
         let ok = match self.encoder.encode(&state) {
@@ -223,10 +245,12 @@ impl ControlLoop {
             }
             self.pick_up_retune();
             self.drain_supervisor();
+            self.drain_interactions();
             match self.io.recv_sensor(receive_timeout) {
                 Ok(Some(sample)) => {
                     // What arrived while waiting applies to this step.
                     self.drain_supervisor();
+                    self.drain_interactions();
                     let now = self.now_ns();
                     if let Ok(command) = self.core.on_sensor(&sample, now) {
                         // The command first (latency), then the state of this sample.
@@ -293,14 +317,15 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
         ),
         None => None,
     };
-    let params = args.params(configured_law);
+    let configured_shaping = config.joints.get(&joint_name).and_then(|j| j.shaping);
+    let params = args.params(configured_law, configured_shaping);
     let core = AgentCore::new(actuator, params)?;
     let info = core.info_json();
     let gains = &info["gains_in_force"];
     eprintln!(
         "joint-agent {joint}: actuator {actuator_name} ({}), designed for a {} kg m^2 link, law {}, {} design at {:.0} Hz{}, \
          K = {}, L = {}, k1..k4 = {:.3} {:.3} {:.3} {:.3}, closed-loop spectral radius {:.6}; \
-         setpoint {}, timing {}",
+         setpoint {}, shaping {}, timing {}",
         format!("{:?}", actuator.provenance).to_lowercase(),
         actuator.jl_kg_m2,
         params.law.name(),
@@ -321,6 +346,7 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
             .as_f64()
             .unwrap_or(f64::NAN),
         info["setpoint_source"],
+        info["shaping"],
         params.timing.name(),
     );
 
@@ -331,6 +357,19 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
         .zenoh
         .open(Role::Member)
         .context("opening the zenoh session")?;
+    // Declared before the sensor subscriber and the liveliness token, so a plant that
+    // starts on seeing the agent already sends it the handle sensor's first sample.
+    let interactions = if params.shaping.needs_interaction_sensor() {
+        Some(zenoh_ctx(
+            session
+                .declare_subscriber(jk.interaction.clone())
+                .with(FifoChannel::new(CONTROL_QUEUE_DEPTH))
+                .wait(),
+            "subscribing to the handle sensor",
+        )?)
+    } else {
+        None
+    };
     let io = zenoh_ctx(
         ZenohJointIo::new(&session, &keys, joint, pacing),
         "declaring the sensor subscriber and command publisher",
@@ -425,6 +464,7 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
     let mut control = ControlLoop {
         core,
         io,
+        interactions,
         setpoints,
         commands,
         state_pub,

@@ -14,65 +14,30 @@
 //! known; the loop removes what the sensor sees, to the extent of its gain.
 
 use protocol::validate::{self, ValueError};
-use serde::{Deserialize, Serialize};
 
-/// Which of the three a joint uses.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Shaping {
-    Simple,
-    /// With the link inertia the correction uses, kg m^2.
-    Acceleration {
-        jl_kg_m2: f64,
-    },
-    /// With the outer loop's gain (dimensionless).
-    InteractionLoop {
-        k_tau_l: f64,
-    },
-}
+/// Which of the three a joint uses (configured per joint: `[joints.J1] shaping`).
+pub use protocol::config::Shaping;
 
-impl Shaping {
-    pub fn name(&self) -> &'static str {
-        match self {
-            Shaping::Simple => "simple",
-            Shaping::Acceleration { .. } => "acceleration",
-            Shaping::InteractionLoop { .. } => "interaction-loop",
+/// `tau_s^D` from the setpoint terms and what the measurements say; a measurement the
+/// shaping needs that is not finite (or not there: pass NaN) falls back to `simple` for
+/// this step, so the setpoint never becomes NaN.
+pub fn tau_s_d_nm(
+    shaping: Shaping,
+    tau_l_d_nm: f64,
+    tau_g_nm: f64,
+    link_acceleration_rad_per_s2: f64,
+    tau_l_measured_nm: f64,
+) -> f64 {
+    let simple = tau_l_d_nm + tau_g_nm;
+    match shaping {
+        Shaping::Simple => simple,
+        Shaping::Acceleration { jl_kg_m2 } if link_acceleration_rad_per_s2.is_finite() => {
+            simple - jl_kg_m2 * link_acceleration_rad_per_s2
         }
-    }
-
-    pub fn validate(&self) -> Result<(), ValueError> {
-        match *self {
-            Shaping::Simple => Ok(()),
-            Shaping::Acceleration { jl_kg_m2 } => {
-                validate::positive("jl_kg_m2", jl_kg_m2).map(|_| ())
-            }
-            Shaping::InteractionLoop { k_tau_l } => {
-                validate::non_negative("k_tau_l", k_tau_l).map(|_| ())
-            }
+        Shaping::InteractionLoop { k_tau_l } if tau_l_measured_nm.is_finite() => {
+            simple + k_tau_l * (tau_l_d_nm - tau_l_measured_nm)
         }
-    }
-
-    /// `tau_s^D` from the setpoint terms and what the measurements say; a measurement a
-    /// shaping needs that is not finite falls back to `simple` for this step (the
-    /// setpoint never becomes NaN).
-    pub fn tau_s_d_nm(
-        &self,
-        tau_l_d_nm: f64,
-        tau_g_nm: f64,
-        link_acceleration_rad_per_s2: f64,
-        tau_l_measured_nm: f64,
-    ) -> f64 {
-        let simple = tau_l_d_nm + tau_g_nm;
-        match *self {
-            Shaping::Simple => simple,
-            Shaping::Acceleration { jl_kg_m2 } if link_acceleration_rad_per_s2.is_finite() => {
-                simple - jl_kg_m2 * link_acceleration_rad_per_s2
-            }
-            Shaping::InteractionLoop { k_tau_l } if tau_l_measured_nm.is_finite() => {
-                simple + k_tau_l * (tau_l_d_nm - tau_l_measured_nm)
-            }
-            _ => simple,
-        }
+        _ => simple,
     }
 }
 
@@ -144,17 +109,17 @@ mod tests {
 
     #[test]
     fn the_three_ways_differ_only_by_their_corrections() {
-        let s = Shaping::Simple.tau_s_d_nm(2.0, 5.0, 3.0, 1.0);
+        let s = tau_s_d_nm(Shaping::Simple, 2.0, 5.0, 3.0, 1.0);
         assert_eq!(s, 7.0);
-        let a = Shaping::Acceleration { jl_kg_m2: 0.7 }.tau_s_d_nm(2.0, 5.0, 3.0, 1.0);
+        let acc = Shaping::Acceleration { jl_kg_m2: 0.7 };
+        let a = tau_s_d_nm(acc, 2.0, 5.0, 3.0, 1.0);
         assert!((a - (7.0 - 2.1)).abs() < 1e-12);
-        let l = Shaping::InteractionLoop { k_tau_l: 0.5 }.tau_s_d_nm(2.0, 5.0, 3.0, 1.0);
+        let lp = Shaping::InteractionLoop { k_tau_l: 0.5 };
+        let l = tau_s_d_nm(lp, 2.0, 5.0, 3.0, 1.0);
         assert!((l - 7.5).abs() < 1e-12);
         // A missing measurement falls back to the simple law, never to NaN.
-        let a = Shaping::Acceleration { jl_kg_m2: 0.7 }.tau_s_d_nm(2.0, 5.0, f64::NAN, 1.0);
-        assert_eq!(a, 7.0);
-        let l = Shaping::InteractionLoop { k_tau_l: 0.5 }.tau_s_d_nm(2.0, 5.0, 3.0, f64::NAN);
-        assert_eq!(l, 7.0);
+        assert_eq!(tau_s_d_nm(acc, 2.0, 5.0, f64::NAN, 1.0), 7.0);
+        assert_eq!(tau_s_d_nm(lp, 2.0, 5.0, 3.0, f64::NAN), 7.0);
         assert!(Shaping::Acceleration { jl_kg_m2: -1.0 }.validate().is_err());
         assert!(
             Shaping::InteractionLoop { k_tau_l: f64::NAN }

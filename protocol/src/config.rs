@@ -117,6 +117,51 @@ pub struct JointConfig {
     /// (`jtf1` when absent). Checked by the agent, which knows the laws.
     #[serde(default)]
     pub law: Option<String>,
+    /// How this joint's agent sets `tau_s^D` unless `--shaping` says otherwise (`simple`
+    /// when absent), e.g. `shaping = { kind = "interaction-loop", k_tau_l = 1.0 }`.
+    #[serde(default)]
+    pub shaping: Option<Shaping>,
+}
+
+/// The paper's three ways to set a joint's desired sensor torque (section III); the law
+/// itself is `joint_agent::shaping::tau_s_d_nm`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum Shaping {
+    /// `tau_s^D = tau_l^D + tau_g`.
+    Simple,
+    /// `tau_s^D = tau_l^D + tau_g - Jl thl''`, with the link inertia the correction uses.
+    Acceleration { jl_kg_m2: f64 },
+    /// `tau_s^D = tau_l^D + tau_g + k_tau_l (tau_l^D - tau_l)` on a handle force sensor's
+    /// `tau_l`, with the outer loop's (dimensionless) gain.
+    InteractionLoop { k_tau_l: f64 },
+}
+
+impl Shaping {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Shaping::Simple => "simple",
+            Shaping::Acceleration { .. } => "acceleration",
+            Shaping::InteractionLoop { .. } => "interaction-loop",
+        }
+    }
+
+    /// Whether the law reads a handle force sensor.
+    pub fn needs_interaction_sensor(&self) -> bool {
+        matches!(self, Shaping::InteractionLoop { .. })
+    }
+
+    pub fn validate(&self) -> Result<(), ValueError> {
+        match *self {
+            Shaping::Simple => Ok(()),
+            Shaping::Acceleration { jl_kg_m2 } => {
+                validate::positive("jl_kg_m2", jl_kg_m2).map(|_| ())
+            }
+            Shaping::InteractionLoop { k_tau_l } => {
+                validate::non_negative("k_tau_l", k_tau_l).map(|_| ())
+            }
+        }
+    }
 }
 
 /// The supervisor's outer loop and the limits that are not per joint.
@@ -444,6 +489,13 @@ impl SystemConfig {
                     source,
                 })?;
             }
+            if let Some(shaping) = &config.shaping {
+                shaping.validate().map_err(|source| ConfigError::Value {
+                    origin: origin.to_owned(),
+                    context: format!("[joints.{joint}].shaping"),
+                    source,
+                })?;
+            }
             if let Some(envelope) = &config.envelope {
                 envelope.validate().map_err(|source| ConfigError::Value {
                     origin: origin.to_owned(),
@@ -571,6 +623,44 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("ag9") && err.contains("J3"), "{err}");
+    }
+
+    #[test]
+    fn a_joint_may_choose_its_setpoint_shaping() {
+        let with = |line: &str| {
+            let text = EMBEDDED_CONFIG_TOML.replace(
+                "[joints.J2]\nactuator = \"ag1\"",
+                &format!("[joints.J2]\nactuator = \"ag1\"\n{line}"),
+            );
+            assert_ne!(text, EMBEDDED_CONFIG_TOML, "fixture did not apply");
+            SystemConfig::from_toml_str(&text, "test")
+        };
+        let config = with("shaping = { kind = \"interaction-loop\", k_tau_l = 1.5 }").unwrap();
+        assert_eq!(
+            config.joints["J2"].shaping,
+            Some(Shaping::InteractionLoop { k_tau_l: 1.5 })
+        );
+        let config = with("shaping = { kind = \"acceleration\", jl_kg_m2 = 0.07 }").unwrap();
+        assert_eq!(
+            config.joints["J2"].shaping,
+            Some(Shaping::Acceleration { jl_kg_m2: 0.07 })
+        );
+        assert_eq!(SystemConfig::embedded().unwrap().joints["J2"].shaping, None);
+        let err = with("shaping = { kind = \"interaction-loop\", k_tau_l = -1.0 }")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("[joints.J2].shaping") && err.contains("k_tau_l"),
+            "{err}"
+        );
+        let err = with("shaping = { kind = \"telepathy\" }")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("telepathy"), "{err}");
+        let err = with("shaping = { kind = \"acceleration\", jl = 0.1 }")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("jl"), "{err}");
     }
 
     #[test]

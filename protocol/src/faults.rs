@@ -43,9 +43,12 @@ impl Faults {
     pub const DISTURBANCE_OUT_OF_BOUNDS: Faults = Faults(1 << 9);
     /// The control step overran its period.
     pub const LOOP_OVERRUN: Faults = Faults(1 << 10);
+    /// The joint's setpoint law reads a handle force sensor and no fresh sample of it
+    /// arrived: the law falls back to `tau_l^D + tau_g` until one does (not latched).
+    pub const STALE_INTERACTION_SENSOR: Faults = Faults(1 << 11);
 
     /// Every named fault with its name, in bit order.
-    pub const NAMED: [(Faults, &'static str); 11] = [
+    pub const NAMED: [(Faults, &'static str); 12] = [
         (Self::STALE_SENSOR, "StaleSensor"),
         (Self::SENSOR_OUT_OF_RANGE, "SensorOutOfRange"),
         (Self::SENSOR_NOT_FINITE, "SensorNotFinite"),
@@ -57,6 +60,7 @@ impl Faults {
         (Self::DESIGN_REJECTED, "DesignRejected"),
         (Self::DISTURBANCE_OUT_OF_BOUNDS, "DisturbanceOutOfBounds"),
         (Self::LOOP_OVERRUN, "LoopOverrun"),
+        (Self::STALE_INTERACTION_SENSOR, "StaleInteractionSensor"),
     ];
 
     /// Every named fault at once.

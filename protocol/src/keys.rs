@@ -3,6 +3,7 @@
 //!
 //! ```text
 //! <prefix>/<joint>/sensor          SensorSample   plant -> agent           (postcard)
+//! <prefix>/<joint>/interaction     InteractionSample handle sensor -> agent (postcard)
 //! <prefix>/<joint>/command         MotorCommand   agent -> plant           (postcard)
 //! <prefix>/<joint>/setpoint        Setpoint       supervisor -> agent      (postcard)
 //! <prefix>/<joint>/state           JointState     agent -> supervisor      (postcard)
@@ -129,6 +130,12 @@ impl Keys {
     /// `<prefix>/<joint>/sensor`
     pub fn sensor(&self, joint: JointId) -> String {
         self.joint_key(joint, "sensor")
+    }
+
+    /// `<prefix>/<joint>/interaction`: the handle force sensor's interaction torque,
+    /// where the joint has one.
+    pub fn interaction(&self, joint: JointId) -> String {
+        self.joint_key(joint, "interaction")
     }
 
     /// `<prefix>/<joint>/command`
@@ -279,6 +286,7 @@ impl Keys {
         JointKeys {
             joint,
             sensor: self.sensor(joint),
+            interaction: self.interaction(joint),
             command: self.command(joint),
             setpoint: self.setpoint(joint),
             state: self.state(joint),
@@ -295,6 +303,7 @@ impl Keys {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum JointLeaf {
     Sensor,
+    Interaction,
     Command,
     Setpoint,
     State,
@@ -307,6 +316,7 @@ impl JointLeaf {
     pub const fn as_str(self) -> &'static str {
         match self {
             JointLeaf::Sensor => "sensor",
+            JointLeaf::Interaction => "interaction",
             JointLeaf::Command => "command",
             JointLeaf::Setpoint => "setpoint",
             JointLeaf::State => "state",
@@ -322,6 +332,7 @@ impl JointLeaf {
 pub struct JointKeys {
     pub joint: JointId,
     pub sensor: String,
+    pub interaction: String,
     pub command: String,
     pub setpoint: String,
     pub state: String,

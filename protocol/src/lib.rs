@@ -39,7 +39,7 @@ pub use agent_to_plant::MotorCommand;
 pub use agent_to_supervisor::{JointState, LoopTiming};
 pub use config::{
     ActuatorConfig, ArmSide, ConfigError, EnvelopeConfig, ExoskeletonConfig, FrictionConfig,
-    JointConfig, Provenance, SupervisorConfig, SystemConfig, TuningConfig,
+    JointConfig, Provenance, Shaping, SupervisorConfig, SystemConfig, TuningConfig,
 };
 pub use faults::Faults;
 pub use joint::{JointId, JointIdError};
@@ -49,7 +49,7 @@ pub use operator::{
     OperatorRequest,
 };
 pub use operator_to_agent::TuneRequest;
-pub use plant_to_agent::SensorSample;
+pub use plant_to_agent::{InteractionSample, SensorSample};
 pub use plant_truth::JointTruth;
 pub use qos::{Pacing, PublisherQos, Traffic, publisher_qos};
 pub use session::{DEFAULT_HUB_ENDPOINT, Mode, Role, SessionError, ZenohArgs, free_loopback_port};

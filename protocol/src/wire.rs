@@ -40,7 +40,7 @@ use crate::agent_to_supervisor::JointState;
 use crate::faults::Faults;
 use crate::operator::OperatorRequest;
 use crate::operator_to_agent::TuneRequest;
-use crate::plant_to_agent::SensorSample;
+use crate::plant_to_agent::{InteractionSample, SensorSample};
 use crate::plant_truth::JointTruth;
 use crate::supervisor_to_agent::{Setpoint, SupervisorCommand};
 use crate::supervisor_to_plant::SupervisorTick;
@@ -77,10 +77,12 @@ pub enum MessageKind {
     OperatorRequest = 8,
     /// [`TuneRequest`]: operator tool to one agent (query payload on `<joint>/tune`).
     TuneRequest = 9,
+    /// [`InteractionSample`]: plant (a handle force sensor) to agent.
+    InteractionSample = 10,
 }
 
 impl MessageKind {
-    pub const ALL: [MessageKind; 9] = [
+    pub const ALL: [MessageKind; 10] = [
         MessageKind::SensorSample,
         MessageKind::MotorCommand,
         MessageKind::Setpoint,
@@ -90,6 +92,7 @@ impl MessageKind {
         MessageKind::SupervisorTick,
         MessageKind::OperatorRequest,
         MessageKind::TuneRequest,
+        MessageKind::InteractionSample,
     ];
 
     /// The kind with this tag byte.
@@ -113,6 +116,7 @@ impl MessageKind {
             MessageKind::SupervisorTick => "SupervisorTick",
             MessageKind::OperatorRequest => "OperatorRequest",
             MessageKind::TuneRequest => "TuneRequest",
+            MessageKind::InteractionSample => "InteractionSample",
         }
     }
 }
@@ -208,6 +212,7 @@ wire_message!(JointTruth, MessageKind::JointTruth);
 wire_message!(SupervisorTick, MessageKind::SupervisorTick);
 wire_message!(OperatorRequest, MessageKind::OperatorRequest);
 wire_message!(TuneRequest, MessageKind::TuneRequest);
+wire_message!(InteractionSample, MessageKind::InteractionSample);
 
 /// Checks that each named value is finite; used by the messages' `validate_fields`.
 pub(crate) fn check_finite(
@@ -380,6 +385,7 @@ pub enum AnyMessage {
     SupervisorTick(SupervisorTick),
     OperatorRequest(OperatorRequest),
     TuneRequest(TuneRequest),
+    InteractionSample(InteractionSample),
 }
 
 impl AnyMessage {
@@ -394,6 +400,7 @@ impl AnyMessage {
             AnyMessage::SupervisorTick(_) => MessageKind::SupervisorTick,
             AnyMessage::OperatorRequest(_) => MessageKind::OperatorRequest,
             AnyMessage::TuneRequest(_) => MessageKind::TuneRequest,
+            AnyMessage::InteractionSample(_) => MessageKind::InteractionSample,
         }
     }
 
@@ -409,6 +416,7 @@ impl AnyMessage {
             AnyMessage::SupervisorTick(m) => serde_json::to_string(m),
             AnyMessage::OperatorRequest(m) => serde_json::to_string(m),
             AnyMessage::TuneRequest(m) => serde_json::to_string(m),
+            AnyMessage::InteractionSample(m) => serde_json::to_string(m),
         }
     }
 }
@@ -425,6 +433,7 @@ pub fn decode_any(bytes: &[u8]) -> Result<AnyMessage, WireError> {
         MessageKind::SupervisorTick => AnyMessage::SupervisorTick(decode(bytes)?),
         MessageKind::OperatorRequest => AnyMessage::OperatorRequest(decode(bytes)?),
         MessageKind::TuneRequest => AnyMessage::TuneRequest(decode(bytes)?),
+        MessageKind::InteractionSample => AnyMessage::InteractionSample(decode(bytes)?),
     })
 }
 
@@ -439,10 +448,11 @@ mod tests {
             assert_eq!(MessageKind::from_tag(kind.tag()), Some(kind));
         }
         assert_eq!(MessageKind::from_tag(0), None);
-        assert_eq!(MessageKind::from_tag(10), None);
+        assert_eq!(MessageKind::from_tag(11), None);
         // Kinds are only ever appended: the existing tags keep their numbers.
         assert_eq!(MessageKind::OperatorRequest.tag(), 8);
         assert_eq!(MessageKind::TuneRequest.tag(), 9);
+        assert_eq!(MessageKind::InteractionSample.tag(), 10);
     }
 
     #[test]

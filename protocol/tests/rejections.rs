@@ -24,6 +24,7 @@ fn decode_with_all(bytes: &[u8]) -> usize {
         decode::<protocol::SupervisorTick>(bytes).is_ok(),
         decode::<protocol::OperatorRequest>(bytes).is_ok(),
         decode::<protocol::TuneRequest>(bytes).is_ok(),
+        decode::<protocol::InteractionSample>(bytes).is_ok(),
     ];
     let _ = decode_any(bytes);
     let _ = peek_kind(bytes);
@@ -41,7 +42,7 @@ proptest! {
     /// Random bodies behind a valid envelope reach the body parser of each kind.
     #[test]
     fn random_bodies_never_panic(
-        tag in 1u8..=9,
+        tag in 1u8..=10,
         body in proptest::collection::vec(any::<u8>(), 0..200),
     ) {
         let mut bytes = vec![FORMAT_VERSION, tag];
@@ -90,6 +91,10 @@ fn all_fixtures() -> Vec<(MessageKind, Vec<u8>)> {
             encode(&operator_joint_assist()).unwrap(),
         ),
         (MessageKind::TuneRequest, encode(&tune_request()).unwrap()),
+        (
+            MessageKind::InteractionSample,
+            encode(&interaction_sample()).unwrap(),
+        ),
     ]
 }
 
@@ -104,6 +109,7 @@ fn decode_as(kind: MessageKind, bytes: &[u8]) -> Result<(), WireError> {
         MessageKind::SupervisorTick => decode::<protocol::SupervisorTick>(bytes).map(drop),
         MessageKind::OperatorRequest => decode::<protocol::OperatorRequest>(bytes).map(drop),
         MessageKind::TuneRequest => decode::<protocol::TuneRequest>(bytes).map(drop),
+        MessageKind::InteractionSample => decode::<protocol::InteractionSample>(bytes).map(drop),
     }
 }
 
@@ -244,6 +250,7 @@ fn non_finite_floats_are_rejected_by_field() {
             ("theta_l_rad", |m, v| m.theta_l_rad = v),
         ],
     );
+    check_non_finite(interaction_sample(), &[("tau_l_nm", |m, v| m.tau_l_nm = v)]);
     check_non_finite(motor_command(), &[("tau_m_nm", |m, v| m.tau_m_nm = v)]);
     check_non_finite(
         setpoint(),
@@ -310,15 +317,15 @@ fn unknown_fault_bits_are_rejected() {
     let at = bytes.windows(2).position(|w| w == [0x10, 0x41]).unwrap();
     bytes[at + 1] = 0x7f; // bits 0..=6: all named
     assert!(decode::<JointState>(&bytes).is_ok());
-    // Bit 11 has no name: varint 0x80 0x10, one byte longer.
+    // Bit 12 has no name: varint 0x80 0x20, one byte longer.
     let mut unknown = bytes.clone();
-    unknown.splice(at..at + 1, [0x80, 0x10]);
+    unknown.splice(at..at + 1, [0x80, 0x20]);
     assert_eq!(
         decode::<JointState>(&unknown),
         Err(WireError::UnknownFaultBits {
             kind: MessageKind::JointState,
             field: "faults_active",
-            bits: 1 << 11
+            bits: 1 << 12
         })
     );
     // And the encoder refuses to send them.

@@ -34,6 +34,13 @@ proptest! {
     }
 
     #[test]
+    fn round_trip_interaction_sample(msg in any_interaction_sample()) {
+        prop_assert_eq!(round_trip(&msg), msg);
+        let any = decode_any(&encode(&msg).unwrap()).unwrap();
+        prop_assert_eq!(any, AnyMessage::InteractionSample(msg));
+    }
+
+    #[test]
     fn round_trip_motor_command(msg in any_motor_command()) {
         prop_assert_eq!(round_trip(&msg), msg);
         let any = decode_any(&encode(&msg).unwrap()).unwrap();

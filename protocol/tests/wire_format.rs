@@ -53,6 +53,20 @@ fn sensor_sample_bytes() {
 }
 
 #[test]
+fn interaction_sample_bytes() {
+    #[rustfmt::skip]
+    let expected = [
+        0x01, 0x0a,                                     // version 1, InteractionSample
+        0x01,                                           // joint J1
+        0xac, 0x02,                                     // seq 300
+        0x80, 0x94, 0xeb, 0xdc, 0x03,                   // timestamp_ns 1e9
+        0xe8, 0x07,                                     // tick 1000
+        0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x04, 0xc0, // tau_l_nm -2.5
+    ];
+    check_pin(&interaction_sample(), &expected);
+}
+
+#[test]
 fn motor_command_bytes() {
     #[rustfmt::skip]
     let expected = [

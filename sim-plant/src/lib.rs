@@ -58,6 +58,7 @@
 
 pub mod error;
 pub mod gate;
+pub mod handle;
 pub mod latency;
 pub mod messages;
 pub mod pacing;
@@ -72,6 +73,7 @@ pub mod trace;
 
 pub use error::PlantError;
 pub use gate::{JointCounters, TickGate, TimingMode, Verdict};
+pub use handle::{HANDLE_SENSOR_NOISE_NM, HandleSensor};
 pub use latency::{LatencyHistogram, LatencySummary};
 pub use pacing::{SpinMargin, planned_ticks};
 pub use params::{

@@ -50,9 +50,9 @@ use protocol::{
 use sim_plant::messages::{Stamp, sensor_message, truth_message};
 use sim_plant::status::{InputCounters, StatusInputs};
 use sim_plant::{
-    LatencyHistogram, Liveness, PlantInfo, PlantSample, PlantStatus, RunState, RunSummary,
-    Scenario, ScenarioOptions, SpinMargin, StopReason, SupervisorGate, TickGate, TimingMode,
-    TraceWriter, planned_ticks,
+    HandleSensor, LatencyHistogram, Liveness, PlantInfo, PlantSample, PlantStatus, RunState,
+    RunSummary, Scenario, ScenarioOptions, SpinMargin, StopReason, SupervisorGate, TickGate,
+    TimingMode, TraceWriter, planned_ticks,
 };
 use zenoh::Wait;
 use zenoh::pubsub::Publisher;
@@ -115,6 +115,10 @@ struct RunArgs {
     /// Seed of the plant's sensor noise.
     #[arg(long, default_value_t = ScenarioOptions::default().seed)]
     seed: u64,
+    /// Noise of the rig's handle force sensor as a joint torque, Nm rms (ASSUMED; the
+    /// rig scenarios publish its reading on <prefix>/<joint>/interaction).
+    #[arg(long, default_value_t = sim_plant::HANDLE_SENSOR_NOISE_NM, allow_hyphen_values = true)]
+    handle_sensor_noise_nm: f64,
     /// Plant period, seconds.
     #[arg(long = "period", value_name = "S", default_value_t = 1e-3)]
     period_s: f64,
@@ -377,6 +381,9 @@ struct Runner<'a> {
     alive: Arc<AliveSet>,
     stop: Arc<AtomicBool>,
     sensor_publishers: Vec<Publisher<'static>>,
+    /// Per joint, the handle sensor and its publisher, if the scenario has one.
+    handle_sensors: Vec<(HandleSensor, Publisher<'static>)>,
+    interaction_seq: Vec<u64>,
     truth_publishers: Vec<Publisher<'static>>,
     status_publisher: Publisher<'static>,
     sensor_seq: Vec<u64>,
@@ -444,6 +451,27 @@ impl<'a> Runner<'a> {
                 )
                 .map_err(zenoh_err(format!("declaring the publisher {key}")))?,
             );
+        }
+        // The rig's handle sensor, one per joint, each with its own noise stream (the rig
+        // has one joint, whose stream is the in-process runs' one).
+        let mut handle_sensors = Vec::new();
+        if scenario.handle_sensor {
+            for (i, &joint) in joints.iter().enumerate() {
+                let key = keys.interaction(joint);
+                let sensor = HandleSensor::new(
+                    args.handle_sensor_noise_nm,
+                    args.seed.wrapping_add(i as u64),
+                )
+                .context("--handle-sensor-noise-nm")?;
+                let publisher = declare_publisher(
+                    session,
+                    key.clone(),
+                    publisher_qos(Traffic::Control, pacing),
+                    wire_encoding(),
+                )
+                .map_err(zenoh_err(format!("declaring the publisher {key}")))?;
+                handle_sensors.push((sensor, publisher));
+            }
         }
         let status_key = keys.plant_status();
         let status_publisher = declare_publisher(
@@ -579,6 +607,8 @@ impl<'a> Runner<'a> {
             alive,
             stop,
             sensor_publishers,
+            handle_sensors,
+            interaction_seq: vec![0; n],
             truth_publishers,
             status_publisher,
             sensor_seq: vec![0; n],
@@ -939,6 +969,34 @@ impl<'a> Runner<'a> {
         let sample = self.scenario.plant.sample();
         let tick = sample.step_index;
         let with_truth = self.args.truth_every > 0 && tick.is_multiple_of(self.args.truth_every);
+        // The handle sensor's reading first: the agent steps on the sensor sample and
+        // must already have this tick's.
+        for (i, (sensor, publisher)) in self.handle_sensors.iter_mut().enumerate() {
+            let (Some(&joint), Some(truth)) = (
+                self.joints.get(i),
+                self.actuated
+                    .get(i)
+                    .and_then(|&chain| sample.truth.get(chain)),
+            ) else {
+                continue;
+            };
+            let message = protocol::InteractionSample {
+                joint,
+                seq: self.interaction_seq[i],
+                timestamp_ns,
+                tick,
+                tau_l_nm: sensor.measure(truth.tau_l_nm),
+            };
+            let bytes = self
+                .encoder
+                .encode(&message)
+                .with_context(|| format!("encoding {joint}'s handle sensor at tick {tick}"))?;
+            publisher
+                .put(bytes)
+                .wait()
+                .map_err(|e| anyhow!("publishing {joint}'s handle sensor: {e}"))?;
+            self.interaction_seq[i] += 1;
+        }
         for (i, &joint) in self.joints.iter().enumerate() {
             let Some(sensor) = sample.sensors.get(i) else {
                 continue;

@@ -153,6 +153,10 @@ pub struct Scenario {
     pub actuators: Vec<String>,
     pub duration_s: f64,
     pub controller: ControllerSettings,
+    /// Whether the plant has a handle force sensor on its joints (the test rig has one,
+    /// as in the paper's Fig. 8; the arm model does not): `sim-plant run` publishes its
+    /// reading ([`crate::handle::HandleSensor`]) for the interaction-torque loop.
+    pub handle_sensor: bool,
 }
 
 /// The friction fig8's rig has beyond the identified curve. ASSUMED (the paper only says
@@ -398,6 +402,10 @@ impl Scenario {
             actuators: layout.actuators,
             duration_s,
             controller,
+            handle_sensor: matches!(
+                name,
+                "fig7" | "fig8" | "rig-clamped" | "rig-free" | "rig-pulse"
+            ),
         })
     }
 }

@@ -160,6 +160,7 @@ pub fn bench_config(base: &SystemConfig, joints: usize) -> Result<SystemConfig, 
                     design_jl_kg_m2: None,
                     envelope: None,
                     law: None,
+                    shaping: None,
                 },
             )
         })

@@ -69,9 +69,7 @@ pub struct RunSpec {
     pub handle_sensor_noise_nm: f64,
 }
 
-/// ASSUMED: a handle force/torque sensor's noise as a joint torque (about 0.5 N rms at
-/// a 0.3 m lever arm; the paper quotes none).
-pub const HANDLE_SENSOR_NOISE_NM: f64 = 0.15;
+pub use sim_plant::HANDLE_SENSOR_NOISE_NM;
 
 impl RunSpec {
     pub fn new(scenario: &str, law: Law) -> Self {
@@ -269,8 +267,8 @@ pub fn run(spec: &RunSpec, config: &SystemConfig) -> Result<RunResult, RunError>
     spec.shaping.validate()?;
     let mut link_acceleration =
         LinkAccelerationEstimator::new(joint_agent::shaping::DEFAULT_BANDWIDTH_HZ)?;
-    // The handle sensor's own noise stream, apart from the plant's.
-    let mut handle_noise = sim_plant::rng::Gaussian::new(spec.seed ^ 0x4841_4e44_4c45);
+    // The same handle sensor `sim-plant run` publishes for the rig.
+    let mut handle_sensor = sim_plant::HandleSensor::new(spec.handle_sensor_noise_nm, spec.seed)?;
     let first = scenario.plant.sample().sensors[0].tau_s_nm;
     regulator.initialise(first);
     let sensor_range = actuator.sensor_range_nm;
@@ -282,11 +280,14 @@ pub fn run(spec: &RunSpec, config: &SystemConfig) -> Result<RunResult, RunError>
         // The profile is the simple law's tau_l^D + tau_g.
         let tau_l_d_nm = profile.value_nm(time_s) - truth.tau_g_nm;
         let acceleration = link_acceleration.update(sensor.theta_l_rad, spec.period_s);
-        let handle_sensor_nm =
-            truth.tau_l_nm + spec.handle_sensor_noise_nm * handle_noise.next_standard();
-        let tau_s_d_nm =
-            spec.shaping
-                .tau_s_d_nm(tau_l_d_nm, truth.tau_g_nm, acceleration, handle_sensor_nm);
+        let handle_sensor_nm = handle_sensor.measure(truth.tau_l_nm);
+        let tau_s_d_nm = joint_agent::shaping::tau_s_d_nm(
+            spec.shaping,
+            tau_l_d_nm,
+            truth.tau_g_nm,
+            acceleration,
+            handle_sensor_nm,
+        );
         let input = StepInput {
             tau_s_measured_nm: sensor.tau_s_nm,
             motor_velocity_rad_per_s: sensor.omega_m_rad_per_s,

@@ -1,7 +1,10 @@
 //! The distributed loop against the in-process one: sim-plant and a joint-agent as real
 //! processes over Zenoh on free loopback ports, in lockstep, must produce the same
 //! trajectory as `exo-lab scenario` for the same seed, bit for bit: the same regulator
-//! code fed the same samples (f64 survives postcard exactly), the same plant.
+//! code fed the same samples (f64 survives postcard exactly), the same plant. That holds
+//! for the paper's three setpoint laws as well: the agent's link-acceleration estimate
+//! runs on the encoder angles it receives, and the interaction loop reads the rig's
+//! handle sensor the plant publishes (the same noise stream as the in-process run's).
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -9,7 +12,7 @@ use std::process::Command;
 use std::time::Duration;
 
 use joint_agent::Law;
-use joint_agent::setpoint::SetpointProfile;
+use joint_agent::shaping::Shaping;
 use protocol::SystemConfig;
 use rehabexos_tests::inprocess::{RunSpec, TraceRow, measure, run};
 use rehabexos_tests::procs::{Proc, binary, free_port};
@@ -43,11 +46,28 @@ fn rig_jl_kg_m2() -> String {
     config.actuator("ag1").unwrap().jl_kg_m2.to_string()
 }
 
-fn distributed_matches_in_process(scenario: &str, friction_model: bool, seed: u64) {
+/// The `--shaping` flag for a law.
+fn shaping_flag(shaping: Shaping) -> String {
+    match shaping {
+        Shaping::Simple => String::from("simple"),
+        Shaping::Acceleration { jl_kg_m2 } => format!("acceleration:{jl_kg_m2}"),
+        Shaping::InteractionLoop { k_tau_l } => format!("interaction-loop:{k_tau_l}"),
+    }
+}
+
+fn distributed_matches_in_process(
+    scenario: &str,
+    friction_model: bool,
+    seed: u64,
+    shaping: Shaping,
+) {
     let duration_s = 3.0;
     let ticks = 3000;
-    let dir =
-        std::env::temp_dir().join(format!("rehabexos-dist-{scenario}-{}", std::process::id()));
+    let dir = std::env::temp_dir().join(format!(
+        "rehabexos-dist-{scenario}-{}-{}",
+        shaping.name(),
+        std::process::id()
+    ));
     std::fs::create_dir_all(&dir).unwrap();
     let csv = dir.join("plant.csv");
     let port = free_port();
@@ -104,7 +124,8 @@ fn distributed_matches_in_process(scenario: &str, friction_model: bool, seed: u6
             &prefix,
             "--summary",
         ])
-        .args(["--max-samples", &ticks.to_string()]);
+        .args(["--max-samples", &ticks.to_string()])
+        .args(["--shaping", &shaping_flag(shaping)]);
     if friction_model {
         agent.arg("--friction-model");
     }
@@ -118,12 +139,26 @@ fn distributed_matches_in_process(scenario: &str, friction_model: bool, seed: u6
     let summary: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
     assert_eq!(summary["ticks"], ticks);
     assert_eq!(summary["joints"][0]["misses"], 0, "{summary}");
-    let (_, _, agent_err) = agent.wait(Duration::from_secs(30));
+    let (_, agent_out, agent_err) = agent.wait(Duration::from_secs(30));
+    let agent_summary: serde_json::Value =
+        serde_json::from_str(agent_out.lines().last().unwrap_or("{}")).unwrap_or_default();
+    if shaping.needs_interaction_sensor() {
+        // Every step had its tick's handle-sensor sample.
+        assert_eq!(
+            agent_summary["counters"]["interactions"], ticks,
+            "{agent_summary}\n{agent_err}"
+        );
+        assert_eq!(
+            agent_summary["faults"]["StaleInteractionSensor"], 0,
+            "{agent_summary}"
+        );
+    }
 
     let mut spec = RunSpec::new(scenario, Law::Jtf1);
     spec.seed = seed;
     spec.duration_s = Some(duration_s);
     spec.friction_model = Some(friction_model);
+    spec.shaping = shaping;
     let local = run(&spec, &SystemConfig::embedded().unwrap()).unwrap();
     let remote = read_plant_csv(&csv);
     assert_eq!(remote.len(), local.trace.len(), "agent: {agent_err}");
@@ -143,13 +178,12 @@ fn distributed_matches_in_process(scenario: &str, friction_model: bool, seed: u6
         );
     }
     // Hence the same tracking figures.
-    let profile = SetpointProfile::PAPER;
     let rows: Vec<TraceRow> = remote
         .iter()
         .zip(&local.trace)
         .map(|(r, l)| TraceRow {
             tau_s_nm: r.tau_s_true_nm,
-            error_nm: r.tau_s_true_nm - profile.value_nm(l.time_s),
+            error_nm: r.tau_s_true_nm - l.tau_s_d_nm,
             ..*l
         })
         .collect();
@@ -157,18 +191,34 @@ fn distributed_matches_in_process(scenario: &str, friction_model: bool, seed: u6
     assert_eq!(a.max_abs_error_nm, local.metrics.max_abs_error_nm);
     assert_eq!(a.rms_error_nm, local.metrics.rms_error_nm);
     eprintln!(
-        "{scenario}: distributed == in-process, max |e| {:.4} Nm",
-        a.max_abs_error_nm
+        "{scenario} ({}): distributed == in-process, max |e| {:.4} Nm, max interaction error {:.4} Nm",
+        shaping_flag(shaping),
+        a.max_abs_error_nm,
+        a.max_abs_interaction_error_nm
     );
     std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
 fn fig7_distributed_lockstep_equals_in_process() {
-    distributed_matches_in_process("fig7", false, 1);
+    distributed_matches_in_process("fig7", false, 1, Shaping::Simple);
 }
 
 #[test]
 fn fig8_distributed_lockstep_equals_in_process() {
-    distributed_matches_in_process("fig8", true, 5);
+    distributed_matches_in_process("fig8", true, 5, Shaping::Simple);
+}
+
+/// The paper's outer interaction-torque loop, selected per joint in the agent, on the
+/// rig's handle sensor over Zenoh.
+#[test]
+fn fig8_interaction_loop_distributed_equals_in_process() {
+    distributed_matches_in_process("fig8", true, 5, Shaping::InteractionLoop { k_tau_l: 3.0 });
+}
+
+/// The link-acceleration law in the agent, with a tenth of the rig's link inertia (the
+/// full inertia is unstable with a lagging acceleration estimate: exo-lab reproduce).
+#[test]
+fn fig8_acceleration_law_distributed_equals_in_process() {
+    distributed_matches_in_process("fig8", true, 5, Shaping::Acceleration { jl_kg_m2: 0.07 });
 }

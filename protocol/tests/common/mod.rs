@@ -4,8 +4,8 @@
 
 use proptest::prelude::*;
 use protocol::{
-    Command, ContactPoint, Direction, ExerciseSpec, Faults, HandleReference, JointId,
-    JointReference, JointState, JointTruth, LoopTiming, MotorCommand, OperatorAction,
+    Command, ContactPoint, Direction, ExerciseSpec, Faults, HandleReference, InteractionSample,
+    JointId, JointReference, JointState, JointTruth, LoopTiming, MotorCommand, OperatorAction,
     OperatorRequest, SensorSample, Setpoint, SupervisorCommand, SupervisorTick, TuneRequest,
 };
 
@@ -23,6 +23,16 @@ pub fn sensor_sample() -> SensorSample {
         theta_m_rad: -0.25,
         theta_m_dot_rad_per_s: 2.0,
         theta_l_rad: 0.125,
+    }
+}
+
+pub fn interaction_sample() -> InteractionSample {
+    InteractionSample {
+        joint: j(1),
+        seq: 300,
+        timestamp_ns: 1_000_000_000,
+        tick: 1000,
+        tau_l_nm: -2.5,
     }
 }
 
@@ -161,6 +171,25 @@ pub fn any_sensor_sample() -> impl Strategy<Value = SensorSample> {
             theta_m_dot_rad_per_s: f[2],
             theta_l_rad: f[3],
         })
+}
+
+pub fn any_interaction_sample() -> impl Strategy<Value = InteractionSample> {
+    (
+        any_joint(),
+        any::<u64>(),
+        any::<u64>(),
+        any::<u64>(),
+        finite(),
+    )
+        .prop_map(
+            |(joint, seq, timestamp_ns, tick, tau_l_nm)| InteractionSample {
+                joint,
+                seq,
+                timestamp_ns,
+                tick,
+                tau_l_nm,
+            },
+        )
 }
 
 pub fn any_motor_command() -> impl Strategy<Value = MotorCommand> {
