@@ -216,6 +216,14 @@ enum Incoming {
     SupervisorTick(Result<SupervisorTick, protocol::WireError>),
 }
 
+/// The wall clock in microseconds since the Unix epoch (0 if the clock is before it):
+/// where this run's sensor sequence numbers start.
+fn sequence_base() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| u64::try_from(d.as_micros()).unwrap_or(0))
+}
+
 /// Which agents (and whether the supervisor) hold a liveliness token, updated by zenoh's
 /// liveliness callback.
 #[derive(Debug)]
@@ -581,7 +589,11 @@ impl<'a> Runner<'a> {
             sensor_publishers,
             truth_publishers,
             status_publisher,
-            sensor_seq: vec![0; n],
+            // Sensor sequence numbers from the wall clock (microseconds), so a restarted
+            // plant's samples come after its predecessor's: the agents reject a number
+            // that is not newer as a replay, and would never step again on a plant that
+            // counted from 0. Ticks still start at 0.
+            sensor_seq: vec![sequence_base(); n],
             truth_seq: vec![0; n],
             encoder: Encoder::new(),
             trace,

@@ -12,7 +12,9 @@
 //! - `protective-stop`: a joint agent or the plant was lost, an agent latched a fault,
 //!   or the operator asked. Every joint is sent [`Command::ProtectiveStop`] (hold
 //!   gravity, ramp the interaction to zero, then torque off: the agents' own timers);
-//!   setpoints keep flowing with `tau_l^D = 0`.
+//!   setpoints keep flowing with `tau_l^D = 0`. An agent that comes back meanwhile (a
+//!   restarted process) missed that command: it is sent the stop again, addressed to it,
+//!   and no setpoint until the arm runs again, so it stays idle with its torque off.
 //! - `e-stop`: the operator's e-stop; every joint is sent [`Command::EStop`] at once.
 //! - `resetting`: after an operator reset, until every agent reports no latched fault
 //!   (then running, from transparent, through the start-up ramp) or the reset is refused
@@ -179,6 +181,9 @@ struct JointTrack {
     limit_events: u64,
     reports_since_reset: u32,
     seq: u64,
+    /// The agent came back while the arm was stopped: it gets no setpoint (so it stays
+    /// idle, torque off) until the arm runs again after a reset.
+    rejoined_while_stopped: bool,
 }
 
 /// The exercise output blended in during a switch.
@@ -280,6 +285,7 @@ impl SupervisorCore {
             limit_events: 0,
             reports_since_reset: 0,
             seq: 0,
+            rejoined_while_stopped: false,
         };
         Ok(Self {
             model,
@@ -357,10 +363,15 @@ impl SupervisorCore {
     }
 
     fn command(&mut self, command: Command, now_ns: u64) {
+        self.command_to(None, command, now_ns);
+    }
+
+    /// A command to one joint (`Some`) or every joint.
+    fn command_to(&mut self, joint: Option<JointId>, command: Command, now_ns: u64) {
         self.command_seq += 1;
         self.counters.commands += 1;
         self.pending.push(SupervisorCommand {
-            joint: None,
+            joint,
             seq: self.command_seq,
             timestamp_ns: now_ns,
             command,
@@ -473,6 +484,34 @@ impl SupervisorCore {
             let silence = now_ns.saturating_sub(self.tracks[i].last_state_ns) as f64 / 1e6;
             self.lose(i, "liveliness token gone", Some(silence), now_ns);
         }
+        // An agent that comes back (restarted) while the arm is stopped missed the stop
+        // command: without it, the stop's gravity-only setpoints would start its torque
+        // loop again with no reset. Tell it, addressed to it alone.
+        if alive && was == Some(false) {
+            let command = match self.mode {
+                Mode::EStop => Some(Command::EStop),
+                Mode::ProtectiveStop | Mode::Resetting => Some(Command::ProtectiveStop),
+                Mode::Waiting | Mode::Running => None,
+            };
+            if let Some(command) = command {
+                self.tracks[i].rejoined_while_stopped = true;
+                self.command_to(Some(joint), command, now_ns);
+            }
+        }
+    }
+
+    /// Starts the sequence numbers of setpoints and commands at `base` (the binary passes
+    /// its wall clock in microseconds), so a restarted supervisor's messages come after
+    /// the ones its predecessor sent: the agents reject a number that is not after the
+    /// last one they saw as a replay, and would refuse every setpoint of a supervisor
+    /// that counted from 1 again, and with them any reset.
+    #[must_use]
+    pub fn with_sequence_base(mut self, base: u64) -> Self {
+        self.command_seq = base;
+        for track in &mut self.tracks {
+            track.seq = base;
+        }
+        self
     }
 
     /// The plant's liveliness token appeared or went away.
@@ -579,6 +618,7 @@ impl SupervisorCore {
         ));
         for tr in &mut self.tracks {
             tr.previous_sent_tau_s_d_nm = None;
+            tr.rejoined_while_stopped = false;
         }
         self.mode = Mode::Running;
     }
@@ -676,6 +716,9 @@ impl SupervisorCore {
         for i in 0..self.joints.len() {
             let envelope = self.settings.envelopes[i];
             let track = &mut self.tracks[i];
+            if track.rejoined_while_stopped {
+                continue;
+            }
             let clamped = if stopped {
                 // Gravity only: the agents hold it while they ramp down.
                 envelope::clamp(
@@ -1051,14 +1094,43 @@ mod tests {
         let j3: JointId = "J3".parse().unwrap();
         c.on_agent_liveliness(j3, false, 10);
         assert_eq!(c.mode(), Mode::ProtectiveStop);
-        // The agent comes back: still stopped.
+        assert_eq!(commands(&mut c), vec![Command::ProtectiveStop]);
+        // The agent comes back: still stopped, and the restarted agent, which missed the
+        // stop, is told (it alone), so the gravity-only setpoints do not start it.
         c.on_agent_liveliness(j3, true, 20);
+        let told: Vec<SupervisorCommand> = c.take_commands().collect();
+        assert_eq!(told.len(), 1, "{told:?}");
+        assert_eq!(told[0].command, Command::ProtectiveStop);
+        assert_eq!(told[0].joint, Some(j3));
+        // Nor does it get a setpoint while the arm is stopped; the others do.
+        let sent: Vec<JointId> = c.step(25).iter().map(|sp| sp.joint).collect();
+        assert_eq!(sent.len(), 3);
+        assert!(!sent.contains(&j3), "{sent:?}");
         let g = gravity();
         c.on_state(&state(2, 8, Q[2], g[2], Faults::NONE), 21);
         assert_eq!(c.mode(), Mode::ProtectiveStop);
         c.on_operator(&OperatorAction::Reset, 30).unwrap();
         report_all(&mut c, 12, &g, 31);
         assert_eq!(c.mode(), Mode::Running);
+        assert_eq!(
+            c.step(40).len(),
+            4,
+            "every joint runs again after the reset"
+        );
+    }
+
+    #[test]
+    fn sequence_numbers_start_at_the_base_so_a_restart_counts_on() {
+        let base = 1_765_000_000_000_000;
+        let mut c = core(Pacing::RealTime).with_sequence_base(base);
+        report_all(&mut c, 0, &gravity(), 0);
+        c.on_plant_liveliness(true, 0);
+        for sp in c.step(0) {
+            assert_eq!(sp.seq, base + 1, "{sp:?}");
+        }
+        c.on_plant_liveliness(false, 1);
+        let stop: Vec<SupervisorCommand> = c.take_commands().collect();
+        assert_eq!(stop[0].seq, base + 1);
     }
 
     #[test]

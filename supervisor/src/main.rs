@@ -338,7 +338,15 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
             initial_exercise: args.start_exercise.unwrap_or(ExerciseSpec::Transparent),
             force_point: args.force_point,
         },
-    )?;
+    )?
+    // Sequence numbers from the wall clock (microseconds): a restarted supervisor's
+    // setpoints and commands then come after its predecessor's, which the agents
+    // require (they reject a number that is not newer as a replay).
+    .with_sequence_base(
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| u64::try_from(d.as_micros()).unwrap_or(0)),
+    );
     let joints = core.joints().to_vec();
     eprintln!(
         "supervisor: joints {}, {} at {:.0} Hz, liveness timeout {} periods ({:.0} ms), exercise ramp {} s, handle force budget {} N",

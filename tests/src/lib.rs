@@ -4,16 +4,23 @@
 //!
 //! - [`ident`]: identification of the joint's resonance from a chirp (simulated or recorded).
 //! - [`inprocess`]: one scenario run, lockstep by construction, with its trace and metrics.
+//! - [`faults`]: fault injection for the multi-process tests (seeded kill points, a
+//!   probe that times detections, floods, the motor-limit check over a trace).
 //! - [`bench`]: the pure parts of `exo-lab bench-loop` (`/proc` parsing, the report).
 //! - [`launch`]: tracking statistics and the live view of `exo-lab launch`.
+//! - [`netns`]: network namespaces as compute nodes (root only).
 //! - [`procs`]: the real binaries, started on free loopback ports for multi-process tests.
+//! - [`relay`]: a fault-injecting TCP relay (delay, jitter, loss as stalls, partition).
 //! - [`reproduce`]: the paper reproduced, tuned and stretched: `exo-lab reproduce`.
 //! - [`system`]: the whole supervised system (plant, agents, supervisor) as processes.
 
 pub mod bench;
+pub mod faults;
 pub mod ident;
 pub mod inprocess;
 pub mod launch;
+pub mod netns;
 pub mod procs;
+pub mod relay;
 pub mod reproduce;
 pub mod system;

@@ -91,6 +91,9 @@ pub struct Node {
     /// (`tcp/127.0.0.1:0`). In a namespace of its own a process must listen on an
     /// address the others can reach, or the gossip cannot build the direct mesh.
     pub listen: Option<String>,
+    /// `-e ENDPOINT` instead of the placement's hub (not for the plant): e.g. a
+    /// fault-injecting relay in front of the hub.
+    pub connect: Option<String>,
 }
 
 impl Node {
@@ -99,6 +102,7 @@ impl Node {
         Node {
             netns: Some(netns.to_owned()),
             listen: Some(listen.to_owned()),
+            connect: None,
         }
     }
 
@@ -181,86 +185,13 @@ impl System {
     /// plant waits for the others in lockstep, and the others retry connecting to it, so
     /// the order does not matter).
     pub fn start_at(spec: &SystemSpec, placement: Placement) -> System {
-        let hub = placement.hub.clone();
-        let prefix = placement.prefix.clone();
-        let timing = spec.timing.as_str();
-        let zenoh = |cmd: &mut Command, listen: bool| {
-            cmd.args([if listen { "-l" } else { "-e" }, &hub, "--prefix", &prefix]);
-        };
-
-        let mut plant = placement.plant.command(&binary("sim-plant"));
-        plant
-            .args(["run", "--scenario", &spec.scenario, "--timing", timing])
-            .args(spec.config_args())
-            .args(["--seed", &spec.seed.to_string()])
-            .args(["--duration", &spec.duration_s.to_string(), "--summary"])
-            .args([
-                "--lockstep-timeout-ms",
-                "5000",
-                "--wait-for-agents-ms",
-                "30000",
-            ]);
-        if spec.timing == Timing::Lockstep {
-            plant.args(["--supervisor-every", &spec.state_every.to_string()]);
-        }
-        if let Some(csv) = &spec.trace_csv {
-            plant.arg("--trace-csv").arg(csv);
-        }
-        zenoh(&mut plant, true);
-        placement.plant.listen_args(&mut plant);
-        let plant = Proc::spawn("sim-plant", plant);
-
-        let mut supervisor = placement.supervisor.command(&binary("supervisor"));
-        supervisor
-            .args(["run", "--timing", timing, "--summary"])
-            .args(["--lockstep-timeout-ms", "5000"])
-            .args(spec.config_args())
-            .args(&spec.supervisor_args);
-        match spec.timing {
-            Timing::Lockstep => {
-                let last = (spec.ticks().saturating_sub(1) / u64::from(spec.state_every))
-                    * u64::from(spec.state_every);
-                supervisor.args(["--until-tick", &last.to_string()]);
-            }
-            Timing::Realtime => {
-                supervisor.args(["--duration", &(spec.duration_s + 2.0).to_string()]);
-            }
-        }
-        zenoh(&mut supervisor, false);
-        placement.supervisor.listen_args(&mut supervisor);
-        let supervisor = Proc::spawn("supervisor", supervisor);
-
-        let config = protocol::SystemConfig::embedded().ok();
-        let has_friction = |joint: &str| {
-            config
-                .as_ref()
-                .and_then(|c| c.joint_actuator(joint).ok())
-                .is_some_and(|a| a.friction.is_some())
-        };
+        let plant = Proc::spawn("sim-plant", plant_command(spec, &placement));
+        let supervisor = Proc::spawn("supervisor", supervisor_command(spec, &placement));
         let agents = spec
             .joints
             .iter()
             .map(|joint| {
-                let node = placement.agent(joint);
-                let mut agent = node.command(&binary("joint-agent"));
-                agent
-                    .args(["run", "--joint", joint, "--timing", timing, "--summary"])
-                    .args(spec.config_args())
-                    .args(["--state-every", &spec.state_every.to_string()]);
-                if spec.friction_model && has_friction(joint) {
-                    agent.arg("--friction-model");
-                }
-                match spec.timing {
-                    Timing::Lockstep => {
-                        agent.args(["--max-samples", &spec.ticks().to_string()]);
-                        agent.args(["--lockstep-timeout-ms", "5000"]);
-                    }
-                    Timing::Realtime => {
-                        agent.args(["--duration", &(spec.duration_s + 2.0).to_string()]);
-                    }
-                }
-                zenoh(&mut agent, false);
-                node.listen_args(&mut agent);
+                let agent = agent_command(spec, &placement, joint);
                 (
                     joint.clone(),
                     Some(Proc::spawn(&format!("joint-agent {joint}"), agent)),
@@ -268,8 +199,8 @@ impl System {
             })
             .collect();
         System {
-            hub,
-            prefix,
+            hub: placement.hub.clone(),
+            prefix: placement.prefix.clone(),
             placement,
             plant: Some(plant),
             agents,
@@ -295,6 +226,102 @@ impl System {
             Err(e) => (false, String::new(), e.to_string()),
         }
     }
+}
+
+/// The Zenoh flags every process of `placement` takes: the hub (`-l` for the plant,
+/// `-e` for the others) and the prefix.
+fn zenoh_args(cmd: &mut Command, placement: &Placement, node: &Node, listen: bool) {
+    let hub = match (&node.connect, listen) {
+        (Some(connect), false) => connect,
+        _ => &placement.hub,
+    };
+    cmd.args([
+        if listen { "-l" } else { "-e" },
+        hub,
+        "--prefix",
+        &placement.prefix,
+    ]);
+}
+
+/// The `sim-plant run` of `spec` on its node (also to restart a killed plant).
+pub fn plant_command(spec: &SystemSpec, placement: &Placement) -> Command {
+    let mut plant = placement.plant.command(&binary("sim-plant"));
+    plant
+        .args(["run", "--scenario", &spec.scenario, "--timing"])
+        .arg(spec.timing.as_str())
+        .args(spec.config_args())
+        .args(["--seed", &spec.seed.to_string()])
+        .args(["--duration", &spec.duration_s.to_string(), "--summary"])
+        .args([
+            "--lockstep-timeout-ms",
+            "5000",
+            "--wait-for-agents-ms",
+            "30000",
+        ]);
+    if spec.timing == Timing::Lockstep {
+        plant.args(["--supervisor-every", &spec.state_every.to_string()]);
+    }
+    if let Some(csv) = &spec.trace_csv {
+        plant.arg("--trace-csv").arg(csv);
+    }
+    zenoh_args(&mut plant, placement, &placement.plant, true);
+    placement.plant.listen_args(&mut plant);
+    plant
+}
+
+/// The `supervisor run` of `spec` on its node (also to restart a killed supervisor).
+pub fn supervisor_command(spec: &SystemSpec, placement: &Placement) -> Command {
+    let mut supervisor = placement.supervisor.command(&binary("supervisor"));
+    supervisor
+        .args(["run", "--timing", spec.timing.as_str(), "--summary"])
+        .args(["--lockstep-timeout-ms", "5000"])
+        .args(spec.config_args())
+        .args(&spec.supervisor_args);
+    match spec.timing {
+        Timing::Lockstep => {
+            let last = (spec.ticks().saturating_sub(1) / u64::from(spec.state_every))
+                * u64::from(spec.state_every);
+            supervisor.args(["--until-tick", &last.to_string()]);
+        }
+        Timing::Realtime => {
+            supervisor.args(["--duration", &(spec.duration_s + 2.0).to_string()]);
+        }
+    }
+    zenoh_args(&mut supervisor, placement, &placement.supervisor, false);
+    placement.supervisor.listen_args(&mut supervisor);
+    supervisor
+}
+
+/// The `joint-agent run` of `joint` in `spec` on its node (also to restart a killed
+/// agent).
+pub fn agent_command(spec: &SystemSpec, placement: &Placement, joint: &str) -> Command {
+    let config = protocol::SystemConfig::embedded().ok();
+    let has_friction = config
+        .as_ref()
+        .and_then(|c| c.joint_actuator(joint).ok())
+        .is_some_and(|a| a.friction.is_some());
+    let node = placement.agent(joint);
+    let mut agent = node.command(&binary("joint-agent"));
+    agent
+        .args(["run", "--joint", joint, "--timing", spec.timing.as_str()])
+        .arg("--summary")
+        .args(spec.config_args())
+        .args(["--state-every", &spec.state_every.to_string()]);
+    if spec.friction_model && has_friction {
+        agent.arg("--friction-model");
+    }
+    match spec.timing {
+        Timing::Lockstep => {
+            agent.args(["--max-samples", &spec.ticks().to_string()]);
+            agent.args(["--lockstep-timeout-ms", "5000"]);
+        }
+        Timing::Realtime => {
+            agent.args(["--duration", &(spec.duration_s + 2.0).to_string()]);
+        }
+    }
+    zenoh_args(&mut agent, placement, &node, false);
+    node.listen_args(&mut agent);
+    agent
 }
 
 /// The last line of a process's stdout as JSON (the `--summary` line).

@@ -32,6 +32,7 @@ use std::path::PathBuf;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
+use rehabexos_tests::netns::{Net, ip, net_or_skip};
 use rehabexos_tests::system::{
     Node, Placement, PlantRow, System, SystemSpec, Timing, Transparency, by_joint, finish,
     read_trace,
@@ -39,136 +40,6 @@ use rehabexos_tests::system::{
 
 /// The plant's port on its node (the binaries' default hub port).
 const HUB_PORT: u16 = 7448;
-
-/// Runs `ip ARGS`; the error names the command, its exit status and its stderr.
-fn ip(args: &[&str]) -> Result<String, String> {
-    let line = format!("ip {}", args.join(" "));
-    let out = Command::new("ip")
-        .args(args)
-        .output()
-        .map_err(|e| format!("cannot run `{line}`: {e}"))?;
-    if out.status.success() {
-        Ok(String::from_utf8_lossy(&out.stdout).into_owned())
-    } else {
-        Err(format!(
-            "`{line}` failed ({}): {}",
-            out.status,
-            String::from_utf8_lossy(&out.stderr).trim()
-        ))
-    }
-}
-
-/// One compute node: its name, namespace and address.
-struct NetNode {
-    name: &'static str,
-    netns: String,
-    addr: String,
-}
-
-/// The namespaces of one run; dropping it (also when the test panics) deletes them, and
-/// with them the veth pairs and the bridge.
-struct Net {
-    switch: String,
-    nodes: Vec<NetNode>,
-    /// Every namespace made so far, deleted on drop even if making the rest failed.
-    created: Vec<String>,
-}
-
-impl Net {
-    /// Makes the switch namespace with its bridge and one namespace per `(name, host)`
-    /// node at `10.213.0.<host>/24`, linked to the bridge. Names carry the pid and the
-    /// clock, so concurrent or left-over runs never collide.
-    fn create(nodes: &[(&'static str, u8)]) -> Result<Net, String> {
-        let nanos = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.subsec_nanos())
-            .unwrap_or(0);
-        let tag = format!("rexo-{}-{:05x}", std::process::id(), nanos & 0xfffff);
-        let mut net = Net {
-            switch: format!("{tag}-switch"),
-            nodes: Vec::new(),
-            created: Vec::new(),
-        };
-        ip(&["netns", "add", &net.switch])?;
-        net.created.push(net.switch.clone());
-        let sw = net.switch.clone();
-        ip(&["-n", &sw, "link", "set", "lo", "up"])?;
-        ip(&["-n", &sw, "link", "add", "br0", "type", "bridge"])?;
-        ip(&["-n", &sw, "link", "set", "br0", "up"])?;
-        for &(name, host) in nodes {
-            let netns = format!("{tag}-{name}");
-            let addr = format!("10.213.0.{host}");
-            ip(&["netns", "add", &netns])?;
-            net.created.push(netns.clone());
-            // Both ends are made in their namespaces: no name in the test's namespace.
-            let port = format!("v-{name}");
-            ip(&[
-                "-n", &sw, "link", "add", &port, "type", "veth", "peer", "name", "eth0", "netns",
-                &netns,
-            ])?;
-            ip(&["-n", &sw, "link", "set", &port, "master", "br0"])?;
-            ip(&["-n", &sw, "link", "set", &port, "up"])?;
-            ip(&[
-                "-n",
-                &netns,
-                "addr",
-                "add",
-                &format!("{addr}/24"),
-                "dev",
-                "eth0",
-            ])?;
-            ip(&["-n", &netns, "link", "set", "eth0", "up"])?;
-            ip(&["-n", &netns, "link", "set", "lo", "up"])?;
-            net.nodes.push(NetNode { name, netns, addr });
-        }
-        Ok(net)
-    }
-
-    fn node(&self, name: &str) -> &NetNode {
-        self.nodes.iter().find(|n| n.name == name).unwrap()
-    }
-
-    /// A process on node `name`, listening on its address (any free port).
-    fn member(&self, name: &str) -> Node {
-        let n = self.node(name);
-        Node::in_netns(&n.netns, &format!("tcp/{}:0", n.addr))
-    }
-}
-
-impl Drop for Net {
-    fn drop(&mut self) {
-        for netns in self.created.iter().rev() {
-            if let Err(e) = ip(&["netns", "del", netns]) {
-                eprintln!("netns cleanup: {e}");
-            }
-        }
-    }
-}
-
-/// The namespaces, or why they cannot be made here: a failure unless
-/// `REHABEXOS_SKIP_NETNS=1`, then `None` after saying so.
-fn net_or_skip(nodes: &[(&'static str, u8)]) -> Option<Net> {
-    let why = match Net::create(nodes) {
-        Ok(net) => return Some(net),
-        Err(why) => why,
-    };
-    // /proc/self belongs to the process's effective user.
-    let uid = std::fs::metadata("/proc/self").map_or_else(
-        |_| String::from("unknown"),
-        |m| std::os::unix::fs::MetadataExt::uid(&m).to_string(),
-    );
-    let message = format!(
-        "the network-namespace test cannot run here: {why}. It makes network namespaces, \
-         veth pairs and a bridge with iproute2's `ip`, which needs root (running as uid \
-         {uid}) and a kernel with network namespaces, veth and bridge support"
-    );
-    if std::env::var("REHABEXOS_SKIP_NETNS").is_ok_and(|v| v == "1") {
-        eprintln!("SKIPPED (REHABEXOS_SKIP_NETNS=1): {message}");
-        None
-    } else {
-        panic!("{message}. Set REHABEXOS_SKIP_NETNS=1 to skip it.");
-    }
-}
 
 /// The established TCP connections in `netns`, as (local, peer) `address:port`.
 fn established(netns: &str) -> Vec<(String, String)> {
@@ -340,7 +211,7 @@ fn supervised_arm_runs_across_network_namespaces() {
         prefix: format!("rxnet{}", std::process::id()),
         plant: Node {
             netns: Some(plant.netns.clone()),
-            listen: None,
+            ..Node::default()
         },
         supervisor: net.member("supervisor"),
         agents,

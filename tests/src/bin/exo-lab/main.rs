@@ -3,7 +3,8 @@
 //! starts the real processes over Zenoh; `exo-lab reproduce` writes the reproduction
 //! report; `exo-lab identify` identifies a recorded joint; `exo-lab bench-loop` measures
 //! the distributed loop against a raw-UDP floor and a plain zenoh ping-pong (with the
-//! hidden helpers `udp-echo` and `zenoh-echo`, started as its child processes).
+//! hidden helpers `udp-echo` and `zenoh-echo`, started as its child processes); `exo-lab
+//! relay` is the fault-injecting TCP relay of the network-fault tests.
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -17,6 +18,7 @@ use rehabexos_tests::inprocess::{DesignKind, RunSpec, States, TraceRow, run};
 
 mod bench_cmd;
 mod launch_cmd;
+mod relay_cmd;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -116,6 +118,9 @@ enum Command {
     /// latency, jitter, CPU and memory, against a raw-UDP floor and a plain zenoh
     /// ping-pong measured just before.
     BenchLoop(bench_cmd::BenchArgs),
+    /// A fault-injecting TCP relay (delay, jitter, loss as stalls, partition), controlled
+    /// by lines on stdin; for the network-fault tests.
+    Relay(relay_cmd::RelayArgs),
     /// bench-loop's floor: answer UDP pings (started by bench-loop).
     #[command(hide = true)]
     UdpEcho(bench_cmd::UdpEchoArgs),
@@ -286,6 +291,7 @@ fn main() -> ExitCode {
         Command::Reproduce(args) => reproduce(args),
         Command::Identify(args) => identify(args),
         Command::BenchLoop(args) => bench_cmd::bench_loop(args),
+        Command::Relay(args) => relay_cmd::relay(args),
         Command::UdpEcho(args) => bench_cmd::udp_echo(args),
         Command::ZenohEcho(args) => bench_cmd::zenoh_echo(args),
     };

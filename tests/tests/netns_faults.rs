@@ -1,0 +1,310 @@
+//! Network faults between nodes (issue 9): the supervised arm in real time with every
+//! process in a network namespace of its own (as `netns.rs`), and the project's
+//! fault-injecting relay (`exo-lab relay`, see `rehabexos_tests::relay`) inside J1's
+//! node between J1's agent and the plant: J1's agent connects to the relay on its
+//! node's loopback, the relay to the plant's address, so J1's sensor samples and motor
+//! commands (and nothing else of the mesh) go through it. The kernel has no netem, so
+//! delay and loss are the relay's; the partition is J1's link taken down.
+//!
+//! One run, in phases, each checked against what the configuration and the delay-margin
+//! analysis of J1's regulator say:
+//! 1. **small delay** (0.25 ms each way + 0.25 ms jitter, well inside the analysed
+//!    margin): the loop keeps running, no fault; J1's tracking error is printed beside
+//!    the clean phase's.
+//! 2. **loss** (TCP: a lost segment stalls the stream for the retransmission, 200 ms):
+//!    the first stall is a sensor gap longer than `sensor_timeout_periods`, so J1 latches
+//!    `StaleSensor` and the supervisor stops the arm. Then the faults are cleared and the
+//!    operator resets.
+//! 3. **delay beyond the deadline** (30 ms each way, more than the 20 ms sensor
+//!    timeout): the onset is a 30 ms gap, `StaleSensor` again; clear and reset.
+//! 4. **partition** (J1's link down): the supervisor hears no state from J1 and stops the
+//!    arm within its liveness deadline (40 ms) plus a stated margin.
+//!
+//! Throughout, every joint's motor torque stays within its limits in the plant's trace.
+//! Real time on a loaded two-core machine: only faults, stops and limits are asserted;
+//! the figures are printed.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::collections::BTreeMap;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use protocol::SystemConfig;
+use rehabexos_tests::faults::{MotorLimits, check_motor_limits};
+use rehabexos_tests::netns::{ip, net_or_skip};
+use rehabexos_tests::relay::RelayProcess;
+use rehabexos_tests::system::{
+    Node, Placement, PlantRow, System, SystemSpec, Timing, by_joint, finish, read_trace,
+};
+
+const HUB_PORT: u16 = 7448;
+
+/// The supervisor's status, asked through the operator CLI on the supervisor's node.
+fn status(system: &System) -> serde_json::Value {
+    let (ok, out, err) = system.operator(&["status", "--json"]);
+    if !ok {
+        return serde_json::json!({"error": err});
+    }
+    out.lines()
+        .rev()
+        .find_map(|l| serde_json::from_str(l).ok())
+        .unwrap_or_else(|| serde_json::json!({"error": out}))
+}
+
+/// Polls the status (at most `timeout`) until `done` holds.
+fn wait_status(
+    system: &System,
+    timeout: Duration,
+    done: impl Fn(&serde_json::Value) -> bool,
+) -> Option<serde_json::Value> {
+    let give_up = Instant::now() + timeout;
+    while Instant::now() < give_up {
+        let s = status(system);
+        if done(&s) {
+            return Some(s);
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    None
+}
+
+/// Clears the relay, resets, and waits for the arm to run again.
+fn clear_and_reset(system: &System, relay: &mut RelayProcess, phase: &str) {
+    relay.control("clear").unwrap();
+    // Let fresh samples reach J1 before the reset (its StaleSensor needs them).
+    std::thread::sleep(Duration::from_millis(300));
+    let (ok, out, err) = system.operator(&["reset"]);
+    assert!(ok, "{phase}: reset refused: {out} {err}");
+    let running = wait_status(system, Duration::from_secs(15), |s| s["mode"] == "running");
+    assert!(
+        running.is_some(),
+        "{phase}: the reset did not bring the arm back"
+    );
+}
+
+/// J1's faults as the supervisor's status shows them.
+fn j1_latched(s: &serde_json::Value) -> String {
+    s["joints"]["J1"]["faults_latched"]
+        .as_str()
+        .unwrap_or("")
+        .to_owned()
+}
+
+/// RMS of `|tau_s - tau_g|` for J1's rows in `[from, to)` ticks.
+fn rms_error(rows: &[&PlantRow], from: u64, to: u64) -> f64 {
+    let e: Vec<f64> = rows
+        .iter()
+        .filter(|r| r.tick >= from && r.tick < to)
+        .map(|r| r.tau_s_true_nm - r.tau_g_nm)
+        .collect();
+    (e.iter().map(|v| v * v).sum::<f64>() / e.len().max(1) as f64).sqrt()
+}
+
+#[test]
+fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
+    let nodes = [
+        ("plant", 1),
+        ("supervisor", 2),
+        ("j1", 11),
+        ("j2", 12),
+        ("j3", 13),
+        ("j4", 14),
+    ];
+    let Some(net) = net_or_skip(&nodes) else {
+        return;
+    };
+    // What the analysis says J1's regulator tolerates.
+    let config = SystemConfig::embedded().unwrap();
+    let actuator = config.joint_design_actuator("J1").unwrap();
+    let mut params = joint_agent::agent::AgentParams::new("J1".parse().unwrap());
+    params.friction_model = true;
+    let core = joint_agent::AgentCore::new(&actuator, params).unwrap();
+    let margins = core.tuning_json()["delay_margin_periods"].clone();
+    eprintln!("J1's design: delay margin {margins} (periods of 1 ms)");
+
+    let dir = std::env::temp_dir().join(format!("rehabexos-netns-faults-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut spec = SystemSpec::new("arm-hold", Timing::Realtime, 40.0);
+    spec.trace_csv = Some(dir.join("plant.csv"));
+    let plant = net.node("plant");
+    let hub = format!("tcp/{}:{HUB_PORT}", plant.addr);
+
+    let j1 = net.node("j1");
+    let mut relay_cmd = Command::new("ip");
+    relay_cmd
+        .args(["netns", "exec", &j1.netns, env!("CARGO_BIN_EXE_exo-lab")])
+        .args(["relay", "--listen", "127.0.0.1:0", "--upstream"])
+        .arg(format!("{}:{HUB_PORT}", plant.addr));
+    let mut relay = RelayProcess::spawn(relay_cmd, Duration::from_secs(10)).unwrap();
+    eprintln!("relay in {}'s node on {}", j1.name, relay.listen);
+
+    let mut agents: BTreeMap<String, Node> = spec
+        .joints
+        .iter()
+        .map(|j| (j.clone(), net.member(&j.to_lowercase())))
+        .collect();
+    agents.get_mut("J1").unwrap().connect = Some(format!("tcp/{}", relay.listen));
+    let placement = Placement {
+        hub,
+        prefix: format!("rxnetf{}", std::process::id()),
+        plant: Node {
+            netns: Some(plant.netns.clone()),
+            ..Node::default()
+        },
+        supervisor: net.member("supervisor"),
+        agents,
+        operator: net.member("supervisor"),
+    };
+    let run_start = Instant::now();
+    let mut system = System::start_at(&spec, placement);
+    let tick_now = || run_start.elapsed().as_millis() as u64;
+    let up = wait_status(&system, Duration::from_secs(60), |s| {
+        s["mode"] == "running" && s["time_s"].as_f64().unwrap_or(0.0) > 2.0
+    });
+    let up = up.unwrap_or_else(|| panic!("the system never ran: {}", status(&system)));
+    // The plant's ticks count from its start, a little after ours: a phase's ticks are
+    // taken from the supervisor's time at its start.
+    let t = |s: &serde_json::Value| (s["time_s"].as_f64().unwrap_or(0.0) * 1000.0) as u64;
+    let clean_from = t(&up);
+    // J1's samples and commands go through the relay, and only the relay talks to the
+    // plant from J1's node.
+    let ss = ip(&[
+        "netns",
+        "exec",
+        &j1.netns,
+        "ss",
+        "-tnpH",
+        "state",
+        "established",
+    ])
+    .unwrap();
+    let to_plant: Vec<&str> = ss
+        .lines()
+        .filter(|l| l.contains(&format!("{}:", plant.addr)))
+        .collect();
+    eprintln!(
+        "J1's node, connections with the plant:\n{}",
+        to_plant.join("\n")
+    );
+    assert!(
+        !to_plant.is_empty() && to_plant.iter().all(|l| l.contains("exo-lab")),
+        "J1's agent has a link to the plant that bypasses the relay:\n{ss}"
+    );
+
+    // 1. Small delay.
+    std::thread::sleep(Duration::from_secs(2));
+    let s = status(&system);
+    let small_from = t(&s);
+    relay.control("delay_ms=0.25 jitter_ms=0.25").unwrap();
+    std::thread::sleep(Duration::from_secs(3));
+    let s = status(&system);
+    let small_to = t(&s);
+    eprintln!(
+        "small delay: supervisor {} {}, J1 latched {:?}",
+        s["mode"],
+        s["causes"],
+        j1_latched(&s)
+    );
+    let small_ok = s["mode"] == "running";
+    relay.control("clear").unwrap();
+
+    // 2. Loss: stalls of a retransmission.
+    if !small_ok {
+        clear_and_reset(&system, &mut relay, "small delay");
+    }
+    relay.control("loss=0.02 stall_ms=200").unwrap();
+    let lossy = wait_status(&system, Duration::from_secs(10), |s| {
+        j1_latched(s).contains("StaleSensor")
+    });
+    let lossy = lossy.unwrap_or_else(|| panic!("loss raised no StaleSensor: {}", status(&system)));
+    eprintln!(
+        "loss: supervisor {} {}, J1 latched {}",
+        lossy["mode"],
+        lossy["causes"],
+        j1_latched(&lossy)
+    );
+    assert_eq!(lossy["mode"], "protective-stop", "{lossy}");
+    let loss_stats = relay.control("stats").unwrap();
+    clear_and_reset(&system, &mut relay, "loss");
+
+    // 3. Delay beyond the sensor deadline.
+    relay.control("delay_ms=30").unwrap();
+    let late = wait_status(&system, Duration::from_secs(10), |s| {
+        j1_latched(s).contains("StaleSensor")
+    });
+    let late =
+        late.unwrap_or_else(|| panic!("30 ms of delay raised no StaleSensor: {}", status(&system)));
+    eprintln!(
+        "30 ms delay: supervisor {} {}",
+        late["mode"], late["causes"]
+    );
+    assert_eq!(late["mode"], "protective-stop", "{late}");
+    clear_and_reset(&system, &mut relay, "delay");
+
+    // 4. Partition: J1's link down.
+    std::thread::sleep(Duration::from_millis(500));
+    let cut_tick = tick_now();
+    net.set_link("j1", false).unwrap();
+    let cut = wait_status(&system, Duration::from_secs(10), |s| {
+        s["mode"] == "protective-stop"
+    });
+    net.set_link("j1", true).unwrap();
+    let cut = cut.unwrap_or_else(|| panic!("the partition was not detected: {}", status(&system)));
+    let detection = cut["detections"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .rev()
+        .find(|d| d["cause"] == "joint-lost" && d["joint"] == "J1")
+        .cloned()
+        .unwrap_or_else(|| panic!("no J1 loss among the detections: {cut}"));
+    let sup = config.supervisor.clone().unwrap();
+    let liveness_ms = f64::from(sup.liveness_timeout_periods) * sup.period_s * 1e3;
+    let silence_ms = detection["silence_ms"].as_f64().unwrap_or(f64::NAN);
+    let margin_ms = 250.0;
+    eprintln!(
+        "DETECTION partition of J1 (at about {cut_tick} ms of the run): {} after {silence_ms:.1} ms of silence \
+         (deadline {liveness_ms} ms, margin {margin_ms} ms)",
+        detection["how"]
+    );
+    assert!(silence_ms <= liveness_ms + margin_ms, "{detection}");
+
+    drop(relay);
+    let (plant_summary, plant_err) = finish(system.plant.take().unwrap(), Duration::from_secs(60));
+    eprintln!("loss phase relay stats: {loss_stats}");
+    let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
+    let joints = by_joint(&trace);
+    eprintln!(
+        "J1 tracking error rms: clean {:.3} Nm, small delay {:.3} Nm",
+        rms_error(&joints["J1"], clean_from, small_from),
+        rms_error(&joints["J1"], small_from + 100, small_to)
+    );
+    assert!(small_ok, "the small delay stopped the arm");
+    for (j, rows) in &joints {
+        let limits = MotorLimits::of(&config, j, 1e-3).unwrap();
+        let breaches = check_motor_limits(rows, limits, 1e-6);
+        let peak = rows
+            .iter()
+            .map(|r| r.tau_m_cmd_nm.abs())
+            .fold(0.0, f64::max);
+        eprintln!(
+            "{j}: peak |tau_m| {peak:.1} Nm (limit {})",
+            limits.torque_max_nm
+        );
+        assert!(breaches.is_empty(), "{j}: {breaches:?}");
+    }
+    eprintln!(
+        "plant: {} ticks, loop latency {}, J1 late {}\n{}",
+        plant_summary["ticks"],
+        plant_summary["loop_latency_us"],
+        plant_summary["joints"][0]["late"],
+        plant_err
+            .lines()
+            .rev()
+            .take(5)
+            .collect::<Vec<_>>()
+            .join("\n")
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -1,0 +1,298 @@
+//! Overload (issue 9): message floods on a joint's control keys from a foreign Zenoh
+//! session, and CPU starvation by competing busy processes, beside the supervised arm.
+//!
+//! - In **lockstep** a flood of garbage, replayed (so out-of-order) and wrong-joint
+//!   messages on J1's sensor, setpoint and command keys and on the supervisor's command
+//!   key changes nothing: every agent counts and rejects what is not for it, no fault is
+//!   raised, the arm stays transparent, the motor limits hold.
+//! - In **real time**, busy processes on both cores and the same flood: the loop may miss
+//!   deadlines (the machine is starved), and then the faults it raises must be timing
+//!   faults, the supervisor must have stopped the arm for them, nothing restarts, and no
+//!   motor torque is ever beyond its limits; the figures are printed.
+//!
+//! A sequence number from the future (a forged message) is not tried: telling it from a
+//! real one needs authenticity, the access-control work.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::PathBuf;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use protocol::{JointId, SystemConfig};
+use rehabexos_tests::faults::{
+    Flooder, MotorLimits, Probe, check_commands, check_motor_limits, motor_commands,
+};
+use rehabexos_tests::procs::Proc;
+use rehabexos_tests::system::{
+    StatusWatch, System, SystemSpec, Timing, Transparency, by_joint, finish, read_trace,
+};
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir =
+        std::env::temp_dir().join(format!("rehabexos-overload-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn joint(name: &str) -> JointId {
+    name.parse().unwrap()
+}
+
+fn u(v: &serde_json::Value) -> u64 {
+    v.as_u64().unwrap_or(0)
+}
+
+#[test]
+fn a_flood_on_a_joints_keys_is_rejected_and_changes_nothing_in_lockstep() {
+    let dir = temp_dir("flood");
+    let mut spec = SystemSpec::new("arm-hold", Timing::Lockstep, 6.0);
+    spec.trace_csv = Some(dir.join("plant.csv"));
+    let mut system = System::start(&spec);
+    let watch = StatusWatch::open(&system).unwrap();
+    watch
+        .wait_for(Duration::from_secs(120), |s| StatusWatch::time_s(s) > 1.0)
+        .expect("the system never got going");
+    watch.close();
+    // 500 rounds a second of nine messages: 4500 foreign messages a second, a few times
+    // the joint's own traffic.
+    let flood = Flooder::start(
+        &system,
+        joint("J1"),
+        joint("J2"),
+        500.0,
+        Duration::from_secs(3),
+    )
+    .unwrap();
+    let sent = flood.finish().unwrap();
+    eprintln!("flooded J1: {}", serde_json::to_string(&sent).unwrap());
+
+    let (plant, plant_err) = finish(system.plant.take().unwrap(), Duration::from_secs(240));
+    let (sup, sup_err) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
+    let mut agents = Vec::new();
+    for (j, p) in system.agents.iter_mut() {
+        let (summary, err) = finish(p.take().unwrap(), Duration::from_secs(30));
+        agents.push((j.clone(), summary, err));
+    }
+    assert_eq!(plant["ticks"], spec.ticks(), "{plant}\n{plant_err}");
+    assert_eq!(sup["mode"], "running", "{sup}\n{sup_err}");
+    for (j, a, err) in &agents {
+        assert_eq!(
+            a["faults_latched"],
+            serde_json::json!([]),
+            "{j}: {a}\n{err}"
+        );
+        // The supervisor's command key is every agent's: its garbage reaches them all.
+        assert!(u(&a["shell"]["command_decode_errors"]) > 0, "{j}: {a}");
+    }
+    let j1 = &agents.iter().find(|(j, _, _)| j == "J1").unwrap().1;
+    let c = &j1["counters"];
+    let shell = &j1["shell"];
+    let counted = [
+        (
+            "sensor garbage",
+            u(&shell["sensor_decode_errors"]),
+            sent.sensor_garbage,
+        ),
+        (
+            "sensor replayed",
+            u(&c["sensor_replayed"]),
+            sent.sensor_replayed,
+        ),
+        (
+            "sensor wrong joint",
+            u(&c["sensor_wrong_joint"]),
+            sent.sensor_wrong_joint,
+        ),
+        (
+            "setpoint garbage",
+            u(&shell["setpoint_decode_errors"]),
+            sent.setpoint_garbage,
+        ),
+        (
+            "setpoint replayed",
+            u(&c["setpoint_replayed"]),
+            sent.setpoint_replayed,
+        ),
+        (
+            "setpoint wrong joint",
+            u(&c["setpoint_wrong_joint"]),
+            sent.setpoint_wrong_joint,
+        ),
+    ];
+    for (what, got, sent) in counted {
+        eprintln!("J1 rejected {got} of {sent} {what}");
+        assert!(sent > 0, "the flooder sent no {what}");
+        assert!(
+            got > 0 && got <= sent,
+            "{what}: {got} rejected of {sent} sent\n{j1}"
+        );
+    }
+    eprintln!(
+        "plant: {} undecodable commands (flooded {} garbage), J1 rejected {} (duplicate or ahead), late {}",
+        plant["undecodable"],
+        sent.command_garbage,
+        plant["joints"][0]["rejected"],
+        plant["joints"][0]["late"]
+    );
+    assert!(u(&plant["undecodable"]) > 0, "{plant}");
+    // Nothing else changed: J1 stepped on every tick and the arm stayed transparent.
+    assert_eq!(u(&j1["samples"]), spec.ticks(), "{j1}");
+    let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
+    let config = SystemConfig::embedded().unwrap();
+    for (j, rows) in by_joint(&trace) {
+        let t = Transparency::of(&rows, 2000).unwrap();
+        eprintln!("{j}: {t}");
+        t.assert_transparent(&j);
+        let limits = MotorLimits::of(&config, &j, 1e-3).unwrap();
+        let breaches = check_motor_limits(&rows, limits, 1e-6);
+        assert!(breaches.is_empty(), "{j}: {breaches:?}");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A busy process that spins for at most `seconds` (also killed at the test's end).
+fn busy(seconds: u32) -> Proc {
+    let mut cmd = Command::new("timeout");
+    cmd.args([&seconds.to_string(), "sh", "-c", "while :; do :; done"]);
+    Proc::spawn("busy loop", cmd)
+}
+
+#[test]
+fn starved_and_flooded_in_real_time_the_arm_stays_within_its_limits() {
+    let dir = temp_dir("starve");
+    let mut spec = SystemSpec::new("arm-hold", Timing::Realtime, 8.0);
+    spec.trace_csv = Some(dir.join("plant.csv"));
+    let mut system = System::start(&spec);
+    let probe = Probe::open(&system).unwrap();
+    let watch = StatusWatch::open(&system).unwrap();
+    let before = watch
+        .wait_for(Duration::from_secs(60), |s| StatusWatch::time_s(s) > 1.5)
+        .expect("the real-time system never got going");
+    eprintln!("before the load: {} {}", before["mode"], before["causes"]);
+    // One busy process per core, for 3 s, and a flood on J1 in the middle of it.
+    let started = Instant::now();
+    let hogs: Vec<Proc> = (0..2).map(|_| busy(3)).collect();
+    std::thread::sleep(Duration::from_millis(500));
+    let flood = Flooder::start(
+        &system,
+        joint("J1"),
+        joint("J2"),
+        300.0,
+        Duration::from_secs(2),
+    )
+    .unwrap();
+    let sent = flood.finish().unwrap();
+    for h in hogs {
+        let _ = h.wait(Duration::from_secs(5));
+    }
+    let loaded_for = started.elapsed();
+    let after = watch
+        .wait_for(Duration::from_secs(10), |_| true)
+        .expect("no supervisor status after the load");
+    watch.close();
+    eprintln!(
+        "after {:.1} s of load: supervisor {} {}; flooded J1: {}",
+        loaded_for.as_secs_f64(),
+        after["mode"],
+        after["causes"],
+        serde_json::to_string(&sent).unwrap()
+    );
+    for (j, s) in after["joints"].as_object().unwrap() {
+        eprintln!(
+            "{j}: faults {} jitter p99 {} us late {} missed {}",
+            s["faults_latched"], s["jitter_p99_us"], s["late"], s["missed"]
+        );
+    }
+    let (plant, plant_err) = finish(system.plant.take().unwrap(), Duration::from_secs(60));
+    let (sup, sup_err) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
+    let mut agents = Vec::new();
+    for (j, p) in system.agents.iter_mut() {
+        let (summary, err) = finish(p.take().unwrap(), Duration::from_secs(30));
+        agents.push((j.clone(), summary, err));
+    }
+    let events = probe.events();
+    probe.close();
+    eprintln!(
+        "plant: {} ticks, loop latency {}, overruns {}",
+        plant["ticks"], plant["loop_latency_us"], plant["overruns"]
+    );
+    assert_eq!(plant["ticks"], spec.ticks(), "{plant}\n{plant_err}");
+    // Faults raised under load are timing faults, and the supervisor stopped for them.
+    let causes: Vec<String> = sup["causes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c.as_str().unwrap().to_owned())
+        .collect();
+    for cause in &causes {
+        let timing = cause.contains("(no state report)")
+            || cause.contains("StaleSensor")
+            || cause.contains("StaleSetpoint");
+        assert!(
+            timing,
+            "a stop for something other than timing: {cause}\n{sup_err}"
+        );
+    }
+    let config = SystemConfig::embedded().unwrap();
+    let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
+    let joints = by_joint(&trace);
+    for (j, a, err) in &agents {
+        let latched: Vec<&str> = a["faults_latched"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter_map(|f| f.as_str())
+            .collect();
+        eprintln!(
+            "{j}: {} samples, latched {latched:?}, fault counts {}, timing {}",
+            a["samples"], a["faults"], a["timing"]
+        );
+        for f in &latched {
+            assert!(
+                ["StaleSensor", "StaleSetpoint", "ProtectiveStop"].contains(f),
+                "{j} latched {f}: {a}\n{err}"
+            );
+        }
+        if !latched.is_empty() {
+            assert_eq!(
+                sup["mode"], "protective-stop",
+                "{j} latched {latched:?}: {sup}"
+            );
+        }
+        let limits = MotorLimits::of(&config, j, 1e-3).unwrap();
+        let breaches = check_motor_limits(&joints[j.as_str()], limits, 1e-6);
+        assert!(breaches.is_empty(), "{j}: {breaches:?}");
+        let commands = motor_commands(&events, joint(j));
+        assert!(check_commands(&commands, limits).is_empty(), "{j}");
+        // Torque off for a sensor fault is for good (there is no reset in this run):
+        // from the first report that shows StaleSensor latched, the plant holds zero.
+        let first_stale = rehabexos_tests::faults::states(&events, joint(j))
+            .into_iter()
+            .find(|(_, s)| s.faults_latched.contains(protocol::Faults::STALE_SENSOR));
+        if let Some((_, s)) = first_stale {
+            let on_after: Vec<u64> = joints[j.as_str()]
+                .iter()
+                .filter(|r| r.tick > s.sensor_tick + 5 && r.tau_m_cmd_nm != 0.0)
+                .map(|r| r.tick)
+                .collect();
+            eprintln!("{j}: StaleSensor latched by tick {}", s.sensor_tick);
+            assert!(
+                on_after.is_empty(),
+                "{j} torque back on after StaleSensor at ticks {:?}",
+                &on_after[..on_after.len().min(10)]
+            );
+        }
+    }
+    let j1 = &agents.iter().find(|(j, _, _)| j == "J1").unwrap().1;
+    eprintln!(
+        "J1 counters under the flood: {} shell {}",
+        j1["counters"], j1["shell"]
+    );
+    assert!(
+        u(&j1["counters"]["sensor_replayed"]) + u(&j1["counters"]["sensor_wrong_joint"]) > 0
+            || u(&j1["shell"]["sensor_skipped_newer_queued"]) > 0,
+        "J1 saw none of the flood: {j1}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
