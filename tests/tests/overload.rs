@@ -151,10 +151,11 @@ fn a_flood_on_a_joints_keys_is_rejected_and_changes_nothing_in_lockstep() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// A busy process that spins for at most `seconds` (also killed at the test's end).
-fn busy(seconds: u32) -> Proc {
-    let mut cmd = Command::new("timeout");
-    cmd.args([&seconds.to_string(), "sh", "-c", "while :; do :; done"]);
+/// A busy process: a shell spinning in a builtin loop (no child of its own, so killing
+/// it ends it; [`Proc`] kills it when dropped, also if the test panics).
+fn busy() -> Proc {
+    let mut cmd = Command::new("sh");
+    cmd.args(["-c", "while :; do :; done"]);
     Proc::spawn("busy loop", cmd)
 }
 
@@ -172,7 +173,7 @@ fn starved_and_flooded_in_real_time_the_arm_stays_within_its_limits() {
     eprintln!("before the load: {} {}", before["mode"], before["causes"]);
     // One busy process per core, for 3 s, and a flood on J1 in the middle of it.
     let started = Instant::now();
-    let hogs: Vec<Proc> = (0..2).map(|_| busy(3)).collect();
+    let mut hogs: Vec<Proc> = (0..2).map(|_| busy()).collect();
     std::thread::sleep(Duration::from_millis(500));
     let flood = Flooder::start(
         &system,
@@ -183,8 +184,9 @@ fn starved_and_flooded_in_real_time_the_arm_stays_within_its_limits() {
     )
     .unwrap();
     let sent = flood.finish().unwrap();
-    for h in hogs {
-        let _ = h.wait(Duration::from_secs(5));
+    std::thread::sleep(Duration::from_secs(3).saturating_sub(started.elapsed()));
+    for h in &mut hogs {
+        h.kill();
     }
     let loaded_for = started.elapsed();
     let after = watch
