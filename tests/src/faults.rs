@@ -238,9 +238,12 @@ impl MotorLimits {
 }
 
 /// Checks every row of a plant trace against its joint's motor limits: the commanded
-/// torque finite and within `torque_max_nm`, and every change between two ticks within
-/// the rate limit except a switch to exactly zero (torque off is immediate by design).
-/// A tick gap (a restart, rows missing) is not a step. `slack_nm` allows for rounding.
+/// torque finite and within `torque_max_nm`, and every change within the rate limit
+/// except a switch to exactly zero (torque off is immediate by design). A change is
+/// allowed one rate-limited step per tick since the value last changed: in real time a
+/// late command leaves the plant holding the previous torque for a tick, and the next
+/// one is then two of the agent's steps ahead (in lockstep every tick changes). A tick
+/// gap (a restart, rows missing) is not a step. `slack_nm` allows for rounding.
 pub fn check_motor_limits(
     rows: &[&PlantRow],
     limits: MotorLimits,
@@ -259,13 +262,23 @@ pub fn check_motor_limits(
             });
         }
     }
+    let mut changed_at = rows.first().map_or(0, |r| r.tick);
     for w in rows.windows(2) {
         let (a, b) = (w[0], w[1]);
-        if b.tick != a.tick + 1 || b.tau_m_cmd_nm == 0.0 {
+        if b.tick != a.tick + 1 {
+            changed_at = b.tick;
+            continue;
+        }
+        if b.tau_m_cmd_nm == a.tau_m_cmd_nm {
+            continue;
+        }
+        let steps = (b.tick - changed_at).max(1) as f64;
+        changed_at = b.tick;
+        if b.tau_m_cmd_nm == 0.0 {
             continue;
         }
         let step = (b.tau_m_cmd_nm - a.tau_m_cmd_nm).abs();
-        if step > limits.step_max_nm + slack_nm {
+        if step > steps * limits.step_max_nm + slack_nm {
             breaches.push(LimitBreach {
                 joint: b.joint.clone(),
                 tick: b.tick,
@@ -507,6 +520,32 @@ impl Drop for Flooder {
     }
 }
 
+/// The rate limit on an agent's own command stream: between two consecutive commands
+/// (by `seq`) at most one rate-limited step, except a switch to exactly zero. In real
+/// time this is the check that belongs to the agent: the plant applies the latest
+/// command at each tick, so two commands of one tick show as one double step there.
+pub fn check_command_steps(
+    commands: &[(Instant, MotorCommand)],
+    limits: MotorLimits,
+    slack_nm: f64,
+) -> Vec<LimitBreach> {
+    let mut sorted: Vec<&MotorCommand> = commands.iter().map(|(_, c)| c).collect();
+    sorted.sort_by_key(|c| c.seq);
+    sorted
+        .windows(2)
+        .filter(|w| w[1].seq == w[0].seq + 1 && w[1].tau_m_nm != 0.0)
+        .filter(|w| (w[1].tau_m_nm - w[0].tau_m_nm).abs() > limits.step_max_nm + slack_nm)
+        .map(|w| LimitBreach {
+            joint: w[1].joint.to_string(),
+            tick: w[1].sensor_tick,
+            what: format!(
+                "command stepped {} -> {} Nm (seq {})",
+                w[0].tau_m_nm, w[1].tau_m_nm, w[1].seq
+            ),
+        })
+        .collect()
+}
+
 /// Milliseconds from `from` to `to` (negative if `to` is earlier).
 pub fn ms_between(from: Instant, to: Instant) -> f64 {
     if to >= from {
@@ -562,11 +601,17 @@ mod tests {
             row(6, 171.0),
             row(7, 190.0),
             row(8, 201.0),
+            // Held for a tick (a late command), then two steps at once: allowed.
+            row(9, 185.0),
+            row(10, 185.0),
+            row(11, 145.0),
+            row(12, 105.0),
         ];
         let refs: Vec<&PlantRow> = rows.iter().collect();
         let b = check_motor_limits(&refs, limits, 1e-9);
         let ticks: Vec<u64> = b.iter().map(|b| b.tick).collect();
-        // 8: over 200 Nm; 6: a 21 Nm step. Not 2 (off), not 5 (after a gap).
-        assert_eq!(ticks, vec![8, 6], "{b:?}");
+        // 8: over 200 Nm; 6: a 21 Nm step; 12: 40 Nm in one tick. Not 2 (off), not 5
+        // (after a gap), not 11 (40 Nm two ticks after the last change).
+        assert_eq!(ticks, vec![8, 6, 12], "{b:?}");
     }
 }

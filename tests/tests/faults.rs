@@ -30,8 +30,8 @@ use std::time::{Duration, Instant};
 
 use protocol::{Command, Faults, JointId, SystemConfig};
 use rehabexos_tests::faults::{
-    MotorLimits, Probe, SeededRng, check_commands, check_motor_limits, motor_commands, ms_between,
-    states, supervisor_commands,
+    MotorLimits, Probe, SeededRng, check_command_steps, check_commands, check_motor_limits,
+    motor_commands, ms_between, states, supervisor_commands,
 };
 use rehabexos_tests::procs::Proc;
 use rehabexos_tests::system::{
@@ -135,10 +135,14 @@ fn an_agent_killed_and_restarted_stays_stopped_until_reset() {
                 && matches!(e.seen, rehabexos_tests::faults::Seen::State(s) if s.joint == v)
         })
         .expect("the restarted agent never reported");
-    std::thread::sleep(Duration::from_millis(1500));
+    // Past the survivors' torque-off timer (2 s of plant time after the stop), so the
+    // whole protective stop is seen before the reset.
+    let stop_s = StatusWatch::time_s(&stopped);
     let before_reset = watch
-        .wait_for(Duration::from_secs(10), |_| true)
-        .expect("no status");
+        .wait_for(Duration::from_secs(60), |s| {
+            StatusWatch::time_s(s) > stop_s + 2.5
+        })
+        .expect("the plant did not run on after the stop");
     assert_eq!(
         before_reset["mode"], "protective-stop",
         "the arm left its stop without a reset: {before_reset}"
@@ -296,7 +300,13 @@ fn the_supervisor_killed_and_restarted_leaves_the_arm_stopped_until_reset() {
         stopped["causes"],
         ms_between(restarted_at, Instant::now())
     );
-    std::thread::sleep(Duration::from_millis(500));
+    // Past the agents' torque-off timer (2 s of plant time after their stop).
+    let stop_s = StatusWatch::time_s(&stopped);
+    watch
+        .wait_for(Duration::from_secs(60), |s| {
+            StatusWatch::time_s(s) > stop_s + 2.5
+        })
+        .expect("the plant did not run on after the stop");
     let reset_sent = Instant::now();
     let (ok, out, err) = system.operator(&["reset"]);
     assert!(ok, "reset refused: {out} {err}");
@@ -422,8 +432,10 @@ fn the_plant_killed_and_restarted_stays_off_until_reset() {
     }
     std::thread::sleep(Duration::from_millis(500));
     let stopped = watch
-        .wait_for(Duration::from_secs(10), |_| true)
-        .expect("no supervisor status after the plant's kill");
+        .wait_for(Duration::from_secs(10), |s| {
+            s["mode"] == "protective-stop" && s["causes"].to_string().contains("plant lost")
+        })
+        .expect("the supervisor did not stop the arm for the plant's loss");
     eprintln!(
         "supervisor after the kill: {} {}",
         stopped["mode"], stopped["causes"]
@@ -473,9 +485,10 @@ fn the_plant_killed_and_restarted_stays_off_until_reset() {
         ms_between(restarted_at, Instant::now())
     );
     std::thread::sleep(Duration::from_millis(1000));
+    // A status from after the restart (the plant's token back; the queue holds older).
     let before_reset = watch
-        .wait_for(Duration::from_secs(10), |_| true)
-        .expect("no status");
+        .wait_for(Duration::from_secs(10), |s| s["plant_alive"] == true)
+        .expect("the supervisor never saw the restarted plant");
     assert_ne!(before_reset["mode"], "running", "{before_reset}");
     let reset_sent = Instant::now();
     let (ok, out, err) = system.operator(&["reset"]);
@@ -491,6 +504,8 @@ fn the_plant_killed_and_restarted_stays_off_until_reset() {
         let commands = motor_commands(&events, jid);
         let limits = MotorLimits::of(&config, j, 1e-3).unwrap();
         assert!(check_commands(&commands, limits).is_empty(), "{j}");
+        let steps = check_command_steps(&commands, limits, 1e-6);
+        assert!(steps.is_empty(), "{j}: {steps:?}");
         // Between the restart and the reset, no torque.
         for (at, c) in commands
             .iter()
@@ -510,7 +525,27 @@ fn the_plant_killed_and_restarted_stays_off_until_reset() {
         "the reset did not bring the arm back\n{plant2}\n{plant2_err}"
     );
     assert_eq!(plant2["ticks"], restart_spec.ticks(), "{plant2}");
+    // The torque bound on the restarted plant's trace; the rate limit was checked on
+    // each agent's command stream above (in real time the plant's trace can show two
+    // commands of one tick as one double step).
     let trace = read_trace(restart_spec.trace_csv.as_ref().unwrap()).unwrap();
-    assert_limits(&trace, 1e-3);
+    for (j, rows) in by_joint(&trace) {
+        let limits = MotorLimits::of(&config, &j, 1e-3).unwrap();
+        let over: Vec<&&PlantRow> = rows
+            .iter()
+            .filter(|r| !r.tau_m_cmd_nm.is_finite() || r.tau_m_cmd_nm.abs() > limits.torque_max_nm)
+            .collect();
+        let peak = rows
+            .iter()
+            .map(|r| r.tau_m_cmd_nm.abs())
+            .fold(0.0, f64::max);
+        let double_steps = check_motor_limits(&rows, limits, 1e-6).len();
+        eprintln!(
+            "{j} (restarted plant): peak |tau_m| {peak:.1} Nm (limit {}), {double_steps} ticks whose \
+             applied torque moved more than one rate-limited step",
+            limits.torque_max_nm
+        );
+        assert!(over.is_empty(), "{j}: {over:?}");
+    }
     std::fs::remove_dir_all(&dir).ok();
 }

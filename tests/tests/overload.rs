@@ -189,8 +189,12 @@ fn starved_and_flooded_in_real_time_the_arm_stays_within_its_limits() {
         h.kill();
     }
     let loaded_for = started.elapsed();
+    // A status from after the load (the queue holds older ones).
+    let until_s = StatusWatch::time_s(&before) + loaded_for.as_secs_f64();
     let after = watch
-        .wait_for(Duration::from_secs(10), |_| true)
+        .wait_for(Duration::from_secs(10), |s| {
+            StatusWatch::time_s(s) >= until_s
+        })
         .expect("no supervisor status after the load");
     watch.close();
     eprintln!(
