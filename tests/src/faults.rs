@@ -366,14 +366,23 @@ impl Flooder {
         let session = zargs
             .open(protocol::Role::Member)
             .map_err(|e| e.to_string())?;
-        let capture = |key: String| -> Result<(Captured, zenoh::pubsub::Subscriber<()>), String> {
+        // Only messages that decode as what the key carries, for the joint expected: the
+        // flooder's own puts on the target's keys come back to its subscribers too.
+        let capture = |key: String,
+                       keep: fn(&[u8], JointId) -> bool,
+                       joint: JointId|
+         -> Result<(Captured, zenoh::pubsub::Subscriber<()>), String> {
             let store: Captured = Arc::new(Mutex::new(std::collections::VecDeque::new()));
             let sink = Arc::clone(&store);
             let sub = session
                 .declare_subscriber(key)
                 .callback(move |sample| {
+                    let bytes = sample.payload().to_bytes();
+                    if !keep(&bytes, joint) {
+                        return;
+                    }
                     if let Ok(mut q) = sink.lock() {
-                        q.push_back((Instant::now(), sample.payload().to_bytes().into_owned()));
+                        q.push_back((Instant::now(), bytes.into_owned()));
                         // A second of history at most.
                         while q.len() > 1000 {
                             q.pop_front();
@@ -384,11 +393,17 @@ impl Flooder {
                 .map_err(|e| e.to_string())?;
             Ok((store, sub))
         };
-        let (own_sensor, s1) = capture(keys.sensor(target))?;
-        let (other_sensor, s2) = capture(keys.sensor(other))?;
-        let (own_setpoint, s3) = capture(keys.setpoint(target))?;
-        let (other_setpoint, s4) = capture(keys.setpoint(other))?;
-        let (own_command, s5) = capture(keys.command(target))?;
+        let sensor: fn(&[u8], JointId) -> bool =
+            |b, j| protocol::decode::<protocol::SensorSample>(b).is_ok_and(|m| m.joint == j);
+        let setpoint: fn(&[u8], JointId) -> bool =
+            |b, j| protocol::decode::<protocol::Setpoint>(b).is_ok_and(|m| m.joint == j);
+        let command: fn(&[u8], JointId) -> bool =
+            |b, j| protocol::decode::<MotorCommand>(b).is_ok_and(|m| m.joint == j);
+        let (own_sensor, s1) = capture(keys.sensor(target), sensor, target)?;
+        let (other_sensor, s2) = capture(keys.sensor(other), sensor, other)?;
+        let (own_setpoint, s3) = capture(keys.setpoint(target), setpoint, target)?;
+        let (other_setpoint, s4) = capture(keys.setpoint(other), setpoint, other)?;
+        let (own_command, s5) = capture(keys.command(target), command, target)?;
         let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
         let flag = Arc::clone(&stop);
         let (sensor_key, setpoint_key, command_key, sup_key) = (

@@ -224,8 +224,9 @@ fn starved_and_flooded_in_real_time_the_arm_stays_within_its_limits() {
         plant["ticks"], plant["loop_latency_us"], plant["overruns"]
     );
     assert_eq!(plant["ticks"], spec.ticks(), "{plant}\n{plant_err}");
-    // Faults raised under load are timing faults, and the supervisor stopped for them.
-    let causes: Vec<String> = sup["causes"]
+    // Faults raised under load are timing faults, and the supervisor stopped for them
+    // (its status right after the load: at the end the plant's exit is a cause too).
+    let causes: Vec<String> = after["causes"]
         .as_array()
         .unwrap()
         .iter()
