@@ -42,7 +42,7 @@ const HUB_PORT: u16 = 7448;
 
 /// The supervisor's status, asked through the operator CLI on the supervisor's node.
 fn status(system: &System) -> serde_json::Value {
-    let (ok, out, err) = system.operator(&["status", "--json"]);
+    let (ok, out, err) = system.operator(&["status", "--json", "--timeout-ms", "5000"]);
     if !ok {
         return serde_json::json!({"error": err});
     }
@@ -120,8 +120,16 @@ fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
     let mut params = joint_agent::agent::AgentParams::new("J1".parse().unwrap());
     params.friction_model = true;
     let core = joint_agent::AgentCore::new(&actuator, params).unwrap();
-    let margins = core.tuning_json()["delay_margin_periods"].clone();
-    eprintln!("J1's design: delay margin {margins} (periods of 1 ms)");
+    let nominal = joint_agent::JointModel::from_actuator(&actuator).unwrap();
+    for (name, plant) in joint_agent::analysis::environments(&nominal).unwrap() {
+        let margin = joint_agent::analysis::delay_margin_periods(
+            core.regulator(),
+            &plant,
+            joint_agent::analysis::StateSource::Estimated,
+            10,
+        );
+        eprintln!("J1's design against the {name}: delay margin {margin:?} periods of 1 ms");
+    }
 
     let dir = std::env::temp_dir().join(format!("rehabexos-netns-faults-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -162,7 +170,21 @@ fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
     let up = wait_status(&system, Duration::from_secs(60), |s| {
         s["mode"] == "running" && s["time_s"].as_f64().unwrap_or(0.0) > 2.0
     });
-    let up = up.unwrap_or_else(|| panic!("the system never ran: {}", status(&system)));
+    let Some(up) = up else {
+        let last = status(&system);
+        let mut logs = String::new();
+        for (name, p) in [
+            ("plant", system.plant.take()),
+            ("supervisor", system.supervisor.take()),
+            ("J1", system.agents[0].1.take()),
+        ] {
+            if let Some(p) = p {
+                let (_, _, err) = p.wait(Duration::ZERO);
+                logs.push_str(&format!("--- {name}:\n{err}\n"));
+            }
+        }
+        panic!("the system never ran: {last}\n{logs}");
+    };
     // The plant's ticks count from its start, a little after ours: a phase's ticks are
     // taken from the supervisor's time at its start.
     let t = |s: &serde_json::Value| (s["time_s"].as_f64().unwrap_or(0.0) * 1000.0) as u64;
