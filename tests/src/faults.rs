@@ -78,7 +78,7 @@ pub struct Event {
 /// supervisor when the plant (the hub) is killed.
 pub struct Probe {
     session: zenoh::Session,
-    _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
+    subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
     events: Arc<Mutex<Vec<Event>>>,
 }
 
@@ -146,7 +146,7 @@ impl Probe {
         };
         Ok(Probe {
             session,
-            _subscribers: vec![commands, states],
+            subscribers: vec![commands, states],
             events,
         })
     }
@@ -172,7 +172,7 @@ impl Probe {
     }
 
     pub fn close(self) {
-        drop(self._subscribers);
+        drop(self.subscribers);
         let _ = self.session.close().wait();
     }
 }
