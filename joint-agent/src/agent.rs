@@ -51,6 +51,9 @@ use crate::setpoint::SetpointProfile;
 use crate::timing::TimingStats;
 use protocol::validate::{self, ValueError};
 
+mod snapshot;
+pub use snapshot::{CoreOutputs, CoreSnapshot, FAULT_COUNTS, HeldSetpointState, StopState};
+
 /// Which design the regulator runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]

@@ -196,6 +196,9 @@ pub struct RunArgs {
     /// Print a one-line JSON summary on stdout at exit.
     #[arg(long)]
     pub summary: bool,
+    /// The black box (`--blackbox-s`, `--blackbox-dir`, `--blackbox-max-dumps`).
+    #[command(flatten)]
+    pub blackbox: crate::blackbox::writer::BlackboxArgs,
     #[command(flatten)]
     pub zenoh: protocol::ZenohArgs,
 }

@@ -25,10 +25,13 @@
 //! - [`timing`]: loop timing statistics (jitter histogram, late and missed samples).
 //! - [`io`]: the joint I/O trait and its Zenoh implementation for sim-plant, the one
 //!   module that does I/O.
+//! - [`blackbox`]: the black-box recorder (the last seconds in a ring, dumped on a fault
+//!   or on request), its file format and its replay (record == replay).
 //! - [`cli`]: the flags of `joint-agent design` and `joint-agent run`.
 
 pub mod agent;
 pub mod analysis;
+pub mod blackbox;
 pub mod cadence;
 pub mod cli;
 pub mod design;

@@ -21,6 +21,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, anyhow, bail};
 use clap::{Parser, Subcommand};
+use joint_agent::blackbox::{self, Event as BbEvent};
 use joint_agent::cadence::StateCadence;
 use joint_agent::cli::{ParamArgs, RunArgs, resolve};
 use joint_agent::io::{IoError, JointIo, ZenohJointIo};
@@ -58,6 +59,34 @@ enum Command {
     Run(Box<RunArgs>),
     /// Retune a running agent's regulator (q1, q2, V/W) and print its answer.
     Tune(TuneArgs),
+    /// Ask a running agent to dump its black box now; prints where it wrote the file.
+    Dump(DumpArgs),
+    /// Read black-box files.
+    #[command(subcommand)]
+    Blackbox(BlackboxCommand),
+}
+
+#[derive(Debug, clap::Args)]
+struct DumpArgs {
+    /// The joint whose agent to ask.
+    #[arg(long)]
+    joint: protocol::JointId,
+    /// How long to wait for the agent's answer.
+    #[arg(long, value_name = "MS", default_value_t = 10000)]
+    timeout_ms: u64,
+    #[command(flatten)]
+    zenoh: protocol::ZenohArgs,
+}
+
+#[derive(Debug, Subcommand)]
+enum BlackboxCommand {
+    /// Print a black-box file (docs/blackbox.md): its header, or every record.
+    Show {
+        file: std::path::PathBuf,
+        /// `header` (JSON), `csv` (one row per record) or `json` (header and records).
+        #[arg(long, default_value = "header", value_parser = ["header", "csv", "json"])]
+        format: String,
+    },
 }
 
 #[derive(Debug, clap::Args)]
@@ -132,6 +161,8 @@ struct ControlLoop {
     candidates: Receiver<Candidate>,
     /// The info after each install, back to the designer (it answers the query).
     installed: SyncSender<Value>,
+    /// The black-box recorder (None: `--blackbox-s 0`).
+    blackbox: Option<blackbox::writer::Shell>,
 }
 
 fn decode<T: WireMessage>(sample: &Sample) -> Result<T, protocol::WireError> {
@@ -141,6 +172,13 @@ fn decode<T: WireMessage>(sample: &Sample) -> Result<T, protocol::WireError> {
 impl ControlLoop {
     fn now_ns(&self) -> u64 {
         u64::try_from(self.start.elapsed().as_nanos()).unwrap_or(u64::MAX)
+    }
+
+    /// Black-box hook: records an event the core has just handled.
+    fn note(&mut self, now: u64, event: BbEvent, accepted: bool, answered: bool) {
+        if let Some(bb) = &mut self.blackbox {
+            bb.record(&self.core, now, event, accepted, answered);
+        }
     }
 
     fn send(&mut self, command: &MotorCommand) {
@@ -156,9 +194,12 @@ impl ControlLoop {
             match decode::<SupervisorCommand>(&sample) {
                 Ok(command) => {
                     let now = self.now_ns();
-                    if let Ok(Some(zero)) = self.core.on_command(&command, now) {
+                    let result = self.core.on_command(&command, now);
+                    if let Ok(Some(zero)) = result {
                         self.send(&zero);
                     }
+                    let answered = matches!(result, Ok(Some(_)));
+                    self.note(now, BbEvent::Command(command), result.is_ok(), answered);
                 }
                 Err(_) => self.counters.command_decode_errors += 1,
             }
@@ -168,7 +209,8 @@ impl ControlLoop {
                 Ok(setpoint) => {
                     let now = self.now_ns();
                     // Rejections are counted by the core.
-                    let _ = self.core.on_setpoint(&setpoint, now);
+                    let accepted = self.core.on_setpoint(&setpoint, now).is_ok();
+                    self.note(now, BbEvent::Setpoint(setpoint), accepted, false);
                 }
                 Err(_) => self.counters.setpoint_decode_errors += 1,
             }
@@ -206,6 +248,8 @@ impl ControlLoop {
     fn pick_up_retune(&mut self) {
         if let Ok(candidate) = self.candidates.try_recv() {
             self.core.install(candidate);
+            let (now, tuning) = (self.now_ns(), self.core.design_inputs().tuning);
+            self.note(now, BbEvent::Retune(tuning), true, false);
             // The info queryable shows the new gains at once.
             let info = self.refresh_info();
             // The designer waits for this to answer; if it gave up, nobody is told.
@@ -222,18 +266,24 @@ impl ControlLoop {
                 return Ok(());
             }
             self.pick_up_retune();
+            if let Some(bb) = &mut self.blackbox {
+                bb.service();
+            }
             self.drain_supervisor();
             match self.io.recv_sensor(receive_timeout) {
                 Ok(Some(sample)) => {
                     // What arrived while waiting applies to this step.
                     self.drain_supervisor();
                     let now = self.now_ns();
-                    if let Ok(command) = self.core.on_sensor(&sample, now) {
+                    let stepped = self.core.on_sensor(&sample, now);
+                    if let Ok(command) = stepped {
                         // The command first (latency), then the state of this sample.
                         self.send(&command);
-                        if self.state_cadence.on_stepped(sample.tick) {
-                            self.publish_state();
-                        }
+                    }
+                    let ok = stepped.is_ok();
+                    self.note(now, BbEvent::Sensor(sample), ok, ok);
+                    if ok && self.state_cadence.on_stepped(sample.tick) {
+                        self.publish_state();
                     }
                     if self
                         .max_samples
@@ -250,16 +300,20 @@ impl ControlLoop {
                     self.counters.sensor_decode_errors += 1;
                     if e.is_not_finite_sample() {
                         let now = self.now_ns();
-                        if let Some(zero) = self.core.on_sensor_not_finite(now) {
-                            self.send(&zero);
+                        let zero = self.core.on_sensor_not_finite(now);
+                        if let Some(zero) = &zero {
+                            self.send(zero);
                         }
+                        self.note(now, BbEvent::SensorNotFinite, true, zero.is_some());
                     }
                 }
             }
             let now = self.now_ns();
-            if let Some(zero) = self.core.on_tick(now) {
-                self.send(&zero);
+            let zero = self.core.on_tick(now);
+            if let Some(zero) = &zero {
+                self.send(zero);
             }
+            self.note(now, BbEvent::Tick, true, zero.is_some());
             if last_status.elapsed() >= self.status_interval {
                 last_status = Instant::now();
                 self.publish_status();
@@ -407,6 +461,8 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
             .context("starting the designer thread")?
     };
 
+    let (blackbox, bb_writer) = start_blackbox(args, &session, &keys, joint, actuator, &params)?;
+
     // Announce ourselves only once every subscriber is in place: the plant starts its
     // lockstep ticks when it sees the token, and must not publish tick 0 into the void.
     let token = zenoh_ctx(
@@ -440,6 +496,7 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
         max_samples: args.max_samples,
         candidates: candidate_rx,
         installed: installed_tx,
+        blackbox,
     };
     // One period at most, so deadlines are checked every period even with no samples.
     let receive_timeout = Duration::from_secs_f64(params.period_s.clamp(1e-4, 1e-2));
@@ -450,14 +507,23 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
             let result = control.run(receive_timeout);
             // Leave the plant with zero torque, not the last command held.
             let now = control.now_ns();
-            if let Some(zero) = control.core.on_exit(now) {
-                control.send(&zero);
+            let zero = control.core.on_exit(now);
+            if let Some(zero) = &zero {
+                control.send(zero);
+            }
+            control.note(now, BbEvent::Exit, true, zero.is_some());
+            if let Some(bb) = &mut control.blackbox {
+                // A dump triggered just before the end is still written.
+                bb.finish(Duration::from_secs(2));
             }
             control.publish_status();
             control.counters.sensor_skipped_newer_queued = control.io.skipped();
             let mut line = control.core.summary_json();
             if let Some(map) = line.as_object_mut() {
                 map.insert("shell".to_owned(), json!(control.counters));
+                if let Some(bb) = &control.blackbox {
+                    map.insert("blackbox".to_owned(), json!(bb.recorder().counters()));
+                }
             }
             (result, line)
         })
@@ -467,6 +533,15 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
     let (result, line) = joined.map_err(|_| anyhow!("the control thread panicked"))?;
     if designer.join().is_err() {
         eprintln!("joint-agent {joint}: the designer thread panicked");
+    }
+    if let Some(w) = bb_writer {
+        // The control thread dropped its sender: the writer finishes the last file.
+        if w.writer.thread.join().is_err() {
+            eprintln!("joint-agent {joint}: the black-box writer thread panicked");
+        }
+        if w.query_thread.join().is_err() {
+            eprintln!("joint-agent {joint}: the black-box query thread panicked");
+        }
     }
     // The token goes first, so the supervisor sees this agent gone at once.
     let _ = token.undeclare().wait();
@@ -641,12 +716,139 @@ fn tune(args: &TuneArgs) -> anyhow::Result<()> {
     }
 }
 
+/// The black box's threads, joined at exit.
+struct BlackboxThreads {
+    writer: blackbox::writer::Writer,
+    query_thread: std::thread::JoinHandle<()>,
+}
+
+/// Starts the recorder, its writer thread and the `<joint>/blackbox` queryable.
+fn start_blackbox(
+    args: &RunArgs,
+    session: &zenoh::Session,
+    keys: &protocol::Keys,
+    joint: JointId,
+    actuator: &protocol::ActuatorConfig,
+    params: &joint_agent::AgentParams,
+) -> anyhow::Result<(Option<blackbox::writer::Shell>, Option<BlackboxThreads>)> {
+    let identity = blackbox::format::Identity {
+        joint,
+        agent_version: env!("CARGO_PKG_VERSION").to_owned(),
+        actuator: actuator.clone(),
+        params: blackbox::format::ReplayParams::of(params),
+        capacity_records: 0,
+        trigger_faults: Vec::new(),
+    };
+    let Some((shell, writer)) =
+        blackbox::writer::start(&args.blackbox, 1.0 / params.period_s, identity)
+            .context("starting the black box")?
+    else {
+        eprintln!("joint-agent {joint}: black box off (--blackbox-s 0)");
+        return Ok((None, None));
+    };
+    let r = shell.recorder();
+    eprintln!(
+        "joint-agent {joint}: black box: {} records ({} s at {:.0} Hz, {} per period), {:.1} MiB, dumps to {}",
+        r.capacity(),
+        args.blackbox.window_s,
+        1.0 / params.period_s,
+        blackbox::RECORDS_PER_PERIOD,
+        r.memory_bytes() as f64 / (1024.0 * 1024.0),
+        args.blackbox.dir().display()
+    );
+    let key = format!("{}/{joint}/blackbox", keys.prefix());
+    let queryable = zenoh_ctx(
+        session
+            .declare_queryable(key.clone())
+            .with(FifoChannel::new(4))
+            .wait(),
+        "declaring the blackbox queryable",
+    )?;
+    let requests = Arc::clone(&writer.requests);
+    let outcomes = writer.request_outcomes;
+    let writer = blackbox::writer::Writer {
+        request_outcomes: sync_channel(1).1,
+        ..writer
+    };
+    let query_thread = std::thread::Builder::new()
+        .name(format!("blackbox-query-{joint}"))
+        .spawn(move || {
+            // Ends when the session closes (the queryable's channel disconnects).
+            while let Ok(query) = queryable.recv() {
+                requests.fetch_add(1, Ordering::Relaxed);
+                let answer = blackbox::writer::wait_outcome(&outcomes, Duration::from_secs(5));
+                // A failed reply only affects the tool that asked.
+                let _ = query
+                    .reply(key.clone(), answer.to_string())
+                    .encoding(json_encoding())
+                    .wait();
+            }
+        })
+        .context("starting the black-box query thread")?;
+    Ok((
+        Some(shell),
+        Some(BlackboxThreads {
+            writer,
+            query_thread,
+        }),
+    ))
+}
+
+/// `joint-agent dump`: asks a running agent for a black-box dump.
+fn dump(args: &DumpArgs) -> anyhow::Result<()> {
+    let keys = args.zenoh.keys()?;
+    let key = format!("{}/{}/blackbox", keys.prefix(), args.joint);
+    let session = args
+        .zenoh
+        .open(Role::Member)
+        .context("opening the zenoh session")?;
+    let answer = protocol::session::ask_json(
+        &session,
+        &key,
+        None,
+        Duration::from_millis(args.timeout_ms),
+        Duration::from_millis(3000),
+        "agent",
+    );
+    let _ = session.close().wait();
+    let answer = answer.map_err(|e| match e {
+        protocol::session::AskError::NoAnswer { .. } => anyhow!(
+            "{e}: is `joint-agent run --joint {}` running (with its black box on), with the same --prefix and endpoints?",
+            args.joint
+        ),
+        e => e.into(),
+    })?;
+    println!("{answer}");
+    match answer["error"].as_str() {
+        Some(error) => bail!("dump failed: {error}"),
+        None => Ok(()),
+    }
+}
+
+/// `joint-agent blackbox show`.
+fn show(file: &std::path::Path, format: &str) -> anyhow::Result<()> {
+    let bytes = std::fs::read(file).with_context(|| format!("reading {}", file.display()))?;
+    let decoded =
+        blackbox::format::decode(&bytes).with_context(|| format!("decoding {}", file.display()))?;
+    match format {
+        "csv" => print!("{}", blackbox::show::csv(&decoded)),
+        "json" => println!("{}", blackbox::show::json(&decoded)),
+        _ => println!(
+            "{}",
+            serde_json::to_string_pretty(&blackbox::show::header_json(&decoded))?
+        ),
+    }
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Design(args) => design(args),
         Command::Run(args) => run(args),
         Command::Tune(args) => tune(args),
+        Command::Dump(args) => dump(args),
+        Command::Blackbox(BlackboxCommand::Show { file, format }) => show(file, format),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

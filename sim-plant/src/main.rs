@@ -30,6 +30,8 @@
 //! only decode, timestamp and hand over through a bounded channel (never blocking), so the
 //! loop owns all state and needs no locks beyond the info snapshot.
 
+mod replay;
+
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::PathBuf;
@@ -94,6 +96,12 @@ struct Cli {
 enum Command {
     /// Run a scenario's plant on Zenoh for the joint agents.
     Run(RunArgs),
+    /// Replay a joint-agent black-box file through the agent's core and check record ==
+    /// replay bit for bit (exit status 1 and the first divergence otherwise).
+    Replay {
+        /// The `.rxbb` file (`joint-agent blackbox show FILE` prints it).
+        file: PathBuf,
+    },
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -176,6 +184,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Run(args) => run(&args),
+        Command::Replay { file } => replay::run(&file),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

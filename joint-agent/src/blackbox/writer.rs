@@ -1,0 +1,261 @@
+//! The black box in the agent process: its flags, the control thread's side ([`Shell`]:
+//! records, hands finished dumps over, never blocks) and the named writer thread that
+//! encodes and writes the files. The one part of [`crate::blackbox`] that does I/O.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError, sync_channel};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use serde_json::{Value, json};
+
+use super::format::{Identity, encode_dump};
+use super::{DEFAULT_WINDOW_S, Dump, DumpBuffer, DumpReason, Event, Recorder, RecorderError};
+use crate::agent::AgentCore;
+
+/// The black box's flags of `joint-agent run`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct BlackboxArgs {
+    /// Seconds of full-rate history the black box keeps (0: no black box).
+    #[arg(long = "blackbox-s", value_name = "S", default_value_t = DEFAULT_WINDOW_S)]
+    pub window_s: f64,
+    /// Where dumps are written [default: <temp dir>/rehabexos-blackbox; give a
+    /// persistent directory on a real rig].
+    #[arg(long = "blackbox-dir", value_name = "DIR")]
+    pub dir: Option<PathBuf>,
+    /// At most this many fault dumps per run (one per fault episode); operator requests
+    /// are not counted.
+    #[arg(long = "blackbox-max-dumps", value_name = "N", default_value_t = 8)]
+    pub max_fault_dumps: u32,
+}
+
+impl BlackboxArgs {
+    pub fn dir(&self) -> PathBuf {
+        self.dir
+            .clone()
+            .unwrap_or_else(|| std::env::temp_dir().join("rehabexos-blackbox"))
+    }
+}
+
+/// The control thread's side: the recorder and the hand-off (no allocation, no blocking).
+#[derive(Debug)]
+pub struct Shell {
+    recorder: Recorder,
+    dumps: SyncSender<Dump>,
+    buffers: Receiver<DumpBuffer>,
+    requests: Arc<AtomicU64>,
+}
+
+impl Shell {
+    /// Records an event the core has just handled (see [`Recorder::record`]).
+    pub fn record(
+        &mut self,
+        core: &AgentCore,
+        now_ns: u64,
+        event: Event,
+        accepted: bool,
+        answered: bool,
+    ) {
+        self.recorder
+            .record(core, now_ns, event, accepted, answered);
+    }
+
+    /// Once per loop: takes requests and returned buffers, progresses a dump, hands a
+    /// finished one to the writer.
+    pub fn service(&mut self) {
+        if let Ok(buffer) = self.buffers.try_recv() {
+            self.recorder.give_back(buffer);
+        }
+        if self.requests.swap(0, Ordering::Relaxed) > 0 {
+            self.recorder.request();
+        }
+        if let Some(dump) = self.recorder.poll() {
+            match self.dumps.try_send(dump) {
+                Ok(()) => {}
+                // The writer holds the only other buffer, so this cannot be full; if the
+                // writer is gone, keep the buffer.
+                Err(TrySendError::Full(dump) | TrySendError::Disconnected(dump)) => {
+                    self.recorder.give_back(dump.into_buffer());
+                }
+            }
+        }
+    }
+
+    /// At exit: finishes a dump in progress (waiting up to `timeout` for the writer to
+    /// return its buffer).
+    pub fn finish(&mut self, timeout: Duration) {
+        let give_up = Instant::now() + timeout;
+        while self.recorder.busy() && Instant::now() < give_up {
+            self.service();
+            if self.recorder.busy() {
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        }
+    }
+
+    pub fn recorder(&self) -> &Recorder {
+        &self.recorder
+    }
+}
+
+/// The writer thread's handles.
+#[derive(Debug)]
+pub struct Writer {
+    pub thread: JoinHandle<()>,
+    /// Outcomes of request dumps (for the query that asked).
+    pub request_outcomes: Receiver<Value>,
+    /// Count a request here; the control thread picks it up.
+    pub requests: Arc<AtomicU64>,
+}
+
+/// Builds the recorder for `rate_hz` and starts the writer thread. `None` when
+/// `--blackbox-s 0`.
+pub fn start(
+    args: &BlackboxArgs,
+    rate_hz: f64,
+    identity: Identity,
+) -> Result<Option<(Shell, Writer)>, StartError> {
+    if args.window_s == 0.0 {
+        return Ok(None);
+    }
+    let recorder = Recorder::new(args.window_s, rate_hz, args.max_fault_dumps)?;
+    let identity = Identity {
+        capacity_records: recorder.capacity() as u64,
+        ..identity
+    };
+    let dir = args.dir();
+    std::fs::create_dir_all(&dir).map_err(|source| StartError::Dir {
+        dir: dir.clone(),
+        source,
+    })?;
+    let (dump_tx, dump_rx) = sync_channel::<Dump>(1);
+    let (buffer_tx, buffer_rx) = sync_channel::<DumpBuffer>(1);
+    let (outcome_tx, outcome_rx) = sync_channel::<Value>(4);
+    let requests = Arc::new(AtomicU64::new(0));
+    let joint = identity.joint;
+    let thread = std::thread::Builder::new()
+        .name(format!("blackbox-{joint}"))
+        .spawn(move || write_loop(&dir, &identity, &dump_rx, &buffer_tx, &outcome_tx))
+        .map_err(StartError::Thread)?;
+    Ok(Some((
+        Shell {
+            recorder,
+            dumps: dump_tx,
+            buffers: buffer_rx,
+            requests: Arc::clone(&requests),
+        },
+        Writer {
+            thread,
+            request_outcomes: outcome_rx,
+            requests,
+        },
+    )))
+}
+
+/// Why the black box did not start.
+#[derive(Debug, thiserror::Error)]
+pub enum StartError {
+    #[error(transparent)]
+    Size(#[from] RecorderError),
+    #[error("creating the black-box directory {dir:?}")]
+    Dir {
+        dir: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("starting the black-box writer thread")]
+    Thread(#[source] std::io::Error),
+}
+
+fn unix_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
+}
+
+/// Writes one dump; returns what to tell about it.
+pub fn write_dump(dir: &Path, identity: &Identity, dump: &Dump, serial: u64) -> Value {
+    let started = Instant::now();
+    let now = unix_ns();
+    let name = format!(
+        "blackbox-{}-{}-{serial:03}-{}.rxbb",
+        identity.joint,
+        now / 1_000_000,
+        dump.reason.name()
+    );
+    let path = dir.join(name);
+    let faults: Vec<&str> = match dump.reason {
+        DumpReason::Fault(f) => f.names().collect(),
+        DumpReason::Request => Vec::new(),
+    };
+    let identity = Identity {
+        trigger_faults: faults.iter().map(|s| (*s).to_owned()).collect(),
+        ..identity.clone()
+    };
+    let result = encode_dump(dump, &identity, now)
+        .map_err(|e| e.to_string())
+        .and_then(|bytes| {
+            let tmp = path.with_extension("rxbb.part");
+            std::fs::write(&tmp, &bytes)
+                .and_then(|()| std::fs::rename(&tmp, &path))
+                .map(|()| bytes.len())
+                .map_err(|e| format!("writing {}: {e}", path.display()))
+        });
+    let write_ms = started.elapsed().as_secs_f64() * 1e3;
+    let records = dump.end - dump.start;
+    match result {
+        Ok(bytes) => json!({
+            "joint": identity.joint,
+            "file": path,
+            "reason": dump.reason.name(),
+            "trigger_faults": faults,
+            "records": records,
+            "first_index": dump.start,
+            "trigger_index": dump.trigger_index,
+            "checkpoints": dump.checkpoints().len(),
+            "bytes": bytes,
+            "write_ms": write_ms,
+        }),
+        Err(error) => json!({
+            "joint": identity.joint,
+            "error": error,
+            "reason": dump.reason.name(),
+        }),
+    }
+}
+
+fn write_loop(
+    dir: &Path,
+    identity: &Identity,
+    dumps: &Receiver<Dump>,
+    buffers: &SyncSender<DumpBuffer>,
+    outcomes: &SyncSender<Value>,
+) {
+    let mut serial = 0;
+    // Ends when the control thread drops its sender.
+    while let Ok(dump) = dumps.recv() {
+        serial += 1;
+        let outcome = write_dump(dir, identity, &dump, serial);
+        eprintln!("joint-agent {}: black box: {outcome}", identity.joint);
+        if dump.reason == DumpReason::Request {
+            // Nobody waiting (the query timed out): fine.
+            let _ = outcomes.try_send(outcome);
+        }
+        if buffers.send(dump.into_buffer()).is_err() {
+            return;
+        }
+    }
+}
+
+/// Waits for the outcome of a request dump (the query thread's side).
+pub fn wait_outcome(outcomes: &Receiver<Value>, timeout: Duration) -> Value {
+    match outcomes.recv_timeout(timeout) {
+        Ok(v) => v,
+        Err(RecvTimeoutError::Timeout) => json!({
+            "error": format!("no dump written within {} ms", timeout.as_millis()),
+        }),
+        Err(RecvTimeoutError::Disconnected) => json!({ "error": "the black box has stopped" }),
+    }
+}
