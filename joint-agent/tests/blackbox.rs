@@ -75,7 +75,9 @@ fn setpoint(seq: u64, tick: u64) -> Setpoint {
 struct Rig {
     core: AgentCore,
     recorder: Recorder,
-    dumps: Vec<Dump>,
+    /// Every dump written, decoded from its bytes (the buffer goes back, as the writer
+    /// thread does).
+    dumps: Vec<(DumpReason, BlackBoxFile)>,
     command_seq: u64,
 }
 
@@ -100,7 +102,10 @@ impl Rig {
 
     fn poll(&mut self) {
         if let Some(d) = self.recorder.poll() {
-            self.dumps.push(d);
+            let file = self.file(&d);
+            let reason = d.reason;
+            self.recorder.give_back(d.into_buffer());
+            self.dumps.push((reason, file));
         }
     }
 
@@ -184,10 +189,14 @@ fn a_stale_setpoint_dumps_once_and_replays_bit_for_bit() {
     }
     rig.drain();
     assert_eq!(rig.dumps.len(), 1, "one dump per episode");
-    let dump = &rig.dumps[0];
-    assert!(matches!(dump.reason, DumpReason::Fault(f) if f.contains(Faults::STALE_SETPOINT)));
-    let file = rig.file(dump);
-    let report = assert_replays(&file);
+    let (reason, file) = &rig.dumps[0];
+    assert!(matches!(reason, DumpReason::Fault(f) if f.contains(Faults::STALE_SETPOINT)));
+    assert_eq!(
+        file.identity.trigger_faults,
+        Vec::<String>::new(),
+        "set by the writer thread"
+    );
+    let report = assert_replays(file);
     eprintln!(
         "stale setpoint: {} records in the file, replayed {} from checkpoint {}, ticks {:?}",
         file.records.len(),
@@ -236,9 +245,8 @@ fn a_nan_sample_an_e_stop_a_reset_and_a_retune_replay_bit_for_bit() {
     rig.drain();
     // Two episodes: the NaN (reset cleared it), then the e-stop.
     assert_eq!(rig.dumps.len(), 2);
-    for dump in &rig.dumps {
-        let file = rig.file(dump);
-        assert_replays(&file);
+    for (_, file) in &rig.dumps {
+        assert_replays(file);
     }
     // An operator request while running.
     rig.command(Command::Reset, 2500 * MS);
@@ -247,19 +255,43 @@ fn a_nan_sample_an_e_stop_a_reset_and_a_retune_replay_bit_for_bit() {
     }
     rig.recorder.request();
     rig.drain();
-    let request = rig.dumps.last().unwrap();
-    assert_eq!(request.reason, DumpReason::Request);
-    let file = rig.file(request);
-    // The window starts after the retune, so the replay starts from a retuned checkpoint.
+    let (reason, file) = rig.dumps.last().unwrap();
+    assert_eq!(*reason, DumpReason::Request);
+    // The retune is inside the window, after the first checkpoint: the replay designs it
+    // again from the recorded tuning.
+    let retune = file
+        .records
+        .iter()
+        .find(|r| r.kind == Kind::Retune)
+        .unwrap();
+    assert!(file.checkpoints[0].before_index < retune.index);
+    assert_eq!(file.checkpoints[0].snapshot.tuning.q1, 500.0);
+    assert_replays(file);
+    let csv = show::csv(file);
+    assert_eq!(csv.lines().count(), file.records.len() + 1);
+    assert!(csv.contains(",command,1,0,running,,reset,"), "a reset row");
+}
+
+#[test]
+fn a_window_after_a_retune_starts_from_the_retuned_design() {
+    let mut rig = Rig::new(1000);
+    for tick in 0..100 {
+        rig.tick(tick, true);
+    }
+    rig.retune(2000.0, 100 * MS);
+    for tick in 100..3000 {
+        rig.tick(tick, true);
+    }
+    rig.recorder.request();
+    rig.drain();
+    let file = &rig.dumps[0].1;
+    assert!(!file.records.iter().any(|r| r.kind == Kind::Retune));
     assert!(
         file.checkpoints
             .iter()
             .all(|c| c.snapshot.tuning.q1 == 2000.0)
     );
-    assert_replays(&file);
-    let csv = show::csv(&file);
-    assert_eq!(csv.lines().count(), file.records.len() + 1);
-    assert!(csv.contains(",command,1,0,running,,reset,"), "a reset row");
+    assert_replays(file);
 }
 
 #[test]
@@ -270,7 +302,7 @@ fn a_corrupted_record_is_reported_as_the_first_divergence() {
     }
     rig.recorder.request();
     rig.drain();
-    let mut file = rig.file(&rig.dumps[0]);
+    let mut file = rig.dumps[0].1.clone();
     let start = replay::replay(&file).unwrap().started_at_index;
     let victim = file
         .records
@@ -292,7 +324,7 @@ fn the_ring_wraps_and_the_window_is_the_last_records() {
     }
     rig.recorder.request();
     rig.drain();
-    let file = rig.file(&rig.dumps[0]);
+    let file = &rig.dumps[0].1;
     assert!(
         file.records.len() <= 1000 && file.records.len() > 800,
         "{}",
@@ -408,7 +440,7 @@ fn the_header_has_pinned_bytes_and_the_sizes_are_the_documented_ones() {
     }
     rig.recorder.request();
     rig.drain();
-    let c = rig.dumps[0].checkpoints()[0];
+    let c = rig.dumps[0].1.checkpoints[0];
     assert_eq!(format::encode_checkpoint(&c).len(), CHECKPOINT_SIZE);
     assert_eq!(
         format::decode_checkpoint(&format::encode_checkpoint(&c)).unwrap(),
@@ -424,7 +456,7 @@ fn bad_files_are_rejected_with_clear_errors() {
     }
     rig.recorder.request();
     rig.drain();
-    let good = format::encode(&rig.file(&rig.dumps[0])).unwrap();
+    let good = format::encode(&rig.dumps[0].1).unwrap();
     assert!(format::decode(&good).is_ok());
 
     let mut wrong_magic = good.clone();

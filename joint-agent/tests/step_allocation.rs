@@ -1,6 +1,8 @@
 //! The control step allocates nothing: `AgentCore::on_sensor` (one regulator step, the
-//! safety rules, the timing histogram and the command) and `on_tick`, counted by a global
-//! allocator that tallies allocations made on the test's own thread while it measures.
+//! safety rules, the timing histogram and the command) and `on_tick`, with the black-box
+//! recorder on (every event recorded, checkpoints, a fault dump and an operator's dump
+//! copied chunk by chunk and its buffer handed back), counted by a global allocator that
+//! tallies allocations made on the test's own thread while it measures.
 
 // A counting allocator needs `unsafe impl GlobalAlloc`; it only forwards to `System`.
 #![allow(unsafe_code)]
@@ -9,6 +11,7 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
+use joint_agent::blackbox::{Event, Recorder};
 use joint_agent::{AgentCore, AgentParams, SetpointSource, setpoint::SetpointProfile};
 use protocol::{JointId, SensorSample, Setpoint, SystemConfig};
 
@@ -70,6 +73,9 @@ fn the_control_step_does_not_allocate() {
         let mut params = AgentParams::new(j1);
         params.setpoint = source;
         let mut core = AgentCore::new(actuator, params).unwrap();
+        // Allocated here, before the loop, as `joint-agent run` does at start-up.
+        let mut recorder = Recorder::new(1.0, 1000.0, 8).unwrap();
+        let mut dumps = 0;
         let ms = 1_000_000u64;
         let allocations = measure(|| {
             for tick in 0..3000u64 {
@@ -83,7 +89,16 @@ fn the_control_step_does_not_allocate() {
                         tau_g_nm: 2.0,
                         tau_s_d_dot_nm_per_s: None,
                     };
-                    let _ = core.on_setpoint(&sp, now);
+                    let ok = core.on_setpoint(&sp, now).is_ok();
+                    recorder.record(&core, now, Event::Setpoint(sp), ok, false);
+                }
+                if tick == 500 {
+                    recorder.request();
+                }
+                if let Some(dump) = recorder.poll() {
+                    dumps += 1;
+                    // The writer thread's part (encoding) is not on the control path.
+                    recorder.give_back(std::hint::black_box(dump).into_buffer());
                 }
                 // After tick 1000 the setpoint goes stale: the protective stop runs too.
                 let sample = SensorSample {
@@ -97,12 +112,23 @@ fn the_control_step_does_not_allocate() {
                     theta_l_rad: 0.0,
                 };
                 let command = core.on_sensor(&sample, now).unwrap();
+                recorder.record(&core, now, Event::Sensor(sample), true, true);
                 std::hint::black_box(command);
-                std::hint::black_box(core.on_tick(now + ms / 2));
+                let zero = core.on_tick(now + ms / 2);
+                recorder.record(&core, now + ms / 2, Event::Tick, true, zero.is_some());
+                std::hint::black_box(zero);
                 std::hint::black_box(core.state());
             }
         });
         assert_eq!(allocations, 0, "{source:?}");
+        assert!(recorder.counters().records > 3000);
+        // The request (both sources) and the stale setpoint's fault (supervisor only).
+        let expected = if source == SetpointSource::Supervisor {
+            2
+        } else {
+            1
+        };
+        assert_eq!(dumps, expected, "{source:?}: {:?}", recorder.counters());
         assert!(core.counters().samples == 3000);
     }
 }
