@@ -461,7 +461,15 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
             .context("starting the designer thread")?
     };
 
-    let (blackbox, bb_writer) = start_blackbox(args, &session, &keys, joint, actuator, &params)?;
+    let (blackbox, bb_writer) = start_blackbox(
+        args,
+        &session,
+        &keys,
+        joint,
+        actuator,
+        &params,
+        Arc::clone(&control_done),
+    )?;
 
     // Announce ourselves only once every subscriber is in place: the plant starts its
     // lockstep ticks when it sees the token, and must not publish tick 0 into the void.
@@ -730,6 +738,7 @@ fn start_blackbox(
     joint: JointId,
     actuator: &protocol::ActuatorConfig,
     params: &joint_agent::AgentParams,
+    done: Arc<AtomicBool>,
 ) -> anyhow::Result<(Option<blackbox::writer::Shell>, Option<BlackboxThreads>)> {
     let identity = blackbox::format::Identity {
         joint,
@@ -773,15 +782,21 @@ fn start_blackbox(
     let query_thread = std::thread::Builder::new()
         .name(format!("blackbox-query-{joint}"))
         .spawn(move || {
-            // Ends when the session closes (the queryable's channel disconnects).
-            while let Ok(query) = queryable.recv() {
-                requests.fetch_add(1, Ordering::Relaxed);
-                let answer = blackbox::writer::wait_outcome(&outcomes, Duration::from_secs(5));
-                // A failed reply only affects the tool that asked.
-                let _ = query
-                    .reply(key.clone(), answer.to_string())
-                    .encoding(json_encoding())
-                    .wait();
+            while !done.load(Ordering::Relaxed) {
+                match queryable.recv_timeout(Duration::from_millis(100)) {
+                    Ok(Some(query)) => {
+                        requests.fetch_add(1, Ordering::Relaxed);
+                        let answer =
+                            blackbox::writer::wait_outcome(&outcomes, Duration::from_secs(5));
+                        // A failed reply only affects the tool that asked.
+                        let _ = query
+                            .reply(key.clone(), answer.to_string())
+                            .encoding(json_encoding())
+                            .wait();
+                    }
+                    Ok(None) => {}
+                    Err(_) => return,
+                }
             }
         })
         .context("starting the black-box query thread")?;

@@ -1,0 +1,143 @@
+//! The black box across real processes: `sim-plant run` (fig8, lockstep) and a
+//! `joint-agent run` over Zenoh on free loopback ports. Mid-run an operator asks the agent
+//! for a dump (`joint-agent dump`); at the end the plant stops, the agent's lockstep
+//! sensor timeout latches `StaleSensor` and it dumps on that fault by itself. Both files
+//! are read by `joint-agent blackbox show` and replayed by `sim-plant replay`, which must
+//! report record == replay.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use protocol::SystemConfig;
+use rehabexos_tests::procs::{Proc, binary, free_port};
+
+fn rxbb_files(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
+    let mut files: Vec<_> = std::fs::read_dir(dir)
+        .map(|d| {
+            d.filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.extension().is_some_and(|x| x == "rxbb"))
+                .collect()
+        })
+        .unwrap_or_default();
+    files.sort();
+    files
+}
+
+fn replay(file: &std::path::Path) -> serde_json::Value {
+    let out = Command::new(binary("sim-plant"))
+        .arg("replay")
+        .arg(file)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "sim-plant replay {file:?}: {stderr}");
+    eprintln!("{}", stderr.trim());
+    serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap()
+}
+
+#[test]
+fn an_agent_dumps_on_request_and_on_a_fault_and_sim_plant_replays_both_exactly() {
+    let dir = std::env::temp_dir().join(format!("rehabexos-blackbox-test-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    let port = free_port();
+    let hub = format!("tcp/127.0.0.1:{port}");
+    let prefix = format!("rxtest{port}");
+    let jl = SystemConfig::embedded()
+        .unwrap()
+        .actuator("ag1")
+        .unwrap()
+        .jl_kg_m2
+        .to_string();
+
+    let mut plant = Command::new(binary("sim-plant"));
+    plant
+        .args(["run", "--scenario", "fig8", "--timing", "lockstep"])
+        .args(["--duration", "6", "--summary", "-l", &hub, "--prefix", &prefix])
+        .args(["--lockstep-timeout-ms", "5000"]);
+    let plant = Proc::spawn("sim-plant", plant);
+    let mut agent = Command::new(binary("joint-agent"));
+    agent
+        .args(["run", "--joint", "J1", "--timing", "lockstep"])
+        .args(["--setpoint", "paper", "--friction-model", "--jl", &jl])
+        .args(["-e", &hub, "-l", "tcp/127.0.0.1:0", "--prefix", &prefix])
+        // The plant's end is a stale sensor 300 ms later: the fault this test waits for.
+        .args(["--lockstep-timeout-ms", "300", "--duration", "60", "--summary"])
+        .args(["--blackbox-s", "2"])
+        .arg("--blackbox-dir")
+        .arg(&dir);
+    let mut agent = Proc::spawn("joint-agent", agent);
+
+    // Ask for a dump while the loop runs.
+    std::thread::sleep(Duration::from_secs(2));
+    let asked = Command::new(binary("joint-agent"))
+        .args(["dump", "--joint", "J1", "--timeout-ms", "15000"])
+        .args(["-e", &hub, "-l", "tcp/127.0.0.1:0", "--prefix", &prefix])
+        .output()
+        .unwrap();
+    let answer_text = String::from_utf8_lossy(&asked.stdout);
+    assert!(
+        asked.status.success(),
+        "joint-agent dump: {} {}",
+        answer_text,
+        String::from_utf8_lossy(&asked.stderr)
+    );
+    let answer: serde_json::Value = serde_json::from_str(answer_text.trim()).unwrap();
+    eprintln!("dump answer: {answer}");
+    assert_eq!(answer["reason"], "request");
+    let requested = std::path::PathBuf::from(answer["file"].as_str().unwrap());
+
+    let (status, _, plant_err) = plant.wait(Duration::from_secs(120));
+    assert!(status.is_some_and(|s| s.success()), "sim-plant: {plant_err}");
+    // The agent latches StaleSensor 300 ms after the last sample and writes the file.
+    let give_up = Instant::now() + Duration::from_secs(20);
+    let fault_file = loop {
+        if let Some(f) = rxbb_files(&dir)
+            .into_iter()
+            .find(|f| f.to_string_lossy().ends_with("-fault.rxbb"))
+        {
+            break f;
+        }
+        assert!(Instant::now() < give_up, "no fault dump in {dir:?}");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    agent.kill();
+    let (_, _, agent_err) = agent.wait(Duration::from_secs(10));
+    eprintln!("agent stderr (black-box lines):");
+    for line in agent_err.lines().filter(|l| l.contains("black box")) {
+        eprintln!("  {line}");
+    }
+
+    // Readable without the code.
+    let show = Command::new(binary("joint-agent"))
+        .args(["blackbox", "show", "--format", "header"])
+        .arg(&fault_file)
+        .output()
+        .unwrap();
+    assert!(show.status.success());
+    let header: serde_json::Value = serde_json::from_slice(&show.stdout).unwrap();
+    eprintln!("fault file header: reason {}, faults {}, records {}, ticks {}..{}", header["reason"], header["trigger_faults"], header["records"], header["first_tick"], header["last_tick"]);
+    assert_eq!(header["reason"], "fault");
+    assert_eq!(header["trigger_faults"], serde_json::json!(["StaleSensor"]));
+    let csv = Command::new(binary("joint-agent"))
+        .args(["blackbox", "show", "--format", "csv"])
+        .arg(&requested)
+        .output()
+        .unwrap();
+    assert!(csv.status.success());
+    let csv = String::from_utf8(csv.stdout).unwrap();
+    assert!(csv.starts_with("index,kind,"));
+    assert!(csv.lines().filter(|l| l.contains(",sensor,1,1,running,")).count() > 1000);
+
+    // Record == replay, for both.
+    for file in [&requested, &fault_file] {
+        let report = replay(file);
+        assert!(report["divergence"].is_null(), "{report}");
+        assert!(
+            report["sensor_samples_replayed"].as_u64().unwrap() > 1000,
+            "{report}"
+        );
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
