@@ -27,11 +27,13 @@ pub fn run(path: &Path) -> Result<()> {
             d.replayed
         );
     }
+    let ticks = report
+        .ticks
+        .map_or_else(|| "none".to_owned(), |(a, b)| format!("{a}..={b}"));
     eprintln!(
-        "sim-plant replay: record == replay: {} records ({} sensor samples, ticks {:?}) from checkpoint {} of {} in the file, bit for bit",
+        "sim-plant replay: record == replay, bit for bit: {} records ({} sensor samples, plant ticks {ticks}) replayed from the checkpoint before record {}; {} records in the file",
         report.records_replayed,
         report.sensor_samples_replayed,
-        report.ticks,
         report.started_at_index,
         report.records_in_file
     );

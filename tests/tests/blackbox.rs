@@ -54,7 +54,15 @@ fn an_agent_dumps_on_request_and_on_a_fault_and_sim_plant_replays_both_exactly()
     let mut plant = Command::new(binary("sim-plant"));
     plant
         .args(["run", "--scenario", "fig8", "--timing", "lockstep"])
-        .args(["--duration", "6", "--summary", "-l", &hub, "--prefix", &prefix])
+        .args([
+            "--duration",
+            "20",
+            "--summary",
+            "-l",
+            &hub,
+            "--prefix",
+            &prefix,
+        ])
         .args(["--lockstep-timeout-ms", "5000"]);
     let plant = Proc::spawn("sim-plant", plant);
     let mut agent = Command::new(binary("joint-agent"));
@@ -63,7 +71,13 @@ fn an_agent_dumps_on_request_and_on_a_fault_and_sim_plant_replays_both_exactly()
         .args(["--setpoint", "paper", "--friction-model", "--jl", &jl])
         .args(["-e", &hub, "-l", "tcp/127.0.0.1:0", "--prefix", &prefix])
         // The plant's end is a stale sensor 300 ms later: the fault this test waits for.
-        .args(["--lockstep-timeout-ms", "300", "--duration", "60", "--summary"])
+        .args([
+            "--lockstep-timeout-ms",
+            "300",
+            "--duration",
+            "60",
+            "--summary",
+        ])
         .args(["--blackbox-s", "2"])
         .arg("--blackbox-dir")
         .arg(&dir);
@@ -89,7 +103,10 @@ fn an_agent_dumps_on_request_and_on_a_fault_and_sim_plant_replays_both_exactly()
     let requested = std::path::PathBuf::from(answer["file"].as_str().unwrap());
 
     let (status, _, plant_err) = plant.wait(Duration::from_secs(120));
-    assert!(status.is_some_and(|s| s.success()), "sim-plant: {plant_err}");
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "sim-plant: {plant_err}"
+    );
     // The agent latches StaleSensor 300 ms after the last sample and writes the file.
     let give_up = Instant::now() + Duration::from_secs(20);
     let fault_file = loop {
@@ -117,7 +134,14 @@ fn an_agent_dumps_on_request_and_on_a_fault_and_sim_plant_replays_both_exactly()
         .unwrap();
     assert!(show.status.success());
     let header: serde_json::Value = serde_json::from_slice(&show.stdout).unwrap();
-    eprintln!("fault file header: reason {}, faults {}, records {}, ticks {}..{}", header["reason"], header["trigger_faults"], header["records"], header["first_tick"], header["last_tick"]);
+    eprintln!(
+        "fault file header: reason {}, faults {}, records {}, ticks {}..{}",
+        header["reason"],
+        header["trigger_faults"],
+        header["records"],
+        header["first_tick"],
+        header["last_tick"]
+    );
     assert_eq!(header["reason"], "fault");
     assert_eq!(header["trigger_faults"], serde_json::json!(["StaleSensor"]));
     let csv = Command::new(binary("joint-agent"))
@@ -128,7 +152,12 @@ fn an_agent_dumps_on_request_and_on_a_fault_and_sim_plant_replays_both_exactly()
     assert!(csv.status.success());
     let csv = String::from_utf8(csv.stdout).unwrap();
     assert!(csv.starts_with("index,kind,"));
-    assert!(csv.lines().filter(|l| l.contains(",sensor,1,1,running,")).count() > 1000);
+    assert!(
+        csv.lines()
+            .filter(|l| l.contains(",sensor,1,1,running,"))
+            .count()
+            > 1000
+    );
 
     // Record == replay, for both.
     for file in [&requested, &fault_file] {
