@@ -508,7 +508,7 @@ impl Recorder {
         self.counters.records += 1;
         self.last_record = Some(record);
         self.last_regulator = Some(regulator);
-        if self.head % CHECKPOINT_EVERY == 0 {
+        if self.head.is_multiple_of(CHECKPOINT_EVERY) {
             let slots = self.checkpoints.len() as u64;
             self.checkpoints[(self.checkpoints_taken % slots) as usize] = Checkpoint {
                 before_index: self.head,

@@ -67,7 +67,7 @@ fn setpoint(seq: u64, tick: u64) -> Setpoint {
         timestamp_ns: tick * MS,
         tau_l_d_nm: 5.0 * (1.3 * t).sin(),
         tau_g_nm: 2.0,
-        tau_s_d_dot_nm_per_s: (seq % 2 == 0).then_some(1.25),
+        tau_s_d_dot_nm_per_s: seq.is_multiple_of(2).then_some(1.25),
     }
 }
 
@@ -113,7 +113,7 @@ impl Rig {
     fn tick(&mut self, tick: u64, supervisor: bool) {
         self.poll();
         let now = tick * MS + 250;
-        if supervisor && tick % 4 == 0 {
+        if supervisor && tick.is_multiple_of(4) {
             self.handle(Event::Setpoint(setpoint(tick / 4 + 1, tick)), now);
         }
         self.handle(Event::Sensor(sample(tick)), now + 10);
