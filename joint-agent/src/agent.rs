@@ -61,6 +61,12 @@ use crate::shaping::{self, LinkAccelerationEstimator, Shaping};
 use crate::timing::TimingStats;
 use protocol::validate::{self, ValueError};
 
+mod snapshot;
+pub use snapshot::{
+    COUNTERS, CoreOutputs, CoreSnapshot, FAULT_COUNTS, HeldInteractionState, HeldSetpointState,
+    StopState,
+};
+
 /// Which design the regulator runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]

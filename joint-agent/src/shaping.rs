@@ -100,6 +100,27 @@ impl LinkAccelerationEstimator {
     pub fn acceleration_rad_per_s2(&self) -> f64 {
         self.acceleration_rad_per_s2
     }
+
+    /// The filter's state `(angle, velocity, acceleration, initialised)`, for the black
+    /// box's checkpoints.
+    pub fn state(&self) -> (f64, f64, f64, bool) {
+        (
+            self.angle_rad,
+            self.velocity_rad_per_s,
+            self.acceleration_rad_per_s2,
+            self.initialised,
+        )
+    }
+
+    /// Puts a [`LinkAccelerationEstimator::state`] back (the bandwidth stays).
+    pub fn restore(&mut self, state: (f64, f64, f64, bool)) {
+        (
+            self.angle_rad,
+            self.velocity_rad_per_s,
+            self.acceleration_rad_per_s2,
+            self.initialised,
+        ) = state;
+    }
 }
 
 #[cfg(test)]
