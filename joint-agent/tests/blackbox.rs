@@ -393,7 +393,7 @@ fn the_ring_wraps_and_the_window_is_the_last_records() {
         file.records.last().unwrap().index + 1,
         rig.recorder.counters().records
     );
-    assert_replays(&file);
+    assert_replays(file);
 }
 
 // ---------------------------------------------------------------------------------------
