@@ -12,9 +12,12 @@
 //! - `protective-stop`: a joint agent or the plant was lost, an agent latched a fault,
 //!   or the operator asked. Every joint is sent [`Command::ProtectiveStop`] (hold
 //!   gravity, ramp the interaction to zero, then torque off: the agents' own timers);
-//!   setpoints keep flowing with `tau_l^D = 0`. An agent that comes back meanwhile (a
-//!   restarted process) missed that command: it is sent the stop again, addressed to it,
-//!   and no setpoint until the arm runs again, so it stays idle with its torque off.
+//!   setpoints keep flowing with `tau_l^D = 0`, except to a lost agent: from its loss no
+//!   setpoint goes to it (a restarted process could hear them before the supervisor sees
+//!   its token, and would start its torque loop). An agent that comes back (a restarted
+//!   process) missed the stop: it is sent the stop again, addressed to it. An operator
+//!   reset first resumes the setpoints to such agents and sends the reset two periods
+//!   later, so their stale-setpoint fault has a fresh setpoint to clear against.
 //! - `e-stop`: the operator's e-stop; every joint is sent [`Command::EStop`] at once.
 //! - `resetting`: after an operator reset, until every agent reports no latched fault
 //!   (then running, from transparent, through the start-up ramp) or the reset is refused
@@ -181,8 +184,8 @@ struct JointTrack {
     limit_events: u64,
     reports_since_reset: u32,
     seq: u64,
-    /// The agent came back while the arm was stopped: it gets no setpoint (so it stays
-    /// idle, torque off) until the arm runs again after a reset.
+    /// The agent was lost (or came back while the arm was stopped): it gets no setpoint
+    /// (so a restarted process stays idle, torque off) until an operator reset.
     rejoined_while_stopped: bool,
 }
 
@@ -214,6 +217,9 @@ pub struct SupervisorCore {
     joints: Vec<JointId>,
     tracks: Vec<JointTrack>,
     plant_token: Option<bool>,
+    /// An operator reset waiting for the lost agents' setpoints to be out: sent at the
+    /// start of this step.
+    deferred_reset_at_step: Option<u64>,
     mode: Mode,
     /// The stop mode a reset returns to if refused.
     stopped_mode: Mode,
@@ -293,6 +299,7 @@ impl SupervisorCore {
             tracks: vec![track; n],
             joints,
             plant_token: None,
+            deferred_reset_at_step: None,
             mode: Mode::Waiting,
             stopped_mode: Mode::ProtectiveStop,
             causes: Vec::new(),
@@ -392,6 +399,15 @@ impl SupervisorCore {
     }
 
     /// Stops everything for `cause` (no-op for a cause already recorded).
+    /// Sends the reset and waits for every agent to report no latched fault.
+    fn begin_reset(&mut self, now_ns: u64) {
+        self.command(Command::Reset, now_ns);
+        for t in &mut self.tracks {
+            t.reports_since_reset = 0;
+        }
+        self.mode = Mode::Resetting;
+    }
+
     fn stop(&mut self, cause: Cause, silence_ms: Option<f64>, now_ns: u64) {
         if self.causes.contains(&cause) {
             return;
@@ -525,6 +541,7 @@ impl SupervisorCore {
 
     fn lose(&mut self, i: usize, how: &'static str, silence_ms: Option<f64>, now_ns: u64) {
         self.tracks[i].lost = true;
+        self.tracks[i].rejoined_while_stopped = true;
         let joint = self.joints[i];
         self.stop(Cause::JointLost { joint, how }, silence_ms, now_ns);
     }
@@ -674,6 +691,14 @@ impl SupervisorCore {
             return &self.setpoints;
         }
         self.counters.steps += 1;
+        if let Some(at) = self.deferred_reset_at_step
+            && self.counters.steps >= at
+        {
+            self.deferred_reset_at_step = None;
+            if matches!(self.mode, Mode::ProtectiveStop | Mode::EStop) {
+                self.begin_reset(now_ns);
+            }
+        }
         self.load_measurements();
         let t = self.time_s();
         let Ok(tau_g) = self.model.gravity_torques_nm(&self.q) else {
@@ -806,11 +831,17 @@ impl SupervisorCore {
                 if matches!(self.mode, Mode::Running | Mode::Waiting) {
                     return Ok(json!({"done": "nothing to reset", "mode": self.mode.name()}));
                 }
-                self.command(Command::Reset, now_ns);
-                for t in &mut self.tracks {
-                    t.reports_since_reset = 0;
+                if self.tracks.iter().any(|t| t.rejoined_while_stopped) {
+                    // Their setpoints first: the reset follows two periods later.
+                    for t in &mut self.tracks {
+                        t.rejoined_while_stopped = false;
+                    }
+                    self.deferred_reset_at_step = Some(self.counters.steps + 2);
+                    return Ok(
+                        json!({"done": "setpoints resumed to the agents that were lost; reset sent in two periods, running again once every agent reports no latched fault", "mode": self.mode.name()}),
+                    );
                 }
-                self.mode = Mode::Resetting;
+                self.begin_reset(now_ns);
                 Ok(
                     json!({"done": "reset sent; running again once every agent reports no latched fault", "mode": self.mode.name()}),
                 )
@@ -1110,7 +1141,14 @@ mod tests {
         c.on_state(&state(2, 8, Q[2], g[2], Faults::NONE), 21);
         assert_eq!(c.mode(), Mode::ProtectiveStop);
         c.on_operator(&OperatorAction::Reset, 30).unwrap();
-        report_all(&mut c, 12, &g, 31);
+        // The lost agent's setpoints resume first (its stale-setpoint fault needs a fresh
+        // one to clear), the reset follows two periods later.
+        assert!(commands(&mut c).is_empty());
+        assert_eq!(c.step(31).len(), 4, "J3 has its setpoint again");
+        assert!(commands(&mut c).is_empty());
+        c.step(32);
+        assert_eq!(commands(&mut c), vec![Command::Reset]);
+        report_all(&mut c, 12, &g, 33);
         assert_eq!(c.mode(), Mode::Running);
         assert_eq!(
             c.step(40).len(),

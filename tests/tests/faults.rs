@@ -151,11 +151,15 @@ fn an_agent_killed_and_restarted_stays_stopped_until_reset() {
     let (ok, out, err) = system.operator(&["reset"]);
     assert!(ok, "reset refused: {out} {err}");
     let running = watch.wait_for(Duration::from_secs(60), |s| s["mode"] == "running");
+    let last = watch.wait_for(Duration::from_secs(5), |_| true);
     watch.close();
-    assert!(running.is_some(), "the reset did not bring the arm back");
-
     let (plant, plant_err) = finish(system.plant.take().unwrap(), Duration::from_secs(240));
     let (sup, sup_err) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
+    assert!(
+        running.is_some(),
+        "the reset did not bring the arm back: {}\nplant: {plant}\n{plant_err}\nsupervisor: {sup}\n{sup_err}",
+        last.unwrap_or_default()
+    );
     let events = probe.events();
     probe.close();
     assert_eq!(plant["ticks"], spec.ticks(), "{plant}\n{plant_err}");
