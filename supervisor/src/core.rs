@@ -12,8 +12,8 @@
 //! - `protective-stop`: a joint agent or the plant was lost, an agent latched a fault,
 //!   or the operator asked. Every joint is sent [`Command::ProtectiveStop`] (hold
 //!   gravity, ramp the interaction to zero, then torque off: the agents' own timers);
-//!   setpoints keep flowing with `tau_l^D = 0`, except to a lost agent: from its loss no
-//!   setpoint goes to it (a restarted process could hear them before the supervisor sees
+//!   setpoints keep flowing with `tau_l^D = 0`, except to an agent whose process went
+//!   (its liveliness token gone): from then no setpoint goes to it (a restarted process could hear them before the supervisor sees
 //!   its token, and would start its torque loop). An agent that comes back (a restarted
 //!   process) missed the stop: it is sent the stop again, addressed to it. An operator
 //!   reset first resumes the setpoints to such agents and sends the reset two periods
@@ -184,7 +184,7 @@ struct JointTrack {
     limit_events: u64,
     reports_since_reset: u32,
     seq: u64,
-    /// The agent was lost (or came back while the arm was stopped): it gets no setpoint
+    /// The agent's token went (or it came back while the arm was stopped): it gets no setpoint
     /// (so a restarted process stays idle, torque off) until an operator reset.
     rejoined_while_stopped: bool,
 }
@@ -498,6 +498,9 @@ impl SupervisorCore {
         self.tracks[i].token = Some(alive);
         if !alive && was == Some(true) {
             let silence = now_ns.saturating_sub(self.tracks[i].last_state_ns) as f64 / 1e6;
+            // The process is gone: a restarted one could hear this joint's setpoints
+            // before its token is seen here, so none goes out until a reset.
+            self.tracks[i].rejoined_while_stopped = true;
             self.lose(i, "liveliness token gone", Some(silence), now_ns);
         }
         // An agent that comes back (restarted) while the arm is stopped missed the stop
@@ -541,7 +544,6 @@ impl SupervisorCore {
 
     fn lose(&mut self, i: usize, how: &'static str, silence_ms: Option<f64>, now_ns: u64) {
         self.tracks[i].lost = true;
-        self.tracks[i].rejoined_while_stopped = true;
         let joint = self.joints[i];
         self.stop(Cause::JointLost { joint, how }, silence_ms, now_ns);
     }
