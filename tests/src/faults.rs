@@ -249,6 +249,21 @@ pub fn check_motor_limits(
     limits: MotorLimits,
     slack_nm: f64,
 ) -> Vec<LimitBreach> {
+    let mut breaches = check_torque_magnitude(rows, limits, slack_nm);
+    check_trace_steps(rows, limits, slack_nm, &mut breaches);
+    breaches
+}
+
+/// The magnitude half of [`check_motor_limits`]: every applied torque finite and within
+/// `torque_max_nm`. For a starved real-time run, whose agents may answer two samples
+/// within one plant tick (the plant applies the newer: two of the agent's rate-limited
+/// steps in one tick), the rate is checked on the agents' command stream instead
+/// ([`check_command_steps`]).
+pub fn check_torque_magnitude(
+    rows: &[&PlantRow],
+    limits: MotorLimits,
+    slack_nm: f64,
+) -> Vec<LimitBreach> {
     let mut breaches = Vec::new();
     for r in rows {
         if !r.tau_m_cmd_nm.is_finite() || r.tau_m_cmd_nm.abs() > limits.torque_max_nm + slack_nm {
@@ -262,6 +277,15 @@ pub fn check_motor_limits(
             });
         }
     }
+    breaches
+}
+
+fn check_trace_steps(
+    rows: &[&PlantRow],
+    limits: MotorLimits,
+    slack_nm: f64,
+    breaches: &mut Vec<LimitBreach>,
+) {
     let mut changed_at = rows.first().map_or(0, |r| r.tick);
     for w in rows.windows(2) {
         let (a, b) = (w[0], w[1]);
@@ -289,7 +313,6 @@ pub fn check_motor_limits(
             });
         }
     }
-    breaches
 }
 
 /// The same torque bound on the commands a probe saw (the plant's trace does not exist

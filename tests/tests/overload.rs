@@ -21,7 +21,8 @@ use std::time::{Duration, Instant};
 
 use protocol::{JointId, SystemConfig};
 use rehabexos_tests::faults::{
-    Flooder, MotorLimits, Probe, check_commands, check_motor_limits, motor_commands,
+    Flooder, MotorLimits, Probe, check_command_steps, check_commands, check_motor_limits,
+    check_torque_magnitude, motor_commands,
 };
 use rehabexos_tests::procs::Proc;
 use rehabexos_tests::system::{
@@ -268,22 +269,41 @@ fn starved_and_flooded_in_real_time_the_arm_stays_within_its_limits() {
             );
         }
         let limits = MotorLimits::of(&config, j, 1e-3).unwrap();
-        let breaches = check_motor_limits(&joints[j.as_str()], limits, 1e-6);
+        // Starved, an agent may answer two samples within one plant tick and the plant
+        // applies the newer: the rate limit holds per agent step, not per plant tick.
+        let breaches = check_torque_magnitude(&joints[j.as_str()], limits, 1e-6);
         assert!(breaches.is_empty(), "{j}: {breaches:?}");
         let commands = motor_commands(&events, joint(j));
         assert!(check_commands(&commands, limits).is_empty(), "{j}");
+        let steps = check_command_steps(&commands, limits, 1e-6);
+        assert!(steps.is_empty(), "{j}: {steps:?}");
         // Torque off for a sensor fault is for good (there is no reset in this run):
-        // from the first report that shows StaleSensor latched, the plant holds zero.
+        // once the plant applies zero after the first report that shows StaleSensor
+        // latched, it holds zero. (Starved, the zero command itself may reach the plant
+        // some ticks late: the plant holds the previous one until then.)
         let first_stale = rehabexos_tests::faults::states(&events, joint(j))
             .into_iter()
             .find(|(_, s)| s.faults_latched.contains(protocol::Faults::STALE_SENSOR));
         if let Some((_, s)) = first_stale {
-            let on_after: Vec<u64> = joints[j.as_str()]
+            let rows = &joints[j.as_str()];
+            let off_from = rows
                 .iter()
-                .filter(|r| r.tick > s.sensor_tick + 5 && r.tau_m_cmd_nm != 0.0)
+                .find(|r| r.tick > s.sensor_tick && r.tau_m_cmd_nm == 0.0)
+                .map_or(u64::MAX, |r| r.tick);
+            let on_after: Vec<u64> = rows
+                .iter()
+                .filter(|r| r.tick > off_from && r.tau_m_cmd_nm != 0.0)
                 .map(|r| r.tick)
                 .collect();
-            eprintln!("{j}: StaleSensor latched by tick {}", s.sensor_tick);
+            eprintln!(
+                "{j}: StaleSensor latched by tick {}, zero applied from tick {off_from}",
+                s.sensor_tick
+            );
+            // The zero does arrive (unless the run ended first).
+            assert!(
+                off_from < u64::MAX || rows.last().is_none_or(|r| r.tick <= s.sensor_tick),
+                "{j}: the plant never applied zero after StaleSensor"
+            );
             assert!(
                 on_after.is_empty(),
                 "{j} torque back on after StaleSensor at ticks {:?}",
