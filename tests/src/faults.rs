@@ -90,15 +90,7 @@ impl std::fmt::Debug for Probe {
 
 impl Probe {
     pub fn open(system: &System) -> Result<Probe, String> {
-        let zargs = protocol::ZenohArgs {
-            connect: vec![system.hub.clone()],
-            prefix: system.prefix.clone(),
-            ..protocol::ZenohArgs::default()
-        };
-        let keys = zargs.keys().map_err(|e| e.to_string())?;
-        let session = zargs
-            .open(protocol::Role::Member)
-            .map_err(|e| e.to_string())?;
+        let (keys, session) = system.open_session()?;
         let events = Arc::new(Mutex::new(Vec::with_capacity(1 << 16)));
         let supervisor_command = keys.supervisor_command();
         let record = |events: &Arc<Mutex<Vec<Event>>>, seen: Seen| {
@@ -380,15 +372,7 @@ impl Flooder {
         rounds_per_s: f64,
         duration: Duration,
     ) -> Result<Flooder, String> {
-        let zargs = protocol::ZenohArgs {
-            connect: vec![system.hub.clone()],
-            prefix: system.prefix.clone(),
-            ..protocol::ZenohArgs::default()
-        };
-        let keys = zargs.keys().map_err(|e| e.to_string())?;
-        let session = zargs
-            .open(protocol::Role::Member)
-            .map_err(|e| e.to_string())?;
+        let (keys, session) = system.open_session()?;
         // Only messages that decode as what the key carries, for the joint expected: the
         // flooder's own puts on the target's keys come back to its subscribers too.
         let capture = |key: String,

@@ -176,6 +176,20 @@ pub struct System {
 }
 
 impl System {
+    /// A session of a test tool on this system: connected to its hub, with its keys.
+    pub fn open_session(&self) -> Result<(protocol::Keys, zenoh::Session), String> {
+        let zargs = protocol::ZenohArgs {
+            connect: vec![self.hub.clone()],
+            prefix: self.prefix.clone(),
+            ..protocol::ZenohArgs::default()
+        };
+        let keys = zargs.keys().map_err(|e| e.to_string())?;
+        let session = zargs
+            .open(protocol::Role::Member)
+            .map_err(|e| e.to_string())?;
+        Ok((keys, session))
+    }
+
     /// [`System::start_at`] on loopback ([`Placement::loopback`]).
     pub fn start(spec: &SystemSpec) -> System {
         System::start_at(spec, Placement::loopback())
@@ -414,15 +428,7 @@ pub struct StatusWatch {
 impl StatusWatch {
     pub fn open(system: &System) -> Result<StatusWatch, String> {
         use zenoh::Wait;
-        let zargs = protocol::ZenohArgs {
-            connect: vec![system.hub.clone()],
-            prefix: system.prefix.clone(),
-            ..protocol::ZenohArgs::default()
-        };
-        let keys = zargs.keys().map_err(|e| e.to_string())?;
-        let session = zargs
-            .open(protocol::Role::Member)
-            .map_err(|e| e.to_string())?;
+        let (keys, session) = system.open_session()?;
         let subscriber = session
             .declare_subscriber(keys.supervisor_status())
             .with(zenoh::handlers::FifoChannel::new(64))
