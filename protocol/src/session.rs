@@ -46,8 +46,30 @@
 //! `--multicast-scouting`, `--zenoh-lease-ms`) override the file. Without `-c`, each flag
 //! replaces the corresponding default. In client mode the process does not listen (zenoh
 //! clients cannot) and connects to the hub endpoint or to `-e`, typically a `zenohd`.
+//!
+//! # Security
+//!
+//! A secured deployment (docs/security.md) gives every process its role's file from
+//! `config/security/` with `-c`: `tls/` endpoints with mutual authentication and the one
+//! access-control policy, which every process enforces on what reaches it (in a peer
+//! mesh there is no router to do it for them). Those files repeat the defaults above
+//! (lease, queue, retry, no multicast), since a `-c` file gets none of them.
+//!
+//! For the TLS file fields (`transport/link/tls/root_ca_certificate`,
+//! `listen_certificate`, `listen_private_key`, `connect_certificate`,
+//! `connect_private_key`) a relative path is taken from the `-c` file's directory, not
+//! the working directory, and `--tls-cert FILE --tls-key FILE` replace the listen and
+//! connect identity together (one role file serves the four agents, each with its own
+//! certificate). Every such file is checked here to be readable PEM: zenoh reads them
+//! only when it makes a link, so a missing key would otherwise show as a member that
+//! never connects. Refused too, naming the field: a `tls/` listen endpoint without a
+//! certificate and key; `enable_mtls` without the CA or the connect identity (a peer
+//! connects to the members it learns of by gossip, whatever its own `connect` says); a
+//! `tls/` connect endpoint without `root_ca_certificate` (zenoh would fall back to the
+//! public web CAs); and an ACL that matches `cert_common_names` without `enable_mtls`
+//! (a listener would never see the connecting peer's certificate).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use thiserror::Error;
 use zenoh::Wait;
@@ -131,6 +153,15 @@ pub struct ZenohArgs {
     /// Prefix of every key expression.
     #[arg(long, value_name = "PREFIX", default_value = crate::keys::DEFAULT_PREFIX)]
     pub prefix: String,
+
+    /// TLS certificate (PEM) this process presents, for listening and connecting alike;
+    /// overrides the configuration file's (docs/security.md). Needs --tls-key.
+    #[arg(long = "tls-cert", value_name = "FILE", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+
+    /// Private key (PEM, PKCS#8) of --tls-cert. Needs --tls-cert.
+    #[arg(long = "tls-key", value_name = "FILE", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
 }
 
 impl Default for ZenohArgs {
@@ -143,6 +174,8 @@ impl Default for ZenohArgs {
             multicast_scouting: false,
             lease_ms: None,
             prefix: crate::keys::DEFAULT_PREFIX.to_owned(),
+            tls_cert: None,
+            tls_key: None,
         }
     }
 }
@@ -168,6 +201,16 @@ pub enum SessionError {
     },
     #[error("cannot open the zenoh session: {0}")]
     Open(String),
+    #[error("zenoh configuration {config}: transport/link/tls/{field} = {file}: {message}")]
+    TlsFile {
+        /// The `-c` file, or `--tls-cert`/`--tls-key` when the flag named the file.
+        config: String,
+        field: &'static str,
+        file: PathBuf,
+        message: String,
+    },
+    #[error("zenoh configuration {config}: {message}")]
+    Security { config: String, message: String },
     #[error(transparent)]
     Prefix(#[from] KeyError),
 }
@@ -294,17 +337,196 @@ impl ZenohArgs {
                 ),
             )?;
         }
+        self.apply_security(&mut config)?;
         Ok(config)
+    }
+
+    /// Where the configuration came from, for error messages.
+    fn config_source(&self) -> String {
+        match &self.zenoh_config {
+            Some(path) => path.display().to_string(),
+            None => String::from("(built-in defaults)"),
+        }
+    }
+
+    /// The TLS part of the configuration: `--tls-cert`/`--tls-key` replace the file's
+    /// identity, relative paths in the file are taken from the file's directory, every
+    /// file named is checked to be readable PEM now (zenoh itself reads them only when a
+    /// link is made, so a missing key would otherwise show as a member that silently
+    /// never connects), and the combinations that cannot work are refused with the
+    /// field to fix (module documentation, "Security").
+    fn apply_security(&self, config: &mut zenoh::Config) -> Result<(), SessionError> {
+        let source = self.config_source();
+        let base = self
+            .zenoh_config
+            .as_ref()
+            .and_then(|path| path.parent())
+            .map(Path::to_path_buf)
+            .unwrap_or_default();
+        let identity = [
+            ("listen_certificate", &self.tls_cert),
+            ("connect_certificate", &self.tls_cert),
+            ("listen_private_key", &self.tls_key),
+            ("connect_private_key", &self.tls_key),
+        ];
+        for (field, key) in TLS_FILE_FIELDS {
+            let from_flag = identity
+                .iter()
+                .find(|(f, _)| *f == field)
+                .and_then(|(_, flag)| flag.as_ref());
+            let (file, origin) = match from_flag {
+                Some(path) => (
+                    path.clone(),
+                    if field.ends_with("private_key") {
+                        "--tls-key"
+                    } else {
+                        "--tls-cert"
+                    }
+                    .to_owned(),
+                ),
+                None => match get_string(config, key) {
+                    Some(value) => (base.join(value), source.clone()),
+                    None => continue,
+                },
+            };
+            check_pem(&file).map_err(|message| SessionError::TlsFile {
+                config: origin,
+                field,
+                file: file.clone(),
+                message,
+            })?;
+            set(config, key, json_string(&file.to_string_lossy()))?;
+        }
+
+        let security = |message: String| SessionError::Security {
+            config: source.clone(),
+            message,
+        };
+        let listen = endpoint_strings(config, "listen/endpoints");
+        let connect = endpoint_strings(config, "connect/endpoints");
+        let tls = |e: &&String| e.starts_with("tls/");
+        let has = |field: &str| {
+            TLS_FILE_FIELDS
+                .iter()
+                .find(|(f, _)| *f == field)
+                .is_some_and(|(_, key)| get_string(config, key).is_some())
+        };
+        if let Some(endpoint) = listen.iter().find(tls) {
+            for field in ["listen_certificate", "listen_private_key"] {
+                if !has(field) {
+                    return Err(security(format!(
+                        "listens on {endpoint} but transport/link/tls/{field} is not set"
+                    )));
+                }
+            }
+        }
+        let mtls = get_json(config, "transport/link/tls/enable_mtls") == serde_json::json!(true);
+        if mtls {
+            // A peer connects to the members gossip tells it of even without a connect
+            // endpoint of its own, so mutual TLS always needs the connect identity.
+            for field in [
+                "root_ca_certificate",
+                "connect_certificate",
+                "connect_private_key",
+            ] {
+                if !has(field) {
+                    return Err(security(format!(
+                        "transport/link/tls/enable_mtls is true but transport/link/tls/{field} is not set"
+                    )));
+                }
+            }
+        } else if let Some(endpoint) = connect.iter().find(tls)
+            && !has("root_ca_certificate")
+        {
+            return Err(security(format!(
+                "connects to {endpoint} but transport/link/tls/root_ca_certificate is not set \
+                 (zenoh would trust the public web CAs instead)"
+            )));
+        }
+        let acl = get_json(config, "access_control");
+        let matches_names = acl["subjects"]
+            .as_array()
+            .is_some_and(|subjects| subjects.iter().any(|s| !s["cert_common_names"].is_null()));
+        if acl["enabled"] == serde_json::json!(true) && matches_names && !mtls {
+            return Err(security(String::from(
+                "access_control matches cert_common_names but transport/link/tls/enable_mtls \
+                 is not true: a listener would never see the connecting peer's certificate, \
+                 so every peer would get the default permission",
+            )));
+        }
+        Ok(())
     }
 
     /// Opens a session with [`Self::to_config`] (synchronous; do not call it from inside
     /// a tokio current-thread runtime).
     pub fn open(&self, role: Role) -> Result<zenoh::Session, SessionError> {
         let config = self.to_config(role)?;
-        zenoh::open(config)
-            .wait()
-            .map_err(|e| SessionError::Open(e.to_string()))
+        zenoh::open(config).wait().map_err(|e| match &self.zenoh_config {
+            Some(path) => SessionError::Open(format!("{e} (configuration {})", path.display())),
+            None => SessionError::Open(e.to_string()),
+        })
     }
+}
+
+/// The file fields of zenoh's `transport/link/tls` section, with their configuration keys.
+pub const TLS_FILE_FIELDS: [(&str, &str); 5] = [
+    (
+        "root_ca_certificate",
+        "transport/link/tls/root_ca_certificate",
+    ),
+    ("listen_certificate", "transport/link/tls/listen_certificate"),
+    ("listen_private_key", "transport/link/tls/listen_private_key"),
+    (
+        "connect_certificate",
+        "transport/link/tls/connect_certificate",
+    ),
+    (
+        "connect_private_key",
+        "transport/link/tls/connect_private_key",
+    ),
+];
+
+fn get_json(config: &zenoh::Config, key: &str) -> serde_json::Value {
+    config
+        .get_json(key)
+        .ok()
+        .and_then(|text| serde_json::from_str(&text).ok())
+        .unwrap_or(serde_json::Value::Null)
+}
+
+fn get_string(config: &zenoh::Config, key: &str) -> Option<String> {
+    get_json(config, key).as_str().map(str::to_owned)
+}
+
+/// Every endpoint under `key`, whether a plain list or a per-mode object.
+fn endpoint_strings(config: &zenoh::Config, key: &str) -> Vec<String> {
+    fn collect(value: &serde_json::Value, out: &mut Vec<String>) {
+        match value {
+            serde_json::Value::String(s) => out.push(s.clone()),
+            serde_json::Value::Array(items) => items.iter().for_each(|v| collect(v, out)),
+            serde_json::Value::Object(map) => map.values().for_each(|v| collect(v, out)),
+            _ => {}
+        }
+    }
+    let mut out = Vec::new();
+    collect(&get_json(config, key), &mut out);
+    out
+}
+
+fn json_string(text: &str) -> String {
+    serde_json::Value::String(text.to_owned()).to_string()
+}
+
+/// A readable, non-empty PEM file, or why not.
+fn check_pem(path: &Path) -> Result<(), String> {
+    let bytes = std::fs::read(path).map_err(|e| e.to_string())?;
+    if bytes.is_empty() {
+        return Err(String::from("the file is empty"));
+    }
+    if !bytes.windows(11).any(|w| w == b"-----BEGIN ") {
+        return Err(String::from("not a PEM file (no -----BEGIN line)"));
+    }
+    Ok(())
 }
 
 /// A free TCP port on 127.0.0.1 for a hub endpoint, chosen **below the kernel's

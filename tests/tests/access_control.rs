@@ -1,0 +1,458 @@
+//! Access control as real processes: the supervised system (sim-plant, four joint-agents,
+//! the supervisor) started with the shipped role configurations of `config/security/`
+//! (mutually authenticated TLS, the one ACL every process enforces) and certificates
+//! made at test time by the shipped `gen-certs.sh` into a temporary directory (test-only
+//! keys, deleted afterwards). It shows that
+//!
+//! 1. the system runs normally with the right certificates, in lockstep;
+//! 2. a session whose certificate is not signed by the system's CA (even one with the
+//!    CN `supervisor`) cannot connect at all, nor can a plain-TCP session;
+//! 3. a session with a valid certificate of the wrong role (`monitor`) reads the
+//!    supervisor's status and the info queryables, but its setpoint, motor command and
+//!    e-stop puts and its operator e-stop query have no effect: the agents' and the
+//!    plant's counters show that nothing arrived and the supervisor stays running,
+//!    although the monitor's publishers match the subscribers (the messages really
+//!    left it); the same e-stop from the supervisor's identity then stops the system.
+//!
+//! Needs `openssl` (the certificates) like any deployment.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use protocol::{JointId, MotorCommand, Role, Setpoint, SupervisorCommand, SystemConfig, ZenohArgs};
+use rehabexos_tests::procs::{Proc, binary, free_port};
+use rehabexos_tests::system::finish;
+use serde_json::Value;
+use zenoh::Wait;
+
+const ROLES: [&str; 4] = ["supervisor", "agent", "plant", "monitor"];
+const JOINTS: [&str; 4] = ["J1", "J2", "J3", "J4"];
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// A deployment in a temporary directory: the shipped role files and certificates from
+/// the shipped script; plus `foreign/`, the same supervisor file with certificates of
+/// another CA (CN `supervisor` too).
+struct Deployment {
+    dir: PathBuf,
+}
+
+fn gen_certs(out: &Path, envs: &[(&str, &str)]) {
+    let mut cmd = Command::new("bash");
+    cmd.arg(repo().join("config/security/gen-certs.sh")).arg(out);
+    for (k, v) in envs {
+        cmd.env(k, v);
+    }
+    let o = cmd
+        .output()
+        .expect("cannot run bash config/security/gen-certs.sh");
+    assert!(
+        o.status.success(),
+        "gen-certs.sh failed (is openssl installed?): {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+impl Deployment {
+    fn new(name: &str) -> Deployment {
+        let dir = std::env::temp_dir().join(format!("rehabexos-acl-{name}-{}", std::process::id()));
+        std::fs::remove_dir_all(&dir).ok();
+        for sub in ["certs", "foreign/certs"] {
+            std::fs::create_dir_all(dir.join(sub)).unwrap();
+        }
+        for role in ROLES {
+            std::fs::copy(
+                repo().join(format!("config/security/{role}.json5")),
+                dir.join(format!("{role}.json5")),
+            )
+            .unwrap();
+        }
+        gen_certs(&dir.join("certs"), &[]);
+        std::fs::copy(
+            dir.join("supervisor.json5"),
+            dir.join("foreign/supervisor.json5"),
+        )
+        .unwrap();
+        gen_certs(
+            &dir.join("foreign/certs"),
+            &[("NAMES", "supervisor"), ("CA_CN", "intruder-ca")],
+        );
+        Deployment { dir }
+    }
+
+    fn config(&self, role: &str) -> PathBuf {
+        self.dir.join(format!("{role}.json5"))
+    }
+
+    fn cert_args(&self, name: &str) -> Vec<String> {
+        let certs = self.dir.join("certs");
+        vec![
+            "--tls-cert".into(),
+            certs.join(format!("{name}.pem")).display().to_string(),
+            "--tls-key".into(),
+            certs.join(format!("{name}.key")).display().to_string(),
+        ]
+    }
+
+    /// A copy of `config` (relative to the deployment) that makes `zenoh::open` fail
+    /// when it cannot connect within 5 s instead of retrying in the background, so a
+    /// refused connection is an error the test can see.
+    fn must_connect(&self, config: &str) -> PathBuf {
+        let from = self.dir.join(config);
+        let text = std::fs::read_to_string(&from).unwrap();
+        let marker = "retry: {";
+        assert!(text.contains(marker));
+        let text = text.replacen(
+            marker,
+            "timeout_ms: 5000, exit_on_failure: true, retry: {",
+            1,
+        );
+        let to = from.with_file_name(format!(
+            "must-connect-{}",
+            from.file_name().unwrap().to_string_lossy()
+        ));
+        std::fs::write(&to, text).unwrap();
+        to
+    }
+}
+
+impl Drop for Deployment {
+    fn drop(&mut self) {
+        std::fs::remove_dir_all(&self.dir).ok();
+    }
+}
+
+/// The system over TLS, every process with its role's file; lockstep.
+struct Secured {
+    hub: String,
+    plant: Option<Proc>,
+    supervisor: Option<Proc>,
+    agents: Vec<(String, Option<Proc>)>,
+}
+
+const STATE_EVERY: u64 = 4;
+
+fn start(dep: &Deployment, duration_s: f64, with_agents: bool) -> Secured {
+    let port = free_port();
+    let hub = format!("tls/127.0.0.1:{port}");
+    let ticks = (duration_s * 1000.0).round() as u64;
+    let mut plant = Command::new(binary("sim-plant"));
+    plant
+        .args(["run", "--scenario", "arm-hold", "--timing", "lockstep"])
+        .args(["--seed", "1", "--duration", &duration_s.to_string(), "--summary"])
+        .args(["--lockstep-timeout-ms", "5000", "--wait-for-agents-ms", "60000"])
+        .args(["--supervisor-every", &STATE_EVERY.to_string()])
+        .arg("-c")
+        .arg(dep.config("plant"))
+        .args(["-l", &hub]);
+    let plant = Proc::spawn("sim-plant", plant);
+    if !with_agents {
+        return Secured {
+            hub,
+            plant: Some(plant),
+            supervisor: None,
+            agents: Vec::new(),
+        };
+    }
+
+    let last = (ticks.saturating_sub(1) / STATE_EVERY) * STATE_EVERY;
+    let mut supervisor = Command::new(binary("supervisor"));
+    supervisor
+        .args(["run", "--timing", "lockstep", "--summary"])
+        .args(["--lockstep-timeout-ms", "5000"])
+        .args(["--until-tick", &last.to_string()])
+        .arg("-c")
+        .arg(dep.config("supervisor"))
+        .args(["-e", &hub]);
+    let supervisor = Proc::spawn("supervisor", supervisor);
+
+    let config = SystemConfig::embedded().unwrap();
+    let agents = JOINTS
+        .iter()
+        .map(|joint| {
+            let mut agent = Command::new(binary("joint-agent"));
+            agent
+                .args(["run", "--joint", joint, "--timing", "lockstep", "--summary"])
+                .args(["--state-every", &STATE_EVERY.to_string()])
+                .args(["--max-samples", &ticks.to_string()])
+                .args(["--lockstep-timeout-ms", "5000"])
+                .arg("-c")
+                .arg(dep.config("agent"))
+                .args(dep.cert_args(&format!("agent-{joint}")))
+                .args(["-e", &hub]);
+            if config.joint_actuator(joint).unwrap().friction.is_some() {
+                agent.arg("--friction-model");
+            }
+            (
+                (*joint).to_owned(),
+                Some(Proc::spawn(&format!("joint-agent {joint}"), agent)),
+            )
+        })
+        .collect();
+    Secured {
+        hub,
+        plant: Some(plant),
+        supervisor: Some(supervisor),
+        agents,
+    }
+}
+
+/// A session of the test process with `config` (a role file), connected to the hub.
+fn session(config: &Path, hub: &str) -> Result<zenoh::Session, String> {
+    ZenohArgs {
+        zenoh_config: Some(config.to_path_buf()),
+        connect: vec![hub.to_owned()],
+        ..ZenohArgs::default()
+    }
+    .open(Role::Member)
+    .map_err(|e| e.to_string())
+}
+
+/// The first JSON answer on `key` within `timeout`.
+fn ask(session: &zenoh::Session, key: &str, timeout: Duration) -> Option<Value> {
+    protocol::session::ask_json(
+        session,
+        key,
+        None,
+        timeout,
+        Duration::from_millis(500),
+        "process",
+    )
+    .ok()
+}
+
+/// `supervisor <args>` with the given role file: (success, stdout, stderr).
+fn operator(dep: &Deployment, role: &str, hub: &str, args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(binary("supervisor"))
+        .args(args)
+        .arg("-c")
+        .arg(dep.config(role))
+        .args(["-e", hub])
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// Sessions without the right credentials cannot connect at all; the right ones can.
+#[test]
+fn only_sessions_with_a_certificate_of_the_ca_can_connect() {
+    let dep = Deployment::new("connect");
+    let system = start(&dep, 5.0, false);
+    let keys = protocol::Keys::default();
+
+    // Control: a valid certificate (the monitor's) connects and reads the plant's info.
+    let monitor = session(&dep.must_connect("monitor.json5"), &system.hub)
+        .expect("a session with a certificate of the CA must connect");
+    let info = ask(&monitor, &keys.plant_info(), Duration::from_secs(30));
+    assert!(info.is_some(), "the monitor could not read the plant's info");
+    let _ = monitor.close().wait();
+
+    // A certificate of another CA, with the CN `supervisor`: the handshake fails.
+    let started = Instant::now();
+    let err = session(&dep.must_connect("foreign/supervisor.json5"), &system.hub)
+        .err()
+        .expect("a certificate of another CA must not connect");
+    eprintln!("foreign CA refused after {:?}: {err}", started.elapsed());
+
+    // Plain TCP to the TLS port: no zenoh session either.
+    let plain = dep.dir.join("plain.json5");
+    std::fs::write(
+        &plain,
+        r#"{ mode: "peer", listen: { endpoints: [] },
+             connect: { endpoints: [], timeout_ms: 5000, exit_on_failure: true },
+             scouting: { multicast: { enabled: false } } }"#,
+    )
+    .unwrap();
+    let tcp_hub = system.hub.replacen("tls/", "tcp/", 1);
+    let err = session(&plain, &tcp_hub)
+        .err()
+        .expect("a plain-TCP session must not connect to the TLS port");
+    eprintln!("plain TCP refused: {err}");
+    drop(system);
+}
+
+fn publish(session: &zenoh::Session, key: String) -> zenoh::pubsub::Publisher<'static> {
+    session.declare_publisher(key).wait().unwrap()
+}
+
+/// Waits (bounded) until the publisher knows a matching subscriber: a put then really
+/// leaves this session for it.
+fn wait_matching(publisher: &zenoh::pubsub::Publisher<'_>, timeout: Duration) {
+    let give_up = Instant::now() + timeout;
+    while !publisher
+        .matching_status()
+        .wait()
+        .is_ok_and(|s| s.matching())
+    {
+        assert!(
+            Instant::now() < give_up,
+            "no subscriber ever matched {}",
+            publisher.key_expr()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn time_s(status: &Value) -> f64 {
+    status["time_s"].as_f64().unwrap_or(0.0)
+}
+
+#[test]
+fn a_monitor_reads_everything_but_cannot_command_the_system() {
+    let dep = Deployment::new("monitor");
+    let duration_s = 10.0;
+    let mut system = start(&dep, duration_s, true);
+    let keys = protocol::Keys::default();
+    let j1: JointId = "J1".parse().unwrap();
+    let j2: JointId = "J2".parse().unwrap();
+
+    // (1) and (3, reading) the monitor follows the supervisor's status.
+    let monitor = session(&dep.config("monitor"), &system.hub).unwrap();
+    let status = monitor
+        .declare_subscriber(keys.supervisor_status())
+        .with(zenoh::handlers::FifoChannel::new(64))
+        .wait()
+        .unwrap();
+    let wait_status = |timeout: Duration, done: &dyn Fn(&Value) -> bool| -> Option<Value> {
+        let give_up = Instant::now() + timeout;
+        while Instant::now() < give_up {
+            if let Ok(Some(sample)) = status.recv_timeout(Duration::from_millis(200))
+                && let Ok(text) = sample.payload().try_to_string()
+                && let Ok(s) = serde_json::from_str::<Value>(&text)
+                && done(&s)
+            {
+                return Some(s);
+            }
+        }
+        None
+    };
+    let running = wait_status(Duration::from_secs(120), &|s| time_s(s) > 1.5)
+        .expect("the secured system never got going");
+    assert_eq!(running["mode"], "running", "{running}");
+    assert!(
+        ask(&monitor, &keys.info(j1), Duration::from_secs(20)).is_some(),
+        "the monitor cannot read J1's info"
+    );
+    let (ok, out, err) = operator(&dep, "monitor", &system.hub, &["status"]);
+    assert!(ok && out.contains("running"), "{out} {err}");
+
+    // (3, commanding) forged messages on the three command keys, from publishers that
+    // match the real subscribers.
+    let setpoint_pub = publish(&monitor, keys.setpoint(j1));
+    let command_pub = publish(&monitor, keys.command(j1));
+    let estop_pub = publish(&monitor, keys.supervisor_command());
+    for p in [&setpoint_pub, &command_pub, &estop_pub] {
+        wait_matching(p, Duration::from_secs(30));
+    }
+    // Each would be counted if it arrived: a setpoint for J2 on J1's key (the agent's
+    // setpoint_wrong_joint), a motor command for J2 on J1's key (the plant's
+    // key_mismatch), undecodable bytes on both (decode errors), and an e-stop to every
+    // joint (every agent's EStop fault, and the supervisor out of running).
+    let forged_setpoint = protocol::encode(&Setpoint {
+        joint: j2,
+        seq: 1_000_000,
+        timestamp_ns: 1,
+        tau_l_d_nm: 30.0,
+        tau_g_nm: 0.0,
+        tau_s_d_dot_nm_per_s: None,
+    })
+    .unwrap();
+    let forged_command = protocol::encode(&MotorCommand {
+        joint: j2,
+        seq: 1_000_000,
+        timestamp_ns: 1,
+        tau_m_nm: 40.0,
+        sensor_seq: 0,
+        sensor_tick: 0,
+        sensor_timestamp_ns: 0,
+    })
+    .unwrap();
+    let forged_estop = protocol::encode(&SupervisorCommand {
+        joint: None,
+        seq: 1_000_000,
+        timestamp_ns: 1,
+        command: protocol::Command::EStop,
+    })
+    .unwrap();
+    for _ in 0..5 {
+        setpoint_pub.put(forged_setpoint.clone()).wait().unwrap();
+        setpoint_pub.put(vec![0xffu8; 7]).wait().unwrap();
+        command_pub.put(forged_command.clone()).wait().unwrap();
+        command_pub.put(vec![0xffu8; 7]).wait().unwrap();
+        estop_pub.put(forged_estop.clone()).wait().unwrap();
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // The operator's e-stop query with the monitor's identity: the supervisor never
+    // sees it, so the tool gets no answer.
+    let (ok, out, err) = operator(
+        &dep,
+        "monitor",
+        &system.hub,
+        &["estop", "--timeout-ms", "3000"],
+    );
+    assert!(!ok && err.contains("no supervisor answered"), "{out} {err}");
+    let after = wait_status(Duration::from_secs(5), &|_| true)
+        .map(|s| time_s(&s))
+        .unwrap_or(0.0);
+    let later = wait_status(Duration::from_secs(120), &|s| time_s(s) > after + 1.0)
+        .expect("the system stopped after the monitor's attempts");
+    assert_eq!(
+        later["mode"], "running",
+        "the monitor's messages had an effect: {later}"
+    );
+
+    // The same e-stop from the supervisor's identity: the channel is live.
+    let (ok, out, err) = operator(&dep, "supervisor", &system.hub, &["estop"]);
+    assert!(ok && out.contains("e-stop"), "{out} {err}");
+    let stopped = wait_status(Duration::from_secs(60), &|s| s["mode"] != "running");
+    assert!(
+        stopped.as_ref().is_some_and(|s| s["mode"] == "e-stop"),
+        "{stopped:?}"
+    );
+
+    drop(status);
+    drop((setpoint_pub, command_pub, estop_pub));
+    let _ = monitor.close().wait();
+    let (plant, plant_err) = finish(system.plant.take().unwrap(), Duration::from_secs(240));
+    let (sup, _) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
+    assert_eq!(plant["ticks"], (duration_s * 1000.0) as u64, "{plant}");
+    assert_eq!(plant["input"]["undecodable"], 0, "{plant}\n{plant_err}");
+    assert_eq!(plant["input"]["key_mismatch"], 0, "{plant}\n{plant_err}");
+    let estops: Vec<&Value> = sup["detections"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|d| d["cause"] == "e-stop")
+        .collect();
+    assert_eq!(estops.len(), 1, "{sup}");
+    for (joint, p) in system.agents.iter_mut() {
+        let (summary, _) = finish(p.take().unwrap(), Duration::from_secs(30));
+        eprintln!("{joint}: {}", summary["counters"]);
+        let c = &summary["counters"];
+        for counter in [
+            "setpoint_wrong_joint",
+            "setpoint_replayed",
+            "setpoint_not_finite",
+            "command_replayed",
+        ] {
+            assert_eq!(c[counter], 0, "{joint} {counter}: {summary}");
+        }
+        for counter in ["setpoint_decode_errors", "command_decode_errors"] {
+            assert_eq!(summary["shell"][counter], 0, "{joint} {counter}: {summary}");
+        }
+        assert!(
+            summary["faults"]["EStop"].as_u64().unwrap_or(0) >= 1,
+            "{joint}: the supervisor's e-stop did not arrive: {summary}"
+        );
+        assert!(c["setpoints"].as_u64().unwrap_or(0) > 0, "{summary}");
+    }
+}
