@@ -461,10 +461,12 @@ impl ZenohArgs {
     /// a tokio current-thread runtime).
     pub fn open(&self, role: Role) -> Result<zenoh::Session, SessionError> {
         let config = self.to_config(role)?;
-        zenoh::open(config).wait().map_err(|e| match &self.zenoh_config {
-            Some(path) => SessionError::Open(format!("{e} (configuration {})", path.display())),
-            None => SessionError::Open(e.to_string()),
-        })
+        zenoh::open(config)
+            .wait()
+            .map_err(|e| match &self.zenoh_config {
+                Some(path) => SessionError::Open(format!("{e} (configuration {})", path.display())),
+                None => SessionError::Open(e.to_string()),
+            })
     }
 }
 
@@ -474,8 +476,14 @@ pub const TLS_FILE_FIELDS: [(&str, &str); 5] = [
         "root_ca_certificate",
         "transport/link/tls/root_ca_certificate",
     ),
-    ("listen_certificate", "transport/link/tls/listen_certificate"),
-    ("listen_private_key", "transport/link/tls/listen_private_key"),
+    (
+        "listen_certificate",
+        "transport/link/tls/listen_certificate",
+    ),
+    (
+        "listen_private_key",
+        "transport/link/tls/listen_private_key",
+    ),
     (
         "connect_certificate",
         "transport/link/tls/connect_certificate",

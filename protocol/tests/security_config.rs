@@ -205,7 +205,12 @@ fn expected_grants() -> BTreeSet<Grant> {
         &["declare_queryable", "reply"],
         &[keys.plant_info()],
     );
-    allow("plant", "ingress", &["liveliness_token"], &[keys.alive_plant()]);
+    allow(
+        "plant",
+        "ingress",
+        &["liveliness_token"],
+        &[keys.alive_plant()],
+    );
     out
 }
 
@@ -248,7 +253,10 @@ fn documented_keys() -> BTreeSet<String> {
         let mut expanded = vec![format!("rehabexos/{pattern}")];
         for (placeholder, values) in [
             ("<joint>", vec!["J1", "J2", "J3", "J4"]),
-            ("<process>", vec!["J1", "J2", "J3", "J4", "plant", "supervisor"]),
+            (
+                "<process>",
+                vec!["J1", "J2", "J3", "J4", "plant", "supervisor"],
+            ),
         ] {
             expanded = expanded
                 .into_iter()
@@ -276,7 +284,9 @@ fn every_documented_key_has_exactly_one_producer_and_the_acl_names_no_other_key(
     for key in &documented {
         let producers: BTreeSet<&String> = grants
             .iter()
-            .filter(|(_, flow, m, k)| flow == "ingress" && producing.contains(&m.as_str()) && k == key)
+            .filter(|(_, flow, m, k)| {
+                flow == "ingress" && producing.contains(&m.as_str()) && k == key
+            })
             .map(|(cn, ..)| cn)
             .collect();
         assert_eq!(producers.len(), 1, "{key}: produced by {producers:?}");
@@ -298,7 +308,11 @@ fn role_files_use_the_built_in_transport_defaults_and_tls_only() {
         let c = load(role);
         assert_eq!(get(&c, "mode"), "peer", "{role}");
         assert_eq!(get(&c, "scouting/multicast/enabled"), false, "{role}");
-        assert_eq!(get(&c, "transport/link/tx/lease"), DEFAULT_LEASE_MS, "{role}");
+        assert_eq!(
+            get(&c, "transport/link/tx/lease"),
+            DEFAULT_LEASE_MS,
+            "{role}"
+        );
         assert_eq!(
             get(&c, "transport/link/tx/queue/size/real_time"),
             DEFAULT_REAL_TIME_QUEUE_BATCHES,
@@ -332,10 +346,8 @@ struct Scratch {
 
 impl Scratch {
     fn new(name: &str) -> Scratch {
-        let dir = std::env::temp_dir().join(format!(
-            "rehabexos-seccfg-{name}-{}",
-            std::process::id()
-        ));
+        let dir =
+            std::env::temp_dir().join(format!("rehabexos-seccfg-{name}-{}", std::process::id()));
         std::fs::create_dir_all(dir.join("certs")).unwrap();
         for role in ROLES {
             std::fs::copy(
@@ -345,13 +357,7 @@ impl Scratch {
             .unwrap();
         }
         let mut files = vec![String::from("ca.pem")];
-        for name in [
-            "supervisor",
-            "agent-J1",
-            "plant",
-            "monitor",
-            "other",
-        ] {
+        for name in ["supervisor", "agent-J1", "plant", "monitor", "other"] {
             files.extend([format!("{name}.pem"), format!("{name}.key")]);
         }
         for file in files {
@@ -446,7 +452,10 @@ fn a_missing_certificate_file_is_named_with_its_field_and_config_file() {
     let text = err.to_string();
     assert!(matches!(err, SessionError::TlsFile { .. }), "{text}");
     assert!(text.contains("supervisor.json5"), "{text}");
-    assert!(text.contains("transport/link/tls/listen_private_key"), "{text}");
+    assert!(
+        text.contains("transport/link/tls/listen_private_key"),
+        "{text}"
+    );
     assert!(text.contains("certs/supervisor.key"), "{text}");
 }
 
@@ -479,12 +488,12 @@ fn combinations_that_cannot_work_are_refused_with_the_field_to_fix() {
         "{text}"
     );
 
-    s.edit(
-        "agent",
-        r#"listen_certificate: "certs/agent-J1.pem","#,
-        "",
-    );
-    let text = s.args("agent").to_config(Role::Member).unwrap_err().to_string();
+    s.edit("agent", r#"listen_certificate: "certs/agent-J1.pem","#, "");
+    let text = s
+        .args("agent")
+        .to_config(Role::Member)
+        .unwrap_err()
+        .to_string();
     assert!(
         text.contains("agent.json5")
             && text.contains("listens on tls/127.0.0.1:0")
@@ -496,7 +505,11 @@ fn combinations_that_cannot_work_are_refused_with_the_field_to_fix() {
 #[test]
 fn a_broken_policy_fails_to_load_naming_the_file() {
     let s = Scratch::new("broken");
-    s.edit("monitor", r#"default_permission: "deny""#, r#"default_permission: "maybe""#);
+    s.edit(
+        "monitor",
+        r#"default_permission: "deny""#,
+        r#"default_permission: "maybe""#,
+    );
     let err = s.args("monitor").to_config(Role::Member).unwrap_err();
     let text = err.to_string();
     assert!(

@@ -44,7 +44,8 @@ struct Deployment {
 
 fn gen_certs(out: &Path, envs: &[(&str, &str)]) {
     let mut cmd = Command::new("bash");
-    cmd.arg(repo().join("config/security/gen-certs.sh")).arg(out);
+    cmd.arg(repo().join("config/security/gen-certs.sh"))
+        .arg(out);
     for (k, v) in envs {
         cmd.env(k, v);
     }
@@ -144,8 +145,19 @@ fn start(dep: &Deployment, duration_s: f64, with_agents: bool) -> Secured {
     let mut plant = Command::new(binary("sim-plant"));
     plant
         .args(["run", "--scenario", "arm-hold", "--timing", "lockstep"])
-        .args(["--seed", "1", "--duration", &duration_s.to_string(), "--summary"])
-        .args(["--lockstep-timeout-ms", "5000", "--wait-for-agents-ms", "60000"])
+        .args([
+            "--seed",
+            "1",
+            "--duration",
+            &duration_s.to_string(),
+            "--summary",
+        ])
+        .args([
+            "--lockstep-timeout-ms",
+            "5000",
+            "--wait-for-agents-ms",
+            "60000",
+        ])
         .args(["--supervisor-every", &STATE_EVERY.to_string()])
         .arg("-c")
         .arg(dep.config("plant"))
@@ -253,7 +265,10 @@ fn only_sessions_with_a_certificate_of_the_ca_can_connect() {
     let monitor = session(&dep.must_connect("monitor.json5"), &system.hub)
         .expect("a session with a certificate of the CA must connect");
     let info = ask(&monitor, &keys.plant_info(), Duration::from_secs(30));
-    assert!(info.is_some(), "the monitor could not read the plant's info");
+    assert!(
+        info.is_some(),
+        "the monitor could not read the plant's info"
+    );
     let _ = monitor.close().wait();
 
     // A certificate of another CA, with the CN `supervisor`: the handshake fails.
