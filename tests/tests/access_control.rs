@@ -440,8 +440,8 @@ fn a_monitor_reads_everything_but_cannot_command_the_system() {
     let (plant, plant_err) = finish(system.plant.take().unwrap(), Duration::from_secs(240));
     let (sup, _) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
     assert_eq!(plant["ticks"], (duration_s * 1000.0) as u64, "{plant}");
-    assert_eq!(plant["input"]["undecodable"], 0, "{plant}\n{plant_err}");
-    assert_eq!(plant["input"]["key_mismatch"], 0, "{plant}\n{plant_err}");
+    assert_eq!(plant["undecodable"], 0, "{plant}\n{plant_err}");
+    assert_eq!(plant["key_mismatch"], 0, "{plant}\n{plant_err}");
     let estops: Vec<&Value> = sup["detections"]
         .as_array()
         .unwrap()
