@@ -807,7 +807,7 @@ fn start_blackbox(
         r.memory_bytes() as f64 / (1024.0 * 1024.0),
         args.blackbox.dir().display()
     );
-    let key = format!("{}/{joint}/blackbox", keys.prefix());
+    let key = keys.blackbox(joint);
     let queryable = zenoh_ctx(
         session
             .declare_queryable(key.clone())
@@ -854,7 +854,7 @@ fn start_blackbox(
 /// `joint-agent dump`: asks a running agent for a black-box dump.
 fn dump(args: &DumpArgs) -> anyhow::Result<()> {
     let keys = args.zenoh.keys()?;
-    let key = format!("{}/{}/blackbox", keys.prefix(), args.joint);
+    let key = keys.blackbox(args.joint);
     let session = args
         .zenoh
         .open(Role::Member)

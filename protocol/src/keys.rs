@@ -10,6 +10,7 @@
 //! <prefix>/<joint>/status          agent status, human-readable JSON, ~10 Hz
 //! <prefix>/<joint>/info            agent queryable: parameters, gains, status (JSON)
 //! <prefix>/<joint>/tune            agent queryable: TuneRequest payload, JSON reply
+//! <prefix>/<joint>/blackbox        agent queryable: writes a black-box dump, JSON reply
 //! <prefix>/plant/truth/<joint>     JointTruth     plant ground truth       (postcard)
 //! <prefix>/plant/status            plant status (JSON)
 //! <prefix>/plant/info              plant queryable (JSON)
@@ -163,6 +164,12 @@ impl Keys {
         self.joint_key(joint, "info")
     }
 
+    /// `<prefix>/<joint>/blackbox` (queryable, no payload, JSON out): asks the agent
+    /// to write its black-box ring to a file (`docs/blackbox.md`).
+    pub fn blackbox(&self, joint: JointId) -> String {
+        self.joint_key(joint, "blackbox")
+    }
+
     /// `<prefix>/<joint>/tune` (queryable: [`crate::TuneRequest`] in, JSON out): live
     /// tuning of that joint's regulator. The reply says whether the new design was
     /// accepted (and is in force) or why it was refused, with the gains in force.
@@ -293,6 +300,7 @@ impl Keys {
             status: self.status(joint),
             info: self.info(joint),
             tune: self.tune(joint),
+            blackbox: self.blackbox(joint),
             truth: self.plant_truth(joint),
             alive: self.alive_agent(joint),
         }
@@ -310,6 +318,7 @@ pub enum JointLeaf {
     Status,
     Info,
     Tune,
+    Blackbox,
 }
 
 impl JointLeaf {
@@ -323,6 +332,7 @@ impl JointLeaf {
             JointLeaf::Status => "status",
             JointLeaf::Info => "info",
             JointLeaf::Tune => "tune",
+            JointLeaf::Blackbox => "blackbox",
         }
     }
 }
@@ -339,6 +349,7 @@ pub struct JointKeys {
     pub status: String,
     pub info: String,
     pub tune: String,
+    pub blackbox: String,
     pub truth: String,
     pub alive: String,
 }
