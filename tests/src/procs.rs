@@ -19,27 +19,28 @@ fn bin_dir() -> PathBuf {
     dir
 }
 
-/// Builds `joint-agent`, `sim-plant` and `supervisor` once per process (in the profile of the running
+/// Builds the workspace's binaries once per process (in the profile of the running
 /// executable) and returns the path of `name`. Cargo makes this a no-op when they are up
 /// to date.
+///
+/// The build must select the same packages and target kinds as the build that made the
+/// running executable, or cargo's feature unification differs (the tests crate asks
+/// tokio for `net` and `io-util`; dev-dependencies add features of their own) and zenoh
+/// and everything above it are compiled a second time (2 min in release here, more on CI).
+/// Debug: the test executables of `cargo nextest run --workspace` (dev-dependencies
+/// active, hence `--tests`); release: `cargo build --release --workspace --bins`, the
+/// README's build for `exo-lab`.
 pub fn try_binary(name: &str) -> Result<PathBuf, String> {
     static BUILT: OnceLock<Result<(), String>> = OnceLock::new();
     let built = BUILT.get_or_init(|| {
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| String::from("cargo"));
         let profile_release = bin_dir().ends_with("release");
         let mut cmd = Command::new(cargo);
-        cmd.args([
-            "build",
-            "--bins",
-            "-p",
-            "joint-agent",
-            "-p",
-            "sim-plant",
-            "-p",
-            "supervisor",
-        ]);
+        cmd.args(["build", "--workspace", "--bins"]);
         if profile_release {
             cmd.arg("--release");
+        } else {
+            cmd.arg("--tests");
         }
         match cmd.status() {
             Ok(s) if s.success() => Ok(()),
