@@ -27,7 +27,7 @@ use joint_agent::cli::{ParamArgs, RunArgs, resolve};
 use joint_agent::io::{IoError, JointIo, ZenohJointIo};
 use joint_agent::report::DesignReport;
 use joint_agent::retune::{Candidate, DesignInputs, TuneChange, TuneRules, design_candidate};
-use joint_agent::{AgentCore, design_continuous, design_discrete};
+use joint_agent::{AgentCore, TimingMode, design_continuous, design_discrete};
 use protocol::qos::{declare_publisher, json_encoding, wire_encoding};
 use protocol::{
     Encoder, InteractionSample, JointId, MotorCommand, Role, Setpoint, SupervisorCommand,
@@ -335,11 +335,21 @@ impl ControlLoop {
                 }
             }
             let now = self.now_ns();
+            let latched_before = self.core.faults_latched();
             let zero = self.core.on_tick(now);
             if let Some(zero) = &zero {
                 self.send(zero);
             }
             self.note(now, BbEvent::Tick, true, zero.is_some());
+            // State reports normally follow samples. A fault latched with no sample (the
+            // sensor link gone while the supervisor's is up) is reported at once, so the
+            // supervisor says why the joint stopped rather than only that it went
+            // quiet. Not in lockstep, whose supervisor gate counts one report per tick.
+            if self.core.faults_latched() != latched_before
+                && self.core.params().timing == TimingMode::Realtime
+            {
+                self.publish_state();
+            }
             if last_status.elapsed() >= self.status_interval {
                 last_status = Instant::now();
                 self.publish_status();

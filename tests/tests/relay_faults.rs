@@ -47,11 +47,15 @@ fn torque_off_after(probe: &Probe, joint: JointId, since: Instant) -> Option<Ins
 fn reset(system: &System, watch: &StatusWatch, phase: &str) {
     let (ok, out, err) = system.operator(&["reset"]);
     assert!(ok, "{phase}: reset refused: {out} {err}");
+    let last = std::cell::RefCell::new(serde_json::Value::Null);
+    let running = watch.wait_for(Duration::from_secs(20), |s| {
+        *last.borrow_mut() = s.clone();
+        s["mode"] == "running"
+    });
     assert!(
-        watch
-            .wait_for(Duration::from_secs(20), |s| s["mode"] == "running")
-            .is_some(),
-        "{phase}: the reset did not bring the arm back"
+        running.is_some(),
+        "{phase}: the reset ({out}) did not bring the arm back; the supervisor's last status: {}",
+        last.borrow()
     );
 }
 
