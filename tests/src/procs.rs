@@ -37,6 +37,14 @@ pub fn try_binary(name: &str) -> Result<PathBuf, String> {
         let profile_release = bin_dir().ends_with("release");
         let mut cmd = Command::new(cargo);
         cmd.args(["build", "--workspace", "--bins"]);
+        // The variables cargo sets for the running test describe the tests crate; a
+        // build script that watches them (ring's watches CARGO_PKG_NAME, OUT_DIR, ...)
+        // would see them changed from the shell's build and rebuild everything above it.
+        for (key, _) in std::env::vars_os() {
+            if key.to_str().is_some_and(is_crate_build_variable) {
+                cmd.env_remove(&key);
+            }
+        }
         if profile_release {
             cmd.arg("--release");
         } else {
@@ -55,6 +63,24 @@ pub fn try_binary(name: &str) -> Result<PathBuf, String> {
     } else {
         Err(format!("{} was not built", path.display()))
     }
+}
+
+/// Whether `key` is one of the variables cargo sets for a crate it builds or runs
+/// (not one of the user's cargo settings such as `CARGO_TARGET_DIR` or `CARGO_HOME`).
+fn is_crate_build_variable(key: &str) -> bool {
+    const EXACT: [&str; 9] = [
+        "CARGO_MANIFEST_DIR",
+        "CARGO_MANIFEST_PATH",
+        "CARGO_MANIFEST_LINKS",
+        "CARGO_CRATE_NAME",
+        "CARGO_BIN_NAME",
+        "CARGO_PRIMARY_PACKAGE",
+        "CARGO_TARGET_TMPDIR",
+        "CARGO_RUSTC_CURRENT_DIR",
+        "OUT_DIR",
+    ];
+    const PREFIXES: [&str; 3] = ["CARGO_PKG_", "CARGO_BIN_EXE_", "CARGO_CFG_"];
+    EXACT.contains(&key) || PREFIXES.iter().any(|p| key.starts_with(p))
 }
 
 /// [`try_binary`] for tests: a failure to build is a test failure.
@@ -132,5 +158,29 @@ impl Proc {
 impl Drop for Proc {
     fn drop(&mut self) {
         self.kill();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn only_the_variables_cargo_sets_for_a_crate_are_dropped() {
+        for key in [
+            "CARGO_PKG_NAME",
+            "CARGO_MANIFEST_DIR",
+            "OUT_DIR",
+            "CARGO_BIN_EXE_exo-lab",
+        ] {
+            assert!(super::is_crate_build_variable(key), "{key}");
+        }
+        for key in [
+            "CARGO_TARGET_DIR",
+            "CARGO_HOME",
+            "CARGO",
+            "CARGO_BUILD_JOBS",
+            "PATH",
+        ] {
+            assert!(!super::is_crate_build_variable(key), "{key}");
+        }
     }
 }
