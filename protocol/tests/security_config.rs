@@ -197,7 +197,12 @@ fn expected_grants() -> BTreeSet<Grant> {
             &["declare_queryable", "reply"],
             &[info.clone(), tune.clone(), blackbox.clone()],
         );
-        allow(cn, "ingress", &["liveliness_token"], &[alive.clone()]);
+        allow(
+            cn,
+            "ingress",
+            &["liveliness_token"],
+            std::slice::from_ref(alive),
+        );
         // The handle force sensors are the plant's in the simulation (a rig's own
         // sensor node would get its own identity).
         plant_puts.extend([sensor.clone(), interaction.clone(), truth.clone()]);

@@ -274,8 +274,7 @@ fn only_sessions_with_a_certificate_of_the_ca_can_connect() {
     // A certificate of another CA, with the CN `supervisor`: the handshake fails.
     let started = Instant::now();
     let err = session(&dep.must_connect("foreign/supervisor.json5"), &system.hub)
-        .err()
-        .expect("a certificate of another CA must not connect");
+        .expect_err("a certificate of another CA must not connect");
     eprintln!("foreign CA refused after {:?}: {err}", started.elapsed());
 
     // Plain TCP to the TLS port: no zenoh session either.
@@ -289,8 +288,7 @@ fn only_sessions_with_a_certificate_of_the_ca_can_connect() {
     .unwrap();
     let tcp_hub = system.hub.replacen("tls/", "tcp/", 1);
     let err = session(&plain, &tcp_hub)
-        .err()
-        .expect("a plain-TCP session must not connect to the TLS port");
+        .expect_err("a plain-TCP session must not connect to the TLS port");
     eprintln!("plain TCP refused: {err}");
     drop(system);
 }
