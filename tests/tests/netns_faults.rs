@@ -282,23 +282,33 @@ fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
     assert_eq!(late["mode"], "protective-stop", "{late}");
     clear_and_reset(&system, &mut relay, "delay");
 
-    // 4. Partition: J1's link down.
+    // 4. Partition: J1's link down for 3 s. The supervisor's status is read after the
+    // link is back: an operator tool started during the partition got no answer in 5 s
+    // (it tries to reach every member gossip names, J1 included; see the README).
     std::thread::sleep(Duration::from_millis(500));
+    let before_cut = status(&system);
+    let cut_from = t(&before_cut);
     let cut_tick = tick_now();
     net.set_link("j1", false).unwrap();
-    let cut = wait_status(&system, Duration::from_secs(10), |s| {
-        s["mode"] == "protective-stop"
-    });
+    std::thread::sleep(Duration::from_secs(3));
     net.set_link("j1", true).unwrap();
-    let cut = cut.unwrap_or_else(|| panic!("the partition was not detected: {}", status(&system)));
-    let detection = cut["detections"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .rev()
-        .find(|d| d["cause"] == "joint-lost" && d["joint"] == "J1")
-        .cloned()
-        .unwrap_or_else(|| panic!("no J1 loss among the detections: {cut}"));
+    let j1_lost_after_cut = |s: &serde_json::Value| {
+        s["detections"].as_array().and_then(|ds| {
+            ds.iter()
+                .find(|d| {
+                    d["cause"] == "joint-lost"
+                        && d["joint"] == "J1"
+                        && d["tick"].as_u64().unwrap_or(0) >= cut_from
+                })
+                .cloned()
+        })
+    };
+    let cut = wait_status(&system, Duration::from_secs(15), |s| {
+        j1_lost_after_cut(s).is_some()
+    })
+    .unwrap_or_else(|| panic!("the partition was not detected: {}", status(&system)));
+    assert_eq!(cut["mode"], "protective-stop", "{cut}");
+    let detection = j1_lost_after_cut(&cut).unwrap();
     let sup = config.supervisor.clone().unwrap();
     let liveness_ms = f64::from(sup.liveness_timeout_periods) * sup.period_s * 1e3;
     let silence_ms = detection["silence_ms"].as_f64().unwrap_or(f64::NAN);
