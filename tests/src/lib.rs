@@ -2,6 +2,8 @@
 //! the real plant with no network (the `exo-lab` binary), and, under `tests/`, the
 //! multi-process integration tests that start the real binaries.
 //!
+//! - [`arm_lockstep`]: the supervised arm in one process (the plant, one `AgentCore` per
+//!   joint, a scripted supervisor), with per-joint loop delays and link stalls.
 //! - [`ident`]: identification of the joint's resonance from a chirp (simulated or recorded).
 //! - [`inprocess`]: one scenario run, lockstep by construction, with its trace and metrics.
 //! - [`faults`]: fault injection for the multi-process tests (seeded kill points, a
@@ -14,6 +16,7 @@
 //! - [`reproduce`]: the paper reproduced, tuned and stretched: `exo-lab reproduce`.
 //! - [`system`]: the whole supervised system (plant, agents, supervisor) as processes.
 
+pub mod arm_lockstep;
 pub mod bench;
 pub mod faults;
 pub mod ident;
