@@ -501,7 +501,11 @@ fn the_plant_killed_and_restarted_stays_off_until_reset() {
     let reset_sent = Instant::now();
     let (ok, out, err) = system.operator(&["reset"]);
     eprintln!("reset: {ok} {out} {err}");
-    let running = watch.wait_for(Duration::from_secs(20), |s| s["mode"] == "running");
+    let last = std::cell::RefCell::new(serde_json::Value::Null);
+    let running = watch.wait_for(Duration::from_secs(20), |s| {
+        *last.borrow_mut() = s.clone();
+        s["mode"] == "running"
+    });
     watch.close();
     std::thread::sleep(Duration::from_millis(1000));
     let (plant2, plant2_err) = finish(system.plant.take().unwrap(), Duration::from_secs(60));
@@ -530,7 +534,8 @@ fn the_plant_killed_and_restarted_stays_off_until_reset() {
     assert!(ok, "reset refused: {out} {err}");
     assert!(
         running.is_some(),
-        "the reset did not bring the arm back\n{plant2}\n{plant2_err}"
+        "the reset did not bring the arm back; the supervisor's last status: {}\n{plant2}\n{plant2_err}",
+        last.borrow()
     );
     assert_eq!(plant2["ticks"], restart_spec.ticks(), "{plant2}");
     // The torque bound on the restarted plant's trace; the rate limit was checked on
