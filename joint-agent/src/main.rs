@@ -746,7 +746,7 @@ fn tune(args: &TuneArgs) -> anyhow::Result<()> {
     let key = keys.tune(args.joint);
     let session = args
         .zenoh
-        .open(Role::Member)
+        .open(Role::Tool)
         .context("opening the zenoh session")?;
     let timeout = Duration::from_millis(args.timeout_ms);
     let answer = protocol::session::ask_json(
@@ -867,7 +867,7 @@ fn dump(args: &DumpArgs) -> anyhow::Result<()> {
     let key = keys.blackbox(args.joint);
     let session = args
         .zenoh
-        .open(Role::Member)
+        .open(Role::Tool)
         .context("opening the zenoh session")?;
     let answer = protocol::session::ask_json(
         &session,

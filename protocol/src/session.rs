@@ -13,10 +13,14 @@
 //! (`tcp/127.0.0.1:7448`):
 //!
 //! - the hub ([`Role::Hub`], the plant) listens on `DEFAULT_HUB_ENDPOINT`;
-//! - every other process ([`Role::Member`]: agents, supervisor, tools) listens on
+//! - every other process ([`Role::Member`]: agents, supervisor) listens on
 //!   [`DEFAULT_MEMBER_LISTEN`] (`tcp/127.0.0.1:0`, a free port) and connects to
 //!   `DEFAULT_HUB_ENDPOINT`; gossip through the hub then builds a direct mesh, so
-//!   sensor samples and commands go straight from process to process.
+//!   sensor samples and commands go straight from process to process;
+//! - an operator tool ([`Role::Tool`]) is a zenoh client of the hub (no listening, no
+//!   mesh): the hub, a peer, routes its queries and subscriptions. A peer joining the
+//!   mesh makes every member accept and handshake with it at once, which stalled the
+//!   real-time control traffic past its 20 ms deadlines on two cores.
 //!
 //! The port is 7448, not zenoh's usual 7447, so that a `zenohd` (with its REST plugin)
 //! can run beside the system on its own default port. Run it in peer mode
@@ -118,6 +122,14 @@ pub enum Role {
     Hub,
     /// Listens on a free loopback port and connects to [`DEFAULT_HUB_ENDPOINT`].
     Member,
+    /// A short-lived operator tool (`supervisor status|reset|...`, `joint-agent tune`):
+    /// by default in client mode, connected to the hub only, so that its joining and
+    /// leaving touches one process instead of every member of the mesh. Measured with
+    /// 16 `supervisor status` calls in 15 s of the real-time arm: as peers they stopped
+    /// the arm (J1 `StaleSetpoint`) and raised the agents' late/missed samples from
+    /// 13-27/2-6 to 115-138/108-136; as clients the arm ran on, 31-54/17. With `-l` or
+    /// `--mode peer` it is a peer member like any other.
+    Tool,
 }
 
 /// The Zenoh flags shared by every binary.
@@ -271,6 +283,7 @@ impl ZenohArgs {
 
         let mode = match (self.mode, from_file) {
             (Some(mode), _) => Some(mode),
+            (None, false) if role == Role::Tool && listen.is_empty() => Some(Mode::Client),
             (None, false) => Some(Mode::Peer),
             (None, true) => None,
         };
@@ -287,14 +300,16 @@ impl ZenohArgs {
             match (effective_mode, role) {
                 (Mode::Client, _) => Vec::new(),
                 (_, Role::Hub) => vec![DEFAULT_HUB_ENDPOINT.to_owned()],
-                (_, Role::Member) => vec![DEFAULT_MEMBER_LISTEN.to_owned()],
+                (_, Role::Member | Role::Tool) => vec![DEFAULT_MEMBER_LISTEN.to_owned()],
             }
         };
         let connect = if !connect.is_empty() || from_file {
             connect
         } else {
             match (effective_mode, role) {
-                (Mode::Client, _) | (_, Role::Member) => vec![DEFAULT_HUB_ENDPOINT.to_owned()],
+                (Mode::Client, _) | (_, Role::Member | Role::Tool) => {
+                    vec![DEFAULT_HUB_ENDPOINT.to_owned()]
+                }
                 (_, Role::Hub) => Vec::new(),
             }
         };
@@ -461,11 +476,22 @@ impl ZenohArgs {
     /// a tokio current-thread runtime).
     pub fn open(&self, role: Role) -> Result<zenoh::Session, SessionError> {
         let config = self.to_config(role)?;
+        // A client, unlike a peer, does not open without its router: say which one.
+        let client_of = config
+            .get_json("mode")
+            .is_ok_and(|m| m.trim_matches('"') == Mode::Client.as_str())
+            .then(|| config.get_json("connect/endpoints").unwrap_or_default());
         zenoh::open(config)
             .wait()
-            .map_err(|e| match &self.zenoh_config {
-                Some(path) => SessionError::Open(format!("{e} (configuration {})", path.display())),
-                None => SessionError::Open(e.to_string()),
+            .map_err(|e| match (&self.zenoh_config, client_of) {
+                (Some(path), _) => {
+                    SessionError::Open(format!("{e} (configuration {})", path.display()))
+                }
+                (None, Some(endpoints)) => SessionError::Open(format!(
+                    "{e}: nothing answered at {endpoints}, where this tool connects as a zenoh \
+                     client (is `sim-plant run` running there? `-e` names another endpoint)"
+                )),
+                (None, None) => SessionError::Open(e.to_string()),
             })
     }
 }

@@ -61,6 +61,34 @@ fn defaults_for_a_member() {
 }
 
 #[test]
+fn a_tool_is_a_client_of_the_hub_unless_it_listens_or_asks_for_peer_mode() {
+    let c = args(&[]).to_config(Role::Tool).unwrap();
+    assert_eq!(get(&c, "mode"), "client");
+    assert!(strings(get(&c, "listen/endpoints")).is_empty());
+    assert_eq!(
+        strings(get(&c, "connect/endpoints")),
+        [DEFAULT_HUB_ENDPOINT]
+    );
+    let c = args(&["-e", "tcp/10.0.0.1:7448"])
+        .to_config(Role::Tool)
+        .unwrap();
+    assert_eq!(get(&c, "mode"), "client");
+    assert_eq!(strings(get(&c, "connect/endpoints")), ["tcp/10.0.0.1:7448"]);
+    // Listening only makes sense as a peer member of the mesh.
+    let c = args(&["-l", "tcp/10.0.0.2:0"])
+        .to_config(Role::Tool)
+        .unwrap();
+    assert_eq!(get(&c, "mode"), "peer");
+    assert_eq!(strings(get(&c, "listen/endpoints")), ["tcp/10.0.0.2:0"]);
+    let c = args(&["--mode", "peer"]).to_config(Role::Tool).unwrap();
+    assert_eq!(get(&c, "mode"), "peer");
+    assert_eq!(
+        strings(get(&c, "listen/endpoints")),
+        [DEFAULT_MEMBER_LISTEN]
+    );
+}
+
+#[test]
 fn defaults_for_the_hub() {
     let c = args(&[]).to_config(Role::Hub).unwrap();
     assert_eq!(get(&c, "mode"), "peer");

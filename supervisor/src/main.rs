@@ -662,7 +662,7 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
 fn ask(args: &ClientArgs, key: &str, payload: Option<Vec<u8>>) -> anyhow::Result<Value> {
     let session = args
         .zenoh
-        .open(Role::Member)
+        .open(Role::Tool)
         .context("opening the zenoh session")?;
     let timeout = Duration::from_millis(args.timeout_ms);
     // The first reply is the supervisor's (one supervisor per prefix).
@@ -784,7 +784,7 @@ fn watch(args: &WatchArgs) -> anyhow::Result<()> {
     let keys = args.zenoh.keys()?;
     let session = args
         .zenoh
-        .open(Role::Member)
+        .open(Role::Tool)
         .context("opening the zenoh session")?;
     let subscriber = zenoh_ctx(
         session

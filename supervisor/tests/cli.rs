@@ -75,7 +75,7 @@ fn bad_poses_are_refused_by_name() {
 }
 
 #[test]
-fn operator_command_without_a_supervisor_says_so() {
+fn operator_command_without_a_system_says_where_it_looked() {
     // A prefix nobody uses, so a supervisor of another test cannot answer.
     let out = supervisor(&[
         "estop",
@@ -86,6 +86,37 @@ fn operator_command_without_a_supervisor_says_so() {
         "-e",
         "tcp/127.0.0.1:1",
     ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    // Nothing listens there: the tool (a zenoh client of the hub) says where it looked.
+    assert!(
+        err.contains("nothing answered at") && err.contains("tcp/127.0.0.1:1"),
+        "{err}"
+    );
+}
+
+#[test]
+fn operator_command_with_a_hub_but_no_supervisor_says_so() {
+    let prefix = "rehabexos-cli-test-hub-only";
+    let endpoint = format!("tcp/127.0.0.1:{}", protocol::free_loopback_port().unwrap());
+    // The hub alone (as the plant would be), with nobody serving the operator key.
+    let hub = protocol::ZenohArgs {
+        listen: vec![endpoint.clone()],
+        prefix: prefix.to_owned(),
+        ..protocol::ZenohArgs::default()
+    }
+    .open(protocol::Role::Hub)
+    .unwrap();
+    let out = supervisor(&[
+        "estop",
+        "--timeout-ms",
+        "300",
+        "--prefix",
+        prefix,
+        "-e",
+        &endpoint,
+    ]);
+    drop(hub);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("no supervisor answered"), "{err}");

@@ -226,10 +226,11 @@ impl System {
     /// placement's operator node.
     pub fn operator(&self, args: &[&str]) -> (bool, String, String) {
         let node = &self.placement.operator;
+        // A client of the hub, as the operator tools are by default: no `-l`, so it does
+        // not join the mesh (which stalls the real-time loops on two cores).
         let mut cmd = node.command(&binary("supervisor"));
         cmd.args(args)
             .args(["-e", &self.hub, "--prefix", &self.prefix]);
-        node.listen_args(&mut cmd);
         let out = cmd.output();
         match out {
             Ok(o) => (
