@@ -20,7 +20,8 @@
 //! 4. **partition** (J1's link down): the supervisor hears no state from J1 and stops the
 //!    arm within its liveness deadline (40 ms) plus a stated margin.
 //!
-//! Throughout, every joint's motor torque stays within its limits in the plant's trace.
+//! Throughout, every joint's motor torque stays within its bound in the plant's trace (the rate
+//! limit, per agent command, is checked where a probe can see the commands: relay_faults).
 //! Real time on a loaded two-core machine: only faults, stops and limits are asserted;
 //! the figures are printed.
 
@@ -31,7 +32,7 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 
 use protocol::SystemConfig;
-use rehabexos_tests::faults::{MotorLimits, check_motor_limits};
+use rehabexos_tests::faults::{MotorLimits, check_motor_limits, check_torque_magnitude};
 use rehabexos_tests::netns::{ip, net_or_skip};
 use rehabexos_tests::relay::RelayProcess;
 use rehabexos_tests::system::{
@@ -331,18 +332,25 @@ fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
         rms_error(&joints["J1"], small_from + 100, small_to)
     );
     assert!(small_ok, "the small delay stopped the arm");
+    // The torque bound on every tick of the trace. The rate limit holds per agent
+    // command, which the trace cannot show in real time: the plant applies the newest
+    // command each tick, so two commands within one tick appear as one double step
+    // (relay_faults and faults check the rate on the command stream, with a probe this
+    // test process cannot run: it is outside the namespaces).
     for (j, rows) in &joints {
         let limits = MotorLimits::of(&config, j, 1e-3).unwrap();
-        let breaches = check_motor_limits(rows, limits, 1e-6);
+        let over = check_torque_magnitude(rows, limits, 1e-6);
+        let multi_steps = check_motor_limits(rows, limits, 1e-6).len();
         let peak = rows
             .iter()
             .map(|r| r.tau_m_cmd_nm.abs())
             .fold(0.0, f64::max);
         eprintln!(
-            "{j}: peak |tau_m| {peak:.1} Nm (limit {})",
+            "{j}: peak |tau_m| {peak:.1} Nm (limit {}), {multi_steps} ticks whose applied torque \
+             moved more than one rate-limited step",
             limits.torque_max_nm
         );
-        assert!(breaches.is_empty(), "{j}: {breaches:?}");
+        assert!(over.is_empty(), "{j}: {over:?}");
     }
     eprintln!(
         "plant: {} ticks, loop latency {}, J1 late {}\n{}",
