@@ -388,7 +388,7 @@ fn the_supervisor_killed_and_restarted_leaves_the_arm_stopped_until_reset() {
 /// off until the reset, which brings the arm back. Timing is asserted only against the
 /// configured deadlines plus a margin for a loaded machine, and printed.
 #[test]
-#[ignore = "real time and not yet reliable in the full suite: the restarted plant ran late (J1: 456 late ticks in 12 s) and the reset did not bring the arm back in 2 of 4 full-suite runs; it passed run alone 3 of 3 times. Run: cargo nextest run -p rehabexos-tests --test faults --run-ignored all"]
+#[ignore = "real time: passes run alone (4 of 4 since the operator tools became clients of the hub and J1 was redesigned for 0.5 kg m^2), not yet run in the full suite, where it failed before those fixes. Run: cargo nextest run --workspace --run-ignored all -E 'binary(faults)'"]
 fn the_plant_killed_and_restarted_stays_off_until_reset() {
     let mut rng = rng("plant kill");
     let dir = temp_dir("plant");

@@ -103,9 +103,7 @@ fn rms_error(rows: &[&PlantRow], from: u64, to: u64) -> f64 {
 }
 
 #[test]
-#[ignore = "real time across six network namespaces on two cores: not reliable yet (see the \
-            README's fault-injection section); run it as root on a quiet machine with \
-            --run-ignored all"]
+#[ignore = "real time across six network namespaces on two cores, as root: passed its first run on a quiet machine after the fixes of this issue, not yet repeated; run with --run-ignored all"]
 fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
     let nodes = [
         ("plant", 1),
