@@ -2,15 +2,21 @@
 //!
 //! | traffic | priority | congestion | express | why |
 //! |---|---|---|---|---|
-//! | [`Traffic::Control`] real time: sensor samples, motor commands, setpoints | RealTime | Drop | yes | the loop must never block on the network; a late sample is worthless and the receiver counts the gap (seq) |
-//! | [`Traffic::Control`] lockstep | RealTime | Block | yes | the plant waits for every command anyway; a dropped sample would break bit-for-bit repeatability |
+//! | [`Traffic::Control`] real time: sensor samples, motor commands, setpoints | RealTime | Drop | no | the loop must never block on the network; a late sample is worthless and the receiver counts the gap (seq) |
+//! | [`Traffic::Control`] lockstep | RealTime | Block | no | the plant waits for every command anyway; a dropped sample would break bit-for-bit repeatability |
 //! | [`Traffic::SafetyCommand`]: e-stop, reset, protective stop | InteractiveHigh | Block | yes | must not be lost; one below RealTime so a blocking put cannot stall the Drop control queue (zenoh #2584) |
 //! | [`Traffic::Telemetry`]: joint state, JSON status | DataLow | Drop | no | for people and logs; may batch and be lost under load |
 //! | [`Traffic::Truth`] real time / lockstep | Data | Drop / Block | no | evaluation data: complete in lockstep, never slows a real-time plant |
 //!
-//! Express sends each message in a batch of its own, with the lowest latency; several
-//! express puts per tick need a RealTime queue deeper than zenoh's default two batches,
-//! which [`crate::session`] configures. Reliability is zenoh's default (reliable).
+//! Express sends each message in a batch of its own; several express puts per tick need
+//! a RealTime queue deeper than zenoh's default two batches, which [`crate::session`]
+//! configures. Control traffic is not express: measured with `exo-lab bench-loop`
+//! (4 joints, 1 kHz, two pairs of 30 s runs, load < 1), without express the loop was as
+//! fast (p50/p99/p99.9 332/492/625 and 298/462/606 us against 304/484/673 and
+//! 335/499/641 with it) and late less often (agents' late periods 24 and 19 against 67
+//! and 46; plant ticks without their command in time 44 and 28 against 63 and 56): with
+//! nothing else queued, zenoh sends a lone message at once anyway. Reliability is
+//! zenoh's default (reliable).
 
 use zenoh::Session;
 use zenoh::Wait;
@@ -61,7 +67,7 @@ pub const fn publisher_qos(traffic: Traffic, pacing: Pacing) -> PublisherQos {
         Traffic::Control => PublisherQos {
             priority: Priority::RealTime,
             congestion_control: pacing.congestion_control(),
-            express: true,
+            express: false,
         },
         Traffic::SafetyCommand => PublisherQos {
             priority: Priority::InteractiveHigh,
@@ -95,6 +101,24 @@ pub fn json_encoding() -> Encoding {
     Encoding::APPLICATION_JSON
 }
 
+/// Environment variable for measuring the choice of express (`exo-lab bench-loop
+/// --env REHABEXOS_CONTROL_EXPRESS=1`): `1` sends [`Traffic::Control`] express, `0`
+/// not; unset or anything else keeps the table above.
+pub const CONTROL_EXPRESS_ENV: &str = "REHABEXOS_CONTROL_EXPRESS";
+
+/// `qos` with the [`CONTROL_EXPRESS_ENV`] override applied (`value`: the variable's).
+pub fn with_express_override(qos: PublisherQos, value: Option<&str>) -> PublisherQos {
+    if qos.priority != Priority::RealTime {
+        return qos;
+    }
+    let express = match value {
+        Some("1") => true,
+        Some("0") => false,
+        _ => qos.express,
+    };
+    PublisherQos { express, ..qos }
+}
+
 /// Declares a publisher on `key` with this QoS and encoding.
 pub fn declare_publisher(
     session: &Session,
@@ -102,6 +126,7 @@ pub fn declare_publisher(
     qos: PublisherQos,
     encoding: Encoding,
 ) -> zenoh::Result<Publisher<'static>> {
+    let qos = with_express_override(qos, std::env::var(CONTROL_EXPRESS_ENV).ok().as_deref());
     session
         .declare_publisher(key)
         .priority(qos.priority)
@@ -109,4 +134,25 @@ pub fn declare_publisher(
         .express(qos.express)
         .encoding(encoding)
         .wait()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_express_override_touches_only_control_traffic() {
+        let control = publisher_qos(Traffic::Control, Pacing::RealTime);
+        let safety = publisher_qos(Traffic::SafetyCommand, Pacing::RealTime);
+        assert!(!control.express, "control traffic is batched by default");
+        assert!(with_express_override(control, Some("1")).express);
+        assert!(!with_express_override(control, Some("0")).express);
+        assert!(!with_express_override(control, Some("yes")).express);
+        assert!(!with_express_override(control, None).express);
+        assert!(with_express_override(safety, Some("0")).express);
+        assert_eq!(
+            with_express_override(control, Some("1")).priority,
+            Priority::RealTime
+        );
+    }
 }

@@ -101,7 +101,7 @@ pub struct BenchArgs {
 pub enum EchoQos {
     /// `zenoh::Config::default()` in peer mode on explicit endpoints, default publishers.
     Default,
-    /// The project's session settings and control QoS (RealTime, express, Drop).
+    /// The project's session settings and control QoS (RealTime, Drop, not express).
     Project,
 }
 
