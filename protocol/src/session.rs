@@ -127,7 +127,7 @@ pub enum Role {
     /// leaving touches one process instead of every member of the mesh. Measured with
     /// 16 `supervisor status` calls in 15 s of the real-time arm: as peers they stopped
     /// the arm (J1 `StaleSetpoint`) and raised the agents' late/missed samples from
-    /// 13-27/2-6 to 115-138/108-136; as clients the arm ran on, 31-54/17. With `-l` or
+    /// 13-27/2-6 to 115-138/108-136; as clients the arm ran on, 31-54/17-18. With `-l` or
     /// `--mode peer` it is a peer member like any other.
     Tool,
 }
