@@ -527,6 +527,12 @@ impl AgentCore {
         self.period_ns().saturating_mul(u64::from(periods))
     }
 
+    /// Whether [`Self::on_sensor`] would take this sample as the next one (this joint's,
+    /// newer than the last), without taking it.
+    pub fn is_next_sample(&self, sample: &SensorSample) -> bool {
+        sample.joint == self.params.joint && self.last_sample.is_none_or(|l| sample.seq > l.seq)
+    }
+
     fn lockstep_timeout_ns(&self) -> u64 {
         self.params.lockstep_timeout_ms.saturating_mul(1_000_000)
     }

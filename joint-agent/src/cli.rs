@@ -150,6 +150,12 @@ pub struct RunArgs {
     /// How the plant is paced: realtime or lockstep.
     #[arg(long, value_enum, default_value_t = TimingMode::Realtime)]
     pub timing: TimingMode,
+    /// Which thread steps the loop on a sensor sample: receive-thread (inside zenoh's
+    /// receive callback, one thread wake-up fewer per sample; real time only),
+    /// control-thread (zenoh's receive thread queues the sample for the agent's control
+    /// thread), or auto: receive-thread in real time, control-thread in lockstep.
+    #[arg(long, value_enum, default_value_t = StepOn::Auto)]
+    pub step_on: StepOn,
     /// Local setpoint profile instead of the supervisor's setpoints: paper, const:V,
     /// sine:A:F[:OFFSET], step:V:T (Nm, Hz, s; as a function of plant time).
     #[arg(long, value_name = "PROFILE", allow_hyphen_values = true)]
@@ -211,6 +217,8 @@ pub struct RunArgs {
     #[command(flatten)]
     pub blackbox: crate::blackbox::writer::BlackboxArgs,
     #[command(flatten)]
+    pub realtime: protocol::realtime::RealtimeArgs,
+    #[command(flatten)]
     pub zenoh: protocol::ZenohArgs,
 }
 
@@ -242,6 +250,38 @@ pub fn parse_shaping(s: &str) -> Result<Shaping, String> {
     };
     shaping.validate().map_err(|e| e.to_string())?;
     Ok(shaping)
+}
+
+/// Which thread steps the control loop when a sensor sample arrives (`--step-on`).
+///
+/// Measured with `exo-lab bench-loop` (4 joints, 1 kHz, 30 s, four alternated pairs on
+/// a quiet machine): stepping on the receive thread gave loop p99 421-463 us against
+/// 476-500 us, and no missed sample in any run against 0-30; hence the real-time default.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum StepOn {
+    /// ReceiveThread in real time, ControlThread in lockstep.
+    Auto,
+    /// The agent's own control thread, woken through a queue.
+    ControlThread,
+    /// Zenoh's receive thread, inside the subscriber's callback. The control thread then
+    /// only keeps time (deadlines, status, retunes) once a period. Real time only: a
+    /// lockstep put waits when the transport's queue is full, and on the receive thread
+    /// that would stall the very link that drains it.
+    ReceiveThread,
+}
+
+impl StepOn {
+    /// The thread that steps for this timing; an error for receive-thread in lockstep.
+    pub fn resolve(self, timing: TimingMode) -> Result<StepOn, &'static str> {
+        match (self, timing) {
+            (StepOn::Auto, TimingMode::Realtime) => Ok(StepOn::ReceiveThread),
+            (StepOn::Auto, TimingMode::Lockstep) => Ok(StepOn::ControlThread),
+            (StepOn::ReceiveThread, TimingMode::Lockstep) => {
+                Err("--step-on receive-thread is for --timing realtime only")
+            }
+            (chosen, _) => Ok(chosen),
+        }
+    }
 }
 
 impl RunArgs {
@@ -299,6 +339,22 @@ impl RunArgs {
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn step_on_auto_is_the_receive_thread_in_real_time_only() {
+        use TimingMode::{Lockstep, Realtime};
+        assert_eq!(StepOn::Auto.resolve(Realtime), Ok(StepOn::ReceiveThread));
+        assert_eq!(StepOn::Auto.resolve(Lockstep), Ok(StepOn::ControlThread));
+        assert_eq!(
+            StepOn::ControlThread.resolve(Realtime),
+            Ok(StepOn::ControlThread)
+        );
+        assert_eq!(
+            StepOn::ReceiveThread.resolve(Realtime),
+            Ok(StepOn::ReceiveThread)
+        );
+        assert!(StepOn::ReceiveThread.resolve(Lockstep).is_err());
+    }
 
     #[test]
     fn shaping_flags_parse_and_bad_ones_say_why() {

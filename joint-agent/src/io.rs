@@ -53,7 +53,8 @@ pub trait JointIo {
 /// The simulated joint: samples from `<prefix>/<joint>/sensor`, commands to
 /// `<prefix>/<joint>/command` with the control QoS of the pacing.
 pub struct ZenohJointIo {
-    subscriber: Subscriber<FifoChannelHandler<Sample>>,
+    /// None when the samples go to a receive callback instead ([`Self::without_queue`]).
+    subscriber: Option<Subscriber<FifoChannelHandler<Sample>>>,
     publisher: Publisher<'static>,
     encoder: Encoder,
     /// In real time only the newest queued sample is worth a control step.
@@ -81,6 +82,20 @@ impl ZenohJointIo {
             .declare_subscriber(keys.sensor(joint))
             .with(zenoh::handlers::FifoChannel::new(SENSOR_QUEUE_DEPTH))
             .wait()?;
+        let mut io = Self::without_queue(session, keys, joint, pacing)?;
+        io.subscriber = Some(subscriber);
+        Ok(io)
+    }
+
+    /// The command side only: the joint's samples are handed to a callback declared with
+    /// [`Self::declare_sensor_callback`], and [`JointIo::recv_sensor`] reports the
+    /// channel closed.
+    pub fn without_queue(
+        session: &zenoh::Session,
+        keys: &Keys,
+        joint: JointId,
+        pacing: Pacing,
+    ) -> zenoh::Result<Self> {
         let publisher = protocol::qos::declare_publisher(
             session,
             keys.command(joint),
@@ -88,7 +103,7 @@ impl ZenohJointIo {
             protocol::qos::wire_encoding(),
         )?;
         Ok(Self {
-            subscriber,
+            subscriber: None,
             publisher,
             encoder: Encoder::new(),
             skip_to_newest: pacing == Pacing::RealTime,
@@ -96,12 +111,27 @@ impl ZenohJointIo {
         })
     }
 
+    /// Subscribes `on_sample` to the joint's sensor key: it runs on zenoh's receive
+    /// thread for every sample, in arrival order, so it must not block.
+    pub fn declare_sensor_callback(
+        session: &zenoh::Session,
+        keys: &Keys,
+        joint: JointId,
+        on_sample: impl Fn(Sample) + Send + Sync + 'static,
+    ) -> zenoh::Result<Subscriber<()>> {
+        session
+            .declare_subscriber(keys.sensor(joint))
+            .callback(on_sample)
+            .wait()
+    }
+
     /// Samples skipped because a newer one was already queued (real time only).
     pub fn skipped(&self) -> u64 {
         self.skipped
     }
 
-    fn decode(sample: &Sample) -> Result<SensorSample, IoError> {
+    /// A received sample's bytes as a sensor sample.
+    pub fn decode(sample: &Sample) -> Result<SensorSample, IoError> {
         let bytes = sample.payload().to_bytes();
         Ok(protocol::decode::<SensorSample>(&bytes)?)
     }
@@ -109,8 +139,12 @@ impl ZenohJointIo {
 
 impl JointIo for ZenohJointIo {
     fn recv_sensor(&mut self, timeout: Duration) -> Result<Option<SensorSample>, IoError> {
-        let first = self
-            .subscriber
+        let Some(subscriber) = &self.subscriber else {
+            return Err(IoError::Closed(String::from(
+                "the samples go to the receive callback, not to a queue",
+            )));
+        };
+        let first = subscriber
             .recv_timeout(timeout)
             .map_err(|e| IoError::Closed(e.to_string()))?;
         let Some(first) = first else {
@@ -118,7 +152,7 @@ impl JointIo for ZenohJointIo {
         };
         let mut newest = Self::decode(&first);
         if self.skip_to_newest {
-            while let Ok(Some(next)) = self.subscriber.try_recv() {
+            while let Ok(Some(next)) = subscriber.try_recv() {
                 // A bad sample behind a good one is still reported: it is a sensor event.
                 newest = Self::decode(&next);
                 self.skipped += 1;

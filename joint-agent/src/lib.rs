@@ -23,6 +23,8 @@
 //! - [`cadence`]: when the agent publishes its state (every N samples in real time, on
 //!   plant ticks that are multiples of N in lockstep).
 //! - [`timing`]: loop timing statistics (jitter histogram, late and missed samples).
+//! - [`freshness`]: how late a sample arrives against the quickest recent one, without
+//!   synchronised clocks (a receive-thread agent sheds its backlog with it).
 //! - [`io`]: the joint I/O trait and its Zenoh implementation for sim-plant, the one
 //!   module that does I/O.
 //! - [`blackbox`]: the black-box recorder (the last seconds in a ring, dumped on a fault
@@ -35,6 +37,7 @@ pub mod blackbox;
 pub mod cadence;
 pub mod cli;
 pub mod design;
+pub mod freshness;
 pub mod io;
 pub mod model;
 pub mod regulator;

@@ -7,6 +7,15 @@
 //! it returns. Nothing in the loop waits on the network beyond the sensor receive timeout
 //! (one period at most); a failed put is counted, not fatal.
 //!
+//! In real time (`--step-on auto`, the default, or `receive-thread`) the step runs inside
+//! zenoh's receive callback instead, which saves the wake-up of a second thread per
+//! sample (measured: see [`joint_agent::cli::StepOn`]); the control thread then only
+//! keeps time once a period. With no queue to skip to the newest sample, a sample that
+//! arrives more than a period later than the quickest recent one
+//! ([`joint_agent::freshness`]) is not stepped at once: it waits for that visit, and a
+//! newer sample arriving first replaces it, so a backlog costs one step, not one each. The two share the loop's state under one
+//! mutex, which the callback finds free except during that once-a-period visit.
+//!
 //! Live tuning: a named designer thread answers the `<joint>/tune` queryable. It designs
 //! and validates the requested regulator ([`joint_agent::retune::design_candidate`]) and
 //! hands an accepted one to the control thread over a channel; the control thread picks
@@ -23,15 +32,16 @@ use anyhow::{Context, anyhow, bail};
 use clap::{Parser, Subcommand};
 use joint_agent::blackbox::{self, Event as BbEvent};
 use joint_agent::cadence::StateCadence;
-use joint_agent::cli::{ParamArgs, RunArgs, resolve};
+use joint_agent::cli::{ParamArgs, RunArgs, StepOn, resolve};
+use joint_agent::freshness::{Arrival, LateGate};
 use joint_agent::io::{IoError, JointIo, ZenohJointIo};
 use joint_agent::report::DesignReport;
 use joint_agent::retune::{Candidate, DesignInputs, TuneChange, TuneRules, design_candidate};
 use joint_agent::{AgentCore, TimingMode, design_continuous, design_discrete};
 use protocol::qos::{declare_publisher, json_encoding, wire_encoding};
 use protocol::{
-    Encoder, InteractionSample, JointId, MotorCommand, Role, Setpoint, SupervisorCommand,
-    SystemConfig, Traffic, TuneRequest, WireMessage, publisher_qos,
+    Encoder, InteractionSample, JointId, MotorCommand, Role, SensorSample, Setpoint,
+    SupervisorCommand, SystemConfig, Traffic, TuneRequest, WireMessage, publisher_qos,
 };
 use serde_json::{Value, json};
 use zenoh::Wait;
@@ -139,6 +149,31 @@ struct ShellCounters {
     setpoint_decode_errors: u64,
     command_decode_errors: u64,
     sensor_skipped_newer_queued: u64,
+    /// Receive thread: samples more than a period late that a newer one replaced before
+    /// they were stepped.
+    sensor_skipped_late: u64,
+}
+
+/// Samples over which a receive-thread agent takes the quickest arrival as its latency
+/// reference ([`LateGate`]): about a second at 1 kHz.
+const FRESHNESS_WINDOW_SAMPLES: u32 = 1000;
+
+/// Why the control loop ended without an error.
+#[derive(Debug, Clone, Copy)]
+enum LoopEnd {
+    Signal,
+    Duration,
+    MaxSamples,
+}
+
+impl LoopEnd {
+    fn as_str(self) -> &'static str {
+        match self {
+            LoopEnd::Signal => "on a signal",
+            LoopEnd::Duration => "at the end of --duration",
+            LoopEnd::MaxSamples => "at --max-samples",
+        }
+    }
 }
 
 /// Everything the control thread owns.
@@ -160,6 +195,10 @@ struct ControlLoop {
     status_interval: Duration,
     deadline: Option<Instant>,
     max_samples: Option<u64>,
+    /// Set when the loop has reached its end inside a step (`--max-samples`).
+    ended: Option<LoopEnd>,
+    /// Receive thread only: holds late samples for the time-keeping visit.
+    late_gate: Option<LateGate<SensorSample>>,
     /// Accepted retunes from the designer thread.
     candidates: Receiver<Candidate>,
     /// The info after each install, back to the designer (it answers the query).
@@ -281,85 +320,230 @@ impl ControlLoop {
         }
     }
 
-    fn run(&mut self, receive_timeout: Duration) -> anyhow::Result<()> {
+    /// Why the loop should end now, if it should.
+    fn should_end(&self) -> Option<LoopEnd> {
+        if self.stop.load(Ordering::Relaxed) {
+            return Some(LoopEnd::Signal);
+        }
+        if self.deadline.is_some_and(|d| Instant::now() >= d) {
+            return Some(LoopEnd::Duration);
+        }
+        self.ended
+    }
+
+    /// What is picked up between two steps: a retune, the black box's requests, and
+    /// every queued supervisor and handle-sensor message.
+    fn between_steps(&mut self) {
+        self.pick_up_retune();
+        if let Some(bb) = &mut self.blackbox {
+            bb.service();
+        }
+        self.drain_supervisor();
+        self.drain_interactions();
+    }
+
+    /// One delivered sensor sample (or the reason it was rejected): the control step.
+    fn on_sample(&mut self, delivered: Result<SensorSample, IoError>) {
+        match delivered {
+            Ok(sample) => {
+                let now = self.now_ns();
+                let stepped = self.core.on_sensor(&sample, now);
+                if let Ok(command) = stepped {
+                    // The command first (latency), then the state of this sample.
+                    self.send(&command);
+                }
+                let ok = stepped.is_ok();
+                self.note(now, BbEvent::Sensor(sample), ok, ok);
+                if ok && self.state_cadence.on_stepped(sample.tick) {
+                    self.publish_state();
+                }
+                if self
+                    .max_samples
+                    .is_some_and(|max| self.core.counters().samples >= max)
+                {
+                    self.ended = Some(LoopEnd::MaxSamples);
+                }
+            }
+            Err(e) => {
+                self.counters.sensor_decode_errors += 1;
+                if e.is_not_finite_sample() {
+                    let now = self.now_ns();
+                    let zero = self.core.on_sensor_not_finite(now);
+                    if let Some(zero) = &zero {
+                        self.send(zero);
+                    }
+                    self.note(now, BbEvent::SensorNotFinite, true, zero.is_some());
+                }
+            }
+        }
+    }
+
+    /// The clock's part: deadlines of the core (stale sensor and setpoints, timeouts),
+    /// an immediate report of a fault latched without a sample, and the status.
+    fn keep_time(&mut self, last_status: &mut Instant) {
+        let now = self.now_ns();
+        let latched_before = self.core.faults_latched();
+        let zero = self.core.on_tick(now);
+        if let Some(zero) = &zero {
+            self.send(zero);
+        }
+        self.note(now, BbEvent::Tick, true, zero.is_some());
+        // State reports normally follow samples. A fault latched with no sample (the
+        // sensor link gone while the supervisor's is up) is reported at once, so the
+        // supervisor says why the joint stopped rather than only that it went
+        // quiet. Not in lockstep, whose supervisor gate counts one report per tick.
+        if self.core.faults_latched() != latched_before
+            && self.core.params().timing == TimingMode::Realtime
+        {
+            self.publish_state();
+        }
+        if last_status.elapsed() >= self.status_interval {
+            *last_status = Instant::now();
+            self.publish_status();
+        }
+    }
+
+    /// `--step-on control-thread`: this thread waits on the sensor queue and steps.
+    fn run(&mut self, receive_timeout: Duration) -> anyhow::Result<LoopEnd> {
         let mut last_status = Instant::now();
         loop {
-            if self.stop.load(Ordering::Relaxed)
-                || self.deadline.is_some_and(|d| Instant::now() >= d)
-            {
-                return Ok(());
+            if let Some(end) = self.should_end() {
+                return Ok(end);
             }
-            self.pick_up_retune();
-            if let Some(bb) = &mut self.blackbox {
-                bb.service();
-            }
-            self.drain_supervisor();
-            self.drain_interactions();
+            self.between_steps();
             match self.io.recv_sensor(receive_timeout) {
                 Ok(Some(sample)) => {
                     // What arrived while waiting applies to this step.
                     self.drain_supervisor();
                     self.drain_interactions();
-                    let now = self.now_ns();
-                    let stepped = self.core.on_sensor(&sample, now);
-                    if let Ok(command) = stepped {
-                        // The command first (latency), then the state of this sample.
-                        self.send(&command);
-                    }
-                    let ok = stepped.is_ok();
-                    self.note(now, BbEvent::Sensor(sample), ok, ok);
-                    if ok && self.state_cadence.on_stepped(sample.tick) {
-                        self.publish_state();
-                    }
-                    if self
-                        .max_samples
-                        .is_some_and(|max| self.core.counters().samples >= max)
-                    {
-                        return Ok(());
+                    self.on_sample(Ok(sample));
+                    if self.ended.is_some() {
+                        continue;
                     }
                 }
                 Ok(None) => {}
                 Err(IoError::Closed(reason)) => {
                     return Err(anyhow!("sensor subscription closed: {reason}"));
                 }
-                Err(e) => {
-                    self.counters.sensor_decode_errors += 1;
-                    if e.is_not_finite_sample() {
-                        let now = self.now_ns();
-                        let zero = self.core.on_sensor_not_finite(now);
-                        if let Some(zero) = &zero {
-                            self.send(zero);
-                        }
-                        self.note(now, BbEvent::SensorNotFinite, true, zero.is_some());
-                    }
-                }
+                Err(e) => self.on_sample(Err(e)),
             }
-            let now = self.now_ns();
-            let latched_before = self.core.faults_latched();
-            let zero = self.core.on_tick(now);
-            if let Some(zero) = &zero {
-                self.send(zero);
+            self.keep_time(&mut last_status);
+        }
+    }
+
+    /// The control step on zenoh's receive thread (`--step-on receive-thread`).
+    fn on_received(&mut self, sample: &Sample) {
+        if self.ended.is_some() {
+            return;
+        }
+        // What arrived before this sample applies to its step.
+        self.drain_supervisor();
+        self.drain_interactions();
+        let delivered = ZenohJointIo::decode(sample);
+        // Only samples the core would take go through the gate (and move its latency
+        // reference): a foreign or replayed one must not.
+        let now = self.now_ns();
+        if let Ok(sample) = &delivered
+            && self.core.is_next_sample(sample)
+            && let Some(gate) = &mut self.late_gate
+        {
+            let (arrival, to_step) = gate.arrive(now, sample.timestamp_ns, *sample);
+            let (Arrival::StepNow { replaced } | Arrival::Held { replaced }) = arrival;
+            if replaced {
+                self.counters.sensor_skipped_late += 1;
             }
-            self.note(now, BbEvent::Tick, true, zero.is_some());
-            // State reports normally follow samples. A fault latched with no sample (the
-            // sensor link gone while the supervisor's is up) is reported at once, so the
-            // supervisor says why the joint stopped rather than only that it went
-            // quiet. Not in lockstep, whose supervisor gate counts one report per tick.
-            if self.core.faults_latched() != latched_before
-                && self.core.params().timing == TimingMode::Realtime
-            {
-                self.publish_state();
+            if let Some(sample) = to_step {
+                self.on_sample(Ok(sample));
             }
-            if last_status.elapsed() >= self.status_interval {
-                last_status = Instant::now();
-                self.publish_status();
-            }
+            return;
+        }
+        self.on_sample(delivered);
+    }
+
+    /// The time-keeping visit steps a late sample that nothing newer has replaced.
+    fn step_late_held(&mut self) {
+        if let Some(sample) = self.late_gate.as_mut().and_then(LateGate::visit) {
+            self.drain_supervisor();
+            self.drain_interactions();
+            self.on_sample(Ok(sample));
         }
     }
 }
 
+/// `--step-on receive-thread`: the receive callback steps (under the lock, which only
+/// this thread's once-a-period visit can hold), and this thread keeps time.
+fn keep_time_beside_callback(
+    shared: &Mutex<ControlLoop>,
+    period: Duration,
+) -> anyhow::Result<LoopEnd> {
+    let poisoned = || anyhow!("the control state was poisoned by a panic in the receive callback");
+    let mut last_status = Instant::now();
+    let mut next = Instant::now() + period;
+    loop {
+        {
+            let mut control = shared.lock().map_err(|_| poisoned())?;
+            if let Some(end) = control.should_end() {
+                return Ok(end);
+            }
+            control.between_steps();
+            control.step_late_held();
+            control.keep_time(&mut last_status);
+        }
+        let now = Instant::now();
+        match next.checked_duration_since(now) {
+            Some(wait) => std::thread::sleep(wait),
+            // Behind (a stall): no burst of catch-up visits.
+            None => next = now,
+        }
+        next += period;
+    }
+}
+
+/// After the loop: zero torque, the black box's last file, the final status and the
+/// summary line.
+fn finish_loop(
+    control: &mut ControlLoop,
+    joint: JointId,
+    result: anyhow::Result<LoopEnd>,
+) -> (anyhow::Result<()>, Value) {
+    // Said at once: a process that then hangs on its way out still tells where its loop
+    // ended.
+    let samples = control.core.counters().samples;
+    match &result {
+        Ok(end) => eprintln!(
+            "joint-agent {joint}: control loop ended {} after {samples} samples",
+            end.as_str()
+        ),
+        Err(e) => {
+            eprintln!("joint-agent {joint}: control loop failed after {samples} samples: {e:#}")
+        }
+    }
+    // Leave the plant with zero torque, not the last command held.
+    let now = control.now_ns();
+    let zero = control.core.on_exit(now);
+    if let Some(zero) = &zero {
+        control.send(zero);
+    }
+    control.note(now, BbEvent::Exit, true, zero.is_some());
+    if let Some(bb) = &mut control.blackbox {
+        // A dump triggered just before the end is still written.
+        bb.finish(Duration::from_secs(2));
+    }
+    control.publish_status();
+    control.counters.sensor_skipped_newer_queued = control.io.skipped();
+    let mut line = control.core.summary_json();
+    if let Some(map) = line.as_object_mut() {
+        map.insert("shell".to_owned(), json!(control.counters));
+        if let Some(bb) = &control.blackbox {
+            map.insert("blackbox".to_owned(), json!(bb.recorder().counters()));
+        }
+    }
+    (result.map(|_| ()), line)
+}
+
 fn run(args: &RunArgs) -> anyhow::Result<()> {
     args.validate_shell()?;
+    let step_on = args.step_on.resolve(args.timing).map_err(|e| anyhow!(e))?;
     let joint = args.joint;
     let config = SystemConfig::load(args.config.as_deref()).context("loading configuration")?;
     let joint_name = joint.to_string();
@@ -391,7 +575,7 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
     eprintln!(
         "joint-agent {joint}: actuator {actuator_name} ({}), designed for a {} kg m^2 link, law {}, {} design at {:.0} Hz{}, \
          K = {}, L = {}, k1..k4 = {:.3} {:.3} {:.3} {:.3}, closed-loop spectral radius {:.6}; \
-         setpoint {}, shaping {}, timing {}",
+         setpoint {}, shaping {}, timing {}, stepping on the {} thread",
         format!("{:?}", actuator.provenance).to_lowercase(),
         actuator.jl_kg_m2,
         params.law.name(),
@@ -414,11 +598,18 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
         info["setpoint_source"],
         info["shaping"],
         params.timing.name(),
+        match step_on {
+            StepOn::ReceiveThread => "receive",
+            StepOn::ControlThread | StepOn::Auto => "control",
+        },
     );
 
     let keys = args.zenoh.keys()?;
     let jk = keys.joint(joint);
     let pacing = params.timing.pacing();
+    args.realtime
+        .apply_for(&format!("joint-agent {joint}"))
+        .context("--rt-priority")?;
     let session = args
         .zenoh
         .open(Role::Member)
@@ -436,10 +627,17 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
     } else {
         None
     };
-    let io = zenoh_ctx(
-        ZenohJointIo::new(&session, &keys, joint, pacing),
-        "declaring the sensor subscriber and command publisher",
-    )?;
+    let io = match step_on {
+        StepOn::ControlThread | StepOn::Auto => zenoh_ctx(
+            ZenohJointIo::new(&session, &keys, joint, pacing),
+            "declaring the sensor subscriber and command publisher",
+        )?,
+        // Its sensor subscriber is declared once the loop exists, below.
+        StepOn::ReceiveThread => zenoh_ctx(
+            ZenohJointIo::without_queue(&session, &keys, joint, pacing),
+            "declaring the command publisher",
+        )?,
+    };
     let setpoints = zenoh_ctx(
         session
             .declare_subscriber(jk.setpoint.clone())
@@ -522,13 +720,6 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
         Arc::clone(&control_done),
     )?;
 
-    // Announce ourselves only once every subscriber is in place: the plant starts its
-    // lockstep ticks when it sees the token, and must not publish tick 0 into the void.
-    let token = zenoh_ctx(
-        session.liveliness().declare_token(jk.alive.clone()).wait(),
-        "declaring the liveliness token",
-    )?;
-
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = Arc::clone(&stop);
@@ -537,7 +728,7 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
     }
 
     let start = Instant::now();
-    let mut control = ControlLoop {
+    let control = ControlLoop {
         core,
         io,
         interactions,
@@ -554,6 +745,11 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
         status_interval: Duration::from_secs_f64(1.0 / args.status_hz),
         deadline: args.duration.map(|s| start + Duration::from_secs_f64(s)),
         max_samples: args.max_samples,
+        ended: None,
+        late_gate: (step_on == StepOn::ReceiveThread).then(|| {
+            let period_ns = (params.period_s * 1e9).round() as u64;
+            LateGate::new(FRESHNESS_WINDOW_SAMPLES, period_ns)
+        }),
         candidates: candidate_rx,
         installed: installed_tx,
         blackbox,
@@ -561,33 +757,56 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
     // One period at most, so deadlines are checked every period even with no samples.
     let receive_timeout = Duration::from_secs_f64(params.period_s.clamp(1e-4, 1e-2));
     let summary = args.summary;
-    let handle = std::thread::Builder::new()
-        .name(format!("control-{joint}"))
-        .spawn(move || {
-            let result = control.run(receive_timeout);
-            // Leave the plant with zero torque, not the last command held.
-            let now = control.now_ns();
-            let zero = control.core.on_exit(now);
-            if let Some(zero) = &zero {
-                control.send(zero);
-            }
-            control.note(now, BbEvent::Exit, true, zero.is_some());
-            if let Some(bb) = &mut control.blackbox {
-                // A dump triggered just before the end is still written.
-                bb.finish(Duration::from_secs(2));
-            }
-            control.publish_status();
-            control.counters.sensor_skipped_newer_queued = control.io.skipped();
-            let mut line = control.core.summary_json();
-            if let Some(map) = line.as_object_mut() {
-                map.insert("shell".to_owned(), json!(control.counters));
-                if let Some(bb) = &control.blackbox {
-                    map.insert("blackbox".to_owned(), json!(bb.recorder().counters()));
-                }
-            }
-            (result, line)
-        })
-        .context("starting the control thread")?;
+    let thread = std::thread::Builder::new().name(format!("control-{joint}"));
+    let (spawned, token) = match step_on {
+        StepOn::ControlThread | StepOn::Auto => {
+            let mut control = control;
+            // Announce ourselves only once every subscriber is in place: the plant starts
+            // its lockstep ticks when it sees the token, and must not publish tick 0 into
+            // the void.
+            let token = zenoh_ctx(
+                session.liveliness().declare_token(jk.alive.clone()).wait(),
+                "declaring the liveliness token",
+            )?;
+            let spawned = thread.spawn(move || {
+                let result = control.run(receive_timeout);
+                finish_loop(&mut control, joint, result)
+            });
+            (spawned, token)
+        }
+        StepOn::ReceiveThread => {
+            let shared = Arc::new(Mutex::new(control));
+            let sensor = {
+                let shared = Arc::clone(&shared);
+                zenoh_ctx(
+                    ZenohJointIo::declare_sensor_callback(&session, &keys, joint, move |s| {
+                        // Poisoned: the time-keeping thread reports it and ends the loop.
+                        if let Ok(mut control) = shared.lock() {
+                            control.on_received(&s);
+                        }
+                    }),
+                    "declaring the sensor subscriber",
+                )?
+            };
+            let token = zenoh_ctx(
+                session.liveliness().declare_token(jk.alive.clone()).wait(),
+                "declaring the liveliness token",
+            )?;
+            let period = Duration::from_secs_f64(params.period_s);
+            let spawned = thread.spawn(move || {
+                let result = keep_time_beside_callback(&shared, period);
+                // No step after this: the exit's zero command is the last one.
+                let _ = sensor.undeclare().wait();
+                let mut control = match shared.lock() {
+                    Ok(control) => control,
+                    Err(poisoned) => poisoned.into_inner(),
+                };
+                finish_loop(&mut control, joint, result)
+            });
+            (spawned, token)
+        }
+    };
+    let handle = spawned.context("starting the control thread")?;
     let joined = handle.join();
     control_done.store(true, Ordering::Relaxed);
     let (result, line) = joined.map_err(|_| anyhow!("the control thread panicked"))?;

@@ -35,6 +35,25 @@ impl Drop for Reaper {
     }
 }
 
+/// What an exited child wrote: stdout, stderr.
+fn outputs(child: &mut Child) -> (String, String) {
+    let mut stdout = String::new();
+    child
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut stdout)
+        .unwrap();
+    let mut stderr = String::new();
+    child
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut stderr)
+        .unwrap();
+    (stdout, stderr)
+}
+
 fn sample(joint: JointId, tick: u64) -> SensorSample {
     SensorSample {
         joint,
@@ -204,20 +223,7 @@ fn agent_answers_samples_announces_itself_and_answers_queries() {
         }
         std::thread::sleep(Duration::from_millis(50));
     };
-    let mut stdout = String::new();
-    child
-        .stdout
-        .take()
-        .unwrap()
-        .read_to_string(&mut stdout)
-        .unwrap();
-    let mut stderr = String::new();
-    child
-        .stderr
-        .take()
-        .unwrap()
-        .read_to_string(&mut stderr)
-        .unwrap();
+    let (stdout, stderr) = outputs(&mut child);
     assert!(status.success(), "{status}: {stderr}");
     assert!(stderr.contains("joint-agent J1: actuator ag1"), "{stderr}");
     let summary: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
@@ -266,4 +272,142 @@ fn a_rejected_design_refuses_to_start_with_one_line() {
     assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
     assert!(stderr.contains("design rejected for J1"), "{stderr}");
     assert!(stderr.contains("unstable"), "{stderr}");
+}
+
+/// `--step-on receive-thread`: the step runs in zenoh's receive callback. In real time
+/// every fresh sample sent one period apart is answered for its own tick; of samples
+/// held back for 20 periods and then sent at once (a backlog) only the newest is
+/// stepped, the others are counted as skipped (the slower-path case is
+/// `freshness::tests`);
+/// the time-keeping thread still ends the loop (`--max-samples`), and the exit leaves
+/// zero torque.
+#[test]
+fn stepping_on_the_receive_thread_answers_fresh_samples_sheds_late_ones_and_ends() {
+    let port = free_port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let session = ZenohArgs {
+        listen: vec![endpoint.clone()],
+        ..ZenohArgs::default()
+    }
+    .open(Role::Hub)
+    .unwrap();
+    let keys = Keys::default();
+    let j2: JointId = "J2".parse().unwrap();
+    let commands = session
+        .declare_subscriber(keys.command(j2))
+        .with(FifoChannel::new(4096))
+        .wait()
+        .unwrap();
+    let sensor = session.declare_publisher(keys.sensor(j2)).wait().unwrap();
+    let max_samples = 300u64;
+    let child = Command::new(env!("CARGO_BIN_EXE_joint-agent"))
+        .args(["run", "--joint", "J2", "--timing", "realtime"])
+        .args(["--step-on", "receive-thread", "--setpoint", "const:5"])
+        .args(["--summary", "--max-samples", &max_samples.to_string()])
+        .args(["--duration", "60", "-e", &endpoint])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut agent = Reaper(Some(child));
+
+    // Until the agent's subscriber has reached us, samples go nowhere.
+    let deadline = Instant::now() + WAIT;
+    while !sensor.matching_status().wait().unwrap().matching() {
+        assert!(Instant::now() < deadline, "the agent never subscribed");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // One sample a period, stamped as a plant stamps it (its send time on our clock).
+    let epoch = Instant::now();
+    let (backlog_from, backlog_len) = (100u64, 20u64);
+    let mut held = Vec::new();
+    let mut answered = std::collections::BTreeSet::new();
+    let mut last_command = None;
+    let mut tick = 0u64;
+    let deadline = Instant::now() + WAIT;
+    while agent.0.as_mut().unwrap().try_wait().unwrap().is_none() {
+        assert!(
+            Instant::now() < deadline,
+            "the agent did not stop by itself"
+        );
+        let mut s = sample(j2, tick);
+        s.timestamp_ns = u64::try_from(epoch.elapsed().as_nanos()).unwrap();
+        if (backlog_from..backlog_from + backlog_len).contains(&tick) {
+            // Held back, as a stalled link holds them, then sent at once.
+            held.push(s);
+        } else {
+            for h in held.drain(..) {
+                sensor.put(encode(&h).unwrap()).wait().unwrap();
+            }
+            sensor.put(encode(&s).unwrap()).wait().unwrap();
+        }
+        tick += 1;
+        let next = Instant::now() + Duration::from_millis(1);
+        while let Ok(Some(s)) =
+            commands.recv_timeout(next.saturating_duration_since(Instant::now()))
+        {
+            let cmd: MotorCommand = decode(&s.payload().to_bytes()).unwrap();
+            assert_eq!(cmd.joint, j2);
+            assert!(cmd.tau_m_nm.is_finite(), "{cmd:?}");
+            if cmd.sensor_seq > 0 {
+                answered.insert(cmd.sensor_tick);
+            }
+            last_command = Some(cmd);
+        }
+    }
+    // What was still in flight at the exit.
+    while let Ok(Some(s)) = commands.recv_timeout(Duration::from_millis(500)) {
+        last_command = Some(decode(&s.payload().to_bytes()).unwrap());
+    }
+    let mut child = agent.0.take().unwrap();
+    let status = child.wait().unwrap();
+    let (stdout, stderr) = outputs(&mut child);
+    assert!(status.success(), "{status}: {stderr}");
+    assert!(
+        stderr.contains("stepping on the receive thread"),
+        "{stderr}"
+    );
+    assert!(
+        stderr.contains("control loop ended at --max-samples after 300 samples"),
+        "{stderr}"
+    );
+    let summary: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    assert_eq!(summary["samples"], max_samples, "{summary}");
+    // The held samples were 1 to 20 periods late when they went out: each replaced the
+    // one before it, unstepped, and the fresh sample behind them replaced the last; a
+    // time-keeping visit (once a period) that fell inside the burst may have stepped one
+    // or two of them. On a loaded machine a fresh sample may also be late and replaced,
+    // but every stepped one was answered for its own tick.
+    let shed = summary["shell"]["sensor_skipped_late"].as_u64().unwrap();
+    assert!(shed >= backlog_len - 3, "{summary}");
+    let stepped_of_backlog = (backlog_from..backlog_from + backlog_len)
+        .filter(|t| answered.contains(t))
+        .count();
+    assert!(
+        stepped_of_backlog <= 2,
+        "{stepped_of_backlog} of the backlog stepped: {summary}"
+    );
+    assert_eq!(answered.len() as u64, max_samples, "{summary}");
+    assert_eq!(
+        answered.last().copied(),
+        Some(max_samples + shed - 1),
+        "{summary}"
+    );
+    let last = last_command.expect("commands came back");
+    assert_eq!(last.tau_m_nm, 0.0, "the exit leaves zero torque: {last:?}");
+}
+
+#[test]
+fn stepping_on_the_receive_thread_is_refused_in_lockstep() {
+    let out = Command::new(env!("CARGO_BIN_EXE_joint-agent"))
+        .args(["run", "--joint", "J1", "--timing", "lockstep"])
+        .args(["--step-on", "receive-thread", "-e", "tcp/127.0.0.1:9"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("--step-on receive-thread is for --timing realtime only"),
+        "{stderr}"
+    );
 }

@@ -17,6 +17,7 @@
 //! - [`keys`]: every key expression, built from one prefix.
 //! - [`session`]: the shared Zenoh CLI flags ([`ZenohArgs`]) and the session config built
 //!   from them; [`qos`]: the priority, congestion control and express choice per traffic.
+//! - [`realtime`]: the `--rt-priority` flag (SCHED_FIFO for every thread of a process).
 
 pub mod agent_to_plant;
 pub mod agent_to_supervisor;
@@ -29,6 +30,7 @@ pub mod operator_to_agent;
 pub mod plant_to_agent;
 pub mod plant_truth;
 pub mod qos;
+pub mod realtime;
 pub mod session;
 pub mod supervisor_to_agent;
 pub mod supervisor_to_plant;

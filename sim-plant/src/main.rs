@@ -183,6 +183,8 @@ struct RunArgs {
     #[arg(long)]
     summary: bool,
     #[command(flatten)]
+    realtime: protocol::realtime::RealtimeArgs,
+    #[command(flatten)]
     zenoh: ZenohArgs,
 }
 
@@ -322,6 +324,9 @@ fn run(args: &RunArgs) -> Result<()> {
         .context("installing the SIGINT/SIGTERM handler")?;
     }
 
+    args.realtime
+        .apply_for("sim-plant")
+        .context("--rt-priority")?;
     let session = args
         .zenoh
         .open(Role::Hub)

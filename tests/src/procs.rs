@@ -8,6 +8,9 @@ use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
+/// How long [`Proc::wait`] gives a process that overran its timeout to stop on SIGTERM.
+pub const TERM_GRACE: Duration = Duration::from_secs(3);
+
 /// The directory holding the workspace's binaries for this test profile.
 fn bin_dir() -> PathBuf {
     // target/<profile>/deps/<test-binary> -> target/<profile>
@@ -115,8 +118,9 @@ impl Proc {
         }
     }
 
-    /// Waits for the process to exit by itself, at most `timeout`; kills it after that.
-    /// Returns its status, stdout and stderr.
+    /// Waits for the process to exit by itself, at most `timeout`; after that it is sent
+    /// SIGTERM and, [`TERM_GRACE`] later, killed. Returns its status (`None` when it had
+    /// not exited by itself in time), stdout and stderr.
     pub fn wait(mut self, timeout: Duration) -> (Option<ExitStatus>, String, String) {
         let Some(mut child) = self.child.take() else {
             return (None, String::new(), String::new());
@@ -129,6 +133,15 @@ impl Proc {
                     std::thread::sleep(Duration::from_millis(20))
                 }
                 _ => {
+                    // Asked to stop first, a stuck process still prints its summary and
+                    // says where it was, which a failing test then shows.
+                    let _ = Command::new("kill")
+                        .args(["-TERM", &child.id().to_string()])
+                        .status();
+                    let grace = Instant::now() + TERM_GRACE;
+                    while Instant::now() < grace && matches!(child.try_wait(), Ok(None)) {
+                        std::thread::sleep(Duration::from_millis(20));
+                    }
                     let _ = child.kill();
                     let _ = child.wait();
                     break None;
@@ -144,6 +157,11 @@ impl Proc {
             let _ = s.read_to_string(&mut err);
         }
         (status, out, err)
+    }
+
+    /// The process id, while it has not been waited for.
+    pub fn id(&self) -> Option<u32> {
+        self.child.as_ref().map(Child::id)
     }
 
     /// Sends SIGTERM-equivalent (kill) right away.

@@ -49,6 +49,9 @@ pub struct SystemSpec {
     pub config: Option<PathBuf>,
     /// Extra flags for `supervisor run` (e.g. `--start-exercise`).
     pub supervisor_args: Vec<String>,
+    /// Extra flags for every process's `run`: the plant, the agents and the supervisor
+    /// (e.g. `--rt-priority 5`).
+    pub process_args: Vec<String>,
 }
 
 impl SystemSpec {
@@ -71,6 +74,7 @@ impl SystemSpec {
             friction_model: true,
             config: None,
             supervisor_args: Vec::new(),
+            process_args: Vec::new(),
         }
     }
 
@@ -279,6 +283,7 @@ pub fn plant_command(spec: &SystemSpec, placement: &Placement) -> Command {
     if let Some(csv) = &spec.trace_csv {
         plant.arg("--trace-csv").arg(csv);
     }
+    plant.args(&spec.process_args);
     zenoh_args(&mut plant, placement, &placement.plant, true);
     placement.plant.listen_args(&mut plant);
     plant
@@ -291,7 +296,8 @@ pub fn supervisor_command(spec: &SystemSpec, placement: &Placement) -> Command {
         .args(["run", "--timing", spec.timing.as_str(), "--summary"])
         .args(["--lockstep-timeout-ms", "5000"])
         .args(spec.config_args())
-        .args(&spec.supervisor_args);
+        .args(&spec.supervisor_args)
+        .args(&spec.process_args);
     match spec.timing {
         Timing::Lockstep => {
             let last = (spec.ticks().saturating_sub(1) / u64::from(spec.state_every))
@@ -334,6 +340,7 @@ pub fn agent_command(spec: &SystemSpec, placement: &Placement, joint: &str) -> C
             agent.args(["--duration", &(spec.duration_s + 2.0).to_string()]);
         }
     }
+    agent.args(&spec.process_args);
     zenoh_args(&mut agent, placement, &node, false);
     node.listen_args(&mut agent);
     agent
@@ -353,7 +360,11 @@ pub fn finish(proc: Proc, timeout: Duration) -> (serde_json::Value, String) {
     let (status, out, err) = proc.wait(timeout);
     assert!(
         status.is_some_and(|s| s.success()),
-        "{name} did not exit cleanly ({status:?}): {err}"
+        "{name} did not exit cleanly ({}): {err}\nits stdout: {out}",
+        status.map_or_else(
+            || String::from("still running at the timeout: sent SIGTERM, then killed"),
+            |s| s.to_string()
+        )
     );
     let summary = summary_line(&out).unwrap_or_else(|| panic!("{name} printed no summary: {err}"));
     (summary, err)

@@ -388,7 +388,6 @@ fn the_supervisor_killed_and_restarted_leaves_the_arm_stopped_until_reset() {
 /// off until the reset, which brings the arm back. Timing is asserted only against the
 /// configured deadlines plus a margin for a loaded machine, and printed.
 #[test]
-#[ignore = "real time: passes run alone (4 of 4 since the operator tools became clients of the hub and J1 was redesigned for 0.5 kg m^2), not yet run in the full suite, where it failed before those fixes. Run: cargo nextest run --workspace --run-ignored all -E 'binary(faults)'"]
 fn the_plant_killed_and_restarted_stays_off_until_reset() {
     let mut rng = rng("plant kill");
     let dir = temp_dir("plant");

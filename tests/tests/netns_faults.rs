@@ -103,7 +103,6 @@ fn rms_error(rows: &[&PlantRow], from: u64, to: u64) -> f64 {
 }
 
 #[test]
-#[ignore = "real time across six network namespaces on two cores, as root: passed its first run on a quiet machine after the fixes of this issue, not yet repeated; run with --run-ignored all"]
 fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
     let nodes = [
         ("plant", 1),

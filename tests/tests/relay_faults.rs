@@ -60,7 +60,6 @@ fn reset(system: &System, watch: &StatusWatch, phase: &str) {
 }
 
 #[test]
-#[ignore = "real time: passes run alone (5 of 5 since J1 was redesigned for 0.5 kg m^2), not yet run in the full suite beside the parallel lockstep tests; run with --run-ignored all"]
 fn delay_and_partition_on_the_control_link_raise_faults_and_keep_the_torque_safe() {
     let j1: JointId = "J1".parse().unwrap();
     let dir = std::env::temp_dir().join(format!("rehabexos-relay-{}", std::process::id()));

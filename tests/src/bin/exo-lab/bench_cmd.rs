@@ -47,6 +47,13 @@ const BASELINE_WARMUP: Duration = Duration::from_millis(500);
 /// The longest wait for a baseline's first reply (the echo process starting).
 const BASELINE_CONNECT_TIMEOUT: Duration = Duration::from_secs(15);
 
+/// The longest the system run's start-up may take, s: the plant's wait for its agents
+/// and a margin.
+const START_UP_MAX_S: f64 = 120.0;
+
+/// The plant's `--wait-for-agents-ms` (inside `START_UP_MAX_S`).
+const PLANT_WAIT_FOR_AGENTS_MS: u64 = 90_000;
+
 /// How often the system run samples `/proc`.
 const PROC_POLL: Duration = Duration::from_millis(200);
 
@@ -91,9 +98,34 @@ pub struct BenchArgs {
     /// Extra argument for every joint-agent run (repeatable).
     #[arg(long, value_name = "ARG", allow_hyphen_values = true)]
     pub agent_arg: Vec<String>,
+    /// Where the zenoh baselines' echo replies: in zenoh's receive callback (receive-thread,
+    /// as a real-time joint-agent steps by default) or from a thread fed by a FIFO channel
+    /// (control-thread, as `joint-agent --step-on control-thread`).
+    #[arg(long, value_enum, default_value_t = EchoOn::ReceiveThread)]
+    pub echo_on: EchoOn,
     /// Let every child print its stderr here (start-up lines, warnings).
     #[arg(long)]
     pub verbose: bool,
+    /// SCHED_FIFO at this priority for everything measured: the plant and the agents (their
+    /// own `--rt-priority`) and the baselines (this process, whose children inherit it).
+    #[command(flatten)]
+    pub realtime: protocol::realtime::RealtimeArgs,
+}
+
+/// Which thread of the zenoh echo replies (`--echo-on`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum EchoOn {
+    ReceiveThread,
+    ControlThread,
+}
+
+impl EchoOn {
+    fn as_str(self) -> &'static str {
+        match self {
+            EchoOn::ReceiveThread => "receive-thread",
+            EchoOn::ControlThread => "control-thread",
+        }
+    }
 }
 
 /// Which zenoh settings a ping-pong uses.
@@ -132,6 +164,10 @@ pub struct ZenohEchoArgs {
     pub prefix: String,
     #[arg(long, default_value_t = 120.0)]
     pub timeout_s: f64,
+    /// Reply from zenoh's receive callback instead of a thread fed by a FIFO channel
+    /// (measures the cost of the hand-off a joint-agent makes).
+    #[arg(long)]
+    pub in_callback: bool,
 }
 
 fn ping_key(prefix: &str) -> String {
@@ -232,6 +268,9 @@ pub fn udp_echo(args: &UdpEchoArgs) -> anyhow::Result<()> {
 /// thread and replies from there, as a joint-agent does.
 pub fn zenoh_echo(args: &ZenohEchoArgs) -> anyhow::Result<()> {
     let session = echo_session(args.qos, &args.listen, None)?;
+    if args.in_callback {
+        return zenoh_echo_in_callback(args, session);
+    }
     let subscriber = session
         .declare_subscriber(ping_key(&args.prefix))
         .with(zenoh::handlers::FifoChannel::new(
@@ -258,6 +297,37 @@ pub fn zenoh_echo(args: &ZenohEchoArgs) -> anyhow::Result<()> {
             .wait()
             .map_err(|e| anyhow!("replying: {e}"))?;
     }
+    drop(subscriber);
+    let _ = session.close().wait();
+    Ok(())
+}
+
+/// The echo answering on zenoh's receive thread, inside the subscriber's callback.
+fn zenoh_echo_in_callback(args: &ZenohEchoArgs, session: zenoh::Session) -> anyhow::Result<()> {
+    let publisher = echo_publisher(&session, args.qos, pong_key(&args.prefix))?;
+    let (stop_tx, stop_rx) = mpsc::sync_channel::<()>(1);
+    let reply_bytes = args.reply_bytes;
+    let reply = std::sync::Mutex::new(Vec::with_capacity(reply_bytes));
+    let subscriber = session
+        .declare_subscriber(ping_key(&args.prefix))
+        .callback(move |sample| {
+            let Some(seq) = echo_seq(&sample.payload().to_bytes()) else {
+                return;
+            };
+            if seq == ECHO_STOP_SEQ {
+                let _ = stop_tx.try_send(());
+                return;
+            }
+            // Only this callback takes the lock: it is never contended.
+            let Ok(mut reply) = reply.lock() else {
+                return;
+            };
+            echo_message(seq, reply_bytes, &mut reply);
+            let _ = publisher.put(reply.clone()).wait();
+        })
+        .wait()
+        .map_err(|e| anyhow!("subscribing: {e}"))?;
+    let _ = stop_rx.recv_timeout(Duration::from_secs_f64(args.timeout_s));
     drop(subscriber);
     let _ = session.close().wait();
     Ok(())
@@ -539,6 +609,9 @@ fn baselines(
         cmd.args(["zenoh-echo", "--listen", &listen, "--qos", qos_name])
             .args(["--prefix", &prefix, "--reply-bytes"])
             .arg(payload.command.to_string());
+        if args.echo_on == EchoOn::ReceiveThread {
+            cmd.arg("--in-callback");
+        }
         let mut echo = spawn(name, cmd, quiet)?;
         let session = echo_session(qos, "tcp/127.0.0.1:0", Some(&listen))?;
         let (tx, rx) = mpsc::sync_channel(4096);
@@ -684,6 +757,14 @@ fn run(
     let period_s = period.as_secs_f64();
     let load_before = read_load();
     pin_self(args.agent_cpus.as_deref())?;
+    args.realtime
+        .apply_for("exo-lab bench-loop")
+        .context("--rt-priority")?;
+    let rt_args: Vec<String> = args
+        .realtime
+        .rt_priority
+        .map(|p| vec!["--rt-priority".to_owned(), p.to_string()])
+        .unwrap_or_default();
     let empty = LatencyHistogram::new().summary();
     let baselines = if args.no_baselines {
         Baselines {
@@ -714,7 +795,9 @@ fn run(
     ]);
     plant.args(["--config", &config_arg, "--period", &period_arg]);
     plant.args(["--duration", &args.duration.to_string(), "-l", &hub]);
-    plant.args(["--prefix", BENCH_PREFIX, "--wait-for-agents-ms", "60000"]);
+    plant.args(["--prefix", BENCH_PREFIX, "--wait-for-agents-ms"]);
+    plant.arg(PLANT_WAIT_FOR_AGENTS_MS.to_string());
+    plant.args(&rt_args);
     plant.args(&args.plant_arg);
     procs.push(spawn("sim-plant", plant, quiet)?);
     let joints: Vec<String> = (1..=args.joints).map(|n| format!("J{n}")).collect();
@@ -723,9 +806,16 @@ fn run(
         agent.args(["run", "--joint", joint, "--timing", "realtime", "--summary"]);
         agent.args(["--config", &config_arg, "--period", &period_arg]);
         agent.args(["--setpoint", "paper", "--friction-model"]);
-        // The agents outlive the plant a little, so the plant ends the run.
-        agent.args(["--duration", &(args.duration + 60.0).to_string()]);
+        // Only a backstop should this process die: the run ends when the plant does and
+        // every agent is then told to stop. Past the hard limit below, counted from the
+        // agent's own start, so a slow start-up (32 agents on two cores took over a
+        // minute) cannot end an agent while the plant still runs.
+        agent.args([
+            "--duration",
+            &(args.duration + 2.0 * START_UP_MAX_S).to_string(),
+        ]);
         agent.args(["-e", &hub, "--prefix", BENCH_PREFIX]);
+        agent.args(&rt_args);
         agent.args(&args.agent_arg);
         procs.push(spawn(joint, agent, quiet)?);
     }
@@ -755,7 +845,7 @@ fn run(
     let pids: Vec<u32> = procs.iter().map(|p| p.child.id()).collect();
     let mut window = Window::default();
     let mut plant_running = false;
-    let hard_limit = Instant::now() + Duration::from_secs_f64(args.duration + 120.0);
+    let hard_limit = Instant::now() + Duration::from_secs_f64(args.duration + START_UP_MAX_S);
     let mut next_poll = Instant::now();
     let mut failure: Option<String> = None;
     loop {
@@ -857,6 +947,13 @@ fn run(
     );
     settings.insert("plant_args".to_owned(), args.plant_arg.join(" "));
     settings.insert("agent_args".to_owned(), args.agent_arg.join(" "));
+    settings.insert("echo_on".to_owned(), args.echo_on.as_str().to_owned());
+    settings.insert(
+        "rt_priority".to_owned(),
+        args.realtime
+            .rt_priority
+            .map_or_else(String::new, |p| p.to_string()),
+    );
     Ok(BenchReport::build(ReportInputs {
         joints: args.joints,
         rate_hz: args.rate,

@@ -1,0 +1,235 @@
+//! Real-time scheduling of a control process: `--rt-priority N` puts every thread of the
+//! process (the control thread and zenoh's runtime threads alike) under `SCHED_FIFO` at
+//! priority N, so that the loop's wake-ups are not queued behind ordinary work.
+//!
+//! Measured with `exo-lab bench-loop` (README, "Loop performance"): on this 2-core machine
+//! the 4-joint 1 kHz loop's p99 went from about 400-500 us to about 340 us and the agents'
+//! missed periods from about 20 to 0 in 60 s. It is not the default: it needs a privilege
+//! (`CAP_SYS_NICE` or an `RLIMIT_RTPRIO`), and a `SCHED_FIFO` process that spins would
+//! starve everything below it but for the kernel's real-time throttling (by default 5% of
+//! each second is kept for ordinary tasks, `/proc/sys/kernel/sched_rt_runtime_us`).
+//!
+//! Threads inherit the policy of the thread that creates them, so the request is made at
+//! start-up; threads already running are moved too (every entry of `/proc/self/task`).
+
+// The scheduler is reached through libc's system calls; each use says why it is sound.
+#![allow(unsafe_code)]
+
+/// The `--rt-priority` flag every control binary takes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::Args)]
+pub struct RealtimeArgs {
+    /// Run every thread of this process under SCHED_FIFO at this priority (1-99). Needs
+    /// root, CAP_SYS_NICE or an RLIMIT_RTPRIO of at least this; refused with the reason
+    /// otherwise. Default: ordinary scheduling.
+    #[arg(
+        long = "rt-priority",
+        value_name = "1-99",
+        value_parser = clap::value_parser!(u8).range(1..=99)
+    )]
+    pub rt_priority: Option<u8>,
+}
+
+impl RealtimeArgs {
+    /// Applies the flag: nothing without `--rt-priority`, else [`set_fifo`]. Returns the
+    /// priority applied and how many threads were moved.
+    pub fn apply(&self) -> Result<Option<(u8, usize)>, RealtimeError> {
+        self.rt_priority
+            .map(|priority| set_fifo(priority).map(|threads| (priority, threads)))
+            .transpose()
+    }
+}
+
+impl RealtimeArgs {
+    /// [`Self::apply`] for the process `who`, saying on stderr what it got.
+    pub fn apply_for(&self, who: &str) -> Result<(), RealtimeError> {
+        if let Some((priority, threads)) = self.apply()? {
+            eprintln!(
+                "{who}: SCHED_FIFO at priority {priority} ({threads} threads so far; later ones inherit it)"
+            );
+        }
+        Ok(())
+    }
+}
+
+/// Why real-time scheduling could not be had.
+#[derive(Debug, thiserror::Error)]
+pub enum RealtimeError {
+    #[error("--rt-priority {priority} is outside 1-99 (SCHED_FIFO's priorities)")]
+    OutOfRange { priority: u8 },
+    #[error(
+        "SCHED_FIFO at priority {priority} is not permitted for this process; \
+         it needs root, CAP_SYS_NICE (`setcap cap_sys_nice+ep <binary>`) or an \
+         RLIMIT_RTPRIO of at least {priority} (`ulimit -r`, rtprio in \
+         /etc/security/limits.conf; here it is {limit}); or run without --rt-priority"
+    )]
+    NotPermitted {
+        priority: u8,
+        limit: String,
+        source: std::io::Error,
+    },
+    #[error("SCHED_FIFO at priority {priority} for thread {tid}: {source}")]
+    Thread {
+        priority: u8,
+        tid: i32,
+        source: std::io::Error,
+    },
+    #[error("listing this process's threads in /proc/self/task: {0}")]
+    Threads(std::io::Error),
+    #[error("real-time scheduling (--rt-priority) is only implemented on Linux")]
+    Unsupported,
+}
+
+/// Puts every thread of this process under `SCHED_FIFO` at `priority`; returns how many
+/// threads were moved. A thread that exits meanwhile is skipped.
+#[cfg(target_os = "linux")]
+pub fn set_fifo(priority: u8) -> Result<usize, RealtimeError> {
+    if !(1..=99).contains(&priority) {
+        return Err(RealtimeError::OutOfRange { priority });
+    }
+    let param = libc::sched_param {
+        sched_priority: i32::from(priority),
+    };
+    // The calling thread first: if this is refused, nothing has changed.
+    // SAFETY: sched_setscheduler reads `param` only; 0 is the calling thread.
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
+        let source = std::io::Error::last_os_error();
+        return Err(if source.raw_os_error() == Some(libc::EPERM) {
+            RealtimeError::NotPermitted {
+                priority,
+                limit: rtprio_limit(),
+                source,
+            }
+        } else {
+            RealtimeError::Thread {
+                priority,
+                tid: 0,
+                source,
+            }
+        });
+    }
+    let mut moved = 1;
+    // SAFETY: gettid has no preconditions.
+    let me = unsafe { libc::gettid() };
+    let tasks = std::fs::read_dir("/proc/self/task").map_err(RealtimeError::Threads)?;
+    for entry in tasks {
+        let entry = entry.map_err(RealtimeError::Threads)?;
+        let Some(tid) = entry
+            .file_name()
+            .to_str()
+            .and_then(|n| n.parse::<i32>().ok())
+        else {
+            continue;
+        };
+        if tid == me {
+            continue;
+        }
+        // SAFETY: as above; `tid` is a thread of this process.
+        if unsafe { libc::sched_setscheduler(tid, libc::SCHED_FIFO, &param) } != 0 {
+            let source = std::io::Error::last_os_error();
+            if source.raw_os_error() == Some(libc::ESRCH) {
+                continue;
+            }
+            return Err(RealtimeError::Thread {
+                priority,
+                tid,
+                source,
+            });
+        }
+        moved += 1;
+    }
+    Ok(moved)
+}
+
+#[cfg(not(target_os = "linux"))]
+pub fn set_fifo(_priority: u8) -> Result<usize, RealtimeError> {
+    Err(RealtimeError::Unsupported)
+}
+
+/// The soft RLIMIT_RTPRIO, for the error message.
+#[cfg(target_os = "linux")]
+fn rtprio_limit() -> String {
+    let mut limit = libc::rlimit {
+        rlim_cur: 0,
+        rlim_max: 0,
+    };
+    // SAFETY: getrlimit writes the one struct it is given.
+    if unsafe { libc::getrlimit(libc::RLIMIT_RTPRIO, &mut limit) } != 0 {
+        return "unknown".to_owned();
+    }
+    if limit.rlim_cur == libc::RLIM_INFINITY {
+        "unlimited".to_owned()
+    } else {
+        limit.rlim_cur.to_string()
+    }
+}
+
+/// The scheduling policy of thread `tid` of process `pid` as `/proc` shows it (field 41 of
+/// `stat`: 0 ordinary, 1 FIFO, 2 round-robin) and its real-time priority (field 40).
+#[cfg(target_os = "linux")]
+pub fn thread_policy(pid: u32, tid: u32) -> std::io::Result<(u32, u32)> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/task/{tid}/stat"))?;
+    // The command name (field 2) is in parentheses and may hold spaces.
+    let rest = stat
+        .rsplit_once(')')
+        .map(|(_, r)| r)
+        .ok_or_else(|| std::io::Error::other(format!("unexpected stat line: {stat}")))?;
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    // `rest` starts at field 3.
+    let field = |n: usize| -> std::io::Result<u32> {
+        fields
+            .get(n - 3)
+            .and_then(|f| f.parse().ok())
+            .ok_or_else(|| std::io::Error::other(format!("no field {n} in: {stat}")))
+    };
+    Ok((field(41)?, field(40)?))
+}
+
+#[cfg(all(test, target_os = "linux"))]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn out_of_range_priorities_are_refused_before_any_change() {
+        for priority in [0, 100, 255] {
+            let err = set_fifo(priority).unwrap_err();
+            assert!(matches!(err, RealtimeError::OutOfRange { .. }), "{err}");
+            assert!(err.to_string().contains("1-99"), "{err}");
+        }
+    }
+
+    #[test]
+    fn the_flag_rejects_priorities_outside_1_to_99() {
+        use clap::Parser;
+        #[derive(Debug, clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            rt: RealtimeArgs,
+        }
+        assert_eq!(Cli::try_parse_from(["x"]).unwrap().rt.rt_priority, None);
+        assert_eq!(
+            Cli::try_parse_from(["x", "--rt-priority", "20"])
+                .unwrap()
+                .rt
+                .rt_priority,
+            Some(20)
+        );
+        for bad in ["0", "100", "-1", "high"] {
+            assert!(
+                Cli::try_parse_from(["x", "--rt-priority", bad]).is_err(),
+                "{bad}"
+            );
+        }
+        assert_eq!(RealtimeArgs::default().apply().unwrap(), None);
+    }
+
+    #[test]
+    fn thread_policy_reads_what_the_kernel_says() {
+        // SAFETY: gettid has no preconditions.
+        let tid = unsafe { libc::gettid() };
+        let (policy, _) = thread_policy(std::process::id(), u32::try_from(tid).unwrap()).unwrap();
+        // SAFETY: sched_getscheduler has no preconditions; 0 is this thread.
+        let expected = unsafe { libc::sched_getscheduler(0) };
+        assert_eq!(i64::from(policy), i64::from(expected));
+    }
+}

@@ -1,0 +1,200 @@
+//! `--rt-priority`: the whole system in real time with every process under SCHED_FIFO
+//! (every thread, zenoh's included), and the refusal, with its reason, where the
+//! privilege is missing.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use protocol::realtime::thread_policy;
+use rehabexos_tests::procs::{Proc, binary, free_port};
+use rehabexos_tests::system::{System, SystemSpec, Timing, finish};
+
+const SCHED_FIFO: u32 = 1;
+
+/// Whether this test process may use SCHED_FIFO (asked of `chrt`, which then exits).
+fn fifo_permitted() -> bool {
+    Command::new("chrt")
+        .args(["-f", "1", "true"])
+        .status()
+        .is_ok_and(|s| s.success())
+}
+
+/// Every thread of `pid` with its (policy, real-time priority).
+fn threads(pid: u32) -> Vec<(u32, String, (u32, u32))> {
+    let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) else {
+        return Vec::new();
+    };
+    tasks
+        .filter_map(|e| e.ok()?.file_name().to_str()?.parse::<u32>().ok())
+        .filter_map(|tid| {
+            let name = std::fs::read_to_string(format!("/proc/{pid}/task/{tid}/comm")).ok()?;
+            Some((tid, name.trim().to_owned(), thread_policy(pid, tid).ok()?))
+        })
+        .collect()
+}
+
+#[test]
+fn every_thread_of_every_process_runs_under_sched_fifo_with_rt_priority() {
+    if !fifo_permitted() {
+        eprintln!("skipped: this machine does not permit SCHED_FIFO (`chrt -f 1 true` failed)");
+        return;
+    }
+    let priority = 7;
+    let mut spec = SystemSpec::new("arm-hold", Timing::Realtime, 3.0);
+    spec.process_args = vec!["--rt-priority".to_owned(), priority.to_string()];
+    let mut system = System::start(&spec);
+    let mut procs: Vec<(String, u32)> = Vec::new();
+    procs.push((
+        "sim-plant".to_owned(),
+        system.plant.as_ref().unwrap().id().unwrap(),
+    ));
+    procs.push((
+        "supervisor".to_owned(),
+        system.supervisor.as_ref().unwrap().id().unwrap(),
+    ));
+    for (joint, proc) in &system.agents {
+        procs.push((joint.clone(), proc.as_ref().unwrap().id().unwrap()));
+    }
+    // A second in, each process has its zenoh runtime threads; every one must be FIFO at
+    // the priority asked, none left behind.
+    let started = Instant::now();
+    let deadline = started + Duration::from_secs(20);
+    let mut checked = Vec::new();
+    while checked.len() < procs.len() && Instant::now() < deadline {
+        for (name, pid) in &procs {
+            if checked.contains(name) {
+                continue;
+            }
+            let seen = threads(*pid);
+            if seen.len() > 3 && started.elapsed() > Duration::from_secs(1) {
+                let ordinary: Vec<_> = seen
+                    .iter()
+                    .filter(|(_, _, p)| *p != (SCHED_FIFO, priority))
+                    .collect();
+                assert!(
+                    ordinary.is_empty(),
+                    "{name}: threads not under SCHED_FIFO {priority}: {ordinary:?} (of {})",
+                    seen.len()
+                );
+                eprintln!("{name}: {} threads, all SCHED_FIFO {priority}", seen.len());
+                checked.push(name.clone());
+            }
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert_eq!(checked.len(), procs.len(), "checked only {checked:?}");
+
+    let (plant, plant_err) = finish(system.plant.take().unwrap(), Duration::from_secs(60));
+    assert!(
+        plant_err.contains(&format!("SCHED_FIFO at priority {priority}")),
+        "{plant_err}"
+    );
+    assert_eq!(plant["ticks"], spec.ticks(), "{plant}\n{plant_err}");
+    // In real time the agents and the supervisor outlive the plant and see it go (a
+    // latched StaleSensor, a stop for the lost plant); what counts here is that each
+    // ran under SCHED_FIFO and exited cleanly.
+    let (_, sup_err) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
+    assert!(sup_err.contains("SCHED_FIFO at priority"), "{sup_err}");
+    for (joint, proc) in &mut system.agents {
+        let (_, err) = finish(proc.take().unwrap(), Duration::from_secs(30));
+        assert!(err.contains("SCHED_FIFO at priority"), "{joint}: {err}");
+    }
+    // The loop ran: every joint's commands applied on most ticks of the 3 s.
+    for report in plant["joints"].as_array().unwrap() {
+        let applied = report["applied"].as_u64().unwrap();
+        assert!(applied > 2500, "{report}\n{plant_err}");
+    }
+}
+
+#[test]
+fn without_the_privilege_rt_priority_is_refused_with_the_reason() {
+    // Root gives up CAP_SYS_NICE (setpriv); anyone gets an RLIMIT_RTPRIO of 0.
+    let root = Command::new("id")
+        .arg("-u")
+        .output()
+        .is_ok_and(|o| o.stdout.trim_ascii() == b"0");
+    let setpriv = Command::new("setpriv")
+        .arg("--version")
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if root && !setpriv {
+        eprintln!("skipped: running as root without setpriv to drop CAP_SYS_NICE");
+        return;
+    }
+    let port = free_port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let cases: [(&str, Vec<String>); 3] = [
+        (
+            "sim-plant",
+            [
+                "run",
+                "--scenario",
+                "fig7",
+                "--timing",
+                "realtime",
+                "--duration",
+                "1",
+                "-l",
+            ]
+            .map(String::from)
+            .into_iter()
+            .chain([endpoint.clone()])
+            .collect(),
+        ),
+        (
+            "joint-agent",
+            [
+                "run",
+                "--joint",
+                "J1",
+                "--timing",
+                "realtime",
+                "--duration",
+                "1",
+                "-e",
+            ]
+            .map(String::from)
+            .into_iter()
+            .chain([endpoint.clone()])
+            .collect(),
+        ),
+        (
+            "supervisor",
+            ["run", "--duration", "1", "-e"]
+                .map(String::from)
+                .into_iter()
+                .chain([endpoint.clone()])
+                .collect(),
+        ),
+    ];
+    for (name, args) in cases {
+        let mut cmd = Command::new("sh");
+        cmd.args(["-c", "ulimit -r 0 && exec \"$@\"", "sh"]);
+        if root {
+            cmd.args([
+                "setpriv",
+                "--inh-caps=-sys_nice",
+                "--bounding-set=-sys_nice",
+            ]);
+        }
+        cmd.arg(binary(name))
+            .args(&args)
+            .args(["--rt-priority", "10"]);
+        let (status, out, err) = Proc::spawn(name, cmd).wait(Duration::from_secs(30));
+        let status = status.expect("exits by itself");
+        assert!(!status.success(), "{name}: {status}\n{out}\n{err}");
+        for what in [
+            "--rt-priority",
+            "not permitted",
+            "CAP_SYS_NICE",
+            "RLIMIT_RTPRIO",
+        ] {
+            assert!(err.contains(what), "{name}: no {what:?} in: {err}");
+        }
+        // Refused before joining the system: nothing was opened.
+        assert!(!err.contains("zenoh"), "{name}: {err}");
+        eprintln!("{name}: {}", err.trim());
+    }
+}
