@@ -505,7 +505,7 @@ fn finish_loop(
     control: &mut ControlLoop,
     joint: JointId,
     result: anyhow::Result<LoopEnd>,
-) -> (anyhow::Result<()>, Value) {
+) -> (anyhow::Result<LoopEnd>, Value) {
     // Said at once: a process that then hangs on its way out still tells where its loop
     // ended.
     let samples = control.core.counters().samples;
@@ -538,7 +538,7 @@ fn finish_loop(
             map.insert("blackbox".to_owned(), json!(bb.recorder().counters()));
         }
     }
-    (result.map(|_| ()), line)
+    (result, line)
 }
 
 fn run(args: &RunArgs) -> anyhow::Result<()> {
@@ -726,6 +726,22 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
         ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed))
             .context("installing the SIGINT/SIGTERM handler")?;
     }
+    // A lockstep run that ends at its last sample keeps its token until the plant has
+    // ended (`protocol::session::token_gone_within`), so the last command is not taken
+    // for a miss.
+    let plant_alive = if pacing == protocol::Pacing::Lockstep && args.max_samples.is_some() {
+        Some(zenoh_ctx(
+            session
+                .liveliness()
+                .declare_subscriber(keys.alive_plant())
+                .with(FifoChannel::new(16))
+                .wait(),
+            "subscribing to the plant's liveliness",
+        )?)
+    } else {
+        None
+    };
+    let stop_linger = Arc::clone(&stop);
 
     let start = Instant::now();
     let control = ControlLoop {
@@ -810,6 +826,15 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
     let joined = handle.join();
     control_done.store(true, Ordering::Relaxed);
     let (result, line) = joined.map_err(|_| anyhow!("the control thread panicked"))?;
+    if let (Ok(LoopEnd::MaxSamples), Some(alive)) = (&result, &plant_alive) {
+        let linger = Duration::from_millis(args.lockstep_timeout_ms);
+        if !protocol::session::token_gone_within(alive, &keys.alive_plant(), linger, &stop_linger) {
+            eprintln!(
+                "joint-agent {joint}: the plant's token was still there {} ms after the last sample",
+                args.lockstep_timeout_ms
+            );
+        }
+    }
     if designer.join().is_err() {
         eprintln!("joint-agent {joint}: the designer thread panicked");
     }
@@ -829,7 +854,7 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
     if summary {
         println!("{line}");
     }
-    result
+    result.map(|_| ())
 }
 
 /// The designer thread: answers tune queries, designs off the control thread.

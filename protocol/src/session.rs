@@ -563,6 +563,40 @@ fn check_pem(path: &Path) -> Result<(), String> {
     Ok(())
 }
 
+/// Waits up to `within` (or until `stop` is set) for the liveliness token `key` to go,
+/// as `alive` (a liveliness subscriber covering it) reports; true if it went.
+///
+/// A process that ends after its last lockstep message keeps its own token until the
+/// plant's goes: the message travels on the real-time lane and the token's removal on
+/// the control lane, zenoh does not order the two, and a plant that saw the token go
+/// first counted the last message as missed.
+pub fn token_gone_within(
+    alive: &zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    key: &str,
+    within: std::time::Duration,
+    stop: &std::sync::atomic::AtomicBool,
+) -> bool {
+    let until = std::time::Instant::now() + within;
+    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        let left = until.saturating_duration_since(std::time::Instant::now());
+        if left.is_zero() {
+            return false;
+        }
+        match alive.recv_timeout(left.min(std::time::Duration::from_millis(100))) {
+            Ok(Some(sample)) => {
+                if sample.kind() == zenoh::sample::SampleKind::Delete
+                    && sample.key_expr().as_str() == key
+                {
+                    return true;
+                }
+            }
+            Ok(None) => {}
+            Err(_) => return false,
+        }
+    }
+    false
+}
+
 /// A free TCP port on 127.0.0.1 for a hub endpoint, chosen **below the kernel's
 /// ephemeral range** (`/proc/sys/net/ipv4/ip_local_port_range`, 32768-60999 by default).
 /// A port bound at `:0` and released comes from that range, and before the child that is

@@ -649,12 +649,10 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
     let status = core.status_json();
     let _ = status_pub.put(status.to_string()).wait();
     if done {
-        // The last tick goes out on the real-time lane, the token's removal on the
-        // control lane; zenoh does not order the two, and the plant that saw the token go
-        // first counted its last gated tick as a supervisor miss (once in CI, across
-        // network namespaces). So the token stays until the gated plant has ended.
+        // The token stays until the gated plant has ended (`token_gone_within`): going
+        // at once, it overtook the last tick once in CI, a supervisor miss.
         let linger = Duration::from_millis(args.lockstep_timeout_ms);
-        if !plant_ended_within(&alive, &keys, linger, &stop) {
+        if !protocol::session::token_gone_within(&alive, &keys.alive_plant(), linger, &stop) {
             eprintln!(
                 "supervisor: the plant's token was still there {} ms after the last tick",
                 args.lockstep_timeout_ms
@@ -674,36 +672,6 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
         println!("{line}");
     }
     Ok(())
-}
-
-/// Waits up to `within` (or a stop signal) for the plant's liveliness token to go;
-/// true if it went.
-fn plant_ended_within(
-    alive: &zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
-    keys: &protocol::keys::Keys,
-    within: Duration,
-    stop: &AtomicBool,
-) -> bool {
-    let until = Instant::now() + within;
-    while !stop.load(Ordering::Relaxed) {
-        let left = until.saturating_duration_since(Instant::now());
-        if left.is_zero() {
-            return false;
-        }
-        match alive.recv_timeout(left.min(Duration::from_millis(100))) {
-            Ok(Some(sample)) => {
-                if sample.kind() == SampleKind::Delete
-                    && keys.parse_alive(sample.key_expr().as_str())
-                        == Some(protocol::keys::PLANT_PROCESS)
-                {
-                    return true;
-                }
-            }
-            Ok(None) => {}
-            Err(_) => return false,
-        }
-    }
-    false
 }
 
 /// Sends one query to the running supervisor and returns its JSON answer.

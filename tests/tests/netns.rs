@@ -105,7 +105,7 @@ fn pair(a: &str, b: &str) -> (String, String) {
 
 /// Runs the system to the end (`run` names it in messages), calling `during` once it has
 /// started; checks that every process exited cleanly, the plant ran every tick with no
-/// miss before the last, the supervisor is still running and no agent latched a fault.
+/// miss, the supervisor is still running and no agent latched a fault.
 /// Returns the trace, the wall time from the start to the plant's exit, and what
 /// `during` returned.
 fn run_checked<T>(
@@ -139,19 +139,13 @@ fn run_checked<T>(
         let joint = report["joint"].as_str().unwrap();
         let misses = report["misses"].as_u64().unwrap();
         let held = held_ticks(&trace, joint);
-        // No miss before the last tick. At the last tick an agent that has answered
-        // its last sample and exits can lose the race between its command and its
-        // liveliness token: the plant then steps without waiting (one miss, the command
-        // held). That race is in the agents' shutdown, on loopback too.
+        // No miss, the last tick's included: an agent that has answered its last sample
+        // keeps its liveliness token until the plant has ended, so its last command
+        // cannot be overtaken by the token's removal (which it was, 2 runs in 8, before).
         assert!(
-            held.iter().all(|t| *t == last) && misses == held.len() as u64,
-            "{joint}: {misses} misses, commands held at ticks {held:?} (last tick {last})\n{plant}\n{plant_err}"
+            misses == 0 && held.is_empty(),
+            "{run}: {joint}: {misses} misses, commands held at ticks {held:?} (last tick {last})\n{plant}\n{plant_err}"
         );
-        if misses > 0 {
-            eprintln!(
-                "{run}: {joint}'s command for the last tick ({last}) came after its token went"
-            );
-        }
     }
     (trace, wall, seen)
 }
@@ -260,7 +254,7 @@ fn supervised_arm_runs_across_network_namespaces() {
     // The same spec on loopback. Lockstep makes the run independent of the network,
     // nearly: a setpoint goes from the supervisor to its agent directly while the plant
     // waits for the supervisor's tick, so now and then it arrives one sample later than
-    // in another run, and the last tick depends on the order the agents leave in. So
+    // in another run. So
     // the trajectories are compared within a bound, not bit for bit.
     let mut loopback = spec.clone();
     loopback.trace_csv = Some(csv("loopback.csv"));
