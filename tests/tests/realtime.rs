@@ -198,3 +198,34 @@ fn without_the_privilege_rt_priority_is_refused_with_the_reason() {
         eprintln!("{name}: {}", err.trim());
     }
 }
+
+/// The README's first command with `--rt-priority`: `exo-lab launch` hands it to every
+/// process, each says so, and the run ends cleanly with its summary.
+#[test]
+fn exo_lab_launch_hands_rt_priority_to_every_process() {
+    if !fifo_permitted() {
+        eprintln!("skipped: this machine does not permit SCHED_FIFO (`chrt -f 1 true` failed)");
+        return;
+    }
+    let port = free_port();
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_exo-lab"));
+    cmd.args(["launch", "arm-hold", "--duration", "2", "--json"])
+        .args(["--hub-port", &port.to_string(), "--rt-priority", "4"]);
+    let (status, out, err) = Proc::spawn("exo-lab launch", cmd).wait(Duration::from_secs(120));
+    assert!(status.is_some_and(|s| s.success()), "{status:?}\n{err}");
+    let expected = [
+        "[sim-plant] sim-plant: SCHED_FIFO at priority 4",
+        "[supervisor] supervisor: SCHED_FIFO at priority 4",
+        "[J1] joint-agent J1: SCHED_FIFO at priority 4",
+        "[J2] joint-agent J2: SCHED_FIFO at priority 4",
+        "[J3] joint-agent J3: SCHED_FIFO at priority 4",
+        "[J4] joint-agent J4: SCHED_FIFO at priority 4",
+    ];
+    for line in expected {
+        assert!(err.contains(line), "no {line:?} in:\n{err}");
+    }
+    let summary: serde_json::Value =
+        serde_json::from_str(&out).unwrap_or_else(|e| panic!("{e}: no JSON summary in: {out}"));
+    assert_eq!(summary["failure"], serde_json::Value::Null, "{summary}");
+    assert_eq!(summary["scenario"], "arm-hold", "{summary}");
+}

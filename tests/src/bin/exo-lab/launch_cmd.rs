@@ -50,6 +50,9 @@ pub struct LaunchArgs {
     /// terms, measured and estimated torques, angle, motor torque, faults).
     #[arg(long, value_name = "DIR")]
     pub record: Option<PathBuf>,
+    /// SCHED_FIFO at this priority for every process (their own `--rt-priority`).
+    #[command(flatten)]
+    pub realtime: protocol::realtime::RealtimeArgs,
 }
 
 /// The header of `states.csv` written by `--record`.
@@ -220,6 +223,11 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
             .context("installing the Ctrl-C handler")?;
     }
 
+    let rt_args: Vec<String> = args
+        .realtime
+        .rt_priority
+        .map(|p| vec!["--rt-priority".to_owned(), p.to_string()])
+        .unwrap_or_default();
     let mut procs = Vec::new();
     let mut plant = Command::new(&plant_bin);
     plant.args([
@@ -243,6 +251,7 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
     if let Some(dir) = &args.record {
         plant.arg("--trace-csv").arg(dir.join("plant.csv"));
     }
+    plant.args(&rt_args);
     procs.push(spawn("sim-plant", plant, false)?);
     if let Some(bin) = &supervisor_bin {
         let mut supervisor = Command::new(bin);
@@ -252,6 +261,7 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
         if let Some(c) = &args.config {
             supervisor.arg("--config").arg(c);
         }
+        supervisor.args(&rt_args);
         procs.push(spawn("supervisor", supervisor, false)?);
     }
     for j in &joints {
@@ -285,6 +295,7 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
         if let Some(c) = &args.config {
             agent.arg("--config").arg(c);
         }
+        agent.args(&rt_args);
         procs.push(spawn(&j.to_string(), agent, false)?);
     }
 
