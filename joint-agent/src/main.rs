@@ -205,6 +205,10 @@ struct ControlLoop {
     installed: SyncSender<Value>,
     /// The black-box recorder (None: `--blackbox-s 0`).
     blackbox: Option<blackbox::writer::Shell>,
+    /// Answer time: from the agent's code first seeing a sample (zenoh's callback, or the
+    /// return from the sensor queue) to its command's put returning; samples stepped at
+    /// once only (a held late one is late by choice).
+    answer: protocol::latency::LatencyHistogram,
 }
 
 fn decode<T: WireMessage>(sample: &Sample) -> Result<T, protocol::WireError> {
@@ -343,7 +347,8 @@ impl ControlLoop {
     }
 
     /// One delivered sensor sample (or the reason it was rejected): the control step.
-    fn on_sample(&mut self, delivered: Result<SensorSample, IoError>) {
+    /// `seen`: when the agent's code first saw the sample, for the answer time.
+    fn on_sample(&mut self, delivered: Result<SensorSample, IoError>, seen: Option<Instant>) {
         match delivered {
             Ok(sample) => {
                 let now = self.now_ns();
@@ -351,6 +356,11 @@ impl ControlLoop {
                 if let Ok(command) = stepped {
                     // The command first (latency), then the state of this sample.
                     self.send(&command);
+                    if let Some(seen) = seen {
+                        self.answer.record_ns(
+                            u64::try_from(seen.elapsed().as_nanos()).unwrap_or(u64::MAX),
+                        );
+                    }
                 }
                 let ok = stepped.is_ok();
                 self.note(now, BbEvent::Sensor(sample), ok, ok);
@@ -413,10 +423,11 @@ impl ControlLoop {
             self.between_steps();
             match self.io.recv_sensor(receive_timeout) {
                 Ok(Some(sample)) => {
+                    let seen = Instant::now();
                     // What arrived while waiting applies to this step.
                     self.drain_supervisor();
                     self.drain_interactions();
-                    self.on_sample(Ok(sample));
+                    self.on_sample(Ok(sample), Some(seen));
                     if self.ended.is_some() {
                         continue;
                     }
@@ -425,7 +436,7 @@ impl ControlLoop {
                 Err(IoError::Closed(reason)) => {
                     return Err(anyhow!("sensor subscription closed: {reason}"));
                 }
-                Err(e) => self.on_sample(Err(e)),
+                Err(e) => self.on_sample(Err(e), None),
             }
             self.keep_time(&mut last_status);
         }
@@ -433,6 +444,7 @@ impl ControlLoop {
 
     /// The control step on zenoh's receive thread (`--step-on receive-thread`).
     fn on_received(&mut self, sample: &Sample) {
+        let seen = Instant::now();
         if self.ended.is_some() {
             return;
         }
@@ -453,11 +465,12 @@ impl ControlLoop {
                 self.counters.sensor_skipped_late += 1;
             }
             if let Some(sample) = to_step {
-                self.on_sample(Ok(sample));
+                let seen = matches!(arrival, Arrival::StepNow { .. }).then_some(seen);
+                self.on_sample(Ok(sample), seen);
             }
             return;
         }
-        self.on_sample(delivered);
+        self.on_sample(delivered, Some(seen));
     }
 
     /// The time-keeping visit steps a late sample that nothing newer has replaced.
@@ -465,7 +478,7 @@ impl ControlLoop {
         if let Some(sample) = self.late_gate.as_mut().and_then(LateGate::visit) {
             self.drain_supervisor();
             self.drain_interactions();
-            self.on_sample(Ok(sample));
+            self.on_sample(Ok(sample), None);
         }
     }
 }
@@ -534,6 +547,7 @@ fn finish_loop(
     let mut line = control.core.summary_json();
     if let Some(map) = line.as_object_mut() {
         map.insert("shell".to_owned(), json!(control.counters));
+        map.insert("answer_us".to_owned(), json!(control.answer.summary()));
         if let Some(bb) = &control.blackbox {
             map.insert("blackbox".to_owned(), json!(bb.recorder().counters()));
         }
@@ -769,6 +783,7 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
         candidates: candidate_rx,
         installed: installed_tx,
         blackbox,
+        answer: protocol::latency::LatencyHistogram::new(),
     };
     // One period at most, so deadlines are checked every period even with no samples.
     let receive_timeout = Duration::from_secs_f64(params.period_s.clamp(1e-4, 1e-2));

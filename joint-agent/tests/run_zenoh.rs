@@ -229,6 +229,9 @@ fn agent_answers_samples_announces_itself_and_answers_queries() {
     let summary: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
     assert_eq!(summary["samples"], max_samples, "{summary}");
     assert_eq!(summary["faults"]["StaleSensor"], 0, "{summary}");
+    // Every sample was answered, each one's answer time recorded.
+    assert_eq!(summary["answer_us"]["count"], max_samples, "{summary}");
+    assert_ordered_answer_times(&summary);
 
     // Its token is gone once it has exited.
     let deadline = Instant::now() + WAIT;
@@ -380,6 +383,14 @@ fn stepping_on_the_receive_thread_answers_fresh_samples_sheds_late_ones_and_ends
     // but every stepped one was answered for its own tick.
     let shed = summary["shell"]["sensor_skipped_late"].as_u64().unwrap();
     assert!(shed >= backlog_len - 3, "{summary}");
+    // Answer times are of samples stepped on arrival: not of the (at most two) held
+    // ones a visit stepped.
+    let timed = summary["answer_us"]["count"].as_u64().unwrap();
+    assert!(
+        timed + 2 >= max_samples && timed <= max_samples,
+        "{summary}"
+    );
+    assert_ordered_answer_times(&summary);
     let stepped_of_backlog = (backlog_from..backlog_from + backlog_len)
         .filter(|t| answered.contains(t))
         .count();
@@ -409,5 +420,18 @@ fn stepping_on_the_receive_thread_is_refused_in_lockstep() {
     assert!(
         stderr.contains("--step-on receive-thread is for --timing realtime only"),
         "{stderr}"
+    );
+}
+
+/// The agent's answer-time percentiles are present and ordered.
+fn assert_ordered_answer_times(summary: &serde_json::Value) {
+    let a = &summary["answer_us"];
+    let f = |k: &str| {
+        a[k].as_f64()
+            .unwrap_or_else(|| panic!("no answer_us.{k}: {summary}"))
+    };
+    assert!(
+        0.0 < f("p50_us") && f("p50_us") <= f("p99_us") && f("p99_us") <= f("max_us"),
+        "{summary}"
     );
 }

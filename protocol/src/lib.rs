@@ -17,6 +17,8 @@
 //! - [`keys`]: every key expression, built from one prefix.
 //! - [`session`]: the shared Zenoh CLI flags ([`ZenohArgs`]) and the session config built
 //!   from them; [`qos`]: the priority, congestion control and express choice per traffic.
+//! - [`latency`]: a fixed-bucket latency histogram (the plant's loop latency, the agents'
+//!   answer time).
 //! - [`realtime`]: the `--rt-priority` flag (SCHED_FIFO for every thread of a process).
 
 pub mod agent_to_plant;
@@ -25,6 +27,7 @@ pub mod config;
 pub mod faults;
 pub mod joint;
 pub mod keys;
+pub mod latency;
 pub mod operator;
 pub mod operator_to_agent;
 pub mod plant_to_agent;

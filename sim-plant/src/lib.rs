@@ -50,7 +50,7 @@
 //!   every N-th lockstep tick until the supervisor acknowledges it (its outer loop inside
 //!   the lockstep), and counts its misses.
 //! - [`messages`]: library samples to the wire's sensor and truth messages.
-//! - [`latency`]: the fixed-bucket [`LatencyHistogram`] of loop latency.
+//! - [`latency`]: the fixed-bucket [`LatencyHistogram`] of loop latency (from `protocol`).
 //! - [`pacing`]: run length and the real-time loop's adaptive [`SpinMargin`].
 //! - [`status`]: the JSON status, info answer and exit summary.
 //! - [`trace`]: the per-tick CSV trace shared with in-process runs.
@@ -59,7 +59,8 @@
 pub mod error;
 pub mod gate;
 pub mod handle;
-pub mod latency;
+/// The histogram lives in `protocol` (the agents time their answers with it too).
+pub use protocol::latency;
 pub mod messages;
 pub mod pacing;
 pub mod params;

@@ -270,6 +270,11 @@ pub struct AgentFigures {
     /// The worst of the agent's 1-2 s windows of arrival jitter seen during the run.
     pub jitter_p99_us: f64,
     pub jitter_max_us: f64,
+    /// The agent's answer time (sample first seen to its command's put returned), from
+    /// its summary's `answer_us`.
+    pub answer_p50_us: Option<f64>,
+    pub answer_p99_us: Option<f64>,
+    pub answer_max_us: Option<f64>,
 }
 
 impl AgentFigures {
@@ -287,6 +292,10 @@ impl AgentFigures {
     pub fn take_summary(&mut self, summary: &serde_json::Value) {
         self.take_timing(&summary["timing"]);
         self.samples = self.samples.max(summary["samples"].as_u64().unwrap_or(0));
+        let answer = &summary["answer_us"];
+        self.answer_p50_us = answer["p50_us"].as_f64();
+        self.answer_p99_us = answer["p99_us"].as_f64();
+        self.answer_max_us = answer["max_us"].as_f64();
     }
 }
 
@@ -357,6 +366,11 @@ pub struct BenchReport {
     /// The worst agent's jitter of sample arrival (1-2 s windows), us.
     pub jitter_p99_us: f64,
     pub jitter_max_us: f64,
+    /// The worst agent's answer time (sample first seen to its command's put returned):
+    /// how much of the loop latency is the agent's own work, us.
+    pub agent_answer_p50_us: Option<f64>,
+    pub agent_answer_p99_us: Option<f64>,
+    pub agent_answer_max_us: Option<f64>,
     pub agents: BTreeMap<String, AgentFigures>,
     /// CPU seconds per second of the measured window, per process and summed.
     pub cpu_s_per_s: BTreeMap<String, Option<f64>>,
@@ -366,6 +380,11 @@ pub struct BenchReport {
     pub load_before: LoadAverage,
     pub load_after: LoadAverage,
     pub settings: BTreeMap<String, String>,
+}
+
+/// The largest of the values present; `None` when none is.
+fn worst(values: impl Iterator<Item = Option<f64>>) -> Option<f64> {
+    values.flatten().filter(|v| v.is_finite()).reduce(f64::max)
 }
 
 /// Name of the summed CPU entries in [`BenchReport::cpu_s_per_s`].
@@ -457,6 +476,9 @@ impl BenchReport {
             plant_ticks: plant["ticks"].as_u64().unwrap_or(0),
             jitter_p99_us: agents.values().map(|a| a.jitter_p99_us).fold(0.0, f64::max),
             jitter_max_us: agents.values().map(|a| a.jitter_max_us).fold(0.0, f64::max),
+            agent_answer_p50_us: worst(agents.values().map(|a| a.answer_p50_us)),
+            agent_answer_p99_us: worst(agents.values().map(|a| a.answer_p99_us)),
+            agent_answer_max_us: worst(agents.values().map(|a| a.answer_max_us)),
             agents,
             cpu_s_per_s,
             rss_kib: inputs
@@ -529,6 +551,12 @@ impl BenchReport {
             self.plant_late_commands,
             self.plant_overruns,
             self.plant_ticks
+        ));
+        lines.push(format!(
+            "agents' answer (sample seen to command put): p50 {} / p99 {} / max {} us (worst agent)",
+            us(self.agent_answer_p50_us),
+            us(self.agent_answer_p99_us),
+            us(self.agent_answer_max_us)
         ));
         lines.push(format!(
             "CPU per second of run: plant {}, agents {} (mean {} each), all {}; RSS plant {} KiB, agent J1 {} KiB",
@@ -670,11 +698,12 @@ mod tests {
             "joints": [{"joint": "J1", "late": 2}, {"joint": "J2", "late": 3}],
         });
         let mut agents = BTreeMap::new();
-        for (name, late, jitter) in [("J1", 1, 30.0), ("J2", 4, 55.0)] {
+        for (name, late, jitter, answer) in [("J1", 1, 30.0, 9.0), ("J2", 4, 55.0, 7.0)] {
             let mut a = AgentFigures::default();
             a.take_timing(&serde_json::json!({"period_jitter_p99_us": jitter, "period_jitter_max_us": 2.0 * jitter, "late_count": late, "missed_count": 1}));
             // A later, smaller window does not lower the worst seen.
-            a.take_summary(&serde_json::json!({"samples": 1000, "timing": {"period_jitter_p99_us": 1.0, "late_count": late, "missed_count": 1}}));
+            a.take_summary(&serde_json::json!({"samples": 1000, "timing": {"period_jitter_p99_us": 1.0, "late_count": late, "missed_count": 1},
+                "answer_us": {"count": 1000, "p50_us": answer, "p99_us": 2.0 * answer, "max_us": 10.0 * answer}}));
             agents.insert(name.to_owned(), a);
         }
         let process = |cpu: f64| ProcessUse {
@@ -714,6 +743,10 @@ mod tests {
         assert_eq!(report.plant_late_commands, 5);
         assert_eq!(report.jitter_p99_us, 55.0);
         assert_eq!(report.jitter_max_us, 110.0);
+        assert_eq!(report.agent_answer_p50_us, Some(9.0));
+        assert_eq!(report.agent_answer_p99_us, Some(18.0));
+        assert_eq!(report.agent_answer_max_us, Some(90.0));
+        assert_eq!(worst([None, Some(f64::NAN)].into_iter()), None);
         let cpu = |k: &str| report.cpu_s_per_s[k].unwrap();
         assert!((cpu(ALL_AGENTS) - 0.3).abs() < 1e-12);
         assert!((cpu(PER_AGENT_MEAN) - 0.15).abs() < 1e-12);
@@ -721,7 +754,13 @@ mod tests {
         let json = serde_json::to_value(&report).unwrap();
         assert_eq!(json["latency_us"]["p999"], 300.0);
         assert_eq!(json["rss_kib"]["sim-plant"], 20_000);
-        assert!(report.lines().len() >= 7);
+        assert!(report.lines().len() >= 8);
+        assert!(
+            report
+                .lines()
+                .iter()
+                .any(|l| l.contains("answer") && l.contains("p99 18"))
+        );
         assert_eq!(ratio(Some(1.0), Some(0.0)), None);
         assert_eq!(ratio(None, Some(1.0)), None);
     }

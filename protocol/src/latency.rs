@@ -1,5 +1,6 @@
-//! A fixed-bucket latency histogram: constant memory, O(1) to record (it is fed once per
-//! motor command, at 1 kHz per joint), percentiles on demand for the status and summary.
+//! A fixed-bucket latency histogram: constant memory, O(1) to record (the plant feeds it
+//! once per motor command, an agent once per step, at 1 kHz per joint), percentiles on
+//! demand for the status and summary.
 //!
 //! Buckets are 1 us wide below 1 ms, 10 us wide to 10 ms and 100 us wide to 100 ms, with
 //! one overflow bucket above: the resolution stays at about 1% of the value where loop
