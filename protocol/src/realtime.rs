@@ -40,6 +40,13 @@ impl RealtimeArgs {
 }
 
 impl RealtimeArgs {
+    /// The same flag for a child process's command line (empty without it).
+    pub fn child_args(&self) -> Vec<String> {
+        self.rt_priority
+            .map(|p| vec!["--rt-priority".to_owned(), p.to_string()])
+            .unwrap_or_default()
+    }
+
     /// [`Self::apply`] for the process `who`, saying on stderr what it got.
     pub fn apply_for(&self, who: &str) -> Result<(), RealtimeError> {
         if let Some((priority, threads)) = self.apply()? {
@@ -221,6 +228,11 @@ mod tests {
             );
         }
         assert_eq!(RealtimeArgs::default().apply().unwrap(), None);
+        assert!(RealtimeArgs::default().child_args().is_empty());
+        let rt = RealtimeArgs {
+            rt_priority: Some(20),
+        };
+        assert_eq!(rt.child_args(), ["--rt-priority", "20"]);
     }
 
     #[test]

@@ -125,49 +125,17 @@ fn without_the_privilege_rt_priority_is_refused_with_the_reason() {
     }
     let port = free_port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
-    let cases: [(&str, Vec<String>); 3] = [
+    // Each would join the system at `endpoint`; refused first, it never gets that far.
+    let cases: [(&str, &[&str]); 3] = [
         (
             "sim-plant",
-            [
-                "run",
-                "--scenario",
-                "fig7",
-                "--timing",
-                "realtime",
-                "--duration",
-                "1",
-                "-l",
-            ]
-            .map(String::from)
-            .into_iter()
-            .chain([endpoint.clone()])
-            .collect(),
+            &["run", "--scenario", "fig7", "--timing", "realtime", "-l"],
         ),
         (
             "joint-agent",
-            [
-                "run",
-                "--joint",
-                "J1",
-                "--timing",
-                "realtime",
-                "--duration",
-                "1",
-                "-e",
-            ]
-            .map(String::from)
-            .into_iter()
-            .chain([endpoint.clone()])
-            .collect(),
+            &["run", "--joint", "J1", "--timing", "realtime", "-e"],
         ),
-        (
-            "supervisor",
-            ["run", "--duration", "1", "-e"]
-                .map(String::from)
-                .into_iter()
-                .chain([endpoint.clone()])
-                .collect(),
-        ),
+        ("supervisor", &["run", "-e"]),
     ];
     for (name, args) in cases {
         let mut cmd = Command::new("sh");
@@ -179,9 +147,12 @@ fn without_the_privilege_rt_priority_is_refused_with_the_reason() {
                 "--bounding-set=-sys_nice",
             ]);
         }
-        cmd.arg(binary(name))
-            .args(&args)
-            .args(["--rt-priority", "10"]);
+        cmd.arg(binary(name)).args(args).arg(&endpoint).args([
+            "--duration",
+            "1",
+            "--rt-priority",
+            "10",
+        ]);
         let (status, out, err) = Proc::spawn(name, cmd).wait(Duration::from_secs(30));
         let status = status.expect("exits by itself");
         assert!(!status.success(), "{name}: {status}\n{out}\n{err}");

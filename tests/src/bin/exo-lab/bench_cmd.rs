@@ -760,11 +760,7 @@ fn run(
     args.realtime
         .apply_for("exo-lab bench-loop")
         .context("--rt-priority")?;
-    let rt_args: Vec<String> = args
-        .realtime
-        .rt_priority
-        .map(|p| vec!["--rt-priority".to_owned(), p.to_string()])
-        .unwrap_or_default();
+    let rt_args = args.realtime.child_args();
     let empty = LatencyHistogram::new().summary();
     let baselines = if args.no_baselines {
         Baselines {

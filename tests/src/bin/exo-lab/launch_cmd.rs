@@ -223,11 +223,7 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
             .context("installing the Ctrl-C handler")?;
     }
 
-    let rt_args: Vec<String> = args
-        .realtime
-        .rt_priority
-        .map(|p| vec!["--rt-priority".to_owned(), p.to_string()])
-        .unwrap_or_default();
+    let rt_args = args.realtime.child_args();
     let mut procs = Vec::new();
     let mut plant = Command::new(&plant_bin);
     plant.args([
