@@ -18,7 +18,7 @@
 //!
 //! | fault | raised when | effect | cleared by a reset when |
 //! |---|---|---|---|
-//! | `StaleSensor` | no sample for `sensor_timeout_periods` (real time, wall clock) or a tick gap larger than that / no sample for `lockstep_timeout_ms` (lockstep) | torque off | a fresh sample arrived |
+//! | `StaleSensor` | a tick gap larger than `sensor_timeout_periods` between two samples; in real time also no sample for that long on the wall clock (judged by `on_tick`, and by the next sample when the agent itself was stalled); in lockstep no sample for `lockstep_timeout_ms` | torque off | a fresh sample arrived |
 //! | `SensorOutOfRange` | `|tau_s| >= sensor_range_nm` (the hub is on its stop) | torque off | the last sample is in range |
 //! | `SensorNotFinite` | a sensor field is NaN or infinite (also when the wire decoder rejected a sample for it) | torque off | the last sample is finite |
 //! | `EStop` | an `EStop` command | torque off at once | always (the operator's reset is the cause going away) |
@@ -717,14 +717,16 @@ impl AgentCore {
         if let Some(last) = previous {
             let tick_gap = sample.tick.saturating_sub(last.tick);
             self.timing.record_missed(tick_gap.saturating_sub(1));
-            match self.params.timing {
-                TimingMode::Realtime => self
-                    .timing
-                    .record_interval(now_ns.saturating_sub(self.last_sample_ns)),
-                // Samples were lost: the estimate ran open for that long.
-                TimingMode::Lockstep => {
-                    tick_gap_stale = tick_gap > u64::from(self.params.sensor_timeout_periods);
-                }
+            // Samples were lost: the estimate ran open for that long of plant time.
+            tick_gap_stale = tick_gap > u64::from(self.params.sensor_timeout_periods);
+            if self.params.timing == TimingMode::Realtime {
+                let interval_ns = now_ns.saturating_sub(self.last_sample_ns);
+                self.timing.record_interval(interval_ns);
+                // This agent saw nothing for longer than the deadline: it was itself
+                // stalled (descheduled, stopped), so `on_tick` could not judge the
+                // deadline in time and a backlog now arrives. Whatever the backlog holds,
+                // the estimate ran open for that long.
+                tick_gap_stale |= interval_ns > self.periods_ns(self.params.sensor_timeout_periods);
             }
         }
         if tick_gap_stale {
@@ -1526,6 +1528,45 @@ mod tests {
         assert_eq!(core.mode(), Mode::TorqueOff);
         assert!(!core.faults_active().contains(Faults::STALE_SENSOR));
         assert_eq!(core.fault_count(Faults::STALE_SENSOR), 1);
+    }
+
+    /// A stalled agent (SIGSTOP, a machine-wide stall) wakes to a backlog before its clock
+    /// check runs: the first sample after the stall switches the torque off, judged by the
+    /// plant's ticks it skipped or by the wall clock it did not see, and nothing steps on
+    /// the estimate that ran open meanwhile.
+    #[test]
+    fn stale_sensor_in_real_time_is_also_judged_by_the_sample_after_a_stall() {
+        // The plant kept running (tick gap), the agent's clock says 1.6 s passed.
+        let mut core = core_with(local("const:10"));
+        let cmd = run(&mut core, 0, 10, 0.0);
+        assert!(cmd.tau_m_nm != 0.0);
+        let cmd = core.on_sensor(&sample(1610, 0.0), 1610 * MS).unwrap();
+        assert_eq!(cmd.tau_m_nm, 0.0);
+        assert!(core.faults_latched().contains(Faults::STALE_SENSOR));
+        // The backlog's next samples keep it off (latched; the condition is gone).
+        let cmd = core.on_sensor(&sample(1611, 0.0), 1610 * MS + 10).unwrap();
+        assert_eq!(cmd.tau_m_nm, 0.0);
+        assert!(!core.faults_active().contains(Faults::STALE_SENSOR));
+        assert_eq!(core.fault_count(Faults::STALE_SENSOR), 1);
+
+        // Plant ticks only: 5 skipped ticks are tolerated, 6 are not, however fast they came.
+        let mut core = core_with(local("const:10"));
+        run(&mut core, 0, 10, 0.0);
+        let cmd = core.on_sensor(&sample(14, 0.0), 10 * MS).unwrap();
+        assert!(cmd.tau_m_nm != 0.0);
+        let cmd = core.on_sensor(&sample(20, 0.0), 11 * MS).unwrap();
+        assert_eq!(cmd.tau_m_nm, 0.0);
+        assert!(core.faults_latched().contains(Faults::STALE_SENSOR));
+
+        // Wall clock only (the whole machine stalled, the plant too: its next tick is the
+        // next one): 5 periods of silence are tolerated, more are not.
+        let mut core = core_with(local("const:10"));
+        run(&mut core, 0, 10, 0.0);
+        let cmd = core.on_sensor(&sample(10, 0.0), 14 * MS).unwrap();
+        assert!(cmd.tau_m_nm != 0.0);
+        let cmd = core.on_sensor(&sample(11, 0.0), 19 * MS + 1).unwrap();
+        assert_eq!(cmd.tau_m_nm, 0.0);
+        assert!(core.faults_latched().contains(Faults::STALE_SENSOR));
     }
 
     #[test]

@@ -10,6 +10,12 @@
 //!   faults, the supervisor must have stopped the arm for them, nothing restarts, and no
 //!   motor torque is ever beyond its limits; the figures are printed.
 //!
+//! - In **real time**, every control process (agents and supervisor) stopped for 1.5 s
+//!   with SIGSTOP while the plant, the physics, runs on: a stall of the control computers.
+//!   Each agent wakes to a backlog of samples before its own clock check runs; the first
+//!   command it sends after the stall must already be torque off (`StaleSensor`, by the
+//!   plant's ticks it skipped), never a step on the estimate that ran open meanwhile.
+//!
 //! A sequence number from the future (a forged message) is not tried: telling it from a
 //! real one needs authenticity, the access-control work.
 
@@ -19,7 +25,7 @@ use std::path::PathBuf;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use protocol::{JointId, SystemConfig};
+use protocol::{JointId, MotorCommand, SystemConfig};
 use rehabexos_tests::faults::{
     Flooder, MotorLimits, Probe, check_command_steps, check_commands, check_motor_limits,
     check_torque_magnitude, motor_commands,
@@ -321,5 +327,106 @@ fn starved_and_flooded_in_real_time_the_arm_stays_within_its_limits() {
             || u(&j1["shell"]["sensor_skipped_newer_queued"]) > 0,
         "J1 saw none of the flood: {j1}"
     );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Sends `signal` (`-STOP`, `-CONT`) to the processes.
+fn signal(signal: &str, pids: &[u32]) {
+    let mut cmd = Command::new("kill");
+    cmd.arg(signal).args(pids.iter().map(u32::to_string));
+    let status = cmd.status().expect("running kill");
+    assert!(status.success(), "kill {signal} {pids:?}: {status}");
+}
+
+#[test]
+fn control_processes_stalled_while_the_plant_runs_switch_the_torque_off_at_once() {
+    let dir = temp_dir("stall");
+    let mut spec = SystemSpec::new("arm-hold", Timing::Realtime, 6.0);
+    spec.trace_csv = Some(dir.join("plant.csv"));
+    let mut system = System::start(&spec);
+    let probe = Probe::open(&system).unwrap();
+    let watch = StatusWatch::open(&system).unwrap();
+    watch
+        .wait_for(Duration::from_secs(60), |s| StatusWatch::time_s(s) > 1.5)
+        .expect("the real-time system never got going");
+    watch.close();
+    let mut pids: Vec<u32> = system.supervisor.iter().filter_map(Proc::id).collect();
+    pids.extend(system.agents.iter().filter_map(|(_, p)| p.as_ref()?.id()));
+    assert_eq!(pids.len(), 1 + system.agents.len());
+    signal("-STOP", &pids);
+    let stopped = Instant::now();
+    std::thread::sleep(Duration::from_millis(1500));
+    let resumed = Instant::now();
+    signal("-CONT", &pids);
+
+    let (plant, plant_err) = finish(system.plant.take().unwrap(), Duration::from_secs(60));
+    let (sup, sup_err) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
+    let mut agents = Vec::new();
+    for (j, p) in system.agents.iter_mut() {
+        let (summary, err) = finish(p.take().unwrap(), Duration::from_secs(30));
+        agents.push((j.clone(), summary, err));
+    }
+    let events = probe.events();
+    probe.close();
+    assert_eq!(plant["ticks"], spec.ticks(), "{plant}\n{plant_err}");
+    assert_eq!(sup["mode"], "protective-stop", "{sup}\n{sup_err}");
+    let config = SystemConfig::embedded().unwrap();
+    let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
+    let joints = by_joint(&trace);
+    for (j, a, err) in &agents {
+        let latched: Vec<&str> = a["faults_latched"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter_map(|f| f.as_str())
+            .collect();
+        eprintln!("{j}: latched {latched:?}, fault counts {}", a["faults"]);
+        assert!(latched.contains(&"StaleSensor"), "{j}: {a}\n{err}");
+        for f in &latched {
+            assert!(
+                ["StaleSensor", "StaleSetpoint", "ProtectiveStop"].contains(f),
+                "{j} latched {f}: {a}\n{err}"
+            );
+        }
+        // A command computed before the stop may still be in zenoh's queue of the stopped
+        // process and arrive after the resume, so which sample a command answers tells
+        // when it was computed: nothing was computed from 100 ms after the last sample
+        // answered before the stop until the resume, 1.5 s later.
+        let commands = motor_commands(&events, joint(j));
+        let last_before = commands
+            .iter()
+            .filter(|(at, _)| *at < stopped)
+            .map(|(_, c)| c.sensor_tick)
+            .max()
+            .unwrap_or_else(|| panic!("{j}: no command before the stall"));
+        let after: Vec<&MotorCommand> = commands
+            .iter()
+            .filter(|(at, c)| *at >= resumed && c.sensor_tick > last_before + 100)
+            .map(|(_, c)| c)
+            .collect();
+        eprintln!(
+            "{j}: last sample answered before the stall: tick {last_before}; {} commands on \
+             samples after it",
+            after.len()
+        );
+        assert!(
+            last_before > 1000,
+            "{j}: the loop was not running before the stall"
+        );
+        assert!(!after.is_empty(), "{j} answered no sample after the stall");
+        let on: Vec<(u64, f64)> = after
+            .iter()
+            .filter(|c| c.tau_m_nm != 0.0)
+            .map(|c| (c.sensor_tick, c.tau_m_nm))
+            .collect();
+        assert!(
+            on.is_empty(),
+            "{j} stepped on after the stall: (sensor tick, torque) {:?}",
+            &on[..on.len().min(10)]
+        );
+        let limits = MotorLimits::of(&config, j, 1e-3).unwrap();
+        let breaches = check_torque_magnitude(&joints[j.as_str()], limits, 1e-6);
+        assert!(breaches.is_empty(), "{j}: {breaches:?}");
+    }
     std::fs::remove_dir_all(&dir).ok();
 }
