@@ -714,8 +714,10 @@ impl AgentCore {
 
         // Timing and sensor staleness.
         let mut tick_gap_stale = false;
+        let mut missed_periods = 0u64;
         if let Some(last) = previous {
             let tick_gap = sample.tick.saturating_sub(last.tick);
+            missed_periods = tick_gap.saturating_sub(1);
             self.timing.record_missed(tick_gap.saturating_sub(1));
             // Samples were lost: the estimate ran open for that long of plant time.
             tick_gap_stale = tick_gap > u64::from(self.params.sensor_timeout_periods);
@@ -785,6 +787,14 @@ impl AgentCore {
         self.active.remove(PER_SAMPLE);
         self.raise_per_sample(conditions, before);
 
+        // The plant held the last torque over the ticks whose samples never came; beyond
+        // the sensor timeout the torque is off and the estimate starts over from the
+        // measurements anyway.
+        if missed_periods > 0 {
+            let periods = missed_periods.min(u64::from(self.params.sensor_timeout_periods));
+            self.regulator
+                .predict_missed(u32::try_from(periods).unwrap_or(u32::MAX));
+        }
         let mode = self.mode();
         let mut limited = Faults::NONE;
         match mode {

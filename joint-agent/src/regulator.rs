@@ -393,6 +393,24 @@ impl Regulator {
         self.state.transfer = Transfer::default();
     }
 
+    /// Runs the estimate open through `periods` plant periods whose samples never came
+    /// (lost, or skipped to a newer one): the drive held the last torque over them, so the
+    /// model is predicted with it, and the step on the sample after the gap then
+    /// corrects from the right instant. Without it the filter takes a gap of `k` periods
+    /// for one, and its rate and disturbance estimates come out `k` times wrong.
+    #[inline]
+    pub fn predict_missed(&mut self, periods: u32) {
+        let mut x = Vector4::from(self.state.x_hat);
+        for _ in 0..periods {
+            let next = self.phi * x + self.gamma * self.state.tau_m_observer_nm;
+            if !next.iter().all(|v| v.is_finite()) {
+                break;
+            }
+            x = next;
+        }
+        self.state.x_hat = [x[0], x[1], x[2], x[3]];
+    }
+
     /// Predict with the torque that acted over the last period, correct with `y`.
     #[inline]
     fn observe(&mut self, y: f64) {
@@ -435,6 +453,54 @@ mod tests {
         let d = design_discrete(&model, &tuning, &Law::Jtf1.spec(), 1e-3).unwrap();
         let limits = TorqueLimits::new(200.0, 20000.0).unwrap();
         (Regulator::from_discrete(&d, limits, None), model)
+    }
+
+    /// On a trajectory of the observer's own model (the torque held at 10 Nm, the sensor
+    /// torque swinging), seen only every third period: predicted through the gaps, the
+    /// estimate stays on the true state; taking each gap for one period, it leaves it.
+    #[test]
+    fn predicting_through_lost_samples_keeps_the_estimate_on_the_trajectory() {
+        let run = |predict: bool| {
+            let (mut reg, _) = ag1_regulator();
+            let mut x = Vector4::new(5.0, 300.0, 2.0, 0.0);
+            reg.restore(RegulatorState {
+                x_hat: [x[0], x[1], x[2], x[3]],
+                tau_m_applied_nm: 10.0,
+                tau_m_observer_nm: 10.0,
+                ..RegulatorState::default()
+            });
+            let mut worst = 0.0f64;
+            for tick in 1..=300u32 {
+                x = reg.phi * x + reg.gamma * 10.0;
+                if tick % 3 != 0 {
+                    continue;
+                }
+                if predict {
+                    reg.predict_missed(2);
+                }
+                // The filter's own correction, without a new command (so the torque the
+                // model holds stays 10 Nm).
+                reg.observe(x[0]);
+                let e = reg.state().x_hat;
+                worst = worst
+                    .max((e[0] - x[0]).abs())
+                    .max((e[1] - x[1]).abs() * 1e-3);
+            }
+            worst
+        };
+        let predicted = run(true);
+        let naive = run(false);
+        assert!(
+            predicted < 1e-9,
+            "predicted through the gaps: off by {predicted}"
+        );
+        assert!(naive > 0.1, "one period per sample: off by only {naive}");
+        // Nothing to predict through is nothing done.
+        let (mut reg, _) = ag1_regulator();
+        reg.initialise(5.0);
+        let before = reg.state();
+        reg.predict_missed(0);
+        assert_eq!(reg.state(), before);
     }
 
     #[test]

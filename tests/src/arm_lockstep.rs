@@ -45,6 +45,9 @@ pub struct LinkFault {
     pub sample_delay_ticks: u64,
     /// Extra ticks a command takes to reach the plant.
     pub command_delay_ticks: u64,
+    /// Only samples of ticks that are multiples of this reach the agent, the others are
+    /// lost (0 or 1: none lost).
+    pub sample_every_ticks: u64,
 }
 
 /// A scripted run.
@@ -243,8 +246,12 @@ pub fn run_arm(spec: &ArmRunSpec, config: &SystemConfig) -> Result<ArmRun, ArmRu
                 tick,
             };
             let msg = sim_plant::messages::sensor_message(stamp, &sample.sensors[j]);
-            let delay = fault_at(j, tick).map_or(0, |f| f.sample_delay_ticks);
-            samples[j].push_back((tick + delay, msg));
+            let fault = fault_at(j, tick);
+            let delay = fault.map_or(0, |f| f.sample_delay_ticks);
+            let every = fault.map_or(1, |f| f.sample_every_ticks.max(1));
+            if tick % every == 0 {
+                samples[j].push_back((tick + delay, msg));
+            }
             // The binary skips to the newest queued sample.
             let mut newest = None;
             while samples[j].front().is_some_and(|(at, _)| *at <= tick) {

@@ -42,6 +42,7 @@ fn relay_timeline(spec: &mut ArmRunSpec, j1_off: bool, j4_off: bool) {
             until_tick: 5450,
             sample_delay_ticks: 30,
             command_delay_ticks: 30,
+            sample_every_ticks: 1,
         });
         spec.reset_ticks.push(5532);
     }
@@ -52,6 +53,7 @@ fn relay_timeline(spec: &mut ArmRunSpec, j1_off: bool, j4_off: bool) {
             until_tick: 8000,
             sample_delay_ticks: 10_000,
             command_delay_ticks: 0,
+            sample_every_ticks: 1,
         });
     }
 }
