@@ -321,6 +321,8 @@ pub struct ReportInputs {
     /// By process name: `sim-plant`, `J1`, ...
     pub processes: BTreeMap<String, ProcessUse>,
     pub measured_wall_s: f64,
+    /// What opened the measured window (see [`BenchReport::measured_from`]).
+    pub measured_from: String,
     pub floor: LatencySummary,
     pub naive: LatencySummary,
     pub project: Option<LatencySummary>,
@@ -377,6 +379,10 @@ pub struct BenchReport {
     pub rss_kib: BTreeMap<String, Option<u64>>,
     pub hwm_kib: BTreeMap<String, Option<u64>>,
     pub measured_wall_s: f64,
+    /// `announcement`: the plant's line on stderr just before its first tick (the window
+    /// is then `--duration` long from it); `status`: its `running` status over Zenoh, where
+    /// the announcement was not seen; empty: neither (no CPU figures).
+    pub measured_from: String,
     pub load_before: LoadAverage,
     pub load_after: LoadAverage,
     pub settings: BTreeMap<String, String>,
@@ -492,6 +498,7 @@ impl BenchReport {
                 .map(|(n, p)| (n.clone(), p.hwm_kib))
                 .collect(),
             measured_wall_s: inputs.measured_wall_s,
+            measured_from: inputs.measured_from,
             load_before: inputs.load_before,
             load_after: inputs.load_after,
             settings: inputs.settings,
@@ -727,6 +734,7 @@ mod tests {
             agents,
             processes,
             measured_wall_s: 0.8,
+            measured_from: "announcement".to_owned(),
             floor,
             naive,
             project: None,

@@ -60,6 +60,10 @@ fn bench_loop_reports_every_figure() {
         assert!(report["hwm_kib"][process].as_u64().unwrap() > 0);
         assert!(report["agents"].get(process).is_some() || process == "sim-plant");
     }
+    // Timed by the plant's own announcement, not by a status that may not get through.
+    assert_eq!(report["measured_from"], "announcement");
+    let window_s = finite(&report, "measured_wall_s");
+    assert!(window_s > 0.3 && window_s <= 1.0, "window {window_s} s");
     for key in ["agents_total", "agent_mean", "total"] {
         finite(&report, &format!("cpu_s_per_s.{key}"));
     }

@@ -33,7 +33,7 @@ use rehabexos_tests::procs::try_binary;
 use sim_plant::{LatencyHistogram, LatencySummary, SpinMargin};
 use zenoh::Wait;
 
-use crate::launch_cmd::{Running, spawn, terminate, wait_all};
+use crate::launch_cmd::{Running, spawn, spawn_marked, terminate, wait_all};
 
 /// The key prefix of the benchmark's system run, apart from anything else on the machine.
 const BENCH_PREFIX: &str = "rehabexos-bench";
@@ -56,6 +56,9 @@ const PLANT_WAIT_FOR_AGENTS_MS: u64 = 90_000;
 
 /// How often the system run samples `/proc`.
 const PROC_POLL: Duration = Duration::from_millis(200);
+/// How `sim-plant run` announces on stderr, just before its first tick, the real-time run
+/// of the bench scenario (`sim-plant/src/main.rs`); the CPU window starts there.
+const PLANT_RUN_ANNOUNCEMENT: &str = "sim-plant: bench in realtime mode: ";
 
 /// The same spin bound the plant uses by default (sim-plant `--spin-max-us`), so the
 /// baselines are paced as the plant paces its samples.
@@ -795,7 +798,12 @@ fn run(
     plant.arg(PLANT_WAIT_FOR_AGENTS_MS.to_string());
     plant.args(&rt_args);
     plant.args(&args.plant_arg);
-    procs.push(spawn("sim-plant", plant, quiet)?);
+    procs.push(spawn_marked(
+        "sim-plant",
+        plant,
+        quiet,
+        Some(PLANT_RUN_ANNOUNCEMENT),
+    )?);
     let joints: Vec<String> = (1..=args.joints).map(|n| format!("J{n}")).collect();
     for joint in &joints {
         let mut agent = child_command(agent_bin, args.agent_cpus.as_deref(), env);
@@ -841,6 +849,8 @@ fn run(
     let pids: Vec<u32> = procs.iter().map(|p| p.child.id()).collect();
     let mut window = Window::default();
     let mut plant_running = false;
+    let mut measured_from = "";
+    let run = Duration::from_secs_f64(args.duration);
     let hard_limit = Instant::now() + Duration::from_secs_f64(args.duration + START_UP_MAX_S);
     let mut next_poll = Instant::now();
     let mut failure: Option<String> = None;
@@ -859,7 +869,24 @@ fn run(
         let now = Instant::now();
         if now >= next_poll {
             next_poll = now + PROC_POLL;
-            if plant_running {
+            // The announcement first: under overload the plant's statuses may never reach
+            // this session (32 joints on two cores), its stderr always does.
+            let announced = procs
+                .first()
+                .and_then(|p| p.marked_at.lock().ok().and_then(|at| *at));
+            let in_run = match announced {
+                Some(at) => {
+                    measured_from = "announcement";
+                    now >= at && now <= at + run
+                }
+                None => {
+                    if plant_running {
+                        measured_from = "status";
+                    }
+                    plant_running
+                }
+            };
+            if in_run {
                 let readings: Vec<Option<Reading>> =
                     pids.iter().map(|&pid| read_process(pid)).collect();
                 if window.start.is_none() {
@@ -960,6 +987,7 @@ fn run(
         agents,
         processes,
         measured_wall_s,
+        measured_from: measured_from.to_owned(),
         floor: baselines.floor,
         naive: baselines.naive,
         project: (!args.no_baselines).then_some(baselines.project),

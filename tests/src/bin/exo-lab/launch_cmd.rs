@@ -82,26 +82,48 @@ pub(crate) struct Running {
     pub(crate) child: Child,
     pub(crate) last_err: Arc<Mutex<String>>,
     pub(crate) stdout: Arc<Mutex<String>>,
+    /// When the first stderr line starting with the marker given to [`spawn_marked`]
+    /// was read.
+    pub(crate) marked_at: Arc<Mutex<Option<Instant>>>,
 }
 
 /// Starts a child whose stdout is kept and whose stderr is shown line by line, tagged
 /// with its name (`quiet`: only its last line is kept, for the failure message).
-pub(crate) fn spawn(name: &str, mut cmd: Command, quiet: bool) -> anyhow::Result<Running> {
+pub(crate) fn spawn(name: &str, cmd: Command, quiet: bool) -> anyhow::Result<Running> {
+    spawn_marked(name, cmd, quiet, None)
+}
+
+/// [`spawn`], also noting when the child first prints a stderr line starting with
+/// `marker` (an announcement the caller times itself by, independent of Zenoh).
+pub(crate) fn spawn_marked(
+    name: &str,
+    mut cmd: Command,
+    quiet: bool,
+    marker: Option<&'static str>,
+) -> anyhow::Result<Running> {
     cmd.stdin(Stdio::null())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped());
     let mut child = cmd.spawn().with_context(|| format!("starting {name}"))?;
     let last_err = Arc::new(Mutex::new(String::new()));
     let stdout = Arc::new(Mutex::new(String::new()));
+    let marked_at = Arc::new(Mutex::new(None));
     if let Some(err) = child.stderr.take() {
         let last = Arc::clone(&last_err);
+        let marked = Arc::clone(&marked_at);
         let tag = name.to_owned();
         std::thread::Builder::new()
             .name(format!("{name}-stderr"))
             .spawn(move || {
                 for line in BufReader::new(err).lines().map_while(Result::ok) {
+                    let now = Instant::now();
                     if !quiet {
                         eprintln!("[{tag}] {line}");
+                    }
+                    if marker.is_some_and(|m| line.starts_with(m))
+                        && let Ok(mut at) = marked.lock()
+                    {
+                        at.get_or_insert(now);
                     }
                     if let Ok(mut l) = last.lock() {
                         *l = line;
@@ -131,6 +153,7 @@ pub(crate) fn spawn(name: &str, mut cmd: Command, quiet: bool) -> anyhow::Result
         child,
         last_err,
         stdout,
+        marked_at,
     })
 }
 
