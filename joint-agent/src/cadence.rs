@@ -61,9 +61,91 @@ impl StateCadence {
     }
 }
 
+/// Lockstep with the supervisor in the loop: the sample after a state report waits for the
+/// supervisor's setpoint answering that report.
+///
+/// The supervisor answers a tick's reports with setpoints (straight to each agent) and
+/// then with its tick (to the plant, which only then publishes the next sample). The two
+/// travel different links, so without a wait the next sample sometimes arrives first and
+/// is stepped on the older setpoint: two runs of the same lockstep spec then differ, most
+/// at start-up, where it moves a joint's first torque step by a tick. The wait is only
+/// kept up while the supervisor answers: a report left unanswered (the supervisor gone,
+/// or withholding this agent's setpoints until a reset) stops the waiting until a report
+/// is answered again, so a missing supervisor costs one bounded wait, not one per report.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SetpointAnswer {
+    enabled: bool,
+    /// The setpoint held when the last report went out, until the next step.
+    pending: Option<Option<u64>>,
+    answering: bool,
+}
+
+impl SetpointAnswer {
+    /// `enabled`: lockstep, setpoints from the supervisor.
+    pub fn new(enabled: bool) -> Self {
+        Self {
+            enabled,
+            pending: None,
+            answering: true,
+        }
+    }
+
+    /// A state report went out while the setpoint `setpoint_seq` was held.
+    pub fn on_report(&mut self, setpoint_seq: Option<u64>) {
+        if self.enabled {
+            self.pending = Some(setpoint_seq);
+        }
+    }
+
+    /// Before stepping a sample: whether to wait for a newer setpoint than `setpoint_seq`.
+    pub fn should_wait(&self, setpoint_seq: Option<u64>) -> bool {
+        self.enabled && self.answering && self.pending == Some(setpoint_seq)
+    }
+
+    /// The sample is being stepped with `setpoint_seq` (after any wait): whether the
+    /// report was answered decides whether the next one is waited for.
+    pub fn on_step(&mut self, setpoint_seq: Option<u64>) {
+        if let Some(at_report) = self.pending.take() {
+            self.answering = setpoint_seq != at_report;
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_sample_after_a_report_waits_while_the_supervisor_answers() {
+        let mut answer = SetpointAnswer::new(true);
+        // Start-up: nothing reported yet, nothing to wait for.
+        assert!(!answer.should_wait(None));
+        answer.on_step(None);
+        answer.on_report(None);
+        // The answer has not come: wait. It comes: step.
+        assert!(answer.should_wait(None));
+        assert!(!answer.should_wait(Some(1)));
+        answer.on_step(Some(1));
+        // Samples between reports never wait.
+        assert!(!answer.should_wait(Some(1)));
+        answer.on_step(Some(1));
+        // A report left unanswered (the wait timed out): the next one is not waited for...
+        answer.on_report(Some(1));
+        assert!(answer.should_wait(Some(1)));
+        answer.on_step(Some(1));
+        answer.on_report(Some(1));
+        assert!(!answer.should_wait(Some(1)));
+        answer.on_step(Some(1));
+        // ...until a report is answered again, without waiting.
+        answer.on_report(Some(1));
+        answer.on_step(Some(2));
+        answer.on_report(Some(2));
+        assert!(answer.should_wait(Some(2)));
+        // Real time, or local setpoints: never.
+        let mut off = SetpointAnswer::new(false);
+        off.on_report(None);
+        assert!(!off.should_wait(None));
+    }
 
     fn due_ticks(cadence: &mut StateCadence, ticks: impl IntoIterator<Item = u64>) -> Vec<u64> {
         ticks

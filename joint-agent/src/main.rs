@@ -31,7 +31,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, anyhow, bail};
 use clap::{Parser, Subcommand};
 use joint_agent::blackbox::{self, Event as BbEvent};
-use joint_agent::cadence::StateCadence;
+use joint_agent::cadence::{SetpointAnswer, StateCadence};
 use joint_agent::cli::{ParamArgs, RunArgs, StepOn, resolve};
 use joint_agent::freshness::{Arrival, LateGate};
 use joint_agent::io::{IoError, JointIo, ZenohJointIo};
@@ -158,6 +158,11 @@ struct ShellCounters {
 /// reference ([`LateGate`]): about a second at 1 kHz.
 const FRESHNESS_WINDOW_SAMPLES: u32 = 1000;
 
+/// Lockstep: how long the sample after a state report waits for the supervisor's
+/// setpoint answering it ([`SetpointAnswer`]); half the plant's default
+/// `--lockstep-timeout-ms`, so a supervisor that does not answer costs no plant miss.
+const SETPOINT_ANSWER_WAIT: Duration = Duration::from_millis(500);
+
 /// Why the control loop ended without an error.
 #[derive(Debug, Clone, Copy)]
 enum LoopEnd {
@@ -192,6 +197,7 @@ struct ControlLoop {
     counters: ShellCounters,
     start: Instant,
     state_cadence: StateCadence,
+    setpoint_answer: SetpointAnswer,
     status_interval: Duration,
     deadline: Option<Instant>,
     max_samples: Option<u64>,
@@ -251,16 +257,54 @@ impl ControlLoop {
             }
         }
         while let Ok(Some(sample)) = self.setpoints.try_recv() {
-            match decode::<Setpoint>(&sample) {
-                Ok(setpoint) => {
-                    let now = self.now_ns();
-                    // Rejections are counted by the core.
-                    let accepted = self.core.on_setpoint(&setpoint, now).is_ok();
-                    self.note(now, BbEvent::Setpoint(setpoint), accepted, false);
-                }
-                Err(_) => self.counters.setpoint_decode_errors += 1,
-            }
+            self.take_setpoint(&sample);
         }
+    }
+
+    fn take_setpoint(&mut self, sample: &Sample) {
+        match decode::<Setpoint>(sample) {
+            Ok(setpoint) => {
+                let now = self.now_ns();
+                // Rejections are counted by the core.
+                let accepted = self.core.on_setpoint(&setpoint, now).is_ok();
+                self.note(now, BbEvent::Setpoint(setpoint), accepted, false);
+            }
+            Err(_) => self.counters.setpoint_decode_errors += 1,
+        }
+    }
+
+    fn setpoint_seq(&self) -> Option<u64> {
+        self.core.state().setpoint_seq
+    }
+
+    /// Lockstep: before stepping `sample`, waits (at most [`SETPOINT_ANSWER_WAIT`]) for the
+    /// supervisor's answer to the last state report, if one is due ([`SetpointAnswer`]).
+    fn await_setpoint_answer(&mut self, sample: &SensorSample) {
+        if !self.core.is_next_sample(sample) {
+            return;
+        }
+        let held = self.setpoint_seq();
+        if self.setpoint_answer.should_wait(held) {
+            let until = Instant::now() + SETPOINT_ANSWER_WAIT;
+            loop {
+                let left = until.saturating_duration_since(Instant::now());
+                if left.is_zero() {
+                    break;
+                }
+                match self.setpoints.recv_timeout(left) {
+                    Ok(Some(setpoint)) => {
+                        self.take_setpoint(&setpoint);
+                        if self.setpoint_seq() != held {
+                            break;
+                        }
+                    }
+                    Ok(None) | Err(_) => break,
+                }
+            }
+            // An e-stop that came meanwhile applies to this step.
+            self.drain_supervisor();
+        }
+        self.setpoint_answer.on_step(self.setpoint_seq());
     }
 
     /// Hands every queued handle-sensor sample to the core, oldest first (the plant
@@ -366,6 +410,7 @@ impl ControlLoop {
                 self.note(now, BbEvent::Sensor(sample), ok, ok);
                 if ok && self.state_cadence.on_stepped(sample.tick) {
                     self.publish_state();
+                    self.setpoint_answer.on_report(self.setpoint_seq());
                 }
                 if self
                     .max_samples
@@ -427,6 +472,7 @@ impl ControlLoop {
                     // What arrived while waiting applies to this step.
                     self.drain_supervisor();
                     self.drain_interactions();
+                    self.await_setpoint_answer(&sample);
                     self.on_sample(Ok(sample), Some(seen));
                     if self.ended.is_some() {
                         continue;
@@ -772,6 +818,10 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
         counters: ShellCounters::default(),
         start,
         state_cadence: StateCadence::new(params.timing, args.state_every),
+        setpoint_answer: SetpointAnswer::new(
+            params.timing == TimingMode::Lockstep
+                && params.setpoint == joint_agent::agent::SetpointSource::Supervisor,
+        ),
         status_interval: Duration::from_secs_f64(1.0 / args.status_hz),
         deadline: args.duration.map(|s| start + Duration::from_secs_f64(s)),
         max_samples: args.max_samples,

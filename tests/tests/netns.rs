@@ -251,11 +251,13 @@ fn supervised_arm_runs_across_network_namespaces() {
         t.assert_transparent(joint);
     }
 
-    // The same spec on loopback. Lockstep makes the run independent of the network,
-    // nearly: a setpoint goes from the supervisor to its agent directly while the plant
-    // waits for the supervisor's tick, so now and then it arrives one sample later than
-    // in another run. So
-    // the trajectories are compared within a bound, not bit for bit.
+    // The same spec on loopback. Lockstep makes the run independent of the network. A
+    // setpoint goes from the supervisor to its agent directly while the plant waits for
+    // the supervisor's tick, so it could arrive after the next sample; the agent now
+    // waits for it (`SetpointAnswer`), and the runs have been bit for bit the same since.
+    // Should that wait ever time out (500 ms, a stalled machine), the setpoint arrives one
+    // sample later, which moves tau_l by under 0.005 Nm mid-run and 0.062 Nm at start-up.
+    // So the trajectories are compared within a bound.
     let mut loopback = spec.clone();
     loopback.trace_csv = Some(csv("loopback.csv"));
     let (loop_trace, loop_wall, ()) =
