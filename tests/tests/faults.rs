@@ -114,8 +114,10 @@ fn an_agent_killed_and_restarted_stays_stopped_until_reset() {
         .iter_mut()
         .find(|(j, _)| *j == victim)
         .unwrap();
-    slot.1.as_mut().unwrap().kill();
+    // Stamped before the kill: `kill` also reaps the process, which can take longer than
+    // the supervisor takes to see its token go and send the stop (2-5 ms).
     let killed = Instant::now();
+    slot.1.as_mut().unwrap().kill();
 
     // The supervisor stops everything.
     let stopped = watch
@@ -281,8 +283,9 @@ fn the_supervisor_killed_and_restarted_leaves_the_arm_stopped_until_reset() {
         })
         .expect("the system never got going");
     watch.close();
-    system.supervisor.as_mut().unwrap().kill();
+    // Before the kill, which also reaps the process (see the agent's kill above).
     let killed = Instant::now();
+    system.supervisor.as_mut().unwrap().kill();
     // Every agent stops itself: StaleSetpoint latched.
     for j in &spec.joints {
         let jid = joint(j);
@@ -407,8 +410,9 @@ fn the_plant_killed_and_restarted_stays_off_until_reset() {
         kill_after.as_secs_f64()
     );
     std::thread::sleep(kill_after);
-    system.plant.as_mut().unwrap().kill();
+    // Before the kill, which also reaps the process (see the agent's kill above).
     let killed = Instant::now();
+    system.plant.as_mut().unwrap().kill();
     let stop = probe.wait_for(Duration::from_secs(10), |e| {
         e.at > killed
             && matches!(e.seen, rehabexos_tests::faults::Seen::Supervisor(c)
