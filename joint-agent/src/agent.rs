@@ -18,7 +18,7 @@
 //!
 //! | fault | raised when | effect | cleared by a reset when |
 //! |---|---|---|---|
-//! | `StaleSensor` | a tick gap larger than `sensor_timeout_periods` between two samples; in real time also no sample for that long on the wall clock (judged by `on_tick`, and by the next sample when the agent itself was stalled); in lockstep no sample for `lockstep_timeout_ms` | torque off | a fresh sample arrived |
+//! | `StaleSensor` | a tick gap larger than `sensor_timeout_periods` between two samples (so also after the agent itself stalled while the plant ran on); in real time also no sample for that long on the wall clock (`on_tick`); in lockstep no sample for `lockstep_timeout_ms` | torque off | a fresh sample arrived |
 //! | `SensorOutOfRange` | `|tau_s| >= sensor_range_nm` (the hub is on its stop) | torque off | the last sample is in range |
 //! | `SensorNotFinite` | a sensor field is NaN or infinite (also when the wire decoder rejected a sample for it) | torque off | the last sample is finite |
 //! | `EStop` | an `EStop` command | torque off at once | always (the operator's reset is the cause going away) |
@@ -721,14 +721,13 @@ impl AgentCore {
             self.timing.record_missed(tick_gap.saturating_sub(1));
             // Samples were lost: the estimate ran open for that long of plant time.
             tick_gap_stale = tick_gap > u64::from(self.params.sensor_timeout_periods);
+            // Judged here in real time too: an agent that was itself stalled (descheduled,
+            // stopped) while the plant ran on wakes to a backlog before `on_tick` can judge
+            // the wall clock, and must not step on. A stall of the whole machine, the plant
+            // included, lets no plant time pass unobserved: that is `on_tick`'s to judge.
             if self.params.timing == TimingMode::Realtime {
-                let interval_ns = now_ns.saturating_sub(self.last_sample_ns);
-                self.timing.record_interval(interval_ns);
-                // This agent saw nothing for longer than the deadline: it was itself
-                // stalled (descheduled, stopped), so `on_tick` could not judge the
-                // deadline in time and a backlog now arrives. Whatever the backlog holds,
-                // the estimate ran open for that long.
-                tick_gap_stale |= interval_ns > self.periods_ns(self.params.sensor_timeout_periods);
+                self.timing
+                    .record_interval(now_ns.saturating_sub(self.last_sample_ns));
             }
         }
         if tick_gap_stale {
@@ -1540,10 +1539,9 @@ mod tests {
         assert_eq!(core.fault_count(Faults::STALE_SENSOR), 1);
     }
 
-    /// A stalled agent (SIGSTOP, a machine-wide stall) wakes to a backlog before its clock
-    /// check runs: the first sample after the stall switches the torque off, judged by the
-    /// plant's ticks it skipped or by the wall clock it did not see, and nothing steps on
-    /// the estimate that ran open meanwhile.
+    /// A stalled agent (SIGSTOP) wakes to a backlog before its clock check runs: the first
+    /// sample after the stall switches the torque off, judged by the plant's ticks it
+    /// skipped, and nothing steps on the estimate that ran open meanwhile.
     #[test]
     fn stale_sensor_in_real_time_is_also_judged_by_the_sample_after_a_stall() {
         // The plant kept running (tick gap), the agent's clock says 1.6 s passed.
@@ -1568,15 +1566,13 @@ mod tests {
         assert_eq!(cmd.tau_m_nm, 0.0);
         assert!(core.faults_latched().contains(Faults::STALE_SENSOR));
 
-        // Wall clock only (the whole machine stalled, the plant too: its next tick is the
-        // next one): 5 periods of silence are tolerated, more are not.
+        // The whole machine stalled, the plant too (its next tick is the next one): no
+        // plant time passed unobserved, so the sample steps; the wall clock is `on_tick`'s.
         let mut core = core_with(local("const:10"));
         run(&mut core, 0, 10, 0.0);
-        let cmd = core.on_sensor(&sample(10, 0.0), 14 * MS).unwrap();
+        let cmd = core.on_sensor(&sample(10, 0.0), 500 * MS).unwrap();
         assert!(cmd.tau_m_nm != 0.0);
-        let cmd = core.on_sensor(&sample(11, 0.0), 19 * MS + 1).unwrap();
-        assert_eq!(cmd.tau_m_nm, 0.0);
-        assert!(core.faults_latched().contains(Faults::STALE_SENSOR));
+        assert!(core.faults_latched().is_empty());
     }
 
     #[test]
