@@ -1122,6 +1122,11 @@ impl AgentCore {
         }
     }
 
+    /// The sequence number of the setpoint in force, if any.
+    pub fn setpoint_seq(&self) -> Option<u64> {
+        self.setpoint.map(|s| s.seq)
+    }
+
     /// The state as reported to the supervisor, without taking a report number.
     pub fn state(&self) -> JointState {
         let last = self.last_sample;
@@ -1131,7 +1136,7 @@ impl AgentCore {
             timestamp_ns: self.last_event_ns,
             sensor_seq: last.map_or(0, |s| s.seq),
             sensor_tick: last.map_or(0, |s| s.tick),
-            setpoint_seq: self.setpoint.map(|s| s.seq),
+            setpoint_seq: self.setpoint_seq(),
             theta_l_rad: finite_or_zero(last.map_or(0.0, |s| s.theta_l_rad)),
             tau_s_nm: finite_or_zero(last.map_or(0.0, |s| s.tau_s_nm)),
             tau_s_hat_nm: finite_or_zero(self.regulator.tau_s_hat_nm()),

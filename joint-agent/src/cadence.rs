@@ -90,6 +90,11 @@ impl SetpointAnswer {
         }
     }
 
+    /// Whether it applies at all (lockstep, setpoints from the supervisor).
+    pub fn is_enabled(&self) -> bool {
+        self.enabled
+    }
+
     /// A state report went out while the setpoint `setpoint_seq` was held.
     pub fn on_report(&mut self, setpoint_seq: Option<u64>) {
         if self.enabled {

@@ -273,17 +273,13 @@ impl ControlLoop {
         }
     }
 
-    fn setpoint_seq(&self) -> Option<u64> {
-        self.core.state().setpoint_seq
-    }
-
     /// Lockstep: before stepping `sample`, waits (at most [`SETPOINT_ANSWER_WAIT`]) for the
     /// supervisor's answer to the last state report, if one is due ([`SetpointAnswer`]).
     fn await_setpoint_answer(&mut self, sample: &SensorSample) {
-        if !self.core.is_next_sample(sample) {
+        if !self.setpoint_answer.is_enabled() || !self.core.is_next_sample(sample) {
             return;
         }
-        let held = self.setpoint_seq();
+        let held = self.core.setpoint_seq();
         if self.setpoint_answer.should_wait(held) {
             let until = Instant::now() + SETPOINT_ANSWER_WAIT;
             loop {
@@ -294,7 +290,7 @@ impl ControlLoop {
                 match self.setpoints.recv_timeout(left) {
                     Ok(Some(setpoint)) => {
                         self.take_setpoint(&setpoint);
-                        if self.setpoint_seq() != held {
+                        if self.core.setpoint_seq() != held {
                             break;
                         }
                     }
@@ -304,7 +300,7 @@ impl ControlLoop {
             // An e-stop that came meanwhile applies to this step.
             self.drain_supervisor();
         }
-        self.setpoint_answer.on_step(self.setpoint_seq());
+        self.setpoint_answer.on_step(self.core.setpoint_seq());
     }
 
     /// Hands every queued handle-sensor sample to the core, oldest first (the plant
@@ -410,7 +406,7 @@ impl ControlLoop {
                 self.note(now, BbEvent::Sensor(sample), ok, ok);
                 if ok && self.state_cadence.on_stepped(sample.tick) {
                     self.publish_state();
-                    self.setpoint_answer.on_report(self.setpoint_seq());
+                    self.setpoint_answer.on_report(self.core.setpoint_seq());
                 }
                 if self
                     .max_samples

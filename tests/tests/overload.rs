@@ -158,6 +158,54 @@ fn a_flood_on_a_joints_keys_is_rejected_and_changes_nothing_in_lockstep() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// A real-time run's processes, ended: each summary line with its stderr.
+struct Ended {
+    plant: serde_json::Value,
+    plant_err: String,
+    sup: serde_json::Value,
+    sup_err: String,
+    /// `(joint, summary, stderr)`.
+    agents: Vec<(String, serde_json::Value, String)>,
+}
+
+/// Waits for the plant, the supervisor and every agent of a real-time run to end.
+fn finish_real_time(system: &mut System) -> Ended {
+    let (plant, plant_err) = finish(system.plant.take().unwrap(), Duration::from_secs(60));
+    let (sup, sup_err) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
+    let mut agents = Vec::new();
+    for (j, p) in system.agents.iter_mut() {
+        let (summary, err) = finish(p.take().unwrap(), Duration::from_secs(30));
+        agents.push((j.clone(), summary, err));
+    }
+    Ended {
+        plant,
+        plant_err,
+        sup,
+        sup_err,
+        agents,
+    }
+}
+
+/// The faults an agent's summary shows latched.
+fn latched_faults(summary: &serde_json::Value) -> Vec<&str> {
+    summary["faults_latched"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|f| f.as_str())
+        .collect()
+}
+
+/// Under load or a stall only timing faults may latch (and the stop they bring).
+fn assert_only_timing_faults(j: &str, latched: &[&str], summary: &serde_json::Value, err: &str) {
+    for f in latched {
+        assert!(
+            ["StaleSensor", "StaleSetpoint", "ProtectiveStop"].contains(f),
+            "{j} latched {f}: {summary}\n{err}"
+        );
+    }
+}
+
 /// A busy process: a shell spinning in a builtin loop (no child of its own, so killing
 /// it ends it; [`Proc`] kills it when dropped, also if the test panics).
 fn busy() -> Proc {
@@ -217,13 +265,13 @@ fn starved_and_flooded_in_real_time_the_arm_stays_within_its_limits() {
             s["faults_latched"], s["jitter_p99_us"], s["late"], s["missed"]
         );
     }
-    let (plant, plant_err) = finish(system.plant.take().unwrap(), Duration::from_secs(60));
-    let (sup, sup_err) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
-    let mut agents = Vec::new();
-    for (j, p) in system.agents.iter_mut() {
-        let (summary, err) = finish(p.take().unwrap(), Duration::from_secs(30));
-        agents.push((j.clone(), summary, err));
-    }
+    let Ended {
+        plant,
+        plant_err,
+        sup,
+        sup_err,
+        agents,
+    } = finish_real_time(&mut system);
     let events = probe.events();
     probe.close();
     eprintln!(
@@ -252,22 +300,12 @@ fn starved_and_flooded_in_real_time_the_arm_stays_within_its_limits() {
     let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
     let joints = by_joint(&trace);
     for (j, a, err) in &agents {
-        let latched: Vec<&str> = a["faults_latched"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .filter_map(|f| f.as_str())
-            .collect();
+        let latched = latched_faults(a);
         eprintln!(
             "{j}: {} samples, latched {latched:?}, fault counts {}, timing {}",
             a["samples"], a["faults"], a["timing"]
         );
-        for f in &latched {
-            assert!(
-                ["StaleSensor", "StaleSetpoint", "ProtectiveStop"].contains(f),
-                "{j} latched {f}: {a}\n{err}"
-            );
-        }
+        assert_only_timing_faults(j, &latched, a, err);
         if !latched.is_empty() {
             assert_eq!(
                 sup["mode"], "protective-stop",
@@ -359,13 +397,13 @@ fn control_processes_stalled_while_the_plant_runs_switch_the_torque_off_at_once(
     let resumed = Instant::now();
     signal("-CONT", &pids);
 
-    let (plant, plant_err) = finish(system.plant.take().unwrap(), Duration::from_secs(60));
-    let (sup, sup_err) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
-    let mut agents = Vec::new();
-    for (j, p) in system.agents.iter_mut() {
-        let (summary, err) = finish(p.take().unwrap(), Duration::from_secs(30));
-        agents.push((j.clone(), summary, err));
-    }
+    let Ended {
+        plant,
+        plant_err,
+        sup,
+        sup_err,
+        agents,
+    } = finish_real_time(&mut system);
     let events = probe.events();
     probe.close();
     assert_eq!(plant["ticks"], spec.ticks(), "{plant}\n{plant_err}");
@@ -374,20 +412,10 @@ fn control_processes_stalled_while_the_plant_runs_switch_the_torque_off_at_once(
     let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
     let joints = by_joint(&trace);
     for (j, a, err) in &agents {
-        let latched: Vec<&str> = a["faults_latched"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .filter_map(|f| f.as_str())
-            .collect();
+        let latched = latched_faults(a);
         eprintln!("{j}: latched {latched:?}, fault counts {}", a["faults"]);
         assert!(latched.contains(&"StaleSensor"), "{j}: {a}\n{err}");
-        for f in &latched {
-            assert!(
-                ["StaleSensor", "StaleSetpoint", "ProtectiveStop"].contains(f),
-                "{j} latched {f}: {a}\n{err}"
-            );
-        }
+        assert_only_timing_faults(j, &latched, a, err);
         // A command computed before the stop may still be in zenoh's queue of the stopped
         // process and arrive after the resume, so which sample a command answers tells
         // when it was computed: nothing was computed from 100 ms after the last sample
