@@ -976,6 +976,9 @@ impl SupervisorCore {
 }
 
 #[cfg(test)]
+mod model_tests;
+
+#[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::needless_range_loop)]
 mod tests {
     use super::*;
