@@ -21,7 +21,15 @@
 //! - `e-stop`: the operator's e-stop; every joint is sent [`Command::EStop`] at once.
 //! - `resetting`: after an operator reset, until every agent reports no latched fault
 //!   (then running, from transparent, through the start-up ramp) or the reset is refused
-//!   (back to the stop it came from, with the reason). Nothing restarts by itself.
+//!   (back to the stop it came from, with the reason, and its command sent again).
+//!   Nothing restarts by itself.
+//!
+//! Every stop request is acted on in every mode, resetting included (the agents have
+//! been reset by then and hold the arm with torque on): an operator e-stop, a token
+//! gone, the plant lost, a silent agent, an operator protective stop each send their
+//! command at once and are recorded. In e-stop mode every stop sends `EStop` again. A
+//! joint's latched fault, repeated by each of its reports, counts once per fault set.
+//! While waiting, a report with any latched fault stops the arm before it starts.
 //!
 //! Lost means: a liveliness token seen and then gone (a process that exits or is killed
 //! loses it at once), or no state report for `liveness_timeout_periods` supervisor
@@ -184,6 +192,9 @@ struct JointTrack {
     limit_events: u64,
     reports_since_reset: u32,
     seq: u64,
+    /// The step count when the stop was last sent again to this joint alone, because its
+    /// report did not show it (a command lost, or the agent deaf while it went out).
+    stop_resent_at_step: Option<u64>,
     /// The agent's token went (or it came back while the arm was stopped): it gets no setpoint
     /// (so a restarted process stays idle, torque off) until an operator reset.
     rejoined_while_stopped: bool,
@@ -208,6 +219,8 @@ pub struct Counters {
     pub limit_events: u64,
     pub exercise_changes: u64,
     pub operator_refused: u64,
+    /// Stops sent again to a joint whose report did not show it.
+    pub stops_resent: u64,
 }
 
 #[derive(Debug, Clone)]
@@ -291,6 +304,7 @@ impl SupervisorCore {
             limit_events: 0,
             reports_since_reset: 0,
             seq: 0,
+            stop_resent_at_step: None,
             rejoined_while_stopped: false,
         };
         Ok(Self {
@@ -398,7 +412,6 @@ impl SupervisorCore {
         self.newest_tick() as f64 * self.settings.plant_period_s
     }
 
-    /// Stops everything for `cause` (no-op for a cause already recorded).
     /// Sends the reset and waits for every agent to report no latched fault.
     fn begin_reset(&mut self, now_ns: u64) {
         self.command(Command::Reset, now_ns);
@@ -408,26 +421,44 @@ impl SupervisorCore {
         self.mode = Mode::Resetting;
     }
 
+    /// The command that puts every joint in `mode` (a stop mode).
+    fn stop_command(mode: Mode) -> Command {
+        if mode == Mode::EStop {
+            Command::EStop
+        } else {
+            Command::ProtectiveStop
+        }
+    }
+
+    /// Stops everything for `cause`, in every mode, and sends the stop at once: an e-stop,
+    /// or in e-stop mode anything, sends `EStop`; any other cause `ProtectiveStop`. The
+    /// cause stays recorded until a reset completes. Every request is acted on, even for a
+    /// cause already recorded: during a reset the agents have already been reset and hold
+    /// the arm with torque on, so a repeated e-stop or loss is a new stop. Only a joint's
+    /// latched fault, which every report of it repeats, counts once until it changes.
     fn stop(&mut self, cause: Cause, silence_ms: Option<f64>, now_ns: u64) {
-        if self.causes.contains(&cause) {
+        let repeated = self.causes.contains(&cause);
+        if repeated && matches!(cause, Cause::JointFault { .. }) {
             return;
         }
-        let estop = cause == Cause::EStop;
+        let estop = cause == Cause::EStop || self.mode == Mode::EStop;
         self.detections.push(Detection {
             cause: cause.clone(),
             silence_ms,
             tick: self.newest_tick(),
         });
-        self.causes.push(cause);
-        if estop {
-            self.command(Command::EStop, now_ns);
-            self.mode = Mode::EStop;
-            self.stopped_mode = Mode::EStop;
-        } else if self.mode != Mode::EStop {
-            self.command(Command::ProtectiveStop, now_ns);
-            self.mode = Mode::ProtectiveStop;
-            self.stopped_mode = Mode::ProtectiveStop;
+        if !repeated {
+            self.causes.push(cause);
         }
+        self.mode = if estop {
+            Mode::EStop
+        } else {
+            Mode::ProtectiveStop
+        };
+        self.stopped_mode = self.mode;
+        self.command(Self::stop_command(self.mode), now_ns);
+        // A reset the operator asked for before this stop no longer applies.
+        self.deferred_reset_at_step = None;
         self.fade = None;
         self.exercise = None;
     }
@@ -466,14 +497,16 @@ impl SupervisorCore {
         track.reports_since_reset = track.reports_since_reset.saturating_add(1);
         self.counters.states += 1;
         let mut faults = state.faults_latched;
-        faults.remove(SUPERVISOR_CAUSED);
+        // While waiting this supervisor has sent nothing: every latched fault is the
+        // agent's own or a predecessor's (a restarted supervisor finds the agents
+        // stopped), and the arm must not start over it.
+        if self.mode != Mode::Waiting {
+            faults.remove(SUPERVISOR_CAUSED);
+        }
         match self.mode {
-            Mode::Waiting
-                if self.tracks.iter().all(|t| t.state.is_some()) && self.causes.is_empty() =>
+            Mode::Waiting | Mode::Running | Mode::ProtectiveStop | Mode::EStop
+                if !faults.is_empty() =>
             {
-                self.begin_running();
-            }
-            Mode::Running if !faults.is_empty() => {
                 let joint = state.joint;
                 self.stop(
                     Cause::JointFault {
@@ -484,9 +517,34 @@ impl SupervisorCore {
                     now_ns,
                 );
             }
-            Mode::Resetting => self.check_reset(),
+            Mode::Waiting
+                if self.tracks.iter().all(|t| t.state.is_some()) && self.causes.is_empty() =>
+            {
+                self.begin_running();
+            }
+            Mode::Resetting => self.check_reset(now_ns),
             _ => {}
         }
+        self.resend_stop_if_missed(i, state.faults_latched, now_ns);
+    }
+
+    /// In a stop, a report that does not show the stop latched means the agent never got
+    /// it: send it again, to that joint alone, at most once a period (the first report
+    /// after a stop may have left before the command arrived; a second copy is harmless).
+    fn resend_stop_if_missed(&mut self, i: usize, latched: Faults, now_ns: u64) {
+        let shows_stop = match self.mode {
+            Mode::EStop => latched.contains(Faults::E_STOP),
+            Mode::ProtectiveStop => latched.intersects(SUPERVISOR_CAUSED),
+            _ => return,
+        };
+        let step = self.counters.steps;
+        if shows_stop || self.tracks[i].stop_resent_at_step == Some(step) {
+            return;
+        }
+        self.tracks[i].stop_resent_at_step = Some(step);
+        self.counters.stops_resent += 1;
+        let joint = self.joints[i];
+        self.command_to(Some(joint), Self::stop_command(self.mode), now_ns);
     }
 
     /// A liveliness token of a joint agent appeared (`alive`) or went away.
@@ -567,11 +625,12 @@ impl SupervisorCore {
     }
 
     /// Lockstep: the tick to step on now, if any: the newest tick every joint not lost
-    /// has reported and no step has used yet. While waiting for the system, a joint
-    /// whose states cannot reach the supervisor yet (Zenoh's peers learn of each other
-    /// over a few milliseconds) must not hold the plant back for good: a tick some joint
-    /// has reported is released after [`STARTUP_GRACE_NS`] without the others (no
-    /// setpoint is sent while waiting, so nothing depends on it).
+    /// has reported and no step has used yet. While some joint has never reported
+    /// (waiting, or a stop that came first), a joint whose states cannot reach the
+    /// supervisor yet (Zenoh's peers learn of each other over a few milliseconds) must
+    /// not hold the plant back for good: a tick some joint has reported is released
+    /// after [`STARTUP_GRACE_NS`] without the others (no setpoint is sent while waiting,
+    /// and a stop's setpoints hold gravity only).
     pub fn lockstep_tick_ready(&mut self, now_ns: u64) -> Option<u64> {
         let unused = |tick: u64| self.last_step_tick.is_none_or(|last| tick > last);
         let mut complete: Option<u64> = None;
@@ -584,12 +643,9 @@ impl SupervisorCore {
                 None => all = false,
             }
         }
-        if all && let Some(tick) = complete.filter(|&t| unused(t)) {
+        if all {
             self.waiting_since = None;
-            return Some(tick);
-        }
-        if self.mode != Mode::Waiting {
-            return None;
+            return complete.filter(|&t| unused(t));
         }
         let newest = self.newest_tick();
         if !self.tracks.iter().any(|t| t.state.is_some()) || !unused(newest) {
@@ -878,7 +934,7 @@ impl SupervisorCore {
         }
     }
 
-    fn check_reset(&mut self) {
+    fn check_reset(&mut self, now_ns: u64) {
         let mut all_clear = true;
         for (i, t) in self.tracks.iter().enumerate() {
             let Some(s) = t.state else {
@@ -890,7 +946,6 @@ impl SupervisorCore {
                 if t.reports_since_reset > RESET_GRACE_REPORTS {
                     let joint = self.joints[i];
                     let faults = s.faults_latched.to_string();
-                    self.mode = self.stopped_mode;
                     self.detections.push(Detection {
                         cause: Cause::JointFault {
                             joint,
@@ -899,6 +954,10 @@ impl SupervisorCore {
                         silence_ms: None,
                         tick: self.newest_tick(),
                     });
+                    // The agents that took the reset hold the arm with torque on: stop
+                    // them again.
+                    self.mode = self.stopped_mode;
+                    self.command(Self::stop_command(self.mode), now_ns);
                     return;
                 }
             }
@@ -1145,6 +1204,13 @@ mod tests {
         let g = gravity();
         c.on_state(&state(2, 8, Q[2], g[2], Faults::NONE), 21);
         assert_eq!(c.mode(), Mode::ProtectiveStop);
+        // Its report does not show the stop (as if the command were lost): sent again.
+        let again: Vec<SupervisorCommand> = c.take_commands().collect();
+        assert_eq!(again.len(), 1, "{again:?}");
+        assert_eq!(
+            (again[0].joint, again[0].command),
+            (Some(j3), Command::ProtectiveStop)
+        );
         c.on_operator(&OperatorAction::Reset, 30).unwrap();
         // The lost agent's setpoints resume first (its stale-setpoint fault needs a fresh
         // one to clear), the reset follows two periods later.

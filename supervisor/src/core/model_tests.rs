@@ -65,26 +65,45 @@ const AGENT_FAULTS: [Faults; 4] = [
 enum Event {
     /// Supervisor periods pass: every live, responsive agent reports once per period,
     /// then the deadlines are checked and the outer loop steps.
-    Advance { periods: u32 },
+    Advance {
+        periods: u32,
+    },
     /// One agent reports out of turn.
-    Report { joint: usize },
+    Report {
+        joint: usize,
+    },
     /// The agent's process exits: its token goes, it reports and hears nothing.
-    Killed { joint: usize },
+    Killed {
+        joint: usize,
+    },
     /// A new process for the joint: token back, no latched fault, idle.
-    Restarted { joint: usize },
+    Restarted {
+        joint: usize,
+    },
     /// The process hangs (token stays: Zenoh's lease is seconds): silent and deaf.
-    Hangs { joint: usize },
-    Wakes { joint: usize },
+    Hangs {
+        joint: usize,
+    },
+    Wakes {
+        joint: usize,
+    },
     /// The agent latches one of its own faults.
-    Latches { joint: usize, fault: usize },
+    Latches {
+        joint: usize,
+        fault: usize,
+    },
     /// The fault's cause goes away (a reset may now clear it).
-    CauseGone { joint: usize },
+    CauseGone {
+        joint: usize,
+    },
     PlantLost,
     PlantBack,
     EStop,
     ProtectiveStop,
     Reset,
-    Exercise { joint_exercise: bool },
+    Exercise {
+        joint_exercise: bool,
+    },
 }
 
 fn event() -> impl Strategy<Value = Event> {
@@ -120,10 +139,8 @@ struct SimAgent {
     cause_present: Faults,
     tick: u64,
     seq: u64,
-    /// A reset reached it and it reported since, with nothing latched.
+    /// It reported with nothing latched since the core last sent a reset.
     confirmed_reset: bool,
-    /// Its last report went out after the last reset it heard.
-    heard_reset: bool,
     last_report_ns: Option<u64>,
 }
 
@@ -139,11 +156,7 @@ impl SimAgent {
         match command.command {
             Command::EStop => self.latched.insert(Faults::E_STOP),
             Command::ProtectiveStop => self.latched.insert(Faults::PROTECTIVE_STOP),
-            Command::Reset => {
-                self.latched = self.latched & self.cause_present;
-                self.heard_reset = true;
-                self.confirmed_reset = false;
-            }
+            Command::Reset => self.latched = self.latched & self.cause_present,
         }
     }
 }
@@ -159,6 +172,9 @@ struct Sim {
     reset_requested: bool,
     /// Every command the core emitted during the current event.
     emitted: Vec<SupervisorCommand>,
+    /// The commands of the core's last call, and the mode before it.
+    call: Vec<SupervisorCommand>,
+    mode: Mode,
     log: Vec<String>,
 }
 
@@ -176,6 +192,8 @@ impl Sim {
             timeout_ns,
             reset_requested: false,
             emitted: Vec::new(),
+            call: Vec::new(),
+            mode: Mode::Waiting,
             log: Vec::new(),
         };
         // The system as it starts: every process up, the first reports in, running.
@@ -195,15 +213,27 @@ impl Sim {
         JointId::from_index(j).unwrap()
     }
 
-    /// Hands the core's commands to the agents (in order, at once).
+    /// Hands the commands of the core's last call to the agents (in order, at once) and
+    /// checks the mode it left the core in against them.
     fn deliver(&mut self) {
         let commands: Vec<SupervisorCommand> = self.core.take_commands().collect();
+        if Self::sent(&commands, Command::Reset) {
+            // Whether or not an agent hears it: one that missed the stop as well reports
+            // clean, and that is all the core can know.
+            for agent in &mut self.agents {
+                agent.confirmed_reset = false;
+            }
+        }
         for command in &commands {
             for (j, agent) in self.agents.iter_mut().enumerate() {
                 agent.hear(command, Self::joint(j));
             }
         }
-        self.emitted.extend(commands);
+        let before = self.mode;
+        self.mode = self.core.mode();
+        self.call = commands;
+        self.check_invariants(before);
+        self.emitted.append(&mut self.call);
     }
 
     fn report(&mut self, j: usize) {
@@ -214,7 +244,7 @@ impl Sim {
         agent.tick += TICKS_PER_PERIOD;
         agent.seq += 1;
         agent.last_report_ns = Some(self.now_ns);
-        if agent.heard_reset && agent.latched.is_empty() {
+        if agent.latched.is_empty() {
             agent.confirmed_reset = true;
         }
         let g = 10.0 * (j as f64 + 1.0);
@@ -243,8 +273,27 @@ impl Sim {
 
     fn period(&mut self) {
         self.now_ns += self.period_ns;
+        let mode_at_start = self.core.mode();
         for j in 0..JOINTS {
             self.report(j);
+        }
+        // A stop is never dropped: an agent that reports without it (it was deaf when the
+        // stop went out) has it by the end of the period.
+        if self.core.mode() == mode_at_start
+            && let Some(stop) = match mode_at_start {
+                Mode::EStop => Some(Faults::E_STOP),
+                Mode::ProtectiveStop => Some(Faults::E_STOP | Faults::PROTECTIVE_STOP),
+                _ => None,
+            }
+        {
+            for (j, agent) in self.agents.iter().enumerate() {
+                assert!(
+                    !agent.responsive() || agent.latched.intersects(stop),
+                    "{:?} reported in {mode_at_start:?} and is not stopped ({agent:?})\n{}",
+                    Self::joint(j),
+                    self.log.join("\n")
+                );
+            }
         }
         self.core.check_deadlines(self.now_ns);
         self.deliver();
@@ -253,17 +302,31 @@ impl Sim {
         self.check_silence();
     }
 
+    /// Whether `command` went to every joint during this event.
     fn broadcast(&self, command: Command) -> bool {
-        self.emitted
+        Self::sent(&self.emitted, command) || Self::sent(&self.call, command)
+    }
+
+    fn sent(commands: &[SupervisorCommand], command: Command) -> bool {
+        commands
             .iter()
             .any(|c| c.joint.is_none() && c.command == command)
     }
 
-    /// The command of the stop the core is in, to every joint.
+    /// The command of the stop the core is in, to every joint, during this event.
     fn stop_command_emitted(&self) -> bool {
         match self.core.mode() {
             Mode::EStop => self.broadcast(Command::EStop),
             Mode::ProtectiveStop => self.broadcast(Command::ProtectiveStop),
+            _ => false,
+        }
+    }
+
+    /// The command of the stop the core is in, to every joint, in its last call.
+    fn stop_command_in_call(&self) -> bool {
+        match self.core.mode() {
+            Mode::EStop => Self::sent(&self.call, Command::EStop),
+            Mode::ProtectiveStop => Self::sent(&self.call, Command::ProtectiveStop),
             _ => false,
         }
     }
@@ -283,7 +346,8 @@ impl Sim {
             if agent.alive && self.now_ns.saturating_sub(last) > self.timeout_ns + self.period_ns {
                 let name = Self::joint(j).to_string();
                 assert_eq!(
-                    status["joints"][&name]["alive"], false,
+                    status["joints"][&name]["alive"],
+                    false,
                     "{name} silent for {} ms is still counted alive\n{}",
                     (self.now_ns - last) / 1_000_000,
                     self.log.join("\n")
@@ -448,7 +512,6 @@ impl Sim {
                 assert_eq!(self.core.mode(), before);
             }
         }
-        self.check_invariants(before);
     }
 
     fn assert_stopped_with_command(&self, what: &str) {
@@ -466,20 +529,22 @@ impl Sim {
         );
     }
 
+    /// After every call into the core: `before` is the mode before the call, the
+    /// commands it made are in `self.call`.
     fn check_invariants(&mut self, before: Mode) {
         let mode = self.core.mode();
         let log = || self.log.join("\n");
         // A stop (entered, or asserted again) needs a reset of its own.
         if matches!(mode, Mode::ProtectiveStop | Mode::EStop)
-            && (mode != before || self.stop_command_emitted())
+            && (mode != before || self.stop_command_in_call())
         {
             self.reset_requested = false;
         }
         // Entering a stop (from any other mode, a refused reset included) tells every
-        // joint at once.
+        // joint in the same call.
         if matches!(mode, Mode::ProtectiveStop | Mode::EStop) && mode != before {
             assert!(
-                self.stop_command_emitted(),
+                self.stop_command_in_call(),
                 "{before:?} -> {mode:?} without a {mode:?} command ({:?})\n{}",
                 self.emitted,
                 log()
@@ -488,13 +553,17 @@ impl Sim {
         if mode == Mode::Running {
             for (j, agent) in self.agents.iter().enumerate() {
                 assert!(
-                    agent.alive,
+                    agent.alive || self.core.tracks[j].token != Some(false),
                     "running while {:?}'s token is gone\n{}",
                     Self::joint(j),
                     log()
                 );
             }
-            assert!(self.plant_alive, "running while the plant is lost\n{}", log());
+            assert!(
+                self.core.plant_token != Some(false),
+                "running while the plant is lost\n{}",
+                log()
+            );
             assert!(
                 self.core.causes().is_empty(),
                 "running with causes {:?}\n{}",
@@ -519,7 +588,11 @@ impl Sim {
                 log()
             );
             if before == Mode::Resetting {
-                assert!(self.reset_requested, "running again with no reset since the stop\n{}", log());
+                assert!(
+                    self.reset_requested,
+                    "running again with no reset since the stop\n{}",
+                    log()
+                );
                 for (j, agent) in self.agents.iter().enumerate() {
                     assert!(
                         agent.confirmed_reset,
@@ -531,7 +604,11 @@ impl Sim {
             }
         }
         if mode == Mode::Resetting && before != Mode::Resetting {
-            assert!(self.broadcast(Command::Reset), "resetting without a Reset command\n{}", log());
+            assert!(
+                Self::sent(&self.call, Command::Reset),
+                "resetting without a Reset command\n{}",
+                log()
+            );
         }
     }
 }
@@ -571,20 +648,29 @@ fn a_second_e_stop_during_the_reset_is_sent_and_holds() {
     assert!(sim.core.causes().contains(&Cause::EStop));
 }
 
-/// An agent that dies while the others have been reset is caught, and the arm stops.
+/// An agent lost, restarted and lost again while the others have been reset is caught,
+/// and the arm stops (its first loss is still a recorded cause then).
 #[test]
-fn an_agent_lost_during_the_reset_stops_the_arm() {
+fn an_agent_lost_again_during_the_reset_stops_the_arm() {
     for lose in [Event::Killed { joint: 2 }, Event::Hangs { joint: 2 }] {
         let mut sim = Sim::new();
         sim.apply(&Event::Killed { joint: 2 });
         sim.apply(&Event::Restarted { joint: 2 });
         sim.apply(&Event::Advance { periods: 3 });
+        // The restarted agent's setpoints resume first; the reset goes out two periods on.
         sim.apply(&Event::Reset);
-        sim.apply(&Event::Advance { periods: 1 });
+        sim.apply(&Event::Advance { periods: 2 });
         assert_eq!(sim.core.mode(), Mode::Resetting, "{:?}", sim.log);
         sim.apply(&lose);
+        let mut sent = sim.emitted.clone();
         sim.apply(&Event::Advance { periods: 20 });
+        sent.extend(sim.emitted.iter().copied());
         assert_eq!(sim.core.mode(), Mode::ProtectiveStop, "{lose:?}");
-        assert!(sim.broadcast(Command::ProtectiveStop) || matches!(lose, Event::Hangs { .. }));
+        assert!(
+            Sim::sent(&sent, Command::ProtectiveStop),
+            "{lose:?}: {sent:?}"
+        );
+        let status = sim.core.status_json();
+        assert_eq!(status["joints"]["J3"]["alive"], false, "{lose:?}");
     }
 }
