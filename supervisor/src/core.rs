@@ -457,6 +457,11 @@ impl SupervisorCore {
         };
         self.stopped_mode = self.mode;
         self.command(Self::stop_command(self.mode), now_ns);
+        // Reports until the next step may have left before this stop arrived.
+        let step = self.counters.steps;
+        for track in &mut self.tracks {
+            track.stop_resent_at_step = Some(step);
+        }
         // A reset the operator asked for before this stop no longer applies.
         self.deferred_reset_at_step = None;
         self.fade = None;
@@ -529,8 +534,9 @@ impl SupervisorCore {
     }
 
     /// In a stop, a report that does not show the stop latched means the agent never got
-    /// it: send it again, to that joint alone, at most once a period (the first report
-    /// after a stop may have left before the command arrived; a second copy is harmless).
+    /// it: send it again, to that joint alone, at most once a period and not in the
+    /// period the stop went out (a report may have left before the command arrived; a
+    /// second copy would be harmless, only noise).
     fn resend_stop_if_missed(&mut self, i: usize, latched: Faults, now_ns: u64) {
         let shows_stop = match self.mode {
             Mode::EStop => latched.contains(Faults::E_STOP),
@@ -1427,6 +1433,61 @@ mod tests {
             "no setpoints while waiting"
         );
         assert_eq!(c.mode(), Mode::Waiting);
+    }
+
+    /// A restarted supervisor that finds the agents stopped (by its predecessor, or by
+    /// their own faults) does not start the arm over them: it stops, says why, and waits
+    /// for the operator's reset.
+    #[test]
+    fn a_latched_fault_while_waiting_stops_the_arm_before_it_starts() {
+        for latched in [
+            Faults::PROTECTIVE_STOP,
+            Faults::E_STOP,
+            Faults::STALE_SETPOINT,
+        ] {
+            let mut c = core(Pacing::RealTime);
+            let g = gravity();
+            c.on_state(&state(0, 0, Q[0], g[0], latched), 0);
+            assert_eq!(c.mode(), Mode::ProtectiveStop, "{latched}");
+            assert_eq!(commands(&mut c), vec![Command::ProtectiveStop]);
+            for i in 1..4 {
+                c.on_state(&state(i, 0, Q[i], g[i], Faults::NONE), 0);
+            }
+            // The others' reports do not show the stop: after the period it went out in,
+            // it goes to each of them.
+            assert!(commands(&mut c).is_empty());
+            c.step(1);
+            for i in 1..4 {
+                c.on_state(&state(i, 4, Q[i], g[i], Faults::NONE), 1);
+            }
+            let told: Vec<(Option<JointId>, Command)> =
+                c.take_commands().map(|c| (c.joint, c.command)).collect();
+            let others: Vec<_> = (1..4)
+                .map(|i| (JointId::from_index(i).ok(), Command::ProtectiveStop))
+                .collect();
+            assert_eq!(told, others);
+            assert_eq!(c.mode(), Mode::ProtectiveStop, "{latched}");
+            assert!(c.causes()[0].to_string().contains("J1 latched"));
+            c.on_operator(&OperatorAction::Reset, 1).unwrap();
+            assert_eq!(commands(&mut c), vec![Command::Reset]);
+            report_all(&mut c, 8, &g, 2);
+            assert_eq!(c.mode(), Mode::Running, "{latched}");
+        }
+    }
+
+    /// A stop that comes before every joint has reported must not hold a lockstep plant
+    /// for good: the start-up grace still releases the ticks.
+    #[test]
+    fn lockstep_start_up_grace_holds_through_a_stop_before_every_joint_reported() {
+        let mut c = core(Pacing::Lockstep);
+        for i in 0..3 {
+            c.on_state(&state(i, 0, Q[i], 0.0, Faults::NONE), 0);
+        }
+        c.on_operator(&OperatorAction::EStop, 0).unwrap();
+        assert_eq!(c.mode(), Mode::EStop);
+        assert_eq!(c.lockstep_tick_ready(0), None);
+        assert_eq!(c.lockstep_tick_ready(STARTUP_GRACE_NS), None);
+        assert_eq!(c.lockstep_tick_ready(STARTUP_GRACE_NS + 1), Some(0));
     }
 
     #[test]

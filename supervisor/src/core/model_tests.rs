@@ -174,6 +174,8 @@ struct Sim {
     emitted: Vec<SupervisorCommand>,
     /// The commands of the core's last call, and the mode before it.
     call: Vec<SupervisorCommand>,
+    /// Periods in a row each agent reported in the same stop.
+    stop_periods: [u32; JOINTS],
     mode: Mode,
     log: Vec<String>,
 }
@@ -193,6 +195,7 @@ impl Sim {
             reset_requested: false,
             emitted: Vec::new(),
             call: Vec::new(),
+            stop_periods: [0; JOINTS],
             mode: Mode::Waiting,
             log: Vec::new(),
         };
@@ -277,29 +280,38 @@ impl Sim {
         for j in 0..JOINTS {
             self.report(j);
         }
-        // A stop is never dropped: an agent that reports without it (it was deaf when the
-        // stop went out) has it by the end of the period.
-        if self.core.mode() == mode_at_start
-            && let Some(stop) = match mode_at_start {
-                Mode::EStop => Some(Faults::E_STOP),
-                Mode::ProtectiveStop => Some(Faults::E_STOP | Faults::PROTECTIVE_STOP),
-                _ => None,
-            }
-        {
-            for (j, agent) in self.agents.iter().enumerate() {
-                assert!(
-                    !agent.responsive() || agent.latched.intersects(stop),
-                    "{:?} reported in {mode_at_start:?} and is not stopped ({agent:?})\n{}",
-                    Self::joint(j),
-                    self.log.join("\n")
-                );
-            }
-        }
+
         self.core.check_deadlines(self.now_ns);
         self.deliver();
         self.core.step(self.now_ns);
         self.deliver();
         self.check_silence();
+        self.check_stop_reached_everyone(mode_at_start);
+    }
+
+    /// A stop is never dropped: an agent that reports without it (deaf when it went out)
+    /// has it by the end of its second period of reports in the stop.
+    fn check_stop_reached_everyone(&mut self, mode_at_start: Mode) {
+        let stop = match self.core.mode() {
+            Mode::EStop => Faults::E_STOP,
+            Mode::ProtectiveStop => Faults::E_STOP | Faults::PROTECTIVE_STOP,
+            _ => Faults::NONE,
+        };
+        for (j, agent) in self.agents.iter().enumerate() {
+            let reported = agent.last_report_ns == Some(self.now_ns);
+            if stop.is_empty() || self.core.mode() != mode_at_start || !reported {
+                self.stop_periods[j] = 0;
+                continue;
+            }
+            self.stop_periods[j] += 1;
+            assert!(
+                self.stop_periods[j] < 2 || agent.latched.intersects(stop),
+                "{:?} reported {} periods in {mode_at_start:?} and is not stopped ({agent:?})\n{}",
+                Self::joint(j),
+                self.stop_periods[j],
+                self.log.join("\n")
+            );
+        }
     }
 
     /// Whether `command` went to every joint during this event.
@@ -533,6 +545,9 @@ impl Sim {
     /// commands it made are in `self.call`.
     fn check_invariants(&mut self, before: Mode) {
         let mode = self.core.mode();
+        if mode != before {
+            self.stop_periods = [0; JOINTS];
+        }
         let log = || self.log.join("\n");
         // A stop (entered, or asserted again) needs a reset of its own.
         if matches!(mode, Mode::ProtectiveStop | Mode::EStop)
