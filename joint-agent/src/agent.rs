@@ -61,6 +61,8 @@ use crate::shaping::{self, LinkAccelerationEstimator, Shaping};
 use crate::timing::TimingStats;
 use protocol::validate::{self, ValueError};
 
+#[cfg(test)]
+mod model_tests;
 mod snapshot;
 pub use snapshot::{
     COUNTERS, CoreOutputs, CoreSnapshot, FAULT_COUNTS, HeldInteractionState, HeldSetpointState,
@@ -626,8 +628,12 @@ impl AgentCore {
         if !self.active.contains(Faults::STALE_SETPOINT) {
             // The stop is counted as in force too, so the supervisor and the logs see why
             // the joint is ramping.
+            // A stop the supervisor commanded stays latched as such.
+            let commanded = self.latched.contains(Faults::PROTECTIVE_STOP);
             self.raise(Faults::STALE_SETPOINT | Faults::PROTECTIVE_STOP);
-            self.latched.remove(Faults::PROTECTIVE_STOP);
+            if !commanded {
+                self.latched.remove(Faults::PROTECTIVE_STOP);
+            }
             self.latched.insert(Faults::STALE_SETPOINT);
             self.begin_stop();
         }
@@ -1992,6 +1998,11 @@ mod tests {
             core.params.retune_transfer_s = 0.0;
             core.install(c);
         });
+        // The control case for take_over itself: the retuned regulator put in as built,
+        // its estimate and last torque not carried over from the old one.
+        let fresh = lockstep(&mut make(), steps, at, |core| {
+            core.regulator = candidate(core, 2000.0).built.regulator;
+        });
         let i = at as usize;
         // Identical up to the swap.
         assert_eq!(old[..i], new[..i]);
@@ -2033,6 +2044,33 @@ mod tests {
             naive_step > 10.0 * largest_old_step,
             "the test would not show a bump"
         );
+        let fresh_step = (fresh[i] - before).abs();
+        let largest_gap = |a: &[f64], b: &[f64]| {
+            a.iter()
+                .zip(b)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0, f64::max)
+        };
+        let tail = i + 600;
+        let after_fade_vs_naive = largest_gap(&new[tail..], &naive[tail..]);
+        let after_fade_vs_old = largest_gap(&new[tail..], &old[tail..]);
+        eprintln!(
+            "without take_over the first step is {fresh_step:.4} Nm; after the fade the retuned \
+             command is within {after_fade_vs_naive:.3e} Nm of the switched-at-once one and \
+             {after_fade_vs_old:.4} Nm from the old regulator's"
+        );
+        // Without take_over the swap jumps as far as without the fade: it is the carried
+        // estimate and torque that make the first command the old law's.
+        assert!(
+            fresh_step > 10.0 * largest_old_step,
+            "a fresh regulator would not show a bump: {fresh_step}"
+        );
+        // Bumpless by never switching would pass the checks above: once the fade is over
+        // the retuned law must be in force, the command the one switched in at once.
+        assert!(
+            after_fade_vs_naive < 1e-3 * after_fade_vs_old,
+            "{after_fade_vs_naive} vs {after_fade_vs_old}"
+        );
         // The info shows what is in force.
         assert_eq!(info_before["tuning"]["q1"], 500.0);
         assert_eq!(info_before["tuning"]["retuned_count"], 0);
@@ -2056,9 +2094,21 @@ mod tests {
             .unwrap();
         let c = candidate(&core, 2000.0);
         core.install(c);
-        assert_eq!(core.regulator().transfer_nm(), 0.0);
         assert_eq!(core.mode(), Mode::TorqueOff);
         assert_eq!(run(&mut core, 5, 10, 0.0).tau_m_nm, 0.0);
+        // Right after an install no offset is due in any mode (the first step works it
+        // out), so the check is on what the torque-off steps left: no fade pending.
+        assert_eq!(
+            core.regulator().state().transfer,
+            crate::regulator::Transfer::default()
+        );
+        // The control case: the same swap with the torque on is still fading five steps on.
+        let mut on = core_with(local("const:10"));
+        run(&mut on, 0, 5, 0.0);
+        let c = candidate(&on, 2000.0);
+        on.install(c);
+        run(&mut on, 5, 10, 0.0);
+        assert_ne!(on.regulator().transfer_nm(), 0.0);
         assert_eq!(core.retuned_count(), 1);
         assert_eq!(core.design_inputs().tuning.q1, 2000.0);
     }
