@@ -178,26 +178,57 @@ mod tests {
         TorqueLimits::new(200.0, 20000.0).unwrap()
     }
 
+    /// The exact-state loop with `delay_periods` of transport delay, assembled here from
+    /// the plant and the LQ gain alone (not by probing a regulator): the state is
+    /// `[tau_s, tau_s', u(k-d), .., u(k-1)]`, the oldest queued command is the one applied,
+    /// and `u(k) = -K x(k)` joins the queue.
+    fn delayed_loop_by_hand(
+        model: &JointModel,
+        k: [f64; 2],
+        period_s: f64,
+        delay_periods: usize,
+    ) -> DMatrix<f64> {
+        let (a, b) = (model.a(), model.b());
+        let ad = (&a * period_s).exp();
+        // A is invertible (k > 0), so the held input integrates to A^-1 (Ad - I) B.
+        let bd = a.clone().try_inverse().unwrap() * (&ad - DMatrix::identity(2, 2)) * &b;
+        let gain = DMatrix::from_row_slice(1, 2, &k);
+        if delay_periods == 0 {
+            return &ad - &bd * &gain;
+        }
+        let n = 2 + delay_periods;
+        let mut m = DMatrix::zeros(n, n);
+        m.view_mut((0, 0), (2, 2)).copy_from(&ad);
+        m.view_mut((0, 2), (2, 1)).copy_from(&bd);
+        for i in 0..delay_periods - 1 {
+            m[(2 + i, 3 + i)] = 1.0;
+        }
+        m.view_mut((n - 1, 0), (1, 2)).copy_from(&(-gain));
+        m
+    }
+
     #[test]
-    fn reproduces_model_md_sampling_and_delay_table() {
-        // model.md section 8: continuous LQ gains through a ZOH, exact states.
+    fn sampling_and_delay_radii_match_the_loop_built_by_hand() {
+        // Continuous LQ gains through a ZOH, exact states: the delay study's loop.
         let (model, tuning) = ag1();
-        let table = [
-            (500.0, 1e-3, [(0, 0.929), (1, 0.931), (2, 1.107)]),
-            (2000.0, 1e-3, [(0, 0.865), (1, 0.979), (2, 1.152)]),
-            (5000.0, 1e-3, [(0, 0.795), (1, 1.037), (2, 1.200)]),
-            (500.0, 5e-4, [(1, 0.964), (2, 0.965), (2, 0.965)]),
-        ];
-        for (q1, period, rows) in table {
-            let t = Tuning { q1, ..tuning };
-            let c = design_continuous(&model, &t, &Law::Jtf1.spec()).unwrap();
-            let reg = Regulator::from_continuous_naive(&c, period, limits(), None).unwrap();
-            for (d, expected) in rows {
-                let got = closed_loop_radius(&reg, &model, d, StateSource::Exact);
-                assert!(
-                    (got - expected).abs() < 2e-3,
-                    "q1 {q1}, T {period}, d {d}: got {got:.4}, model.md {expected}"
-                );
+        for q1 in [500.0, 2000.0, 5000.0] {
+            for period_s in [1e-3, 5e-4] {
+                let t = Tuning { q1, ..tuning };
+                let c = design_continuous(&model, &t, &Law::Jtf1.spec()).unwrap();
+                let reg = Regulator::from_continuous_naive(&c, period_s, limits(), None).unwrap();
+                for d in 0..=2 {
+                    let got = closed_loop_radius(&reg, &model, d, StateSource::Exact);
+                    let want = delayed_loop_by_hand(&model, c.k, period_s, d)
+                        .complex_eigenvalues()
+                        .iter()
+                        .map(|z| z.norm())
+                        .fold(0.0, f64::max);
+                    eprintln!("q1 {q1}, T {period_s}, d {d}: {got:.6} (by hand {want:.6})");
+                    assert!(
+                        (got - want).abs() < 1e-9 * want,
+                        "q1 {q1}, T {period_s}, d {d}: {got} vs {want} by hand"
+                    );
+                }
             }
         }
     }

@@ -533,12 +533,20 @@ mod tests {
         });
         assert!(out.tau_m_nm.is_finite());
         assert!(reg.state().x_hat.iter().all(|v| v.is_finite()));
+        let held = reg.step(&StepInput {
+            tau_s_measured_nm: 5.0,
+            tau_s_d_nm: 5.0,
+            ..StepInput::default()
+        });
         let out = reg.step(&StepInput {
             tau_s_measured_nm: 5.0,
             tau_s_d_nm: f64::INFINITY,
             ..StepInput::default()
         });
-        assert!(out.tau_m_nm.is_finite());
+        // Not just some finite number: the drive keeps the torque it was last given.
+        assert_eq!(out.tau_m_nm, held.tau_m_nm);
+        assert!(held.tau_m_nm != 0.0, "a zero would not show the hold");
+        assert!(reg.state().x_hat.iter().all(|v| v.is_finite()));
     }
 
     #[test]

@@ -608,46 +608,152 @@ mod tests {
         (a, b)
     }
 
-    proptest! {
-        #[test]
-        fn care_residual_small_and_closed_loop_stable(
-            seed in proptest::collection::vec(-3.0f64..3.0, 16),
-            n in 1usize..=4,
-            qd in 0.1f64..100.0,
-        ) {
+    /// Distance of `(A, B)` from losing stabilisability, relative to the larger of
+    /// `||A||` and `||B||`: the smallest singular value of the PBH matrix `[A - s I, B]`
+    /// over the eigenvalues `s` of `A` that feedback must move (`unstable`); infinite
+    /// when `A` is already stable.
+    fn stabilisability_margin(
+        a: &DMatrix<f64>,
+        b: &DMatrix<f64>,
+        unstable: fn(nalgebra::Complex<f64>) -> bool,
+    ) -> f64 {
+        let n = a.nrows();
+        let scale = a.norm().max(b.norm());
+        a.complex_eigenvalues()
+            .iter()
+            .filter(|&&s| unstable(s))
+            .map(|&s| {
+                let pbh = DMatrix::from_fn(n, n + b.ncols(), |i, j| {
+                    if j >= n {
+                        nalgebra::Complex::from(b[(i, j - n)])
+                    } else if i == j {
+                        nalgebra::Complex::from(a[(i, j)]) - s
+                    } else {
+                        nalgebra::Complex::from(a[(i, j)])
+                    }
+                });
+                pbh.singular_values().min() / scale
+            })
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    /// Random systems at least this far from losing stabilisability must solve (with Q
+    /// positive definite a stabilising solution then exists). Nearer, the solution is so
+    /// ill-conditioned that the residual check may fairly refuse it: every refusal seen
+    /// in 20 000 cases of each property below was `Inaccurate`, at a margin under 5e-3.
+    const WELL_STABILISABLE: f64 = 5e-2;
+
+    /// [`solve_care`] or [`solve_dare`].
+    type Solver = fn(
+        &DMatrix<f64>,
+        &DMatrix<f64>,
+        &DMatrix<f64>,
+        &DMatrix<f64>,
+    ) -> Result<RiccatiSolution, RiccatiError>;
+
+    /// Runs `check` on the solution for random `n`-state, one-input systems with entries
+    /// in `+-range` and `Q = qd I`, `R = 1`. Where the system is well stabilisable the
+    /// solver must succeed; nearer the edge it may refuse, but only as an unsolvable or
+    /// inaccurate problem. At least three cases in four (about nine in ten with these
+    /// ranges) must be of the first kind, so the property is not checked on a handful.
+    fn random_systems_solve(
+        range: f64,
+        unstable: fn(nalgebra::Complex<f64>) -> bool,
+        solve: Solver,
+        check: impl Fn(
+            &DMatrix<f64>,
+            &DMatrix<f64>,
+            &DMatrix<f64>,
+            &RiccatiSolution,
+        ) -> Result<(), TestCaseError>,
+    ) {
+        use proptest::test_runner::{Config, TestRunner};
+        let config = Config {
+            source_file: Some(file!()),
+            ..Config::default()
+        };
+        let cases = config.cases;
+        let mut runner = TestRunner::new(config);
+        let must_solve = std::cell::Cell::new(0u32);
+        let systems = (
+            proptest::collection::vec(-range..range, 16),
+            1usize..=4,
+            0.1f64..100.0,
+        );
+        let result = runner.run(&systems, |(seed, n, qd)| {
             let (a, b) = random_system(n, &seed);
             let q = DMatrix::identity(n, n) * qd;
             let r = DMatrix::identity(1, 1);
-            // Random systems may be uncontrollable: then an error is the right answer.
-            if let Ok(sol) = solve_care(&a, &b, &q, &r) {
+            let margin = stabilisability_margin(&a, &b, unstable);
+            match solve(&a, &b, &q, &r) {
+                Ok(sol) => check(&a, &b, &r, &sol)?,
+                Err(e) => {
+                    prop_assert!(margin < WELL_STABILISABLE, "margin {margin:.3e}: {e}");
+                    prop_assert!(
+                        matches!(
+                            e,
+                            RiccatiError::NoSolution { .. }
+                                | RiccatiError::NotStabilising { .. }
+                                | RiccatiError::Inaccurate { .. }
+                        ),
+                        "margin {margin:.3e}: {e}"
+                    );
+                }
+            }
+            if margin >= WELL_STABILISABLE {
+                must_solve.set(must_solve.get() + 1);
+            }
+            Ok(())
+        });
+        if let Err(e) = result {
+            panic!("{e}");
+        }
+        // A run that passed shrank nothing, so each case was counted once.
+        let exercised = must_solve.get();
+        eprintln!("{exercised} of {cases} random systems were well stabilisable");
+        assert!(
+            4 * exercised >= 3 * cases,
+            "only {exercised} of {cases} random systems were well stabilisable"
+        );
+    }
+
+    #[test]
+    fn care_residual_small_and_closed_loop_stable() {
+        random_systems_solve(
+            3.0,
+            |s| s.re >= 0.0,
+            solve_care,
+            |a, b, _, sol| {
                 prop_assert!(sol.relative_residual < RESIDUAL_TOLERANCE);
-                let acl = &a - &b * b.transpose() * &sol.p;
+                let acl = a - b * b.transpose() * &sol.p;
                 prop_assert!(spectral_abscissa(&acl) < 0.0);
                 prop_assert!((&sol.p - sol.p.transpose()).norm() <= 1e-9 * sol.p.norm().max(1.0));
                 let min_eig = sol.p.clone().symmetric_eigenvalues().min();
                 prop_assert!(min_eig > -1e-9 * sol.p.norm().max(1.0));
-            }
-        }
+                Ok(())
+            },
+        );
+    }
 
-        #[test]
-        fn dare_residual_small_and_closed_loop_stable(
-            seed in proptest::collection::vec(-1.5f64..1.5, 16),
-            n in 1usize..=4,
-            qd in 0.1f64..100.0,
-        ) {
-            let (a, b) = random_system(n, &seed);
-            let q = DMatrix::identity(n, n) * qd;
-            let r = DMatrix::identity(1, 1);
-            if let Ok(sol) = solve_dare(&a, &b, &q, &r) {
+    #[test]
+    fn dare_residual_small_and_closed_loop_stable() {
+        random_systems_solve(
+            1.5,
+            |s| s.norm() >= 1.0,
+            solve_dare,
+            |a, b, r, sol| {
                 prop_assert!(sol.relative_residual < RESIDUAL_TOLERANCE);
-                let s = &r + b.transpose() * &sol.p * &b;
-                let k = s.lu().solve(&(b.transpose() * &sol.p * &a)).unwrap();
-                prop_assert!(spectral_radius(&(&a - &b * k)) < 1.0);
+                let s = r + b.transpose() * &sol.p * b;
+                let k = s.lu().solve(&(b.transpose() * &sol.p * a)).unwrap();
+                prop_assert!(spectral_radius(&(a - b * k)) < 1.0);
                 let min_eig = sol.p.clone().symmetric_eigenvalues().min();
                 prop_assert!(min_eig > -1e-9 * sol.p.norm().max(1.0));
-            }
-        }
+                Ok(())
+            },
+        );
+    }
 
+    proptest! {
         #[test]
         fn controllable_systems_always_solve(
             a0 in -50.0f64..50.0, a1 in -5.0f64..5.0, q1 in 0.01f64..1e4, q2 in 1e-3f64..10.0,

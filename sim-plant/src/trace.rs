@@ -179,8 +179,22 @@ mod tests {
             }
         }
         assert_eq!(writer.rows(), 3);
-        assert!(written[2].tau_m_applied_nm < 1e6);
+        // The limit from the configuration the scenario names, not from the plant, so a
+        // plant that lost or altered the limit on the way in fails here too.
+        let limit_nm = config
+            .actuator(&s.actuators[0])
+            .unwrap()
+            .motor_torque_max_nm;
+        assert!(
+            limit_nm > 2.25,
+            "the first two commands must lie inside the limit"
+        );
+        assert_eq!(written[0].tau_m_applied_nm, 1.5);
+        assert_eq!(written[1].tau_m_applied_nm, -2.25);
+        assert_eq!(written[2].tau_m_applied_nm, limit_nm);
         let text = String::from_utf8(writer.finish().unwrap()).unwrap();
+        // The header and one line per row, so the zip below checks every row.
+        assert_eq!(text.lines().count(), 1 + written.len());
         let mut lines = text.lines();
         assert_eq!(lines.next(), Some(TRACE_CSV_HEADER));
         for (line, row) in lines.zip(&written) {
@@ -196,6 +210,14 @@ mod tests {
             assert_eq!(
                 f[5].parse::<f64>().unwrap().to_bits(),
                 row.theta_l_rad.to_bits()
+            );
+            assert_eq!(
+                f[7].parse::<f64>().unwrap().to_bits(),
+                row.tau_m_cmd_nm.to_bits()
+            );
+            assert_eq!(
+                f[8].parse::<f64>().unwrap().to_bits(),
+                row.tau_m_applied_nm.to_bits()
             );
             assert_eq!(
                 f[11].parse::<f64>().unwrap().to_bits(),

@@ -5,7 +5,8 @@
 use joint_agent::analysis::{StateSource, closed_loop_radius};
 use joint_agent::{JointModel, Law};
 use protocol::SystemConfig;
-use rehabexos_tests::inprocess::{DesignKind, RunSpec, States, run};
+use rehabexos_tests::inprocess::{DesignKind, RunSpec, States, TraceRow, measure, run};
+use sim_plant::scenario::FIG8_UNMODELLED_FRICTION;
 
 fn config() -> SystemConfig {
     SystemConfig::embedded().unwrap()
@@ -120,15 +121,51 @@ fn runs_are_deterministic_bit_for_bit() {
 #[test]
 fn fig8_tracks_within_the_sensor_noise_and_estimates_the_users_torque() {
     let config = config();
-    let m = run(&RunSpec::new("fig8", Law::Jtf1), &config)
-        .unwrap()
-        .metrics;
+    let actuator = config.actuator("ag1").unwrap();
+    let spec = RunSpec::new("fig8", Law::Jtf1);
+    let result = run(&spec, &config).unwrap();
+    let m = result.metrics;
     eprintln!("fig8: {m:?}");
     assert!(!m.diverged);
     // W = 0.12 Nm^2: three standard deviations of the sensor noise is 1.04 Nm.
-    assert!(m.max_abs_error_nm < 3.0 * 0.12f64.sqrt(), "{m:?}");
-    assert!(m.max_abs_tau_l_estimate_error_nm.is_finite());
-    assert!(m.peak_motor_torque_nm < 200.0);
+    let three_sigma_nm = 3.0 * actuator.sensor_noise_variance_nm2.sqrt();
+    assert!(m.max_abs_error_nm < three_sigma_nm, "{m:?}");
+
+    // d^ lumps in the friction error the controller's model makes, times Jl/Jm (at worst
+    // the unmodelled Coulomb fraction and viscous term at the run's peak speed), and
+    // may carry the three sigma of sensor noise the tracking is held to.
+    let (friction_scale, extra_viscous_nms_per_rad) = FIG8_UNMODELLED_FRICTION;
+    let coulomb_nm = actuator.friction.as_ref().unwrap().coulomb_nm;
+    let peak_speed_rad_per_s = result
+        .trace
+        .windows(2)
+        .map(|w| ((w[1].theta_l_rad - w[0].theta_l_rad) / spec.period_s).abs())
+        .fold(0.0, f64::max);
+    let friction_error_nm = actuator.jl_kg_m2 / actuator.jm_kg_m2
+        * ((friction_scale - 1.0) * coulomb_nm + extra_viscous_nms_per_rad * peak_speed_rad_per_s);
+    let bound_nm = friction_error_nm + three_sigma_nm;
+    let peak_user_nm = result
+        .trace
+        .iter()
+        .map(|r| r.tau_lg_nm.abs())
+        .fold(0.0, f64::max);
+    eprintln!(
+        "fig8 estimate: error {:.3} Nm against {bound_nm:.3} Nm ({friction_error_nm:.3} friction \
+         at {peak_speed_rad_per_s:.3} rad/s); the user's peak {peak_user_nm:.2} Nm",
+        m.max_abs_tau_l_estimate_error_nm
+    );
+    // A zero estimate must fail the bound, or the bound says nothing about d^.
+    assert!(
+        peak_user_nm > bound_nm,
+        "the user hardly pushed: {peak_user_nm} Nm"
+    );
+    assert!(m.max_abs_tau_l_estimate_error_nm < bound_nm, "{m:?}");
+
+    // Below the limit: the drive never saturated, so the tracking above is the law's.
+    assert!(
+        m.peak_motor_torque_nm < actuator.motor_torque_max_nm,
+        "{m:?}"
+    );
 }
 
 #[test]
@@ -138,6 +175,15 @@ fn the_continuous_design_run_naively_is_available_for_comparison() {
     spec.design = DesignKind::Continuous;
     let m = run(&spec, &config).unwrap().metrics;
     assert!(!m.diverged);
+    // The naive regulator really is the one that ran, not the discrete design again.
+    let discrete = run(&RunSpec::new("fig7", Law::Jtf1), &config)
+        .unwrap()
+        .metrics;
+    eprintln!(
+        "fig7 JTF1 max |e|: continuous gains {:.4} Nm, discrete design {:.4} Nm",
+        m.max_abs_error_nm, discrete.max_abs_error_nm
+    );
+    assert_ne!(m.max_abs_error_nm, discrete.max_abs_error_nm);
 }
 
 #[test]
@@ -158,17 +204,43 @@ fn exo_lab_prints_json_metrics_and_a_csv_trace() {
         String::from_utf8_lossy(&out.stderr)
     );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    for key in [
-        "max_abs_error_nm",
-        "rms_error_nm",
-        "peak_motor_torque_nm",
-        "max_abs_tau_l_estimate_error_nm",
-    ] {
-        assert!(v[key].as_f64().unwrap().is_finite(), "{key}");
-    }
     let text = std::fs::read_to_string(&csv).unwrap();
     assert_eq!(text.lines().count(), 10_001);
-    assert!(text.starts_with("time_s,tau_s_d_nm,"));
+    let mut lines = text.lines();
+    assert_eq!(lines.next(), Some(TraceRow::CSV_HEADER));
+    let rows: Vec<TraceRow> = lines.map(parse_trace_row).collect();
+
+    // The figures printed are those of the run the flags ask for, and of the trace
+    // written: the same run in process, and the metrics recomputed from the CSV, agree.
+    let mut spec = RunSpec::new("fig7", Law::Jtf2);
+    spec.states = States::Exact;
+    let config = config();
+    let in_process = run(&spec, &config).unwrap().metrics;
+    let from_csv = measure(&rows, spec.metrics_from_s, false);
+    let default = run(&RunSpec::new("fig7", Law::Jtf1), &config)
+        .unwrap()
+        .metrics;
+    assert_ne!(in_process.max_abs_error_nm, default.max_abs_error_nm);
+    for (key, expected) in [
+        ("max_abs_error_nm", in_process.max_abs_error_nm),
+        ("rms_error_nm", in_process.rms_error_nm),
+        ("peak_motor_torque_nm", in_process.peak_motor_torque_nm),
+        (
+            "max_abs_tau_l_estimate_error_nm",
+            in_process.max_abs_tau_l_estimate_error_nm,
+        ),
+    ] {
+        let printed = v[key].as_f64().unwrap();
+        // serde_json's default float parsing may land one unit in the last place off.
+        let ulps = 4.0 * f64::EPSILON * expected.abs();
+        assert!(
+            (printed - expected).abs() <= ulps,
+            "{key}: {printed} vs {expected}"
+        );
+    }
+    assert_eq!(v["ticks"].as_u64(), Some(in_process.ticks));
+    assert_eq!(v["diverged"].as_bool(), Some(false));
+    assert_eq!(from_csv, in_process);
     let bad = std::process::Command::new(env!("CARGO_BIN_EXE_exo-lab"))
         .args(["scenario", "fig9"])
         .output()
@@ -176,4 +248,24 @@ fn exo_lab_prints_json_metrics_and_a_csv_trace() {
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("fig9"));
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// One line of `exo-lab scenario --csv`, in [`TraceRow::CSV_HEADER`] order.
+fn parse_trace_row(line: &str) -> TraceRow {
+    let f: Vec<f64> = line.split(',').map(|x| x.parse().unwrap()).collect();
+    assert_eq!(f.len(), 12, "{line}");
+    TraceRow {
+        time_s: f[0],
+        tau_s_d_nm: f[1],
+        tau_s_nm: f[2],
+        tau_s_measured_nm: f[3],
+        tau_s_hat_nm: f[4],
+        disturbance_hat_nm: f[5],
+        tau_lg_nm: f[6],
+        tau_m_nm: f[7],
+        theta_l_rad: f[8],
+        error_nm: f[9],
+        tau_l_d_nm: f[10],
+        tau_l_nm: f[11],
+    }
 }
