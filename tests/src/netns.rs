@@ -2,7 +2,8 @@
 //! across them (`tests/tests/netns.rs`, `tests/tests/netns_faults.rs`): one namespace per
 //! node, each with only its loopback and one veth end (`eth0`, in 10.213.0.0/24), the
 //! other ends on a Linux bridge in a separate "switch" namespace. Needs root and iproute2;
-//! [`net_or_skip`] fails with the reason, or skips with `REHABEXOS_SKIP_NETNS=1`.
+//! [`net_or_panic`] fails with the reason. The tests are ignored instead only where the
+//! build probe (`tests/build.rs`) could not make namespaces and `REHABEXOS_SKIP_NETNS=1`.
 
 use std::process::Command;
 
@@ -136,11 +137,11 @@ impl Drop for Net {
     }
 }
 
-/// The namespaces, or why they cannot be made here: a failure unless
-/// `REHABEXOS_SKIP_NETNS=1`, then `None` after saying so.
-pub fn net_or_skip(nodes: &[(&'static str, u8)]) -> Option<Net> {
+/// The namespaces, or a panic saying why they cannot be made here. A test that gets here
+/// was not ignored, so it must fail rather than return and be counted as passed.
+pub fn net_or_panic(nodes: &[(&'static str, u8)]) -> Net {
     let why = match Net::create(nodes) {
-        Ok(net) => return Some(net),
+        Ok(net) => return net,
         Err(why) => why,
     };
     // /proc/self belongs to the process's effective user.
@@ -153,10 +154,12 @@ pub fn net_or_skip(nodes: &[(&'static str, u8)]) -> Option<Net> {
          veth pairs and a bridge with iproute2's `ip`, which needs root (running as uid \
          {uid}) and a kernel with network namespaces, veth and bridge support"
     );
-    if std::env::var("REHABEXOS_SKIP_NETNS").is_ok_and(|v| v == "1") {
-        eprintln!("SKIPPED (REHABEXOS_SKIP_NETNS=1): {message}");
-        None
+    let hint = if cfg!(rehabexos_netns) {
+        "The build probe (tests/build.rs) could make them; `touch tests/build.rs` to probe again"
+    } else if cfg!(rehabexos_skip_netns) {
+        "It is ignored (REHABEXOS_SKIP_NETNS=1) unless ignored tests are asked for"
     } else {
-        panic!("{message}. Set REHABEXOS_SKIP_NETNS=1 to skip it.");
-    }
+        "Build and run with REHABEXOS_SKIP_NETNS=1 to have it ignored (reported as skipped)"
+    };
+    panic!("{message}. {hint}.");
 }

@@ -23,7 +23,8 @@
 //! hold, and the trajectory is the one the same run gives on loopback.
 //!
 //! Needs root (`ip netns add`). If the namespaces cannot be made, the test fails with
-//! the reason, unless `REHABEXOS_SKIP_NETNS=1` is set; then it says so and returns.
+//! the reason; built with `REHABEXOS_SKIP_NETNS=1` where they cannot be made
+//! (`tests/build.rs` probes), it is ignored instead and reported as skipped.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -31,7 +32,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use rehabexos_tests::netns::{Net, ip, net_or_skip};
+use rehabexos_tests::netns::{Net, ip, net_or_panic};
 use rehabexos_tests::system::{
     Node, Placement, PlantRow, System, SystemSpec, Timing, Transparency, by_joint, finish,
     read_trace,
@@ -162,6 +163,11 @@ fn held_ticks(trace: &[PlantRow], joint: &str) -> Vec<u64> {
 }
 
 #[test]
+#[cfg_attr(
+    all(rehabexos_skip_netns, not(rehabexos_netns)),
+    ignore = "needs network namespaces (root, iproute2, veth, bridge), which the build probe \
+              could not make, and REHABEXOS_SKIP_NETNS=1 was set"
+)]
 fn supervised_arm_runs_across_network_namespaces() {
     let nodes = [
         ("plant", 1),
@@ -172,9 +178,7 @@ fn supervised_arm_runs_across_network_namespaces() {
         ("j4", 14),
     ];
     // Outlives every system below: the processes are killed before their namespaces go.
-    let Some(net) = net_or_skip(&nodes) else {
-        return;
-    };
+    let net = net_or_panic(&nodes);
     for node in &net.nodes {
         // Nothing but loopback and the link to the switch.
         let links = ip(&["-n", &node.netns, "-o", "link"]).unwrap();

@@ -1,4 +1,4 @@
-//! Network faults between nodes (issue 9): the supervised arm in real time with every
+//! Network faults between nodes: the supervised arm in real time with every
 //! process in a network namespace of its own (as `netns.rs`), and the project's
 //! fault-injecting relay (`exo-lab relay`, see `rehabexos_tests::relay`) inside J1's
 //! node between J1's agent and the plant: J1's agent connects to the relay on its
@@ -33,7 +33,7 @@ use std::time::{Duration, Instant};
 
 use protocol::SystemConfig;
 use rehabexos_tests::faults::{MotorLimits, check_motor_limits, check_torque_magnitude};
-use rehabexos_tests::netns::{ip, net_or_skip};
+use rehabexos_tests::netns::{ip, net_or_panic};
 use rehabexos_tests::relay::RelayProcess;
 use rehabexos_tests::system::{
     Node, Placement, PlantRow, System, SystemSpec, Timing, by_joint, finish, read_trace,
@@ -103,6 +103,11 @@ fn rms_error(rows: &[&PlantRow], from: u64, to: u64) -> f64 {
 }
 
 #[test]
+#[cfg_attr(
+    all(rehabexos_skip_netns, not(rehabexos_netns)),
+    ignore = "needs network namespaces (root, iproute2, veth, bridge), which the build probe \
+              could not make, and REHABEXOS_SKIP_NETNS=1 was set"
+)]
 fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
     let nodes = [
         ("plant", 1),
@@ -112,9 +117,7 @@ fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
         ("j3", 13),
         ("j4", 14),
     ];
-    let Some(net) = net_or_skip(&nodes) else {
-        return;
-    };
+    let net = net_or_panic(&nodes);
     // What the analysis says J1's regulator tolerates.
     let config = SystemConfig::embedded().unwrap();
     let actuator = config.joint_design_actuator("J1").unwrap();

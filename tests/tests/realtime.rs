@@ -1,6 +1,8 @@
 //! `--rt-priority`: the whole system in real time with every process under SCHED_FIFO
 //! (every thread, zenoh's included), and the refusal, with its reason, where the
-//! privilege is missing.
+//! privilege is missing. Where the build probe (`tests/build.rs`) finds SCHED_FIFO not
+//! permitted, or no way to start a child without it, the tests that need it are ignored
+//! (reported as skipped) with the reason.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -13,12 +15,33 @@ use rehabexos_tests::system::{System, SystemSpec, Timing, finish};
 
 const SCHED_FIFO: u32 = 1;
 
-/// Whether this test process may use SCHED_FIFO (asked of `chrt`, which then exits).
-fn fifo_permitted() -> bool {
-    Command::new("chrt")
-        .args(["-f", "1", "true"])
-        .status()
-        .is_ok_and(|s| s.success())
+/// Fails the test if this process may not use SCHED_FIFO at priority 7, the highest these
+/// tests ask for (asked of `chrt`, which then exits). The build probe said it may; a
+/// system that cannot start would say what changed less clearly than this.
+fn require_fifo() {
+    let permitted = Command::new("chrt")
+        .args(["-f", "7", "true"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    assert!(
+        permitted,
+        "`chrt -f 7 true` fails now but succeeded in the build probe (tests/build.rs); \
+         `touch tests/build.rs` to probe again"
+    );
+}
+
+/// Whether this process is root with CAP_SYS_NICE in its bounding set, which its children
+/// then hold whatever their RLIMIT_RTPRIO (as in `tests/build.rs`; unreadable counts as yes).
+fn children_of_root_get_sys_nice() -> bool {
+    const CAP_SYS_NICE: u32 = 23;
+    let Ok(status) = std::fs::read_to_string("/proc/self/status") else {
+        return true;
+    };
+    let field = |name: &str| status.lines().find_map(|l| l.strip_prefix(name));
+    // Uid: real, effective, saved, filesystem.
+    let root = field("Uid:").and_then(|v| v.split_whitespace().nth(1)) == Some("0");
+    let bounding = field("CapBnd:").and_then(|v| u64::from_str_radix(v.trim(), 16).ok());
+    root && bounding.is_none_or(|caps| caps & (1 << CAP_SYS_NICE) != 0)
 }
 
 /// Every thread of `pid` with its (policy, real-time priority).
@@ -36,11 +59,13 @@ fn threads(pid: u32) -> Vec<(u32, String, (u32, u32))> {
 }
 
 #[test]
+#[cfg_attr(
+    not(rehabexos_sched_fifo),
+    ignore = "needs SCHED_FIFO at priority 7 (root, CAP_SYS_NICE or RLIMIT_RTPRIO >= 7): \
+              `chrt -f 7 true` failed in the build probe"
+)]
 fn every_thread_of_every_process_runs_under_sched_fifo_with_rt_priority() {
-    if !fifo_permitted() {
-        eprintln!("skipped: this machine does not permit SCHED_FIFO (`chrt -f 1 true` failed)");
-        return;
-    }
+    require_fifo();
     let priority = 7;
     let mut spec = SystemSpec::new("arm-hold", Timing::Realtime, 3.0);
     spec.process_args = vec!["--rt-priority".to_owned(), priority.to_string()];
@@ -109,20 +134,23 @@ fn every_thread_of_every_process_runs_under_sched_fifo_with_rt_priority() {
 }
 
 #[test]
+#[cfg_attr(
+    not(rehabexos_drop_rt_privilege),
+    ignore = "needs a child without SCHED_FIFO privilege: running as root with CAP_SYS_NICE \
+              and no setpriv to drop it (build probe)"
+)]
 fn without_the_privilege_rt_priority_is_refused_with_the_reason() {
-    // Root gives up CAP_SYS_NICE (setpriv); anyone gets an RLIMIT_RTPRIO of 0.
-    let root = Command::new("id")
-        .arg("-u")
-        .output()
-        .is_ok_and(|o| o.stdout.trim_ascii() == b"0");
+    // A root child gives up CAP_SYS_NICE (setpriv); anyone gets an RLIMIT_RTPRIO of 0.
+    let drop_sys_nice = children_of_root_get_sys_nice();
     let setpriv = Command::new("setpriv")
         .arg("--version")
         .output()
         .is_ok_and(|o| o.status.success());
-    if root && !setpriv {
-        eprintln!("skipped: running as root without setpriv to drop CAP_SYS_NICE");
-        return;
-    }
+    assert!(
+        !drop_sys_nice || setpriv,
+        "running as root with CAP_SYS_NICE and no setpriv to drop it, though the build \
+         probe (tests/build.rs) found no need or a setpriv; `touch tests/build.rs` to probe again"
+    );
     let port = free_port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     // Each would join the system at `endpoint`; refused first, it never gets that far.
@@ -140,7 +168,7 @@ fn without_the_privilege_rt_priority_is_refused_with_the_reason() {
     for (name, args) in cases {
         let mut cmd = Command::new("sh");
         cmd.args(["-c", "ulimit -r 0 && exec \"$@\"", "sh"]);
-        if root {
+        if drop_sys_nice {
             cmd.args([
                 "setpriv",
                 "--inh-caps=-sys_nice",
@@ -173,11 +201,13 @@ fn without_the_privilege_rt_priority_is_refused_with_the_reason() {
 /// The README's first command with `--rt-priority`: `exo-lab launch` hands it to every
 /// process, each says so, and the run ends cleanly with its summary.
 #[test]
+#[cfg_attr(
+    not(rehabexos_sched_fifo),
+    ignore = "needs SCHED_FIFO at priority 7 (root, CAP_SYS_NICE or RLIMIT_RTPRIO >= 7): \
+              `chrt -f 7 true` failed in the build probe"
+)]
 fn exo_lab_launch_hands_rt_priority_to_every_process() {
-    if !fifo_permitted() {
-        eprintln!("skipped: this machine does not permit SCHED_FIFO (`chrt -f 1 true` failed)");
-        return;
-    }
+    require_fifo();
     let port = free_port();
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_exo-lab"));
     cmd.args(["launch", "arm-hold", "--duration", "2", "--json"])
