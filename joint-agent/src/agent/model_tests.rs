@@ -30,6 +30,35 @@ fn build(timing: TimingMode) -> AgentCore {
 static REAL_TIME: LazyLock<AgentCore> = LazyLock::new(|| build(TimingMode::Realtime));
 static LOCKSTEP: LazyLock<AgentCore> = LazyLock::new(|| build(TimingMode::Lockstep));
 
+/// Situations the random sequences must reach, counted over a run so a property that
+/// holds only because the situation never arose cannot pass.
+#[derive(Debug, Clone, Copy)]
+enum Reached {
+    SensorFaultDuringProtectiveStop,
+    EStopDuringProtectiveStop,
+    ResetWhileSensorNotFinite,
+    ResetFromARampingStop,
+    ProtectiveStopTimedOut,
+    StaleSetpointStop,
+    SamplesLost,
+    TorqueLimited,
+    RateLimited,
+    BackOnAfterReset,
+}
+
+const REACHED: [Reached; 10] = [
+    Reached::SensorFaultDuringProtectiveStop,
+    Reached::EStopDuringProtectiveStop,
+    Reached::ResetWhileSensorNotFinite,
+    Reached::ResetFromARampingStop,
+    Reached::ProtectiveStopTimedOut,
+    Reached::StaleSetpointStop,
+    Reached::SamplesLost,
+    Reached::TorqueLimited,
+    Reached::RateLimited,
+    Reached::BackOnAfterReset,
+];
+
 #[derive(Debug, Clone, Copy)]
 enum Reading {
     /// A plausible torque, Nm.
@@ -63,6 +92,13 @@ enum Event {
     /// Wall-clock time passes with no sample; the deadline check runs.
     Wait {
         ms: u64,
+    },
+    /// `samples` good samples in a row, each followed by a setpoint if `setpoints`
+    /// (long enough for the protective stop's timer to run out).
+    Run {
+        samples: u32,
+        tau_s_nm: f64,
+        setpoints: bool,
     },
 }
 
@@ -100,6 +136,9 @@ fn event() -> impl Strategy<Value = Event> {
         1 => command().prop_map(Event::Replayed),
         2 => prop_oneof![Just(1u64), Just(3), Just(8), Just(30), Just(2_500)]
             .prop_map(|ms| Event::Wait { ms }),
+        1 => (1u32..2500, -60.0..60.0f64, any::<bool>()).prop_map(
+            |(samples, tau_s_nm, setpoints)| Event::Run { samples, tau_s_nm, setpoints }
+        ),
     ]
 }
 
@@ -121,6 +160,10 @@ struct Sim {
     stop_started_s: Option<f64>,
     /// |tau_l^D| at the last step of the stop in force (the ramp only goes down).
     stop_tau_l_d_nm: Option<f64>,
+    /// How often each [`Reached`] situation came up.
+    reached: [u32; REACHED.len()],
+    /// Inside a [`Event::Run`]: its samples are not logged one by one.
+    quiet: bool,
     log: Vec<String>,
 }
 
@@ -145,6 +188,8 @@ impl Sim {
             applied_nm: 0.0,
             stop_started_s: None,
             stop_tau_l_d_nm: None,
+            reached: [0; REACHED.len()],
+            quiet: false,
             log: Vec::new(),
         }
     }
@@ -191,11 +236,66 @@ impl Sim {
         self.tick as f64 * self.core.params().period_s
     }
 
+    fn reach(&mut self, situation: Reached) {
+        self.reached[situation as usize] += 1;
+    }
+
     fn apply(&mut self, event: Event) {
-        self.log.push(format!("{event:?}"));
+        if let Event::Run {
+            samples,
+            tau_s_nm,
+            setpoints,
+        } = event
+        {
+            self.log.push(format!("{event:?}"));
+            self.quiet = true;
+            for _ in 0..samples {
+                self.apply(good(tau_s_nm));
+                if setpoints {
+                    self.apply(Event::Setpoint {
+                        tau_l_d_nm: 0.5 * tau_s_nm,
+                        tau_g_nm: 0.5 * tau_s_nm,
+                    });
+                }
+            }
+            self.quiet = false;
+            return;
+        }
+        if !self.quiet {
+            self.log.push(format!("{event:?}"));
+        }
         let latched_before = self.core.faults_latched();
         let mode_before = self.core.mode();
         let applied_before = self.applied_nm;
+        let counters_before = *self.core.counters();
+        let ramping = self.core.stop.is_some_and(|s| !s.torque_off);
+        let nan_last = self
+            .core
+            .last_sample
+            .is_some_and(|s| !s.tau_s_nm.is_finite());
+        match event {
+            Event::Sample { reading, gap, .. }
+                if mode_before == Mode::ProtectiveStop
+                    && (!matches!(reading, Reading::Torque(_)) || gap > 5) =>
+            {
+                self.reach(Reached::SensorFaultDuringProtectiveStop);
+            }
+            Event::EStop if mode_before == Mode::ProtectiveStop => {
+                self.reach(Reached::EStopDuringProtectiveStop);
+            }
+            Event::Reset if latched_before.contains(Faults::SENSOR_NOT_FINITE) && nan_last => {
+                self.reach(Reached::ResetWhileSensorNotFinite);
+            }
+            _ => {}
+        }
+        if matches!(event, Event::Reset) && ramping {
+            self.reach(Reached::ResetFromARampingStop);
+        }
+        if let Event::Sample { gap: 2..=5, .. } = event
+            && self.seq > 0
+        {
+            self.reach(Reached::SamplesLost);
+        }
         match event {
             Event::Sample {
                 gap,
@@ -332,6 +432,7 @@ impl Sim {
                     assert_eq!(self.core.mode(), mode_before);
                 }
             }
+            Event::Run { .. } => unreachable!("a run is applied as its samples"),
             Event::Wait { ms } => {
                 self.now_ns += ms * MS;
                 if let Some(off) = self.core.on_tick(self.now_ns) {
@@ -347,6 +448,33 @@ impl Sim {
             }
         }
         self.check_invariants(event, latched_before, mode_before);
+        let counters = *self.core.counters();
+        if counters.torque_limited_steps > counters_before.torque_limited_steps {
+            self.reach(Reached::TorqueLimited);
+        }
+        if counters.rate_limited_steps > counters_before.rate_limited_steps {
+            self.reach(Reached::RateLimited);
+        }
+        let mode = self.core.mode();
+        if mode_before == Mode::ProtectiveStop
+            && mode == Mode::TorqueOff
+            && ramping
+            && self.core.stop.is_some_and(|s| s.torque_off)
+        {
+            self.reach(Reached::ProtectiveStopTimedOut);
+        }
+        if !latched_before.contains(Faults::STALE_SETPOINT)
+            && self.core.faults_latched().contains(Faults::STALE_SETPOINT)
+        {
+            self.reach(Reached::StaleSetpointStop);
+        }
+        if matches!(event, Event::Reset)
+            && mode_before != Mode::Running
+            && mode_before != Mode::Idle
+            && mode == Mode::Running
+        {
+            self.reach(Reached::BackOnAfterReset);
+        }
     }
 
     /// A reset clears a latched fault only if its cause is gone.
@@ -461,23 +589,52 @@ impl Sim {
     }
 }
 
-proptest! {
-    #![proptest_config(ProptestConfig {
-        cases: 10_000,
+/// 10 000 random sequences (`PROPTEST_CASES` sets more), in real time and in lockstep,
+/// each situation of [`Reached`] met at least once per 1000 of them.
+#[test]
+fn local_safety_holds_for_every_sequence_of_events() {
+    use proptest::test_runner::{Config, TestRunner};
+    use std::cell::Cell;
+    let config = Config {
+        cases: Config::default().cases.max(10_000),
         max_shrink_iters: 20_000,
-        ..ProptestConfig::default()
-    })]
-
-    #[test]
-    fn local_safety_holds_for_every_sequence_of_events(
-        lockstep in any::<bool>(),
-        events in proptest::collection::vec(event(), 1..80)
-    ) {
-        let timing = if lockstep { TimingMode::Lockstep } else { TimingMode::Realtime };
+        source_file: Some(file!()),
+        test_name: Some(concat!(
+            module_path!(),
+            "::local_safety_holds_for_every_sequence_of_events"
+        )),
+        ..Config::default()
+    };
+    let cases = config.cases;
+    let reached: [Cell<u32>; REACHED.len()] = Default::default();
+    let mut runner = TestRunner::new(config);
+    let sequences = (any::<bool>(), proptest::collection::vec(event(), 1..80));
+    let result = runner.run(&sequences, |(lockstep, events)| {
+        let timing = if lockstep {
+            TimingMode::Lockstep
+        } else {
+            TimingMode::Realtime
+        };
         let mut sim = Sim::new(timing);
         for event in events {
             sim.apply(event);
         }
+        for (total, n) in reached.iter().zip(sim.reached) {
+            total.set(total.get() + n);
+        }
+        Ok(())
+    });
+    if let Err(e) = result {
+        panic!("{e}");
+    }
+    let need = (cases / 1000).max(1);
+    for (situation, count) in REACHED.iter().zip(&reached) {
+        eprintln!("{situation:?}: {}", count.get());
+        assert!(
+            count.get() >= need,
+            "{situation:?} reached {} times in {cases} sequences",
+            count.get()
+        );
     }
 }
 

@@ -61,6 +61,41 @@ const AGENT_FAULTS: [Faults; 4] = [
     Faults::STALE_SETPOINT,
 ];
 
+/// Situations the random sequences must reach, counted over a run so a property that
+/// holds only because the situation never arose cannot pass.
+#[derive(Debug, Clone, Copy)]
+enum Reached {
+    OperatorProtectiveStopWhileRunning,
+    EStopDuringProtectiveStop,
+    EStopDuringReset,
+    ProtectiveStopDuringReset,
+    AgentLostDuringReset,
+    PlantLostDuringReset,
+    SecondCauseDuringStop,
+    AgentRejoinedDuringEStop,
+    ResetRefusedWithPlantDown,
+    ResetRefusedWithAgentDown,
+    ResetRefusedByLatchedFault,
+    ResetCompleted,
+    DeafAgentToldAgain,
+}
+
+const REACHED: [Reached; 13] = [
+    Reached::OperatorProtectiveStopWhileRunning,
+    Reached::EStopDuringProtectiveStop,
+    Reached::EStopDuringReset,
+    Reached::ProtectiveStopDuringReset,
+    Reached::AgentLostDuringReset,
+    Reached::PlantLostDuringReset,
+    Reached::SecondCauseDuringStop,
+    Reached::AgentRejoinedDuringEStop,
+    Reached::ResetRefusedWithPlantDown,
+    Reached::ResetRefusedWithAgentDown,
+    Reached::ResetRefusedByLatchedFault,
+    Reached::ResetCompleted,
+    Reached::DeafAgentToldAgain,
+];
+
 #[derive(Debug, Clone)]
 enum Event {
     /// Supervisor periods pass: every live, responsive agent reports once per period,
@@ -176,6 +211,8 @@ struct Sim {
     call: Vec<SupervisorCommand>,
     /// Periods in a row each agent reported in the same stop.
     stop_periods: [u32; JOINTS],
+    /// How often each [`Reached`] situation came up.
+    reached: [u32; REACHED.len()],
     mode: Mode,
     log: Vec<String>,
 }
@@ -196,6 +233,7 @@ impl Sim {
             emitted: Vec::new(),
             call: Vec::new(),
             stop_periods: [0; JOINTS],
+            reached: [0; REACHED.len()],
             mode: Mode::Waiting,
             log: Vec::new(),
         };
@@ -373,11 +411,48 @@ impl Sim {
         }
     }
 
+    fn reach(&mut self, situation: Reached) {
+        self.reached[situation as usize] += 1;
+    }
+
     fn apply(&mut self, event: &Event) {
         self.emitted.clear();
         self.log.push(format!("{event:?}"));
         let before = self.core.mode();
         let detections_before = self.core.detections().len();
+        let causes_before = self.core.causes().len();
+        let resent_before = self.core.counters().stops_resent;
+        let stopped = matches!(before, Mode::ProtectiveStop | Mode::EStop);
+        match (event, before) {
+            (Event::ProtectiveStop, Mode::Running) => {
+                self.reach(Reached::OperatorProtectiveStopWhileRunning);
+            }
+            (Event::EStop, Mode::ProtectiveStop) => self.reach(Reached::EStopDuringProtectiveStop),
+            (Event::EStop, Mode::Resetting) => self.reach(Reached::EStopDuringReset),
+            (Event::ProtectiveStop, Mode::Resetting) => {
+                self.reach(Reached::ProtectiveStopDuringReset);
+            }
+            (Event::Killed { joint } | Event::Hangs { joint }, Mode::Resetting)
+                if self.agents[*joint].responsive() =>
+            {
+                self.reach(Reached::AgentLostDuringReset);
+            }
+            (Event::PlantLost, Mode::Resetting) if self.plant_alive => {
+                self.reach(Reached::PlantLostDuringReset);
+            }
+            (Event::Restarted { joint }, Mode::EStop) if !self.agents[*joint].alive => {
+                self.reach(Reached::AgentRejoinedDuringEStop);
+            }
+            (Event::Reset, Mode::ProtectiveStop | Mode::EStop) if !self.plant_alive => {
+                self.reach(Reached::ResetRefusedWithPlantDown);
+            }
+            (Event::Reset, Mode::ProtectiveStop | Mode::EStop)
+                if self.agents.iter().any(|a| !a.alive) =>
+            {
+                self.reach(Reached::ResetRefusedWithAgentDown);
+            }
+            _ => {}
+        }
         match *event {
             Event::Advance { periods } => {
                 for _ in 0..periods {
@@ -524,6 +599,12 @@ impl Sim {
                 assert_eq!(self.core.mode(), before);
             }
         }
+        if stopped && self.core.causes().len() > causes_before {
+            self.reach(Reached::SecondCauseDuringStop);
+        }
+        if self.core.counters().stops_resent > resent_before {
+            self.reach(Reached::DeafAgentToldAgain);
+        }
     }
 
     fn assert_stopped_with_command(&self, what: &str) {
@@ -547,6 +628,17 @@ impl Sim {
         let mode = self.core.mode();
         if mode != before {
             self.stop_periods = [0; JOINTS];
+        }
+        if before == Mode::Resetting && mode == Mode::Running {
+            self.reach(Reached::ResetCompleted);
+        }
+        if before == Mode::Resetting
+            && matches!(mode, Mode::ProtectiveStop | Mode::EStop)
+            && self.core.detections().last().is_some_and(|d| {
+                matches!(&d.cause, Cause::JointFault { faults, .. } if faults.contains("reset refused"))
+            })
+        {
+            self.reach(Reached::ResetRefusedByLatchedFault);
         }
         let log = || self.log.join("\n");
         // A stop (entered, or asserted again) needs a reset of its own.
@@ -628,21 +720,46 @@ impl Sim {
     }
 }
 
-proptest! {
-    #![proptest_config(ProptestConfig {
-        cases: 10_000,
+/// 10 000 random sequences (`PROPTEST_CASES` sets more), each situation of
+/// [`Reached`] met at least once per 1000 of them.
+#[test]
+fn safety_invariants_hold_for_every_sequence_of_events() {
+    use proptest::test_runner::{Config, TestRunner};
+    use std::cell::Cell;
+    let config = Config {
+        cases: Config::default().cases.max(10_000),
         max_shrink_iters: 20_000,
-        ..ProptestConfig::default()
-    })]
-
-    #[test]
-    fn safety_invariants_hold_for_every_sequence_of_events(
-        events in proptest::collection::vec(event(), 1..40)
-    ) {
+        source_file: Some(file!()),
+        test_name: Some(concat!(
+            module_path!(),
+            "::safety_invariants_hold_for_every_sequence_of_events"
+        )),
+        ..Config::default()
+    };
+    let cases = config.cases;
+    let reached: [Cell<u32>; REACHED.len()] = Default::default();
+    let mut runner = TestRunner::new(config);
+    let result = runner.run(&proptest::collection::vec(event(), 1..40), |events| {
         let mut sim = Sim::new();
         for event in &events {
             sim.apply(event);
         }
+        for (total, n) in reached.iter().zip(sim.reached) {
+            total.set(total.get() + n);
+        }
+        Ok(())
+    });
+    if let Err(e) = result {
+        panic!("{e}");
+    }
+    let need = (cases / 1000).max(1);
+    for (situation, count) in REACHED.iter().zip(&reached) {
+        eprintln!("{situation:?}: {}", count.get());
+        assert!(
+            count.get() >= need,
+            "{situation:?} reached {} times in {cases} sequences",
+            count.get()
+        );
     }
 }
 
