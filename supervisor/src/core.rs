@@ -28,7 +28,8 @@
 //! been reset by then and hold the arm with torque on): an operator e-stop, a token
 //! gone, the plant lost, a silent agent, an operator protective stop each send their
 //! command at once and are recorded. In e-stop mode every stop sends `EStop` again. A
-//! joint's latched fault, repeated by each of its reports, counts once per fault set.
+//! joint's latched fault, repeated by each of its reports, counts once per fault set; in
+//! a stop it is recorded only (the joint has stopped itself).
 //! While waiting, a report with any latched fault stops the arm before it starts.
 //!
 //! Lost means: a liveliness token seen and then gone (a process that exits or is killed
@@ -435,10 +436,24 @@ impl SupervisorCore {
     /// cause stays recorded until a reset completes. Every request is acted on, even for a
     /// cause already recorded: during a reset the agents have already been reset and hold
     /// the arm with torque on, so a repeated e-stop or loss is a new stop. Only a joint's
-    /// latched fault, which every report of it repeats, counts once until it changes.
+    /// latched fault, which every report of it repeats, counts once until it changes, and
+    /// in a stop it is recorded without another command.
     fn stop(&mut self, cause: Cause, silence_ms: Option<f64>, now_ns: u64) {
         let repeated = self.causes.contains(&cause);
-        if repeated && matches!(cause, Cause::JointFault { .. }) {
+        let joint_fault = matches!(cause, Cause::JointFault { .. });
+        if repeated && joint_fault {
+            return;
+        }
+        if joint_fault && matches!(self.mode, Mode::ProtectiveStop | Mode::EStop) {
+            // Already stopped, and the joint stopped itself: recorded, so the status says
+            // why it is off. A joint whose reports do not show the stop is told again
+            // anyway (`resend_stop_if_missed`).
+            self.detections.push(Detection {
+                cause: cause.clone(),
+                silence_ms,
+                tick: self.newest_tick(),
+            });
+            self.causes.push(cause);
             return;
         }
         let estop = cause == Cause::EStop || self.mode == Mode::EStop;
