@@ -152,6 +152,9 @@ struct ShellCounters {
     /// Receive thread: samples more than a period late that a newer one replaced before
     /// they were stepped.
     sensor_skipped_late: u64,
+    /// Receive thread: late samples nothing replaced, stepped by the time-keeping visit
+    /// (not on arrival, so not in the answer times).
+    sensor_stepped_late: u64,
 }
 
 /// Samples over which a receive-thread agent takes the quickest arrival as its latency
@@ -518,6 +521,7 @@ impl ControlLoop {
     /// The time-keeping visit steps a late sample that nothing newer has replaced.
     fn step_late_held(&mut self) {
         if let Some(sample) = self.late_gate.as_mut().and_then(LateGate::visit) {
+            self.counters.sensor_stepped_late += 1;
             self.drain_supervisor();
             self.drain_interactions();
             self.on_sample(Ok(sample), None);

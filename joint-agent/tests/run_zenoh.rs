@@ -383,13 +383,12 @@ fn stepping_on_the_receive_thread_answers_fresh_samples_sheds_late_ones_and_ends
     // but every stepped one was answered for its own tick.
     let shed = summary["shell"]["sensor_skipped_late"].as_u64().unwrap();
     assert!(shed >= backlog_len - 3, "{summary}");
-    // Answer times are of samples stepped on arrival: not of the (at most two) held
-    // ones a visit stepped.
+    // Answer times are of samples stepped on arrival, not of the late ones a visit
+    // stepped (one or two of the backlog on a quiet machine; a loaded one makes fresh
+    // samples late too): every sample is one or the other.
     let timed = summary["answer_us"]["count"].as_u64().unwrap();
-    assert!(
-        timed + 2 >= max_samples && timed <= max_samples,
-        "{summary}"
-    );
+    let stepped_late = summary["shell"]["sensor_stepped_late"].as_u64().unwrap();
+    assert_eq!(timed + stepped_late, max_samples, "{summary}");
     assert_ordered_answer_times(&summary);
     let stepped_of_backlog = (backlog_from..backlog_from + backlog_len)
         .filter(|t| answered.contains(t))
