@@ -1067,7 +1067,8 @@ mod tests {
     const PERIOD_NS: u64 = 4_000_000;
     const Q: [f64; 4] = [0.3, 0.4, 0.2, 0.9];
 
-    fn core(pacing: Pacing) -> SupervisorCore {
+    /// The four-joint core of the embedded configuration.
+    pub(super) fn core(pacing: Pacing) -> SupervisorCore {
         let config = SystemConfig::embedded().unwrap();
         let joints: Vec<JointId> = ["J1", "J2", "J3", "J4"]
             .iter()

@@ -12,12 +12,11 @@ use std::sync::LazyLock;
 
 use proptest::prelude::*;
 use protocol::{
-    Command, ContactPoint, Direction, ExerciseSpec, Faults, JointId, JointReference, JointState,
-    LoopTiming, OperatorAction, SupervisorCommand, SystemConfig,
+    Command, Direction, ExerciseSpec, Faults, JointId, JointReference, JointState, LoopTiming,
+    OperatorAction, SupervisorCommand,
 };
 
-use super::{Cause, Mode, Pacing, Settings, SupervisorCore};
-use crate::model::ExoModel;
+use super::{Cause, Mode, Pacing, SupervisorCore};
 
 const JOINTS: usize = 4;
 /// Plant ticks per supervisor period (1 kHz plant, 250 Hz supervisor).
@@ -26,31 +25,7 @@ const Q_RAD: [f64; JOINTS] = [0.3, 0.4, 0.2, 0.9];
 
 /// A real-time core for the four joints, built once (the URDF is parsed once) and cloned
 /// for every sequence.
-static CORE: LazyLock<SupervisorCore> = LazyLock::new(|| {
-    let config = SystemConfig::embedded().unwrap();
-    let joints: Vec<JointId> = (0..JOINTS)
-        .map(|i| JointId::from_index(i).unwrap())
-        .collect();
-    let sup = config.supervisor.clone().unwrap();
-    let model = ExoModel::load(None, &joints, &sup.passive_joint_angles_rad).unwrap();
-    let envelopes = joints
-        .iter()
-        .map(|j| config.joints[&j.to_string()].envelope.unwrap())
-        .collect();
-    SupervisorCore::new(
-        model,
-        Settings {
-            config: sup,
-            envelopes,
-            pacing: Pacing::RealTime,
-            plant_period_s: 1e-3,
-            lockstep_timeout_ns: 2_000_000_000,
-            initial_exercise: ExerciseSpec::Transparent,
-            force_point: ContactPoint::Handle,
-        },
-    )
-    .unwrap()
-});
+static CORE: LazyLock<SupervisorCore> = LazyLock::new(|| super::tests::core(Pacing::RealTime));
 
 /// The faults an agent latches by itself (the supervisor's own `EStop` and
 /// `ProtectiveStop` reach it only as commands).
