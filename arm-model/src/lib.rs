@@ -3,8 +3,8 @@
 //! Two consumers share this one model so that they cannot disagree about the arm:
 //! sim-plant integrates its multibody dynamics ([`ArmModel::forward_dynamics`]) and the
 //! supervisor computes the gravity term of every joint's setpoint
-//! ([`ArmModel::gravity_torques_nm`], model.md section 7) and handle Jacobians. The paper
-//! gives no masses or lengths: they live, marked as assumptions, in
+//! ([`ArmModel::gravity_torques_nm`], docs/control.md section 8) and handle Jacobians. The
+//! paper gives no masses or lengths: they live, marked as assumptions, in
 //! `config/rehabexos_right_arm.urdf`, which is compiled in ([`RIGHT_ARM_URDF`]). No
 //! right-arm constant is in the Rust code; the left arm is the right one mirrored
 //! ([`ArmModel::mirrored`], [`Side`]).

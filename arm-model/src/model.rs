@@ -251,8 +251,8 @@ impl ArmModel {
     }
 
     /// Torque that gravity exerts on each joint's link, in the paper's convention
-    /// (model.md: Jl*thl'' = tau_l + tau_g - T): tau_g = -dU/dq. Holding the arm still
-    /// takes tau_s = tau_g.
+    /// (docs/control.md section 8: Jl*thl'' = tau_l + tau_g - T): tau_g = -dU/dq. Holding
+    /// the arm still takes tau_s = tau_g.
     pub fn gravity_torques_nm(&self, q_rad: &[f64]) -> DVector<f64> {
         if !self.lengths_ok(&[q_rad]) {
             return self.nan_vector();

@@ -1,7 +1,7 @@
-//! The black-box recorder (issue 9, "Nothing lost"): the last seconds of one agent at
-//! full rate, kept in a pre-allocated ring on the control path, handed off for writing on
-//! any fault and on request, in the documented format of `docs/blackbox.md`, and
-//! replayable bit for bit through the same [`AgentCore`].
+//! The black-box recorder: the last seconds of one agent at full rate, kept in a
+//! pre-allocated ring on the control path, handed off for writing on any fault and on
+//! request, in the documented format of `docs/blackbox.md`, and replayable bit for bit
+//! through the same [`AgentCore`].
 //!
 //! # What is recorded
 //! One fixed-size [`Record`] per event the core handled: every sensor sample, every

@@ -13,7 +13,8 @@ use crate::model::{JointModel, Tuning};
 use crate::setpoint::SetpointProfile;
 use crate::shaping::Shaping;
 
-/// The actuator and every parameter override (SI units, as in model.md).
+/// The actuator and every parameter override (SI units at the output shaft, as in
+/// docs/control.md section 1).
 #[derive(Debug, Clone, Args)]
 pub struct ParamArgs {
     /// Configuration file (default: the embedded config/rehabexos.toml).

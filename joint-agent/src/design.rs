@@ -1,8 +1,8 @@
-//! Offline design of the joint regulator (model.md sections 3-4): the LQ law with its
-//! exogenous feed-forward, the steady-state Kalman filter, in continuous time (the paper's
-//! design, reported in its k1..k4, L convention) and in discrete time for the loop period
-//! (zero-order hold through the matrix exponential, DARE-based LQ with the feed-forward,
-//! discrete steady-state Kalman filter), which the runtime uses by default.
+//! Offline design of the joint regulator (docs/control.md sections 3-5): the LQ law with
+//! its exogenous feed-forward, the steady-state Kalman filter, in continuous time (the
+//! paper's design, reported in its k1..k4, L convention) and in discrete time for the loop
+//! period (zero-order hold through the matrix exponential, DARE-based LQ with the
+//! feed-forward, discrete steady-state Kalman filter), which the runtime uses by default.
 //!
 //! The feed-forward is solved for a general exosystem `w' = S w`: with `S = 0` it is the
 //! paper's constant-input feed-forward `Pw = -(A - BK)^-T (P E - Qc)`; with a setpoint that

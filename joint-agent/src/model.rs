@@ -1,6 +1,6 @@
-//! The flexible joint as the controller believes it (model.md sections 1-2, 4): validated
-//! physical parameters, the LQG tuning, the identified friction model, and the state-space
-//! matrices the designs are built from.
+//! The flexible joint as the controller believes it (docs/control.md sections 1, 2 and
+//! 4): validated physical parameters, the LQG tuning, the identified friction model, and
+//! the state-space matrices the designs are built from.
 
 use nalgebra::DMatrix;
 use protocol::validate::{self, ValueError};
@@ -85,7 +85,7 @@ impl JointModel {
     }
 }
 
-/// The two LQ weights and the two Kalman variances (model.md sections 3-4).
+/// The two LQ weights and the two Kalman variances (docs/control.md sections 3-4).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Tuning {
     /// Weight on `(tau_s - tau_s^D)^2`.

@@ -22,7 +22,7 @@ pub enum Provenance {
     Assumed,
 }
 
-/// LQG tuning knobs (model.md sections 3-4).
+/// LQG tuning knobs (docs/control.md sections 3-4).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TuningConfig {

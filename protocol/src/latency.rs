@@ -4,9 +4,10 @@
 //!
 //! Buckets are 1 us wide below 1 ms, 10 us wide to 10 ms and 100 us wide to 100 ms, with
 //! one overflow bucket above: the resolution stays at about 1% of the value where loop
-//! latencies live (hundreds of microseconds, zenoh-notes.md) and the tail to 100 ms is
-//! still resolved. A percentile is reported as the upper edge of its bucket (never
-//! flattering), capped at the largest value recorded; the maximum is exact.
+//! latencies live (hundreds of microseconds: a Zenoh round trip on loopback alone takes
+//! a few hundred) and the tail to 100 ms is still resolved. A percentile is reported as
+//! the upper edge of its bucket (never flattering), capped at the largest value recorded;
+//! the maximum is exact.
 
 use serde::Serialize;
 

@@ -8,9 +8,9 @@
 //! # Default topology: a mesh around one known endpoint
 //!
 //! Peers that only connect to a hub and do not listen receive nothing from each other
-//! (zenoh-notes.md). So, with no flags, every process runs in peer mode and listens, and
-//! all of them meet at one known endpoint, [`DEFAULT_HUB_ENDPOINT`]
-//! (`tcp/127.0.0.1:7448`):
+//! (seen with zenoh 1.10; the troubleshooting notes of docs/monitoring.md). So, with no
+//! flags, every process runs in peer mode and listens, and all of them meet at one known
+//! endpoint, [`DEFAULT_HUB_ENDPOINT`] (`tcp/127.0.0.1:7448`):
 //!
 //! - the hub ([`Role::Hub`], the plant) listens on `DEFAULT_HUB_ENDPOINT`;
 //! - every other process ([`Role::Member`]: agents, supervisor) listens on
@@ -41,7 +41,8 @@
 //! The RealTime transmit queue is [`DEFAULT_REAL_TIME_QUEUE_BATCHES`] = 8 batches deep
 //! instead of 2: an express message takes a batch of its own, and the plant (four sensor
 //! samples per tick) and the supervisor (four setpoints per tick) make several express
-//! puts per tick, which a two-batch queue drops (zenoh-notes.md).
+//! puts per tick, which zenoh's default two-batch queue drops (once it is full, `put()`
+//! blocks and a message sent with congestion control `Drop` is discarded).
 //!
 //! # Overrides
 //!

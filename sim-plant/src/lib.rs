@@ -1,10 +1,10 @@
 //! Simulated RehabExos: the truth every controller test is measured against.
 //!
 //! Physics, not a mirror of the controller's model: each actuated joint is the two-mass
-//! flexible joint of model.md section 1 with its *own* parameters (configurable mismatch
-//! from the actuator configuration), motor-side friction, drive saturation, a noisy,
-//! range-limited torque sensor with the hub's mechanical stop, and a quantising motor
-//! encoder. The link side is either the paper's single-joint test rig (`Jl` = 0.7 kg m^2,
+//! flexible joint of docs/control.md section 1 with its *own* parameters (configurable
+//! mismatch from the actuator configuration), motor-side friction, drive saturation, a
+//! noisy, range-limited torque sensor with the hub's mechanical stop, and a quantising
+//! motor encoder. The link side is either the paper's single-joint test rig (`Jl` = 0.7 kg m^2,
 //! vertical axis) or the URDF arm from `arm-model`, with pose-dependent inertia, Coriolis
 //! and gravity on every joint. The environment and the user are scripted per joint.
 //!

@@ -579,8 +579,9 @@ impl<'a> Runner<'a> {
                 .declare_queryable(info_key.clone())
                 .callback(move |query| {
                     let json = info.lock().map(|s| s.clone()).unwrap_or_default();
-                    // Reply on the concrete key (zenoh-notes.md), with JSON encoding so
-                    // the REST plugin shows text.
+                    // Reply on the concrete key, not on the query's wildcard (replies on
+                    // the wildcard would collapse with other queryables' into one), with
+                    // JSON encoding so the REST plugin shows text.
                     if let Err(e) = query
                         .reply(reply_key.as_str(), json)
                         .encoding(json_encoding())

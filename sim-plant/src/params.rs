@@ -132,7 +132,7 @@ impl TorqueSensorParams {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EncoderParams {
-    /// Pulses per motor revolution (counted once each, as the brief specifies).
+    /// Pulses per motor revolution (each pulse counted once: no quadrature multiplication).
     pub motor_pulses_per_rev: u32,
     /// Motor revolutions per output revolution.
     pub gear_ratio: f64,
@@ -173,7 +173,8 @@ impl EncoderParams {
     }
 }
 
-/// One actuated flexible joint (model.md section 1), everything reduced to the output.
+/// One actuated flexible joint (docs/control.md section 1), everything reduced to the
+/// output.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FlexibleJointParams {

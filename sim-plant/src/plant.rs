@@ -3,7 +3,7 @@
 //! environment, and the sensors; integrated by RK4 sub-steps under a zero-order hold of
 //! the motor command.
 //!
-//! Equations (model.md section 1, extended to the multibody link side):
+//! Equations (docs/control.md section 1, extended to the multibody link side of section 8):
 //!
 //! ```text
 //! M(q) q'' + C(q, q') q' = tau_g(q) + tau_l + tau_stop - T        (all joints)

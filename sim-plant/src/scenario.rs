@@ -3,7 +3,7 @@
 //! `sim-plant run --scenario` runs are the same experiment.
 //!
 //! The paper's single-joint test rig (joint J1 on AG1, a local setpoint profile):
-//! - `fig7`: the paper's simulation (model.md section 6): the test rig with
+//! - `fig7`: the paper's simulation (docs/control.md section 9): the test rig with
 //!   `tau_d = tau_g = W = 0`, the link moved along `thl = 20 sin(2 pi t)` deg,
 //!   `tau_s^D = 20 sin(0.4 pi t)` Nm, 10 s.
 //! - `fig8`: the experiment-like run: vertical axis, the rig's friction (with an assumed

@@ -1,4 +1,5 @@
-//! The single-joint test rig against the analytic two-mass model (model.md section 1).
+//! The single-joint test rig against the analytic two-mass model (docs/control.md
+//! section 1).
 
 // Tests fail loudly on a broken fixture; that is what unwrap is for here.
 #![allow(clippy::unwrap_used)]

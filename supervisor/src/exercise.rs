@@ -1,10 +1,10 @@
 //! Exercises: what gives each joint's desired interaction torque `tau_l^D`.
 //!
-//! Sign convention (model.md: `Jl thl'' = tau_l + tau_g - T` with `T = tau_l^D + tau_g`):
-//! the link feels `tau_l - tau_l^D`, so `tau_l^D` is the torque the user must supply to
-//! hold the link still, and the exoskeleton's own push on the link (beyond holding
-//! gravity) is `-tau_l^D`. An assist spring that pulls the link toward its reference `r`
-//! therefore has `tau_l^D = -K (r - q) - D (r' - q')`.
+//! Sign convention (docs/control.md section 8: `Jl thl'' = tau_l + tau_g - T` with
+//! `T = tau_l^D + tau_g`): the link feels `tau_l - tau_l^D`, so `tau_l^D` is the torque the
+//! user must supply to hold the link still, and the exoskeleton's own push on the link
+//! (beyond holding gravity) is `-tau_l^D`. An assist spring that pulls the link toward its
+//! reference `r` therefore has `tau_l^D = -K (r - q) - D (r' - q')`.
 //!
 //! - transparent: `tau_l^D = 0`, a weightless arm;
 //! - joint assist / resist: a spring-damper on every joint toward / away from the

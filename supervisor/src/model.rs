@@ -4,9 +4,9 @@
 //! forearm pronation): it is taken at the angle the configuration gives, which is an
 //! assumption the README states.
 //!
-//! `tau_g` is in the paper's convention (model.md: `Jl thl'' = tau_l + tau_g - T`): the
-//! torque gravity exerts on each joint's link, so holding the arm still takes
-//! `tau_s = tau_g`.
+//! `tau_g` is in the paper's convention (docs/control.md section 8:
+//! `Jl thl'' = tau_l + tau_g - T`): the torque gravity exerts on each joint's link, so
+//! holding the arm still takes `tau_s = tau_g`.
 
 use std::collections::BTreeMap;
 use std::path::Path;

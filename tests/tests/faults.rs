@@ -1,5 +1,5 @@
-//! Fault injection on the supervised arm (issue 9): each kind of process killed with
-//! SIGKILL at a random point and restarted. What every survivor must do, and is checked:
+//! Fault injection on the supervised arm: each kind of process killed with SIGKILL at a
+//! random point and restarted. What every survivor must do, and is checked:
 //!
 //! - **an agent killed**: the supervisor sees its liveliness token go and stops every
 //!   joint (within `liveness_timeout_periods`); the other agents hold gravity, ramp the

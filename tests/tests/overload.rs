@@ -1,5 +1,5 @@
-//! Overload (issue 9): message floods on a joint's control keys from a foreign Zenoh
-//! session, and CPU starvation by competing busy processes, beside the supervised arm.
+//! Overload: message floods on a joint's control keys from a foreign Zenoh session, and
+//! CPU starvation by competing busy processes, beside the supervised arm.
 //!
 //! - In **lockstep** a flood of garbage, replayed (so out-of-order) and wrong-joint
 //!   messages on J1's sensor, setpoint and command keys and on the supervisor's command

@@ -1,8 +1,8 @@
-//! Network faults on the control link (issue 9), on this machine: the project's
-//! fault-injecting relay (`rehabexos_tests::relay`) between J1's agent and the plant, on
-//! loopback (J1's agent connects to the relay instead of the hub, so J1's sensor samples
-//! and motor commands, and nothing else of the mesh, go through it). Real time, in
-//! phases, each checked against the configured deadlines:
+//! Network faults on the control link, on this machine: the project's fault-injecting
+//! relay (`rehabexos_tests::relay`) between J1's agent and the plant, on loopback (J1's
+//! agent connects to the relay instead of the hub, so J1's sensor samples and motor
+//! commands, and nothing else of the mesh, go through it). Real time, in phases, each
+//! checked against the configured deadlines:
 //!
 //! 1. **small delay** (0.25 ms each way + 0.25 ms jitter, inside the free-link delay
 //!    margin of J1's design): the loop keeps running; J1's tracking error is printed
