@@ -638,28 +638,38 @@ fn local_safety_holds_for_every_sequence_of_events() {
     }
 }
 
-fn good(tau_s_nm: f64) -> Event {
+/// The next sample, on time.
+fn next(reading: Reading) -> Event {
     Event::Sample {
         gap: 1,
         extra_ms: 0,
-        reading: Reading::Torque(tau_s_nm),
+        reading,
+    }
+}
+
+fn good(tau_s_nm: f64) -> Event {
+    next(Reading::Torque(tau_s_nm))
+}
+
+/// The supervisor's setpoint in the unit tests below.
+const SETPOINT: Event = Event::Setpoint {
+    tau_l_d_nm: 8.0,
+    tau_g_nm: 12.0,
+};
+
+/// `samples` good samples, each followed by the setpoint.
+fn hold(sim: &mut Sim, samples: u32) {
+    for _ in 0..samples {
+        sim.apply(good(20.0));
+        sim.apply(SETPOINT);
     }
 }
 
 fn running(timing: TimingMode) -> Sim {
     let mut sim = Sim::new(timing);
     sim.apply(good(20.0));
-    sim.apply(Event::Setpoint {
-        tau_l_d_nm: 8.0,
-        tau_g_nm: 12.0,
-    });
-    for _ in 0..300 {
-        sim.apply(good(20.0));
-        sim.apply(Event::Setpoint {
-            tau_l_d_nm: 8.0,
-            tau_g_nm: 12.0,
-        });
-    }
+    sim.apply(SETPOINT);
+    hold(&mut sim, 300);
     assert_eq!(sim.core.mode(), Mode::Running);
     assert!(sim.applied_nm != 0.0);
     sim
@@ -674,11 +684,7 @@ fn a_sensor_fault_during_a_protective_stop_switches_the_torque_off() {
         sim.apply(good(20.0));
         assert_eq!(sim.core.mode(), Mode::ProtectiveStop);
         assert!(sim.applied_nm != 0.0, "holding gravity");
-        sim.apply(Event::Sample {
-            gap: 1,
-            extra_ms: 0,
-            reading,
-        });
+        sim.apply(next(reading));
         assert_eq!(sim.applied_nm, 0.0, "{reading:?}");
         assert_eq!(sim.core.mode(), Mode::TorqueOff);
     }
@@ -690,23 +696,12 @@ fn a_sensor_fault_during_a_protective_stop_switches_the_torque_off() {
 fn a_reset_while_the_sensor_is_still_nan_keeps_the_torque_off() {
     let mut sim = running(TimingMode::Realtime);
     sim.apply(Event::EStop);
-    sim.apply(Event::Sample {
-        gap: 1,
-        extra_ms: 0,
-        reading: Reading::NotFinite,
-    });
-    sim.apply(Event::Setpoint {
-        tau_l_d_nm: 8.0,
-        tau_g_nm: 12.0,
-    });
+    sim.apply(next(Reading::NotFinite));
+    sim.apply(SETPOINT);
     sim.apply(Event::Reset);
     assert_eq!(sim.core.faults_latched(), Faults::SENSOR_NOT_FINITE);
     assert_eq!(sim.core.mode(), Mode::TorqueOff);
-    sim.apply(Event::Sample {
-        gap: 1,
-        extra_ms: 0,
-        reading: Reading::NotFinite,
-    });
+    sim.apply(next(Reading::NotFinite));
     assert_eq!(sim.applied_nm, 0.0);
     // A good sample, then a reset: back on, through the rate limit from zero.
     sim.apply(good(20.0));
@@ -722,25 +717,13 @@ fn a_reset_while_the_sensor_is_still_nan_keeps_the_torque_off() {
 fn a_reset_from_a_stop_still_ramping_is_bumpless() {
     let mut sim = running(TimingMode::Lockstep);
     sim.apply(Event::ProtectiveStop);
-    for _ in 0..100 {
-        sim.apply(good(20.0));
-        sim.apply(Event::Setpoint {
-            tau_l_d_nm: 8.0,
-            tau_g_nm: 12.0,
-        });
-    }
+    hold(&mut sim, 100);
     assert_eq!(sim.core.mode(), Mode::ProtectiveStop);
     let ramp = sim.core.tau_l_d_nm;
     assert!(ramp > 0.5 && ramp < 8.0, "mid-ramp: {ramp}");
     sim.apply(Event::Reset);
     assert_eq!(sim.core.mode(), Mode::Running);
-    for _ in 0..50 {
-        sim.apply(good(20.0));
-        sim.apply(Event::Setpoint {
-            tau_l_d_nm: 8.0,
-            tau_g_nm: 12.0,
-        });
-    }
+    hold(&mut sim, 50);
     assert_eq!(sim.core.mode(), Mode::Running);
     assert_eq!(sim.core.tau_l_d_nm, 8.0);
 }
