@@ -444,19 +444,11 @@ impl SupervisorCore {
         if repeated && joint_fault {
             return;
         }
-        if joint_fault && matches!(self.mode, Mode::ProtectiveStop | Mode::EStop) {
-            // Already stopped, and the joint stopped itself: recorded, so the status says
-            // why it is off. A joint whose reports do not show the stop is told again
-            // anyway (`resend_stop_if_missed`).
-            self.detections.push(Detection {
-                cause: cause.clone(),
-                silence_ms,
-                tick: self.newest_tick(),
-            });
-            self.causes.push(cause);
-            return;
-        }
         let estop = cause == Cause::EStop || self.mode == Mode::EStop;
+        // Already stopped, and the joint stopped itself: only recorded, so the status says
+        // why it is off (a joint whose reports do not show the stop is told again anyway,
+        // `resend_stop_if_missed`).
+        let record_only = joint_fault && matches!(self.mode, Mode::ProtectiveStop | Mode::EStop);
         self.detections.push(Detection {
             cause: cause.clone(),
             silence_ms,
@@ -464,6 +456,9 @@ impl SupervisorCore {
         });
         if !repeated {
             self.causes.push(cause);
+        }
+        if record_only {
+            return;
         }
         self.mode = if estop {
             Mode::EStop
