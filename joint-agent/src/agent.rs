@@ -45,7 +45,7 @@
 //! tick.
 
 use protocol::{
-    ActuatorConfig, Command, Faults, InteractionSample, JointId, JointState, MotorCommand,
+    ActuatorConfig, Command, Faults, InteractionSample, JointId, JointState, MotorCommand, Pacing,
     SensorSample, Setpoint, SupervisorCommand,
 };
 use serde::Serialize;
@@ -70,7 +70,7 @@ pub use snapshot::{
 };
 
 /// Which design the regulator runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum DesignKind {
     /// The discrete-time LQG design for the loop period (default).
@@ -88,26 +88,20 @@ impl DesignKind {
     }
 }
 
-/// How the plant is paced (decides how staleness is judged and the control QoS).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
-#[serde(rename_all = "snake_case")]
-pub enum TimingMode {
-    Realtime,
-    Lockstep,
+impl std::fmt::Display for DesignKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
 }
 
-impl TimingMode {
-    pub const fn name(self) -> &'static str {
-        match self {
-            TimingMode::Realtime => "realtime",
-            TimingMode::Lockstep => "lockstep",
-        }
-    }
+impl std::str::FromStr for DesignKind {
+    type Err = String;
 
-    pub const fn pacing(self) -> protocol::Pacing {
-        match self {
-            TimingMode::Realtime => protocol::Pacing::RealTime,
-            TimingMode::Lockstep => protocol::Pacing::Lockstep,
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "discrete" => Ok(DesignKind::Discrete),
+            "continuous" => Ok(DesignKind::Continuous),
+            other => Err(format!("design {other:?}: expected discrete or continuous")),
         }
     }
 }
@@ -131,7 +125,7 @@ pub struct AgentParams {
     /// Cancel the configured friction model (paper eq. 5).
     pub friction_model: bool,
     pub period_s: f64,
-    pub timing: TimingMode,
+    pub timing: Pacing,
     pub setpoint: SetpointSource,
     pub sensor_timeout_periods: u32,
     pub lockstep_timeout_ms: u64,
@@ -167,7 +161,7 @@ impl AgentParams {
             design: DesignKind::Discrete,
             friction_model: false,
             period_s: 1e-3,
-            timing: TimingMode::Realtime,
+            timing: Pacing::RealTime,
             setpoint: SetpointSource::Supervisor,
             sensor_timeout_periods: 5,
             lockstep_timeout_ms: 2000,
@@ -440,7 +434,7 @@ impl AgentCore {
             "design": params.design.name(),
             "friction_model": friction,
             "period_s": params.period_s,
-            "timing": params.timing.name(),
+            "timing": params.timing.as_str(),
             "setpoint_source": setpoint_source,
             "gains_in_force": built.gains,
             "closed_loop_spectral_radius": radius,
@@ -647,10 +641,8 @@ impl AgentCore {
         };
         let wall_age_ns = now_ns.saturating_sub(sp.received_ns);
         match self.params.timing {
-            TimingMode::Realtime => {
-                wall_age_ns > self.periods_ns(self.params.setpoint_timeout_periods)
-            }
-            TimingMode::Lockstep => {
+            Pacing::RealTime => wall_age_ns > self.periods_ns(self.params.setpoint_timeout_periods),
+            Pacing::Lockstep => {
                 let tick_age = tick.map_or(0, |t| t.saturating_sub(sp.received_tick));
                 tick_age > u64::from(self.params.setpoint_timeout_periods)
                     || wall_age_ns > self.lockstep_timeout_ns()
@@ -731,7 +723,7 @@ impl AgentCore {
             // stopped) while the plant ran on wakes to a backlog before `on_tick` can judge
             // the wall clock, and must not step on. A stall of the whole machine, the plant
             // included, lets no plant time pass unobserved: that is `on_tick`'s to judge.
-            if self.params.timing == TimingMode::Realtime {
+            if self.params.timing == Pacing::RealTime {
                 self.timing
                     .record_interval(now_ns.saturating_sub(self.last_sample_ns));
             }
@@ -857,10 +849,10 @@ impl AgentCore {
     fn fresh_interaction_nm(&self, tick: u64, now_ns: u64) -> Option<f64> {
         let held = self.interaction?;
         let fresh = match self.params.timing {
-            TimingMode::Lockstep => {
+            Pacing::Lockstep => {
                 tick.saturating_sub(held.tick) <= u64::from(self.params.sensor_timeout_periods)
             }
-            TimingMode::Realtime => {
+            Pacing::RealTime => {
                 now_ns.saturating_sub(held.received_ns)
                     <= self.periods_ns(self.params.sensor_timeout_periods)
             }
@@ -1044,8 +1036,8 @@ impl AgentCore {
         let sensor_fresh = self.last_sample.is_some_and(|_| {
             let age = now_ns.saturating_sub(self.last_sample_ns);
             match self.params.timing {
-                TimingMode::Realtime => age <= self.periods_ns(self.params.sensor_timeout_periods),
-                TimingMode::Lockstep => age <= self.lockstep_timeout_ns(),
+                Pacing::RealTime => age <= self.periods_ns(self.params.sensor_timeout_periods),
+                Pacing::Lockstep => age <= self.lockstep_timeout_ns(),
             }
         });
         let sample_good = self.last_sample.is_some_and(|s| {
@@ -1111,8 +1103,8 @@ impl AgentCore {
         self.last_sample?;
         let age_ns = now_ns.saturating_sub(self.last_sample_ns);
         let limit_ns = match self.params.timing {
-            TimingMode::Realtime => self.periods_ns(self.params.sensor_timeout_periods),
-            TimingMode::Lockstep => self.lockstep_timeout_ns(),
+            Pacing::RealTime => self.periods_ns(self.params.sensor_timeout_periods),
+            Pacing::Lockstep => self.lockstep_timeout_ns(),
         };
         if age_ns > limit_ns && !self.active.contains(Faults::STALE_SENSOR) {
             self.raise(Faults::STALE_SENSOR);
@@ -1181,7 +1173,7 @@ impl AgentCore {
             "status": self.mode().name(),
             "law": self.params.law.name(),
             "design": self.params.design.name(),
-            "timing_mode": self.params.timing.name(),
+            "timing_mode": self.params.timing.as_str(),
             "sensor_seq": s.sensor_seq,
             "sensor_tick": s.sensor_tick,
             "plant_time_s": self.plant_time_s(),
@@ -1372,7 +1364,7 @@ mod tests {
     fn interaction_loop_uses_fresh_handle_samples_and_falls_back_without_them() {
         let mut core = core_with(|p| {
             p.shaping = Shaping::InteractionLoop { k_tau_l: 2.0 };
-            p.timing = TimingMode::Lockstep;
+            p.timing = Pacing::Lockstep;
         });
         // tau_l^D = 4, tau_g = 1, the handle reads 3: tau_s^D = 5 + 2 (4 - 3) = 7.
         for tick in 0..10 {
@@ -1589,7 +1581,7 @@ mod tests {
     #[test]
     fn stale_sensor_in_lockstep_is_a_tick_gap_or_a_long_wall_clock_wait() {
         let mut core = core_with(|p| {
-            p.timing = TimingMode::Lockstep;
+            p.timing = Pacing::Lockstep;
             p.setpoint = SetpointSource::Local(SetpointProfile::Constant { value_nm: 10.0 });
         });
         run(&mut core, 0, 10, 0.0);
@@ -1606,7 +1598,7 @@ mod tests {
         assert_eq!(core.timing().missed_count, 4 + 5);
 
         let mut core = core_with(|p| {
-            p.timing = TimingMode::Lockstep;
+            p.timing = Pacing::Lockstep;
             p.setpoint = SetpointSource::Local(SetpointProfile::Constant { value_nm: 10.0 });
         });
         run(&mut core, 0, 10, 0.0);
@@ -1980,7 +1972,7 @@ mod tests {
         let at = 2500;
         let make = || {
             core_with(|p| {
-                p.timing = TimingMode::Lockstep;
+                p.timing = Pacing::Lockstep;
                 p.setpoint = SetpointSource::Local("paper".parse().unwrap());
             })
         };

@@ -37,7 +37,6 @@
 pub mod format;
 pub mod replay;
 pub mod show;
-pub mod writer;
 
 use protocol::{Command, Faults, InteractionSample, SensorSample, Setpoint, SupervisorCommand};
 

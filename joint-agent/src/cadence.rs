@@ -9,34 +9,34 @@
 //!   so all agents must report the same ticks, whenever each of them started and
 //!   whatever samples it skipped.
 
-use crate::agent::TimingMode;
+use protocol::Pacing;
 
 /// Whether the state is due after a stepped sample: `tick` is the sample's plant tick,
 /// `stepped_since_report` the samples stepped since the last report, this one included.
 /// `state_every` 0 is taken as 1 (the CLI refuses 0).
 pub fn state_report_due(
-    timing: TimingMode,
+    timing: Pacing,
     state_every: u32,
     tick: u64,
     stepped_since_report: u32,
 ) -> bool {
     let every = state_every.max(1);
     match timing {
-        TimingMode::Lockstep => tick.is_multiple_of(u64::from(every)),
-        TimingMode::Realtime => stepped_since_report >= every,
+        Pacing::Lockstep => tick.is_multiple_of(u64::from(every)),
+        Pacing::RealTime => stepped_since_report >= every,
     }
 }
 
 /// The count [`state_report_due`] needs, kept between samples.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct StateCadence {
-    timing: TimingMode,
+    timing: Pacing,
     state_every: u32,
     stepped_since_report: u32,
 }
 
 impl StateCadence {
-    pub fn new(timing: TimingMode, state_every: u32) -> Self {
+    pub fn new(timing: Pacing, state_every: u32) -> Self {
         Self {
             timing,
             state_every,
@@ -161,37 +161,37 @@ mod tests {
 
     #[test]
     fn lockstep_reports_on_plant_ticks_that_are_multiples_of_state_every() {
-        let mut cadence = StateCadence::new(TimingMode::Lockstep, 4);
+        let mut cadence = StateCadence::new(Pacing::Lockstep, 4);
         assert_eq!(due_ticks(&mut cadence, 0..13), [0, 4, 8, 12]);
         // An agent that starts late (its first sample is tick 5) reports the same ticks
         // as the others, not its 4th sample (tick 8 here by chance, 9 below).
-        let mut late = StateCadence::new(TimingMode::Lockstep, 4);
+        let mut late = StateCadence::new(Pacing::Lockstep, 4);
         assert_eq!(due_ticks(&mut late, 5..17), [8, 12, 16]);
-        let mut late = StateCadence::new(TimingMode::Lockstep, 4);
+        let mut late = StateCadence::new(Pacing::Lockstep, 4);
         assert_eq!(due_ticks(&mut late, 6..18), [8, 12, 16]);
         // A skipped sample does not shift the cadence.
-        let mut gappy = StateCadence::new(TimingMode::Lockstep, 4);
+        let mut gappy = StateCadence::new(Pacing::Lockstep, 4);
         assert_eq!(due_ticks(&mut gappy, [0, 1, 2, 3, 5, 6, 7, 8, 9]), [0, 8]);
     }
 
     #[test]
     fn real_time_counts_stepped_samples_from_the_start() {
-        let mut cadence = StateCadence::new(TimingMode::Realtime, 4);
+        let mut cadence = StateCadence::new(Pacing::RealTime, 4);
         // The 4th, 8th, ... sample, whatever its tick.
         assert_eq!(due_ticks(&mut cadence, 5..17), [8, 12, 16]);
-        let mut cadence = StateCadence::new(TimingMode::Realtime, 4);
+        let mut cadence = StateCadence::new(Pacing::RealTime, 4);
         assert_eq!(due_ticks(&mut cadence, 6..18), [9, 13, 17]);
-        let mut every = StateCadence::new(TimingMode::Realtime, 1);
+        let mut every = StateCadence::new(Pacing::RealTime, 1);
         assert_eq!(due_ticks(&mut every, [3, 9, 10]), [3, 9, 10]);
     }
 
     #[test]
     fn the_decision_itself() {
-        assert!(state_report_due(TimingMode::Lockstep, 4, 8, 1));
-        assert!(!state_report_due(TimingMode::Lockstep, 4, 9, 4));
-        assert!(state_report_due(TimingMode::Realtime, 4, 9, 4));
-        assert!(!state_report_due(TimingMode::Realtime, 4, 8, 3));
+        assert!(state_report_due(Pacing::Lockstep, 4, 8, 1));
+        assert!(!state_report_due(Pacing::Lockstep, 4, 9, 4));
+        assert!(state_report_due(Pacing::RealTime, 4, 9, 4));
+        assert!(!state_report_due(Pacing::RealTime, 4, 8, 3));
         // 0 would divide by zero: taken as every sample.
-        assert!(state_report_due(TimingMode::Lockstep, 0, 7, 1));
+        assert!(state_report_due(Pacing::Lockstep, 0, 7, 1));
     }
 }

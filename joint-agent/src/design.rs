@@ -166,6 +166,14 @@ impl Law {
     }
 }
 
+/// A law by name, or an error listing the known names (`--law`).
+pub fn parse_law(s: &str) -> Result<Law, String> {
+    Law::parse(s).ok_or_else(|| {
+        let names: Vec<&str> = Law::ALL.iter().map(|l| l.name()).collect();
+        format!("unknown law {s:?} (known: {})", names.join(", "))
+    })
+}
+
 /// The paper's gain convention (eq. 4), with the extensions' gains beside it:
 /// `tau_m = -[k1 (tau_s - tau_s^D) + k2 tau_s' + k3 d + k3_rate d' + k4 tau_s^D + k5 tau_s^D']`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

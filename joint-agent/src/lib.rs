@@ -25,17 +25,14 @@
 //! - [`timing`]: loop timing statistics (jitter histogram, late and missed samples).
 //! - [`freshness`]: how late a sample arrives against the quickest recent one, without
 //!   synchronised clocks (a receive-thread agent sheds its backlog with it).
-//! - [`io`]: the joint I/O trait and its Zenoh implementation for sim-plant, the one
-//!   module that does I/O.
+//! - [`io`]: the joint I/O trait, the seam between the loop and the hardware.
 //! - [`blackbox`]: the black-box recorder (the last seconds in a ring, dumped on a fault
 //!   or on request), its file format and its replay (record == replay).
-//! - [`cli`]: the flags of `joint-agent design` and `joint-agent run`.
 
 pub mod agent;
 pub mod analysis;
 pub mod blackbox;
 pub mod cadence;
-pub mod cli;
 pub mod design;
 pub mod freshness;
 pub mod io;
@@ -48,13 +45,11 @@ pub mod setpoint;
 pub mod shaping;
 pub mod timing;
 
-pub use agent::{
-    AgentCore, AgentError, AgentParams, DesignKind, Mode, Rejection, SetpointSource, TimingMode,
-};
+pub use agent::{AgentCore, AgentError, AgentParams, DesignKind, Mode, Rejection, SetpointSource};
 pub use design::{
     ContinuousDesign, DesignError, DiscreteDesign, Exo, FeedForward, Law, LawSpec, PaperGains,
     design_continuous, design_discrete,
 };
-pub use io::{IoError, JointIo, ZenohJointIo};
+pub use io::{IoError, JointIo};
 pub use model::{FrictionModel, JointModel, Tuning};
 pub use regulator::{Regulator, RegulatorState, StepInput, StepOutput, TorqueLimits};

@@ -9,8 +9,9 @@ use joint_agent::blackbox::format::{
 };
 use joint_agent::blackbox::{Dump, DumpReason, Event, Kind, Record, Recorder, replay, show};
 use joint_agent::retune::{TuneChange, design_candidate};
-use joint_agent::{AgentCore, AgentParams, SetpointSource, TimingMode};
+use joint_agent::{AgentCore, AgentParams, SetpointSource};
 use proptest::prelude::*;
+use protocol::Pacing;
 use protocol::{Command, Faults, JointId, SensorSample, Setpoint, SupervisorCommand, SystemConfig};
 
 const MS: u64 = 1_000_000;
@@ -21,7 +22,7 @@ fn j1() -> JointId {
 
 fn params() -> AgentParams {
     let mut p = AgentParams::new(j1());
-    p.timing = TimingMode::Lockstep;
+    p.timing = Pacing::Lockstep;
     p.setpoint = SetpointSource::Supervisor;
     p
 }

@@ -1,5 +1,7 @@
 //! Everything the rehabexos-control processes share: the typed configuration files, the
-//! wire format of every message, the key expressions, and the Zenoh session setup.
+//! wire format of every message, the key expressions and the pacing. Pure: no zenoh,
+//! clap, tokio or libc (the Zenoh session, QoS and real-time scheduling live in
+//! `zenoh-driver`).
 //!
 //! Layout:
 //! - [`config`]: the TOML configuration, parsed into typed structs that reject unknown
@@ -15,11 +17,9 @@
 //! - [`wire`]: the one encode and the one decode of all of them (postcard in a versioned
 //!   envelope). Field order is part of the protocol; `tests/wire_format.rs` pins the bytes.
 //! - [`keys`]: every key expression, built from one prefix.
-//! - [`session`]: the shared Zenoh CLI flags ([`ZenohArgs`]) and the session config built
-//!   from them; [`qos`]: the priority, congestion control and express choice per traffic.
+//! - [`pacing`]: [`Pacing`], real time or lockstep, the one type every role uses.
 //! - [`latency`]: a fixed-bucket latency histogram (the plant's loop latency, the agents'
 //!   answer time).
-//! - [`realtime`]: the `--rt-priority` flag (SCHED_FIFO for every thread of a process).
 
 pub mod agent_to_plant;
 pub mod agent_to_supervisor;
@@ -30,11 +30,9 @@ pub mod keys;
 pub mod latency;
 pub mod operator;
 pub mod operator_to_agent;
+pub mod pacing;
 pub mod plant_to_agent;
 pub mod plant_truth;
-pub mod qos;
-pub mod realtime;
-pub mod session;
 pub mod supervisor_to_agent;
 pub mod supervisor_to_plant;
 pub mod validate;
@@ -54,10 +52,9 @@ pub use operator::{
     OperatorRequest,
 };
 pub use operator_to_agent::TuneRequest;
+pub use pacing::{Pacing, PacingError};
 pub use plant_to_agent::{InteractionSample, SensorSample};
 pub use plant_truth::JointTruth;
-pub use qos::{Pacing, PublisherQos, Traffic, publisher_qos};
-pub use session::{DEFAULT_HUB_ENDPOINT, Mode, Role, SessionError, ZenohArgs, free_loopback_port};
 pub use supervisor_to_agent::{Command, Setpoint, SupervisorCommand};
 pub use supervisor_to_plant::SupervisorTick;
 pub use validate::ValueError;

@@ -22,25 +22,8 @@
 //! this plant sent: another plant, or an agent left over from an earlier run), and a
 //! command for a joint the scenario does not have is **foreign**. All three are rejected.
 
-use protocol::{JointId, MotorCommand};
+use protocol::{JointId, MotorCommand, Pacing};
 use serde::Serialize;
-
-/// How the plant is paced; decides what a missing command means (module documentation).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum TimingMode {
-    Lockstep,
-    RealTime,
-}
-
-impl TimingMode {
-    pub const fn as_str(self) -> &'static str {
-        match self {
-            TimingMode::Lockstep => "lockstep",
-            TimingMode::RealTime => "realtime",
-        }
-    }
-}
 
 /// What [`TickGate::offer`] did with a command.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -114,7 +97,7 @@ struct Slot {
 /// The command bookkeeping of one plant run (module documentation).
 #[derive(Debug, Clone)]
 pub struct TickGate {
-    mode: TimingMode,
+    mode: Pacing,
     joints: Vec<JointId>,
     slots: Vec<Slot>,
     /// `slot_of[joint.index()]`: where each joint's slot is, if the plant has the joint.
@@ -132,7 +115,7 @@ pub struct TickGate {
 impl TickGate {
     /// A gate for `joints` (in the plant's command order), each holding 0 Nm until its
     /// first command.
-    pub fn new(mode: TimingMode, joints: &[JointId]) -> Self {
+    pub fn new(mode: Pacing, joints: &[JointId]) -> Self {
         let mut slot_of = vec![None; usize::from(JointId::MAX)];
         for (i, joint) in joints.iter().enumerate() {
             if let Some(entry) = slot_of.get_mut(joint.index()) {
@@ -152,7 +135,7 @@ impl TickGate {
         }
     }
 
-    pub fn mode(&self) -> TimingMode {
+    pub fn mode(&self) -> Pacing {
         self.mode
     }
 
@@ -227,11 +210,11 @@ impl TickGate {
                 slot.counters.stale += 1;
                 let newer = slot.held_tick.is_none_or(|held| tick > held);
                 match mode {
-                    TimingMode::Lockstep => {
+                    Pacing::Lockstep => {
                         slot.counters.late += 1;
                         Verdict::Stale { applied: false }
                     }
-                    TimingMode::RealTime if newer => {
+                    Pacing::RealTime if newer => {
                         slot.held_nm = command.tau_m_nm;
                         slot.held_tick = Some(tick);
                         slot.held_seq = command.seq;
@@ -240,7 +223,7 @@ impl TickGate {
                     }
                     // An answer to an older tick than the one held: the held one is the
                     // latest information, so this one is dropped like a duplicate.
-                    TimingMode::RealTime => Verdict::Stale { applied: false },
+                    Pacing::RealTime => Verdict::Stale { applied: false },
                 }
             }
             _ => {
@@ -273,8 +256,8 @@ impl TickGate {
             for slot in &mut self.slots {
                 if !slot.answered {
                     match self.mode {
-                        TimingMode::Lockstep => slot.counters.misses += 1,
-                        TimingMode::RealTime => slot.counters.late += 1,
+                        Pacing::Lockstep => slot.counters.misses += 1,
+                        Pacing::RealTime => slot.counters.late += 1,
                     }
                 }
             }
@@ -330,13 +313,13 @@ mod tests {
         }
     }
 
-    fn two_joints(mode: TimingMode) -> TickGate {
+    fn two_joints(mode: Pacing) -> TickGate {
         TickGate::new(mode, &[joint("J1"), joint("J3")])
     }
 
     #[test]
     fn steps_when_every_joint_has_answered() {
-        let mut gate = two_joints(TimingMode::Lockstep);
+        let mut gate = two_joints(Pacing::Lockstep);
         assert!(!gate.is_complete(), "nothing open yet");
         gate.open(0);
         assert!(!gate.is_complete());
@@ -360,7 +343,7 @@ mod tests {
 
     #[test]
     fn timeout_counts_a_miss_and_holds_the_previous_torque() {
-        let mut gate = two_joints(TimingMode::Lockstep);
+        let mut gate = two_joints(Pacing::Lockstep);
         gate.open(0);
         gate.offer(&command("J1", 0, 2.0));
         gate.offer(&command("J3", 0, -1.0));
@@ -374,7 +357,7 @@ mod tests {
         assert_eq!((j3.misses, j3.late), (1, 0));
         assert_eq!(gate.joint_counters(joint("J1")).unwrap().misses, 0);
         // Before its first command a joint holds zero torque.
-        let mut fresh = two_joints(TimingMode::Lockstep);
+        let mut fresh = two_joints(Pacing::Lockstep);
         fresh.open(0);
         assert_eq!(fresh.close(), [0.0, 0.0]);
         assert_eq!(fresh.joint_counters(joint("J1")).unwrap().misses, 1);
@@ -382,7 +365,7 @@ mod tests {
 
     #[test]
     fn lockstep_ignores_late_duplicate_ahead_and_foreign_commands() {
-        let mut gate = two_joints(TimingMode::Lockstep);
+        let mut gate = two_joints(Pacing::Lockstep);
         gate.open(0);
         gate.offer(&command("J1", 0, 2.0));
         gate.close(); // J3 missed tick 0
@@ -428,7 +411,7 @@ mod tests {
 
     #[test]
     fn real_time_counts_late_and_applies_the_latest_answer() {
-        let mut gate = two_joints(TimingMode::RealTime);
+        let mut gate = two_joints(Pacing::RealTime);
         gate.open(0);
         gate.offer(&command("J1", 0, 1.0));
         // J3's answer to tick 0 misses the deadline: late, the plant holds 0 Nm.
@@ -458,7 +441,7 @@ mod tests {
 
     #[test]
     fn a_revised_answer_to_the_held_tick_replaces_the_torque_in_both_modes() {
-        for mode in [TimingMode::Lockstep, TimingMode::RealTime] {
+        for mode in [Pacing::Lockstep, Pacing::RealTime] {
             let j1 = JointId::new(1).unwrap();
             let mut gate = TickGate::new(mode, &[j1]);
             gate.open(0);

@@ -73,7 +73,7 @@ pub mod supervisor_gate;
 pub mod trace;
 
 pub use error::PlantError;
-pub use gate::{JointCounters, TickGate, TimingMode, Verdict};
+pub use gate::{JointCounters, TickGate, Verdict};
 pub use handle::{HANDLE_SENSOR_NOISE_NM, HandleSensor};
 pub use latency::{LatencyHistogram, LatencySummary};
 pub use pacing::{SpinMargin, planned_ticks};

@@ -7,11 +7,12 @@
 
 use serde::Serialize;
 
-use crate::gate::{JointCounters, TickGate, TimingMode};
+use crate::gate::{JointCounters, TickGate};
 use crate::latency::{LatencyHistogram, LatencySummary};
 use crate::plant::PlantSample;
 use crate::scenario::ControllerSettings;
 use crate::supervisor_gate::SupervisorReport;
+use protocol::Pacing;
 
 /// Where the run is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -148,8 +149,8 @@ impl PlantStatus {
             input: inputs.input,
             loop_latency_us: inputs.latency.summary(),
             tick_lateness_us: match inputs.gate.mode() {
-                TimingMode::RealTime => inputs.lateness.map(LatencyHistogram::summary),
-                TimingMode::Lockstep => None,
+                Pacing::RealTime => inputs.lateness.map(LatencyHistogram::summary),
+                Pacing::Lockstep => None,
             },
             overruns: inputs.overruns,
             supervisor: inputs.supervisor,
@@ -241,7 +242,7 @@ mod tests {
         let config = protocol::SystemConfig::embedded().unwrap();
         let mut s = Scenario::build("rig-clamped", &config, &ScenarioOptions::default()).unwrap();
         let j1: JointId = "J1".parse().unwrap();
-        let mut gate = TickGate::new(TimingMode::Lockstep, &[j1]);
+        let mut gate = TickGate::new(Pacing::Lockstep, &[j1]);
         let mut latency = LatencyHistogram::new();
         gate.open(0);
         let verdict = gate.offer(&MotorCommand {

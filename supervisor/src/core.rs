@@ -42,7 +42,7 @@ use std::collections::BTreeMap;
 
 use protocol::{
     Command, ContactPoint, EnvelopeConfig, ExerciseSpec, Faults, JointId, JointState,
-    OperatorAction, Setpoint, SupervisorCommand, SupervisorConfig,
+    OperatorAction, Pacing, Setpoint, SupervisorCommand, SupervisorConfig,
 };
 use serde::Serialize;
 use serde_json::{Value, json};
@@ -97,14 +97,6 @@ pub enum OperatorError {
     Reset(String),
     #[error("model: {0}")]
     Model(#[from] ModelError),
-}
-
-/// How the run is paced.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Pacing {
-    RealTime,
-    Lockstep,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]

@@ -20,5 +20,5 @@ pub mod force;
 pub mod model;
 pub mod view;
 
-pub use crate::core::{Cause, Mode, OperatorError, Pacing, Settings, SetupError, SupervisorCore};
+pub use crate::core::{Cause, Mode, OperatorError, Settings, SetupError, SupervisorCore};
 pub use model::{ExoModel, HANDLE_FRAME, ModelError};

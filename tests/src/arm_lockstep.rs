@@ -14,7 +14,8 @@
 
 use std::collections::VecDeque;
 
-use joint_agent::{AgentCore, AgentParams, Mode, TimingMode};
+use joint_agent::{AgentCore, AgentParams, Mode};
+use protocol::Pacing;
 use protocol::{Command, JointId, Setpoint, SupervisorCommand, SystemConfig};
 use sim_plant::{Scenario, ScenarioOptions};
 use thiserror::Error;
@@ -163,7 +164,7 @@ pub fn run_arm(spec: &ArmRunSpec, config: &SystemConfig) -> Result<ArmRun, ArmRu
                 .unwrap_or(scenario.controller.friction_model)
                 && actuator.friction.is_some(),
             period_s: spec.period_s,
-            timing: TimingMode::Realtime,
+            timing: Pacing::RealTime,
             // The binary's defaults (`joint-agent run`).
             sensor_timeout_periods: 20,
             ..AgentParams::new(id)

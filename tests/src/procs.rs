@@ -94,8 +94,8 @@ pub fn binary(name: &str) -> PathBuf {
 /// A free TCP port on loopback for a child to listen on, below the kernel's ephemeral
 /// range so no other process is handed it meanwhile (0 if none is free).
 pub fn free_port() -> u16 {
-    // Below the ephemeral range: see protocol::free_loopback_port.
-    protocol::free_loopback_port().unwrap_or(0)
+    // Below the ephemeral range: see zenoh_driver::free_loopback_port.
+    zenoh_driver::free_loopback_port().unwrap_or(0)
 }
 
 /// A child process that is killed if the test ends before it does.

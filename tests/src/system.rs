@@ -11,30 +11,16 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
+use protocol::Pacing;
+
 use crate::procs::{Proc, binary, free_port};
-
-/// How the processes are paced.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Timing {
-    Lockstep,
-    Realtime,
-}
-
-impl Timing {
-    pub const fn as_str(self) -> &'static str {
-        match self {
-            Timing::Lockstep => "lockstep",
-            Timing::Realtime => "realtime",
-        }
-    }
-}
 
 /// What to start.
 #[derive(Debug, Clone)]
 pub struct SystemSpec {
     pub scenario: String,
     pub joints: Vec<String>,
-    pub timing: Timing,
+    pub timing: Pacing,
     /// Simulated (lockstep) or wall-clock (real time) seconds the plant runs.
     pub duration_s: f64,
     pub seed: u64,
@@ -62,7 +48,7 @@ impl SystemSpec {
         }
     }
 
-    pub fn new(scenario: &str, timing: Timing, duration_s: f64) -> Self {
+    pub fn new(scenario: &str, timing: Pacing, duration_s: f64) -> Self {
         Self {
             scenario: scenario.to_owned(),
             joints: ["J1", "J2", "J3", "J4"].map(String::from).to_vec(),
@@ -182,14 +168,14 @@ pub struct System {
 impl System {
     /// A session of a test tool on this system: connected to its hub, with its keys.
     pub fn open_session(&self) -> Result<(protocol::Keys, zenoh::Session), String> {
-        let zargs = protocol::ZenohArgs {
+        let zargs = zenoh_driver::ZenohArgs {
             connect: vec![self.hub.clone()],
             prefix: self.prefix.clone(),
-            ..protocol::ZenohArgs::default()
+            ..zenoh_driver::ZenohArgs::default()
         };
         let keys = zargs.keys().map_err(|e| e.to_string())?;
         let session = zargs
-            .open(protocol::Role::Member)
+            .open(zenoh_driver::Role::Member)
             .map_err(|e| e.to_string())?;
         Ok((keys, session))
     }
@@ -277,7 +263,7 @@ pub fn plant_command(spec: &SystemSpec, placement: &Placement) -> Command {
             "--wait-for-agents-ms",
             "30000",
         ]);
-    if spec.timing == Timing::Lockstep {
+    if spec.timing == Pacing::Lockstep {
         plant.args(["--supervisor-every", &spec.state_every.to_string()]);
     }
     if let Some(csv) = &spec.trace_csv {
@@ -299,12 +285,12 @@ pub fn supervisor_command(spec: &SystemSpec, placement: &Placement) -> Command {
         .args(&spec.supervisor_args)
         .args(&spec.process_args);
     match spec.timing {
-        Timing::Lockstep => {
+        Pacing::Lockstep => {
             let last = (spec.ticks().saturating_sub(1) / u64::from(spec.state_every))
                 * u64::from(spec.state_every);
             supervisor.args(["--until-tick", &last.to_string()]);
         }
-        Timing::Realtime => {
+        Pacing::RealTime => {
             supervisor.args(["--duration", &(spec.duration_s + 2.0).to_string()]);
         }
     }
@@ -332,11 +318,11 @@ pub fn agent_command(spec: &SystemSpec, placement: &Placement, joint: &str) -> C
         agent.arg("--friction-model");
     }
     match spec.timing {
-        Timing::Lockstep => {
+        Pacing::Lockstep => {
             agent.args(["--max-samples", &spec.ticks().to_string()]);
             agent.args(["--lockstep-timeout-ms", "5000"]);
         }
-        Timing::Realtime => {
+        Pacing::RealTime => {
             agent.args(["--duration", &(spec.duration_s + 2.0).to_string()]);
         }
     }

@@ -22,11 +22,12 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use protocol::{JointId, MotorCommand, Role, Setpoint, SupervisorCommand, SystemConfig, ZenohArgs};
+use protocol::{JointId, MotorCommand, Setpoint, SupervisorCommand, SystemConfig};
 use rehabexos_tests::procs::{Proc, binary, free_port};
 use rehabexos_tests::system::finish;
 use serde_json::Value;
 use zenoh::Wait;
+use zenoh_driver::{Role, ZenohArgs};
 
 const ROLES: [&str; 4] = ["supervisor", "agent", "plant", "monitor"];
 const JOINTS: [&str; 4] = ["J1", "J2", "J3", "J4"];
@@ -227,7 +228,7 @@ fn session(config: &Path, hub: &str) -> Result<zenoh::Session, String> {
 
 /// The first JSON answer on `key` within `timeout`.
 fn ask(session: &zenoh::Session, key: &str, timeout: Duration) -> Option<Value> {
-    protocol::session::ask_json(
+    zenoh_driver::session::ask_json(
         session,
         key,
         None,

@@ -2,7 +2,7 @@
 //! `joint-agent run` over Zenoh on free loopback ports. Mid-run an operator asks the agent
 //! for a dump (`joint-agent dump`); at the end the plant stops, the agent's lockstep
 //! sensor timeout latches `StaleSensor` and it dumps on that fault by itself. Both files
-//! are read by `joint-agent blackbox show` and replayed by `sim-plant replay`, which must
+//! are read by `joint-agent blackbox show` and replayed by `joint-agent blackbox replay`, which must
 //! report record == replay.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
@@ -26,13 +26,16 @@ fn rxbb_files(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
 }
 
 fn replay(file: &std::path::Path) -> serde_json::Value {
-    let out = Command::new(binary("sim-plant"))
-        .arg("replay")
+    let out = Command::new(binary("joint-agent"))
+        .args(["blackbox", "replay"])
         .arg(file)
         .output()
         .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "sim-plant replay {file:?}: {stderr}");
+    assert!(
+        out.status.success(),
+        "joint-agent blackbox replay {file:?}: {stderr}"
+    );
     eprintln!("{}", stderr.trim());
     serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap()
 }

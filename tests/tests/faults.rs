@@ -28,6 +28,7 @@
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
+use protocol::Pacing;
 use protocol::{Command, Faults, JointId, SystemConfig};
 use rehabexos_tests::faults::{
     MotorLimits, Probe, SeededRng, check_command_steps, check_commands, check_motor_limits,
@@ -35,8 +36,8 @@ use rehabexos_tests::faults::{
 };
 use rehabexos_tests::procs::Proc;
 use rehabexos_tests::system::{
-    PlantRow, StatusWatch, System, SystemSpec, Timing, agent_command, by_joint, finish,
-    plant_command, read_trace, supervisor_command,
+    PlantRow, StatusWatch, System, SystemSpec, agent_command, by_joint, finish, plant_command,
+    read_trace, supervisor_command,
 };
 
 fn temp_dir(name: &str) -> PathBuf {
@@ -95,7 +96,7 @@ fn liveness_ticks(spec: &SystemSpec) -> u64 {
 fn an_agent_killed_and_restarted_stays_stopped_until_reset() {
     let mut rng = rng("agent kill");
     let dir = temp_dir("agent");
-    let mut spec = SystemSpec::new("arm-hold", Timing::Lockstep, 20.0);
+    let mut spec = SystemSpec::new("arm-hold", Pacing::Lockstep, 20.0);
     spec.trace_csv = Some(dir.join("plant.csv"));
     let victim = spec.joints[rng.index(spec.joints.len())].clone();
     let kill_at_s = rng.uniform(1.5, 3.0);
@@ -270,7 +271,7 @@ fn slot_restart(system: &mut System, joint: &str, cmd: std::process::Command) {
 fn the_supervisor_killed_and_restarted_leaves_the_arm_stopped_until_reset() {
     let mut rng = rng("supervisor kill");
     let dir = temp_dir("supervisor");
-    let mut spec = SystemSpec::new("arm-hold", Timing::Lockstep, 20.0);
+    let mut spec = SystemSpec::new("arm-hold", Pacing::Lockstep, 20.0);
     spec.trace_csv = Some(dir.join("plant.csv"));
     let kill_at_s = rng.uniform(1.5, 3.0);
     eprintln!("killing the supervisor at about {kill_at_s:.3} s of plant time");
@@ -388,13 +389,13 @@ fn the_supervisor_killed_and_restarted_leaves_the_arm_stopped_until_reset() {
 /// The plant killed at a random moment and restarted, in real time. The supervisor
 /// stops the arm when the plant's token goes; every agent's sensor goes stale and it
 /// switches its torque off; the restarted plant's samples are taken but every joint stays
-/// off until the reset, which brings the arm back. Timing is asserted only against the
+/// off until the reset, which brings the arm back. Pacing is asserted only against the
 /// configured deadlines plus a margin for a loaded machine, and printed.
 #[test]
 fn the_plant_killed_and_restarted_stays_off_until_reset() {
     let mut rng = rng("plant kill");
     let dir = temp_dir("plant");
-    let mut spec = SystemSpec::new("arm-hold", Timing::Realtime, 30.0);
+    let mut spec = SystemSpec::new("arm-hold", Pacing::RealTime, 30.0);
     spec.trace_csv = Some(dir.join("plant-1.csv"));
     let kill_after = Duration::from_secs_f64(rng.uniform(2.0, 3.5));
     let mut system = System::start(&spec);

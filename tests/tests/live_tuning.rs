@@ -83,13 +83,13 @@ fn retune_mid_run_is_bumpless_and_a_refused_one_changes_nothing() {
         .args(["--max-samples", &ticks.to_string()]);
     let agent = Proc::spawn("joint-agent", agent);
 
-    let zargs = protocol::ZenohArgs {
+    let zargs = zenoh_driver::ZenohArgs {
         connect: vec![hub.clone()],
         prefix: prefix.clone(),
-        ..protocol::ZenohArgs::default()
+        ..zenoh_driver::ZenohArgs::default()
     };
     let keys = zargs.keys().unwrap();
-    let session = zargs.open(protocol::Role::Member).unwrap();
+    let session = zargs.open(zenoh_driver::Role::Member).unwrap();
     let info_key = keys.info("J1".parse().unwrap());
     // Running, and past the start-up (tick 1000).
     let give_up = Instant::now() + Duration::from_secs(120);

@@ -32,10 +32,10 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
+use protocol::Pacing;
 use rehabexos_tests::netns::{Net, ip, net_or_panic};
 use rehabexos_tests::system::{
-    Node, Placement, PlantRow, System, SystemSpec, Timing, Transparency, by_joint, finish,
-    read_trace,
+    Node, Placement, PlantRow, System, SystemSpec, Transparency, by_joint, finish, read_trace,
 };
 
 /// The plant's port on its node (the binaries' default hub port).
@@ -193,7 +193,7 @@ fn supervised_arm_runs_across_network_namespaces() {
     let dir = std::env::temp_dir().join(format!("rehabexos-netns-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let csv = |name: &str| -> PathBuf { dir.join(name) };
-    let mut spec = SystemSpec::new("arm-hold", Timing::Lockstep, 4.0);
+    let mut spec = SystemSpec::new("arm-hold", Pacing::Lockstep, 4.0);
     spec.trace_csv = Some(csv("netns.csv"));
 
     let plant = net.node("plant");

@@ -31,12 +31,13 @@ use std::collections::BTreeMap;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
+use protocol::Pacing;
 use protocol::SystemConfig;
 use rehabexos_tests::faults::{MotorLimits, check_motor_limits, check_torque_magnitude};
 use rehabexos_tests::netns::{ip, net_or_panic};
 use rehabexos_tests::relay::RelayProcess;
 use rehabexos_tests::system::{
-    Node, Placement, PlantRow, System, SystemSpec, Timing, by_joint, finish, read_trace,
+    Node, Placement, PlantRow, System, SystemSpec, by_joint, finish, read_trace,
 };
 
 const HUB_PORT: u16 = 7448;
@@ -137,7 +138,7 @@ fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
 
     let dir = std::env::temp_dir().join(format!("rehabexos-netns-faults-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let mut spec = SystemSpec::new("arm-hold", Timing::Realtime, 40.0);
+    let mut spec = SystemSpec::new("arm-hold", Pacing::RealTime, 40.0);
     spec.trace_csv = Some(dir.join("plant.csv"));
     let plant = net.node("plant");
     let hub = format!("tcp/{}:{HUB_PORT}", plant.addr);

@@ -25,6 +25,7 @@ use std::path::PathBuf;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
+use protocol::Pacing;
 use protocol::{JointId, MotorCommand, SystemConfig};
 use rehabexos_tests::faults::{
     Flooder, MotorLimits, Probe, check_command_steps, check_commands, check_motor_limits,
@@ -32,7 +33,7 @@ use rehabexos_tests::faults::{
 };
 use rehabexos_tests::procs::Proc;
 use rehabexos_tests::system::{
-    StatusWatch, System, SystemSpec, Timing, Transparency, by_joint, finish, read_trace,
+    StatusWatch, System, SystemSpec, Transparency, by_joint, finish, read_trace,
 };
 
 fn temp_dir(name: &str) -> PathBuf {
@@ -53,7 +54,7 @@ fn u(v: &serde_json::Value) -> u64 {
 #[test]
 fn a_flood_on_a_joints_keys_is_rejected_and_changes_nothing_in_lockstep() {
     let dir = temp_dir("flood");
-    let mut spec = SystemSpec::new("arm-hold", Timing::Lockstep, 6.0);
+    let mut spec = SystemSpec::new("arm-hold", Pacing::Lockstep, 6.0);
     spec.trace_csv = Some(dir.join("plant.csv"));
     let mut system = System::start(&spec);
     let watch = StatusWatch::open(&system).unwrap();
@@ -217,7 +218,7 @@ fn busy() -> Proc {
 #[test]
 fn starved_and_flooded_in_real_time_the_arm_stays_within_its_limits() {
     let dir = temp_dir("starve");
-    let mut spec = SystemSpec::new("arm-hold", Timing::Realtime, 8.0);
+    let mut spec = SystemSpec::new("arm-hold", Pacing::RealTime, 8.0);
     spec.trace_csv = Some(dir.join("plant.csv"));
     let mut system = System::start(&spec);
     let probe = Probe::open(&system).unwrap();
@@ -379,7 +380,7 @@ fn signal(signal: &str, pids: &[u32]) {
 #[test]
 fn control_processes_stalled_while_the_plant_runs_switch_the_torque_off_at_once() {
     let dir = temp_dir("stall");
-    let mut spec = SystemSpec::new("arm-hold", Timing::Realtime, 6.0);
+    let mut spec = SystemSpec::new("arm-hold", Pacing::RealTime, 6.0);
     spec.trace_csv = Some(dir.join("plant.csv"));
     let mut system = System::start(&spec);
     let probe = Probe::open(&system).unwrap();

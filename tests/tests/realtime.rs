@@ -9,9 +9,10 @@
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use protocol::realtime::thread_policy;
+use protocol::Pacing;
 use rehabexos_tests::procs::{Proc, binary, free_port};
-use rehabexos_tests::system::{System, SystemSpec, Timing, finish};
+use rehabexos_tests::system::{System, SystemSpec, finish};
+use zenoh_driver::realtime::thread_policy;
 
 const SCHED_FIFO: u32 = 1;
 
@@ -67,7 +68,7 @@ fn threads(pid: u32) -> Vec<(u32, String, (u32, u32))> {
 fn every_thread_of_every_process_runs_under_sched_fifo_with_rt_priority() {
     require_fifo();
     let priority = 7;
-    let mut spec = SystemSpec::new("arm-hold", Timing::Realtime, 3.0);
+    let mut spec = SystemSpec::new("arm-hold", Pacing::RealTime, 3.0);
     spec.process_args = vec!["--rt-priority".to_owned(), priority.to_string()];
     let mut system = System::start(&spec);
     let mut procs: Vec<(String, u32)> = Vec::new();

@@ -20,13 +20,14 @@
 
 use std::time::{Duration, Instant};
 
+use protocol::Pacing;
 use protocol::{Faults, JointId, SystemConfig};
 use rehabexos_tests::faults::{
     MotorLimits, Probe, Seen, check_command_steps, check_commands, motor_commands, ms_between,
 };
 use rehabexos_tests::relay::{Impairment, Relay};
 use rehabexos_tests::system::{
-    Node, Placement, StatusWatch, System, SystemSpec, Timing, by_joint, read_trace,
+    Node, Placement, StatusWatch, System, SystemSpec, by_joint, read_trace,
 };
 
 /// `joint-agent run`'s default `--sensor-timeout-periods`, at 1 kHz in ms.
@@ -64,7 +65,7 @@ fn delay_and_partition_on_the_control_link_raise_faults_and_keep_the_torque_safe
     let j1: JointId = "J1".parse().unwrap();
     let dir = std::env::temp_dir().join(format!("rehabexos-relay-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let mut spec = SystemSpec::new("arm-hold", Timing::Realtime, 30.0);
+    let mut spec = SystemSpec::new("arm-hold", Pacing::RealTime, 30.0);
     spec.trace_csv = Some(dir.join("plant.csv"));
     let mut placement = Placement::loopback();
     let upstream = placement.hub.strip_prefix("tcp/").unwrap().parse().unwrap();

@@ -7,8 +7,9 @@
 
 use std::time::Duration;
 
+use protocol::Pacing;
 use rehabexos_tests::system::{
-    PlantRow, StatusWatch, System, SystemSpec, Timing, Transparency, by_joint, finish, read_trace,
+    PlantRow, StatusWatch, System, SystemSpec, Transparency, by_joint, finish, read_trace,
 };
 
 fn temp_csv(name: &str) -> std::path::PathBuf {
@@ -46,7 +47,7 @@ fn run_to_end(
 /// the plant's true `tau_l`, stays near zero while gravity torques are tens of Nm.
 #[test]
 fn transparent_arm_is_weightless_under_a_pushing_user() {
-    let mut spec = SystemSpec::new("arm-hold", Timing::Lockstep, 6.0);
+    let mut spec = SystemSpec::new("arm-hold", Pacing::Lockstep, 6.0);
     spec.trace_csv = Some(temp_csv("hold"));
     let (trace, plant, sup, agents) = run_to_end(&spec);
     assert_eq!(plant["ticks"], spec.ticks(), "{plant}");
@@ -78,7 +79,7 @@ fn left_arm_is_as_transparent_as_the_right() {
         protocol::config::EMBEDDED_CONFIG_TOML.replace(r#"side = "right""#, r#"side = "left""#);
     assert!(text.contains(r#"side = "left""#));
     std::fs::write(&config, text).unwrap();
-    let mut spec = SystemSpec::new("arm-hold", Timing::Lockstep, 6.0);
+    let mut spec = SystemSpec::new("arm-hold", Pacing::Lockstep, 6.0);
     spec.trace_csv = Some(csv);
     spec.config = Some(config);
     let (trace, plant, sup, agents) = run_to_end(&spec);
@@ -117,7 +118,7 @@ fn left_arm_is_as_transparent_as_the_right() {
 /// their length (0.5 N at 20.8 N). Together: 3 sigma/sqrt(n) + 0.05 |F| + 0.2 N.
 #[test]
 fn patient_force_at_the_handle_is_estimated_from_the_joint_torques() {
-    let mut spec = SystemSpec::new("arm-force", Timing::Lockstep, 9.0);
+    let mut spec = SystemSpec::new("arm-force", Pacing::Lockstep, 9.0);
     spec.trace_csv = Some(temp_csv("force"));
     spec.supervisor_args = vec![
         "--start-exercise".into(),
@@ -186,7 +187,7 @@ fn patient_force_at_the_handle_is_estimated_from_the_joint_torques() {
 /// and the wall balance.
 #[test]
 fn elbow_stops_at_its_wall() {
-    let mut spec = SystemSpec::new("arm-wall", Timing::Lockstep, 8.0);
+    let mut spec = SystemSpec::new("arm-wall", Pacing::Lockstep, 8.0);
     spec.trace_csv = Some(temp_csv("wall"));
     let (trace, plant, sup, _) = run_to_end(&spec);
     assert_eq!(plant["ticks"], spec.ticks(), "{plant}");
@@ -231,7 +232,7 @@ fn elbow_stops_at_its_wall() {
 /// detection time (`liveness_timeout_periods` = 10 supervisor periods = 40 ticks).
 #[test]
 fn killing_an_agent_stops_the_other_joints() {
-    let mut spec = SystemSpec::new("arm-hold", Timing::Lockstep, 5.0);
+    let mut spec = SystemSpec::new("arm-hold", Pacing::Lockstep, 5.0);
     spec.trace_csv = Some(temp_csv("kill"));
     let mut system = System::start(&spec);
     // Let it run past the start-up ramp, well before the end.
@@ -296,7 +297,7 @@ fn killing_an_agent_stops_the_other_joints() {
 fn estop_switches_every_joint_off_and_reset_needs_the_operator() {
     // Long enough for three operator commands (each a process that opens a Zenoh
     // session) and the reset while the lockstep plant races on.
-    let mut spec = SystemSpec::new("arm-hold", Timing::Lockstep, 12.0);
+    let mut spec = SystemSpec::new("arm-hold", Pacing::Lockstep, 12.0);
     spec.trace_csv = Some(temp_csv("estop"));
     let mut system = System::start(&spec);
     let watch = StatusWatch::open(&system).unwrap();
@@ -371,7 +372,7 @@ fn estop_switches_every_joint_off_and_reset_needs_the_operator() {
 /// for exactly such a timing cause, never for anything else, and the test says so.
 #[test]
 fn realtime_system_runs_and_stops_only_for_timing() {
-    let spec = SystemSpec::new("arm-hold", Timing::Realtime, 5.0);
+    let spec = SystemSpec::new("arm-hold", Pacing::RealTime, 5.0);
     let mut system = System::start(&spec);
     // One subscriber in this process: starting an operator CLI every poll would load the
     // machine the test is about.
@@ -417,7 +418,7 @@ fn realtime_system_runs_and_stops_only_for_timing() {
 /// `stiffness x amplitude`.
 #[test]
 fn exercise_switch_is_bumpless_and_acts() {
-    let mut spec = SystemSpec::new("arm-hold", Timing::Lockstep, 10.0);
+    let mut spec = SystemSpec::new("arm-hold", Pacing::Lockstep, 10.0);
     spec.trace_csv = Some(temp_csv("exercise"));
     let mut system = System::start(&spec);
     let watch = StatusWatch::open(&system).unwrap();

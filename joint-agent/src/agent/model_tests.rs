@@ -15,11 +15,12 @@ use protocol::{
     Command, Faults, JointId, MotorCommand, SensorSample, Setpoint, SupervisorCommand, SystemConfig,
 };
 
-use super::{AgentCore, AgentParams, LATCHING, Mode, STOP_FAULTS, TORQUE_OFF_FAULTS, TimingMode};
+use super::{AgentCore, AgentParams, LATCHING, Mode, STOP_FAULTS, TORQUE_OFF_FAULTS};
+use protocol::Pacing;
 
 const MS: u64 = 1_000_000;
 
-fn build(timing: TimingMode) -> AgentCore {
+fn build(timing: Pacing) -> AgentCore {
     let config = SystemConfig::embedded().unwrap();
     let mut params = AgentParams::new("J1".parse().unwrap());
     params.timing = timing;
@@ -27,8 +28,8 @@ fn build(timing: TimingMode) -> AgentCore {
 }
 
 /// Built once per timing mode (the design solves Riccati equations), cloned per sequence.
-static REAL_TIME: LazyLock<AgentCore> = LazyLock::new(|| build(TimingMode::Realtime));
-static LOCKSTEP: LazyLock<AgentCore> = LazyLock::new(|| build(TimingMode::Lockstep));
+static REAL_TIME: LazyLock<AgentCore> = LazyLock::new(|| build(Pacing::RealTime));
+static LOCKSTEP: LazyLock<AgentCore> = LazyLock::new(|| build(Pacing::Lockstep));
 
 /// Situations the random sequences must reach, counted over a run so a property that
 /// holds only because the situation never arose cannot pass.
@@ -168,10 +169,10 @@ struct Sim {
 }
 
 impl Sim {
-    fn new(timing: TimingMode) -> Self {
+    fn new(timing: Pacing) -> Self {
         let core = match timing {
-            TimingMode::Realtime => REAL_TIME.clone(),
-            TimingMode::Lockstep => LOCKSTEP.clone(),
+            Pacing::RealTime => REAL_TIME.clone(),
+            Pacing::Lockstep => LOCKSTEP.clone(),
         };
         let limits = *core.regulator().limits();
         Self {
@@ -611,9 +612,9 @@ fn local_safety_holds_for_every_sequence_of_events() {
     let sequences = (any::<bool>(), proptest::collection::vec(event(), 1..80));
     let result = runner.run(&sequences, |(lockstep, events)| {
         let timing = if lockstep {
-            TimingMode::Lockstep
+            Pacing::Lockstep
         } else {
-            TimingMode::Realtime
+            Pacing::RealTime
         };
         let mut sim = Sim::new(timing);
         for event in events {
@@ -665,7 +666,7 @@ fn hold(sim: &mut Sim, samples: u32) {
     }
 }
 
-fn running(timing: TimingMode) -> Sim {
+fn running(timing: Pacing) -> Sim {
     let mut sim = Sim::new(timing);
     sim.apply(good(20.0));
     sim.apply(SETPOINT);
@@ -679,7 +680,7 @@ fn running(timing: TimingMode) -> Sim {
 #[test]
 fn a_sensor_fault_during_a_protective_stop_switches_the_torque_off() {
     for reading in [Reading::NotFinite, Reading::AtRange] {
-        let mut sim = running(TimingMode::Realtime);
+        let mut sim = running(Pacing::RealTime);
         sim.apply(Event::ProtectiveStop);
         sim.apply(good(20.0));
         assert_eq!(sim.core.mode(), Mode::ProtectiveStop);
@@ -694,7 +695,7 @@ fn a_sensor_fault_during_a_protective_stop_switches_the_torque_off() {
 /// the torque stays off.
 #[test]
 fn a_reset_while_the_sensor_is_still_nan_keeps_the_torque_off() {
-    let mut sim = running(TimingMode::Realtime);
+    let mut sim = running(Pacing::RealTime);
     sim.apply(Event::EStop);
     sim.apply(next(Reading::NotFinite));
     sim.apply(SETPOINT);
@@ -715,7 +716,7 @@ fn a_reset_while_the_sensor_is_still_nan_keeps_the_torque_off() {
 /// to its setpoint without a jump in torque.
 #[test]
 fn a_reset_from_a_stop_still_ramping_is_bumpless() {
-    let mut sim = running(TimingMode::Lockstep);
+    let mut sim = running(Pacing::Lockstep);
     sim.apply(Event::ProtectiveStop);
     hold(&mut sim, 100);
     assert_eq!(sim.core.mode(), Mode::ProtectiveStop);

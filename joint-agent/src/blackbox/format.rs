@@ -11,12 +11,13 @@ use thiserror::Error;
 use super::{Checkpoint, Dump, Kind, Record, mode_of};
 use crate::agent::{
     AgentParams, COUNTERS, CoreSnapshot, Counters, DesignKind, FAULT_COUNTS, HeldInteractionState,
-    HeldSetpointState, SetpointSource, StopState, TimingMode,
+    HeldSetpointState, SetpointSource, StopState,
 };
 use crate::design::{Exo, Law};
 use crate::model::Tuning;
 use crate::regulator::{LawGains, RegulatorState, Transfer};
 use crate::setpoint::SetpointProfile;
+use protocol::Pacing;
 
 /// The first 8 bytes of every black-box file.
 pub const MAGIC: [u8; 8] = *b"RXBLKBOX";
@@ -109,7 +110,7 @@ impl ReplayParams {
             design: p.design.name().to_owned(),
             friction_model: p.friction_model,
             period_s: p.period_s,
-            timing: p.timing.name().to_owned(),
+            timing: p.timing.as_str().to_owned(),
             setpoint_profile: match p.setpoint {
                 SetpointSource::Supervisor => None,
                 SetpointSource::Local(profile) => Some(profile),
@@ -137,8 +138,8 @@ impl ReplayParams {
             }
         };
         let timing = match self.timing.as_str() {
-            "realtime" => TimingMode::Realtime,
-            "lockstep" => TimingMode::Lockstep,
+            "realtime" => Pacing::RealTime,
+            "lockstep" => Pacing::Lockstep,
             other => {
                 return Err(FormatError::Identity(format!(
                     "params.timing {other:?} is not realtime or lockstep"

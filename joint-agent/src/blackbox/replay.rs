@@ -1,7 +1,7 @@
 //! Record == replay: rebuild the agent's core from a file's identity, restore it from
 //! the window's first checkpoint, feed it every recorded event at its recorded agent
 //! clock, and compare what it produces with what was recorded, bit for bit. Pure and
-//! deterministic (no Zenoh, no clock): `sim-plant replay FILE` and the tests call it.
+//! deterministic (no Zenoh, no clock): `joint-agent blackbox replay FILE` and the tests call it.
 
 use protocol::{Command, InteractionSample, JointId, SensorSample, Setpoint, SupervisorCommand};
 use serde::Serialize;

@@ -16,7 +16,8 @@ use protocol::{
     OperatorAction, SupervisorCommand,
 };
 
-use super::{Cause, Mode, Pacing, SupervisorCore};
+use super::{Cause, Mode, SupervisorCore};
+use protocol::Pacing;
 
 const JOINTS: usize = 4;
 /// Plant ticks per supervisor period (1 kHz plant, 250 Hz supervisor).

@@ -22,8 +22,7 @@ use std::sync::mpsc::{self, Receiver, RecvTimeoutError, TryRecvError};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, anyhow, bail};
-use protocol::session::{Role, ZenohArgs};
-use protocol::{Pacing, SystemConfig, Traffic, publisher_qos};
+use protocol::{Pacing, SystemConfig};
 use rehabexos_tests::bench::{
     AgentFigures, BenchReport, CpuTicks, ECHO_STOP_SEQ, LoadAverage, PayloadBytes, ProcessUse,
     ReportInputs, bench_config, cpu_s_per_s, echo_message, echo_seq, loop_payload_bytes,
@@ -32,6 +31,8 @@ use rehabexos_tests::bench::{
 use rehabexos_tests::procs::try_binary;
 use sim_plant::{LatencyHistogram, LatencySummary, SpinMargin};
 use zenoh::Wait;
+use zenoh_driver::session::{Role, ZenohArgs};
+use zenoh_driver::{Traffic, publisher_qos};
 
 use crate::launch_cmd::{Running, spawn, spawn_marked, terminate, wait_all};
 
@@ -112,7 +113,7 @@ pub struct BenchArgs {
     /// SCHED_FIFO at this priority for everything measured: the plant and the agents (their
     /// own `--rt-priority`) and the baselines (this process, whose children inherit it).
     #[command(flatten)]
-    pub realtime: protocol::realtime::RealtimeArgs,
+    pub realtime: zenoh_driver::realtime::RealtimeArgs,
 }
 
 /// Which thread of the zenoh echo replies (`--echo-on`).
@@ -222,11 +223,11 @@ fn echo_publisher(
 ) -> anyhow::Result<zenoh::pubsub::Publisher<'static>> {
     match qos {
         EchoQos::Default => session.declare_publisher(key).wait(),
-        EchoQos::Project => protocol::qos::declare_publisher(
+        EchoQos::Project => zenoh_driver::qos::declare_publisher(
             session,
             key,
             publisher_qos(Traffic::Control, Pacing::RealTime),
-            protocol::qos::wire_encoding(),
+            zenoh_driver::qos::wire_encoding(),
         ),
     }
     .map_err(|e| anyhow!("declaring the publisher: {e}"))
@@ -277,7 +278,7 @@ pub fn zenoh_echo(args: &ZenohEchoArgs) -> anyhow::Result<()> {
     let subscriber = session
         .declare_subscriber(ping_key(&args.prefix))
         .with(zenoh::handlers::FifoChannel::new(
-            joint_agent::io::SENSOR_QUEUE_DEPTH,
+            zenoh_driver::qos::SENSOR_QUEUE_DEPTH,
         ))
         .wait()
         .map_err(|e| anyhow!("subscribing: {e}"))?;
@@ -579,7 +580,7 @@ fn baselines(
     let quiet = !args.verbose;
 
     // The floor: raw UDP.
-    let port = protocol::free_loopback_port().context("finding a free port")?;
+    let port = zenoh_driver::free_loopback_port().context("finding a free port")?;
     let bind = format!("127.0.0.1:{port}");
     let mut cmd = child_command(&exe, args.plant_cpus.as_deref(), env);
     cmd.args(["udp-echo", "--bind", &bind, "--reply-bytes"])
@@ -601,7 +602,7 @@ fn baselines(
     let floor = floor.context("the UDP floor")?;
 
     let zenoh = |qos: EchoQos, name: &str| -> anyhow::Result<LatencySummary> {
-        let port = protocol::free_loopback_port().context("finding a free port")?;
+        let port = zenoh_driver::free_loopback_port().context("finding a free port")?;
         let listen = format!("tcp/127.0.0.1:{port}");
         let prefix = format!("bench-echo-{}-{port}", std::process::id());
         let qos_name = match qos {
@@ -778,7 +779,7 @@ fn run(
 
     // The system run.
     let quiet = !args.verbose;
-    let port = protocol::free_loopback_port().context("finding a free port")?;
+    let port = zenoh_driver::free_loopback_port().context("finding a free port")?;
     let hub = format!("tcp/127.0.0.1:{port}");
     let config_arg = config_path.to_string_lossy().into_owned();
     let period_arg = period_s.to_string();

@@ -10,12 +10,12 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use protocol::agent_to_supervisor::JointState;
 use protocol::keys::JointLeaf;
-use protocol::session::{Role, ZenohArgs};
 use protocol::{JointId, SystemConfig};
 use rehabexos_tests::launch::Tracking;
 use rehabexos_tests::procs::try_binary;
 use sim_plant::{Scenario, ScenarioOptions};
 use zenoh::Wait;
+use zenoh_driver::session::{Role, ZenohArgs};
 
 #[derive(Debug, clap::Args)]
 pub struct LaunchArgs {
@@ -52,7 +52,7 @@ pub struct LaunchArgs {
     pub record: Option<PathBuf>,
     /// SCHED_FIFO at this priority for every process (their own `--rt-priority`).
     #[command(flatten)]
-    pub realtime: protocol::realtime::RealtimeArgs,
+    pub realtime: zenoh_driver::realtime::RealtimeArgs,
 }
 
 /// The header of `states.csv` written by `--record`.

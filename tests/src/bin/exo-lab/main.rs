@@ -54,7 +54,7 @@ struct ScenarioArgs {
     /// Scenario: fig7, fig8, rig-clamped, rig-free, rig-pulse.
     name: String,
     /// Control law: jtf1, jtf2, jtf3, jtf1-rate, lqg-hi.
-    #[arg(long, default_value = "jtf1", value_parser = joint_agent::cli::parse_law)]
+    #[arg(long, default_value = "jtf1", value_parser = joint_agent::design::parse_law)]
     law: Law,
     #[arg(long, value_enum, default_value = "estimated")]
     states: StatesArg,

@@ -9,18 +9,17 @@ use std::io::Read;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use protocol::{
-    JointId, JointState, Keys, MotorCommand, Role, SensorSample, ZenohArgs, decode, encode,
-};
+use protocol::{JointId, JointState, Keys, MotorCommand, SensorSample, decode, encode};
 use zenoh::Wait;
 use zenoh::handlers::FifoChannel;
+use zenoh_driver::{Role, ZenohArgs};
 
 /// Generous: a loaded 2-core CI machine may take seconds to start a debug binary.
 const WAIT: Duration = Duration::from_secs(30);
 
 fn free_port() -> u16 {
-    // Below the ephemeral range: see protocol::free_loopback_port.
-    protocol::free_loopback_port().unwrap()
+    // Below the ephemeral range: see zenoh_driver::free_loopback_port.
+    zenoh_driver::free_loopback_port().unwrap()
 }
 
 /// Kills the child when the test ends early (a failed assertion).

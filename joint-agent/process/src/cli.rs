@@ -5,13 +5,21 @@
 use std::path::PathBuf;
 
 use clap::Args;
-use protocol::{ActuatorConfig, SystemConfig};
+use protocol::SystemConfig;
 
-use crate::agent::{AgentParams, DesignKind, SetpointSource, TimingMode};
-use crate::design::Law;
-use crate::model::{JointModel, Tuning};
-use crate::setpoint::SetpointProfile;
-use crate::shaping::Shaping;
+use clap::builder::TypedValueParser;
+use joint_agent::agent::{AgentParams, DesignKind, SetpointSource};
+use joint_agent::design::{Law, parse_law};
+use joint_agent::model::{JointModel, Tuning};
+use joint_agent::setpoint::SetpointProfile;
+use joint_agent::shaping::Shaping;
+use protocol::Pacing;
+
+/// `--design`: discrete or continuous.
+fn design_kind_parser() -> impl clap::builder::TypedValueParser<Value = DesignKind> {
+    clap::builder::PossibleValuesParser::new(["discrete", "continuous"])
+        .try_map(|s| s.parse::<DesignKind>())
+}
 
 /// The actuator and every parameter override (SI units at the output shaft, as in
 /// docs/control.md section 1).
@@ -55,17 +63,9 @@ pub struct ParamArgs {
     pub law: Law,
 }
 
-pub fn parse_law(s: &str) -> Result<Law, String> {
-    Law::parse(s).ok_or_else(|| {
-        let names: Vec<&str> = Law::ALL.iter().map(|l| l.name()).collect();
-        format!("unknown law {s:?} (known: {})", names.join(", "))
-    })
-}
-
 /// The resolved inputs of a design.
 #[derive(Debug, Clone)]
 pub struct Resolved {
-    pub actuator: ActuatorConfig,
     pub model: JointModel,
     pub tuning: Tuning,
 }
@@ -114,11 +114,7 @@ pub fn resolve(args: &ParamArgs) -> anyhow::Result<Resolved> {
     let model = JointModel::new(jm, jl, k, c).map_err(|e| named(&e.field.clone(), e))?;
     let tuning = Tuning::new(q1, q2, w, v).map_err(|e| named(&e.field.clone(), e))?;
     protocol::validate::positive("--period", args.period)?;
-    Ok(Resolved {
-        actuator,
-        model,
-        tuning,
-    })
+    Ok(Resolved { model, tuning })
 }
 
 /// `joint-agent run`: one joint's control process.
@@ -135,7 +131,7 @@ pub struct RunArgs {
     #[arg(long, value_parser = parse_law)]
     pub law: Option<Law>,
     /// Regulator design: discrete (for the period) or the paper's continuous gains.
-    #[arg(long, value_enum, default_value_t = DesignKind::Discrete)]
+    #[arg(long, default_value_t = DesignKind::Discrete, value_parser = design_kind_parser())]
     pub design: DesignKind,
     /// Cancel the configured friction model (paper eq. 5).
     #[arg(long)]
@@ -149,8 +145,8 @@ pub struct RunArgs {
     #[arg(long, default_value_t = 1e-3, allow_hyphen_values = true)]
     pub period: f64,
     /// How the plant is paced: realtime or lockstep.
-    #[arg(long, value_enum, default_value_t = TimingMode::Realtime)]
-    pub timing: TimingMode,
+    #[arg(long, default_value_t = Pacing::RealTime, value_parser = zenoh_driver::flags::pacing_parser())]
+    pub timing: Pacing,
     /// Which thread steps the loop on a sensor sample: receive-thread (inside zenoh's
     /// receive callback, one thread wake-up fewer per sample; real time only),
     /// control-thread (zenoh's receive thread queues the sample for the agent's control
@@ -195,7 +191,7 @@ pub struct RunArgs {
     #[arg(long, value_name = "LAW", value_parser = parse_shaping)]
     pub shaping: Option<Shaping>,
     /// Bandwidth of the link-acceleration estimate the acceleration shaping uses, Hz.
-    #[arg(long, default_value_t = crate::shaping::DEFAULT_BANDWIDTH_HZ, allow_hyphen_values = true)]
+    #[arg(long, default_value_t = joint_agent::shaping::DEFAULT_BANDWIDTH_HZ, allow_hyphen_values = true)]
     pub link_acceleration_bandwidth_hz: f64,
     /// Publish the binary JointState every N samples (real time, counted from the start);
     /// in lockstep after every sample whose plant tick is a multiple of N, so every agent
@@ -216,11 +212,11 @@ pub struct RunArgs {
     pub summary: bool,
     /// The black box (`--blackbox-s`, `--blackbox-dir`, `--blackbox-max-dumps`).
     #[command(flatten)]
-    pub blackbox: crate::blackbox::writer::BlackboxArgs,
+    pub blackbox: crate::blackbox_writer::BlackboxArgs,
     #[command(flatten)]
-    pub realtime: protocol::realtime::RealtimeArgs,
+    pub realtime: zenoh_driver::realtime::RealtimeArgs,
     #[command(flatten)]
-    pub zenoh: protocol::ZenohArgs,
+    pub zenoh: zenoh_driver::ZenohArgs,
 }
 
 /// Parses `--shaping`: `simple`, `acceleration:JL_KG_M2`, `interaction-loop:K`.
@@ -273,11 +269,11 @@ pub enum StepOn {
 
 impl StepOn {
     /// The thread that steps for this timing; an error for receive-thread in lockstep.
-    pub fn resolve(self, timing: TimingMode) -> Result<StepOn, &'static str> {
+    pub fn resolve(self, timing: Pacing) -> Result<StepOn, &'static str> {
         match (self, timing) {
-            (StepOn::Auto, TimingMode::Realtime) => Ok(StepOn::ReceiveThread),
-            (StepOn::Auto, TimingMode::Lockstep) => Ok(StepOn::ControlThread),
-            (StepOn::ReceiveThread, TimingMode::Lockstep) => {
+            (StepOn::Auto, Pacing::RealTime) => Ok(StepOn::ReceiveThread),
+            (StepOn::Auto, Pacing::Lockstep) => Ok(StepOn::ControlThread),
+            (StepOn::ReceiveThread, Pacing::Lockstep) => {
                 Err("--step-on receive-thread is for --timing realtime only")
             }
             (chosen, _) => Ok(chosen),
@@ -343,15 +339,15 @@ mod tests {
 
     #[test]
     fn step_on_auto_is_the_receive_thread_in_real_time_only() {
-        use TimingMode::{Lockstep, Realtime};
-        assert_eq!(StepOn::Auto.resolve(Realtime), Ok(StepOn::ReceiveThread));
+        use Pacing::{Lockstep, RealTime};
+        assert_eq!(StepOn::Auto.resolve(RealTime), Ok(StepOn::ReceiveThread));
         assert_eq!(StepOn::Auto.resolve(Lockstep), Ok(StepOn::ControlThread));
         assert_eq!(
-            StepOn::ControlThread.resolve(Realtime),
+            StepOn::ControlThread.resolve(RealTime),
             Ok(StepOn::ControlThread)
         );
         assert_eq!(
-            StepOn::ReceiveThread.resolve(Realtime),
+            StepOn::ReceiveThread.resolve(RealTime),
             Ok(StepOn::ReceiveThread)
         );
         assert!(StepOn::ReceiveThread.resolve(Lockstep).is_err());

@@ -17,17 +17,18 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, anyhow, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use protocol::qos::{declare_publisher, json_encoding, wire_encoding};
+use protocol::Pacing;
 use protocol::{
     ContactPoint, Direction, Encoder, ExerciseSpec, HandleReference, JointId, JointReference,
-    JointState, OperatorAction, OperatorRequest, Role, SupervisorTick, SystemConfig, Traffic,
-    ZenohArgs, publisher_qos,
+    JointState, OperatorAction, OperatorRequest, SupervisorTick, SystemConfig,
 };
 use serde_json::{Value, json};
-use supervisor::{ExoModel, Pacing, Settings, SupervisorCore};
+use supervisor::{ExoModel, Settings, SupervisorCore};
 use zenoh::Wait;
 use zenoh::handlers::FifoChannel;
 use zenoh::sample::SampleKind;
+use zenoh_driver::qos::{declare_publisher, json_encoding, wire_encoding};
+use zenoh_driver::{Role, Traffic, ZenohArgs, publisher_qos};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -60,12 +61,6 @@ enum Command {
     Exercise(ExerciseArgs),
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-enum Timing {
-    Realtime,
-    Lockstep,
-}
-
 #[derive(Debug, Args)]
 struct ModelArgs {
     /// Configuration file (TOML). Default: the embedded config/rehabexos.toml.
@@ -92,8 +87,8 @@ struct RunArgs {
     model: ModelArgs,
     /// How the plant is paced: realtime (own clock, default) or lockstep (the plant
     /// waits for this supervisor's tick; start the plant with --supervisor-every 4).
-    #[arg(long, value_enum, default_value = "realtime")]
-    timing: Timing,
+    #[arg(long, default_value_t = Pacing::RealTime, value_parser = zenoh_driver::flags::pacing_parser())]
+    timing: Pacing,
     /// The plant's and agents' period; joint states carry its ticks.
     #[arg(long = "plant-period", value_name = "S", default_value_t = 1e-3)]
     plant_period_s: f64,
@@ -114,7 +109,7 @@ struct RunArgs {
     #[arg(long)]
     summary: bool,
     #[command(flatten)]
-    realtime: protocol::realtime::RealtimeArgs,
+    realtime: zenoh_driver::realtime::RealtimeArgs,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -324,10 +319,7 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
         .supervisor
         .clone()
         .ok_or(supervisor::SetupError::NoSupervisorConfig)?;
-    let pacing = match args.timing {
-        Timing::Realtime => Pacing::RealTime,
-        Timing::Lockstep => Pacing::Lockstep,
-    };
+    let pacing = args.timing;
     let period = Duration::from_secs_f64(sup.period_s);
     let mut core = SupervisorCore::new(
         model,
@@ -652,7 +644,7 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
         // The token stays until the gated plant has ended (`token_gone_within`): going
         // at once, it overtook the last tick once in CI, a supervisor miss.
         let linger = Duration::from_millis(args.lockstep_timeout_ms);
-        if !protocol::session::token_gone_within(&alive, &keys.alive_plant(), linger, &stop) {
+        if !zenoh_driver::session::token_gone_within(&alive, &keys.alive_plant(), linger, &stop) {
             eprintln!(
                 "supervisor: the plant's token was still there {} ms after the last tick",
                 args.lockstep_timeout_ms
@@ -682,7 +674,7 @@ fn ask(args: &ClientArgs, key: &str, payload: Option<Vec<u8>>) -> anyhow::Result
         .context("opening the zenoh session")?;
     let timeout = Duration::from_millis(args.timeout_ms);
     // The first reply is the supervisor's (one supervisor per prefix).
-    let answer = protocol::session::ask_json(
+    let answer = zenoh_driver::session::ask_json(
         &session,
         key,
         payload.as_deref(),
@@ -692,7 +684,7 @@ fn ask(args: &ClientArgs, key: &str, payload: Option<Vec<u8>>) -> anyhow::Result
     );
     let _ = session.close().wait();
     answer.map_err(|e| match e {
-        protocol::session::AskError::NoAnswer { .. } => {
+        zenoh_driver::session::AskError::NoAnswer { .. } => {
             anyhow!("{e}: is `supervisor run` running, with the same --prefix and endpoints?")
         }
         e => e.into(),

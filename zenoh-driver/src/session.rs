@@ -80,7 +80,7 @@ use thiserror::Error;
 use zenoh::Wait;
 use zenoh::config::EndPoint;
 
-use crate::keys::{KeyError, Keys};
+use protocol::keys::{KeyError, Keys};
 
 /// Where the hub listens and the members connect by default.
 pub const DEFAULT_HUB_ENDPOINT: &str = "tcp/127.0.0.1:7448";
@@ -100,18 +100,18 @@ pub const CONNECT_RETRY_MAX_MS: u64 = 1000;
 
 /// Zenoh session mode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum Mode {
+pub enum ZenohMode {
     Peer,
     Client,
     Router,
 }
 
-impl Mode {
+impl ZenohMode {
     pub const fn as_str(self) -> &'static str {
         match self {
-            Mode::Peer => "peer",
-            Mode::Client => "client",
-            Mode::Router => "router",
+            ZenohMode::Peer => "peer",
+            ZenohMode::Client => "client",
+            ZenohMode::Router => "router",
         }
     }
 }
@@ -153,7 +153,7 @@ pub struct ZenohArgs {
 
     /// Zenoh session mode. Default: peer.
     #[arg(long, value_enum, value_name = "MODE")]
-    pub mode: Option<Mode>,
+    pub mode: Option<ZenohMode>,
 
     /// Enable multicast scouting (off by default: explicit endpoints only).
     #[arg(long)]
@@ -164,7 +164,7 @@ pub struct ZenohArgs {
     pub lease_ms: Option<u64>,
 
     /// Prefix of every key expression.
-    #[arg(long, value_name = "PREFIX", default_value = crate::keys::DEFAULT_PREFIX)]
+    #[arg(long, value_name = "PREFIX", default_value = protocol::keys::DEFAULT_PREFIX)]
     pub prefix: String,
 
     /// TLS certificate (PEM) this process presents, for listening and connecting alike;
@@ -186,7 +186,7 @@ impl Default for ZenohArgs {
             mode: None,
             multicast_scouting: false,
             lease_ms: None,
-            prefix: crate::keys::DEFAULT_PREFIX.to_owned(),
+            prefix: protocol::keys::DEFAULT_PREFIX.to_owned(),
             tls_cert: None,
             tls_key: None,
         }
@@ -284,8 +284,8 @@ impl ZenohArgs {
 
         let mode = match (self.mode, from_file) {
             (Some(mode), _) => Some(mode),
-            (None, false) if role == Role::Tool && listen.is_empty() => Some(Mode::Client),
-            (None, false) => Some(Mode::Peer),
+            (None, false) if role == Role::Tool && listen.is_empty() => Some(ZenohMode::Client),
+            (None, false) => Some(ZenohMode::Peer),
             (None, true) => None,
         };
         if let Some(mode) = mode {
@@ -293,13 +293,13 @@ impl ZenohArgs {
         }
         // The mode that will be in force, for the defaults below (a file's own mode only
         // matters when no defaults are applied).
-        let effective_mode = mode.unwrap_or(Mode::Peer);
+        let effective_mode = mode.unwrap_or(ZenohMode::Peer);
 
         let listen = if !listen.is_empty() || from_file {
             listen
         } else {
             match (effective_mode, role) {
-                (Mode::Client, _) => Vec::new(),
+                (ZenohMode::Client, _) => Vec::new(),
                 (_, Role::Hub) => vec![DEFAULT_HUB_ENDPOINT.to_owned()],
                 (_, Role::Member | Role::Tool) => vec![DEFAULT_MEMBER_LISTEN.to_owned()],
             }
@@ -308,7 +308,7 @@ impl ZenohArgs {
             connect
         } else {
             match (effective_mode, role) {
-                (Mode::Client, _) | (_, Role::Member | Role::Tool) => {
+                (ZenohMode::Client, _) | (_, Role::Member | Role::Tool) => {
                     vec![DEFAULT_HUB_ENDPOINT.to_owned()]
                 }
                 (_, Role::Hub) => Vec::new(),
@@ -480,7 +480,7 @@ impl ZenohArgs {
         // A client, unlike a peer, does not open without its router: say which one.
         let client_of = config
             .get_json("mode")
-            .is_ok_and(|m| m.trim_matches('"') == Mode::Client.as_str())
+            .is_ok_and(|m| m.trim_matches('"') == ZenohMode::Client.as_str())
             .then(|| config.get_json("connect/endpoints").unwrap_or_default());
         zenoh::open(config)
             .wait()

@@ -30,8 +30,6 @@
 //! only decode, timestamp and hand over through a bounded channel (never blocking), so the
 //! loop owns all state and needs no locks beyond the info snapshot.
 
-mod replay;
-
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::PathBuf;
@@ -42,23 +40,23 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow, bail};
-use clap::{Args, Parser, Subcommand, ValueEnum};
+use clap::{Args, Parser, Subcommand};
 use protocol::keys::SUPERVISOR_PROCESS;
-use protocol::qos::{declare_publisher, json_encoding, wire_encoding};
 use protocol::{
-    Encoder, JointId, JointLeaf, Keys, MotorCommand, Pacing, Role, SupervisorTick, SystemConfig,
-    Traffic, ZenohArgs, publisher_qos,
+    Encoder, JointId, JointLeaf, Keys, MotorCommand, Pacing, SupervisorTick, SystemConfig,
 };
 use sim_plant::messages::{Stamp, sensor_message, truth_message};
 use sim_plant::status::{InputCounters, StatusInputs};
 use sim_plant::{
     HandleSensor, LatencyHistogram, Liveness, PlantInfo, PlantSample, PlantStatus, RunState,
     RunSummary, Scenario, ScenarioOptions, SpinMargin, StopReason, SupervisorGate, TickGate,
-    TimingMode, TraceWriter, planned_ticks,
+    TraceWriter, planned_ticks,
 };
 use zenoh::Wait;
 use zenoh::pubsub::Publisher;
 use zenoh::sample::{Sample, SampleKind};
+use zenoh_driver::qos::{declare_publisher, json_encoding, wire_encoding};
+use zenoh_driver::{Role, Traffic, ZenohArgs, publisher_qos};
 
 /// Commands the receive callbacks may queue ahead of the loop. Four joints at 1 kHz fill
 /// it in a second: only a loop that has stopped reading gets there, and then the newest
@@ -98,20 +96,6 @@ struct Cli {
 enum Command {
     /// Run a scenario's plant on Zenoh for the joint agents.
     Run(RunArgs),
-    /// Replay a joint-agent black-box file through the agent's core and check record ==
-    /// replay bit for bit (exit status 1 and the first divergence otherwise).
-    Replay {
-        /// The `.rxbb` file (`joint-agent blackbox show FILE` prints it).
-        file: PathBuf,
-    },
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-enum Timing {
-    /// Paced by the monotonic clock; never waits for the network.
-    Realtime,
-    /// Steps when every joint has answered the tick: deterministic, as fast as possible.
-    Lockstep,
 }
 
 #[derive(Debug, Args)]
@@ -132,8 +116,8 @@ struct RunArgs {
     /// Plant period, seconds.
     #[arg(long = "period", value_name = "S", default_value_t = 1e-3)]
     period_s: f64,
-    #[arg(long, value_enum, default_value_t = Timing::Lockstep)]
-    timing: Timing,
+    #[arg(long, default_value_t = Pacing::Lockstep, value_parser = zenoh_driver::flags::pacing_parser())]
+    timing: Pacing,
     /// Plant time to simulate, seconds; default: the scenario's.
     #[arg(long = "duration", value_name = "S")]
     duration_s: Option<f64>,
@@ -183,7 +167,7 @@ struct RunArgs {
     #[arg(long)]
     summary: bool,
     #[command(flatten)]
-    realtime: protocol::realtime::RealtimeArgs,
+    realtime: zenoh_driver::realtime::RealtimeArgs,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -192,7 +176,6 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Run(args) => run(&args),
-        Command::Replay { file } => replay::run(&file),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -442,14 +425,8 @@ impl<'a> Runner<'a> {
         trace: Option<TraceWriter<BufWriter<File>>>,
         stop: Arc<AtomicBool>,
     ) -> Result<Self> {
-        let pacing = match args.timing {
-            Timing::Lockstep => Pacing::Lockstep,
-            Timing::Realtime => Pacing::RealTime,
-        };
-        let mode = match args.timing {
-            Timing::Lockstep => TimingMode::Lockstep,
-            Timing::Realtime => TimingMode::RealTime,
-        };
+        let pacing = args.timing;
+        let mode = args.timing;
         let zenoh_err = |what: String| move |e: zenoh::Error| anyhow!("{what}: {e}");
 
         let mut sensor_publishers = Vec::with_capacity(joints.len());
@@ -511,10 +488,10 @@ impl<'a> Runner<'a> {
         let command_key = keys.every_joint(JointLeaf::Command);
         // The supervisor joins the gate in lockstep only; real time never waits.
         let supervisor_every = match mode {
-            TimingMode::Lockstep => args.supervisor_every,
-            TimingMode::RealTime => 0,
+            Pacing::Lockstep => args.supervisor_every,
+            Pacing::RealTime => 0,
         };
-        if mode == TimingMode::RealTime && args.supervisor_every > 0 {
+        if mode == Pacing::RealTime && args.supervisor_every > 0 {
             eprintln!("sim-plant: --supervisor-every is ignored in real time");
         }
         let tick_subscriber = if supervisor_every > 0 {
@@ -686,8 +663,8 @@ impl<'a> Runner<'a> {
             self.joint_names(),
         );
         let completed = match self.gate.mode() {
-            TimingMode::Lockstep => self.run_lockstep()?,
-            TimingMode::RealTime => self.run_real_time()?,
+            Pacing::Lockstep => self.run_lockstep()?,
+            Pacing::RealTime => self.run_real_time()?,
         };
         Ok(if completed { limit } else { StopReason::Signal })
     }

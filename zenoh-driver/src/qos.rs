@@ -18,6 +18,7 @@
 //! nothing else queued, zenoh sends a lone message at once anyway. Reliability is
 //! zenoh's default (reliable).
 
+use protocol::Pacing;
 use zenoh::Session;
 use zenoh::Wait;
 use zenoh::bytes::Encoding;
@@ -45,19 +46,12 @@ pub enum Traffic {
     Truth,
 }
 
-/// How the plant is paced, which decides whether control traffic may be dropped.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Pacing {
-    RealTime,
-    Lockstep,
-}
-
-impl Pacing {
-    const fn congestion_control(self) -> CongestionControl {
-        match self {
-            Pacing::RealTime => CongestionControl::Drop,
-            Pacing::Lockstep => CongestionControl::Block,
-        }
+/// Control and truth traffic may be dropped in real time (a late sample is worthless),
+/// never in lockstep (the plant waits for every command anyway).
+const fn congestion_control(pacing: Pacing) -> CongestionControl {
+    match pacing {
+        Pacing::RealTime => CongestionControl::Drop,
+        Pacing::Lockstep => CongestionControl::Block,
     }
 }
 
@@ -66,7 +60,7 @@ pub const fn publisher_qos(traffic: Traffic, pacing: Pacing) -> PublisherQos {
     match traffic {
         Traffic::Control => PublisherQos {
             priority: Priority::RealTime,
-            congestion_control: pacing.congestion_control(),
+            congestion_control: congestion_control(pacing),
             express: false,
         },
         Traffic::SafetyCommand => PublisherQos {
@@ -81,11 +75,15 @@ pub const fn publisher_qos(traffic: Traffic, pacing: Pacing) -> PublisherQos {
         },
         Traffic::Truth => PublisherQos {
             priority: Priority::Data,
-            congestion_control: pacing.congestion_control(),
+            congestion_control: congestion_control(pacing),
             express: false,
         },
     }
 }
+
+/// Samples the sensor queue holds before the transport waits for the agent (only reached
+/// if the loop has stalled; in real time the loop skips to the newest sample anyway).
+pub const SENSOR_QUEUE_DEPTH: usize = 64;
 
 /// Encoding announced with postcard wire messages: `application/octet-stream` with the
 /// schema `rehabexos-wire-v1`, so tools can tell them from other binary payloads.

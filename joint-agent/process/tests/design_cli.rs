@@ -154,7 +154,7 @@ fn config_with_j1_law(law: &str) -> std::path::PathBuf {
 /// given; an unknown name is refused at start-up, naming the key and the known laws.
 #[test]
 fn run_takes_its_law_from_the_joint_configuration() {
-    let port = protocol::free_loopback_port().unwrap();
+    let port = zenoh_driver::free_loopback_port().unwrap();
     let path = config_with_j1_law("lqg-hi");
     let out = Command::new(env!("CARGO_BIN_EXE_joint-agent"))
         .args(["run", "--joint", "J1", "--duration", "0.2", "--config"])

@@ -12,18 +12,16 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
-use protocol::qos::{declare_publisher, wire_encoding};
-use protocol::{
-    JointId, Keys, MotorCommand, Pacing, Role, SensorSample, SupervisorTick, Traffic, ZenohArgs,
-    publisher_qos,
-};
+use protocol::{JointId, Keys, MotorCommand, Pacing, SensorSample, SupervisorTick};
 use zenoh::Wait;
+use zenoh_driver::qos::{declare_publisher, wire_encoding};
+use zenoh_driver::{Role, Traffic, ZenohArgs, publisher_qos};
 
 const CHILD_TIMEOUT: Duration = Duration::from_secs(120);
 
 fn free_port() -> u16 {
-    // Below the ephemeral range: see protocol::free_loopback_port.
-    protocol::free_loopback_port().unwrap()
+    // Below the ephemeral range: see zenoh_driver::free_loopback_port.
+    zenoh_driver::free_loopback_port().unwrap()
 }
 
 fn unique(name: &str) -> String {

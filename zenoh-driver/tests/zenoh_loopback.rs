@@ -4,17 +4,19 @@
 
 use std::time::{Duration, Instant};
 
-use protocol::qos::{Pacing, Traffic, declare_publisher, publisher_qos, wire_encoding};
-use protocol::{JointId, Keys, Role, SensorSample, ZenohArgs, decode, encode};
+use protocol::Pacing;
+use protocol::{JointId, Keys, SensorSample, decode, encode};
 use zenoh::Wait;
+use zenoh_driver::qos::{Traffic, declare_publisher, publisher_qos, wire_encoding};
+use zenoh_driver::{Role, ZenohArgs};
 
 const DEADLINE: Duration = Duration::from_secs(15);
 
 /// A loopback port that was free a moment ago (zenoh's listen port cannot be read back
 /// through the stable API, so the test picks it).
 fn free_port() -> u16 {
-    // Below the ephemeral range: see protocol::free_loopback_port.
-    protocol::free_loopback_port().unwrap()
+    // Below the ephemeral range: see zenoh_driver::free_loopback_port.
+    zenoh_driver::free_loopback_port().unwrap()
 }
 
 /// A prefix no other test or running system uses.

@@ -1,6 +1,7 @@
 //! The black box in the agent process: its flags, the control thread's side ([`Shell`]:
 //! records, hands finished dumps over, never blocks) and the named writer thread that
-//! encodes and writes the files. The one part of [`crate::blackbox`] that does I/O.
+//! encodes and writes the files: the part of the black box that does I/O, kept out of
+//! the library.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -11,9 +12,11 @@ use std::time::{Duration, Instant};
 
 use serde_json::{Value, json};
 
-use super::format::{Identity, encode_dump};
-use super::{DEFAULT_WINDOW_S, Dump, DumpBuffer, DumpReason, Event, Recorder, RecorderError};
-use crate::agent::AgentCore;
+use joint_agent::AgentCore;
+use joint_agent::blackbox::format::{Identity, encode_dump};
+use joint_agent::blackbox::{
+    DEFAULT_WINDOW_S, Dump, DumpBuffer, DumpReason, Event, Recorder, RecorderError,
+};
 
 /// The black box's flags of `joint-agent run`.
 #[derive(Debug, Clone, clap::Args)]

@@ -10,12 +10,13 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
+use protocol::JointId;
 use protocol::keys::{JointKeys, JointLeaf, Keys};
-use protocol::session::{
+use serde_json::{Value, json};
+use zenoh_driver::session::{
     CONNECT_RETRY_INIT_MS, CONNECT_RETRY_MAX_MS, DEFAULT_LEASE_MS, DEFAULT_REAL_TIME_QUEUE_BATCHES,
 };
-use protocol::{JointId, Role, SessionError, ZenohArgs};
-use serde_json::{Value, json};
+use zenoh_driver::{Role, SessionError, ZenohArgs};
 
 const ROLES: [&str; 4] = ["supervisor", "agent", "plant", "monitor"];
 
@@ -253,7 +254,7 @@ fn the_policy_grants_exactly_the_keys_the_code_uses() {
 /// The key table at the top of `protocol/src/keys.rs`, expanded for the four joints and
 /// the three processes with tokens: every key the documentation lists.
 fn documented_keys() -> BTreeSet<String> {
-    let source = include_str!("../src/keys.rs");
+    let source = include_str!("../../protocol/src/keys.rs");
     let mut out = BTreeSet::new();
     for line in source.lines() {
         let Some(rest) = line.strip_prefix("//! <prefix>/") else {

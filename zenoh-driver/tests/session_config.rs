@@ -2,10 +2,10 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use clap::Parser;
-use protocol::session::{
+use zenoh_driver::session::{
     DEFAULT_HUB_ENDPOINT, DEFAULT_LEASE_MS, DEFAULT_MEMBER_LISTEN, DEFAULT_REAL_TIME_QUEUE_BATCHES,
 };
-use protocol::{Role, SessionError, ZenohArgs};
+use zenoh_driver::{Role, SessionError, ZenohArgs};
 
 /// A binary's parser with the shared flags flattened in, as every binary does it.
 #[derive(Debug, Parser)]
@@ -254,7 +254,7 @@ fn free_loopback_port_is_bindable_and_below_the_ephemeral_range() {
         .and_then(|t| t.split_whitespace().next()?.parse::<u16>().ok())
         .unwrap_or(32768);
     for _ in 0..20 {
-        let port = protocol::free_loopback_port().unwrap();
+        let port = zenoh_driver::free_loopback_port().unwrap();
         assert!((10_000..low).contains(&port), "{port}");
         assert!(std::net::TcpListener::bind(("127.0.0.1", port)).is_ok());
     }

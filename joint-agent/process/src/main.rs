@@ -9,7 +9,7 @@
 //!
 //! In real time (`--step-on auto`, the default, or `receive-thread`) the step runs inside
 //! zenoh's receive callback instead, which saves the wake-up of a second thread per
-//! sample (measured: see [`joint_agent::cli::StepOn`]); the control thread then only
+//! sample (measured: see [`cli::StepOn`]); the control thread then only
 //! keeps time once a period. With no queue to skip to the newest sample, a sample that
 //! arrives more than a period later than the quickest recent one
 //! ([`joint_agent::freshness`]) is not stepped at once: it waits for that visit, and a
@@ -30,18 +30,18 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, anyhow, bail};
 use clap::{Parser, Subcommand};
+use cli::{ParamArgs, RunArgs, StepOn, resolve};
 use joint_agent::blackbox::{self, Event as BbEvent};
 use joint_agent::cadence::{SetpointAnswer, StateCadence};
-use joint_agent::cli::{ParamArgs, RunArgs, StepOn, resolve};
 use joint_agent::freshness::{Arrival, LateGate};
-use joint_agent::io::{IoError, JointIo, ZenohJointIo};
+use joint_agent::io::{IoError, JointIo};
 use joint_agent::report::DesignReport;
 use joint_agent::retune::{Candidate, DesignInputs, TuneChange, TuneRules, design_candidate};
-use joint_agent::{AgentCore, TimingMode, design_continuous, design_discrete};
-use protocol::qos::{declare_publisher, json_encoding, wire_encoding};
+use joint_agent::{AgentCore, design_continuous, design_discrete};
+use protocol::Pacing;
 use protocol::{
-    Encoder, InteractionSample, JointId, MotorCommand, Role, SensorSample, Setpoint,
-    SupervisorCommand, SystemConfig, Traffic, TuneRequest, WireMessage, publisher_qos,
+    Encoder, InteractionSample, JointId, MotorCommand, SensorSample, Setpoint, SupervisorCommand,
+    SystemConfig, TuneRequest, WireMessage,
 };
 use serde_json::{Value, json};
 use zenoh::Wait;
@@ -49,6 +49,14 @@ use zenoh::handlers::{FifoChannel, FifoChannelHandler};
 use zenoh::pubsub::{Publisher, Subscriber};
 use zenoh::query::{Query, Queryable};
 use zenoh::sample::Sample;
+use zenoh_driver::qos::{declare_publisher, json_encoding, wire_encoding};
+use zenoh_driver::{Role, Traffic, publisher_qos};
+use zenoh_io::ZenohJointIo;
+
+mod blackbox_writer;
+mod cli;
+mod replay;
+mod zenoh_io;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -85,7 +93,7 @@ struct DumpArgs {
     #[arg(long, value_name = "MS", default_value_t = 10000)]
     timeout_ms: u64,
     #[command(flatten)]
-    zenoh: protocol::ZenohArgs,
+    zenoh: zenoh_driver::ZenohArgs,
 }
 
 #[derive(Debug, Subcommand)]
@@ -96,6 +104,12 @@ enum BlackboxCommand {
         /// `header` (JSON), `csv` (one row per record) or `json` (header and records).
         #[arg(long, default_value = "header", value_parser = ["header", "csv", "json"])]
         format: String,
+    },
+    /// Replay a black-box file through the agent's core and check record == replay bit
+    /// for bit (exit status 1 and the first divergence otherwise).
+    Replay {
+        /// The `.rxbb` file.
+        file: std::path::PathBuf,
     },
 }
 
@@ -117,7 +131,7 @@ struct TuneArgs {
     #[arg(long, value_name = "MS", default_value_t = 5000)]
     timeout_ms: u64,
     #[command(flatten)]
-    zenoh: protocol::ZenohArgs,
+    zenoh: zenoh_driver::ZenohArgs,
 }
 
 fn design(args: &ParamArgs) -> anyhow::Result<()> {
@@ -213,7 +227,7 @@ struct ControlLoop {
     /// The info after each install, back to the designer (it answers the query).
     installed: SyncSender<Value>,
     /// The black-box recorder (None: `--blackbox-s 0`).
-    blackbox: Option<blackbox::writer::Shell>,
+    blackbox: Option<blackbox_writer::Shell>,
     /// Answer time: from the agent's code first seeing a sample (zenoh's callback, or the
     /// return from the sensor queue) to its command's put returning; samples stepped at
     /// once only (a held late one is late by choice).
@@ -447,7 +461,7 @@ impl ControlLoop {
         // supervisor says why the joint stopped rather than only that it went
         // quiet. Not in lockstep, whose supervisor gate counts one report per tick.
         if self.core.faults_latched() != latched_before
-            && self.core.params().timing == TimingMode::Realtime
+            && self.core.params().timing == Pacing::RealTime
         {
             self.publish_state();
         }
@@ -622,7 +636,7 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
         .and_then(|j| j.law.as_deref())
     {
         Some(name) => Some(
-            joint_agent::cli::parse_law(name)
+            joint_agent::design::parse_law(name)
                 .map_err(|e| anyhow::anyhow!("configuration: joints.{joint_name}.law: {e}"))?,
         ),
         None => None,
@@ -657,7 +671,7 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
             .unwrap_or(f64::NAN),
         info["setpoint_source"],
         info["shaping"],
-        params.timing.name(),
+        params.timing.as_str(),
         match step_on {
             StepOn::ReceiveThread => "receive",
             StepOn::ControlThread | StepOn::Auto => "control",
@@ -666,7 +680,7 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
 
     let keys = args.zenoh.keys()?;
     let jk = keys.joint(joint);
-    let pacing = params.timing.pacing();
+    let pacing = params.timing;
     args.realtime
         .apply_for(&format!("joint-agent {joint}"))
         .context("--rt-priority")?;
@@ -787,7 +801,7 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
             .context("installing the SIGINT/SIGTERM handler")?;
     }
     // A lockstep run that ends at its last sample keeps its token until the plant has
-    // ended (`protocol::session::token_gone_within`), so the last command is not taken
+    // ended (`zenoh_driver::session::token_gone_within`), so the last command is not taken
     // for a miss.
     let plant_alive = if pacing == protocol::Pacing::Lockstep && args.max_samples.is_some() {
         Some(zenoh_ctx(
@@ -819,7 +833,7 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
         start,
         state_cadence: StateCadence::new(params.timing, args.state_every),
         setpoint_answer: SetpointAnswer::new(
-            params.timing == TimingMode::Lockstep
+            params.timing == Pacing::Lockstep
                 && params.setpoint == joint_agent::agent::SetpointSource::Supervisor,
         ),
         status_interval: Duration::from_secs_f64(1.0 / args.status_hz),
@@ -893,7 +907,12 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
     let (result, line) = joined.map_err(|_| anyhow!("the control thread panicked"))?;
     if let (Ok(LoopEnd::MaxSamples), Some(alive)) = (&result, &plant_alive) {
         let linger = Duration::from_millis(args.lockstep_timeout_ms);
-        if !protocol::session::token_gone_within(alive, &keys.alive_plant(), linger, &stop_linger) {
+        if !zenoh_driver::session::token_gone_within(
+            alive,
+            &keys.alive_plant(),
+            linger,
+            &stop_linger,
+        ) {
             eprintln!(
                 "joint-agent {joint}: the plant's token was still there {} ms after the last sample",
                 args.lockstep_timeout_ms
@@ -1058,7 +1077,7 @@ fn tune(args: &TuneArgs) -> anyhow::Result<()> {
         .open(Role::Tool)
         .context("opening the zenoh session")?;
     let timeout = Duration::from_millis(args.timeout_ms);
-    let answer = protocol::session::ask_json(
+    let answer = zenoh_driver::session::ask_json(
         &session,
         &key,
         Some(&bytes),
@@ -1068,7 +1087,7 @@ fn tune(args: &TuneArgs) -> anyhow::Result<()> {
     );
     let _ = session.close().wait();
     let answer = answer.map_err(|e| match e {
-        protocol::session::AskError::NoAnswer { .. } => anyhow!(
+        zenoh_driver::session::AskError::NoAnswer { .. } => anyhow!(
             "{e}: is `joint-agent run --joint {}` running, with the same --prefix and endpoints?",
             args.joint
         ),
@@ -1087,7 +1106,7 @@ fn tune(args: &TuneArgs) -> anyhow::Result<()> {
 
 /// The black box's threads, joined at exit.
 struct BlackboxThreads {
-    writer: blackbox::writer::Writer,
+    writer: blackbox_writer::Writer,
     query_thread: std::thread::JoinHandle<()>,
 }
 
@@ -1100,7 +1119,7 @@ fn start_blackbox(
     actuator: &protocol::ActuatorConfig,
     params: &joint_agent::AgentParams,
     done: Arc<AtomicBool>,
-) -> anyhow::Result<(Option<blackbox::writer::Shell>, Option<BlackboxThreads>)> {
+) -> anyhow::Result<(Option<blackbox_writer::Shell>, Option<BlackboxThreads>)> {
     let identity = blackbox::format::Identity {
         joint,
         agent_version: env!("CARGO_PKG_VERSION").to_owned(),
@@ -1110,7 +1129,7 @@ fn start_blackbox(
         trigger_faults: Vec::new(),
     };
     let Some((shell, writer)) =
-        blackbox::writer::start(&args.blackbox, 1.0 / params.period_s, identity)
+        blackbox_writer::start(&args.blackbox, 1.0 / params.period_s, identity)
             .context("starting the black box")?
     else {
         eprintln!("joint-agent {joint}: black box off (--blackbox-s 0)");
@@ -1136,7 +1155,7 @@ fn start_blackbox(
     )?;
     let requests = Arc::clone(&writer.requests);
     let outcomes = writer.request_outcomes;
-    let writer = blackbox::writer::Writer {
+    let writer = blackbox_writer::Writer {
         request_outcomes: sync_channel(1).1,
         ..writer
     };
@@ -1148,7 +1167,7 @@ fn start_blackbox(
                     Ok(Some(query)) => {
                         requests.fetch_add(1, Ordering::Relaxed);
                         let answer =
-                            blackbox::writer::wait_outcome(&outcomes, Duration::from_secs(5));
+                            blackbox_writer::wait_outcome(&outcomes, Duration::from_secs(5));
                         // A failed reply only affects the tool that asked.
                         let _ = query
                             .reply(key.clone(), answer.to_string())
@@ -1178,7 +1197,7 @@ fn dump(args: &DumpArgs) -> anyhow::Result<()> {
         .zenoh
         .open(Role::Tool)
         .context("opening the zenoh session")?;
-    let answer = protocol::session::ask_json(
+    let answer = zenoh_driver::session::ask_json(
         &session,
         &key,
         None,
@@ -1188,7 +1207,7 @@ fn dump(args: &DumpArgs) -> anyhow::Result<()> {
     );
     let _ = session.close().wait();
     let answer = answer.map_err(|e| match e {
-        protocol::session::AskError::NoAnswer { .. } => anyhow!(
+        zenoh_driver::session::AskError::NoAnswer { .. } => anyhow!(
             "{e}: is `joint-agent run --joint {}` running (with its black box on), with the same --prefix and endpoints?",
             args.joint
         ),
@@ -1225,6 +1244,7 @@ fn main() -> ExitCode {
         Command::Tune(args) => tune(args),
         Command::Dump(args) => dump(args),
         Command::Blackbox(BlackboxCommand::Show { file, format }) => show(file, format),
+        Command::Blackbox(BlackboxCommand::Replay { file }) => replay::run(file),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -98,14 +98,17 @@ fn operator_command_without_a_system_says_where_it_looked() {
 #[test]
 fn operator_command_with_a_hub_but_no_supervisor_says_so() {
     let prefix = "rehabexos-cli-test-hub-only";
-    let endpoint = format!("tcp/127.0.0.1:{}", protocol::free_loopback_port().unwrap());
+    let endpoint = format!(
+        "tcp/127.0.0.1:{}",
+        zenoh_driver::free_loopback_port().unwrap()
+    );
     // The hub alone (as the plant would be), with nobody serving the operator key.
-    let hub = protocol::ZenohArgs {
+    let hub = zenoh_driver::ZenohArgs {
         listen: vec![endpoint.clone()],
         prefix: prefix.to_owned(),
-        ..protocol::ZenohArgs::default()
+        ..zenoh_driver::ZenohArgs::default()
     }
-    .open(protocol::Role::Hub)
+    .open(zenoh_driver::Role::Hub)
     .unwrap();
     let out = supervisor(&[
         "estop",

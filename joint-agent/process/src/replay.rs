@@ -1,4 +1,4 @@
-//! `sim-plant replay FILE`: plays a joint-agent's black-box recording back through the
+//! `joint-agent blackbox replay FILE`: plays a joint-agent's black-box recording back through the
 //! agent's own core (`joint_agent::blackbox::replay`: the same `AgentCore` and regulator
 //! code, restored from the window's first checkpoint, fed the recorded sensor samples,
 //! setpoints, commands and ticks at their recorded agent clock) and checks record ==
@@ -31,7 +31,7 @@ pub fn run(path: &Path) -> Result<()> {
         .ticks
         .map_or_else(|| "none".to_owned(), |(a, b)| format!("{a}..={b}"));
     eprintln!(
-        "sim-plant replay: record == replay, bit for bit: {} records ({} sensor samples, plant ticks {ticks}) replayed from the checkpoint before record {}; {} records in the file",
+        "joint-agent blackbox replay: record == replay, bit for bit: {} records ({} sensor samples, plant ticks {ticks}) replayed from the checkpoint before record {}; {} records in the file",
         report.records_replayed,
         report.sensor_samples_replayed,
         report.started_at_index,

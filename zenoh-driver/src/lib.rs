@@ -1,0 +1,18 @@
+//! Where rehabexos-control meets Zenoh and the operating system. The nodes and the
+//! maths know neither; the binaries take their shared flags from here.
+//!
+//! - [`session`]: the shared Zenoh command-line flags ([`ZenohArgs`]) and the session
+//!   configuration built from them per [`Role`].
+//! - [`qos`]: the priority, congestion control and express choice per kind of traffic.
+//! - [`realtime`]: the `--rt-priority` flag (SCHED_FIFO for every thread of a process),
+//!   the one module with `unsafe` code.
+
+pub mod flags;
+pub mod qos;
+pub mod realtime;
+pub mod session;
+
+pub use qos::{PublisherQos, Traffic, publisher_qos};
+pub use session::{
+    DEFAULT_HUB_ENDPOINT, Role, SessionError, ZenohArgs, ZenohMode, free_loopback_port,
+};
