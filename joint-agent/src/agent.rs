@@ -14,7 +14,7 @@
 //!   a generous wall-clock timeout that catches a plant or supervisor that stopped.
 //!
 //! # Modes and faults
-//! The mode follows from the latched faults (see [`Mode`]):
+//! The mode follows from the latched faults (see [`AgentMode`]):
 //!
 //! | fault | raised when | effect | cleared by a reset when |
 //! |---|---|---|---|
@@ -213,7 +213,7 @@ pub enum Rejection {
 /// What the joint is doing.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "kebab-case")]
-pub enum Mode {
+pub enum AgentMode {
     /// No setpoint yet (or no sensor sample yet): torque off, not a fault.
     Idle,
     /// Following the setpoint.
@@ -224,13 +224,13 @@ pub enum Mode {
     TorqueOff,
 }
 
-impl Mode {
+impl AgentMode {
     pub const fn name(self) -> &'static str {
         match self {
-            Mode::Idle => "idle",
-            Mode::Running => "running",
-            Mode::ProtectiveStop => "protective-stop",
-            Mode::TorqueOff => "torque-off",
+            AgentMode::Idle => "idle",
+            AgentMode::Running => "running",
+            AgentMode::ProtectiveStop => "protective-stop",
+            AgentMode::TorqueOff => "torque-off",
         }
     }
 }
@@ -560,14 +560,14 @@ impl AgentCore {
     }
 
     /// The mode the latched faults and the inputs put the joint in.
-    pub fn mode(&self) -> Mode {
+    pub fn mode(&self) -> AgentMode {
         if self.latched.intersects(TORQUE_OFF_FAULTS) {
-            return Mode::TorqueOff;
+            return AgentMode::TorqueOff;
         }
         if self.latched.intersects(STOP_FAULTS) {
             return match self.stop {
-                Some(stop) if !stop.torque_off => Mode::ProtectiveStop,
-                _ => Mode::TorqueOff,
+                Some(stop) if !stop.torque_off => AgentMode::ProtectiveStop,
+                _ => AgentMode::TorqueOff,
             };
         }
         let have_setpoint = match self.params.setpoint {
@@ -575,9 +575,9 @@ impl AgentCore {
             SetpointSource::Supervisor => self.setpoint.is_some(),
         };
         if self.last_sample.is_some() && have_setpoint {
-            Mode::Running
+            AgentMode::Running
         } else {
-            Mode::Idle
+            AgentMode::Idle
         }
     }
 
@@ -587,7 +587,7 @@ impl AgentCore {
             return;
         }
         // A stop never switches the torque on: from idle or torque-off it stays off.
-        let torque_was_on = matches!(self.mode_before_stop(), Mode::Running);
+        let torque_was_on = matches!(self.mode_before_stop(), AgentMode::Running);
         self.stop = Some(Stop {
             start_s: self.plant_time_s(),
             tau_l_d_start_nm: self.tau_l_d_nm,
@@ -597,22 +597,22 @@ impl AgentCore {
     }
 
     /// The mode ignoring the stop faults (what the joint was doing when a stop begins).
-    fn mode_before_stop(&self) -> Mode {
+    fn mode_before_stop(&self) -> AgentMode {
         if self.latched.intersects(TORQUE_OFF_FAULTS) {
-            return Mode::TorqueOff;
+            return AgentMode::TorqueOff;
         }
         match self.stop {
-            Some(stop) if stop.torque_off => Mode::TorqueOff,
-            Some(_) => Mode::ProtectiveStop,
+            Some(stop) if stop.torque_off => AgentMode::TorqueOff,
+            Some(_) => AgentMode::ProtectiveStop,
             None => {
                 let have_setpoint = match self.params.setpoint {
                     SetpointSource::Local(_) => true,
                     SetpointSource::Supervisor => self.setpoint.is_some(),
                 };
                 if self.last_sample.is_some() && have_setpoint {
-                    Mode::Running
+                    AgentMode::Running
                 } else {
-                    Mode::Idle
+                    AgentMode::Idle
                 }
             }
         }
@@ -795,17 +795,17 @@ impl AgentCore {
         let mode = self.mode();
         let mut limited = Faults::NONE;
         match mode {
-            Mode::Idle | Mode::TorqueOff => {
+            AgentMode::Idle | AgentMode::TorqueOff => {
                 self.regulator.step_torque_off(sample.tau_s_nm);
                 self.tau_m_nm = 0.0;
-                if mode == Mode::Idle {
+                if mode == AgentMode::Idle {
                     self.tau_l_d_nm = 0.0;
                     self.tau_g_nm = 0.0;
                     self.tau_s_d_nm = 0.0;
                 }
             }
-            Mode::Running | Mode::ProtectiveStop => {
-                let (tau_l_d, tau_g, rate) = if mode == Mode::Running {
+            AgentMode::Running | AgentMode::ProtectiveStop => {
+                let (tau_l_d, tau_g, rate) = if mode == AgentMode::Running {
                     self.running_terms(t_s)
                 } else {
                     self.stop_terms(t_s)
@@ -1029,7 +1029,7 @@ impl AgentCore {
 
     /// Clears each latched fault whose cause is gone.
     fn reset(&mut self, now_ns: u64) {
-        let was_off = matches!(self.mode(), Mode::TorqueOff | Mode::Idle);
+        let was_off = matches!(self.mode(), AgentMode::TorqueOff | AgentMode::Idle);
         let sensor_faults_were_latched = self.latched.intersects(
             Faults::STALE_SENSOR | Faults::SENSOR_OUT_OF_RANGE | Faults::SENSOR_NOT_FINITE,
         );
@@ -1083,7 +1083,7 @@ impl AgentCore {
         if !self.latched.intersects(STOP_FAULTS) && self.stop.take().is_some() {
             self.active.remove(Faults::PROTECTIVE_STOP);
         }
-        let now_on = matches!(self.mode(), Mode::Running);
+        let now_on = matches!(self.mode(), AgentMode::Running);
         if was_off && now_on {
             // Bumpless: the rate limit ramps from the zero actually applied. The observer
             // kept following a healthy sensor with the torque off, so its estimate is
@@ -1113,7 +1113,7 @@ impl AgentCore {
             // In lockstep only the wall-clock part applies here: ticks have not moved.
             self.check_setpoint_age(now_ns, None);
         }
-        if self.mode() == Mode::TorqueOff {
+        if self.mode() == AgentMode::TorqueOff {
             self.torque_off_now(now_ns)
         } else {
             None
@@ -1394,7 +1394,11 @@ mod tests {
             core.faults_active()
                 .contains(Faults::STALE_INTERACTION_SENSOR)
         );
-        assert_eq!(core.mode(), Mode::Running, "not a stop: only a fallback");
+        assert_eq!(
+            core.mode(),
+            AgentMode::Running,
+            "not a stop: only a fallback"
+        );
         assert_eq!(core.fault_count(Faults::STALE_INTERACTION_SENSOR), 1);
         // Refused: another joint's, a replayed one.
         let mut foreign = interaction(tick, 9.0);
@@ -1487,14 +1491,14 @@ mod tests {
         let mut core = core_with(|_| {});
         let cmd = run(&mut core, 0, 20, 3.0);
         assert_eq!(cmd.tau_m_nm, 0.0);
-        assert_eq!(core.mode(), Mode::Idle);
+        assert_eq!(core.mode(), AgentMode::Idle);
         assert_eq!(core.status_json()["status"], "idle");
         assert!(core.faults_latched().is_empty() && core.faults_active().is_empty());
         // Waiting for a supervisor that has not spoken yet is not a stale setpoint.
         assert_eq!(core.on_tick(20 * MS), None);
         core.on_setpoint(&setpoint(1, 10.0, 0.0), 20 * MS).unwrap();
         let cmd = core.on_sensor(&sample(20, 3.0), 20 * MS).unwrap();
-        assert_eq!(core.mode(), Mode::Running);
+        assert_eq!(core.mode(), AgentMode::Running);
         assert!(cmd.tau_m_nm != 0.0);
         assert_eq!(cmd.sensor_tick, 20);
         assert_eq!(cmd.sensor_seq, 21);
@@ -1514,7 +1518,7 @@ mod tests {
             assert_eq!(ca.tau_m_nm, cb.tau_m_nm, "tick {tick}");
             assert_eq!(a.state().tau_l_d_nm, profile.value_nm(tick as f64 * 1e-3));
         }
-        assert_eq!(a.mode(), Mode::Running);
+        assert_eq!(a.mode(), AgentMode::Running);
     }
 
     #[test]
@@ -1529,7 +1533,7 @@ mod tests {
         assert_eq!(zero.sensor_tick, 9, "echoes the last sample");
         assert!(zero.seq > cmd.seq);
         assert!(core.faults_latched().contains(Faults::STALE_SENSOR));
-        assert_eq!(core.mode(), Mode::TorqueOff);
+        assert_eq!(core.mode(), AgentMode::TorqueOff);
         assert_eq!(core.regulator().state().tau_m_applied_nm, 0.0);
         assert_eq!(core.regulator().state().tau_m_observer_nm, 0.0);
         // Sent once, not every tick.
@@ -1537,7 +1541,7 @@ mod tests {
         // Samples coming back do not restart anything.
         let cmd = run(&mut core, 15, 30, 0.0);
         assert_eq!(cmd.tau_m_nm, 0.0);
-        assert_eq!(core.mode(), Mode::TorqueOff);
+        assert_eq!(core.mode(), AgentMode::TorqueOff);
         assert!(!core.faults_active().contains(Faults::STALE_SENSOR));
         assert_eq!(core.fault_count(Faults::STALE_SENSOR), 1);
     }
@@ -1620,7 +1624,7 @@ mod tests {
         let cmd = core.on_sensor(&sample(6, 0.0), 6 * MS).unwrap();
         assert_eq!(cmd.tau_m_nm, 0.0);
         assert!(!core.faults_active().contains(Faults::SENSOR_OUT_OF_RANGE));
-        assert_eq!(core.mode(), Mode::TorqueOff);
+        assert_eq!(core.mode(), AgentMode::TorqueOff);
     }
 
     #[test]
@@ -1653,14 +1657,14 @@ mod tests {
     fn stale_setpoint_holds_gravity_and_ramps_the_interaction_term_to_zero() {
         let mut core = core_with(|_| {});
         run_with_setpoints(&mut core, 0, 50, (10.0, 5.0));
-        assert_eq!(core.mode(), Mode::Running);
+        assert_eq!(core.mode(), AgentMode::Running);
         // Last setpoint at 49 ms; stale after 20 periods.
         run(&mut core, 50, 70, 15.0);
         assert!(core.faults_latched().is_empty());
         run(&mut core, 70, 71, 15.0);
         assert!(core.faults_latched().contains(Faults::STALE_SETPOINT));
         assert!(core.faults_active().contains(Faults::PROTECTIVE_STOP));
-        assert_eq!(core.mode(), Mode::ProtectiveStop);
+        assert_eq!(core.mode(), AgentMode::ProtectiveStop);
         let start = 70u64;
         let mut tick = 71;
         // Halfway through the 0.5 s ramp.
@@ -1677,10 +1681,10 @@ mod tests {
         assert!(cmd.tau_m_nm != 0.0, "gravity is still held");
         // Still stopped 2 s after the start: torque off.
         run(&mut core, tick, start + 1999, 5.0);
-        assert_eq!(core.mode(), Mode::ProtectiveStop);
+        assert_eq!(core.mode(), AgentMode::ProtectiveStop);
         let cmd = run(&mut core, start + 1999, start + 2001, 5.0);
         assert_eq!(cmd.tau_m_nm, 0.0);
-        assert_eq!(core.mode(), Mode::TorqueOff);
+        assert_eq!(core.mode(), AgentMode::TorqueOff);
         assert_eq!(core.fault_count(Faults::STALE_SETPOINT), 1);
     }
 
@@ -1707,7 +1711,7 @@ mod tests {
         run_with_setpoints(&mut core, 0, 50, (8.0, -4.0));
         core.on_command(&command(1, Command::ProtectiveStop), 50 * MS)
             .unwrap();
-        assert_eq!(core.mode(), Mode::ProtectiveStop);
+        assert_eq!(core.mode(), AgentMode::ProtectiveStop);
         // The supervisor keeps sending other setpoints: the stop's terms do not follow.
         run_with_setpoints(&mut core, 50, 550, (20.0, 9.0));
         let s = core.state();
@@ -1715,7 +1719,7 @@ mod tests {
         assert_eq!(s.tau_l_d_nm, 0.0);
         assert!(s.tau_m_nm != 0.0);
         run_with_setpoints(&mut core, 550, 2052, (20.0, 9.0));
-        assert_eq!(core.mode(), Mode::TorqueOff);
+        assert_eq!(core.mode(), AgentMode::TorqueOff);
         assert_eq!(core.state().tau_m_nm, 0.0);
         assert!(core.faults_latched().contains(Faults::PROTECTIVE_STOP));
         assert!(!core.faults_latched().contains(Faults::STALE_SETPOINT));
@@ -1729,7 +1733,7 @@ mod tests {
             .unwrap();
         core.on_setpoint(&setpoint(1, 10.0, 5.0), 10 * MS).unwrap();
         assert_eq!(run(&mut core, 10, 20, 2.0).tau_m_nm, 0.0);
-        assert_eq!(core.mode(), Mode::TorqueOff);
+        assert_eq!(core.mode(), AgentMode::TorqueOff);
     }
 
     #[test]
@@ -1749,7 +1753,7 @@ mod tests {
             .unwrap();
         assert!(core.faults_latched().is_empty());
         assert_eq!(core.counters().resets_accepted, 1);
-        assert_eq!(core.mode(), Mode::Running);
+        assert_eq!(core.mode(), AgentMode::Running);
         // From zero, within the rate limit: no kick.
         let cmd = run(&mut core, 310, 311, 30.0);
         assert!(cmd.tau_m_nm.abs() <= 20000.0 * 1e-3 + 1e-9, "{cmd:?}");
@@ -1759,11 +1763,11 @@ mod tests {
         run(&mut core, 0, 5, 130.0);
         core.on_command(&command(1, Command::Reset), 5 * MS)
             .unwrap();
-        assert_eq!(core.mode(), Mode::TorqueOff);
+        assert_eq!(core.mode(), AgentMode::TorqueOff);
         run(&mut core, 5, 6, 10.0);
         core.on_command(&command(2, Command::Reset), 5 * MS)
             .unwrap();
-        assert_eq!(core.mode(), Mode::Running);
+        assert_eq!(core.mode(), AgentMode::Running);
 
         // Stale setpoint: refused until a fresh setpoint arrives.
         let mut core = core_with(|_| {});
@@ -1777,7 +1781,7 @@ mod tests {
         core.on_command(&command(2, Command::Reset), 40 * MS)
             .unwrap();
         assert!(core.faults_latched().is_empty());
-        assert_eq!(core.mode(), Mode::Running);
+        assert_eq!(core.mode(), AgentMode::Running);
         assert!(!core.faults_active().contains(Faults::PROTECTIVE_STOP));
 
         // E-stop: the operator's reset is enough.
@@ -1787,7 +1791,7 @@ mod tests {
             .unwrap();
         core.on_command(&command(2, Command::Reset), 5 * MS)
             .unwrap();
-        assert_eq!(core.mode(), Mode::Running);
+        assert_eq!(core.mode(), AgentMode::Running);
     }
 
     #[test]
@@ -2086,7 +2090,7 @@ mod tests {
             .unwrap();
         let c = candidate(&core, 2000.0);
         core.install(c);
-        assert_eq!(core.mode(), Mode::TorqueOff);
+        assert_eq!(core.mode(), AgentMode::TorqueOff);
         assert_eq!(run(&mut core, 5, 10, 0.0).tau_m_nm, 0.0);
         // Right after an install no offset is due in any mode (the first step works it
         // out), so the check is on what the torque-off steps left: no fade pending.

@@ -40,7 +40,7 @@ pub mod show;
 
 use protocol::{Command, Faults, InteractionSample, SensorSample, Setpoint, SupervisorCommand};
 
-use crate::agent::{AgentCore, CoreSnapshot, Mode};
+use crate::agent::{AgentCore, AgentMode, CoreSnapshot};
 use crate::model::Tuning;
 use crate::regulator::RegulatorState;
 
@@ -126,22 +126,22 @@ pub const FLAG_ANSWERED: u8 = 2;
 pub const FLAG_RATE_PRESENT: u8 = 4;
 
 /// Mode codes of a record.
-pub const fn mode_code(mode: Mode) -> u8 {
+pub const fn mode_code(mode: AgentMode) -> u8 {
     match mode {
-        Mode::Idle => 0,
-        Mode::Running => 1,
-        Mode::ProtectiveStop => 2,
-        Mode::TorqueOff => 3,
+        AgentMode::Idle => 0,
+        AgentMode::Running => 1,
+        AgentMode::ProtectiveStop => 2,
+        AgentMode::TorqueOff => 3,
     }
 }
 
 /// The mode of a code.
-pub const fn mode_of(code: u8) -> Option<Mode> {
+pub const fn mode_of(code: u8) -> Option<AgentMode> {
     Some(match code {
-        0 => Mode::Idle,
-        1 => Mode::Running,
-        2 => Mode::ProtectiveStop,
-        3 => Mode::TorqueOff,
+        0 => AgentMode::Idle,
+        1 => AgentMode::Running,
+        2 => AgentMode::ProtectiveStop,
+        3 => AgentMode::TorqueOff,
         _ => return None,
     })
 }

@@ -9,7 +9,7 @@
 //! ramps (`tau_s^D' ` known) or a disturbance that ramps (observer with a rate state) it is
 //! the solution of a Sylvester equation, so every law comes from one derivation.
 //!
-//! Exogenous inputs always use the slots of [`Exo`]: `[tau_lgd, tau_lgd', tau_s^D, tau_s^D']`;
+//! Exogenous inputs always use the slots of [`ExogenousGains`]: `[tau_lgd, tau_lgd', tau_s^D, tau_s^D']`;
 //! a law that does not use a slot has a zero gain there.
 
 use nalgebra::DMatrix;
@@ -50,7 +50,7 @@ fn riccati_err(stage: &'static str) -> impl FnOnce(RiccatiError) -> DesignError 
 
 /// Gains on the exogenous inputs, one per slot.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
-pub struct Exo {
+pub struct ExogenousGains {
     /// Lumped disturbance `tau_lgd` (or `tau_lg` with the friction model).
     pub disturbance: f64,
     /// Its rate, when the observer models one.
@@ -61,7 +61,7 @@ pub struct Exo {
     pub setpoint_rate: f64,
 }
 
-impl Exo {
+impl ExogenousGains {
     pub const NAMES: [&'static str; 4] = ["tau_lgd", "tau_lgd_rate", "tau_s_d", "tau_s_d_rate"];
 
     fn to_array(self) -> [f64; 4] {
@@ -187,7 +187,7 @@ pub struct PaperGains {
 }
 
 impl PaperGains {
-    pub fn from_gains(k: [f64; 2], kw: Exo) -> Self {
+    pub fn from_gains(k: [f64; 2], kw: ExogenousGains) -> Self {
         Self {
             k1: k[0],
             k2: k[1],
@@ -274,24 +274,24 @@ impl ExoModel {
         Self { slots, e, s, qc }
     }
 
-    fn to_exo(&self, row: &DMatrix<f64>) -> Exo {
+    fn to_exogenous(&self, row: &DMatrix<f64>) -> ExogenousGains {
         let mut v = [0.0; 4];
         for (i, &slot) in self.slots.iter().enumerate() {
             v[slot] = row[(0, i)];
         }
-        Exo::from_array(v)
+        ExogenousGains::from_array(v)
     }
 }
 
-fn static_feed_forward(model: &JointModel, k: [f64; 2], ff: FeedForward) -> Option<Exo> {
+fn static_feed_forward(model: &JointModel, k: [f64; 2], ff: FeedForward) -> Option<ExogenousGains> {
     let k4 = match ff {
         FeedForward::Lq => return None,
         FeedForward::FreeLink => 1.0 + model.jm_kg_m2() / model.jl_kg_m2(),
         FeedForward::ClampedLink => 1.0,
     };
-    Some(Exo {
+    Some(ExogenousGains {
         setpoint: k4 - k[0],
-        ..Exo::default()
+        ..ExogenousGains::default()
     })
 }
 
@@ -304,7 +304,7 @@ pub struct ContinuousDesign {
     /// LQ feedback on `[tau_s, tau_s']`.
     pub k: [f64; 2],
     /// Feed-forward gains on the exogenous inputs.
-    pub kw: Exo,
+    pub kw: ExogenousGains,
     /// Steady-state Kalman gain for `[tau_s, tau_s', d, (d')]`.
     pub l: Vec<f64>,
     /// Eigenvalues of `A - B K` (s-plane).
@@ -360,7 +360,7 @@ pub fn design_continuous(
                 .map_err(riccati_err("LQ feed-forward"))?;
             let kw_row = b.transpose() * pw;
             finite_or("LQ feed-forward", &kw_row)?;
-            exo.to_exo(&kw_row)
+            exo.to_exogenous(&kw_row)
         }
     };
 
@@ -441,7 +441,7 @@ pub struct DiscreteDesign {
     pub spec: LawSpec,
     pub period_s: f64,
     pub k: [f64; 2],
-    pub kw: Exo,
+    pub kw: ExogenousGains,
     /// Observer transition `e^{A' T}` and input matrix (ZOH).
     pub phi: DMatrix<f64>,
     pub gamma: DMatrix<f64>,
@@ -498,7 +498,7 @@ pub fn design_discrete(
                 .map_err(riccati_err("discrete LQ feed-forward"))?;
             let kw_row = bd.transpose() * (&lq.p * &ed + &pw * &sd) * s_inv;
             finite_or("discrete LQ feed-forward", &kw_row)?;
-            exo.to_exo(&kw_row)
+            exo.to_exogenous(&kw_row)
         }
     };
 
@@ -556,7 +556,7 @@ pub fn design_discrete(
 }
 
 /// Used by tests and reports: the LQ exogenous gains packed in slot order.
-pub fn exo_array(kw: &Exo) -> [f64; 4] {
+pub fn exogenous_array(kw: &ExogenousGains) -> [f64; 4] {
     kw.to_array()
 }
 

@@ -45,10 +45,12 @@ pub mod setpoint;
 pub mod shaping;
 pub mod timing;
 
-pub use agent::{AgentCore, AgentError, AgentParams, DesignKind, Mode, Rejection, SetpointSource};
+pub use agent::{
+    AgentCore, AgentError, AgentMode, AgentParams, DesignKind, Rejection, SetpointSource,
+};
 pub use design::{
-    ContinuousDesign, DesignError, DiscreteDesign, Exo, FeedForward, Law, LawSpec, PaperGains,
-    design_continuous, design_discrete,
+    ContinuousDesign, DesignError, DiscreteDesign, ExogenousGains, FeedForward, Law, LawSpec,
+    PaperGains, design_continuous, design_discrete,
 };
 pub use io::{IoError, JointIo};
 pub use model::{FrictionModel, JointModel, Tuning};

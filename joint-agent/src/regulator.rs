@@ -17,7 +17,7 @@ use nalgebra::{Matrix4, Vector4};
 use protocol::validate::{self, ValueError};
 use serde::{Deserialize, Serialize};
 
-use crate::design::{ContinuousDesign, DiscreteDesign, Exo, ObserverModel};
+use crate::design::{ContinuousDesign, DiscreteDesign, ExogenousGains, ObserverModel};
 use crate::model::FrictionModel;
 
 /// Motor-torque limits enforced inside the step.
@@ -112,7 +112,7 @@ impl Transfer {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct LawGains {
     pub k: [f64; 2],
-    pub kw: Exo,
+    pub kw: ExogenousGains,
 }
 
 /// A ready-to-run LQG regulator.

@@ -3,7 +3,7 @@
 
 use serde::Serialize;
 
-use crate::design::{ContinuousDesign, DiscreteDesign, Exo};
+use crate::design::{ContinuousDesign, DiscreteDesign, ExogenousGains};
 
 #[derive(Debug, Serialize)]
 pub struct DiscreteReport {
@@ -54,18 +54,21 @@ pub struct DesignReport {
     pub discrete: DiscreteReport,
 }
 
-fn active_exo(kw: &Exo, spec: &crate::design::LawSpec) -> (Vec<f64>, Vec<&'static str>) {
+fn active_exogenous(
+    kw: &ExogenousGains,
+    spec: &crate::design::LawSpec,
+) -> (Vec<f64>, Vec<&'static str>) {
     let mut gains = vec![kw.disturbance];
-    let mut names = vec![Exo::NAMES[0]];
+    let mut names = vec![ExogenousGains::NAMES[0]];
     if spec.disturbance_rate {
         gains.push(kw.disturbance_rate);
-        names.push(Exo::NAMES[1]);
+        names.push(ExogenousGains::NAMES[1]);
     }
     gains.push(kw.setpoint);
-    names.push(Exo::NAMES[2]);
+    names.push(ExogenousGains::NAMES[2]);
     if spec.setpoint_rate {
         gains.push(kw.setpoint_rate);
-        names.push(Exo::NAMES[3]);
+        names.push(ExogenousGains::NAMES[3]);
     }
     (gains, names)
 }
@@ -73,7 +76,7 @@ fn active_exo(kw: &Exo, spec: &crate::design::LawSpec) -> (Vec<f64>, Vec<&'stati
 impl DesignReport {
     pub fn new(law: &str, c: &ContinuousDesign, d: &DiscreteDesign) -> Self {
         let g = c.paper_gains();
-        let (kw, exogenous) = active_exo(&d.kw, &d.spec);
+        let (kw, exogenous) = active_exogenous(&d.kw, &d.spec);
         Self {
             law: law.to_owned(),
             jm_kg_m2: c.model.jm_kg_m2(),

@@ -17,6 +17,7 @@
 //! - [`wire`]: the one encode and the one decode of all of them (postcard in a versioned
 //!   envelope). Field order is part of the protocol; `tests/wire_format.rs` pins the bytes.
 //! - [`keys`]: every key expression, built from one prefix.
+//! - [`node`]: the contract between a node (a role's logic, sans-IO) and its driver.
 //! - [`pacing`]: [`Pacing`], real time or lockstep, the one type every role uses.
 //! - [`latency`]: a fixed-bucket latency histogram (the plant's loop latency, the agents'
 //!   answer time).
@@ -28,6 +29,7 @@ pub mod faults;
 pub mod joint;
 pub mod keys;
 pub mod latency;
+pub mod node;
 pub mod operator;
 pub mod operator_to_agent;
 pub mod pacing;

@@ -82,7 +82,7 @@ pub use params::{
     PassiveJointParams, SmoothedCoulomb, TorqueSensorParams,
 };
 pub use plant::{
-    JointDrive, JointTruth, Plant, PlantOptions, PlantSample, PlantState, SensorSample,
+    JointDrive, Plant, PlantOptions, PlantSample, PlantState, SensorReading, TrueJointState,
 };
 pub use scenario::{ControllerSettings, SCENARIO_NAMES, Scenario, ScenarioOptions};
 pub use script::{ContactForce, HumanGrip, Kinematics, LinkScript, Motion, Profile, RampGrip};

@@ -23,7 +23,7 @@ pub struct Stamp {
 /// The agent's view of one joint: `theta_m_dot_rad_per_s` is the encoder velocity
 /// (difference of the last two encoder angles over the period), `theta_l_rad` the link
 /// encoder's quantised angle.
-pub fn sensor_message(stamp: Stamp, sensor: &plant::SensorSample) -> protocol::SensorSample {
+pub fn sensor_message(stamp: Stamp, sensor: &plant::SensorReading) -> protocol::SensorSample {
     protocol::SensorSample {
         joint: stamp.joint,
         seq: stamp.seq,
@@ -38,7 +38,7 @@ pub fn sensor_message(stamp: Stamp, sensor: &plant::SensorSample) -> protocol::S
 
 /// The exact state of one joint; `tau_m_nm` is the torque applied over the step that
 /// ended at this instant (after saturation).
-pub fn truth_message(stamp: Stamp, truth: &plant::JointTruth) -> protocol::JointTruth {
+pub fn truth_message(stamp: Stamp, truth: &plant::TrueJointState) -> protocol::JointTruth {
     protocol::JointTruth {
         joint: stamp.joint,
         seq: stamp.seq,

@@ -71,7 +71,7 @@ impl Default for PlantOptions {
 
 /// One actuated joint's measurements, as its drive would report them.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct SensorSample {
+pub struct SensorReading {
     /// Torque-sensor reading: `k (thl - thm)` plus noise, saturated at the range.
     pub tau_s_nm: f64,
     /// Motor encoder count (floor of the output angle over one count).
@@ -86,7 +86,7 @@ pub struct SensorSample {
 
 /// The exact state and forces of one joint at the sample instant.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct JointTruth {
+pub struct TrueJointState {
     pub theta_l_rad: f64,
     pub omega_l_rad_per_s: f64,
     pub alpha_l_rad_per_s2: f64,
@@ -119,9 +119,9 @@ pub struct PlantSample {
     /// Steps taken since construction.
     pub step_index: u64,
     /// One per actuated joint, in [`Plant::actuated_joints`] order.
-    pub sensors: Vec<SensorSample>,
+    pub sensors: Vec<SensorReading>,
     /// One per joint of the chain.
-    pub truth: Vec<JointTruth>,
+    pub truth: Vec<TrueJointState>,
 }
 
 /// A snapshot of the integrated state.
@@ -384,8 +384,8 @@ impl Plant {
             sample: PlantSample {
                 time_s: 0.0,
                 step_index: 0,
-                sensors: vec![SensorSample::default(); actuated.len()],
-                truth: vec![JointTruth::default(); n],
+                sensors: vec![SensorReading::default(); actuated.len()],
+                truth: vec![TrueJointState::default(); n],
             },
             actuated,
             time_s: 0.0,
@@ -720,7 +720,7 @@ impl Plant {
         self.sample.time_s = self.time_s;
         self.sample.step_index = self.step_index;
         for j in 0..n {
-            self.sample.truth[j] = JointTruth {
+            self.sample.truth[j] = TrueJointState {
                 theta_l_rad: ws.q[j],
                 omega_l_rad_per_s: ws.qd[j],
                 alpha_l_rad_per_s2: ws.qdd[j],
@@ -755,7 +755,7 @@ impl Plant {
                 None => 0.0,
             };
             self.encoder_previous[i] = count;
-            self.sample.sensors[i] = SensorSample {
+            self.sample.sensors[i] = SensorReading {
                 tau_s_nm: (ws.tau_s[j] + noise_nm).clamp(-range, range),
                 encoder_count: count,
                 theta_m_rad: count as f64 * step_m,

@@ -7,18 +7,20 @@
 //! - [`exercise`]: transparent, joint and handle assist/resist, the bumpless crossfade.
 //! - [`envelope`]: range-of-motion walls and the per-joint limits on `tau_s^D`, its rate,
 //!   the angle and the speed.
-//! - [`core`]: the state machine (waiting, running, protective stop, e-stop, reset),
+//! - [`machine`]: the state machine (waiting, running, protective stop, e-stop, reset),
 //!   liveness of every agent and of the plant, operator requests.
 //! - [`view`]: the terminal status view.
 //!
 //! All of it is pure; the `supervisor` binary wires it to Zenoh, a clock and a CLI.
 
-pub mod core;
 pub mod envelope;
 pub mod exercise;
 pub mod force;
+pub mod machine;
 pub mod model;
 pub mod view;
 
-pub use crate::core::{Cause, Mode, OperatorError, Settings, SetupError, SupervisorCore};
+pub use crate::machine::{
+    Cause, OperatorError, Settings, SetupError, SupervisorCore, SupervisorMode,
+};
 pub use model::{ExoModel, HANDLE_FRAME, ModelError};

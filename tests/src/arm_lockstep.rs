@@ -14,7 +14,7 @@
 
 use std::collections::VecDeque;
 
-use joint_agent::{AgentCore, AgentParams, Mode};
+use joint_agent::{AgentCore, AgentMode, AgentParams};
 use protocol::Pacing;
 use protocol::{Command, JointId, Setpoint, SupervisorCommand, SystemConfig};
 use sim_plant::{Scenario, ScenarioOptions};
@@ -100,7 +100,7 @@ pub struct ArmRow {
     pub theta_l_rad: f64,
     pub theta_m_rad: f64,
     pub tau_m_applied_nm: f64,
-    pub mode: Mode,
+    pub mode: AgentMode,
 }
 
 /// A finished run: `rows[joint][tick]`.
@@ -128,8 +128,8 @@ impl ArmRun {
     }
 }
 
-fn torque_off_mode(mode: Mode) -> bool {
-    matches!(mode, Mode::TorqueOff)
+fn torque_off_mode(mode: AgentMode) -> bool {
+    matches!(mode, AgentMode::TorqueOff)
 }
 
 /// Runs `spec` and records every joint on every tick.

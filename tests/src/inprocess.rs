@@ -6,8 +6,8 @@
 use joint_agent::setpoint::SetpointProfile;
 use joint_agent::shaping::{LinkAccelerationEstimator, Shaping};
 use joint_agent::{
-    FrictionModel, JointModel, Law, Regulator, StepInput, TorqueLimits, Tuning, design_continuous,
-    design_discrete,
+    DesignKind, FrictionModel, JointModel, Law, Regulator, StepInput, TorqueLimits, Tuning,
+    design_continuous, design_discrete,
 };
 use protocol::SystemConfig;
 use serde::Serialize;
@@ -23,16 +23,6 @@ pub enum States {
     /// The plant's true `tau_s`, `tau_s'` and lumped disturbance (Fig. 7 ignores
     /// measurement errors).
     Exact,
-}
-
-/// Which design the regulator runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum DesignKind {
-    /// The discrete LQG design for the period (the run-time default).
-    Discrete,
-    /// The paper's continuous gains applied to samples, the observer by forward Euler.
-    Continuous,
 }
 
 /// Everything that defines a run.

@@ -68,7 +68,7 @@ fn a_joint_that_sees_every_kth_sample_stays_steady() {
             let mode = run.rows[0].last().unwrap().mode;
             assert_eq!(
                 mode,
-                joint_agent::Mode::Running,
+                joint_agent::AgentMode::Running,
                 "every {every}, delay {delay}"
             );
             assert!(
@@ -102,7 +102,7 @@ fn every_joint_seeing_every_second_sample_stays_steady() {
         );
         assert_eq!(
             run.rows[j].last().unwrap().mode,
-            joint_agent::Mode::Running,
+            joint_agent::AgentMode::Running,
             "{name}"
         );
         assert!(p2p < 5.0, "{name}: {p2p:.1} Nm peak to peak");

@@ -2,10 +2,11 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+use joint_agent::DesignKind;
 use joint_agent::analysis::{StateSource, closed_loop_radius};
 use joint_agent::{JointModel, Law};
 use protocol::SystemConfig;
-use rehabexos_tests::inprocess::{DesignKind, RunSpec, States, TraceRow, measure, run};
+use rehabexos_tests::inprocess::{RunSpec, States, TraceRow, measure, run};
 use sim_plant::scenario::FIG8_UNMODELLED_FRICTION;
 
 fn config() -> SystemConfig {

@@ -160,7 +160,7 @@ fn patient_force_at_the_handle_is_estimated_from_the_joint_torques() {
     let n = samples.len() as f64;
     let span_s = last_t - 6.5;
     let n_eff = n
-        .min(span_s / (2.0 * supervisor::core::FORCE_FILTER_S))
+        .min(span_s / (2.0 * supervisor::machine::FORCE_FILTER_S))
         .max(1.0);
     let applied = sim_plant::scenario::ARM_FORCE_N;
     let magnitude = applied.iter().map(|v| v * v).sum::<f64>().sqrt();

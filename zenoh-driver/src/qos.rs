@@ -19,6 +19,7 @@
 //! zenoh's default (reliable).
 
 use protocol::Pacing;
+pub use protocol::node::Traffic;
 use zenoh::Session;
 use zenoh::Wait;
 use zenoh::bytes::Encoding;
@@ -31,19 +32,6 @@ pub struct PublisherQos {
     pub priority: Priority,
     pub congestion_control: CongestionControl,
     pub express: bool,
-}
-
-/// Kinds of traffic, each with its QoS.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Traffic {
-    /// Sensor samples, motor commands, setpoints.
-    Control,
-    /// Supervisor commands (e-stop, reset, protective stop).
-    SafetyCommand,
-    /// Joint state reports and JSON status.
-    Telemetry,
-    /// Plant ground truth.
-    Truth,
 }
 
 /// Control and truth traffic may be dropped in real time (a late sample is worthless),

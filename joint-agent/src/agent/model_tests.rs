@@ -15,7 +15,7 @@ use protocol::{
     Command, Faults, JointId, MotorCommand, SensorSample, Setpoint, SupervisorCommand, SystemConfig,
 };
 
-use super::{AgentCore, AgentParams, LATCHING, Mode, STOP_FAULTS, TORQUE_OFF_FAULTS};
+use super::{AgentCore, AgentMode, AgentParams, LATCHING, STOP_FAULTS, TORQUE_OFF_FAULTS};
 use protocol::Pacing;
 
 const MS: u64 = 1_000_000;
@@ -276,12 +276,12 @@ impl Sim {
             .is_some_and(|s| !s.tau_s_nm.is_finite());
         match event {
             Event::Sample { reading, gap, .. }
-                if mode_before == Mode::ProtectiveStop
+                if mode_before == AgentMode::ProtectiveStop
                     && (!matches!(reading, Reading::Torque(_)) || gap > 5) =>
             {
                 self.reach(Reached::SensorFaultDuringProtectiveStop);
             }
-            Event::EStop if mode_before == Mode::ProtectiveStop => {
+            Event::EStop if mode_before == AgentMode::ProtectiveStop => {
                 self.reach(Reached::EStopDuringProtectiveStop);
             }
             Event::Reset if latched_before.contains(Faults::SENSOR_NOT_FINITE) && nan_last => {
@@ -398,22 +398,22 @@ impl Sim {
                     "e-stop left torque on\n{}",
                     self.log()
                 );
-                assert_eq!(self.core.mode(), Mode::TorqueOff);
+                assert_eq!(self.core.mode(), AgentMode::TorqueOff);
             }
             Event::ProtectiveStop => {
                 let command = self.supervisor_command(Command::ProtectiveStop, false);
                 assert_eq!(self.core.on_command(&command, self.now_ns).unwrap(), None);
                 let mode = self.core.mode();
                 assert!(
-                    matches!(mode, Mode::ProtectiveStop | Mode::TorqueOff),
+                    matches!(mode, AgentMode::ProtectiveStop | AgentMode::TorqueOff),
                     "protective stop in {mode_before:?} left it {mode:?}\n{}",
                     self.log()
                 );
                 // A stop never switches the torque on.
-                if mode_before != Mode::Running && mode_before != Mode::ProtectiveStop {
+                if mode_before != AgentMode::Running && mode_before != AgentMode::ProtectiveStop {
                     assert_eq!(
                         mode,
-                        Mode::TorqueOff,
+                        AgentMode::TorqueOff,
                         "from {mode_before:?}\n{}",
                         self.log()
                     );
@@ -440,7 +440,7 @@ impl Sim {
                     assert_eq!(off.tau_m_nm, 0.0, "the deadline check sent torque");
                     self.send(&off, "deadline");
                 }
-                if self.core.mode() == Mode::TorqueOff {
+                if self.core.mode() == AgentMode::TorqueOff {
                     assert_eq!(
                         self.applied_nm, 0.0,
                         "torque off, the drive still has torque"
@@ -457,8 +457,8 @@ impl Sim {
             self.reach(Reached::RateLimited);
         }
         let mode = self.core.mode();
-        if mode_before == Mode::ProtectiveStop
-            && mode == Mode::TorqueOff
+        if mode_before == AgentMode::ProtectiveStop
+            && mode == AgentMode::TorqueOff
             && ramping
             && self.core.stop.is_some_and(|s| s.torque_off)
         {
@@ -470,9 +470,9 @@ impl Sim {
             self.reach(Reached::StaleSetpointStop);
         }
         if matches!(event, Event::Reset)
-            && mode_before != Mode::Running
-            && mode_before != Mode::Idle
-            && mode == Mode::Running
+            && mode_before != AgentMode::Running
+            && mode_before != AgentMode::Idle
+            && mode == AgentMode::Running
         {
             self.reach(Reached::BackOnAfterReset);
         }
@@ -524,7 +524,7 @@ impl Sim {
             self.stop_tau_l_d_nm = None;
         }
         let tau_l_d = self.core.tau_l_d_nm.abs();
-        if mode == Mode::ProtectiveStop {
+        if mode == AgentMode::ProtectiveStop {
             if let Some(previous) = self.stop_tau_l_d_nm {
                 assert!(
                     tau_l_d <= previous + 1e-9,
@@ -545,7 +545,7 @@ impl Sim {
         }
     }
 
-    fn check_invariants(&self, event: Event, latched_before: Faults, mode_before: Mode) {
+    fn check_invariants(&self, event: Event, latched_before: Faults, mode_before: AgentMode) {
         let mode = self.core.mode();
         let latched = self.core.faults_latched();
         // Only a reset takes a latched fault away; nothing restarts by itself.
@@ -555,9 +555,9 @@ impl Sim {
                 "{event:?} unlatched {latched_before} -> {latched}\n{}",
                 self.log()
             );
-            if mode == Mode::Running {
+            if mode == AgentMode::Running {
                 assert!(
-                    matches!(mode_before, Mode::Running | Mode::Idle),
+                    matches!(mode_before, AgentMode::Running | AgentMode::Idle),
                     "{mode_before:?} -> running with no reset\n{}",
                     self.log()
                 );
@@ -565,11 +565,11 @@ impl Sim {
         }
         assert_eq!(latched & !LATCHING, Faults::NONE);
         match mode {
-            Mode::Running => assert!(latched.is_empty(), "running with {latched} latched"),
-            Mode::ProtectiveStop => {
+            AgentMode::Running => assert!(latched.is_empty(), "running with {latched} latched"),
+            AgentMode::ProtectiveStop => {
                 assert!(latched.intersects(STOP_FAULTS) && !latched.intersects(TORQUE_OFF_FAULTS));
             }
-            Mode::TorqueOff => {
+            AgentMode::TorqueOff => {
                 assert!(!latched.is_empty(), "torque off with nothing latched");
                 assert_eq!(
                     self.core.tau_m_nm(),
@@ -578,7 +578,7 @@ impl Sim {
                     self.core.tau_m_nm()
                 );
             }
-            Mode::Idle => assert_eq!(self.core.tau_m_nm(), 0.0, "idle with torque"),
+            AgentMode::Idle => assert_eq!(self.core.tau_m_nm(), 0.0, "idle with torque"),
         }
         if latched.intersects(TORQUE_OFF_FAULTS) {
             assert_eq!(
@@ -671,7 +671,7 @@ fn running(timing: Pacing) -> Sim {
     sim.apply(good(20.0));
     sim.apply(SETPOINT);
     hold(&mut sim, 300);
-    assert_eq!(sim.core.mode(), Mode::Running);
+    assert_eq!(sim.core.mode(), AgentMode::Running);
     assert!(sim.applied_nm != 0.0);
     sim
 }
@@ -683,11 +683,11 @@ fn a_sensor_fault_during_a_protective_stop_switches_the_torque_off() {
         let mut sim = running(Pacing::RealTime);
         sim.apply(Event::ProtectiveStop);
         sim.apply(good(20.0));
-        assert_eq!(sim.core.mode(), Mode::ProtectiveStop);
+        assert_eq!(sim.core.mode(), AgentMode::ProtectiveStop);
         assert!(sim.applied_nm != 0.0, "holding gravity");
         sim.apply(next(reading));
         assert_eq!(sim.applied_nm, 0.0, "{reading:?}");
-        assert_eq!(sim.core.mode(), Mode::TorqueOff);
+        assert_eq!(sim.core.mode(), AgentMode::TorqueOff);
     }
 }
 
@@ -701,13 +701,13 @@ fn a_reset_while_the_sensor_is_still_nan_keeps_the_torque_off() {
     sim.apply(SETPOINT);
     sim.apply(Event::Reset);
     assert_eq!(sim.core.faults_latched(), Faults::SENSOR_NOT_FINITE);
-    assert_eq!(sim.core.mode(), Mode::TorqueOff);
+    assert_eq!(sim.core.mode(), AgentMode::TorqueOff);
     sim.apply(next(Reading::NotFinite));
     assert_eq!(sim.applied_nm, 0.0);
     // A good sample, then a reset: back on, through the rate limit from zero.
     sim.apply(good(20.0));
     sim.apply(Event::Reset);
-    assert_eq!(sim.core.mode(), Mode::Running);
+    assert_eq!(sim.core.mode(), AgentMode::Running);
     sim.apply(good(20.0));
     assert!(sim.applied_nm.abs() <= sim.max_step_nm);
 }
@@ -719,12 +719,12 @@ fn a_reset_from_a_stop_still_ramping_is_bumpless() {
     let mut sim = running(Pacing::Lockstep);
     sim.apply(Event::ProtectiveStop);
     hold(&mut sim, 100);
-    assert_eq!(sim.core.mode(), Mode::ProtectiveStop);
+    assert_eq!(sim.core.mode(), AgentMode::ProtectiveStop);
     let ramp = sim.core.tau_l_d_nm;
     assert!(ramp > 0.5 && ramp < 8.0, "mid-ramp: {ramp}");
     sim.apply(Event::Reset);
-    assert_eq!(sim.core.mode(), Mode::Running);
+    assert_eq!(sim.core.mode(), AgentMode::Running);
     hold(&mut sim, 50);
-    assert_eq!(sim.core.mode(), Mode::Running);
+    assert_eq!(sim.core.mode(), AgentMode::Running);
     assert_eq!(sim.core.tau_l_d_nm, 8.0);
 }

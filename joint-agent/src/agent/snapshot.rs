@@ -175,7 +175,7 @@ impl AgentCore {
 /// allocation; unlike [`AgentCore::state`] it does not summarise the timing histograms).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CoreOutputs {
-    pub mode: super::Mode,
+    pub mode: super::AgentMode,
     pub tau_m_nm: f64,
     pub command_seq: u64,
     /// The estimate `[tau_s, tau_s', d, d']`.

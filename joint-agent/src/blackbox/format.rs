@@ -13,7 +13,7 @@ use crate::agent::{
     AgentParams, COUNTERS, CoreSnapshot, Counters, DesignKind, FAULT_COUNTS, HeldInteractionState,
     HeldSetpointState, SetpointSource, StopState,
 };
-use crate::design::{Exo, Law};
+use crate::design::{ExogenousGains, Law};
 use crate::model::Tuning;
 use crate::regulator::{LawGains, RegulatorState, Transfer};
 use crate::setpoint::SetpointProfile;
@@ -291,7 +291,7 @@ fn put_checkpoint(out: &mut Out, c: &Checkpoint) {
     out.u8(u8::from(g.is_some()));
     let g = g.unwrap_or(LawGains {
         k: [0.0; 2],
-        kw: Exo {
+        kw: ExogenousGains {
             disturbance: 0.0,
             disturbance_rate: 0.0,
             setpoint: 0.0,
@@ -656,7 +656,7 @@ fn get_checkpoint(b: &mut In<'_>) -> Result<Checkpoint, FormatError> {
     }
     let old_gains = gains_present.then_some(LawGains {
         k: [g[0], g[1]],
-        kw: Exo {
+        kw: ExogenousGains {
             disturbance: g[2],
             disturbance_rate: g[3],
             setpoint: g[4],

@@ -8,13 +8,11 @@ use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use joint_agent::analysis::{StateSource, closed_loop_radius, delay_margin_periods};
-use joint_agent::{JointModel, Law, Tuning, design_discrete};
+use joint_agent::{DesignKind, JointModel, Law, Tuning, design_discrete};
 use protocol::SystemConfig;
 use serde::Serialize;
 
-use crate::inprocess::{
-    DesignKind, Metrics, RunError, RunResult, RunSpec, States, build_regulator, run,
-};
+use crate::inprocess::{Metrics, RunError, RunResult, RunSpec, States, build_regulator, run};
 
 /// The laws the figures compare: the paper's three and the improved one.
 pub const LAWS: [Law; 4] = [Law::Jtf1, Law::Jtf2, Law::Jtf3, Law::LqgHi];

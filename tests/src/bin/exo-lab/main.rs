@@ -12,9 +12,10 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand, ValueEnum};
+use joint_agent::DesignKind;
 use joint_agent::Law;
 use protocol::SystemConfig;
-use rehabexos_tests::inprocess::{DesignKind, RunSpec, States, TraceRow, run};
+use rehabexos_tests::inprocess::{RunSpec, States, TraceRow, run};
 
 mod bench_cmd;
 mod launch_cmd;

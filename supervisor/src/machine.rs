@@ -101,7 +101,7 @@ pub enum OperatorError {
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "kebab-case")]
-pub enum Mode {
+pub enum SupervisorMode {
     Waiting,
     Running,
     ProtectiveStop,
@@ -109,14 +109,14 @@ pub enum Mode {
     Resetting,
 }
 
-impl Mode {
+impl SupervisorMode {
     pub const fn name(self) -> &'static str {
         match self {
-            Mode::Waiting => "waiting",
-            Mode::Running => "running",
-            Mode::ProtectiveStop => "protective-stop",
-            Mode::EStop => "e-stop",
-            Mode::Resetting => "resetting",
+            SupervisorMode::Waiting => "waiting",
+            SupervisorMode::Running => "running",
+            SupervisorMode::ProtectiveStop => "protective-stop",
+            SupervisorMode::EStop => "e-stop",
+            SupervisorMode::Resetting => "resetting",
         }
     }
 }
@@ -226,9 +226,9 @@ pub struct SupervisorCore {
     /// An operator reset waiting for the lost agents' setpoints to be out: sent at the
     /// start of this step.
     deferred_reset_at_step: Option<u64>,
-    mode: Mode,
+    mode: SupervisorMode,
     /// The stop mode a reset returns to if refused.
-    stopped_mode: Mode,
+    stopped_mode: SupervisorMode,
     causes: Vec<Cause>,
     detections: Vec<Detection>,
     exercise: Option<Exercise>,
@@ -307,8 +307,8 @@ impl SupervisorCore {
             joints,
             plant_token: None,
             deferred_reset_at_step: None,
-            mode: Mode::Waiting,
-            stopped_mode: Mode::ProtectiveStop,
+            mode: SupervisorMode::Waiting,
+            stopped_mode: SupervisorMode::ProtectiveStop,
             causes: Vec::new(),
             detections: Vec::new(),
             exercise: None,
@@ -337,7 +337,7 @@ impl SupervisorCore {
         &self.joints
     }
 
-    pub fn mode(&self) -> Mode {
+    pub fn mode(&self) -> SupervisorMode {
         self.mode
     }
 
@@ -411,12 +411,12 @@ impl SupervisorCore {
         for t in &mut self.tracks {
             t.reports_since_reset = 0;
         }
-        self.mode = Mode::Resetting;
+        self.mode = SupervisorMode::Resetting;
     }
 
     /// The command that puts every joint in `mode` (a stop mode).
-    fn stop_command(mode: Mode) -> Command {
-        if mode == Mode::EStop {
+    fn stop_command(mode: SupervisorMode) -> Command {
+        if mode == SupervisorMode::EStop {
             Command::EStop
         } else {
             Command::ProtectiveStop
@@ -436,11 +436,15 @@ impl SupervisorCore {
         if repeated && joint_fault {
             return;
         }
-        let estop = cause == Cause::EStop || self.mode == Mode::EStop;
+        let estop = cause == Cause::EStop || self.mode == SupervisorMode::EStop;
         // Already stopped, and the joint stopped itself: only recorded, so the status says
         // why it is off (a joint whose reports do not show the stop is told again anyway,
         // `resend_stop_if_missed`).
-        let record_only = joint_fault && matches!(self.mode, Mode::ProtectiveStop | Mode::EStop);
+        let record_only = joint_fault
+            && matches!(
+                self.mode,
+                SupervisorMode::ProtectiveStop | SupervisorMode::EStop
+            );
         self.detections.push(Detection {
             cause: cause.clone(),
             silence_ms,
@@ -453,9 +457,9 @@ impl SupervisorCore {
             return;
         }
         self.mode = if estop {
-            Mode::EStop
+            SupervisorMode::EStop
         } else {
-            Mode::ProtectiveStop
+            SupervisorMode::ProtectiveStop
         };
         self.stopped_mode = self.mode;
         self.command(Self::stop_command(self.mode), now_ns);
@@ -507,11 +511,14 @@ impl SupervisorCore {
         // While waiting this supervisor has sent nothing: every latched fault is the
         // agent's own or a predecessor's (a restarted supervisor finds the agents
         // stopped), and the arm must not start over it.
-        if self.mode != Mode::Waiting {
+        if self.mode != SupervisorMode::Waiting {
             faults.remove(SUPERVISOR_CAUSED);
         }
         match self.mode {
-            Mode::Waiting | Mode::Running | Mode::ProtectiveStop | Mode::EStop
+            SupervisorMode::Waiting
+            | SupervisorMode::Running
+            | SupervisorMode::ProtectiveStop
+            | SupervisorMode::EStop
                 if !faults.is_empty() =>
             {
                 let joint = state.joint;
@@ -524,12 +531,12 @@ impl SupervisorCore {
                     now_ns,
                 );
             }
-            Mode::Waiting
+            SupervisorMode::Waiting
                 if self.tracks.iter().all(|t| t.state.is_some()) && self.causes.is_empty() =>
             {
                 self.begin_running();
             }
-            Mode::Resetting => self.check_reset(now_ns),
+            SupervisorMode::Resetting => self.check_reset(now_ns),
             _ => {}
         }
         self.resend_stop_if_missed(i, state.faults_latched, now_ns);
@@ -541,8 +548,8 @@ impl SupervisorCore {
     /// second copy would be harmless, only noise).
     fn resend_stop_if_missed(&mut self, i: usize, latched: Faults, now_ns: u64) {
         let shows_stop = match self.mode {
-            Mode::EStop => latched.contains(Faults::E_STOP),
-            Mode::ProtectiveStop => latched.intersects(SUPERVISOR_CAUSED),
+            SupervisorMode::EStop => latched.contains(Faults::E_STOP),
+            SupervisorMode::ProtectiveStop => latched.intersects(SUPERVISOR_CAUSED),
             _ => return,
         };
         let step = self.counters.steps;
@@ -574,9 +581,11 @@ impl SupervisorCore {
         // loop again with no reset. Tell it, addressed to it alone.
         if alive && was == Some(false) {
             let command = match self.mode {
-                Mode::EStop => Some(Command::EStop),
-                Mode::ProtectiveStop | Mode::Resetting => Some(Command::ProtectiveStop),
-                Mode::Waiting | Mode::Running => None,
+                SupervisorMode::EStop => Some(Command::EStop),
+                SupervisorMode::ProtectiveStop | SupervisorMode::Resetting => {
+                    Some(Command::ProtectiveStop)
+                }
+                SupervisorMode::Waiting | SupervisorMode::Running => None,
             };
             if let Some(command) = command {
                 self.tracks[i].rejoined_while_stopped = true;
@@ -616,7 +625,7 @@ impl SupervisorCore {
 
     /// Deadline checks; call at least once per period.
     pub fn check_deadlines(&mut self, now_ns: u64) {
-        if self.mode == Mode::Waiting {
+        if self.mode == SupervisorMode::Waiting {
             return;
         }
         let timeout = self.timeout_ns();
@@ -703,7 +712,7 @@ impl SupervisorCore {
             tr.previous_sent_tau_s_d_nm = None;
             tr.rejoined_while_stopped = false;
         }
-        self.mode = Mode::Running;
+        self.mode = SupervisorMode::Running;
     }
 
     /// The patient's force at the configured point from the agents' `tau_lg^` (needs
@@ -753,7 +762,7 @@ impl SupervisorCore {
     pub fn step(&mut self, now_ns: u64) -> &[Setpoint] {
         self.setpoints.clear();
         self.last_step_tick = Some(self.newest_tick());
-        if self.mode == Mode::Waiting {
+        if self.mode == SupervisorMode::Waiting {
             return &self.setpoints;
         }
         self.counters.steps += 1;
@@ -761,7 +770,10 @@ impl SupervisorCore {
             && self.counters.steps >= at
         {
             self.deferred_reset_at_step = None;
-            if matches!(self.mode, Mode::ProtectiveStop | Mode::EStop) {
+            if matches!(
+                self.mode,
+                SupervisorMode::ProtectiveStop | SupervisorMode::EStop
+            ) {
                 self.begin_reset(now_ns);
             }
         }
@@ -775,7 +787,7 @@ impl SupervisorCore {
         // The exercise's tau_l^D, blended with what it replaces.
         self.tau_new.iter_mut().for_each(|v| *v = 0.0);
         self.force_limited = false;
-        if self.mode == Mode::Running {
+        if self.mode == SupervisorMode::Running {
             if let Some(ex) = &self.exercise
                 && let Ok(report) = ex.torques(t, &self.q, &self.qd, &self.model, &mut self.tau_new)
             {
@@ -801,7 +813,7 @@ impl SupervisorCore {
         }
         self.last_exercise.copy_from_slice(&self.tau_new);
         let dt_s = self.settings.config.period_s;
-        let stopped = self.mode != Mode::Running;
+        let stopped = self.mode != SupervisorMode::Running;
         // Several parallel per-joint arrays: an index reads clearer than a zip of five.
         #[allow(clippy::needless_range_loop)]
         for i in 0..self.joints.len() {
@@ -894,7 +906,7 @@ impl SupervisorCore {
                         "the plant is not running",
                     )));
                 }
-                if matches!(self.mode, Mode::Running | Mode::Waiting) {
+                if matches!(self.mode, SupervisorMode::Running | SupervisorMode::Waiting) {
                     return Ok(json!({"done": "nothing to reset", "mode": self.mode.name()}));
                 }
                 if self.tracks.iter().any(|t| t.rejoined_while_stopped) {
@@ -913,7 +925,7 @@ impl SupervisorCore {
                 )
             }
             OperatorAction::SetExercise(spec) => {
-                if self.mode != Mode::Running {
+                if self.mode != SupervisorMode::Running {
                     return Err(OperatorError::NotRunning {
                         mode: self.mode.name(),
                     });
@@ -1132,11 +1144,11 @@ mod tests {
         for i in 0..3 {
             c.on_state(&state(i, 0, Q[i], 0.0, Faults::NONE), 0);
         }
-        assert_eq!(c.mode(), Mode::Waiting);
+        assert_eq!(c.mode(), SupervisorMode::Waiting);
         let g = gravity();
         let read: Vec<f64> = g.iter().map(|g| g - 3.0).collect();
         report_all(&mut c, 1, &read, 0);
-        assert_eq!(c.mode(), Mode::Running);
+        assert_eq!(c.mode(), SupervisorMode::Running);
         let first = c.step(0).to_vec();
         for (sp, want) in first.iter().zip(&read) {
             assert!((sp.tau_s_d_nm() - want).abs() < 1e-9, "{sp:?}");
@@ -1174,7 +1186,7 @@ mod tests {
     fn a_lost_token_stops_every_joint_at_once() {
         let mut c = running();
         c.on_agent_liveliness("J3".parse().unwrap(), false, 1_000_000);
-        assert_eq!(c.mode(), Mode::ProtectiveStop);
+        assert_eq!(c.mode(), SupervisorMode::ProtectiveStop);
         assert_eq!(commands(&mut c), vec![Command::ProtectiveStop]);
         assert!(c.causes()[0].to_string().contains("J3"));
         // Setpoints keep flowing, gravity only.
@@ -1197,7 +1209,7 @@ mod tests {
         let mut c = running();
         let j3: JointId = "J3".parse().unwrap();
         c.on_agent_liveliness(j3, false, 10);
-        assert_eq!(c.mode(), Mode::ProtectiveStop);
+        assert_eq!(c.mode(), SupervisorMode::ProtectiveStop);
         assert_eq!(commands(&mut c), vec![Command::ProtectiveStop]);
         // The agent comes back: still stopped, and the restarted agent, which missed the
         // stop, is told (it alone), so the gravity-only setpoints do not start it.
@@ -1212,7 +1224,7 @@ mod tests {
         assert!(!sent.contains(&j3), "{sent:?}");
         let g = gravity();
         c.on_state(&state(2, 8, Q[2], g[2], Faults::NONE), 21);
-        assert_eq!(c.mode(), Mode::ProtectiveStop);
+        assert_eq!(c.mode(), SupervisorMode::ProtectiveStop);
         // Its report does not show the stop (as if the command were lost): sent again.
         let again: Vec<SupervisorCommand> = c.take_commands().collect();
         assert_eq!(again.len(), 1, "{again:?}");
@@ -1229,7 +1241,7 @@ mod tests {
         c.step(32);
         assert_eq!(commands(&mut c), vec![Command::Reset]);
         report_all(&mut c, 12, &g, 33);
-        assert_eq!(c.mode(), Mode::Running);
+        assert_eq!(c.mode(), SupervisorMode::Running);
         assert_eq!(
             c.step(40).len(),
             4,
@@ -1259,9 +1271,9 @@ mod tests {
             c.on_state(&state(i, 40, Q[i], gravity()[i], Faults::NONE), timeout);
         }
         c.check_deadlines(timeout);
-        assert_eq!(c.mode(), Mode::Running);
+        assert_eq!(c.mode(), SupervisorMode::Running);
         c.check_deadlines(timeout + 1);
-        assert_eq!(c.mode(), Mode::ProtectiveStop);
+        assert_eq!(c.mode(), SupervisorMode::ProtectiveStop);
         let d = &c.detections()[0];
         assert_eq!(
             d.cause,
@@ -1277,24 +1289,24 @@ mod tests {
     fn plant_loss_and_agent_faults_stop_everything() {
         let mut c = running();
         c.on_plant_liveliness(false, 1);
-        assert_eq!(c.mode(), Mode::ProtectiveStop);
+        assert_eq!(c.mode(), SupervisorMode::ProtectiveStop);
         assert_eq!(c.causes(), &[Cause::PlantLost]);
 
         let mut c = running();
         c.on_state(&state(1, 4, Q[1], 0.0, Faults::STALE_SENSOR), 1);
-        assert_eq!(c.mode(), Mode::ProtectiveStop);
+        assert_eq!(c.mode(), SupervisorMode::ProtectiveStop);
         assert!(c.causes()[0].to_string().contains("J2 latched StaleSensor"));
         // The stop the supervisor itself caused is not a new fault.
         let mut c = running();
         c.on_state(&state(1, 4, Q[1], 0.0, Faults::PROTECTIVE_STOP), 1);
-        assert_eq!(c.mode(), Mode::Running);
+        assert_eq!(c.mode(), SupervisorMode::Running);
     }
 
     #[test]
     fn estop_then_reset_needs_every_agent_clear() {
         let mut c = running();
         c.on_operator(&OperatorAction::EStop, 10).unwrap();
-        assert_eq!(c.mode(), Mode::EStop);
+        assert_eq!(c.mode(), SupervisorMode::EStop);
         assert_eq!(commands(&mut c), vec![Command::EStop]);
         let err = c
             .on_operator(&OperatorAction::SetExercise(ExerciseSpec::Transparent), 11)
@@ -1302,7 +1314,7 @@ mod tests {
         assert!(err.to_string().contains("e-stop"), "{err}");
         c.on_operator(&OperatorAction::Reset, 12).unwrap();
         assert_eq!(commands(&mut c), vec![Command::Reset]);
-        assert_eq!(c.mode(), Mode::Resetting);
+        assert_eq!(c.mode(), SupervisorMode::Resetting);
         // One joint still latched: waits, then gives up and says why.
         let g = gravity();
         for k in 1..=10 {
@@ -1311,7 +1323,7 @@ mod tests {
                 c.on_state(&state(i, 4 * k, Q[i], g[i], f), 12 + k);
             }
         }
-        assert_eq!(c.mode(), Mode::EStop);
+        assert_eq!(c.mode(), SupervisorMode::EStop);
         assert!(
             c.detections()
                 .last()
@@ -1323,7 +1335,7 @@ mod tests {
         // A clean reset: running again, from transparent, through the start-up ramp.
         c.on_operator(&OperatorAction::Reset, 100).unwrap();
         report_all(&mut c, 100, &g, 101);
-        assert_eq!(c.mode(), Mode::Running);
+        assert_eq!(c.mode(), SupervisorMode::Running);
         assert!(c.causes().is_empty());
     }
 
@@ -1435,7 +1447,7 @@ mod tests {
             c.step(STARTUP_GRACE_NS + 1).is_empty(),
             "no setpoints while waiting"
         );
-        assert_eq!(c.mode(), Mode::Waiting);
+        assert_eq!(c.mode(), SupervisorMode::Waiting);
     }
 
     /// A restarted supervisor that finds the agents stopped (by its predecessor, or by
@@ -1451,7 +1463,7 @@ mod tests {
             let mut c = core(Pacing::RealTime);
             let g = gravity();
             c.on_state(&state(0, 0, Q[0], g[0], latched), 0);
-            assert_eq!(c.mode(), Mode::ProtectiveStop, "{latched}");
+            assert_eq!(c.mode(), SupervisorMode::ProtectiveStop, "{latched}");
             assert_eq!(commands(&mut c), vec![Command::ProtectiveStop]);
             for i in 1..4 {
                 c.on_state(&state(i, 0, Q[i], g[i], Faults::NONE), 0);
@@ -1469,12 +1481,12 @@ mod tests {
                 .map(|i| (JointId::from_index(i).ok(), Command::ProtectiveStop))
                 .collect();
             assert_eq!(told, others);
-            assert_eq!(c.mode(), Mode::ProtectiveStop, "{latched}");
+            assert_eq!(c.mode(), SupervisorMode::ProtectiveStop, "{latched}");
             assert!(c.causes()[0].to_string().contains("J1 latched"));
             c.on_operator(&OperatorAction::Reset, 1).unwrap();
             assert_eq!(commands(&mut c), vec![Command::Reset]);
             report_all(&mut c, 8, &g, 2);
-            assert_eq!(c.mode(), Mode::Running, "{latched}");
+            assert_eq!(c.mode(), SupervisorMode::Running, "{latched}");
         }
     }
 
@@ -1487,7 +1499,7 @@ mod tests {
             c.on_state(&state(i, 0, Q[i], 0.0, Faults::NONE), 0);
         }
         c.on_operator(&OperatorAction::EStop, 0).unwrap();
-        assert_eq!(c.mode(), Mode::EStop);
+        assert_eq!(c.mode(), SupervisorMode::EStop);
         assert_eq!(c.lockstep_tick_ready(0), None);
         assert_eq!(c.lockstep_tick_ready(STARTUP_GRACE_NS), None);
         assert_eq!(c.lockstep_tick_ready(STARTUP_GRACE_NS + 1), Some(0));

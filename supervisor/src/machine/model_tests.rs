@@ -16,7 +16,7 @@ use protocol::{
     OperatorAction, SupervisorCommand,
 };
 
-use super::{Cause, Mode, SupervisorCore};
+use super::{Cause, SupervisorCore, SupervisorMode};
 use protocol::Pacing;
 
 const JOINTS: usize = 4;
@@ -189,7 +189,7 @@ struct Sim {
     stop_periods: [u32; JOINTS],
     /// How often each [`Reached`] situation came up.
     reached: [u32; REACHED.len()],
-    mode: Mode,
+    mode: SupervisorMode,
     log: Vec<String>,
 }
 
@@ -210,7 +210,7 @@ impl Sim {
             call: Vec::new(),
             stop_periods: [0; JOINTS],
             reached: [0; REACHED.len()],
-            mode: Mode::Waiting,
+            mode: SupervisorMode::Waiting,
             log: Vec::new(),
         };
         // The system as it starts: every process up, the first reports in, running.
@@ -222,7 +222,7 @@ impl Sim {
         }
         sim.period();
         sim.emitted.clear();
-        assert_eq!(sim.core.mode(), Mode::Running);
+        assert_eq!(sim.core.mode(), SupervisorMode::Running);
         sim
     }
 
@@ -305,10 +305,10 @@ impl Sim {
 
     /// A stop is never dropped: an agent that reports without it (deaf when it went out)
     /// has it by the end of its second period of reports in the stop.
-    fn check_stop_reached_everyone(&mut self, mode_at_start: Mode) {
+    fn check_stop_reached_everyone(&mut self, mode_at_start: SupervisorMode) {
         let stop = match self.core.mode() {
-            Mode::EStop => Faults::E_STOP,
-            Mode::ProtectiveStop => Faults::E_STOP | Faults::PROTECTIVE_STOP,
+            SupervisorMode::EStop => Faults::E_STOP,
+            SupervisorMode::ProtectiveStop => Faults::E_STOP | Faults::PROTECTIVE_STOP,
             _ => Faults::NONE,
         };
         for (j, agent) in self.agents.iter().enumerate() {
@@ -342,8 +342,8 @@ impl Sim {
     /// The command of the stop the core is in, to every joint, during this event.
     fn stop_command_emitted(&self) -> bool {
         match self.core.mode() {
-            Mode::EStop => self.broadcast(Command::EStop),
-            Mode::ProtectiveStop => self.broadcast(Command::ProtectiveStop),
+            SupervisorMode::EStop => self.broadcast(Command::EStop),
+            SupervisorMode::ProtectiveStop => self.broadcast(Command::ProtectiveStop),
             _ => false,
         }
     }
@@ -351,8 +351,8 @@ impl Sim {
     /// The command of the stop the core is in, to every joint, in its last call.
     fn stop_command_in_call(&self) -> bool {
         match self.core.mode() {
-            Mode::EStop => Self::sent(&self.call, Command::EStop),
-            Mode::ProtectiveStop => Self::sent(&self.call, Command::ProtectiveStop),
+            SupervisorMode::EStop => Self::sent(&self.call, Command::EStop),
+            SupervisorMode::ProtectiveStop => Self::sent(&self.call, Command::ProtectiveStop),
             _ => false,
         }
     }
@@ -361,7 +361,7 @@ impl Sim {
     /// alive, and the arm is neither running nor resetting with it (any mode but waiting).
     fn check_silence(&self) {
         let mode = self.core.mode();
-        if mode == Mode::Waiting {
+        if mode == SupervisorMode::Waiting {
             return;
         }
         let status = self.core.status_json();
@@ -379,7 +379,7 @@ impl Sim {
                     self.log.join("\n")
                 );
                 assert!(
-                    !matches!(mode, Mode::Running | Mode::Resetting),
+                    !matches!(mode, SupervisorMode::Running | SupervisorMode::Resetting),
                     "{name} silent and the supervisor is {mode:?}\n{}",
                     self.log.join("\n")
                 );
@@ -398,31 +398,38 @@ impl Sim {
         let detections_before = self.core.detections().len();
         let causes_before = self.core.causes().len();
         let resent_before = self.core.counters().stops_resent;
-        let stopped = matches!(before, Mode::ProtectiveStop | Mode::EStop);
+        let stopped = matches!(
+            before,
+            SupervisorMode::ProtectiveStop | SupervisorMode::EStop
+        );
         match (event, before) {
-            (Event::ProtectiveStop, Mode::Running) => {
+            (Event::ProtectiveStop, SupervisorMode::Running) => {
                 self.reach(Reached::OperatorProtectiveStopWhileRunning);
             }
-            (Event::EStop, Mode::ProtectiveStop) => self.reach(Reached::EStopDuringProtectiveStop),
-            (Event::EStop, Mode::Resetting) => self.reach(Reached::EStopDuringReset),
-            (Event::ProtectiveStop, Mode::Resetting) => {
+            (Event::EStop, SupervisorMode::ProtectiveStop) => {
+                self.reach(Reached::EStopDuringProtectiveStop)
+            }
+            (Event::EStop, SupervisorMode::Resetting) => self.reach(Reached::EStopDuringReset),
+            (Event::ProtectiveStop, SupervisorMode::Resetting) => {
                 self.reach(Reached::ProtectiveStopDuringReset);
             }
-            (Event::Killed { joint } | Event::Hangs { joint }, Mode::Resetting)
+            (Event::Killed { joint } | Event::Hangs { joint }, SupervisorMode::Resetting)
                 if self.agents[*joint].responsive() =>
             {
                 self.reach(Reached::AgentLostDuringReset);
             }
-            (Event::PlantLost, Mode::Resetting) if self.plant_alive => {
+            (Event::PlantLost, SupervisorMode::Resetting) if self.plant_alive => {
                 self.reach(Reached::PlantLostDuringReset);
             }
-            (Event::Restarted { joint }, Mode::EStop) if !self.agents[*joint].alive => {
+            (Event::Restarted { joint }, SupervisorMode::EStop) if !self.agents[*joint].alive => {
                 self.reach(Reached::AgentRejoinedDuringEStop);
             }
-            (Event::Reset, Mode::ProtectiveStop | Mode::EStop) if !self.plant_alive => {
+            (Event::Reset, SupervisorMode::ProtectiveStop | SupervisorMode::EStop)
+                if !self.plant_alive =>
+            {
                 self.reach(Reached::ResetRefusedWithPlantDown);
             }
-            (Event::Reset, Mode::ProtectiveStop | Mode::EStop)
+            (Event::Reset, SupervisorMode::ProtectiveStop | SupervisorMode::EStop)
                 if self.agents.iter().any(|a| !a.alive) =>
             {
                 self.reach(Reached::ResetRefusedWithAgentDown);
@@ -497,7 +504,7 @@ impl Sim {
                 assert!(reply.is_ok(), "e-stop refused: {reply:?}");
                 assert_eq!(
                     self.core.mode(),
-                    Mode::EStop,
+                    SupervisorMode::EStop,
                     "e-stop requested in {before:?}\n{}",
                     self.log.join("\n")
                 );
@@ -519,7 +526,10 @@ impl Sim {
             Event::Reset => {
                 let reply = self.core.on_operator(&OperatorAction::Reset, self.now_ns);
                 self.deliver();
-                let stopped = matches!(before, Mode::ProtectiveStop | Mode::EStop);
+                let stopped = matches!(
+                    before,
+                    SupervisorMode::ProtectiveStop | SupervisorMode::EStop
+                );
                 if let Ok(done) = &reply
                     && stopped
                 {
@@ -569,7 +579,7 @@ impl Sim {
                 self.deliver();
                 assert_eq!(
                     reply.is_ok(),
-                    before == Mode::Running,
+                    before == SupervisorMode::Running,
                     "exercise in {before:?}: {reply:?}"
                 );
                 assert_eq!(self.core.mode(), before);
@@ -586,7 +596,7 @@ impl Sim {
     fn assert_stopped_with_command(&self, what: &str) {
         let mode = self.core.mode();
         assert!(
-            matches!(mode, Mode::ProtectiveStop | Mode::EStop),
+            matches!(mode, SupervisorMode::ProtectiveStop | SupervisorMode::EStop),
             "{what}: the supervisor is {mode:?}\n{}",
             self.log.join("\n")
         );
@@ -600,16 +610,16 @@ impl Sim {
 
     /// After every call into the core: `before` is the mode before the call, the
     /// commands it made are in `self.call`.
-    fn check_invariants(&mut self, before: Mode) {
+    fn check_invariants(&mut self, before: SupervisorMode) {
         let mode = self.core.mode();
         if mode != before {
             self.stop_periods = [0; JOINTS];
         }
-        if before == Mode::Resetting && mode == Mode::Running {
+        if before == SupervisorMode::Resetting && mode == SupervisorMode::Running {
             self.reach(Reached::ResetCompleted);
         }
-        if before == Mode::Resetting
-            && matches!(mode, Mode::ProtectiveStop | Mode::EStop)
+        if before == SupervisorMode::Resetting
+            && matches!(mode, SupervisorMode::ProtectiveStop | SupervisorMode::EStop)
             && self.core.detections().last().is_some_and(|d| {
                 matches!(&d.cause, Cause::JointFault { faults, .. } if faults.contains("reset refused"))
             })
@@ -618,14 +628,15 @@ impl Sim {
         }
         let log = || self.log.join("\n");
         // A stop (entered, or asserted again) needs a reset of its own.
-        if matches!(mode, Mode::ProtectiveStop | Mode::EStop)
+        if matches!(mode, SupervisorMode::ProtectiveStop | SupervisorMode::EStop)
             && (mode != before || self.stop_command_in_call())
         {
             self.reset_requested = false;
         }
         // Entering a stop (from any other mode, a refused reset included) tells every
         // joint in the same call.
-        if matches!(mode, Mode::ProtectiveStop | Mode::EStop) && mode != before {
+        if matches!(mode, SupervisorMode::ProtectiveStop | SupervisorMode::EStop) && mode != before
+        {
             assert!(
                 self.stop_command_in_call(),
                 "{before:?} -> {mode:?} without a {mode:?} command ({:?})\n{}",
@@ -633,7 +644,7 @@ impl Sim {
                 log()
             );
         }
-        if mode == Mode::Running {
+        if mode == SupervisorMode::Running {
             for (j, agent) in self.agents.iter().enumerate() {
                 assert!(
                     agent.alive || self.core.tracks[j].token != Some(false),
@@ -664,13 +675,13 @@ impl Sim {
                 );
             }
         }
-        if mode == Mode::Running && before != Mode::Running {
+        if mode == SupervisorMode::Running && before != SupervisorMode::Running {
             assert!(
-                matches!(before, Mode::Waiting | Mode::Resetting),
+                matches!(before, SupervisorMode::Waiting | SupervisorMode::Resetting),
                 "{before:?} -> running without a reset\n{}",
                 log()
             );
-            if before == Mode::Resetting {
+            if before == SupervisorMode::Resetting {
                 assert!(
                     self.reset_requested,
                     "running again with no reset since the stop\n{}",
@@ -686,7 +697,7 @@ impl Sim {
                 }
             }
         }
-        if mode == Mode::Resetting && before != Mode::Resetting {
+        if mode == SupervisorMode::Resetting && before != SupervisorMode::Resetting {
             assert!(
                 Self::sent(&self.call, Command::Reset),
                 "resetting without a Reset command\n{}",
@@ -748,11 +759,11 @@ fn a_second_e_stop_during_the_reset_is_sent_and_holds() {
     sim.apply(&Event::EStop);
     sim.apply(&Event::Advance { periods: 250 });
     sim.apply(&Event::Reset);
-    assert_eq!(sim.core.mode(), Mode::Resetting);
+    assert_eq!(sim.core.mode(), SupervisorMode::Resetting);
     sim.apply(&Event::EStop);
     assert!(sim.broadcast(Command::EStop), "{:?}", sim.emitted);
     sim.apply(&Event::Advance { periods: 250 });
-    assert_eq!(sim.core.mode(), Mode::EStop);
+    assert_eq!(sim.core.mode(), SupervisorMode::EStop);
     assert!(sim.core.causes().contains(&Cause::EStop));
 }
 
@@ -768,12 +779,12 @@ fn an_agent_lost_again_during_the_reset_stops_the_arm() {
         // The restarted agent's setpoints resume first; the reset goes out two periods on.
         sim.apply(&Event::Reset);
         sim.apply(&Event::Advance { periods: 2 });
-        assert_eq!(sim.core.mode(), Mode::Resetting, "{:?}", sim.log);
+        assert_eq!(sim.core.mode(), SupervisorMode::Resetting, "{:?}", sim.log);
         sim.apply(&lose);
         let mut sent = sim.emitted.clone();
         sim.apply(&Event::Advance { periods: 20 });
         sent.extend(sim.emitted.iter().copied());
-        assert_eq!(sim.core.mode(), Mode::ProtectiveStop, "{lose:?}");
+        assert_eq!(sim.core.mode(), SupervisorMode::ProtectiveStop, "{lose:?}");
         assert!(
             Sim::sent(&sent, Command::ProtectiveStop),
             "{lose:?}: {sent:?}"
