@@ -18,6 +18,7 @@
 //!   envelope). Field order is part of the protocol; `tests/wire_format.rs` pins the bytes.
 //! - [`keys`]: every key expression, built from one prefix.
 //! - [`node`]: the contract between a node (a role's logic, sans-IO) and its driver.
+//! - [`status`]: the typed JSON documents (status, info, replies) of every role.
 //! - [`pacing`]: [`Pacing`], real time or lockstep, the one type every role uses.
 //! - [`latency`]: a fixed-bucket latency histogram (the plant's loop latency, the agents'
 //!   answer time).
@@ -35,6 +36,7 @@ pub mod operator_to_agent;
 pub mod pacing;
 pub mod plant_to_agent;
 pub mod plant_truth;
+pub mod status;
 pub mod supervisor_to_agent;
 pub mod supervisor_to_plant;
 pub mod validate;

@@ -1,0 +1,1 @@
+//! The plant's status and info documents.

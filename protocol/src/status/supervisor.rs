@@ -1,0 +1,1 @@
+//! The supervisor's status and info documents.
