@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 /// Kinds of traffic. Each has its own priority and congestion control on the transport
 /// (`zenoh_driver::qos` has the table); a driver in memory may delay or drop each kind
 /// on its own.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 pub enum Traffic {
     /// Sensor samples, motor commands, setpoints.
     Control,

@@ -37,12 +37,19 @@ pub struct LastState {
 }
 
 impl JointTracking {
-    pub fn rms_error_nm(&self) -> f64 {
-        if self.counted == 0 {
-            f64::NAN
-        } else {
-            (self.sum_error2 / self.counted as f64).sqrt()
-        }
+    /// The rms tracking error over the counted reports; `None` until one is counted (the
+    /// warm-up, or a run that faulted from the start).
+    pub fn rms_error_nm(&self) -> Option<f64> {
+        (self.counted > 0).then(|| (self.sum_error2 / self.counted as f64).sqrt())
+    }
+}
+
+/// `value` with `precision` decimals, or `-` while there is none, right-aligned in
+/// `width` so the live columns stay put.
+pub fn figure(value: Option<f64>, width: usize, precision: usize) -> String {
+    match value {
+        Some(v) if v.is_finite() => format!("{v:>width$.precision$}"),
+        _ => format!("{:>width$}", "-"),
     }
 }
 
@@ -106,7 +113,7 @@ impl Tracking {
             .iter()
             .map(|(name, t)| match t.last {
                 Some(l) => format!(
-                    "{name}  t {:7.2} s  tau_s {:8.2}  tau_s^D {:8.2}  err {:+7.3}  tau_m {:8.2}  theta_l {:+7.1} deg  tau_lg^ {:+7.2}  rms err {:.3}  faults [{}]  jitter p99 {:.0} us",
+                    "{name}  t {:7.2} s  tau_s {:8.2}  tau_s^D {:8.2}  err {:+7.3}  tau_m {:8.2}  theta_l {:+7.1} deg  tau_lg^ {:+7.2}  rms err {}  faults [{}]  jitter p99 {:.0} us",
                     l.tick as f64 * self.period_s,
                     l.tau_s_nm,
                     l.tau_s_d_nm,
@@ -114,7 +121,7 @@ impl Tracking {
                     l.tau_m_nm,
                     l.theta_l_rad.to_degrees(),
                     l.tau_lg_hat_nm,
-                    t.rms_error_nm(),
+                    figure(t.rms_error_nm(), 6, 3),
                     t.faults_seen.join(","),
                     t.worst_jitter_p99_us,
                 ),
@@ -154,6 +161,22 @@ mod tests {
     }
 
     #[test]
+    fn a_figure_that_does_not_exist_yet_shows_as_a_dash() {
+        let j1 = JointId::new(1).unwrap();
+        let mut t = Tracking::new(1e-3, 1.0, &[j1]);
+        assert_eq!(t.lines(), vec!["J1  (no state yet)".to_owned()]);
+        t.add(&state(10, 5.0, 0.0, Faults::NONE)); // warm-up: no error figure yet
+        assert_eq!(t.joints["J1"].rms_error_nm(), None);
+        let line = &t.lines()[0];
+        assert!(line.contains("rms err      -  "), "{line}");
+        assert!(!line.contains("NaN"), "{line}");
+        t.add(&state(1500, 1.5, 1.0, Faults::NONE));
+        let line = &t.lines()[0];
+        assert!(line.contains("rms err  0.500  "), "{line}");
+        assert_eq!(figure(Some(f64::NAN), 4, 1), "   -");
+    }
+
+    #[test]
     fn counts_errors_after_warmup_and_outside_faults() {
         let j1 = JointId::new(1).unwrap();
         let mut t = Tracking::new(1e-3, 1.0, &[j1]);
@@ -165,7 +188,7 @@ mod tests {
         assert_eq!(j.reports, 4);
         assert_eq!(j.counted, 2);
         assert!((j.max_abs_error_nm - 0.5).abs() < 1e-12);
-        assert!((j.rms_error_nm() - 0.5).abs() < 1e-12);
+        assert!((j.rms_error_nm().unwrap() - 0.5).abs() < 1e-12);
         assert_eq!(j.faults_seen, vec!["EStop".to_owned()]);
         assert_eq!(t.lines().len(), 1);
     }

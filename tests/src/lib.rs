@@ -5,6 +5,8 @@
 //! - [`arm_lockstep`]: the supervised arm in one process (the plant, one `AgentCore` per
 //!   joint, a scripted supervisor), with per-joint loop delays and link stalls.
 //! - [`ident`]: identification of the joint's resonance from a chirp (simulated or recorded).
+//! - [`in_memory`]: the in-memory driver: several nodes on one simulated clock, with
+//!   latency, loss and stalls per link, deterministic.
 //! - [`inprocess`]: one scenario run, lockstep by construction, with its trace and metrics.
 //! - [`faults`]: fault injection for the multi-process tests (seeded kill points, a
 //!   probe that times detections, floods, the motor-limit check over a trace).
@@ -20,6 +22,7 @@ pub mod arm_lockstep;
 pub mod bench;
 pub mod faults;
 pub mod ident;
+pub mod in_memory;
 pub mod inprocess;
 pub mod launch;
 pub mod netns;

@@ -433,10 +433,10 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
     );
     for (name, t) in &tracking.joints {
         eprintln!(
-            "[summary] {name}: {} state reports, max |e| {:.3} Nm, rms e {:.3} Nm, peak tau_m {:.1} Nm, faults [{}], jitter p99 {:.0} us, late {}, missed {}",
+            "[summary] {name}: {} state reports, max |e| {:.3} Nm, rms e {} Nm, peak tau_m {:.1} Nm, faults [{}], jitter p99 {:.0} us, late {}, missed {}",
             t.reports,
             t.max_abs_error_nm,
-            t.rms_error_nm(),
+            rehabexos_tests::launch::figure(t.rms_error_nm(), 0, 3),
             t.peak_motor_torque_nm,
             t.faults_seen.join(","),
             t.worst_jitter_p99_us,
