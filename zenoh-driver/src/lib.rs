@@ -4,12 +4,14 @@
 //! - [`session`]: the shared Zenoh command-line flags ([`ZenohArgs`]) and the session
 //!   configuration built from them per [`Role`].
 //! - [`qos`]: the priority, congestion control and express choice per kind of traffic.
+//! - [`runner`]: the Zenoh driver, which runs any `protocol::node::Node` in a process.
 //! - [`realtime`]: the `--rt-priority` flag (SCHED_FIFO for every thread of a process),
 //!   the one module with `unsafe` code.
 
 pub mod flags;
 pub mod qos;
 pub mod realtime;
+pub mod runner;
 pub mod session;
 
 pub use qos::{PublisherQos, Traffic, publisher_qos};

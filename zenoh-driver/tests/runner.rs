@@ -1,0 +1,262 @@
+//! The Zenoh driver runs nodes over real sessions on loopback: messages reach the
+//! subscriptions that match them, in both delivery modes; tokens are watched; queries
+//! are answered with the node's reply; the run ends when the node finishes or is
+//! stopped. Every wait has a deadline.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::thread;
+use std::time::{Duration, Instant};
+
+use protocol::Pacing;
+use protocol::node::{
+    Declarations, Input, Node, Outbox, PayloadEncoding, Publication, PublicationId, Traffic,
+};
+use zenoh::Wait;
+use zenoh_driver::runner::{Delivery, RunOptions, run_node};
+use zenoh_driver::{Role, ZenohArgs, free_loopback_port};
+
+const PERIOD_NS: u64 = 2_000_000;
+
+/// Pings every period once the echo's token is seen; finishes after `limit` answers.
+struct Pinger {
+    prefix: String,
+    sent: u64,
+    answers: u64,
+    limit: u64,
+    echo_seen: bool,
+    next_ns: u64,
+    /// Answer times, ping out to pong in, for a sanity check.
+    round_trips_ns: Vec<u64>,
+    sent_at_ns: Vec<u64>,
+}
+
+impl Node for Pinger {
+    fn declarations(&self) -> Declarations {
+        let p = &self.prefix;
+        Declarations {
+            publications: vec![Publication {
+                key: format!("{p}/ping"),
+                traffic: Traffic::Control,
+                encoding: PayloadEncoding::Wire,
+            }],
+            subscriptions: vec![format!("{p}/pong")],
+            watched_tokens: vec![format!("{p}/alive/*")],
+            token: Some(format!("{p}/alive/pinger")),
+            queryables: vec![format!("{p}/pinger/info")],
+        }
+    }
+
+    fn handle(&mut self, now_ns: u64, input: Input<'_>, out: &mut dyn Outbox) {
+        match input {
+            Input::Wake if self.echo_seen => {
+                out.publish(PublicationId(0), &self.sent.to_le_bytes());
+                self.sent_at_ns.push(now_ns);
+                self.sent += 1;
+                self.next_ns = now_ns + PERIOD_NS;
+            }
+            Input::Wake => self.next_ns = now_ns + PERIOD_NS,
+            Input::Message { payload, .. } => {
+                let n = u64::from_le_bytes(payload.try_into().unwrap());
+                if let Some(at) = self.sent_at_ns.get(n as usize) {
+                    self.round_trips_ns.push(now_ns - at);
+                }
+                self.answers += 1;
+            }
+            Input::Token { key, alive } => {
+                if key.ends_with("/alive/echo") {
+                    self.echo_seen = alive;
+                }
+            }
+            Input::Query { id, .. } => {
+                out.reply(id, format!("{{\"sent\":{}}}", self.sent).as_bytes());
+            }
+        }
+    }
+
+    fn next_wake_ns(&self) -> Option<u64> {
+        Some(self.next_ns)
+    }
+
+    fn finished(&self) -> bool {
+        self.answers >= self.limit
+    }
+}
+
+/// Answers every ping with the same bytes.
+struct Echo {
+    prefix: String,
+    echoed: u64,
+}
+
+impl Node for Echo {
+    fn declarations(&self) -> Declarations {
+        let p = &self.prefix;
+        Declarations {
+            publications: vec![Publication {
+                key: format!("{p}/pong"),
+                traffic: Traffic::Control,
+                encoding: PayloadEncoding::Wire,
+            }],
+            subscriptions: vec![format!("{p}/ping")],
+            token: Some(format!("{p}/alive/echo")),
+            ..Declarations::default()
+        }
+    }
+
+    fn handle(&mut self, _now_ns: u64, input: Input<'_>, out: &mut dyn Outbox) {
+        if let Input::Message { payload, .. } = input {
+            out.publish(PublicationId(0), payload);
+            self.echoed += 1;
+        }
+    }
+
+    fn next_wake_ns(&self) -> Option<u64> {
+        None
+    }
+
+    fn finished(&self) -> bool {
+        false
+    }
+}
+
+fn sessions(test: &str) -> (zenoh::Session, zenoh::Session, String) {
+    let port = free_loopback_port().unwrap();
+    let prefix = format!("test-{}-{test}", std::process::id());
+    let hub = ZenohArgs {
+        listen: vec![format!("tcp/127.0.0.1:{port}")],
+        prefix: prefix.clone(),
+        ..ZenohArgs::default()
+    };
+    let member = ZenohArgs {
+        connect: vec![format!("tcp/127.0.0.1:{port}")],
+        prefix: prefix.clone(),
+        ..ZenohArgs::default()
+    };
+    (
+        hub.open(Role::Hub).unwrap(),
+        member.open(Role::Member).unwrap(),
+        prefix,
+    )
+}
+
+fn ping_pong(test: &str, pacing: Pacing, delivery: Delivery) {
+    let (hub, member, prefix) = sessions(test);
+    let stop_echo = Arc::new(AtomicBool::new(false));
+    let mut echo_options = RunOptions::new(pacing, Arc::clone(&stop_echo));
+    echo_options.delivery = delivery;
+    let echo = {
+        let prefix = prefix.clone();
+        thread::spawn(move || run_node(&member, Echo { prefix, echoed: 0 }, &echo_options).unwrap())
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    let mut options = RunOptions::new(pacing, Arc::clone(&stop));
+    options.delivery = delivery;
+    let limit = 50;
+    let pinger = Pinger {
+        prefix: prefix.clone(),
+        sent: 0,
+        answers: 0,
+        limit,
+        echo_seen: false,
+        next_ns: 0,
+        round_trips_ns: Vec::new(),
+        sent_at_ns: Vec::new(),
+    };
+    // A watchdog: the run must end by itself well before this.
+    let watchdog = {
+        let stop = Arc::clone(&stop);
+        thread::spawn(move || {
+            let until = Instant::now() + Duration::from_secs(20);
+            while Instant::now() < until && !stop.load(Ordering::Relaxed) {
+                thread::sleep(Duration::from_millis(20));
+            }
+            stop.store(true, Ordering::Relaxed);
+        })
+    };
+    let started = Instant::now();
+    let (pinger, counters) = run_node(&hub, pinger, &options).unwrap();
+    let took = started.elapsed();
+    stop.store(true, Ordering::Relaxed);
+    stop_echo.store(true, Ordering::Relaxed);
+    watchdog.join().unwrap();
+    let (echo, _) = echo.join().unwrap();
+    assert_eq!(
+        pinger.answers, limit,
+        "the run ended at its limit, not by the watchdog ({took:?})"
+    );
+    assert!(echo.echoed >= limit);
+    assert!(pinger.echo_seen, "the echo's token was seen");
+    assert!(counters.wakes >= limit);
+    assert!(counters.messages >= limit, "{counters:?}");
+    assert_eq!(counters.send_failures, 0);
+    assert!(pinger.round_trips_ns.iter().all(|&rt| rt < 1_000_000_000));
+}
+
+#[test]
+fn a_node_answered_in_the_receive_callback_round_trips_in_real_time() {
+    ping_pong("callback", Pacing::RealTime, Delivery::InCallback);
+}
+
+#[test]
+fn a_node_fed_through_the_queue_round_trips_in_lockstep() {
+    ping_pong("queued", Pacing::Lockstep, Delivery::Queued { depth: 64 });
+}
+
+#[test]
+fn delivery_in_the_callback_is_refused_in_lockstep() {
+    let (hub, _member, prefix) = sessions("refused");
+    let mut options = RunOptions::new(Pacing::Lockstep, Arc::new(AtomicBool::new(false)));
+    options.delivery = Delivery::InCallback;
+    let err = run_node(&hub, Echo { prefix, echoed: 0 }, &options)
+        .err()
+        .unwrap();
+    assert!(err.to_string().contains("real time only"), "{err}");
+}
+
+#[test]
+fn a_query_gets_the_nodes_reply() {
+    let (hub, member, prefix) = sessions("query");
+    let stop = Arc::new(AtomicBool::new(false));
+    let options = RunOptions::new(Pacing::RealTime, Arc::clone(&stop));
+    let runner = {
+        let prefix = prefix.clone();
+        thread::spawn(move || {
+            let pinger = Pinger {
+                prefix,
+                sent: 0,
+                answers: 0,
+                limit: u64::MAX,
+                echo_seen: false,
+                next_ns: 0,
+                round_trips_ns: Vec::new(),
+                sent_at_ns: Vec::new(),
+            };
+            run_node(&hub, pinger, &options).unwrap()
+        })
+    };
+    let key = format!("{prefix}/pinger/info");
+    let until = Instant::now() + Duration::from_secs(10);
+    let mut answer = None;
+    while answer.is_none() && Instant::now() < until {
+        let replies = member
+            .get(&key)
+            .timeout(Duration::from_millis(500))
+            .wait()
+            .unwrap();
+        if let Ok(reply) = replies.recv()
+            && let Ok(sample) = reply.result()
+        {
+            answer = Some(sample.payload().try_to_string().unwrap().to_string());
+        }
+    }
+    stop.store(true, Ordering::Relaxed);
+    let (_, counters) = runner.join().unwrap();
+    assert_eq!(
+        answer.as_deref(),
+        Some("{\"sent\":0}"),
+        "no echo, so no ping was sent"
+    );
+    assert!(counters.queries >= 1);
+}
