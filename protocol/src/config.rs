@@ -109,7 +109,7 @@ pub struct JointConfig {
     pub actuator: String,
     /// Link inertia this joint's controller is designed for, overriding the actuator's
     /// `jl_kg_m2` (the rig's). In the arm a joint sees a pose-dependent inertia; a design
-    /// for the smallest is robust to larger ones, the reverse is not (README).
+    /// for the smallest is robust to larger ones, the reverse is not (docs/findings.md).
     pub design_jl_kg_m2: Option<f64>,
     /// Required by the supervisor for every joint it drives; agents do not read it.
     pub envelope: Option<EnvelopeConfig>,

@@ -7,7 +7,8 @@
 # (docs/monitoring.md, (c), says how), curl and jq, and a running system, e.g.
 #   cargo run --release -p rehabexos-tests --bin exo-lab -- launch arm-hold --duration 120
 # Usage:
-#   ZENOH_TOOLS=/work/zenoh-tools tests/monitoring/check_zenohd_rest.sh [HUB_ENDPOINT] [HTTP_ADDR]
+#   ZENOH_TOOLS=DIR tests/monitoring/check_zenohd_rest.sh [HUB_ENDPOINT] [HTTP_ADDR]
+# (DIR holds bin/zenohd and lib/libzenoh_plugin_rest.so; default ./zenoh-tools)
 # defaults: tcp/127.0.0.1:7448 and 127.0.0.1:8000 (the HTTP port must be free).
 # It starts zenohd as a peer on loopback (multicast scouting off), checks
 #   1. GET <prefix>/**/info: at least the plant answers, every answer application/json,
@@ -18,7 +19,7 @@
 # prints what it saw, stops its zenohd and exits non-zero on the first failed check.
 set -euo pipefail
 
-TOOLS=${ZENOH_TOOLS:-/work/zenoh-tools}
+TOOLS=${ZENOH_TOOLS:-./zenoh-tools}
 ZENOHD=${ZENOHD:-$TOOLS/bin/zenohd}
 PLUGIN_DIR=${PLUGIN_DIR:-$TOOLS/lib}
 PREFIX=${PREFIX:-rehabexos}

@@ -136,7 +136,7 @@ pub fn cpu_s_per_s(start: CpuTicks, end: CpuTicks, ticks_per_s: u64, wall_s: f64
     Some(used_ticks as f64 / ticks_per_s as f64 / wall_s)
 }
 
-/// The actuator every benchmark joint uses (the issue: extra joints are copies of AG1).
+/// The actuator every benchmark joint uses (joints beyond the arm's four are copies of AG1).
 pub const BENCH_ACTUATOR: &str = "ag1";
 
 /// `base` with exactly the joints `J1 .. J<joints>`, every one on [`BENCH_ACTUATOR`] with

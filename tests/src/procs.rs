@@ -32,7 +32,7 @@ fn bin_dir() -> PathBuf {
 /// and everything above it are compiled a second time (2 min in release here, more on CI).
 /// Debug: the test executables of `cargo nextest run --workspace` (dev-dependencies
 /// active, hence `--tests`); release: `cargo build --release --workspace --bins`, the
-/// README's build for `exo-lab`.
+/// build `exo-lab launch` runs.
 pub fn try_binary(name: &str) -> Result<PathBuf, String> {
     static BUILT: OnceLock<Result<(), String>> = OnceLock::new();
     let built = BUILT.get_or_init(|| {

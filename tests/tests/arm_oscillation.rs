@@ -1,5 +1,5 @@
-//! J1's growing 19 Hz oscillation after a reset on the supervised arm (relay run:
-//! /work/notes/evidence/relay-faults-j1-oscillation-plant.csv), reproduced in process and
+//! J1's growing 19 Hz oscillation after a reset on the supervised arm (first seen in a
+//! relayed multi-process run, docs/findings.md), reproduced in process and
 //! deterministically (`rehabexos_tests::arm_lockstep`), and the design that removes it.
 //!
 //! Cause: J1 was designed for its lightest link inertia (0.17 kg m^2), but in arm-hold's

@@ -41,7 +41,7 @@ fn replay(file: &std::path::Path) -> serde_json::Value {
 }
 
 #[test]
-fn an_agent_dumps_on_request_and_on_a_fault_and_sim_plant_replays_both_exactly() {
+fn an_agent_dumps_on_request_and_on_a_fault_and_its_replay_matches_both_exactly() {
     let dir = std::env::temp_dir().join(format!("rehabexos-blackbox-test-{}", std::process::id()));
     std::fs::remove_dir_all(&dir).ok();
     let port = free_port();

@@ -286,7 +286,7 @@ fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
 
     // 4. Partition: J1's link down for 3 s. The supervisor's status is read after the
     // link is back: an operator tool started during the partition got no answer in 5 s
-    // (it tries to reach every member gossip names, J1 included; see the README).
+    // (it tries to reach every member gossip names, J1 included; docs/findings.md).
     std::thread::sleep(Duration::from_millis(500));
     let before_cut = status(&system);
     let cut_from = t(&before_cut);

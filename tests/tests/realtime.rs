@@ -199,7 +199,7 @@ fn without_the_privilege_rt_priority_is_refused_with_the_reason() {
     }
 }
 
-/// The README's first command with `--rt-priority`: `exo-lab launch` hands it to every
+/// The README's first command (`exo-lab launch`) with `--rt-priority`: `exo-lab launch` hands it to every
 /// process, each says so, and the run ends cleanly with its summary.
 #[test]
 #[cfg_attr(

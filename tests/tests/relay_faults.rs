@@ -14,7 +14,7 @@
 //!    within the deadline plus a stated margin.
 //!
 //! No torque beyond the limits at any time (the plant's trace and J1's command stream).
-//! The network-namespace version of this test (`netns_faults.rs`) does not pass yet.
+//! The network-namespace version of this test is `netns_faults.rs` (root only).
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 

@@ -1,5 +1,5 @@
-//! `exo-lab reproduce` as a user runs it: every file written, the metrics under the names
-//! the issue gives, and the report's figures equal to an independent run of the same
+//! `exo-lab reproduce` as a user runs it: every file written, the metrics under their
+//! stable names, and the report's figures equal to an independent run of the same
 //! scenario (the report is computed, never typed in).
 
 #![allow(clippy::unwrap_used)]

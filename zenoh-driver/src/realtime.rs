@@ -2,7 +2,7 @@
 //! process (the control thread and zenoh's runtime threads alike) under `SCHED_FIFO` at
 //! priority N, so that the loop's wake-ups are not queued behind ordinary work.
 //!
-//! Measured with `exo-lab bench-loop` (README, "Loop performance"): on this 2-core machine
+//! Measured with `exo-lab bench-loop` (docs/performance.md): on this 2-core machine
 //! the 4-joint 1 kHz loop's p99 went from about 400-500 us to about 340 us and the agents'
 //! missed periods from about 20 to 0 in 60 s. It is not the default: it needs a privilege
 //! (`CAP_SYS_NICE` or an `RLIMIT_RTPRIO`), and a `SCHED_FIFO` process that spins would

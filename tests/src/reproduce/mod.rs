@@ -86,7 +86,7 @@ fn metrics_json(m: &Metrics) -> Value {
     json!(m)
 }
 
-/// `metrics.json`: the figures under the names the issue gives
+/// `metrics.json`: the figures under stable names
 /// (`identification.natural_frequency_hz`, `fig7.<law>.<states>.max_abs_error_nm`, ...).
 pub fn metrics(r: &Report) -> Value {
     let id = &r.identification;

@@ -512,7 +512,8 @@ pub struct Beyond {
     /// The search over the LQG weights, best first (feasible ones by the geometric mean
     /// of their two factors).
     pub search: Vec<Candidate>,
-    /// Goals of the issue, measured.
+    /// The design goals (2x better than JTF1 on Fig. 7 and Fig. 8, peak torque within
+    /// 10 %), measured.
     pub goal_fig7_factor_2: bool,
     pub goal_fig8_factor_2: bool,
     pub goal_peak_within_10pct: bool,
