@@ -3,17 +3,20 @@
 //!
 //! - [`session`]: the shared Zenoh command-line flags ([`ZenohArgs`]) and the session
 //!   configuration built from them per [`Role`].
+//! - [`context`]: [`ZenohContext`], the one way a zenoh error says what it was doing.
 //! - [`qos`]: the priority, congestion control and express choice per kind of traffic.
 //! - [`runner`]: the Zenoh driver, which runs any `protocol::node::Node` in a process.
 //! - [`realtime`]: the `--rt-priority` flag (SCHED_FIFO for every thread of a process),
 //!   the one module with `unsafe` code.
 
+pub mod context;
 pub mod flags;
 pub mod qos;
 pub mod realtime;
 pub mod runner;
 pub mod session;
 
+pub use context::{ZenohContext, ZenohError};
 pub use qos::{PublisherQos, Traffic, publisher_qos};
 pub use session::{
     DEFAULT_HUB_ENDPOINT, Role, SessionError, ZenohArgs, ZenohMode, free_loopback_port,

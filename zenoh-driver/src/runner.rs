@@ -32,6 +32,7 @@ use zenoh::pubsub::{Publisher, Subscriber};
 use zenoh::query::{Query, Queryable};
 use zenoh::sample::{Sample, SampleKind};
 
+use crate::context::{ZenohContext, ZenohError};
 use crate::qos::{declare_publisher, json_encoding, publisher_qos, wire_encoding};
 
 /// How messages reach the node (module documentation).
@@ -72,12 +73,8 @@ impl RunOptions {
 /// Why a node could not be run.
 #[derive(Debug, Error)]
 pub enum RunError {
-    #[error("declaring {what}: {source}")]
-    Declare {
-        what: String,
-        #[source]
-        source: zenoh::Error,
-    },
+    #[error(transparent)]
+    Declare(#[from] ZenohError),
     #[error("a zenoh callback still held the node 5 s after its subscribers were undeclared")]
     StillInUse,
     #[error(
@@ -241,7 +238,6 @@ pub fn run_node<N: Node + Send + 'static>(
         return Err(RunError::InCallbackInLockstep);
     }
     let declarations = node.declarations();
-    let declare = |what: String| move |source: zenoh::Error| RunError::Declare { what, source };
     let mut publishers = Vec::with_capacity(declarations.publications.len());
     for publication in &declarations.publications {
         let encoding = match publication.encoding {
@@ -255,7 +251,7 @@ pub fn run_node<N: Node + Send + 'static>(
                 publisher_qos(publication.traffic, options.pacing),
                 encoding,
             )
-            .map_err(declare(format!("the publisher on {}", publication.key)))?,
+            .context_zenoh(format!("declaring the publisher on {}", publication.key))?,
         );
     }
     let shared = Arc::new(Mutex::new(Shared {
@@ -372,7 +368,6 @@ fn declare_all<F>(
 where
     F: Fn(Arrival) + Send + Sync + 'static,
 {
-    let declare = |what: String| move |source: zenoh::Error| RunError::Declare { what, source };
     let mut subscribers = Vec::with_capacity(declarations.subscriptions.len());
     for (index, expr) in declarations.subscriptions.iter().enumerate() {
         let hand_over = Arc::clone(hand_over);
@@ -381,7 +376,7 @@ where
                 .declare_subscriber(expr.clone())
                 .callback(move |sample| hand_over(Arrival::Message(SubscriptionId(index), sample)))
                 .wait()
-                .map_err(declare(format!("the subscriber on {expr}")))?,
+                .context_zenoh(format!("declaring the subscriber on {expr}"))?,
         );
     }
     let mut token_watchers = Vec::with_capacity(declarations.watched_tokens.len());
@@ -394,7 +389,7 @@ where
                 .history(true)
                 .callback(move |sample| hand_over(Arrival::Token(sample)))
                 .wait()
-                .map_err(declare(format!("the liveliness subscriber on {expr}")))?,
+                .context_zenoh(format!("declaring the liveliness subscriber on {expr}"))?,
         );
     }
     let mut queryables = Vec::with_capacity(declarations.queryables.len());
@@ -405,7 +400,7 @@ where
                 .declare_queryable(key.clone())
                 .callback(move |query| hand_over(Arrival::Query(QueryableId(index), query)))
                 .wait()
-                .map_err(declare(format!("the queryable on {key}")))?,
+                .context_zenoh(format!("declaring the queryable on {key}"))?,
         );
     }
     // The token last, so whoever waits for it finds every subscriber in place.
@@ -415,7 +410,7 @@ where
                 .liveliness()
                 .declare_token(key.clone())
                 .wait()
-                .map_err(declare(format!("the liveliness token {key}")))?,
+                .context_zenoh(format!("declaring the liveliness token {key}"))?,
         ),
         None => None,
     };
