@@ -9,18 +9,24 @@
 //!   the angle and the speed.
 //! - [`machine`]: the state machine (waiting, running, protective stop, e-stop, reset),
 //!   liveness of every agent and of the plant, operator requests.
+//! - [`node`]: the run loop without its I/O ([`node::SupervisorNode`], a
+//!   [`protocol::node::Node`]): joint states, liveliness and operator queries in;
+//!   setpoints, safety commands, lockstep ticks, the status and the replies out.
 //! - [`view`]: the terminal status view.
 //!
-//! All of it is pure; the `supervisor` binary wires it to Zenoh, a clock and a CLI.
+//! All of it is pure; the `supervisor` binary (`supervisor/process`) runs the node over
+//! Zenoh with a clock and a CLI.
 
 pub mod envelope;
 pub mod exercise;
 pub mod force;
 pub mod machine;
 pub mod model;
+pub mod node;
 pub mod view;
 
 pub use crate::machine::{
     Cause, OperatorError, Settings, SetupError, SupervisorCore, SupervisorMode,
 };
 pub use model::{ExoModel, HANDLE_FRAME, ModelError};
+pub use node::{NodeSettings, SupervisorNode};

@@ -40,12 +40,15 @@
 
 use std::collections::BTreeMap;
 
+use protocol::status::supervisor::{
+    DetectionRecord, JointView, OperatorDone, PatientForce, StopCause, SupervisorStatus,
+};
+pub use protocol::status::supervisor::{SupervisorCounters as Counters, SupervisorMode};
 use protocol::{
     Command, ContactPoint, EnvelopeConfig, ExerciseSpec, Faults, JointId, JointState,
     OperatorAction, Pacing, Setpoint, SupervisorCommand, SupervisorConfig,
 };
 use serde::Serialize;
-use serde_json::{Value, json};
 use thiserror::Error;
 
 use crate::envelope::{self, Limited};
@@ -99,28 +102,6 @@ pub enum OperatorError {
     Model(#[from] ModelError),
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum SupervisorMode {
-    Waiting,
-    Running,
-    ProtectiveStop,
-    EStop,
-    Resetting,
-}
-
-impl SupervisorMode {
-    pub const fn name(self) -> &'static str {
-        match self {
-            SupervisorMode::Waiting => "waiting",
-            SupervisorMode::Running => "running",
-            SupervisorMode::ProtectiveStop => "protective-stop",
-            SupervisorMode::EStop => "e-stop",
-            SupervisorMode::Resetting => "resetting",
-        }
-    }
-}
-
 /// Why the supervisor stopped the arm.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
 #[serde(tag = "cause", rename_all = "kebab-case")]
@@ -161,6 +142,25 @@ pub struct Settings {
     pub force_point: ContactPoint,
 }
 
+impl Cause {
+    /// The cause as the status document carries it.
+    pub fn stop_cause(&self) -> StopCause {
+        match self {
+            Cause::JointLost { joint, how } => StopCause::JointLost {
+                joint: *joint,
+                how: (*how).to_owned(),
+            },
+            Cause::PlantLost => StopCause::PlantLost,
+            Cause::JointFault { joint, faults } => StopCause::JointFault {
+                joint: *joint,
+                faults: faults.clone(),
+            },
+            Cause::Operator => StopCause::Operator,
+            Cause::EStop => StopCause::EStop,
+        }
+    }
+}
+
 /// A detection the supervisor made, for the status and the run's summary.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Detection {
@@ -170,6 +170,17 @@ pub struct Detection {
     pub silence_ms: Option<f64>,
     /// Plant tick of the newest joint state when the stop was sent.
     pub tick: u64,
+}
+
+impl Detection {
+    /// The detection as the status document carries it.
+    pub fn record(&self) -> DetectionRecord {
+        DetectionRecord {
+            cause: self.cause.stop_cause(),
+            silence_ms: self.silence_ms,
+            tick: self.tick,
+        }
+    }
 }
 
 #[derive(Debug, Clone)]
@@ -199,21 +210,6 @@ enum Source {
     /// Start-up: what the sensors read minus gravity, decaying to the exercise.
     Offset(Vec<f64>),
     Exercise(Exercise),
-}
-
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
-pub struct Counters {
-    pub steps: u64,
-    pub states: u64,
-    pub states_replayed: u64,
-    pub states_unknown_joint: u64,
-    pub setpoints: u64,
-    pub commands: u64,
-    pub limit_events: u64,
-    pub exercise_changes: u64,
-    pub operator_refused: u64,
-    /// Stops sent again to a joint whose report did not show it.
-    pub stops_resent: u64,
 }
 
 #[derive(Debug, Clone)]
@@ -355,6 +351,11 @@ impl SupervisorCore {
 
     pub fn model(&self) -> &ExoModel {
         &self.model
+    }
+
+    /// Real time or lockstep.
+    pub fn pacing(&self) -> Pacing {
+        self.settings.pacing
     }
 
     /// The supervisor period in nanoseconds.
@@ -872,7 +873,7 @@ impl SupervisorCore {
         &mut self,
         action: &OperatorAction,
         now_ns: u64,
-    ) -> Result<Value, OperatorError> {
+    ) -> Result<OperatorDone, OperatorError> {
         let result = self.operator(action, now_ns);
         if result.is_err() {
             self.counters.operator_refused += 1;
@@ -880,15 +881,19 @@ impl SupervisorCore {
         result
     }
 
-    fn operator(&mut self, action: &OperatorAction, now_ns: u64) -> Result<Value, OperatorError> {
+    fn operator(
+        &mut self,
+        action: &OperatorAction,
+        now_ns: u64,
+    ) -> Result<OperatorDone, OperatorError> {
         match action {
             OperatorAction::EStop => {
                 self.stop(Cause::EStop, None, now_ns);
-                Ok(json!({"done": "e-stop sent to every joint", "mode": self.mode.name()}))
+                Ok(self.done("e-stop sent to every joint"))
             }
             OperatorAction::ProtectiveStop => {
                 self.stop(Cause::Operator, None, now_ns);
-                Ok(json!({"done": "protective stop sent to every joint", "mode": self.mode.name()}))
+                Ok(self.done("protective stop sent to every joint"))
             }
             OperatorAction::Reset => {
                 if let Some(i) = self
@@ -907,7 +912,7 @@ impl SupervisorCore {
                     )));
                 }
                 if matches!(self.mode, SupervisorMode::Running | SupervisorMode::Waiting) {
-                    return Ok(json!({"done": "nothing to reset", "mode": self.mode.name()}));
+                    return Ok(self.done("nothing to reset"));
                 }
                 if self.tracks.iter().any(|t| t.rejoined_while_stopped) {
                     // Their setpoints first: the reset follows two periods later.
@@ -915,13 +920,15 @@ impl SupervisorCore {
                         t.rejoined_while_stopped = false;
                     }
                     self.deferred_reset_at_step = Some(self.counters.steps + 2);
-                    return Ok(
-                        json!({"done": "setpoints resumed to the agents that were lost; reset sent in two periods, running again once every agent reports no latched fault", "mode": self.mode.name()}),
-                    );
+                    return Ok(self.done(
+                        "setpoints resumed to the agents that were lost; reset sent in two periods, running again once every agent reports no latched fault",
+                    ));
                 }
                 self.begin_reset(now_ns);
                 Ok(
-                    json!({"done": "reset sent; running again once every agent reports no latched fault", "mode": self.mode.name()}),
+                    self.done(
+                        "reset sent; running again once every agent reports no latched fault",
+                    ),
                 )
             }
             OperatorAction::SetExercise(spec) => {
@@ -947,10 +954,20 @@ impl SupervisorCore {
                 self.fade = Some((old, Crossfade::new(t, self.settings.config.exercise_ramp_s)));
                 self.exercise = Some(new);
                 self.counters.exercise_changes += 1;
-                Ok(
-                    json!({"done": format!("exercise {} starting (ramp {} s)", spec.name(), self.settings.config.exercise_ramp_s), "mode": self.mode.name()}),
-                )
+                Ok(self.done(&format!(
+                    "exercise {} starting (ramp {} s)",
+                    spec.name(),
+                    self.settings.config.exercise_ramp_s
+                )))
             }
+        }
+    }
+
+    /// What a request did, in the mode it left.
+    fn done(&self, done: &str) -> OperatorDone {
+        OperatorDone {
+            done: done.to_owned(),
+            mode: self.mode,
         }
     }
 
@@ -988,9 +1005,9 @@ impl SupervisorCore {
         }
     }
 
-    /// The status as JSON: mode, causes, exercise, and per joint what the status view
-    /// shows.
-    pub fn status_json(&self) -> Value {
+    /// The status document: mode, causes, exercise, and per joint what the status view
+    /// shows (also the answer on the info queryable).
+    pub fn status(&self) -> SupervisorStatus {
         let mut joints = BTreeMap::new();
         for (i, (joint, t)) in self.joints.iter().zip(&self.tracks).enumerate() {
             let s = t.state;
@@ -998,54 +1015,59 @@ impl SupervisorCore {
             let tau_s_d = c.map(|c| c.tau_s_d_nm());
             joints.insert(
                 joint.to_string(),
-                json!({
-                    "alive": !t.lost && t.token != Some(false),
-                    "theta_l_rad": s.map(|s| s.theta_l_rad),
-                    "theta_l_dot_rad_per_s": t.velocity_rad_per_s,
-                    "tau_s_nm": s.map(|s| s.tau_s_nm),
-                    "tau_s_hat_nm": s.map(|s| s.tau_s_hat_nm),
-                    "tau_lg_hat_nm": s.map(|s| s.tau_lg_hat_nm),
-                    "tau_l_hat_nm": s.map(|_| self.tau_l_hat[i]),
-                    "tau_m_nm": s.map(|s| s.tau_m_nm),
-                    "tau_s_d_nm": tau_s_d,
-                    "tau_l_d_nm": c.map(|c| c.tau_l_d_nm),
-                    "tau_g_nm": self.last_tau_g.get(i).copied(),
-                    "error_nm": s.zip(tau_s_d).map(|(s, d)| s.tau_s_hat_nm - d),
-                    "limited": c.map_or_else(Vec::new, |c| c.limited.names()),
-                    "limit_events": t.limit_events,
-                    "faults_active": s.map(|s| s.faults_active.to_string()),
-                    "faults_latched": s.map(|s| s.faults_latched.to_string()),
-                    "sensor_tick": s.map(|s| s.sensor_tick),
-                    "jitter_p99_us": s.map(|s| s.timing.period_jitter_p99_us),
-                    "late": s.map(|s| s.timing.late_count),
-                    "missed": s.map(|s| s.timing.missed_count),
-                }),
+                JointView {
+                    alive: !t.lost && t.token != Some(false),
+                    theta_l_rad: s.map(|s| s.theta_l_rad),
+                    theta_l_dot_rad_per_s: t.velocity_rad_per_s,
+                    tau_s_nm: s.map(|s| s.tau_s_nm),
+                    tau_s_hat_nm: s.map(|s| s.tau_s_hat_nm),
+                    tau_lg_hat_nm: s.map(|s| s.tau_lg_hat_nm),
+                    tau_l_hat_nm: s.map(|_| self.tau_l_hat[i]),
+                    tau_m_nm: s.map(|s| s.tau_m_nm),
+                    tau_s_d_nm: tau_s_d,
+                    tau_l_d_nm: c.map(|c| c.tau_l_d_nm),
+                    tau_g_nm: self.last_tau_g.get(i).copied(),
+                    error_nm: s.zip(tau_s_d).map(|(s, d)| s.tau_s_hat_nm - d),
+                    limited: c.map_or_else(Vec::new, |c| {
+                        c.limited.names().into_iter().map(String::from).collect()
+                    }),
+                    limit_events: t.limit_events,
+                    faults_active: s.map(|s| s.faults_active.to_string()),
+                    faults_latched: s.map(|s| s.faults_latched.to_string()),
+                    sensor_tick: s.map(|s| s.sensor_tick),
+                    jitter_p99_us: s.map(|s| s.timing.period_jitter_p99_us),
+                    late: s.map(|s| s.timing.late_count),
+                    missed: s.map(|s| s.timing.missed_count),
+                },
             );
         }
-        json!({
-            "mode": self.mode.name(),
-            "pacing": self.settings.pacing,
-            "time_s": self.time_s(),
-            "exercise": self.exercise.as_ref().map(|e| e.spec().name()),
-            "ramping": self.fade.is_some(),
-            "handle_force_limited": self.force_limited,
-            "patient_force": self.force_estimate.map(|e| json!({
-                "point": self.settings.force_point.frame(),
-                "force_n": self.force_filtered_n,
-                "magnitude_n": self.force_filtered_n.map(|f| f.iter().map(|v| v * v).sum::<f64>().sqrt()),
-                "filter_s": FORCE_FILTER_S,
-                "force_raw_n": e.force_n,
-                "observable_directions": e.observable_directions,
-                "min_singular_value_m": e.min_singular_value_m,
-                "residual_nm": e.residual_nm,
-                "unobservable_direction": (e.observable_directions < 3).then_some(e.weakest_direction),
-            })),
-            "causes": self.causes.iter().map(ToString::to_string).collect::<Vec<_>>(),
-            "detections": self.detections,
-            "plant_alive": self.plant_token != Some(false),
-            "joints": joints,
-            "counters": self.counters,
-        })
+        SupervisorStatus {
+            mode: self.mode,
+            pacing: self.settings.pacing,
+            time_s: self.time_s(),
+            exercise: self.exercise.as_ref().map(|e| e.spec().name().to_owned()),
+            ramping: self.fade.is_some(),
+            handle_force_limited: self.force_limited,
+            patient_force: self.force_estimate.map(|e| PatientForce {
+                point: self.settings.force_point.frame().to_owned(),
+                force_n: self.force_filtered_n,
+                magnitude_n: self
+                    .force_filtered_n
+                    .map(|f| f.iter().map(|v| v * v).sum::<f64>().sqrt()),
+                filter_s: FORCE_FILTER_S,
+                force_raw_n: e.force_n,
+                observable_directions: e.observable_directions,
+                min_singular_value_m: e.min_singular_value_m,
+                residual_nm: e.residual_nm,
+                unobservable_direction: (e.observable_directions < 3)
+                    .then_some(e.weakest_direction),
+            }),
+            causes: self.causes.iter().map(ToString::to_string).collect(),
+            detections: self.detections.iter().map(Detection::record).collect(),
+            plant_alive: self.plant_token != Some(false),
+            joints,
+            counters: self.counters,
+        }
     }
 
     /// The last clamped setpoint of joint `i` (tests and the summary).
@@ -1503,6 +1525,120 @@ mod tests {
         assert_eq!(c.lockstep_tick_ready(0), None);
         assert_eq!(c.lockstep_tick_ready(STARTUP_GRACE_NS), None);
         assert_eq!(c.lockstep_tick_ready(STARTUP_GRACE_NS + 1), Some(0));
+    }
+
+    /// The status as it was built before the typed document, with `json!`, kept to pin
+    /// that the document carries exactly the same fields and values.
+    fn status_json_as_before(c: &SupervisorCore) -> serde_json::Value {
+        use serde_json::json;
+        let mut joints = BTreeMap::new();
+        for (i, (joint, t)) in c.joints.iter().zip(&c.tracks).enumerate() {
+            let s = t.state;
+            let cl = t.last_clamped;
+            let tau_s_d = cl.map(|c| c.tau_s_d_nm());
+            joints.insert(
+                joint.to_string(),
+                json!({
+                    "alive": !t.lost && t.token != Some(false),
+                    "theta_l_rad": s.map(|s| s.theta_l_rad),
+                    "theta_l_dot_rad_per_s": t.velocity_rad_per_s,
+                    "tau_s_nm": s.map(|s| s.tau_s_nm),
+                    "tau_s_hat_nm": s.map(|s| s.tau_s_hat_nm),
+                    "tau_lg_hat_nm": s.map(|s| s.tau_lg_hat_nm),
+                    "tau_l_hat_nm": s.map(|_| c.tau_l_hat[i]),
+                    "tau_m_nm": s.map(|s| s.tau_m_nm),
+                    "tau_s_d_nm": tau_s_d,
+                    "tau_l_d_nm": cl.map(|c| c.tau_l_d_nm),
+                    "tau_g_nm": c.last_tau_g.get(i).copied(),
+                    "error_nm": s.zip(tau_s_d).map(|(s, d)| s.tau_s_hat_nm - d),
+                    "limited": cl.map_or_else(Vec::new, |c| c.limited.names()),
+                    "limit_events": t.limit_events,
+                    "faults_active": s.map(|s| s.faults_active.to_string()),
+                    "faults_latched": s.map(|s| s.faults_latched.to_string()),
+                    "sensor_tick": s.map(|s| s.sensor_tick),
+                    "jitter_p99_us": s.map(|s| s.timing.period_jitter_p99_us),
+                    "late": s.map(|s| s.timing.late_count),
+                    "missed": s.map(|s| s.timing.missed_count),
+                }),
+            );
+        }
+        json!({
+            "mode": c.mode.name(),
+            "pacing": c.settings.pacing,
+            "time_s": c.time_s(),
+            "exercise": c.exercise.as_ref().map(|e| e.spec().name()),
+            "ramping": c.fade.is_some(),
+            "handle_force_limited": c.force_limited,
+            "patient_force": c.force_estimate.map(|e| json!({
+                "point": c.settings.force_point.frame(),
+                "force_n": c.force_filtered_n,
+                "magnitude_n": c.force_filtered_n.map(|f| f.iter().map(|v| v * v).sum::<f64>().sqrt()),
+                "filter_s": FORCE_FILTER_S,
+                "force_raw_n": e.force_n,
+                "observable_directions": e.observable_directions,
+                "min_singular_value_m": e.min_singular_value_m,
+                "residual_nm": e.residual_nm,
+                "unobservable_direction": (e.observable_directions < 3).then_some(e.weakest_direction),
+            })),
+            "causes": c.causes.iter().map(ToString::to_string).collect::<Vec<_>>(),
+            "detections": c.detections,
+            "plant_alive": c.plant_token != Some(false),
+            "joints": joints,
+            "counters": c.counters,
+        })
+    }
+
+    fn assert_status_as_before(c: &SupervisorCore) {
+        let typed = serde_json::to_value(c.status()).unwrap();
+        let before = status_json_as_before(c);
+        assert_eq!(typed, before);
+        // Keys are sorted either way: the text is byte for byte the same.
+        assert_eq!(typed.to_string(), before.to_string());
+    }
+
+    #[test]
+    fn the_status_document_is_the_json_of_before() {
+        // Waiting, nothing reported.
+        let mut c = core(Pacing::RealTime);
+        assert_status_as_before(&c);
+        // Running through the ramp, with a force estimate, limits and an exercise.
+        let g = gravity();
+        report_all(&mut c, 0, &g, 0);
+        for i in 0..4 {
+            c.on_agent_liveliness(JointId::from_index(i).unwrap(), true, 0);
+        }
+        c.on_plant_liveliness(true, 0);
+        for k in 0..10u64 {
+            report_all(&mut c, 4 * k, &g, k * PERIOD_NS);
+            c.step(k * PERIOD_NS);
+        }
+        assert!(c.force_estimate().is_some());
+        assert_status_as_before(&c);
+        // Stopped: a token gone, a fault, detections with and without silence.
+        c.on_agent_liveliness("J3".parse().unwrap(), false, 50 * PERIOD_NS);
+        c.on_state(
+            &state(1, 48, Q[1], g[1], Faults::STALE_SENSOR),
+            51 * PERIOD_NS,
+        );
+        c.step(52 * PERIOD_NS);
+        c.on_operator(&OperatorAction::EStop, 53 * PERIOD_NS)
+            .unwrap();
+        assert!(c.detections().len() >= 3);
+        assert_status_as_before(&c);
+    }
+
+    #[test]
+    fn operator_results_say_what_was_done_and_the_mode() {
+        let mut c = running();
+        let done = c.on_operator(&OperatorAction::ProtectiveStop, 1).unwrap();
+        assert_eq!(done.done, "protective stop sent to every joint");
+        assert_eq!(done.mode, SupervisorMode::ProtectiveStop);
+        let done = c.on_operator(&OperatorAction::Reset, 2).unwrap();
+        assert_eq!(
+            done.done,
+            "reset sent; running again once every agent reports no latched fault"
+        );
+        assert_eq!(done.mode, SupervisorMode::Resetting);
     }
 
     #[test]

@@ -2,11 +2,12 @@
 //! operator's commands (`status`, `watch`, `estop`, `reset`, `protective-stop`,
 //! `exercise`), which talk to a running supervisor over Zenoh.
 //!
-//! `run` is a thin shell around [`supervisor::SupervisorCore`]: one thread drains what
-//! arrived (joint states, liveliness changes, operator queries), publishes the safety
-//! commands the core asks for at once, and steps the core every period (real time) or
-//! on every complete set of joint states (lockstep), publishing the setpoints and, in
-//! lockstep, the tick that lets the plant go on.
+//! `run` is a thin shell around [`supervisor::SupervisorNode`]: one thread drains what
+//! arrived (liveliness changes, operator and info queries, joint states) into the node,
+//! with the time, then wakes it; the node decides what goes out (safety commands at
+//! once, setpoints every period in real time or on every complete set of joint states
+//! in lockstep, with the tick that lets the plant go on, the status) and this thread
+//! publishes it over Zenoh.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -18,17 +19,22 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, anyhow, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use protocol::Pacing;
+use protocol::node::{Input, Node, Outbox, PayloadEncoding, PublicationId, QueryId, QueryableId};
+use protocol::status::supervisor::{OperatorReply, SupervisorStatus};
 use protocol::{
-    ContactPoint, Direction, Encoder, ExerciseSpec, HandleReference, JointId, JointReference,
-    JointState, OperatorAction, OperatorRequest, SupervisorTick, SystemConfig,
+    ContactPoint, Direction, ExerciseSpec, HandleReference, JointId, JointReference,
+    OperatorAction, OperatorRequest, SystemConfig,
 };
 use serde_json::{Value, json};
+use supervisor::node::{INFO, NodeSettings, OPERATOR, STATES, SupervisorNode};
 use supervisor::{ExoModel, Settings, SupervisorCore};
 use zenoh::Wait;
 use zenoh::handlers::FifoChannel;
+use zenoh::pubsub::Publisher;
+use zenoh::query::Query;
 use zenoh::sample::SampleKind;
 use zenoh_driver::qos::{declare_publisher, json_encoding, wire_encoding};
-use zenoh_driver::{Role, Traffic, ZenohArgs, publisher_qos};
+use zenoh_driver::{Role, ZenohArgs, publisher_qos};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -310,6 +316,74 @@ fn now_ns(start: Instant) -> u64 {
     u64::try_from(start.elapsed().as_nanos()).unwrap_or(u64::MAX)
 }
 
+/// The node's publications over Zenoh, and the queries being answered.
+struct ZenohOutbox {
+    /// In the order of the node's declarations.
+    publishers: Vec<Publisher<'static>>,
+    /// The query the node is handling, with the key its reply goes on.
+    query: Option<(QueryId, Query, String)>,
+    put_errors: u64,
+}
+
+impl Outbox for ZenohOutbox {
+    fn publish(&mut self, publication: PublicationId, payload: &[u8]) {
+        let ok = self
+            .publishers
+            .get(publication.0)
+            .is_some_and(|p| p.put(payload.to_vec()).wait().is_ok());
+        if !ok {
+            self.put_errors += 1;
+        }
+    }
+
+    fn reply(&mut self, id: QueryId, payload: &[u8]) {
+        if let Some((held, query, key)) = &self.query
+            && *held == id
+        {
+            let _ = query
+                .reply(key.as_str(), payload.to_vec())
+                .encoding(json_encoding())
+                .wait();
+        }
+    }
+}
+
+/// Hands a query to the node, which answers it through the outbox.
+fn answer(
+    node: &mut SupervisorNode,
+    out: &mut ZenohOutbox,
+    now: u64,
+    queryable: QueryableId,
+    key: &str,
+    query: Query,
+    number: &mut u64,
+) {
+    *number += 1;
+    let id = QueryId(*number);
+    // No payload reads as empty: the node answers that it carries no request.
+    let payload = query
+        .payload()
+        .map(|p| p.to_bytes().into_owned())
+        .unwrap_or_default();
+    out.query = Some((id, query, key.to_owned()));
+    node.handle(
+        now,
+        Input::Query {
+            queryable,
+            id,
+            payload: &payload,
+        },
+        out,
+    );
+    out.query = None;
+}
+
+fn log_events(node: &mut SupervisorNode) {
+    for event in node.take_events() {
+        eprintln!("supervisor: {event}");
+    }
+}
+
 fn run(args: &RunArgs) -> anyhow::Result<()> {
     if !(args.status_hz.is_finite() && args.status_hz > 0.0) {
         bail!("--status-hz = {}: must be finite and > 0", args.status_hz);
@@ -320,8 +394,7 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
         .clone()
         .ok_or(supervisor::SetupError::NoSupervisorConfig)?;
     let pacing = args.timing;
-    let period = Duration::from_secs_f64(sup.period_s);
-    let mut core = SupervisorCore::new(
+    let core = SupervisorCore::new(
         model,
         Settings {
             config: sup.clone(),
@@ -341,10 +414,9 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| u64::try_from(d.as_micros()).unwrap_or(0)),
     );
-    let joints = core.joints().to_vec();
     eprintln!(
         "supervisor: joints {}, {} at {:.0} Hz, liveness timeout {} periods ({:.0} ms), exercise ramp {} s, handle force budget {} N",
-        joints
+        core.joints()
             .iter()
             .map(JointId::to_string)
             .collect::<Vec<_>>()
@@ -361,10 +433,19 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
     );
 
     let keys = args.zenoh.keys()?;
-    let wire_pacing = match pacing {
-        Pacing::RealTime => protocol::Pacing::RealTime,
-        Pacing::Lockstep => protocol::Pacing::Lockstep,
-    };
+    let mut node = SupervisorNode::new(
+        core,
+        NodeSettings {
+            keys: keys.clone(),
+            start_ns: 0,
+            status_interval_ns: u64::try_from(
+                Duration::from_secs_f64(1.0 / args.status_hz).as_nanos(),
+            )
+            .unwrap_or(u64::MAX),
+            until_tick: args.until_tick,
+        },
+    );
+    let decl = node.declarations();
     args.realtime
         .apply_for("supervisor")
         .context("--rt-priority")?;
@@ -372,42 +453,25 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
         .zenoh
         .open(Role::Member)
         .context("opening the zenoh session")?;
-    let control = publisher_qos(Traffic::Control, wire_pacing);
-    let mut setpoint_pubs = BTreeMap::new();
-    for &joint in &joints {
-        setpoint_pubs.insert(
-            joint,
-            zenoh_ctx(
-                declare_publisher(&session, keys.setpoint(joint), control, wire_encoding()),
-                "declaring a setpoint publisher",
-            )?,
-        );
+    let mut publishers = Vec::with_capacity(decl.publications.len());
+    for publication in &decl.publications {
+        let encoding = match publication.encoding {
+            PayloadEncoding::Wire => wire_encoding(),
+            PayloadEncoding::Json => json_encoding(),
+        };
+        publishers.push(zenoh_ctx(
+            declare_publisher(
+                &session,
+                publication.key.clone(),
+                publisher_qos(publication.traffic, pacing),
+                encoding,
+            ),
+            &format!("declaring the publisher on {}", publication.key),
+        )?);
     }
-    let command_pub = zenoh_ctx(
-        declare_publisher(
-            &session,
-            keys.supervisor_command(),
-            publisher_qos(Traffic::SafetyCommand, wire_pacing),
-            wire_encoding(),
-        ),
-        "declaring the command publisher",
-    )?;
-    let tick_pub = zenoh_ctx(
-        declare_publisher(&session, keys.supervisor_tick(), control, wire_encoding()),
-        "declaring the tick publisher",
-    )?;
-    let status_pub = zenoh_ctx(
-        declare_publisher(
-            &session,
-            keys.supervisor_status(),
-            publisher_qos(Traffic::Telemetry, wire_pacing),
-            json_encoding(),
-        ),
-        "declaring the status publisher",
-    )?;
     let states = zenoh_ctx(
         session
-            .declare_subscriber(keys.every_joint(protocol::JointLeaf::State))
+            .declare_subscriber(decl.subscriptions[STATES.0].as_str())
             .with(FifoChannel::new(1024))
             .wait(),
         "subscribing to joint states",
@@ -415,22 +479,24 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
     let alive = zenoh_ctx(
         session
             .liveliness()
-            .declare_subscriber(keys.alive_all())
+            .declare_subscriber(decl.watched_tokens[0].as_str())
             .history(true)
             .with(FifoChannel::new(256))
             .wait(),
         "subscribing to liveliness",
     )?;
+    let operator_key = decl.queryables[OPERATOR.0].clone();
+    let info_key = decl.queryables[INFO.0].clone();
     let operator = zenoh_ctx(
         session
-            .declare_queryable(keys.supervisor_operator())
+            .declare_queryable(operator_key.as_str())
             .with(FifoChannel::new(64))
             .wait(),
         "declaring the operator queryable",
     )?;
     let info = zenoh_ctx(
         session
-            .declare_queryable(keys.supervisor_info())
+            .declare_queryable(info_key.as_str())
             .with(FifoChannel::new(64))
             .wait(),
         "declaring the info queryable",
@@ -451,196 +517,77 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
     }
     let start = Instant::now();
     let deadline = args.duration.map(|s| start + Duration::from_secs_f64(s));
-    let status_interval = Duration::from_secs_f64(1.0 / args.status_hz);
-    let mut last_status = start;
-    let mut next_step = start;
-    let mut encoder = Encoder::new();
-    let mut tick_seq = 0u64;
-    let mut put_errors = 0u64;
-    let mut decode_errors = 0u64;
-    let mut last_mode = core.mode();
-    let mut done = false;
-
-    let publish_commands = |core: &mut SupervisorCore, encoder: &mut Encoder, errors: &mut u64| {
-        for command in core.take_commands() {
-            eprintln!(
-                "supervisor: sending {:?} to {}",
-                command.command,
-                command
-                    .joint
-                    .map_or("every joint".to_owned(), |j| j.to_string())
-            );
-            let ok = encoder
-                .encode(&command)
-                .ok()
-                .is_some_and(|bytes| command_pub.put(bytes.to_vec()).wait().is_ok());
-            if !ok {
-                *errors += 1;
-            }
-        }
+    let mut out = ZenohOutbox {
+        publishers,
+        query: None,
+        put_errors: 0,
     };
+    let mut queries = 0u64;
 
-    while !done && !stop.load(Ordering::Relaxed) && deadline.is_none_or(|d| Instant::now() < d) {
+    while !node.finished()
+        && !stop.load(Ordering::Relaxed)
+        && deadline.is_none_or(|d| Instant::now() < d)
+    {
         // Liveliness first: a lost agent must stop the others before anything else.
         while let Ok(Some(sample)) = alive.try_recv() {
-            let put = sample.kind() == SampleKind::Put;
-            let key = sample.key_expr().as_str();
-            let now = now_ns(start);
-            match keys.parse_alive(key) {
-                Some(protocol::keys::PLANT_PROCESS) => core.on_plant_liveliness(put, now),
-                Some(name) => {
-                    if let Ok(joint) = name.parse::<JointId>() {
-                        core.on_agent_liveliness(joint, put, now);
-                    }
-                }
-                None => {}
-            }
-            if !put {
-                eprintln!("supervisor: liveliness token gone: {key}");
-            }
+            let input = Input::Token {
+                key: sample.key_expr().as_str(),
+                alive: sample.kind() == SampleKind::Put,
+            };
+            node.handle(now_ns(start), input, &mut out);
         }
-        publish_commands(&mut core, &mut encoder, &mut put_errors);
+        log_events(&mut node);
         while let Ok(Some(query)) = operator.try_recv() {
             let now = now_ns(start);
-            let reply = match query
-                .payload()
-                .map(|p| protocol::decode::<OperatorRequest>(&p.to_bytes()))
-            {
-                None => {
-                    json!({"ok": false, "error": "the query carries no OperatorRequest payload"})
-                }
-                Some(Err(e)) => json!({"ok": false, "error": format!("malformed request: {e}")}),
-                Some(Ok(request)) => match core.on_operator(&request.action, now) {
-                    Ok(done) => {
-                        eprintln!(
-                            "supervisor: operator {:?}: {}",
-                            request.action, done["done"]
-                        );
-                        json!({"ok": true, "result": done})
-                    }
-                    Err(e) => {
-                        eprintln!("supervisor: operator {:?} refused: {e}", request.action);
-                        json!({"ok": false, "error": e.to_string()})
-                    }
-                },
-            };
-            publish_commands(&mut core, &mut encoder, &mut put_errors);
-            let _ = query
-                .reply(keys.supervisor_operator(), reply.to_string())
-                .encoding(json_encoding())
-                .wait();
+            answer(
+                &mut node,
+                &mut out,
+                now,
+                OPERATOR,
+                &operator_key,
+                query,
+                &mut queries,
+            );
+            log_events(&mut node);
         }
         while let Ok(Some(query)) = info.try_recv() {
-            let _ = query
-                .reply(keys.supervisor_info(), core.status_json().to_string())
-                .encoding(json_encoding())
-                .wait();
+            let now = now_ns(start);
+            answer(
+                &mut node,
+                &mut out,
+                now,
+                INFO,
+                &info_key,
+                query,
+                &mut queries,
+            );
         }
-        // States: wait for them up to the next step (real time) or a short slice
-        // (lockstep), so the loop sleeps when nothing happens.
-        let wait = match pacing {
-            Pacing::RealTime => next_step.saturating_duration_since(Instant::now()),
-            Pacing::Lockstep => Duration::from_millis(1),
-        }
+        // States: wait for them up to the node's next wake (at most a short slice), so
+        // the loop sleeps when nothing happens.
+        let now = now_ns(start);
+        let wait = Duration::from_nanos(
+            node.next_wake_ns()
+                .map_or(u64::MAX, |w| w.saturating_sub(now)),
+        )
         .min(Duration::from_millis(5));
         let mut first = states.recv_timeout(wait).ok().flatten();
-        while let Some(sample) = first.take().or_else(|| states.try_recv().ok().flatten()) {
-            match protocol::decode::<JointState>(&sample.payload().to_bytes()) {
-                Ok(state) => core.on_state(&state, now_ns(start)),
-                Err(e) => {
-                    decode_errors += 1;
-                    if decode_errors <= 5 {
-                        eprintln!("supervisor: rejected a state on {}: {e}", sample.key_expr());
-                    }
-                }
-            }
+        while let Some(sample) = first
+            .take()
+            .or_else(|| states.try_recv().ok().flatten())
+            .filter(|_| !node.finished())
+        {
+            let input = Input::Message {
+                subscription: STATES,
+                key: sample.key_expr().as_str(),
+                payload: &sample.payload().to_bytes(),
+            };
+            node.handle(now_ns(start), input, &mut out);
         }
-        let now = now_ns(start);
-        core.check_deadlines(now);
-        publish_commands(&mut core, &mut encoder, &mut put_errors);
-        let publish_setpoints = |core: &mut SupervisorCore, encoder: &mut Encoder| {
-            let mut errors = 0u64;
-            for sp in core.step(now_ns(start)) {
-                let ok = setpoint_pubs.get(&sp.joint).is_some_and(|p| {
-                    encoder
-                        .encode(sp)
-                        .ok()
-                        .is_some_and(|bytes| p.put(bytes.to_vec()).wait().is_ok())
-                });
-                if !ok {
-                    errors += 1;
-                }
-            }
-            errors
-        };
-        match pacing {
-            Pacing::RealTime => {
-                if Instant::now() >= next_step {
-                    put_errors += publish_setpoints(&mut core, &mut encoder);
-                    next_step += period;
-                    // After a stall, do not burst to catch up.
-                    if next_step < Instant::now() {
-                        next_step = Instant::now() + period;
-                    }
-                }
-            }
-            Pacing::Lockstep => {
-                while let Some(tick) = core.lockstep_tick_ready(now_ns(start)) {
-                    put_errors += publish_setpoints(&mut core, &mut encoder);
-                    tick_seq += 1;
-                    let msg = SupervisorTick {
-                        seq: tick_seq,
-                        timestamp_ns: now_ns(start),
-                        tick,
-                    };
-                    let ok = encoder
-                        .encode(&msg)
-                        .ok()
-                        .is_some_and(|bytes| tick_pub.put(bytes.to_vec()).wait().is_ok());
-                    if !ok {
-                        put_errors += 1;
-                    }
-                    if args.until_tick.is_some_and(|until| tick >= until) {
-                        done = true;
-                        break;
-                    }
-                }
-            }
-        }
-        if core.mode() != last_mode {
-            eprintln!(
-                "supervisor: {} -> {}{}",
-                last_mode.name(),
-                core.mode().name(),
-                if core.causes().is_empty() {
-                    String::new()
-                } else {
-                    format!(
-                        " ({})",
-                        core.causes()
-                            .iter()
-                            .map(ToString::to_string)
-                            .collect::<Vec<_>>()
-                            .join("; ")
-                    )
-                }
-            );
-            last_mode = core.mode();
-        }
-        if last_status.elapsed() >= status_interval {
-            last_status = Instant::now();
-            if status_pub
-                .put(core.status_json().to_string())
-                .wait()
-                .is_err()
-            {
-                put_errors += 1;
-            }
-        }
+        node.handle(now_ns(start), Input::Wake, &mut out);
+        log_events(&mut node);
     }
-    let status = core.status_json();
-    let _ = status_pub.put(status.to_string()).wait();
-    if done {
+    node.publish_status(&mut out);
+    if node.finished() {
         // The token stays until the gated plant has ended (`token_gone_within`): going
         // at once, it overtook the last tick once in CI, a supervisor miss.
         let linger = Duration::from_millis(args.lockstep_timeout_ms);
@@ -654,11 +601,15 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
     let _ = token.undeclare().wait();
     let _ = session.close().wait();
     if args.summary {
-        let mut line = status;
+        let mut line = serde_json::to_value(node.status())?;
         if let Some(map) = line.as_object_mut() {
+            let counters = node.counters();
             map.insert(
                 "shell".to_owned(),
-                json!({"put_errors": put_errors, "state_decode_errors": decode_errors}),
+                json!({
+                    "put_errors": out.put_errors + counters.encode_errors,
+                    "state_decode_errors": counters.state_decode_errors,
+                }),
             );
         }
         println!("{line}");
@@ -705,20 +656,20 @@ fn operator(args: &ClientArgs, action: OperatorAction) -> anyhow::Result<()> {
     if args.json {
         println!("{answer}");
     }
-    if answer["ok"] == json!(true) {
-        if !args.json {
-            println!(
-                "{} (supervisor now {})",
-                answer["result"]["done"].as_str().unwrap_or("done"),
-                answer["result"]["mode"].as_str().unwrap_or("?")
-            );
+    let reply: OperatorReply =
+        serde_json::from_value(answer).context("the supervisor's answer is not a reply")?;
+    match (reply.ok, reply.result) {
+        (true, Some(result)) => {
+            if !args.json {
+                println!("{} (supervisor now {})", result.done, result.mode.name());
+            }
+            Ok(())
         }
-        Ok(())
-    } else {
-        bail!(
+        (true, None) => Ok(()),
+        (false, _) => bail!(
             "{}",
-            answer["error"].as_str().unwrap_or("the supervisor refused")
-        )
+            reply.error.as_deref().unwrap_or("the supervisor refused")
+        ),
     }
 }
 
@@ -783,7 +734,9 @@ fn status(args: &ClientArgs) -> anyhow::Result<()> {
     if args.json {
         println!("{answer}");
     } else {
-        print!("{}", supervisor::view::render(&answer));
+        let status: SupervisorStatus =
+            serde_json::from_value(answer).context("the supervisor's answer is not its status")?;
+        print!("{}", supervisor::view::render(&status));
     }
     Ok(())
 }
@@ -820,12 +773,15 @@ fn watch(args: &WatchArgs) -> anyhow::Result<()> {
                 last_seen = Instant::now();
                 warned = false;
                 let text = sample.payload().try_to_string().unwrap_or_default();
-                let Ok(status) = serde_json::from_str::<Value>(&text) else {
-                    eprintln!(
-                        "supervisor watch: a status that is not JSON on {}",
-                        sample.key_expr()
-                    );
-                    continue;
+                let status = match serde_json::from_str::<SupervisorStatus>(&text) {
+                    Ok(status) => status,
+                    Err(e) => {
+                        eprintln!(
+                            "supervisor watch: a status that is not a supervisor status on {}: {e}",
+                            sample.key_expr()
+                        );
+                        continue;
+                    }
                 };
                 if !args.plain {
                     // Clear the screen and go home: a redrawn table, not a scroll.

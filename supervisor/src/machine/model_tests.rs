@@ -364,16 +364,15 @@ impl Sim {
         if mode == SupervisorMode::Waiting {
             return;
         }
-        let status = self.core.status_json();
+        let status = self.core.status();
         for (j, agent) in self.agents.iter().enumerate() {
             let Some(last) = agent.last_report_ns else {
                 continue;
             };
             if agent.alive && self.now_ns.saturating_sub(last) > self.timeout_ns + self.period_ns {
                 let name = Self::joint(j).to_string();
-                assert_eq!(
-                    status["joints"][&name]["alive"],
-                    false,
+                assert!(
+                    !status.joints[&name].alive,
                     "{name} silent for {} ms is still counted alive\n{}",
                     (self.now_ns - last) / 1_000_000,
                     self.log.join("\n")
@@ -534,16 +533,13 @@ impl Sim {
                     && stopped
                 {
                     self.reset_requested = true;
-                    assert!(
-                        done["done"].as_str().is_some_and(|s| s.contains("reset")),
-                        "{done}"
-                    );
+                    assert!(done.done.contains("reset"), "{done:?}");
                 }
                 let process_down = self.agents.iter().any(|a| !a.alive) || !self.plant_alive;
                 if reply.is_err() {
-                    let status = self.core.status_json();
-                    let counted_lost = (0..JOINTS)
-                        .any(|j| status["joints"][&Self::joint(j).to_string()]["alive"] == false);
+                    let status = self.core.status();
+                    let counted_lost =
+                        (0..JOINTS).any(|j| !status.joints[&Self::joint(j).to_string()].alive);
                     assert!(
                         process_down || counted_lost,
                         "reset refused with every process up: {reply:?}\n{}",
@@ -789,7 +785,7 @@ fn an_agent_lost_again_during_the_reset_stops_the_arm() {
             Sim::sent(&sent, Command::ProtectiveStop),
             "{lose:?}: {sent:?}"
         );
-        let status = sim.core.status_json();
-        assert_eq!(status["joints"]["J3"]["alive"], false, "{lose:?}");
+        let status = sim.core.status();
+        assert!(!status.joints["J3"].alive, "{lose:?}");
     }
 }
