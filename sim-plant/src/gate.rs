@@ -23,7 +23,6 @@
 //! command for a joint the scenario does not have is **foreign**. All three are rejected.
 
 use protocol::{JointId, MotorCommand, Pacing};
-use serde::Serialize;
 
 /// What [`TickGate::offer`] did with a command.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -52,32 +51,9 @@ impl Verdict {
     }
 }
 
-/// Per-joint counts, reported in the status and the summary.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
-pub struct JointCounters {
-    /// Every command for this joint that was offered, whatever the verdict.
-    pub commands: u64,
-    /// Commands that became the held torque (accepted, or stale and applied).
-    pub applied: u64,
-    /// Lockstep: ticks stepped on the timeout without this joint's answer.
-    pub misses: u64,
-    /// Lockstep: answers that arrived after their tick was stepped (ignored).
-    /// Real time: ticks whose answer had not arrived by the next deadline.
-    pub late: u64,
-    /// Answers that arrived after their tick was stepped, in either mode.
-    pub stale: u64,
-    pub duplicates: u64,
-    pub ahead: u64,
-    /// Newer answers to the held tick that replaced the held torque.
-    pub revised: u64,
-}
-
-impl JointCounters {
-    /// Commands refused for this joint: duplicates and ahead-of-tick.
-    pub const fn rejected(&self) -> u64 {
-        self.duplicates + self.ahead
-    }
-}
+/// Per-joint counts, reported in the status and the summary (a typed status document,
+/// so it lives in `protocol`).
+pub use protocol::status::plant::JointCounters;
 
 /// One joint's slot.
 #[derive(Debug, Clone, Copy, Default)]

@@ -43,16 +43,21 @@
 //!   [`PlantSample`] of sensor readings and ground truth each step produces.
 //! - [`rng`]: SplitMix64, xoshiro256** and Box-Muller.
 //!
-//! For the plant process (`sim-plant run`, `src/main.rs`, a thin shell over Zenoh):
+//! For the plant process (`sim-plant run`, the package `sim-plant/process`, a thin shell
+//! over Zenoh):
 //! - [`gate`]: the [`TickGate`] that collects each tick's motor commands, decides when a
 //!   lockstep tick may step and counts misses, late, duplicate, ahead and foreign commands.
 //! - [`supervisor_gate`]: the [`SupervisorGate`] that, with `--supervisor-every N`, holds
 //!   every N-th lockstep tick until the supervisor acknowledges it (its outer loop inside
 //!   the lockstep), and counts its misses.
+//! - [`node`]: the plant process's logic as a sans-IO [`protocol::node::Node`],
+//!   [`PlantNode`]: waiting for the agents, lockstep and real-time stepping, the
+//!   samples, truth and status it sends; the process only drives it on Zenoh.
 //! - [`messages`]: library samples to the wire's sensor and truth messages.
 //! - [`latency`]: the fixed-bucket [`LatencyHistogram`] of loop latency (from `protocol`).
 //! - [`pacing`]: run length and the real-time loop's adaptive [`SpinMargin`].
-//! - [`status`]: the JSON status, info answer and exit summary.
+//! - [`status`]: builds the JSON status, info answer and exit summary (typed in
+//!   `protocol::status::plant`, re-exported here).
 //! - [`trace`]: the per-tick CSV trace shared with in-process runs.
 //! - [`error`]: the crate's error type, [`PlantError`].
 
@@ -62,6 +67,7 @@ pub mod handle;
 /// The histogram lives in `protocol` (the agents time their answers with it too).
 pub use protocol::latency;
 pub mod messages;
+pub mod node;
 pub mod pacing;
 pub mod params;
 pub mod plant;
@@ -76,6 +82,7 @@ pub use error::PlantError;
 pub use gate::{JointCounters, TickGate, Verdict};
 pub use handle::{HANDLE_SENSOR_NOISE_NM, HandleSensor};
 pub use latency::{LatencyHistogram, LatencySummary};
+pub use node::{Notice, PlantNode, PlantSettings, RunError};
 pub use pacing::{SpinMargin, planned_ticks};
 pub use params::{
     EncoderParams, FlexibleJointParams, FrictionParams, JointStopParams, ParamMismatch,

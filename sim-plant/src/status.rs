@@ -5,95 +5,21 @@
 //! caller. Field names carry their units; tracking figures are absent on purpose (the
 //! plant does not know the agents' setpoints).
 
-use serde::Serialize;
-
-use crate::gate::{JointCounters, TickGate};
-use crate::latency::{LatencyHistogram, LatencySummary};
+use crate::gate::TickGate;
+use crate::latency::LatencyHistogram;
 use crate::plant::PlantSample;
 use crate::scenario::ControllerSettings;
 use crate::supervisor_gate::SupervisorReport;
 use protocol::Pacing;
+use protocol::status::plant::ControllerInfo;
 
-/// Where the run is.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum RunState {
-    WaitingForAgents,
-    Running,
-    Finished,
-}
+/// The documents themselves are typed in `protocol` (Serialize and Deserialize, so tools
+/// parse them); re-exported here, where they are built.
+pub use protocol::status::plant::{
+    InputCounters, JointReport, PlantInfo, PlantStatus, RunState, RunSummary, StopReason,
+};
 
-/// Why the run ended.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum StopReason {
-    /// `--duration` (or the scenario's) reached.
-    Duration,
-    /// `--max-ticks` reached.
-    MaxTicks,
-    /// SIGINT or SIGTERM.
-    Signal,
-}
-
-/// Counts of commands that never reached a joint's slot.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
-pub struct InputCounters {
-    /// Payloads the wire decode refused (bad version, joint, non-finite value, ...).
-    pub undecodable: u64,
-    /// Commands whose key names another joint than the message (a misrouted publisher).
-    pub key_mismatch: u64,
-    /// Commands dropped because the receive queue was full (the loop fell behind).
-    pub queue_overflow: u64,
-}
-
-/// One joint in the status and summary.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct JointReport {
-    pub joint: String,
-    /// Measured torque-sensor reading of the latest sample.
-    pub tau_s_nm: f64,
-    /// True link angle of the latest sample.
-    pub theta_l_rad: f64,
-    /// Motor torque applied over the last step (after saturation).
-    pub tau_m_applied_nm: f64,
-    #[serde(flatten)]
-    pub counters: JointCounters,
-    /// `duplicates + ahead`.
-    pub rejected: u64,
-}
-
-/// The published status (and the `status` part of the info answer).
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct PlantStatus {
-    pub state: RunState,
-    pub scenario: String,
-    pub mode: &'static str,
-    pub period_s: f64,
-    /// Plant time of the latest sample.
-    pub time_s: f64,
-    /// Plant tick of the latest sample (= steps taken).
-    pub tick: u64,
-    pub ticks_planned: u64,
-    /// Wall-clock time since tick 0.
-    pub wall_s: f64,
-    pub ticks_per_s: Option<f64>,
-    pub joints: Vec<JointReport>,
-    /// Commands for joints this plant does not have.
-    pub foreign_commands: u64,
-    #[serde(flatten)]
-    pub input: InputCounters,
-    /// Receive time minus the echoed sample timestamp, over every command that answered
-    /// one of this plant's samples.
-    pub loop_latency_us: LatencySummary,
-    /// Real time only: how far after its deadline each step started.
-    pub tick_lateness_us: Option<LatencySummary>,
-    /// Real time only: steps that started more than one period late.
-    pub overruns: u64,
-    /// Lockstep with `--supervisor-every N > 0` only: the supervisor's acknowledgements.
-    pub supervisor: Option<SupervisorReport>,
-}
-
-/// What [`PlantStatus::build`] reads.
+/// What [`build_status`] reads.
 #[derive(Debug, Clone, Copy)]
 pub struct StatusInputs<'a> {
     pub state: RunState,
@@ -113,119 +39,57 @@ pub struct StatusInputs<'a> {
     pub supervisor: Option<SupervisorReport>,
 }
 
-impl PlantStatus {
-    pub fn build(inputs: &StatusInputs<'_>) -> Self {
-        let sample = inputs.sample;
-        let joints = inputs
-            .gate
-            .counters()
-            .zip(inputs.actuated)
-            .enumerate()
-            .map(|(i, ((joint, counters), &chain))| {
-                let truth = sample.truth.get(chain).copied().unwrap_or_default();
-                JointReport {
-                    joint: joint.to_string(),
-                    tau_s_nm: sample.sensors.get(i).map_or(f64::NAN, |s| s.tau_s_nm),
-                    theta_l_rad: truth.theta_l_rad,
-                    tau_m_applied_nm: truth.tau_m_nm,
-                    counters: *counters,
-                    rejected: counters.rejected(),
-                }
-            })
-            .collect();
-        let ticks = sample.step_index;
-        Self {
-            state: inputs.state,
-            scenario: inputs.scenario.to_owned(),
-            mode: inputs.gate.mode().as_str(),
-            period_s: inputs.period_s,
-            time_s: sample.time_s,
-            tick: ticks,
-            ticks_planned: inputs.ticks_planned,
-            wall_s: inputs.wall_s,
-            ticks_per_s: (inputs.wall_s > 0.0).then(|| ticks as f64 / inputs.wall_s),
-            joints,
-            foreign_commands: inputs.gate.foreign(),
-            input: inputs.input,
-            loop_latency_us: inputs.latency.summary(),
-            tick_lateness_us: match inputs.gate.mode() {
-                Pacing::RealTime => inputs.lateness.map(LatencyHistogram::summary),
-                Pacing::Lockstep => None,
-            },
-            overruns: inputs.overruns,
-            supervisor: inputs.supervisor,
-        }
+/// The status of a run from its bookkeeping.
+pub fn build_status(inputs: &StatusInputs<'_>) -> PlantStatus {
+    let sample = inputs.sample;
+    let joints = inputs
+        .gate
+        .counters()
+        .zip(inputs.actuated)
+        .enumerate()
+        .map(|(i, ((joint, counters), &chain))| {
+            let truth = sample.truth.get(chain).copied().unwrap_or_default();
+            JointReport {
+                joint: joint.to_string(),
+                tau_s_nm: sample.sensors.get(i).map_or(f64::NAN, |s| s.tau_s_nm),
+                theta_l_rad: truth.theta_l_rad,
+                tau_m_applied_nm: truth.tau_m_nm,
+                counters: *counters,
+                rejected: counters.rejected(),
+            }
+        })
+        .collect();
+    let ticks = sample.step_index;
+    PlantStatus {
+        state: inputs.state,
+        scenario: inputs.scenario.to_owned(),
+        mode: inputs.gate.mode(),
+        period_s: inputs.period_s,
+        time_s: sample.time_s,
+        tick: ticks,
+        ticks_planned: inputs.ticks_planned,
+        wall_s: inputs.wall_s,
+        ticks_per_s: (inputs.wall_s > 0.0).then(|| ticks as f64 / inputs.wall_s),
+        joints,
+        foreign_commands: inputs.gate.foreign(),
+        input: inputs.input,
+        loop_latency_us: inputs.latency.summary(),
+        tick_lateness_us: match inputs.gate.mode() {
+            Pacing::RealTime => inputs.lateness.map(LatencyHistogram::summary),
+            Pacing::Lockstep => None,
+        },
+        overruns: inputs.overruns,
+        supervisor: inputs.supervisor,
     }
 }
 
-/// The answer of the `<prefix>/plant/info` queryable.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct PlantInfo {
-    pub scenario: String,
-    pub description: String,
-    pub joints: Vec<String>,
-    pub actuators: Vec<String>,
-    pub controller: ControllerSettings,
-    pub period_s: f64,
-    pub mode: &'static str,
-    pub seed: u64,
-    pub duration_s: f64,
-    pub ticks_planned: u64,
-    pub status: PlantStatus,
-}
-
-/// The one line printed at exit with `--summary`.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct RunSummary {
-    pub scenario: String,
-    pub mode: &'static str,
-    pub seed: u64,
-    pub period_s: f64,
-    pub stop: StopReason,
-    /// Steps taken.
-    pub ticks: u64,
-    /// Plant time simulated, `ticks * period`.
-    pub duration_s: f64,
-    pub wall_s: f64,
-    pub ticks_per_s: Option<f64>,
-    pub joints: Vec<JointReport>,
-    pub foreign_commands: u64,
-    #[serde(flatten)]
-    pub input: InputCounters,
-    pub loop_latency_us: LatencySummary,
-    pub tick_lateness_us: Option<LatencySummary>,
-    pub overruns: u64,
-    pub supervisor: Option<SupervisorReport>,
-    /// Rows written to `--trace-csv` (header not counted).
-    pub trace_rows: Option<u64>,
-}
-
-impl RunSummary {
-    /// The summary of a finished run, from its final status.
-    pub fn from_status(
-        status: PlantStatus,
-        seed: u64,
-        stop: StopReason,
-        trace_rows: Option<u64>,
-    ) -> Self {
-        Self {
-            scenario: status.scenario,
-            mode: status.mode,
-            seed,
-            period_s: status.period_s,
-            stop,
-            ticks: status.tick,
-            duration_s: status.tick as f64 * status.period_s,
-            wall_s: status.wall_s,
-            ticks_per_s: status.ticks_per_s,
-            joints: status.joints,
-            foreign_commands: status.foreign_commands,
-            input: status.input,
-            loop_latency_us: status.loop_latency_us,
-            tick_lateness_us: status.tick_lateness_us,
-            overruns: status.overruns,
-            supervisor: status.supervisor,
-            trace_rows,
+impl ControllerSettings {
+    /// The settings as the info answer shows them.
+    pub fn info(&self) -> ControllerInfo {
+        ControllerInfo {
+            setpoint: self.setpoint.map(str::to_owned),
+            friction_model: self.friction_model,
+            design_jl_kg_m2: self.design_jl_kg_m2,
         }
     }
 }
@@ -258,7 +122,7 @@ mod tests {
         latency.record_ns(250_000);
         let held = gate.close().to_vec();
         s.plant.step(&held, 1e-3).unwrap();
-        let status = PlantStatus::build(&StatusInputs {
+        let status = build_status(&StatusInputs {
             state: RunState::Running,
             scenario: s.name,
             period_s: 1e-3,
@@ -299,7 +163,7 @@ mod tests {
         supervisor.set_alive(true);
         supervisor.open(0);
         supervisor.close();
-        let status = PlantStatus::build(&StatusInputs {
+        let status = build_status(&StatusInputs {
             state: RunState::Running,
             scenario: s.name,
             period_s: 1e-3,

@@ -19,7 +19,6 @@
 use std::collections::BTreeSet;
 
 use protocol::SupervisorTick;
-use serde::Serialize;
 
 /// Most acknowledgements of future ticks kept. A supervisor cannot legitimately be ahead
 /// of the plant in lockstep (it answers states the plant's samples caused), so ahead
@@ -52,24 +51,9 @@ pub enum Liveness {
     Returned,
 }
 
-/// Counts reported in the status and the summary.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
-pub struct SupervisorCounters {
-    /// Gated ticks opened.
-    pub gated_ticks: u64,
-    /// Gated ticks stepped with their acknowledgement.
-    pub acknowledged: u64,
-    /// Gated ticks stepped without it (timeout, or the supervisor gone).
-    pub misses: u64,
-    pub late: u64,
-    pub duplicates: u64,
-    pub ahead: u64,
-    /// Ahead acknowledgements dropped because [`AHEAD_CAPACITY`] were kept already.
-    pub ahead_dropped: u64,
-    pub ungated: u64,
-    /// Payloads on the tick key the wire decoder refused.
-    pub malformed: u64,
-}
+/// Counts and the report in the status and the summary (typed status documents, so they
+/// live in `protocol`).
+pub use protocol::status::plant::{SupervisorCounters, SupervisorReport};
 
 /// The supervisor's slot in the lockstep gate (module documentation).
 #[derive(Debug, Clone)]
@@ -270,19 +254,6 @@ impl SupervisorGate {
             counters: self.counters,
         })
     }
-}
-
-/// The supervisor gate in the plant's status and summary.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-pub struct SupervisorReport {
-    /// `--supervisor-every`.
-    pub every_ticks: u64,
-    /// Whether the supervisor's liveliness token is present now.
-    pub alive: bool,
-    /// The tick at which its token was first lost (the plant stopped waiting for it).
-    pub lost_at_tick: Option<u64>,
-    #[serde(flatten)]
-    pub counters: SupervisorCounters,
 }
 
 #[cfg(test)]
