@@ -9,7 +9,7 @@
 //! the upper edge of its bucket (never flattering), capped at the largest value recorded;
 //! the maximum is exact.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 const FINE_LIMIT_US: u64 = 1_000;
 const MEDIUM_LIMIT_US: u64 = 10_000;
@@ -66,7 +66,7 @@ impl Default for LatencyHistogram {
 }
 
 /// Percentiles of a histogram, microseconds; `None` when nothing was recorded.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct LatencySummary {
     pub count: u64,
     pub mean_us: Option<f64>,

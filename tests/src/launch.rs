@@ -7,6 +7,8 @@ use std::collections::BTreeMap;
 
 use protocol::JointId;
 use protocol::agent_to_supervisor::JointState;
+use protocol::status::plant::RunSummary;
+use protocol::status::supervisor::SupervisorStatus;
 use serde::Serialize;
 
 /// Tracking figures of one joint, from its agent's state reports.
@@ -131,6 +133,62 @@ impl Tracking {
     }
 }
 
+/// One line of the supervisor's status: mode, exercise, causes, limits in force.
+pub fn supervisor_line(status: &SupervisorStatus) -> String {
+    let limited: Vec<String> = status
+        .joints
+        .iter()
+        .filter(|(_, j)| !j.limited.is_empty())
+        .map(|(name, j)| format!("{name} {}", j.limited.join("+")))
+        .collect();
+    format!(
+        "supervisor: {} | exercise {} | t {:.2} s | limits [{}]{}",
+        status.mode.name(),
+        status.exercise.as_deref().unwrap_or("-"),
+        status.time_s,
+        limited.join(", "),
+        if status.causes.is_empty() {
+            String::new()
+        } else {
+            format!(" | stopped: {}", status.causes.join("; "))
+        }
+    )
+}
+
+/// The plant's summary as a table a person reads (`--json` keeps the whole document).
+pub fn plant_summary_lines(plant: &RunSummary) -> Vec<String> {
+    let latency = &plant.loop_latency_us;
+    let mut lines = vec![
+        format!(
+            "sim-plant: {} {}, {} ticks ({:.1} s simulated) in {:.1} s, stopped by {:?}",
+            plant.scenario, plant.mode, plant.ticks, plant.duration_s, plant.wall_s, plant.stop
+        ),
+        format!(
+            "sim-plant: loop latency p50 {} p99 {} p99.9 {} max {} us over {} commands; {} overruns",
+            figure(latency.p50_us, 0, 0),
+            figure(latency.p99_us, 0, 0),
+            figure(latency.p999_us, 0, 0),
+            figure(latency.max_us, 0, 0),
+            latency.count,
+            plant.overruns
+        ),
+        "sim-plant: joint  commands  applied  late  misses  stale  rejected".to_owned(),
+    ];
+    for j in &plant.joints {
+        lines.push(format!(
+            "sim-plant: {:<5}  {:>8}  {:>7}  {:>4}  {:>6}  {:>5}  {:>8}",
+            j.joint,
+            j.counters.commands,
+            j.counters.applied,
+            j.counters.late,
+            j.counters.misses,
+            j.counters.stale,
+            j.rejected
+        ));
+    }
+    lines
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
@@ -158,6 +216,44 @@ mod tests {
             faults_latched: faults,
             timing: LoopTiming::default(),
         }
+    }
+
+    #[test]
+    fn the_plants_summary_is_a_table_with_a_dash_for_what_was_not_measured() {
+        let joint = |name: &str, commands: u64| {
+            serde_json::json!({"joint": name, "tau_s_nm": 0.0, "theta_l_rad": 0.0,
+                "tau_m_applied_nm": 0.0, "commands": commands, "applied": commands,
+                "misses": 0, "late": 2, "stale": 1, "duplicates": 0, "ahead": 0,
+                "revised": 0, "rejected": 0})
+        };
+        let summary: RunSummary = serde_json::from_value(serde_json::json!({
+            "scenario": "arm-hold", "mode": "realtime", "seed": 1, "period_s": 0.001,
+            "stop": "duration", "ticks": 10000, "duration_s": 10.0, "wall_s": 10.02,
+            "ticks_per_s": 998.0, "joints": [joint("J1", 9990), joint("J2", 9985)],
+            "foreign_commands": 0, "undecodable": 0, "key_mismatch": 0, "queue_overflow": 0,
+            "loop_latency_us": {"count": 19975, "mean_us": 400.0, "p50_us": 310.0,
+                "p99_us": 1200.0, "p999_us": null, "max_us": 3100.0},
+            "tick_lateness_us": null, "overruns": 3, "supervisor": null, "trace_rows": null
+        }))
+        .unwrap();
+        let lines = plant_summary_lines(&summary);
+        assert_eq!(
+            lines[1],
+            "sim-plant: loop latency p50 310 p99 1200 p99.9 - max 3100 us over 19975 commands; 3 overruns"
+        );
+        assert_eq!(
+            lines.len(),
+            3 + 2,
+            "two lines, the header, one row per joint"
+        );
+        assert_eq!(
+            lines[3],
+            "sim-plant: J1         9990     9990     2       0      1         0"
+        );
+        assert!(
+            lines.iter().all(|l| !l.contains('{')),
+            "no JSON: {lines:#?}"
+        );
     }
 
     #[test]

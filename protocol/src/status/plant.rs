@@ -5,7 +5,7 @@
 //! lists them), so a change here is an interface change. `sim_plant::status` builds them
 //! from the run's bookkeeping.
 
-use serde::{Deserialize, Deserializer, Serialize};
+use serde::{Deserialize, Serialize};
 
 use crate::Pacing;
 use crate::latency::LatencySummary;
@@ -139,10 +139,8 @@ pub struct PlantStatus {
     pub input: InputCounters,
     /// Receive time minus the echoed sample timestamp, over every command that answered
     /// one of this plant's samples.
-    #[serde(deserialize_with = "latency")]
     pub loop_latency_us: LatencySummary,
     /// Real time only: how far after its deadline each step started.
-    #[serde(deserialize_with = "optional_latency")]
     pub tick_lateness_us: Option<LatencySummary>,
     /// Real time only: steps that started more than one period late.
     pub overruns: u64,
@@ -196,9 +194,7 @@ pub struct RunSummary {
     pub foreign_commands: u64,
     #[serde(flatten)]
     pub input: InputCounters,
-    #[serde(deserialize_with = "latency")]
     pub loop_latency_us: LatencySummary,
-    #[serde(deserialize_with = "optional_latency")]
     pub tick_lateness_us: Option<LatencySummary>,
     pub overruns: u64,
     pub supervisor: Option<SupervisorReport>,
@@ -234,31 +230,6 @@ impl RunSummary {
             trace_rows,
         }
     }
-}
-
-/// [`LatencySummary`] is serialised by its own derive; this mirror reads it back (it
-/// lives in `latency`, which has no Deserialize of its own).
-#[derive(Deserialize)]
-#[serde(remote = "LatencySummary")]
-struct LatencySummaryDef {
-    count: u64,
-    mean_us: Option<f64>,
-    p50_us: Option<f64>,
-    p99_us: Option<f64>,
-    p999_us: Option<f64>,
-    max_us: Option<f64>,
-}
-
-fn latency<'de, D: Deserializer<'de>>(deserializer: D) -> Result<LatencySummary, D::Error> {
-    LatencySummaryDef::deserialize(deserializer)
-}
-
-fn optional_latency<'de, D: Deserializer<'de>>(
-    deserializer: D,
-) -> Result<Option<LatencySummary>, D::Error> {
-    #[derive(Deserialize)]
-    struct Present(#[serde(with = "LatencySummaryDef")] LatencySummary);
-    Ok(Option::<Present>::deserialize(deserializer)?.map(|Present(summary)| summary))
 }
 
 #[cfg(test)]

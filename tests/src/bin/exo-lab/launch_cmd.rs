@@ -10,8 +10,11 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use protocol::agent_to_supervisor::JointState;
 use protocol::keys::JointLeaf;
+use protocol::status::plant::RunSummary;
+use protocol::status::supervisor::SupervisorStatus;
 use protocol::{JointId, SystemConfig};
 use rehabexos_tests::launch::Tracking;
+use rehabexos_tests::launch::{plant_summary_lines, supervisor_line};
 use rehabexos_tests::procs::try_binary;
 use sim_plant::{Scenario, ScenarioOptions};
 use zenoh::Wait;
@@ -336,7 +339,7 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
         .with(zenoh::handlers::FifoChannel::new(16))
         .wait()
         .map_err(|e| anyhow::anyhow!("subscribing to the supervisor status: {e}"))?;
-    let mut last_supervisor: Option<serde_json::Value> = None;
+    let mut last_supervisor: Option<SupervisorStatus> = None;
     let mut tracking = Tracking::new(args.period, 2.0_f64.min(duration_s / 2.0), &joints);
     let mut next_line = Instant::now() + Duration::from_secs_f64(args.every);
     let start = Instant::now();
@@ -359,9 +362,8 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
             }
         }
         while let Ok(Some(sample)) = supervisor_status.try_recv() {
-            let text = sample.payload().try_to_string().unwrap_or_default();
-            if let Ok(value) = serde_json::from_str(&text) {
-                last_supervisor = Some(value);
+            if let Ok(status) = serde_json::from_slice(&sample.payload().to_bytes()) {
+                last_supervisor = Some(status);
             }
         }
         if Instant::now() >= next_line {
@@ -444,25 +446,39 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
             t.missed
         );
     }
-    if let Some(plant) = summaries.get("sim-plant") {
-        eprintln!("[summary] sim-plant: {plant}");
+    match summaries
+        .get("sim-plant")
+        .map(|v| serde_json::from_value::<RunSummary>(v.clone()))
+    {
+        Some(Ok(plant)) => {
+            for line in plant_summary_lines(&plant) {
+                eprintln!("[summary] {line}");
+            }
+        }
+        Some(Err(e)) => eprintln!("[summary] sim-plant: no summary to read ({e})"),
+        None => {}
     }
     if let Some(status) = &last_supervisor {
         eprintln!("[summary] during the run: {}", supervisor_line(status));
     }
-    if let Some(sup) = summaries.get("supervisor").filter(|s| !s.is_null()) {
+    if let Some(Ok(sup)) = summaries
+        .get("supervisor")
+        .filter(|s| !s.is_null())
+        .map(|v| serde_json::from_value::<SupervisorStatus>(v.clone()))
+    {
         // The plant ends the run: what the supervisor detects from its last ticks on is
         // the shutdown, not a fault of the run.
         let end_tick = (duration_s / args.period).round() as u64;
         let shutdown_from = end_tick.saturating_sub(10);
         let mut shutdown = 0;
-        if let Some(detections) = sup["detections"].as_array() {
-            for d in detections {
-                if d["tick"].as_u64().is_some_and(|t| t >= shutdown_from) {
-                    shutdown += 1;
-                } else {
-                    eprintln!("[summary] supervisor detection during the run: {d}");
-                }
+        for d in &sup.detections {
+            if d.tick >= shutdown_from {
+                shutdown += 1;
+            } else {
+                eprintln!(
+                    "[summary] supervisor detection during the run: {}",
+                    serde_json::to_string(d).unwrap_or_default()
+                );
             }
         }
         if shutdown > 0 {
@@ -485,33 +501,4 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
         bail!("{f}");
     }
     Ok(())
-}
-
-/// One line of the supervisor's status: mode, exercise, causes, limits in force.
-fn supervisor_line(status: &serde_json::Value) -> String {
-    let causes: Vec<&str> = status["causes"]
-        .as_array()
-        .map(|c| c.iter().filter_map(|v| v.as_str()).collect())
-        .unwrap_or_default();
-    let mut limited = Vec::new();
-    if let Some(joints) = status["joints"].as_object() {
-        for (name, j) in joints {
-            if let Some(l) = j["limited"].as_array().filter(|l| !l.is_empty()) {
-                let names: Vec<&str> = l.iter().filter_map(|v| v.as_str()).collect();
-                limited.push(format!("{name} {}", names.join("+")));
-            }
-        }
-    }
-    format!(
-        "supervisor: {} | exercise {} | t {:.2} s | limits [{}]{}",
-        status["mode"].as_str().unwrap_or("?"),
-        status["exercise"].as_str().unwrap_or("-"),
-        status["time_s"].as_f64().unwrap_or(0.0),
-        limited.join(", "),
-        if causes.is_empty() {
-            String::new()
-        } else {
-            format!(" | stopped: {}", causes.join("; "))
-        }
-    )
 }
