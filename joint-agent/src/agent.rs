@@ -44,12 +44,18 @@
 //! [`InteractionSample`]s, which the binary hands in before the sensor sample of the same
 //! tick.
 
+use protocol::FrictionConfig;
+use protocol::status::agent::{
+    AgentCounters, AgentInfo, AgentLimits, AgentSafety, AgentStatus, AgentTuning, DecodeErrors,
+    SetpointSourceDoc,
+};
 use protocol::{
     ActuatorConfig, Command, Faults, InteractionSample, JointId, JointState, MotorCommand, Pacing,
     SensorSample, Setpoint, SupervisorCommand,
 };
 use serde::Serialize;
 use serde_json::{Value, json};
+use std::collections::BTreeMap;
 use thiserror::Error;
 
 use crate::design::{DesignError, Law};
@@ -286,6 +292,58 @@ pub struct Counters {
     pub interaction_stale_steps: u64,
 }
 
+impl From<Counters> for AgentCounters {
+    fn from(c: Counters) -> Self {
+        // Destructured, so a counter added to one and not the other does not compile.
+        let Counters {
+            samples,
+            setpoints,
+            commands,
+            sensor_wrong_joint,
+            sensor_replayed,
+            sensor_rejected_not_finite,
+            setpoint_wrong_joint,
+            setpoint_replayed,
+            setpoint_not_finite,
+            setpoint_ignored_local_profile,
+            command_replayed,
+            command_not_addressed,
+            resets_accepted,
+            resets_refused,
+            torque_limited_steps,
+            rate_limited_steps,
+            interactions,
+            interaction_wrong_joint,
+            interaction_replayed,
+            interaction_ignored,
+            interaction_stale_steps,
+        } = c;
+        AgentCounters {
+            samples,
+            setpoints,
+            commands,
+            sensor_wrong_joint,
+            sensor_replayed,
+            sensor_rejected_not_finite,
+            setpoint_wrong_joint,
+            setpoint_replayed,
+            setpoint_not_finite,
+            setpoint_ignored_local_profile,
+            command_replayed,
+            command_not_addressed,
+            resets_accepted,
+            resets_refused,
+            torque_limited_steps,
+            rate_limited_steps,
+            interactions,
+            interaction_wrong_joint,
+            interaction_replayed,
+            interaction_ignored,
+            interaction_stale_steps,
+        }
+    }
+}
+
 /// The supervisor setpoint in use.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct HeldSetpoint {
@@ -318,6 +376,20 @@ struct Stop {
     torque_off: bool,
 }
 
+/// The parts of the info fixed at start-up (the gains and the design report change with
+/// a retune).
+#[derive(Debug, Clone)]
+struct InfoStatic {
+    actuator: ActuatorConfig,
+    friction_model: Option<FrictionConfig>,
+    setpoint_source: SetpointSourceDoc,
+    gains_in_force: Value,
+    closed_loop_spectral_radius: f64,
+    limits: AgentLimits,
+    safety: AgentSafety,
+    design_report: Value,
+}
+
 /// One joint's agent: regulator, setpoint handling and local safety.
 #[derive(Debug, Clone)]
 pub struct AgentCore {
@@ -332,7 +404,7 @@ pub struct AgentCore {
     /// The last sample's tick when the last retune was installed (the new regulator ran
     /// from the next sample on).
     retuned_after_tick: Option<u64>,
-    info_static: Value,
+    info_static: InfoStatic,
     last_sample: Option<SensorSample>,
     last_sample_ns: u64,
     setpoint: Option<HeldSetpoint>,
@@ -424,36 +496,33 @@ impl AgentCore {
         let margins = retune::check_margins(&built.regulator, &model, &shown).ok();
         let radius = built.closed_loop_radius;
         let setpoint_source = match params.setpoint {
-            SetpointSource::Supervisor => json!("supervisor"),
-            SetpointSource::Local(profile) => json!({ "local": profile }),
+            SetpointSource::Supervisor => SetpointSourceDoc::Supervisor,
+            SetpointSource::Local(profile) => SetpointSourceDoc::Local(json!(profile)),
         };
-        let info_static = json!({
-            "joint": joint,
-            "actuator": actuator,
-            "law": params.law.name(),
-            "design": params.design.name(),
-            "friction_model": friction,
-            "period_s": params.period_s,
-            "timing": params.timing.as_str(),
-            "setpoint_source": setpoint_source,
-            "gains_in_force": built.gains,
-            "closed_loop_spectral_radius": radius,
-            "limits": {
-                "motor_torque_max_nm": limits.tau_max_nm,
-                "motor_torque_rate_max_nm_per_s": limits.rate_max_nm_per_s,
-                "sensor_range_nm": actuator.sensor_range_nm,
+        let info_static = InfoStatic {
+            actuator: actuator.clone(),
+            friction_model: friction.map(|f| FrictionConfig {
+                coulomb_nm: f.coulomb_nm,
+                velocity_scale_rad_per_s: f.velocity_scale_rad_per_s,
+                onset: f.onset,
+            }),
+            setpoint_source,
+            gains_in_force: built.gains,
+            closed_loop_spectral_radius: radius,
+            limits: AgentLimits {
+                motor_torque_max_nm: limits.tau_max_nm,
+                motor_torque_rate_max_nm_per_s: limits.rate_max_nm_per_s,
+                sensor_range_nm: actuator.sensor_range_nm,
             },
-            "safety": {
-                "sensor_timeout_periods": params.sensor_timeout_periods,
-                "lockstep_timeout_ms": params.lockstep_timeout_ms,
-                "setpoint_timeout_periods": params.setpoint_timeout_periods,
-                "ramp_s": params.ramp_s,
-                "protective_torque_off_s": params.protective_torque_off_s,
+            safety: AgentSafety {
+                sensor_timeout_periods: params.sensor_timeout_periods,
+                lockstep_timeout_ms: params.lockstep_timeout_ms,
+                setpoint_timeout_periods: params.setpoint_timeout_periods,
+                ramp_s: params.ramp_s,
+                protective_torque_off_s: params.protective_torque_off_s,
             },
-            "design_report": built.design_report,
-            "shaping": params.shaping,
-            "link_acceleration_bandwidth_hz": params.link_acceleration_bandwidth_hz,
-        });
+            design_report: built.design_report,
+        };
         Ok(Self {
             params,
             sensor_range_nm: actuator.sensor_range_nm,
@@ -1156,46 +1225,49 @@ impl AgentCore {
     }
 
     /// Fault counts by name.
-    pub fn fault_counts_json(&self) -> Value {
-        let map: serde_json::Map<String, Value> = Faults::NAMED
+    pub fn fault_counts(&self) -> BTreeMap<String, u64> {
+        Faults::NAMED
             .iter()
             .zip(self.fault_counts)
-            .map(|((_, name), count)| ((*name).to_owned(), json!(count)))
-            .collect();
-        Value::Object(map)
+            .map(|((_, name), count)| ((*name).to_owned(), count))
+            .collect()
     }
 
-    /// Human-readable status (the `.status` key and the `status` of `.info`).
-    pub fn status_json(&self) -> Value {
+    /// Human-readable status (the `.status` key and the `status` of `.info`). The core
+    /// decodes nothing, so its `decode_errors` are zero: the node fills them in.
+    pub fn status(&self) -> AgentStatus {
         let s = self.state();
-        json!({
-            "joint": self.params.joint,
-            "status": self.mode().name(),
-            "law": self.params.law.name(),
-            "design": self.params.design.name(),
-            "timing_mode": self.params.timing.as_str(),
-            "sensor_seq": s.sensor_seq,
-            "sensor_tick": s.sensor_tick,
-            "plant_time_s": self.plant_time_s(),
-            "setpoint_seq": s.setpoint_seq,
-            "theta_l_rad": s.theta_l_rad,
-            "tau_s_nm": s.tau_s_nm,
-            "tau_s_hat_nm": s.tau_s_hat_nm,
-            "tau_s_dot_hat_nm_per_s": s.tau_s_dot_hat_nm_per_s,
-            "tau_lg_hat_nm": s.tau_lg_hat_nm,
-            "tau_l_d_nm": s.tau_l_d_nm,
-            "tau_g_nm": s.tau_g_nm,
-            "tau_s_d_nm": self.tau_s_d_nm,
-            "shaping": self.params.shaping.name(),
-            "link_acceleration_rad_per_s2": finite_or_zero(self.link_acceleration.acceleration_rad_per_s2()),
-            "tau_l_measured_nm": self.interaction.map(|i| i.tau_l_nm),
-            "tau_m_nm": s.tau_m_nm,
-            "faults_active": s.faults_active,
-            "faults_latched": s.faults_latched,
-            "fault_counts": self.fault_counts_json(),
-            "counters": self.counters,
-            "loop_timing": s.timing,
-        })
+        AgentStatus {
+            joint: self.params.joint,
+            status: self.mode().name().to_owned(),
+            law: self.params.law.name().to_owned(),
+            design: self.params.design.name().to_owned(),
+            timing_mode: self.params.timing.as_str().to_owned(),
+            sensor_seq: s.sensor_seq,
+            sensor_tick: s.sensor_tick,
+            plant_time_s: self.plant_time_s(),
+            setpoint_seq: s.setpoint_seq,
+            theta_l_rad: s.theta_l_rad,
+            tau_s_nm: s.tau_s_nm,
+            tau_s_hat_nm: s.tau_s_hat_nm,
+            tau_s_dot_hat_nm_per_s: s.tau_s_dot_hat_nm_per_s,
+            tau_lg_hat_nm: s.tau_lg_hat_nm,
+            tau_l_d_nm: s.tau_l_d_nm,
+            tau_g_nm: s.tau_g_nm,
+            tau_s_d_nm: self.tau_s_d_nm,
+            shaping: self.params.shaping.name().to_owned(),
+            link_acceleration_rad_per_s2: finite_or_zero(
+                self.link_acceleration.acceleration_rad_per_s2(),
+            ),
+            tau_l_measured_nm: self.interaction.map(|i| i.tau_l_nm),
+            tau_m_nm: s.tau_m_nm,
+            faults_active: s.faults_active,
+            faults_latched: s.faults_latched,
+            fault_counts: self.fault_counts(),
+            counters: self.counters.into(),
+            loop_timing: s.timing,
+            decode_errors: DecodeErrors::default(),
+        }
     }
 
     /// What the regulator in force was designed from (a retune starts from it).
@@ -1227,19 +1299,14 @@ impl AgentCore {
         self.margins = Some(margins);
         self.retuned_count += 1;
         self.retuned_after_tick = Some(self.last_sample.map_or(0, |s| s.tick));
-        if let Value::Object(map) = &mut self.info_static {
-            map.insert("gains_in_force".to_owned(), built.gains);
-            map.insert(
-                "closed_loop_spectral_radius".to_owned(),
-                json!(built.closed_loop_radius),
-            );
-            map.insert("design_report".to_owned(), built.design_report);
-        }
+        self.info_static.gains_in_force = built.gains;
+        self.info_static.closed_loop_spectral_radius = built.closed_loop_radius;
+        self.info_static.design_report = built.design_report;
     }
 
     /// The `tuning` of the info: weights, variances, V/W, margins, retunes.
-    pub fn tuning_json(&self) -> Value {
-        retune::tuning_json(
+    pub fn tuning(&self) -> AgentTuning {
+        retune::tuning_document(
             &self.inputs.tuning,
             self.margins,
             &self.params.tune_rules(),
@@ -1248,18 +1315,49 @@ impl AgentCore {
         )
     }
 
-    /// Parameters, gains in force, tuning, limits and status (the `.info` queryable).
-    pub fn info_json(&self) -> Value {
-        let mut info = self.info_static.clone();
-        if let Value::Object(map) = &mut info {
-            map.insert("tuning".to_owned(), self.tuning_json());
-            map.insert(
-                "retune_transfer_s".to_owned(),
-                json!(self.params.retune_transfer_s),
-            );
-            map.insert("status".to_owned(), self.status_json());
+    /// Parameters, gains in force, tuning, limits and `status` (the `.info` queryable).
+    pub fn info(&self, status: AgentStatus) -> AgentInfo {
+        let i = &self.info_static;
+        AgentInfo {
+            joint: self.params.joint,
+            actuator: i.actuator.clone(),
+            law: self.params.law.name().to_owned(),
+            design: self.params.design.name().to_owned(),
+            friction_model: i.friction_model,
+            period_s: self.params.period_s,
+            timing: self.params.timing.as_str().to_owned(),
+            setpoint_source: i.setpoint_source.clone(),
+            gains_in_force: i.gains_in_force.clone(),
+            closed_loop_spectral_radius: i.closed_loop_spectral_radius,
+            limits: i.limits,
+            safety: i.safety,
+            design_report: i.design_report.clone(),
+            shaping: self.params.shaping,
+            link_acceleration_bandwidth_hz: self.params.link_acceleration_bandwidth_hz,
+            tuning: self.tuning(),
+            retune_transfer_s: self.params.retune_transfer_s,
+            status,
         }
-        info
+    }
+
+    /// [`Self::status`] as a JSON value (for tests and tools that index it by name).
+    pub fn status_json(&self) -> Value {
+        serde_json::to_value(self.status()).unwrap_or(Value::Null)
+    }
+
+    /// [`Self::info`] with [`Self::status`], as a JSON value.
+    pub fn info_json(&self) -> Value {
+        serde_json::to_value(self.info(self.status())).unwrap_or(Value::Null)
+    }
+
+    /// The gains in force (`K`, `L`, `Kw`, `paper`), as the info shows them.
+    pub fn gains_in_force(&self) -> &Value {
+        &self.info_static.gains_in_force
+    }
+
+    /// The sampled closed loop's spectral radius of the regulator in force.
+    pub fn closed_loop_spectral_radius(&self) -> f64 {
+        self.info_static.closed_loop_spectral_radius
     }
 
     /// The one-line summary `joint-agent run --summary` prints at exit.
@@ -1268,7 +1366,7 @@ impl AgentCore {
             "joint": self.params.joint,
             "samples": self.counters.samples,
             "status": self.mode().name(),
-            "faults": self.fault_counts_json(),
+            "faults": self.fault_counts(),
             "faults_latched": self.latched,
             "timing": self.timing.snapshot(),
             "counters": self.counters,

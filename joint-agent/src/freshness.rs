@@ -122,6 +122,11 @@ impl<T> LateGate<T> {
         }
     }
 
+    /// Whether a late sample is held for the next visit.
+    pub fn holds(&self) -> bool {
+        self.held.is_some()
+    }
+
     /// The time-keeping visit: the held sample, if nothing newer replaced it.
     pub fn visit(&mut self) -> Option<T> {
         let held = self.held.take()?;

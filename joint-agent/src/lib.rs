@@ -26,6 +26,8 @@
 //! - [`freshness`]: how late a sample arrives against the quickest recent one, without
 //!   synchronised clocks (a receive-thread agent sheds its backlog with it).
 //! - [`io`]: the joint I/O trait, the seam between the loop and the hardware.
+//! - [`node`]: the agent as a sans-IO node (`protocol::node::Node`): the core with its
+//!   loop's logic (cadence, status, black box, late samples, retune install, end).
 //! - [`blackbox`]: the black-box recorder (the last seconds in a ring, dumped on a fault
 //!   or on request), its file format and its replay (record == replay).
 
@@ -37,6 +39,7 @@ pub mod design;
 pub mod freshness;
 pub mod io;
 pub mod model;
+pub mod node;
 pub mod regulator;
 pub mod report;
 pub mod retune;

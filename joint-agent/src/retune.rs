@@ -16,6 +16,7 @@
 //!   analysis does not see, and a design that passes only the free-link check can ring
 //!   or diverge when a patient holds the handle firmly.
 
+use protocol::status::agent::{AgentTuning, DelayMargins};
 use protocol::validate::ValueError;
 use serde::Serialize;
 use serde_json::{Value, json};
@@ -275,24 +276,27 @@ pub fn design_candidate(
 
 /// The `tuning` of the agent's info: the weights and variances in force, `V/W`, and how
 /// often and when the regulator was retuned.
-pub fn tuning_json(
+pub fn tuning_document(
     tuning: &Tuning,
     margins: Option<Margins>,
     rules: &TuneRules,
     retuned_count: u64,
     retuned_after_tick: Option<u64>,
-) -> Value {
-    json!({
-        "q1": tuning.q1,
-        "q2": tuning.q2,
-        "v_nm2_per_s": tuning.v,
-        "w_nm2": tuning.w_nm2,
-        "v_over_w_per_s": tuning.v / tuning.w_nm2,
-        "delay_margin_periods": margins,
-        "min_delay_margin_periods": rules.min_delay_margin_periods,
-        "retuned_count": retuned_count,
-        "retuned_after_tick": retuned_after_tick,
-    })
+) -> AgentTuning {
+    AgentTuning {
+        q1: tuning.q1,
+        q2: tuning.q2,
+        v_nm2_per_s: tuning.v,
+        w_nm2: tuning.w_nm2,
+        v_over_w_per_s: tuning.v / tuning.w_nm2,
+        delay_margin_periods: margins.map(|m| DelayMargins {
+            free_link_periods: m.free_link_periods,
+            clamped_link_periods: m.clamped_link_periods,
+        }),
+        min_delay_margin_periods: rules.min_delay_margin_periods,
+        retuned_count,
+        retuned_after_tick,
+    }
 }
 
 #[cfg(test)]

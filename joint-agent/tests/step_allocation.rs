@@ -132,3 +132,93 @@ fn the_control_step_does_not_allocate() {
         assert!(core.counters().samples == 3000);
     }
 }
+
+/// An outbox that only counts, so the measurement sees the node's allocations alone.
+#[derive(Default)]
+struct Counted {
+    published: u64,
+}
+
+impl protocol::node::Outbox for Counted {
+    fn publish(&mut self, _: protocol::node::PublicationId, payload: &[u8]) {
+        self.published += 1;
+        std::hint::black_box(payload);
+    }
+    fn reply(&mut self, _: protocol::node::QueryId, payload: &[u8]) {
+        std::hint::black_box(payload);
+    }
+}
+
+/// The node's per-sample path allocates nothing either: decoding the sample and the
+/// setpoint, the step, the command and the state report, the black box, the late gate of
+/// a receive-thread agent, and the time-keeping between statuses (the 10 Hz status and
+/// info are the only allocations, outside this measurement).
+#[test]
+fn the_node_step_does_not_allocate() {
+    use joint_agent::node::{AgentNode, NodeConfig};
+    let j1: JointId = "J1".parse().unwrap();
+    let cfg = SystemConfig::embedded().unwrap();
+    let actuator = cfg.joint_actuator("J1").unwrap();
+    let ms = 1_000_000u64;
+    for shed_late_samples in [false, true] {
+        let core = AgentCore::new(actuator, AgentParams::new(j1)).unwrap();
+        let mut node = AgentNode::new(
+            core,
+            NodeConfig {
+                keys: protocol::Keys::new("rehabexos").unwrap(),
+                state_every: 4,
+                status_interval_ns: u64::MAX / 2,
+                duration_ns: None,
+                max_samples: None,
+                shed_late_samples,
+                recorder: Some(Recorder::new(1.0, 1000.0, 8).unwrap()),
+            },
+        );
+        let payloads: Vec<(Vec<u8>, Vec<u8>)> = (0..2000u64)
+            .map(|tick| {
+                let sp = Setpoint {
+                    joint: j1,
+                    seq: tick + 1,
+                    timestamp_ns: tick * ms,
+                    tau_l_d_nm: 5.0,
+                    tau_g_nm: 2.0,
+                    tau_s_d_dot_nm_per_s: None,
+                };
+                let sample = SensorSample {
+                    joint: j1,
+                    seq: tick + 1,
+                    timestamp_ns: tick * ms,
+                    tick,
+                    tau_s_nm: (tick as f64 * 0.01).sin() * 10.0,
+                    theta_m_rad: 0.0,
+                    theta_m_dot_rad_per_s: 0.01,
+                    theta_l_rad: 0.0,
+                };
+                (
+                    protocol::encode(&sp).unwrap(),
+                    protocol::encode(&sample).unwrap(),
+                )
+            })
+            .collect();
+        let mut out = Counted::default();
+        let allocations = measure(|| {
+            for (tick, (setpoint, sample)) in (0u64..).zip(&payloads) {
+                let now = tick * ms + 100_000;
+                // Every 100th sample arrives 3 periods late: held for the visit.
+                let arrival = if tick % 100 == 50 { now + 3 * ms } else { now };
+                if tick % 4 == 0 {
+                    node.on_setpoint_payload(arrival, setpoint);
+                }
+                node.on_sensor_payload(arrival, sample, &mut out);
+                node.step_late_held(arrival + ms / 2, &mut out);
+                node.keep_time(arrival + ms / 2, &mut out);
+            }
+        });
+        assert_eq!(allocations, 0, "shedding late samples: {shed_late_samples}");
+        assert_eq!(node.core().counters().samples, 2000);
+        let held = node.counters().sensor_stepped_late;
+        assert_eq!(held > 0, shed_late_samples, "late samples held: {held}");
+        // A command per sample and a state every 4th.
+        assert!(out.published >= 2500, "{}", out.published);
+    }
+}

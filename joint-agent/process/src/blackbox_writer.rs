@@ -1,21 +1,26 @@
 //! The black box in the agent process: its flags, the control thread's side ([`Shell`]:
-//! records, hands finished dumps over, never blocks) and the named writer thread that
-//! encodes and writes the files: the part of the black box that does I/O, kept out of
-//! the library.
+//! hands the node's finished dumps over and takes the buffers back, never blocks) and the
+//! named writer thread that encodes and writes the files: the part of the black box that
+//! does I/O, kept out of the library (the node records into its [`Recorder`]).
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError, sync_channel};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+use anyhow::Context;
+use joint_agent::blackbox;
+use protocol::JointId;
 use serde_json::{Value, json};
+use zenoh::Wait;
+use zenoh::handlers::FifoChannel;
+use zenoh_driver::qos::json_encoding;
 
-use joint_agent::AgentCore;
 use joint_agent::blackbox::format::{Identity, encode_dump};
 use joint_agent::blackbox::{
-    DEFAULT_WINDOW_S, Dump, DumpBuffer, DumpReason, Event, Recorder, RecorderError,
+    DEFAULT_WINDOW_S, Dump, DumpBuffer, DumpReason, Recorder, RecorderError,
 };
 
 /// The black box's flags of `joint-agent run`.
@@ -42,45 +47,31 @@ impl BlackboxArgs {
     }
 }
 
-/// The control thread's side: the recorder and the hand-off (no allocation, no blocking).
+/// The control thread's side of the hand-off (no allocation, no blocking).
 #[derive(Debug)]
 pub struct Shell {
-    recorder: Recorder,
     dumps: SyncSender<Dump>,
     buffers: Receiver<DumpBuffer>,
     requests: Arc<AtomicU64>,
 }
 
 impl Shell {
-    /// Records an event the core has just handled (see [`Recorder::record`]).
-    pub fn record(
-        &mut self,
-        core: &AgentCore,
-        now_ns: u64,
-        event: Event,
-        accepted: bool,
-        answered: bool,
-    ) {
-        self.recorder
-            .record(core, now_ns, event, accepted, answered);
-    }
-
-    /// Once per loop: takes requests and returned buffers, progresses a dump, hands a
-    /// finished one to the writer.
-    pub fn service(&mut self) {
+    /// Once per loop: takes requests and returned buffers, progresses a dump of
+    /// `recorder`, hands a finished one to the writer.
+    pub fn service(&mut self, recorder: &mut Recorder) {
         if let Ok(buffer) = self.buffers.try_recv() {
-            self.recorder.give_back(buffer);
+            recorder.give_back(buffer);
         }
         if self.requests.swap(0, Ordering::Relaxed) > 0 {
-            self.recorder.request();
+            recorder.request();
         }
-        if let Some(dump) = self.recorder.poll() {
+        if let Some(dump) = recorder.poll() {
             match self.dumps.try_send(dump) {
                 Ok(()) => {}
                 // The writer holds the only other buffer, so this cannot be full; if the
                 // writer is gone, keep the buffer.
                 Err(TrySendError::Full(dump) | TrySendError::Disconnected(dump)) => {
-                    self.recorder.give_back(dump.into_buffer());
+                    recorder.give_back(dump.into_buffer());
                 }
             }
         }
@@ -88,18 +79,14 @@ impl Shell {
 
     /// At exit: finishes a dump in progress (waiting up to `timeout` for the writer to
     /// return its buffer).
-    pub fn finish(&mut self, timeout: Duration) {
+    pub fn finish(&mut self, recorder: &mut Recorder, timeout: Duration) {
         let give_up = Instant::now() + timeout;
-        while self.recorder.busy() && Instant::now() < give_up {
-            self.service();
-            if self.recorder.busy() {
+        while recorder.busy() && Instant::now() < give_up {
+            self.service(recorder);
+            if recorder.busy() {
                 std::thread::sleep(Duration::from_millis(1));
             }
         }
-    }
-
-    pub fn recorder(&self) -> &Recorder {
-        &self.recorder
     }
 }
 
@@ -119,7 +106,7 @@ pub fn start(
     args: &BlackboxArgs,
     rate_hz: f64,
     identity: Identity,
-) -> Result<Option<(Shell, Writer)>, StartError> {
+) -> Result<Option<(Recorder, Shell, Writer)>, StartError> {
     if args.window_s == 0.0 {
         return Ok(None);
     }
@@ -143,8 +130,8 @@ pub fn start(
         .spawn(move || write_loop(&dir, &identity, &dump_rx, &buffer_tx, &outcome_tx))
         .map_err(StartError::Thread)?;
     Ok(Some((
+        recorder,
         Shell {
-            recorder,
             dumps: dump_tx,
             buffers: buffer_rx,
             requests: Arc::clone(&requests),
@@ -261,4 +248,89 @@ pub fn wait_outcome(outcomes: &Receiver<Value>, timeout: Duration) -> Value {
         }),
         Err(RecvTimeoutError::Disconnected) => json!({ "error": "the black box has stopped" }),
     }
+}
+
+/// The black box's threads, joined at exit.
+pub struct BlackboxThreads {
+    pub writer: Writer,
+    pub query_thread: std::thread::JoinHandle<()>,
+}
+
+/// Starts the recorder, its writer thread and the `<joint>/blackbox` queryable (whose
+/// thread counts each query as a request and answers with the dump's outcome).
+pub fn start_with_query(
+    args: &crate::cli::RunArgs,
+    session: &zenoh::Session,
+    keys: &protocol::Keys,
+    joint: JointId,
+    actuator: &protocol::ActuatorConfig,
+    params: &joint_agent::AgentParams,
+    done: &Arc<AtomicBool>,
+) -> anyhow::Result<Option<(Recorder, Shell, BlackboxThreads)>> {
+    let identity = blackbox::format::Identity {
+        joint,
+        agent_version: env!("CARGO_PKG_VERSION").to_owned(),
+        actuator: actuator.clone(),
+        params: blackbox::format::ReplayParams::of(params),
+        capacity_records: 0,
+        trigger_faults: Vec::new(),
+    };
+    let Some((recorder, shell, writer)) =
+        start(&args.blackbox, 1.0 / params.period_s, identity).context("starting the black box")?
+    else {
+        eprintln!("joint-agent {joint}: black box off (--blackbox-s 0)");
+        return Ok(None);
+    };
+    eprintln!(
+        "joint-agent {joint}: black box: {} records ({} s at {:.0} Hz, {} per period), {:.1} MiB, dumps to {}",
+        recorder.capacity(),
+        args.blackbox.window_s,
+        1.0 / params.period_s,
+        blackbox::RECORDS_PER_PERIOD,
+        recorder.memory_bytes() as f64 / (1024.0 * 1024.0),
+        args.blackbox.dir().display()
+    );
+    let key = keys.blackbox(joint);
+    let queryable = crate::zenoh_ctx(
+        session
+            .declare_queryable(key.clone())
+            .with(FifoChannel::new(4))
+            .wait(),
+        "declaring the blackbox queryable",
+    )?;
+    let requests = Arc::clone(&writer.requests);
+    let outcomes = writer.request_outcomes;
+    let writer = Writer {
+        request_outcomes: sync_channel(1).1,
+        ..writer
+    };
+    let done = Arc::clone(done);
+    let query_thread = std::thread::Builder::new()
+        .name(format!("blackbox-query-{joint}"))
+        .spawn(move || {
+            while !done.load(Ordering::Relaxed) {
+                match queryable.recv_timeout(Duration::from_millis(100)) {
+                    Ok(Some(query)) => {
+                        requests.fetch_add(1, Ordering::Relaxed);
+                        let answer = wait_outcome(&outcomes, Duration::from_secs(5));
+                        // A failed reply only affects the tool that asked.
+                        let _ = query
+                            .reply(key.clone(), answer.to_string())
+                            .encoding(json_encoding())
+                            .wait();
+                    }
+                    Ok(None) => {}
+                    Err(_) => return,
+                }
+            }
+        })
+        .context("starting the black-box query thread")?;
+    Ok(Some((
+        recorder,
+        shell,
+        BlackboxThreads {
+            writer,
+            query_thread,
+        },
+    )))
 }

@@ -219,6 +219,79 @@ pub struct RunArgs {
     pub zenoh: zenoh_driver::ZenohArgs,
 }
 
+impl RunArgs {
+    /// The joint's core from the configuration and the flags, with its start-up line on
+    /// stderr (actuator, design, gains, timing, the stepping thread). Also returns the
+    /// actuator the design used (the black box records it).
+    pub fn build_core(
+        &self,
+        step_on: StepOn,
+    ) -> anyhow::Result<(joint_agent::AgentCore, protocol::ActuatorConfig)> {
+        use anyhow::Context;
+        use joint_agent::AgentCore;
+        let joint = self.joint;
+        let config = SystemConfig::load(self.config.as_deref()).context("loading configuration")?;
+        let joint_name = joint.to_string();
+        let mut actuator = config.joint_design_actuator(&joint_name)?;
+        if let Some(jl) = self.design_jl_kg_m2 {
+            actuator.jl_kg_m2 = protocol::validate::positive("--jl", jl)?;
+        }
+        let actuator = &actuator;
+        let actuator_name = config
+            .joints
+            .get(&joint_name)
+            .map_or("?", |j| j.actuator.as_str());
+        let configured_law = match config
+            .joints
+            .get(&joint_name)
+            .and_then(|j| j.law.as_deref())
+        {
+            Some(name) => Some(
+                joint_agent::design::parse_law(name)
+                    .map_err(|e| anyhow::anyhow!("configuration: joints.{joint_name}.law: {e}"))?,
+            ),
+            None => None,
+        };
+        let configured_shaping = config.joints.get(&joint_name).and_then(|j| j.shaping);
+        let params = self.params(configured_law, configured_shaping);
+        let core = AgentCore::new(actuator, params)?;
+        let info = core.info_json();
+        let gains = &info["gains_in_force"];
+        eprintln!(
+            "joint-agent {joint}: actuator {actuator_name} ({}), designed for a {} kg m^2 link, law {}, {} design at {:.0} Hz{}, \
+             K = {}, L = {}, k1..k4 = {:.3} {:.3} {:.3} {:.3}, closed-loop spectral radius {:.6}; \
+             setpoint {}, shaping {}, timing {}, stepping on the {} thread",
+            format!("{:?}", actuator.provenance).to_lowercase(),
+            actuator.jl_kg_m2,
+            params.law.name(),
+            params.design.name(),
+            1.0 / params.period_s,
+            if params.friction_model {
+                " with friction compensation"
+            } else {
+                ""
+            },
+            gains["K"],
+            gains["L"],
+            gains["paper"]["k1"].as_f64().unwrap_or(f64::NAN),
+            gains["paper"]["k2"].as_f64().unwrap_or(f64::NAN),
+            gains["paper"]["k3"].as_f64().unwrap_or(f64::NAN),
+            gains["paper"]["k4"].as_f64().unwrap_or(f64::NAN),
+            info["closed_loop_spectral_radius"]
+                .as_f64()
+                .unwrap_or(f64::NAN),
+            info["setpoint_source"],
+            info["shaping"],
+            params.timing.as_str(),
+            match step_on {
+                StepOn::ReceiveThread => "receive",
+                StepOn::ControlThread | StepOn::Auto => "control",
+            },
+        );
+        Ok((core, actuator.clone()))
+    }
+}
+
 /// Parses `--shaping`: `simple`, `acceleration:JL_KG_M2`, `interaction-loop:K`.
 pub fn parse_shaping(s: &str) -> Result<Shaping, String> {
     let (name, value) = match s.split_once(':') {

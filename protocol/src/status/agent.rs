@@ -1,1 +1,540 @@
-//! The agent's status and info documents.
+//! The joint agent's JSON documents: its status ([`AgentStatus`], on `<p>/<J>/status` at
+//! 10 Hz and inside the info), its info ([`AgentInfo`], the answer on `<p>/<J>/info`) and
+//! its answer to a retune ([`TuneReply`], on `<p>/<J>/tune`).
+//!
+//! Field names are the interface (docs/monitoring.md lists them; tools and tests read
+//! them). The sub-documents the controller's design produces (gains, design report) stay
+//! [`Value`]s: their shape belongs to `joint-agent`'s design code, not to the wire.
+//! [`json_text`] writes a document with its keys sorted, as the `json!` documents these
+//! replaced were written, so the text on the wire is unchanged.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+use crate::agent_to_supervisor::LoopTiming;
+use crate::config::{ActuatorConfig, FrictionConfig, Shaping};
+use crate::faults::Faults;
+use crate::joint::JointId;
+
+/// A document as JSON text, keys sorted at every level (the order the `json!` documents
+/// had, since `serde_json` keeps object keys in a sorted map).
+pub fn json_text<T: Serialize>(document: &T) -> Result<String, serde_json::Error> {
+    serde_json::to_value(document).map(|value| value.to_string())
+}
+
+/// Counts of the agent core's events that are not faults.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct AgentCounters {
+    /// Sensor samples the regulator stepped on.
+    pub samples: u64,
+    pub setpoints: u64,
+    pub commands: u64,
+    pub sensor_wrong_joint: u64,
+    pub sensor_replayed: u64,
+    /// Samples the wire decoder rejected for a non-finite field.
+    pub sensor_rejected_not_finite: u64,
+    pub setpoint_wrong_joint: u64,
+    pub setpoint_replayed: u64,
+    pub setpoint_not_finite: u64,
+    pub setpoint_ignored_local_profile: u64,
+    pub command_replayed: u64,
+    /// Commands addressed to other joints (normal traffic, ignored).
+    pub command_not_addressed: u64,
+    pub resets_accepted: u64,
+    /// Resets that left some fault latched because its cause was still there.
+    pub resets_refused: u64,
+    /// Steps the regulator clamped the torque at its limit.
+    pub torque_limited_steps: u64,
+    /// Steps the regulator clamped the torque rate.
+    pub rate_limited_steps: u64,
+    /// Handle-sensor samples taken.
+    pub interactions: u64,
+    pub interaction_wrong_joint: u64,
+    pub interaction_replayed: u64,
+    /// Handle-sensor samples for a joint whose shaping does not read them.
+    pub interaction_ignored: u64,
+    /// Steps the interaction loop fell back to the simple law for want of a fresh sample.
+    pub interaction_stale_steps: u64,
+}
+
+/// Messages on the agent's keys that did not decode (garbage, another wire version), one
+/// count per key.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DecodeErrors {
+    /// `<p>/<J>/sensor` (non-finite samples included: they are also a sensor fault).
+    pub sensor: u64,
+    /// `<p>/<J>/setpoint`.
+    pub setpoint: u64,
+    /// `<p>/supervisor/command`.
+    pub command: u64,
+    /// `<p>/<J>/interaction` (the handle sensor).
+    pub interaction: u64,
+}
+
+/// The agent's status, on `<p>/<J>/status` at `--status-hz` and once at exit.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AgentStatus {
+    pub joint: JointId,
+    /// The mode: `idle`, `running`, `protective-stop`, `torque-off`.
+    pub status: String,
+    pub law: String,
+    pub design: String,
+    /// `realtime` or `lockstep`.
+    pub timing_mode: String,
+    pub sensor_seq: u64,
+    pub sensor_tick: u64,
+    /// The last sample's tick times the period.
+    pub plant_time_s: f64,
+    pub setpoint_seq: Option<u64>,
+    pub theta_l_rad: f64,
+    pub tau_s_nm: f64,
+    pub tau_s_hat_nm: f64,
+    pub tau_s_dot_hat_nm_per_s: f64,
+    pub tau_lg_hat_nm: f64,
+    pub tau_l_d_nm: f64,
+    pub tau_g_nm: f64,
+    /// The desired sensor torque of the last step, after shaping.
+    pub tau_s_d_nm: f64,
+    /// The shaping's name (`simple`, `acceleration`, `interaction-loop`).
+    pub shaping: String,
+    pub link_acceleration_rad_per_s2: f64,
+    /// The handle sensor's last reading (null: none).
+    pub tau_l_measured_nm: Option<f64>,
+    pub tau_m_nm: f64,
+    pub faults_active: Faults,
+    pub faults_latched: Faults,
+    /// How often each fault was raised, by name.
+    pub fault_counts: BTreeMap<String, u64>,
+    pub counters: AgentCounters,
+    pub loop_timing: LoopTiming,
+    /// Garbage on the agent's keys, per key.
+    pub decode_errors: DecodeErrors,
+}
+
+/// Where the agent's `tau_s^D` comes from: `"supervisor"`, or `{"local": <profile>}`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SetpointSourceDoc {
+    Supervisor,
+    /// The local profile (as `joint_agent::setpoint::SetpointProfile` serializes).
+    Local(Value),
+}
+
+/// The command limits of the info.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct AgentLimits {
+    pub motor_torque_max_nm: f64,
+    pub motor_torque_rate_max_nm_per_s: f64,
+    pub sensor_range_nm: f64,
+}
+
+/// The local safety parameters of the info.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct AgentSafety {
+    pub sensor_timeout_periods: u32,
+    pub lockstep_timeout_ms: u64,
+    pub setpoint_timeout_periods: u32,
+    pub ramp_s: f64,
+    pub protective_torque_off_s: f64,
+}
+
+/// Delay margins of the regulator in force, in periods.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DelayMargins {
+    pub free_link_periods: usize,
+    pub clamped_link_periods: usize,
+}
+
+/// The `tuning` of the info and of a retune's answer: the weights and variances in
+/// force, `V/W`, and how often and when the regulator was retuned.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct AgentTuning {
+    pub q1: f64,
+    pub q2: f64,
+    pub v_nm2_per_s: f64,
+    pub w_nm2: f64,
+    pub v_over_w_per_s: f64,
+    /// Null when the regulator fails the retune rules.
+    pub delay_margin_periods: Option<DelayMargins>,
+    pub min_delay_margin_periods: usize,
+    pub retuned_count: u64,
+    /// The last sample's tick when the last retune was installed (null: never retuned).
+    pub retuned_after_tick: Option<u64>,
+}
+
+/// The agent's info, the answer on `<p>/<J>/info` (refreshed with each status).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AgentInfo {
+    pub joint: JointId,
+    pub actuator: ActuatorConfig,
+    pub law: String,
+    pub design: String,
+    /// The friction model compensated (null: `--friction-model` off).
+    pub friction_model: Option<FrictionConfig>,
+    pub period_s: f64,
+    /// `realtime` or `lockstep`.
+    pub timing: String,
+    pub setpoint_source: SetpointSourceDoc,
+    /// `K`, `L`, `Kw` and `paper` (`k1`..`k4`) of the regulator in force.
+    pub gains_in_force: Value,
+    pub closed_loop_spectral_radius: f64,
+    pub limits: AgentLimits,
+    pub safety: AgentSafety,
+    pub design_report: Value,
+    pub shaping: Shaping,
+    pub link_acceleration_bandwidth_hz: f64,
+    pub tuning: AgentTuning,
+    pub retune_transfer_s: f64,
+    pub status: AgentStatus,
+}
+
+/// The answer to a retune (`joint-agent tune`): accepted with the gains now in force, or
+/// refused with the reason and the gains still in force.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TuneReply {
+    pub accepted: bool,
+    pub reason: Option<String>,
+    pub joint: JointId,
+    pub gains_in_force: Value,
+    pub tuning: AgentTuning,
+    /// Accepted only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub closed_loop_spectral_radius: Option<f64>,
+    /// How long the design took, us (accepted only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub design_us: Option<f64>,
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use crate::SystemConfig;
+
+    fn keys(value: &Value) -> Vec<&str> {
+        value
+            .as_object()
+            .unwrap()
+            .keys()
+            .map(String::as_str)
+            .collect()
+    }
+
+    fn status() -> AgentStatus {
+        AgentStatus {
+            joint: "J1".parse().unwrap(),
+            status: "running".into(),
+            law: "JTF1".into(),
+            design: "discrete".into(),
+            timing_mode: "realtime".into(),
+            sensor_seq: 20,
+            sensor_tick: 19,
+            plant_time_s: 0.019,
+            setpoint_seq: Some(1),
+            theta_l_rad: 0.1,
+            tau_s_nm: 0.3,
+            tau_s_hat_nm: 0.29,
+            tau_s_dot_hat_nm_per_s: 1.5,
+            tau_lg_hat_nm: -0.5,
+            tau_l_d_nm: 1.5,
+            tau_g_nm: -2.25,
+            tau_s_d_nm: -0.75,
+            shaping: "simple".into(),
+            link_acceleration_rad_per_s2: 0.0,
+            tau_l_measured_nm: None,
+            tau_m_nm: 3.0,
+            faults_active: Faults::MOTOR_TORQUE_LIMITED,
+            faults_latched: Faults::NONE,
+            fault_counts: Faults::NAMED
+                .iter()
+                .map(|(_, name)| ((*name).to_owned(), 0))
+                .collect(),
+            counters: AgentCounters {
+                samples: 20,
+                ..AgentCounters::default()
+            },
+            loop_timing: LoopTiming::default(),
+            decode_errors: DecodeErrors {
+                sensor: 1,
+                setpoint: 2,
+                command: 3,
+                interaction: 4,
+            },
+        }
+    }
+
+    fn tuning() -> AgentTuning {
+        AgentTuning {
+            q1: 500.0,
+            q2: 0.1,
+            v_nm2_per_s: 10000.0,
+            w_nm2: 0.12,
+            v_over_w_per_s: 10000.0 / 0.12,
+            delay_margin_periods: Some(DelayMargins {
+                free_link_periods: 7,
+                clamped_link_periods: 5,
+            }),
+            min_delay_margin_periods: 2,
+            retuned_count: 0,
+            retuned_after_tick: None,
+        }
+    }
+
+    /// The field names of the status as `joint-agent` published it before it was typed
+    /// (`AgentCore::status_json`), plus `decode_errors`, the one field added.
+    #[test]
+    fn the_status_has_the_documented_fields() {
+        let value = serde_json::to_value(status()).unwrap();
+        assert_eq!(
+            keys(&value),
+            [
+                "counters",
+                "decode_errors",
+                "design",
+                "fault_counts",
+                "faults_active",
+                "faults_latched",
+                "joint",
+                "law",
+                "link_acceleration_rad_per_s2",
+                "loop_timing",
+                "plant_time_s",
+                "sensor_seq",
+                "sensor_tick",
+                "setpoint_seq",
+                "shaping",
+                "status",
+                "tau_g_nm",
+                "tau_l_d_nm",
+                "tau_l_measured_nm",
+                "tau_lg_hat_nm",
+                "tau_m_nm",
+                "tau_s_d_nm",
+                "tau_s_dot_hat_nm_per_s",
+                "tau_s_hat_nm",
+                "tau_s_nm",
+                "theta_l_rad",
+                "timing_mode",
+            ]
+        );
+        assert_eq!(
+            keys(&value["counters"]),
+            [
+                "command_not_addressed",
+                "command_replayed",
+                "commands",
+                "interaction_ignored",
+                "interaction_replayed",
+                "interaction_stale_steps",
+                "interaction_wrong_joint",
+                "interactions",
+                "rate_limited_steps",
+                "resets_accepted",
+                "resets_refused",
+                "samples",
+                "sensor_rejected_not_finite",
+                "sensor_replayed",
+                "sensor_wrong_joint",
+                "setpoint_ignored_local_profile",
+                "setpoint_not_finite",
+                "setpoint_replayed",
+                "setpoint_wrong_joint",
+                "setpoints",
+                "torque_limited_steps",
+            ]
+        );
+        assert_eq!(
+            keys(&value["decode_errors"]),
+            ["command", "interaction", "sensor", "setpoint"]
+        );
+        assert_eq!(
+            keys(&value["loop_timing"]),
+            [
+                "late_count",
+                "missed_count",
+                "period_jitter_max_us",
+                "period_jitter_p99_us"
+            ]
+        );
+        assert_eq!(value["status"], "running");
+        assert_eq!(
+            value["faults_active"],
+            serde_json::json!(["MotorTorqueLimited"])
+        );
+        assert_eq!(value["setpoint_seq"], 1);
+        assert_eq!(value["tau_l_measured_nm"], Value::Null);
+        assert_eq!(value["fault_counts"]["StaleSensor"], 0);
+        let back: AgentStatus = serde_json::from_value(value).unwrap();
+        assert_eq!(back, status());
+    }
+
+    /// The info's fields as `joint-agent` answered before it was typed
+    /// (`AgentCore::info_json`).
+    #[test]
+    fn the_info_has_the_documented_fields() {
+        let cfg = SystemConfig::embedded().unwrap();
+        let actuator = cfg.joint_actuator("J1").unwrap().clone();
+        let info = AgentInfo {
+            joint: "J1".parse().unwrap(),
+            friction_model: actuator.friction,
+            actuator,
+            law: "JTF1".into(),
+            design: "discrete".into(),
+            period_s: 1e-3,
+            timing: "realtime".into(),
+            setpoint_source: SetpointSourceDoc::Local(
+                serde_json::json!({"constant": {"value_nm": 1.0}}),
+            ),
+            gains_in_force: serde_json::json!({"K": [1.0], "L": [2.0], "Kw": [3.0], "paper": {}}),
+            closed_loop_spectral_radius: 0.95,
+            limits: AgentLimits {
+                motor_torque_max_nm: 200.0,
+                motor_torque_rate_max_nm_per_s: 20000.0,
+                sensor_range_nm: 120.0,
+            },
+            safety: AgentSafety {
+                sensor_timeout_periods: 5,
+                lockstep_timeout_ms: 2000,
+                setpoint_timeout_periods: 20,
+                ramp_s: 0.5,
+                protective_torque_off_s: 2.0,
+            },
+            design_report: serde_json::json!({}),
+            shaping: Shaping::Simple,
+            link_acceleration_bandwidth_hz: 10.0,
+            tuning: tuning(),
+            retune_transfer_s: 0.5,
+            status: status(),
+        };
+        let value = serde_json::to_value(&info).unwrap();
+        assert_eq!(
+            keys(&value),
+            [
+                "actuator",
+                "closed_loop_spectral_radius",
+                "design",
+                "design_report",
+                "friction_model",
+                "gains_in_force",
+                "joint",
+                "law",
+                "limits",
+                "link_acceleration_bandwidth_hz",
+                "period_s",
+                "retune_transfer_s",
+                "safety",
+                "setpoint_source",
+                "shaping",
+                "status",
+                "timing",
+                "tuning",
+            ]
+        );
+        assert_eq!(
+            keys(&value["limits"]),
+            [
+                "motor_torque_max_nm",
+                "motor_torque_rate_max_nm_per_s",
+                "sensor_range_nm"
+            ]
+        );
+        assert_eq!(
+            keys(&value["safety"]),
+            [
+                "lockstep_timeout_ms",
+                "protective_torque_off_s",
+                "ramp_s",
+                "sensor_timeout_periods",
+                "setpoint_timeout_periods",
+            ]
+        );
+        assert_eq!(
+            keys(&value["tuning"]),
+            [
+                "delay_margin_periods",
+                "min_delay_margin_periods",
+                "q1",
+                "q2",
+                "retuned_after_tick",
+                "retuned_count",
+                "v_nm2_per_s",
+                "v_over_w_per_s",
+                "w_nm2",
+            ]
+        );
+        assert_eq!(
+            keys(&value["tuning"]["delay_margin_periods"]),
+            ["clamped_link_periods", "free_link_periods"]
+        );
+        assert_eq!(
+            keys(&value["friction_model"]),
+            ["coulomb_nm", "onset", "velocity_scale_rad_per_s"]
+        );
+        assert_eq!(
+            value["setpoint_source"]["local"]["constant"]["value_nm"],
+            1.0
+        );
+        assert_eq!(value["shaping"]["kind"], "simple");
+        let back: AgentInfo = serde_json::from_value(value).unwrap();
+        assert_eq!(back, info);
+        let supervisor = serde_json::to_value(SetpointSourceDoc::Supervisor).unwrap();
+        assert_eq!(supervisor, "supervisor");
+    }
+
+    /// A refused retune's answer has no spectral radius and no design time; an accepted
+    /// one has both.
+    #[test]
+    fn the_tune_reply_has_the_documented_fields() {
+        let refused = TuneReply {
+            accepted: false,
+            reason: Some("nothing to change".into()),
+            joint: "J2".parse().unwrap(),
+            gains_in_force: serde_json::json!({"K": [1.0]}),
+            tuning: tuning(),
+            closed_loop_spectral_radius: None,
+            design_us: None,
+        };
+        let value = serde_json::to_value(&refused).unwrap();
+        assert_eq!(
+            keys(&value),
+            ["accepted", "gains_in_force", "joint", "reason", "tuning"]
+        );
+        assert_eq!(serde_json::from_value::<TuneReply>(value).unwrap(), refused);
+        let accepted = TuneReply {
+            accepted: true,
+            reason: None,
+            closed_loop_spectral_radius: Some(0.9),
+            design_us: Some(850.0),
+            ..refused
+        };
+        let value = serde_json::to_value(&accepted).unwrap();
+        assert_eq!(
+            keys(&value),
+            [
+                "accepted",
+                "closed_loop_spectral_radius",
+                "design_us",
+                "gains_in_force",
+                "joint",
+                "reason",
+                "tuning"
+            ]
+        );
+        assert_eq!(value["reason"], Value::Null);
+        assert_eq!(
+            serde_json::from_value::<TuneReply>(value).unwrap(),
+            accepted
+        );
+    }
+
+    #[test]
+    fn json_text_sorts_keys_as_the_json_documents_did() {
+        let text = json_text(&DecodeErrors::default()).unwrap();
+        assert_eq!(
+            text,
+            r#"{"command":0,"interaction":0,"sensor":0,"setpoint":0}"#
+        );
+    }
+}

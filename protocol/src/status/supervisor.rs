@@ -389,6 +389,9 @@ mod tests {
         );
         let back: Value = serde_json::from_str(&text).unwrap();
         assert_eq!(back["ok"], json!(false));
-        assert_eq!(serde_json::from_str::<OperatorReply>(&text).unwrap(), refused);
+        assert_eq!(
+            serde_json::from_str::<OperatorReply>(&text).unwrap(),
+            refused
+        );
     }
 }
