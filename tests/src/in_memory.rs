@@ -370,78 +370,83 @@ impl InMemoryDriver {
     /// Handles every event up to and including `until_ns` (or until every node has
     /// finished); returns the simulated time reached.
     pub fn run_until(&mut self, until_ns: u64) -> u64 {
+        while self.step(until_ns).is_some() {}
+        self.now_ns
+    }
+
+    /// Handles the next event if it is due by `until_ns` and some node still runs;
+    /// returns the node that handled it (`Some` also for an event that was dropped or
+    /// held). Drive the run one event at a time with it to read a node between inputs.
+    pub fn step(&mut self, until_ns: u64) -> Option<NodeIndex> {
         if !self.started {
             self.start();
         }
-        while let Some(Reverse((at, seq))) = self.queue.peek().copied() {
-            if at > until_ns {
-                break;
+        if self.slots.iter().all(|s| !s.alive || s.node.finished()) {
+            return None;
+        }
+        let Reverse((at, seq)) = self.queue.peek().copied()?;
+        if at > until_ns {
+            return None;
+        }
+        self.queue.pop();
+        let event = self.events.remove(&seq)?;
+        let to = match &event {
+            Event::Deliver { to, .. } | Event::Token { to, .. } => *to,
+            Event::Wake { node } => *node,
+        };
+        if let Event::Wake { .. } = event {
+            if self.slots[to.0].wake_at_ns != Some(at) {
+                return Some(to); // superseded by an earlier wake-up
             }
-            self.queue.pop();
-            let Some(event) = self.events.remove(&seq) else {
-                continue;
-            };
-            let to = match &event {
-                Event::Deliver { to, .. } | Event::Token { to, .. } => *to,
-                Event::Wake { node } => *node,
-            };
-            if let Event::Wake { .. } = event {
-                if self.slots[to.0].wake_at_ns != Some(at) {
-                    continue; // superseded by an earlier wake-up
-                }
-                self.slots[to.0].wake_at_ns = None;
+            self.slots[to.0].wake_at_ns = None;
+        }
+        if !self.slots[to.0].alive || self.slots[to.0].node.finished() {
+            return Some(to);
+        }
+        if let Some(end) = self.stalled_until(to, at) {
+            // Held until the stall ends, in the order it came.
+            if matches!(event, Event::Wake { .. }) {
+                self.slots[to.0].wake_at_ns = Some(end);
+                self.push(end, Event::Wake { node: to });
+            } else {
+                self.push(end, event);
             }
-            if !self.slots[to.0].alive || self.slots[to.0].node.finished() {
-                continue;
+            return Some(to);
+        }
+        self.now_ns = at;
+        let mut collected = Collected::default();
+        let slot = &mut self.slots[to.0];
+        match &event {
+            Event::Deliver {
+                subscription,
+                key,
+                payload,
+                ..
+            } => {
+                self.counters.delivered += 1;
+                slot.node.handle(
+                    at,
+                    Input::Message {
+                        subscription: *subscription,
+                        key,
+                        payload,
+                    },
+                    &mut collected,
+                );
             }
-            if let Some(end) = self.stalled_until(to, at) {
-                // Held until the stall ends, in the order it came.
-                if !matches!(event, Event::Wake { .. }) {
-                    self.push(end, event);
-                } else {
-                    self.slots[to.0].wake_at_ns = Some(end);
-                    self.push(end, Event::Wake { node: to });
-                }
-                continue;
+            Event::Token { key, alive, .. } => {
+                self.counters.token_events += 1;
+                slot.node
+                    .handle(at, Input::Token { key, alive: *alive }, &mut collected);
             }
-            self.now_ns = at;
-            let mut collected = Collected::default();
-            let slot = &mut self.slots[to.0];
-            match &event {
-                Event::Deliver {
-                    subscription,
-                    key,
-                    payload,
-                    ..
-                } => {
-                    self.counters.delivered += 1;
-                    slot.node.handle(
-                        at,
-                        Input::Message {
-                            subscription: *subscription,
-                            key,
-                            payload,
-                        },
-                        &mut collected,
-                    );
-                }
-                Event::Token { key, alive, .. } => {
-                    self.counters.token_events += 1;
-                    slot.node
-                        .handle(at, Input::Token { key, alive: *alive }, &mut collected);
-                }
-                Event::Wake { .. } => {
-                    self.counters.wakes += 1;
-                    slot.node.handle(at, Input::Wake, &mut collected);
-                }
-            }
-            self.route(to, collected);
-            self.schedule_wake(to);
-            if self.slots.iter().all(|s| !s.alive || s.node.finished()) {
-                break;
+            Event::Wake { .. } => {
+                self.counters.wakes += 1;
+                slot.node.handle(at, Input::Wake, &mut collected);
             }
         }
-        self.now_ns
+        self.route(to, collected);
+        self.schedule_wake(to);
+        Some(to)
     }
 
     /// When the next event is due, if any.
