@@ -12,6 +12,7 @@
 //!   probe that times detections, floods, the motor-limit check over a trace).
 //! - [`bench`]: the pure parts of `exo-lab bench-loop` (`/proc` parsing, the report).
 //! - [`launch`]: tracking statistics and the live view of `exo-lab launch`.
+//! - [`nodes`]: the real nodes wired in memory: the rig, the supervised arm.
 //! - [`netns`]: network namespaces as compute nodes (root only).
 //! - [`procs`]: the real binaries, started on free loopback ports for multi-process tests.
 //! - [`relay`]: a fault-injecting TCP relay (delay, jitter, loss as stalls, partition).
@@ -26,6 +27,7 @@ pub mod in_memory;
 pub mod inprocess;
 pub mod launch;
 pub mod netns;
+pub mod nodes;
 pub mod procs;
 pub mod relay;
 pub mod reproduce;

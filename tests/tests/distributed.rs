@@ -1,6 +1,7 @@
-//! The distributed loop against the in-process one: sim-plant and a joint-agent as real
-//! processes over Zenoh on free loopback ports, in lockstep, must produce the same
-//! trajectory as `exo-lab scenario` for the same seed, bit for bit: the same regulator
+//! The distributed loop against the in-process one and the in-memory one: sim-plant and a
+//! joint-agent as real processes over Zenoh on free loopback ports, in lockstep, must
+//! produce the same trajectory as `exo-lab scenario` and as the same nodes on the
+//! in-memory driver (`rehabexos_tests::nodes`) for the same seed, bit for bit: the same regulator
 //! code fed the same samples (f64 survives postcard exactly), the same plant. That holds
 //! for the paper's three setpoint laws as well: the agent's link-acceleration estimate
 //! runs on the encoder angles it receives, and the interaction loop reads the rig's
@@ -15,6 +16,7 @@ use joint_agent::Law;
 use joint_agent::shaping::Shaping;
 use protocol::SystemConfig;
 use rehabexos_tests::inprocess::{RunSpec, TraceRow, measure, run};
+use rehabexos_tests::nodes::rig_trace;
 use rehabexos_tests::procs::{Proc, binary, free_port};
 
 struct PlantRow {
@@ -175,6 +177,25 @@ fn distributed_matches_in_process(
             r.tau_m_cmd_nm.to_bits(),
             l.tau_m_nm.to_bits(),
             "tick {i}: tau_m"
+        );
+    }
+    // And the same nodes on the in-memory driver, bit for bit: Zenoh changes nothing.
+    let in_memory = rig_trace(
+        &SystemConfig::embedded().unwrap(),
+        scenario,
+        friction_model,
+        seed,
+        shaping,
+        duration_s,
+    )
+    .unwrap();
+    assert_eq!(remote.len(), in_memory.len());
+    for (i, (r, m)) in remote.iter().zip(&in_memory).enumerate() {
+        assert_eq!(r.tick, m.tick);
+        assert_eq!(
+            (r.tau_s_true_nm.to_bits(), r.tau_m_cmd_nm.to_bits()),
+            (m.tau_s_true_nm.to_bits(), m.tau_m_cmd_nm.to_bits()),
+            "tick {i}: distributed vs in memory"
         );
     }
     // Hence the same tracking figures.
