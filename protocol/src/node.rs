@@ -118,6 +118,11 @@ pub trait Node {
     /// Whether the node has finished its run (its duration reached, or a fault it does
     /// not survive); the driver then stops feeding it.
     fn finished(&self) -> bool;
+    /// The driver ends the run (the node finished, or the process is stopping): the
+    /// node's last word, e.g. its final status or a zero torque. Nothing arrives after.
+    fn stop(&mut self, now_ns: u64, out: &mut dyn Outbox) {
+        let _ = (now_ns, out);
+    }
 }
 
 /// An [`Outbox`] that keeps what was sent, for tests and in-memory drivers.

@@ -505,6 +505,11 @@ impl Node for SupervisorNode {
     fn finished(&self) -> bool {
         self.finished
     }
+
+    /// The final status, so a watcher sees how the run ended.
+    fn stop(&mut self, _now_ns: u64, out: &mut dyn Outbox) {
+        self.publish_status(out);
+    }
 }
 
 #[cfg(test)]

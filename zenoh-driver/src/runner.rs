@@ -53,6 +53,13 @@ pub struct RunOptions {
     /// Checked at least every `poll` (Ctrl-C); the run ends when it is set.
     pub stop: Arc<AtomicBool>,
     pub poll: Duration,
+    /// The run ends this long after it started, whatever the node says.
+    pub duration: Option<Duration>,
+    /// Once the node has finished by itself, keep its token until the token on this key
+    /// goes, at most this long. In lockstep a process's last message and its token's
+    /// removal travel on different lanes, which zenoh does not order: a plant that saw
+    /// the token go first would count the last message as missed.
+    pub linger: Option<(String, Duration)>,
 }
 
 impl RunOptions {
@@ -66,6 +73,8 @@ impl RunOptions {
             spin: Duration::ZERO,
             stop,
             poll: Duration::from_millis(50),
+            duration: None,
+            linger: None,
         }
     }
 }
@@ -101,12 +110,18 @@ struct Shared<N> {
     node: N,
     outbox: ZenohOutbox,
     counters: RunCounters,
+    /// Called after every input, under the node's lock (the process's logging).
+    after_input: Box<dyn FnMut(&mut N) + Send>,
+    /// The run has ended: nothing more is handed to the node.
+    stopped: bool,
 }
 
 struct ZenohOutbox {
     publishers: Vec<Publisher<'static>>,
-    /// Queries waiting for their reply: (id, query).
-    pending: Vec<(QueryId, Query)>,
+    /// Queries waiting for their reply: (id, query, the queryable's key). The reply goes
+    /// on the queryable's own key: a query may ask with a wildcard (`<p>/**/info`), and
+    /// a reply must name one key.
+    pending: Vec<(QueryId, Query, String)>,
     send_failures: u64,
 }
 
@@ -122,12 +137,11 @@ impl Outbox for ZenohOutbox {
     }
 
     fn reply(&mut self, query: QueryId, payload: &[u8]) {
-        let Some(at) = self.pending.iter().position(|(id, _)| *id == query) else {
+        let Some(at) = self.pending.iter().position(|(id, _, _)| *id == query) else {
             self.send_failures += 1;
             return;
         };
-        let (_, query) = self.pending.swap_remove(at);
-        let key = query.key_expr().clone();
+        let (_, query, key) = self.pending.swap_remove(at);
         if query
             .reply(key, payload)
             .encoding(json_encoding())
@@ -143,7 +157,7 @@ impl Outbox for ZenohOutbox {
 enum Arrival {
     Message(SubscriptionId, Sample),
     Token(Sample),
-    Query(QueryableId, Query),
+    Query(QueryableId, Query, Arc<str>),
 }
 
 fn lock<N>(shared: &Mutex<Shared<N>>) -> MutexGuard<'_, Shared<N>> {
@@ -163,7 +177,12 @@ fn deliver<N: Node>(
         node,
         outbox,
         counters,
+        after_input,
+        stopped,
     } = &mut *guard;
+    if *stopped || node.finished() {
+        return;
+    }
     let now_ns = elapsed_ns(start);
     match arrival {
         Arrival::Message(subscription, sample) => {
@@ -190,14 +209,14 @@ fn deliver<N: Node>(
                 outbox,
             );
         }
-        Arrival::Query(queryable, query) => {
+        Arrival::Query(queryable, query, key) => {
             counters.queries += 1;
             let id = QueryId(query_ids.fetch_add(1, Ordering::Relaxed));
             let payload = query
                 .payload()
                 .map(|p| p.to_bytes().into_owned())
                 .unwrap_or_default();
-            outbox.pending.push((id, query));
+            outbox.pending.push((id, query, key.to_string()));
             node.handle(
                 now_ns,
                 Input::Query {
@@ -209,10 +228,11 @@ fn deliver<N: Node>(
             );
             // A node that does not answer at once gets no second chance: drop the query
             // (zenoh then tells the asker there is no reply) rather than keep it forever.
-            outbox.pending.retain(|(pending, _)| *pending != id);
+            outbox.pending.retain(|(pending, _, _)| *pending != id);
         }
     }
     counters.send_failures = outbox.send_failures;
+    after_input(node);
 }
 
 fn elapsed_ns(start: Instant) -> u64 {
@@ -227,12 +247,23 @@ struct Declared {
     _token: Option<LivelinessToken>,
 }
 
-/// Runs `node` on `session` until it finishes or `options.stop` is set; returns the
-/// node (for its summary) and what the driver counted.
+/// Runs `node` on `session` until it finishes, `options.stop` is set or its duration
+/// has passed; returns the node (for its summary) and what the driver counted.
 pub fn run_node<N: Node + Send + 'static>(
     session: &zenoh::Session,
     node: N,
     options: &RunOptions,
+) -> Result<(N, RunCounters), RunError> {
+    run_node_with(session, node, options, |_| {})
+}
+
+/// [`run_node`], calling `after_input` after every input under the node's lock (for the
+/// process to log what the node noted).
+pub fn run_node_with<N: Node + Send + 'static>(
+    session: &zenoh::Session,
+    node: N,
+    options: &RunOptions,
+    after_input: impl FnMut(&mut N) + Send + 'static,
 ) -> Result<(N, RunCounters), RunError> {
     if options.delivery == Delivery::InCallback && options.pacing == Pacing::Lockstep {
         return Err(RunError::InCallbackInLockstep);
@@ -262,6 +293,8 @@ pub fn run_node<N: Node + Send + 'static>(
             send_failures: 0,
         },
         counters: RunCounters::default(),
+        after_input: Box::new(after_input),
+        stopped: false,
     }));
     let start = Instant::now();
     let query_ids = Arc::new(AtomicU64::new(0));
@@ -292,8 +325,9 @@ pub fn run_node<N: Node + Send + 'static>(
     let declared = declare_all(session, &declarations, &hand_over)?;
 
     // The driver's thread: this one. Wake-ups, and the queue in Queued delivery.
+    let ends_at = options.duration.map(|d| start + d);
     loop {
-        if options.stop.load(Ordering::Relaxed) {
+        if options.stop.load(Ordering::Relaxed) || ends_at.is_some_and(|at| Instant::now() >= at) {
             break;
         }
         let next_wake = {
@@ -334,11 +368,40 @@ pub fn run_node<N: Node + Send + 'static>(
                 node,
                 outbox,
                 counters,
+                after_input,
+                ..
             } = &mut *guard;
             counters.wakes += 1;
             node.handle(elapsed_ns(start), Input::Wake, outbox);
             counters.send_failures = outbox.send_failures;
+            after_input(node);
         }
+    }
+    let finished_by_itself = lock(&shared).node.finished();
+    // Nothing is handled from here on: the callbacks see the node finished, or stopped.
+    {
+        let mut guard = lock(&shared);
+        let Shared {
+            node,
+            outbox,
+            counters,
+            after_input,
+            stopped,
+        } = &mut *guard;
+        *stopped = true;
+        node.stop(elapsed_ns(start), outbox);
+        counters.send_failures = outbox.send_failures;
+        after_input(node);
+    }
+    if finished_by_itself && let Some((key, within)) = &options.linger {
+        let watch = session
+            .liveliness()
+            .declare_subscriber(key.as_str())
+            .history(true)
+            .with(zenoh::handlers::FifoChannel::new(64))
+            .wait()
+            .context_zenoh(format!("declaring the liveliness subscriber on {key}"))?;
+        crate::session::token_gone_within(&watch, key, *within, &options.stop);
     }
     drop(declared);
     drop(hand_over);
@@ -395,10 +458,17 @@ where
     let mut queryables = Vec::with_capacity(declarations.queryables.len());
     for (index, key) in declarations.queryables.iter().enumerate() {
         let hand_over = Arc::clone(hand_over);
+        let own_key: Arc<str> = Arc::from(key.as_str());
         queryables.push(
             session
                 .declare_queryable(key.clone())
-                .callback(move |query| hand_over(Arrival::Query(QueryableId(index), query)))
+                .callback(move |query| {
+                    hand_over(Arrival::Query(
+                        QueryableId(index),
+                        query,
+                        Arc::clone(&own_key),
+                    ))
+                })
                 .wait()
                 .context_zenoh(format!("declaring the queryable on {key}"))?,
         );

@@ -236,7 +236,9 @@ fn a_query_gets_the_nodes_reply() {
             run_node(&hub, pinger, &options).unwrap()
         })
     };
-    let key = format!("{prefix}/pinger/info");
+    // Asked with a wildcard, as the zenoh tools ask every info at once: the reply goes
+    // on the queryable's own key.
+    let key = format!("{prefix}/*/info");
     let until = Instant::now() + Duration::from_secs(10);
     let mut answer = None;
     while answer.is_none() && Instant::now() < until {
@@ -248,6 +250,7 @@ fn a_query_gets_the_nodes_reply() {
         if let Ok(reply) = replies.recv()
             && let Ok(sample) = reply.result()
         {
+            assert_eq!(sample.key_expr().as_str(), format!("{prefix}/pinger/info"));
             answer = Some(sample.payload().try_to_string().unwrap().to_string());
         }
     }

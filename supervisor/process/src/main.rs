@@ -19,22 +19,24 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, anyhow, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use protocol::Pacing;
-use protocol::node::{Input, Node, Outbox, PayloadEncoding, PublicationId, QueryId, QueryableId};
 use protocol::status::supervisor::{OperatorReply, SupervisorStatus};
 use protocol::{
     ContactPoint, Direction, ExerciseSpec, HandleReference, JointId, JointReference,
     OperatorAction, OperatorRequest, SystemConfig,
 };
 use serde_json::{Value, json};
-use supervisor::node::{INFO, NodeSettings, OPERATOR, STATES, SupervisorNode};
+use supervisor::node::{NodeSettings, SupervisorNode};
 use supervisor::{ExoModel, Settings, SupervisorCore};
 use zenoh::Wait;
 use zenoh::handlers::FifoChannel;
-use zenoh::pubsub::Publisher;
-use zenoh::query::Query;
-use zenoh::sample::SampleKind;
-use zenoh_driver::qos::{declare_publisher, json_encoding, wire_encoding};
-use zenoh_driver::{Role, ZenohArgs, publisher_qos};
+use zenoh_driver::runner::{Delivery, RunOptions, run_node_with};
+use zenoh_driver::{Role, ZenohArgs, ZenohContext};
+
+mod model;
+mod tools;
+
+use model::{gravity, load};
+use tools::{exercise, operator, status, watch};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -207,177 +209,6 @@ fn parse_point(s: &str) -> Result<ContactPoint, String> {
     })
 }
 
-/// Zenoh errors are boxed trait objects; give them the context anyhow would.
-fn zenoh_ctx<T>(result: zenoh::Result<T>, what: &str) -> anyhow::Result<T> {
-    result.map_err(|e| anyhow!("{what}: {e}"))
-}
-
-/// Loads the configuration, the model and the envelopes of every configured joint.
-fn load(
-    args: &ModelArgs,
-) -> anyhow::Result<(SystemConfig, ExoModel, Vec<protocol::EnvelopeConfig>)> {
-    let config = SystemConfig::load(args.config.as_deref()).context("loading configuration")?;
-    let sup = config
-        .supervisor
-        .as_ref()
-        .ok_or(supervisor::SetupError::NoSupervisorConfig)?;
-    let mut joints = Vec::new();
-    let mut envelopes = Vec::new();
-    for (name, joint) in &config.joints {
-        let id: JointId = name
-            .parse()
-            .with_context(|| format!("[joints.{name}] is not a joint name"))?;
-        let envelope = joint
-            .envelope
-            .ok_or(supervisor::SetupError::NoEnvelope { joint: id })?;
-        joints.push(id);
-        envelopes.push(envelope);
-    }
-    let side = config.exoskeleton.side;
-    let model = ExoModel::load_side(
-        args.urdf.as_deref(),
-        side,
-        &joints,
-        &sup.passive_joint_angles_rad,
-    )
-    .with_context(|| format!("loading the {} arm's model", side.name()))?;
-    Ok((config, model, envelopes))
-}
-
-/// `J1=0.3,J2=0.4` into a map; every name must be a joint of the model.
-fn parse_pose(text: &str) -> anyhow::Result<BTreeMap<String, f64>> {
-    let mut pose = BTreeMap::new();
-    for part in text.split(',').map(str::trim).filter(|p| !p.is_empty()) {
-        let (name, value) = part
-            .split_once('=')
-            .ok_or_else(|| anyhow!("--q: {part:?} is not JOINT=RAD"))?;
-        let angle: f64 = value
-            .trim()
-            .parse()
-            .with_context(|| format!("--q: {name}={value}: not a number"))?;
-        if !angle.is_finite() {
-            bail!("--q: {name} = {angle}: must be finite");
-        }
-        if pose.insert(name.trim().to_owned(), angle).is_some() {
-            bail!("--q: {name} given twice");
-        }
-    }
-    Ok(pose)
-}
-
-fn gravity(args: &GravityArgs) -> anyhow::Result<()> {
-    let (config, model, _) = load(&args.model)?;
-    let mut pose = parse_pose(&args.q)?;
-    let mut passive = config
-        .supervisor
-        .map(|s| s.passive_joint_angles_rad)
-        .unwrap_or_default();
-    for name in model.arm().joint_names() {
-        if passive.contains_key(name)
-            && let Some(angle) = pose.remove(name)
-        {
-            passive.insert(name.clone(), angle);
-        }
-    }
-    let model = ExoModel::new(model.arm().clone(), model.joints(), &passive)?;
-    let mut q = Vec::with_capacity(model.joints().len());
-    for joint in model.joints() {
-        let name = joint.to_string();
-        q.push(
-            pose.remove(&name)
-                .ok_or_else(|| anyhow!("--q: no angle for {name} (need every actuated joint)"))?,
-        );
-    }
-    if let Some(extra) = pose.keys().next() {
-        bail!(
-            "--q: {extra} is not a joint of the model (joints: {})",
-            model.arm().joint_names().join(", ")
-        );
-    }
-    let tau = model.gravity_torques_nm(&q)?;
-    if args.json {
-        let map: BTreeMap<String, f64> = model
-            .joints()
-            .iter()
-            .map(JointId::to_string)
-            .zip(tau.iter().copied())
-            .collect();
-        println!("{}", serde_json::to_string(&map)?);
-    } else {
-        println!("joint  q_rad     tau_g_Nm");
-        for ((joint, q), t) in model.joints().iter().zip(&q).zip(&tau) {
-            println!("{:<6} {q:>8.4}  {t:>9.4}", joint.to_string());
-        }
-    }
-    Ok(())
-}
-
-fn now_ns(start: Instant) -> u64 {
-    u64::try_from(start.elapsed().as_nanos()).unwrap_or(u64::MAX)
-}
-
-/// The node's publications over Zenoh, and the queries being answered.
-struct ZenohOutbox {
-    /// In the order of the node's declarations.
-    publishers: Vec<Publisher<'static>>,
-    /// The query the node is handling, with the key its reply goes on.
-    query: Option<(QueryId, Query, String)>,
-    put_errors: u64,
-}
-
-impl Outbox for ZenohOutbox {
-    fn publish(&mut self, publication: PublicationId, payload: &[u8]) {
-        let ok = self
-            .publishers
-            .get(publication.0)
-            .is_some_and(|p| p.put(payload.to_vec()).wait().is_ok());
-        if !ok {
-            self.put_errors += 1;
-        }
-    }
-
-    fn reply(&mut self, id: QueryId, payload: &[u8]) {
-        if let Some((held, query, key)) = &self.query
-            && *held == id
-        {
-            let _ = query
-                .reply(key.as_str(), payload.to_vec())
-                .encoding(json_encoding())
-                .wait();
-        }
-    }
-}
-
-/// Hands a query to the node, which answers it through the outbox.
-fn answer(
-    node: &mut SupervisorNode,
-    out: &mut ZenohOutbox,
-    now: u64,
-    queryable: QueryableId,
-    key: &str,
-    query: Query,
-    number: &mut u64,
-) {
-    *number += 1;
-    let id = QueryId(*number);
-    // No payload reads as empty: the node answers that it carries no request.
-    let payload = query
-        .payload()
-        .map(|p| p.to_bytes().into_owned())
-        .unwrap_or_default();
-    out.query = Some((id, query, key.to_owned()));
-    node.handle(
-        now,
-        Input::Query {
-            queryable,
-            id,
-            payload: &payload,
-        },
-        out,
-    );
-    out.query = None;
-}
-
 fn log_events(node: &mut SupervisorNode) {
     for event in node.take_events() {
         eprintln!("supervisor: {event}");
@@ -433,7 +264,7 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
     );
 
     let keys = args.zenoh.keys()?;
-    let mut node = SupervisorNode::new(
+    let node = SupervisorNode::new(
         core,
         NodeSettings {
             keys: keys.clone(),
@@ -445,7 +276,6 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
             until_tick: args.until_tick,
         },
     );
-    let decl = node.declarations();
     args.realtime
         .apply_for("supervisor")
         .context("--rt-priority")?;
@@ -453,152 +283,24 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
         .zenoh
         .open(Role::Member)
         .context("opening the zenoh session")?;
-    let mut publishers = Vec::with_capacity(decl.publications.len());
-    for publication in &decl.publications {
-        let encoding = match publication.encoding {
-            PayloadEncoding::Wire => wire_encoding(),
-            PayloadEncoding::Json => json_encoding(),
-        };
-        publishers.push(zenoh_ctx(
-            declare_publisher(
-                &session,
-                publication.key.clone(),
-                publisher_qos(publication.traffic, pacing),
-                encoding,
-            ),
-            &format!("declaring the publisher on {}", publication.key),
-        )?);
-    }
-    let states = zenoh_ctx(
-        session
-            .declare_subscriber(decl.subscriptions[STATES.0].as_str())
-            .with(FifoChannel::new(1024))
-            .wait(),
-        "subscribing to joint states",
-    )?;
-    let alive = zenoh_ctx(
-        session
-            .liveliness()
-            .declare_subscriber(decl.watched_tokens[0].as_str())
-            .history(true)
-            .with(FifoChannel::new(256))
-            .wait(),
-        "subscribing to liveliness",
-    )?;
-    let operator_key = decl.queryables[OPERATOR.0].clone();
-    let info_key = decl.queryables[INFO.0].clone();
-    let operator = zenoh_ctx(
-        session
-            .declare_queryable(operator_key.as_str())
-            .with(FifoChannel::new(64))
-            .wait(),
-        "declaring the operator queryable",
-    )?;
-    let info = zenoh_ctx(
-        session
-            .declare_queryable(info_key.as_str())
-            .with(FifoChannel::new(64))
-            .wait(),
-        "declaring the info queryable",
-    )?;
-    let token = zenoh_ctx(
-        session
-            .liveliness()
-            .declare_token(keys.alive_supervisor())
-            .wait(),
-        "declaring the liveliness token",
-    )?;
-
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = Arc::clone(&stop);
         ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed))
             .context("installing the SIGINT/SIGTERM handler")?;
     }
-    let start = Instant::now();
-    let deadline = args.duration.map(|s| start + Duration::from_secs_f64(s));
-    let mut out = ZenohOutbox {
-        publishers,
-        query: None,
-        put_errors: 0,
-    };
-    let mut queries = 0u64;
-
-    while !node.finished()
-        && !stop.load(Ordering::Relaxed)
-        && deadline.is_none_or(|d| Instant::now() < d)
-    {
-        // Liveliness first: a lost agent must stop the others before anything else.
-        while let Ok(Some(sample)) = alive.try_recv() {
-            let input = Input::Token {
-                key: sample.key_expr().as_str(),
-                alive: sample.kind() == SampleKind::Put,
-            };
-            node.handle(now_ns(start), input, &mut out);
-        }
-        log_events(&mut node);
-        while let Ok(Some(query)) = operator.try_recv() {
-            let now = now_ns(start);
-            answer(
-                &mut node,
-                &mut out,
-                now,
-                OPERATOR,
-                &operator_key,
-                query,
-                &mut queries,
-            );
-            log_events(&mut node);
-        }
-        while let Ok(Some(query)) = info.try_recv() {
-            let now = now_ns(start);
-            answer(
-                &mut node,
-                &mut out,
-                now,
-                INFO,
-                &info_key,
-                query,
-                &mut queries,
-            );
-        }
-        // States: wait for them up to the node's next wake (at most a short slice), so
-        // the loop sleeps when nothing happens.
-        let now = now_ns(start);
-        let wait = Duration::from_nanos(
-            node.next_wake_ns()
-                .map_or(u64::MAX, |w| w.saturating_sub(now)),
-        )
-        .min(Duration::from_millis(5));
-        let mut first = states.recv_timeout(wait).ok().flatten();
-        while let Some(sample) = first
-            .take()
-            .or_else(|| states.try_recv().ok().flatten())
-            .filter(|_| !node.finished())
-        {
-            let input = Input::Message {
-                subscription: STATES,
-                key: sample.key_expr().as_str(),
-                payload: &sample.payload().to_bytes(),
-            };
-            node.handle(now_ns(start), input, &mut out);
-        }
-        node.handle(now_ns(start), Input::Wake, &mut out);
-        log_events(&mut node);
-    }
-    node.publish_status(&mut out);
-    if node.finished() {
-        // The token stays until the gated plant has ended (`token_gone_within`): going
-        // at once, it overtook the last tick once in CI, a supervisor miss.
-        let linger = Duration::from_millis(args.lockstep_timeout_ms);
-        if !zenoh_driver::session::token_gone_within(&alive, &keys.alive_plant(), linger, &stop) {
-            eprintln!(
-                "supervisor: the plant's token was still there {} ms after the last tick",
-                args.lockstep_timeout_ms
-            );
-        }
-    }
-    let _ = token.undeclare().wait();
+    let mut options = RunOptions::new(pacing, stop);
+    // One thread handles everything, in both pacings: safety commands are blocking puts,
+    // which must not run on zenoh's receive thread.
+    options.delivery = Delivery::Queued { depth: 2048 };
+    options.duration = args.duration.map(Duration::from_secs_f64);
+    // The token stays until the gated plant has ended: going at once, it overtook the
+    // last tick once in CI, a supervisor miss.
+    options.linger = Some((
+        keys.alive_plant(),
+        Duration::from_millis(args.lockstep_timeout_ms),
+    ));
+    let (node, driver) = run_node_with(&session, node, &options, log_events)?;
     let _ = session.close().wait();
     if args.summary {
         let mut line = serde_json::to_value(node.status())?;
@@ -607,200 +309,13 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
             map.insert(
                 "shell".to_owned(),
                 json!({
-                    "put_errors": out.put_errors + counters.encode_errors,
+                    "put_errors": driver.send_failures + counters.encode_errors,
                     "state_decode_errors": counters.state_decode_errors,
                 }),
             );
         }
         println!("{line}");
     }
-    Ok(())
-}
-
-/// Sends one query to the running supervisor and returns its JSON answer.
-fn ask(args: &ClientArgs, key: &str, payload: Option<Vec<u8>>) -> anyhow::Result<Value> {
-    let session = args
-        .zenoh
-        .open(Role::Tool)
-        .context("opening the zenoh session")?;
-    let timeout = Duration::from_millis(args.timeout_ms);
-    // The first reply is the supervisor's (one supervisor per prefix).
-    let answer = zenoh_driver::session::ask_json(
-        &session,
-        key,
-        payload.as_deref(),
-        timeout,
-        Duration::from_millis(500),
-        "supervisor",
-    );
-    let _ = session.close().wait();
-    answer.map_err(|e| match e {
-        zenoh_driver::session::AskError::NoAnswer { .. } => {
-            anyhow!("{e}: is `supervisor run` running, with the same --prefix and endpoints?")
-        }
-        e => e.into(),
-    })
-}
-
-fn operator(args: &ClientArgs, action: OperatorAction) -> anyhow::Result<()> {
-    let keys = args.zenoh.keys()?;
-    let request = OperatorRequest {
-        seq: 1,
-        timestamp_ns: std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)),
-        action,
-    };
-    let bytes = protocol::encode(&request).context("encoding the request")?;
-    let answer = ask(args, &keys.supervisor_operator(), Some(bytes))?;
-    if args.json {
-        println!("{answer}");
-    }
-    let reply: OperatorReply =
-        serde_json::from_value(answer).context("the supervisor's answer is not a reply")?;
-    match (reply.ok, reply.result) {
-        (true, Some(result)) => {
-            if !args.json {
-                println!("{} (supervisor now {})", result.done, result.mode.name());
-            }
-            Ok(())
-        }
-        (true, None) => Ok(()),
-        (false, _) => bail!(
-            "{}",
-            reply.error.as_deref().unwrap_or("the supervisor refused")
-        ),
-    }
-}
-
-fn exercise(args: &ExerciseArgs) -> anyhow::Result<()> {
-    let axis: Vec<f64> = args
-        .axis
-        .split(',')
-        .map(|v| v.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .with_context(|| format!("--axis {:?}: expected X,Y,Z", args.axis))?;
-    let axis: [f64; 3] = axis
-        .try_into()
-        .map_err(|_| anyhow!("--axis {:?}: expected three numbers X,Y,Z", args.axis))?;
-    let joint = |direction| ExerciseSpec::Joint {
-        direction,
-        stiffness_nm_per_rad: args.stiffness,
-        damping_nms_per_rad: args.damping,
-        reference: JointReference {
-            joint: args.joint,
-            amplitude_rad: args.amplitude,
-            frequency_hz: args.frequency,
-        },
-    };
-    let handle = |direction| ExerciseSpec::Handle {
-        direction,
-        stiffness_n_per_m: args.stiffness,
-        damping_ns_per_m: args.damping,
-        reference: HandleReference {
-            axis,
-            amplitude_m: args.amplitude,
-            frequency_hz: args.frequency,
-        },
-    };
-    let spec = match args.kind {
-        ExerciseKind::Transparent => ExerciseSpec::Transparent,
-        ExerciseKind::JointAssist => joint(Direction::Assist),
-        ExerciseKind::JointResist => joint(Direction::Resist),
-        ExerciseKind::HandleAssist => handle(Direction::Assist),
-        ExerciseKind::HandleResist => handle(Direction::Resist),
-        ExerciseKind::PointAssist | ExerciseKind::PointResist => ExerciseSpec::Point {
-            point: args.point,
-            direction: if args.kind == ExerciseKind::PointAssist {
-                Direction::Assist
-            } else {
-                Direction::Resist
-            },
-            stiffness_n_per_m: args.stiffness,
-            damping_ns_per_m: args.damping,
-            reference: HandleReference {
-                axis,
-                amplitude_m: args.amplitude,
-                frequency_hz: args.frequency,
-            },
-        },
-    };
-    operator(&args.client, OperatorAction::SetExercise(spec))
-}
-
-fn status(args: &ClientArgs) -> anyhow::Result<()> {
-    let keys = args.zenoh.keys()?;
-    let answer = ask(args, &keys.supervisor_info(), None)?;
-    if args.json {
-        println!("{answer}");
-    } else {
-        let status: SupervisorStatus =
-            serde_json::from_value(answer).context("the supervisor's answer is not its status")?;
-        print!("{}", supervisor::view::render(&status));
-    }
-    Ok(())
-}
-
-fn watch(args: &WatchArgs) -> anyhow::Result<()> {
-    let keys = args.zenoh.keys()?;
-    let session = args
-        .zenoh
-        .open(Role::Tool)
-        .context("opening the zenoh session")?;
-    let subscriber = zenoh_ctx(
-        session
-            .declare_subscriber(keys.supervisor_status())
-            .with(FifoChannel::new(16))
-            .wait(),
-        "subscribing to the supervisor status",
-    )?;
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let stop = Arc::clone(&stop);
-        ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed))
-            .context("installing the SIGINT handler")?;
-    }
-    let start = Instant::now();
-    let mut last_seen = Instant::now();
-    let mut warned = false;
-    while !stop.load(Ordering::Relaxed)
-        && args
-            .duration
-            .is_none_or(|d| start.elapsed().as_secs_f64() < d)
-    {
-        match subscriber.recv_timeout(Duration::from_millis(200)) {
-            Ok(Some(sample)) => {
-                last_seen = Instant::now();
-                warned = false;
-                let text = sample.payload().try_to_string().unwrap_or_default();
-                let status = match serde_json::from_str::<SupervisorStatus>(&text) {
-                    Ok(status) => status,
-                    Err(e) => {
-                        eprintln!(
-                            "supervisor watch: a status that is not a supervisor status on {}: {e}",
-                            sample.key_expr()
-                        );
-                        continue;
-                    }
-                };
-                if !args.plain {
-                    // Clear the screen and go home: a redrawn table, not a scroll.
-                    print!("\x1b[2J\x1b[H");
-                }
-                println!("{}", supervisor::view::render(&status));
-            }
-            _ => {
-                if !warned && last_seen.elapsed() > Duration::from_secs(2) {
-                    eprintln!(
-                        "supervisor watch: no status on {} for 2 s: is `supervisor run` running, with the same --prefix and endpoints?",
-                        keys.supervisor_status()
-                    );
-                    warned = true;
-                }
-            }
-        }
-    }
-    let _ = session.close().wait();
     Ok(())
 }
 
