@@ -22,9 +22,15 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
+use std::collections::BTreeMap;
+
+use protocol::status::agent::AgentCounters;
+use protocol::status::plant::RunSummary;
+use protocol::status::supervisor::{StopCause, SupervisorMode, SupervisorStatus};
 use protocol::{JointId, MotorCommand, Setpoint, SupervisorCommand, SystemConfig};
 use rehabexos_tests::procs::{Proc, binary, free_port};
 use rehabexos_tests::system::finish;
+use serde::Deserialize;
 use serde_json::Value;
 use zenoh::Wait;
 use zenoh_driver::{Role, ZenohArgs};
@@ -316,8 +322,27 @@ fn wait_matching(publisher: &zenoh::pubsub::Publisher<'_>, timeout: Duration) {
     }
 }
 
-fn time_s(status: &Value) -> f64 {
-    status["time_s"].as_f64().unwrap_or(0.0)
+/// One of our documents (a summary line) read as its typed struct.
+fn typed<'a, T: Deserialize<'a>>(what: &str, value: &'a Value) -> T {
+    T::deserialize(value)
+        .unwrap_or_else(|e| panic!("{what} does not read as its document: {e}\n{value}"))
+}
+
+/// The process's own counts in an agent's summary line (`shell`).
+#[derive(Deserialize)]
+struct AgentShell {
+    setpoint_decode_errors: u64,
+    command_decode_errors: u64,
+}
+
+/// The parts of an agent's `--summary` line this test reads (`AgentCore::summary_json`
+/// with the process's additions; no typed document in the workspace).
+#[derive(Deserialize)]
+struct AgentSummary {
+    /// How often each fault was raised, by name.
+    faults: BTreeMap<String, u64>,
+    counters: AgentCounters,
+    shell: AgentShell,
 }
 
 #[test]
@@ -336,22 +361,26 @@ fn a_monitor_reads_everything_but_cannot_command_the_system() {
         .with(zenoh::handlers::FifoChannel::new(64))
         .wait()
         .unwrap();
-    let wait_status = |timeout: Duration, done: &dyn Fn(&Value) -> bool| -> Option<Value> {
-        let give_up = Instant::now() + timeout;
-        while Instant::now() < give_up {
-            if let Ok(Some(sample)) = status.recv_timeout(Duration::from_millis(200))
-                && let Ok(text) = sample.payload().try_to_string()
-                && let Ok(s) = serde_json::from_str::<Value>(&text)
-                && done(&s)
-            {
-                return Some(s);
+    let wait_status =
+        |timeout: Duration, done: &dyn Fn(&SupervisorStatus) -> bool| -> Option<SupervisorStatus> {
+            let give_up = Instant::now() + timeout;
+            while Instant::now() < give_up {
+                if let Ok(Some(sample)) = status.recv_timeout(Duration::from_millis(200))
+                    && let Ok(text) = sample.payload().try_to_string()
+                {
+                    let s: SupervisorStatus = serde_json::from_str(&text).unwrap_or_else(|e| {
+                        panic!("the supervisor's status does not read as its document: {e}\n{text}")
+                    });
+                    if done(&s) {
+                        return Some(s);
+                    }
+                }
             }
-        }
-        None
-    };
-    let running = wait_status(Duration::from_secs(120), &|s| time_s(s) > 1.5)
+            None
+        };
+    let running = wait_status(Duration::from_secs(120), &|s| s.time_s > 1.5)
         .expect("the secured system never got going");
-    assert_eq!(running["mode"], "running", "{running}");
+    assert_eq!(running.mode, SupervisorMode::Running, "{running:?}");
     assert!(
         ask(&monitor, &keys.info(j1), Duration::from_secs(20)).is_some(),
         "the monitor cannot read J1's info"
@@ -415,21 +444,26 @@ fn a_monitor_reads_everything_but_cannot_command_the_system() {
     );
     assert!(!ok && err.contains("no supervisor answered"), "{out} {err}");
     let after = wait_status(Duration::from_secs(5), &|_| true)
-        .map(|s| time_s(&s))
+        .map(|s| s.time_s)
         .unwrap_or(0.0);
-    let later = wait_status(Duration::from_secs(120), &|s| time_s(s) > after + 1.0)
+    let later = wait_status(Duration::from_secs(120), &|s| s.time_s > after + 1.0)
         .expect("the system stopped after the monitor's attempts");
     assert_eq!(
-        later["mode"], "running",
-        "the monitor's messages had an effect: {later}"
+        later.mode,
+        SupervisorMode::Running,
+        "the monitor's messages had an effect: {later:?}"
     );
 
     // The same e-stop from the supervisor's identity: the channel is live.
     let (ok, out, err) = operator(&dep, "supervisor", &system.hub, &["estop"]);
     assert!(ok && out.contains("e-stop"), "{out} {err}");
-    let stopped = wait_status(Duration::from_secs(60), &|s| s["mode"] != "running");
+    let stopped = wait_status(Duration::from_secs(60), &|s| {
+        s.mode != SupervisorMode::Running
+    });
     assert!(
-        stopped.as_ref().is_some_and(|s| s["mode"] == "e-stop"),
+        stopped
+            .as_ref()
+            .is_some_and(|s| s.mode == SupervisorMode::EStop),
         "{stopped:?}"
     );
 
@@ -438,35 +472,40 @@ fn a_monitor_reads_everything_but_cannot_command_the_system() {
     let _ = monitor.close().wait();
     let (plant, plant_err) = finish(system.plant.take().unwrap(), Duration::from_secs(240));
     let (sup, _) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
-    assert_eq!(plant["ticks"], (duration_s * 1000.0) as u64, "{plant}");
-    assert_eq!(plant["undecodable"], 0, "{plant}\n{plant_err}");
-    assert_eq!(plant["key_mismatch"], 0, "{plant}\n{plant_err}");
-    let estops: Vec<&Value> = sup["detections"]
-        .as_array()
-        .unwrap()
+    let run: RunSummary = typed("the plant's summary", &plant);
+    assert_eq!(run.ticks, (duration_s * 1000.0) as u64, "{plant}");
+    assert_eq!(run.input.undecodable, 0, "{plant}\n{plant_err}");
+    assert_eq!(run.input.key_mismatch, 0, "{plant}\n{plant_err}");
+    let sup_status: SupervisorStatus = typed("the supervisor's summary", &sup);
+    let estops = sup_status
+        .detections
         .iter()
-        .filter(|d| d["cause"] == "e-stop")
-        .collect();
-    assert_eq!(estops.len(), 1, "{sup}");
+        .filter(|d| d.cause == StopCause::EStop)
+        .count();
+    assert_eq!(estops, 1, "{sup}");
     for (joint, p) in system.agents.iter_mut() {
         let (summary, _) = finish(p.take().unwrap(), Duration::from_secs(30));
-        eprintln!("{joint}: {}", summary["counters"]);
-        let c = &summary["counters"];
-        for counter in [
-            "setpoint_wrong_joint",
-            "setpoint_replayed",
-            "setpoint_not_finite",
-            "command_replayed",
+        let agent: AgentSummary = typed("an agent's summary", &summary);
+        let c = &agent.counters;
+        eprintln!("{joint}: {c:?}");
+        for (counter, count) in [
+            ("setpoint_wrong_joint", c.setpoint_wrong_joint),
+            ("setpoint_replayed", c.setpoint_replayed),
+            ("setpoint_not_finite", c.setpoint_not_finite),
+            ("command_replayed", c.command_replayed),
         ] {
-            assert_eq!(c[counter], 0, "{joint} {counter}: {summary}");
+            assert_eq!(count, 0, "{joint} {counter}: {summary}");
         }
-        for counter in ["setpoint_decode_errors", "command_decode_errors"] {
-            assert_eq!(summary["shell"][counter], 0, "{joint} {counter}: {summary}");
+        for (counter, count) in [
+            ("setpoint_decode_errors", agent.shell.setpoint_decode_errors),
+            ("command_decode_errors", agent.shell.command_decode_errors),
+        ] {
+            assert_eq!(count, 0, "{joint} {counter}: {summary}");
         }
         assert!(
-            summary["faults"]["EStop"].as_u64().unwrap_or(0) >= 1,
+            agent.faults.get("EStop").copied().unwrap_or(0) >= 1,
             "{joint}: the supervisor's e-stop did not arrive: {summary}"
         );
-        assert!(c["setpoints"].as_u64().unwrap_or(0) > 0, "{summary}");
+        assert!(c.setpoints > 0, "{summary}");
     }
 }

@@ -12,6 +12,37 @@ use std::time::{Duration, Instant};
 
 use protocol::SystemConfig;
 use rehabexos_tests::procs::{Proc, binary, free_port};
+use serde::Deserialize;
+
+// The black box's documents have no typed struct that reads them in the workspace
+// (`joint_agent::blackbox::show::header_json` and the dump answer are `json!` values;
+// `joint_agent::blackbox::replay::ReplayReport` is Serialize only): the parts this test
+// reads, typed here.
+
+/// `joint-agent dump`'s answer.
+#[derive(Debug, Deserialize)]
+struct DumpAnswer {
+    /// `request` or `fault`.
+    reason: String,
+    file: std::path::PathBuf,
+}
+
+/// `joint-agent blackbox show --format header`.
+#[derive(Debug, Deserialize)]
+struct FileHeader {
+    reason: String,
+    trigger_faults: Vec<String>,
+    records: u64,
+    first_tick: Option<u64>,
+    last_tick: Option<u64>,
+}
+
+/// `joint-agent blackbox replay`'s report.
+#[derive(Debug, Deserialize)]
+struct ReplayReport {
+    sensor_samples_replayed: u64,
+    divergence: Option<serde_json::Value>,
+}
 
 fn rxbb_files(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
     let mut files: Vec<_> = std::fs::read_dir(dir)
@@ -25,7 +56,8 @@ fn rxbb_files(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
     files
 }
 
-fn replay(file: &std::path::Path) -> serde_json::Value {
+/// The replay's report, and its text for the messages.
+fn replay(file: &std::path::Path) -> (ReplayReport, String) {
     let out = Command::new(binary("joint-agent"))
         .args(["blackbox", "replay"])
         .arg(file)
@@ -37,7 +69,10 @@ fn replay(file: &std::path::Path) -> serde_json::Value {
         "joint-agent blackbox replay {file:?}: {stderr}"
     );
     eprintln!("{}", stderr.trim());
-    serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap()
+    let text = String::from_utf8_lossy(&out.stdout).trim().to_owned();
+    let report = serde_json::from_str(&text)
+        .unwrap_or_else(|e| panic!("the replay's report does not read: {e}\n{text}"));
+    (report, text)
 }
 
 #[test]
@@ -100,10 +135,10 @@ fn an_agent_dumps_on_request_and_on_a_fault_and_its_replay_matches_both_exactly(
         answer_text,
         String::from_utf8_lossy(&asked.stderr)
     );
-    let answer: serde_json::Value = serde_json::from_str(answer_text.trim()).unwrap();
-    eprintln!("dump answer: {answer}");
-    assert_eq!(answer["reason"], "request");
-    let requested = std::path::PathBuf::from(answer["file"].as_str().unwrap());
+    let answer: DumpAnswer = serde_json::from_str(answer_text.trim()).unwrap();
+    eprintln!("dump answer: {}", answer_text.trim());
+    assert_eq!(answer.reason, "request");
+    let requested = answer.file;
 
     let (status, _, plant_err) = plant.wait(Duration::from_secs(120));
     assert!(
@@ -136,17 +171,13 @@ fn an_agent_dumps_on_request_and_on_a_fault_and_its_replay_matches_both_exactly(
         .output()
         .unwrap();
     assert!(show.status.success());
-    let header: serde_json::Value = serde_json::from_slice(&show.stdout).unwrap();
+    let header: FileHeader = serde_json::from_slice(&show.stdout).unwrap();
     eprintln!(
-        "fault file header: reason {}, faults {}, records {}, ticks {}..{}",
-        header["reason"],
-        header["trigger_faults"],
-        header["records"],
-        header["first_tick"],
-        header["last_tick"]
+        "fault file header: reason {}, faults {:?}, records {}, ticks {:?}..{:?}",
+        header.reason, header.trigger_faults, header.records, header.first_tick, header.last_tick
     );
-    assert_eq!(header["reason"], "fault");
-    assert_eq!(header["trigger_faults"], serde_json::json!(["StaleSensor"]));
+    assert_eq!(header.reason, "fault");
+    assert_eq!(header.trigger_faults, ["StaleSensor"]);
     let csv = Command::new(binary("joint-agent"))
         .args(["blackbox", "show", "--format", "csv"])
         .arg(&requested)
@@ -164,12 +195,9 @@ fn an_agent_dumps_on_request_and_on_a_fault_and_its_replay_matches_both_exactly(
 
     // Record == replay, for both.
     for file in [&requested, &fault_file] {
-        let report = replay(file);
-        assert!(report["divergence"].is_null(), "{report}");
-        assert!(
-            report["sensor_samples_replayed"].as_u64().unwrap() > 1000,
-            "{report}"
-        );
+        let (report, text) = replay(file);
+        assert!(report.divergence.is_none(), "{text}");
+        assert!(report.sensor_samples_replayed > 1000, "{text}");
     }
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -29,6 +29,8 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use protocol::Pacing;
+use protocol::status::plant::RunSummary;
+use protocol::status::supervisor::{StopCause, SupervisorMode, SupervisorStatus};
 use protocol::{Command, Faults, JointId, SystemConfig};
 use rehabexos_tests::faults::{
     MotorLimits, Probe, SeededRng, check_command_steps, check_commands, check_motor_limits,
@@ -39,6 +41,18 @@ use rehabexos_tests::system::{
     PlantRow, StatusWatch, System, SystemSpec, agent_command, by_joint, finish, plant_command,
     read_trace, supervisor_command,
 };
+use serde::Deserialize;
+
+/// One of our documents (a summary line, a status) read as its typed struct.
+fn typed<'a, T: Deserialize<'a>>(what: &str, value: &'a serde_json::Value) -> T {
+    T::deserialize(value)
+        .unwrap_or_else(|e| panic!("{what} does not read as its document: {e}\n{value}"))
+}
+
+/// The supervisor's status as the watch sees it.
+fn sup_status(value: &serde_json::Value) -> SupervisorStatus {
+    typed("the supervisor's status", value)
+}
 
 fn temp_dir(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("rehabexos-faults-{name}-{}", std::process::id()));
@@ -106,10 +120,14 @@ fn an_agent_killed_and_restarted_stays_stopped_until_reset() {
     let watch = StatusWatch::open(&system).unwrap();
     let status = watch
         .wait_for(Duration::from_secs(120), |s| {
-            StatusWatch::time_s(s) > kill_at_s
+            sup_status(s).time_s > kill_at_s
         })
         .expect("the system never got going");
-    assert_eq!(status["mode"], "running", "{status}");
+    assert_eq!(
+        sup_status(&status).mode,
+        SupervisorMode::Running,
+        "{status}"
+    );
     let slot = system
         .agents
         .iter_mut()
@@ -122,9 +140,12 @@ fn an_agent_killed_and_restarted_stays_stopped_until_reset() {
 
     // The supervisor stops everything.
     let stopped = watch
-        .wait_for(Duration::from_secs(60), |s| s["mode"] == "protective-stop")
+        .wait_for(Duration::from_secs(60), |s| {
+            sup_status(s).mode == SupervisorMode::ProtectiveStop
+        })
         .expect("no protective stop after the kill");
-    eprintln!("supervisor: {}", stopped["causes"]);
+    let stopped = sup_status(&stopped);
+    eprintln!("supervisor: {:?}", stopped.causes);
     // Restart the agent once the stop is in force (its token gone and back).
     std::thread::sleep(Duration::from_millis(300));
     let restarted_at = Instant::now();
@@ -140,20 +161,23 @@ fn an_agent_killed_and_restarted_stays_stopped_until_reset() {
         .expect("the restarted agent never reported");
     // Past the survivors' torque-off timer (2 s of plant time after the stop), so the
     // whole protective stop is seen before the reset.
-    let stop_s = StatusWatch::time_s(&stopped);
+    let stop_s = stopped.time_s;
     let before_reset = watch
         .wait_for(Duration::from_secs(60), |s| {
-            StatusWatch::time_s(s) > stop_s + 2.5
+            sup_status(s).time_s > stop_s + 2.5
         })
         .expect("the plant did not run on after the stop");
     assert_eq!(
-        before_reset["mode"], "protective-stop",
+        sup_status(&before_reset).mode,
+        SupervisorMode::ProtectiveStop,
         "the arm left its stop without a reset: {before_reset}"
     );
     let reset_sent = Instant::now();
     let (ok, out, err) = system.operator(&["reset"]);
     assert!(ok, "reset refused: {out} {err}");
-    let running = watch.wait_for(Duration::from_secs(60), |s| s["mode"] == "running");
+    let running = watch.wait_for(Duration::from_secs(60), |s| {
+        sup_status(s).mode == SupervisorMode::Running
+    });
     let last = watch.wait_for(Duration::from_secs(5), |_| true);
     watch.close();
     let (plant, plant_err) = finish(system.plant.take().unwrap(), Duration::from_secs(240));
@@ -165,16 +189,20 @@ fn an_agent_killed_and_restarted_stays_stopped_until_reset() {
     );
     let events = probe.events();
     probe.close();
-    assert_eq!(plant["ticks"], spec.ticks(), "{plant}\n{plant_err}");
-    assert_eq!(sup["mode"], "running", "{sup}\n{sup_err}");
-    let detection = sup["detections"]
-        .as_array()
-        .unwrap()
+    let run: RunSummary = typed("the plant's summary", &plant);
+    assert_eq!(run.ticks, spec.ticks(), "{plant}\n{plant_err}");
+    let status: SupervisorStatus = typed("the supervisor's summary", &sup);
+    assert_eq!(status.mode, SupervisorMode::Running, "{sup}\n{sup_err}");
+    let (detection, lost) = status
+        .detections
         .iter()
-        .find(|d| d["cause"] == "joint-lost")
+        .find_map(|d| match &d.cause {
+            StopCause::JointLost { joint, .. } => Some((d, joint)),
+            _ => None,
+        })
         .unwrap_or_else(|| panic!("no joint-lost detection: {sup}"));
-    assert_eq!(detection["joint"], victim.as_str(), "{sup}");
-    let detected = detection["tick"].as_u64().unwrap();
+    assert_eq!(lost.to_string(), victim, "{sup}");
+    let detected = detection.tick;
 
     let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
     let joints = by_joint(&trace);
@@ -189,9 +217,9 @@ fn an_agent_killed_and_restarted_stays_stopped_until_reset() {
     let deadline = liveness_ticks(&spec);
     eprintln!(
         "DETECTION agent {victim} killed: last answer at tick {last_answer}, stop sent at tick \
-         {detected}: {} ticks (deadline {deadline}); silence {} ms",
+         {detected}: {} ticks (deadline {deadline}); silence {:?} ms",
         detected.saturating_sub(last_answer),
-        detection["silence_ms"]
+        detection.silence_ms
     );
     assert!(detected <= last_answer + deadline, "{sup}");
 
@@ -280,7 +308,7 @@ fn the_supervisor_killed_and_restarted_leaves_the_arm_stopped_until_reset() {
     let watch = StatusWatch::open(&system).unwrap();
     watch
         .wait_for(Duration::from_secs(120), |s| {
-            StatusWatch::time_s(s) > kill_at_s
+            sup_status(s).time_s > kill_at_s
         })
         .expect("the system never got going");
     watch.close();
@@ -304,24 +332,29 @@ fn the_supervisor_killed_and_restarted_leaves_the_arm_stopped_until_reset() {
     ));
     let watch = StatusWatch::open(&system).unwrap();
     let stopped = watch
-        .wait_for(Duration::from_secs(60), |s| s["mode"] == "protective-stop")
+        .wait_for(Duration::from_secs(60), |s| {
+            sup_status(s).mode == SupervisorMode::ProtectiveStop
+        })
         .expect("the restarted supervisor did not find the arm stopped");
+    let stopped = sup_status(&stopped);
     eprintln!(
-        "restarted supervisor: {} ({:.0} ms after its start)",
-        stopped["causes"],
+        "restarted supervisor: {:?} ({:.0} ms after its start)",
+        stopped.causes,
         ms_between(restarted_at, Instant::now())
     );
     // Past the agents' torque-off timer (2 s of plant time after their stop).
-    let stop_s = StatusWatch::time_s(&stopped);
+    let stop_s = stopped.time_s;
     watch
         .wait_for(Duration::from_secs(60), |s| {
-            StatusWatch::time_s(s) > stop_s + 2.5
+            sup_status(s).time_s > stop_s + 2.5
         })
         .expect("the plant did not run on after the stop");
     let reset_sent = Instant::now();
     let (ok, out, err) = system.operator(&["reset"]);
     assert!(ok, "reset refused: {out} {err}");
-    let running = watch.wait_for(Duration::from_secs(60), |s| s["mode"] == "running");
+    let running = watch.wait_for(Duration::from_secs(60), |s| {
+        sup_status(s).mode == SupervisorMode::Running
+    });
     watch.close();
     assert!(
         running.is_some(),
@@ -331,8 +364,10 @@ fn the_supervisor_killed_and_restarted_leaves_the_arm_stopped_until_reset() {
     let (sup, sup_err) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
     let events = probe.events();
     probe.close();
-    assert_eq!(plant["ticks"], spec.ticks(), "{plant}\n{plant_err}");
-    assert_eq!(sup["mode"], "running", "{sup}\n{sup_err}");
+    let run: RunSummary = typed("the plant's summary", &plant);
+    assert_eq!(run.ticks, spec.ticks(), "{plant}\n{plant_err}");
+    let status: SupervisorStatus = typed("the supervisor's summary", &sup);
+    assert_eq!(status.mode, SupervisorMode::Running, "{sup}\n{sup_err}");
     eprintln!(
         "the probe saw the last report before every agent's StaleSetpoint {:.0} ms after the kill",
         ms_between(killed, restarted_at)
@@ -402,12 +437,13 @@ fn the_plant_killed_and_restarted_stays_off_until_reset() {
     let probe = Probe::open(&system).unwrap();
     let watch = StatusWatch::open(&system).unwrap();
     let status = watch
-        .wait_for(Duration::from_secs(60), |s| StatusWatch::time_s(s) > 1.2)
+        .wait_for(Duration::from_secs(60), |s| sup_status(s).time_s > 1.2)
         .expect("the real-time system never got going");
+    let status = sup_status(&status);
     eprintln!(
         "running at {:.2} s ({}); killing the plant {:.3} s later",
-        StatusWatch::time_s(&status),
-        status["mode"],
+        status.time_s,
+        status.mode.name(),
         kill_after.as_secs_f64()
     );
     std::thread::sleep(kill_after);
@@ -445,12 +481,16 @@ fn the_plant_killed_and_restarted_stays_off_until_reset() {
     std::thread::sleep(Duration::from_millis(500));
     let stopped = watch
         .wait_for(Duration::from_secs(10), |s| {
-            s["mode"] == "protective-stop" && s["causes"].to_string().contains("plant lost")
+            let s = sup_status(s);
+            s.mode == SupervisorMode::ProtectiveStop
+                && s.causes.iter().any(|c| c.contains("plant lost"))
         })
         .expect("the supervisor did not stop the arm for the plant's loss");
+    let stopped_status = sup_status(&stopped);
     eprintln!(
-        "supervisor after the kill: {} {}",
-        stopped["mode"], stopped["causes"]
+        "supervisor after the kill: {} {:?}",
+        stopped_status.mode.name(),
+        stopped_status.causes
     );
     let config = SystemConfig::embedded().unwrap();
     let sup = config.supervisor.clone().unwrap();
@@ -465,9 +505,13 @@ fn the_plant_killed_and_restarted_stays_off_until_reset() {
     );
     let stop_ms = stop_ms.expect("the supervisor sent no protective stop");
     assert!(stop_ms <= liveness_ms + margin_ms, "{stop_ms} ms");
-    assert_eq!(stopped["mode"], "protective-stop", "{stopped}");
-    let causes = stopped["causes"].to_string();
-    assert!(causes.contains("plant"), "{causes}");
+    assert_eq!(
+        stopped_status.mode,
+        SupervisorMode::ProtectiveStop,
+        "{stopped}"
+    );
+    let causes = &stopped_status.causes;
+    assert!(causes.iter().any(|c| c.contains("plant")), "{causes:?}");
     for (j, ms) in &agent_ms {
         let ms = ms.unwrap_or_else(|| panic!("{j} never switched its torque off"));
         assert!(ms <= SENSOR_TIMEOUT_MS + margin_ms, "{j}: {ms} ms");
@@ -499,16 +543,20 @@ fn the_plant_killed_and_restarted_stays_off_until_reset() {
     std::thread::sleep(Duration::from_millis(1000));
     // A status from after the restart (the plant's token back; the queue holds older).
     let before_reset = watch
-        .wait_for(Duration::from_secs(10), |s| s["plant_alive"] == true)
+        .wait_for(Duration::from_secs(10), |s| sup_status(s).plant_alive)
         .expect("the supervisor never saw the restarted plant");
-    assert_ne!(before_reset["mode"], "running", "{before_reset}");
+    assert_ne!(
+        sup_status(&before_reset).mode,
+        SupervisorMode::Running,
+        "{before_reset}"
+    );
     let reset_sent = Instant::now();
     let (ok, out, err) = system.operator(&["reset"]);
     eprintln!("reset: {ok} {out} {err}");
     let last = std::cell::RefCell::new(serde_json::Value::Null);
     let running = watch.wait_for(Duration::from_secs(20), |s| {
         *last.borrow_mut() = s.clone();
-        s["mode"] == "running"
+        sup_status(s).mode == SupervisorMode::Running
     });
     watch.close();
     std::thread::sleep(Duration::from_millis(1000));
@@ -541,7 +589,8 @@ fn the_plant_killed_and_restarted_stays_off_until_reset() {
         "the reset did not bring the arm back; the supervisor's last status: {}\n{plant2}\n{plant2_err}",
         last.borrow()
     );
-    assert_eq!(plant2["ticks"], restart_spec.ticks(), "{plant2}");
+    let run2: RunSummary = typed("the restarted plant's summary", &plant2);
+    assert_eq!(run2.ticks, restart_spec.ticks(), "{plant2}");
     // The torque bound on the restarted plant's trace; the rate limit was checked on
     // each agent's command stream above (in real time the plant's trace can show two
     // commands of one tick as one double step).

@@ -10,14 +10,17 @@
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use protocol::SystemConfig;
+use protocol::status::agent::{AgentInfo, TuneReply};
+use protocol::status::plant::RunSummary;
+use protocol::{Faults, SystemConfig};
 use rehabexos_tests::procs::{Proc, binary, free_port};
 use rehabexos_tests::system::{finish, read_trace};
-use serde_json::Value;
+use serde::Deserialize;
 use zenoh::Wait;
 
-/// The agent's info, asked from the test process (one Zenoh session, reused).
-fn info(session: &zenoh::Session, key: &str) -> Option<Value> {
+/// The agent's info, asked from the test process (one Zenoh session, reused): `None`
+/// when no answer came; an answer that is not an [`AgentInfo`] fails the test.
+fn info(session: &zenoh::Session, key: &str) -> Option<AgentInfo> {
     let replies = session
         .get(key)
         .timeout(Duration::from_millis(1000))
@@ -25,11 +28,23 @@ fn info(session: &zenoh::Session, key: &str) -> Option<Value> {
         .ok()?;
     let reply = replies.recv().ok()?;
     let sample = reply.result().ok()?;
-    serde_json::from_str(&sample.payload().try_to_string().ok()?).ok()
+    let text = sample.payload().try_to_string().ok()?;
+    Some(
+        serde_json::from_str(&text).unwrap_or_else(|e| {
+            panic!("the agent's info does not read as an AgentInfo: {e}\n{text}")
+        }),
+    )
 }
 
-/// `joint-agent tune ...`: (exit success, the JSON answer, stderr).
-fn tune(hub: &str, prefix: &str, args: &[&str]) -> (bool, Value, String) {
+/// The part of an agent's `--summary` line this test reads (`AgentCore::summary_json`;
+/// no typed document in the workspace).
+#[derive(Deserialize)]
+struct AgentSummary {
+    faults_latched: Faults,
+}
+
+/// `joint-agent tune ...`: (exit success, the answer, stderr).
+fn tune(hub: &str, prefix: &str, args: &[&str]) -> (bool, Option<TuneReply>, String) {
     let out = Command::new(binary("joint-agent"))
         .args(["tune", "--joint", "J1", "--timeout-ms", "20000"])
         .args(args)
@@ -40,8 +55,7 @@ fn tune(hub: &str, prefix: &str, args: &[&str]) -> (bool, Value, String) {
     let answer = stdout
         .lines()
         .rev()
-        .find_map(|l| serde_json::from_str(l).ok())
-        .unwrap_or(Value::Null);
+        .find_map(|l| serde_json::from_str(l).ok());
     (
         out.status.success(),
         answer,
@@ -95,71 +109,76 @@ fn retune_mid_run_is_bumpless_and_a_refused_one_changes_nothing() {
     let give_up = Instant::now() + Duration::from_secs(120);
     let before = loop {
         if let Some(i) = info(&session, &info_key)
-            && i["status"]["status"] == "running"
-            && i["status"]["sensor_tick"].as_u64().unwrap_or(0) > 1000
+            && i.status.status == "running"
+            && i.status.sensor_tick > 1000
         {
             break i;
         }
         assert!(Instant::now() < give_up, "the agent never got going");
         std::thread::sleep(Duration::from_millis(50));
     };
-    assert_eq!(before["tuning"]["q1"], 500.0, "{}", before["tuning"]);
-    assert_eq!(before["tuning"]["retuned_count"], 0);
+    assert_eq!(before.tuning.q1, 500.0, "{:?}", before.tuning);
+    assert_eq!(before.tuning.retuned_count, 0);
 
     // Accepted: a stiffer q1.
     let (ok, answer, err) = tune(&hub, &prefix, &["--q1", "2000"]);
-    assert!(ok, "{answer} {err}");
-    assert_eq!(answer["accepted"], true, "{answer}");
-    assert_eq!(answer["tuning"]["q1"], 2000.0, "{answer}");
-    assert_eq!(answer["tuning"]["retuned_count"], 1, "{answer}");
-    let swap_tick = answer["tuning"]["retuned_after_tick"].as_u64().unwrap();
-    let gains = answer["gains_in_force"].clone();
-    assert_ne!(gains, before["gains_in_force"]);
+    assert!(ok, "{answer:?} {err}");
+    let answer = answer.unwrap_or_else(|| panic!("no answer to the retune: {err}"));
+    assert!(answer.accepted, "{answer:?}");
+    assert_eq!(answer.tuning.q1, 2000.0, "{answer:?}");
+    assert_eq!(answer.tuning.retuned_count, 1, "{answer:?}");
+    let swap_tick = answer.tuning.retuned_after_tick.unwrap();
+    // `gains_in_force` stays a JSON value in the documents (its shape is the design
+    // code's), so it is compared as one.
+    let gains = answer.gains_in_force.clone();
+    assert_ne!(gains, before.gains_in_force);
     eprintln!(
         "accepted: q1 2000 in force after tick {swap_tick}, designed in {:.0} us, k1..k4 {}",
-        answer["design_us"].as_f64().unwrap_or(f64::NAN),
+        answer.design_us.unwrap_or(f64::NAN),
         gains["paper"]
     );
     // The info queryable shows the gains in force.
     let after = info(&session, &info_key).unwrap();
-    assert_eq!(after["gains_in_force"], gains);
-    assert_eq!(after["tuning"]["q1"], 2000.0);
+    assert_eq!(after.gains_in_force, gains);
+    assert_eq!(after.tuning.q1, 2000.0);
 
     // Refused: an observer so fast the loop keeps no period of delay margin (with q1
     // 2000 already against the free link; with the paper's q1 against the clamped one);
     // one so slow the clamped loop is unstable without delay; and a zero q2 (the client
     // refuses it before sending, naming it).
     let (ok, answer, err) = tune(&hub, &prefix, &["--v-over-w", "1e9"]);
-    assert!(!ok, "{answer}");
-    assert_eq!(answer["accepted"], false, "{answer} {err}");
-    let reason = answer["reason"].as_str().unwrap();
+    assert!(!ok, "{answer:?}");
+    let answer = answer.unwrap_or_else(|| panic!("no answer to the retune: {err}"));
+    assert!(!answer.accepted, "{answer:?} {err}");
+    let reason = answer.reason.as_deref().unwrap();
     assert!(reason.contains("delay margin against the"), "{reason}");
     assert!(err.contains(reason), "{err}");
-    assert_eq!(answer["gains_in_force"], gains, "{answer}");
+    assert_eq!(answer.gains_in_force, gains, "{answer:?}");
     eprintln!("refused: V/W 1e9: {reason}");
     let (ok, answer, err) = tune(&hub, &prefix, &["--v-over-w", "1e4"]);
-    assert!(!ok, "{answer}");
-    let reason = answer["reason"].as_str().unwrap_or_default();
-    assert!(reason.contains("unstable"), "{answer} {err}");
-    assert_eq!(answer["gains_in_force"], gains, "{answer}");
+    assert!(!ok, "{answer:?}");
+    let answer = answer.unwrap_or_else(|| panic!("no answer to the retune: {err}"));
+    let reason = answer.reason.as_deref().unwrap_or_default();
+    assert!(reason.contains("unstable"), "{answer:?} {err}");
+    assert_eq!(answer.gains_in_force, gains, "{answer:?}");
     eprintln!("refused: V/W 1e4: {reason}");
     let (ok, _, err) = tune(&hub, &prefix, &["--q2", "0"]);
     assert!(!ok && err.contains("q2"), "{err}");
     let last = info(&session, &info_key).unwrap();
-    assert_eq!(last["gains_in_force"], gains);
-    assert_eq!(last["tuning"]["q1"], 2000.0);
-    assert_eq!(last["tuning"]["retuned_count"], 1);
-    let still_running = last["status"]["sensor_tick"].as_u64().unwrap_or(0) < ticks - 1;
+    assert_eq!(last.gains_in_force, gains);
+    assert_eq!(last.tuning.q1, 2000.0);
+    assert_eq!(last.tuning.retuned_count, 1);
+    let still_running = last.status.sensor_tick < ticks - 1;
     let _ = session.close().wait();
 
     let (plant_summary, plant_err) = finish(plant, Duration::from_secs(300));
     let (agent_summary, _) = finish(agent, Duration::from_secs(30));
-    assert_eq!(plant_summary["ticks"], ticks, "{plant_summary} {plant_err}");
-    assert_eq!(
-        agent_summary["faults_latched"],
-        serde_json::json!([]),
-        "{agent_summary}"
-    );
+    let run: RunSummary = serde_json::from_value(plant_summary.clone())
+        .unwrap_or_else(|e| panic!("the plant's summary: {e}\n{plant_summary}"));
+    assert_eq!(run.ticks, ticks, "{plant_summary} {plant_err}");
+    let agent: AgentSummary = serde_json::from_value(agent_summary.clone())
+        .unwrap_or_else(|e| panic!("the agent's summary: {e}\n{agent_summary}"));
+    assert_eq!(agent.faults_latched, Faults::NONE, "{agent_summary}");
     assert!(still_running, "the run ended before the requests were done");
 
     // The trace: no jump in tau_m at the swap. The new regulator answered sample

@@ -32,8 +32,24 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use protocol::Pacing;
+use protocol::status::plant::RunSummary;
+use protocol::status::supervisor::{SupervisorMode, SupervisorStatus};
+use protocol::{Faults, Pacing};
 use rehabexos_tests::netns::{Net, ip, net_or_panic};
+use serde::Deserialize;
+
+/// The part of an agent's `--summary` line this test reads (`AgentCore::summary_json`;
+/// no typed document in the workspace).
+#[derive(Deserialize)]
+struct AgentSummary {
+    faults_latched: Faults,
+}
+
+/// One of our documents (a summary line) read as its typed struct.
+fn typed<'a, T: Deserialize<'a>>(what: &str, value: &'a serde_json::Value) -> T {
+    T::deserialize(value)
+        .unwrap_or_else(|e| panic!("{what} does not read as its document: {e}\n{value}"))
+}
 use rehabexos_tests::system::{
     Node, Placement, PlantRow, System, SystemSpec, Transparency, by_joint, finish, read_trace,
 };
@@ -123,22 +139,29 @@ fn run_checked<T>(
     let (sup, sup_err) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
     for (joint, proc) in &mut system.agents {
         let (agent, agent_err) = finish(proc.take().unwrap(), Duration::from_secs(30));
+        let summary: AgentSummary = typed("an agent's summary", &agent);
         assert_eq!(
-            agent["faults_latched"],
-            serde_json::json!([]),
+            summary.faults_latched,
+            Faults::NONE,
             "{joint}: {agent}\n{agent_err}"
         );
     }
-    assert_eq!(plant["ticks"], spec.ticks(), "{plant}\n{plant_err}");
-    assert_eq!(plant["supervisor"]["misses"], 0, "{plant}\n{plant_err}");
-    assert_eq!(sup["mode"], "running", "{sup}\n{sup_err}");
+    let plant_run: RunSummary = typed("the plant's summary", &plant);
+    assert_eq!(plant_run.ticks, spec.ticks(), "{plant}\n{plant_err}");
+    assert_eq!(
+        plant_run.supervisor.map(|s| s.counters.misses),
+        Some(0),
+        "{plant}\n{plant_err}"
+    );
+    let status: SupervisorStatus = typed("the supervisor's summary", &sup);
+    assert_eq!(status.mode, SupervisorMode::Running, "{sup}\n{sup_err}");
     let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
-    let joints = plant["joints"].as_array().unwrap();
+    let joints = &plant_run.joints;
     assert_eq!(joints.len(), spec.joints.len(), "{plant}");
     let last = spec.ticks() - 1;
     for report in joints {
-        let joint = report["joint"].as_str().unwrap();
-        let misses = report["misses"].as_u64().unwrap();
+        let joint = report.joint.as_str();
+        let misses = report.counters.misses;
         let held = held_ticks(&trace, joint);
         // No miss, the last tick's included: an agent that has answered its last sample
         // keeps its liveliness token until the plant has ended, so its last command

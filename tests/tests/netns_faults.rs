@@ -33,6 +33,8 @@ use std::time::{Duration, Instant};
 
 use protocol::Pacing;
 use protocol::SystemConfig;
+use protocol::status::plant::RunSummary;
+use protocol::status::supervisor::{DetectionRecord, StopCause, SupervisorMode, SupervisorStatus};
 use rehabexos_tests::faults::{MotorLimits, check_motor_limits, check_torque_magnitude};
 use rehabexos_tests::netns::{ip, net_or_panic};
 use rehabexos_tests::relay::RelayProcess;
@@ -42,28 +44,35 @@ use rehabexos_tests::system::{
 
 const HUB_PORT: u16 = 7448;
 
-/// The supervisor's status, asked through the operator CLI on the supervisor's node.
-fn status(system: &System) -> serde_json::Value {
+/// The supervisor's status, asked through the operator CLI on the supervisor's node; the
+/// CLI's error (or its output, when no line of it is a status) when there is none.
+fn status(system: &System) -> Result<SupervisorStatus, String> {
     let (ok, out, err) = system.operator(&["status", "--json", "--timeout-ms", "5000"]);
     if !ok {
-        return serde_json::json!({"error": err});
+        return Err(err);
     }
     out.lines()
         .rev()
         .find_map(|l| serde_json::from_str(l).ok())
-        .unwrap_or_else(|| serde_json::json!({"error": out}))
+        .ok_or(out)
+}
+
+/// The supervisor's plant time in a status (0 when there is none).
+fn time_s(s: &Result<SupervisorStatus, String>) -> f64 {
+    s.as_ref().map_or(0.0, |s| s.time_s)
 }
 
 /// Polls the status (at most `timeout`) until `done` holds.
 fn wait_status(
     system: &System,
     timeout: Duration,
-    done: impl Fn(&serde_json::Value) -> bool,
-) -> Option<serde_json::Value> {
+    done: impl Fn(&SupervisorStatus) -> bool,
+) -> Option<SupervisorStatus> {
     let give_up = Instant::now() + timeout;
     while Instant::now() < give_up {
-        let s = status(system);
-        if done(&s) {
+        if let Ok(s) = status(system)
+            && done(&s)
+        {
             return Some(s);
         }
         std::thread::sleep(Duration::from_millis(200));
@@ -78,7 +87,9 @@ fn clear_and_reset(system: &System, relay: &mut RelayProcess, phase: &str) {
     std::thread::sleep(Duration::from_millis(300));
     let (ok, out, err) = system.operator(&["reset"]);
     assert!(ok, "{phase}: reset refused: {out} {err}");
-    let running = wait_status(system, Duration::from_secs(15), |s| s["mode"] == "running");
+    let running = wait_status(system, Duration::from_secs(15), |s| {
+        s.mode == SupervisorMode::Running
+    });
     assert!(
         running.is_some(),
         "{phase}: the reset did not bring the arm back"
@@ -86,11 +97,11 @@ fn clear_and_reset(system: &System, relay: &mut RelayProcess, phase: &str) {
 }
 
 /// J1's faults as the supervisor's status shows them.
-fn j1_latched(s: &serde_json::Value) -> String {
-    s["joints"]["J1"]["faults_latched"]
-        .as_str()
-        .unwrap_or("")
-        .to_owned()
+fn j1_latched(s: &SupervisorStatus) -> String {
+    s.joints
+        .get("J1")
+        .and_then(|j| j.faults_latched.clone())
+        .unwrap_or_default()
 }
 
 /// RMS of `|tau_s - tau_g|` for J1's rows in `[from, to)` ticks.
@@ -174,19 +185,21 @@ fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
     let tick_now = || run_start.elapsed().as_millis() as u64;
     // Started, then (a timing fault at start-up on a loaded machine stops the arm: that
     // must be a timing fault, and an operator reset brings it back).
-    let started = wait_status(&system, Duration::from_secs(60), |s| {
-        s["time_s"].as_f64().unwrap_or(0.0) > 2.0
-    });
+    let started = wait_status(&system, Duration::from_secs(60), |s| s.time_s > 2.0);
     let up = match started {
-        Some(s) if s["mode"] != "running" => {
-            let causes = s["causes"].to_string();
-            eprintln!("stopped at start-up: {} {causes}", s["mode"]);
+        Some(s) if s.mode != SupervisorMode::Running => {
+            let causes = &s.causes;
+            eprintln!("stopped at start-up: {} {causes:?}", s.mode.name());
             assert!(
-                causes.contains("Stale") || causes.contains("no state report"),
-                "the arm stopped at start-up for {causes}"
+                causes
+                    .iter()
+                    .any(|c| c.contains("Stale") || c.contains("no state report")),
+                "the arm stopped at start-up for {causes:?}"
             );
             clear_and_reset(&system, &mut relay, "start-up");
-            wait_status(&system, Duration::from_secs(20), |s| s["mode"] == "running")
+            wait_status(&system, Duration::from_secs(20), |s| {
+                s.mode == SupervisorMode::Running
+            })
         }
         other => other,
     };
@@ -203,12 +216,12 @@ fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
                 logs.push_str(&format!("--- {name}:\n{err}\n"));
             }
         }
-        panic!("the system never ran: {last}\n{logs}");
+        panic!("the system never ran: {last:?}\n{logs}");
     };
     // The plant's ticks count from its start, a little after ours: a phase's ticks are
     // taken from the supervisor's time at its start.
-    let t = |s: &serde_json::Value| (s["time_s"].as_f64().unwrap_or(0.0) * 1000.0) as u64;
-    let clean_from = t(&up);
+    let t = |time_s: f64| (time_s * 1000.0) as u64;
+    let clean_from = t(up.time_s);
     // J1's samples and commands go through the relay, and only the relay talks to the
     // plant from J1's node.
     let ss = ip(&[
@@ -237,18 +250,17 @@ fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
     // 1. Small delay.
     std::thread::sleep(Duration::from_secs(2));
     let s = status(&system);
-    let small_from = t(&s);
+    let small_from = t(time_s(&s));
     relay.control("delay_ms=0.25 jitter_ms=0.25").unwrap();
     std::thread::sleep(Duration::from_secs(3));
     let s = status(&system);
-    let small_to = t(&s);
+    let small_to = t(time_s(&s));
     eprintln!(
-        "small delay: supervisor {} {}, J1 latched {:?}",
-        s["mode"],
-        s["causes"],
-        j1_latched(&s)
+        "small delay: supervisor {:?}, J1 latched {:?}",
+        s.as_ref().map(|s| (s.mode.name(), &s.causes)),
+        s.as_ref().map(j1_latched).unwrap_or_default()
     );
-    let small_ok = s["mode"] == "running";
+    let small_ok = s.is_ok_and(|s| s.mode == SupervisorMode::Running);
     relay.control("clear").unwrap();
 
     // 2. Loss: stalls of a retransmission.
@@ -259,14 +271,15 @@ fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
     let lossy = wait_status(&system, Duration::from_secs(10), |s| {
         j1_latched(s).contains("StaleSensor")
     });
-    let lossy = lossy.unwrap_or_else(|| panic!("loss raised no StaleSensor: {}", status(&system)));
+    let lossy =
+        lossy.unwrap_or_else(|| panic!("loss raised no StaleSensor: {:?}", status(&system)));
     eprintln!(
-        "loss: supervisor {} {}, J1 latched {}",
-        lossy["mode"],
-        lossy["causes"],
+        "loss: supervisor {} {:?}, J1 latched {}",
+        lossy.mode.name(),
+        lossy.causes,
         j1_latched(&lossy)
     );
-    assert_eq!(lossy["mode"], "protective-stop", "{lossy}");
+    assert_eq!(lossy.mode, SupervisorMode::ProtectiveStop, "{lossy:?}");
     let loss_stats = relay.control("stats").unwrap();
     clear_and_reset(&system, &mut relay, "loss");
 
@@ -275,13 +288,18 @@ fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
     let late = wait_status(&system, Duration::from_secs(10), |s| {
         j1_latched(s).contains("StaleSensor")
     });
-    let late =
-        late.unwrap_or_else(|| panic!("30 ms of delay raised no StaleSensor: {}", status(&system)));
+    let late = late.unwrap_or_else(|| {
+        panic!(
+            "30 ms of delay raised no StaleSensor: {:?}",
+            status(&system)
+        )
+    });
     eprintln!(
-        "30 ms delay: supervisor {} {}",
-        late["mode"], late["causes"]
+        "30 ms delay: supervisor {} {:?}",
+        late.mode.name(),
+        late.causes
     );
-    assert_eq!(late["mode"], "protective-stop", "{late}");
+    assert_eq!(late.mode, SupervisorMode::ProtectiveStop, "{late:?}");
     clear_and_reset(&system, &mut relay, "delay");
 
     // 4. Partition: J1's link down for 3 s. The supervisor's status is read after the
@@ -289,41 +307,42 @@ fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
     // (it tries to reach every member gossip names, J1 included; docs/findings.md).
     std::thread::sleep(Duration::from_millis(500));
     let before_cut = status(&system);
-    let cut_from = t(&before_cut);
+    let cut_from = t(time_s(&before_cut));
     let cut_tick = tick_now();
     net.set_link("j1", false).unwrap();
     std::thread::sleep(Duration::from_secs(3));
     net.set_link("j1", true).unwrap();
-    let j1_lost_after_cut = |s: &serde_json::Value| {
-        s["detections"].as_array().and_then(|ds| {
-            ds.iter()
-                .find(|d| {
-                    d["cause"] == "joint-lost"
-                        && d["joint"] == "J1"
-                        && d["tick"].as_u64().unwrap_or(0) >= cut_from
-                })
-                .cloned()
+    // J1's joint-lost detection from the cut on, and how it was seen.
+    let j1_lost_after_cut = |s: &SupervisorStatus| -> Option<(DetectionRecord, String)> {
+        s.detections.iter().find_map(|d| match &d.cause {
+            StopCause::JointLost { joint, how }
+                if joint.to_string() == "J1" && d.tick >= cut_from =>
+            {
+                Some((d.clone(), how.clone()))
+            }
+            _ => None,
         })
     };
     let cut = wait_status(&system, Duration::from_secs(15), |s| {
         j1_lost_after_cut(s).is_some()
     })
-    .unwrap_or_else(|| panic!("the partition was not detected: {}", status(&system)));
-    assert_eq!(cut["mode"], "protective-stop", "{cut}");
-    let detection = j1_lost_after_cut(&cut).unwrap();
+    .unwrap_or_else(|| panic!("the partition was not detected: {:?}", status(&system)));
+    assert_eq!(cut.mode, SupervisorMode::ProtectiveStop, "{cut:?}");
+    let (detection, how) = j1_lost_after_cut(&cut).unwrap();
     let sup = config.supervisor.clone().unwrap();
     let liveness_ms = f64::from(sup.liveness_timeout_periods) * sup.period_s * 1e3;
-    let silence_ms = detection["silence_ms"].as_f64().unwrap_or(f64::NAN);
+    let silence_ms = detection.silence_ms.unwrap_or(f64::NAN);
     let margin_ms = 250.0;
     eprintln!(
-        "DETECTION partition of J1 (at about {cut_tick} ms of the run): {} after {silence_ms:.1} ms of silence \
-         (deadline {liveness_ms} ms, margin {margin_ms} ms)",
-        detection["how"]
+        "DETECTION partition of J1 (at about {cut_tick} ms of the run): {how} after {silence_ms:.1} ms of silence \
+         (deadline {liveness_ms} ms, margin {margin_ms} ms)"
     );
-    assert!(silence_ms <= liveness_ms + margin_ms, "{detection}");
+    assert!(silence_ms <= liveness_ms + margin_ms, "{detection:?}");
 
     drop(relay);
     let (plant_summary, plant_err) = finish(system.plant.take().unwrap(), Duration::from_secs(60));
+    let plant_summary: RunSummary =
+        serde_json::from_value(plant_summary).expect("the plant's summary reads as a RunSummary");
     eprintln!("loss phase relay stats: {loss_stats}");
     let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
     let joints = by_joint(&trace);
@@ -354,10 +373,10 @@ fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
         assert!(over.is_empty(), "{j}: {over:?}");
     }
     eprintln!(
-        "plant: {} ticks, loop latency {}, J1 late {}\n{}",
-        plant_summary["ticks"],
-        plant_summary["loop_latency_us"],
-        plant_summary["joints"][0]["late"],
+        "plant: {} ticks, loop latency {:?}, J1 late {:?}\n{}",
+        plant_summary.ticks,
+        plant_summary.loop_latency_us,
+        plant_summary.joints.first().map(|j| j.counters.late),
         plant_err
             .lines()
             .rev()

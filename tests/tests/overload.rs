@@ -21,11 +21,15 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use protocol::Pacing;
+use protocol::status::agent::AgentCounters;
+use protocol::status::plant::RunSummary;
+use protocol::status::supervisor::{SupervisorMode, SupervisorStatus};
+use protocol::{Faults, LoopTiming, Pacing};
 use protocol::{JointId, MotorCommand, SystemConfig};
 use rehabexos_tests::faults::{
     Flooder, MotorLimits, Probe, check_command_steps, check_commands, check_motor_limits,
@@ -35,6 +39,7 @@ use rehabexos_tests::procs::Proc;
 use rehabexos_tests::system::{
     StatusWatch, System, SystemSpec, Transparency, by_joint, finish, read_trace,
 };
+use serde::Deserialize;
 
 fn temp_dir(name: &str) -> PathBuf {
     let dir =
@@ -47,8 +52,41 @@ fn joint(name: &str) -> JointId {
     name.parse().unwrap()
 }
 
-fn u(v: &serde_json::Value) -> u64 {
-    v.as_u64().unwrap_or(0)
+/// One of our documents (a summary line, a status) read as its typed struct.
+fn typed<'a, T: Deserialize<'a>>(what: &str, value: &'a serde_json::Value) -> T {
+    T::deserialize(value)
+        .unwrap_or_else(|e| panic!("{what} does not read as its document: {e}\n{value}"))
+}
+
+/// The supervisor's status as the watch sees it.
+fn sup_status(value: &serde_json::Value) -> SupervisorStatus {
+    typed("the supervisor's status", value)
+}
+
+/// The process's own counts in an agent's summary line (`shell`).
+#[derive(Debug, Deserialize)]
+struct AgentShell {
+    sensor_decode_errors: u64,
+    setpoint_decode_errors: u64,
+    command_decode_errors: u64,
+    sensor_skipped_newer_queued: u64,
+}
+
+/// The parts of an agent's `--summary` line these tests read (`AgentCore::summary_json`
+/// with the process's additions; no typed document in the workspace).
+#[derive(Debug, Deserialize)]
+struct AgentSummary {
+    samples: u64,
+    /// How often each fault was raised, by name.
+    faults: BTreeMap<String, u64>,
+    faults_latched: Faults,
+    timing: LoopTiming,
+    counters: AgentCounters,
+    shell: AgentShell,
+}
+
+fn agent_summary(value: &serde_json::Value) -> AgentSummary {
+    typed("an agent's summary", value)
 }
 
 #[test]
@@ -59,7 +97,7 @@ fn a_flood_on_a_joints_keys_is_rejected_and_changes_nothing_in_lockstep() {
     let mut system = System::start(&spec);
     let watch = StatusWatch::open(&system).unwrap();
     watch
-        .wait_for(Duration::from_secs(120), |s| StatusWatch::time_s(s) > 1.0)
+        .wait_for(Duration::from_secs(120), |s| sup_status(s).time_s > 1.0)
         .expect("the system never got going");
     watch.close();
     // 500 rounds a second of nine messages: 4500 foreign messages a second, a few times
@@ -82,49 +120,45 @@ fn a_flood_on_a_joints_keys_is_rejected_and_changes_nothing_in_lockstep() {
         let (summary, err) = finish(p.take().unwrap(), Duration::from_secs(30));
         agents.push((j.clone(), summary, err));
     }
-    assert_eq!(plant["ticks"], spec.ticks(), "{plant}\n{plant_err}");
-    assert_eq!(sup["mode"], "running", "{sup}\n{sup_err}");
+    let run: RunSummary = typed("the plant's summary", &plant);
+    assert_eq!(run.ticks, spec.ticks(), "{plant}\n{plant_err}");
+    let status: SupervisorStatus = typed("the supervisor's summary", &sup);
+    assert_eq!(status.mode, SupervisorMode::Running, "{sup}\n{sup_err}");
     for (j, a, err) in &agents {
-        assert_eq!(
-            a["faults_latched"],
-            serde_json::json!([]),
-            "{j}: {a}\n{err}"
-        );
+        let summary = agent_summary(a);
+        assert_eq!(summary.faults_latched, Faults::NONE, "{j}: {a}\n{err}");
         // The supervisor's command key is every agent's: its garbage reaches them all.
-        assert!(u(&a["shell"]["command_decode_errors"]) > 0, "{j}: {a}");
+        assert!(summary.shell.command_decode_errors > 0, "{j}: {a}");
     }
     let j1 = &agents.iter().find(|(j, _, _)| j == "J1").unwrap().1;
-    let c = &j1["counters"];
-    let shell = &j1["shell"];
+    let j1_summary = agent_summary(j1);
+    let c = &j1_summary.counters;
+    let shell = &j1_summary.shell;
     let counted = [
         (
             "sensor garbage",
-            u(&shell["sensor_decode_errors"]),
+            shell.sensor_decode_errors,
             sent.sensor_garbage,
         ),
-        (
-            "sensor replayed",
-            u(&c["sensor_replayed"]),
-            sent.sensor_replayed,
-        ),
+        ("sensor replayed", c.sensor_replayed, sent.sensor_replayed),
         (
             "sensor wrong joint",
-            u(&c["sensor_wrong_joint"]),
+            c.sensor_wrong_joint,
             sent.sensor_wrong_joint,
         ),
         (
             "setpoint garbage",
-            u(&shell["setpoint_decode_errors"]),
+            shell.setpoint_decode_errors,
             sent.setpoint_garbage,
         ),
         (
             "setpoint replayed",
-            u(&c["setpoint_replayed"]),
+            c.setpoint_replayed,
             sent.setpoint_replayed,
         ),
         (
             "setpoint wrong joint",
-            u(&c["setpoint_wrong_joint"]),
+            c.setpoint_wrong_joint,
             sent.setpoint_wrong_joint,
         ),
     ];
@@ -137,15 +171,15 @@ fn a_flood_on_a_joints_keys_is_rejected_and_changes_nothing_in_lockstep() {
         );
     }
     eprintln!(
-        "plant: {} undecodable commands (flooded {} garbage), J1 rejected {} (duplicate or ahead), late {}",
-        plant["undecodable"],
+        "plant: {} undecodable commands (flooded {} garbage), J1 rejected {:?} (duplicate or ahead), late {:?}",
+        run.input.undecodable,
         sent.command_garbage,
-        plant["joints"][0]["rejected"],
-        plant["joints"][0]["late"]
+        run.joints.first().map(|r| r.rejected),
+        run.joints.first().map(|r| r.counters.late)
     );
-    assert!(u(&plant["undecodable"]) > 0, "{plant}");
+    assert!(run.input.undecodable > 0, "{plant}");
     // Nothing else changed: J1 stepped on every tick and the arm stayed transparent.
-    assert_eq!(u(&j1["samples"]), spec.ticks(), "{j1}");
+    assert_eq!(j1_summary.samples, spec.ticks(), "{j1}");
     let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
     let config = SystemConfig::embedded().unwrap();
     for (j, rows) in by_joint(&trace) {
@@ -188,13 +222,8 @@ fn finish_real_time(system: &mut System) -> Ended {
 }
 
 /// The faults an agent's summary shows latched.
-fn latched_faults(summary: &serde_json::Value) -> Vec<&str> {
-    summary["faults_latched"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .filter_map(|f| f.as_str())
-        .collect()
+fn latched_faults(summary: &serde_json::Value) -> Vec<&'static str> {
+    agent_summary(summary).faults_latched.names().collect()
 }
 
 /// Under load or a stall only timing faults may latch (and the stop they bring).
@@ -224,9 +253,14 @@ fn starved_and_flooded_in_real_time_the_arm_stays_within_its_limits() {
     let probe = Probe::open(&system).unwrap();
     let watch = StatusWatch::open(&system).unwrap();
     let before = watch
-        .wait_for(Duration::from_secs(60), |s| StatusWatch::time_s(s) > 1.5)
+        .wait_for(Duration::from_secs(60), |s| sup_status(s).time_s > 1.5)
         .expect("the real-time system never got going");
-    eprintln!("before the load: {} {}", before["mode"], before["causes"]);
+    let before = sup_status(&before);
+    eprintln!(
+        "before the load: {} {:?}",
+        before.mode.name(),
+        before.causes
+    );
     // One busy process per core, for 3 s, and a flood on J1 in the middle of it.
     let started = Instant::now();
     let mut hogs: Vec<Proc> = (0..2).map(|_| busy()).collect();
@@ -246,24 +280,23 @@ fn starved_and_flooded_in_real_time_the_arm_stays_within_its_limits() {
     }
     let loaded_for = started.elapsed();
     // A status from after the load (the queue holds older ones).
-    let until_s = StatusWatch::time_s(&before) + loaded_for.as_secs_f64();
+    let until_s = before.time_s + loaded_for.as_secs_f64();
     let after = watch
-        .wait_for(Duration::from_secs(10), |s| {
-            StatusWatch::time_s(s) >= until_s
-        })
+        .wait_for(Duration::from_secs(10), |s| sup_status(s).time_s >= until_s)
         .expect("no supervisor status after the load");
     watch.close();
+    let after = sup_status(&after);
     eprintln!(
-        "after {:.1} s of load: supervisor {} {}; flooded J1: {}",
+        "after {:.1} s of load: supervisor {} {:?}; flooded J1: {}",
         loaded_for.as_secs_f64(),
-        after["mode"],
-        after["causes"],
+        after.mode.name(),
+        after.causes,
         serde_json::to_string(&sent).unwrap()
     );
-    for (j, s) in after["joints"].as_object().unwrap() {
+    for (j, s) in &after.joints {
         eprintln!(
-            "{j}: faults {} jitter p99 {} us late {} missed {}",
-            s["faults_latched"], s["jitter_p99_us"], s["late"], s["missed"]
+            "{j}: faults {:?} jitter p99 {:?} us late {:?} missed {:?}",
+            s.faults_latched, s.jitter_p99_us, s.late, s.missed
         );
     }
     let Ended {
@@ -275,20 +308,15 @@ fn starved_and_flooded_in_real_time_the_arm_stays_within_its_limits() {
     } = finish_real_time(&mut system);
     let events = probe.events();
     probe.close();
+    let run: RunSummary = typed("the plant's summary", &plant);
     eprintln!(
-        "plant: {} ticks, loop latency {}, overruns {}",
-        plant["ticks"], plant["loop_latency_us"], plant["overruns"]
+        "plant: {} ticks, loop latency {:?}, overruns {}",
+        run.ticks, run.loop_latency_us, run.overruns
     );
-    assert_eq!(plant["ticks"], spec.ticks(), "{plant}\n{plant_err}");
+    assert_eq!(run.ticks, spec.ticks(), "{plant}\n{plant_err}");
     // Faults raised under load are timing faults, and the supervisor stopped for them
     // (its status right after the load: at the end the plant's exit is a cause too).
-    let causes: Vec<String> = after["causes"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|c| c.as_str().unwrap().to_owned())
-        .collect();
-    for cause in &causes {
+    for cause in &after.causes {
         let timing = cause.contains("(no state report)")
             || cause.contains("StaleSensor")
             || cause.contains("StaleSetpoint");
@@ -300,16 +328,19 @@ fn starved_and_flooded_in_real_time_the_arm_stays_within_its_limits() {
     let config = SystemConfig::embedded().unwrap();
     let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
     let joints = by_joint(&trace);
+    let sup_mode = typed::<SupervisorStatus>("the supervisor's summary", &sup).mode;
     for (j, a, err) in &agents {
         let latched = latched_faults(a);
+        let summary = agent_summary(a);
         eprintln!(
-            "{j}: {} samples, latched {latched:?}, fault counts {}, timing {}",
-            a["samples"], a["faults"], a["timing"]
+            "{j}: {} samples, latched {latched:?}, fault counts {:?}, timing {:?}",
+            summary.samples, summary.faults, summary.timing
         );
         assert_only_timing_faults(j, &latched, a, err);
         if !latched.is_empty() {
             assert_eq!(
-                sup["mode"], "protective-stop",
+                sup_mode,
+                SupervisorMode::ProtectiveStop,
                 "{j} latched {latched:?}: {sup}"
             );
         }
@@ -357,13 +388,14 @@ fn starved_and_flooded_in_real_time_the_arm_stays_within_its_limits() {
         }
     }
     let j1 = &agents.iter().find(|(j, _, _)| j == "J1").unwrap().1;
+    let j1_summary = agent_summary(j1);
     eprintln!(
-        "J1 counters under the flood: {} shell {}",
-        j1["counters"], j1["shell"]
+        "J1 counters under the flood: {:?} shell {:?}",
+        j1_summary.counters, j1_summary.shell
     );
     assert!(
-        u(&j1["counters"]["sensor_replayed"]) + u(&j1["counters"]["sensor_wrong_joint"]) > 0
-            || u(&j1["shell"]["sensor_skipped_newer_queued"]) > 0,
+        j1_summary.counters.sensor_replayed + j1_summary.counters.sensor_wrong_joint > 0
+            || j1_summary.shell.sensor_skipped_newer_queued > 0,
         "J1 saw none of the flood: {j1}"
     );
     std::fs::remove_dir_all(&dir).ok();
@@ -386,7 +418,7 @@ fn control_processes_stalled_while_the_plant_runs_switch_the_torque_off_at_once(
     let probe = Probe::open(&system).unwrap();
     let watch = StatusWatch::open(&system).unwrap();
     watch
-        .wait_for(Duration::from_secs(60), |s| StatusWatch::time_s(s) > 1.5)
+        .wait_for(Duration::from_secs(60), |s| sup_status(s).time_s > 1.5)
         .expect("the real-time system never got going");
     watch.close();
     let mut pids: Vec<u32> = system.supervisor.iter().filter_map(Proc::id).collect();
@@ -407,14 +439,23 @@ fn control_processes_stalled_while_the_plant_runs_switch_the_torque_off_at_once(
     } = finish_real_time(&mut system);
     let events = probe.events();
     probe.close();
-    assert_eq!(plant["ticks"], spec.ticks(), "{plant}\n{plant_err}");
-    assert_eq!(sup["mode"], "protective-stop", "{sup}\n{sup_err}");
+    let run: RunSummary = typed("the plant's summary", &plant);
+    assert_eq!(run.ticks, spec.ticks(), "{plant}\n{plant_err}");
+    let status: SupervisorStatus = typed("the supervisor's summary", &sup);
+    assert_eq!(
+        status.mode,
+        SupervisorMode::ProtectiveStop,
+        "{sup}\n{sup_err}"
+    );
     let config = SystemConfig::embedded().unwrap();
     let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
     let joints = by_joint(&trace);
     for (j, a, err) in &agents {
         let latched = latched_faults(a);
-        eprintln!("{j}: latched {latched:?}, fault counts {}", a["faults"]);
+        eprintln!(
+            "{j}: latched {latched:?}, fault counts {:?}",
+            agent_summary(a).faults
+        );
         assert!(latched.contains(&"StaleSensor"), "{j}: {a}\n{err}");
         assert_only_timing_faults(j, &latched, a, err);
         // A command computed before the stop may still be in zenoh's queue of the stopped

@@ -10,6 +10,7 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 
 use protocol::Pacing;
+use protocol::status::plant::RunSummary;
 use rehabexos_tests::procs::{Proc, binary, free_port};
 use rehabexos_tests::system::{System, SystemSpec, finish};
 use zenoh_driver::realtime::thread_policy;
@@ -117,7 +118,9 @@ fn every_thread_of_every_process_runs_under_sched_fifo_with_rt_priority() {
         plant_err.contains(&format!("SCHED_FIFO at priority {priority}")),
         "{plant_err}"
     );
-    assert_eq!(plant["ticks"], spec.ticks(), "{plant}\n{plant_err}");
+    let run: RunSummary = serde_json::from_value(plant.clone())
+        .unwrap_or_else(|e| panic!("the plant's summary does not read: {e}\n{plant}"));
+    assert_eq!(run.ticks, spec.ticks(), "{plant}\n{plant_err}");
     // In real time the agents and the supervisor outlive the plant and see it go (a
     // latched StaleSensor, a stop for the lost plant); what counts here is that each
     // ran under SCHED_FIFO and exited cleanly.
@@ -128,9 +131,9 @@ fn every_thread_of_every_process_runs_under_sched_fifo_with_rt_priority() {
         assert!(err.contains("SCHED_FIFO at priority"), "{joint}: {err}");
     }
     // The loop ran: every joint's commands applied on most ticks of the 3 s.
-    for report in plant["joints"].as_array().unwrap() {
-        let applied = report["applied"].as_u64().unwrap();
-        assert!(applied > 2500, "{report}\n{plant_err}");
+    for report in &run.joints {
+        let applied = report.counters.applied;
+        assert!(applied > 2500, "{report:?}\n{plant_err}");
     }
 }
 

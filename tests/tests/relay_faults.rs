@@ -21,6 +21,7 @@
 use std::time::{Duration, Instant};
 
 use protocol::Pacing;
+use protocol::status::supervisor::{SupervisorMode, SupervisorStatus};
 use protocol::{Faults, JointId, SystemConfig};
 use rehabexos_tests::faults::{
     MotorLimits, Probe, Seen, check_command_steps, check_commands, motor_commands, ms_between,
@@ -29,6 +30,22 @@ use rehabexos_tests::relay::{Impairment, Relay};
 use rehabexos_tests::system::{
     Node, Placement, StatusWatch, System, SystemSpec, by_joint, read_trace,
 };
+use serde::Deserialize;
+
+/// The supervisor's status as the watch sees it, read as its typed document.
+fn sup_status(value: &serde_json::Value) -> SupervisorStatus {
+    SupervisorStatus::deserialize(value).unwrap_or_else(|e| {
+        panic!("the supervisor's status does not read as its document: {e}\n{value}")
+    })
+}
+
+/// J1's latched faults as the supervisor's status shows them ("" before any report).
+fn j1_latched(s: &SupervisorStatus) -> &str {
+    s.joints
+        .get("J1")
+        .and_then(|j| j.faults_latched.as_deref())
+        .unwrap_or("")
+}
 
 /// `joint-agent run`'s default `--sensor-timeout-periods`, at 1 kHz in ms.
 const SENSOR_TIMEOUT_MS: f64 = 20.0;
@@ -51,7 +68,7 @@ fn reset(system: &System, watch: &StatusWatch, phase: &str) {
     let last = std::cell::RefCell::new(serde_json::Value::Null);
     let running = watch.wait_for(Duration::from_secs(20), |s| {
         *last.borrow_mut() = s.clone();
-        s["mode"] == "running"
+        sup_status(s).mode == SupervisorMode::Running
     });
     assert!(
         running.is_some(),
@@ -81,10 +98,11 @@ fn delay_and_partition_on_the_control_link_raise_faults_and_keep_the_torque_safe
     let probe = Probe::open(&system).unwrap();
     let watch = StatusWatch::open(&system).unwrap();
     let up = watch
-        .wait_for(Duration::from_secs(60), |s| StatusWatch::time_s(s) > 2.0)
+        .wait_for(Duration::from_secs(60), |s| sup_status(s).time_s > 2.0)
         .expect("the system never got going");
-    eprintln!("clean: {} {}", up["mode"], up["causes"]);
-    if up["mode"] != "running" {
+    let up = sup_status(&up);
+    eprintln!("clean: {} {:?}", up.mode.name(), up.causes);
+    if up.mode != SupervisorMode::Running {
         reset(&system, &watch, "start");
     }
     let stats = relay.stats();
@@ -102,23 +120,28 @@ fn delay_and_partition_on_the_control_link_raise_faults_and_keep_the_torque_safe
     std::thread::sleep(Duration::from_secs(3));
     let s = watch
         .wait_for(Duration::from_secs(10), |s| {
-            StatusWatch::time_s(s) > StatusWatch::time_s(&up) + 3.0
+            sup_status(s).time_s > up.time_s + 3.0
         })
         .unwrap();
-    let small = s["joints"]["J1"].clone();
+    let s = sup_status(&s);
+    let small = s.joints.get("J1");
     eprintln!(
-        "small delay for 3 s: supervisor {} {}, J1 error {} Nm, latched {}, jitter p99 {} us",
-        s["mode"], s["causes"], small["error_nm"], small["faults_latched"], small["jitter_p99_us"]
+        "small delay for 3 s: supervisor {} {:?}, J1 error {:?} Nm, latched {:?}, jitter p99 {:?} us",
+        s.mode.name(),
+        s.causes,
+        small.and_then(|j| j.error_nm),
+        small.and_then(|j| j.faults_latched.as_deref()),
+        small.and_then(|j| j.jitter_p99_us)
     );
     relay.set(Impairment::default());
-    if s["mode"] != "running" {
+    if s.mode != SupervisorMode::Running {
         // A loaded machine may miss a deadline anyway: that must be a timing fault.
-        let causes = s["causes"].to_string();
+        let causes = &s.causes;
         assert!(
-            causes.contains("StaleSensor")
-                || causes.contains("StaleSetpoint")
-                || causes.contains("no state report"),
-            "the small delay stopped the arm for {causes}"
+            causes.iter().any(|c| c.contains("StaleSensor")
+                || c.contains("StaleSetpoint")
+                || c.contains("no state report")),
+            "the small delay stopped the arm for {causes:?}"
         );
         std::thread::sleep(Duration::from_millis(300));
         reset(&system, &watch, "small delay");
@@ -131,22 +154,25 @@ fn delay_and_partition_on_the_control_link_raise_faults_and_keep_the_torque_safe
         ..Impairment::default()
     });
     let off = torque_off_after(&probe, j1, late_at);
-    let stopped = watch.wait_for(Duration::from_secs(10), |s| {
-        s["joints"]["J1"]["faults_latched"]
-            .as_str()
-            .unwrap_or("")
-            .contains("StaleSensor")
-    });
+    let stopped = watch
+        .wait_for(Duration::from_secs(10), |s| {
+            j1_latched(&sup_status(s)).contains("StaleSensor")
+        })
+        .map(|s| (sup_status(&s), s));
     let late_ms = off.map(|t| ms_between(late_at, t));
     eprintln!(
         "DETECTION 30 ms one-way delay: J1 torque off {late_ms:?} ms after the delay began \
          (sensor deadline {SENSOR_TIMEOUT_MS} ms); supervisor {:?}",
         stopped
             .as_ref()
-            .map(|s| (s["mode"].clone(), s["causes"].clone()))
+            .map(|(s, _)| (s.mode.name(), s.causes.clone()))
     );
-    let stopped = stopped.expect("30 ms of delay raised no StaleSensor on J1");
-    assert_eq!(stopped["mode"], "protective-stop", "{stopped}");
+    let (stopped, stopped_text) = stopped.expect("30 ms of delay raised no StaleSensor on J1");
+    assert_eq!(
+        stopped.mode,
+        SupervisorMode::ProtectiveStop,
+        "{stopped_text}"
+    );
     let late_ms = late_ms.expect("J1 never switched its torque off");
     assert!(late_ms <= SENSOR_TIMEOUT_MS + MARGIN_MS, "{late_ms} ms");
     relay.set(Impairment::default());
@@ -161,22 +187,20 @@ fn delay_and_partition_on_the_control_link_raise_faults_and_keep_the_torque_safe
         ..Impairment::default()
     });
     let off = torque_off_after(&probe, j1, cut_at);
-    let cut = watch.wait_for(Duration::from_secs(10), |s| {
-        s["joints"]["J1"]["faults_latched"]
-            .as_str()
-            .unwrap_or("")
-            .contains("StaleSensor")
-    });
+    let cut = watch
+        .wait_for(Duration::from_secs(10), |s| {
+            j1_latched(&sup_status(s)).contains("StaleSensor")
+        })
+        .map(|s| (sup_status(&s), s));
     relay.set(Impairment::default());
     let cut_ms = off.map(|t| ms_between(cut_at, t));
     eprintln!(
         "DETECTION partition of J1's control link: J1 torque off {cut_ms:?} ms after it \
          (deadline {SENSOR_TIMEOUT_MS} ms); supervisor {:?}",
-        cut.as_ref()
-            .map(|s| (s["mode"].clone(), s["causes"].clone()))
+        cut.as_ref().map(|(s, _)| (s.mode.name(), s.causes.clone()))
     );
-    let cut = cut.expect("the partition raised no StaleSensor on J1");
-    assert_eq!(cut["mode"], "protective-stop", "{cut}");
+    let (cut, cut_text) = cut.expect("the partition raised no StaleSensor on J1");
+    assert_eq!(cut.mode, SupervisorMode::ProtectiveStop, "{cut_text}");
     let cut_ms = cut_ms.expect("J1 never switched its torque off");
     assert!(cut_ms <= SENSOR_TIMEOUT_MS + MARGIN_MS, "{cut_ms} ms");
     watch.close();

@@ -5,12 +5,40 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+use std::collections::BTreeMap;
 use std::time::Duration;
 
-use protocol::Pacing;
+use protocol::status::plant::RunSummary;
+use protocol::status::supervisor::{StopCause, SupervisorMode, SupervisorStatus};
+use protocol::{Faults, Pacing};
 use rehabexos_tests::system::{
     PlantRow, StatusWatch, System, SystemSpec, Transparency, by_joint, finish, read_trace,
 };
+use serde::Deserialize;
+
+/// One of our documents (a summary line, a status) read as its typed struct.
+fn typed<'a, T: Deserialize<'a>>(what: &str, value: &'a serde_json::Value) -> T {
+    T::deserialize(value)
+        .unwrap_or_else(|e| panic!("{what} does not read as its document: {e}\n{value}"))
+}
+
+/// The supervisor's status as the watch sees it.
+fn sup_status(value: &serde_json::Value) -> SupervisorStatus {
+    typed("the supervisor's status", value)
+}
+
+/// The parts of an agent's `--summary` line these tests read (`AgentCore::summary_json`
+/// with the process's additions; no typed document in the workspace).
+#[derive(Deserialize)]
+struct AgentSummary {
+    /// How often each fault was raised, by name.
+    faults: BTreeMap<String, u64>,
+    faults_latched: Faults,
+}
+
+fn agent_summary(value: &serde_json::Value) -> AgentSummary {
+    typed("an agent's summary", value)
+}
 
 fn temp_csv(name: &str) -> std::path::PathBuf {
     let dir = std::env::temp_dir().join(format!("rehabexos-sup-{name}-{}", std::process::id()));
@@ -50,10 +78,12 @@ fn transparent_arm_is_weightless_under_a_pushing_user() {
     let mut spec = SystemSpec::new("arm-hold", Pacing::Lockstep, 6.0);
     spec.trace_csv = Some(temp_csv("hold"));
     let (trace, plant, sup, agents) = run_to_end(&spec);
-    assert_eq!(plant["ticks"], spec.ticks(), "{plant}");
-    assert_eq!(sup["mode"], "running", "{sup}");
+    let run: RunSummary = typed("the plant's summary", &plant);
+    assert_eq!(run.ticks, spec.ticks(), "{plant}");
+    let status: SupervisorStatus = typed("the supervisor's summary", &sup);
+    assert_eq!(status.mode, SupervisorMode::Running, "{sup}");
     for agent in &agents {
-        assert_eq!(agent["faults_latched"], serde_json::json!([]), "{agent}");
+        assert_eq!(agent_summary(agent).faults_latched, Faults::NONE, "{agent}");
     }
     // After the supervisor's 1 s start-up ramp and the user's ramp-in.
     let from_tick = 2000;
@@ -83,10 +113,12 @@ fn left_arm_is_as_transparent_as_the_right() {
     spec.trace_csv = Some(csv);
     spec.config = Some(config);
     let (trace, plant, sup, agents) = run_to_end(&spec);
-    assert_eq!(plant["ticks"], spec.ticks(), "{plant}");
-    assert_eq!(sup["mode"], "running", "{sup}");
+    let run: RunSummary = typed("the plant's summary", &plant);
+    assert_eq!(run.ticks, spec.ticks(), "{plant}");
+    let status: SupervisorStatus = typed("the supervisor's summary", &sup);
+    assert_eq!(status.mode, SupervisorMode::Running, "{sup}");
     for agent in &agents {
-        assert_eq!(agent["faults_latched"], serde_json::json!([]), "{agent}");
+        assert_eq!(agent_summary(agent).faults_latched, Faults::NONE, "{agent}");
     }
     let arm = arm_model::ArmModel::embedded(arm_model::Side::Left).unwrap();
     let right = arm_model::ArmModel::embedded_right_arm().unwrap();
@@ -135,17 +167,16 @@ fn patient_force_at_the_handle_is_estimated_from_the_joint_torques() {
     let mut last_t = 0.0;
     while last_t < spec.duration_s - 0.3 {
         let Some(status) = watch.wait_for(Duration::from_secs(120), |s| {
-            StatusWatch::time_s(s) > last_t + 0.02
+            sup_status(s).time_s > last_t + 0.02
         }) else {
             break;
         };
-        last_t = StatusWatch::time_s(&status);
-        if last_t >= 6.5 {
-            let f = &status["patient_force"]["force_n"];
-            if let Some(a) = f.as_array() {
-                let v: Vec<f64> = a.iter().filter_map(serde_json::Value::as_f64).collect();
-                samples.push([v[0], v[1], v[2]]);
-            }
+        let status = sup_status(&status);
+        last_t = status.time_s;
+        if last_t >= 6.5
+            && let Some(force_n) = status.patient_force.and_then(|f| f.force_n)
+        {
+            samples.push(force_n);
         }
     }
     watch.close();
@@ -154,8 +185,10 @@ fn patient_force_at_the_handle_is_estimated_from_the_joint_torques() {
     for (_, p) in system.agents.iter_mut() {
         finish(p.take().unwrap(), Duration::from_secs(30));
     }
-    assert_eq!(plant["ticks"], spec.ticks(), "{plant}");
-    assert_eq!(sup["mode"], "running", "{sup}\n{sup_err}");
+    let run: RunSummary = typed("the plant's summary", &plant);
+    assert_eq!(run.ticks, spec.ticks(), "{plant}");
+    let status: SupervisorStatus = typed("the supervisor's summary", &sup);
+    assert_eq!(status.mode, SupervisorMode::Running, "{sup}\n{sup_err}");
     assert!(samples.len() >= 5, "only {} force samples", samples.len());
     let n = samples.len() as f64;
     let span_s = last_t - 6.5;
@@ -190,8 +223,10 @@ fn elbow_stops_at_its_wall() {
     let mut spec = SystemSpec::new("arm-wall", Pacing::Lockstep, 8.0);
     spec.trace_csv = Some(temp_csv("wall"));
     let (trace, plant, sup, _) = run_to_end(&spec);
-    assert_eq!(plant["ticks"], spec.ticks(), "{plant}");
-    assert_eq!(sup["mode"], "running", "{sup}");
+    let run: RunSummary = typed("the plant's summary", &plant);
+    assert_eq!(run.ticks, spec.ticks(), "{plant}");
+    let status: SupervisorStatus = typed("the supervisor's summary", &sup);
+    assert_eq!(status.mode, SupervisorMode::Running, "{sup}");
     let j4 = &by_joint(&trace)["J4"];
     let max_angle = j4.iter().map(|r| r.theta_l_rad).fold(f64::MIN, f64::max);
     let last = j4.last().unwrap();
@@ -238,20 +273,35 @@ fn killing_an_agent_stops_the_other_joints() {
     // Let it run past the start-up ramp, well before the end.
     let watch = StatusWatch::open(&system).unwrap();
     let status = watch
-        .wait_for(Duration::from_secs(120), |s| StatusWatch::time_s(s) > 1.5)
+        .wait_for(Duration::from_secs(120), |s| sup_status(s).time_s > 1.5)
         .expect("the system never got going");
     watch.close();
-    assert_eq!(status["mode"], "running", "{status}");
+    assert_eq!(
+        sup_status(&status).mode,
+        SupervisorMode::Running,
+        "{status}"
+    );
     let j3 = system.agents.iter_mut().find(|(j, _)| j == "J3").unwrap();
     j3.1.as_mut().unwrap().kill();
 
     let (plant, _) = finish(system.plant.take().unwrap(), Duration::from_secs(240));
     let (sup, sup_err) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
-    assert_eq!(plant["ticks"], spec.ticks(), "{plant}");
-    assert_eq!(sup["mode"], "protective-stop", "{sup}\n{sup_err}");
-    let detection = &sup["detections"][0];
-    assert_eq!(detection["cause"], "joint-lost", "{sup}");
-    assert_eq!(detection["joint"], "J3", "{sup}");
+    let run: RunSummary = typed("the plant's summary", &plant);
+    assert_eq!(run.ticks, spec.ticks(), "{plant}");
+    let status: SupervisorStatus = typed("the supervisor's summary", &sup);
+    assert_eq!(
+        status.mode,
+        SupervisorMode::ProtectiveStop,
+        "{sup}\n{sup_err}"
+    );
+    let detection = status
+        .detections
+        .first()
+        .unwrap_or_else(|| panic!("no detection: {sup}"));
+    let StopCause::JointLost { joint: lost, .. } = &detection.cause else {
+        panic!("the first detection is not joint-lost: {sup}");
+    };
+    assert_eq!(lost.to_string(), "J3", "{sup}");
     let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
     let joints = by_joint(&trace);
     // The last tick J3 answered: its command is held after that, so find the last tick
@@ -263,11 +313,11 @@ fn killing_an_agent_stops_the_other_joints() {
         .map(|w| w[1].tick)
         .max()
         .unwrap();
-    let detected = detection["tick"].as_u64().unwrap();
+    let detected = detection.tick;
     eprintln!(
-        "J3 last answered tick {last_answer}, stop sent at tick {detected} ({} ticks), silence {} ms",
+        "J3 last answered tick {last_answer}, stop sent at tick {detected} ({} ticks), silence {:?} ms",
         detected.saturating_sub(last_answer),
-        detection["silence_ms"]
+        detection.silence_ms
     );
     assert!(
         detected <= last_answer + 40,
@@ -275,9 +325,9 @@ fn killing_an_agent_stops_the_other_joints() {
     );
     for (name, p) in system.agents.iter_mut().filter(|(j, _)| j != "J3") {
         let (summary, _) = finish(p.take().unwrap(), Duration::from_secs(30));
-        let counts = &summary["faults"];
+        let counts = agent_summary(&summary).faults;
         assert!(
-            counts["ProtectiveStop"].as_u64().unwrap_or(0) >= 1,
+            counts.get("ProtectiveStop").copied().unwrap_or(0) >= 1,
             "{name}: {summary}"
         );
         // Gravity held, then the torque off: the agents' own 2 s timer.
@@ -302,7 +352,7 @@ fn estop_switches_every_joint_off_and_reset_needs_the_operator() {
     let mut system = System::start(&spec);
     let watch = StatusWatch::open(&system).unwrap();
     watch
-        .wait_for(Duration::from_secs(120), |s| StatusWatch::time_s(s) > 1.5)
+        .wait_for(Duration::from_secs(120), |s| sup_status(s).time_s > 1.5)
         .expect("the system never got going");
     let (ok, out, err) = system.operator(&["estop"]);
     assert!(ok, "{out} {err}");
@@ -315,13 +365,15 @@ fn estop_switches_every_joint_off_and_reset_needs_the_operator() {
     assert!(ok, "{out} {err}");
     let running_again = watch
         .wait_for(Duration::from_secs(60), |s| {
-            s["mode"] == "running" || StatusWatch::time_s(s) > spec.duration_s - 0.2
+            let s = sup_status(s);
+            s.mode == SupervisorMode::Running || s.time_s > spec.duration_s - 0.2
         })
-        .is_some_and(|s| s["mode"] == "running");
+        .is_some_and(|s| sup_status(&s).mode == SupervisorMode::Running);
     watch.close();
     let (plant, plant_err) = finish(system.plant.take().unwrap(), Duration::from_secs(240));
     let (sup, _) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
-    assert_eq!(plant["ticks"], spec.ticks(), "{plant}");
+    let run: RunSummary = typed("the plant's summary", &plant);
+    assert_eq!(run.ticks, spec.ticks(), "{plant}");
     // The supervisor's e-stop travels on <prefix>/supervisor/command, which the plant's
     // <prefix>/*/command subscription also matches: it must not count as bad input.
     assert!(
@@ -332,13 +384,13 @@ fn estop_switches_every_joint_off_and_reset_needs_the_operator() {
         running_again,
         "the reset did not bring the system back: {sup}"
     );
-    let estop = sup["detections"]
-        .as_array()
-        .unwrap()
+    let status: SupervisorStatus = typed("the supervisor's summary", &sup);
+    let estop = status
+        .detections
         .iter()
-        .find(|d| d["cause"] == "e-stop")
+        .find(|d| d.cause == StopCause::EStop)
         .unwrap();
-    let at = estop["tick"].as_u64().unwrap();
+    let at = estop.tick;
     let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
     for (joint, rows) in by_joint(&trace) {
         // From one supervisor period (plus one tick) after the e-stop left, zero torque
@@ -357,7 +409,12 @@ fn estop_switches_every_joint_off_and_reset_needs_the_operator() {
     for (_, p) in system.agents.iter_mut() {
         let (summary, _) = finish(p.take().unwrap(), Duration::from_secs(30));
         assert!(
-            summary["faults"]["EStop"].as_u64().unwrap_or(0) >= 1,
+            agent_summary(&summary)
+                .faults
+                .get("EStop")
+                .copied()
+                .unwrap_or(0)
+                >= 1,
             "{summary}"
         );
     }
@@ -377,38 +434,39 @@ fn realtime_system_runs_and_stops_only_for_timing() {
     // One subscriber in this process: starting an operator CLI every poll would load the
     // machine the test is about.
     let watch = StatusWatch::open(&system).unwrap();
-    let seen = watch.wait_for(Duration::from_secs(60), |s| StatusWatch::time_s(s) > 3.0);
+    let seen = watch.wait_for(Duration::from_secs(60), |s| sup_status(s).time_s > 3.0);
     watch.close();
     let status = seen.expect("the real-time system never reached 3 s of plant time");
-    let causes: Vec<String> = status["causes"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|c| c.as_str().unwrap().to_owned())
-        .collect();
+    let typed_status = sup_status(&status);
+    let causes = &typed_status.causes;
     if causes.is_empty() {
-        assert_eq!(status["mode"], "running", "{status}");
+        assert_eq!(typed_status.mode, SupervisorMode::Running, "{status}");
     } else {
         eprintln!(
             "the loaded machine missed a deadline; the supervisor stopped the arm: {causes:?}"
         );
-        assert_eq!(status["mode"], "protective-stop", "{status}");
-        for cause in &causes {
+        assert_eq!(
+            typed_status.mode,
+            SupervisorMode::ProtectiveStop,
+            "{status}"
+        );
+        for cause in causes {
             let timing = cause.contains("(no state report)")
                 || cause.contains("StaleSensor")
                 || cause.contains("StaleSetpoint");
             assert!(timing, "a stop for something other than timing: {cause}");
         }
     }
-    for (joint, j) in status["joints"].as_object().unwrap() {
+    for (joint, j) in &typed_status.joints {
         eprintln!(
-            "{joint}: error {} Nm, jitter p99 {} us, late {}, missed {}",
-            j["error_nm"], j["jitter_p99_us"], j["late"], j["missed"]
+            "{joint}: error {:?} Nm, jitter p99 {:?} us, late {:?}, missed {:?}",
+            j.error_nm, j.jitter_p99_us, j.late, j.missed
         );
     }
     let (plant, _) = finish(system.plant.take().unwrap(), Duration::from_secs(60));
-    assert_eq!(plant["ticks"], spec.ticks(), "{plant}");
-    eprintln!("plant loop latency: {}", plant["loop_latency_us"]);
+    let run: RunSummary = typed("the plant's summary", &plant);
+    assert_eq!(run.ticks, spec.ticks(), "{plant}");
+    eprintln!("plant loop latency: {:?}", run.loop_latency_us);
 }
 
 /// An operator switches the running system from transparent to a joint-space assist
@@ -424,9 +482,10 @@ fn exercise_switch_is_bumpless_and_acts() {
     let watch = StatusWatch::open(&system).unwrap();
     let switched_at = watch
         .wait_for(Duration::from_secs(120), |s| {
-            StatusWatch::time_s(s) > 2.0 && s["ramping"] == false
+            let s = sup_status(s);
+            s.time_s > 2.0 && !s.ramping
         })
-        .map(|s| StatusWatch::time_s(&s))
+        .map(|s| sup_status(&s).time_s)
         .expect("the system never got going");
     watch.close();
     let (ok, out, err) = system.operator(&[
@@ -455,10 +514,12 @@ fn exercise_switch_is_bumpless_and_acts() {
 
     let (plant, _) = finish(system.plant.take().unwrap(), Duration::from_secs(240));
     let (sup, _) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
-    assert_eq!(plant["ticks"], spec.ticks(), "{plant}");
-    assert_eq!(sup["mode"], "running", "{sup}");
-    assert_eq!(sup["exercise"], "joint-assist", "{sup}");
-    assert_eq!(sup["counters"]["exercise_changes"], 1, "{sup}");
+    let run: RunSummary = typed("the plant's summary", &plant);
+    assert_eq!(run.ticks, spec.ticks(), "{plant}");
+    let status: SupervisorStatus = typed("the supervisor's summary", &sup);
+    assert_eq!(status.mode, SupervisorMode::Running, "{sup}");
+    assert_eq!(status.exercise.as_deref(), Some("joint-assist"), "{sup}");
+    assert_eq!(status.counters.exercise_changes, 1, "{sup}");
     let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
     let joints = by_joint(&trace);
     let from = (switched_at * 1000.0) as u64;
@@ -510,8 +571,8 @@ fn exercise_switch_is_bumpless_and_acts() {
     for (_, p) in system.agents.iter_mut() {
         let (summary, _) = finish(p.take().unwrap(), Duration::from_secs(30));
         assert_eq!(
-            summary["faults_latched"],
-            serde_json::json!([]),
+            agent_summary(&summary).faults_latched,
+            Faults::NONE,
             "{summary}"
         );
     }

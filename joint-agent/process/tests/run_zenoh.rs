@@ -9,13 +9,52 @@ use std::io::Read;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use std::collections::BTreeMap;
+
+use joint_agent::design::PaperGains;
+use protocol::latency::LatencySummary;
+use protocol::status::agent::AgentInfo;
 use protocol::{JointId, JointState, Keys, MotorCommand, SensorSample, decode, encode};
+use serde::Deserialize;
 use zenoh::Wait;
 use zenoh::handlers::FifoChannel;
 use zenoh_driver::{Role, ZenohArgs};
 
 /// Generous: a loaded 2-core CI machine may take seconds to start a debug binary.
 const WAIT: Duration = Duration::from_secs(30);
+
+/// The gains of the info's `gains_in_force` this test reads (the field is a JSON value
+/// in `AgentInfo`: its shape is the design code's).
+#[derive(Deserialize)]
+struct GainsInForce {
+    paper: PaperGains,
+}
+
+/// The process's own counts in the summary line (`shell`).
+#[derive(Deserialize)]
+struct Shell {
+    sensor_skipped_late: u64,
+    sensor_stepped_late: u64,
+}
+
+/// The parts of the agent's `--summary` line these tests read (`AgentCore::summary_json`
+/// with the process's additions; no typed document in the workspace).
+#[derive(Deserialize)]
+struct Summary {
+    samples: u64,
+    /// How often each fault was raised, by name.
+    faults: BTreeMap<String, u64>,
+    answer_us: LatencySummary,
+    shell: Shell,
+}
+
+/// The summary line, typed, and its text for the messages.
+fn summary_of(stdout: &str) -> (Summary, String) {
+    let text = stdout.trim().to_owned();
+    let summary = serde_json::from_str(&text)
+        .unwrap_or_else(|e| panic!("the summary line does not read: {e}\n{text}"));
+    (summary, text)
+}
 
 fn free_port() -> u16 {
     // Below the ephemeral range: see zenoh_driver::free_loopback_port.
@@ -181,13 +220,14 @@ fn agent_answers_samples_announces_itself_and_answers_queries() {
         info_sample.encoding(),
         &zenoh::bytes::Encoding::APPLICATION_JSON
     );
-    let info: serde_json::Value =
-        serde_json::from_slice(&info_sample.payload().to_bytes()).unwrap();
-    assert_eq!(info["joint"], "J1");
-    assert_eq!(info["law"], "jtf1");
-    assert_eq!(info["timing"], "lockstep");
-    assert!(info["gains_in_force"]["paper"]["k1"].is_f64(), "{info}");
-    assert!(info["status"]["status"].is_string(), "{info}");
+    let info: AgentInfo = serde_json::from_slice(&info_sample.payload().to_bytes()).unwrap();
+    assert_eq!(info.joint, j1);
+    assert_eq!(info.law, "jtf1");
+    assert_eq!(info.timing, "lockstep");
+    let gains = GainsInForce::deserialize(&info.gains_in_force)
+        .unwrap_or_else(|e| panic!("gains_in_force: {e}: {info:?}"));
+    assert!(gains.paper.k1.is_finite(), "{info:?}");
+    // `status.status` is a string: reading the info as an AgentInfo checked it.
 
     // State reports arrive (binary, every 4 samples).
     let state = states
@@ -225,12 +265,12 @@ fn agent_answers_samples_announces_itself_and_answers_queries() {
     let (stdout, stderr) = outputs(&mut child);
     assert!(status.success(), "{status}: {stderr}");
     assert!(stderr.contains("joint-agent J1: actuator ag1"), "{stderr}");
-    let summary: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
-    assert_eq!(summary["samples"], max_samples, "{summary}");
-    assert_eq!(summary["faults"]["StaleSensor"], 0, "{summary}");
+    let (summary, text) = summary_of(&stdout);
+    assert_eq!(summary.samples, max_samples, "{text}");
+    assert_eq!(summary.faults.get("StaleSensor"), Some(&0), "{text}");
     // Every sample was answered, each one's answer time recorded.
-    assert_eq!(summary["answer_us"]["count"], max_samples, "{summary}");
-    assert_ordered_answer_times(&summary);
+    assert_eq!(summary.answer_us.count, max_samples, "{text}");
+    assert_ordered_answer_times(&summary.answer_us, &text);
 
     // Its token is gone once it has exited.
     let deadline = Instant::now() + WAIT;
@@ -373,22 +413,22 @@ fn stepping_on_the_receive_thread_answers_fresh_samples_sheds_late_ones_and_ends
         stderr.contains("control loop ended at --max-samples after 300 samples"),
         "{stderr}"
     );
-    let summary: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
-    assert_eq!(summary["samples"], max_samples, "{summary}");
+    let (typed, summary) = summary_of(&stdout);
+    assert_eq!(typed.samples, max_samples, "{summary}");
     // The held samples were 1 to 20 periods late when they went out: each replaced the
     // one before it, unstepped, and the fresh sample behind them replaced the last; a
     // time-keeping visit (once a period) that fell inside the burst may have stepped one
     // or two of them. On a loaded machine a fresh sample may also be late and replaced,
     // but every stepped one was answered for its own tick.
-    let shed = summary["shell"]["sensor_skipped_late"].as_u64().unwrap();
+    let shed = typed.shell.sensor_skipped_late;
     assert!(shed >= backlog_len - 3, "{summary}");
     // Answer times are of samples stepped on arrival, not of the late ones a visit
     // stepped (one or two of the backlog on a quiet machine; a loaded one makes fresh
     // samples late too): every sample is one or the other.
-    let timed = summary["answer_us"]["count"].as_u64().unwrap();
-    let stepped_late = summary["shell"]["sensor_stepped_late"].as_u64().unwrap();
+    let timed = typed.answer_us.count;
+    let stepped_late = typed.shell.sensor_stepped_late;
     assert_eq!(timed + stepped_late, max_samples, "{summary}");
-    assert_ordered_answer_times(&summary);
+    assert_ordered_answer_times(&typed.answer_us, &summary);
     let stepped_of_backlog = (backlog_from..backlog_from + backlog_len)
         .filter(|t| answered.contains(t))
         .count();
@@ -422,14 +462,12 @@ fn stepping_on_the_receive_thread_is_refused_in_lockstep() {
 }
 
 /// The agent's answer-time percentiles are present and ordered.
-fn assert_ordered_answer_times(summary: &serde_json::Value) {
-    let a = &summary["answer_us"];
-    let f = |k: &str| {
-        a[k].as_f64()
-            .unwrap_or_else(|| panic!("no answer_us.{k}: {summary}"))
-    };
-    assert!(
-        0.0 < f("p50_us") && f("p50_us") <= f("p99_us") && f("p99_us") <= f("max_us"),
-        "{summary}"
+fn assert_ordered_answer_times(a: &LatencySummary, summary: &str) {
+    let f = |k: &str, v: Option<f64>| v.unwrap_or_else(|| panic!("no answer_us.{k}: {summary}"));
+    let (p50, p99, max) = (
+        f("p50_us", a.p50_us),
+        f("p99_us", a.p99_us),
+        f("max_us", a.max_us),
     );
+    assert!(0.0 < p50 && p50 <= p99 && p99 <= max, "{summary}");
 }

@@ -12,6 +12,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
+use protocol::status::plant::{PlantInfo, PlantStatus, RunState, RunSummary, StopReason};
 use protocol::{JointId, Keys, MotorCommand, Pacing, SensorSample, SupervisorTick};
 use zenoh::Wait;
 use zenoh_driver::qos::{declare_publisher, wire_encoding};
@@ -174,9 +175,13 @@ fn fake_agent(
     }
 }
 
-fn summary_of(stdout: &str) -> serde_json::Value {
+/// The summary line (last on stdout) as its typed document, and the line itself for the
+/// assertions' messages.
+fn summary_of(stdout: &str) -> (RunSummary, String) {
     let line = stdout.lines().last().expect("a summary line on stdout");
-    serde_json::from_str(line).unwrap()
+    let summary = serde_json::from_str(line)
+        .unwrap_or_else(|e| panic!("the summary line does not read as a RunSummary: {e}\n{line}"));
+    (summary, line.to_owned())
 }
 
 #[test]
@@ -219,35 +224,35 @@ fn lockstep_with_an_agent_steps_every_tick_without_a_miss() {
     };
     assert_eq!(info.key_expr().as_str(), keys.plant_info());
     assert_eq!(info.encoding(), &zenoh::bytes::Encoding::APPLICATION_JSON);
-    let info: serde_json::Value = serde_json::from_slice(&info.payload().to_bytes()).unwrap();
-    assert_eq!(info["scenario"], "fig7");
-    assert_eq!(info["joints"][0], "J1");
-    assert_eq!(info["mode"], "lockstep");
-    assert_eq!(info["ticks_planned"], 200);
+    let info: PlantInfo = serde_json::from_slice(&info.payload().to_bytes()).unwrap();
+    assert_eq!(info.scenario, "fig7");
+    assert_eq!(info.joints.first().map(String::as_str), Some("J1"));
+    assert_eq!(info.mode, Pacing::Lockstep);
+    assert_eq!(info.ticks_planned, 200);
     let first_status = status
         .recv_timeout(Duration::from_secs(10))
         .unwrap()
         .expect("a status while waiting for the agent");
-    let first_status: serde_json::Value =
+    let first_status: PlantStatus =
         serde_json::from_slice(&first_status.payload().to_bytes()).unwrap();
-    assert_eq!(first_status["state"], "waiting-for-agents");
+    assert_eq!(first_status.state, RunState::WaitingForAgents);
 
     let agent = fake_agent(&session, &keys, u64::MAX, true);
     let (ok, stdout, stderr) = wait_child(child);
     assert!(ok, "sim-plant failed: {stderr}");
-    let summary = summary_of(&stdout);
-    assert_eq!(summary["ticks"], 200, "{summary}");
-    assert_eq!(summary["stop"], "max-ticks");
-    assert_eq!(summary["mode"], "lockstep");
-    let j1 = &summary["joints"][0];
-    assert_eq!(j1["joint"], "J1");
-    assert_eq!(j1["misses"], 0, "{summary}");
-    assert_eq!(j1["late"], 0, "{summary}");
-    assert_eq!(j1["rejected"], 0, "{summary}");
-    assert_eq!(j1["applied"], 200, "{summary}");
-    assert_eq!(summary["loop_latency_us"]["count"], 200);
-    assert!(summary["loop_latency_us"]["p50_us"].as_f64().unwrap() > 0.0);
-    assert_eq!(summary["trace_rows"], 200);
+    let (summary, line) = summary_of(&stdout);
+    assert_eq!(summary.ticks, 200, "{line}");
+    assert_eq!(summary.stop, StopReason::MaxTicks);
+    assert_eq!(summary.mode, Pacing::Lockstep);
+    let j1 = summary.joints.first().expect("J1's report");
+    assert_eq!(j1.joint, "J1");
+    assert_eq!(j1.counters.misses, 0, "{line}");
+    assert_eq!(j1.counters.late, 0, "{line}");
+    assert_eq!(j1.rejected, 0, "{line}");
+    assert_eq!(j1.counters.applied, 200, "{line}");
+    assert_eq!(summary.loop_latency_us.count, 200);
+    assert!(summary.loop_latency_us.p50_us.unwrap() > 0.0);
+    assert_eq!(summary.trace_rows, Some(200));
     assert_eq!(agent.answered.load(Ordering::Relaxed), 200);
 
     let text = std::fs::read_to_string(&trace).unwrap();
@@ -288,15 +293,15 @@ fn lockstep_counts_misses_when_the_agent_goes_silent_and_still_ends() {
     let _agent = fake_agent(&session, &keys, 20, false);
     let (ok, stdout, stderr) = wait_child(child);
     assert!(ok, "sim-plant failed: {stderr}");
-    let summary = summary_of(&stdout);
-    assert_eq!(summary["ticks"], 60, "{summary}");
-    let j1 = &summary["joints"][0];
-    let misses = j1["misses"].as_u64().unwrap();
-    let applied = j1["applied"].as_u64().unwrap();
+    let (summary, line) = summary_of(&stdout);
+    assert_eq!(summary.ticks, 60, "{line}");
+    let j1 = summary.joints.first().expect("J1's report");
+    let misses = j1.counters.misses;
+    let applied = j1.counters.applied;
     // At least the 40 silent ticks miss; on a very busy machine an early answer could
     // also miss its 20 ms, so only the invariant is exact: every tick is one or the other.
-    assert!(misses >= 40, "{summary}");
-    assert_eq!(misses + applied, 60, "{summary}");
+    assert!(misses >= 40, "{line}");
+    assert_eq!(misses + applied, 60, "{line}");
     session.close().wait().unwrap();
 }
 
@@ -422,17 +427,21 @@ fn lockstep_waits_for_the_supervisor_on_every_nth_tick() {
     let _agent = fake_agent(&session, &keys, u64::MAX, false);
     let (ok, stdout, stderr) = wait_child(child);
     assert!(ok, "sim-plant failed: {stderr}");
-    let summary = summary_of(&stdout);
-    assert_eq!(summary["ticks"], 200, "{summary}");
-    assert_eq!(summary["joints"][0]["misses"], 0, "{summary}");
-    let s = &summary["supervisor"];
-    assert_eq!(s["every_ticks"], 4, "{summary}");
-    assert_eq!(s["gated_ticks"], 50, "{summary}");
-    assert_eq!(s["acknowledged"], 50, "{summary}");
-    assert_eq!(s["misses"], 0, "{summary}");
-    assert_eq!(s["late"], 0, "{summary}");
-    assert_eq!(s["malformed"], 1, "{summary}");
-    assert!(s["lost_at_tick"].is_null(), "{summary}");
+    let (summary, line) = summary_of(&stdout);
+    assert_eq!(summary.ticks, 200, "{line}");
+    assert_eq!(
+        summary.joints.first().map(|j| j.counters.misses),
+        Some(0),
+        "{line}"
+    );
+    let s = summary.supervisor.expect("the supervisor's report");
+    assert_eq!(s.every_ticks, 4, "{line}");
+    assert_eq!(s.counters.gated_ticks, 50, "{line}");
+    assert_eq!(s.counters.acknowledged, 50, "{line}");
+    assert_eq!(s.counters.misses, 0, "{line}");
+    assert_eq!(s.counters.late, 0, "{line}");
+    assert_eq!(s.counters.malformed, 1, "{line}");
+    assert!(s.lost_at_tick.is_none(), "{line}");
     assert!(stderr.contains("undecodable SupervisorTick"), "{stderr}");
     assert_eq!(supervisor.stop(), 50);
     session.close().wait().unwrap();
@@ -464,14 +473,14 @@ fn lockstep_stops_waiting_for_a_supervisor_whose_token_is_gone() {
     let _agent = fake_agent(&session, &keys, u64::MAX, false);
     let (ok, stdout, stderr) = wait_child(child);
     assert!(ok, "sim-plant failed: {stderr}");
-    let summary = summary_of(&stdout);
-    assert_eq!(summary["ticks"], 200, "{summary}");
-    let s = &summary["supervisor"];
+    let (summary, line) = summary_of(&stdout);
+    assert_eq!(summary.ticks, 200, "{line}");
+    let s = summary.supervisor.expect("the supervisor's report");
     // Ticks 0, 4, .., 40 acknowledged; 44, .., 196 stepped without.
-    assert_eq!(s["acknowledged"], 11, "{summary}");
-    assert_eq!(s["misses"], 39, "{summary}");
-    assert_eq!(s["alive"], false, "{summary}");
-    assert_eq!(s["lost_at_tick"], 44, "{summary}");
+    assert_eq!(s.counters.acknowledged, 11, "{line}");
+    assert_eq!(s.counters.misses, 39, "{line}");
+    assert!(!s.alive, "{line}");
+    assert_eq!(s.lost_at_tick, Some(44), "{line}");
     assert_eq!(stderr.matches("is gone at tick").count(), 1, "{stderr}");
     assert_eq!(supervisor.stop(), 11);
     session.close().wait().unwrap();
@@ -514,9 +523,9 @@ fn real_time_accepts_and_ignores_supervisor_every() {
     let _agent = fake_agent(&session, &keys, u64::MAX, false);
     let (ok, stdout, stderr) = wait_child(child);
     assert!(ok, "sim-plant failed: {stderr}");
-    let summary = summary_of(&stdout);
-    assert_eq!(summary["ticks"], 100, "{summary}");
-    assert!(summary["supervisor"].is_null(), "{summary}");
+    let (summary, line) = summary_of(&stdout);
+    assert_eq!(summary.ticks, 100, "{line}");
+    assert!(summary.supervisor.is_none(), "{line}");
     assert!(stderr.contains("--supervisor-every is ignored"), "{stderr}");
     session.close().wait().unwrap();
 }
@@ -554,7 +563,7 @@ fn measure_lockstep_rate_and_real_time_pacing() {
         let _agent = fake_agent(&session, &keys, u64::MAX, false);
         let (ok, stdout, stderr) = wait_child(child);
         assert!(ok, "sim-plant failed: {stderr}");
-        println!("{timing}: {}", summary_of(&stdout));
+        println!("{timing}: {}", summary_of(&stdout).1);
         println!("{}", stderr.lines().last().unwrap_or_default());
         session.close().wait().unwrap();
     }
