@@ -72,7 +72,7 @@ mod model_tests;
 mod snapshot;
 pub use snapshot::{
     COUNTERS, CoreOutputs, CoreSnapshot, FAULT_COUNTS, HeldInteractionState, HeldSetpointState,
-    StopState,
+    StopState, counters_from_array, counters_to_array,
 };
 
 /// Which design the regulator runs.
@@ -257,93 +257,6 @@ const PER_SAMPLE: Faults = Faults::SENSOR_OUT_OF_RANGE
 /// Conditions that latch.
 const LATCHING: Faults = TORQUE_OFF_FAULTS.union(STOP_FAULTS);
 
-/// Counts of the events that are not faults.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
-pub struct Counters {
-    /// Sensor samples the regulator stepped on.
-    pub samples: u64,
-    pub setpoints: u64,
-    pub commands: u64,
-    pub sensor_wrong_joint: u64,
-    pub sensor_replayed: u64,
-    /// Samples the wire decoder rejected for a non-finite field.
-    pub sensor_rejected_not_finite: u64,
-    pub setpoint_wrong_joint: u64,
-    pub setpoint_replayed: u64,
-    pub setpoint_not_finite: u64,
-    pub setpoint_ignored_local_profile: u64,
-    pub command_replayed: u64,
-    /// Commands addressed to other joints (normal traffic, ignored).
-    pub command_not_addressed: u64,
-    pub resets_accepted: u64,
-    /// Resets that left some fault latched because its cause was still there.
-    pub resets_refused: u64,
-    /// Steps the regulator clamped the torque at its limit.
-    pub torque_limited_steps: u64,
-    /// Steps the regulator clamped the torque rate.
-    pub rate_limited_steps: u64,
-    /// Handle-sensor samples taken.
-    pub interactions: u64,
-    pub interaction_wrong_joint: u64,
-    pub interaction_replayed: u64,
-    /// Handle-sensor samples for a joint whose shaping does not read them.
-    pub interaction_ignored: u64,
-    /// Steps the interaction loop fell back to the simple law for want of a fresh sample.
-    pub interaction_stale_steps: u64,
-}
-
-impl From<Counters> for AgentCounters {
-    fn from(c: Counters) -> Self {
-        // Destructured, so a counter added to one and not the other does not compile.
-        let Counters {
-            samples,
-            setpoints,
-            commands,
-            sensor_wrong_joint,
-            sensor_replayed,
-            sensor_rejected_not_finite,
-            setpoint_wrong_joint,
-            setpoint_replayed,
-            setpoint_not_finite,
-            setpoint_ignored_local_profile,
-            command_replayed,
-            command_not_addressed,
-            resets_accepted,
-            resets_refused,
-            torque_limited_steps,
-            rate_limited_steps,
-            interactions,
-            interaction_wrong_joint,
-            interaction_replayed,
-            interaction_ignored,
-            interaction_stale_steps,
-        } = c;
-        AgentCounters {
-            samples,
-            setpoints,
-            commands,
-            sensor_wrong_joint,
-            sensor_replayed,
-            sensor_rejected_not_finite,
-            setpoint_wrong_joint,
-            setpoint_replayed,
-            setpoint_not_finite,
-            setpoint_ignored_local_profile,
-            command_replayed,
-            command_not_addressed,
-            resets_accepted,
-            resets_refused,
-            torque_limited_steps,
-            rate_limited_steps,
-            interactions,
-            interaction_wrong_joint,
-            interaction_replayed,
-            interaction_ignored,
-            interaction_stale_steps,
-        }
-    }
-}
-
 /// The supervisor setpoint in use.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct HeldSetpoint {
@@ -413,7 +326,7 @@ pub struct AgentCore {
     active: Faults,
     latched: Faults,
     fault_counts: [u64; Faults::NAMED.len()],
-    counters: Counters,
+    counters: AgentCounters,
     timing: TimingStats,
     command_seq: u64,
     state_seq: u64,
@@ -540,7 +453,7 @@ impl AgentCore {
             active: Faults::NONE,
             latched: Faults::NONE,
             fault_counts: [0; Faults::NAMED.len()],
-            counters: Counters::default(),
+            counters: AgentCounters::default(),
             timing: TimingStats::new(params.period_s),
             command_seq: 0,
             state_seq: 0,
@@ -560,7 +473,7 @@ impl AgentCore {
     pub fn regulator(&self) -> &Regulator {
         &self.regulator
     }
-    pub fn counters(&self) -> &Counters {
+    pub fn counters(&self) -> &AgentCounters {
         &self.counters
     }
     pub fn faults_active(&self) -> Faults {
@@ -1264,7 +1177,7 @@ impl AgentCore {
             faults_active: s.faults_active,
             faults_latched: s.faults_latched,
             fault_counts: self.fault_counts(),
-            counters: self.counters.into(),
+            counters: self.counters,
             loop_timing: s.timing,
             decode_errors: DecodeErrors::default(),
         }

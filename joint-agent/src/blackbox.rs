@@ -705,7 +705,7 @@ const EMPTY_SNAPSHOT: CoreSnapshot = CoreSnapshot {
     active: Faults::NONE,
     latched: Faults::NONE,
     fault_counts: [0; crate::agent::FAULT_COUNTS],
-    counters: crate::agent::Counters::ZERO,
+    counters: protocol::status::agent::AgentCounters::ZERO,
     command_seq: 0,
     state_seq: 0,
     last_event_ns: 0,

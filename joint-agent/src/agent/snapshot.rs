@@ -10,13 +10,14 @@
 
 use protocol::{Faults, SensorSample};
 
-use super::{AgentCore, Counters, HeldInteraction, HeldSetpoint, Stop};
+use super::{AgentCore, HeldInteraction, HeldSetpoint, Stop};
 use crate::model::Tuning;
 use crate::regulator::RegulatorState;
+use protocol::status::agent::AgentCounters;
 
 /// The number of named faults whose occurrences are counted.
 pub const FAULT_COUNTS: usize = Faults::NAMED.len();
-/// The number of [`Counters`].
+/// The number of [`AgentCounters`].
 pub const COUNTERS: usize = 21;
 
 /// The supervisor setpoint in use, as held by the core.
@@ -66,7 +67,7 @@ pub struct CoreSnapshot {
     pub active: Faults,
     pub latched: Faults,
     pub fault_counts: [u64; FAULT_COUNTS],
-    pub counters: Counters,
+    pub counters: AgentCounters,
     pub command_seq: u64,
     pub state_seq: u64,
     pub last_event_ns: u64,
@@ -202,83 +203,56 @@ impl AgentCore {
     }
 }
 
-impl Counters {
-    /// All zero (a `const` for the recorder's pre-allocated slots).
-    pub const ZERO: Counters = Counters {
-        samples: 0,
-        setpoints: 0,
-        commands: 0,
-        sensor_wrong_joint: 0,
-        sensor_replayed: 0,
-        sensor_rejected_not_finite: 0,
-        setpoint_wrong_joint: 0,
-        setpoint_replayed: 0,
-        setpoint_not_finite: 0,
-        setpoint_ignored_local_profile: 0,
-        command_replayed: 0,
-        command_not_addressed: 0,
-        resets_accepted: 0,
-        resets_refused: 0,
-        torque_limited_steps: 0,
-        rate_limited_steps: 0,
-        interactions: 0,
-        interaction_wrong_joint: 0,
-        interaction_replayed: 0,
-        interaction_ignored: 0,
-        interaction_stale_steps: 0,
-    };
+/// The counters in a fixed order (the black-box file's order, `docs/blackbox.md`).
+pub fn counters_to_array(c: &AgentCounters) -> [u64; COUNTERS] {
+    [
+        c.samples,
+        c.setpoints,
+        c.commands,
+        c.sensor_wrong_joint,
+        c.sensor_replayed,
+        c.sensor_rejected_not_finite,
+        c.setpoint_wrong_joint,
+        c.setpoint_replayed,
+        c.setpoint_not_finite,
+        c.setpoint_ignored_local_profile,
+        c.command_replayed,
+        c.command_not_addressed,
+        c.resets_accepted,
+        c.resets_refused,
+        c.torque_limited_steps,
+        c.rate_limited_steps,
+        c.interactions,
+        c.interaction_wrong_joint,
+        c.interaction_replayed,
+        c.interaction_ignored,
+        c.interaction_stale_steps,
+    ]
+}
 
-    /// The counters in a fixed order (the black-box file's order, `docs/blackbox.md`).
-    pub fn to_array(&self) -> [u64; COUNTERS] {
-        [
-            self.samples,
-            self.setpoints,
-            self.commands,
-            self.sensor_wrong_joint,
-            self.sensor_replayed,
-            self.sensor_rejected_not_finite,
-            self.setpoint_wrong_joint,
-            self.setpoint_replayed,
-            self.setpoint_not_finite,
-            self.setpoint_ignored_local_profile,
-            self.command_replayed,
-            self.command_not_addressed,
-            self.resets_accepted,
-            self.resets_refused,
-            self.torque_limited_steps,
-            self.rate_limited_steps,
-            self.interactions,
-            self.interaction_wrong_joint,
-            self.interaction_replayed,
-            self.interaction_ignored,
-            self.interaction_stale_steps,
-        ]
-    }
-
-    /// The inverse of [`Counters::to_array`].
-    pub fn from_array(a: [u64; COUNTERS]) -> Counters {
-        Counters {
-            samples: a[0],
-            setpoints: a[1],
-            commands: a[2],
-            sensor_wrong_joint: a[3],
-            sensor_replayed: a[4],
-            sensor_rejected_not_finite: a[5],
-            setpoint_wrong_joint: a[6],
-            setpoint_replayed: a[7],
-            setpoint_not_finite: a[8],
-            setpoint_ignored_local_profile: a[9],
-            command_replayed: a[10],
-            command_not_addressed: a[11],
-            resets_accepted: a[12],
-            resets_refused: a[13],
-            torque_limited_steps: a[14],
-            rate_limited_steps: a[15],
-            interactions: a[16],
-            interaction_wrong_joint: a[17],
-            interaction_replayed: a[18],
-            interaction_ignored: a[19],
-            interaction_stale_steps: a[20],
-        }
+/// The inverse of [`counters_to_array`].
+pub fn counters_from_array(a: [u64; COUNTERS]) -> AgentCounters {
+    AgentCounters {
+        samples: a[0],
+        setpoints: a[1],
+        commands: a[2],
+        sensor_wrong_joint: a[3],
+        sensor_replayed: a[4],
+        sensor_rejected_not_finite: a[5],
+        setpoint_wrong_joint: a[6],
+        setpoint_replayed: a[7],
+        setpoint_not_finite: a[8],
+        setpoint_ignored_local_profile: a[9],
+        command_replayed: a[10],
+        command_not_addressed: a[11],
+        resets_accepted: a[12],
+        resets_refused: a[13],
+        torque_limited_steps: a[14],
+        rate_limited_steps: a[15],
+        interactions: a[16],
+        interaction_wrong_joint: a[17],
+        interaction_replayed: a[18],
+        interaction_ignored: a[19],
+        interaction_stale_steps: a[20],
     }
 }

@@ -10,8 +10,8 @@ use thiserror::Error;
 
 use super::{Checkpoint, Dump, Kind, Record, mode_of};
 use crate::agent::{
-    AgentParams, COUNTERS, CoreSnapshot, Counters, DesignKind, FAULT_COUNTS, HeldInteractionState,
-    HeldSetpointState, SetpointSource, StopState,
+    AgentParams, COUNTERS, CoreSnapshot, DesignKind, FAULT_COUNTS, HeldInteractionState,
+    HeldSetpointState, SetpointSource, StopState, counters_from_array, counters_to_array,
 };
 use crate::design::{ExogenousGains, Law};
 use crate::model::Tuning;
@@ -350,7 +350,7 @@ fn put_checkpoint(out: &mut Out, c: &Checkpoint) {
     for v in s.fault_counts {
         out.u64(v);
     }
-    for v in s.counters.to_array() {
+    for v in counters_to_array(&s.counters) {
         out.u64(v);
     }
     out.u64(s.command_seq);
@@ -766,7 +766,7 @@ fn get_checkpoint(b: &mut In<'_>) -> Result<Checkpoint, FormatError> {
             active,
             latched,
             fault_counts,
-            counters: Counters::from_array(counters),
+            counters: counters_from_array(counters),
             command_seq: b.u64(W)?,
             state_seq: b.u64(W)?,
             last_event_ns: b.u64(W)?,

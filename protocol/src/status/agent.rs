@@ -59,6 +59,33 @@ pub struct AgentCounters {
     pub interaction_stale_steps: u64,
 }
 
+impl AgentCounters {
+    /// All zero (a `const` for the recorder's pre-allocated slots).
+    pub const ZERO: AgentCounters = AgentCounters {
+        samples: 0,
+        setpoints: 0,
+        commands: 0,
+        sensor_wrong_joint: 0,
+        sensor_replayed: 0,
+        sensor_rejected_not_finite: 0,
+        setpoint_wrong_joint: 0,
+        setpoint_replayed: 0,
+        setpoint_not_finite: 0,
+        setpoint_ignored_local_profile: 0,
+        command_replayed: 0,
+        command_not_addressed: 0,
+        resets_accepted: 0,
+        resets_refused: 0,
+        torque_limited_steps: 0,
+        rate_limited_steps: 0,
+        interactions: 0,
+        interaction_wrong_joint: 0,
+        interaction_replayed: 0,
+        interaction_ignored: 0,
+        interaction_stale_steps: 0,
+    };
+}
+
 /// Messages on the agent's keys that did not decode (garbage, another wire version), one
 /// count per key.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
