@@ -536,6 +536,7 @@ impl Node for AgentNode {
             watched_tokens: vec![self.alive_plant_key.clone()],
             token: Some(self.keys.alive.clone()),
             queryables,
+            watch_matching: Vec::new(),
         }
     }
 
@@ -571,6 +572,7 @@ impl Node for AgentNode {
                 self.step_late_held(now_ns, out);
                 self.keep_time(now_ns, out);
             }
+            Input::Matching { .. } => {}
         }
     }
 

@@ -74,6 +74,9 @@ pub struct Declarations {
     pub token: Option<String>,
     /// Keys the node answers queries on; [`QueryableId`] indexes this list.
     pub queryables: Vec<String>,
+    /// Publications whose subscribers the node wants to hear about
+    /// ([`Input::Matching`]): whether anything subscribes to them yet.
+    pub watch_matching: Vec<PublicationId>,
 }
 
 /// One thing that happened to a node.
@@ -93,6 +96,12 @@ pub enum Input<'a> {
         id: QueryId,
         payload: &'a [u8],
     },
+    /// Whether anything subscribes to `publication` (one of
+    /// [`Declarations::watch_matching`]): said once at the start and on every change.
+    Matching {
+        publication: PublicationId,
+        matching: bool,
+    },
     /// The node's clock: the time it asked for with [`Node::next_wake_ns`] has come.
     Wake,
 }
@@ -103,6 +112,13 @@ pub trait Outbox {
     fn publish(&mut self, publication: PublicationId, payload: &[u8]);
     /// Answers the query `query` (one reply each).
     fn reply(&mut self, query: QueryId, payload: &[u8]);
+    /// Sets the standing answer of `queryable`: from now on the driver may answer its
+    /// queries with `payload` itself, off the node's loop, without an [`Input::Query`].
+    /// A driver that keeps no standing answers ignores it, and the node, which must
+    /// still answer [`Input::Query`] on that queryable, answers the same.
+    fn set_answer(&mut self, queryable: QueryableId, payload: &[u8]) {
+        let _ = (queryable, payload);
+    }
 }
 
 /// A role's logic, driven by inputs; see the module documentation.
@@ -130,6 +146,7 @@ pub trait Node {
 pub struct Recorded {
     pub published: Vec<(PublicationId, Vec<u8>)>,
     pub replies: Vec<(QueryId, Vec<u8>)>,
+    pub answers: Vec<(QueryableId, Vec<u8>)>,
 }
 
 impl Outbox for Recorded {
@@ -139,6 +156,10 @@ impl Outbox for Recorded {
 
     fn reply(&mut self, query: QueryId, payload: &[u8]) {
         self.replies.push((query, payload.to_vec()));
+    }
+
+    fn set_answer(&mut self, queryable: QueryableId, payload: &[u8]) {
+        self.answers.push((queryable, payload.to_vec()));
     }
 }
 

@@ -55,7 +55,7 @@
 //!   samples, truth and status it sends; the process only drives it on Zenoh.
 //! - [`messages`]: library samples to the wire's sensor and truth messages.
 //! - [`latency`]: the fixed-bucket [`LatencyHistogram`] of loop latency (from `protocol`).
-//! - [`pacing`]: run length and the real-time loop's adaptive [`SpinMargin`].
+//! - [`pacing`]: run length.
 //! - [`status`]: builds the JSON status, info answer and exit summary (typed in
 //!   `protocol::status::plant`, re-exported here).
 //! - [`trace`]: the per-tick CSV trace shared with in-process runs.
@@ -83,7 +83,7 @@ pub use gate::{JointCounters, TickGate, Verdict};
 pub use handle::{HANDLE_SENSOR_NOISE_NM, HandleSensor};
 pub use latency::{LatencyHistogram, LatencySummary};
 pub use node::{Notice, PlantNode, PlantSettings, RunError};
-pub use pacing::{SpinMargin, planned_ticks};
+pub use pacing::planned_ticks;
 pub use params::{
     EncoderParams, FlexibleJointParams, FrictionParams, JointStopParams, ParamMismatch,
     PassiveJointParams, SmoothedCoulomb, TorqueSensorParams,

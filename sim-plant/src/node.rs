@@ -21,16 +21,17 @@
 //! interaction samples, every joint's sensor sample, then the truth.
 //!
 //! The status goes out at its period (in lockstep and while waiting on a wake of its
-//! own, in real time after a step, as the process always did); the info answer is kept
-//! as JSON ([`PlantNode::info_json`]) so a driver can answer queries off its loop.
+//! own, in real time after a step, as the process always did); the info answer is set
+//! as the standing answer of [`INFO`] ([`Outbox::set_answer`]) with each refresh, so a
+//! driver can answer queries off its loop.
 //! Things worth a line on the console come out as [`Notice`]s.
 
 use std::fmt;
 
 use protocol::keys::SUPERVISOR_PROCESS;
 use protocol::node::{
-    Declarations, Input, Node, Outbox, PayloadEncoding, Publication, PublicationId, SubscriptionId,
-    Traffic,
+    Declarations, Input, Node, Outbox, PayloadEncoding, Publication, PublicationId, QueryableId,
+    SubscriptionId, Traffic,
 };
 use protocol::status::plant::{InputCounters, PlantInfo, PlantStatus, RunState, RunSummary};
 use protocol::{Encoder, JointId, JointLeaf, Keys, MotorCommand, Pacing, SupervisorTick};
@@ -55,6 +56,8 @@ const INFO_REFRESH_NS: u64 = 100_000_000;
 pub const COMMANDS: SubscriptionId = SubscriptionId(0);
 /// The subscription of the supervisor's lockstep ticks, with the supervisor in the gate.
 pub const SUPERVISOR_TICKS: SubscriptionId = SubscriptionId(1);
+/// The info queryable, `<prefix>/plant/info`.
+pub const INFO: QueryableId = QueryableId(0);
 
 /// What a run is: the scenario, the joints, the pacing and the flags of `sim-plant run`.
 #[derive(Debug)]
@@ -266,6 +269,8 @@ pub struct PlantNode {
     alive: Vec<bool>,
     /// Per joint: something subscribes to its sensor key (as the driver last said).
     subscribed: Vec<bool>,
+    /// Tick 0 waits for a subscriber on every sensor key ([`Input::Matching`]).
+    wait_for_subscribers: bool,
     latency: LatencyHistogram,
     lateness: LatencyHistogram,
     overruns: u64,
@@ -298,7 +303,6 @@ pub struct PlantNode {
 
     status_json: Vec<u8>,
     info_json: String,
-    info_generation: u64,
     notices: Vec<Notice>,
     error: Option<RunError>,
 }
@@ -378,6 +382,7 @@ impl PlantNode {
             handle_sensors,
             alive: vec![false; usize::from(JointId::MAX)],
             subscribed: vec![!wait_for_subscribers; n],
+            wait_for_subscribers,
             latency: LatencyHistogram::new(),
             lateness: LatencyHistogram::new(),
             overruns: 0,
@@ -401,7 +406,6 @@ impl PlantNode {
             samples_due_ns: None,
             status_json: Vec::with_capacity(4096),
             info_json: String::from("{}"),
-            info_generation: 0,
             notices: Vec::with_capacity(8),
             error: None,
             joints,
@@ -477,11 +481,6 @@ impl PlantNode {
     /// The latest info answer (JSON), refreshed with the status.
     pub fn info_json(&self) -> &str {
         &self.info_json
-    }
-
-    /// Counts the info answer's refreshes, so a driver keeping a copy knows when to.
-    pub fn info_generation(&self) -> u64 {
-        self.info_generation
     }
 
     /// What to say on the console since the last call.
@@ -990,7 +989,7 @@ impl PlantNode {
         match serde_json::to_string(&info) {
             Ok(json) => {
                 self.info_json = json;
-                self.info_generation += 1;
+                out.set_answer(INFO, self.info_json.as_bytes());
             }
             Err(source) => self.fail(RunError::Json {
                 what: "info",
@@ -1030,12 +1029,32 @@ impl Node for PlantNode {
             watched_tokens: vec![self.keys.alive_all()],
             token: Some(self.keys.alive_plant()),
             queryables: vec![self.keys.plant_info()],
+            watch_matching: if self.wait_for_subscribers {
+                self.publications.sensor.clone()
+            } else {
+                Vec::new()
+            },
         }
     }
 
     fn handle(&mut self, now_ns: u64, input: Input<'_>, out: &mut dyn Outbox) {
         if let Input::Query { id, .. } = input {
             out.reply(id, self.info_json.as_bytes());
+            return;
+        }
+        if let Input::Matching {
+            publication,
+            matching,
+        } = input
+        {
+            if let Some(index) = self
+                .publications
+                .sensor
+                .iter()
+                .position(|&p| p == publication)
+            {
+                self.set_sensor_subscribed(now_ns, index, matching, out);
+            }
             return;
         }
         self.begin_if_new(now_ns, out);
@@ -1063,8 +1082,12 @@ impl Node for PlantNode {
                 self.after_input(now_ns, out);
             }
             Input::Wake => self.on_wake(now_ns, out),
-            Input::Query { .. } => {}
+            Input::Query { .. } | Input::Matching { .. } => {}
         }
+    }
+
+    fn stop(&mut self, now_ns: u64, out: &mut dyn Outbox) {
+        self.finish(now_ns, out);
     }
 
     fn next_wake_ns(&self) -> Option<u64> {

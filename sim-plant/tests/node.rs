@@ -11,7 +11,7 @@ use protocol::{
     SupervisorTick,
 };
 use sim_plant::messages::{Stamp, sensor_message};
-use sim_plant::node::{COMMANDS, SUPERVISOR_TICKS};
+use sim_plant::node::{COMMANDS, INFO, SUPERVISOR_TICKS};
 use sim_plant::{Notice, PlantNode, PlantSettings, RunError, Scenario, ScenarioOptions};
 
 const MS: u64 = 1_000_000;
@@ -637,10 +637,13 @@ fn status_goes_out_at_its_period_and_the_info_answers_queries() {
     // With the status off, nothing goes out on its key but the info still refreshes.
     let mut h = Harness::new(settings("fig7", Pacing::Lockstep, 10));
     h.wake(0);
-    let before = h.node.info_generation();
+    let before = h.out.answers.len();
     h.wake(100 * MS);
     assert!(h.take_statuses().is_empty());
-    assert_eq!(h.node.info_generation(), before + 1);
+    assert_eq!(h.out.answers.len(), before + 1);
+    let (queryable, json) = h.out.answers.last().unwrap();
+    assert_eq!(*queryable, INFO);
+    assert_eq!(h.node.info_json().as_bytes(), json.as_slice());
 }
 
 #[test]

@@ -456,6 +456,7 @@ impl Node for SupervisorNode {
             watched_tokens: vec![self.keys.alive_all()],
             token: Some(self.keys.alive_supervisor()),
             queryables: vec![self.keys.supervisor_operator(), self.keys.supervisor_info()],
+            watch_matching: Vec::new(),
         }
     }
 
@@ -489,6 +490,7 @@ impl Node for SupervisorNode {
                 }
             }
             Input::Wake => self.on_wake(now_ns, out),
+            Input::Matching { .. } => {}
         }
     }
 

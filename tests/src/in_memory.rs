@@ -5,6 +5,13 @@
 //! same instant are handled in the order they were made, and the loss draws come from
 //! a seeded generator.
 //!
+//! A link delivers in order, as a TCP link (or a relay on one) does: a message never
+//! overtakes one sent before it from the same node to the same node with the same
+//! traffic, so when a latency drops the backlog comes out at once, behind the last
+//! delayed message. A [`LinkFault`] scripts one link over a window of simulated time
+//! ([`InMemoryDriver::fault_link`]): the messages on some keys from one node to another
+//! that are published in the window take longer, or all but every n-th are lost.
+//!
 //! This is the driver of the scenarios, the reports and most system tests: the real
 //! nodes, wired as the processes are, without the processes.
 
@@ -31,6 +38,32 @@ pub struct LinkBehaviour {
     pub loss: f64,
 }
 
+/// What happens, over a window of simulated time, to the messages of one link that match
+/// a key expression ([`InMemoryDriver::fault_link`]): a delay, or the loss of all but
+/// every n-th. Judged when a message is published, as a relay holding or dropping it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct LinkFault {
+    /// The window, by publish time: `[from_ns, until_ns)`.
+    pub from_ns: u64,
+    pub until_ns: u64,
+    /// Added to the link's latency.
+    pub extra_latency_ns: u64,
+    /// Of the messages published in the window, only the first, the `n + 1`-th, the
+    /// `2n + 1`-th, ... are delivered and the others are lost (0 or 1: none lost).
+    pub deliver_every: u64,
+}
+
+/// A [`LinkFault`] on the messages from `from` to `to` on keys matching `key_expr`.
+#[derive(Debug, Clone)]
+struct ScriptedFault {
+    from: NodeIndex,
+    to: NodeIndex,
+    key_expr: String,
+    fault: LinkFault,
+    /// Messages it has judged so far (for `deliver_every`).
+    seen: u64,
+}
+
 /// A window of simulated time in which a node receives nothing and is not woken (a hung
 /// process, or its link stalled): what arrives meanwhile is delivered when it ends.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -50,6 +83,8 @@ pub struct DriverCounters {
     pub lost: u64,
     pub wakes: u64,
     pub token_events: u64,
+    /// Messages a [`LinkFault`] dropped (not in `lost`, which counts the random loss).
+    pub dropped_by_faults: u64,
 }
 
 struct Slot {
@@ -115,6 +150,9 @@ pub struct InMemoryDriver {
     next_seq: u64,
     now_ns: u64,
     links: BTreeMap<(Option<NodeIndex>, Option<NodeIndex>, Traffic), LinkBehaviour>,
+    faults: Vec<ScriptedFault>,
+    /// Per link: when its last message is delivered (a later one may not come sooner).
+    link_clear_ns: BTreeMap<(NodeIndex, NodeIndex, Traffic), u64>,
     rng_state: u64,
     next_query: u64,
     observers: Vec<(String, Vec<Observed>)>,
@@ -145,6 +183,8 @@ impl InMemoryDriver {
             next_seq: 0,
             now_ns: 0,
             links: BTreeMap::new(),
+            faults: Vec::new(),
+            link_clear_ns: BTreeMap::new(),
             rng_state: seed,
             next_query: 0,
             observers: Vec::new(),
@@ -178,6 +218,19 @@ impl InMemoryDriver {
         behaviour: LinkBehaviour,
     ) {
         self.links.insert((from, to, traffic), behaviour);
+    }
+
+    /// Scripts `fault` on the messages from `from` to `to` on keys matching `key_expr`
+    /// (on top of the link's [`LinkBehaviour`]). Several faults may cover one message:
+    /// their latencies add up, and it is lost if any of them drops it.
+    pub fn fault_link(&mut self, from: NodeIndex, to: NodeIndex, key_expr: &str, fault: LinkFault) {
+        self.faults.push(ScriptedFault {
+            from,
+            to,
+            key_expr: key_expr.to_owned(),
+            fault,
+            seen: 0,
+        });
     }
 
     /// Makes `node` deaf and asleep in `stall`.
@@ -345,8 +398,19 @@ impl InMemoryDriver {
                     self.counters.lost += 1;
                     continue;
                 }
+                let Some(extra_latency_ns) = self.judge_faults(from, to, &declared.key) else {
+                    self.counters.dropped_by_faults += 1;
+                    continue;
+                };
+                // In order on the link: never before the message sent before it.
+                let clear = self
+                    .link_clear_ns
+                    .entry((from, to, declared.traffic))
+                    .or_insert(0);
+                let at = (now + link.latency_ns + extra_latency_ns).max(*clear);
+                *clear = at;
                 self.push(
-                    now + link.latency_ns,
+                    at,
                     Event::Deliver {
                         to,
                         subscription,
@@ -356,6 +420,32 @@ impl InMemoryDriver {
                 );
             }
         }
+    }
+
+    /// What the scripted faults do to a message on `key` from `from` to `to` published
+    /// now: `None` if one drops it, else the latency they add.
+    fn judge_faults(&mut self, from: NodeIndex, to: NodeIndex, key: &str) -> Option<u64> {
+        let now = self.now_ns;
+        let mut extra_ns = 0u64;
+        let mut delivered = true;
+        for scripted in &mut self.faults {
+            let fault = scripted.fault;
+            if scripted.from != from
+                || scripted.to != to
+                || now < fault.from_ns
+                || now >= fault.until_ns
+                || !key_matches(&scripted.key_expr, key)
+            {
+                continue;
+            }
+            let nth = scripted.seen;
+            scripted.seen += 1;
+            if fault.deliver_every > 1 && !nth.is_multiple_of(fault.deliver_every) {
+                delivered = false;
+            }
+            extra_ns = extra_ns.saturating_add(fault.extra_latency_ns);
+        }
+        delivered.then_some(extra_ns)
     }
 
     /// The end of the stall `node` is in at `at_ns`, if any.
@@ -538,6 +628,7 @@ mod tests {
                 watched_tokens: vec!["t/alive/*".into()],
                 token: Some("t/alive/pinger".into()),
                 queryables: vec!["t/info".into()],
+                watch_matching: Vec::new(),
             }
         }
 
@@ -561,6 +652,7 @@ mod tests {
                 }
                 Input::Token { .. } => {}
                 Input::Query { id, .. } => out.reply(id, &self.sent.to_le_bytes()),
+                Input::Matching { .. } => {}
             }
         }
 
@@ -713,6 +805,65 @@ mod tests {
             assert_eq!(got[k as usize], (5 * PERIOD_NS + 500_000, k));
         }
         assert_eq!(got[6], (6 * PERIOD_NS, 6));
+    }
+
+    #[test]
+    fn a_delayed_link_delivers_in_order_and_releases_its_backlog_at_once() {
+        let (mut driver, pinger, echo) = pair(10);
+        // Pings 2, 3 and 4 take 3.5 ms more; the ones after may not overtake them.
+        driver.fault_link(
+            pinger,
+            echo,
+            "t/ping",
+            LinkFault {
+                from_ns: 2 * PERIOD_NS,
+                until_ns: 5 * PERIOD_NS,
+                extra_latency_ns: 3 * PERIOD_NS + 500_000,
+                deliver_every: 0,
+            },
+        );
+        driver.run_until(20 * PERIOD_NS);
+        let got = answers(&driver, pinger);
+        let expected: Vec<(u64, u64)> = [
+            (0, 0),
+            (PERIOD_NS, 1),
+            (5 * PERIOD_NS + 500_000, 2),
+            (6 * PERIOD_NS + 500_000, 3),
+            (7 * PERIOD_NS + 500_000, 4),
+            (7 * PERIOD_NS + 500_000, 5),
+            (7 * PERIOD_NS + 500_000, 6),
+            (7 * PERIOD_NS + 500_000, 7),
+            (8 * PERIOD_NS, 8),
+            (9 * PERIOD_NS, 9),
+        ]
+        .to_vec();
+        assert_eq!(got, expected);
+        assert_eq!(driver.counters.dropped_by_faults, 0);
+    }
+
+    #[test]
+    fn a_lossy_link_delivers_every_nth_message_of_its_window() {
+        let (mut driver, pinger, echo) = pair(30);
+        driver.fault_link(
+            pinger,
+            echo,
+            "t/*",
+            LinkFault {
+                from_ns: 10 * PERIOD_NS,
+                until_ns: 20 * PERIOD_NS,
+                extra_latency_ns: 0,
+                deliver_every: 3,
+            },
+        );
+        // The other direction and other links are not touched.
+        driver.run_until(40 * PERIOD_NS);
+        let got: Vec<u64> = answers(&driver, pinger).iter().map(|&(_, n)| n).collect();
+        let expected: Vec<u64> = (0..30)
+            .filter(|n| !(10..20).contains(n) || (n - 10) % 3 == 0)
+            .collect();
+        assert_eq!(got, expected);
+        assert_eq!(driver.counters.dropped_by_faults, 6);
+        assert_eq!(driver.counters.lost, 0);
     }
 
     #[test]

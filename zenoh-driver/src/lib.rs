@@ -5,7 +5,8 @@
 //!   configuration built from them per [`Role`].
 //! - [`context`]: [`ZenohContext`], the one way a zenoh error says what it was doing.
 //! - [`qos`]: the priority, congestion control and express choice per kind of traffic.
-//! - [`runner`]: the Zenoh driver, which runs any `protocol::node::Node` in a process.
+//! - [`runner`]: the Zenoh driver, which runs any `protocol::node::Node` in a process;
+//!   [`spin`]: how it waits for a real-time deadline.
 //! - [`realtime`]: the `--rt-priority` flag (SCHED_FIFO for every thread of a process),
 //!   the one module with `unsafe` code.
 
@@ -15,6 +16,7 @@ pub mod qos;
 pub mod realtime;
 pub mod runner;
 pub mod session;
+pub mod spin;
 
 pub use context::{ZenohContext, ZenohError};
 pub use qos::{PublisherQos, Traffic, publisher_qos};

@@ -1,7 +1,9 @@
 //! The Zenoh driver: runs any node (`protocol::node::Node`) in a process. It declares
 //! the node's publishers with the QoS of their traffic, its subscribers, the liveliness
-//! tokens it watches and holds, and its queryables; it feeds the node what arrives and
-//! wakes it at the time it asks for, on the process's monotonic clock.
+//! tokens it watches and holds, its queryables and the publications whose subscribers it
+//! wants to hear about; it feeds the node what arrives and wakes it at the time it asks
+//! for, on the process's monotonic clock. Every message is stamped when zenoh hands it
+//! over, and the node gets that time.
 //!
 //! Two ways to deliver, chosen per run ([`Delivery`]):
 //! - [`Delivery::InCallback`]: the node handles each message inside zenoh's receive
@@ -11,16 +13,25 @@
 //!   drains it.
 //! - [`Delivery::Queued`]: callbacks only copy the message into a bounded queue; the
 //!   driver's thread takes it from there. A full queue drops the message and counts it.
+//!   Tokens, queries and subscriber changes queue apart, so a backlog of messages never
+//!   drops one.
 //!
-//! Either way the driver's thread handles the wake-ups, sleeping until the next one
-//! (and spinning the last `spin` of it, if asked, for a tighter deadline).
+//! Either way the driver's thread handles the wake-ups, sleeping until the next one;
+//! in real time it may spin the last part of that wait ([`Spin`]), taking messages as
+//! they come. A query on a queryable with a standing answer
+//! ([`protocol::node::Outbox::set_answer`]) is answered on zenoh's thread from that
+//! answer, without the node.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError, sync_channel};
+use std::sync::mpsc::{
+    Receiver, RecvTimeoutError, Sender, SyncSender, TryRecvError, TrySendError, channel,
+    sync_channel,
+};
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant};
 
 use protocol::Pacing;
+use protocol::latency::LatencyHistogram;
 use protocol::node::{
     Declarations, Input, Node, Outbox, PayloadEncoding, PublicationId, QueryId, QueryableId,
     SubscriptionId,
@@ -28,12 +39,14 @@ use protocol::node::{
 use thiserror::Error;
 use zenoh::Wait;
 use zenoh::liveliness::LivelinessToken;
+use zenoh::matching::MatchingListener;
 use zenoh::pubsub::{Publisher, Subscriber};
 use zenoh::query::{Query, Queryable};
 use zenoh::sample::{Sample, SampleKind};
 
 use crate::context::{ZenohContext, ZenohError};
 use crate::qos::{declare_publisher, json_encoding, publisher_qos, wire_encoding};
+use crate::spin::SpinMargin;
 
 /// How messages reach the node (module documentation).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -42,14 +55,24 @@ pub enum Delivery {
     Queued { depth: usize },
 }
 
+/// How the driver waits for a real-time wake-up (no spin in lockstep).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Spin {
+    /// Sleep the whole wait.
+    Never,
+    /// Spin the last part of each wait.
+    Fixed(Duration),
+    /// Spin a margin that follows the sleep overshoot seen, up to `max` ([`SpinMargin`]).
+    Adaptive { max: Duration },
+}
+
 /// How a node is run.
 #[derive(Debug, Clone)]
 pub struct RunOptions {
     /// Decides the congestion control of control and truth traffic.
     pub pacing: Pacing,
     pub delivery: Delivery,
-    /// The last part of each wait for a wake-up spent spinning instead of sleeping.
-    pub spin: Duration,
+    pub spin: Spin,
     /// Checked at least every `poll` (Ctrl-C); the run ends when it is set.
     pub stop: Arc<AtomicBool>,
     pub poll: Duration,
@@ -60,6 +83,9 @@ pub struct RunOptions {
     /// removal travel on different lanes, which zenoh does not order: a plant that saw
     /// the token go first would count the last message as missed.
     pub linger: Option<(String, Duration)>,
+    /// Measure the answer time: from a message on this subscription reaching the driver
+    /// to the return of the first put on this publication that handling it made.
+    pub answer_time: Option<(SubscriptionId, PublicationId)>,
 }
 
 impl RunOptions {
@@ -70,16 +96,21 @@ impl RunOptions {
                 Pacing::RealTime => Delivery::InCallback,
                 Pacing::Lockstep => Delivery::Queued { depth: 256 },
             },
-            spin: Duration::ZERO,
+            spin: Spin::Never,
             stop,
             poll: Duration::from_millis(50),
             duration: None,
             linger: None,
+            answer_time: None,
         }
     }
 }
 
-/// Why a node could not be run.
+/// What a process's hook may return to end the run (a trace it cannot write, a node
+/// that failed).
+pub type HookError = Box<dyn std::error::Error + Send + Sync>;
+
+/// Why a node could not be run, or its run ended in error.
 #[derive(Debug, Error)]
 pub enum RunError {
     #[error(transparent)]
@@ -90,6 +121,10 @@ pub enum RunError {
         "delivery in the receive callback is for real time only: in lockstep a waiting put would stall the receive thread"
     )]
     InCallbackInLockstep,
+    #[error("the queue from zenoh's callbacks closed")]
+    QueueClosed,
+    #[error("{0}")]
+    Hook(HookError),
 }
 
 /// What the driver counted over a run.
@@ -98,31 +133,66 @@ pub struct RunCounters {
     pub messages: u64,
     pub wakes: u64,
     pub token_events: u64,
+    pub matching_events: u64,
+    /// Queries handed to the node.
     pub queries: u64,
+    /// Queries answered from a standing answer, without the node.
+    pub standing_answers: u64,
     /// Puts or replies zenoh refused.
     pub send_failures: u64,
     /// Messages dropped because the queue to the driver's thread was full.
     pub queue_full: u64,
 }
 
+/// What the driver knows of a run: its counters, zenoh's refusals per publication, the
+/// answer times, and (at the end) when it ended.
+#[derive(Debug, Clone, Default)]
+pub struct RunReport {
+    pub counters: RunCounters,
+    /// Puts zenoh refused, by [`PublicationId`].
+    pub failed_puts: Vec<u64>,
+    /// With [`RunOptions::answer_time`].
+    pub answer: Option<LatencyHistogram>,
+    /// The driver's clock (the node's time base) when the run ended: the node's
+    /// [`Node::stop`].
+    pub ended_ns: u64,
+}
+
+type Hook<N> = Box<dyn FnMut(&mut N, &RunReport) -> Result<(), HookError> + Send>;
+
 /// The node with the means to send what it returns.
 struct Shared<N> {
     node: N,
     outbox: ZenohOutbox,
-    counters: RunCounters,
-    /// Called after every input, under the node's lock (the process's logging).
-    after_input: Box<dyn FnMut(&mut N) + Send>,
+    report: RunReport,
+    /// Called after every input, under the node's lock (the process's logging, files).
+    after_input: Hook<N>,
     /// The run has ended: nothing more is handed to the node.
     stopped: bool,
+    /// What a hook returned to end the run.
+    failure: Option<HookError>,
 }
 
 struct ZenohOutbox {
     publishers: Vec<Publisher<'static>>,
+    failed_puts: Vec<u64>,
     /// Queries waiting for their reply: (id, query, the queryable's key). The reply goes
     /// on the queryable's own key: a query may ask with a wildcard (`<p>/**/info`), and
     /// a reply must name one key.
     pending: Vec<(QueryId, Query, String)>,
-    send_failures: u64,
+    reply_failures: u64,
+    /// Standing answers by queryable, read by the queryables' callbacks.
+    answers: Vec<Arc<Mutex<Option<Vec<u8>>>>>,
+    /// The publication whose first put is timed ([`RunOptions::answer_time`]), and when
+    /// that put returned in the input being handled.
+    timed: Option<PublicationId>,
+    timed_put_at: Option<Instant>,
+}
+
+impl ZenohOutbox {
+    fn send_failures(&self) -> u64 {
+        self.failed_puts.iter().sum::<u64>() + self.reply_failures
+    }
 }
 
 impl Outbox for ZenohOutbox {
@@ -130,15 +200,18 @@ impl Outbox for ZenohOutbox {
         let sent = self
             .publishers
             .get(publication.0)
-            .map(|p| p.put(payload).wait());
-        if !matches!(sent, Some(Ok(()))) {
-            self.send_failures += 1;
+            .is_some_and(|p| p.put(payload).wait().is_ok());
+        if !sent && let Some(count) = self.failed_puts.get_mut(publication.0) {
+            *count += 1;
+        }
+        if self.timed == Some(publication) && self.timed_put_at.is_none() {
+            self.timed_put_at = Some(Instant::now());
         }
     }
 
     fn reply(&mut self, query: QueryId, payload: &[u8]) {
         let Some(at) = self.pending.iter().position(|(id, _, _)| *id == query) else {
-            self.send_failures += 1;
+            self.reply_failures += 1;
             return;
         };
         let (_, query, key) = self.pending.swap_remove(at);
@@ -148,15 +221,29 @@ impl Outbox for ZenohOutbox {
             .wait()
             .is_err()
         {
-            self.send_failures += 1;
+            self.reply_failures += 1;
+        }
+    }
+
+    fn set_answer(&mut self, queryable: QueryableId, payload: &[u8]) {
+        if let Some(slot) = self.answers.get(queryable.0) {
+            let mut slot = slot.lock().unwrap_or_else(PoisonError::into_inner);
+            let answer = slot.get_or_insert_with(Vec::new);
+            answer.clear();
+            answer.extend_from_slice(payload);
         }
     }
 }
 
 /// Something that arrived, owned, for the queue to the driver's thread.
 enum Arrival {
-    Message(SubscriptionId, Sample),
+    Message {
+        subscription: SubscriptionId,
+        sample: Sample,
+        received: Instant,
+    },
     Token(Sample),
+    Matching(PublicationId, bool),
     Query(QueryableId, Query, Arc<str>),
 }
 
@@ -165,31 +252,73 @@ fn lock<N>(shared: &Mutex<Shared<N>>) -> MutexGuard<'_, Shared<N>> {
     shared.lock().unwrap_or_else(PoisonError::into_inner)
 }
 
-/// Feeds one arrival to the node at the driver's time.
-fn deliver<N: Node>(
-    shared: &Mutex<Shared<N>>,
-    start: Instant,
-    arrival: Arrival,
-    query_ids: &AtomicU64,
-) {
-    let mut guard = lock(shared);
+fn since_ns(start: Instant, at: Instant) -> u64 {
+    u64::try_from(at.saturating_duration_since(start).as_nanos()).unwrap_or(u64::MAX)
+}
+
+fn elapsed_ns(start: Instant) -> u64 {
+    since_ns(start, Instant::now())
+}
+
+/// Runs the hook after an input; a hook's error ends the run.
+fn after<N>(shared: &mut Shared<N>, query_answers: &AtomicU64, queue_full: &AtomicU64) {
     let Shared {
         node,
         outbox,
-        counters,
+        report,
         after_input,
         stopped,
-    } = &mut *guard;
-    if *stopped || node.finished() {
+        failure,
+    } = shared;
+    report.counters.send_failures = outbox.send_failures();
+    report.counters.queue_full = queue_full.load(Ordering::Relaxed);
+    report.counters.standing_answers = query_answers.load(Ordering::Relaxed);
+    report.failed_puts.copy_from_slice(&outbox.failed_puts);
+    if let Err(e) = after_input(node, report)
+        && failure.is_none()
+    {
+        *failure = Some(e);
+        *stopped = true;
+    }
+}
+
+/// What the callbacks and the driver's thread share besides the node.
+struct Context {
+    start: Instant,
+    query_ids: AtomicU64,
+    standing_answers: AtomicU64,
+    queue_full: AtomicU64,
+    answer_time: Option<(SubscriptionId, PublicationId)>,
+}
+
+/// Feeds one arrival to the node.
+fn deliver<N: Node>(shared: &Mutex<Shared<N>>, cx: &Context, arrival: Arrival) {
+    let mut guard = lock(shared);
+    let state = &mut *guard;
+    if state.stopped || state.node.finished() {
         return;
     }
-    let now_ns = elapsed_ns(start);
+    let Shared {
+        node,
+        outbox,
+        report,
+        ..
+    } = state;
     match arrival {
-        Arrival::Message(subscription, sample) => {
-            counters.messages += 1;
+        Arrival::Message {
+            subscription,
+            sample,
+            received,
+        } => {
+            report.counters.messages += 1;
             let payload = sample.payload().to_bytes();
+            let timed = cx
+                .answer_time
+                .filter(|(timed_subscription, _)| *timed_subscription == subscription);
+            outbox.timed = timed.map(|(_, publication)| publication);
+            outbox.timed_put_at = None;
             node.handle(
-                now_ns,
+                since_ns(cx.start, received),
                 Input::Message {
                     subscription,
                     key: sample.key_expr().as_str(),
@@ -197,11 +326,15 @@ fn deliver<N: Node>(
                 },
                 outbox,
             );
+            if let (Some(put_at), Some(histogram)) = (outbox.timed_put_at, &mut report.answer) {
+                histogram.record_ns(since_ns(received, put_at));
+            }
+            outbox.timed = None;
         }
         Arrival::Token(sample) => {
-            counters.token_events += 1;
+            report.counters.token_events += 1;
             node.handle(
-                now_ns,
+                elapsed_ns(cx.start),
                 Input::Token {
                     key: sample.key_expr().as_str(),
                     alive: sample.kind() == SampleKind::Put,
@@ -209,16 +342,27 @@ fn deliver<N: Node>(
                 outbox,
             );
         }
+        Arrival::Matching(publication, matching) => {
+            report.counters.matching_events += 1;
+            node.handle(
+                elapsed_ns(cx.start),
+                Input::Matching {
+                    publication,
+                    matching,
+                },
+                outbox,
+            );
+        }
         Arrival::Query(queryable, query, key) => {
-            counters.queries += 1;
-            let id = QueryId(query_ids.fetch_add(1, Ordering::Relaxed));
+            report.counters.queries += 1;
+            let id = QueryId(cx.query_ids.fetch_add(1, Ordering::Relaxed));
             let payload = query
                 .payload()
                 .map(|p| p.to_bytes().into_owned())
                 .unwrap_or_default();
             outbox.pending.push((id, query, key.to_string()));
             node.handle(
-                now_ns,
+                elapsed_ns(cx.start),
                 Input::Query {
                     queryable,
                     id,
@@ -231,12 +375,21 @@ fn deliver<N: Node>(
             outbox.pending.retain(|(pending, _, _)| *pending != id);
         }
     }
-    counters.send_failures = outbox.send_failures;
-    after_input(node);
+    after(state, &cx.standing_answers, &cx.queue_full);
 }
 
-fn elapsed_ns(start: Instant) -> u64 {
-    u64::try_from(start.elapsed().as_nanos()).unwrap_or(u64::MAX)
+/// Wakes the node (its time has come), after whatever already arrived.
+fn wake<N: Node>(shared: &Mutex<Shared<N>>, cx: &Context) {
+    let mut guard = lock(shared);
+    let state = &mut *guard;
+    if state.stopped || state.node.finished() {
+        return;
+    }
+    state.report.counters.wakes += 1;
+    state
+        .node
+        .handle(elapsed_ns(cx.start), Input::Wake, &mut state.outbox);
+    after(state, &cx.standing_answers, &cx.queue_full);
 }
 
 /// The zenoh declarations that must live as long as the run.
@@ -244,27 +397,38 @@ struct Declared {
     _subscribers: Vec<Subscriber<()>>,
     _token_watchers: Vec<Subscriber<()>>,
     _queryables: Vec<Queryable<()>>,
+    _matching: Vec<MatchingListener<()>>,
     _token: Option<LivelinessToken>,
 }
 
+/// Where the callbacks put what they do not deliver at once.
+#[derive(Clone)]
+struct Queues {
+    /// Messages, bounded; `None` only nudges the driver's thread to look at `side`.
+    messages: Option<SyncSender<Option<Arrival>>>,
+    /// Tokens, queries and subscriber changes: rare, never dropped.
+    side: Sender<Arrival>,
+}
+
 /// Runs `node` on `session` until it finishes, `options.stop` is set or its duration
-/// has passed; returns the node (for its summary) and what the driver counted.
+/// has passed; returns the node (for its summary) and the driver's report.
 pub fn run_node<N: Node + Send + 'static>(
     session: &zenoh::Session,
     node: N,
     options: &RunOptions,
-) -> Result<(N, RunCounters), RunError> {
-    run_node_with(session, node, options, |_| {})
+) -> Result<(N, RunReport), RunError> {
+    run_node_with(session, node, options, |_, _| Ok(()))
 }
 
 /// [`run_node`], calling `after_input` after every input under the node's lock (for the
-/// process to log what the node noted).
+/// process to log what the node noted, write its files, hand it finished off-loop work);
+/// an error it returns ends the run with that error.
 pub fn run_node_with<N: Node + Send + 'static>(
     session: &zenoh::Session,
     node: N,
     options: &RunOptions,
-    after_input: impl FnMut(&mut N) + Send + 'static,
-) -> Result<(N, RunCounters), RunError> {
+    after_input: impl FnMut(&mut N, &RunReport) -> Result<(), HookError> + Send + 'static,
+) -> Result<(N, RunReport), RunError> {
     if options.delivery == Delivery::InCallback && options.pacing == Pacing::Lockstep {
         return Err(RunError::InCallbackInLockstep);
     }
@@ -285,115 +449,122 @@ pub fn run_node_with<N: Node + Send + 'static>(
             .context_zenoh(format!("declaring the publisher on {}", publication.key))?,
         );
     }
+    let (side_tx, side_rx) = channel::<Arrival>();
+    let (message_tx, message_rx) = match options.delivery {
+        Delivery::InCallback => (None, None),
+        Delivery::Queued { depth } => {
+            let (tx, rx) = sync_channel(depth.max(1));
+            (Some(tx), Some(rx))
+        }
+    };
+    let queues = Queues {
+        messages: message_tx,
+        side: side_tx,
+    };
+    // Subscriber changes always go through the side queue: zenoh may report one while
+    // its listener is being declared, under this thread's lock of the publishers.
+    let mut matching = Vec::with_capacity(declarations.watch_matching.len());
+    for &publication in &declarations.watch_matching {
+        let Some(publisher) = publishers.get(publication.0) else {
+            continue;
+        };
+        let side = queues.side.clone();
+        let key = publisher.key_expr().to_string();
+        matching.push(
+            publisher
+                .matching_listener()
+                .callback(move |status| {
+                    let _ = side.send(Arrival::Matching(publication, status.matching()));
+                })
+                .wait()
+                .context_zenoh(format!("declaring the matching listener on {key}"))?,
+        );
+        let now = publisher
+            .matching_status()
+            .wait()
+            .context_zenoh(format!("asking the matching status of {key}"))?;
+        let _ = queues
+            .side
+            .send(Arrival::Matching(publication, now.matching()));
+    }
+    let answers: Vec<Arc<Mutex<Option<Vec<u8>>>>> = declarations
+        .queryables
+        .iter()
+        .map(|_| Arc::new(Mutex::new(None)))
+        .collect();
     let shared = Arc::new(Mutex::new(Shared {
         node,
         outbox: ZenohOutbox {
+            failed_puts: vec![0; publishers.len()],
             publishers,
             pending: Vec::new(),
-            send_failures: 0,
+            reply_failures: 0,
+            answers: answers.clone(),
+            timed: None,
+            timed_put_at: None,
         },
-        counters: RunCounters::default(),
+        report: RunReport {
+            counters: RunCounters::default(),
+            failed_puts: vec![0; declarations.publications.len()],
+            answer: options.answer_time.map(|_| LatencyHistogram::new()),
+            ended_ns: 0,
+        },
         after_input: Box::new(after_input),
         stopped: false,
+        failure: None,
     }));
-    let start = Instant::now();
-    let query_ids = Arc::new(AtomicU64::new(0));
-    let (queue_tx, queue_rx): (Option<SyncSender<Arrival>>, Option<Receiver<Arrival>>) =
-        match options.delivery {
-            Delivery::InCallback => (None, None),
-            Delivery::Queued { depth } => {
-                let (tx, rx) = sync_channel(depth.max(1));
-                (Some(tx), Some(rx))
-            }
-        };
-    let queue_full = Arc::new(AtomicU64::new(0));
+    let cx = Arc::new(Context {
+        start: Instant::now(),
+        query_ids: AtomicU64::new(0),
+        standing_answers: AtomicU64::new(0),
+        queue_full: AtomicU64::new(0),
+        answer_time: options.answer_time,
+    });
     let hand_over = {
         let shared = Arc::clone(&shared);
-        let query_ids = Arc::clone(&query_ids);
-        let queue_full = Arc::clone(&queue_full);
-        move |arrival: Arrival| match &queue_tx {
-            None => deliver(&shared, start, arrival, &query_ids),
-            Some(tx) => match tx.try_send(arrival) {
+        let cx = Arc::clone(&cx);
+        let queues = queues.clone();
+        move |arrival: Arrival| {
+            let Some(messages) = &queues.messages else {
+                return deliver(&shared, &cx, arrival);
+            };
+            let arrival = match arrival {
+                Arrival::Message { .. } => arrival,
+                other => {
+                    let _ = queues.side.send(other);
+                    // If the queue is full the driver's thread is busy with it and sees
+                    // the side queue on its next turn anyway.
+                    let _ = messages.try_send(None);
+                    return;
+                }
+            };
+            match messages.try_send(Some(arrival)) {
                 Ok(()) | Err(TrySendError::Disconnected(_)) => {}
                 Err(TrySendError::Full(_)) => {
-                    queue_full.fetch_add(1, Ordering::Relaxed);
+                    cx.queue_full.fetch_add(1, Ordering::Relaxed);
                 }
-            },
+            }
         }
     };
     let hand_over = Arc::new(hand_over);
-    let declared = declare_all(session, &declarations, &hand_over)?;
+    let declared = declare_all(session, &declarations, &hand_over, &answers, &cx, matching)?;
 
-    // The driver's thread: this one. Wake-ups, and the queue in Queued delivery.
-    let ends_at = options.duration.map(|d| start + d);
-    loop {
-        if options.stop.load(Ordering::Relaxed) || ends_at.is_some_and(|at| Instant::now() >= at) {
-            break;
-        }
-        let next_wake = {
-            let guard = lock(&shared);
-            if guard.node.finished() {
-                break;
-            }
-            guard.node.next_wake_ns()
-        };
-        let now = elapsed_ns(start);
-        let poll_ns = u64::try_from(options.poll.as_nanos()).unwrap_or(u64::MAX);
-        let until = next_wake
-            .unwrap_or(u64::MAX)
-            .min(now.saturating_add(poll_ns));
-        let spin_ns = u64::try_from(options.spin.as_nanos()).unwrap_or(0);
-        if until > now {
-            let sleep_until = until.saturating_sub(spin_ns);
-            let wait = Duration::from_nanos(sleep_until.saturating_sub(now));
-            if let Some(rx) = &queue_rx {
-                match rx.recv_timeout(wait) {
-                    Ok(arrival) => {
-                        deliver(&shared, start, arrival, &query_ids);
-                        continue;
-                    }
-                    Err(RecvTimeoutError::Timeout) => {}
-                    Err(RecvTimeoutError::Disconnected) => break,
-                }
-            } else if !wait.is_zero() {
-                std::thread::sleep(wait);
-            }
-            while elapsed_ns(start) < until {
-                std::hint::spin_loop();
-            }
-        }
-        if next_wake.is_some_and(|at| elapsed_ns(start) >= at) {
-            let mut guard = lock(&shared);
-            let Shared {
-                node,
-                outbox,
-                counters,
-                after_input,
-                ..
-            } = &mut *guard;
-            counters.wakes += 1;
-            node.handle(elapsed_ns(start), Input::Wake, outbox);
-            counters.send_failures = outbox.send_failures;
-            after_input(node);
-        }
-    }
+    let ended = drive(&shared, &cx, options, message_rx.as_ref(), &side_rx);
     let finished_by_itself = lock(&shared).node.finished();
     // Nothing is handled from here on: the callbacks see the node finished, or stopped.
     {
         let mut guard = lock(&shared);
-        let Shared {
-            node,
-            outbox,
-            counters,
-            after_input,
-            stopped,
-        } = &mut *guard;
-        *stopped = true;
-        node.stop(elapsed_ns(start), outbox);
-        counters.send_failures = outbox.send_failures;
-        after_input(node);
+        let state = &mut *guard;
+        state.stopped = true;
+        let now = elapsed_ns(cx.start);
+        state.report.ended_ns = now;
+        state.node.stop(now, &mut state.outbox);
+        after(state, &cx.standing_answers, &cx.queue_full);
     }
-    if finished_by_itself && let Some((key, within)) = &options.linger {
+    if ended.is_ok()
+        && finished_by_itself
+        && let Some((key, within)) = &options.linger
+    {
         let watch = session
             .liveliness()
             .declare_subscriber(key.as_str())
@@ -418,15 +589,121 @@ pub fn run_node_with<N: Node + Send + 'static>(
             }
         }
     };
-    let mut counters = shared.counters;
-    counters.queue_full = queue_full.load(Ordering::Relaxed);
-    Ok((shared.node, counters))
+    ended?;
+    if let Some(failure) = shared.failure {
+        return Err(RunError::Hook(failure));
+    }
+    let mut report = shared.report;
+    report.counters.queue_full = cx.queue_full.load(Ordering::Relaxed);
+    report.counters.standing_answers = cx.standing_answers.load(Ordering::Relaxed);
+    Ok((shared.node, report))
+}
+
+/// The driver's thread: wake-ups, the side queue, and the message queue in Queued
+/// delivery. Returns when the run ends.
+fn drive<N: Node>(
+    shared: &Mutex<Shared<N>>,
+    cx: &Context,
+    options: &RunOptions,
+    messages: Option<&Receiver<Option<Arrival>>>,
+    side: &Receiver<Arrival>,
+) -> Result<(), RunError> {
+    let ends_at = options.duration.map(|d| cx.start + d);
+    let poll_ns = u64::try_from(options.poll.as_nanos()).unwrap_or(u64::MAX);
+    let mut margin = match options.spin {
+        Spin::Never => None,
+        Spin::Fixed(d) => {
+            let ns = u64::try_from(d.as_nanos()).unwrap_or(u64::MAX);
+            Some(SpinMargin::new(ns, ns, 0, 1.0))
+        }
+        Spin::Adaptive { max } => Some(SpinMargin::with_max_ns(
+            u64::try_from(max.as_nanos()).unwrap_or(u64::MAX),
+        )),
+    }
+    .filter(|_| options.pacing == Pacing::RealTime);
+    // Takes every queued message without waiting.
+    let take_queued = || -> Result<(), RunError> {
+        let Some(rx) = messages else { return Ok(()) };
+        loop {
+            match rx.try_recv() {
+                Ok(Some(arrival)) => deliver(shared, cx, arrival),
+                Ok(None) => {}
+                Err(TryRecvError::Empty) => return Ok(()),
+                Err(TryRecvError::Disconnected) => return Err(RunError::QueueClosed),
+            }
+        }
+    };
+    loop {
+        if options.stop.load(Ordering::Relaxed) || ends_at.is_some_and(|at| Instant::now() >= at) {
+            return Ok(());
+        }
+        while let Ok(arrival) = side.try_recv() {
+            deliver(shared, cx, arrival);
+        }
+        let next_wake = {
+            let guard = lock(shared);
+            if guard.stopped || guard.node.finished() {
+                return Ok(());
+            }
+            guard.node.next_wake_ns()
+        };
+        let now = elapsed_ns(cx.start);
+        let polled = now.saturating_add(poll_ns);
+        let until = next_wake.unwrap_or(u64::MAX).min(polled);
+        if until > now {
+            // Spin only before a wake-up of the node's, not before a poll.
+            let spin_ns = match (&margin, next_wake) {
+                (Some(m), Some(at)) if at <= polled => m.margin_ns(),
+                _ => 0,
+            };
+            let sleep_until = until.saturating_sub(spin_ns);
+            if sleep_until > now {
+                let wait = Duration::from_nanos(sleep_until - now);
+                let slept = match messages {
+                    Some(rx) => match rx.recv_timeout(wait) {
+                        Ok(Some(arrival)) => {
+                            deliver(shared, cx, arrival);
+                            continue;
+                        }
+                        Ok(None) => continue,
+                        Err(RecvTimeoutError::Timeout) => true,
+                        Err(RecvTimeoutError::Disconnected) => return Err(RunError::QueueClosed),
+                    },
+                    None => {
+                        std::thread::sleep(wait);
+                        true
+                    }
+                };
+                if slept
+                    && spin_ns > 0
+                    && let Some(m) = &mut margin
+                {
+                    m.record_overshoot_ns(elapsed_ns(cx.start).saturating_sub(sleep_until));
+                }
+            }
+            while elapsed_ns(cx.start) < until {
+                take_queued()?;
+                std::hint::spin_loop();
+            }
+        }
+        if next_wake.is_some_and(|at| elapsed_ns(cx.start) >= at) {
+            // Everything that arrived by now goes in before the wake-up.
+            while let Ok(arrival) = side.try_recv() {
+                deliver(shared, cx, arrival);
+            }
+            take_queued()?;
+            wake(shared, cx);
+        }
+    }
 }
 
 fn declare_all<F>(
     session: &zenoh::Session,
     declarations: &Declarations,
     hand_over: &Arc<F>,
+    answers: &[Arc<Mutex<Option<Vec<u8>>>>],
+    cx: &Arc<Context>,
+    matching: Vec<MatchingListener<()>>,
 ) -> Result<Declared, RunError>
 where
     F: Fn(Arrival) + Send + Sync + 'static,
@@ -437,7 +714,13 @@ where
         subscribers.push(
             session
                 .declare_subscriber(expr.clone())
-                .callback(move |sample| hand_over(Arrival::Message(SubscriptionId(index), sample)))
+                .callback(move |sample| {
+                    hand_over(Arrival::Message {
+                        subscription: SubscriptionId(index),
+                        sample,
+                        received: Instant::now(),
+                    })
+                })
                 .wait()
                 .context_zenoh(format!("declaring the subscriber on {expr}"))?,
         );
@@ -459,15 +742,30 @@ where
     for (index, key) in declarations.queryables.iter().enumerate() {
         let hand_over = Arc::clone(hand_over);
         let own_key: Arc<str> = Arc::from(key.as_str());
+        let answer = answers.get(index).cloned();
+        let cx = Arc::clone(cx);
         queryables.push(
             session
                 .declare_queryable(key.clone())
                 .callback(move |query| {
-                    hand_over(Arrival::Query(
-                        QueryableId(index),
-                        query,
-                        Arc::clone(&own_key),
-                    ))
+                    let standing = answer.as_ref().and_then(|slot| {
+                        slot.lock().unwrap_or_else(PoisonError::into_inner).clone()
+                    });
+                    match standing {
+                        Some(payload) => {
+                            cx.standing_answers.fetch_add(1, Ordering::Relaxed);
+                            // A failed reply only affects the tool that asked.
+                            let _ = query
+                                .reply(own_key.as_ref(), payload)
+                                .encoding(json_encoding())
+                                .wait();
+                        }
+                        None => hand_over(Arrival::Query(
+                            QueryableId(index),
+                            query,
+                            Arc::clone(&own_key),
+                        )),
+                    }
                 })
                 .wait()
                 .context_zenoh(format!("declaring the queryable on {key}"))?,
@@ -488,6 +786,7 @@ where
         _subscribers: subscribers,
         _token_watchers: token_watchers,
         _queryables: queryables,
+        _matching: matching,
         _token: token,
     })
 }

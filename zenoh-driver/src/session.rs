@@ -721,3 +721,27 @@ pub fn ask_json(
         }
     }
 }
+
+/// Closes `session`, giving up after `within`: zenoh's close can hang under packet loss,
+/// and its own close timeout is only settable with its unstable features.
+/// Close runs on a thread of its own that is left behind if it hangs; returning from
+/// `main` then ends the process. Says on stderr, as `who`, what went wrong.
+pub fn close_within(session: zenoh::Session, within: std::time::Duration, who: &str) {
+    use zenoh::Wait;
+    let (done_tx, done_rx) = std::sync::mpsc::sync_channel(1);
+    let spawned = std::thread::Builder::new()
+        .name(String::from("zenoh-close"))
+        .spawn(move || {
+            let result = session.close().wait();
+            // The receiver may have given up already; nothing to do then.
+            let _ = done_tx.send(result.map_err(|e| e.to_string()));
+        });
+    match spawned {
+        Ok(_) => match done_rx.recv_timeout(within) {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => eprintln!("{who}: warning: closing the zenoh session: {e}"),
+            Err(_) => eprintln!("{who}: warning: the zenoh session did not close in time"),
+        },
+        Err(e) => eprintln!("{who}: warning: cannot start the close thread: {e}"),
+    }
+}

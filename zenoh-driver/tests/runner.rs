@@ -45,6 +45,7 @@ impl Node for Pinger {
             watched_tokens: vec![format!("{p}/alive/*")],
             token: Some(format!("{p}/alive/pinger")),
             queryables: vec![format!("{p}/pinger/info")],
+            watch_matching: Vec::new(),
         }
     }
 
@@ -72,6 +73,7 @@ impl Node for Pinger {
             Input::Query { id, .. } => {
                 out.reply(id, format!("{{\"sent\":{}}}", self.sent).as_bytes());
             }
+            Input::Matching { .. } => {}
         }
     }
 
@@ -176,7 +178,8 @@ fn ping_pong(test: &str, pacing: Pacing, delivery: Delivery) {
         })
     };
     let started = Instant::now();
-    let (pinger, counters) = run_node(&hub, pinger, &options).unwrap();
+    let (pinger, report) = run_node(&hub, pinger, &options).unwrap();
+    let counters = report.counters;
     let took = started.elapsed();
     stop.store(true, Ordering::Relaxed);
     stop_echo.store(true, Ordering::Relaxed);
@@ -255,7 +258,8 @@ fn a_query_gets_the_nodes_reply() {
         }
     }
     stop.store(true, Ordering::Relaxed);
-    let (_, counters) = runner.join().unwrap();
+    let (_, report) = runner.join().unwrap();
+    let counters = report.counters;
     assert_eq!(
         answer.as_deref(),
         Some("{\"sent\":0}"),

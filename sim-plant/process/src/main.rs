@@ -4,7 +4,9 @@
 //! A thin shell: the run's logic (waiting for the agents, lockstep and real-time stepping,
 //! the samples, truth and status, the counters) is [`sim_plant::PlantNode`], a sans-IO
 //! node; this file holds the CLI, builds the scenario, the trace file and the Zenoh
-//! session, and hands the node to [`driver::Driver`], which runs it on Zenoh.
+//! session, and runs the node on the Zenoh driver ([`zenoh_driver::runner`]). After each
+//! input it writes the node's trace rows and console notices, and ends the run on the
+//! node's error or on a sample or truth put zenoh refused.
 //!
 //! Keys (under `--prefix`, default `rehabexos`; [`sim_plant::node`] has the details):
 //! publishes `<prefix>/<J>/sensor`, `<prefix>/plant/truth/<J>`, `<prefix>/<J>/interaction`
@@ -12,29 +14,37 @@
 //! `--supervisor-every`, `<prefix>/supervisor/tick`; watches `<prefix>/alive/*`; answers
 //! `<prefix>/plant/info` and holds `<prefix>/alive/plant`.
 
-mod driver;
-
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Instant;
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::Duration;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result, anyhow, bail};
 use clap::{Args, Parser, Subcommand};
+use protocol::node::{Node, PublicationId};
 use protocol::{JointId, Pacing, SystemConfig};
 use sim_plant::{PlantNode, PlantSettings, Scenario, ScenarioOptions, TraceWriter, planned_ticks};
+use zenoh_driver::runner::{Delivery, HookError, RunOptions, RunReport, Spin, run_node_with};
 use zenoh_driver::{Role, ZenohArgs};
-
-use crate::driver::{Clock, Driver, close_session};
 
 /// Default of `--spin-max-us`. Measured on a 2-vCPU VM, 1 kHz, fig7 with a fake agent,
 /// 10 s (CPU = the plant's user + sys over wall): 0 us: step-start lateness p50 80 us,
 /// p99 110 us, 17% CPU; 200 us: p50 1 us, p99 12 us, 28% CPU; 400 us: no better on a
 /// busy machine, 47% CPU.
 const DEFAULT_SPIN_MAX_US: u64 = 200;
+
+/// Messages the receive callbacks may queue ahead of the loop. Four joints at 1 kHz fill
+/// it in a second: only a loop that has stopped reading gets there, and then the newest
+/// are dropped and counted rather than blocking zenoh's receive thread.
+const COMMAND_QUEUE_LEN: usize = 4096;
+
+/// Bound on closing the zenoh session.
+const CLOSE_TIMEOUT: Duration = Duration::from_secs(2);
+
+type Trace = TraceWriter<BufWriter<File>>;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -205,9 +215,6 @@ fn run(args: &RunArgs) -> Result<()> {
         .zenoh
         .open(Role::Hub)
         .context("opening the zenoh session (is another plant already listening there?)")?;
-    let clock = Clock {
-        epoch: Instant::now(),
-    };
     if args.timing == Pacing::RealTime && args.supervisor_every > 0 {
         eprintln!("sim-plant: --supervisor-every is ignored in real time");
     }
@@ -230,18 +237,36 @@ fn run(args: &RunArgs) -> Result<()> {
         wait_for_subscribers: true,
         trace: trace.is_some(),
     })?;
-    let supervisor_command = args.zenoh.keys().context("--prefix")?.supervisor_command();
-    let outcome = Driver::new(
-        &session,
-        node,
-        args.timing,
-        supervisor_command,
-        clock,
-        trace,
-    )
-    .and_then(|driver| driver.run(&stop, args.spin_max_us));
-    close_session(session);
-    let summary = outcome?;
+    let mut options = RunOptions::new(args.timing, stop);
+    options.delivery = Delivery::Queued {
+        depth: COMMAND_QUEUE_LEN,
+    };
+    options.spin = match args.spin_max_us {
+        0 => Spin::Never,
+        us => Spin::Adaptive {
+            max: Duration::from_micros(us),
+        },
+    };
+    let trace = Arc::new(Mutex::new(trace));
+    let mut shell = Shell::new(&node, Arc::clone(&trace));
+    let outcome = run_node_with(&session, node, &options, move |node, report| {
+        shell.after_input(node, report)
+    });
+    zenoh_driver::session::close_within(session, CLOSE_TIMEOUT, "sim-plant");
+    let (node, report) = outcome?;
+    let trace_rows = match trace.lock().unwrap_or_else(PoisonError::into_inner).take() {
+        Some(trace) => {
+            let rows = trace.rows();
+            trace.finish().context("flushing the trace")?;
+            Some(rows)
+        }
+        None => None,
+    };
+    let summary = node.summary(report.ended_ns, trace_rows);
+    eprintln!(
+        "sim-plant: stopped ({:?}) after {} ticks, {:.3} s wall",
+        summary.stop, summary.ticks, summary.wall_s
+    );
     if args.summary {
         let line = serde_json::to_string(&summary).context("serialising the summary")?;
         let mut stdout = std::io::stdout().lock();
@@ -249,4 +274,63 @@ fn run(args: &RunArgs) -> Result<()> {
         stdout.flush().context("writing the summary")?;
     }
     Ok(())
+}
+
+/// What the process does after each of the node's inputs (module documentation).
+struct Shell {
+    trace: Arc<Mutex<Option<Trace>>>,
+    /// Every publication's key, for errors.
+    keys: Vec<String>,
+    status: PublicationId,
+    status_failures_seen: u64,
+}
+
+impl Shell {
+    fn new(node: &PlantNode, trace: Arc<Mutex<Option<Trace>>>) -> Self {
+        Self {
+            trace,
+            keys: node
+                .declarations()
+                .publications
+                .into_iter()
+                .map(|p| p.key)
+                .collect(),
+            status: node.publications().status,
+            status_failures_seen: 0,
+        }
+    }
+
+    fn after_input(&mut self, node: &mut PlantNode, report: &RunReport) -> Result<(), HookError> {
+        node.set_queue_overflow(report.counters.queue_full);
+        if let Some(error) = node.take_error() {
+            return Err(Box::new(error));
+        }
+        for (index, &failed) in report.failed_puts.iter().enumerate() {
+            let key = self.keys.get(index).map_or("?", String::as_str);
+            if PublicationId(index) == self.status {
+                // A status a monitor misses is only worth a warning.
+                if failed > self.status_failures_seen {
+                    self.status_failures_seen = failed;
+                    eprintln!("sim-plant: warning: zenoh refused the status put on {key}");
+                }
+            } else if failed > 0 {
+                return Err(anyhow!("zenoh refused a put on {key}").into());
+            }
+        }
+        for notice in node.drain_notices() {
+            let level = if notice.is_warning() { "warning: " } else { "" };
+            eprintln!("sim-plant: {level}{notice}");
+        }
+        let mut trace = self.trace.lock().unwrap_or_else(PoisonError::into_inner);
+        if let Some(trace) = trace.as_mut()
+            && let Some(rows) = node.take_trace_rows()
+        {
+            for row in rows {
+                trace
+                    .write_row(&row)
+                    .map_err(|e| anyhow!("writing the trace: {e}"))?;
+            }
+        }
+        Ok(())
+    }
 }

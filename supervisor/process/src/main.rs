@@ -29,7 +29,7 @@ use supervisor::node::{NodeSettings, SupervisorNode};
 use supervisor::{ExoModel, Settings, SupervisorCore};
 use zenoh::Wait;
 use zenoh::handlers::FifoChannel;
-use zenoh_driver::runner::{Delivery, RunOptions, run_node_with};
+use zenoh_driver::runner::{Delivery, HookError, RunOptions, RunReport, run_node_with};
 use zenoh_driver::{Role, ZenohArgs, ZenohContext};
 
 mod model;
@@ -209,10 +209,11 @@ fn parse_point(s: &str) -> Result<ContactPoint, String> {
     })
 }
 
-fn log_events(node: &mut SupervisorNode) {
+fn log_events(node: &mut SupervisorNode, _: &RunReport) -> Result<(), HookError> {
     for event in node.take_events() {
         eprintln!("supervisor: {event}");
     }
+    Ok(())
 }
 
 fn run(args: &RunArgs) -> anyhow::Result<()> {
@@ -309,7 +310,7 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
             map.insert(
                 "shell".to_owned(),
                 json!({
-                    "put_errors": driver.send_failures + counters.encode_errors,
+                    "put_errors": driver.counters.send_failures + counters.encode_errors,
                     "state_decode_errors": counters.state_decode_errors,
                 }),
             );
