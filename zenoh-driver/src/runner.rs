@@ -20,7 +20,8 @@
 //! in real time it may spin the last part of that wait ([`Spin`]), taking messages as
 //! they come. A query on a queryable with a standing answer
 //! ([`protocol::node::Outbox::set_answer`]) is answered on zenoh's thread from that
-//! answer, without the node.
+//! answer, without the node; one whose work does not belong in the node's loop (designing
+//! a regulator, writing a file) can be handed to the process ([`RunOptions::delegate`]).
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{
@@ -86,6 +87,20 @@ pub struct RunOptions {
     /// Measure the answer time: from a message on this subscription reaching the driver
     /// to the return of the first put on this publication that handling it made.
     pub answer_time: Option<(SubscriptionId, PublicationId)>,
+    /// Queryables whose queries go to the process instead of the node (work off the
+    /// node's loop, answered by the process's own thread).
+    pub delegate: Vec<(QueryableId, QueryHandler)>,
+}
+
+/// Takes a delegated query ([`RunOptions::delegate`]) on zenoh's thread: it must hand
+/// it on without blocking.
+#[derive(Clone)]
+pub struct QueryHandler(pub Arc<dyn Fn(Query) + Send + Sync>);
+
+impl std::fmt::Debug for QueryHandler {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("QueryHandler")
+    }
 }
 
 impl RunOptions {
@@ -102,6 +117,7 @@ impl RunOptions {
             duration: None,
             linger: None,
             answer_time: None,
+            delegate: Vec::new(),
         }
     }
 }
@@ -153,6 +169,9 @@ pub struct RunReport {
     pub failed_puts: Vec<u64>,
     /// With [`RunOptions::answer_time`].
     pub answer: Option<LatencyHistogram>,
+    /// The time of the input last handed to the node (for a hook that hands the node
+    /// something at that time).
+    pub last_input_ns: u64,
     /// The driver's clock (the node's time base) when the run ended: the node's
     /// [`Node::stop`].
     pub ended_ns: u64,
@@ -311,6 +330,7 @@ fn deliver<N: Node>(shared: &Mutex<Shared<N>>, cx: &Context, arrival: Arrival) {
             received,
         } => {
             report.counters.messages += 1;
+            report.last_input_ns = since_ns(cx.start, received);
             let payload = sample.payload().to_bytes();
             let timed = cx
                 .answer_time
@@ -318,7 +338,7 @@ fn deliver<N: Node>(shared: &Mutex<Shared<N>>, cx: &Context, arrival: Arrival) {
             outbox.timed = timed.map(|(_, publication)| publication);
             outbox.timed_put_at = None;
             node.handle(
-                since_ns(cx.start, received),
+                report.last_input_ns,
                 Input::Message {
                     subscription,
                     key: sample.key_expr().as_str(),
@@ -333,8 +353,9 @@ fn deliver<N: Node>(shared: &Mutex<Shared<N>>, cx: &Context, arrival: Arrival) {
         }
         Arrival::Token(sample) => {
             report.counters.token_events += 1;
+            report.last_input_ns = elapsed_ns(cx.start);
             node.handle(
-                elapsed_ns(cx.start),
+                report.last_input_ns,
                 Input::Token {
                     key: sample.key_expr().as_str(),
                     alive: sample.kind() == SampleKind::Put,
@@ -344,8 +365,9 @@ fn deliver<N: Node>(shared: &Mutex<Shared<N>>, cx: &Context, arrival: Arrival) {
         }
         Arrival::Matching(publication, matching) => {
             report.counters.matching_events += 1;
+            report.last_input_ns = elapsed_ns(cx.start);
             node.handle(
-                elapsed_ns(cx.start),
+                report.last_input_ns,
                 Input::Matching {
                     publication,
                     matching,
@@ -361,8 +383,9 @@ fn deliver<N: Node>(shared: &Mutex<Shared<N>>, cx: &Context, arrival: Arrival) {
                 .map(|p| p.to_bytes().into_owned())
                 .unwrap_or_default();
             outbox.pending.push((id, query, key.to_string()));
+            report.last_input_ns = elapsed_ns(cx.start);
             node.handle(
-                elapsed_ns(cx.start),
+                report.last_input_ns,
                 Input::Query {
                     queryable,
                     id,
@@ -386,9 +409,10 @@ fn wake<N: Node>(shared: &Mutex<Shared<N>>, cx: &Context) {
         return;
     }
     state.report.counters.wakes += 1;
+    state.report.last_input_ns = elapsed_ns(cx.start);
     state
         .node
-        .handle(elapsed_ns(cx.start), Input::Wake, &mut state.outbox);
+        .handle(state.report.last_input_ns, Input::Wake, &mut state.outbox);
     after(state, &cx.standing_answers, &cx.queue_full);
 }
 
@@ -507,6 +531,7 @@ pub fn run_node_with<N: Node + Send + 'static>(
             counters: RunCounters::default(),
             failed_puts: vec![0; declarations.publications.len()],
             answer: options.answer_time.map(|_| LatencyHistogram::new()),
+            last_input_ns: 0,
             ended_ns: 0,
         },
         after_input: Box::new(after_input),
@@ -547,7 +572,15 @@ pub fn run_node_with<N: Node + Send + 'static>(
         }
     };
     let hand_over = Arc::new(hand_over);
-    let declared = declare_all(session, &declarations, &hand_over, &answers, &cx, matching)?;
+    let declared = declare_all(
+        session,
+        &declarations,
+        &hand_over,
+        &answers,
+        &cx,
+        matching,
+        &options.delegate,
+    )?;
 
     let ended = drive(&shared, &cx, options, message_rx.as_ref(), &side_rx);
     let finished_by_itself = lock(&shared).node.finished();
@@ -558,6 +591,7 @@ pub fn run_node_with<N: Node + Send + 'static>(
         state.stopped = true;
         let now = elapsed_ns(cx.start);
         state.report.ended_ns = now;
+        state.report.last_input_ns = now;
         state.node.stop(now, &mut state.outbox);
         after(state, &cx.standing_answers, &cx.queue_full);
     }
@@ -704,6 +738,7 @@ fn declare_all<F>(
     answers: &[Arc<Mutex<Option<Vec<u8>>>>],
     cx: &Arc<Context>,
     matching: Vec<MatchingListener<()>>,
+    delegate: &[(QueryableId, QueryHandler)],
 ) -> Result<Declared, RunError>
 where
     F: Fn(Arrival) + Send + Sync + 'static,
@@ -744,6 +779,17 @@ where
         let own_key: Arc<str> = Arc::from(key.as_str());
         let answer = answers.get(index).cloned();
         let cx = Arc::clone(cx);
+        if let Some((_, handler)) = delegate.iter().find(|(id, _)| id.0 == index) {
+            let handler = Arc::clone(&handler.0);
+            queryables.push(
+                session
+                    .declare_queryable(key.clone())
+                    .callback(move |query| handler(query))
+                    .wait()
+                    .context_zenoh(format!("declaring the queryable on {key}"))?,
+            );
+            continue;
+        }
         queryables.push(
             session
                 .declare_queryable(key.clone())

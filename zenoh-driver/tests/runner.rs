@@ -11,10 +11,13 @@ use std::time::{Duration, Instant};
 
 use protocol::Pacing;
 use protocol::node::{
-    Declarations, Input, Node, Outbox, PayloadEncoding, Publication, PublicationId, Traffic,
+    Declarations, Input, Node, Outbox, PayloadEncoding, Publication, PublicationId, QueryableId,
+    SubscriptionId, Traffic,
 };
 use zenoh::Wait;
-use zenoh_driver::runner::{Delivery, RunOptions, run_node};
+use zenoh_driver::runner::{
+    Delivery, QueryHandler, RunError, RunOptions, Spin, run_node, run_node_with,
+};
 use zenoh_driver::{Role, ZenohArgs, free_loopback_port};
 
 const PERIOD_NS: u64 = 2_000_000;
@@ -266,4 +269,231 @@ fn a_query_gets_the_nodes_reply() {
         "no echo, so no ping was sent"
     );
     assert!(counters.queries >= 1);
+}
+
+/// Watches its one publication's subscribers, sets a standing answer once it has seen
+/// one, and finishes when asked to by `finish_after` wakes.
+struct Probe {
+    prefix: String,
+    matching: Vec<bool>,
+    /// Queries the node answered itself, readable during the run.
+    queries: Arc<std::sync::atomic::AtomicU64>,
+    wakes: u64,
+    finish_after: u64,
+}
+
+impl Node for Probe {
+    fn declarations(&self) -> Declarations {
+        let p = &self.prefix;
+        Declarations {
+            publications: vec![Publication {
+                key: format!("{p}/probe/out"),
+                traffic: Traffic::Telemetry,
+                encoding: PayloadEncoding::Wire,
+            }],
+            queryables: vec![format!("{p}/probe/info"), format!("{p}/probe/work")],
+            watch_matching: vec![PublicationId(0)],
+            ..Declarations::default()
+        }
+    }
+
+    fn handle(&mut self, _now_ns: u64, input: Input<'_>, out: &mut dyn Outbox) {
+        match input {
+            Input::Matching { matching, .. } => {
+                self.matching.push(matching);
+                if matching {
+                    out.set_answer(QueryableId(0), b"{\"standing\":true}");
+                }
+            }
+            Input::Query { id, .. } => {
+                self.queries.fetch_add(1, Ordering::Relaxed);
+                out.reply(id, b"{\"standing\":false}");
+            }
+            Input::Wake => self.wakes += 1,
+            _ => {}
+        }
+    }
+
+    fn next_wake_ns(&self) -> Option<u64> {
+        Some(self.wakes * PERIOD_NS)
+    }
+
+    fn finished(&self) -> bool {
+        self.wakes >= self.finish_after
+    }
+}
+
+fn ask(session: &zenoh::Session, key: &str) -> Option<String> {
+    let until = Instant::now() + Duration::from_secs(10);
+    while Instant::now() < until {
+        let replies = session
+            .get(key)
+            .timeout(Duration::from_millis(500))
+            .wait()
+            .unwrap();
+        if let Ok(reply) = replies.recv()
+            && let Ok(sample) = reply.result()
+        {
+            return Some(sample.payload().try_to_string().unwrap().to_string());
+        }
+        // No queryable yet: zenoh answers at once with nothing.
+        thread::sleep(Duration::from_millis(10));
+    }
+    None
+}
+
+#[test]
+fn subscribers_are_reported_and_a_standing_answer_is_given_without_the_node() {
+    let (hub, member, prefix) = sessions("matching");
+    let stop = Arc::new(AtomicBool::new(false));
+    let mut options = RunOptions::new(Pacing::Lockstep, Arc::clone(&stop));
+    options.delivery = Delivery::Queued { depth: 16 };
+    // The work queryable goes to the process: its handler answers, not the node.
+    let delegated = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    {
+        let delegated = Arc::clone(&delegated);
+        let key = format!("{prefix}/probe/work");
+        options.delegate = vec![(
+            QueryableId(1),
+            QueryHandler(Arc::new(move |query: zenoh::query::Query| {
+                delegated.fetch_add(1, Ordering::Relaxed);
+                let _ = query.reply(key.as_str(), "{\"delegated\":true}").wait();
+            })),
+        )];
+    }
+    let queries = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let runner = {
+        let prefix = prefix.clone();
+        let queries = Arc::clone(&queries);
+        thread::spawn(move || {
+            let probe = Probe {
+                prefix,
+                matching: Vec::new(),
+                queries,
+                wakes: 0,
+                finish_after: u64::MAX,
+            };
+            run_node(&hub, probe, &options).unwrap()
+        })
+    };
+    // Before anything subscribes, the node answers itself.
+    assert_eq!(
+        ask(&member, &format!("{prefix}/probe/info")).as_deref(),
+        Some("{\"standing\":false}")
+    );
+    let subscriber = member
+        .declare_subscriber(format!("{prefix}/probe/out"))
+        .wait()
+        .unwrap();
+    // The node answers until it has heard of the subscriber; the driver from then on.
+    let until = Instant::now() + Duration::from_secs(10);
+    let mut answer = None;
+    while Instant::now() < until {
+        answer = ask(&member, &format!("{prefix}/probe/info"));
+        if answer.as_deref() == Some("{\"standing\":true}") {
+            break;
+        }
+        thread::sleep(Duration::from_millis(20));
+    }
+    assert_eq!(answer.as_deref(), Some("{\"standing\":true}"));
+    let node_answers = queries.load(Ordering::Relaxed);
+    for _ in 0..3 {
+        assert_eq!(
+            ask(&member, &format!("{prefix}/probe/info")).as_deref(),
+            Some("{\"standing\":true}")
+        );
+    }
+    assert_eq!(
+        queries.load(Ordering::Relaxed),
+        node_answers,
+        "the standing answer is given without the node"
+    );
+    assert_eq!(
+        ask(&member, &format!("{prefix}/probe/work")).as_deref(),
+        Some("{\"delegated\":true}")
+    );
+    drop(subscriber);
+    let until = Instant::now() + Duration::from_secs(10);
+    stop.store(true, Ordering::Relaxed);
+    let (probe, report) = runner.join().unwrap();
+    assert!(Instant::now() < until);
+    assert_eq!(probe.matching.first(), Some(&false), "{:?}", probe.matching);
+    assert!(probe.matching.contains(&true), "{:?}", probe.matching);
+    assert!(node_answers >= 1);
+    assert_eq!(report.counters.queries, node_answers);
+    assert_eq!(report.counters.standing_answers, 4);
+    assert_eq!(delegated.load(Ordering::Relaxed), 1);
+}
+
+#[test]
+fn an_error_from_the_hook_ends_the_run_with_it() {
+    let (hub, _member, prefix) = sessions("hook");
+    let options = RunOptions::new(Pacing::RealTime, Arc::new(AtomicBool::new(false)));
+    let probe = Probe {
+        prefix,
+        matching: Vec::new(),
+        queries: Arc::default(),
+        wakes: 0,
+        finish_after: u64::MAX,
+    };
+    let started = Instant::now();
+    let err = run_node_with(&hub, probe, &options, |probe: &mut Probe, _| {
+        if probe.wakes >= 3 {
+            return Err("the trace disk is full".into());
+        }
+        Ok(())
+    })
+    .err()
+    .unwrap();
+    assert!(started.elapsed() < Duration::from_secs(5));
+    assert!(matches!(err, RunError::Hook(_)), "{err:?}");
+    assert_eq!(err.to_string(), "the trace disk is full");
+}
+
+#[test]
+fn answer_times_are_measured_and_a_spinning_wait_keeps_its_deadlines() {
+    let (hub, member, prefix) = sessions("answer");
+    let stop_echo = Arc::new(AtomicBool::new(false));
+    let mut echo_options = RunOptions::new(Pacing::RealTime, Arc::clone(&stop_echo));
+    echo_options.answer_time = Some((SubscriptionId(0), PublicationId(0)));
+    let echo = {
+        let prefix = prefix.clone();
+        thread::spawn(move || run_node(&member, Echo { prefix, echoed: 0 }, &echo_options).unwrap())
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    let mut options = RunOptions::new(Pacing::RealTime, Arc::clone(&stop));
+    options.delivery = Delivery::Queued { depth: 64 };
+    options.spin = Spin::Adaptive {
+        max: Duration::from_micros(300),
+    };
+    let pinger = Pinger {
+        prefix,
+        sent: 0,
+        answers: 0,
+        limit: 30,
+        echo_seen: false,
+        next_ns: 0,
+        round_trips_ns: Vec::new(),
+        sent_at_ns: Vec::new(),
+    };
+    let watchdog = {
+        let stop = Arc::clone(&stop);
+        thread::spawn(move || {
+            let until = Instant::now() + Duration::from_secs(20);
+            while Instant::now() < until && !stop.load(Ordering::Relaxed) {
+                thread::sleep(Duration::from_millis(20));
+            }
+            stop.store(true, Ordering::Relaxed);
+        })
+    };
+    let (pinger, report) = run_node(&hub, pinger, &options).unwrap();
+    stop.store(true, Ordering::Relaxed);
+    stop_echo.store(true, Ordering::Relaxed);
+    watchdog.join().unwrap();
+    let (echo, echo_report) = echo.join().unwrap();
+    assert_eq!(pinger.answers, 30, "{:?}", report.counters);
+    let answer = echo_report.answer.expect("answer times were asked for");
+    assert_eq!(answer.count(), echo.echoed, "one answer time per echo");
+    assert!(answer.max_us().unwrap() < 1e6);
+    assert!(report.answer.is_none());
 }
