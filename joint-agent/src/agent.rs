@@ -46,8 +46,8 @@
 
 use protocol::FrictionConfig;
 use protocol::status::agent::{
-    AgentCounters, AgentInfo, AgentLimits, AgentSafety, AgentStatus, AgentTuning, DecodeErrors,
-    SetpointSourceDoc,
+    AgentCoreSummary, AgentCounters, AgentInfo, AgentLimits, AgentSafety, AgentStatus, AgentTuning,
+    DecodeErrors, SetpointSourceDoc,
 };
 use protocol::{
     ActuatorConfig, Command, Faults, InteractionSample, JointId, JointState, MotorCommand, Pacing,
@@ -1273,17 +1273,18 @@ impl AgentCore {
         self.info_static.closed_loop_spectral_radius
     }
 
-    /// The one-line summary `joint-agent run --summary` prints at exit.
-    pub fn summary_json(&self) -> Value {
-        json!({
-            "joint": self.params.joint,
-            "samples": self.counters.samples,
-            "status": self.mode().name(),
-            "faults": self.fault_counts(),
-            "faults_latched": self.latched,
-            "timing": self.timing.snapshot(),
-            "counters": self.counters,
-        })
+    /// The core's part of the line `joint-agent run --summary` prints at exit (the
+    /// process adds its own counters: `protocol::status::agent::AgentSummary`).
+    pub fn summary(&self) -> AgentCoreSummary {
+        AgentCoreSummary {
+            counters: self.counters,
+            faults: self.fault_counts(),
+            faults_latched: self.latched,
+            joint: self.params.joint,
+            samples: self.counters.samples,
+            status: self.mode().name().to_owned(),
+            timing: self.timing.snapshot(),
+        }
     }
 }
 
@@ -1937,8 +1938,11 @@ mod tests {
         let status = core.status_json();
         assert!(status["fault_counts"]["StaleSensor"].is_u64());
         assert!(status["faults_latched"].as_array().unwrap().is_empty());
-        let summary = core.summary_json();
-        assert_eq!(summary["samples"], 10);
+        let summary = core.summary();
+        assert_eq!(summary.samples, 10);
+        assert_eq!(summary.counters.samples, 10);
+        assert_eq!(summary.status, "running");
+        assert_eq!(summary.faults, core.fault_counts());
         let first = core.next_state_report();
         assert_eq!(core.next_state_report().seq, first.seq + 1);
     }

@@ -6,13 +6,15 @@
 //! on the receive thread ([`LateGate`]), tracks the lockstep setpoint answer
 //! ([`SetpointAnswer`]), installs accepted retunes, and knows when its run has ended.
 //!
-//! The `joint-agent` process drives it over Zenoh: it owns the queues and threads and
-//! calls the typed methods ([`AgentNode::on_sensor`], [`AgentNode::keep_time`], ...) at
-//! the points of its loop; [`Node::handle`] dispatches the generic inputs to the same
-//! methods, for an in-memory driver. Two things need I/O or heavy work and stay with the
-//! driver: designing a retune ([`TuneDesk`], on a thread of its own, hands a
-//! [`Candidate`] to [`AgentNode::install`]) and writing the black box's files (the
-//! driver polls the recorder: [`AgentNode::recorder_mut`]).
+//! The `joint-agent` process runs it on the Zenoh driver and the tests on the in-memory
+//! one, through [`Node::handle`]. In lockstep with the supervisor's setpoints, the sample
+//! after a state report is held until the supervisor's answer to that report arrives (at
+//! most [`SETPOINT_ANSWER_WAIT_NS`]), so the step uses it as the in-process loop does.
+//! The info is the standing answer of [`INFO`] ([`Outbox::set_answer`]), refreshed with
+//! each status and retune. Two things need I/O or heavy work and stay with the process:
+//! designing a retune ([`TuneDesk`], on a thread of its own, hands a [`Candidate`] to
+//! [`AgentNode::install`]) and writing the black box's files (the process polls the
+//! recorder: [`AgentNode::recorder_mut`]).
 //!
 //! Publications are by fixed index ([`COMMAND`], [`STATE`], [`STATUS`]), so the control
 //! step publishes without allocating; only the 10 Hz status and info allocate.
@@ -67,6 +69,21 @@ pub const BLACKBOX: QueryableId = QueryableId(2);
 /// Samples over which a receive-thread agent takes the quickest arrival as its latency
 /// reference ([`LateGate`]): about a second at 1 kHz.
 pub const FRESHNESS_WINDOW_SAMPLES: u32 = 1000;
+
+/// Lockstep: how long the sample after a state report waits for the supervisor's
+/// setpoint answering it ([`SetpointAnswer`]); half the plant's default
+/// `--lockstep-timeout-ms`, so a supervisor that does not answer costs no miss.
+pub const SETPOINT_ANSWER_WAIT_NS: u64 = 500_000_000;
+
+/// A sample waiting for the supervisor's answer to the last state report.
+#[derive(Debug, Clone, Copy)]
+struct HeldForAnswer {
+    sample: SensorSample,
+    /// Stepped anyway at this time.
+    until_ns: u64,
+    /// The setpoint in force when it was held: a newer one is the answer.
+    setpoint_seq: Option<u64>,
+}
 
 /// Why the node's run ended by itself.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -132,6 +149,7 @@ pub struct AgentNode {
     max_samples: Option<u64>,
     ended: Option<End>,
     late_gate: Option<LateGate<SensorSample>>,
+    held_for_answer: Option<HeldForAnswer>,
     recorder: Option<Recorder>,
     /// The info as JSON text (the answer on `<p>/<J>/info`), refreshed with each status
     /// and each retune.
@@ -166,6 +184,7 @@ impl AgentNode {
             late_gate: config
                 .shed_late_samples
                 .then(|| LateGate::new(FRESHNESS_WINDOW_SAMPLES, period_ns)),
+            held_for_answer: None,
             recorder: config.recorder,
             info_text: String::new(),
             info_refreshed: false,
@@ -222,10 +241,11 @@ impl AgentNode {
         &self.info_text
     }
 
-    /// The info's JSON text if it was refreshed since the last call (the driver copies it
-    /// to where its info queryable reads it).
-    pub fn take_refreshed_info(&mut self) -> Option<&str> {
-        std::mem::take(&mut self.info_refreshed).then_some(self.info_text.as_str())
+    /// Makes a refreshed info the standing answer of [`INFO`].
+    fn flush_info(&mut self, out: &mut dyn Outbox) {
+        if std::mem::take(&mut self.info_refreshed) {
+            out.set_answer(INFO, self.info_text.as_bytes());
+        }
     }
 
     fn refresh_info(&mut self) {
@@ -277,11 +297,30 @@ impl AgentNode {
         self.note(now_ns, BbEvent::Command(*command), result.is_ok(), answered);
     }
 
-    /// A supervisor setpoint, used from the next step.
-    pub fn on_setpoint(&mut self, now_ns: u64, setpoint: &Setpoint) {
+    /// A supervisor setpoint, used from the next step; the answer to the last state
+    /// report steps the sample held for it.
+    pub fn on_setpoint(&mut self, now_ns: u64, setpoint: &Setpoint, out: &mut dyn Outbox) {
         // Rejections are counted by the core.
         let accepted = self.core.on_setpoint(setpoint, now_ns).is_ok();
         self.note(now_ns, BbEvent::Setpoint(*setpoint), accepted, false);
+        if self
+            .held_for_answer
+            .is_some_and(|held| held.setpoint_seq != self.core.setpoint_seq())
+        {
+            self.step_held_for_answer(now_ns, out);
+        }
+    }
+
+    /// Steps the sample held for the supervisor's answer, if one is.
+    fn step_held_for_answer(&mut self, now_ns: u64, out: &mut dyn Outbox) {
+        if let Some(held) = self.held_for_answer.take() {
+            self.step(now_ns, Ok(held.sample), out);
+        }
+    }
+
+    /// Whether a sample waits for the supervisor's answer to the last state report.
+    pub fn holds_sample_for_answer(&self) -> bool {
+        self.held_for_answer.is_some()
     }
 
     /// A handle-sensor sample (the plant publishes a tick's before its sensor sample).
@@ -300,9 +339,9 @@ impl AgentNode {
     }
 
     /// The bytes of a setpoint (garbage is counted).
-    pub fn on_setpoint_payload(&mut self, now_ns: u64, payload: &[u8]) {
+    pub fn on_setpoint_payload(&mut self, now_ns: u64, payload: &[u8], out: &mut dyn Outbox) {
         match protocol::decode::<Setpoint>(payload) {
-            Ok(setpoint) => self.on_setpoint(now_ns, &setpoint),
+            Ok(setpoint) => self.on_setpoint(now_ns, &setpoint, out),
             Err(_) => self.counters.decode_errors.setpoint += 1,
         }
     }
@@ -317,8 +356,7 @@ impl AgentNode {
 
     /// Lockstep, setpoints from the supervisor: whether `sample`, about to be stepped,
     /// should first wait for the supervisor's answer to the last state report
-    /// ([`SetpointAnswer`]). The driver waits (bounded), handing setpoints in, until
-    /// [`Self::setpoint_seq`] changes.
+    /// ([`SetpointAnswer`]): it is then held until [`Self::setpoint_seq`] changes.
     pub fn awaits_setpoint_answer(&self, sample: &SensorSample) -> bool {
         self.setpoint_answer.is_enabled()
             && self.core.is_next_sample(sample)
@@ -348,6 +386,21 @@ impl AgentNode {
         out: &mut dyn Outbox,
     ) -> bool {
         if self.ended.is_some() {
+            return false;
+        }
+        // A newer sample ends the wait of one held for the supervisor's answer.
+        self.step_held_for_answer(now_ns, out);
+        if self.ended.is_some() {
+            return false;
+        }
+        if let Ok(sample) = &delivered
+            && self.awaits_setpoint_answer(sample)
+        {
+            self.held_for_answer = Some(HeldForAnswer {
+                sample: *sample,
+                until_ns: now_ns.saturating_add(SETPOINT_ANSWER_WAIT_NS),
+                setpoint_seq: self.core.setpoint_seq(),
+            });
             return false;
         }
         // Only samples the core would take go through the gate (and move its latency
@@ -550,7 +603,7 @@ impl Node for AgentNode {
                 SENSOR => {
                     self.on_sensor_payload(now_ns, payload, out);
                 }
-                SETPOINT => self.on_setpoint_payload(now_ns, payload),
+                SETPOINT => self.on_setpoint_payload(now_ns, payload, out),
                 SUPERVISOR_COMMAND => self.on_command_payload(now_ns, payload, out),
                 INTERACTION => self.on_interaction_payload(now_ns, payload),
                 _ => {}
@@ -569,20 +622,36 @@ impl Node for AgentNode {
                 if self.check_end(now_ns).is_some() {
                     return;
                 }
+                if self
+                    .held_for_answer
+                    .is_some_and(|held| now_ns >= held.until_ns)
+                {
+                    self.step_held_for_answer(now_ns, out);
+                }
                 self.step_late_held(now_ns, out);
                 self.keep_time(now_ns, out);
             }
             Input::Matching { .. } => {}
         }
+        self.flush_info(out);
     }
 
     fn next_wake_ns(&self) -> Option<u64> {
         if self.ended.is_some() {
             return None;
         }
-        // Stale checks once a period, the status when due, the end of the run.
+        // Stale checks once a period, the status when due, the end of the run, the end
+        // of a wait for the supervisor's answer.
         let next = (self.last_keep_ns.saturating_add(self.period_ns)).min(self.next_status_ns);
-        Some(self.deadline_ns.map_or(next, |d| next.min(d)))
+        let next = self.deadline_ns.map_or(next, |d| next.min(d));
+        Some(self.held_for_answer.map_or(next, |h| next.min(h.until_ns)))
+    }
+
+    /// The end of the run: zero torque, the last status.
+    fn stop(&mut self, now_ns: u64, out: &mut dyn Outbox) {
+        self.on_exit(now_ns, out);
+        self.publish_status(out);
+        self.flush_info(out);
     }
 
     fn finished(&self) -> bool {

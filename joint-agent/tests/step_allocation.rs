@@ -207,7 +207,7 @@ fn the_node_step_does_not_allocate() {
                 // Every 100th sample arrives 3 periods late: held for the visit.
                 let arrival = if tick % 100 == 50 { now + 3 * ms } else { now };
                 if tick % 4 == 0 {
-                    node.on_setpoint_payload(arrival, setpoint);
+                    node.on_setpoint_payload(arrival, setpoint, &mut out);
                 }
                 node.on_sensor_payload(arrival, sample, &mut out);
                 node.step_late_held(arrival + ms / 2, &mut out);

@@ -6,8 +6,10 @@
 
 use std::collections::BTreeMap;
 
-use protocol::{JointConfig, JointId, MotorCommand, SensorSample, SystemConfig};
-use serde::Serialize;
+use protocol::status::agent::AgentSummary;
+use protocol::status::plant::RunSummary;
+use protocol::{JointConfig, JointId, LoopTiming, MotorCommand, SensorSample, SystemConfig};
+use serde::{Deserialize, Serialize};
 use sim_plant::LatencySummary;
 use thiserror::Error;
 
@@ -102,7 +104,7 @@ pub fn parse_proc_status_memory(text: &str) -> Result<Memory, BenchError> {
 }
 
 /// The machine's load average (`/proc/loadavg`): runnable tasks over 1, 5 and 15 minutes.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct LoadAverage {
     pub one: f64,
     pub five: f64,
@@ -170,7 +172,7 @@ pub fn bench_config(base: &SystemConfig, joints: usize) -> Result<SystemConfig, 
 
 /// Encoded sizes of the loop's two messages as they travel in a run (postcard varints
 /// grow with the values, so representative values: a few seconds into a run at 1 kHz).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct PayloadBytes {
     pub sensor: usize,
     pub command: usize,
@@ -227,7 +229,7 @@ pub fn echo_seq(bytes: &[u8]) -> Option<u64> {
 pub const ECHO_STOP_SEQ: u64 = u64::MAX;
 
 /// Latency figures in the report, microseconds (`None`: nothing was measured).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Figures {
     pub count: u64,
     pub mean: Option<f64>,
@@ -260,7 +262,7 @@ pub fn ratio(a: Option<f64>, b: Option<f64>) -> Option<f64> {
 
 /// One agent's figures at the end of the run, from its summary line and its status
 /// reports during the run.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct AgentFigures {
     pub samples: u64,
     /// Arrival intervals over 1.5 periods, over the run.
@@ -278,29 +280,27 @@ pub struct AgentFigures {
 }
 
 impl AgentFigures {
-    /// Takes the `loop_timing` (status) or `timing` (summary) object of an agent's JSON.
-    pub fn take_timing(&mut self, timing: &serde_json::Value) {
-        let f = |k: &str| timing[k].as_f64().filter(|v| v.is_finite()).unwrap_or(0.0);
-        let u = |k: &str| timing[k].as_u64().unwrap_or(0);
-        self.jitter_p99_us = self.jitter_p99_us.max(f("period_jitter_p99_us"));
-        self.jitter_max_us = self.jitter_max_us.max(f("period_jitter_max_us"));
-        self.late_periods = self.late_periods.max(u("late_count"));
-        self.missed_periods = self.missed_periods.max(u("missed_count"));
+    /// Takes the `loop_timing` of an agent's status or the `timing` of its summary.
+    pub fn take_timing(&mut self, timing: &LoopTiming) {
+        let finite = |v: f64| if v.is_finite() { v } else { 0.0 };
+        self.jitter_p99_us = self.jitter_p99_us.max(finite(timing.period_jitter_p99_us));
+        self.jitter_max_us = self.jitter_max_us.max(finite(timing.period_jitter_max_us));
+        self.late_periods = self.late_periods.max(timing.late_count);
+        self.missed_periods = self.missed_periods.max(timing.missed_count);
     }
 
     /// Takes an agent's summary line (`joint-agent run --summary`).
-    pub fn take_summary(&mut self, summary: &serde_json::Value) {
-        self.take_timing(&summary["timing"]);
-        self.samples = self.samples.max(summary["samples"].as_u64().unwrap_or(0));
-        let answer = &summary["answer_us"];
-        self.answer_p50_us = answer["p50_us"].as_f64();
-        self.answer_p99_us = answer["p99_us"].as_f64();
-        self.answer_max_us = answer["max_us"].as_f64();
+    pub fn take_summary(&mut self, summary: &AgentSummary) {
+        self.take_timing(&summary.core.timing);
+        self.samples = self.samples.max(summary.core.samples);
+        self.answer_p50_us = summary.answer_us.p50_us;
+        self.answer_p99_us = summary.answer_us.p99_us;
+        self.answer_max_us = summary.answer_us.max_us;
     }
 }
 
 /// What one process used over the measured window.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct ProcessUse {
     pub cpu_s_per_s: Option<f64>,
     pub rss_kib: Option<u64>,
@@ -316,7 +316,7 @@ pub struct ReportInputs {
     pub baseline_duration_s: f64,
     pub payload: PayloadBytes,
     /// The plant's summary line (`sim-plant run --summary`).
-    pub plant_summary: serde_json::Value,
+    pub plant_summary: RunSummary,
     pub agents: BTreeMap<String, AgentFigures>,
     /// By process name: `sim-plant`, `J1`, ...
     pub processes: BTreeMap<String, ProcessUse>,
@@ -332,7 +332,7 @@ pub struct ReportInputs {
 }
 
 /// The benchmark's report (`exo-lab bench-loop --json`).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct BenchReport {
     pub joints: usize,
     pub rate_hz: f64,
@@ -340,7 +340,7 @@ pub struct BenchReport {
     pub duration_s: f64,
     pub baseline_duration_s: f64,
     /// How the three measurements were placed: one after the other, never concurrently.
-    pub order: &'static str,
+    pub order: String,
     pub payload_bytes: PayloadBytes,
     /// The plant's loop latency: sensor sample published to the command answering it
     /// received, every joint, every tick.
@@ -398,38 +398,13 @@ pub const ALL_AGENTS: &str = "agents_total";
 pub const PER_AGENT_MEAN: &str = "agent_mean";
 pub const ALL_PROCESSES: &str = "total";
 
-fn summary_figures(value: &serde_json::Value) -> Option<LatencySummary> {
-    let f = |k: &str| value[k].as_f64();
-    Some(LatencySummary {
-        count: value["count"].as_u64()?,
-        mean_us: f("mean_us"),
-        p50_us: f("p50_us"),
-        p99_us: f("p99_us"),
-        p999_us: f("p999_us"),
-        max_us: f("max_us"),
-    })
-}
-
 impl BenchReport {
     pub fn build(inputs: ReportInputs) -> Self {
         let plant = &inputs.plant_summary;
-        let empty = LatencySummary {
-            count: 0,
-            mean_us: None,
-            p50_us: None,
-            p99_us: None,
-            p999_us: None,
-            max_us: None,
-        };
-        let latency: Figures = summary_figures(&plant["loop_latency_us"])
-            .unwrap_or(empty)
-            .into();
+        let latency: Figures = plant.loop_latency_us.into();
         let floor: Figures = inputs.floor.into();
         let naive: Figures = inputs.naive.into();
-        let plant_late_commands = plant["joints"]
-            .as_array()
-            .map(|joints| joints.iter().filter_map(|j| j["late"].as_u64()).sum())
-            .unwrap_or(0);
+        let plant_late_commands = plant.joints.iter().map(|j| j.counters.late).sum();
         let agents = inputs.agents;
         let mut cpu_s_per_s: BTreeMap<String, Option<f64>> = inputs
             .processes
@@ -465,7 +440,7 @@ impl BenchReport {
             period_us: 1e6 / inputs.rate_hz,
             duration_s: inputs.duration_s,
             baseline_duration_s: inputs.baseline_duration_s,
-            order: "floor (UDP), then naive zenoh, then the project's zenoh ping-pong, then the system run; one after the other",
+            order: "floor (UDP), then naive zenoh, then the project's zenoh ping-pong, then the system run; one after the other".to_owned(),
             payload_bytes: inputs.payload,
             ratio_p99_vs_floor: ratio(latency.p99, floor.p99),
             ratio_p999_vs_floor: ratio(latency.p999, floor.p999),
@@ -477,9 +452,9 @@ impl BenchReport {
             late_periods: agents.values().map(|a| a.late_periods).sum(),
             missed_periods: agents.values().map(|a| a.missed_periods).sum(),
             plant_late_commands,
-            plant_overruns: plant["overruns"].as_u64().unwrap_or(0),
-            plant_tick_lateness_us: summary_figures(&plant["tick_lateness_us"]).map(Figures::from),
-            plant_ticks: plant["ticks"].as_u64().unwrap_or(0),
+            plant_overruns: plant.overruns,
+            plant_tick_lateness_us: plant.tick_lateness_us.map(Figures::from),
+            plant_ticks: plant.ticks,
             jitter_p99_us: agents.values().map(|a| a.jitter_p99_us).fold(0.0, f64::max),
             jitter_max_us: agents.values().map(|a| a.jitter_max_us).fold(0.0, f64::max),
             agent_answer_p50_us: worst(agents.values().map(|a| a.answer_p50_us)),
@@ -599,6 +574,8 @@ impl BenchReport {
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
+    use protocol::status::agent::{AgentCoreSummary, AgentCounters, ShellCounters};
+    use protocol::status::plant::{InputCounters, JointCounters, JointReport, StopReason};
     use sim_plant::LatencyHistogram;
 
     #[test]
@@ -697,20 +674,81 @@ mod tests {
     fn report_sums_agents_and_processes_and_takes_ratios() {
         let floor = summary_of(&[50; 100]);
         let naive = summary_of(&[300; 100]);
-        let plant = serde_json::json!({
-            "ticks": 1000,
-            "overruns": 1,
-            "loop_latency_us": {"count": 2000, "mean_us": 90.0, "p50_us": 80.0, "p99_us": 102.0, "p999_us": 300.0, "max_us": 400.0},
-            "tick_lateness_us": {"count": 1000, "mean_us": 2.0, "p50_us": 1.0, "p99_us": 12.0, "p999_us": 40.0, "max_us": 90.0},
-            "joints": [{"joint": "J1", "late": 2}, {"joint": "J2", "late": 3}],
-        });
+        let figures = |count, mean_us, p50_us, p99_us, p999_us, max_us| LatencySummary {
+            count,
+            mean_us: Some(mean_us),
+            p50_us: Some(p50_us),
+            p99_us: Some(p99_us),
+            p999_us: Some(p999_us),
+            max_us: Some(max_us),
+        };
+        let joint = |name: &str, late| JointReport {
+            joint: name.to_owned(),
+            // No sample of this joint yet: NaN, and the report is still built.
+            tau_s_nm: f64::NAN,
+            theta_l_rad: 0.0,
+            tau_m_applied_nm: 0.0,
+            counters: JointCounters {
+                late,
+                ..JointCounters::default()
+            },
+            rejected: 0,
+        };
+        let plant = RunSummary {
+            scenario: "bench".to_owned(),
+            mode: protocol::Pacing::RealTime,
+            seed: 1,
+            period_s: 1e-3,
+            stop: StopReason::Duration,
+            ticks: 1000,
+            duration_s: 1.0,
+            wall_s: 1.0,
+            ticks_per_s: Some(1000.0),
+            joints: vec![joint("J1", 2), joint("J2", 3)],
+            foreign_commands: 0,
+            input: InputCounters::default(),
+            loop_latency_us: figures(2000, 90.0, 80.0, 102.0, 300.0, 400.0),
+            tick_lateness_us: Some(figures(1000, 2.0, 1.0, 12.0, 40.0, 90.0)),
+            overruns: 1,
+            supervisor: None,
+            trace_rows: None,
+        };
         let mut agents = BTreeMap::new();
         for (name, late, jitter, answer) in [("J1", 1, 30.0, 9.0), ("J2", 4, 55.0, 7.0)] {
             let mut a = AgentFigures::default();
-            a.take_timing(&serde_json::json!({"period_jitter_p99_us": jitter, "period_jitter_max_us": 2.0 * jitter, "late_count": late, "missed_count": 1}));
+            a.take_timing(&LoopTiming {
+                period_jitter_p99_us: jitter,
+                period_jitter_max_us: 2.0 * jitter,
+                late_count: late,
+                missed_count: 1,
+            });
             // A later, smaller window does not lower the worst seen.
-            a.take_summary(&serde_json::json!({"samples": 1000, "timing": {"period_jitter_p99_us": 1.0, "late_count": late, "missed_count": 1},
-                "answer_us": {"count": 1000, "p50_us": answer, "p99_us": 2.0 * answer, "max_us": 10.0 * answer}}));
+            a.take_summary(&AgentSummary {
+                core: AgentCoreSummary {
+                    counters: AgentCounters::default(),
+                    faults: BTreeMap::new(),
+                    faults_latched: protocol::Faults::NONE,
+                    joint: name.parse().unwrap(),
+                    samples: 1000,
+                    status: "running".to_owned(),
+                    timing: LoopTiming {
+                        period_jitter_p99_us: 1.0,
+                        period_jitter_max_us: 0.0,
+                        late_count: late,
+                        missed_count: 1,
+                    },
+                },
+                answer_us: LatencySummary {
+                    count: 1000,
+                    mean_us: None,
+                    p50_us: Some(answer),
+                    p99_us: Some(2.0 * answer),
+                    p999_us: None,
+                    max_us: Some(10.0 * answer),
+                },
+                blackbox: None,
+                shell: ShellCounters::default(),
+            });
             agents.insert(name.to_owned(), a);
         }
         let process = |cpu: f64| ProcessUse {
@@ -759,9 +797,14 @@ mod tests {
         assert!((cpu(ALL_AGENTS) - 0.3).abs() < 1e-12);
         assert!((cpu(PER_AGENT_MEAN) - 0.15).abs() < 1e-12);
         assert!((cpu(ALL_PROCESSES) - 0.6).abs() < 1e-12);
-        let json = serde_json::to_value(&report).unwrap();
-        assert_eq!(json["latency_us"]["p999"], 300.0);
-        assert_eq!(json["rss_kib"]["sim-plant"], 20_000);
+        // The report reads back as its document (what `bench_loop.rs` reads).
+        let json = serde_json::to_string(&report).unwrap();
+        let back: BenchReport = serde_json::from_str(&json).unwrap();
+        assert_eq!(back.latency_us.p999, Some(300.0));
+        assert_eq!(back.rss_kib["sim-plant"], Some(20_000));
+        assert_eq!(back.agents, report.agents);
+        assert_eq!(back.plant_late_commands, 5);
+        assert_eq!(back.order, report.order);
         assert!(report.lines().len() >= 8);
         assert!(
             report

@@ -1,18 +1,20 @@
 //! `exo-lab launch`: starts sim-plant and the joint-agents of a scenario as real processes
 //! on this machine (peer mode on loopback, no router), shows what they do while they run,
 //! stops them, and summarises. The pure parts live here (tracking statistics from the
-//! agents' state reports, the status line); the process handling is in the binary.
+//! agents' state reports, the status line, the `--json` report [`LaunchReport`]); the
+//! process handling is in the binary.
 
 use std::collections::BTreeMap;
 
 use protocol::JointId;
 use protocol::agent_to_supervisor::JointState;
+use protocol::status::agent::AgentSummary;
 use protocol::status::plant::RunSummary;
 use protocol::status::supervisor::SupervisorStatus;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// Tracking figures of one joint, from its agent's state reports.
-#[derive(Debug, Clone, Default, Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct JointTracking {
     pub reports: u64,
     /// Reports counted in the error figures (after the warm-up, while running).
@@ -28,7 +30,7 @@ pub struct JointTracking {
     pub missed: u64,
 }
 
-#[derive(Debug, Clone, Copy, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct LastState {
     pub tick: u64,
     pub tau_s_nm: f64,
@@ -56,7 +58,7 @@ pub fn figure(value: Option<f64>, width: usize, precision: usize) -> String {
 }
 
 /// Per-joint tracking over a run.
-#[derive(Debug, Clone, Default, Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Tracking {
     pub period_s: f64,
     pub warmup_s: f64,
@@ -189,6 +191,29 @@ pub fn plant_summary_lines(plant: &RunSummary) -> Vec<String> {
     lines
 }
 
+/// Each process's `--summary` line in the `--json` report, as its document: `None`
+/// (`null`) when the process printed none that reads.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct LaunchSummaries {
+    #[serde(rename = "sim-plant")]
+    pub plant: Option<RunSummary>,
+    pub supervisor: Option<SupervisorStatus>,
+    /// By joint name (`J1`, ...).
+    #[serde(flatten)]
+    pub agents: BTreeMap<String, Option<AgentSummary>>,
+}
+
+/// `exo-lab launch --json`: the run's tracking, every process's summary and why the run
+/// failed, if it did.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LaunchReport {
+    pub scenario: String,
+    pub duration_s: f64,
+    pub tracking: Tracking,
+    pub summaries: LaunchSummaries,
+    pub failure: Option<String>,
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
@@ -287,5 +312,55 @@ mod tests {
         assert!((j.rms_error_nm().unwrap() - 0.5).abs() < 1e-12);
         assert_eq!(j.faults_seen, vec!["EStop".to_owned()]);
         assert_eq!(t.lines().len(), 1);
+    }
+
+    /// `exo-lab launch --json` reads back as its report, a process without a summary
+    /// included (`null`).
+    #[test]
+    fn the_launch_report_reads_back() {
+        let j1 = JointId::new(1).unwrap();
+        let mut tracking = Tracking::new(1e-3, 1.0, &[j1]);
+        tracking.add(&state(1500, 1.5, 1.0, Faults::NONE));
+        let plant: RunSummary = serde_json::from_value(serde_json::json!({
+            "scenario": "arm-hold", "mode": "realtime", "seed": 1, "period_s": 0.5,
+            "stop": "duration", "ticks": 4, "duration_s": 2.0, "wall_s": 2.0,
+            "ticks_per_s": 2.0, "joints": [{"joint": "J1", "tau_s_nm": null,
+                "theta_l_rad": 0.0, "tau_m_applied_nm": 0.0, "commands": 4, "applied": 4,
+                "misses": 0, "late": 0, "stale": 0, "duplicates": 0, "ahead": 0,
+                "revised": 0, "rejected": 0}],
+            "foreign_commands": 0, "undecodable": 0, "key_mismatch": 0, "queue_overflow": 0,
+            "loop_latency_us": {"count": 4, "mean_us": 400.0, "p50_us": 310.0,
+                "p99_us": 1200.0, "p999_us": null, "max_us": 3100.0},
+            "tick_lateness_us": null, "overruns": 0, "supervisor": null, "trace_rows": null
+        }))
+        .unwrap();
+        let report = LaunchReport {
+            scenario: "arm-hold".to_owned(),
+            duration_s: 2.0,
+            tracking,
+            summaries: LaunchSummaries {
+                plant: Some(plant),
+                supervisor: None,
+                agents: [("J1".to_owned(), None)].into(),
+            },
+            failure: None,
+        };
+        let text = serde_json::to_value(&report).unwrap().to_string();
+        assert!(
+            text.contains(r#""summaries":{"J1":null,"sim-plant":{"#),
+            "{text}"
+        );
+        let back: LaunchReport = serde_json::from_str(&text).unwrap();
+        // The plant's NaN reading (no sample) reads back as NaN, which is not equal to
+        // itself: compared apart.
+        let nan = |r: &LaunchReport| r.summaries.plant.as_ref().map(|p| p.joints[0].tau_s_nm);
+        assert!(nan(&back).is_some_and(f64::is_nan));
+        let without_nan = |mut r: LaunchReport| {
+            if let Some(p) = r.summaries.plant.as_mut() {
+                p.joints[0].tau_s_nm = 0.0;
+            }
+            r
+        };
+        assert_eq!(without_nan(back), without_nan(report));
     }
 }

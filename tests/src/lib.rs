@@ -2,24 +2,23 @@
 //! the real plant with no network (the `exo-lab` binary), and, under `tests/`, the
 //! multi-process integration tests that start the real binaries.
 //!
-//! - [`arm_lockstep`]: the supervised arm in one process (the plant, one `AgentCore` per
-//!   joint, a scripted supervisor), with per-joint loop delays and link stalls.
 //! - [`ident`]: identification of the joint's resonance from a chirp (simulated or recorded).
 //! - [`in_memory`]: the in-memory driver: several nodes on one simulated clock, with
-//!   latency, loss and stalls per link, deterministic.
+//!   latency, loss and stalls per link, in order, and link faults scripted over a window
+//!   of time; deterministic.
 //! - [`inprocess`]: one scenario run, lockstep by construction, with its trace and metrics.
 //! - [`faults`]: fault injection for the multi-process tests (seeded kill points, a
 //!   probe that times detections, floods, the motor-limit check over a trace).
 //! - [`bench`]: the pure parts of `exo-lab bench-loop` (`/proc` parsing, the report).
 //! - [`launch`]: tracking statistics and the live view of `exo-lab launch`.
-//! - [`nodes`]: the real nodes wired in memory: the rig, the supervised arm.
+//! - [`nodes`]: the real nodes wired in memory: the rig, the supervised arm (lockstep or
+//!   real time, with per-joint link delays and losses scripted tick by tick).
 //! - [`netns`]: network namespaces as compute nodes (root only).
 //! - [`procs`]: the real binaries, started on free loopback ports for multi-process tests.
 //! - [`relay`]: a fault-injecting TCP relay (delay, jitter, loss as stalls, partition).
 //! - [`reproduce`]: the paper reproduced, tuned and stretched: `exo-lab reproduce`.
 //! - [`system`]: the whole supervised system (plant, agents, supervisor) as processes.
 
-pub mod arm_lockstep;
 pub mod bench;
 pub mod faults;
 pub mod ident;

@@ -29,7 +29,7 @@ use tokio::net::{TcpListener, TcpStream};
 use crate::faults::SeededRng;
 
 /// The faults in force, changeable while the relay runs.
-#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 pub struct Impairment {
     /// Fixed one-way delay.
     pub delay: Duration,
@@ -132,7 +132,7 @@ pub fn parse_control(line: &str, current: Impairment) -> Result<Impairment, Stri
 }
 
 /// Counts of what the relay did.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct RelayStats {
     pub connections: u64,
     pub chunks: u64,
@@ -140,6 +140,26 @@ pub struct RelayStats {
     pub losses: u64,
     /// Connections dropped by [`Relay::close_all`] or an error.
     pub closed: u64,
+}
+
+/// `exo-lab relay`'s answer to one control line: `ok`, and what the line did (the
+/// impairment now in force, the counts, the connections closed) or why it was refused.
+/// Fields in key order, so the line reads as the `json!` answers it replaced.
+#[derive(Debug, Clone, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct ControlReply {
+    /// `close`: the connections were dropped.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub closed: Option<bool>,
+    /// A refused line: why.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+    /// An impairment line: the faults now in force.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub impairment: Option<Impairment>,
+    pub ok: bool,
+    /// `stats`: the counts so far.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stats: Option<RelayStats>,
 }
 
 #[derive(Debug, Default)]
@@ -404,8 +424,8 @@ impl RelayProcess {
         Ok(relay)
     }
 
-    /// Sends one control line and returns the relay's JSON answer.
-    pub fn control(&mut self, line: &str) -> Result<serde_json::Value, String> {
+    /// Sends one control line and returns the relay's answer.
+    pub fn control(&mut self, line: &str) -> Result<ControlReply, String> {
         use std::io::Write;
         let stdin = self.stdin.as_mut().ok_or("the relay's stdin is closed")?;
         writeln!(stdin, "{line}").map_err(|e| e.to_string())?;
@@ -414,10 +434,10 @@ impl RelayProcess {
             .lines
             .recv_timeout(Duration::from_secs(5))
             .map_err(|_| format!("no answer from the relay to {line:?}"))?;
-        let value: serde_json::Value =
+        let reply: ControlReply =
             serde_json::from_str(&answer).map_err(|e| format!("{answer}: {e}"))?;
-        if value["ok"] == serde_json::Value::Bool(true) {
-            Ok(value)
+        if reply.ok {
+            Ok(reply)
         } else {
             Err(format!("the relay refused {line:?}: {answer}"))
         }
@@ -591,5 +611,50 @@ mod tests {
         let stats = relay.stats();
         assert_eq!(stats.connections, 1);
         assert!(stats.chunks >= 3 && stats.bytes >= 15, "{stats:?}");
+    }
+
+    /// The answers `exo-lab relay` prints (through a JSON value, keys sorted) read back
+    /// as the [`ControlReply`] they were written from.
+    #[test]
+    fn control_replies_read_back() {
+        let imp = parse_control("delay_ms=5 loss=0.5", Impairment::default()).unwrap();
+        let replies = [
+            ControlReply {
+                ok: true,
+                impairment: Some(imp),
+                ..ControlReply::default()
+            },
+            ControlReply {
+                ok: true,
+                closed: Some(true),
+                ..ControlReply::default()
+            },
+            ControlReply {
+                ok: true,
+                stats: Some(RelayStats {
+                    chunks: 3,
+                    ..RelayStats::default()
+                }),
+                ..ControlReply::default()
+            },
+            ControlReply {
+                ok: false,
+                error: Some("no such control".to_owned()),
+                ..ControlReply::default()
+            },
+        ];
+        for reply in replies {
+            let line = serde_json::to_value(&reply).unwrap().to_string();
+            assert_eq!(serde_json::from_str::<ControlReply>(&line).unwrap(), reply);
+        }
+        let closed = ControlReply {
+            ok: true,
+            closed: Some(true),
+            ..ControlReply::default()
+        };
+        assert_eq!(
+            serde_json::to_value(&closed).unwrap().to_string(),
+            r#"{"closed":true,"ok":true}"#
+        );
     }
 }

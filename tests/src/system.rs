@@ -12,6 +12,9 @@ use std::process::Command;
 use std::time::Duration;
 
 use protocol::Pacing;
+use protocol::status::agent::AgentSummary;
+use protocol::status::supervisor::SupervisorStatus;
+use serde::de::DeserializeOwned;
 
 use crate::procs::{Proc, binary, free_port};
 
@@ -332,7 +335,20 @@ pub fn agent_command(spec: &SystemSpec, placement: &Placement, joint: &str) -> C
     agent
 }
 
-/// The last line of a process's stdout as JSON (the `--summary` line).
+/// One of our documents (a summary line, a status) read as its typed struct
+/// (`protocol::status::*`); panics naming `what`, with the JSON, if it does not read.
+pub fn typed<T: DeserializeOwned>(what: &str, value: &serde_json::Value) -> T {
+    T::deserialize(value)
+        .unwrap_or_else(|e| panic!("{what} does not read as its document: {e}\n{value}"))
+}
+
+/// An agent's `--summary` line ([`finish`] of a `joint-agent run`) as its document.
+pub fn agent_summary(value: &serde_json::Value) -> AgentSummary {
+    typed("an agent's summary", value)
+}
+
+/// The last line of a process's stdout as JSON (the `--summary` line), to read with
+/// [`typed`] as the process's document.
 pub fn summary_line(stdout: &str) -> Option<serde_json::Value> {
     stdout
         .lines()
@@ -414,9 +430,9 @@ pub fn read_trace(path: &Path) -> Result<Vec<PlantRow>, String> {
         .collect()
 }
 
-/// The supervisor's JSON status, watched from the test process with one Zenoh
-/// subscriber (loopback placements only): much lighter than starting an operator CLI
-/// per poll, which on two cores slowed the very runs the tests time.
+/// The supervisor's status ([`SupervisorStatus`]), watched from the test process with
+/// one Zenoh subscriber (loopback placements only): much lighter than starting an
+/// operator CLI per poll, which on two cores slowed the very runs the tests time.
 pub struct StatusWatch {
     session: zenoh::Session,
     subscriber:
@@ -438,29 +454,26 @@ impl StatusWatch {
         })
     }
 
-    /// The first status within `timeout` for which `done` holds.
+    /// The first status within `timeout` for which `done` holds. Panics on a status that
+    /// does not read as a [`SupervisorStatus`] (the document changed under the tests).
     pub fn wait_for(
         &self,
         timeout: Duration,
-        done: impl Fn(&serde_json::Value) -> bool,
-    ) -> Option<serde_json::Value> {
+        done: impl Fn(&SupervisorStatus) -> bool,
+    ) -> Option<SupervisorStatus> {
         let give_up = std::time::Instant::now() + timeout;
         while std::time::Instant::now() < give_up {
             if let Ok(Some(sample)) = self.subscriber.recv_timeout(Duration::from_millis(200)) {
                 let text = sample.payload().try_to_string().ok()?.to_string();
-                if let Ok(status) = serde_json::from_str::<serde_json::Value>(&text)
-                    && done(&status)
-                {
+                let status: SupervisorStatus = serde_json::from_str(&text).unwrap_or_else(|e| {
+                    panic!("the supervisor's status does not read as its document: {e}\n{text}")
+                });
+                if done(&status) {
                     return Some(status);
                 }
             }
         }
         None
-    }
-
-    /// The plant time the supervisor has reached, in its status.
-    pub fn time_s(status: &serde_json::Value) -> f64 {
-        status["time_s"].as_f64().unwrap_or(0.0)
     }
 
     pub fn close(self) {

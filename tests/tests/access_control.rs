@@ -22,16 +22,13 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use std::collections::BTreeMap;
-
-use protocol::status::agent::AgentCounters;
-use protocol::status::plant::RunSummary;
+use protocol::status::agent::AgentInfo;
+use protocol::status::plant::{PlantInfo, RunSummary};
 use protocol::status::supervisor::{StopCause, SupervisorMode, SupervisorStatus};
 use protocol::{JointId, MotorCommand, Setpoint, SupervisorCommand, SystemConfig};
 use rehabexos_tests::procs::{Proc, binary, free_port};
-use rehabexos_tests::system::finish;
-use serde::Deserialize;
-use serde_json::Value;
+use rehabexos_tests::system::{agent_summary, finish, typed};
+use serde::de::DeserializeOwned;
 use zenoh::Wait;
 use zenoh_driver::{Role, ZenohArgs};
 
@@ -232,8 +229,9 @@ fn session(config: &Path, hub: &str) -> Result<zenoh::Session, String> {
     .map_err(|e| e.to_string())
 }
 
-/// The first JSON answer on `key` within `timeout`.
-fn ask(session: &zenoh::Session, key: &str, timeout: Duration) -> Option<Value> {
+/// The first JSON answer on `key` within `timeout`, read as its document `T` (panics if
+/// it does not read).
+fn ask<T: DeserializeOwned>(session: &zenoh::Session, key: &str, timeout: Duration) -> Option<T> {
     zenoh_driver::session::ask_json(
         session,
         key,
@@ -243,6 +241,7 @@ fn ask(session: &zenoh::Session, key: &str, timeout: Duration) -> Option<Value> 
         "process",
     )
     .ok()
+    .map(|answer| typed(&format!("the answer on {key}"), &answer))
 }
 
 /// `supervisor <args>` with the given role file: (success, stdout, stderr).
@@ -271,7 +270,7 @@ fn only_sessions_with_a_certificate_of_the_ca_can_connect() {
     // Control: a valid certificate (the monitor's) connects and reads the plant's info.
     let monitor = session(&dep.must_connect("monitor.json5"), &system.hub)
         .expect("a session with a certificate of the CA must connect");
-    let info = ask(&monitor, &keys.plant_info(), Duration::from_secs(30));
+    let info: Option<PlantInfo> = ask(&monitor, &keys.plant_info(), Duration::from_secs(30));
     assert!(
         info.is_some(),
         "the monitor could not read the plant's info"
@@ -322,29 +321,6 @@ fn wait_matching(publisher: &zenoh::pubsub::Publisher<'_>, timeout: Duration) {
     }
 }
 
-/// One of our documents (a summary line) read as its typed struct.
-fn typed<'a, T: Deserialize<'a>>(what: &str, value: &'a Value) -> T {
-    T::deserialize(value)
-        .unwrap_or_else(|e| panic!("{what} does not read as its document: {e}\n{value}"))
-}
-
-/// The process's own counts in an agent's summary line (`shell`).
-#[derive(Deserialize)]
-struct AgentShell {
-    setpoint_decode_errors: u64,
-    command_decode_errors: u64,
-}
-
-/// The parts of an agent's `--summary` line this test reads (`AgentCore::summary_json`
-/// with the process's additions; no typed document in the workspace).
-#[derive(Deserialize)]
-struct AgentSummary {
-    /// How often each fault was raised, by name.
-    faults: BTreeMap<String, u64>,
-    counters: AgentCounters,
-    shell: AgentShell,
-}
-
 #[test]
 fn a_monitor_reads_everything_but_cannot_command_the_system() {
     let dep = Deployment::new("monitor");
@@ -382,7 +358,7 @@ fn a_monitor_reads_everything_but_cannot_command_the_system() {
         .expect("the secured system never got going");
     assert_eq!(running.mode, SupervisorMode::Running, "{running:?}");
     assert!(
-        ask(&monitor, &keys.info(j1), Duration::from_secs(20)).is_some(),
+        ask::<AgentInfo>(&monitor, &keys.info(j1), Duration::from_secs(20)).is_some(),
         "the monitor cannot read J1's info"
     );
     let (ok, out, err) = operator(&dep, "monitor", &system.hub, &["status"]);
@@ -485,8 +461,8 @@ fn a_monitor_reads_everything_but_cannot_command_the_system() {
     assert_eq!(estops, 1, "{sup}");
     for (joint, p) in system.agents.iter_mut() {
         let (summary, _) = finish(p.take().unwrap(), Duration::from_secs(30));
-        let agent: AgentSummary = typed("an agent's summary", &summary);
-        let c = &agent.counters;
+        let agent = agent_summary(&summary);
+        let c = &agent.core.counters;
         eprintln!("{joint}: {c:?}");
         for (counter, count) in [
             ("setpoint_wrong_joint", c.setpoint_wrong_joint),
@@ -503,7 +479,7 @@ fn a_monitor_reads_everything_but_cannot_command_the_system() {
             assert_eq!(count, 0, "{joint} {counter}: {summary}");
         }
         assert!(
-            agent.faults.get("EStop").copied().unwrap_or(0) >= 1,
+            agent.core.faults.get("EStop").copied().unwrap_or(0) >= 1,
             "{joint}: the supervisor's e-stop did not arrive: {summary}"
         );
         assert!(c.setpoints > 0, "{summary}");

@@ -41,7 +41,8 @@ struct FileHeader {
 #[derive(Debug, Deserialize)]
 struct ReplayReport {
     sensor_samples_replayed: u64,
-    divergence: Option<serde_json::Value>,
+    /// Only whether there is one is read.
+    divergence: Option<serde::de::IgnoredAny>,
 }
 
 fn rxbb_files(dir: &std::path::Path) -> Vec<std::path::PathBuf> {

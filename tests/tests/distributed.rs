@@ -15,9 +15,11 @@ use std::time::Duration;
 use joint_agent::Law;
 use joint_agent::shaping::Shaping;
 use protocol::SystemConfig;
+use protocol::status::plant::RunSummary;
 use rehabexos_tests::inprocess::{RunSpec, TraceRow, measure, run};
 use rehabexos_tests::nodes::rig_trace;
 use rehabexos_tests::procs::{Proc, binary, free_port};
+use rehabexos_tests::system::{agent_summary, summary_line, typed};
 
 struct PlantRow {
     tick: u64,
@@ -138,21 +140,21 @@ fn distributed_matches_in_process(
         status.is_some_and(|s| s.success()),
         "sim-plant failed: {err}"
     );
-    let summary: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
-    assert_eq!(summary["ticks"], ticks);
-    assert_eq!(summary["joints"][0]["misses"], 0, "{summary}");
+    let line = summary_line(&out).unwrap_or_else(|| panic!("sim-plant printed no summary: {err}"));
+    let summary: RunSummary = typed("the plant's summary", &line);
+    assert_eq!(summary.ticks, ticks, "{line}");
+    assert_eq!(summary.joints[0].counters.misses, 0, "{line}");
     let (_, agent_out, agent_err) = agent.wait(Duration::from_secs(30));
-    let agent_summary: serde_json::Value =
-        serde_json::from_str(agent_out.lines().last().unwrap_or("{}")).unwrap_or_default();
     if shaping.needs_interaction_sensor() {
+        let line = summary_line(&agent_out)
+            .unwrap_or_else(|| panic!("the agent printed no summary: {agent_err}"));
+        let agent = agent_summary(&line).core;
         // Every step had its tick's handle-sensor sample.
+        assert_eq!(agent.counters.interactions, ticks, "{line}\n{agent_err}");
         assert_eq!(
-            agent_summary["counters"]["interactions"], ticks,
-            "{agent_summary}\n{agent_err}"
-        );
-        assert_eq!(
-            agent_summary["faults"]["StaleInteractionSensor"], 0,
-            "{agent_summary}"
+            agent.faults.get("StaleInteractionSensor").copied(),
+            Some(0),
+            "{line}"
         );
     }
 

@@ -39,20 +39,8 @@ use rehabexos_tests::faults::{
 use rehabexos_tests::procs::Proc;
 use rehabexos_tests::system::{
     PlantRow, StatusWatch, System, SystemSpec, agent_command, by_joint, finish, plant_command,
-    read_trace, supervisor_command,
+    read_trace, supervisor_command, typed,
 };
-use serde::Deserialize;
-
-/// One of our documents (a summary line, a status) read as its typed struct.
-fn typed<'a, T: Deserialize<'a>>(what: &str, value: &'a serde_json::Value) -> T {
-    T::deserialize(value)
-        .unwrap_or_else(|e| panic!("{what} does not read as its document: {e}\n{value}"))
-}
-
-/// The supervisor's status as the watch sees it.
-fn sup_status(value: &serde_json::Value) -> SupervisorStatus {
-    typed("the supervisor's status", value)
-}
 
 fn temp_dir(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("rehabexos-faults-{name}-{}", std::process::id()));
@@ -119,15 +107,9 @@ fn an_agent_killed_and_restarted_stays_stopped_until_reset() {
     let probe = Probe::open(&system).unwrap();
     let watch = StatusWatch::open(&system).unwrap();
     let status = watch
-        .wait_for(Duration::from_secs(120), |s| {
-            sup_status(s).time_s > kill_at_s
-        })
+        .wait_for(Duration::from_secs(120), |s| s.time_s > kill_at_s)
         .expect("the system never got going");
-    assert_eq!(
-        sup_status(&status).mode,
-        SupervisorMode::Running,
-        "{status}"
-    );
+    assert_eq!(status.mode, SupervisorMode::Running, "{status:?}");
     let slot = system
         .agents
         .iter_mut()
@@ -141,10 +123,9 @@ fn an_agent_killed_and_restarted_stays_stopped_until_reset() {
     // The supervisor stops everything.
     let stopped = watch
         .wait_for(Duration::from_secs(60), |s| {
-            sup_status(s).mode == SupervisorMode::ProtectiveStop
+            s.mode == SupervisorMode::ProtectiveStop
         })
         .expect("no protective stop after the kill");
-    let stopped = sup_status(&stopped);
     eprintln!("supervisor: {:?}", stopped.causes);
     // Restart the agent once the stop is in force (its token gone and back).
     std::thread::sleep(Duration::from_millis(300));
@@ -163,20 +144,18 @@ fn an_agent_killed_and_restarted_stays_stopped_until_reset() {
     // whole protective stop is seen before the reset.
     let stop_s = stopped.time_s;
     let before_reset = watch
-        .wait_for(Duration::from_secs(60), |s| {
-            sup_status(s).time_s > stop_s + 2.5
-        })
+        .wait_for(Duration::from_secs(60), |s| s.time_s > stop_s + 2.5)
         .expect("the plant did not run on after the stop");
     assert_eq!(
-        sup_status(&before_reset).mode,
+        before_reset.mode,
         SupervisorMode::ProtectiveStop,
-        "the arm left its stop without a reset: {before_reset}"
+        "the arm left its stop without a reset: {before_reset:?}"
     );
     let reset_sent = Instant::now();
     let (ok, out, err) = system.operator(&["reset"]);
     assert!(ok, "reset refused: {out} {err}");
     let running = watch.wait_for(Duration::from_secs(60), |s| {
-        sup_status(s).mode == SupervisorMode::Running
+        s.mode == SupervisorMode::Running
     });
     let last = watch.wait_for(Duration::from_secs(5), |_| true);
     watch.close();
@@ -184,8 +163,7 @@ fn an_agent_killed_and_restarted_stays_stopped_until_reset() {
     let (sup, sup_err) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
     assert!(
         running.is_some(),
-        "the reset did not bring the arm back: {}\nplant: {plant}\n{plant_err}\nsupervisor: {sup}\n{sup_err}",
-        last.unwrap_or_default()
+        "the reset did not bring the arm back: {last:?}\nplant: {plant}\n{plant_err}\nsupervisor: {sup}\n{sup_err}"
     );
     let events = probe.events();
     probe.close();
@@ -307,9 +285,7 @@ fn the_supervisor_killed_and_restarted_leaves_the_arm_stopped_until_reset() {
     let probe = Probe::open(&system).unwrap();
     let watch = StatusWatch::open(&system).unwrap();
     watch
-        .wait_for(Duration::from_secs(120), |s| {
-            sup_status(s).time_s > kill_at_s
-        })
+        .wait_for(Duration::from_secs(120), |s| s.time_s > kill_at_s)
         .expect("the system never got going");
     watch.close();
     // Before the kill, which also reaps the process (see the agent's kill above).
@@ -333,10 +309,9 @@ fn the_supervisor_killed_and_restarted_leaves_the_arm_stopped_until_reset() {
     let watch = StatusWatch::open(&system).unwrap();
     let stopped = watch
         .wait_for(Duration::from_secs(60), |s| {
-            sup_status(s).mode == SupervisorMode::ProtectiveStop
+            s.mode == SupervisorMode::ProtectiveStop
         })
         .expect("the restarted supervisor did not find the arm stopped");
-    let stopped = sup_status(&stopped);
     eprintln!(
         "restarted supervisor: {:?} ({:.0} ms after its start)",
         stopped.causes,
@@ -345,15 +320,13 @@ fn the_supervisor_killed_and_restarted_leaves_the_arm_stopped_until_reset() {
     // Past the agents' torque-off timer (2 s of plant time after their stop).
     let stop_s = stopped.time_s;
     watch
-        .wait_for(Duration::from_secs(60), |s| {
-            sup_status(s).time_s > stop_s + 2.5
-        })
+        .wait_for(Duration::from_secs(60), |s| s.time_s > stop_s + 2.5)
         .expect("the plant did not run on after the stop");
     let reset_sent = Instant::now();
     let (ok, out, err) = system.operator(&["reset"]);
     assert!(ok, "reset refused: {out} {err}");
     let running = watch.wait_for(Duration::from_secs(60), |s| {
-        sup_status(s).mode == SupervisorMode::Running
+        s.mode == SupervisorMode::Running
     });
     watch.close();
     assert!(
@@ -437,9 +410,8 @@ fn the_plant_killed_and_restarted_stays_off_until_reset() {
     let probe = Probe::open(&system).unwrap();
     let watch = StatusWatch::open(&system).unwrap();
     let status = watch
-        .wait_for(Duration::from_secs(60), |s| sup_status(s).time_s > 1.2)
+        .wait_for(Duration::from_secs(60), |s| s.time_s > 1.2)
         .expect("the real-time system never got going");
-    let status = sup_status(&status);
     eprintln!(
         "running at {:.2} s ({}); killing the plant {:.3} s later",
         status.time_s,
@@ -481,16 +453,14 @@ fn the_plant_killed_and_restarted_stays_off_until_reset() {
     std::thread::sleep(Duration::from_millis(500));
     let stopped = watch
         .wait_for(Duration::from_secs(10), |s| {
-            let s = sup_status(s);
             s.mode == SupervisorMode::ProtectiveStop
                 && s.causes.iter().any(|c| c.contains("plant lost"))
         })
         .expect("the supervisor did not stop the arm for the plant's loss");
-    let stopped_status = sup_status(&stopped);
     eprintln!(
         "supervisor after the kill: {} {:?}",
-        stopped_status.mode.name(),
-        stopped_status.causes
+        stopped.mode.name(),
+        stopped.causes
     );
     let config = SystemConfig::embedded().unwrap();
     let sup = config.supervisor.clone().unwrap();
@@ -505,12 +475,8 @@ fn the_plant_killed_and_restarted_stays_off_until_reset() {
     );
     let stop_ms = stop_ms.expect("the supervisor sent no protective stop");
     assert!(stop_ms <= liveness_ms + margin_ms, "{stop_ms} ms");
-    assert_eq!(
-        stopped_status.mode,
-        SupervisorMode::ProtectiveStop,
-        "{stopped}"
-    );
-    let causes = &stopped_status.causes;
+    assert_eq!(stopped.mode, SupervisorMode::ProtectiveStop, "{stopped:?}");
+    let causes = &stopped.causes;
     assert!(causes.iter().any(|c| c.contains("plant")), "{causes:?}");
     for (j, ms) in &agent_ms {
         let ms = ms.unwrap_or_else(|| panic!("{j} never switched its torque off"));
@@ -543,20 +509,20 @@ fn the_plant_killed_and_restarted_stays_off_until_reset() {
     std::thread::sleep(Duration::from_millis(1000));
     // A status from after the restart (the plant's token back; the queue holds older).
     let before_reset = watch
-        .wait_for(Duration::from_secs(10), |s| sup_status(s).plant_alive)
+        .wait_for(Duration::from_secs(10), |s| s.plant_alive)
         .expect("the supervisor never saw the restarted plant");
     assert_ne!(
-        sup_status(&before_reset).mode,
+        before_reset.mode,
         SupervisorMode::Running,
-        "{before_reset}"
+        "{before_reset:?}"
     );
     let reset_sent = Instant::now();
     let (ok, out, err) = system.operator(&["reset"]);
     eprintln!("reset: {ok} {out} {err}");
-    let last = std::cell::RefCell::new(serde_json::Value::Null);
+    let last = std::cell::RefCell::new(None);
     let running = watch.wait_for(Duration::from_secs(20), |s| {
-        *last.borrow_mut() = s.clone();
-        sup_status(s).mode == SupervisorMode::Running
+        *last.borrow_mut() = Some(s.clone());
+        s.mode == SupervisorMode::Running
     });
     watch.close();
     std::thread::sleep(Duration::from_millis(1000));
@@ -586,7 +552,7 @@ fn the_plant_killed_and_restarted_stays_off_until_reset() {
     assert!(ok, "reset refused: {out} {err}");
     assert!(
         running.is_some(),
-        "the reset did not bring the arm back; the supervisor's last status: {}\n{plant2}\n{plant2_err}",
+        "the reset did not bring the arm back; the supervisor's last status: {:?}\n{plant2}\n{plant2_err}",
         last.borrow()
     );
     let run2: RunSummary = typed("the restarted plant's summary", &plant2);

@@ -11,13 +11,16 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::process::Command;
 use std::time::Duration;
 
-use protocol::{JointId, Keys};
+use protocol::status::agent::AgentStatus;
+use protocol::status::plant::{PlantStatus, RunState};
+use protocol::{FrictionConfig, JointId, Keys, Pacing};
 use rehabexos_tests::procs::{Proc, binary, free_port};
-use serde_json::Value;
+use serde::Deserialize;
 
 const INSTALL: &str = "python3 -m pip install eclipse-zenoh==1.10.2";
 
@@ -51,14 +54,69 @@ fn require_python_zenoh() {
     eprintln!("eclipse-zenoh {}", out.trim());
 }
 
-fn field<'v>(v: &'v Value, path: &[&str]) -> &'v Value {
-    path.iter().fold(v, |v, k| &v[*k])
+/// How watch.py saw one key's samples announced.
+#[derive(Debug, Deserialize)]
+struct KeySeen {
+    encoding: String,
 }
 
-fn str_at<'v>(v: &'v Value, path: &[&str]) -> &'v str {
-    field(v, path)
-        .as_str()
-        .unwrap_or_else(|| panic!("{} is not a string in {v}", path.join(".")))
+/// One process's status as watch.py saw it: its key, how many samples, how they were
+/// announced, and the last one as the process's document.
+#[derive(Debug, Deserialize)]
+struct StatusSeen<T> {
+    key: String,
+    count: u64,
+    encoding: String,
+    last: T,
+}
+
+#[derive(Debug, Deserialize)]
+struct StatusesSeen {
+    plant: StatusSeen<PlantStatus>,
+    #[serde(rename = "J1")]
+    j1: StatusSeen<AgentStatus>,
+}
+
+/// watch.py's digest of the plant's info answer (`summarise_info`).
+#[derive(Debug, Deserialize)]
+struct PlantInfoSeen {
+    key: String,
+    encoding: String,
+    scenario: String,
+    joints: Vec<String>,
+    ticks_planned: u64,
+}
+
+/// watch.py's digest of an agent's info answer (`summarise_info`): the paper's gains
+/// `k1`..`k4` among the rest.
+#[derive(Debug, Deserialize)]
+struct AgentInfoSeen {
+    key: String,
+    encoding: String,
+    joint: String,
+    law: String,
+    friction_model: Option<FrictionConfig>,
+    gains: BTreeMap<String, Option<f64>>,
+}
+
+#[derive(Debug, Deserialize)]
+struct InfosSeen {
+    plant: PlantInfoSeen,
+    #[serde(rename = "J1")]
+    j1: AgentInfoSeen,
+}
+
+/// The JSON line `tests/python/watch.py` prints: the parts this test reads.
+#[derive(Debug, Deserialize)]
+struct WatchReport {
+    ok: bool,
+    samples_total: u64,
+    keys: BTreeMap<String, KeySeen>,
+    plant_tick: Option<u64>,
+    agent_modes: BTreeMap<String, Option<String>>,
+    alive_before: Vec<String>,
+    status: StatusesSeen,
+    info: InfosSeen,
 }
 
 #[test]
@@ -128,119 +186,113 @@ fn python_client_sees_status_info_and_liveliness_of_plant_and_agent() {
         .rev()
         .find(|l| l.trim_start().starts_with('{'))
         .unwrap_or_else(|| panic!("watch.py printed no JSON{context}"));
-    let summary: Value =
-        serde_json::from_str(line).unwrap_or_else(|e| panic!("watch.py's JSON: {e}{context}"));
+    let summary: WatchReport = serde_json::from_str(line)
+        .unwrap_or_else(|e| panic!("watch.py's JSON does not read as its report: {e}{context}"));
     eprintln!(
-        "watch.py: {} samples on {} keys, plant tick {}, agent modes {}, alive {}",
-        summary["samples_total"],
-        summary["keys"].as_object().map_or(0, serde_json::Map::len),
-        summary["plant_tick"],
-        summary["agent_modes"],
-        summary["alive_before"],
+        "watch.py: {} samples on {} keys, plant tick {:?}, agent modes {:?}, alive {:?}",
+        summary.samples_total,
+        summary.keys.len(),
+        summary.plant_tick,
+        summary.agent_modes,
+        summary.alive_before,
     );
-    assert_eq!(summary["ok"], Value::Bool(true), "{context}");
+    assert!(summary.ok, "{context}");
 
     let keys = Keys::default();
     let j1: JointId = "J1".parse().unwrap();
+    let encoding = |key: &str| {
+        summary
+            .keys
+            .get(key)
+            .map(|k| k.encoding.as_str())
+            .unwrap_or_else(|| panic!("{key} not seen{context}"))
+    };
 
     // Keys seen by the subscriber on rehabexos/**, with their encodings.
     for key in [keys.status(j1), keys.plant_status()] {
-        assert_eq!(
-            str_at(&summary, &["keys", &key, "encoding"]),
-            "application/json",
-            "{key}{context}"
-        );
+        assert_eq!(encoding(&key), "application/json", "{key}{context}");
     }
     for key in [keys.sensor(j1), keys.command(j1)] {
         assert_eq!(
-            str_at(&summary, &["keys", &key, "encoding"]),
+            encoding(&key),
             "application/octet-stream;rehabexos-wire-v1",
             "{key}{context}"
         );
     }
 
-    // The plant's JSON status, parsed.
-    let plant_status = &summary["status"]["plant"];
-    assert_eq!(plant_status["key"], Value::from(keys.plant_status()));
+    // The plant's JSON status, read as its document.
+    let plant_status = &summary.status.plant;
+    assert_eq!(plant_status.key, keys.plant_status());
+    assert!(plant_status.count >= 1, "{context}");
+    assert_eq!(plant_status.encoding, "application/json");
+    let plant_last = &plant_status.last;
+    assert_eq!(plant_last.scenario, "fig8");
+    assert_eq!(plant_last.mode, Pacing::RealTime);
     assert!(
-        plant_status["count"].as_u64().unwrap_or(0) >= 1,
+        [
+            RunState::WaitingForAgents,
+            RunState::Running,
+            RunState::Finished
+        ]
+        .contains(&plant_last.state),
         "{context}"
     );
-    assert_eq!(str_at(plant_status, &["encoding"]), "application/json");
-    assert_eq!(str_at(plant_status, &["scenario"]), "fig8");
-    assert_eq!(str_at(plant_status, &["mode"]), "realtime");
-    assert!(
-        ["waiting-for-agents", "running", "finished"].contains(&str_at(plant_status, &["state"])),
-        "{context}"
-    );
-    assert!(plant_status["tick"].is_u64(), "plant tick{context}");
-    assert!(plant_status["time_s"].is_number(), "plant time_s{context}");
-    assert_eq!(summary["plant_tick"], plant_status["tick"]);
-    let plant_joints = plant_status["last"]["joints"].as_array().unwrap();
-    assert_eq!(plant_joints[0]["joint"], "J1", "{context}");
-    assert!(plant_joints[0]["tau_s_nm"].is_number(), "{context}");
+    assert_eq!(summary.plant_tick, Some(plant_last.tick));
+    assert_eq!(plant_last.joints[0].joint, "J1", "{context}");
+    assert!(plant_last.joints[0].tau_s_nm.is_finite(), "{context}");
 
-    // The agent's JSON status, parsed.
-    let agent_status = &summary["status"]["J1"];
-    assert_eq!(agent_status["key"], Value::from(keys.status(j1)));
-    assert!(
-        agent_status["count"].as_u64().unwrap_or(0) >= 1,
-        "{context}"
-    );
-    assert_eq!(str_at(agent_status, &["encoding"]), "application/json");
-    assert_eq!(str_at(agent_status, &["joint"]), "J1");
-    assert_eq!(str_at(agent_status, &["law"]), "jtf1");
-    assert_eq!(str_at(agent_status, &["timing_mode"]), "realtime");
+    // The agent's JSON status, read as its document (every field there: the sequence
+    // number, plant time, torque and latched faults among them).
+    let agent_status = &summary.status.j1;
+    assert_eq!(agent_status.key, keys.status(j1));
+    assert!(agent_status.count >= 1, "{context}");
+    assert_eq!(agent_status.encoding, "application/json");
+    let agent_last = &agent_status.last;
+    assert_eq!(agent_last.joint, j1);
+    assert_eq!(agent_last.law, "jtf1");
+    assert_eq!(agent_last.timing_mode, "realtime");
     // Whatever mode the loop is in on this machine, it is one of the documented ones.
-    let mode = str_at(agent_status, &["status"]);
+    let mode = agent_last.status.as_str();
     assert!(
         ["idle", "running", "protective-stop", "torque-off"].contains(&mode),
         "agent mode {mode}{context}"
     );
-    assert_eq!(summary["agent_modes"]["J1"], Value::from(mode));
-    for f in ["sensor_seq", "plant_time_s", "tau_m_nm", "faults_latched"] {
-        assert!(
-            !agent_status[f].is_null(),
-            "agent status field {f}{context}"
-        );
-    }
+    assert_eq!(
+        summary.agent_modes.get("J1").cloned().flatten().as_deref(),
+        Some(mode)
+    );
 
     // The info queryables answered JSON.
-    let agent_info = &summary["info"]["J1"];
-    assert_eq!(agent_info["key"], Value::from(keys.info(j1)));
-    assert_eq!(str_at(agent_info, &["encoding"]), "application/json");
-    assert_eq!(str_at(agent_info, &["joint"]), "J1");
-    assert_eq!(str_at(agent_info, &["law"]), "jtf1");
+    let agent_info = &summary.info.j1;
+    assert_eq!(agent_info.key, keys.info(j1));
+    assert_eq!(agent_info.encoding, "application/json");
+    assert_eq!(agent_info.joint, "J1");
+    assert_eq!(agent_info.law, "jtf1");
     assert!(
-        agent_info["friction_model"].is_object(),
+        agent_info.friction_model.is_some(),
         "--friction-model is in the agent's info{context}"
     );
     for k in ["k1", "k2", "k3", "k4"] {
-        let g = agent_info["gains"][k].as_f64();
+        let g = agent_info.gains.get(k).copied().flatten();
         assert!(
             g.is_some_and(f64::is_finite),
             "gain {k} in {}{context}",
             keys.info(j1)
         );
     }
-    let plant_info = &summary["info"]["plant"];
-    assert_eq!(plant_info["key"], Value::from(keys.plant_info()));
-    assert_eq!(str_at(plant_info, &["encoding"]), "application/json");
-    assert_eq!(str_at(plant_info, &["scenario"]), "fig8");
-    assert_eq!(plant_info["joints"], serde_json::json!(["J1"]), "{context}");
-    assert_eq!(plant_info["ticks_planned"], Value::from(8000u64));
+    let plant_info = &summary.info.plant;
+    assert_eq!(plant_info.key, keys.plant_info());
+    assert_eq!(plant_info.encoding, "application/json");
+    assert_eq!(plant_info.scenario, "fig8");
+    assert_eq!(plant_info.joints, ["J1"], "{context}");
+    assert_eq!(plant_info.ticks_planned, 8000);
 
     // The liveliness tokens, listed with liveliness().get("rehabexos/alive/**").
-    let alive: Vec<&str> = summary["alive_before"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .filter_map(Value::as_str)
-        .collect();
     for token in [keys.alive_agent(j1), keys.alive_plant()] {
         assert!(
-            alive.contains(&token.as_str()),
-            "{token} not listed: {alive:?}{context}"
+            summary.alive_before.contains(&token),
+            "{token} not listed: {:?}{context}",
+            summary.alive_before
         );
     }
 }

@@ -14,8 +14,7 @@ use protocol::status::agent::{AgentInfo, TuneReply};
 use protocol::status::plant::RunSummary;
 use protocol::{Faults, SystemConfig};
 use rehabexos_tests::procs::{Proc, binary, free_port};
-use rehabexos_tests::system::{finish, read_trace};
-use serde::Deserialize;
+use rehabexos_tests::system::{agent_summary, finish, read_trace, typed};
 use zenoh::Wait;
 
 /// The agent's info, asked from the test process (one Zenoh session, reused): `None`
@@ -34,13 +33,6 @@ fn info(session: &zenoh::Session, key: &str) -> Option<AgentInfo> {
             panic!("the agent's info does not read as an AgentInfo: {e}\n{text}")
         }),
     )
-}
-
-/// The part of an agent's `--summary` line this test reads (`AgentCore::summary_json`;
-/// no typed document in the workspace).
-#[derive(Deserialize)]
-struct AgentSummary {
-    faults_latched: Faults,
 }
 
 /// `joint-agent tune ...`: (exit success, the answer, stderr).
@@ -133,9 +125,8 @@ fn retune_mid_run_is_bumpless_and_a_refused_one_changes_nothing() {
     let gains = answer.gains_in_force.clone();
     assert_ne!(gains, before.gains_in_force);
     eprintln!(
-        "accepted: q1 2000 in force after tick {swap_tick}, designed in {:.0} us, k1..k4 {}",
+        "accepted: q1 2000 in force after tick {swap_tick}, designed in {:.0} us, gains {gains}",
         answer.design_us.unwrap_or(f64::NAN),
-        gains["paper"]
     );
     // The info queryable shows the gains in force.
     let after = info(&session, &info_key).unwrap();
@@ -172,13 +163,11 @@ fn retune_mid_run_is_bumpless_and_a_refused_one_changes_nothing() {
     let _ = session.close().wait();
 
     let (plant_summary, plant_err) = finish(plant, Duration::from_secs(300));
-    let (agent_summary, _) = finish(agent, Duration::from_secs(30));
-    let run: RunSummary = serde_json::from_value(plant_summary.clone())
-        .unwrap_or_else(|e| panic!("the plant's summary: {e}\n{plant_summary}"));
+    let (agent_line, _) = finish(agent, Duration::from_secs(30));
+    let run: RunSummary = typed("the plant's summary", &plant_summary);
     assert_eq!(run.ticks, ticks, "{plant_summary} {plant_err}");
-    let agent: AgentSummary = serde_json::from_value(agent_summary.clone())
-        .unwrap_or_else(|e| panic!("the agent's summary: {e}\n{agent_summary}"));
-    assert_eq!(agent.faults_latched, Faults::NONE, "{agent_summary}");
+    let agent = agent_summary(&agent_line);
+    assert_eq!(agent.core.faults_latched, Faults::NONE, "{agent_line}");
     assert!(still_running, "the run ended before the requests were done");
 
     // The trace: no jump in tau_m at the swap. The new regulator answered sample

@@ -1,7 +1,8 @@
-//! Lost sensor samples on the supervised arm, in process and deterministic
-//! (`rehabexos_tests::arm_lockstep`): a joint whose agent sees only every `k`-th sample,
-//! the others lost (a loaded machine, a slow link; the agent skips to the newest sample),
-//! with 0-2 periods of loop delay on top.
+//! Lost sensor samples on the supervised arm: the real nodes (plant, four agents,
+//! supervisor) in real time on the in-memory driver's simulated clock, deterministic
+//! (`rehabexos_tests::nodes::Arm`): a joint whose agent sees only every `k`-th sample, the
+//! others lost on its sensor link (a loaded machine, a slow link), with 0-2 periods of
+//! loop delay on top.
 //!
 //! Found (netns_faults under a full suite's load: J1, behind its relay, oscillated from
 //! start-up until it left its 120 Nm sensor range): an agent that took a gap of `k`
@@ -12,64 +13,123 @@
 //!
 //! Found, not fixed: the gains stay those designed for one period, and a joint that sees
 //! only every third sample runs them with the torque held three periods. J4 then builds
-//! a bounded 80-100 Nm peak-to-peak cycle over about 5 s (every joint lossy, or J4 alone;
-//! 1 period of delay); J1-J3 stay within 1-5 Nm. Every second sample is fine on every
+//! a bounded cycle (1 period of delay on every joint): with J4 alone lossy, 10 Nm peak to
+//! peak 4-5 s after the loss starts, 31 Nm the second after, then 82-90 Nm, never near its
+//! range and nothing trips; it drags J2 to 22-25 Nm and J1 to 4-9 Nm, J3 stays within
+//! 4 Nm (`j4_seeing_every_third_sample_cycles_but_stays_bounded`; with every joint lossy,
+//! over 13 s: J4 79-93, J2 30-36, J1 up to 13 Nm). Every second sample is fine on every
 //! joint. A design for the period actually seen (a gain table over 1-5 periods) would be
 //! the remedy.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+use joint_agent::AgentMode;
 use protocol::SystemConfig;
-use rehabexos_tests::arm_lockstep::{ArmRun, ArmRunSpec, LinkFault, run_arm};
+use protocol::status::supervisor::SupervisorMode;
+use rehabexos_tests::nodes::{Arm, ArmOptions, ArmRecord, JointLinkFault};
 
 const FROM: u64 = 1000;
 const UNTIL: u64 = 4000;
 
-fn lossy_run(joints: &[usize], every: u64, delay_periods: u64) -> ArmRun {
-    let mut spec = ArmRunSpec::new("arm-hold", 4.0);
-    spec.command_delay_periods = vec![delay_periods; 4];
+/// Four seconds of arm-hold, the joints in `joints` seeing every `every`-th sample from
+/// `FROM` to `UNTIL`, every joint with `delay_periods` of loop delay.
+fn lossy_run(joints: &[usize], every: u64, delay_periods: u64) -> Arm {
+    let config = SystemConfig::embedded().unwrap();
+    let options = ArmOptions {
+        record: true,
+        ..ArmOptions::real_time()
+    };
+    let mut arm = Arm::with_options(&config, "arm-hold", 1, 4.0, &options).unwrap();
+    for joint in 0..arm.agents.len() {
+        arm.delay_commands(joint, delay_periods).unwrap();
+    }
     for &joint in joints {
-        spec.link_faults.push(LinkFault {
+        arm.fault_link(&JointLinkFault {
             joint,
             from_tick: FROM,
             until_tick: UNTIL,
             sample_delay_ticks: 0,
             command_delay_ticks: 0,
             sample_every_ticks: every,
-        });
+        })
+        .unwrap();
     }
-    run_arm(&spec, &SystemConfig::embedded().unwrap()).unwrap()
+    arm.run_to_tick(UNTIL).unwrap();
+    // The set-up: of the 3000 samples each lossy joint was sent in the stretch, all but
+    // every `every`-th were lost, and nothing else.
+    let lost_per_joint = if every > 1 {
+        (UNTIL - FROM) - (UNTIL - FROM).div_ceil(every)
+    } else {
+        0
+    };
+    assert_eq!(
+        arm.driver.counters.dropped_by_faults,
+        lost_per_joint * joints.len() as u64,
+        "every {every}, joints {joints:?}"
+    );
+    arm
+}
+
+fn record(arm: &Arm) -> &ArmRecord {
+    arm.record().unwrap()
 }
 
 /// The largest peak-to-peak `tau_s` over the 0.5 s windows of the lossy stretch.
-fn worst_p2p_nm(run: &ArmRun, joint: usize) -> f64 {
+fn worst_p2p_nm(run: &ArmRecord, joint: usize) -> f64 {
     (FROM..UNTIL)
         .step_by(500)
         .map(|t| run.tau_s_p2p_nm(joint, t, t + 500))
         .fold(0.0, f64::max)
 }
 
+/// Nothing stopped: every agent running without a latched fault, the supervisor running
+/// with no detection.
+fn assert_undisturbed(arm: &Arm, what: &str) {
+    for i in 0..arm.agents.len() {
+        let agent = arm.agent(i).unwrap().core();
+        assert_eq!(agent.mode(), AgentMode::Running, "{what}: agent {i}");
+        assert!(
+            agent.faults_latched().is_empty(),
+            "{what}: agent {i} latched {}",
+            agent.faults_latched()
+        );
+    }
+    let status = arm.supervisor().unwrap().status();
+    assert_eq!(
+        status.mode,
+        SupervisorMode::Running,
+        "{what}: {:?}",
+        status.causes
+    );
+    assert!(
+        status.detections.is_empty(),
+        "{what}: {:?}",
+        status.detections
+    );
+}
+
 #[test]
 fn a_joint_that_sees_every_kth_sample_stays_steady() {
-    // Without any loss the same windows measure 0.5-1.3 Nm peak to peak on J1.
+    // Without any loss the same windows measure about 1.3 Nm peak to peak on J1.
     let clean = lossy_run(&[], 1, 0);
-    let clean_p2p = worst_p2p_nm(&clean, 0);
+    let clean_p2p = worst_p2p_nm(record(&clean), 0);
     eprintln!("no loss: J1 worst p2p {clean_p2p:.2} Nm");
+    assert_undisturbed(&clean, "no loss");
     for every in [2, 3, 5] {
         for delay in [0, 2] {
-            let run = lossy_run(&[0], every, delay);
-            let p2p = worst_p2p_nm(&run, 0);
+            let arm = lossy_run(&[0], every, delay);
+            let run = record(&arm);
+            let p2p = worst_p2p_nm(run, 0);
             eprintln!("J1 sees every {every}th sample, delay {delay}: worst p2p {p2p:.2} Nm");
-            assert_eq!(
-                run.out_of_range_tick,
-                vec![None; 4],
-                "every {every}, delay {delay}"
-            );
-            let mode = run.rows[0].last().unwrap().mode;
-            assert_eq!(
-                mode,
-                joint_agent::AgentMode::Running,
-                "every {every}, delay {delay}"
+            let what = format!("every {every}, delay {delay}");
+            assert_eq!(run.out_of_range_tick, vec![None; 4], "{what}");
+            assert_undisturbed(&arm, &what);
+            // The agent stepped on what it was sent and on nothing else.
+            let samples = arm.agent(0).unwrap().core().counters().samples;
+            let expected = FROM + (UNTIL - FROM).div_ceil(every);
+            assert!(
+                (expected - 2..=expected).contains(&samples),
+                "{what}: J1 stepped {samples} samples, sent {expected}"
             );
             assert!(
                 p2p < 5.0,
@@ -82,16 +142,18 @@ fn a_joint_that_sees_every_kth_sample_stays_steady() {
 #[test]
 fn every_joint_seeing_every_second_sample_stays_steady() {
     let clean = lossy_run(&[], 1, 1);
-    for (j, name) in clean.joints.iter().enumerate() {
+    for (j, name) in record(&clean).joints.iter().enumerate() {
         eprintln!(
             "no loss {name}: worst p2p {:.2} Nm",
-            worst_p2p_nm(&clean, j)
+            worst_p2p_nm(record(&clean), j)
         );
     }
-    let run = lossy_run(&[0, 1, 2, 3], 2, 1);
+    let arm = lossy_run(&[0, 1, 2, 3], 2, 1);
+    let run = record(&arm);
     assert_eq!(run.out_of_range_tick, vec![None; 4]);
+    assert_undisturbed(&arm, "every joint every 2nd sample");
     for (j, name) in run.joints.iter().enumerate() {
-        let p2p = worst_p2p_nm(&run, j);
+        let p2p = worst_p2p_nm(run, j);
         let windows: Vec<String> = (FROM..UNTIL)
             .step_by(500)
             .map(|t| format!("{:.1}", run.tau_s_p2p_nm(j, t, t + 500)))
@@ -100,11 +162,43 @@ fn every_joint_seeing_every_second_sample_stays_steady() {
             "{name}: worst p2p {p2p:.2} Nm (0.5 s windows: {})",
             windows.join(" ")
         );
-        assert_eq!(
-            run.rows[j].last().unwrap().mode,
-            joint_agent::AgentMode::Running,
-            "{name}"
-        );
         assert!(p2p < 5.0, "{name}: {p2p:.1} Nm peak to peak");
     }
+}
+
+#[test]
+fn j4_seeing_every_third_sample_cycles_but_stays_bounded() {
+    // Found, not fixed (the module documentation): J4 alone sees every third sample,
+    // every joint with 1 period of loop delay, for 9 s.
+    const TO: u64 = 10_000;
+    let config = SystemConfig::embedded().unwrap();
+    let options = ArmOptions {
+        record: true,
+        ..ArmOptions::real_time()
+    };
+    let mut arm = Arm::with_options(&config, "arm-hold", 1, 10.0, &options).unwrap();
+    for joint in 0..arm.agents.len() {
+        arm.delay_commands(joint, 1).unwrap();
+    }
+    arm.fault_link(&JointLinkFault {
+        joint: 3,
+        from_tick: FROM,
+        until_tick: TO,
+        sample_delay_ticks: 0,
+        command_delay_ticks: 0,
+        sample_every_ticks: 3,
+    })
+    .unwrap();
+    arm.run_to_tick(TO).unwrap();
+    let run = record(&arm);
+    for (j, name) in run.joints.iter().enumerate() {
+        let windows: Vec<String> = (FROM..TO)
+            .step_by(1000)
+            .map(|t| format!("{:.1}", run.tau_s_p2p_nm(j, t, t + 1000)))
+            .collect();
+        eprintln!("{name}: p2p per 1 s window: {}", windows.join(" "));
+    }
+    // Bounded: no joint reaches its sensor range and nothing trips.
+    assert_eq!(run.out_of_range_tick, vec![None; 4]);
+    assert_undisturbed(&arm, "J4 every 3rd sample");
 }

@@ -36,22 +36,9 @@ use protocol::status::plant::RunSummary;
 use protocol::status::supervisor::{SupervisorMode, SupervisorStatus};
 use protocol::{Faults, Pacing};
 use rehabexos_tests::netns::{Net, ip, net_or_panic};
-use serde::Deserialize;
-
-/// The part of an agent's `--summary` line this test reads (`AgentCore::summary_json`;
-/// no typed document in the workspace).
-#[derive(Deserialize)]
-struct AgentSummary {
-    faults_latched: Faults,
-}
-
-/// One of our documents (a summary line) read as its typed struct.
-fn typed<'a, T: Deserialize<'a>>(what: &str, value: &'a serde_json::Value) -> T {
-    T::deserialize(value)
-        .unwrap_or_else(|e| panic!("{what} does not read as its document: {e}\n{value}"))
-}
 use rehabexos_tests::system::{
-    Node, Placement, PlantRow, System, SystemSpec, Transparency, by_joint, finish, read_trace,
+    Node, Placement, PlantRow, System, SystemSpec, Transparency, agent_summary, by_joint, finish,
+    read_trace, typed,
 };
 
 /// The plant's port on its node (the binaries' default hub port).
@@ -139,7 +126,7 @@ fn run_checked<T>(
     let (sup, sup_err) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
     for (joint, proc) in &mut system.agents {
         let (agent, agent_err) = finish(proc.take().unwrap(), Duration::from_secs(30));
-        let summary: AgentSummary = typed("an agent's summary", &agent);
+        let summary = agent_summary(&agent).core;
         assert_eq!(
             summary.faults_latched,
             Faults::NONE,

@@ -280,7 +280,7 @@ fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
         j1_latched(&lossy)
     );
     assert_eq!(lossy.mode, SupervisorMode::ProtectiveStop, "{lossy:?}");
-    let loss_stats = relay.control("stats").unwrap();
+    let loss_stats = relay.control("stats").unwrap().stats;
     clear_and_reset(&system, &mut relay, "loss");
 
     // 3. Delay beyond the sensor deadline.
@@ -343,7 +343,7 @@ fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
     let (plant_summary, plant_err) = finish(system.plant.take().unwrap(), Duration::from_secs(60));
     let plant_summary: RunSummary =
         serde_json::from_value(plant_summary).expect("the plant's summary reads as a RunSummary");
-    eprintln!("loss phase relay stats: {loss_stats}");
+    eprintln!("loss phase relay stats: {loss_stats:?}");
     let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
     let joints = by_joint(&trace);
     eprintln!(

@@ -21,15 +21,13 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use protocol::status::agent::AgentCounters;
 use protocol::status::plant::RunSummary;
 use protocol::status::supervisor::{SupervisorMode, SupervisorStatus};
-use protocol::{Faults, LoopTiming, Pacing};
+use protocol::{Faults, Pacing};
 use protocol::{JointId, MotorCommand, SystemConfig};
 use rehabexos_tests::faults::{
     Flooder, MotorLimits, Probe, check_command_steps, check_commands, check_motor_limits,
@@ -37,9 +35,9 @@ use rehabexos_tests::faults::{
 };
 use rehabexos_tests::procs::Proc;
 use rehabexos_tests::system::{
-    StatusWatch, System, SystemSpec, Transparency, by_joint, finish, read_trace,
+    StatusWatch, System, SystemSpec, Transparency, agent_summary, by_joint, finish, read_trace,
+    typed,
 };
-use serde::Deserialize;
 
 fn temp_dir(name: &str) -> PathBuf {
     let dir =
@@ -52,43 +50,6 @@ fn joint(name: &str) -> JointId {
     name.parse().unwrap()
 }
 
-/// One of our documents (a summary line, a status) read as its typed struct.
-fn typed<'a, T: Deserialize<'a>>(what: &str, value: &'a serde_json::Value) -> T {
-    T::deserialize(value)
-        .unwrap_or_else(|e| panic!("{what} does not read as its document: {e}\n{value}"))
-}
-
-/// The supervisor's status as the watch sees it.
-fn sup_status(value: &serde_json::Value) -> SupervisorStatus {
-    typed("the supervisor's status", value)
-}
-
-/// The process's own counts in an agent's summary line (`shell`).
-#[derive(Debug, Deserialize)]
-struct AgentShell {
-    sensor_decode_errors: u64,
-    setpoint_decode_errors: u64,
-    command_decode_errors: u64,
-    sensor_skipped_newer_queued: u64,
-}
-
-/// The parts of an agent's `--summary` line these tests read (`AgentCore::summary_json`
-/// with the process's additions; no typed document in the workspace).
-#[derive(Debug, Deserialize)]
-struct AgentSummary {
-    samples: u64,
-    /// How often each fault was raised, by name.
-    faults: BTreeMap<String, u64>,
-    faults_latched: Faults,
-    timing: LoopTiming,
-    counters: AgentCounters,
-    shell: AgentShell,
-}
-
-fn agent_summary(value: &serde_json::Value) -> AgentSummary {
-    typed("an agent's summary", value)
-}
-
 #[test]
 fn a_flood_on_a_joints_keys_is_rejected_and_changes_nothing_in_lockstep() {
     let dir = temp_dir("flood");
@@ -97,7 +58,7 @@ fn a_flood_on_a_joints_keys_is_rejected_and_changes_nothing_in_lockstep() {
     let mut system = System::start(&spec);
     let watch = StatusWatch::open(&system).unwrap();
     watch
-        .wait_for(Duration::from_secs(120), |s| sup_status(s).time_s > 1.0)
+        .wait_for(Duration::from_secs(120), |s| s.time_s > 1.0)
         .expect("the system never got going");
     watch.close();
     // 500 rounds a second of nine messages: 4500 foreign messages a second, a few times
@@ -126,13 +87,13 @@ fn a_flood_on_a_joints_keys_is_rejected_and_changes_nothing_in_lockstep() {
     assert_eq!(status.mode, SupervisorMode::Running, "{sup}\n{sup_err}");
     for (j, a, err) in &agents {
         let summary = agent_summary(a);
-        assert_eq!(summary.faults_latched, Faults::NONE, "{j}: {a}\n{err}");
+        assert_eq!(summary.core.faults_latched, Faults::NONE, "{j}: {a}\n{err}");
         // The supervisor's command key is every agent's: its garbage reaches them all.
         assert!(summary.shell.command_decode_errors > 0, "{j}: {a}");
     }
     let j1 = &agents.iter().find(|(j, _, _)| j == "J1").unwrap().1;
     let j1_summary = agent_summary(j1);
-    let c = &j1_summary.counters;
+    let c = &j1_summary.core.counters;
     let shell = &j1_summary.shell;
     let counted = [
         (
@@ -179,7 +140,7 @@ fn a_flood_on_a_joints_keys_is_rejected_and_changes_nothing_in_lockstep() {
     );
     assert!(run.input.undecodable > 0, "{plant}");
     // Nothing else changed: J1 stepped on every tick and the arm stayed transparent.
-    assert_eq!(j1_summary.samples, spec.ticks(), "{j1}");
+    assert_eq!(j1_summary.core.samples, spec.ticks(), "{j1}");
     let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
     let config = SystemConfig::embedded().unwrap();
     for (j, rows) in by_joint(&trace) {
@@ -223,7 +184,7 @@ fn finish_real_time(system: &mut System) -> Ended {
 
 /// The faults an agent's summary shows latched.
 fn latched_faults(summary: &serde_json::Value) -> Vec<&'static str> {
-    agent_summary(summary).faults_latched.names().collect()
+    agent_summary(summary).core.faults_latched.names().collect()
 }
 
 /// Under load or a stall only timing faults may latch (and the stop they bring).
@@ -253,9 +214,8 @@ fn starved_and_flooded_in_real_time_the_arm_stays_within_its_limits() {
     let probe = Probe::open(&system).unwrap();
     let watch = StatusWatch::open(&system).unwrap();
     let before = watch
-        .wait_for(Duration::from_secs(60), |s| sup_status(s).time_s > 1.5)
+        .wait_for(Duration::from_secs(60), |s| s.time_s > 1.5)
         .expect("the real-time system never got going");
-    let before = sup_status(&before);
     eprintln!(
         "before the load: {} {:?}",
         before.mode.name(),
@@ -282,10 +242,9 @@ fn starved_and_flooded_in_real_time_the_arm_stays_within_its_limits() {
     // A status from after the load (the queue holds older ones).
     let until_s = before.time_s + loaded_for.as_secs_f64();
     let after = watch
-        .wait_for(Duration::from_secs(10), |s| sup_status(s).time_s >= until_s)
+        .wait_for(Duration::from_secs(10), |s| s.time_s >= until_s)
         .expect("no supervisor status after the load");
     watch.close();
-    let after = sup_status(&after);
     eprintln!(
         "after {:.1} s of load: supervisor {} {:?}; flooded J1: {}",
         loaded_for.as_secs_f64(),
@@ -334,7 +293,7 @@ fn starved_and_flooded_in_real_time_the_arm_stays_within_its_limits() {
         let summary = agent_summary(a);
         eprintln!(
             "{j}: {} samples, latched {latched:?}, fault counts {:?}, timing {:?}",
-            summary.samples, summary.faults, summary.timing
+            summary.core.samples, summary.core.faults, summary.core.timing
         );
         assert_only_timing_faults(j, &latched, a, err);
         if !latched.is_empty() {
@@ -391,11 +350,12 @@ fn starved_and_flooded_in_real_time_the_arm_stays_within_its_limits() {
     let j1_summary = agent_summary(j1);
     eprintln!(
         "J1 counters under the flood: {:?} shell {:?}",
-        j1_summary.counters, j1_summary.shell
+        j1_summary.core.counters, j1_summary.shell
     );
     assert!(
-        j1_summary.counters.sensor_replayed + j1_summary.counters.sensor_wrong_joint > 0
-            || j1_summary.shell.sensor_skipped_newer_queued > 0,
+        j1_summary.core.counters.sensor_replayed + j1_summary.core.counters.sensor_wrong_joint > 0
+            || j1_summary.shell.sensor_skipped_late > 0
+            || j1_summary.shell.queue_full > 0,
         "J1 saw none of the flood: {j1}"
     );
     std::fs::remove_dir_all(&dir).ok();
@@ -418,7 +378,7 @@ fn control_processes_stalled_while_the_plant_runs_switch_the_torque_off_at_once(
     let probe = Probe::open(&system).unwrap();
     let watch = StatusWatch::open(&system).unwrap();
     watch
-        .wait_for(Duration::from_secs(60), |s| sup_status(s).time_s > 1.5)
+        .wait_for(Duration::from_secs(60), |s| s.time_s > 1.5)
         .expect("the real-time system never got going");
     watch.close();
     let mut pids: Vec<u32> = system.supervisor.iter().filter_map(Proc::id).collect();
@@ -454,7 +414,7 @@ fn control_processes_stalled_while_the_plant_runs_switch_the_torque_off_at_once(
         let latched = latched_faults(a);
         eprintln!(
             "{j}: latched {latched:?}, fault counts {:?}",
-            agent_summary(a).faults
+            agent_summary(a).core.faults
         );
         assert!(latched.contains(&"StaleSensor"), "{j}: {a}\n{err}");
         assert_only_timing_faults(j, &latched, a, err);

@@ -229,8 +229,8 @@ fn exo_lab_launch_hands_rt_priority_to_every_process() {
     for line in expected {
         assert!(err.contains(line), "no {line:?} in:\n{err}");
     }
-    let summary: serde_json::Value =
-        serde_json::from_str(&out).unwrap_or_else(|e| panic!("{e}: no JSON summary in: {out}"));
-    assert_eq!(summary["failure"], serde_json::Value::Null, "{summary}");
-    assert_eq!(summary["scenario"], "arm-hold", "{summary}");
+    let report: rehabexos_tests::launch::LaunchReport =
+        serde_json::from_str(&out).unwrap_or_else(|e| panic!("{e}: no launch report in: {out}"));
+    assert_eq!(report.failure, None, "{out}");
+    assert_eq!(report.scenario, "arm-hold", "{out}");
 }

@@ -30,14 +30,6 @@ use rehabexos_tests::relay::{Impairment, Relay};
 use rehabexos_tests::system::{
     Node, Placement, StatusWatch, System, SystemSpec, by_joint, read_trace,
 };
-use serde::Deserialize;
-
-/// The supervisor's status as the watch sees it, read as its typed document.
-fn sup_status(value: &serde_json::Value) -> SupervisorStatus {
-    SupervisorStatus::deserialize(value).unwrap_or_else(|e| {
-        panic!("the supervisor's status does not read as its document: {e}\n{value}")
-    })
-}
 
 /// J1's latched faults as the supervisor's status shows them ("" before any report).
 fn j1_latched(s: &SupervisorStatus) -> &str {
@@ -65,14 +57,14 @@ fn torque_off_after(probe: &Probe, joint: JointId, since: Instant) -> Option<Ins
 fn reset(system: &System, watch: &StatusWatch, phase: &str) {
     let (ok, out, err) = system.operator(&["reset"]);
     assert!(ok, "{phase}: reset refused: {out} {err}");
-    let last = std::cell::RefCell::new(serde_json::Value::Null);
+    let last = std::cell::RefCell::new(None);
     let running = watch.wait_for(Duration::from_secs(20), |s| {
-        *last.borrow_mut() = s.clone();
-        sup_status(s).mode == SupervisorMode::Running
+        *last.borrow_mut() = Some(s.clone());
+        s.mode == SupervisorMode::Running
     });
     assert!(
         running.is_some(),
-        "{phase}: the reset ({out}) did not bring the arm back; the supervisor's last status: {}",
+        "{phase}: the reset ({out}) did not bring the arm back; the supervisor's last status: {:?}",
         last.borrow()
     );
 }
@@ -98,9 +90,8 @@ fn delay_and_partition_on_the_control_link_raise_faults_and_keep_the_torque_safe
     let probe = Probe::open(&system).unwrap();
     let watch = StatusWatch::open(&system).unwrap();
     let up = watch
-        .wait_for(Duration::from_secs(60), |s| sup_status(s).time_s > 2.0)
+        .wait_for(Duration::from_secs(60), |s| s.time_s > 2.0)
         .expect("the system never got going");
-    let up = sup_status(&up);
     eprintln!("clean: {} {:?}", up.mode.name(), up.causes);
     if up.mode != SupervisorMode::Running {
         reset(&system, &watch, "start");
@@ -119,11 +110,8 @@ fn delay_and_partition_on_the_control_link_raise_faults_and_keep_the_torque_safe
     });
     std::thread::sleep(Duration::from_secs(3));
     let s = watch
-        .wait_for(Duration::from_secs(10), |s| {
-            sup_status(s).time_s > up.time_s + 3.0
-        })
+        .wait_for(Duration::from_secs(10), |s| s.time_s > up.time_s + 3.0)
         .unwrap();
-    let s = sup_status(&s);
     let small = s.joints.get("J1");
     eprintln!(
         "small delay for 3 s: supervisor {} {:?}, J1 error {:?} Nm, latched {:?}, jitter p99 {:?} us",
@@ -154,25 +142,17 @@ fn delay_and_partition_on_the_control_link_raise_faults_and_keep_the_torque_safe
         ..Impairment::default()
     });
     let off = torque_off_after(&probe, j1, late_at);
-    let stopped = watch
-        .wait_for(Duration::from_secs(10), |s| {
-            j1_latched(&sup_status(s)).contains("StaleSensor")
-        })
-        .map(|s| (sup_status(&s), s));
+    let stopped = watch.wait_for(Duration::from_secs(10), |s| {
+        j1_latched(s).contains("StaleSensor")
+    });
     let late_ms = off.map(|t| ms_between(late_at, t));
     eprintln!(
         "DETECTION 30 ms one-way delay: J1 torque off {late_ms:?} ms after the delay began \
          (sensor deadline {SENSOR_TIMEOUT_MS} ms); supervisor {:?}",
-        stopped
-            .as_ref()
-            .map(|(s, _)| (s.mode.name(), s.causes.clone()))
+        stopped.as_ref().map(|s| (s.mode.name(), s.causes.clone()))
     );
-    let (stopped, stopped_text) = stopped.expect("30 ms of delay raised no StaleSensor on J1");
-    assert_eq!(
-        stopped.mode,
-        SupervisorMode::ProtectiveStop,
-        "{stopped_text}"
-    );
+    let stopped = stopped.expect("30 ms of delay raised no StaleSensor on J1");
+    assert_eq!(stopped.mode, SupervisorMode::ProtectiveStop, "{stopped:?}");
     let late_ms = late_ms.expect("J1 never switched its torque off");
     assert!(late_ms <= SENSOR_TIMEOUT_MS + MARGIN_MS, "{late_ms} ms");
     relay.set(Impairment::default());
@@ -187,20 +167,18 @@ fn delay_and_partition_on_the_control_link_raise_faults_and_keep_the_torque_safe
         ..Impairment::default()
     });
     let off = torque_off_after(&probe, j1, cut_at);
-    let cut = watch
-        .wait_for(Duration::from_secs(10), |s| {
-            j1_latched(&sup_status(s)).contains("StaleSensor")
-        })
-        .map(|s| (sup_status(&s), s));
+    let cut = watch.wait_for(Duration::from_secs(10), |s| {
+        j1_latched(s).contains("StaleSensor")
+    });
     relay.set(Impairment::default());
     let cut_ms = off.map(|t| ms_between(cut_at, t));
     eprintln!(
         "DETECTION partition of J1's control link: J1 torque off {cut_ms:?} ms after it \
          (deadline {SENSOR_TIMEOUT_MS} ms); supervisor {:?}",
-        cut.as_ref().map(|(s, _)| (s.mode.name(), s.causes.clone()))
+        cut.as_ref().map(|s| (s.mode.name(), s.causes.clone()))
     );
-    let (cut, cut_text) = cut.expect("the partition raised no StaleSensor on J1");
-    assert_eq!(cut.mode, SupervisorMode::ProtectiveStop, "{cut_text}");
+    let cut = cut.expect("the partition raised no StaleSensor on J1");
+    assert_eq!(cut.mode, SupervisorMode::ProtectiveStop, "{cut:?}");
     let cut_ms = cut_ms.expect("J1 never switched its torque off");
     assert!(cut_ms <= SENSOR_TIMEOUT_MS + MARGIN_MS, "{cut_ms} ms");
     watch.close();

@@ -4,11 +4,84 @@
 
 #![allow(clippy::unwrap_used)]
 
+use std::collections::BTreeMap;
 use std::process::Command;
 
 use joint_agent::Law;
 use protocol::SystemConfig;
 use rehabexos_tests::inprocess::{RunSpec, States, run};
+use serde::Deserialize;
+
+// The parts of `metrics.json` this test reads. The file is written by
+// `rehabexos_tests::reproduce::metrics` as a JSON value (no typed document to share), so
+// its shape is stated here, by field.
+
+/// `identification` (and `exo-lab identify --json`): the estimate and its errors.
+#[derive(Debug, Deserialize)]
+struct IdentificationFigures {
+    natural_frequency_hz: f64,
+    c_nms_per_rad: f64,
+    #[serde(default)]
+    k_nm_per_rad: Option<f64>,
+    #[serde(default)]
+    frequency_error_pct: Option<f64>,
+    #[serde(default)]
+    damping_error_pct: Option<f64>,
+}
+
+/// One run's error figures.
+#[derive(Debug, Deserialize)]
+struct RunFigures {
+    max_abs_error_nm: f64,
+    rms_error_nm: f64,
+}
+
+#[derive(Debug, Deserialize)]
+struct ExactEstimated {
+    exact: RunFigures,
+    estimated: RunFigures,
+}
+
+#[derive(Debug, Deserialize)]
+struct Fig8 {
+    jtf1: RunFigures,
+}
+
+#[derive(Debug, Deserialize)]
+struct Improved {
+    q1: f64,
+    v: f64,
+}
+
+#[derive(Debug, Deserialize)]
+struct Beyond {
+    improved: Improved,
+    goal_fig7_factor_2: bool,
+    goal_fig8_factor_2: bool,
+    goal_peak_within_10pct: bool,
+    goal_stable_with_one_period_delay: bool,
+}
+
+#[derive(Debug, Deserialize)]
+struct InteractionFigures {
+    max_abs_interaction_error_nm: f64,
+}
+
+#[derive(Debug, Deserialize)]
+struct Way {
+    shaping: String,
+    metrics: InteractionFigures,
+}
+
+#[derive(Debug, Deserialize)]
+struct Metrics {
+    identification: IdentificationFigures,
+    /// By law name.
+    fig7: BTreeMap<String, ExactEstimated>,
+    fig8: Fig8,
+    beyond: Beyond,
+    three_ways: Vec<Way>,
+}
 
 #[test]
 fn reproduce_writes_the_report_and_its_figures_come_from_the_runs() {
@@ -55,26 +128,20 @@ fn reproduce_writes_the_report_and_its_figures_come_from_the_runs() {
         assert_eq!(&bytes[1..4], b"PNG", "{png}");
     }
     let report = std::fs::read_to_string(dir.join("report.md")).unwrap();
-    let m: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("metrics.json")).unwrap()).unwrap();
-    for key in ["natural_frequency_hz", "c_nms_per_rad", "k_nm_per_rad"] {
-        let v = m["identification"][key].as_f64().unwrap();
+    let text = std::fs::read_to_string(dir.join("metrics.json")).unwrap();
+    let m: Metrics = serde_json::from_str(&text)
+        .unwrap_or_else(|e| panic!("metrics.json does not read as its figures: {e}\n{text}"));
+    let id = &m.identification;
+    for (key, v) in [
+        ("natural_frequency_hz", Some(id.natural_frequency_hz)),
+        ("c_nms_per_rad", Some(id.c_nms_per_rad)),
+        ("k_nm_per_rad", id.k_nm_per_rad),
+    ] {
+        let v = v.unwrap_or_else(|| panic!("no {key}"));
         assert!(v.is_finite() && v > 0.0, "{key}: {v}");
     }
-    assert!(
-        m["identification"]["frequency_error_pct"]
-            .as_f64()
-            .unwrap()
-            .abs()
-            < 2.0
-    );
-    assert!(
-        m["identification"]["damping_error_pct"]
-            .as_f64()
-            .unwrap()
-            .abs()
-            < 10.0
-    );
+    assert!(id.frequency_error_pct.unwrap().abs() < 2.0);
+    assert!(id.damping_error_pct.unwrap().abs() < 10.0);
 
     // The same runs, made here independently, give the report's numbers.
     let config = SystemConfig::embedded().unwrap();
@@ -83,19 +150,20 @@ fn reproduce_writes_the_report_and_its_figures_come_from_the_runs() {
             let mut spec = RunSpec::new("fig7", law);
             spec.states = states;
             let r = run(&spec, &config).unwrap();
-            let got = m["fig7"][law.name()][name]["max_abs_error_nm"]
-                .as_f64()
-                .unwrap();
+            let both = &m.fig7[law.name()];
+            let figures = if states == States::Exact {
+                &both.exact
+            } else {
+                &both.estimated
+            };
+            let got = figures.max_abs_error_nm;
             assert_eq!(
                 got,
                 r.metrics.max_abs_error_nm,
                 "fig7 {} {name}",
                 law.name()
             );
-            let rms = m["fig7"][law.name()][name]["rms_error_nm"]
-                .as_f64()
-                .unwrap();
-            assert_eq!(rms, r.metrics.rms_error_nm);
+            assert_eq!(figures.rms_error_nm, r.metrics.rms_error_nm);
             assert!(
                 report.contains(&format!("{:.3}", r.metrics.max_abs_error_nm)),
                 "report lacks fig7 {} {name} = {:.3}",
@@ -105,34 +173,29 @@ fn reproduce_writes_the_report_and_its_figures_come_from_the_runs() {
         }
     }
     let r = run(&RunSpec::new("fig8", Law::Jtf1), &config).unwrap();
-    assert_eq!(
-        m["fig8"]["jtf1"]["max_abs_error_nm"].as_f64().unwrap(),
-        r.metrics.max_abs_error_nm
-    );
+    assert_eq!(m.fig8.jtf1.max_abs_error_nm, r.metrics.max_abs_error_nm);
     // The improved design the report judges is the configured one.
     let hi = config.actuator("ag1").unwrap().lqg_hi_tuning.unwrap();
-    assert_eq!(m["beyond"]["improved"]["q1"].as_f64().unwrap(), hi.q1);
-    assert_eq!(
-        m["beyond"]["improved"]["v"].as_f64().unwrap(),
-        hi.disturbance_variance_nm2_per_s
+    assert_eq!(m.beyond.improved.q1, hi.q1);
+    assert_eq!(m.beyond.improved.v, hi.disturbance_variance_nm2_per_s);
+    // The goals are judged (the typed read needs each of them).
+    let b = &m.beyond;
+    eprintln!(
+        "goals: fig7 x2 {}, fig8 x2 {}, peak 10% {}, one period of delay {}",
+        b.goal_fig7_factor_2,
+        b.goal_fig8_factor_2,
+        b.goal_peak_within_10pct,
+        b.goal_stable_with_one_period_delay
     );
-    for goal in [
-        "goal_fig7_factor_2",
-        "goal_fig8_factor_2",
-        "goal_peak_within_10pct",
-        "goal_stable_with_one_period_delay",
-    ] {
-        assert!(m["beyond"][goal].is_boolean(), "{goal}");
-    }
     // The paper's refinement with a handle force sensor: its outer loop reduces the
     // interaction-torque error the simple law leaves (the link's inertia, friction).
-    let ways = m["three_ways"].as_array().unwrap();
+    let ways = &m.three_ways;
     let err = |name: &str| {
         ways.iter()
-            .find(|w| w["shaping"].as_str().unwrap().starts_with(name))
-            .unwrap()["metrics"]["max_abs_interaction_error_nm"]
-            .as_f64()
+            .find(|w| w.shaping.starts_with(name))
             .unwrap()
+            .metrics
+            .max_abs_interaction_error_nm
     };
     assert!(
         err("interaction-loop k = 3") < 0.5 * err("simple"),
@@ -170,13 +233,13 @@ fn identify_reads_a_recording_and_refuses_a_broken_one() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    let f = v["natural_frequency_hz"].as_f64().unwrap();
+    let v: IdentificationFigures = serde_json::from_slice(&out.stdout).unwrap();
+    let f = v.natural_frequency_hz;
     assert!(
         (f - truth.natural_frequency_hz).abs() / truth.natural_frequency_hz < 0.02,
         "{f}"
     );
-    let c = v["c_nms_per_rad"].as_f64().unwrap();
+    let c = v.c_nms_per_rad;
     assert!(
         (c - truth.c_nms_per_rad).abs() / truth.c_nms_per_rad < 0.10,
         "{c}"

@@ -187,6 +187,18 @@ fn the_continuous_design_run_naively_is_available_for_comparison() {
     assert_ne!(m.max_abs_error_nm, discrete.max_abs_error_nm);
 }
 
+/// The figures of `exo-lab scenario --json` this test reads (the binary writes them as a
+/// JSON value; no typed document to share).
+#[derive(Debug, serde::Deserialize)]
+struct ScenarioJson {
+    max_abs_error_nm: f64,
+    rms_error_nm: f64,
+    peak_motor_torque_nm: f64,
+    max_abs_tau_l_estimate_error_nm: f64,
+    diverged: bool,
+    ticks: u64,
+}
+
 #[test]
 fn exo_lab_prints_json_metrics_and_a_csv_trace() {
     let dir = std::env::temp_dir().join(format!("exo-lab-{}", std::process::id()));
@@ -204,7 +216,12 @@ fn exo_lab_prints_json_metrics_and_a_csv_trace() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v: ScenarioJson = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "the output does not read as the scenario's figures: {e}\n{}",
+            String::from_utf8_lossy(&out.stdout)
+        )
+    });
     let text = std::fs::read_to_string(&csv).unwrap();
     assert_eq!(text.lines().count(), 10_001);
     let mut lines = text.lines();
@@ -222,16 +239,24 @@ fn exo_lab_prints_json_metrics_and_a_csv_trace() {
         .unwrap()
         .metrics;
     assert_ne!(in_process.max_abs_error_nm, default.max_abs_error_nm);
-    for (key, expected) in [
-        ("max_abs_error_nm", in_process.max_abs_error_nm),
-        ("rms_error_nm", in_process.rms_error_nm),
-        ("peak_motor_torque_nm", in_process.peak_motor_torque_nm),
+    for (key, printed, expected) in [
+        (
+            "max_abs_error_nm",
+            v.max_abs_error_nm,
+            in_process.max_abs_error_nm,
+        ),
+        ("rms_error_nm", v.rms_error_nm, in_process.rms_error_nm),
+        (
+            "peak_motor_torque_nm",
+            v.peak_motor_torque_nm,
+            in_process.peak_motor_torque_nm,
+        ),
         (
             "max_abs_tau_l_estimate_error_nm",
+            v.max_abs_tau_l_estimate_error_nm,
             in_process.max_abs_tau_l_estimate_error_nm,
         ),
     ] {
-        let printed = v[key].as_f64().unwrap();
         // serde_json's default float parsing may land one unit in the last place off.
         let ulps = 4.0 * f64::EPSILON * expected.abs();
         assert!(
@@ -239,8 +264,8 @@ fn exo_lab_prints_json_metrics_and_a_csv_trace() {
             "{key}: {printed} vs {expected}"
         );
     }
-    assert_eq!(v["ticks"].as_u64(), Some(in_process.ticks));
-    assert_eq!(v["diverged"].as_bool(), Some(false));
+    assert_eq!(v.ticks, in_process.ticks);
+    assert!(!v.diverged);
     assert_eq!(from_csv, in_process);
     let bad = std::process::Command::new(env!("CARGO_BIN_EXE_exo-lab"))
         .args(["scenario", "fig9"])

@@ -5,40 +5,15 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::collections::BTreeMap;
 use std::time::Duration;
 
 use protocol::status::plant::RunSummary;
 use protocol::status::supervisor::{StopCause, SupervisorMode, SupervisorStatus};
 use protocol::{Faults, Pacing};
 use rehabexos_tests::system::{
-    PlantRow, StatusWatch, System, SystemSpec, Transparency, by_joint, finish, read_trace,
+    PlantRow, StatusWatch, System, SystemSpec, Transparency, agent_summary, by_joint, finish,
+    read_trace, typed,
 };
-use serde::Deserialize;
-
-/// One of our documents (a summary line, a status) read as its typed struct.
-fn typed<'a, T: Deserialize<'a>>(what: &str, value: &'a serde_json::Value) -> T {
-    T::deserialize(value)
-        .unwrap_or_else(|e| panic!("{what} does not read as its document: {e}\n{value}"))
-}
-
-/// The supervisor's status as the watch sees it.
-fn sup_status(value: &serde_json::Value) -> SupervisorStatus {
-    typed("the supervisor's status", value)
-}
-
-/// The parts of an agent's `--summary` line these tests read (`AgentCore::summary_json`
-/// with the process's additions; no typed document in the workspace).
-#[derive(Deserialize)]
-struct AgentSummary {
-    /// How often each fault was raised, by name.
-    faults: BTreeMap<String, u64>,
-    faults_latched: Faults,
-}
-
-fn agent_summary(value: &serde_json::Value) -> AgentSummary {
-    typed("an agent's summary", value)
-}
 
 fn temp_csv(name: &str) -> std::path::PathBuf {
     let dir = std::env::temp_dir().join(format!("rehabexos-sup-{name}-{}", std::process::id()));
@@ -83,7 +58,11 @@ fn transparent_arm_is_weightless_under_a_pushing_user() {
     let status: SupervisorStatus = typed("the supervisor's summary", &sup);
     assert_eq!(status.mode, SupervisorMode::Running, "{sup}");
     for agent in &agents {
-        assert_eq!(agent_summary(agent).faults_latched, Faults::NONE, "{agent}");
+        assert_eq!(
+            agent_summary(agent).core.faults_latched,
+            Faults::NONE,
+            "{agent}"
+        );
     }
     // After the supervisor's 1 s start-up ramp and the user's ramp-in.
     let from_tick = 2000;
@@ -118,7 +97,11 @@ fn left_arm_is_as_transparent_as_the_right() {
     let status: SupervisorStatus = typed("the supervisor's summary", &sup);
     assert_eq!(status.mode, SupervisorMode::Running, "{sup}");
     for agent in &agents {
-        assert_eq!(agent_summary(agent).faults_latched, Faults::NONE, "{agent}");
+        assert_eq!(
+            agent_summary(agent).core.faults_latched,
+            Faults::NONE,
+            "{agent}"
+        );
     }
     let arm = arm_model::ArmModel::embedded(arm_model::Side::Left).unwrap();
     let right = arm_model::ArmModel::embedded_right_arm().unwrap();
@@ -166,12 +149,10 @@ fn patient_force_at_the_handle_is_estimated_from_the_joint_torques() {
     let mut samples: Vec<[f64; 3]> = Vec::new();
     let mut last_t = 0.0;
     while last_t < spec.duration_s - 0.3 {
-        let Some(status) = watch.wait_for(Duration::from_secs(120), |s| {
-            sup_status(s).time_s > last_t + 0.02
-        }) else {
+        let Some(status) = watch.wait_for(Duration::from_secs(120), |s| s.time_s > last_t + 0.02)
+        else {
             break;
         };
-        let status = sup_status(&status);
         last_t = status.time_s;
         if last_t >= 6.5
             && let Some(force_n) = status.patient_force.and_then(|f| f.force_n)
@@ -273,14 +254,10 @@ fn killing_an_agent_stops_the_other_joints() {
     // Let it run past the start-up ramp, well before the end.
     let watch = StatusWatch::open(&system).unwrap();
     let status = watch
-        .wait_for(Duration::from_secs(120), |s| sup_status(s).time_s > 1.5)
+        .wait_for(Duration::from_secs(120), |s| s.time_s > 1.5)
         .expect("the system never got going");
     watch.close();
-    assert_eq!(
-        sup_status(&status).mode,
-        SupervisorMode::Running,
-        "{status}"
-    );
+    assert_eq!(status.mode, SupervisorMode::Running, "{status:?}");
     let j3 = system.agents.iter_mut().find(|(j, _)| j == "J3").unwrap();
     j3.1.as_mut().unwrap().kill();
 
@@ -325,7 +302,7 @@ fn killing_an_agent_stops_the_other_joints() {
     );
     for (name, p) in system.agents.iter_mut().filter(|(j, _)| j != "J3") {
         let (summary, _) = finish(p.take().unwrap(), Duration::from_secs(30));
-        let counts = agent_summary(&summary).faults;
+        let counts = agent_summary(&summary).core.faults;
         assert!(
             counts.get("ProtectiveStop").copied().unwrap_or(0) >= 1,
             "{name}: {summary}"
@@ -352,7 +329,7 @@ fn estop_switches_every_joint_off_and_reset_needs_the_operator() {
     let mut system = System::start(&spec);
     let watch = StatusWatch::open(&system).unwrap();
     watch
-        .wait_for(Duration::from_secs(120), |s| sup_status(s).time_s > 1.5)
+        .wait_for(Duration::from_secs(120), |s| s.time_s > 1.5)
         .expect("the system never got going");
     let (ok, out, err) = system.operator(&["estop"]);
     assert!(ok, "{out} {err}");
@@ -365,10 +342,9 @@ fn estop_switches_every_joint_off_and_reset_needs_the_operator() {
     assert!(ok, "{out} {err}");
     let running_again = watch
         .wait_for(Duration::from_secs(60), |s| {
-            let s = sup_status(s);
             s.mode == SupervisorMode::Running || s.time_s > spec.duration_s - 0.2
         })
-        .is_some_and(|s| sup_status(&s).mode == SupervisorMode::Running);
+        .is_some_and(|s| s.mode == SupervisorMode::Running);
     watch.close();
     let (plant, plant_err) = finish(system.plant.take().unwrap(), Duration::from_secs(240));
     let (sup, _) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
@@ -410,6 +386,7 @@ fn estop_switches_every_joint_off_and_reset_needs_the_operator() {
         let (summary, _) = finish(p.take().unwrap(), Duration::from_secs(30));
         assert!(
             agent_summary(&summary)
+                .core
                 .faults
                 .get("EStop")
                 .copied()
@@ -434,22 +411,17 @@ fn realtime_system_runs_and_stops_only_for_timing() {
     // One subscriber in this process: starting an operator CLI every poll would load the
     // machine the test is about.
     let watch = StatusWatch::open(&system).unwrap();
-    let seen = watch.wait_for(Duration::from_secs(60), |s| sup_status(s).time_s > 3.0);
+    let seen = watch.wait_for(Duration::from_secs(60), |s| s.time_s > 3.0);
     watch.close();
     let status = seen.expect("the real-time system never reached 3 s of plant time");
-    let typed_status = sup_status(&status);
-    let causes = &typed_status.causes;
+    let causes = &status.causes;
     if causes.is_empty() {
-        assert_eq!(typed_status.mode, SupervisorMode::Running, "{status}");
+        assert_eq!(status.mode, SupervisorMode::Running, "{status:?}");
     } else {
         eprintln!(
             "the loaded machine missed a deadline; the supervisor stopped the arm: {causes:?}"
         );
-        assert_eq!(
-            typed_status.mode,
-            SupervisorMode::ProtectiveStop,
-            "{status}"
-        );
+        assert_eq!(status.mode, SupervisorMode::ProtectiveStop, "{status:?}");
         for cause in causes {
             let timing = cause.contains("(no state report)")
                 || cause.contains("StaleSensor")
@@ -457,7 +429,7 @@ fn realtime_system_runs_and_stops_only_for_timing() {
             assert!(timing, "a stop for something other than timing: {cause}");
         }
     }
-    for (joint, j) in &typed_status.joints {
+    for (joint, j) in &status.joints {
         eprintln!(
             "{joint}: error {:?} Nm, jitter p99 {:?} us, late {:?}, missed {:?}",
             j.error_nm, j.jitter_p99_us, j.late, j.missed
@@ -481,11 +453,8 @@ fn exercise_switch_is_bumpless_and_acts() {
     let mut system = System::start(&spec);
     let watch = StatusWatch::open(&system).unwrap();
     let switched_at = watch
-        .wait_for(Duration::from_secs(120), |s| {
-            let s = sup_status(s);
-            s.time_s > 2.0 && !s.ramping
-        })
-        .map(|s| sup_status(&s).time_s)
+        .wait_for(Duration::from_secs(120), |s| s.time_s > 2.0 && !s.ramping)
+        .map(|s| s.time_s)
         .expect("the system never got going");
     watch.close();
     let (ok, out, err) = system.operator(&[
@@ -571,7 +540,7 @@ fn exercise_switch_is_bumpless_and_acts() {
     for (_, p) in system.agents.iter_mut() {
         let (summary, _) = finish(p.take().unwrap(), Duration::from_secs(30));
         assert_eq!(
-            agent_summary(&summary).faults_latched,
+            agent_summary(&summary).core.faults_latched,
             Faults::NONE,
             "{summary}"
         );

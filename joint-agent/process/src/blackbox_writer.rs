@@ -15,8 +15,9 @@ use joint_agent::blackbox;
 use protocol::JointId;
 use serde_json::{Value, json};
 use zenoh::Wait;
-use zenoh::handlers::FifoChannel;
+use zenoh::query::Query;
 use zenoh_driver::qos::json_encoding;
+use zenoh_driver::runner::QueryHandler;
 
 use joint_agent::blackbox::format::{Identity, encode_dump};
 use joint_agent::blackbox::{
@@ -256,17 +257,17 @@ pub struct BlackboxThreads {
     pub query_thread: std::thread::JoinHandle<()>,
 }
 
-/// Starts the recorder, its writer thread and the `<joint>/blackbox` queryable (whose
-/// thread counts each query as a request and answers with the dump's outcome).
+/// Starts the recorder, its writer thread and the thread that answers `<joint>/blackbox`
+/// (it counts each query the returned handler hands it as a request and answers with the
+/// dump's outcome).
 pub fn start_with_query(
     args: &crate::cli::RunArgs,
-    session: &zenoh::Session,
     keys: &protocol::Keys,
     joint: JointId,
     actuator: &protocol::ActuatorConfig,
     params: &joint_agent::AgentParams,
     done: &Arc<AtomicBool>,
-) -> anyhow::Result<Option<(Recorder, Shell, BlackboxThreads)>> {
+) -> anyhow::Result<Option<(Recorder, Shell, BlackboxThreads, QueryHandler)>> {
     let identity = blackbox::format::Identity {
         joint,
         agent_version: env!("CARGO_PKG_VERSION").to_owned(),
@@ -291,13 +292,12 @@ pub fn start_with_query(
         args.blackbox.dir().display()
     );
     let key = keys.blackbox(joint);
-    let queryable = crate::zenoh_ctx(
-        session
-            .declare_queryable(key.clone())
-            .with(FifoChannel::new(4))
-            .wait(),
-        "declaring the blackbox queryable",
-    )?;
+    let (query_tx, queries) = sync_channel::<Query>(4);
+    let handler = QueryHandler(Arc::new(move |query| {
+        if query_tx.try_send(query).is_err() {
+            eprintln!("joint-agent {joint}: black-box query dropped: too many waiting");
+        }
+    }));
     let requests = Arc::clone(&writer.requests);
     let outcomes = writer.request_outcomes;
     let writer = Writer {
@@ -309,8 +309,8 @@ pub fn start_with_query(
         .name(format!("blackbox-query-{joint}"))
         .spawn(move || {
             while !done.load(Ordering::Relaxed) {
-                match queryable.recv_timeout(Duration::from_millis(100)) {
-                    Ok(Some(query)) => {
+                match queries.recv_timeout(Duration::from_millis(100)) {
+                    Ok(query) => {
                         requests.fetch_add(1, Ordering::Relaxed);
                         let answer = wait_outcome(&outcomes, Duration::from_secs(5));
                         // A failed reply only affects the tool that asked.
@@ -319,8 +319,8 @@ pub fn start_with_query(
                             .encoding(json_encoding())
                             .wait();
                     }
-                    Ok(None) => {}
-                    Err(_) => return,
+                    Err(RecvTimeoutError::Timeout) => {}
+                    Err(RecvTimeoutError::Disconnected) => return,
                 }
             }
         })
@@ -332,5 +332,6 @@ pub fn start_with_query(
             writer,
             query_thread,
         },
+        handler,
     )))
 }

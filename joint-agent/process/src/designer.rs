@@ -1,8 +1,8 @@
-//! The designer thread: answers the `<p>/<J>/tune` queryable. It designs and validates the
-//! requested regulator with the pure [`TuneDesk`], off the control thread, and hands an
-//! accepted one to the control thread over a channel; the control thread installs it
-//! between two steps without blocking ([`joint_agent::node::AgentNode::install`]) and
-//! sends the info back, and the designer answers the query.
+//! The designer thread: answers the `<p>/<J>/tune` queries the driver hands it. It designs
+//! and validates the requested regulator with the pure [`TuneDesk`], off the node's loop,
+//! and hands an accepted one over a channel; the process installs it between two inputs
+//! without blocking ([`joint_agent::node::AgentNode::install`]) and sends the info back,
+//! and the designer answers the query.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -15,12 +15,12 @@ use protocol::JointId;
 use protocol::status::agent::{AgentInfo, TuneReply, json_text};
 use serde_json::json;
 use zenoh::Wait;
-use zenoh::handlers::FifoChannelHandler;
-use zenoh::query::{Query, Queryable};
+use zenoh::query::Query;
 use zenoh_driver::qos::json_encoding;
 
-/// How long the designer waits for the control thread to install a candidate: it picks
-/// one up every period, so this only runs out if the control loop has stopped.
+/// How long the designer waits for the process to install a candidate: it picks one up
+/// after every input (at least once a period), so this only runs out if the loop has
+/// stopped.
 const INSTALL_TIMEOUT: Duration = Duration::from_secs(2);
 
 /// The designer thread's state.
@@ -34,10 +34,10 @@ pub struct Designer {
 }
 
 impl Designer {
-    pub fn run(&mut self, queryable: &Queryable<FifoChannelHandler<Query>>) {
+    pub fn run(&mut self, queries: &Receiver<Query>) {
         while !self.done.load(Ordering::Relaxed) {
-            match queryable.recv_timeout(Duration::from_millis(100)) {
-                Ok(Some(query)) => {
+            match queries.recv_timeout(Duration::from_millis(100)) {
+                Ok(query) => {
                     let answer = self.answer(&query);
                     // A failed reply only affects the tool that asked.
                     if let Ok(text) = json_text(&answer) {
@@ -47,8 +47,8 @@ impl Designer {
                             .wait();
                     }
                 }
-                Ok(None) => {}
-                Err(_) => return,
+                Err(RecvTimeoutError::Timeout) => {}
+                Err(RecvTimeoutError::Disconnected) => return,
             }
         }
     }

@@ -362,8 +362,11 @@ fn a_stale_sensor_in_lockstep_is_not_reported_between_ticks() {
 fn the_status_goes_at_its_period_and_refreshes_the_info() {
     let mut node = node();
     let mut out = Recorded::default();
-    assert!(node.take_refreshed_info().is_some(), "the info at start");
-    assert!(node.take_refreshed_info().is_none());
+    node.handle(0, Input::Wake, &mut out);
+    assert_eq!(out.answers.len(), 1, "the info at start");
+    assert_eq!(out.answers[0].0, INFO);
+    node.handle(0, Input::Wake, &mut out);
+    assert_eq!(out.answers.len(), 1, "not set again unless refreshed");
     for ms in 0..=1000 {
         if ms == 50 {
             deliver(&mut node, ms * MS, SENSOR, &bytes(&sample(0)), &mut out);
@@ -377,7 +380,11 @@ fn the_status_goes_at_its_period_and_refreshes_the_info() {
     assert_eq!(published[0].joint, j1());
     assert_eq!(published[0].sensor_seq, 1);
     assert_eq!(published[9].sensor_seq, 1);
-    let info: AgentInfo = serde_json::from_str(node.take_refreshed_info().unwrap()).unwrap();
+    // With each status, the standing answer is the fresh info.
+    assert_eq!(out.answers.len(), 1 + published.len());
+    let (queryable, text) = out.answers.last().unwrap();
+    assert_eq!(*queryable, INFO);
+    let info: AgentInfo = serde_json::from_slice(text).unwrap();
     assert_eq!(info.status, node.status());
     // The info queryable answers with it.
     node.handle(
@@ -510,6 +517,46 @@ fn the_control_thread_path_steps_every_delivered_sample() {
 }
 
 #[test]
+fn in_lockstep_a_sample_waiting_for_the_answer_is_held_and_stepped_with_it() {
+    let mut node = node_with(lockstep, |_| {});
+    let mut out = Recorded::default();
+    deliver(&mut node, 0, SETPOINT, &bytes(&setpoint(1, 1.0)), &mut out);
+    run_ticks(&mut node, 0..1, &mut out);
+    assert_eq!(commands(&out).len(), 1);
+    // Sample 1 comes before the supervisor's answer to tick 0's report: held.
+    run_ticks(&mut node, 1..2, &mut out);
+    assert!(node.holds_sample_for_answer());
+    assert_eq!(commands(&out).len(), 1, "no step before the answer");
+    assert!(node.next_wake_ns().unwrap() <= MS + SETPOINT_ANSWER_WAIT_NS);
+    // The answer steps it at once, with the new setpoint in force.
+    deliver(
+        &mut node,
+        2 * MS,
+        SETPOINT,
+        &bytes(&setpoint(2, 3.0)),
+        &mut out,
+    );
+    assert!(!node.holds_sample_for_answer());
+    let stepped = commands(&out);
+    assert_eq!(stepped.len(), 2);
+    assert_eq!(stepped[1].sensor_seq, sample(1).seq);
+    assert_eq!(node.core().setpoint_seq(), Some(2));
+
+    // An answer that never comes: the sample is stepped when the wait runs out.
+    run_ticks(&mut node, 2..5, &mut out);
+    assert_eq!(commands(&out).len(), 5);
+    run_ticks(&mut node, 5..6, &mut out);
+    assert!(node.holds_sample_for_answer());
+    let until = 5 * MS + SETPOINT_ANSWER_WAIT_NS;
+    node.handle(until - 1, Input::Wake, &mut out);
+    assert_eq!(commands(&out).len(), 5, "still waiting");
+    node.handle(until, Input::Wake, &mut out);
+    assert!(!node.holds_sample_for_answer());
+    assert_eq!(commands(&out).len(), 6);
+    assert_eq!(commands(&out)[5].sensor_seq, sample(5).seq);
+}
+
+#[test]
 fn in_lockstep_the_sample_after_a_report_awaits_the_supervisors_answer() {
     let mut node = node_with(lockstep, |_| {});
     let mut out = Recorded::default();
@@ -579,7 +626,7 @@ fn a_retune_designed_off_the_step_is_installed_and_answered() {
     let mut node = node();
     let mut out = Recorded::default();
     run_ticks(&mut node, 0..3, &mut out);
-    node.take_refreshed_info();
+    out.answers.clear();
     let mut desk = TuneDesk::new(node.core());
     let request = TuneRequest {
         seq: 1,
@@ -606,7 +653,11 @@ fn a_retune_designed_off_the_step_is_installed_and_answered() {
     assert_eq!(info.tuning.q1, 2000.0);
     assert_eq!(info.tuning.retuned_count, 1);
     assert_eq!(info.tuning.retuned_after_tick, Some(2));
-    let shown: AgentInfo = serde_json::from_str(node.take_refreshed_info().unwrap()).unwrap();
+    // The info's standing answer shows the new gains from the next input on.
+    assert!(out.answers.is_empty());
+    node.handle(3 * MS, Input::Wake, &mut out);
+    let (_, text) = out.answers.last().unwrap();
+    let shown: AgentInfo = serde_json::from_slice(text).unwrap();
     assert_eq!(shown.tuning, info.tuning);
     let reply = desk.installed(inputs, &info, 850.0);
     assert!(reply.accepted);

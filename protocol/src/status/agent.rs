@@ -1,6 +1,7 @@
 //! The joint agent's JSON documents: its status ([`AgentStatus`], on `<p>/<J>/status` at
-//! 10 Hz and inside the info), its info ([`AgentInfo`], the answer on `<p>/<J>/info`) and
-//! its answer to a retune ([`TuneReply`], on `<p>/<J>/tune`).
+//! 10 Hz and inside the info), its info ([`AgentInfo`], the answer on `<p>/<J>/info`), its
+//! answer to a retune ([`TuneReply`], on `<p>/<J>/tune`) and the line `joint-agent run
+//! --summary` prints at exit ([`AgentSummary`]).
 //!
 //! Field names are the interface (docs/monitoring.md lists them; tools and tests read
 //! them). The sub-documents the controller's design produces (gains, design report) stay
@@ -17,6 +18,7 @@ use crate::agent_to_supervisor::LoopTiming;
 use crate::config::{ActuatorConfig, FrictionConfig, Shaping};
 use crate::faults::Faults;
 use crate::joint::JointId;
+use crate::latency::LatencySummary;
 
 /// A document as JSON text, keys sorted at every level (the order the `json!` documents
 /// had, since `serde_json` keeps object keys in a sorted map).
@@ -232,6 +234,69 @@ pub struct TuneReply {
     /// How long the design took, us (accepted only).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub design_us: Option<f64>,
+}
+
+/// The agent core's part of the summary line (`joint_agent::AgentCore::summary`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AgentCoreSummary {
+    /// The agent's counters at exit.
+    pub counters: AgentCounters,
+    /// How often each fault was raised, by name.
+    pub faults: BTreeMap<String, u64>,
+    pub faults_latched: Faults,
+    pub joint: JointId,
+    /// Sensor samples the regulator stepped on (`counters.samples`).
+    pub samples: u64,
+    /// The mode at exit: `idle`, `running`, `protective-stop`, `torque-off`.
+    pub status: String,
+    pub timing: LoopTiming,
+}
+
+/// Counts of what the agent process (the shell around the core) saw: puts that failed,
+/// messages that did not decode, samples skipped or stepped late.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ShellCounters {
+    /// Motor commands whose put (or encoding) failed.
+    pub command_put_errors: u64,
+    pub state_put_errors: u64,
+    pub status_put_errors: u64,
+    pub sensor_decode_errors: u64,
+    pub interaction_decode_errors: u64,
+    pub setpoint_decode_errors: u64,
+    pub command_decode_errors: u64,
+    /// Messages dropped because the queue to the driver's thread was full.
+    pub queue_full: u64,
+    pub sensor_skipped_late: u64,
+    pub sensor_stepped_late: u64,
+}
+
+/// Counts of what the black-box recorder did (`joint_agent::blackbox::RecorderCounters`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct BlackboxCounters {
+    pub records: u64,
+    pub ticks_skipped: u64,
+    pub checkpoints: u64,
+    pub dumps_fault: u64,
+    pub dumps_request: u64,
+    /// Fault episodes past the cap (not dumped).
+    pub dumps_suppressed: u64,
+    /// Records a dump could not copy in time (overwritten first).
+    pub records_lost_in_copy: u64,
+}
+
+/// The one line `joint-agent run --summary` prints at exit: the core's summary, with the
+/// process's counters, its answer times and, with a black box, the recorder's counters.
+/// Written with [`json_text`] (keys sorted at every level).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AgentSummary {
+    #[serde(flatten)]
+    pub core: AgentCoreSummary,
+    /// Sample first seen to its command's put returned, us.
+    pub answer_us: LatencySummary,
+    /// Absent without a black box (`--blackbox-s 0`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub blackbox: Option<BlackboxCounters>,
+    pub shell: ShellCounters,
 }
 
 #[cfg(test)]
@@ -554,6 +619,117 @@ mod tests {
             serde_json::from_value::<TuneReply>(value).unwrap(),
             accepted
         );
+    }
+
+    fn agent_summary() -> AgentSummary {
+        AgentSummary {
+            core: AgentCoreSummary {
+                counters: AgentCounters {
+                    samples: 1000,
+                    commands: 999,
+                    ..AgentCounters::default()
+                },
+                faults: [("EStop".to_owned(), 1), ("StaleSensor".to_owned(), 0)].into(),
+                faults_latched: Faults::E_STOP,
+                joint: "J2".parse().unwrap(),
+                samples: 1000,
+                status: "protective-stop".into(),
+                timing: LoopTiming {
+                    period_jitter_p99_us: 12.5,
+                    period_jitter_max_us: 40.0,
+                    late_count: 2,
+                    missed_count: 3,
+                },
+            },
+            answer_us: LatencySummary {
+                count: 999,
+                mean_us: Some(8.5),
+                p50_us: Some(7.0),
+                p99_us: Some(20.0),
+                p999_us: Some(31.0),
+                max_us: Some(55.25),
+            },
+            blackbox: Some(BlackboxCounters {
+                records: 1000,
+                checkpoints: 4,
+                dumps_fault: 1,
+                ..BlackboxCounters::default()
+            }),
+            shell: ShellCounters {
+                sensor_decode_errors: 1,
+                sensor_stepped_late: 2,
+                ..ShellCounters::default()
+            },
+        }
+    }
+
+    #[test]
+    fn the_agent_summary_reads_back_as_written() {
+        let summary = agent_summary();
+        let text = json_text(&summary).unwrap();
+        assert_eq!(
+            serde_json::from_str::<AgentSummary>(&text).unwrap(),
+            summary
+        );
+        // Without a black box the key is absent, and reads back as `None`.
+        let bare = AgentSummary {
+            blackbox: None,
+            ..summary
+        };
+        let text = json_text(&bare).unwrap();
+        assert!(!text.contains("blackbox"), "{text}");
+        assert_eq!(serde_json::from_str::<AgentSummary>(&text).unwrap(), bare);
+        // Nothing recorded: the answer times are null, and still read.
+        let empty = AgentSummary {
+            answer_us: LatencySummary {
+                count: 0,
+                mean_us: None,
+                p50_us: None,
+                p99_us: None,
+                p999_us: None,
+                max_us: None,
+            },
+            ..bare
+        };
+        let text = json_text(&empty).unwrap();
+        assert!(
+            text.contains(r#""answer_us":{"count":0,"max_us":null,"#),
+            "{text}"
+        );
+        assert_eq!(serde_json::from_str::<AgentSummary>(&text).unwrap(), empty);
+    }
+
+    /// The summary line as `AgentCore::summary_json` and the process wrote it before it
+    /// was typed: the same keys, sorted at every level.
+    #[test]
+    fn the_agent_summary_line_is_pinned() {
+        let text = json_text(&agent_summary()).unwrap();
+        let expected = concat!(
+            r#"{"answer_us":{"count":999,"max_us":55.25,"mean_us":8.5,"p50_us":7.0,"#,
+            r#""p999_us":31.0,"p99_us":20.0},"#,
+            r#""blackbox":{"checkpoints":4,"dumps_fault":1,"dumps_request":0,"#,
+            r#""dumps_suppressed":0,"records":1000,"records_lost_in_copy":0,"#,
+            r#""ticks_skipped":0},"#,
+            r#""counters":{"command_not_addressed":0,"command_replayed":0,"commands":999,"#,
+            r#""interaction_ignored":0,"interaction_replayed":0,"#,
+            r#""interaction_stale_steps":0,"interaction_wrong_joint":0,"interactions":0,"#,
+            r#""rate_limited_steps":0,"resets_accepted":0,"resets_refused":0,"#,
+            r#""samples":1000,"sensor_rejected_not_finite":0,"sensor_replayed":0,"#,
+            r#""sensor_wrong_joint":0,"setpoint_ignored_local_profile":0,"#,
+            r#""setpoint_not_finite":0,"setpoint_replayed":0,"setpoint_wrong_joint":0,"#,
+            r#""setpoints":0,"torque_limited_steps":0},"#,
+            r#""faults":{"EStop":1,"StaleSensor":0},"faults_latched":["EStop"],"#,
+            r#""joint":"J2","samples":1000,"#,
+            r#""shell":{"command_decode_errors":0,"command_put_errors":0,"#,
+            r#""interaction_decode_errors":0,"queue_full":0,"sensor_decode_errors":1,"#,
+            r#""sensor_skipped_late":0,"#,
+            r#""sensor_stepped_late":2,"setpoint_decode_errors":0,"#,
+            r#""state_put_errors":0,"status_put_errors":0},"#,
+            r#""status":"protective-stop","#,
+            r#""timing":{"late_count":2,"missed_count":3,"period_jitter_max_us":40.0,"#,
+            r#""period_jitter_p99_us":12.5}}"#
+        );
+        assert_eq!(text, expected);
     }
 
     #[test]

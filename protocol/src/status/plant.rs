@@ -4,8 +4,12 @@
 //! tool reads them as structs; field names and order are the JSON's (docs/monitoring.md
 //! lists them), so a change here is an interface change. `sim_plant::status` builds them
 //! from the run's bookkeeping.
+//!
+//! A joint's readings are NaN before its first sample (or in a diverged run); JSON has
+//! no NaN, so `serde_json` writes them as `null`, and [`f64_or_nan`] reads that `null`
+//! back as NaN, so a tool's typed read of a status does not fail on it.
 
-use serde::{Deserialize, Serialize};
+use serde::{Deserialize, Deserializer, Serialize};
 
 use crate::Pacing;
 use crate::latency::LatencySummary;
@@ -101,15 +105,25 @@ pub struct InputCounters {
     pub queue_overflow: u64,
 }
 
+/// Reads a number, or `null` as NaN: the inverse of `serde_json` writing NaN as `null`
+/// (for `#[serde(deserialize_with = "f64_or_nan")]` on a reading that may be NaN).
+pub fn f64_or_nan<'de, D: Deserializer<'de>>(deserializer: D) -> Result<f64, D::Error> {
+    Option::<f64>::deserialize(deserializer).map(|v| v.unwrap_or(f64::NAN))
+}
+
 /// One joint in the status and summary.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct JointReport {
     pub joint: String,
-    /// Measured torque-sensor reading of the latest sample.
+    /// Measured torque-sensor reading of the latest sample (NaN, `null` in JSON: no
+    /// sample of this joint yet).
+    #[serde(deserialize_with = "f64_or_nan")]
     pub tau_s_nm: f64,
     /// True link angle of the latest sample.
+    #[serde(deserialize_with = "f64_or_nan")]
     pub theta_l_rad: f64,
     /// Motor torque applied over the last step (after saturation).
+    #[serde(deserialize_with = "f64_or_nan")]
     pub tau_m_applied_nm: f64,
     #[serde(flatten)]
     pub counters: JointCounters,
@@ -349,6 +363,21 @@ mod tests {
             serde_json::from_str::<PlantStatus>(&json).unwrap(),
             lockstep
         );
+    }
+
+    /// A joint with no sample yet reports NaN, written `null`: the status still reads,
+    /// with NaN back.
+    #[test]
+    fn a_nan_reading_is_written_null_and_read_back_as_nan() {
+        let mut status = status();
+        status.joints[0].tau_s_nm = f64::NAN;
+        let json = serde_json::to_string(&status).unwrap();
+        assert!(json.contains(r#""tau_s_nm":null"#), "{json}");
+        let back: PlantStatus = serde_json::from_str(&json).unwrap();
+        assert!(back.joints[0].tau_s_nm.is_nan());
+        assert_eq!(back.joints[0].theta_l_rad, -0.25);
+        let text = json.replace(r#""tau_s_nm":null"#, r#""tau_s_nm":"x""#);
+        assert!(serde_json::from_str::<PlantStatus>(&text).is_err());
     }
 
     #[test]

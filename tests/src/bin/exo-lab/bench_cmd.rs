@@ -22,6 +22,8 @@ use std::sync::mpsc::{self, Receiver, RecvTimeoutError, TryRecvError};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, anyhow, bail};
+use protocol::status::agent::{AgentStatus, AgentSummary};
+use protocol::status::plant::{PlantStatus, RunState, RunSummary};
 use protocol::{Pacing, SystemConfig};
 use rehabexos_tests::bench::{
     AgentFigures, BenchReport, CpuTicks, ECHO_STOP_SEQ, LoadAverage, PayloadBytes, ProcessUse,
@@ -29,9 +31,10 @@ use rehabexos_tests::bench::{
     parse_loadavg, parse_proc_stat, parse_proc_status_memory,
 };
 use rehabexos_tests::procs::try_binary;
-use sim_plant::{LatencyHistogram, LatencySummary, SpinMargin};
+use sim_plant::{LatencyHistogram, LatencySummary};
 use zenoh::Wait;
 use zenoh_driver::session::{Role, ZenohArgs};
+use zenoh_driver::spin::SpinMargin;
 use zenoh_driver::{Traffic, publisher_qos};
 
 use crate::launch_cmd::{Running, spawn, spawn_marked, terminate, wait_all};
@@ -700,11 +703,11 @@ struct Window {
     end: Option<(Instant, Vec<Option<Reading>>)>,
 }
 
-fn last_json_line(text: &str) -> serde_json::Value {
+/// The last line of a process's output that reads as its summary document `T`.
+fn last_document<T: serde::de::DeserializeOwned>(text: &str) -> Option<T> {
     text.lines()
         .rev()
-        .find_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-        .unwrap_or(serde_json::Value::Null)
+        .find_map(|l| serde_json::from_str::<T>(l).ok())
 }
 
 pub fn bench_loop(args: &BenchArgs) -> anyhow::Result<()> {
@@ -858,13 +861,15 @@ fn run(
     loop {
         while let Ok(Some(sample)) = statuses.recv_timeout(Duration::from_millis(20)) {
             let text = sample.payload().try_to_string().unwrap_or_default();
-            let Ok(value) = serde_json::from_str::<serde_json::Value>(&text) else {
-                continue;
-            };
+            // A status that does not read as its document is skipped, as garbage is.
             if sample.key_expr().as_str() == plant_status_key {
-                plant_running = value["state"].as_str() == Some("running");
-            } else if let Some(a) = value["joint"].as_str().and_then(|j| agents.get_mut(j)) {
-                a.take_timing(&value["loop_timing"]);
+                if let Ok(status) = serde_json::from_str::<PlantStatus>(&text) {
+                    plant_running = status.state == RunState::Running;
+                }
+            } else if let Ok(status) = serde_json::from_str::<AgentStatus>(&text)
+                && let Some(a) = agents.get_mut(&status.joint.to_string())
+            {
+                a.take_timing(&status.loop_timing);
             }
         }
         let now = Instant::now();
@@ -924,19 +929,20 @@ fn run(
         bail!("{f}");
     }
 
-    let mut plant_summary = serde_json::Value::Null;
+    let mut plant_summary: Option<RunSummary> = None;
     for p in &procs {
         let text = p.stdout.lock().map(|s| s.clone()).unwrap_or_default();
-        let line = last_json_line(&text);
         if p.name == "sim-plant" {
-            plant_summary = line;
-        } else if let Some(a) = agents.get_mut(&p.name) {
-            a.take_summary(&line);
+            plant_summary = last_document(&text);
+        } else if let Some(a) = agents.get_mut(&p.name)
+            && let Some(summary) = last_document::<AgentSummary>(&text)
+        {
+            a.take_summary(&summary);
         }
     }
-    if plant_summary.is_null() {
+    let Some(plant_summary) = plant_summary else {
         bail!("the plant printed no summary");
-    }
+    };
     let ticks_per_s = clock_ticks_per_s();
     let mut processes = BTreeMap::new();
     let mut measured_wall_s = 0.0;

@@ -10,10 +10,9 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use protocol::agent_to_supervisor::JointState;
 use protocol::keys::JointLeaf;
-use protocol::status::plant::RunSummary;
 use protocol::status::supervisor::SupervisorStatus;
 use protocol::{JointId, SystemConfig};
-use rehabexos_tests::launch::Tracking;
+use rehabexos_tests::launch::{LaunchReport, LaunchSummaries, Tracking};
 use rehabexos_tests::launch::{plant_summary_lines, supervisor_line};
 use rehabexos_tests::procs::try_binary;
 use sim_plant::{Scenario, ScenarioOptions};
@@ -187,6 +186,14 @@ pub(crate) fn wait_all(procs: &mut [Running], timeout: Duration) {
             }
         }
     }
+}
+
+/// `line` (a process's last JSON line) read as its summary document `T`; `None`, said
+/// on stderr, when it does not read.
+fn read_summary<T: serde::de::DeserializeOwned>(name: &str, line: Option<&str>) -> Option<T> {
+    serde_json::from_str(line?)
+        .map_err(|e| eprintln!("[summary] {name}: no summary to read ({e})"))
+        .ok()
 }
 
 pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
@@ -419,15 +426,24 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
     drop(states);
     let _ = session.close().wait();
 
-    let mut summaries = serde_json::Map::new();
+    let mut summaries = LaunchSummaries::default();
     for p in &procs {
         let text = p.stdout.lock().map(|s| s.clone()).unwrap_or_default();
-        let value = text
+        // The last JSON line, read as the process's document; one that does not read is
+        // said and left out (`null`), as a process that printed none.
+        let line = text
             .lines()
             .rev()
-            .find_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-            .unwrap_or(serde_json::Value::Null);
-        summaries.insert(p.name.clone(), value);
+            .find(|l| serde_json::from_str::<serde::de::IgnoredAny>(l).is_ok());
+        match p.name.as_str() {
+            "sim-plant" => summaries.plant = read_summary(&p.name, line),
+            "supervisor" => summaries.supervisor = read_summary(&p.name, line),
+            joint => {
+                summaries
+                    .agents
+                    .insert(joint.to_owned(), read_summary(&p.name, line));
+            }
+        }
     }
     eprintln!(
         "[launch] summary (errors after {:.1} s, outside faults):",
@@ -446,26 +462,15 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
             t.missed
         );
     }
-    match summaries
-        .get("sim-plant")
-        .map(|v| serde_json::from_value::<RunSummary>(v.clone()))
-    {
-        Some(Ok(plant)) => {
-            for line in plant_summary_lines(&plant) {
-                eprintln!("[summary] {line}");
-            }
+    if let Some(plant) = &summaries.plant {
+        for line in plant_summary_lines(plant) {
+            eprintln!("[summary] {line}");
         }
-        Some(Err(e)) => eprintln!("[summary] sim-plant: no summary to read ({e})"),
-        None => {}
     }
     if let Some(status) = &last_supervisor {
         eprintln!("[summary] during the run: {}", supervisor_line(status));
     }
-    if let Some(Ok(sup)) = summaries
-        .get("supervisor")
-        .filter(|s| !s.is_null())
-        .map(|v| serde_json::from_value::<SupervisorStatus>(v.clone()))
-    {
+    if let Some(sup) = &summaries.supervisor {
         // The plant ends the run: what the supervisor detects from its last ticks on is
         // the shutdown, not a fault of the run.
         let end_tick = (duration_s / args.period).round() as u64;
@@ -488,14 +493,18 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
         }
     }
     if args.json {
-        let out = serde_json::json!({
-            "scenario": args.name,
-            "duration_s": duration_s,
-            "tracking": tracking,
-            "summaries": summaries,
-            "failure": failure,
-        });
-        println!("{}", serde_json::to_string_pretty(&out)?);
+        let report = LaunchReport {
+            scenario: args.name.clone(),
+            duration_s,
+            tracking,
+            summaries,
+            failure: failure.clone(),
+        };
+        // Through a value: keys sorted at every level, as the `json!` report was.
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::to_value(&report)?)?
+        );
     }
     if let Some(f) = failure {
         bail!("{f}");

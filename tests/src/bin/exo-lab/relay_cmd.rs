@@ -8,7 +8,7 @@ use std::io::BufRead;
 use std::net::SocketAddr;
 
 use anyhow::{Context, anyhow};
-use rehabexos_tests::relay::{Relay, parse_control};
+use rehabexos_tests::relay::{ControlReply, Relay, parse_control};
 
 #[derive(Debug, clap::Args)]
 pub struct RelayArgs {
@@ -33,17 +33,35 @@ pub fn relay(args: &RelayArgs) -> anyhow::Result<()> {
             "" => continue,
             "close" => {
                 relay.close_all();
-                serde_json::json!({"ok": true, "closed": true})
+                ControlReply {
+                    ok: true,
+                    closed: Some(true),
+                    ..ControlReply::default()
+                }
             }
-            "stats" => serde_json::json!({"ok": true, "stats": relay.stats()}),
+            "stats" => ControlReply {
+                ok: true,
+                stats: Some(relay.stats()),
+                ..ControlReply::default()
+            },
             control => match parse_control(control, relay.impairment()) {
                 Ok(imp) => {
                     relay.set(imp);
-                    serde_json::json!({"ok": true, "impairment": imp})
+                    ControlReply {
+                        ok: true,
+                        impairment: Some(imp),
+                        ..ControlReply::default()
+                    }
                 }
-                Err(e) => serde_json::json!({"ok": false, "error": e}),
+                Err(e) => ControlReply {
+                    ok: false,
+                    error: Some(e),
+                    ..ControlReply::default()
+                },
             },
         };
+        // Through a value: keys sorted at every level, as the `json!` answers were.
+        let answer = serde_json::to_value(&answer).map_err(|e| anyhow!("{e}"))?;
         println!("{answer}");
     }
     let stats = serde_json::to_string(&relay.stats()).map_err(|e| anyhow!("{e}"))?;
