@@ -1,11 +1,11 @@
 //! The design as JSON: what `joint-agent design` prints and what the agent's queryable
 //! answers. Field names are part of the command-line interface.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::design::{ContinuousDesign, DiscreteDesign, ExogenousGains};
 
-#[derive(Debug, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DiscreteReport {
     pub period_s: f64,
     #[serde(rename = "K")]
@@ -13,7 +13,7 @@ pub struct DiscreteReport {
     /// Gains on the exogenous inputs named in `exogenous`, same order.
     #[serde(rename = "Kw")]
     pub kw: Vec<f64>,
-    pub exogenous: Vec<&'static str>,
+    pub exogenous: Vec<String>,
     /// Measurement-update Kalman gain of the current estimator.
     #[serde(rename = "L")]
     pub l: Vec<f64>,
@@ -25,7 +25,7 @@ pub struct DiscreteReport {
     pub kalman_relative_residual: f64,
 }
 
-#[derive(Debug, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DesignReport {
     pub law: String,
     pub jm_kg_m2: f64,
@@ -103,7 +103,7 @@ impl DesignReport {
                 period_s: d.period_s,
                 k: d.k,
                 kw,
-                exogenous,
+                exogenous: exogenous.into_iter().map(str::to_owned).collect(),
                 l: d.m.clone(),
                 closed_loop_poles: d.closed_loop_poles.clone(),
                 observer_poles: d.observer_poles.clone(),

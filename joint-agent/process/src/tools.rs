@@ -8,7 +8,7 @@ use anyhow::{Context, anyhow, bail};
 use clap::Subcommand;
 use joint_agent::blackbox;
 use protocol::TuneRequest;
-use serde_json::json;
+use protocol::status::agent::TuneReply;
 use zenoh::Wait;
 use zenoh_driver::Role;
 
@@ -103,12 +103,14 @@ pub fn tune(args: &TuneArgs) -> anyhow::Result<()> {
         e => e.into(),
     })?;
     println!("{answer}");
-    if answer["accepted"] == json!(true) {
+    let reply: TuneReply = serde_json::from_value(answer)
+        .context("the agent's answer is not a tune reply (is its version the same?)")?;
+    if reply.accepted {
         Ok(())
     } else {
         bail!(
             "retune refused: {}",
-            answer["reason"].as_str().unwrap_or("no reason given")
+            reply.reason.as_deref().unwrap_or("no reason given")
         )
     }
 }
@@ -138,7 +140,14 @@ pub fn dump(args: &DumpArgs) -> anyhow::Result<()> {
         e => e.into(),
     })?;
     println!("{answer}");
-    match answer["error"].as_str() {
+    /// What the tool reads of the dump's answer: a failure says why.
+    #[derive(serde::Deserialize)]
+    struct DumpAnswer {
+        error: Option<String>,
+    }
+    let outcome: DumpAnswer = serde_json::from_value(answer)
+        .context("the agent's answer is not a dump outcome (is its version the same?)")?;
+    match outcome.error {
         Some(error) => bail!("dump failed: {error}"),
         None => Ok(()),
     }

@@ -5,6 +5,8 @@
 
 use std::process::Command;
 
+use joint_agent::report::DesignReport;
+
 fn design(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_joint-agent"))
         .arg("design")
@@ -21,35 +23,33 @@ fn prints_paper_gains_and_discrete_design_as_json() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    let close = |key: &str, paper: f64, tol: f64| {
-        let got = v[key].as_f64().unwrap();
+    let v: DesignReport = serde_json::from_slice(&out.stdout).unwrap();
+    let close = |key: &str, got: f64, paper: f64, tol: f64| {
         assert!(
             ((got - paper) / paper).abs() < tol,
             "{key}: {got} vs {paper}"
         );
     };
-    close("k1", -18.3, 0.02);
-    close("k2", -0.33, 0.02);
-    close("k3", -2.81, 0.02);
-    close("k4", 3.62, 0.02);
-    let l = v["L"].as_array().unwrap();
-    for (got, paper) in l.iter().zip([199.0, 19854.0, 289.0]) {
-        assert!(((got.as_f64().unwrap() - paper) / paper).abs() < 0.01);
+    close("k1", v.k1, -18.3, 0.02);
+    close("k2", v.k2, -0.33, 0.02);
+    close("k3", v.k3, -2.81, 0.02);
+    close("k4", v.k4, 3.62, 0.02);
+    assert_eq!(v.l.len(), 3);
+    for (got, paper) in v.l.iter().zip([199.0, 19854.0, 289.0]) {
+        assert!(((got - paper) / paper).abs() < 0.01);
     }
-    assert_eq!(v["closed_loop_poles"].as_array().unwrap().len(), 2);
-    assert_eq!(v["observer_poles"].as_array().unwrap().len(), 3);
-    assert_eq!(v["observer_poles"][0].as_array().unwrap().len(), 2);
-    let d = &v["discrete"];
-    assert_eq!(d["period_s"].as_f64().unwrap(), 1e-3);
-    assert_eq!(d["K"].as_array().unwrap().len(), 2);
-    assert_eq!(d["Kw"].as_array().unwrap().len(), 2);
-    assert_eq!(d["L"].as_array().unwrap().len(), 3);
+    assert_eq!(v.closed_loop_poles.len(), 2);
+    assert_eq!(v.observer_poles.len(), 3);
+    let d = &v.discrete;
+    assert_eq!(d.period_s, 1e-3);
+    assert_eq!(d.kw.len(), 2);
+    assert_eq!(d.exogenous.len(), 2);
+    assert_eq!(d.l.len(), 3);
 }
 
 #[test]
 fn overrides_change_the_design() {
-    let base: serde_json::Value = serde_json::from_slice(&design(&[]).stdout).unwrap();
+    let base: DesignReport = serde_json::from_slice(&design(&[]).stdout).unwrap();
     let out = design(&[
         "--jm",
         "2.0",
@@ -77,11 +77,11 @@ fn overrides_change_the_design() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(v["jm_kg_m2"], 2.0);
-    assert_eq!(v["q1"], 2000.0);
-    assert_eq!(v["discrete"]["period_s"], 5e-4);
-    assert_ne!(v["k1"], base["k1"]);
+    let v: DesignReport = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v.jm_kg_m2, 2.0);
+    assert_eq!(v.q1, 2000.0);
+    assert_eq!(v.discrete.period_s, 5e-4);
+    assert_ne!(v.k1, base.k1);
 }
 
 #[test]

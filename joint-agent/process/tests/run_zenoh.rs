@@ -9,11 +9,9 @@ use std::io::Read;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use std::collections::BTreeMap;
-
 use joint_agent::design::PaperGains;
 use protocol::latency::LatencySummary;
-use protocol::status::agent::AgentInfo;
+use protocol::status::agent::{AgentInfo, AgentSummary};
 use protocol::{JointId, JointState, Keys, MotorCommand, SensorSample, decode, encode};
 use serde::Deserialize;
 use zenoh::Wait;
@@ -30,26 +28,8 @@ struct GainsInForce {
     paper: PaperGains,
 }
 
-/// The process's own counts in the summary line (`shell`).
-#[derive(Deserialize)]
-struct Shell {
-    sensor_skipped_late: u64,
-    sensor_stepped_late: u64,
-}
-
-/// The parts of the agent's `--summary` line these tests read (`AgentCore::summary_json`
-/// with the process's additions; no typed document in the workspace).
-#[derive(Deserialize)]
-struct Summary {
-    samples: u64,
-    /// How often each fault was raised, by name.
-    faults: BTreeMap<String, u64>,
-    answer_us: LatencySummary,
-    shell: Shell,
-}
-
 /// The summary line, typed, and its text for the messages.
-fn summary_of(stdout: &str) -> (Summary, String) {
+fn summary_of(stdout: &str) -> (AgentSummary, String) {
     let text = stdout.trim().to_owned();
     let summary = serde_json::from_str(&text)
         .unwrap_or_else(|e| panic!("the summary line does not read: {e}\n{text}"));
@@ -266,8 +246,8 @@ fn agent_answers_samples_announces_itself_and_answers_queries() {
     assert!(status.success(), "{status}: {stderr}");
     assert!(stderr.contains("joint-agent J1: actuator ag1"), "{stderr}");
     let (summary, text) = summary_of(&stdout);
-    assert_eq!(summary.samples, max_samples, "{text}");
-    assert_eq!(summary.faults.get("StaleSensor"), Some(&0), "{text}");
+    assert_eq!(summary.core.samples, max_samples, "{text}");
+    assert_eq!(summary.core.faults.get("StaleSensor"), Some(&0), "{text}");
     // Every sample was answered, each one's answer time recorded.
     assert_eq!(summary.answer_us.count, max_samples, "{text}");
     assert_ordered_answer_times(&summary.answer_us, &text);
@@ -414,7 +394,7 @@ fn stepping_on_the_receive_thread_answers_fresh_samples_sheds_late_ones_and_ends
         "{stderr}"
     );
     let (typed, summary) = summary_of(&stdout);
-    assert_eq!(typed.samples, max_samples, "{summary}");
+    assert_eq!(typed.core.samples, max_samples, "{summary}");
     // The held samples were 1 to 20 periods late when they went out: each replaced the
     // one before it, unstepped, and the fresh sample behind them replaced the last; a
     // time-keeping visit (once a period) that fell inside the burst may have stepped one
