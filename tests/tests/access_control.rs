@@ -24,7 +24,9 @@ use std::time::{Duration, Instant};
 
 use protocol::status::agent::AgentInfo;
 use protocol::status::plant::{PlantInfo, RunSummary};
-use protocol::status::supervisor::{StopCause, SupervisorMode, SupervisorStatus};
+use protocol::status::supervisor::{
+    StopCause, SupervisorMode, SupervisorStatus, SupervisorSummary,
+};
 use protocol::{JointId, MotorCommand, Setpoint, SupervisorCommand, SystemConfig};
 use rehabexos_tests::procs::{Proc, binary, free_port};
 use rehabexos_tests::system::{agent_summary, finish, typed};
@@ -452,7 +454,7 @@ fn a_monitor_reads_everything_but_cannot_command_the_system() {
     assert_eq!(run.ticks, (duration_s * 1000.0) as u64, "{plant}");
     assert_eq!(run.input.undecodable, 0, "{plant}\n{plant_err}");
     assert_eq!(run.input.key_mismatch, 0, "{plant}\n{plant_err}");
-    let sup_status: SupervisorStatus = typed("the supervisor's summary", &sup);
+    let sup_status = typed::<SupervisorSummary>("the supervisor's summary", &sup).status;
     let estops = sup_status
         .detections
         .iter()

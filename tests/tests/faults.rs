@@ -30,7 +30,7 @@ use std::time::{Duration, Instant};
 
 use protocol::Pacing;
 use protocol::status::plant::RunSummary;
-use protocol::status::supervisor::{StopCause, SupervisorMode, SupervisorStatus};
+use protocol::status::supervisor::{StopCause, SupervisorMode, SupervisorSummary};
 use protocol::{Command, Faults, JointId, SystemConfig};
 use rehabexos_tests::faults::{
     MotorLimits, Probe, SeededRng, check_command_steps, check_commands, check_motor_limits,
@@ -169,7 +169,7 @@ fn an_agent_killed_and_restarted_stays_stopped_until_reset() {
     probe.close();
     let run: RunSummary = typed("the plant's summary", &plant);
     assert_eq!(run.ticks, spec.ticks(), "{plant}\n{plant_err}");
-    let status: SupervisorStatus = typed("the supervisor's summary", &sup);
+    let status = typed::<SupervisorSummary>("the supervisor's summary", &sup).status;
     assert_eq!(status.mode, SupervisorMode::Running, "{sup}\n{sup_err}");
     let (detection, lost) = status
         .detections
@@ -339,7 +339,7 @@ fn the_supervisor_killed_and_restarted_leaves_the_arm_stopped_until_reset() {
     probe.close();
     let run: RunSummary = typed("the plant's summary", &plant);
     assert_eq!(run.ticks, spec.ticks(), "{plant}\n{plant_err}");
-    let status: SupervisorStatus = typed("the supervisor's summary", &sup);
+    let status = typed::<SupervisorSummary>("the supervisor's summary", &sup).status;
     assert_eq!(status.mode, SupervisorMode::Running, "{sup}\n{sup_err}");
     eprintln!(
         "the probe saw the last report before every agent's StaleSetpoint {:.0} ms after the kill",

@@ -33,7 +33,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use protocol::status::plant::RunSummary;
-use protocol::status::supervisor::{SupervisorMode, SupervisorStatus};
+use protocol::status::supervisor::{SupervisorMode, SupervisorSummary};
 use protocol::{Faults, Pacing};
 use rehabexos_tests::netns::{Net, ip, net_or_panic};
 use rehabexos_tests::system::{
@@ -140,7 +140,7 @@ fn run_checked<T>(
         Some(0),
         "{plant}\n{plant_err}"
     );
-    let status: SupervisorStatus = typed("the supervisor's summary", &sup);
+    let status = typed::<SupervisorSummary>("the supervisor's summary", &sup).status;
     assert_eq!(status.mode, SupervisorMode::Running, "{sup}\n{sup_err}");
     let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
     let joints = &plant_run.joints;

@@ -26,7 +26,7 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 
 use protocol::status::plant::RunSummary;
-use protocol::status::supervisor::{SupervisorMode, SupervisorStatus};
+use protocol::status::supervisor::{SupervisorMode, SupervisorSummary};
 use protocol::{Faults, Pacing};
 use protocol::{JointId, MotorCommand, SystemConfig};
 use rehabexos_tests::faults::{
@@ -83,7 +83,7 @@ fn a_flood_on_a_joints_keys_is_rejected_and_changes_nothing_in_lockstep() {
     }
     let run: RunSummary = typed("the plant's summary", &plant);
     assert_eq!(run.ticks, spec.ticks(), "{plant}\n{plant_err}");
-    let status: SupervisorStatus = typed("the supervisor's summary", &sup);
+    let status = typed::<SupervisorSummary>("the supervisor's summary", &sup).status;
     assert_eq!(status.mode, SupervisorMode::Running, "{sup}\n{sup_err}");
     for (j, a, err) in &agents {
         let summary = agent_summary(a);
@@ -287,7 +287,9 @@ fn starved_and_flooded_in_real_time_the_arm_stays_within_its_limits() {
     let config = SystemConfig::embedded().unwrap();
     let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
     let joints = by_joint(&trace);
-    let sup_mode = typed::<SupervisorStatus>("the supervisor's summary", &sup).mode;
+    let sup_mode = typed::<SupervisorSummary>("the supervisor's summary", &sup)
+        .status
+        .mode;
     for (j, a, err) in &agents {
         let latched = latched_faults(a);
         let summary = agent_summary(a);
@@ -401,7 +403,7 @@ fn control_processes_stalled_while_the_plant_runs_switch_the_torque_off_at_once(
     probe.close();
     let run: RunSummary = typed("the plant's summary", &plant);
     assert_eq!(run.ticks, spec.ticks(), "{plant}\n{plant_err}");
-    let status: SupervisorStatus = typed("the supervisor's summary", &sup);
+    let status = typed::<SupervisorSummary>("the supervisor's summary", &sup).status;
     assert_eq!(
         status.mode,
         SupervisorMode::ProtectiveStop,

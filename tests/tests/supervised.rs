@@ -8,7 +8,7 @@
 use std::time::Duration;
 
 use protocol::status::plant::RunSummary;
-use protocol::status::supervisor::{StopCause, SupervisorMode, SupervisorStatus};
+use protocol::status::supervisor::{StopCause, SupervisorMode, SupervisorSummary};
 use protocol::{Faults, Pacing};
 use rehabexos_tests::system::{
     PlantRow, StatusWatch, System, SystemSpec, Transparency, agent_summary, by_joint, finish,
@@ -55,7 +55,7 @@ fn transparent_arm_is_weightless_under_a_pushing_user() {
     let (trace, plant, sup, agents) = run_to_end(&spec);
     let run: RunSummary = typed("the plant's summary", &plant);
     assert_eq!(run.ticks, spec.ticks(), "{plant}");
-    let status: SupervisorStatus = typed("the supervisor's summary", &sup);
+    let status = typed::<SupervisorSummary>("the supervisor's summary", &sup).status;
     assert_eq!(status.mode, SupervisorMode::Running, "{sup}");
     for agent in &agents {
         assert_eq!(
@@ -94,7 +94,7 @@ fn left_arm_is_as_transparent_as_the_right() {
     let (trace, plant, sup, agents) = run_to_end(&spec);
     let run: RunSummary = typed("the plant's summary", &plant);
     assert_eq!(run.ticks, spec.ticks(), "{plant}");
-    let status: SupervisorStatus = typed("the supervisor's summary", &sup);
+    let status = typed::<SupervisorSummary>("the supervisor's summary", &sup).status;
     assert_eq!(status.mode, SupervisorMode::Running, "{sup}");
     for agent in &agents {
         assert_eq!(
@@ -168,7 +168,7 @@ fn patient_force_at_the_handle_is_estimated_from_the_joint_torques() {
     }
     let run: RunSummary = typed("the plant's summary", &plant);
     assert_eq!(run.ticks, spec.ticks(), "{plant}");
-    let status: SupervisorStatus = typed("the supervisor's summary", &sup);
+    let status = typed::<SupervisorSummary>("the supervisor's summary", &sup).status;
     assert_eq!(status.mode, SupervisorMode::Running, "{sup}\n{sup_err}");
     assert!(samples.len() >= 5, "only {} force samples", samples.len());
     let n = samples.len() as f64;
@@ -206,7 +206,7 @@ fn elbow_stops_at_its_wall() {
     let (trace, plant, sup, _) = run_to_end(&spec);
     let run: RunSummary = typed("the plant's summary", &plant);
     assert_eq!(run.ticks, spec.ticks(), "{plant}");
-    let status: SupervisorStatus = typed("the supervisor's summary", &sup);
+    let status = typed::<SupervisorSummary>("the supervisor's summary", &sup).status;
     assert_eq!(status.mode, SupervisorMode::Running, "{sup}");
     let j4 = &by_joint(&trace)["J4"];
     let max_angle = j4.iter().map(|r| r.theta_l_rad).fold(f64::MIN, f64::max);
@@ -265,7 +265,7 @@ fn killing_an_agent_stops_the_other_joints() {
     let (sup, sup_err) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
     let run: RunSummary = typed("the plant's summary", &plant);
     assert_eq!(run.ticks, spec.ticks(), "{plant}");
-    let status: SupervisorStatus = typed("the supervisor's summary", &sup);
+    let status = typed::<SupervisorSummary>("the supervisor's summary", &sup).status;
     assert_eq!(
         status.mode,
         SupervisorMode::ProtectiveStop,
@@ -360,7 +360,7 @@ fn estop_switches_every_joint_off_and_reset_needs_the_operator() {
         running_again,
         "the reset did not bring the system back: {sup}"
     );
-    let status: SupervisorStatus = typed("the supervisor's summary", &sup);
+    let status = typed::<SupervisorSummary>("the supervisor's summary", &sup).status;
     let estop = status
         .detections
         .iter()
@@ -485,7 +485,7 @@ fn exercise_switch_is_bumpless_and_acts() {
     let (sup, _) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
     let run: RunSummary = typed("the plant's summary", &plant);
     assert_eq!(run.ticks, spec.ticks(), "{plant}");
-    let status: SupervisorStatus = typed("the supervisor's summary", &sup);
+    let status = typed::<SupervisorSummary>("the supervisor's summary", &sup).status;
     assert_eq!(status.mode, SupervisorMode::Running, "{sup}");
     assert_eq!(status.exercise.as_deref(), Some("joint-assist"), "{sup}");
     assert_eq!(status.counters.exercise_changes, 1, "{sup}");

@@ -3,6 +3,8 @@
 //! - [`SupervisorStatus`]: published on `<p>/supervisor/status` (10 Hz) and answered on
 //!   `<p>/supervisor/info` ([`SupervisorInfo`] is the same document).
 //! - [`OperatorReply`]: the answer on `<p>/supervisor/operator`.
+//! - [`SupervisorSummary`]: the line `supervisor run --summary` prints at exit, the last
+//!   status with the process's counters ([`SupervisorShellCounters`]) under `"shell"`.
 //!
 //! Field names and values are part of the interface (docs/monitoring.md, `supervisor
 //! watch`, the system tests). The supervisor writes these documents through a
@@ -157,6 +159,26 @@ pub struct SupervisorStatus {
 
 /// The answer on `<p>/supervisor/info`: the status document.
 pub type SupervisorInfo = SupervisorStatus;
+
+/// What the supervisor process (the shell around the node) counted: what it could not
+/// send and the joint states it could not read.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SupervisorShellCounters {
+    /// Puts zenoh refused plus messages or documents that could not be encoded.
+    pub put_errors: u64,
+    /// Joint states on `<p>/<J>/state` that did not decode.
+    pub state_decode_errors: u64,
+}
+
+/// The one line `supervisor run --summary` prints at exit: the last status, its fields at
+/// the top level, and the process's counters under `"shell"`. Written through a
+/// `serde_json::Value` (keys sorted at every level), as the status is.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SupervisorSummary {
+    #[serde(flatten)]
+    pub status: SupervisorStatus,
+    pub shell: SupervisorShellCounters,
+}
 
 /// What an accepted operator request did.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -350,6 +372,35 @@ mod tests {
         let text = serde_json::to_value(&status).unwrap().to_string();
         let back: SupervisorStatus = serde_json::from_str(&text).unwrap();
         assert_eq!(back, status);
+    }
+
+    /// The summary line's exact text: the status's fields at the top level and `"shell"`
+    /// among them in key order, as `supervisor run --summary` has always printed it (the
+    /// system tests and `exo-lab launch` read it).
+    #[test]
+    fn the_summary_line_is_the_status_with_the_shell_counters() {
+        let summary = SupervisorSummary {
+            status: sample_status(),
+            shell: SupervisorShellCounters {
+                put_errors: 3,
+                state_decode_errors: 1,
+            },
+        };
+        let got = serde_json::to_value(&summary).unwrap();
+        let mut want = serde_json::to_value(sample_status()).unwrap();
+        want.as_object_mut().unwrap().insert(
+            "shell".to_owned(),
+            json!({"put_errors": 3, "state_decode_errors": 1}),
+        );
+        assert_eq!(got.to_string(), want.to_string());
+        assert!(
+            got.to_string().contains(
+                r#""ramping":false,"shell":{"put_errors":3,"state_decode_errors":1},"time_s":1.5}"#
+            ),
+            "{got}"
+        );
+        let back: SupervisorSummary = serde_json::from_str(&got.to_string()).unwrap();
+        assert_eq!(back, summary);
     }
 
     #[test]

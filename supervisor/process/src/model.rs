@@ -1,7 +1,12 @@
 //! The arm's model from the configuration and the URDF, for `run` and `gravity`.
 
-#[allow(clippy::wildcard_imports)]
-use super::*;
+use std::collections::BTreeMap;
+
+use anyhow::{Context, anyhow, bail};
+use protocol::{JointId, SystemConfig};
+use supervisor::ExoModel;
+
+use crate::cli::{GravityArgs, ModelArgs};
 
 /// Loads the configuration, the model and the envelopes of every configured joint.
 pub(crate) fn load(

@@ -1,8 +1,21 @@
 //! The operator's commands (`status`, `watch`, `estop`, `reset`, `protective-stop`,
 //! `exercise`): one query each to the running supervisor, as a zenoh client of the hub.
 
-#[allow(clippy::wildcard_imports)]
-use super::*;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, anyhow, bail};
+use protocol::status::supervisor::{OperatorReply, SupervisorStatus};
+use protocol::{
+    Direction, ExerciseSpec, HandleReference, JointReference, OperatorAction, OperatorRequest,
+};
+use serde_json::Value;
+use zenoh::Wait;
+use zenoh::handlers::FifoChannel;
+use zenoh_driver::{Role, ZenohContext};
+
+use crate::cli::{ClientArgs, ExerciseArgs, ExerciseKind, WatchArgs};
 
 /// Sends one query to the running supervisor and returns its JSON answer.
 pub(crate) fn ask(args: &ClientArgs, key: &str, payload: Option<Vec<u8>>) -> anyhow::Result<Value> {
