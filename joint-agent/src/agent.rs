@@ -148,6 +148,8 @@ pub struct AgentParams {
     pub shaping: Shaping,
     /// Bandwidth of the link-acceleration estimate the `acceleration` shaping uses, Hz.
     pub link_acceleration_bandwidth_hz: f64,
+    /// The design's weights (`None`: the law's, from the actuator's configuration).
+    pub tuning: Option<Tuning>,
 }
 
 impl AgentParams {
@@ -178,6 +180,7 @@ impl AgentParams {
             retune_transfer_s: 0.5,
             shaping: Shaping::Simple,
             link_acceleration_bandwidth_hz: shaping::DEFAULT_BANDWIDTH_HZ,
+            tuning: None,
         }
     }
 }
@@ -338,6 +341,9 @@ pub struct AgentCore {
     tau_s_d_nm: f64,
     link_acceleration: LinkAccelerationEstimator,
     interaction: Option<HeldInteraction>,
+    /// Simulation studies only: the states the next step uses instead of the filter's
+    /// ([`AgentCore::use_exact_states`]).
+    exact_states: Option<[f64; 4]>,
 }
 
 fn positive_periods(flag: &str, periods: u32) -> Result<u32, ValueError> {
@@ -375,7 +381,10 @@ impl AgentCore {
             source,
         };
         let model = JointModel::from_actuator(actuator).map_err(|e| rejected(e.into()))?;
-        let tuning = Tuning::for_law(actuator, params.law).map_err(|e| rejected(e.into()))?;
+        let tuning = match params.tuning {
+            Some(tuning) => tuning,
+            None => Tuning::for_law(actuator, params.law).map_err(|e| rejected(e.into()))?,
+        };
         let limits = TorqueLimits::new(
             actuator.motor_torque_max_nm,
             actuator.motor_torque_rate_max_nm_per_s,
@@ -464,7 +473,30 @@ impl AgentCore {
             tau_s_d_nm: 0.0,
             link_acceleration,
             interaction: None,
+            exact_states: None,
         })
+    }
+
+    /// Simulation studies only (the paper's Fig. 7 ignores measurement errors): the next
+    /// sample's step feeds the law `x = [tau_s, tau_s', d, integral]` (the plant's true
+    /// states) instead of the filter's estimate. A deployed agent never calls this.
+    pub fn use_exact_states(&mut self, x: [f64; 4]) {
+        self.exact_states = Some(x);
+    }
+
+    /// The last sample stepped.
+    pub fn last_sample(&self) -> Option<&SensorSample> {
+        self.last_sample.as_ref()
+    }
+
+    /// The desired sensor torque of the last step (after shaping), Nm.
+    pub fn tau_s_d_nm(&self) -> f64 {
+        self.tau_s_d_nm
+    }
+
+    /// The desired interaction torque of the last step, Nm.
+    pub fn tau_l_d_nm(&self) -> f64 {
+        self.tau_l_d_nm
     }
 
     pub fn params(&self) -> &AgentParams {
@@ -775,6 +807,7 @@ impl AgentCore {
                 .predict_missed(u32::try_from(periods).unwrap_or(u32::MAX));
         }
         let mode = self.mode();
+        let exact_states = self.exact_states.take();
         let mut limited = Faults::NONE;
         match mode {
             AgentMode::Idle | AgentMode::TorqueOff => {
@@ -801,12 +834,16 @@ impl AgentCore {
                     link_acceleration,
                     tau_l_measured_nm.unwrap_or(f64::NAN),
                 );
-                let out = self.regulator.step(&StepInput {
+                let input = StepInput {
                     tau_s_measured_nm: sample.tau_s_nm,
                     motor_velocity_rad_per_s: sample.theta_m_dot_rad_per_s,
                     tau_s_d_nm: self.tau_s_d_nm,
                     tau_s_d_rate_nm_per_s: rate,
-                });
+                };
+                let out = match exact_states {
+                    Some(x) => self.regulator.step_exact(&x, &input),
+                    None => self.regulator.step(&input),
+                };
                 self.tau_m_nm = out.tau_m_nm;
                 if out.torque_limited {
                     limited.insert(Faults::MOTOR_TORQUE_LIMITED);

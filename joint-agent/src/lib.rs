@@ -2,7 +2,7 @@
 //!
 //! Pure library code: every function takes its inputs (and time, where it matters) as
 //! arguments and does no I/O, so the same code runs in the agent process, in the
-//! in-process scenarios and in the reports.
+//! scenarios on the in-memory driver and in the reports.
 //!
 //! - [`model`]: the joint as the controller believes it, its tuning and friction model.
 //! - [`riccati`]: CARE/DARE/Lyapunov/Sylvester solvers with residual checks (no LAPACK).

@@ -9,7 +9,8 @@
 //! The `joint-agent` process runs it on the Zenoh driver and the tests on the in-memory
 //! one, through [`Node::handle`]. In lockstep with the supervisor's setpoints, the sample
 //! after a state report is held until the supervisor's answer to that report arrives (at
-//! most [`SETPOINT_ANSWER_WAIT_NS`]), so the step uses it as the in-process loop does.
+//! most [`SETPOINT_ANSWER_WAIT_NS`]), so each step uses the answer to the report before it
+//! whatever the transport's timing.
 //! The info is the standing answer of [`INFO`] ([`Outbox::set_answer`]), refreshed with
 //! each status and retune. Two things need I/O or heavy work and stay with the process:
 //! designing a retune ([`TuneDesk`], on a thread of its own, hands a [`Candidate`] to
@@ -197,6 +198,11 @@ impl AgentNode {
 
     pub fn core(&self) -> &AgentCore {
         &self.core
+    }
+
+    /// The core, for simulation studies ([`AgentCore::use_exact_states`]).
+    pub fn core_mut(&mut self) -> &mut AgentCore {
+        &mut self.core
     }
 
     pub fn counters(&self) -> &NodeCounters {

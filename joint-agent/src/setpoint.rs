@@ -1,7 +1,7 @@
 //! Local setpoint profiles: `tau_s^D(t)` and its derivative as functions of time, for
 //! commissioning a joint without a supervisor and for the paper's scenarios
 //! (`20 sin(0.4 pi t)` Nm). Parsed from a short text form so the same profile can be given
-//! to the agent process and to the in-process scenarios.
+//! to the agent process and to the scenarios' agents.
 
 use std::f64::consts::PI;
 use std::str::FromStr;

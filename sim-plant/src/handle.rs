@@ -2,8 +2,8 @@
 //! the true `tau_l` plus the sensor's own noise, from its own random stream (apart from
 //! the plant's, so adding the sensor changes nothing else in a run). It is what the
 //! paper's outer interaction-torque loop reads; `sim-plant run` publishes it on
-//! `<prefix>/<joint>/interaction` for the rig scenarios, and the in-process runs use the
-//! same model, so the two stay bit-identical in lockstep.
+//! `<prefix>/<joint>/interaction` for the rig scenarios, over Zenoh or in memory alike,
+//! so the two stay bit-identical in lockstep.
 
 use protocol::validate::{self, ValueError};
 

@@ -331,7 +331,7 @@ impl PlantNode {
         } = settings;
         let n = joints.len();
         // The rig's handle sensor, one per joint, each with its own noise stream (the rig
-        // has one joint, whose stream is the in-process runs' one).
+        // has one joint, whose stream is the one the studies' runs use).
         let handle_sensors = if scenario.handle_sensor {
             (0..n)
                 .map(|i| HandleSensor::new(handle_sensor_noise_nm, seed.wrapping_add(i as u64)))

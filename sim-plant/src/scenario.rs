@@ -1,5 +1,5 @@
 //! Named scenarios: a plant, its scripts and the controller settings that belong with
-//! them, defined once so the in-process `exo-lab scenario` runs and the distributed
+//! them, defined once so the in-memory `exo-lab scenario` runs and the distributed
 //! `sim-plant run --scenario` runs are the same experiment.
 //!
 //! The paper's single-joint test rig (joint J1 on AG1, a local setpoint profile):

@@ -1,7 +1,7 @@
 //! The per-tick trace of a plant run, as CSV: one row per tick per actuated joint, the
 //! state at the tick's sample instant and the motor torque held over the step that
-//! follows it. The plant process writes it with `--trace-csv`; an in-process run writes
-//! the same rows with [`rows`], so the two can be compared line by line.
+//! follows it. The plant process writes it with `--trace-csv`; the plant's node hands the
+//! same rows to an in-memory run ([`rows`]), so the two can be compared line by line.
 //!
 //! Columns ([`TRACE_CSV_HEADER`]); torques in N m at the output, angles in rad:
 //!

@@ -1,12 +1,11 @@
-//! The project's experiments: in-process scenarios that step the real regulator against
-//! the real plant with no network (the `exo-lab` binary), and, under `tests/`, the
-//! multi-process integration tests that start the real binaries.
+//! The project's experiments: scenarios that run the real nodes on the in-memory driver
+//! with no network (the `exo-lab` binary), and, under `tests/`, the multi-process
+//! integration tests that start the real binaries.
 //!
 //! - [`ident`]: identification of the joint's resonance from a chirp (simulated or recorded).
 //! - [`in_memory`]: the in-memory driver: several nodes on one simulated clock, with
 //!   latency, loss and stalls per link, in order, and link faults scripted over a window
 //!   of time; deterministic.
-//! - [`inprocess`]: one scenario run, lockstep by construction, with its trace and metrics.
 //! - [`faults`]: fault injection for the multi-process tests (seeded kill points, a
 //!   probe that times detections, floods, the motor-limit check over a trace).
 //! - [`bench`]: the pure parts of `exo-lab bench-loop` (`/proc` parsing, the report).
@@ -17,17 +16,19 @@
 //! - [`procs`]: the real binaries, started on free loopback ports for multi-process tests.
 //! - [`relay`]: a fault-injecting TCP relay (delay, jitter, loss as stalls, partition).
 //! - [`reproduce`]: the paper reproduced, tuned and stretched: `exo-lab reproduce`.
+//! - [`study`]: one scenario run on the real plant and agent nodes in lockstep, with what
+//!   a study varies (mismatch, delay, weights, exact states), its trace and metrics.
 //! - [`system`]: the whole supervised system (plant, agents, supervisor) as processes.
 
 pub mod bench;
 pub mod faults;
 pub mod ident;
 pub mod in_memory;
-pub mod inprocess;
 pub mod launch;
 pub mod netns;
 pub mod nodes;
 pub mod procs;
 pub mod relay;
 pub mod reproduce;
+pub mod study;
 pub mod system;

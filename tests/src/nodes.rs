@@ -1,12 +1,10 @@
-//! The real nodes wired in memory, as the processes are wired over Zenoh: the rig (the
-//! plant's node and J1's agent node with a local setpoint profile, in lockstep) and the
-//! supervised arm (the plant's node, the four agents' nodes and the supervisor's node, in
-//! lockstep or in real time on the simulated clock, with scripted link faults and
-//! operator requests), on the in-memory driver. Tests and tools build on these instead of
-//! starting processes.
+//! The supervised arm wired in memory as the processes are wired over Zenoh: the plant's
+//! node, the four agents' nodes and the supervisor's node, in lockstep or in real time on
+//! the simulated clock, with scripted link faults and operator requests, on the
+//! in-memory driver. Tests build on it instead of starting processes (the one-joint rig
+//! of the studies is [`crate::study`]).
 
 use joint_agent::node::{AgentNode, NodeConfig};
-use joint_agent::setpoint::SetpointProfile;
 use joint_agent::shaping::Shaping;
 use joint_agent::{AgentCore, AgentError, AgentMode, AgentParams, Law, SetpointSource};
 use protocol::node::Traffic;
@@ -44,36 +42,6 @@ pub enum NodesError {
     Stalled { tick: u64 },
     #[error("the run did not end within {events} events")]
     Runaway { events: u64 },
-}
-
-/// J1's agent node on the rig, as `distributed.rs` starts the process: a local setpoint
-/// profile, designed for the rig's link (`--jl`), lockstep, `samples` steps.
-fn rig_agent(
-    config: &SystemConfig,
-    keys: &Keys,
-    friction_model: bool,
-    shaping: Shaping,
-    samples: u64,
-) -> Result<AgentNode, NodesError> {
-    let joint = JointId::new(1)?;
-    let mut actuator = config.joint_design_actuator("J1")?;
-    actuator.jl_kg_m2 = config.actuator("ag1")?.jl_kg_m2;
-    let profile = "paper"
-        .parse::<SetpointProfile>()
-        .map_err(NodesError::Setup)?;
-    let params = AgentParams {
-        law: Law::Jtf1,
-        friction_model,
-        period_s: PERIOD_S,
-        timing: Pacing::Lockstep,
-        setpoint: SetpointSource::Local(profile),
-        shaping,
-        ..AgentParams::new(joint)
-    };
-    Ok(AgentNode::new(
-        AgentCore::new(&actuator, params)?,
-        node_config(keys, samples),
-    ))
 }
 
 fn node_config(keys: &Keys, samples: u64) -> NodeConfig {
@@ -144,57 +112,6 @@ fn scenario(config: &SystemConfig, name: &str, seed: u64) -> Result<Scenario, No
             ..ScenarioOptions::default()
         },
     )?)
-}
-
-/// A rig scenario (fig7, fig8, ...) with J1's agent, in lockstep on the in-memory
-/// driver, for `duration_s`: the plant's trace, one row per tick.
-pub fn rig_trace(
-    config: &SystemConfig,
-    name: &str,
-    friction_model: bool,
-    seed: u64,
-    shaping: Shaping,
-    duration_s: f64,
-) -> Result<Vec<TraceRow>, NodesError> {
-    let keys = Keys::new(protocol::DEFAULT_PREFIX).map_err(|e| NodesError::Setup(e.to_string()))?;
-    let samples = (duration_s / PERIOD_S).round() as u64;
-    let mut driver = InMemoryDriver::new(seed);
-    let plant = plant_node(
-        &keys,
-        scenario(config, name, seed)?,
-        seed,
-        duration_s,
-        PlantPacing {
-            pacing: Pacing::Lockstep,
-            supervisor_every: 0,
-        },
-        true,
-    )?;
-    let plant = driver.add("sim-plant", Box::new(plant));
-    let agent = rig_agent(config, &keys, friction_model, shaping, samples)?;
-    driver.add("joint-agent J1", Box::new(agent));
-    let mut rows = Vec::with_capacity(samples as usize);
-    let mut events = 0u64;
-    // One event at a time, so each step's trace rows are read before the next step.
-    while let Some(handled) = driver.step(u64::MAX) {
-        events += 1;
-        if events > 1000 * samples.max(1) {
-            return Err(NodesError::Runaway { events });
-        }
-        if handled == plant
-            && let Some(new) = driver
-                .node_mut::<PlantNode>(plant)
-                .and_then(PlantNode::take_trace_rows)
-        {
-            rows.extend(new);
-        }
-        if !driver.is_running(plant) {
-            return Ok(rows);
-        }
-    }
-    Err(NodesError::Stalled {
-        tick: rows.len() as u64,
-    })
 }
 
 /// How the supervised arm runs ([`Arm::with_options`]).

@@ -1,11 +1,11 @@
-//! The distributed loop against the in-process one and the in-memory one: sim-plant and a
-//! joint-agent as real processes over Zenoh on free loopback ports, in lockstep, must
-//! produce the same trajectory as `exo-lab scenario` and as the same nodes on the
-//! in-memory driver (`rehabexos_tests::nodes`) for the same seed, bit for bit: the same regulator
-//! code fed the same samples (f64 survives postcard exactly), the same plant. That holds
-//! for the paper's three setpoint laws as well: the agent's link-acceleration estimate
-//! runs on the encoder angles it receives, and the interaction loop reads the rig's
-//! handle sensor the plant publishes (the same noise stream as the in-process run's).
+//! The distributed loop against the in-memory one: sim-plant and a joint-agent as real
+//! processes over Zenoh on free loopback ports, in lockstep, must produce the same
+//! trajectory as the same nodes on the in-memory driver (`exo-lab scenario`,
+//! `rehabexos_tests::study`) for the same seed, bit for bit: the same nodes fed the same
+//! samples (f64 survives postcard exactly), the same plant; Zenoh changes nothing. That
+//! holds for the paper's three setpoint laws as well: the agent's link-acceleration
+//! estimate runs on the encoder angles it receives, and the interaction loop reads the
+//! rig's handle sensor the plant publishes (the same noise stream as the in-memory run's).
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -16,9 +16,8 @@ use joint_agent::Law;
 use joint_agent::shaping::Shaping;
 use protocol::SystemConfig;
 use protocol::status::plant::RunSummary;
-use rehabexos_tests::inprocess::{RunSpec, TraceRow, measure, run};
-use rehabexos_tests::nodes::rig_trace;
 use rehabexos_tests::procs::{Proc, binary, free_port};
+use rehabexos_tests::study::{RunSpec, TraceRow, measure, run};
 use rehabexos_tests::system::{agent_summary, summary_line, typed};
 
 struct PlantRow {
@@ -59,7 +58,7 @@ fn shaping_flag(shaping: Shaping) -> String {
     }
 }
 
-fn distributed_matches_in_process(
+fn distributed_matches_in_memory(
     scenario: &str,
     friction_model: bool,
     seed: u64,
@@ -117,7 +116,7 @@ fn distributed_matches_in_process(
             "--setpoint",
             "paper",
         ])
-        // The rig's link, as the in-process run believes.
+        // The rig's link, as the in-memory run's agent believes.
         .args(["--jl", &rig_jl_kg_m2()])
         .args([
             "--law",
@@ -171,7 +170,7 @@ fn distributed_matches_in_process(
         assert_eq!(
             r.tau_s_true_nm.to_bits(),
             l.tau_s_nm.to_bits(),
-            "tick {i}: tau_s {} (distributed) vs {} (in-process)",
+            "tick {i}: tau_s {} (distributed) vs {} (in memory)",
             r.tau_s_true_nm,
             l.tau_s_nm
         );
@@ -179,25 +178,6 @@ fn distributed_matches_in_process(
             r.tau_m_cmd_nm.to_bits(),
             l.tau_m_nm.to_bits(),
             "tick {i}: tau_m"
-        );
-    }
-    // And the same nodes on the in-memory driver, bit for bit: Zenoh changes nothing.
-    let in_memory = rig_trace(
-        &SystemConfig::embedded().unwrap(),
-        scenario,
-        friction_model,
-        seed,
-        shaping,
-        duration_s,
-    )
-    .unwrap();
-    assert_eq!(remote.len(), in_memory.len());
-    for (i, (r, m)) in remote.iter().zip(&in_memory).enumerate() {
-        assert_eq!(r.tick, m.tick);
-        assert_eq!(
-            (r.tau_s_true_nm.to_bits(), r.tau_m_cmd_nm.to_bits()),
-            (m.tau_s_true_nm.to_bits(), m.tau_m_cmd_nm.to_bits()),
-            "tick {i}: distributed vs in memory"
         );
     }
     // Hence the same tracking figures.
@@ -214,7 +194,7 @@ fn distributed_matches_in_process(
     assert_eq!(a.max_abs_error_nm, local.metrics.max_abs_error_nm);
     assert_eq!(a.rms_error_nm, local.metrics.rms_error_nm);
     eprintln!(
-        "{scenario} ({}): distributed == in-process, max |e| {:.4} Nm, max interaction error {:.4} Nm",
+        "{scenario} ({}): distributed == in memory, max |e| {:.4} Nm, max interaction error {:.4} Nm",
         shaping_flag(shaping),
         a.max_abs_error_nm,
         a.max_abs_interaction_error_nm
@@ -223,25 +203,25 @@ fn distributed_matches_in_process(
 }
 
 #[test]
-fn fig7_distributed_lockstep_equals_in_process() {
-    distributed_matches_in_process("fig7", false, 1, Shaping::Simple);
+fn fig7_distributed_lockstep_equals_in_memory() {
+    distributed_matches_in_memory("fig7", false, 1, Shaping::Simple);
 }
 
 #[test]
-fn fig8_distributed_lockstep_equals_in_process() {
-    distributed_matches_in_process("fig8", true, 5, Shaping::Simple);
+fn fig8_distributed_lockstep_equals_in_memory() {
+    distributed_matches_in_memory("fig8", true, 5, Shaping::Simple);
 }
 
 /// The paper's outer interaction-torque loop, selected per joint in the agent, on the
 /// rig's handle sensor over Zenoh.
 #[test]
-fn fig8_interaction_loop_distributed_equals_in_process() {
-    distributed_matches_in_process("fig8", true, 5, Shaping::InteractionLoop { k_tau_l: 3.0 });
+fn fig8_interaction_loop_distributed_equals_in_memory() {
+    distributed_matches_in_memory("fig8", true, 5, Shaping::InteractionLoop { k_tau_l: 3.0 });
 }
 
 /// The link-acceleration law in the agent, with a tenth of the rig's link inertia (the
 /// full inertia is unstable with a lagging acceleration estimate: exo-lab reproduce).
 #[test]
-fn fig8_acceleration_law_distributed_equals_in_process() {
-    distributed_matches_in_process("fig8", true, 5, Shaping::Acceleration { jl_kg_m2: 0.07 });
+fn fig8_acceleration_law_distributed_equals_in_memory() {
+    distributed_matches_in_memory("fig8", true, 5, Shaping::Acceleration { jl_kg_m2: 0.07 });
 }

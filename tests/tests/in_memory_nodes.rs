@@ -1,70 +1,17 @@
-//! The real nodes on the in-memory driver (`rehabexos_tests::nodes`): the plant's node
-//! and a joint agent's node wired as the processes are (the same keys, the same
-//! declarations), on one simulated clock, in lockstep. Their trajectory equals the
-//! in-process runner's (and so the distributed one's, `distributed.rs`) bit for bit, for
-//! the paper's scenarios and its three setpoint laws, with no process and no network;
-//! and the supervised arm (plant, four agents, supervisor) runs and stops as the
-//! processes do, in lockstep and in real time on the simulated clock, where a joint's
-//! links can be delayed tick by tick (`lost_samples.rs` and `arm_oscillation.rs` build
-//! on that).
+//! The supervised arm's real nodes on the in-memory driver (`rehabexos_tests::nodes`):
+//! the plant, four agents and the supervisor wired as the processes are (the same keys,
+//! the same declarations), on one simulated clock. It runs and stops as the processes
+//! do, in lockstep and in real time on the simulated clock, where a joint's links can be
+//! delayed tick by tick (`lost_samples.rs` and `arm_oscillation.rs` build on that). The
+//! one-joint rig on the same driver (`rehabexos_tests::study`) equals the processes over
+//! Zenoh bit for bit: `distributed.rs`.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use joint_agent::shaping::Shaping;
-use joint_agent::{AgentMode, Law};
+use joint_agent::AgentMode;
 use protocol::status::supervisor::SupervisorMode;
 use protocol::{Keys, SystemConfig};
-use rehabexos_tests::inprocess::{RunSpec, run};
-use rehabexos_tests::nodes::{Arm, ArmOptions, JointLinkFault, PERIOD_S, rig_trace};
-
-/// The in-memory run against `exo-lab scenario`'s in-process runner, bit for bit.
-fn equals_in_process(scenario: &str, friction_model: bool, seed: u64, shaping: Shaping) {
-    let duration_s = 3.0;
-    let config = SystemConfig::embedded().unwrap();
-    let rows = rig_trace(&config, scenario, friction_model, seed, shaping, duration_s).unwrap();
-    let mut spec = RunSpec::new(scenario, Law::Jtf1);
-    spec.seed = seed;
-    spec.duration_s = Some(duration_s);
-    spec.friction_model = Some(friction_model);
-    spec.shaping = shaping;
-    let local = run(&spec, &config).unwrap();
-    assert_eq!(rows.len(), local.trace.len());
-    for (i, (r, l)) in rows.iter().zip(&local.trace).enumerate() {
-        assert_eq!(r.tick, i as u64);
-        assert_eq!(
-            r.tau_s_true_nm.to_bits(),
-            l.tau_s_nm.to_bits(),
-            "tick {i}: tau_s {} (in memory) vs {} (in process)",
-            r.tau_s_true_nm,
-            l.tau_s_nm
-        );
-        assert_eq!(
-            r.tau_m_cmd_nm.to_bits(),
-            l.tau_m_nm.to_bits(),
-            "tick {i}: tau_m"
-        );
-    }
-}
-
-#[test]
-fn fig7_on_the_in_memory_driver_equals_in_process() {
-    equals_in_process("fig7", false, 1, Shaping::Simple);
-}
-
-#[test]
-fn fig8_on_the_in_memory_driver_equals_in_process() {
-    equals_in_process("fig8", true, 5, Shaping::Simple);
-}
-
-#[test]
-fn fig8_interaction_loop_on_the_in_memory_driver_equals_in_process() {
-    equals_in_process("fig8", true, 5, Shaping::InteractionLoop { k_tau_l: 3.0 });
-}
-
-#[test]
-fn fig8_acceleration_law_on_the_in_memory_driver_equals_in_process() {
-    equals_in_process("fig8", true, 5, Shaping::Acceleration { jl_kg_m2: 0.07 });
-}
+use rehabexos_tests::nodes::{Arm, ArmOptions, JointLinkFault, PERIOD_S};
 
 #[test]
 fn the_supervised_arm_runs_in_lockstep_on_the_in_memory_driver() {

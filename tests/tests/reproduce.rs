@@ -9,7 +9,7 @@ use std::process::Command;
 
 use joint_agent::Law;
 use protocol::SystemConfig;
-use rehabexos_tests::inprocess::{RunSpec, States, run};
+use rehabexos_tests::study::{RunSpec, States, run};
 use serde::Deserialize;
 
 // The parts of `metrics.json` this test reads. The file is written by

@@ -1,4 +1,5 @@
-//! In-process scenarios: the real regulator against the real plant, no network.
+//! The paper's scenarios as studies run them: the real plant and agent nodes on the
+//! in-memory driver (`rehabexos_tests::study`), no network.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -6,7 +7,7 @@ use joint_agent::DesignKind;
 use joint_agent::analysis::{StateSource, closed_loop_radius};
 use joint_agent::{JointModel, Law};
 use protocol::SystemConfig;
-use rehabexos_tests::inprocess::{RunSpec, States, TraceRow, measure, run};
+use rehabexos_tests::study::{RunSpec, ScenarioFigures, States, TraceRow, measure, run};
 use sim_plant::scenario::FIG8_UNMODELLED_FRICTION;
 
 fn config() -> SystemConfig {
@@ -74,7 +75,7 @@ fn kalman_loop_stays_stable_across_the_arms_link_inertia() {
     assert!(lo < 0.7 && hi > 0.7);
     let actuator = config.actuator("ag1").unwrap();
     let spec = RunSpec::new("rig-pulse", Law::Jtf1);
-    let regulator = rehabexos_tests::inprocess::build_regulator(&spec, actuator, false).unwrap();
+    let regulator = rehabexos_tests::study::regulator(&spec, actuator, false).unwrap();
     // Linear analysis over a fine sweep, both designs' observers fed the sensor.
     for i in 0..=40 {
         let jl = lo + (hi - lo) * i as f64 / 40.0;
@@ -187,18 +188,6 @@ fn the_continuous_design_run_naively_is_available_for_comparison() {
     assert_ne!(m.max_abs_error_nm, discrete.max_abs_error_nm);
 }
 
-/// The figures of `exo-lab scenario --json` this test reads (the binary writes them as a
-/// JSON value; no typed document to share).
-#[derive(Debug, serde::Deserialize)]
-struct ScenarioJson {
-    max_abs_error_nm: f64,
-    rms_error_nm: f64,
-    peak_motor_torque_nm: f64,
-    max_abs_tau_l_estimate_error_nm: f64,
-    diverged: bool,
-    ticks: u64,
-}
-
 #[test]
 fn exo_lab_prints_json_metrics_and_a_csv_trace() {
     let dir = std::env::temp_dir().join(format!("exo-lab-{}", std::process::id()));
@@ -216,7 +205,7 @@ fn exo_lab_prints_json_metrics_and_a_csv_trace() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let v: ScenarioJson = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+    let v: ScenarioFigures = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
         panic!(
             "the output does not read as the scenario's figures: {e}\n{}",
             String::from_utf8_lossy(&out.stdout)
@@ -229,32 +218,32 @@ fn exo_lab_prints_json_metrics_and_a_csv_trace() {
     let rows: Vec<TraceRow> = lines.map(parse_trace_row).collect();
 
     // The figures printed are those of the run the flags ask for, and of the trace
-    // written: the same run in process, and the metrics recomputed from the CSV, agree.
+    // written: the same run in this process, and the metrics recomputed from the CSV, agree.
     let mut spec = RunSpec::new("fig7", Law::Jtf2);
     spec.states = States::Exact;
     let config = config();
-    let in_process = run(&spec, &config).unwrap().metrics;
+    let direct = run(&spec, &config).unwrap().metrics;
     let from_csv = measure(&rows, spec.metrics_from_s, false);
     let default = run(&RunSpec::new("fig7", Law::Jtf1), &config)
         .unwrap()
         .metrics;
-    assert_ne!(in_process.max_abs_error_nm, default.max_abs_error_nm);
+    assert_ne!(direct.max_abs_error_nm, default.max_abs_error_nm);
     for (key, printed, expected) in [
         (
             "max_abs_error_nm",
             v.max_abs_error_nm,
-            in_process.max_abs_error_nm,
+            direct.max_abs_error_nm,
         ),
-        ("rms_error_nm", v.rms_error_nm, in_process.rms_error_nm),
+        ("rms_error_nm", v.rms_error_nm, direct.rms_error_nm),
         (
             "peak_motor_torque_nm",
             v.peak_motor_torque_nm,
-            in_process.peak_motor_torque_nm,
+            direct.peak_motor_torque_nm,
         ),
         (
             "max_abs_tau_l_estimate_error_nm",
             v.max_abs_tau_l_estimate_error_nm,
-            in_process.max_abs_tau_l_estimate_error_nm,
+            direct.max_abs_tau_l_estimate_error_nm,
         ),
     ] {
         // serde_json's default float parsing may land one unit in the last place off.
@@ -264,9 +253,9 @@ fn exo_lab_prints_json_metrics_and_a_csv_trace() {
             "{key}: {printed} vs {expected}"
         );
     }
-    assert_eq!(v.ticks, in_process.ticks);
+    assert_eq!(v.ticks, direct.ticks);
     assert!(!v.diverged);
-    assert_eq!(from_csv, in_process);
+    assert_eq!(from_csv, direct);
     let bad = std::process::Command::new(env!("CARGO_BIN_EXE_exo-lab"))
         .args(["scenario", "fig9"])
         .output()

@@ -385,6 +385,7 @@ impl RunArgs {
                 .or(configured_shaping)
                 .unwrap_or(Shaping::Simple),
             link_acceleration_bandwidth_hz: self.link_acceleration_bandwidth_hz,
+            tuning: None,
         }
     }
 

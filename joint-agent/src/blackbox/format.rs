@@ -101,6 +101,9 @@ pub struct ReplayParams {
     /// How `tau_s^D` is shaped (`{"kind": "simple"}`, ...).
     pub shaping: crate::shaping::Shaping,
     pub link_acceleration_bandwidth_hz: f64,
+    /// The design's weights where they are not the law's configured ones.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tuning: Option<crate::Tuning>,
 }
 
 impl ReplayParams {
@@ -124,6 +127,7 @@ impl ReplayParams {
             retune_transfer_s: p.retune_transfer_s,
             shaping: p.shaping,
             link_acceleration_bandwidth_hz: p.link_acceleration_bandwidth_hz,
+            tuning: p.tuning,
         }
     }
 
@@ -165,6 +169,7 @@ impl ReplayParams {
             retune_transfer_s: self.retune_transfer_s,
             shaping: self.shaping,
             link_acceleration_bandwidth_hz: self.link_acceleration_bandwidth_hz,
+            tuning: self.tuning,
         })
     }
 }

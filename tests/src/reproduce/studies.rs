@@ -1,6 +1,6 @@
 //! The studies of the reproduction report, each a function from the configuration to
 //! serialisable figures (and the traces its plots need). Every figure comes from runs of
-//! the real regulator against the real plant ([`crate::inprocess`]) or from the real
+//! the real regulator against the real plant ([`crate::study`]) or from the real
 //! design and closed-loop analysis (`joint_agent`); nothing here is typed in except the
 //! paper's own quoted figures, which are labelled as the paper's.
 
@@ -12,7 +12,7 @@ use joint_agent::{DesignKind, JointModel, Law, Tuning, design_discrete};
 use protocol::SystemConfig;
 use serde::Serialize;
 
-use crate::inprocess::{Metrics, RunError, RunResult, RunSpec, States, build_regulator, run};
+use crate::study::{Metrics, RunError, RunResult, RunSpec, States, regulator, run};
 
 /// The laws the figures compare: the paper's three and the improved one.
 pub const LAWS: [Law; 4] = [Law::Jtf1, Law::Jtf2, Law::Jtf3, Law::LqgHi];
@@ -248,7 +248,7 @@ pub fn tuning(config: &SystemConfig) -> anyhow::Result<Tuning3> {
         let d = design_discrete(&model, &t, &Law::Jtf1.spec(), period)?;
         let mut s = specs[n_q1].clone();
         s.q2 = Some(r * base.q1);
-        let reg = build_regulator(&s, ag1, false)?;
+        let reg = regulator(&s, ag1, false)?;
         let margin = robust_delay_margin(&reg, &model, StateSource::Estimated, 10)?;
         q2_over_q1.push(
             SweepPoint::new(*r, &res.metrics)
@@ -357,7 +357,7 @@ pub fn delay_margins(config: &SystemConfig) -> anyhow::Result<Vec<DelayMargin>> 
     let mut out = Vec::new();
     for (li, law) in laws.into_iter().enumerate() {
         let s = spec("fig7", law, States::Estimated);
-        let reg = build_regulator(&s, ag1, false)?;
+        let reg = regulator(&s, ag1, false)?;
         let [(_, free), (_, clamped)] = environments(&model)?;
         let periods = robust_delay_margin(&reg, &model, StateSource::Estimated, 20)?;
         let exact_periods = robust_delay_margin(&reg, &model, StateSource::Exact, 20)?;
@@ -426,7 +426,7 @@ pub fn robustness(config: &SystemConfig) -> anyhow::Result<Vec<Robustness>> {
     let per = JL_SCALES.len() + K_SCALES.len();
     let mut out = Vec::new();
     for (li, law) in laws.into_iter().enumerate() {
-        let reg = build_regulator(&spec("fig8", law, States::Estimated), ag1, false)?;
+        let reg = regulator(&spec("fig8", law, States::Estimated), ag1, false)?;
         let nominal = JointModel::from_actuator(ag1)?;
         let radius = |jl: f64, k: f64| -> anyhow::Result<f64> {
             let plant = JointModel::new(
@@ -611,7 +611,7 @@ pub fn beyond(config: &SystemConfig) -> anyhow::Result<Beyond> {
             s.q2 = Some(q2);
             s.v = Some(v);
         }
-        let margin = build_regulator(&s, ag1, false).ok().and_then(|reg| {
+        let margin = regulator(&s, ag1, false).ok().and_then(|reg| {
             robust_delay_margin(&reg, &model, StateSource::Estimated, 20)
                 .ok()
                 .flatten()

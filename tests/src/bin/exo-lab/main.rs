@@ -1,5 +1,5 @@
-//! `exo-lab`: the project's laboratory. `exo-lab scenario NAME ...` steps the real
-//! regulator against the real plant in one process, with no network; `exo-lab launch`
+//! `exo-lab`: the project's laboratory. `exo-lab scenario NAME ...` runs the real plant
+//! and agent nodes on the in-memory driver in one process, with no network; `exo-lab launch`
 //! starts the real processes over Zenoh; `exo-lab reproduce` writes the reproduction
 //! report; `exo-lab identify` identifies a recorded joint; `exo-lab bench-loop` measures
 //! the distributed loop against a raw-UDP floor and a plain zenoh ping-pong (with the
@@ -15,7 +15,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 use joint_agent::DesignKind;
 use joint_agent::Law;
 use protocol::SystemConfig;
-use rehabexos_tests::inprocess::{RunSpec, States, TraceRow, run};
+use rehabexos_tests::study::{RunSpec, ScenarioFigures, ScenarioReport, States, TraceRow, run};
 
 mod bench_cmd;
 mod launch_cmd;
@@ -25,7 +25,7 @@ mod relay_cmd;
 #[command(
     name = "exo-lab",
     version,
-    about = "In-process experiments with the RehabExos controller"
+    about = "Experiments with the RehabExos controller: scenarios, reports, launches"
 )]
 struct Cli {
     #[command(subcommand)]
@@ -103,7 +103,7 @@ struct ScenarioArgs {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Run one scenario in process and print its tracking figures.
+    /// Run one scenario on the real nodes in memory and print its tracking figures.
     Scenario(ScenarioArgs),
     /// Start sim-plant and the scenario's joint-agents as real processes over Zenoh on
     /// this machine, show them live, stop them and summarise.
@@ -252,19 +252,12 @@ fn scenario(args: &ScenarioArgs) -> anyhow::Result<()> {
     }
     let m = &result.metrics;
     if args.json {
-        let out = serde_json::json!({
-            "scenario": args.name,
-            "law": args.law.name(),
-            "spec": spec,
-            "max_abs_error_nm": m.max_abs_error_nm,
-            "rms_error_nm": m.rms_error_nm,
-            "peak_motor_torque_nm": m.peak_motor_torque_nm,
-            "rms_motor_torque_nm": m.rms_motor_torque_nm,
-            "max_abs_tau_l_estimate_error_nm": m.max_abs_tau_l_estimate_error_nm,
-            "rms_tau_l_estimate_error_nm": m.rms_tau_l_estimate_error_nm,
-            "diverged": m.diverged,
-            "ticks": m.ticks,
-        });
+        let out = ScenarioReport {
+            scenario: &args.name,
+            law: args.law.name(),
+            spec: &spec,
+            figures: ScenarioFigures::from(m),
+        };
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
         println!(
