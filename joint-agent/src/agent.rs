@@ -1290,16 +1290,6 @@ impl AgentCore {
         }
     }
 
-    /// [`Self::status`] as a JSON value (for tests and tools that index it by name).
-    pub fn status_json(&self) -> Value {
-        serde_json::to_value(self.status()).unwrap_or(Value::Null)
-    }
-
-    /// [`Self::info`] with [`Self::status`], as a JSON value.
-    pub fn info_json(&self) -> Value {
-        serde_json::to_value(self.info(self.status())).unwrap_or(Value::Null)
-    }
-
     /// The gains in force (`K`, `L`, `Kw`, `paper`), as the info shows them.
     pub fn gains_in_force(&self) -> &Value {
         &self.info_static.gains_in_force
@@ -1423,7 +1413,7 @@ mod tests {
                 .unwrap();
             core.on_sensor(&sample(tick, 5.0), tick * MS).unwrap();
         }
-        assert_eq!(core.status_json()["tau_s_d_nm"], 7.0);
+        assert_eq!(core.status().tau_s_d_nm, 7.0);
         assert!(core.faults_active().is_empty(), "{}", core.faults_active());
         assert_eq!(core.counters().interactions, 10);
         // The sensor goes quiet: within sensor_timeout_periods (20) ticks it still holds.
@@ -1433,12 +1423,12 @@ mod tests {
                 .unwrap();
             core.on_sensor(&sample(tick, 5.0), tick * MS).unwrap();
         }
-        assert_eq!(core.status_json()["tau_s_d_nm"], 7.0);
+        assert_eq!(core.status().tau_s_d_nm, 7.0);
         let tick = 10 + timeout;
         core.on_setpoint(&setpoint(tick + 1, 4.0, 1.0), tick * MS)
             .unwrap();
         core.on_sensor(&sample(tick, 5.0), tick * MS).unwrap();
-        assert_eq!(core.status_json()["tau_s_d_nm"], 5.0);
+        assert_eq!(core.status().tau_s_d_nm, 5.0);
         assert!(
             core.faults_active()
                 .contains(Faults::STALE_INTERACTION_SENSOR)
@@ -1469,7 +1459,7 @@ mod tests {
         core.on_interaction(&interaction(tick, 5.0), tick * MS)
             .unwrap();
         core.on_sensor(&sample(tick, 5.0), tick * MS).unwrap();
-        assert_eq!(core.status_json()["tau_s_d_nm"], 3.0);
+        assert_eq!(core.status().tau_s_d_nm, 3.0);
         assert!(
             !core
                 .faults_active()
@@ -1490,7 +1480,7 @@ mod tests {
         assert_eq!(simple.counters().interaction_ignored, 1);
         let mut acc = core_with(|p| p.shaping = Shaping::Acceleration { jl_kg_m2: 0.07 });
         run_with_setpoints(&mut acc, 0, 50, (2.0, 1.0));
-        assert_eq!(acc.status_json()["tau_s_d_nm"], 3.0);
+        assert_eq!(acc.status().tau_s_d_nm, 3.0);
         // A link swinging +-0.5 rad at 0.5 Hz: the desired torque is the simple one
         // minus Jl times the estimator's output on the same encoder angles.
         let mut acc = core_with(|p| p.shaping = Shaping::Acceleration { jl_kg_m2: 0.07 });
@@ -1505,7 +1495,7 @@ mod tests {
             estimate = estimator.update(s.theta_l_rad, 1e-3);
             acc.on_sensor(&s, tick * MS).unwrap();
         }
-        let tau_s_d = acc.status_json()["tau_s_d_nm"].as_f64().unwrap();
+        let tau_s_d = acc.status().tau_s_d_nm;
         assert_eq!(tau_s_d, 3.0 - 0.07 * estimate);
         // The true acceleration at 3 s is 0 (the sine crosses zero) and changing at
         // 0.5 pi^3 = 15.5 rad/s^3; the filter lags by 3 / (2 pi 10 Hz) = 48 ms: 0.74.
@@ -1541,7 +1531,7 @@ mod tests {
         let cmd = run(&mut core, 0, 20, 3.0);
         assert_eq!(cmd.tau_m_nm, 0.0);
         assert_eq!(core.mode(), AgentMode::Idle);
-        assert_eq!(core.status_json()["status"], "idle");
+        assert_eq!(core.status().status, "idle");
         assert!(core.faults_latched().is_empty() && core.faults_active().is_empty());
         // Waiting for a supervisor that has not spoken yet is not a stale setpoint.
         assert_eq!(core.on_tick(20 * MS), None);
@@ -1751,7 +1741,7 @@ mod tests {
         assert_eq!(core.regulator().state().tau_m_applied_nm, 0.0);
         assert!(core.faults_latched().contains(Faults::E_STOP));
         assert_eq!(run(&mut core, 10, 20, 0.0).tau_m_nm, 0.0);
-        assert_eq!(core.status_json()["status"], "torque-off");
+        assert_eq!(core.status().status, "torque-off");
     }
 
     #[test]
@@ -1959,22 +1949,24 @@ mod tests {
     fn info_and_status_are_json_a_tool_can_read() {
         let mut core = core_with(local("paper"));
         run(&mut core, 0, 10, 0.0);
-        let info = core.info_json();
-        assert_eq!(info["joint"], "J1");
-        assert_eq!(info["law"], "jtf1");
-        assert_eq!(info["design"], "discrete");
+        // What a tool reads: the info's JSON parsed back into the typed document.
+        let text = protocol::status::agent::json_text(&core.info(core.status())).unwrap();
+        let info: AgentInfo = serde_json::from_str(&text).unwrap();
+        assert_eq!(info.joint, j("J1"));
+        assert_eq!(info.law, "jtf1");
+        assert_eq!(info.design, "discrete");
+        // The gains are a free-form document by design (their shape follows the law).
         for k in ["k1", "k2", "k3", "k4"] {
-            assert!(info["gains_in_force"]["paper"][k].is_f64(), "{k}");
+            assert!(info.gains_in_force["paper"][k].is_f64(), "{k}");
         }
-        assert_eq!(info["gains_in_force"]["K"].as_array().unwrap().len(), 2);
-        assert_eq!(info["gains_in_force"]["L"].as_array().unwrap().len(), 3);
-        assert_eq!(info["limits"]["motor_torque_max_nm"], 200.0);
-        assert_eq!(info["actuator"]["k_nm_per_rad"], 6300.0);
-        assert_eq!(info["status"]["status"], "running");
-        assert_eq!(info["status"]["sensor_tick"], 9);
-        let status = core.status_json();
-        assert!(status["fault_counts"]["StaleSensor"].is_u64());
-        assert!(status["faults_latched"].as_array().unwrap().is_empty());
+        assert_eq!(info.gains_in_force["K"].as_array().unwrap().len(), 2);
+        assert_eq!(info.gains_in_force["L"].as_array().unwrap().len(), 3);
+        assert_eq!(info.limits.motor_torque_max_nm, 200.0);
+        assert_eq!(info.actuator.k_nm_per_rad, 6300.0);
+        assert_eq!(info.status.status, "running");
+        assert_eq!(info.status.sensor_tick, 9);
+        assert!(info.status.fault_counts.contains_key("StaleSensor"));
+        assert!(info.status.faults_latched.is_empty());
         let summary = core.summary();
         assert_eq!(summary.samples, 10);
         assert_eq!(summary.counters.samples, 10);
@@ -2033,14 +2025,15 @@ mod tests {
             })
         };
         let old = lockstep(&mut make(), steps, at, |_| {});
-        let mut info_before = Value::Null;
-        let mut info_after = Value::Null;
+        let mut info_before = None;
+        let mut info_after = None;
         let new = lockstep(&mut make(), steps, at, |core| {
-            info_before = core.info_json();
+            info_before = Some(core.info(core.status()));
             let c = candidate(core, 2000.0);
             core.install(c);
-            info_after = core.info_json();
+            info_after = Some(core.info(core.status()));
         });
+        let (info_before, info_after) = (info_before.unwrap(), info_after.unwrap());
         let naive = lockstep(&mut make(), steps, at, |core| {
             let c = candidate(core, 2000.0);
             core.params.retune_transfer_s = 0.0;
@@ -2120,17 +2113,17 @@ mod tests {
             "{after_fade_vs_naive} vs {after_fade_vs_old}"
         );
         // The info shows what is in force.
-        assert_eq!(info_before["tuning"]["q1"], 500.0);
-        assert_eq!(info_before["tuning"]["retuned_count"], 0);
-        assert_eq!(info_after["tuning"]["q1"], 2000.0);
-        assert_eq!(info_after["tuning"]["retuned_count"], 1);
-        assert_eq!(info_after["tuning"]["retuned_after_tick"], at - 1);
-        assert_ne!(info_before["gains_in_force"], info_after["gains_in_force"]);
+        assert_eq!(info_before.tuning.q1, 500.0);
+        assert_eq!(info_before.tuning.retuned_count, 0);
+        assert_eq!(info_after.tuning.q1, 2000.0);
+        assert_eq!(info_after.tuning.retuned_count, 1);
+        assert_eq!(info_after.tuning.retuned_after_tick, Some(at - 1));
+        assert_ne!(info_before.gains_in_force, info_after.gains_in_force);
         assert!(
-            info_after["tuning"]["delay_margin_periods"]["clamped_link_periods"]
-                .as_u64()
-                .unwrap()
-                >= 1
+            info_after
+                .tuning
+                .delay_margin_periods
+                .is_some_and(|m| m.clamped_link_periods >= 1)
         );
     }
 

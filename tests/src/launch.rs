@@ -220,6 +220,8 @@ mod tests {
     use super::*;
     use protocol::Faults;
     use protocol::agent_to_supervisor::LoopTiming;
+    use protocol::latency::LatencySummary;
+    use protocol::status::plant::{InputCounters, JointCounters, JointReport, StopReason};
 
     fn state(tick: u64, tau_s: f64, setpoint: f64, faults: Faults) -> JointState {
         JointState {
@@ -243,24 +245,76 @@ mod tests {
         }
     }
 
+    fn joint_report(name: &str, tau_s_nm: f64) -> JointReport {
+        JointReport {
+            joint: name.to_owned(),
+            tau_s_nm,
+            theta_l_rad: 0.0,
+            tau_m_applied_nm: 0.0,
+            counters: JointCounters::default(),
+            rejected: 0,
+        }
+    }
+
+    fn loop_latency() -> LatencySummary {
+        LatencySummary {
+            count: 4,
+            mean_us: Some(400.0),
+            p50_us: Some(310.0),
+            p99_us: Some(1200.0),
+            p999_us: None,
+            max_us: Some(3100.0),
+        }
+    }
+
+    /// A real-time run of 4 ticks of 0.5 s, with no joints.
+    fn plant_summary() -> RunSummary {
+        RunSummary {
+            scenario: "arm-hold".to_owned(),
+            mode: protocol::Pacing::RealTime,
+            seed: 1,
+            period_s: 0.5,
+            stop: StopReason::Duration,
+            ticks: 4,
+            duration_s: 2.0,
+            wall_s: 2.0,
+            ticks_per_s: Some(2.0),
+            joints: Vec::new(),
+            foreign_commands: 0,
+            input: InputCounters::default(),
+            loop_latency_us: loop_latency(),
+            tick_lateness_us: None,
+            overruns: 0,
+            supervisor: None,
+            trace_rows: None,
+        }
+    }
+
     #[test]
     fn the_plants_summary_is_a_table_with_a_dash_for_what_was_not_measured() {
-        let joint = |name: &str, commands: u64| {
-            serde_json::json!({"joint": name, "tau_s_nm": 0.0, "theta_l_rad": 0.0,
-                "tau_m_applied_nm": 0.0, "commands": commands, "applied": commands,
-                "misses": 0, "late": 2, "stale": 1, "duplicates": 0, "ahead": 0,
-                "revised": 0, "rejected": 0})
+        let joint = |name: &str, commands: u64| JointReport {
+            counters: JointCounters {
+                commands,
+                applied: commands,
+                late: 2,
+                stale: 1,
+                ..JointCounters::default()
+            },
+            ..joint_report(name, 0.0)
         };
-        let summary: RunSummary = serde_json::from_value(serde_json::json!({
-            "scenario": "arm-hold", "mode": "realtime", "seed": 1, "period_s": 0.001,
-            "stop": "duration", "ticks": 10000, "duration_s": 10.0, "wall_s": 10.02,
-            "ticks_per_s": 998.0, "joints": [joint("J1", 9990), joint("J2", 9985)],
-            "foreign_commands": 0, "undecodable": 0, "key_mismatch": 0, "queue_overflow": 0,
-            "loop_latency_us": {"count": 19975, "mean_us": 400.0, "p50_us": 310.0,
-                "p99_us": 1200.0, "p999_us": null, "max_us": 3100.0},
-            "tick_lateness_us": null, "overruns": 3, "supervisor": null, "trace_rows": null
-        }))
-        .unwrap();
+        let summary = RunSummary {
+            ticks: 10000,
+            duration_s: 10.0,
+            wall_s: 10.02,
+            ticks_per_s: Some(998.0),
+            joints: vec![joint("J1", 9990), joint("J2", 9985)],
+            loop_latency_us: LatencySummary {
+                count: 19975,
+                ..loop_latency()
+            },
+            overruns: 3,
+            ..plant_summary()
+        };
         let lines = plant_summary_lines(&summary);
         assert_eq!(
             lines[1],
@@ -321,19 +375,18 @@ mod tests {
         let j1 = JointId::new(1).unwrap();
         let mut tracking = Tracking::new(1e-3, 1.0, &[j1]);
         tracking.add(&state(1500, 1.5, 1.0, Faults::NONE));
-        let plant: RunSummary = serde_json::from_value(serde_json::json!({
-            "scenario": "arm-hold", "mode": "realtime", "seed": 1, "period_s": 0.5,
-            "stop": "duration", "ticks": 4, "duration_s": 2.0, "wall_s": 2.0,
-            "ticks_per_s": 2.0, "joints": [{"joint": "J1", "tau_s_nm": null,
-                "theta_l_rad": 0.0, "tau_m_applied_nm": 0.0, "commands": 4, "applied": 4,
-                "misses": 0, "late": 0, "stale": 0, "duplicates": 0, "ahead": 0,
-                "revised": 0, "rejected": 0}],
-            "foreign_commands": 0, "undecodable": 0, "key_mismatch": 0, "queue_overflow": 0,
-            "loop_latency_us": {"count": 4, "mean_us": 400.0, "p50_us": 310.0,
-                "p99_us": 1200.0, "p999_us": null, "max_us": 3100.0},
-            "tick_lateness_us": null, "overruns": 0, "supervisor": null, "trace_rows": null
-        }))
-        .unwrap();
+        // J1 has no sample: its reading is NaN, `null` in the JSON.
+        let plant = RunSummary {
+            joints: vec![JointReport {
+                counters: JointCounters {
+                    commands: 4,
+                    applied: 4,
+                    ..JointCounters::default()
+                },
+                ..joint_report("J1", f64::NAN)
+            }],
+            ..plant_summary()
+        };
         let report = LaunchReport {
             scenario: "arm-hold".to_owned(),
             duration_s: 2.0,

@@ -11,21 +11,14 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 
 use protocol::SystemConfig;
+use protocol::status::agent::DumpOutcome;
 use rehabexos_tests::procs::{Proc, binary, free_port};
 use serde::Deserialize;
 
-// The black box's documents have no typed struct that reads them in the workspace
-// (`joint_agent::blackbox::show::header_json` and the dump answer are `json!` values;
-// `joint_agent::blackbox::replay::ReplayReport` is Serialize only): the parts this test
-// reads, typed here.
-
-/// `joint-agent dump`'s answer.
-#[derive(Debug, Deserialize)]
-struct DumpAnswer {
-    /// `request` or `fault`.
-    reason: String,
-    file: std::path::PathBuf,
-}
+// `joint-agent dump`'s answer is a `protocol::status::agent::DumpOutcome`. The file's
+// header (`joint_agent::blackbox::show::header_json`, a `json!` value) and the replay's
+// report (`joint_agent::blackbox::replay::ReplayReport`, Serialize only) have no struct
+// that reads them in the workspace: the parts this test reads, typed here.
 
 /// `joint-agent blackbox show --format header`.
 #[derive(Debug, Deserialize)]
@@ -136,9 +129,14 @@ fn an_agent_dumps_on_request_and_on_a_fault_and_its_replay_matches_both_exactly(
         answer_text,
         String::from_utf8_lossy(&asked.stderr)
     );
-    let answer: DumpAnswer = serde_json::from_str(answer_text.trim()).unwrap();
     eprintln!("dump answer: {}", answer_text.trim());
+    let answer = match serde_json::from_str(answer_text.trim()).unwrap() {
+        DumpOutcome::Written(written) => written,
+        DumpOutcome::Failed(failed) => panic!("the dump failed: {failed:?}"),
+    };
     assert_eq!(answer.reason, "request");
+    assert_eq!(answer.joint.to_string(), "J1");
+    assert!(answer.trigger_faults.is_empty(), "{answer:?}");
     let requested = answer.file;
 
     let (status, _, plant_err) = plant.wait(Duration::from_secs(120));

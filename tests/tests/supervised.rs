@@ -9,7 +9,7 @@ use std::time::Duration;
 
 use protocol::status::plant::RunSummary;
 use protocol::status::supervisor::{StopCause, SupervisorMode, SupervisorSummary};
-use protocol::{Faults, Pacing};
+use protocol::{ContactPoint, Direction, ExerciseSpec, Faults, HandleReference, Pacing};
 use rehabexos_tests::system::{
     PlantRow, StatusWatch, System, SystemSpec, Transparency, agent_summary, by_joint, finish,
     read_trace, typed,
@@ -137,12 +137,18 @@ fn patient_force_at_the_handle_is_estimated_from_the_joint_torques() {
     spec.trace_csv = Some(temp_csv("force"));
     spec.supervisor_args = vec![
         "--start-exercise".into(),
-        serde_json::json!({"point": {
-            "point": "handle", "direction": "assist",
-            "stiffness_n_per_m": 800.0, "damping_ns_per_m": 60.0,
-            "reference": {"axis": [0.0, 0.0, 1.0], "amplitude_m": 0.0, "frequency_hz": 0.0}
-        }})
-        .to_string(),
+        serde_json::to_string(&ExerciseSpec::Point {
+            point: ContactPoint::Handle,
+            direction: Direction::Assist,
+            stiffness_n_per_m: 800.0,
+            damping_ns_per_m: 60.0,
+            reference: HandleReference {
+                axis: [0.0, 0.0, 1.0],
+                amplitude_m: 0.0,
+                frequency_hz: 0.0,
+            },
+        })
+        .unwrap(),
     ];
     let mut system = System::start(&spec);
     let watch = StatusWatch::open(&system).unwrap();

@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use joint_agent::blackbox;
 use protocol::JointId;
-use serde_json::{Value, json};
+use protocol::status::agent::{DumpFailed, DumpOutcome, DumpWritten, json_text};
 use zenoh::Wait;
 use zenoh::query::Query;
 use zenoh_driver::qos::json_encoding;
@@ -96,7 +96,7 @@ impl Shell {
 pub struct Writer {
     pub thread: JoinHandle<()>,
     /// Outcomes of request dumps (for the query that asked).
-    pub request_outcomes: Receiver<Value>,
+    pub request_outcomes: Receiver<DumpOutcome>,
     /// Count a request here; the control thread picks it up.
     pub requests: Arc<AtomicU64>,
 }
@@ -123,7 +123,7 @@ pub fn start(
     })?;
     let (dump_tx, dump_rx) = sync_channel::<Dump>(1);
     let (buffer_tx, buffer_rx) = sync_channel::<DumpBuffer>(1);
-    let (outcome_tx, outcome_rx) = sync_channel::<Value>(4);
+    let (outcome_tx, outcome_rx) = sync_channel::<DumpOutcome>(4);
     let requests = Arc::new(AtomicU64::new(0));
     let joint = identity.joint;
     let thread = std::thread::Builder::new()
@@ -167,7 +167,7 @@ fn unix_ns() -> u64 {
 }
 
 /// Writes one dump; returns what to tell about it.
-pub fn write_dump(dir: &Path, identity: &Identity, dump: &Dump, serial: u64) -> Value {
+pub fn write_dump(dir: &Path, identity: &Identity, dump: &Dump, serial: u64) -> DumpOutcome {
     let started = Instant::now();
     let now = unix_ns();
     let name = format!(
@@ -197,22 +197,22 @@ pub fn write_dump(dir: &Path, identity: &Identity, dump: &Dump, serial: u64) -> 
     let write_ms = started.elapsed().as_secs_f64() * 1e3;
     let records = dump.end - dump.start;
     match result {
-        Ok(bytes) => json!({
-            "joint": identity.joint,
-            "file": path,
-            "reason": dump.reason.name(),
-            "trigger_faults": faults,
-            "records": records,
-            "first_index": dump.start,
-            "trigger_index": dump.trigger_index,
-            "checkpoints": dump.checkpoints().len(),
-            "bytes": bytes,
-            "write_ms": write_ms,
+        Ok(bytes) => DumpOutcome::Written(DumpWritten {
+            joint: identity.joint,
+            file: path,
+            reason: dump.reason.name().to_owned(),
+            trigger_faults: identity.trigger_faults,
+            records,
+            first_index: dump.start,
+            trigger_index: dump.trigger_index,
+            checkpoints: dump.checkpoints().len() as u64,
+            bytes: bytes as u64,
+            write_ms,
         }),
-        Err(error) => json!({
-            "joint": identity.joint,
-            "error": error,
-            "reason": dump.reason.name(),
+        Err(error) => DumpOutcome::Failed(DumpFailed {
+            error,
+            joint: Some(identity.joint),
+            reason: Some(dump.reason.name().to_owned()),
         }),
     }
 }
@@ -222,14 +222,18 @@ fn write_loop(
     identity: &Identity,
     dumps: &Receiver<Dump>,
     buffers: &SyncSender<DumpBuffer>,
-    outcomes: &SyncSender<Value>,
+    outcomes: &SyncSender<DumpOutcome>,
 ) {
     let mut serial = 0;
     // Ends when the control thread drops its sender.
     while let Ok(dump) = dumps.recv() {
         serial += 1;
         let outcome = write_dump(dir, identity, &dump, serial);
-        eprintln!("joint-agent {}: black box: {outcome}", identity.joint);
+        eprintln!(
+            "joint-agent {}: black box: {}",
+            identity.joint,
+            outcome_text(&outcome)
+        );
         if dump.reason == DumpReason::Request {
             // Nobody waiting (the query timed out): fine.
             let _ = outcomes.try_send(outcome);
@@ -240,14 +244,26 @@ fn write_loop(
     }
 }
 
+/// The outcome as the agent answers and logs it (keys sorted). A file name that is not
+/// UTF-8 (under a `--blackbox-dir` that is not) has no JSON form: then it says so.
+pub fn outcome_text(outcome: &DumpOutcome) -> String {
+    json_text(outcome).unwrap_or_else(|e| {
+        let failed = DumpOutcome::failed(format!("the dump's outcome has no JSON form: {e}"));
+        json_text(&failed)
+            .unwrap_or_else(|_| r#"{"error":"the dump's outcome has no JSON form"}"#.to_owned())
+    })
+}
+
 /// Waits for the outcome of a request dump (the query thread's side).
-pub fn wait_outcome(outcomes: &Receiver<Value>, timeout: Duration) -> Value {
+pub fn wait_outcome(outcomes: &Receiver<DumpOutcome>, timeout: Duration) -> DumpOutcome {
     match outcomes.recv_timeout(timeout) {
-        Ok(v) => v,
-        Err(RecvTimeoutError::Timeout) => json!({
-            "error": format!("no dump written within {} ms", timeout.as_millis()),
-        }),
-        Err(RecvTimeoutError::Disconnected) => json!({ "error": "the black box has stopped" }),
+        Ok(outcome) => outcome,
+        Err(RecvTimeoutError::Timeout) => {
+            DumpOutcome::failed(format!("no dump written within {} ms", timeout.as_millis()))
+        }
+        Err(RecvTimeoutError::Disconnected) => {
+            DumpOutcome::failed("the black box has stopped".to_owned())
+        }
     }
 }
 
@@ -315,7 +331,7 @@ pub fn start_with_query(
                         let answer = wait_outcome(&outcomes, Duration::from_secs(5));
                         // A failed reply only affects the tool that asked.
                         let _ = query
-                            .reply(key.clone(), answer.to_string())
+                            .reply(key.clone(), outcome_text(&answer))
                             .encoding(json_encoding())
                             .wait();
                     }

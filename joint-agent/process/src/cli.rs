@@ -9,11 +9,13 @@ use protocol::SystemConfig;
 
 use clap::builder::TypedValueParser;
 use joint_agent::agent::{AgentParams, DesignKind, SetpointSource};
-use joint_agent::design::{Law, parse_law};
+use joint_agent::design::{Law, PaperGains, parse_law};
 use joint_agent::model::{JointModel, Tuning};
 use joint_agent::setpoint::SetpointProfile;
 use joint_agent::shaping::Shaping;
 use protocol::Pacing;
+use protocol::status::agent::json_text;
+use serde::Deserialize;
 
 /// `--design`: discrete or continuous.
 fn design_kind_parser() -> impl clap::builder::TypedValueParser<Value = DesignKind> {
@@ -255,8 +257,12 @@ impl RunArgs {
         let configured_shaping = config.joints.get(&joint_name).and_then(|j| j.shaping);
         let params = self.params(configured_law, configured_shaping);
         let core = AgentCore::new(actuator, params)?;
-        let info = core.info_json();
-        let gains = &info["gains_in_force"];
+        let info = core.info(core.status());
+        let gains = GainsShown::of(&info.gains_in_force)
+            .context("the design's gains_in_force (a bug in the design code)")?;
+        // The setpoint source and the shaping as the info shows them (keys sorted).
+        let setpoint_source = json_text(&info.setpoint_source)?;
+        let shaping = json_text(&info.shaping)?;
         eprintln!(
             "joint-agent {joint}: actuator {actuator_name} ({}), designed for a {} kg m^2 link, law {}, {} design at {:.0} Hz{}, \
              K = {}, L = {}, k1..k4 = {:.3} {:.3} {:.3} {:.3}, closed-loop spectral radius {:.6}; \
@@ -271,17 +277,15 @@ impl RunArgs {
             } else {
                 ""
             },
-            gains["K"],
-            gains["L"],
-            gains["paper"]["k1"].as_f64().unwrap_or(f64::NAN),
-            gains["paper"]["k2"].as_f64().unwrap_or(f64::NAN),
-            gains["paper"]["k3"].as_f64().unwrap_or(f64::NAN),
-            gains["paper"]["k4"].as_f64().unwrap_or(f64::NAN),
-            info["closed_loop_spectral_radius"]
-                .as_f64()
-                .unwrap_or(f64::NAN),
-            info["setpoint_source"],
-            info["shaping"],
+            json_text(&gains.k)?,
+            json_text(&gains.l)?,
+            gains.paper.k1,
+            gains.paper.k2,
+            gains.paper.k3,
+            gains.paper.k4,
+            info.closed_loop_spectral_radius,
+            setpoint_source,
+            shaping,
             params.timing.as_str(),
             match step_on {
                 StepOn::ReceiveThread => "receive",
@@ -289,6 +293,24 @@ impl RunArgs {
             },
         );
         Ok((core, actuator.clone()))
+    }
+}
+
+/// The parts of the info's `gains_in_force` the agent's log lines show. The field is a
+/// JSON value in [`protocol::status::agent::AgentInfo`] (its shape is the design code's,
+/// `joint_agent::retune::build`): read here as the struct that code writes.
+#[derive(Debug, Deserialize)]
+pub(crate) struct GainsShown {
+    #[serde(rename = "K")]
+    pub k: Vec<f64>,
+    #[serde(rename = "L")]
+    pub l: Vec<f64>,
+    pub paper: PaperGains,
+}
+
+impl GainsShown {
+    pub fn of(gains_in_force: &serde_json::Value) -> Result<Self, serde_json::Error> {
+        Self::deserialize(gains_in_force)
     }
 }
 

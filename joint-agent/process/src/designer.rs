@@ -13,10 +13,12 @@ use joint_agent::node::TuneDesk;
 use joint_agent::retune::Candidate;
 use protocol::JointId;
 use protocol::status::agent::{AgentInfo, TuneReply, json_text};
-use serde_json::json;
+use serde::Serialize;
 use zenoh::Wait;
 use zenoh::query::Query;
 use zenoh_driver::qos::json_encoding;
+
+use crate::cli::GainsShown;
 
 /// How long the designer waits for the process to install a candidate: it picks one up
 /// after every input (at least once a period), so this only runs out if the loop has
@@ -80,14 +82,18 @@ impl Designer {
             Ok(info) => {
                 let reply = self.desk.installed(inputs, &info, design_us);
                 let tuning = &reply.tuning;
+                // The paper's gains as the reply shows them (keys sorted); the log line
+                // is no reason to refuse a retune already installed.
+                let paper = GainsShown::of(&reply.gains_in_force)
+                    .and_then(|g| json_text(&g.paper))
+                    .unwrap_or_else(|e| format!("? ({e})"));
                 eprintln!(
-                    "joint-agent {}: retuned (q1 {}, q2 {}, V/W {}) after tick {}, k1..k4 = {}, designed in {design_us:.0} us",
+                    "joint-agent {}: retuned (q1 {}, q2 {}, V/W {}) after tick {}, k1..k4 = {paper}, designed in {design_us:.0} us",
                     self.joint,
-                    json!(tuning.q1),
-                    json!(tuning.q2),
-                    json!(tuning.v_over_w_per_s),
-                    json!(tuning.retuned_after_tick),
-                    reply.gains_in_force["paper"],
+                    shown(&tuning.q1),
+                    shown(&tuning.q2),
+                    shown(&tuning.v_over_w_per_s),
+                    shown(&tuning.retuned_after_tick),
                 );
                 reply
             }
@@ -96,4 +102,9 @@ impl Designer {
             }
         }
     }
+}
+
+/// A number (or `null`) as JSON writes it, for the log line: `500.0`, `null`.
+fn shown<T: Serialize>(value: &T) -> String {
+    serde_json::to_string(value).unwrap_or_else(|e| format!("? ({e})"))
 }

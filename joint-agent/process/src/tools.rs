@@ -8,7 +8,7 @@ use anyhow::{Context, anyhow, bail};
 use clap::Subcommand;
 use joint_agent::blackbox;
 use protocol::TuneRequest;
-use protocol::status::agent::TuneReply;
+use protocol::status::agent::{DumpOutcome, TuneReply};
 use zenoh::Wait;
 use zenoh_driver::Role;
 
@@ -140,14 +140,9 @@ pub fn dump(args: &DumpArgs) -> anyhow::Result<()> {
         e => e.into(),
     })?;
     println!("{answer}");
-    /// What the tool reads of the dump's answer: a failure says why.
-    #[derive(serde::Deserialize)]
-    struct DumpAnswer {
-        error: Option<String>,
-    }
-    let outcome: DumpAnswer = serde_json::from_value(answer)
+    let outcome: DumpOutcome = serde_json::from_value(answer)
         .context("the agent's answer is not a dump outcome (is its version the same?)")?;
-    match outcome.error {
+    match outcome.error() {
         Some(error) => bail!("dump failed: {error}"),
         None => Ok(()),
     }

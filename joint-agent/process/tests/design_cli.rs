@@ -121,8 +121,8 @@ fn lqg_hi_uses_its_own_tuning_table_and_names_a_missing_one() {
         String::from_utf8_lossy(&hi.stderr)
     );
     let k1 = |o: &std::process::Output| {
-        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-        v["k1"].as_f64().unwrap()
+        let v: DesignReport = serde_json::from_slice(&o.stdout).unwrap();
+        v.k1
     };
     assert!(
         k1(&hi).abs() > 1.5 * k1(&paper).abs(),

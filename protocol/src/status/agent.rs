@@ -1,6 +1,7 @@
 //! The joint agent's JSON documents: its status ([`AgentStatus`], on `<p>/<J>/status` at
 //! 10 Hz and inside the info), its info ([`AgentInfo`], the answer on `<p>/<J>/info`), its
-//! answer to a retune ([`TuneReply`], on `<p>/<J>/tune`) and the line `joint-agent run
+//! answer to a retune ([`TuneReply`], on `<p>/<J>/tune`), the outcome of a black-box dump
+//! ([`DumpOutcome`], the answer on `<p>/<J>/blackbox`) and the line `joint-agent run
 //! --summary` prints at exit ([`AgentSummary`]).
 //!
 //! Field names are the interface (docs/monitoring.md lists them; tools and tests read
@@ -10,6 +11,7 @@
 //! replaced were written, so the text on the wire is unchanged.
 
 use std::collections::BTreeMap;
+use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
@@ -234,6 +236,72 @@ pub struct TuneReply {
     /// How long the design took, us (accepted only).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub design_us: Option<f64>,
+}
+
+/// The outcome of one black-box dump: the answer on `<p>/<J>/blackbox` (which `joint-agent
+/// dump` prints) and the agent's log line for every dump. Either the file written, or why
+/// none was. Written with [`json_text`] (keys sorted, as the `json!` answer was).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum DumpOutcome {
+    Written(DumpWritten),
+    Failed(DumpFailed),
+}
+
+impl DumpOutcome {
+    /// No dump was written, for `error` (no joint or reason: none was attempted).
+    pub fn failed(error: String) -> Self {
+        DumpOutcome::Failed(DumpFailed {
+            error,
+            joint: None,
+            reason: None,
+        })
+    }
+
+    /// Why no dump was written; `None` when one was.
+    pub fn error(&self) -> Option<&str> {
+        match self {
+            DumpOutcome::Written(_) => None,
+            DumpOutcome::Failed(f) => Some(&f.error),
+        }
+    }
+}
+
+/// A dump written to its file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DumpWritten {
+    pub joint: JointId,
+    /// The `.rxbb` file written.
+    pub file: PathBuf,
+    /// `request` or `fault`.
+    pub reason: String,
+    /// The faults whose latching triggered the dump (empty for a request).
+    pub trigger_faults: Vec<String>,
+    /// Records in the file.
+    pub records: u64,
+    /// The absolute index of the file's first record.
+    pub first_index: u64,
+    /// The absolute index of the record at which the dump was triggered.
+    pub trigger_index: u64,
+    /// Checkpoints in the file.
+    pub checkpoints: u64,
+    /// The file's size.
+    pub bytes: u64,
+    /// How long encoding and writing the file took, ms.
+    pub write_ms: f64,
+}
+
+/// A dump that was not written, and why.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DumpFailed {
+    pub error: String,
+    /// The joint whose dump failed; absent when none was attempted (the writer did not
+    /// answer in time, or has stopped).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub joint: Option<JointId>,
+    /// `request` or `fault`; absent with `joint`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
 }
 
 /// The agent core's part of the summary line (`joint_agent::AgentCore::summary`).
@@ -730,6 +798,59 @@ mod tests {
             r#""period_jitter_p99_us":12.5}}"#
         );
         assert_eq!(text, expected);
+    }
+
+    /// The dump outcomes as the agent answered them when they were `json!` values: the
+    /// same keys, sorted, and each shape reads back as itself.
+    #[test]
+    fn the_dump_outcomes_are_pinned() {
+        let written = DumpOutcome::Written(DumpWritten {
+            joint: "J1".parse().unwrap(),
+            file: "/tmp/bb/blackbox-J1-1700000000000-001-fault.rxbb".into(),
+            reason: "fault".into(),
+            trigger_faults: vec!["StaleSensor".into()],
+            records: 6000,
+            first_index: 120,
+            trigger_index: 6100,
+            checkpoints: 3,
+            bytes: 480_512,
+            write_ms: 2.5,
+        });
+        let text = json_text(&written).unwrap();
+        assert_eq!(
+            text,
+            concat!(
+                r#"{"bytes":480512,"checkpoints":3,"#,
+                r#""file":"/tmp/bb/blackbox-J1-1700000000000-001-fault.rxbb","#,
+                r#""first_index":120,"joint":"J1","reason":"fault","records":6000,"#,
+                r#""trigger_faults":["StaleSensor"],"trigger_index":6100,"write_ms":2.5}"#
+            )
+        );
+        let back: DumpOutcome = serde_json::from_str(&text).unwrap();
+        assert_eq!(back, written);
+        assert_eq!(back.error(), None);
+
+        let failed = DumpOutcome::Failed(DumpFailed {
+            error: "writing /tmp/bb/x.rxbb: No space left on device".into(),
+            joint: Some("J2".parse().unwrap()),
+            reason: Some("request".into()),
+        });
+        let text = json_text(&failed).unwrap();
+        assert_eq!(
+            text,
+            r#"{"error":"writing /tmp/bb/x.rxbb: No space left on device","joint":"J2","reason":"request"}"#
+        );
+        let back: DumpOutcome = serde_json::from_str(&text).unwrap();
+        assert_eq!(back, failed);
+        assert_eq!(
+            back.error(),
+            Some("writing /tmp/bb/x.rxbb: No space left on device")
+        );
+
+        let none = DumpOutcome::failed("no dump written within 5000 ms".into());
+        let text = json_text(&none).unwrap();
+        assert_eq!(text, r#"{"error":"no dump written within 5000 ms"}"#);
+        assert_eq!(serde_json::from_str::<DumpOutcome>(&text).unwrap(), none);
     }
 
     #[test]

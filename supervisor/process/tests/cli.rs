@@ -1,6 +1,7 @@
 //! The `supervisor` binary's offline commands, run as a user would.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+use std::collections::BTreeMap;
 use std::process::Command;
 
 use arm_model::ArmModel;
@@ -10,6 +11,17 @@ fn supervisor(args: &[&str]) -> std::process::Output {
         .args(args)
         .output()
         .unwrap()
+}
+
+/// `supervisor gravity --json`'s document: each actuated joint's gravity torque, Nm, by
+/// name.
+fn gravity_document(out: &std::process::Output) -> BTreeMap<String, f64> {
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "supervisor gravity --json: {e}: {}",
+            String::from_utf8_lossy(&out.stdout)
+        )
+    })
 }
 
 /// `supervisor gravity --json` agrees with an independent computation: minus the
@@ -22,7 +34,7 @@ fn gravity_json_matches_the_energy_gradient() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let tau_g_nm = gravity_document(&out);
     let arm = ArmModel::embedded_right_arm().unwrap();
     let q = [0.3, 0.4, 0.2, 0.9, 0.0];
     let h = 1e-6;
@@ -31,10 +43,10 @@ fn gravity_json_matches_the_energy_gradient() {
         plus[i] += h;
         minus[i] -= h;
         let want = -(arm.potential_energy_j(&plus) - arm.potential_energy_j(&minus)) / (2.0 * h);
-        let got = json[joint].as_f64().unwrap();
+        let got = tau_g_nm[*joint];
         assert!((got - want).abs() < 1e-5, "{joint}: {got} vs {want}");
     }
-    assert_eq!(json.as_object().unwrap().len(), 4);
+    assert_eq!(tau_g_nm.len(), 4, "{tau_g_nm:?}");
 }
 
 #[test]
@@ -52,8 +64,7 @@ fn gravity_takes_the_passive_joint_when_given() {
         "--json",
     ]);
     assert!(a.status.success() && b.status.success());
-    let a: serde_json::Value = serde_json::from_slice(&a.stdout).unwrap();
-    let b: serde_json::Value = serde_json::from_slice(&b.stdout).unwrap();
+    let (a, b) = (gravity_document(&a), gravity_document(&b));
     // The handle's offset from the pronation axis moves with J5.
     assert_ne!(a["J4"], b["J4"]);
 }
