@@ -330,6 +330,27 @@ fn a_nan_sample_an_e_stop_a_reset_and_a_retune_replay_bit_for_bit() {
     let csv = show::csv(file);
     assert_eq!(csv.lines().count(), file.records.len() + 1);
     assert!(csv.contains(",command,1,0,running,,reset,"), "a reset row");
+    // The header as a tool reads it: its JSON text parses back into the same summary,
+    // and it says what the file holds.
+    let summary = show::header(file);
+    let text = serde_json::to_string_pretty(&show::header_json(file)).unwrap();
+    let read: show::FileSummary = serde_json::from_str(&text).unwrap();
+    assert_eq!(read, summary);
+    assert_eq!(read.reason, "request");
+    assert_eq!(read.records, file.records.len() as u64);
+    assert_eq!(read.first_index, Some(file.records[0].index));
+    let sensor_ticks: Vec<u64> = file
+        .records
+        .iter()
+        .filter(|r| r.kind == Kind::Sensor)
+        .map(|r| r.tick)
+        .collect();
+    assert_eq!(read.sensor_samples, sensor_ticks.len() as u64);
+    assert_eq!(
+        (read.first_tick, read.last_tick),
+        (sensor_ticks.first().copied(), sensor_ticks.last().copied())
+    );
+    assert_eq!(read.checkpoints_before_index.len(), file.checkpoints.len());
 }
 
 #[test]
@@ -373,7 +394,7 @@ fn a_corrupted_record_is_reported_as_the_first_divergence() {
     victim.tau_m_nm = f64::from_bits(victim.tau_m_nm.to_bits() ^ 1);
     let report = replay::replay(&file).unwrap();
     let d = report.divergence.unwrap();
-    assert_eq!((d.index, d.field), (index, "tau_m_nm"));
+    assert_eq!((d.index, d.field.as_str()), (index, "tau_m_nm"));
 }
 
 #[test]

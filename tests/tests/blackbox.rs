@@ -10,33 +10,16 @@
 use std::process::Command;
 use std::time::{Duration, Instant};
 
+use joint_agent::blackbox::replay::ReplayReport;
+use joint_agent::blackbox::show::FileSummary;
 use protocol::SystemConfig;
 use protocol::status::agent::DumpOutcome;
 use rehabexos_tests::procs::{Proc, binary, free_port};
-use serde::Deserialize;
 
-// `joint-agent dump`'s answer is a `protocol::status::agent::DumpOutcome`. The file's
-// header (`joint_agent::blackbox::show::header_json`, a `json!` value) and the replay's
-// report (`joint_agent::blackbox::replay::ReplayReport`, Serialize only) have no struct
-// that reads them in the workspace: the parts this test reads, typed here.
-
-/// `joint-agent blackbox show --format header`.
-#[derive(Debug, Deserialize)]
-struct FileHeader {
-    reason: String,
-    trigger_faults: Vec<String>,
-    records: u64,
-    first_tick: Option<u64>,
-    last_tick: Option<u64>,
-}
-
-/// `joint-agent blackbox replay`'s report.
-#[derive(Debug, Deserialize)]
-struct ReplayReport {
-    sensor_samples_replayed: u64,
-    /// Only whether there is one is read.
-    divergence: Option<serde::de::IgnoredAny>,
-}
+// What this test reads is typed where it is written: `joint-agent dump`'s answer
+// (`protocol::status::agent::DumpOutcome`), the file's header
+// (`joint_agent::blackbox::show::FileSummary`) and the replay's report
+// (`joint_agent::blackbox::replay::ReplayReport`).
 
 fn rxbb_files(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
     let mut files: Vec<_> = std::fs::read_dir(dir)
@@ -170,7 +153,7 @@ fn an_agent_dumps_on_request_and_on_a_fault_and_its_replay_matches_both_exactly(
         .output()
         .unwrap();
     assert!(show.status.success());
-    let header: FileHeader = serde_json::from_slice(&show.stdout).unwrap();
+    let header: FileSummary = serde_json::from_slice(&show.stdout).unwrap();
     eprintln!(
         "fault file header: reason {}, faults {:?}, records {}, ticks {:?}..{:?}",
         header.reason, header.trigger_faults, header.records, header.first_tick, header.last_tick

@@ -4,7 +4,7 @@
 //! deterministic (no Zenoh, no clock): `joint-agent blackbox replay FILE` and the tests call it.
 
 use protocol::{Command, InteractionSample, JointId, SensorSample, Setpoint, SupervisorCommand};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use super::format::BlackBoxFile;
@@ -35,17 +35,19 @@ pub enum ReplayError {
 }
 
 /// The first field where replay and record differ.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Divergence {
     pub index: u64,
-    pub kind: &'static str,
-    pub field: &'static str,
+    pub kind: String,
+    pub field: String,
     pub recorded: String,
     pub replayed: String,
 }
 
-/// What a replay found.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+/// What a replay found (`joint-agent blackbox replay` prints it as JSON).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ReplayReport {
     pub joint: JointId,
     pub records_in_file: usize,
@@ -178,8 +180,8 @@ pub fn first_difference(a: &Record, b: &Record) -> Option<Divergence> {
     let d = |field: &'static str, recorded: String, replayed: String| {
         Some(Divergence {
             index: a.index,
-            kind: a.kind.name(),
-            field,
+            kind: a.kind.name().to_owned(),
+            field: field.to_owned(),
             recorded,
             replayed,
         })

@@ -1,14 +1,15 @@
 //! A black-box file as text a person or a tool reads without this code: a header
-//! summary (JSON), every record as CSV (one row per record, named columns, floats in
+//! summary (JSON, the typed [`FileSummary`]), every record as CSV (one row per record, named columns, floats in
 //! Rust's shortest exact form) or everything as JSON. `joint-agent blackbox show` prints
 //! these.
 
 use std::fmt::Write as _;
 
-use protocol::Faults;
+use protocol::{ActuatorConfig, Faults, JointId};
+use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
-use super::format::BlackBoxFile;
+use super::format::{BlackBoxFile, ReplayParams};
 use super::{FLAG_ACCEPTED, FLAG_ANSWERED, FLAG_RATE_PRESENT, Kind, Record, mode_of};
 
 /// The CSV header of [`csv`].
@@ -40,37 +41,75 @@ fn joint_name(number: u8) -> String {
     }
 }
 
-/// The header and what the file holds, as JSON.
-pub fn header_json(file: &BlackBoxFile) -> Value {
-    let first = file.records.first().map(|r| r.index);
-    let last = file.records.last().map(|r| r.index);
-    let sensor_ticks: Vec<u64> = file
+/// `joint-agent blackbox show --format header`: the header and what the file holds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FileSummary {
+    pub format_version: u16,
+    pub joint: JointId,
+    /// `fault` (a fault episode began), `request` (an operator asked) or `unknown`.
+    pub reason: String,
+    pub trigger_faults: Vec<String>,
+    pub dumped_at_unix_ns: u64,
+    pub period_s: f64,
+    pub rate_hz: f64,
+    pub agent_version: String,
+    pub capacity_records: u64,
+    pub trigger_index: u64,
+    pub records: u64,
+    pub first_index: Option<u64>,
+    pub last_index: Option<u64>,
+    pub sensor_samples: u64,
+    pub first_tick: Option<u64>,
+    pub last_tick: Option<u64>,
+    pub checkpoints_before_index: Vec<u64>,
+    pub params: ReplayParams,
+    pub actuator: ActuatorConfig,
+}
+
+/// The header and what the file holds.
+pub fn header(file: &BlackBoxFile) -> FileSummary {
+    let mut sensor_ticks = file
         .records
         .iter()
         .filter(|r| r.kind == Kind::Sensor)
-        .map(|r| r.tick)
-        .collect();
-    json!({
-        "format_version": super::format::VERSION,
-        "joint": file.joint,
-        "reason": file.reason_name(),
-        "trigger_faults": file.identity.trigger_faults,
-        "dumped_at_unix_ns": file.dumped_at_unix_ns,
-        "period_s": file.period_ns as f64 * 1e-9,
-        "rate_hz": if file.period_ns > 0 { 1e9 / file.period_ns as f64 } else { 0.0 },
-        "agent_version": file.identity.agent_version,
-        "capacity_records": file.identity.capacity_records,
-        "trigger_index": file.trigger_index,
-        "records": file.records.len(),
-        "first_index": first,
-        "last_index": last,
-        "sensor_samples": sensor_ticks.len(),
-        "first_tick": sensor_ticks.first(),
-        "last_tick": sensor_ticks.last(),
-        "checkpoints_before_index": file.checkpoints.iter().map(|c| c.before_index).collect::<Vec<_>>(),
-        "params": file.identity.params,
-        "actuator": file.identity.actuator,
-    })
+        .map(|r| r.tick);
+    let first_tick = sensor_ticks.next();
+    let (mut sensor_samples, mut last_tick) = (u64::from(first_tick.is_some()), first_tick);
+    for tick in sensor_ticks {
+        sensor_samples += 1;
+        last_tick = Some(tick);
+    }
+    FileSummary {
+        format_version: super::format::VERSION,
+        joint: file.joint,
+        reason: file.reason_name().to_owned(),
+        trigger_faults: file.identity.trigger_faults.clone(),
+        dumped_at_unix_ns: file.dumped_at_unix_ns,
+        period_s: file.period_ns as f64 * 1e-9,
+        rate_hz: if file.period_ns > 0 {
+            1e9 / file.period_ns as f64
+        } else {
+            0.0
+        },
+        agent_version: file.identity.agent_version.clone(),
+        capacity_records: file.identity.capacity_records,
+        trigger_index: file.trigger_index,
+        records: file.records.len() as u64,
+        first_index: file.records.first().map(|r| r.index),
+        last_index: file.records.last().map(|r| r.index),
+        sensor_samples,
+        first_tick,
+        last_tick,
+        checkpoints_before_index: file.checkpoints.iter().map(|c| c.before_index).collect(),
+        params: file.identity.params.clone(),
+        actuator: file.identity.actuator.clone(),
+    }
+}
+
+/// [`header`] as JSON, keys sorted (as printed).
+pub fn header_json(file: &BlackBoxFile) -> Value {
+    serde_json::to_value(header(file)).unwrap_or(Value::Null)
 }
 
 fn csv_row(out: &mut String, r: &Record) {
