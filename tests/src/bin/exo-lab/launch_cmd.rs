@@ -19,6 +19,9 @@ use sim_plant::{Scenario, ScenarioOptions};
 use zenoh::Wait;
 use zenoh_driver::session::{Role, ZenohArgs};
 
+/// The plant's last ticks, whose supervisor reports are the shutdown's, not the run's.
+const SHUTDOWN_TICKS: u64 = 10;
+
 #[derive(Debug, clap::Args)]
 pub struct LaunchArgs {
     /// Scenario the plant runs: fig7, fig8, rig-clamped, rig-free, rig-pulse, arm-hold,
@@ -347,6 +350,12 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
         .wait()
         .map_err(|e| anyhow::anyhow!("subscribing to the supervisor status: {e}"))?;
     let mut last_supervisor: Option<SupervisorStatus> = None;
+    // The plant ends the run: from its last ticks on the supervisor reports the shutdown
+    // (the plant's token gone, then the agents'), not the run.
+    let end_tick = (duration_s / args.period).round() as u64;
+    let shutdown_from = end_tick.saturating_sub(SHUTDOWN_TICKS);
+    let shutdown_from_s = shutdown_from as f64 * args.period;
+    let mut during_run: Option<SupervisorStatus> = None;
     let mut tracking = Tracking::new(args.period, 2.0_f64.min(duration_s / 2.0), &joints);
     let mut next_line = Instant::now() + Duration::from_secs_f64(args.every);
     let start = Instant::now();
@@ -369,7 +378,12 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
             }
         }
         while let Ok(Some(sample)) = supervisor_status.try_recv() {
-            if let Ok(status) = serde_json::from_slice(&sample.payload().to_bytes()) {
+            if let Ok(status) =
+                serde_json::from_slice::<SupervisorStatus>(&sample.payload().to_bytes())
+            {
+                if status.time_s < shutdown_from_s {
+                    during_run = Some(status.clone());
+                }
                 last_supervisor = Some(status);
             }
         }
@@ -467,14 +481,10 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
             eprintln!("[summary] {line}");
         }
     }
-    if let Some(status) = &last_supervisor {
+    if let Some(status) = &during_run {
         eprintln!("[summary] during the run: {}", supervisor_line(status));
     }
     if let Some(sup) = &summaries.supervisor {
-        // The plant ends the run: what the supervisor detects from its last ticks on is
-        // the shutdown, not a fault of the run.
-        let end_tick = (duration_s / args.period).round() as u64;
-        let shutdown_from = end_tick.saturating_sub(10);
         let mut shutdown = 0;
         for d in &sup.detections {
             if d.tick >= shutdown_from {
