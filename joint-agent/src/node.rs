@@ -596,6 +596,16 @@ impl Node for AgentNode {
             token: Some(self.keys.alive.clone()),
             queryables,
             watch_matching: Vec::new(),
+            // In lockstep the plant starts on the tokens, and a state report sent before
+            // the supervisor's route exists is lost: the supervisor then waits for it,
+            // and the plant for the supervisor, until their timeouts.
+            announce_after: if self.core.params().timing == Pacing::Lockstep
+                && self.core.params().setpoint == SetpointSource::Supervisor
+            {
+                vec![STATE]
+            } else {
+                Vec::new()
+            },
         }
     }
 

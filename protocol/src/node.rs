@@ -77,6 +77,12 @@ pub struct Declarations {
     /// Publications whose subscribers the node wants to hear about
     /// ([`Input::Matching`]): whether anything subscribes to them yet.
     pub watch_matching: Vec<PublicationId>,
+    /// Publications that must reach a subscriber before the node is announced: a driver
+    /// whose routes form over time (a peer mesh) declares [`Self::token`] only once each
+    /// of them has one, since whoever waits for the token then sends to the node and
+    /// expects its answers (the lockstep supervisor's setpoints and the agents' state
+    /// reports). The in-memory driver connects everything at once.
+    pub announce_after: Vec<PublicationId>,
 }
 
 /// One thing that happened to a node.

@@ -1034,6 +1034,8 @@ impl Node for PlantNode {
             } else {
                 Vec::new()
             },
+            // The hub announces itself at once: the members wait for its token.
+            announce_after: Vec::new(),
         }
     }
 

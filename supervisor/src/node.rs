@@ -457,6 +457,15 @@ impl Node for SupervisorNode {
             token: Some(self.keys.alive_supervisor()),
             queryables: vec![self.keys.supervisor_operator(), self.keys.supervisor_info()],
             watch_matching: Vec::new(),
+            // In lockstep the plant starts on the tokens, and a setpoint or a tick sent
+            // before its route exists is lost, stalling the loop until its timeout.
+            announce_after: match self.pacing {
+                Pacing::Lockstep => (0..self.joints.len())
+                    .map(PublicationId)
+                    .chain([self.tick_publication()])
+                    .collect(),
+                Pacing::RealTime => Vec::new(),
+            },
         }
     }
 

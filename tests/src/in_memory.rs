@@ -629,6 +629,7 @@ mod tests {
                 token: Some("t/alive/pinger".into()),
                 queryables: vec!["t/info".into()],
                 watch_matching: Vec::new(),
+                announce_after: Vec::new(),
             }
         }
 

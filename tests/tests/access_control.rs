@@ -7,12 +7,13 @@
 //! 1. the system runs normally with the right certificates, in lockstep;
 //! 2. a session whose certificate is not signed by the system's CA (even one with the
 //!    CN `supervisor`) cannot connect at all, nor can a plain-TCP session;
-//! 3. a session with a valid certificate of the wrong role (`monitor`) reads the
-//!    supervisor's status and the info queryables, but its setpoint, motor command and
-//!    e-stop puts and its operator e-stop query have no effect: the agents' and the
-//!    plant's counters show that nothing arrived and the supervisor stays running,
-//!    although the monitor's publishers match the subscribers (the messages really
-//!    left it); the same e-stop from the supervisor's identity then stops the system.
+//! 3. a session with a valid certificate of the wrong role (`monitor`, a client of the
+//!    hub as deployed) reads the supervisor's status and the info queryables, but its
+//!    setpoint, motor command and e-stop puts and its operator e-stop query have no
+//!    effect: the agents' and the plant's counters show that nothing arrived and the
+//!    supervisor stays running, although the monitor's publishers match the subscribers
+//!    (the messages really left it, for the hub, which drops them by the ACL); the same
+//!    e-stop from the supervisor's identity then stops the system.
 //!
 //! Needs `openssl` (the certificates) like any deployment.
 
@@ -25,7 +26,7 @@ use std::time::{Duration, Instant};
 use protocol::status::agent::AgentInfo;
 use protocol::status::plant::{PlantInfo, RunSummary};
 use protocol::status::supervisor::{
-    StopCause, SupervisorMode, SupervisorStatus, SupervisorSummary,
+    OperatorReply, StopCause, SupervisorMode, SupervisorStatus, SupervisorSummary,
 };
 use protocol::{JointId, MotorCommand, Setpoint, SupervisorCommand, SystemConfig};
 use rehabexos_tests::procs::{Proc, binary, free_port};
@@ -144,10 +145,10 @@ struct Secured {
 
 const STATE_EVERY: u64 = 4;
 
-fn start(dep: &Deployment, duration_s: f64, with_agents: bool) -> Secured {
+/// The plant alone (the hub), in lockstep for `duration_s`: it waits for the members.
+fn start_plant(dep: &Deployment, duration_s: f64) -> Secured {
     let port = free_port();
     let hub = format!("tls/127.0.0.1:{port}");
-    let ticks = (duration_s * 1000.0).round() as u64;
     let mut plant = Command::new(binary("sim-plant"));
     plant
         .args(["run", "--scenario", "arm-hold", "--timing", "lockstep"])
@@ -168,16 +169,18 @@ fn start(dep: &Deployment, duration_s: f64, with_agents: bool) -> Secured {
         .arg("-c")
         .arg(dep.config("plant"))
         .args(["-l", &hub]);
-    let plant = Proc::spawn("sim-plant", plant);
-    if !with_agents {
-        return Secured {
-            hub,
-            plant: Some(plant),
-            supervisor: None,
-            agents: Vec::new(),
-        };
+    Secured {
+        hub,
+        plant: Some(Proc::spawn("sim-plant", plant)),
+        supervisor: None,
+        agents: Vec::new(),
     }
+}
 
+/// The supervisor and the four agents, connected to the running plant.
+fn start_members(system: &mut Secured, dep: &Deployment, duration_s: f64) {
+    let hub = system.hub.clone();
+    let ticks = (duration_s * 1000.0).round() as u64;
     let last = (ticks.saturating_sub(1) / STATE_EVERY) * STATE_EVERY;
     let mut supervisor = Command::new(binary("supervisor"));
     supervisor
@@ -187,10 +190,10 @@ fn start(dep: &Deployment, duration_s: f64, with_agents: bool) -> Secured {
         .arg("-c")
         .arg(dep.config("supervisor"))
         .args(["-e", &hub]);
-    let supervisor = Proc::spawn("supervisor", supervisor);
+    system.supervisor = Some(Proc::spawn("supervisor", supervisor));
 
     let config = SystemConfig::embedded().unwrap();
-    let agents = JOINTS
+    system.agents = JOINTS
         .iter()
         .map(|joint| {
             let mut agent = Command::new(binary("joint-agent"));
@@ -212,15 +215,10 @@ fn start(dep: &Deployment, duration_s: f64, with_agents: bool) -> Secured {
             )
         })
         .collect();
-    Secured {
-        hub,
-        plant: Some(plant),
-        supervisor: Some(supervisor),
-        agents,
-    }
 }
 
-/// A session of the test process with `config` (a role file), connected to the hub.
+/// A session of the test process with `config` (a role file), connected to the hub: a
+/// member of the peer mesh.
 fn session(config: &Path, hub: &str) -> Result<zenoh::Session, String> {
     ZenohArgs {
         zenoh_config: Some(config.to_path_buf()),
@@ -229,6 +227,32 @@ fn session(config: &Path, hub: &str) -> Result<zenoh::Session, String> {
     }
     .open(Role::Member)
     .map_err(|e| e.to_string())
+}
+
+/// A peer session with the role file `config` (relative to the deployment), retried
+/// (bounded) until the plant listens.
+fn peer_session(dep: &Deployment, config: &str, hub: &str) -> zenoh::Session {
+    let give_up = Instant::now() + Duration::from_secs(60);
+    loop {
+        match session(&dep.must_connect(config), hub) {
+            Ok(session) => return session,
+            Err(err) if Instant::now() < give_up => {
+                eprintln!("the {config} session did not open yet: {err}");
+                std::thread::sleep(Duration::from_millis(200));
+            }
+            Err(err) => panic!("no {config} session connected to {hub}: {err}"),
+        }
+    }
+}
+
+/// What `supervisor estop` sends: the operator's e-stop request, as its query payload.
+fn estop_request() -> Vec<u8> {
+    protocol::encode(&protocol::OperatorRequest {
+        seq: 1,
+        timestamp_ns: 1,
+        action: protocol::OperatorAction::EStop,
+    })
+    .unwrap()
 }
 
 /// The first JSON answer on `key` within `timeout`, read as its document `T` (panics if
@@ -246,32 +270,15 @@ fn ask<T: DeserializeOwned>(session: &zenoh::Session, key: &str, timeout: Durati
     .map(|answer| typed(&format!("the answer on {key}"), &answer))
 }
 
-/// `supervisor <args>` with the given role file: (success, stdout, stderr).
-fn operator(dep: &Deployment, role: &str, hub: &str, args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(binary("supervisor"))
-        .args(args)
-        .arg("-c")
-        .arg(dep.config(role))
-        .args(["-e", hub])
-        .output()
-        .unwrap();
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
-}
-
 /// Sessions without the right credentials cannot connect at all; the right ones can.
 #[test]
 fn only_sessions_with_a_certificate_of_the_ca_can_connect() {
     let dep = Deployment::new("connect");
-    let system = start(&dep, 5.0, false);
+    let system = start_plant(&dep, 5.0);
     let keys = protocol::Keys::default();
 
     // Control: a valid certificate (the monitor's) connects and reads the plant's info.
-    let monitor = session(&dep.must_connect("monitor.json5"), &system.hub)
-        .expect("a session with a certificate of the CA must connect");
+    let monitor = peer_session(&dep, "monitor.json5", &system.hub);
     let info: Option<PlantInfo> = ask(&monitor, &keys.plant_info(), Duration::from_secs(30));
     assert!(
         info.is_some(),
@@ -327,13 +334,20 @@ fn wait_matching(publisher: &zenoh::pubsub::Publisher<'_>, timeout: Duration) {
 fn a_monitor_reads_everything_but_cannot_command_the_system() {
     let dep = Deployment::new("monitor");
     let duration_s = 10.0;
-    let mut system = start(&dep, duration_s, true);
+    let mut system = start_plant(&dep, duration_s);
     let keys = protocol::Keys::default();
     let j1: JointId = "J1".parse().unwrap();
     let j2: JointId = "J2".parse().unwrap();
 
+    // The monitor, and the operator with the supervisor's identity, are peers of the
+    // mesh for the whole run, joined before the members start: a peer that joins and
+    // leaves while the lockstep loop runs disturbs the mesh's routes for seconds
+    // (docs/security.md), so neither is a short-lived tool here.
+    let monitor = peer_session(&dep, "monitor.json5", &system.hub);
+    let operator_session = peer_session(&dep, "supervisor.json5", &system.hub);
+    start_members(&mut system, &dep, duration_s);
+
     // (1) and (3, reading) the monitor follows the supervisor's status.
-    let monitor = session(&dep.config("monitor"), &system.hub).unwrap();
     let status = monitor
         .declare_subscriber(keys.supervisor_status())
         .with(zenoh::handlers::FifoChannel::new(64))
@@ -363,8 +377,9 @@ fn a_monitor_reads_everything_but_cannot_command_the_system() {
         ask::<AgentInfo>(&monitor, &keys.info(j1), Duration::from_secs(20)).is_some(),
         "the monitor cannot read J1's info"
     );
-    let (ok, out, err) = operator(&dep, "monitor", &system.hub, &["status"]);
-    assert!(ok && out.contains("running"), "{out} {err}");
+    let info = ask::<SupervisorStatus>(&monitor, &keys.supervisor_info(), Duration::from_secs(20))
+        .expect("the monitor cannot read the supervisor's info (what `supervisor status` asks)");
+    assert_eq!(info.mode, SupervisorMode::Running, "{info:?}");
 
     // (3, commanding) forged messages on the three command keys, from publishers that
     // match the real subscribers.
@@ -412,15 +427,23 @@ fn a_monitor_reads_everything_but_cannot_command_the_system() {
         estop_pub.put(forged_estop.clone()).wait().unwrap();
         std::thread::sleep(Duration::from_millis(20));
     }
-    // The operator's e-stop query with the monitor's identity: the supervisor never
-    // sees it, so the tool gets no answer.
-    let (ok, out, err) = operator(
-        &dep,
-        "monitor",
-        &system.hub,
-        &["estop", "--timeout-ms", "3000"],
+    // The operator's e-stop query (what `supervisor estop` sends) with the monitor's
+    // identity: the supervisor never sees it, so there is no answer.
+    let refused = zenoh_driver::session::ask_json(
+        &monitor,
+        &keys.supervisor_operator(),
+        Some(&estop_request()),
+        Duration::from_secs(3),
+        Duration::from_millis(500),
+        "supervisor",
     );
-    assert!(!ok && err.contains("no supervisor answered"), "{out} {err}");
+    assert!(
+        matches!(
+            refused,
+            Err(zenoh_driver::session::AskError::NoAnswer { .. })
+        ),
+        "{refused:?}"
+    );
     let after = wait_status(Duration::from_secs(5), &|_| true)
         .map(|s| s.time_s)
         .unwrap_or(0.0);
@@ -433,8 +456,17 @@ fn a_monitor_reads_everything_but_cannot_command_the_system() {
     );
 
     // The same e-stop from the supervisor's identity: the channel is live.
-    let (ok, out, err) = operator(&dep, "supervisor", &system.hub, &["estop"]);
-    assert!(ok && out.contains("e-stop"), "{out} {err}");
+    let answer = zenoh_driver::session::ask_json(
+        &operator_session,
+        &keys.supervisor_operator(),
+        Some(&estop_request()),
+        Duration::from_secs(20),
+        Duration::from_millis(500),
+        "supervisor",
+    )
+    .expect("the supervisor did not answer its own identity's e-stop");
+    let reply: OperatorReply = typed("the e-stop reply", &answer);
+    assert!(reply.ok, "{reply:?}");
     let stopped = wait_status(Duration::from_secs(60), &|s| {
         s.mode != SupervisorMode::Running
     });
@@ -447,9 +479,9 @@ fn a_monitor_reads_everything_but_cannot_command_the_system() {
 
     drop(status);
     drop((setpoint_pub, command_pub, estop_pub));
-    let _ = monitor.close().wait();
     let (plant, plant_err) = finish(system.plant.take().unwrap(), Duration::from_secs(240));
-    let (sup, _) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
+    let (sup, sup_err) = finish(system.supervisor.take().unwrap(), Duration::from_secs(30));
+    eprintln!("{plant_err}{sup_err}");
     let run: RunSummary = typed("the plant's summary", &plant);
     assert_eq!(run.ticks, (duration_s * 1000.0) as u64, "{plant}");
     assert_eq!(run.input.undecodable, 0, "{plant}\n{plant_err}");
@@ -462,7 +494,8 @@ fn a_monitor_reads_everything_but_cannot_command_the_system() {
         .count();
     assert_eq!(estops, 1, "{sup}");
     for (joint, p) in system.agents.iter_mut() {
-        let (summary, _) = finish(p.take().unwrap(), Duration::from_secs(30));
+        let (summary, err) = finish(p.take().unwrap(), Duration::from_secs(30));
+        eprintln!("{err}");
         let agent = agent_summary(&summary);
         let c = &agent.core.counters;
         eprintln!("{joint}: {c:?}");
@@ -486,4 +519,7 @@ fn a_monitor_reads_everything_but_cannot_command_the_system() {
         );
         assert!(c.setpoints > 0, "{summary}");
     }
+    // The test's peers leave only now, with the run over.
+    let _ = monitor.close().wait();
+    let _ = operator_session.close().wait();
 }

@@ -23,3 +23,17 @@ pub use qos::{PublisherQos, Traffic, publisher_qos};
 pub use session::{
     DEFAULT_HUB_ENDPOINT, Role, SessionError, ZenohArgs, ZenohMode, free_loopback_port,
 };
+
+/// Zenoh's own log on stderr when `RUST_LOG` asks for it (e.g.
+/// `RUST_LOG=zenoh_transport=debug` shows links opening and closing); silent otherwise.
+/// On stderr, since stdout carries the processes' JSON summaries. Every binary calls it
+/// first.
+pub fn init_zenoh_log() {
+    if let Ok(filter) = tracing_subscriber::EnvFilter::try_from_default_env() {
+        let _ = tracing_subscriber::fmt()
+            .with_env_filter(filter)
+            .with_writer(std::io::stderr)
+            .with_thread_names(true)
+            .try_init();
+    }
+}

@@ -90,6 +90,10 @@ pub struct RunOptions {
     /// Queryables whose queries go to the process instead of the node (work off the
     /// node's loop, answered by the process's own thread).
     pub delegate: Vec<(QueryableId, QueryHandler)>,
+    /// The longest the token waits for the subscribers of
+    /// [`Declarations::announce_after`]; then it is declared anyway (and counted), so a
+    /// missing peer shows as that peer missing rather than as this process hanging.
+    pub announce_within: Duration,
 }
 
 /// Takes a delegated query ([`RunOptions::delegate`]) on zenoh's thread: it must hand
@@ -118,9 +122,16 @@ impl RunOptions {
             linger: None,
             answer_time: None,
             delegate: Vec::new(),
+            announce_within: ANNOUNCE_WITHIN,
         }
     }
 }
+
+/// [`RunOptions::announce_within`] by default.
+pub const ANNOUNCE_WITHIN: Duration = Duration::from_secs(30);
+
+/// How often the token's wait looks at the subscribers.
+const ANNOUNCE_POLL: Duration = Duration::from_millis(10);
 
 /// What a process's hook may return to end the run (a trace it cannot write, a node
 /// that failed).
@@ -154,10 +165,36 @@ pub struct RunCounters {
     pub queries: u64,
     /// Queries answered from a standing answer, without the node.
     pub standing_answers: u64,
+    /// How long the token waited for the subscribers of
+    /// [`Declarations::announce_after`], ms.
+    pub announce_wait_ms: u64,
+    /// 1 if [`RunOptions::announce_within`] passed first and the token was declared
+    /// without them.
+    pub announced_unmatched: u64,
     /// Puts or replies zenoh refused.
     pub send_failures: u64,
     /// Messages dropped because the queue to the driver's thread was full.
     pub queue_full: u64,
+}
+
+impl RunReport {
+    /// A console line about the wait for [`Declarations::announce_after`], when it is
+    /// worth one: the token went out without those subscribers, or after a second or more.
+    pub fn announce_notice(&self) -> Option<String> {
+        let waited_ms = self.counters.announce_wait_ms;
+        if self.counters.announced_unmatched > 0 {
+            Some(format!(
+                "announced itself after {waited_ms} ms without the subscribers it waits for \
+                 (are its peers running, on the same mesh?): their first messages may be lost"
+            ))
+        } else if waited_ms >= 1000 {
+            Some(format!(
+                "announced itself after {waited_ms} ms, once its peers could hear it"
+            ))
+        } else {
+            None
+        }
+    }
 }
 
 /// What the driver knows of a run: its counters, zenoh's refusals per publication, the
@@ -572,7 +609,7 @@ pub fn run_node_with<N: Node + Send + 'static>(
         }
     };
     let hand_over = Arc::new(hand_over);
-    let declared = declare_all(
+    let mut declared = declare_all(
         session,
         &declarations,
         &hand_over,
@@ -581,6 +618,22 @@ pub fn run_node_with<N: Node + Send + 'static>(
         matching,
         &options.delegate,
     )?;
+    if let Some(key) = &declarations.token {
+        let (waited, matched) = await_subscribers(&shared, &declarations.announce_after, options);
+        {
+            let mut guard = lock(&shared);
+            let counters = &mut guard.report.counters;
+            counters.announce_wait_ms = u64::try_from(waited.as_millis()).unwrap_or(u64::MAX);
+            counters.announced_unmatched = u64::from(!matched);
+        }
+        declared._token = Some(
+            session
+                .liveliness()
+                .declare_token(key.clone())
+                .wait()
+                .context_zenoh(format!("declaring the liveliness token {key}"))?,
+        );
+    }
 
     let ended = drive(&shared, &cx, options, message_rx.as_ref(), &side_rx);
     let finished_by_itself = lock(&shared).node.finished();
@@ -817,22 +870,42 @@ where
                 .context_zenoh(format!("declaring the queryable on {key}"))?,
         );
     }
-    // The token last, so whoever waits for it finds every subscriber in place.
-    let token = match &declarations.token {
-        Some(key) => Some(
-            session
-                .liveliness()
-                .declare_token(key.clone())
-                .wait()
-                .context_zenoh(format!("declaring the liveliness token {key}"))?,
-        ),
-        None => None,
-    };
+    // The token comes after all of these ([`run_node_with`]), so whoever waits for it
+    // finds every subscriber in place.
     Ok(Declared {
         _subscribers: subscribers,
         _token_watchers: token_watchers,
         _queryables: queryables,
         _matching: matching,
-        _token: token,
+        _token: None,
     })
+}
+
+/// Waits until every publication of `announce_after` has a subscriber, at most
+/// `options.announce_within` (and not past a stop): how long it waited, and whether all
+/// had one.
+fn await_subscribers<N: Node>(
+    shared: &Mutex<Shared<N>>,
+    announce_after: &[PublicationId],
+    options: &RunOptions,
+) -> (Duration, bool) {
+    let started = Instant::now();
+    loop {
+        let matched = {
+            let guard = lock(shared);
+            announce_after.iter().all(|id| {
+                guard.outbox.publishers.get(id.0).is_none_or(|publisher| {
+                    publisher
+                        .matching_status()
+                        .wait()
+                        .is_ok_and(|status| status.matching())
+                })
+            })
+        };
+        let waited = started.elapsed();
+        if matched || waited >= options.announce_within || options.stop.load(Ordering::Relaxed) {
+            return (waited, matched);
+        }
+        std::thread::sleep(ANNOUNCE_POLL);
+    }
 }

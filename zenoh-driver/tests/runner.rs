@@ -49,6 +49,7 @@ impl Node for Pinger {
             token: Some(format!("{p}/alive/pinger")),
             queryables: vec![format!("{p}/pinger/info")],
             watch_matching: Vec::new(),
+            announce_after: Vec::new(),
         }
     }
 
@@ -496,4 +497,111 @@ fn answer_times_are_measured_and_a_spinning_wait_keeps_its_deadlines() {
     assert_eq!(answer.count(), echo.echoed, "one answer time per echo");
     assert!(answer.max_us().unwrap() < 1e6);
     assert!(report.answer.is_none());
+}
+
+/// Publishes nothing; its token waits for a subscriber on its one publication.
+struct Announcer {
+    prefix: String,
+}
+
+impl Node for Announcer {
+    fn declarations(&self) -> Declarations {
+        let p = &self.prefix;
+        Declarations {
+            publications: vec![Publication {
+                key: format!("{p}/announcer/state"),
+                traffic: Traffic::Telemetry,
+                encoding: PayloadEncoding::Wire,
+            }],
+            token: Some(format!("{p}/alive/announcer")),
+            announce_after: vec![PublicationId(0)],
+            ..Declarations::default()
+        }
+    }
+
+    fn handle(&mut self, _now_ns: u64, _input: Input<'_>, _out: &mut dyn Outbox) {}
+
+    fn next_wake_ns(&self) -> Option<u64> {
+        None
+    }
+
+    fn finished(&self) -> bool {
+        false
+    }
+}
+
+/// Whether the token on `key` is alive, as `session` sees it now.
+fn token_seen(session: &zenoh::Session, key: &str) -> bool {
+    let replies = session
+        .liveliness()
+        .get(key)
+        .timeout(Duration::from_millis(300))
+        .wait()
+        .unwrap();
+    std::iter::from_fn(|| replies.recv().ok()).any(|reply| reply.result().is_ok())
+}
+
+#[test]
+fn the_token_waits_for_a_subscriber_on_the_publications_it_is_announced_after() {
+    let (hub, member, prefix) = sessions("announce");
+    let stop = Arc::new(AtomicBool::new(false));
+    let options = RunOptions::new(Pacing::Lockstep, Arc::clone(&stop));
+    let runner = {
+        let prefix = prefix.clone();
+        thread::spawn(move || run_node(&hub, Announcer { prefix }, &options).unwrap())
+    };
+    let token = format!("{prefix}/alive/announcer");
+    // No subscriber: no token, for a second (and still the run goes on).
+    let quiet_until = Instant::now() + Duration::from_secs(1);
+    while Instant::now() < quiet_until {
+        assert!(
+            !token_seen(&member, &token),
+            "announced without a subscriber"
+        );
+    }
+    let subscribed_at = Instant::now();
+    let _subscriber = member
+        .declare_subscriber(format!("{prefix}/announcer/state"))
+        .wait()
+        .unwrap();
+    let until = Instant::now() + Duration::from_secs(10);
+    while !token_seen(&member, &token) {
+        assert!(Instant::now() < until, "never announced, with a subscriber");
+    }
+    eprintln!(
+        "announced {:?} after the subscriber",
+        subscribed_at.elapsed()
+    );
+    stop.store(true, Ordering::Relaxed);
+    let (_, report) = runner.join().unwrap();
+    assert!(report.counters.announce_wait_ms >= 1000, "{report:?}");
+    assert_eq!(report.counters.announced_unmatched, 0);
+    assert!(report.announce_notice().unwrap().contains("once its peers"));
+}
+
+#[test]
+fn without_a_subscriber_the_token_goes_out_at_the_bound_and_says_so() {
+    let (hub, member, prefix) = sessions("announce-bound");
+    let stop = Arc::new(AtomicBool::new(false));
+    let mut options = RunOptions::new(Pacing::Lockstep, Arc::clone(&stop));
+    options.announce_within = Duration::from_millis(500);
+    let runner = {
+        let prefix = prefix.clone();
+        thread::spawn(move || run_node(&hub, Announcer { prefix }, &options).unwrap())
+    };
+    let token = format!("{prefix}/alive/announcer");
+    let until = Instant::now() + Duration::from_secs(10);
+    while !token_seen(&member, &token) {
+        assert!(Instant::now() < until, "never announced");
+    }
+    stop.store(true, Ordering::Relaxed);
+    let (_, report) = runner.join().unwrap();
+    assert_eq!(report.counters.announced_unmatched, 1, "{report:?}");
+    assert!((500..5000).contains(&report.counters.announce_wait_ms));
+    assert!(
+        report
+            .announce_notice()
+            .unwrap()
+            .contains("without the subscribers")
+    );
 }

@@ -53,6 +53,7 @@ fn design(args: &ParamArgs) -> anyhow::Result<()> {
 }
 
 fn main() -> ExitCode {
+    zenoh_driver::init_zenoh_log();
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Design(args) => design(args),

@@ -139,6 +139,8 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
 
     let bb_shell = Arc::new(Mutex::new(bb_shell));
     let mut hand_off = HandOff {
+        joint,
+        announce_told: false,
         candidates: candidate_rx,
         installed: installed_tx,
         blackbox: Arc::clone(&bb_shell),
@@ -187,6 +189,9 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
 
 /// What the process hands the node between two inputs (module documentation).
 struct HandOff {
+    joint: JointId,
+    /// Whether the token's wait was looked at yet (the first input).
+    announce_told: bool,
     candidates: Receiver<Candidate>,
     installed: SyncSender<AgentInfo>,
     blackbox: Arc<Mutex<Option<blackbox_writer::Shell>>>,
@@ -194,6 +199,12 @@ struct HandOff {
 
 impl HandOff {
     fn after_input(&mut self, node: &mut AgentNode, report: &RunReport) -> Result<(), HookError> {
+        if !self.announce_told {
+            self.announce_told = true;
+            if let Some(line) = report.announce_notice() {
+                eprintln!("joint-agent {}: {line}", self.joint);
+            }
+        }
         if let Ok(candidate) = self.candidates.try_recv() {
             let info = node.install(report.last_input_ns, candidate);
             // The designer waits for this to answer; if it gave up, nobody is told.

@@ -188,6 +188,26 @@ fn declarations_name_the_agents_keys_with_their_traffic() {
     );
     assert_eq!(full.queryables[BLACKBOX.0], "rehabexos/J1/blackbox");
     assert_eq!(full.publications, d.publications);
+
+    // Announced once the supervisor hears its state reports, in lockstep only (the
+    // plant starts on the token, and the supervisor waits for each report), and only
+    // when the setpoints come from the supervisor.
+    assert!(d.announce_after.is_empty());
+    assert_eq!(
+        node_with(lockstep, |_| {}).declarations().announce_after,
+        [STATE]
+    );
+    let local = node_with(
+        |p| {
+            lockstep(p);
+            p.setpoint =
+                crate::agent::SetpointSource::Local(crate::setpoint::SetpointProfile::Constant {
+                    value_nm: 1.0,
+                });
+        },
+        |_| {},
+    );
+    assert!(local.declarations().announce_after.is_empty());
 }
 
 #[test]

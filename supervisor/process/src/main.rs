@@ -51,6 +51,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    zenoh_driver::init_zenoh_log();
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Run(args) => run::run(args),

@@ -23,12 +23,22 @@ use crate::cli::RunArgs;
 use crate::model::load;
 
 /// After each input: the node's events (safety commands sent, tokens gone, operator
-/// requests done or refused, states rejected, mode changes), one line each on stderr.
-fn log_events(node: &mut SupervisorNode, _: &RunReport) -> Result<(), HookError> {
-    for event in node.take_events() {
-        eprintln!("supervisor: {event}");
+/// requests done or refused, states rejected, mode changes), one line each on stderr;
+/// after the first, how the token's wait went, if worth a line.
+fn log_events() -> impl FnMut(&mut SupervisorNode, &RunReport) -> Result<(), HookError> {
+    let mut announce_told = false;
+    move |node, report| {
+        if !announce_told {
+            announce_told = true;
+            if let Some(line) = report.announce_notice() {
+                eprintln!("supervisor: {line}");
+            }
+        }
+        for event in node.take_events() {
+            eprintln!("supervisor: {event}");
+        }
+        Ok(())
     }
-    Ok(())
 }
 
 /// Runs the supervisor until `--duration`, `--until-tick` or a signal ends it.
@@ -117,7 +127,7 @@ pub(crate) fn run(args: &RunArgs) -> anyhow::Result<()> {
         keys.alive_plant(),
         Duration::from_millis(args.lockstep_timeout_ms),
     ));
-    let (node, driver) = run_node_with(&session, node, &options, log_events)?;
+    let (node, driver) = run_node_with(&session, node, &options, log_events())?;
     let _ = session.close().wait();
     if args.summary {
         let counters = node.counters();

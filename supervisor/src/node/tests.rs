@@ -237,6 +237,25 @@ fn declarations_are_the_supervisors_keys_and_traffic() {
         d.queryables,
         vec!["rehabexos/supervisor/operator", "rehabexos/supervisor/info"]
     );
+    // Announced at once in real time; in lockstep once every agent's setpoint and the
+    // plant's tick have their subscriber (the plant starts on the token).
+    assert!(d.announce_after.is_empty());
+    let lockstep = node(Pacing::Lockstep, None).declarations();
+    let after: Vec<&str> = lockstep
+        .announce_after
+        .iter()
+        .map(|id| lockstep.publications[id.0].key.as_str())
+        .collect();
+    assert_eq!(
+        after,
+        [
+            "rehabexos/J1/setpoint",
+            "rehabexos/J2/setpoint",
+            "rehabexos/J3/setpoint",
+            "rehabexos/J4/setpoint",
+            "rehabexos/supervisor/tick"
+        ]
+    );
 }
 
 /// Real time: joint states in, one setpoint per joint out on each period's wake (gravity
