@@ -336,6 +336,11 @@ fn a_nan_sample_an_e_stop_a_reset_and_a_retune_replay_bit_for_bit() {
     let text = serde_json::to_string_pretty(&show::header_json(file)).unwrap();
     let read: show::FileSummary = serde_json::from_str(&text).unwrap();
     assert_eq!(read, summary);
+    // So does everything (`--format json`).
+    let all: show::FileView = serde_json::from_str(&show::json(file).to_string()).unwrap();
+    // (Compared as JSON: the NaN sample reads back as NaN, which equals nothing.)
+    assert_eq!(serde_json::to_value(&all).unwrap(), show::json(file));
+    assert_eq!(all.records.len(), file.records.len());
     assert_eq!(read.reason, "request");
     assert_eq!(read.records, file.records.len() as u64);
     assert_eq!(read.first_index, Some(file.records[0].index));
