@@ -245,14 +245,26 @@ fn peer_session(dep: &Deployment, config: &str, hub: &str) -> zenoh::Session {
     }
 }
 
-/// What `supervisor estop` sends: the operator's e-stop request, as its query payload.
-fn estop_request() -> Vec<u8> {
-    protocol::encode(&protocol::OperatorRequest {
+/// The operator's e-stop request from `session`, as `supervisor estop` sends it: the
+/// supervisor's JSON answer, or why there was none within `timeout`.
+fn ask_estop(
+    session: &zenoh::Session,
+    timeout: Duration,
+) -> Result<serde_json::Value, zenoh_driver::session::AskError> {
+    let request = protocol::encode(&protocol::OperatorRequest {
         seq: 1,
         timestamp_ns: 1,
         action: protocol::OperatorAction::EStop,
     })
-    .unwrap()
+    .unwrap();
+    zenoh_driver::session::ask_json(
+        session,
+        &protocol::Keys::default().supervisor_operator(),
+        Some(&request),
+        timeout,
+        Duration::from_millis(500),
+        "supervisor",
+    )
 }
 
 /// The first JSON answer on `key` within `timeout`, read as its document `T` (panics if
@@ -429,14 +441,7 @@ fn a_monitor_reads_everything_but_cannot_command_the_system() {
     }
     // The operator's e-stop query (what `supervisor estop` sends) with the monitor's
     // identity: the supervisor never sees it, so there is no answer.
-    let refused = zenoh_driver::session::ask_json(
-        &monitor,
-        &keys.supervisor_operator(),
-        Some(&estop_request()),
-        Duration::from_secs(3),
-        Duration::from_millis(500),
-        "supervisor",
-    );
+    let refused = ask_estop(&monitor, Duration::from_secs(3));
     assert!(
         matches!(
             refused,
@@ -456,15 +461,8 @@ fn a_monitor_reads_everything_but_cannot_command_the_system() {
     );
 
     // The same e-stop from the supervisor's identity: the channel is live.
-    let answer = zenoh_driver::session::ask_json(
-        &operator_session,
-        &keys.supervisor_operator(),
-        Some(&estop_request()),
-        Duration::from_secs(20),
-        Duration::from_millis(500),
-        "supervisor",
-    )
-    .expect("the supervisor did not answer its own identity's e-stop");
+    let answer = ask_estop(&operator_session, Duration::from_secs(20))
+        .expect("the supervisor did not answer its own identity's e-stop");
     let reply: OperatorReply = typed("the e-stop reply", &answer);
     assert!(reply.ok, "{reply:?}");
     let stopped = wait_status(Duration::from_secs(60), &|s| {

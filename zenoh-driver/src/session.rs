@@ -686,23 +686,14 @@ pub fn ask_json(
             key: key.to_owned(),
             message: e.to_string(),
         })?;
-        if let Ok(reply) = replies.recv() {
-            // zenoh's own end of a query no queryable finished in time: no answer in this
-            // slice (an ACL that dropped the query on the way looks like this), not a
-            // refusal by the process asked.
-            if reply
+        // zenoh's own end of a query no queryable finished in time is no answer in this
+        // slice (an ACL that dropped the query on the way looks like this), not a refusal
+        // by the process asked.
+        if let Ok(reply) = replies.recv()
+            && !reply
                 .result()
                 .is_err_and(|e| e.payload().try_to_string().is_ok_and(|t| t == "Timeout"))
-            {
-                if std::time::Instant::now() >= give_up {
-                    return Err(AskError::NoAnswer {
-                        who: who.to_owned(),
-                        key: key.to_owned(),
-                        timeout_ms: timeout.as_millis(),
-                    });
-                }
-                continue;
-            }
+        {
             match reply.result() {
                 Ok(sample) => {
                     let text = sample
