@@ -551,8 +551,10 @@ fn the_token_waits_for_a_subscriber_on_the_publications_it_is_announced_after() 
         thread::spawn(move || run_node(&hub, Announcer { prefix }, &options).unwrap())
     };
     let token = format!("{prefix}/alive/announcer");
-    // No subscriber: no token, for a second (and still the run goes on).
-    let quiet_until = Instant::now() + Duration::from_secs(1);
+    // No subscriber: no token, for two seconds (and still the run goes on). The driver's
+    // wait starts once its declarations are made, a little after this window does: the
+    // window is long enough that the wait it counts still passes a second.
+    let quiet_until = Instant::now() + Duration::from_secs(2);
     while Instant::now() < quiet_until {
         assert!(
             !token_seen(&member, &token),
