@@ -712,6 +712,7 @@ mod tests {
             overruns: 1,
             supervisor: None,
             trace_rows: None,
+            transit_us: BTreeMap::new(),
         };
         let mut agents = BTreeMap::new();
         for (name, late, jitter, answer) in [("J1", 1, 30.0, 9.0), ("J2", 4, 55.0, 7.0)] {
@@ -748,6 +749,7 @@ mod tests {
                 },
                 blackbox: None,
                 shell: ShellCounters::default(),
+                transit_us: BTreeMap::new(),
             });
             agents.insert(name.to_owned(), a);
         }

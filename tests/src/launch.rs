@@ -287,6 +287,7 @@ mod tests {
             overruns: 0,
             supervisor: None,
             trace_rows: None,
+            transit_us: std::collections::BTreeMap::new(),
         }
     }
 

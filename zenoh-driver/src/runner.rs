@@ -22,6 +22,13 @@
 //! ([`protocol::node::Outbox::set_answer`]) is answered on zenoh's thread from that
 //! answer, without the node; one whose work does not belong in the node's loop (designing
 //! a regulator, writing a file) can be handed to the process ([`RunOptions::delegate`]).
+//!
+//! With [`RunOptions::stamp_transit`] every put carries a zenoh timestamp (the system
+//! clock, through the session's HLC) and every stamped message that arrives is timed
+//! against this machine's system clock: the transit time per subscription, publisher's
+//! put to this process's callback ([`RunReport::transit_us`]). Across machines the
+//! figures are as good as the clocks' synchronisation; a message stamped in this
+//! process's future is counted, not timed.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{
@@ -32,7 +39,7 @@ use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant};
 
 use protocol::Pacing;
-use protocol::latency::LatencyHistogram;
+use protocol::latency::{LatencyHistogram, LatencySummary};
 use protocol::node::{
     Declarations, Input, Node, Outbox, PayloadEncoding, PublicationId, QueryId, QueryableId,
     SubscriptionId,
@@ -94,6 +101,8 @@ pub struct RunOptions {
     /// [`Declarations::announce_after`]; then it is declared anyway (and counted), so a
     /// missing peer shows as that peer missing rather than as this process hanging.
     pub announce_within: Duration,
+    /// Stamp every put and time every stamped arrival (module documentation).
+    pub stamp_transit: bool,
 }
 
 /// Takes a delegated query ([`RunOptions::delegate`]) on zenoh's thread: it must hand
@@ -123,6 +132,7 @@ impl RunOptions {
             answer_time: None,
             delegate: Vec::new(),
             announce_within: ANNOUNCE_WITHIN,
+            stamp_transit: false,
         }
     }
 }
@@ -214,6 +224,30 @@ pub struct RunReport {
     /// The driver's clock (the node's time base) when the run ended: the node's
     /// [`Node::stop`].
     pub ended_ns: u64,
+    /// With [`RunOptions::stamp_transit`]: per subscription, its key expression and the
+    /// transit times of the stamped messages on it.
+    pub transit: Vec<Transit>,
+}
+
+/// Transit times of the stamped messages on one subscription ([`RunOptions::stamp_transit`]).
+#[derive(Debug, Clone)]
+pub struct Transit {
+    pub key_expr: String,
+    pub histogram: LatencyHistogram,
+    /// Stamped later than this process's clock read on arrival (clocks apart).
+    pub stamped_ahead: u64,
+}
+
+impl RunReport {
+    /// The transit times by subscription key expression, for a summary; empty without
+    /// [`RunOptions::stamp_transit`] and for subscriptions nothing stamped arrived on.
+    pub fn transit_us(&self) -> std::collections::BTreeMap<String, LatencySummary> {
+        self.transit
+            .iter()
+            .filter(|t| t.histogram.count() > 0)
+            .map(|t| (t.key_expr.clone(), t.histogram.summary()))
+            .collect()
+    }
 }
 
 type Hook<N> = Box<dyn FnMut(&mut N, &RunReport) -> Result<(), HookError> + Send>;
@@ -246,6 +280,8 @@ struct ZenohOutbox {
     /// that put returned in the input being handled.
     timed: Option<PublicationId>,
     timed_put_at: Option<Instant>,
+    /// With [`RunOptions::stamp_transit`]: the session whose HLC stamps the puts.
+    stamper: Option<zenoh::Session>,
 }
 
 impl ZenohOutbox {
@@ -259,7 +295,14 @@ impl Outbox for ZenohOutbox {
         let sent = self
             .publishers
             .get(publication.0)
-            .is_some_and(|p| p.put(payload).wait().is_ok());
+            .is_some_and(|p| match &self.stamper {
+                Some(session) => p
+                    .put(payload)
+                    .timestamp(session.new_timestamp())
+                    .wait()
+                    .is_ok(),
+                None => p.put(payload).wait().is_ok(),
+            });
         let counts = if sent {
             &mut self.puts
         } else {
@@ -305,6 +348,8 @@ enum Arrival {
         subscription: SubscriptionId,
         sample: Sample,
         received: Instant,
+        /// Put to arrival, for a stamped sample (`Err`: stamped ahead of this clock).
+        transit: Option<Result<Duration, ()>>,
     },
     Token(Sample),
     Matching(PublicationId, bool),
@@ -374,8 +419,17 @@ fn deliver<N: Node>(shared: &Mutex<Shared<N>>, cx: &Context, arrival: Arrival) {
             subscription,
             sample,
             received,
+            transit,
         } => {
             report.counters.messages += 1;
+            if let (Some(transit), Some(slot)) = (transit, report.transit.get_mut(subscription.0)) {
+                match transit {
+                    Ok(d) => slot
+                        .histogram
+                        .record_ns(u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)),
+                    Err(()) => slot.stamped_ahead += 1,
+                }
+            }
             report.last_input_ns = since_ns(cx.start, received);
             let payload = sample.payload().to_bytes();
             let timed = cx
@@ -573,6 +627,7 @@ pub fn run_node_with<N: Node + Send + 'static>(
             answers: answers.clone(),
             timed: None,
             timed_put_at: None,
+            stamper: options.stamp_transit.then(|| session.clone()),
         },
         report: RunReport {
             counters: RunCounters::default(),
@@ -581,6 +636,19 @@ pub fn run_node_with<N: Node + Send + 'static>(
             answer: options.answer_time.map(|_| LatencyHistogram::new()),
             last_input_ns: 0,
             ended_ns: 0,
+            transit: if options.stamp_transit {
+                declarations
+                    .subscriptions
+                    .iter()
+                    .map(|key_expr| Transit {
+                        key_expr: key_expr.clone(),
+                        histogram: LatencyHistogram::new(),
+                        stamped_ahead: 0,
+                    })
+                    .collect()
+            } else {
+                Vec::new()
+            },
         },
         after_input: Box::new(after_input),
         stopped: false,
@@ -814,10 +882,17 @@ where
             session
                 .declare_subscriber(expr.clone())
                 .callback(move |sample| {
+                    let received = Instant::now();
+                    let transit = sample.timestamp().map(|stamp| {
+                        std::time::SystemTime::now()
+                            .duration_since(stamp.get_time().to_system_time())
+                            .map_err(|_| ())
+                    });
                     hand_over(Arrival::Message {
                         subscription: SubscriptionId(index),
                         sample,
-                        received: Instant::now(),
+                        received,
+                        transit,
                     })
                 })
                 .wait()

@@ -175,6 +175,19 @@ pub struct ZenohArgs {
     /// Private key (PEM, PKCS#8) of --tls-cert. Needs --tls-cert.
     #[arg(long = "tls-key", value_name = "FILE", requires = "tls_cert")]
     pub tls_key: Option<PathBuf>,
+
+    /// Zenoh's low-latency unicast transport (`transport/unicast/lowlatency`, with the
+    /// QoS it cannot have off): a put is written to the link from the putting thread, no
+    /// queue, no batching, no fragmentation. Give it to every process: a transport to a
+    /// process without it silently opens as the default one.
+    #[arg(long = "zenoh-lowlatency")]
+    pub lowlatency: bool,
+
+    /// Stamp every message this process puts with the system clock, and time every
+    /// stamped message it receives: transit times per subscription in its summary
+    /// (`transit_us`). About 26 bytes more per message.
+    #[arg(long = "stamp-transit")]
+    pub stamp_transit: bool,
 }
 
 impl Default for ZenohArgs {
@@ -189,6 +202,8 @@ impl Default for ZenohArgs {
             prefix: protocol::keys::DEFAULT_PREFIX.to_owned(),
             tls_cert: None,
             tls_key: None,
+            lowlatency: false,
+            stamp_transit: false,
         }
     }
 }
@@ -351,6 +366,18 @@ impl ZenohArgs {
                 format!(
                     "{{ period_init_ms: {CONNECT_RETRY_INIT_MS}, period_max_ms: {CONNECT_RETRY_MAX_MS}, period_increase_factor: 2 }}"
                 ),
+            )?;
+        }
+        if self.lowlatency {
+            set(
+                &mut config,
+                "transport/unicast/lowlatency",
+                String::from("true"),
+            )?;
+            set(
+                &mut config,
+                "transport/unicast/qos/enabled",
+                String::from("false"),
             )?;
         }
         self.apply_security(&mut config)?;

@@ -16,7 +16,7 @@ use protocol::node::{
 };
 use zenoh::Wait;
 use zenoh_driver::runner::{
-    Delivery, QueryHandler, RunError, RunOptions, Spin, run_node, run_node_with,
+    Delivery, QueryHandler, RunError, RunOptions, RunReport, Spin, run_node, run_node_with,
 };
 use zenoh_driver::{Role, ZenohArgs, free_loopback_port};
 
@@ -147,11 +147,18 @@ fn sessions(test: &str) -> (zenoh::Session, zenoh::Session, String) {
     )
 }
 
-fn ping_pong(test: &str, pacing: Pacing, delivery: Delivery) {
+/// A ping-pong of 50; the pinger's and the echo's reports.
+fn ping_pong(
+    test: &str,
+    pacing: Pacing,
+    delivery: Delivery,
+    stamp_transit: bool,
+) -> (RunReport, RunReport) {
     let (hub, member, prefix) = sessions(test);
     let stop_echo = Arc::new(AtomicBool::new(false));
     let mut echo_options = RunOptions::new(pacing, Arc::clone(&stop_echo));
     echo_options.delivery = delivery;
+    echo_options.stamp_transit = stamp_transit;
     let echo = {
         let prefix = prefix.clone();
         thread::spawn(move || run_node(&member, Echo { prefix, echoed: 0 }, &echo_options).unwrap())
@@ -159,6 +166,7 @@ fn ping_pong(test: &str, pacing: Pacing, delivery: Delivery) {
     let stop = Arc::new(AtomicBool::new(false));
     let mut options = RunOptions::new(pacing, Arc::clone(&stop));
     options.delivery = delivery;
+    options.stamp_transit = stamp_transit;
     let limit = 50;
     let pinger = Pinger {
         prefix: prefix.clone(),
@@ -188,7 +196,7 @@ fn ping_pong(test: &str, pacing: Pacing, delivery: Delivery) {
     stop.store(true, Ordering::Relaxed);
     stop_echo.store(true, Ordering::Relaxed);
     watchdog.join().unwrap();
-    let (echo, _) = echo.join().unwrap();
+    let (echo, echo_report) = echo.join().unwrap();
     assert_eq!(
         pinger.answers, limit,
         "the run ended at its limit, not by the watchdog ({took:?})"
@@ -199,16 +207,42 @@ fn ping_pong(test: &str, pacing: Pacing, delivery: Delivery) {
     assert!(counters.messages >= limit, "{counters:?}");
     assert_eq!(counters.send_failures, 0);
     assert!(pinger.round_trips_ns.iter().all(|&rt| rt < 1_000_000_000));
+    (report, echo_report)
 }
 
 #[test]
 fn a_node_answered_in_the_receive_callback_round_trips_in_real_time() {
-    ping_pong("callback", Pacing::RealTime, Delivery::InCallback);
+    let (pinger, echo) = ping_pong("callback", Pacing::RealTime, Delivery::InCallback, false);
+    // Unstamped: nothing timed.
+    assert!(pinger.transit.is_empty() && pinger.transit_us().is_empty());
+    assert!(echo.transit_us().is_empty());
 }
 
 #[test]
 fn a_node_fed_through_the_queue_round_trips_in_lockstep() {
-    ping_pong("queued", Pacing::Lockstep, Delivery::Queued { depth: 64 });
+    ping_pong(
+        "queued",
+        Pacing::Lockstep,
+        Delivery::Queued { depth: 64 },
+        false,
+    );
+}
+
+#[test]
+fn stamped_puts_are_timed_per_subscription_on_arrival() {
+    let (pinger, echo) = ping_pong("stamped", Pacing::RealTime, Delivery::InCallback, true);
+    let pongs = pinger.transit_us();
+    let (key, pong) = pongs.iter().next().expect("the pongs were timed");
+    assert_eq!(pongs.len(), 1, "{pongs:?}");
+    assert!(key.ends_with("/pong"), "{key}");
+    // Every pong the pinger took was stamped.
+    assert!(pong.count >= 50, "{pong:?}");
+    let p50 = pong.p50_us.unwrap();
+    assert!(p50.is_finite() && p50 > 0.0 && p50 < 1e6, "{pong:?}");
+    assert_eq!(pinger.transit[0].stamped_ahead, 0);
+    let pings = echo.transit_us();
+    assert!(pings.keys().all(|k| k.ends_with("/ping")), "{pings:?}");
+    assert!(pings.values().all(|s| s.count >= 50), "{pings:?}");
 }
 
 #[test]

@@ -259,3 +259,24 @@ fn free_loopback_port_is_bindable_and_below_the_ephemeral_range() {
         assert!(std::net::TcpListener::bind(("127.0.0.1", port)).is_ok());
     }
 }
+
+#[test]
+fn lowlatency_turns_qos_off_and_stamp_transit_is_parsed() {
+    let plain = args(&[]).to_config(Role::Member).unwrap();
+    assert_eq!(get(&plain, "transport/unicast/lowlatency"), false);
+    assert_eq!(get(&plain, "transport/unicast/qos/enabled"), true);
+    let a = args(&["--zenoh-lowlatency", "--stamp-transit"]);
+    assert!(a.lowlatency && a.stamp_transit);
+    let c = a.to_config(Role::Hub).unwrap();
+    assert_eq!(get(&c, "transport/unicast/lowlatency"), true);
+    // zenoh refuses lowlatency with QoS on.
+    assert_eq!(get(&c, "transport/unicast/qos/enabled"), false);
+    // A session opens with it.
+    let mut a = a;
+    a.listen = vec![format!(
+        "tcp/127.0.0.1:{}",
+        zenoh_driver::free_loopback_port().unwrap()
+    )];
+    let session = a.open(Role::Hub).unwrap();
+    drop(session);
+}

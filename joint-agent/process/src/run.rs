@@ -105,6 +105,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         StepOn::ControlThread | StepOn::Auto => Delivery::Queued { depth: QUEUE_DEPTH },
     };
     options.answer_time = Some((SENSOR, COMMAND));
+    options.stamp_transit = args.zenoh.stamp_transit;
     // A lockstep run that ends at its last sample keeps its token until the plant has
     // ended, so the last command is not taken for a miss.
     if pacing == Pacing::Lockstep && args.max_samples.is_some() {
@@ -263,5 +264,6 @@ fn summary(node: &AgentNode, report: &RunReport) -> AgentSummary {
         ),
         blackbox,
         shell,
+        transit_us: report.transit_us(),
     }
 }

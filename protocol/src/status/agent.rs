@@ -369,6 +369,10 @@ pub struct AgentSummary {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub blackbox: Option<BlackboxCounters>,
     pub shell: ShellCounters,
+    /// Transit times by subscription key expression, publisher's put to this process's
+    /// arrival, us (`--stamp-transit`; absent without it).
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub transit_us: std::collections::BTreeMap<String, LatencySummary>,
 }
 
 #[cfg(test)]
@@ -732,6 +736,18 @@ mod tests {
                 sensor_stepped_late: 2,
                 ..ShellCounters::default()
             },
+            transit_us: [(
+                "rehabexos/J2/setpoint".to_owned(),
+                LatencySummary {
+                    count: 250,
+                    mean_us: Some(90.0),
+                    p50_us: Some(85.0),
+                    p99_us: Some(210.0),
+                    p999_us: Some(400.0),
+                    max_us: Some(410.5),
+                },
+            )]
+            .into(),
         }
     }
 
@@ -744,12 +760,19 @@ mod tests {
             summary
         );
         // Without a black box the key is absent, and reads back as `None`.
+        assert!(
+            text.contains("\"transit_us\":{\"rehabexos/J2/setpoint\""),
+            "{text}"
+        );
+        // Without a black box or transit stamps the keys are absent, and read back empty.
         let bare = AgentSummary {
             blackbox: None,
+            transit_us: BTreeMap::new(),
             ..summary
         };
         let text = json_text(&bare).unwrap();
         assert!(!text.contains("blackbox"), "{text}");
+        assert!(!text.contains("transit_us"), "{text}");
         assert_eq!(serde_json::from_str::<AgentSummary>(&text).unwrap(), bare);
         // Nothing recorded: the answer times are null, and still read.
         let empty = AgentSummary {

@@ -214,6 +214,10 @@ pub struct RunSummary {
     pub supervisor: Option<SupervisorReport>,
     /// Rows written to `--trace-csv` (header not counted).
     pub trace_rows: Option<u64>,
+    /// Transit times by subscription key expression, publisher's put to this process's
+    /// arrival, us (`--stamp-transit`; absent without it).
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub transit_us: std::collections::BTreeMap<String, LatencySummary>,
 }
 
 impl RunSummary {
@@ -242,6 +246,7 @@ impl RunSummary {
             overruns: status.overruns,
             supervisor: status.supervisor,
             trace_rows,
+            transit_us: std::collections::BTreeMap::new(),
         }
     }
 }

@@ -178,6 +178,10 @@ pub struct SupervisorSummary {
     #[serde(flatten)]
     pub status: SupervisorStatus,
     pub shell: SupervisorShellCounters,
+    /// Transit times by subscription key expression, publisher's put to this process's
+    /// arrival, us (`--stamp-transit`; absent without it).
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub transit_us: std::collections::BTreeMap<String, crate::latency::LatencySummary>,
 }
 
 /// What an accepted operator request did.
@@ -385,6 +389,7 @@ mod tests {
                 put_errors: 3,
                 state_decode_errors: 1,
             },
+            transit_us: BTreeMap::new(),
         };
         let got = serde_json::to_value(&summary).unwrap();
         let mut want = serde_json::to_value(sample_status()).unwrap();

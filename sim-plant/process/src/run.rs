@@ -113,6 +113,7 @@ pub(crate) fn run(args: &RunArgs) -> Result<()> {
         trace: trace.is_some(),
     })?;
     let mut options = RunOptions::new(args.timing, stop);
+    options.stamp_transit = args.zenoh.stamp_transit;
     options.delivery = Delivery::Queued {
         depth: COMMAND_QUEUE_LEN,
     };
@@ -137,7 +138,8 @@ pub(crate) fn run(args: &RunArgs) -> Result<()> {
         }
         None => None,
     };
-    let summary = node.summary(report.ended_ns, trace_rows);
+    let mut summary = node.summary(report.ended_ns, trace_rows);
+    summary.transit_us = report.transit_us();
     eprintln!(
         "sim-plant: stopped ({:?}) after {} ticks, {:.3} s wall",
         summary.stop, summary.ticks, summary.wall_s

@@ -121,6 +121,7 @@ pub(crate) fn run(args: &RunArgs) -> anyhow::Result<()> {
     // which must not run on zenoh's receive thread.
     options.delivery = Delivery::Queued { depth: 2048 };
     options.duration = args.duration.map(Duration::from_secs_f64);
+    options.stamp_transit = args.zenoh.stamp_transit;
     // The token stays until the gated plant has ended: going at once, it overtook the
     // last tick once in CI, a supervisor miss.
     options.linger = Some((
@@ -137,6 +138,7 @@ pub(crate) fn run(args: &RunArgs) -> anyhow::Result<()> {
                 put_errors: driver.counters.send_failures + counters.encode_errors,
                 state_decode_errors: counters.state_decode_errors,
             },
+            transit_us: driver.transit_us(),
         };
         // Through a `Value`, whose keys are sorted: the text the status documents have.
         let line = serde_json::to_value(&summary)?;
