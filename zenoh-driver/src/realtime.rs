@@ -27,12 +27,21 @@ pub struct RealtimeArgs {
         value_parser = clap::value_parser!(u8).range(1..=99)
     )]
     pub rt_priority: Option<u8>,
+    /// Lock every page of this process in memory, now and as it grows (mlockall), so
+    /// the loop never waits on a page fault. Needs root, CAP_IPC_LOCK or a large enough
+    /// RLIMIT_MEMLOCK; refused with the reason otherwise.
+    #[arg(long)]
+    pub mlockall: bool,
 }
 
 impl RealtimeArgs {
-    /// Applies the flag: nothing without `--rt-priority`, else [`set_fifo`]. Returns the
-    /// priority applied and how many threads were moved.
+    /// Applies the flags: [`lock_memory`] with `--mlockall`, then nothing without
+    /// `--rt-priority`, else [`set_fifo`]. Returns the priority applied and how many
+    /// threads were moved.
     pub fn apply(&self) -> Result<Option<(u8, usize)>, RealtimeError> {
+        if self.mlockall {
+            lock_memory()?;
+        }
         self.rt_priority
             .map(|priority| set_fifo(priority).map(|threads| (priority, threads)))
             .transpose()
@@ -42,9 +51,14 @@ impl RealtimeArgs {
 impl RealtimeArgs {
     /// The same flag for a child process's command line (empty without it).
     pub fn child_args(&self) -> Vec<String> {
-        self.rt_priority
+        let mut args: Vec<String> = self
+            .rt_priority
             .map(|p| vec!["--rt-priority".to_owned(), p.to_string()])
-            .unwrap_or_default()
+            .unwrap_or_default();
+        if self.mlockall {
+            args.push("--mlockall".to_owned());
+        }
+        args
     }
 
     /// [`Self::apply`] for the process `who`, saying on stderr what it got.
@@ -53,6 +67,9 @@ impl RealtimeArgs {
             eprintln!(
                 "{who}: SCHED_FIFO at priority {priority} ({threads} threads so far; later ones inherit it)"
             );
+        }
+        if self.mlockall {
+            eprintln!("{who}: memory locked (mlockall, current and future pages)");
         }
         Ok(())
     }
@@ -84,6 +101,29 @@ pub enum RealtimeError {
     Threads(std::io::Error),
     #[error("real-time scheduling (--rt-priority) is only implemented on Linux")]
     Unsupported,
+    #[error(
+        "--mlockall: locking this process's memory failed: {source}; it needs root, \
+         CAP_IPC_LOCK or an RLIMIT_MEMLOCK larger than the process (`ulimit -l`, memlock \
+         in /etc/security/limits.conf); or run without --mlockall"
+    )]
+    LockMemory { source: std::io::Error },
+}
+
+/// Locks every page of this process in memory, current and future (`mlockall`).
+#[cfg(target_os = "linux")]
+pub fn lock_memory() -> Result<(), RealtimeError> {
+    // SAFETY: mlockall takes flags only.
+    if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } != 0 {
+        return Err(RealtimeError::LockMemory {
+            source: std::io::Error::last_os_error(),
+        });
+    }
+    Ok(())
+}
+
+#[cfg(not(target_os = "linux"))]
+pub fn lock_memory() -> Result<(), RealtimeError> {
+    Err(RealtimeError::Unsupported)
 }
 
 /// Puts every thread of this process under `SCHED_FIFO` at `priority`; returns how many
@@ -250,8 +290,14 @@ mod tests {
         assert!(RealtimeArgs::default().child_args().is_empty());
         let rt = RealtimeArgs {
             rt_priority: Some(20),
+            mlockall: false,
         };
         assert_eq!(rt.child_args(), ["--rt-priority", "20"]);
+        let locked = Cli::try_parse_from(["x", "--mlockall", "--rt-priority", "5"])
+            .unwrap()
+            .rt;
+        assert!(locked.mlockall);
+        assert_eq!(locked.child_args(), ["--rt-priority", "5", "--mlockall"]);
     }
 
     #[test]

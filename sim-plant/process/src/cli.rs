@@ -15,6 +15,13 @@ use zenoh_driver::ZenohArgs;
 /// busy machine, 47% CPU.
 const DEFAULT_SPIN_MAX_US: u64 = 200;
 
+/// `--command-delivery`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub(crate) enum CommandDelivery {
+    Queued,
+    InCallback,
+}
+
 /// The flags of `sim-plant run`.
 #[derive(Debug, Args)]
 pub(crate) struct RunArgs {
@@ -81,6 +88,12 @@ pub(crate) struct RunArgs {
     /// spin (least CPU, wake-up jitter of the machine on every step).
     #[arg(long = "spin-max-us", value_name = "US", default_value_t = DEFAULT_SPIN_MAX_US)]
     pub(crate) spin_max_us: u64,
+    /// Real time: where the agents' commands are handled. `queued`: zenoh's receive
+    /// callback queues each for the loop's thread, which wakes to take it;
+    /// `in-callback`: handled at once in the callback, under the node's lock (no wake-up
+    /// of the loop's thread per command). Lockstep always queues.
+    #[arg(long, value_enum, value_name = "WHERE", default_value_t = CommandDelivery::Queued)]
+    pub(crate) command_delivery: CommandDelivery,
     /// Print one line of JSON with the run's figures on stdout at exit.
     #[arg(long)]
     pub(crate) summary: bool,

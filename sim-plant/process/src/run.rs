@@ -15,7 +15,7 @@ use sim_plant::{PlantNode, PlantSettings, Scenario, ScenarioOptions, TraceWriter
 use zenoh_driver::Role;
 use zenoh_driver::runner::{Delivery, RunOptions, Spin, run_node_with};
 
-use crate::cli::RunArgs;
+use crate::cli::{CommandDelivery, RunArgs};
 use crate::shell::Shell;
 
 /// Messages the receive callbacks may queue ahead of the loop. Four joints at 1 kHz fill
@@ -114,8 +114,16 @@ pub(crate) fn run(args: &RunArgs) -> Result<()> {
     })?;
     let mut options = RunOptions::new(args.timing, stop);
     options.stamp_transit = args.zenoh.stamp_transit;
-    options.delivery = Delivery::Queued {
-        depth: COMMAND_QUEUE_LEN,
+    options.delivery = match (args.command_delivery, args.timing) {
+        (CommandDelivery::InCallback, Pacing::RealTime) => Delivery::InCallback,
+        (CommandDelivery::InCallback, Pacing::Lockstep) => {
+            bail!(
+                "--command-delivery in-callback is for real time only: in lockstep a waiting put would stall zenoh's receive thread"
+            )
+        }
+        (CommandDelivery::Queued, _) => Delivery::Queued {
+            depth: COMMAND_QUEUE_LEN,
+        },
     };
     options.spin = match args.spin_max_us {
         0 => Spin::Never,
