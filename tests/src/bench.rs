@@ -13,6 +13,8 @@ use serde::{Deserialize, Serialize};
 use sim_plant::LatencySummary;
 use thiserror::Error;
 
+use crate::floor::TopologyFloor;
+
 /// What can go wrong in the pure parts.
 #[derive(Debug, Error, PartialEq)]
 pub enum BenchError {
@@ -228,6 +230,146 @@ pub fn echo_seq(bytes: &[u8]) -> Option<u64> {
 /// The sequence number that tells an echo process to exit.
 pub const ECHO_STOP_SEQ: u64 = u64::MAX;
 
+/// Unicast transports a process's zenoh opened, and how many in low-latency mode (from
+/// its debug log: zenoh reports the mode nowhere else).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TransportsOpened {
+    pub opened: u64,
+    pub lowlatency: u64,
+}
+
+/// The deployment's own figures (`exo-lab bench-loop --deployment`): on the exoskeleton
+/// each agent reads its drive locally and Zenoh carries the setpoints, states and safety
+/// commands between nodes. Measured in a run of the supervised arm of its own, every
+/// process with `--stamp-transit`, then e-stops, then an agent killed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DeploymentFigures {
+    pub period_ms: f64,
+    /// Supervisor's put to the agent's arrival, by joint (the agents' `transit_us`).
+    pub setpoint_to_agent_us: BTreeMap<String, LatencySummary>,
+    /// Agents' put to the supervisor's arrival, every joint (the supervisor's).
+    pub state_to_supervisor_us: Option<LatencySummary>,
+    /// Plant's sensor put to the agent's arrival, by joint.
+    pub sensor_to_agent_us: BTreeMap<String, LatencySummary>,
+    /// Agent's command put to the plant's arrival, every joint.
+    pub command_to_plant_us: Option<LatencySummary>,
+    /// Each e-stop trial: the operator's request sent to the moment every joint's
+    /// applied motor torque (the plant's truth) read zero, ms; `None`: a joint still had
+    /// torque after [`ESTOP_TIMEOUT_MS`].
+    pub estop_to_torque_off_ms: Vec<Option<f64>>,
+    pub estop_ms: TrialFigures,
+    /// An agent killed (SIGKILL) to the supervisor's protective-stop command on the wire,
+    /// ms; `None`: none within [`KILL_TIMEOUT_MS`].
+    pub kill_to_stop_command_ms: Option<f64>,
+    /// The agent killed to every other joint's state reporting its protective stop
+    /// latched, ms (states come every 4 periods: an upper bound by up to that).
+    pub kill_to_joints_stopped_ms: Option<f64>,
+    /// [`Self::kill_to_joints_stopped_ms`] in control periods.
+    pub kill_to_joints_stopped_periods: Option<f64>,
+    /// The joint killed.
+    pub killed: String,
+}
+
+impl DeploymentFigures {
+    /// The human-readable summary.
+    pub fn lines(&self) -> Vec<String> {
+        let us = |v: Option<f64>| v.map_or_else(|| String::from("-"), |v| format!("{v:.0}"));
+        let ms = |v: Option<f64>| v.map_or_else(|| String::from("-"), |v| format!("{v:.2}"));
+        let fig = |f: &LatencySummary| {
+            format!(
+                "p50 {} / p99 {} / p99.9 {} / max {} us ({})",
+                us(f.p50_us),
+                us(f.p99_us),
+                us(f.p999_us),
+                us(f.max_us),
+                f.count
+            )
+        };
+        let mut lines = Vec::new();
+        for (joint, f) in &self.setpoint_to_agent_us {
+            lines.push(format!("deployment: setpoint to agent {joint}: {}", fig(f)));
+        }
+        if let Some(f) = &self.state_to_supervisor_us {
+            lines.push(format!("deployment: state to supervisor: {}", fig(f)));
+        }
+        for (joint, f) in &self.sensor_to_agent_us {
+            lines.push(format!("deployment: sensor to agent {joint}: {}", fig(f)));
+        }
+        if let Some(f) = &self.command_to_plant_us {
+            lines.push(format!("deployment: command to plant: {}", fig(f)));
+        }
+        lines.push(format!(
+            "deployment: e-stop to torque off on every joint: p50 {} / p99 {} / max {} ms over {} trials ({} timed out)",
+            ms(self.estop_ms.p50),
+            ms(self.estop_ms.p99),
+            ms(self.estop_ms.max),
+            self.estop_ms.trials,
+            self.estop_ms.timed_out
+        ));
+        lines.push(format!(
+            "deployment: {} killed to the supervisor's protective stop {} ms, to every other joint stopped {} ms ({} periods)",
+            self.killed,
+            ms(self.kill_to_stop_command_ms),
+            ms(self.kill_to_joints_stopped_ms),
+            ms(self.kill_to_joints_stopped_periods)
+        ));
+        lines
+    }
+}
+
+/// The longest an e-stop trial waits for every joint's torque to read zero.
+pub const ESTOP_TIMEOUT_MS: u64 = 1000;
+/// The longest the kill trial waits for the protective stop.
+pub const KILL_TIMEOUT_MS: u64 = 2000;
+
+/// Figures over trials, ms (nearest rank; `None` without a measured trial).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct TrialFigures {
+    pub trials: usize,
+    /// Trials whose outcome did not come within their timeout.
+    pub timed_out: usize,
+    pub p50: Option<f64>,
+    pub p99: Option<f64>,
+    pub max: Option<f64>,
+}
+
+impl TrialFigures {
+    pub fn of(trials: &[Option<f64>]) -> Self {
+        let mut done: Vec<f64> = trials.iter().flatten().copied().collect();
+        done.sort_by(f64::total_cmp);
+        let rank = |q: f64| -> Option<f64> {
+            if done.is_empty() {
+                return None;
+            }
+            let index = ((q * done.len() as f64).ceil() as usize).clamp(1, done.len()) - 1;
+            done.get(index).copied()
+        };
+        Self {
+            trials: trials.len(),
+            timed_out: trials.iter().filter(|t| t.is_none()).count(),
+            p50: rank(0.5),
+            p99: rank(0.99),
+            max: done.last().copied(),
+        }
+    }
+}
+
+/// When every one of `joints` has shown an event matching `done` at or after
+/// `from_ns`: the latest of their first matches (`None` while one has not). Events are
+/// (arrival ns, joint, whether it matches), in any order.
+pub fn every_joint_by(joints: &[JointId], events: &[(u64, JointId, bool)], from_ns: u64) -> Option<u64> {
+    joints
+        .iter()
+        .map(|&joint| {
+            events
+                .iter()
+                .filter(|(at, j, matches)| *j == joint && *matches && *at >= from_ns)
+                .map(|(at, _, _)| *at)
+                .min()
+        })
+        .try_fold(0u64, |latest, first| first.map(|f| latest.max(f)))
+}
+
 /// Latency figures in the report, microseconds (`None`: nothing was measured).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Figures {
@@ -323,12 +465,15 @@ pub struct ReportInputs {
     pub measured_wall_s: f64,
     /// What opened the measured window (see [`BenchReport::measured_from`]).
     pub measured_from: String,
+    pub topology: Option<TopologyFloor>,
     pub floor: LatencySummary,
     pub naive: LatencySummary,
     pub project: Option<LatencySummary>,
     pub load_before: LoadAverage,
     pub load_after: LoadAverage,
     pub settings: BTreeMap<String, String>,
+    /// By process name.
+    pub transports: BTreeMap<String, TransportsOpened>,
 }
 
 /// The benchmark's report (`exo-lab bench-loop --json`).
@@ -345,6 +490,20 @@ pub struct BenchReport {
     /// The plant's loop latency: sensor sample published to the command answering it
     /// received, every joint, every tick.
     pub latency_us: Figures,
+    /// The topology floor: the system's shape (a plant-like process, one echo process
+    /// per joint, a supervisor-like one when the system has a supervisor) in raw UDP on
+    /// loopback, same payloads and pacing; `None` without baselines.
+    pub topology_floor: Option<TopologyFloor>,
+    /// Loop latency over the topology floor's, at p50, p99 and p99.9.
+    pub ratio_p50_vs_topology: Option<f64>,
+    pub ratio_p99_vs_topology: Option<f64>,
+    pub ratio_p999_vs_topology: Option<f64>,
+    /// Late commands per 1000 joint-ticks: the plant's, and the topology floor's late
+    /// replies (the same rule: not there by the next deadline).
+    pub late_per_mille: f64,
+    pub topology_late_per_mille: Option<f64>,
+    /// `late_per_mille` over the topology floor's.
+    pub late_vs_topology: Option<f64>,
     /// Raw UDP round trip between two processes, same payloads and pacing.
     pub floor_us: Figures,
     /// Plain zenoh ping-pong, default settings, same payloads and pacing.
@@ -386,6 +545,12 @@ pub struct BenchReport {
     pub load_before: LoadAverage,
     pub load_after: LoadAverage,
     pub settings: BTreeMap<String, String>,
+    /// Unicast transports each process of the system run opened, and how many in
+    /// zenoh's low-latency mode (`--zenoh-lowlatency`; a transport to a process without it
+    /// silently opens in the default mode).
+    pub transports: BTreeMap<String, TransportsOpened>,
+    /// With `--deployment`.
+    pub deployment: Option<DeploymentFigures>,
 }
 
 /// The largest of the values present; `None` when none is.
@@ -404,7 +569,23 @@ impl BenchReport {
         let latency: Figures = plant.loop_latency_us.into();
         let floor: Figures = inputs.floor.into();
         let naive: Figures = inputs.naive.into();
-        let plant_late_commands = plant.joints.iter().map(|j| j.counters.late).sum();
+        let plant_late_commands: u64 = plant.joints.iter().map(|j| j.counters.late).sum();
+        let joint_ticks = plant.ticks.saturating_mul(plant.joints.len() as u64);
+        let late_per_mille = if joint_ticks > 0 {
+            1000.0 * plant_late_commands as f64 / joint_ticks as f64
+        } else {
+            0.0
+        };
+        let topology = inputs.topology;
+        let topology_late_per_mille = topology.as_ref().and_then(|t| {
+            let joint_ticks = t.ticks.saturating_mul(t.joints as u64);
+            (joint_ticks > 0).then(|| 1000.0 * t.late as f64 / joint_ticks as f64)
+        });
+        let vs_topology = |pick: fn(&Figures) -> Option<f64>| {
+            topology
+                .as_ref()
+                .and_then(|t| ratio(pick(&latency), pick(&t.latency_us)))
+        };
         let agents = inputs.agents;
         let mut cpu_s_per_s: BTreeMap<String, Option<f64>> = inputs
             .processes
@@ -442,6 +623,13 @@ impl BenchReport {
             baseline_duration_s: inputs.baseline_duration_s,
             order: "floor (UDP), then naive zenoh, then the project's zenoh ping-pong, then the system run; one after the other".to_owned(),
             payload_bytes: inputs.payload,
+            ratio_p50_vs_topology: vs_topology(|f| f.p50),
+            ratio_p99_vs_topology: vs_topology(|f| f.p99),
+            ratio_p999_vs_topology: vs_topology(|f| f.p999),
+            late_per_mille,
+            topology_late_per_mille,
+            late_vs_topology: ratio(Some(late_per_mille), topology_late_per_mille),
+            topology_floor: topology,
             ratio_p99_vs_floor: ratio(latency.p99, floor.p99),
             ratio_p999_vs_floor: ratio(latency.p999, floor.p999),
             naive_ratio_p99_vs_floor: ratio(naive.p99, floor.p99),
@@ -477,6 +665,8 @@ impl BenchReport {
             load_before: inputs.load_before,
             load_after: inputs.load_after,
             settings: inputs.settings,
+            transports: inputs.transports,
+            deployment: None,
         }
     }
 
@@ -512,14 +702,32 @@ impl BenchReport {
                 self.payload_bytes.command
             ),
             format!("loop latency (plant): {}", fig(&self.latency_us)),
+        ];
+        if let Some(t) = &self.topology_floor {
+            lines.push(format!("topology floor (UDP): {}", fig(&t.latency_us)));
+        }
+        lines.extend([
             format!("floor (raw UDP):      {}", fig(&self.floor_us)),
             format!("naive zenoh:          {}", fig(&self.naive_us)),
-        ];
+        ]);
         if let Some(p) = &self.project_us {
             lines.push(format!("project zenoh:        {}", fig(p)));
         }
+        if let Some(t) = &self.topology_floor {
+            lines.push(format!(
+                "ratio to the topology floor: p50 {}, p99 {}, p99.9 {}; late commands {:.2} per mille against the floor's {:.2} ({}; floor {} of {} joint-ticks)",
+                x(self.ratio_p50_vs_topology),
+                x(self.ratio_p99_vs_topology),
+                x(self.ratio_p999_vs_topology),
+                self.late_per_mille,
+                self.topology_late_per_mille.unwrap_or(f64::NAN),
+                x(self.late_vs_topology),
+                t.late,
+                t.ticks.saturating_mul(t.joints as u64),
+            ));
+        }
         lines.push(format!(
-            "ratio to floor: loop p99 {}, p99.9 {}; naive p99 {}",
+            "ratio to the two-process floor: loop p99 {}, p99.9 {}; naive p99 {}",
             x(self.ratio_p99_vs_floor),
             x(self.ratio_p999_vs_floor),
             x(self.naive_ratio_p99_vs_floor)
@@ -557,6 +765,14 @@ impl BenchReport {
                 .flatten()
                 .map_or_else(|| String::from("-"), |v| v.to_string()),
         ));
+        let opened: u64 = self.transports.values().map(|t| t.opened).sum();
+        let lowlatency: u64 = self.transports.values().map(|t| t.lowlatency).sum();
+        lines.push(format!(
+            "transports opened by the system's processes: {opened}, of which low-latency {lowlatency}"
+        ));
+        if let Some(d) = &self.deployment {
+            lines.extend(d.lines());
+        }
         lines.push(format!(
             "load average before {:.2} {:.2} {:.2}, after {:.2} {:.2} {:.2}",
             self.load_before.one,
@@ -646,6 +862,36 @@ mod tests {
         assert!(matches!(bench_config(&base, 0), Err(BenchError::Joints(0))));
         assert!(bench_config(&base, 33).is_err());
         assert!(bench_config(&base, 32).is_ok());
+    }
+
+    #[test]
+    fn every_joint_by_takes_the_latest_first_match_after_the_start() {
+        let j = |n| JointId::new(n).unwrap();
+        let joints = [j(1), j(2)];
+        let events = [
+            (5, j(1), true), // before the start: not counted
+            (12, j(1), false),
+            (15, j(2), true),
+            (20, j(1), true),
+            (30, j(1), true),
+            (40, j(2), true),
+        ];
+        assert_eq!(every_joint_by(&joints, &events, 10), Some(20));
+        assert_eq!(every_joint_by(&joints, &events, 16), Some(40));
+        // A joint with no match after the start: not yet.
+        assert_eq!(every_joint_by(&joints, &events, 35), None);
+        assert_eq!(every_joint_by(&[j(3)], &events, 0), None);
+        assert_eq!(every_joint_by(&[], &events, 0), Some(0));
+    }
+
+    #[test]
+    fn trial_figures_by_nearest_rank_count_the_timeouts() {
+        let t = TrialFigures::of(&[Some(3.0), None, Some(1.0), Some(2.0)]);
+        assert_eq!((t.trials, t.timed_out), (4, 1));
+        assert_eq!((t.p50, t.p99, t.max), (Some(2.0), Some(3.0), Some(3.0)));
+        let none = TrialFigures::of(&[None]);
+        assert_eq!((none.p50, none.max, none.timed_out), (None, None, 1));
+        assert_eq!(TrialFigures::of(&[]).trials, 0);
     }
 
     #[test]
@@ -775,12 +1021,21 @@ mod tests {
             processes,
             measured_wall_s: 0.8,
             measured_from: "announcement".to_owned(),
+            topology: None,
             floor,
             naive,
             project: None,
             load_before: LoadAverage::default(),
             load_after: LoadAverage::default(),
             settings: BTreeMap::new(),
+            transports: [(
+                "J1".to_owned(),
+                TransportsOpened {
+                    opened: 3,
+                    lowlatency: 2,
+                },
+            )]
+            .into(),
         });
         assert_eq!(report.latency_us.p99, Some(102.0));
         assert_eq!(report.floor_us.p99, Some(50.5));
@@ -808,6 +1063,12 @@ mod tests {
         assert_eq!(back.plant_late_commands, 5);
         assert_eq!(back.order, report.order);
         assert!(report.lines().len() >= 8);
+        assert!(
+            report
+                .lines()
+                .iter()
+                .any(|l| l.contains("opened by the system's processes: 3, of which low-latency 2"))
+        );
         assert!(
             report
                 .lines()

@@ -9,6 +9,8 @@
 //! - [`faults`]: fault injection for the multi-process tests (seeded kill points, a
 //!   probe that times detections, floods, the motor-limit check over a trace).
 //! - [`bench`]: the pure parts of `exo-lab bench-loop` (`/proc` parsing, the report).
+//! - [`floor`]: the pure parts of the topology floor of `exo-lab bench-loop` (the loop's
+//!   shape in raw UDP: datagrams, the tally of replies with late and missed, documents).
 //! - [`launch`]: tracking statistics and the live view of `exo-lab launch`.
 //! - [`nodes`]: the real nodes wired in memory: the rig, the supervised arm (lockstep or
 //!   real time, with per-joint link delays and losses scripted tick by tick).
@@ -22,6 +24,7 @@
 
 pub mod bench;
 pub mod faults;
+pub mod floor;
 pub mod ident;
 pub mod in_memory;
 pub mod launch;

@@ -22,6 +22,9 @@ fn bin_dir() -> PathBuf {
     dir
 }
 
+/// `REHABEXOS_NO_BUILD=1`: [`try_binary`] builds nothing.
+pub const NO_BUILD_VARIABLE: &str = "REHABEXOS_NO_BUILD";
+
 /// Builds the workspace's binaries once per process (in the profile of the running
 /// executable) and returns the path of `name`. Cargo makes this a no-op when they are up
 /// to date.
@@ -33,9 +36,16 @@ fn bin_dir() -> PathBuf {
 /// Debug: the test executables of `cargo nextest run --workspace` (dev-dependencies
 /// active, hence `--tests`); release: `cargo build --release --workspace --bins`, the
 /// build `exo-lab launch` runs.
+///
+/// With [`NO_BUILD_VARIABLE`] set to `1` nothing is built: the binaries beside the
+/// running executable are taken as they are (installed binaries with no source tree, or
+/// a benchmark whose binaries must not change under it while the sources are edited).
 pub fn try_binary(name: &str) -> Result<PathBuf, String> {
     static BUILT: OnceLock<Result<(), String>> = OnceLock::new();
     let built = BUILT.get_or_init(|| {
+        if std::env::var(NO_BUILD_VARIABLE).is_ok_and(|v| v == "1") {
+            return Ok(());
+        }
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| String::from("cargo"));
         let profile_release = bin_dir().ends_with("release");
         let mut cmd = Command::new(cargo);

@@ -27,9 +27,10 @@ use protocol::status::plant::{PlantStatus, RunState, RunSummary};
 use protocol::{Pacing, SystemConfig};
 use rehabexos_tests::bench::{
     AgentFigures, BenchReport, CpuTicks, ECHO_STOP_SEQ, LoadAverage, PayloadBytes, ProcessUse,
-    ReportInputs, bench_config, cpu_s_per_s, echo_message, echo_seq, loop_payload_bytes,
+    ReportInputs, TransportsOpened, bench_config, cpu_s_per_s, echo_message, echo_seq, loop_payload_bytes,
     parse_loadavg, parse_proc_stat, parse_proc_status_memory,
 };
+use rehabexos_tests::floor::TopologyFloor;
 use rehabexos_tests::procs::try_binary;
 use sim_plant::{LatencyHistogram, LatencySummary};
 use zenoh::Wait;
@@ -37,7 +38,10 @@ use zenoh_driver::session::{Role, ZenohArgs};
 use zenoh_driver::spin::SpinMargin;
 use zenoh_driver::{Traffic, publisher_qos};
 
-use crate::launch_cmd::{Running, spawn, spawn_marked, terminate, wait_all};
+use crate::floor_cmd::{FloorSpec, topology_floor};
+use crate::launch_cmd::{
+    Running, TRANSPORT_LOG_FILTER, spawn, spawn_marked, terminate, wait_all,
+};
 
 /// The key prefix of the benchmark's system run, apart from anything else on the machine.
 const BENCH_PREFIX: &str = "rehabexos-bench";
@@ -63,6 +67,15 @@ const PROC_POLL: Duration = Duration::from_millis(200);
 /// How `sim-plant run` announces on stderr, just before its first tick, the real-time run
 /// of the bench scenario (`sim-plant/src/main.rs`); the CPU window starts there.
 const PLANT_RUN_ANNOUNCEMENT: &str = "sim-plant: bench in realtime mode: ";
+/// The same for `--supervised`.
+const PLANT_ARM_ANNOUNCEMENT: &str = "sim-plant: arm-hold in realtime mode: ";
+
+/// The agents' `--state-every` (their default): the supervisor steps on every 4th
+/// sample's state.
+const STATE_EVERY: u32 = 4;
+
+/// The joints of `--supervised`: the arm's.
+const ARM_JOINTS: usize = 4;
 
 /// The same spin bound the plant uses by default (sim-plant `--spin-max-us`), so the
 /// baselines are paced as the plant paces its samples.
@@ -110,6 +123,32 @@ pub struct BenchArgs {
     /// (control-thread, as `joint-agent --step-on control-thread`).
     #[arg(long, value_enum, default_value_t = EchoOn::ReceiveThread)]
     pub echo_on: EchoOn,
+    /// The zenoh link of the system run: `tcp` on loopback, `unix` (unix-domain
+    /// stream sockets, one path per process) or `udp` on loopback (unreliable: a lost
+    /// datagram is a lost message).
+    #[arg(long, value_enum, default_value_t = Link::Tcp)]
+    pub link: Link,
+    /// zenoh's low-latency transport in the system run (`--zenoh-lowlatency` for the
+    /// plant, the agents and this process's session); the report counts the transports
+    /// that opened in that mode.
+    #[arg(long)]
+    pub zenoh_lowlatency: bool,
+    /// Run the supervised arm instead of the rig: `sim-plant run --scenario arm-hold`,
+    /// the arm's four agents on their own actuators following the supervisor's
+    /// setpoints, and the supervisor (the six processes of `exo-lab launch arm-hold`);
+    /// the topology floor then has its supervisor-like process, at the supervisor's
+    /// rate. Needs --joints 4.
+    #[arg(long)]
+    pub supervised: bool,
+    /// After the loop's run, the deployment's own figures in a run of the supervised arm
+    /// of their own: transit times per key (every process with --stamp-transit), then
+    /// --estops e-stops timed to torque off on every joint, then J4 killed, timed to
+    /// the protective stop of the others.
+    #[arg(long)]
+    pub deployment: bool,
+    /// E-stop trials of --deployment.
+    #[arg(long, default_value_t = 20)]
+    pub estops: usize,
     /// Let every child print its stderr here (start-up lines, warnings).
     #[arg(long)]
     pub verbose: bool,
@@ -117,6 +156,36 @@ pub struct BenchArgs {
     /// own `--rt-priority`) and the baselines (this process, whose children inherit it).
     #[command(flatten)]
     pub realtime: zenoh_driver::realtime::RealtimeArgs,
+}
+
+/// The zenoh link of the system run (`--link`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Link {
+    Tcp,
+    Unix,
+    Udp,
+}
+
+impl Link {
+    fn as_str(self) -> &'static str {
+        match self {
+            Link::Tcp => "tcp",
+            Link::Unix => "unix",
+            Link::Udp => "udp",
+        }
+    }
+
+    /// The endpoint a process named `name` listens on: a free port on loopback, or a
+    /// socket file of its own in `dir`.
+    pub(crate) fn endpoint(self, dir: &Path, name: &str) -> anyhow::Result<String> {
+        Ok(match self {
+            Link::Tcp | Link::Udp => {
+                let port = zenoh_driver::free_loopback_port().context("finding a free port")?;
+                format!("{}/127.0.0.1:{port}", self.as_str())
+            }
+            Link::Unix => format!("unixsock-stream/{}", dir.join(format!("{name}.sock")).display()),
+        })
+    }
 }
 
 /// Which thread of the zenoh echo replies (`--echo-on`).
@@ -525,7 +594,7 @@ fn pace(link: &mut dyn EchoLink, period: Duration, ticks: u64) -> anyhow::Result
 
 /// A child process's command line: the program, under `taskset` when CPUs are given,
 /// with the extra environment.
-fn child_command(program: &Path, cpus: Option<&str>, env: &[(String, String)]) -> Command {
+pub(crate) fn child_command(program: &Path, cpus: Option<&str>, env: &[(String, String)]) -> Command {
     let mut cmd = match cpus {
         Some(list) => {
             let mut c = Command::new("taskset");
@@ -567,6 +636,7 @@ fn pin_self(cpus: Option<&str>) -> anyhow::Result<()> {
 }
 
 struct Baselines {
+    topology: Option<TopologyFloor>,
     floor: LatencySummary,
     naive: LatencySummary,
     project: LatencySummary,
@@ -582,7 +652,23 @@ fn baselines(
     let exe = std::env::current_exe().context("finding exo-lab's own path")?;
     let quiet = !args.verbose;
 
-    // The floor: raw UDP.
+    // The topology floor: the system's shape in raw UDP.
+    let topology = topology_floor(&FloorSpec {
+        joints: args.joints,
+        period,
+        ticks,
+        supervisor_hz: args
+            .supervised
+            .then(|| args.rate / f64::from(STATE_EVERY)),
+        state_every: STATE_EVERY,
+        plant_cpus: args.plant_cpus.clone(),
+        agent_cpus: args.agent_cpus.clone(),
+        env: env.to_vec(),
+        quiet,
+    })
+    .context("the topology floor")?;
+
+    // The two-process floor: raw UDP.
     let port = zenoh_driver::free_loopback_port().context("finding a free port")?;
     let bind = format!("127.0.0.1:{port}");
     let mut cmd = child_command(&exe, args.plant_cpus.as_deref(), env);
@@ -651,6 +737,7 @@ fn baselines(
     let naive = zenoh(EchoQos::Default, "naive")?;
     let project = zenoh(EchoQos::Project, "project")?;
     Ok(Baselines {
+        topology: Some(topology),
         floor,
         naive,
         project,
@@ -720,6 +807,12 @@ pub fn bench_loop(args: &BenchArgs) -> anyhow::Result<()> {
         .unwrap_or(args.duration.min(BASELINE_MAX_S));
     protocol::validate::positive("--baseline-duration", baseline_s)?;
     let env = parse_env(&args.env)?;
+    if args.supervised && args.joints != ARM_JOINTS {
+        bail!(
+            "--supervised runs the arm, whose joints are four: give --joints {ARM_JOINTS} (not {})",
+            args.joints
+        );
+    }
     let config = bench_config(&SystemConfig::embedded()?, args.joints)?;
     let payload = loop_payload_bytes()?;
     let plant_bin = try_binary("sim-plant").map_err(anyhow::Error::msg)?;
@@ -740,7 +833,20 @@ pub fn bench_loop(args: &BenchArgs) -> anyhow::Result<()> {
         baseline_s,
     );
     let _ = std::fs::remove_dir_all(&dir);
-    let report = result?;
+    let mut report = result?;
+    if args.deployment {
+        let supervisor_bin = try_binary("supervisor").map_err(anyhow::Error::msg)?;
+        report.deployment = Some(
+            crate::deployment_cmd::deployment_run(
+                args,
+                &env,
+                Duration::from_secs_f64(period_s),
+                args.estops,
+                (&plant_bin, &agent_bin, &supervisor_bin),
+            )
+            .context("the deployment run")?,
+        );
+    }
     for line in report.lines() {
         eprintln!("[bench] {line}");
     }
@@ -771,6 +877,7 @@ fn run(
     let empty = LatencyHistogram::new().summary();
     let baselines = if args.no_baselines {
         Baselines {
+            topology: None,
             floor: empty,
             naive: empty,
             project: empty,
@@ -782,38 +889,83 @@ fn run(
 
     // The system run.
     let quiet = !args.verbose;
-    let port = zenoh_driver::free_loopback_port().context("finding a free port")?;
-    let hub = format!("tcp/127.0.0.1:{port}");
+    let sockets = config_path.parent().unwrap_or(Path::new("."));
+    let hub = args.link.endpoint(sockets, "hub")?;
     let config_arg = config_path.to_string_lossy().into_owned();
     let period_arg = period_s.to_string();
     let mut procs: Vec<Running> = Vec::new();
     let mut plant = child_command(plant_bin, args.plant_cpus.as_deref(), env);
-    plant.args([
-        "run",
-        "--scenario",
-        "bench",
-        "--timing",
-        "realtime",
-        "--summary",
-    ]);
-    plant.args(["--config", &config_arg, "--period", &period_arg]);
+    let scenario = if args.supervised { "arm-hold" } else { "bench" };
+    plant.args(["run", "--scenario", scenario, "--timing", "realtime"]);
+    plant.arg("--summary");
+    if !args.supervised {
+        plant.args(["--config", &config_arg]);
+    }
+    plant.args(["--period", &period_arg]);
     plant.args(["--duration", &args.duration.to_string(), "-l", &hub]);
-    plant.args(["--prefix", BENCH_PREFIX, "--wait-for-agents-ms"]);
-    plant.arg(PLANT_WAIT_FOR_AGENTS_MS.to_string());
+    plant.args(["--prefix", BENCH_PREFIX]);
+    // A --plant-arg may set its own wait.
+    if !args
+        .plant_arg
+        .iter()
+        .any(|a| a.starts_with("--wait-for-agents-ms"))
+    {
+        plant.args(["--wait-for-agents-ms", &PLANT_WAIT_FOR_AGENTS_MS.to_string()]);
+    }
+    if args.zenoh_lowlatency {
+        plant.arg("--zenoh-lowlatency");
+    }
+    log_transports(&mut plant, env);
     plant.args(&rt_args);
     plant.args(&args.plant_arg);
     procs.push(spawn_marked(
         "sim-plant",
         plant,
         quiet,
-        Some(PLANT_RUN_ANNOUNCEMENT),
+        Some(if args.supervised {
+            PLANT_ARM_ANNOUNCEMENT
+        } else {
+            PLANT_RUN_ANNOUNCEMENT
+        }),
     )?);
+    if args.supervised {
+        let supervisor_bin = try_binary("supervisor").map_err(anyhow::Error::msg)?;
+        let mut supervisor = child_command(&supervisor_bin, args.agent_cpus.as_deref(), env);
+        supervisor.args(["run", "--timing", "realtime", "--summary"]);
+        supervisor.args(["--plant-period", &period_arg]);
+        supervisor.args([
+            "--duration",
+            &(args.duration + 2.0 * START_UP_MAX_S).to_string(),
+        ]);
+        supervisor.args(["-e", &hub, "--prefix", BENCH_PREFIX]);
+        if args.link != Link::Tcp {
+            supervisor.args(["-l", &args.link.endpoint(sockets, "supervisor")?]);
+        }
+        if args.zenoh_lowlatency {
+            supervisor.arg("--zenoh-lowlatency");
+        }
+        log_transports(&mut supervisor, env);
+        supervisor.args(&rt_args);
+        procs.push(spawn("supervisor", supervisor, quiet)?);
+    }
+    let embedded = SystemConfig::embedded()?;
     let joints: Vec<String> = (1..=args.joints).map(|n| format!("J{n}")).collect();
     for joint in &joints {
         let mut agent = child_command(agent_bin, args.agent_cpus.as_deref(), env);
         agent.args(["run", "--joint", joint, "--timing", "realtime", "--summary"]);
-        agent.args(["--config", &config_arg, "--period", &period_arg]);
-        agent.args(["--setpoint", "paper", "--friction-model"]);
+        agent.args(["--period", &period_arg]);
+        if args.supervised {
+            // The arm's own actuators; the supervisor's setpoints (no --setpoint).
+            if embedded
+                .joint_actuator(joint)
+                .is_ok_and(|a| a.friction.is_some())
+            {
+                agent.arg("--friction-model");
+            }
+        } else {
+            agent.args(["--config", &config_arg]);
+            agent.args(["--setpoint", "paper", "--friction-model"]);
+        }
         // Only a backstop should this process die: the run ends when the plant does and
         // every agent is then told to stop. Past the hard limit below, counted from the
         // agent's own start, so a slow start-up (32 agents on two cores took over a
@@ -823,6 +975,15 @@ fn run(
             &(args.duration + 2.0 * START_UP_MAX_S).to_string(),
         ]);
         agent.args(["-e", &hub, "--prefix", BENCH_PREFIX]);
+        // On tcp the agents keep their default listener (a free loopback port), so an
+        // `--agent-arg=--mode=client` can still drop it.
+        if args.link != Link::Tcp {
+            agent.args(["-l", &args.link.endpoint(sockets, joint)?]);
+        }
+        if args.zenoh_lowlatency {
+            agent.arg("--zenoh-lowlatency");
+        }
+        log_transports(&mut agent, env);
         agent.args(&rt_args);
         agent.args(&args.agent_arg);
         procs.push(spawn(joint, agent, quiet)?);
@@ -834,7 +995,12 @@ fn run(
 
     let zargs = ZenohArgs {
         connect: vec![hub.clone()],
+        listen: match args.link {
+            Link::Tcp => Vec::new(),
+            Link::Unix | Link::Udp => vec![args.link.endpoint(sockets, "exo-lab")?],
+        },
         prefix: BENCH_PREFIX.to_owned(),
+        lowlatency: args.zenoh_lowlatency,
         ..ZenohArgs::default()
     };
     let session = zargs
@@ -929,6 +1095,13 @@ fn run(
         bail!("{f}");
     }
 
+    let transports: BTreeMap<String, TransportsOpened> = procs
+        .iter()
+        .map(|p| {
+            let opened = p.transports.lock().map(|t| *t).unwrap_or_default();
+            (p.name.clone(), opened)
+        })
+        .collect();
     let mut plant_summary: Option<RunSummary> = None;
     for p in &procs {
         let text = p.stdout.lock().map(|s| s.clone()).unwrap_or_default();
@@ -978,6 +1151,12 @@ fn run(
     settings.insert("plant_args".to_owned(), args.plant_arg.join(" "));
     settings.insert("agent_args".to_owned(), args.agent_arg.join(" "));
     settings.insert("echo_on".to_owned(), args.echo_on.as_str().to_owned());
+    settings.insert("link".to_owned(), args.link.as_str().to_owned());
+    settings.insert("supervised".to_owned(), args.supervised.to_string());
+    settings.insert(
+        "zenoh_lowlatency".to_owned(),
+        args.zenoh_lowlatency.to_string(),
+    );
     settings.insert(
         "rt_priority".to_owned(),
         args.realtime
@@ -995,11 +1174,21 @@ fn run(
         processes,
         measured_wall_s,
         measured_from: measured_from.to_owned(),
+        topology: baselines.topology,
         floor: baselines.floor,
         naive: baselines.naive,
         project: (!args.no_baselines).then_some(baselines.project),
         load_before,
         load_after,
         settings,
+        transports,
     }))
+}
+
+/// Has a child's zenoh log every unicast transport it opens with its mode
+/// ([`TRANSPORT_LOG_FILTER`]), unless `--env` gave a `RUST_LOG` of its own.
+pub(crate) fn log_transports(cmd: &mut Command, env: &[(String, String)]) {
+    if !env.iter().any(|(k, _)| k == "RUST_LOG") {
+        cmd.env("RUST_LOG", TRANSPORT_LOG_FILTER);
+    }
 }

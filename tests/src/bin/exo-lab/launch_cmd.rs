@@ -12,6 +12,7 @@ use protocol::agent_to_supervisor::JointState;
 use protocol::keys::JointLeaf;
 use protocol::status::supervisor::SupervisorStatus;
 use protocol::{JointId, SystemConfig};
+use rehabexos_tests::bench::TransportsOpened;
 use rehabexos_tests::launch::{LaunchReport, LaunchSummaries, Tracking};
 use rehabexos_tests::launch::{plant_summary_lines, supervisor_line};
 use rehabexos_tests::procs::try_binary;
@@ -71,7 +72,14 @@ pub(crate) struct Running {
     /// When the first stderr line starting with the marker given to [`spawn_marked`]
     /// was read.
     pub(crate) marked_at: Arc<Mutex<Option<Instant>>>,
+    /// Unicast transports the child's zenoh logged as opened, and how many of them in
+    /// low-latency mode (seen only with `RUST_LOG=zenoh_transport::unicast::manager=debug`:
+    /// zenoh says nowhere else which mode a transport opened in).
+    pub(crate) transports: Arc<Mutex<TransportsOpened>>,
 }
+
+/// The `RUST_LOG` filter under which zenoh logs each transport it opens with its mode.
+pub(crate) const TRANSPORT_LOG_FILTER: &str = "zenoh_transport::unicast::manager=debug";
 
 /// Starts a child whose stdout is kept and whose stderr is shown line by line, tagged
 /// with its name (`quiet`: only its last line is kept, for the failure message).
@@ -94,9 +102,11 @@ pub(crate) fn spawn_marked(
     let last_err = Arc::new(Mutex::new(String::new()));
     let stdout = Arc::new(Mutex::new(String::new()));
     let marked_at = Arc::new(Mutex::new(None));
+    let transports = Arc::new(Mutex::new(TransportsOpened::default()));
     if let Some(err) = child.stderr.take() {
         let last = Arc::clone(&last_err);
         let marked = Arc::clone(&marked_at);
+        let opened = Arc::clone(&transports);
         let tag = name.to_owned();
         std::thread::Builder::new()
             .name(format!("{name}-stderr"))
@@ -110,6 +120,12 @@ pub(crate) fn spawn_marked(
                         && let Ok(mut at) = marked.lock()
                     {
                         at.get_or_insert(now);
+                    }
+                    if line.contains("New transport opened between")
+                        && let Ok(mut t) = opened.lock()
+                    {
+                        t.opened += 1;
+                        t.lowlatency += u64::from(line.contains("lowlatency: true"));
                     }
                     if let Ok(mut l) = last.lock() {
                         *l = line;
@@ -140,6 +156,7 @@ pub(crate) fn spawn_marked(
         last_err,
         stdout,
         marked_at,
+        transports,
     })
 }
 

@@ -3,9 +3,11 @@
 //! starts the real processes over Zenoh; `exo-lab reproduce` writes the reproduction
 //! report; `exo-lab identify` identifies a recorded joint; `exo-lab bench-loop` measures
 //! the distributed loop against a raw-UDP floor and a plain zenoh ping-pong (with the
-//! hidden helpers `udp-echo` and `zenoh-echo`, started as its child processes); `exo-lab
-//! relay` is the fault-injecting TCP relay of the network-fault tests; `exo-lab record`,
-//! `view`, `play` and `export` bring a running system into MCAP files and Foxglove.
+//! hidden helpers `udp-echo` and `zenoh-echo`, started as its child processes), and its
+//! topology floor runs alone as the hidden `exo-lab topology-floor` (with the hidden
+//! helpers `udp-agent` and `udp-supervisor`); `exo-lab relay` is the fault-injecting TCP
+//! relay of the network-fault tests; `exo-lab record`, `view`, `play` and `export`
+//! bring a running system into MCAP files and Foxglove.
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -19,6 +21,8 @@ use protocol::SystemConfig;
 use rehabexos_tests::study::{RunSpec, ScenarioFigures, ScenarioReport, States, TraceRow, run};
 
 mod bench_cmd;
+mod deployment_cmd;
+mod floor_cmd;
 mod foxglove_cmd;
 mod launch_cmd;
 mod relay_cmd;
@@ -139,6 +143,16 @@ enum Command {
     /// bench-loop's baselines: answer zenoh pings (started by bench-loop).
     #[command(hide = true)]
     ZenohEcho(bench_cmd::ZenohEchoArgs),
+    /// bench-loop's topology floor alone: the loop's shape (N echoes, a supervisor) in
+    /// raw UDP on loopback.
+    #[command(hide = true)]
+    TopologyFloor(floor_cmd::TopologyFloorArgs),
+    /// The topology floor's agent-like echo (started by topology-floor).
+    #[command(hide = true)]
+    UdpAgent(floor_cmd::UdpAgentArgs),
+    /// The topology floor's supervisor-like process (started by topology-floor).
+    #[command(hide = true)]
+    UdpSupervisor(floor_cmd::UdpSupervisorArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -303,6 +317,9 @@ fn main() -> ExitCode {
         Command::Export(args) => foxglove_cmd::export(args),
         Command::UdpEcho(args) => bench_cmd::udp_echo(args),
         Command::ZenohEcho(args) => bench_cmd::zenoh_echo(args),
+        Command::TopologyFloor(args) => floor_cmd::topology_floor_cmd(args),
+        Command::UdpAgent(args) => floor_cmd::udp_agent(args),
+        Command::UdpSupervisor(args) => floor_cmd::udp_supervisor(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
