@@ -258,6 +258,9 @@ pub struct DeploymentFigures {
     /// torque after [`ESTOP_TIMEOUT_MS`].
     pub estop_to_torque_off_ms: Vec<Option<f64>>,
     pub estop_ms: TrialFigures,
+    /// An agent killed (SIGKILL) to its liveliness token's going seen here (zenoh's
+    /// detection of the dead process), ms.
+    pub kill_to_token_gone_ms: Option<f64>,
     /// An agent killed (SIGKILL) to the supervisor's protective-stop command on the wire,
     /// ms; `None`: none within [`KILL_TIMEOUT_MS`].
     pub kill_to_stop_command_ms: Option<f64>,
@@ -307,8 +310,9 @@ impl DeploymentFigures {
             self.estop_ms.timed_out
         ));
         lines.push(format!(
-            "deployment: {} killed to the supervisor's protective stop {} ms, to every other joint stopped {} ms ({} periods)",
+            "deployment: {} killed to its token gone {} ms, to the supervisor's protective stop {} ms, to every other joint stopped {} ms ({} periods)",
             self.killed,
+            ms(self.kill_to_token_gone_ms),
             ms(self.kill_to_stop_command_ms),
             ms(self.kill_to_joints_stopped_ms),
             ms(self.kill_to_joints_stopped_periods)
@@ -357,7 +361,11 @@ impl TrialFigures {
 /// When every one of `joints` has shown an event matching `done` at or after
 /// `from_ns`: the latest of their first matches (`None` while one has not). Events are
 /// (arrival ns, joint, whether it matches), in any order.
-pub fn every_joint_by(joints: &[JointId], events: &[(u64, JointId, bool)], from_ns: u64) -> Option<u64> {
+pub fn every_joint_by(
+    joints: &[JointId],
+    events: &[(u64, JointId, bool)],
+    from_ns: u64,
+) -> Option<u64> {
     joints
         .iter()
         .map(|&joint| {

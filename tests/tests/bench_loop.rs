@@ -94,4 +94,95 @@ fn bench_loop_reports_every_figure() {
     }
     // The counts (late_periods, missed_periods, plant_late_commands, plant_overruns) are
     // there, whatever their value on a loaded machine: the typed read proves it.
+
+    // The topology floor: two echoes, no supervisor-like process (the rig has none).
+    let floor = report.topology_floor.expect("no topology floor");
+    assert_eq!(floor.joints, 2);
+    assert!(floor.supervisor_hz.is_none() && floor.supervisor.is_none());
+    assert_eq!(floor.replies + floor.missed, 2 * floor.ticks, "{floor:?}");
+    finite("topology latency p99", floor.latency_us.p99);
+    finite("ratio_p99_vs_topology", report.ratio_p99_vs_topology);
+    finite("late_per_mille", Some(report.late_per_mille));
+    finite("topology_late_per_mille", report.topology_late_per_mille);
+    // Every process logged the transports it opened (zenoh's debug line, read by name).
+    for process in ["sim-plant", "J1", "J2"] {
+        assert!(
+            report.transports[process].opened > 0,
+            "{:?}",
+            report.transports
+        );
+        assert_eq!(report.transports[process].lowlatency, 0);
+    }
+    assert!(report.deployment.is_none());
+}
+
+/// `--supervised --deployment`, briefly: the six processes of the arm, the topology floor
+/// with its supervisor-like process, and the deployment's run (transit per key, two
+/// e-stops with their resets, J4 killed). Checks that every figure is there.
+#[test]
+fn bench_loop_supervised_reports_the_deployment_figures() {
+    binary("sim-plant");
+    binary("joint-agent");
+    binary("supervisor");
+    let out = Command::new(env!("CARGO_BIN_EXE_exo-lab"))
+        .args([
+            "bench-loop",
+            "--joints",
+            "4",
+            "--supervised",
+            "--deployment",
+        ])
+        .args([
+            "--estops",
+            "2",
+            "--duration",
+            "1",
+            "--baseline-duration",
+            "0.5",
+        ])
+        .arg("--json")
+        .output()
+        .expect("running exo-lab bench-loop");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    eprintln!("{stderr}");
+    assert!(out.status.success(), "bench-loop failed: {stderr}");
+    let report: BenchReport = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report.settings["supervised"], "true");
+    let floor = report.topology_floor.expect("no topology floor");
+    assert_eq!(floor.joints, 4);
+    assert_eq!(floor.supervisor_hz, Some(250.0));
+    let states = floor
+        .states_received
+        .expect("the supervisor-like process's states");
+    assert!(states > 0 && floor.setpoints_received > 0, "{floor:?}");
+    finite(
+        "state one-way p99",
+        floor.state_latency_us.and_then(|f| f.p99),
+    );
+    assert!(report.transports.contains_key("supervisor"));
+    let d = report.deployment.expect("no deployment figures");
+    assert_eq!(d.killed, "J4");
+    // The killed agent prints no summary; the three others time their setpoints.
+    for joint in ["J1", "J2", "J3"] {
+        let f = d.setpoint_to_agent_us[joint];
+        assert!(f.count > 0, "{joint}: {f:?}");
+        finite("setpoint p99", f.p99_us);
+        finite("sensor p99", d.sensor_to_agent_us[joint].p99_us);
+    }
+    finite(
+        "state to supervisor p99",
+        d.state_to_supervisor_us.and_then(|f| f.p99_us),
+    );
+    finite(
+        "command to plant p99",
+        d.command_to_plant_us.and_then(|f| f.p99_us),
+    );
+    assert_eq!(d.estop_to_torque_off_ms.len(), 2);
+    assert_eq!(d.estop_ms.timed_out, 0, "{d:?}");
+    let estop = finite("e-stop p99", d.estop_ms.p99);
+    assert!(estop > 0.0 && estop < 1000.0);
+    finite("kill to token gone", d.kill_to_token_gone_ms);
+    let kill = finite("kill to stop command", d.kill_to_stop_command_ms);
+    assert!(kill > 0.0);
+    finite("kill to joints stopped", d.kill_to_joints_stopped_periods);
 }

@@ -18,6 +18,7 @@ const DEFAULT_SPIN_MAX_US: u64 = 200;
 /// `--command-delivery`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub(crate) enum CommandDelivery {
+    Auto,
     Queued,
     InCallback,
 }
@@ -88,11 +89,12 @@ pub(crate) struct RunArgs {
     /// spin (least CPU, wake-up jitter of the machine on every step).
     #[arg(long = "spin-max-us", value_name = "US", default_value_t = DEFAULT_SPIN_MAX_US)]
     pub(crate) spin_max_us: u64,
-    /// Real time: where the agents' commands are handled. `queued`: zenoh's receive
-    /// callback queues each for the loop's thread, which wakes to take it;
-    /// `in-callback`: handled at once in the callback, under the node's lock (no wake-up
-    /// of the loop's thread per command). Lockstep always queues.
-    #[arg(long, value_enum, value_name = "WHERE", default_value_t = CommandDelivery::Queued)]
+    /// Where the agents' commands are handled. `in-callback`: at once in zenoh's receive
+    /// callback, under the node's lock, with no wake-up of the loop's thread per command
+    /// (real time only); `queued`: the callback queues each for the loop's thread, which
+    /// wakes to take it; `auto`: in-callback in real time, queued in lockstep (where a
+    /// waiting put must not stall zenoh's receive thread).
+    #[arg(long, value_enum, value_name = "WHERE", default_value_t = CommandDelivery::Auto)]
     pub(crate) command_delivery: CommandDelivery,
     /// Print one line of JSON with the run's figures on stdout at exit.
     #[arg(long)]

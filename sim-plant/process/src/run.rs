@@ -115,15 +115,19 @@ pub(crate) fn run(args: &RunArgs) -> Result<()> {
     let mut options = RunOptions::new(args.timing, stop);
     options.stamp_transit = args.zenoh.stamp_transit;
     options.delivery = match (args.command_delivery, args.timing) {
-        (CommandDelivery::InCallback, Pacing::RealTime) => Delivery::InCallback,
+        (CommandDelivery::InCallback | CommandDelivery::Auto, Pacing::RealTime) => {
+            Delivery::InCallback
+        }
         (CommandDelivery::InCallback, Pacing::Lockstep) => {
             bail!(
                 "--command-delivery in-callback is for real time only: in lockstep a waiting put would stall zenoh's receive thread"
             )
         }
-        (CommandDelivery::Queued, _) => Delivery::Queued {
-            depth: COMMAND_QUEUE_LEN,
-        },
+        (CommandDelivery::Queued, _) | (CommandDelivery::Auto, Pacing::Lockstep) => {
+            Delivery::Queued {
+                depth: COMMAND_QUEUE_LEN,
+            }
+        }
     };
     options.spin = match args.spin_max_us {
         0 => Spin::Never,

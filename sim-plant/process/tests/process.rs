@@ -530,6 +530,45 @@ fn real_time_accepts_and_ignores_supervisor_every() {
     session.close().wait().unwrap();
 }
 
+#[test]
+fn real_time_steps_with_the_commands_handled_either_way_and_lockstep_refuses_the_callback() {
+    for delivery in ["queued", "in-callback", "auto"] {
+        let port = free_port();
+        let prefix = unique(&format!("delivery-{delivery}"));
+        let keys = Keys::new(&prefix).unwrap();
+        let child = spawn_plant_timed(
+            port,
+            &prefix,
+            "realtime",
+            &["--max-ticks", "200", "--command-delivery", delivery],
+        );
+        let session = member_session(port, &prefix);
+        let _agent = fake_agent(&session, &keys, u64::MAX, false);
+        let (ok, stdout, stderr) = wait_child(child);
+        assert!(ok, "{delivery}: sim-plant failed: {stderr}");
+        let (summary, line) = summary_of(&stdout);
+        assert_eq!(summary.ticks, 200, "{line}");
+        // The fake agent answers every sample: the plant took (nearly) all of them.
+        let j1 = &summary.joints[0];
+        assert!(j1.counters.commands >= 100, "{delivery}: {line}");
+        session.close().wait().unwrap();
+    }
+    let port = free_port();
+    let prefix = unique("delivery-lockstep");
+    let child = spawn_plant_timed(
+        port,
+        &prefix,
+        "lockstep",
+        &["--max-ticks", "10", "--command-delivery", "in-callback"],
+    );
+    let (ok, _, stderr) = wait_child(child);
+    assert!(!ok, "lockstep with in-callback must be refused");
+    assert!(
+        stderr.contains("--command-delivery in-callback is for real time only"),
+        "{stderr}"
+    );
+}
+
 /// Not a check: prints the figures of a longer lockstep and real-time run with the fake
 /// agent (`cargo test -p sim-plant --test process -- --ignored --nocapture`).
 #[test]

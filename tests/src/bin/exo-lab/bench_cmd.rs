@@ -18,6 +18,8 @@ use std::collections::BTreeMap;
 use std::net::UdpSocket;
 use std::path::Path;
 use std::process::Command;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, TryRecvError};
 use std::time::{Duration, Instant};
 
@@ -27,8 +29,8 @@ use protocol::status::plant::{PlantStatus, RunState, RunSummary};
 use protocol::{Pacing, SystemConfig};
 use rehabexos_tests::bench::{
     AgentFigures, BenchReport, CpuTicks, ECHO_STOP_SEQ, LoadAverage, PayloadBytes, ProcessUse,
-    ReportInputs, TransportsOpened, bench_config, cpu_s_per_s, echo_message, echo_seq, loop_payload_bytes,
-    parse_loadavg, parse_proc_stat, parse_proc_status_memory,
+    ReportInputs, TransportsOpened, bench_config, cpu_s_per_s, echo_message, echo_seq,
+    loop_payload_bytes, parse_loadavg, parse_proc_stat, parse_proc_status_memory,
 };
 use rehabexos_tests::floor::TopologyFloor;
 use rehabexos_tests::procs::try_binary;
@@ -39,9 +41,7 @@ use zenoh_driver::spin::SpinMargin;
 use zenoh_driver::{Traffic, publisher_qos};
 
 use crate::floor_cmd::{FloorSpec, topology_floor};
-use crate::launch_cmd::{
-    Running, TRANSPORT_LOG_FILTER, spawn, spawn_marked, terminate, wait_all,
-};
+use crate::launch_cmd::{Running, TRANSPORT_LOG_FILTER, spawn, spawn_marked, terminate, wait_all};
 
 /// The key prefix of the benchmark's system run, apart from anything else on the machine.
 const BENCH_PREFIX: &str = "rehabexos-bench";
@@ -183,7 +183,10 @@ impl Link {
                 let port = zenoh_driver::free_loopback_port().context("finding a free port")?;
                 format!("{}/127.0.0.1:{port}", self.as_str())
             }
-            Link::Unix => format!("unixsock-stream/{}", dir.join(format!("{name}.sock")).display()),
+            Link::Unix => format!(
+                "unixsock-stream/{}",
+                dir.join(format!("{name}.sock")).display()
+            ),
         })
     }
 }
@@ -417,42 +420,63 @@ trait EchoLink {
     fn try_recv(&mut self) -> anyhow::Result<Option<(u64, Instant)>>;
 }
 
+/// The pinging side of the UDP floor. Replies are taken by a thread of their own that
+/// blocks on the socket and stamps each on arrival, handing them over a channel: waiting
+/// on the socket with a receive timeout instead would sleep in whole scheduler ticks
+/// (`SO_RCVTIMEO` is kept in jiffies), 4-8 ms for a 100 us wait.
 struct UdpLink {
     socket: UdpSocket,
     message: Vec<u8>,
     ping_bytes: usize,
-    buf: [u8; 2048],
-    blocking: bool,
+    replies: Receiver<(u64, Instant)>,
+    stop: Arc<AtomicBool>,
+    reader: Option<std::thread::JoinHandle<()>>,
 }
 
 impl UdpLink {
-    fn set_blocking(&mut self, blocking: bool) -> anyhow::Result<()> {
-        if self.blocking != blocking {
-            self.socket
-                .set_nonblocking(!blocking)
-                .context("switching the socket's blocking mode")?;
-            self.blocking = blocking;
-        }
-        Ok(())
+    fn new(socket: UdpSocket, ping_bytes: usize) -> anyhow::Result<Self> {
+        let reader_socket = socket.try_clone().context("cloning the UDP socket")?;
+        // The reader wakes at least this often to see the stop.
+        reader_socket
+            .set_read_timeout(Some(Duration::from_millis(50)))
+            .context("setting the read timeout")?;
+        let (tx, replies) = mpsc::sync_channel(4096);
+        let stop = Arc::new(AtomicBool::new(false));
+        let reader = {
+            let stop = Arc::clone(&stop);
+            std::thread::Builder::new()
+                .name("udp-floor-rx".to_owned())
+                .spawn(move || {
+                    let mut buf = [0u8; 2048];
+                    while !stop.load(Ordering::Relaxed) {
+                        // Errors (a timeout, "connection refused" before the echo binds)
+                        // only mean no reply this time.
+                        if let Ok(len) = reader_socket.recv(&mut buf) {
+                            let at = Instant::now();
+                            if let Some(seq) = echo_seq(&buf[..len]) {
+                                let _ = tx.try_send((seq, at));
+                            }
+                        }
+                    }
+                })
+                .context("starting the UDP reader thread")?
+        };
+        Ok(Self {
+            socket,
+            message: Vec::new(),
+            ping_bytes,
+            replies,
+            stop,
+            reader: Some(reader),
+        })
     }
+}
 
-    fn read(&mut self) -> anyhow::Result<Option<(u64, Instant)>> {
-        match self.socket.recv(&mut self.buf) {
-            Ok(len) => {
-                let at = Instant::now();
-                Ok(echo_seq(&self.buf[..len]).map(|seq| (seq, at)))
-            }
-            Err(e)
-                if matches!(
-                    e.kind(),
-                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                ) =>
-            {
-                Ok(None)
-            }
-            // Before the echo binds, loopback answers with "connection refused".
-            Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => Ok(None),
-            Err(e) => Err(e).context("receiving a reply"),
+impl Drop for UdpLink {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(reader) = self.reader.take() {
+            let _ = reader.join();
         }
     }
 }
@@ -468,16 +492,19 @@ impl EchoLink for UdpLink {
     }
 
     fn recv(&mut self, timeout: Duration) -> anyhow::Result<Option<(u64, Instant)>> {
-        self.set_blocking(true)?;
-        self.socket
-            .set_read_timeout(Some(timeout.max(Duration::from_micros(1))))
-            .context("setting the read timeout")?;
-        self.read()
+        match self.replies.recv_timeout(timeout) {
+            Ok(r) => Ok(Some(r)),
+            Err(RecvTimeoutError::Timeout) => Ok(None),
+            Err(RecvTimeoutError::Disconnected) => bail!("the UDP reader stopped"),
+        }
     }
 
     fn try_recv(&mut self) -> anyhow::Result<Option<(u64, Instant)>> {
-        self.set_blocking(false)?;
-        self.read()
+        match self.replies.try_recv() {
+            Ok(r) => Ok(Some(r)),
+            Err(TryRecvError::Empty) => Ok(None),
+            Err(TryRecvError::Disconnected) => bail!("the UDP reader stopped"),
+        }
     }
 }
 
@@ -594,7 +621,11 @@ fn pace(link: &mut dyn EchoLink, period: Duration, ticks: u64) -> anyhow::Result
 
 /// A child process's command line: the program, under `taskset` when CPUs are given,
 /// with the extra environment.
-pub(crate) fn child_command(program: &Path, cpus: Option<&str>, env: &[(String, String)]) -> Command {
+pub(crate) fn child_command(
+    program: &Path,
+    cpus: Option<&str>,
+    env: &[(String, String)],
+) -> Command {
     let mut cmd = match cpus {
         Some(list) => {
             let mut c = Command::new("taskset");
@@ -657,9 +688,7 @@ fn baselines(
         joints: args.joints,
         period,
         ticks,
-        supervisor_hz: args
-            .supervised
-            .then(|| args.rate / f64::from(STATE_EVERY)),
+        supervisor_hz: args.supervised.then(|| args.rate / f64::from(STATE_EVERY)),
         state_every: STATE_EVERY,
         plant_cpus: args.plant_cpus.clone(),
         agent_cpus: args.agent_cpus.clone(),
@@ -677,13 +706,7 @@ fn baselines(
     let mut echo = spawn("udp-echo", cmd, quiet)?;
     let socket = UdpSocket::bind("127.0.0.1:0").context("binding the UDP pinger")?;
     socket.connect(&bind).context("connecting the UDP pinger")?;
-    let mut link = UdpLink {
-        socket,
-        message: Vec::new(),
-        ping_bytes: payload.sensor,
-        buf: [0; 2048],
-        blocking: true,
-    };
+    let mut link = UdpLink::new(socket, payload.sensor)?;
     eprintln!("[bench] floor: raw UDP round trip, {ticks} pings...");
     let floor = pace(&mut link, period, ticks);
     let _ = link.send(ECHO_STOP_SEQ);
@@ -910,7 +933,10 @@ fn run(
         .iter()
         .any(|a| a.starts_with("--wait-for-agents-ms"))
     {
-        plant.args(["--wait-for-agents-ms", &PLANT_WAIT_FOR_AGENTS_MS.to_string()]);
+        plant.args([
+            "--wait-for-agents-ms",
+            &PLANT_WAIT_FOR_AGENTS_MS.to_string(),
+        ]);
     }
     if args.zenoh_lowlatency {
         plant.arg("--zenoh-lowlatency");

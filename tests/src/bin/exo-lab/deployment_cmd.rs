@@ -17,8 +17,8 @@ use protocol::status::agent::AgentSummary;
 use protocol::status::plant::RunSummary;
 use protocol::status::supervisor::SupervisorSummary;
 use protocol::{
-    Command as SafetyCommand, Faults, JointId, JointLeaf, JointState, JointTruth,
-    OperatorAction, OperatorRequest, SupervisorCommand, SystemConfig,
+    Command as SafetyCommand, Faults, JointId, JointLeaf, JointState, JointTruth, OperatorAction,
+    OperatorRequest, SupervisorCommand, SystemConfig,
 };
 use rehabexos_tests::bench::{
     DeploymentFigures, ESTOP_TIMEOUT_MS, KILL_TIMEOUT_MS, TrialFigures, every_joint_by,
@@ -53,6 +53,8 @@ struct Heard {
     stopped: Vec<(u64, JointId, bool)>,
     /// Protective-stop commands of the supervisor.
     stop_commands: Vec<u64>,
+    /// The killed agent's liveliness token going.
+    token_gone: Vec<u64>,
 }
 
 fn since(start: Instant) -> u64 {
@@ -234,13 +236,33 @@ pub(crate) fn deployment_run(
                 .wait()
                 .map_err(|e| anyhow!("subscribing to the supervisor's commands: {e}"))?
         };
+        let victim_id: JointId = JOINTS[3].parse()?;
+        let tokens = {
+            let heard = Arc::clone(&heard);
+            session
+                .liveliness()
+                .declare_subscriber(keys.alive_agent(victim_id))
+                .callback(move |sample| {
+                    let at = since(start);
+                    if sample.kind() == zenoh::sample::SampleKind::Delete
+                        && let Ok(mut h) = heard.lock()
+                    {
+                        h.token_gone.push(at);
+                    }
+                })
+                .wait()
+                .map_err(|e| anyhow!("subscribing to {}'s token: {e}", JOINTS[3]))?
+        };
         let joints: Vec<JointId> = JOINTS
             .iter()
             .map(|j| j.parse::<JointId>())
             .collect::<Result<_, _>>()?;
         let torque_on = |h: &Heard, from_ns: u64| {
-            let on: Vec<(u64, JointId, bool)> =
-                h.torque_off.iter().map(|&(at, j, off)| (at, j, !off)).collect();
+            let on: Vec<(u64, JointId, bool)> = h
+                .torque_off
+                .iter()
+                .map(|&(at, j, off)| (at, j, !off))
+                .collect();
             every_joint_by(&joints, &on, from_ns)
         };
         if wait_until(&heard, START_UP, |h| torque_on(h, 0)).is_none() {
@@ -260,7 +282,9 @@ pub(crate) fn deployment_run(
             let reset_at = since(start);
             operator(&session, &operator_key, OperatorAction::Reset)?;
             if wait_until(&heard, AFTER_RESET_MAX, |h| torque_on(h, reset_at)).is_none() {
-                bail!("after a reset the torque did not come back on every joint within {AFTER_RESET_MAX:?}");
+                bail!(
+                    "after a reset the torque did not come back on every joint within {AFTER_RESET_MAX:?}"
+                );
             }
             std::thread::sleep(AFTER_RESET);
         }
@@ -273,14 +297,25 @@ pub(crate) fn deployment_run(
         let killed_at = since(start);
         victim.child.kill().context("killing the agent")?;
         let within = Duration::from_millis(KILL_TIMEOUT_MS);
+        let token_at = wait_until(&heard, within, |h| {
+            h.token_gone
+                .iter()
+                .copied()
+                .filter(|&at| at >= killed_at)
+                .min()
+        });
         let command_at = wait_until(&heard, within, |h| {
-            h.stop_commands.iter().copied().filter(|&at| at >= killed_at).min()
+            h.stop_commands
+                .iter()
+                .copied()
+                .filter(|&at| at >= killed_at)
+                .min()
         });
         let others = &joints[..3];
         let stopped_at = wait_until(&heard, within, |h| {
             every_joint_by(others, &h.stopped, killed_at)
         });
-        drop((truths, states, commands));
+        drop((truths, states, commands, tokens));
         let _ = session.close().wait();
 
         for p in procs.iter_mut() {
@@ -331,6 +366,7 @@ pub(crate) fn deployment_run(
             command_to_plant_us,
             estop_ms: TrialFigures::of(&estop_ms),
             estop_to_torque_off_ms: estop_ms,
+            kill_to_token_gone_ms: token_at.map(|at| ms_between(killed_at, at)),
             kill_to_stop_command_ms: command_at.map(|at| ms_between(killed_at, at)),
             kill_to_joints_stopped_ms,
             kill_to_joints_stopped_periods: kill_to_joints_stopped_ms.map(|ms| ms / period_ms),
