@@ -798,7 +798,12 @@ mod tests {
     /// was typed: the same keys, sorted at every level.
     #[test]
     fn the_agent_summary_line_is_pinned() {
-        let text = json_text(&agent_summary()).unwrap();
+        // Without `--stamp-transit` (the line's only new key, absent then).
+        let unstamped = AgentSummary {
+            transit_us: BTreeMap::new(),
+            ..agent_summary()
+        };
+        let text = json_text(&unstamped).unwrap();
         let expected = concat!(
             r#"{"answer_us":{"count":999,"max_us":55.25,"mean_us":8.5,"p50_us":7.0,"#,
             r#""p999_us":31.0,"p99_us":20.0},"#,
