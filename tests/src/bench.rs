@@ -276,18 +276,8 @@ pub struct DeploymentFigures {
 impl DeploymentFigures {
     /// The human-readable summary.
     pub fn lines(&self) -> Vec<String> {
-        let us = |v: Option<f64>| v.map_or_else(|| String::from("-"), |v| format!("{v:.0}"));
         let ms = |v: Option<f64>| v.map_or_else(|| String::from("-"), |v| format!("{v:.2}"));
-        let fig = |f: &LatencySummary| {
-            format!(
-                "p50 {} / p99 {} / p99.9 {} / max {} us ({})",
-                us(f.p50_us),
-                us(f.p99_us),
-                us(f.p999_us),
-                us(f.max_us),
-                f.count
-            )
-        };
+        let fig = |f: &LatencySummary| Figures::from(*f).line();
         let mut lines = Vec::new();
         for (joint, f) in &self.setpoint_to_agent_us {
             lines.push(format!("deployment: setpoint to agent {joint}: {}", fig(f)));
@@ -387,6 +377,21 @@ pub struct Figures {
     pub p99: Option<f64>,
     pub p999: Option<f64>,
     pub max: Option<f64>,
+}
+
+impl Figures {
+    /// `p50 ... / p99 ... / p99.9 ... / max ... us (N samples)`, `-` for what is not known.
+    pub fn line(&self) -> String {
+        let us = |v: Option<f64>| v.map_or_else(|| String::from("-"), |v| format!("{v:.0}"));
+        format!(
+            "p50 {} / p99 {} / p99.9 {} / max {} us ({} samples)",
+            us(self.p50),
+            us(self.p99),
+            us(self.p999),
+            us(self.max),
+            self.count
+        )
+    }
 }
 
 impl From<LatencySummary> for Figures {
@@ -681,16 +686,6 @@ impl BenchReport {
     /// The human-readable summary.
     pub fn lines(&self) -> Vec<String> {
         let us = |v: Option<f64>| v.map_or_else(|| String::from("-"), |v| format!("{v:.0}"));
-        let fig = |f: &Figures| {
-            format!(
-                "p50 {} / p99 {} / p99.9 {} / max {} us ({} samples)",
-                us(f.p50),
-                us(f.p99),
-                us(f.p999),
-                us(f.max),
-                f.count
-            )
-        };
         let x = |v: Option<f64>| v.map_or_else(|| String::from("-"), |v| format!("{v:.2}x"));
         let cpu = |k: &str| {
             self.cpu_s_per_s
@@ -709,17 +704,17 @@ impl BenchReport {
                 self.payload_bytes.sensor,
                 self.payload_bytes.command
             ),
-            format!("loop latency (plant): {}", fig(&self.latency_us)),
+            format!("loop latency (plant): {}", self.latency_us.line()),
         ];
         if let Some(t) = &self.topology_floor {
-            lines.push(format!("topology floor (UDP): {}", fig(&t.latency_us)));
+            lines.push(format!("topology floor (UDP): {}", t.latency_us.line()));
         }
         lines.extend([
-            format!("floor (raw UDP):      {}", fig(&self.floor_us)),
-            format!("naive zenoh:          {}", fig(&self.naive_us)),
+            format!("floor (raw UDP):      {}", self.floor_us.line()),
+            format!("naive zenoh:          {}", self.naive_us.line()),
         ]);
         if let Some(p) = &self.project_us {
-            lines.push(format!("project zenoh:        {}", fig(p)));
+            lines.push(format!("project zenoh:        {}", p.line()));
         }
         if let Some(t) = &self.topology_floor {
             lines.push(format!(

@@ -786,24 +786,13 @@ impl TopologyFloor {
 
     /// The human-readable summary.
     pub fn lines(&self) -> Vec<String> {
-        let us = |v: Option<f64>| v.map_or_else(|| String::from("-"), |v| format!("{v:.0}"));
-        let fig = |f: &Figures| {
-            format!(
-                "p50 {} / p99 {} / p99.9 {} / max {} us ({} samples)",
-                us(f.p50),
-                us(f.p99),
-                us(f.p999),
-                us(f.max),
-                f.count
-            )
-        };
         let s = &self.sizes_bytes;
         let mut lines = vec![
             format!(
                 "{} joints, period {} us, {} ticks; sizes sensor {} / command {} / setpoint {} / state {} bytes",
                 self.joints, self.period_us, self.ticks, s.sensor, s.command, s.setpoint, s.state
             ),
-            format!("loop (raw UDP, N echoes): {}", fig(&self.latency_us)),
+            format!("loop (raw UDP, N echoes): {}", self.latency_us.line()),
             format!(
                 "replies {}, late {}, missed {}, duplicates {}, strays {}, send failures {}",
                 self.replies,
@@ -816,8 +805,11 @@ impl TopologyFloor {
         ];
         match (&self.state_latency_us, &self.setpoint_latency_us) {
             (Some(state), Some(setpoint)) => {
-                lines.push(format!("state one-way:    {}", fig(state)));
-                lines.push(format!("setpoint one-way: {} (worst agent)", fig(setpoint)));
+                lines.push(format!("state one-way:    {}", state.line()));
+                lines.push(format!(
+                    "setpoint one-way: {} (worst agent)",
+                    setpoint.line()
+                ));
                 lines.push(format!(
                     "states sent {} received {}; setpoints sent {} received {}",
                     self.states_sent,

@@ -640,7 +640,7 @@ pub(crate) fn child_command(
     cmd
 }
 
-fn parse_env(pairs: &[String]) -> anyhow::Result<Vec<(String, String)>> {
+pub(crate) fn parse_env(pairs: &[String]) -> anyhow::Result<Vec<(String, String)>> {
     pairs
         .iter()
         .map(|p| {
@@ -814,7 +814,7 @@ struct Window {
 }
 
 /// The last line of a process's output that reads as its summary document `T`.
-fn last_document<T: serde::de::DeserializeOwned>(text: &str) -> Option<T> {
+pub(crate) fn last_document<T: serde::de::DeserializeOwned>(text: &str) -> Option<T> {
     text.lines()
         .rev()
         .find_map(|l| serde_json::from_str::<T>(l).ok())

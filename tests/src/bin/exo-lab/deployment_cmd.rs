@@ -26,7 +26,7 @@ use rehabexos_tests::bench::{
 use zenoh::Wait;
 use zenoh_driver::session::{Role, ZenohArgs, ask_json};
 
-use crate::bench_cmd::{BenchArgs, Link, child_command, log_transports};
+use crate::bench_cmd::{BenchArgs, Link, child_command, last_document, log_transports};
 use crate::launch_cmd::{Running, spawn, terminate, wait_all};
 
 /// The deployment run's own key prefix.
@@ -102,12 +102,10 @@ fn operator(session: &zenoh::Session, key: &str, action: OperatorAction) -> anyh
     Ok(())
 }
 
-/// The last line of a process's output that reads as its summary document `T`.
-fn last_document<T: serde::de::DeserializeOwned>(p: &Running) -> Option<T> {
+/// The summary document `T` a process printed last.
+fn summary_of<T: serde::de::DeserializeOwned>(p: &Running) -> Option<T> {
     let text = p.stdout.lock().map(|s| s.clone()).unwrap_or_default();
-    text.lines()
-        .rev()
-        .find_map(|l| serde_json::from_str::<T>(l).ok())
+    last_document(&text)
 }
 
 /// Runs the deployment run and returns its figures.
@@ -330,7 +328,7 @@ pub(crate) fn deployment_run(
         for p in &procs {
             match p.name.as_str() {
                 "sim-plant" => {
-                    if let Some(s) = last_document::<RunSummary>(p) {
+                    if let Some(s) = summary_of::<RunSummary>(p) {
                         command_to_plant_us = s
                             .transit_us
                             .iter()
@@ -339,12 +337,12 @@ pub(crate) fn deployment_run(
                     }
                 }
                 "supervisor" => {
-                    if let Some(s) = last_document::<SupervisorSummary>(p) {
+                    if let Some(s) = summary_of::<SupervisorSummary>(p) {
                         state_to_supervisor_us = s.transit_us.values().next().copied();
                     }
                 }
                 joint => {
-                    if let Some(s) = last_document::<AgentSummary>(p) {
+                    if let Some(s) = summary_of::<AgentSummary>(p) {
                         for (key, figures) in s.transit_us {
                             if key.ends_with("/setpoint") {
                                 setpoint_to_agent_us.insert(joint.to_owned(), figures);

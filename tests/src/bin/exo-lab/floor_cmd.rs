@@ -11,7 +11,6 @@
 //! [`rehabexos_tests::floor`].
 
 use std::net::{SocketAddr, UdpSocket};
-use std::path::Path;
 use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -27,6 +26,7 @@ use rehabexos_tests::floor::{
 };
 use zenoh_driver::spin::SpinMargin;
 
+use crate::bench_cmd::{child_command, parse_env};
 use crate::launch_cmd::{Running, spawn, wait_all};
 
 /// The plant's default spin bound (sim-plant `--spin-max-us`), as `bench-loop`'s floor.
@@ -379,34 +379,6 @@ pub fn topology_floor_cmd(args: &TopologyFloorArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&floor)?);
     }
     Ok(())
-}
-
-fn parse_env(pairs: &[String]) -> anyhow::Result<Vec<(String, String)>> {
-    pairs
-        .iter()
-        .map(|p| {
-            p.split_once('=')
-                .map(|(k, v)| (k.to_owned(), v.to_owned()))
-                .ok_or_else(|| anyhow!("--env {p:?}: expected KEY=VALUE"))
-        })
-        .collect()
-}
-
-/// A child process's command line: the program, under `taskset` when CPUs are given,
-/// with the extra environment.
-fn child_command(program: &Path, cpus: Option<&str>, env: &[(String, String)]) -> Command {
-    let mut cmd = match cpus {
-        Some(list) => {
-            let mut c = Command::new("taskset");
-            c.arg("-c").arg(list).arg(program);
-            c
-        }
-        None => Command::new(program),
-    };
-    for (k, v) in env {
-        cmd.env(k, v);
-    }
-    cmd
 }
 
 /// A free UDP address on loopback, below the ephemeral range (see
