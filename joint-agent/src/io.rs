@@ -2,6 +2,12 @@
 //! timeout), send a motor command. [`JointIo`] is the seam between the loop and the
 //! hardware (ros2_control's hardware interface): the agent binary implements it over
 //! Zenoh for sim-plant; a drive implementation goes beside it without touching the loop.
+//!
+//! What the loop requires of the drive behind this seam: a **command timeout of its
+//! own**. A drive that receives no fresh motor command for its watchdog time (sim-plant's
+//! default: 10 periods, `--drive-watchdog-periods`) puts the joint's torque to zero and
+//! says so, whatever the agent does; a dead or stalled agent must never leave its last
+//! torque on the patient's arm. sim-plant's `TickGate` is the reference behaviour.
 
 use std::time::Duration;
 

@@ -21,8 +21,29 @@
 //! wins), a command for a tick not yet opened is **ahead** (it cannot answer a sample
 //! this plant sent: another plant, or an agent left over from an earlier run), and a
 //! command for a joint the scenario does not have is **foreign**. All three are rejected.
+//!
+//! **The drive's watchdog** (a servo drive's command timeout): once a joint has held a
+//! command, every close without a fresh one (accepted, applied late, or revised) counts a
+//! quiet tick; at [`TickGate::with_watchdog`]'s count the joint's torque is zero from that
+//! step on, and it stays zero until a fresh command arrives. A dead or stalled agent's
+//! joint therefore holds its last torque for at most that many periods, by ticks in both
+//! modes. The first fresh command re-arms the drive: the agent's own rules already make
+//! the first command after a gap a torque-off (`StaleSensor`), so the drive does not need
+//! a reset of its own.
 
 use protocol::{JointId, MotorCommand, Pacing};
+
+/// Default of the drive's watchdog: the quiet ticks after which a joint's torque is zero.
+pub const DRIVE_WATCHDOG_TICKS: u64 = 10;
+
+/// What the watchdog did to one joint at the last [`TickGate::close`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WatchdogChange {
+    /// No fresh command for the watchdog's ticks: the torque is zero from this step.
+    Tripped { quiet_ticks: u64 },
+    /// A fresh command after a trip: applied from this step.
+    Rearmed { quiet_ticks: u64 },
+}
 
 /// What [`TickGate::offer`] did with a command.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -67,6 +88,14 @@ struct Slot {
     held_seq: u64,
     /// Answered the open tick.
     answered: bool,
+    /// A command became the held torque since the last close (the watchdog's feed).
+    fresh: bool,
+    /// Closes in a row without a fresh command, once the joint has held one.
+    quiet_ticks: u64,
+    /// The watchdog holds the joint's torque at zero.
+    tripped: bool,
+    /// What the watchdog did at the last close.
+    change: Option<WatchdogChange>,
     counters: JointCounters,
 }
 
@@ -86,11 +115,13 @@ pub struct TickGate {
     /// Joints that have not answered the open tick.
     pending: usize,
     foreign: u64,
+    /// Quiet ticks after which the drive's watchdog zeroes a joint's torque.
+    watchdog_ticks: u64,
 }
 
 impl TickGate {
     /// A gate for `joints` (in the plant's command order), each holding 0 Nm until its
-    /// first command.
+    /// first command, with the drive's watchdog at [`DRIVE_WATCHDOG_TICKS`].
     pub fn new(mode: Pacing, joints: &[JointId]) -> Self {
         let mut slot_of = vec![None; usize::from(JointId::MAX)];
         for (i, joint) in joints.iter().enumerate() {
@@ -108,7 +139,19 @@ impl TickGate {
             is_open: false,
             pending: 0,
             foreign: 0,
+            watchdog_ticks: DRIVE_WATCHDOG_TICKS,
         }
+    }
+
+    /// The drive's watchdog trips after `ticks` quiet ticks (at least 1); in real time an
+    /// answer to a sample more than `ticks` old is not applied either.
+    pub fn with_watchdog(mut self, ticks: u64) -> Self {
+        self.watchdog_ticks = ticks.max(1);
+        self
+    }
+
+    pub fn watchdog_ticks(&self) -> u64 {
+        self.watchdog_ticks
     }
 
     pub fn mode(&self) -> Pacing {
@@ -156,6 +199,7 @@ impl TickGate {
                 if slot.answered && command.seq > slot.held_seq {
                     slot.held_nm = command.tau_m_nm;
                     slot.held_seq = command.seq;
+                    slot.fresh = true;
                     slot.counters.revised += 1;
                     Verdict::Revised
                 } else if slot.answered {
@@ -167,6 +211,7 @@ impl TickGate {
                     slot.held_nm = command.tau_m_nm;
                     slot.held_tick = Some(tick);
                     slot.held_seq = command.seq;
+                    slot.fresh = true;
                     slot.counters.applied += 1;
                     Verdict::Accepted
                 }
@@ -179,12 +224,16 @@ impl TickGate {
                 // both modes, since it is the agent's latest word for this period.
                 slot.held_nm = command.tau_m_nm;
                 slot.held_seq = command.seq;
+                slot.fresh = true;
                 slot.counters.revised += 1;
                 Verdict::Revised
             }
             _ if tick < next_tick => {
                 slot.counters.stale += 1;
-                let newer = slot.held_tick.is_none_or(|held| tick > held);
+                // An answer to a sample older than the watchdog's window is not fresh: a
+                // stalled agent's queued commands must not bring its old torque back.
+                let recent = next_tick - tick <= self.watchdog_ticks;
+                let newer = recent && slot.held_tick.is_none_or(|held| tick > held);
                 match mode {
                     Pacing::Lockstep => {
                         slot.counters.late += 1;
@@ -194,11 +243,13 @@ impl TickGate {
                         slot.held_nm = command.tau_m_nm;
                         slot.held_tick = Some(tick);
                         slot.held_seq = command.seq;
+                        slot.fresh = true;
                         slot.counters.applied += 1;
                         Verdict::Stale { applied: true }
                     }
-                    // An answer to an older tick than the one held: the held one is the
-                    // latest information, so this one is dropped like a duplicate.
+                    // An answer to an older tick than the one held (the held one is the
+                    // latest information), or one older than the watchdog's window:
+                    // dropped like a duplicate.
                     Pacing::RealTime => Verdict::Stale { applied: false },
                 }
             }
@@ -224,9 +275,10 @@ impl TickGate {
     }
 
     /// The plant steps from the open tick: counts a miss (lockstep) or a late answer
-    /// (real time) for every joint that has not answered, and returns the torque each
-    /// joint holds, in joint order. From now on an answer to the closed tick is stale.
-    /// Closing with no tick open changes no count.
+    /// (real time) for every joint that has not answered, feeds the drive's watchdog,
+    /// and returns the torque each joint's drive applies, in joint order (zero where the
+    /// watchdog has tripped). From now on an answer to the closed tick is stale. Closing
+    /// with no tick open changes no count.
     pub fn close(&mut self) -> &[f64] {
         if self.is_open {
             for slot in &mut self.slots {
@@ -240,15 +292,52 @@ impl TickGate {
             self.is_open = false;
             self.next_tick = self.next_tick.saturating_add(1);
         }
-        for (held, slot) in self.held_nm.iter_mut().zip(&self.slots) {
-            *held = slot.held_nm;
+        let watchdog_ticks = self.watchdog_ticks;
+        for (held, slot) in self.held_nm.iter_mut().zip(&mut self.slots) {
+            slot.change = None;
+            if slot.fresh {
+                if slot.tripped {
+                    slot.tripped = false;
+                    slot.change = Some(WatchdogChange::Rearmed {
+                        quiet_ticks: slot.quiet_ticks,
+                    });
+                }
+                slot.fresh = false;
+                slot.quiet_ticks = 0;
+            } else if slot.held_tick.is_some() {
+                slot.quiet_ticks = slot.quiet_ticks.saturating_add(1);
+                if !slot.tripped && slot.quiet_ticks >= watchdog_ticks {
+                    slot.tripped = true;
+                    slot.counters.watchdog_trips += 1;
+                    slot.change = Some(WatchdogChange::Tripped {
+                        quiet_ticks: slot.quiet_ticks,
+                    });
+                }
+            }
+            *held = if slot.tripped { 0.0 } else { slot.held_nm };
         }
         &self.held_nm
     }
 
-    /// The torque each joint holds now, in joint order.
+    /// What the drive's watchdog did at the last close, per joint that changed.
+    pub fn watchdog_changes(&self) -> impl Iterator<Item = (JointId, WatchdogChange)> + '_ {
+        self.joints
+            .iter()
+            .zip(&self.slots)
+            .filter_map(|(&joint, slot)| Some((joint, slot.change?)))
+    }
+
+    /// Whether the drive's watchdog holds `joint`'s torque at zero now.
+    pub fn watchdog_tripped(&self, joint: JointId) -> bool {
+        self.slot_index(joint)
+            .is_some_and(|i| self.slots[i].tripped)
+    }
+
+    /// The torque each joint's drive applies now, in joint order.
     pub fn held_nm(&self) -> impl Iterator<Item = f64> + '_ {
-        self.slots.iter().map(|slot| slot.held_nm)
+        self.slots
+            .iter()
+            .map(|slot| if slot.tripped { 0.0 } else { slot.held_nm })
     }
 
     pub fn counters(&self) -> impl Iterator<Item = (JointId, &JointCounters)> + '_ {
@@ -453,5 +542,117 @@ mod tests {
             cmd.tau_m_nm = 99.0;
             assert_ne!(gate.offer(&cmd), Verdict::Revised);
         }
+    }
+
+    /// Closes `ticks` ticks in a row with no command for J3 and J1 answering each.
+    fn run_quiet_j3(gate: &mut TickGate, from_tick: u64, ticks: u64) -> Vec<Vec<f64>> {
+        (from_tick..from_tick + ticks)
+            .map(|tick| {
+                gate.open(tick);
+                gate.offer(&command("J1", tick, 1.0));
+                gate.close().to_vec()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_drive_watchdog_zeroes_a_quiet_joint_and_a_fresh_command_rearms_it() {
+        for mode in [Pacing::Lockstep, Pacing::RealTime] {
+            let mut gate = two_joints(mode).with_watchdog(3);
+            assert_eq!(gate.watchdog_ticks(), 3);
+            // Never commanded: holds zero, and the watchdog is not armed (nothing to say).
+            let held = run_quiet_j3(&mut gate, 0, 5);
+            assert!(held.iter().all(|h| h[1] == 0.0));
+            assert_eq!(gate.watchdog_changes().count(), 0);
+            gate.open(5);
+            gate.offer(&command("J1", 5, 1.0));
+            gate.offer(&command("J3", 5, 20.0));
+            assert_eq!(gate.close(), [1.0, 20.0]);
+            // J3 goes quiet: held for two more steps, zero from the third quiet close.
+            let held = run_quiet_j3(&mut gate, 6, 2);
+            assert_eq!(held, [vec![1.0, 20.0], vec![1.0, 20.0]], "{mode:?}");
+            assert!(!gate.watchdog_tripped(joint("J3")));
+            assert_eq!(run_quiet_j3(&mut gate, 8, 1), [vec![1.0, 0.0]]);
+            assert!(gate.watchdog_tripped(joint("J3")));
+            assert!(!gate.watchdog_tripped(joint("J1")));
+            assert_eq!(
+                gate.watchdog_changes().collect::<Vec<_>>(),
+                [(joint("J3"), WatchdogChange::Tripped { quiet_ticks: 3 })]
+            );
+            assert_eq!(gate.held_nm().collect::<Vec<_>>(), [1.0, 0.0]);
+            // It stays off, said once.
+            assert_eq!(run_quiet_j3(&mut gate, 9, 4)[3], [1.0, 0.0]);
+            assert_eq!(gate.watchdog_changes().count(), 0);
+            let trips = gate.joint_counters(joint("J3")).unwrap().watchdog_trips;
+            assert_eq!(trips, 1);
+            // A duplicate or a late answer in lockstep is not fresh; a new answer is.
+            gate.open(13);
+            gate.offer(&command("J1", 13, 1.0));
+            gate.offer(&command("J3", 5, 30.0));
+            assert_eq!(
+                gate.close()[1],
+                0.0,
+                "an old answer does not re-arm the drive"
+            );
+            gate.open(14);
+            gate.offer(&command("J1", 14, 1.0));
+            gate.offer(&command("J3", 14, 7.0));
+            assert_eq!(gate.close(), [1.0, 7.0]);
+            assert_eq!(
+                gate.watchdog_changes().collect::<Vec<_>>(),
+                [(joint("J3"), WatchdogChange::Rearmed { quiet_ticks: 8 })]
+            );
+            assert!(!gate.watchdog_tripped(joint("J3")));
+            // J1 answered every tick: never tripped.
+            assert_eq!(gate.joint_counters(joint("J1")).unwrap().watchdog_trips, 0);
+        }
+    }
+
+    #[test]
+    fn a_late_answer_applied_in_real_time_feeds_the_watchdog() {
+        let mut gate = two_joints(Pacing::RealTime).with_watchdog(2);
+        gate.open(0);
+        gate.offer(&command("J1", 0, 1.0));
+        gate.close();
+        // J3 answers every tick one tick late: each answer is applied, the drive is fed.
+        for tick in 1..10 {
+            gate.open(tick);
+            gate.offer(&command("J1", tick, 1.0));
+            gate.offer(&command("J3", tick - 1, 4.0 + tick as f64));
+            assert_eq!(gate.close()[1], 4.0 + tick as f64);
+        }
+        assert_eq!(gate.joint_counters(joint("J3")).unwrap().watchdog_trips, 0);
+        // A stalled agent's queued answers, older than the watchdog's window, are not
+        // applied: the joint stays at zero.
+        for tick in 10..15 {
+            gate.open(tick);
+            gate.offer(&command("J1", tick, 1.0));
+            gate.close();
+        }
+        assert!(gate.watchdog_tripped(joint("J3")));
+        gate.open(15);
+        assert_eq!(
+            gate.offer(&command("J3", 12, 50.0)),
+            Verdict::Stale { applied: false }
+        );
+        assert_eq!(gate.close()[1], 0.0);
+        gate.open(16);
+        assert_eq!(
+            gate.offer(&command("J3", 14, 50.0)),
+            Verdict::Stale { applied: true },
+            "two ticks old: within the window"
+        );
+        assert_eq!(gate.close()[1], 50.0);
+        // The default is ten ticks, and a watchdog of zero ticks is one.
+        assert_eq!(
+            two_joints(Pacing::Lockstep).watchdog_ticks(),
+            DRIVE_WATCHDOG_TICKS
+        );
+        assert_eq!(
+            two_joints(Pacing::Lockstep)
+                .with_watchdog(0)
+                .watchdog_ticks(),
+            1
+        );
     }
 }

@@ -79,7 +79,7 @@ pub mod supervisor_gate;
 pub mod trace;
 
 pub use error::PlantError;
-pub use gate::{JointCounters, TickGate, Verdict};
+pub use gate::{DRIVE_WATCHDOG_TICKS, JointCounters, TickGate, Verdict, WatchdogChange};
 pub use handle::{HANDLE_SENSOR_NOISE_NM, HandleSensor};
 pub use latency::{LatencyHistogram, LatencySummary};
 pub use node::{Notice, PlantNode, PlantSettings, RunError};

@@ -39,7 +39,7 @@ use protocol::{InteractionSample, WireError};
 use thiserror::Error;
 
 use crate::error::PlantError;
-use crate::gate::TickGate;
+use crate::gate::{TickGate, WatchdogChange};
 use crate::handle::HandleSensor;
 use crate::latency::LatencyHistogram;
 use crate::messages::{Stamp, sensor_message, truth_message};
@@ -73,6 +73,9 @@ pub struct PlantSettings {
     pub limit: StopReason,
     /// Lockstep: how long a tick waits for its commands (and the supervisor's tick).
     pub lockstep_timeout_ms: u64,
+    /// The drive's watchdog: ticks without a fresh command after which a joint's torque
+    /// is zero ([`crate::gate`], default [`crate::DRIVE_WATCHDOG_TICKS`]; at least 1).
+    pub drive_watchdog_ticks: u64,
     /// How long to wait for the agents (and the supervisor) before tick 0.
     pub wait_for_agents_ms: u64,
     /// `--supervisor-every` (lockstep only; ignored in real time).
@@ -147,13 +150,28 @@ pub enum Notice {
     SupervisorLeft { tick: u64 },
     /// The supervisor's token came back after a loss.
     SupervisorBack { tick: u64 },
+    /// The drive's watchdog zeroed a joint's torque: no fresh command for its ticks.
+    WatchdogTripped {
+        joint: JointId,
+        tick: u64,
+        quiet_ticks: u64,
+    },
+    /// A fresh command re-armed a joint's drive after a trip.
+    WatchdogRearmed {
+        joint: JointId,
+        tick: u64,
+        quiet_ticks: u64,
+    },
 }
 
 impl Notice {
     pub fn is_warning(&self) -> bool {
         !matches!(
             self,
-            Notice::Started { .. } | Notice::SupervisorLeft { .. } | Notice::SupervisorBack { .. }
+            Notice::Started { .. }
+                | Notice::SupervisorLeft { .. }
+                | Notice::SupervisorBack { .. }
+                | Notice::WatchdogRearmed { .. }
         )
     }
 }
@@ -208,6 +226,24 @@ impl fmt::Display for Notice {
                 f,
                 "the supervisor's liveliness token is back at tick {tick}: waiting for its \
                  ticks again"
+            ),
+            Notice::WatchdogTripped {
+                joint,
+                tick,
+                quiet_ticks,
+            } => write!(
+                f,
+                "drive watchdog: no fresh command for {joint} in {quiet_ticks} ticks: its \
+                 torque is zero from tick {tick}"
+            ),
+            Notice::WatchdogRearmed {
+                joint,
+                tick,
+                quiet_ticks,
+            } => write!(
+                f,
+                "drive watchdog: {joint}'s commands are back at tick {tick} after \
+                 {quiet_ticks} quiet ticks: applied again"
             ),
         }
     }
@@ -319,6 +355,7 @@ impl PlantNode {
             ticks_planned,
             limit,
             lockstep_timeout_ms,
+            drive_watchdog_ticks,
             wait_for_agents_ms,
             supervisor_every,
             truth_every,
@@ -364,7 +401,7 @@ impl PlantNode {
             keys,
             actuated: scenario.plant.actuated_joints().to_vec(),
             before: scenario.plant.sample().clone(),
-            gate: TickGate::new(pacing, &joints),
+            gate: TickGate::new(pacing, &joints).with_watchdog(drive_watchdog_ticks),
             supervisor: SupervisorGate::new(supervisor_every),
             scenario,
             mode: pacing,
@@ -856,10 +893,25 @@ impl PlantNode {
             self.before.clone_from(self.scenario.plant.sample());
         }
         self.supervisor.close();
+        let tick = self.stepped;
         let held = self.gate.close();
         if let Err(error) = self.scenario.plant.step(held, self.period_s) {
             self.fail(RunError::Step(error));
             return;
+        }
+        for (joint, change) in self.gate.watchdog_changes() {
+            self.notices.push(match change {
+                WatchdogChange::Tripped { quiet_ticks } => Notice::WatchdogTripped {
+                    joint,
+                    tick,
+                    quiet_ticks,
+                },
+                WatchdogChange::Rearmed { quiet_ticks } => Notice::WatchdogRearmed {
+                    joint,
+                    tick,
+                    quiet_ticks,
+                },
+            });
         }
         self.stepped += 1;
         self.trace_pending = self.trace;
@@ -984,6 +1036,7 @@ impl PlantNode {
             seed: self.seed,
             duration_s: self.ticks_planned as f64 * self.period_s,
             ticks_planned: self.ticks_planned,
+            drive_watchdog_ticks: self.gate.watchdog_ticks(),
             status,
         };
         match serde_json::to_string(&info) {

@@ -56,6 +56,7 @@ pub fn build_status(inputs: &StatusInputs<'_>) -> PlantStatus {
                 tau_m_applied_nm: truth.tau_m_nm,
                 counters: *counters,
                 rejected: counters.rejected(),
+                watchdog_tripped: inputs.gate.watchdog_tripped(joint),
             }
         })
         .collect();

@@ -37,6 +37,7 @@ fn settings(name: &str, pacing: Pacing, ticks: u64) -> PlantSettings {
         ticks_planned: ticks,
         limit: StopReason::MaxTicks,
         lockstep_timeout_ms: 1000,
+        drive_watchdog_ticks: sim_plant::DRIVE_WATCHDOG_TICKS,
         wait_for_agents_ms: 10_000,
         supervisor_every: 0,
         truth_every: 1,
@@ -718,4 +719,104 @@ fn bad_commands_are_counted_not_applied() {
         .filter(|n| matches!(n, Notice::UndecodableCommand(_)))
         .count();
     assert_eq!(said, 1, "said once, counted always");
+}
+
+/// The drive's watchdog in lockstep: an agent whose token goes stops being waited for,
+/// and its joint holds its last torque for the watchdog's ticks, then zero, said once.
+#[test]
+fn lockstep_a_dead_agents_joint_is_zeroed_by_the_drive_watchdog() {
+    let mut s = settings("arm-hold", Pacing::Lockstep, 40);
+    s.trace = true;
+    s.drive_watchdog_ticks = 10;
+    let mut h = Harness::new(s);
+    let joints = h.joints();
+    let victim = joints[3];
+    h.agents(0, true);
+    let mut now = MS;
+    let mut held = Vec::new();
+    for tick in 0..40u64 {
+        for &joint in &joints {
+            if joint != victim || tick < 5 {
+                h.command(now, joint, tick, 3.0, 0);
+            }
+        }
+        if tick == 5 {
+            let gone = h.keys.alive_agent(victim);
+            h.token(now, &gone, false);
+        }
+        now += MS;
+        h.wake_until(now);
+        for row in h.node.take_trace_rows().unwrap() {
+            if row.joint == victim {
+                held.push((row.tick, row.tau_m_cmd_nm));
+            }
+        }
+    }
+    // Its last answer is tick 4's: held over ticks 4..=13, zero from tick 14.
+    for &(tick, tau_m_cmd_nm) in &held {
+        let expected = if tick <= 13 { 3.0 } else { 0.0 };
+        assert_eq!(tau_m_cmd_nm, expected, "tick {tick}: {held:?}");
+    }
+    assert_eq!(held.len(), 40);
+    let notices: Vec<Notice> = h.node.drain_notices().collect();
+    let trips: Vec<&Notice> = notices
+        .iter()
+        .filter(|n| matches!(n, Notice::WatchdogTripped { .. }))
+        .collect();
+    assert_eq!(
+        trips,
+        [&Notice::WatchdogTripped {
+            joint: victim,
+            tick: 14,
+            quiet_ticks: 10
+        }]
+    );
+    assert!(trips[0].is_warning());
+    let status = h.node.status(now);
+    let report = status.joints.iter().find(|j| j.joint == "J4").unwrap();
+    assert!(report.watchdog_tripped);
+    assert_eq!(report.counters.watchdog_trips, 1);
+    assert!(status.joints[..3].iter().all(|j| !j.watchdog_tripped));
+    let info: PlantInfo = serde_json::from_str(h.node.info_json()).unwrap();
+    assert_eq!(info.drive_watchdog_ticks, 10);
+}
+
+/// The drive's watchdog in real time: a stalled agent (its token still there) leaves its
+/// joint at zero torque from the watchdog's tick; its next command re-arms the drive.
+#[test]
+fn real_time_a_stalled_agents_joint_is_zeroed_and_rearmed_by_its_next_command() {
+    let mut s = settings("fig7", Pacing::RealTime, 30);
+    s.trace = true;
+    s.drive_watchdog_ticks = 4;
+    let mut h = Harness::new(s);
+    let j1 = h.joints()[0];
+    let start = 3 * MS;
+    h.agents(start, true);
+    let mut held = Vec::new();
+    for tick in 0..30u64 {
+        // Answers ticks 0..=2, stalls, answers again from tick 20 on.
+        if !(3..20).contains(&tick) {
+            h.command(start + tick * MS + 200_000, j1, tick, -2.0, start);
+        }
+        h.wake_until(start + (tick + 1) * MS);
+        for row in h.node.take_trace_rows().unwrap() {
+            held.push((row.tick, row.tau_m_cmd_nm));
+        }
+    }
+    for &(tick, tau_m_cmd_nm) in &held {
+        let expected = if (6..20).contains(&tick) { 0.0 } else { -2.0 };
+        assert_eq!(tau_m_cmd_nm, expected, "tick {tick}: {held:?}");
+    }
+    let notices: Vec<Notice> = h.node.drain_notices().collect();
+    assert!(notices.contains(&Notice::WatchdogTripped {
+        joint: j1,
+        tick: 6,
+        quiet_ticks: 4
+    }));
+    assert!(notices.contains(&Notice::WatchdogRearmed {
+        joint: j1,
+        tick: 20,
+        quiet_ticks: 17
+    }));
+    assert!(!h.node.status(start + 30 * MS).joints[0].watchdog_tripped);
 }

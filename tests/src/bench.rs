@@ -942,6 +942,7 @@ mod tests {
                 ..JointCounters::default()
             },
             rejected: 0,
+            watchdog_tripped: false,
         };
         let plant = RunSummary {
             scenario: "bench".to_owned(),

@@ -272,6 +272,61 @@ pub fn check_torque_magnitude(
     breaches
 }
 
+/// The drive's watchdog on one joint whose agent went quiet (killed or stalled) by tick
+/// `quiet_by`, from the plant's trace: the agent's last answer is the last tick at or
+/// before `quiet_by` whose command changed to a non-zero torque; the drive holds it for
+/// less than `watchdog_ticks` ticks, and from `last answer + watchdog_ticks` to `until`
+/// (exclusive) the torque is zero. Returns the last answer's tick, or what is wrong.
+pub fn check_drive_watchdog(
+    rows: &[&PlantRow],
+    quiet_by: u64,
+    until: u64,
+    watchdog_ticks: u64,
+) -> Result<u64, String> {
+    let (last_answer, held_nm) = rows
+        .windows(2)
+        .filter(|w| {
+            w[1].tick <= quiet_by
+                && w[1].tau_m_cmd_nm != w[0].tau_m_cmd_nm
+                && w[1].tau_m_cmd_nm != 0.0
+        })
+        .map(|w| (w[1].tick, w[1].tau_m_cmd_nm))
+        .next_back()
+        .ok_or_else(|| format!("no answer with torque on by tick {quiet_by}"))?;
+    let zero_from = last_answer + watchdog_ticks;
+    let mut zeros = 0;
+    for r in rows
+        .iter()
+        .filter(|r| r.tick > last_answer && r.tick < until)
+    {
+        if r.tick < zero_from && r.tau_m_cmd_nm != held_nm {
+            return Err(format!(
+                "tick {}: {} Nm, not the last answer's {held_nm} Nm (tick {last_answer}) \
+                 before the watchdog's {watchdog_ticks} ticks",
+                r.tick, r.tau_m_cmd_nm
+            ));
+        }
+        if r.tick >= zero_from {
+            if r.tau_m_cmd_nm != 0.0 {
+                return Err(format!(
+                    "tick {}: {} Nm held, {} ticks after the last answer (tick {last_answer}); \
+                     the watchdog zeroes it after {watchdog_ticks}",
+                    r.tick,
+                    r.tau_m_cmd_nm,
+                    r.tick - last_answer
+                ));
+            }
+            zeros += 1;
+        }
+    }
+    if zeros == 0 {
+        return Err(format!(
+            "no tick traced from {zero_from} to {until}: nothing shows the watchdog"
+        ));
+    }
+    Ok(last_answer)
+}
+
 fn check_trace_steps(
     rows: &[&PlantRow],
     limits: MotorLimits,

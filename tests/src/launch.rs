@@ -174,18 +174,19 @@ pub fn plant_summary_lines(plant: &RunSummary) -> Vec<String> {
             latency.count,
             plant.overruns
         ),
-        "sim-plant: joint  commands  applied  late  misses  stale  rejected".to_owned(),
+        "sim-plant: joint  commands  applied  late  misses  stale  rejected  watchdog".to_owned(),
     ];
     for j in &plant.joints {
         lines.push(format!(
-            "sim-plant: {:<5}  {:>8}  {:>7}  {:>4}  {:>6}  {:>5}  {:>8}",
+            "sim-plant: {:<5}  {:>8}  {:>7}  {:>4}  {:>6}  {:>5}  {:>8}  {:>8}",
             j.joint,
             j.counters.commands,
             j.counters.applied,
             j.counters.late,
             j.counters.misses,
             j.counters.stale,
-            j.rejected
+            j.rejected,
+            j.counters.watchdog_trips
         ));
     }
     lines
@@ -253,6 +254,7 @@ mod tests {
             tau_m_applied_nm: 0.0,
             counters: JointCounters::default(),
             rejected: 0,
+            watchdog_tripped: false,
         }
     }
 
@@ -299,6 +301,7 @@ mod tests {
                 applied: commands,
                 late: 2,
                 stale: 1,
+                watchdog_trips: u64::from(name == "J2"),
                 ..JointCounters::default()
             },
             ..joint_report(name, 0.0)
@@ -328,8 +331,9 @@ mod tests {
         );
         assert_eq!(
             lines[3],
-            "sim-plant: J1         9990     9990     2       0      1         0"
+            "sim-plant: J1         9990     9990     2       0      1         0         0"
         );
+        assert!(lines[4].ends_with("         1"), "{}", lines[4]);
         assert!(
             lines.iter().all(|l| !l.contains('{')),
             "no JSON: {lines:#?}"

@@ -91,6 +91,7 @@ fn plant_node(
         ticks_planned,
         limit,
         lockstep_timeout_ms: 5000,
+        drive_watchdog_ticks: sim_plant::DRIVE_WATCHDOG_TICKS,
         wait_for_agents_ms: 30_000,
         supervisor_every,
         truth_every: 1,

@@ -562,6 +562,7 @@ pub fn run(spec: &RunSpec, config: &SystemConfig) -> Result<RunResult, RunError>
         ticks_planned,
         limit,
         lockstep_timeout_ms: 5000,
+        drive_watchdog_ticks: sim_plant::DRIVE_WATCHDOG_TICKS,
         wait_for_agents_ms: 30_000,
         supervisor_every: 0,
         truth_every: u64::from(exact.is_some()),

@@ -33,8 +33,8 @@ use protocol::status::plant::RunSummary;
 use protocol::status::supervisor::{StopCause, SupervisorMode, SupervisorSummary};
 use protocol::{Command, Faults, JointId, SystemConfig};
 use rehabexos_tests::faults::{
-    MotorLimits, Probe, SeededRng, check_command_steps, check_commands, check_motor_limits,
-    motor_commands, ms_between, states, supervisor_commands,
+    MotorLimits, Probe, SeededRng, check_command_steps, check_commands, check_drive_watchdog,
+    check_motor_limits, motor_commands, ms_between, states, supervisor_commands,
 };
 use rehabexos_tests::procs::Proc;
 use rehabexos_tests::system::{
@@ -184,14 +184,15 @@ fn an_agent_killed_and_restarted_stays_stopped_until_reset() {
 
     let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
     let joints = by_joint(&trace);
-    // The victim's last answer before the kill: its command is held after it.
+    // The victim's last answer before the kill (the last torque on before the reset:
+    // the restarted agent sends zeros until then): its drive holds it for less than the
+    // watchdog's ticks, then zero until the reset.
     let victim_rows = &joints[victim.as_str()];
-    let last_answer = victim_rows
-        .windows(2)
-        .filter(|w| w[1].tick <= detected && w[1].tau_m_cmd_nm != w[0].tau_m_cmd_nm)
-        .map(|w| w[1].tick)
-        .max()
-        .unwrap();
+    // The supervisor's plant time before the reset was sent: the reset's tick is later.
+    let reset_tick = (before_reset.time_s / 1e-3).floor() as u64;
+    let watchdog = sim_plant::DRIVE_WATCHDOG_TICKS;
+    let last_answer = check_drive_watchdog(victim_rows, reset_tick, reset_tick, watchdog)
+        .unwrap_or_else(|e| panic!("{victim}'s drive: {e}"));
     let deadline = liveness_ticks(&spec);
     eprintln!(
         "DETECTION agent {victim} killed: last answer at tick {last_answer}, stop sent at tick \

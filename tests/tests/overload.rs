@@ -30,8 +30,8 @@ use protocol::status::supervisor::{SupervisorMode, SupervisorSummary};
 use protocol::{Faults, Pacing};
 use protocol::{JointId, MotorCommand, SystemConfig};
 use rehabexos_tests::faults::{
-    Flooder, MotorLimits, Probe, check_command_steps, check_commands, check_motor_limits,
-    check_torque_magnitude, motor_commands,
+    Flooder, MotorLimits, Probe, check_command_steps, check_commands, check_drive_watchdog,
+    check_motor_limits, check_torque_magnitude, motor_commands,
 };
 use rehabexos_tests::procs::Proc;
 use rehabexos_tests::system::{
@@ -459,6 +459,19 @@ fn control_processes_stalled_while_the_plant_runs_switch_the_torque_off_at_once(
         let limits = MotorLimits::of(&config, j, 1e-3).unwrap();
         let breaches = check_torque_magnitude(&joints[j.as_str()], limits, 1e-6);
         assert!(breaches.is_empty(), "{j}: {breaches:?}");
+        // The plant ran on through the stall: the drive's watchdog zeroed the joint's
+        // torque within its ticks of the last command, and nothing brought it back.
+        let last_answer = check_drive_watchdog(
+            &joints[j.as_str()],
+            u64::MAX,
+            u64::MAX,
+            sim_plant::DRIVE_WATCHDOG_TICKS,
+        )
+        .unwrap_or_else(|e| panic!("{j}'s drive: {e}"));
+        assert!(
+            last_answer <= last_before + 100,
+            "{j}: torque applied at tick {last_answer}, after the stall's (tick {last_before})"
+        );
     }
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -10,6 +10,7 @@ use std::time::Duration;
 use protocol::status::plant::RunSummary;
 use protocol::status::supervisor::{StopCause, SupervisorMode, SupervisorSummary};
 use protocol::{ContactPoint, Direction, ExerciseSpec, Faults, HandleReference, Pacing};
+use rehabexos_tests::faults::check_drive_watchdog;
 use rehabexos_tests::system::{
     PlantRow, StatusWatch, System, SystemSpec, Transparency, agent_summary, by_joint, finish,
     read_trace, typed,
@@ -252,10 +253,23 @@ fn elbow_stops_at_its_wall() {
 /// Killing one agent: the supervisor sees its liveliness token go and puts the other
 /// three joints into the protective stop; counted in plant ticks, within the configured
 /// detection time (`liveness_timeout_periods` = 10 supervisor periods = 40 ticks).
+/// An agent killed in lockstep: the supervisor stops the others, and the drive's
+/// watchdog zeroes the dead joint's torque.
 #[test]
 fn killing_an_agent_stops_the_other_joints() {
-    let mut spec = SystemSpec::new("arm-hold", Pacing::Lockstep, 5.0);
-    spec.trace_csv = Some(temp_csv("kill"));
+    kill_j3(Pacing::Lockstep, 5.0);
+}
+
+/// The same in real time: the plant steps on its clock, and the dead joint's drive still
+/// zeroes its torque within the watchdog's ticks.
+#[test]
+fn killing_an_agent_in_real_time_zeroes_its_joint_within_the_watchdog() {
+    kill_j3(Pacing::RealTime, 4.0);
+}
+
+fn kill_j3(pacing: Pacing, duration_s: f64) {
+    let mut spec = SystemSpec::new("arm-hold", pacing, duration_s);
+    spec.trace_csv = Some(temp_csv(&format!("kill-{pacing}")));
     let mut system = System::start(&spec);
     // Let it run past the start-up ramp, well before the end.
     let watch = StatusWatch::open(&system).unwrap();
@@ -287,25 +301,29 @@ fn killing_an_agent_stops_the_other_joints() {
     assert_eq!(lost.to_string(), "J3", "{sup}");
     let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
     let joints = by_joint(&trace);
-    // The last tick J3 answered: its command is held after that, so find the last tick
-    // whose command differs from the one before.
-    let j3_rows = &joints["J3"];
-    let last_answer = j3_rows
-        .windows(2)
-        .filter(|w| w[1].tau_m_cmd_nm != w[0].tau_m_cmd_nm)
-        .map(|w| w[1].tick)
-        .max()
-        .unwrap();
+    // The last tick J3 answered; its drive holds that command for less than the
+    // watchdog's ticks, then zero to the end of the run.
     let detected = detection.tick;
+    let watchdog = sim_plant::DRIVE_WATCHDOG_TICKS;
+    let last_answer = check_drive_watchdog(&joints["J3"], u64::MAX, u64::MAX, watchdog)
+        .unwrap_or_else(|e| panic!("J3's drive ({pacing}): {e}"));
+    let j3_report = run.joints.iter().find(|j| j.joint == "J3").unwrap();
+    assert!(j3_report.watchdog_tripped, "{plant}");
+    assert_eq!(j3_report.counters.watchdog_trips, 1, "{plant}");
     eprintln!(
-        "J3 last answered tick {last_answer}, stop sent at tick {detected} ({} ticks), silence {:?} ms",
+        "J3 last answered tick {last_answer}, torque zero from tick {}, stop sent at tick \
+         {detected} ({} ticks), silence {:?} ms",
+        last_answer + watchdog,
         detected.saturating_sub(last_answer),
         detection.silence_ms
     );
-    assert!(
-        detected <= last_answer + 40,
-        "detected at tick {detected}, J3's last answer at {last_answer}"
-    );
+    if pacing == Pacing::Lockstep {
+        // In real time the plant runs on while the token's going takes zenoh's time.
+        assert!(
+            detected <= last_answer + 40,
+            "detected at tick {detected}, J3's last answer at {last_answer}"
+        );
+    }
     for (name, p) in system.agents.iter_mut().filter(|(j, _)| j != "J3") {
         let (summary, _) = finish(p.take().unwrap(), Duration::from_secs(30));
         let counts = agent_summary(&summary).core.faults;
@@ -318,6 +336,11 @@ fn killing_an_agent_stops_the_other_joints() {
         let off_from = detected + 2000 + 2 * u64::from(spec.state_every) + 10;
         for r in rows.iter().filter(|r| r.tick > off_from) {
             assert_eq!(r.tau_m_cmd_nm, 0.0, "{name} tick {}", r.tick);
+        }
+        // In real time a survivor's drive may rightly trip on a stall of the machine.
+        let report = run.joints.iter().find(|j| &j.joint == name).unwrap();
+        if pacing == Pacing::Lockstep {
+            assert_eq!(report.counters.watchdog_trips, 0, "{name}: {plant}");
         }
     }
     std::fs::remove_dir_all(spec.trace_csv.unwrap().parent().unwrap()).ok();

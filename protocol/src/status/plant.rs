@@ -53,6 +53,10 @@ pub struct JointCounters {
     pub ahead: u64,
     /// Newer answers to the held tick that replaced the held torque.
     pub revised: u64,
+    /// Times the drive's watchdog zeroed the joint's torque (no fresh command for its
+    /// ticks).
+    #[serde(default)]
+    pub watchdog_trips: u64,
 }
 
 impl JointCounters {
@@ -129,6 +133,9 @@ pub struct JointReport {
     pub counters: JointCounters,
     /// `duplicates + ahead`.
     pub rejected: u64,
+    /// The drive's watchdog holds the joint's torque at zero now.
+    #[serde(default)]
+    pub watchdog_tripped: bool,
 }
 
 /// The published status (and the `status` part of the info answer).
@@ -187,6 +194,10 @@ pub struct PlantInfo {
     pub seed: u64,
     pub duration_s: f64,
     pub ticks_planned: u64,
+    /// The drive's watchdog: ticks without a fresh command after which a joint's torque
+    /// is zero.
+    #[serde(default)]
+    pub drive_watchdog_ticks: u64,
     pub status: PlantStatus,
 }
 
@@ -281,8 +292,10 @@ mod tests {
                     duplicates: 2,
                     ahead: 3,
                     revised: 4,
+                    watchdog_trips: 11,
                 },
                 rejected: 5,
+                watchdog_tripped: true,
             }],
             foreign_commands: 6,
             input: InputCounters {
@@ -333,7 +346,8 @@ mod tests {
         r#""time_s":0.5,"tick":500,"ticks_planned":1000,"wall_s":0.25,"ticks_per_s":2000.0,"#,
         r#""joints":[{"joint":"J1","tau_s_nm":1.5,"theta_l_rad":-0.25,"tau_m_applied_nm":2.0,"#,
         r#""commands":500,"applied":499,"misses":0,"late":1,"stale":1,"duplicates":2,"#,
-        r#""ahead":3,"revised":4,"rejected":5}],"foreign_commands":6,"undecodable":7,"#,
+        r#""ahead":3,"revised":4,"watchdog_trips":11,"rejected":5,"watchdog_tripped":true}],"#,
+        r#""foreign_commands":6,"undecodable":7,"#,
         r#""key_mismatch":8,"queue_overflow":9,"loop_latency_us":{"count":499,"#,
         r#""mean_us":120.5,"p50_us":110.0,"p99_us":300.0,"p999_us":900.0,"max_us":1200.25},"#,
         r#""tick_lateness_us":{"count":0,"mean_us":null,"p50_us":null,"p99_us":null,"#,
@@ -402,6 +416,7 @@ mod tests {
             seed: 1,
             duration_s: 1.0,
             ticks_planned: 1000,
+            drive_watchdog_ticks: 10,
             status: status(),
         };
         let json = serde_json::to_string(&info).unwrap();
@@ -409,7 +424,7 @@ mod tests {
             r#"{"scenario":"fig7","description":"the rig","joints":["J1"],"#,
             r#""actuators":["ag1"],"controller":{"setpoint":"paper","friction_model":false,"#,
             r#""design_jl_kg_m2":0.7},"period_s":0.001,"mode":"lockstep","seed":1,"#,
-            r#""duration_s":1.0,"ticks_planned":1000,"status":"#
+            r#""duration_s":1.0,"ticks_planned":1000,"drive_watchdog_ticks":10,"status":"#
         );
         assert_eq!(json, format!("{head}{STATUS_JSON}}}"));
         assert_eq!(serde_json::from_str::<PlantInfo>(&json).unwrap(), info);
@@ -422,7 +437,8 @@ mod tests {
             r#""ticks_per_s":2000.0,"joints":[{"joint":"J1","tau_s_nm":1.5,"#,
             r#""theta_l_rad":-0.25,"tau_m_applied_nm":2.0,"commands":500,"applied":499,"#,
             r#""misses":0,"late":1,"stale":1,"duplicates":2,"ahead":3,"revised":4,"#,
-            r#""rejected":5}],"foreign_commands":6,"undecodable":7,"key_mismatch":8,"#,
+            r#""watchdog_trips":11,"rejected":5,"watchdog_tripped":true}],"#,
+            r#""foreign_commands":6,"undecodable":7,"key_mismatch":8,"#,
             r#""queue_overflow":9,"loop_latency_us":{"count":499,"mean_us":120.5,"#,
             r#""p50_us":110.0,"p99_us":300.0,"p999_us":900.0,"max_us":1200.25},"#,
             r#""tick_lateness_us":{"count":0,"mean_us":null,"p50_us":null,"p99_us":null,"#,

@@ -57,6 +57,16 @@ pub(crate) struct RunArgs {
         default_value_t = 1000
     )]
     pub(crate) lockstep_timeout_ms: u64,
+    /// The drive's watchdog, as a servo drive's command timeout: a joint with no fresh
+    /// motor command for N periods (by ticks, in both pacings) gets zero torque until its
+    /// commands come back, and the plant reports it.
+    #[arg(
+        long = "drive-watchdog-periods",
+        value_name = "N",
+        default_value_t = sim_plant::DRIVE_WATCHDOG_TICKS,
+        value_parser = clap::value_parser!(u64).range(1..)
+    )]
+    pub(crate) drive_watchdog_ticks: u64,
     /// How long to wait for every joint's agent liveliness token (and, with
     /// --supervisor-every, the supervisor's) before tick 0.
     #[arg(
