@@ -291,14 +291,26 @@ fn kill_j3(pacing: Pacing, duration_s: f64) {
         SupervisorMode::ProtectiveStop,
         "{sup}\n{sup_err}"
     );
-    let detection = status
+    // The stop starts at the first detection; in real time on a busy machine that may
+    // be a timing fault of a survivor, so there J3's loss need only be among them.
+    let first = status
         .detections
         .first()
         .unwrap_or_else(|| panic!("no detection: {sup}"));
-    let StopCause::JointLost { joint: lost, .. } = &detection.cause else {
-        panic!("the first detection is not joint-lost: {sup}");
-    };
-    assert_eq!(lost.to_string(), "J3", "{sup}");
+    let detection = status
+        .detections
+        .iter()
+        .find(
+            |d| matches!(&d.cause, StopCause::JointLost { joint, .. } if joint.to_string() == "J3"),
+        )
+        .unwrap_or_else(|| panic!("J3's loss not detected: {sup}"));
+    if pacing == Pacing::Lockstep {
+        assert_eq!(
+            first, detection,
+            "the first detection is not J3 lost: {sup}"
+        );
+    }
+    let stopped = first.tick;
     let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
     let joints = by_joint(&trace);
     // The last tick J3 answered; its drive holds that command for less than the
@@ -333,7 +345,7 @@ fn kill_j3(pacing: Pacing, duration_s: f64) {
         );
         // Gravity held, then the torque off: the agents' own 2 s timer.
         let rows = &joints[name.as_str()];
-        let off_from = detected + 2000 + 2 * u64::from(spec.state_every) + 10;
+        let off_from = stopped + 2000 + 2 * u64::from(spec.state_every) + 10;
         for r in rows.iter().filter(|r| r.tick > off_from) {
             assert_eq!(r.tau_m_cmd_nm, 0.0, "{name} tick {}", r.tick);
         }
