@@ -1217,6 +1217,7 @@ impl AgentCore {
             counters: self.counters,
             loop_timing: s.timing,
             decode_errors: DecodeErrors::default(),
+            links: None,
         }
     }
 

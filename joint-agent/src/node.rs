@@ -31,6 +31,7 @@ use protocol::node::{
     Declarations, Input, Node, Outbox, PayloadEncoding, Publication, PublicationId, QueryId,
     QueryableId, SubscriptionId, Traffic,
 };
+use protocol::status::LinkSecurity;
 use protocol::status::agent::{AgentInfo, AgentStatus, DecodeErrors, TuneReply, json_text};
 use protocol::{
     Encoder, InteractionSample, JointKeys, Keys, MotorCommand, Pacing, SensorSample, Setpoint,
@@ -135,6 +136,8 @@ pub struct NodeCounters {
 #[derive(Debug)]
 pub struct AgentNode {
     core: AgentCore,
+    /// How the driver's links are protected, for the status.
+    links: Option<LinkSecurity>,
     keys: JointKeys,
     supervisor_command_key: String,
     alive_plant_key: String,
@@ -166,6 +169,7 @@ impl AgentNode {
         let joint = params.joint;
         let period_ns = (params.period_s * 1e9).round() as u64;
         let mut node = Self {
+            links: None,
             keys: config.keys.joint(joint),
             supervisor_command_key: config.keys.supervisor_command(),
             alive_plant_key: config.keys.alive_plant(),
@@ -233,8 +237,15 @@ impl AgentNode {
     pub fn status(&self) -> AgentStatus {
         AgentStatus {
             decode_errors: self.counters.decode_errors,
+            links: self.links,
             ..self.core.status()
         }
+    }
+
+    /// How the driver's links are protected: said in every status from now on.
+    pub fn set_links(&mut self, links: LinkSecurity) {
+        self.links = Some(links);
+        self.refresh_info();
     }
 
     /// The info as answered on `<p>/<J>/info`.

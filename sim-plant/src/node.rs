@@ -33,6 +33,7 @@ use protocol::node::{
     Declarations, Input, Node, Outbox, PayloadEncoding, Publication, PublicationId, QueryableId,
     SubscriptionId, Traffic,
 };
+use protocol::status::LinkSecurity;
 use protocol::status::plant::{InputCounters, PlantInfo, PlantStatus, RunState, RunSummary};
 use protocol::{Encoder, JointId, JointLeaf, Keys, MotorCommand, Pacing, SupervisorTick};
 use protocol::{InteractionSample, WireError};
@@ -339,6 +340,8 @@ pub struct PlantNode {
 
     status_json: Vec<u8>,
     info_json: String,
+    /// How the driver's links are protected, for the status.
+    links: Option<LinkSecurity>,
     notices: Vec<Notice>,
     error: Option<RunError>,
 }
@@ -442,6 +445,7 @@ impl PlantNode {
             tick_deadline_ns: 0,
             samples_due_ns: None,
             status_json: Vec::with_capacity(4096),
+            links: None,
             info_json: String::from("{}"),
             notices: Vec::with_capacity(8),
             error: None,
@@ -585,9 +589,14 @@ impl PlantNode {
         )
     }
 
+    /// How the driver's links are protected: said in every status from now on.
+    pub fn set_links(&mut self, links: LinkSecurity) {
+        self.links = Some(links);
+    }
+
     /// The status document at `now_ns`.
     pub fn status(&self, now_ns: u64) -> PlantStatus {
-        build_status(&StatusInputs {
+        let status = build_status(&StatusInputs {
             state: self.state,
             scenario: self.scenario.name,
             period_s: self.period_s,
@@ -603,7 +612,11 @@ impl PlantNode {
             lateness: Some(&self.lateness),
             overruns: self.overruns,
             supervisor: self.supervisor.report(),
-        })
+        });
+        PlantStatus {
+            links: self.links,
+            ..status
+        }
     }
 
     fn is_alive(&self, joint: JointId) -> bool {

@@ -81,6 +81,7 @@ pub fn build_status(inputs: &StatusInputs<'_>) -> PlantStatus {
         },
         overruns: inputs.overruns,
         supervisor: inputs.supervisor,
+        links: None,
     }
 }
 

@@ -1067,6 +1067,7 @@ impl SupervisorCore {
             plant_alive: self.plant_token != Some(false),
             joints,
             counters: self.counters,
+            links: None,
         }
     }
 

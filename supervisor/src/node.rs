@@ -18,6 +18,7 @@ use protocol::node::{
     Declarations, Input, Node, Outbox, PayloadEncoding, Publication, PublicationId, QueryId,
     QueryableId, SubscriptionId, Traffic,
 };
+use protocol::status::LinkSecurity;
 use protocol::status::supervisor::{OperatorReply, SupervisorStatus};
 use protocol::{
     Command, Encoder, JointId, JointLeaf, JointState, Keys, OperatorAction, OperatorRequest,
@@ -125,6 +126,8 @@ impl std::fmt::Display for Event {
 #[derive(Debug)]
 pub struct SupervisorNode {
     core: SupervisorCore,
+    /// How the driver's links are protected, for the status.
+    links: Option<LinkSecurity>,
     keys: Keys,
     /// The core's joints; setpoint publication `i` is joint `i`'s.
     joints: Vec<JointId>,
@@ -146,6 +149,7 @@ pub struct SupervisorNode {
 impl SupervisorNode {
     pub fn new(core: SupervisorCore, settings: NodeSettings) -> Self {
         Self {
+            links: None,
             keys: settings.keys,
             joints: core.joints().to_vec(),
             encoder: Encoder::new(),
@@ -180,7 +184,15 @@ impl SupervisorNode {
 
     /// The status document (also the info answer).
     pub fn status(&self) -> SupervisorStatus {
-        self.core.status()
+        SupervisorStatus {
+            links: self.links,
+            ..self.core.status()
+        }
+    }
+
+    /// How the driver's links are protected: said in every status from now on.
+    pub fn set_links(&mut self, links: LinkSecurity) {
+        self.links = Some(links);
     }
 
     /// The setpoint publication of `joint`.

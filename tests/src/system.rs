@@ -174,6 +174,7 @@ impl System {
         let zargs = zenoh_driver::ZenohArgs {
             connect: vec![self.hub.clone()],
             prefix: self.prefix.clone(),
+            insecure: !zenoh_driver::session::is_local_endpoint(&self.hub),
             ..zenoh_driver::ZenohArgs::default()
         };
         let keys = zargs.keys().map_err(|e| e.to_string())?;
@@ -224,6 +225,7 @@ impl System {
         let mut cmd = node.command(&binary("supervisor"));
         cmd.args(args)
             .args(["-e", &self.hub, "--prefix", &self.prefix]);
+        insecure_off_loopback(&mut cmd, &self.hub, None);
         let out = cmd.output();
         match out {
             Ok(o) => (
@@ -249,6 +251,16 @@ fn zenoh_args(cmd: &mut Command, placement: &Placement, node: &Node, listen: boo
         "--prefix",
         &placement.prefix,
     ]);
+    insecure_off_loopback(cmd, hub, node.listen.as_deref());
+}
+
+/// `--insecure` for a process of a test placement whose plain TCP endpoints leave
+/// loopback (the network-namespace tests): every process refuses that without it.
+fn insecure_off_loopback(cmd: &mut Command, hub: &str, listen: Option<&str>) {
+    let local = zenoh_driver::session::is_local_endpoint;
+    if !local(hub) || listen.is_some_and(|l| !local(l)) {
+        cmd.arg("--insecure");
+    }
 }
 
 /// The `sim-plant run` of `spec` on its node (also to restart a killed plant).

@@ -21,7 +21,8 @@ pub mod spin;
 pub use context::{ZenohContext, ZenohError};
 pub use qos::{PublisherQos, Traffic, publisher_qos};
 pub use session::{
-    DEFAULT_HUB_ENDPOINT, Role, SessionError, ZenohArgs, ZenohMode, free_loopback_port,
+    DEFAULT_HUB_ENDPOINT, LinkSecurity, Role, SessionError, ZenohArgs, ZenohMode,
+    free_loopback_port, is_local_endpoint,
 };
 
 /// Zenoh's own log on stderr when `RUST_LOG` asks for it (e.g.

@@ -72,7 +72,15 @@
 //! connects to the members it learns of by gossip, whatever its own `connect` says); a
 //! `tls/` connect endpoint without `root_ca_certificate` (zenoh would fall back to the
 //! public web CAs); and an ACL that matches `cert_common_names` without `enable_mtls`
-//! (a listener would never see the connecting peer's certificate).
+//! (a listener would never see the connecting peer's certificate). `--tls-ca FILE`
+//! replaces the CA.
+//!
+//! **Secure by default off loopback.** A configuration with an endpoint that leaves
+//! loopback (any address but `127.0.0.0/8`, `::1`, `localhost` or a unix socket; the
+//! unspecified `0.0.0.0` included), or with multicast scouting on, is refused unless
+//! every endpoint is `tls/`, mutual authentication is on and the deny-by-default access
+//! control is enabled, naming what is missing; `--insecure` starts it anyway, and the
+//! process's status then says `"links":"insecure"` ([`LinkSecurity`]).
 
 use std::path::{Path, PathBuf};
 
@@ -81,6 +89,7 @@ use zenoh::Wait;
 use zenoh::config::EndPoint;
 
 use protocol::keys::{KeyError, Keys};
+pub use protocol::status::LinkSecurity;
 
 /// Where the hub listens and the members connect by default.
 pub const DEFAULT_HUB_ENDPOINT: &str = "tcp/127.0.0.1:7448";
@@ -188,6 +197,18 @@ pub struct ZenohArgs {
     /// (`transit_us`). About 26 bytes more per message.
     #[arg(long = "stamp-transit")]
     pub stamp_transit: bool,
+
+    /// CA certificate (PEM) this process trusts; overrides the configuration file's
+    /// `root_ca_certificate` (a deployment's certificates live outside config/security).
+    #[arg(long = "tls-ca", value_name = "FILE")]
+    pub tls_ca: Option<PathBuf>,
+
+    /// Start even though an endpoint leaves loopback without TLS with mutual
+    /// authentication and the access control (or with multicast scouting on). Anyone who
+    /// can reach the process can then put setpoints, motor commands or e-stops; its
+    /// status says `"links":"insecure"`.
+    #[arg(long)]
+    pub insecure: bool,
 }
 
 impl Default for ZenohArgs {
@@ -204,6 +225,8 @@ impl Default for ZenohArgs {
             tls_key: None,
             lowlatency: false,
             stamp_transit: false,
+            tls_ca: None,
+            insecure: false,
         }
     }
 }
@@ -239,6 +262,13 @@ pub enum SessionError {
     },
     #[error("zenoh configuration {config}: {message}")]
     Security { config: String, message: String },
+    #[error(
+        "{endpoint} leaves loopback, but {missing}: anyone who can reach this process could \
+         put setpoints, motor commands or e-stops. Give it the role file of config/security/ \
+         (-c, docs/security.md) or a deployment file (--deployment), or --insecure to start \
+         like this anyway"
+    )]
+    Exposed { endpoint: String, missing: String },
     #[error(transparent)]
     Prefix(#[from] KeyError),
 }
@@ -381,7 +411,30 @@ impl ZenohArgs {
             )?;
         }
         self.apply_security(&mut config)?;
+        self.check_exposure(&config)?;
         Ok(config)
+    }
+
+    /// How the links of a process in `role` are protected ([`LinkSecurity`]); the same
+    /// refusals as [`Self::to_config`].
+    pub fn link_security(&self, role: Role) -> Result<LinkSecurity, SessionError> {
+        let config = self.to_config(role)?;
+        Ok(match exposure(&config) {
+            Exposure::Local => LinkSecurity::Loopback,
+            Exposure::Exposed { missing: None, .. } => LinkSecurity::Secured,
+            Exposure::Exposed { .. } => LinkSecurity::Insecure,
+        })
+    }
+
+    /// Refuses a configuration that leaves loopback unprotected, unless `--insecure`.
+    fn check_exposure(&self, config: &zenoh::Config) -> Result<(), SessionError> {
+        match exposure(config) {
+            Exposure::Exposed {
+                endpoint,
+                missing: Some(missing),
+            } if !self.insecure => Err(SessionError::Exposed { endpoint, missing }),
+            _ => Ok(()),
+        }
     }
 
     /// Where the configuration came from, for error messages.
@@ -407,6 +460,7 @@ impl ZenohArgs {
             .map(Path::to_path_buf)
             .unwrap_or_default();
         let identity = [
+            ("root_ca_certificate", &self.tls_ca),
             ("listen_certificate", &self.tls_cert),
             ("connect_certificate", &self.tls_cert),
             ("listen_private_key", &self.tls_key),
@@ -422,6 +476,8 @@ impl ZenohArgs {
                     path.clone(),
                     if field.ends_with("private_key") {
                         "--tls-key"
+                    } else if field == "root_ca_certificate" {
+                        "--tls-ca"
                     } else {
                         "--tls-cert"
                     }
@@ -500,6 +556,24 @@ impl ZenohArgs {
         Ok(())
     }
 
+    /// Opens a session as [`Self::open`] does, and says how its links are protected:
+    /// with `--insecure` off loopback, a warning as `who` on stderr.
+    pub fn open_reporting(
+        &self,
+        role: Role,
+        who: &str,
+    ) -> Result<(zenoh::Session, LinkSecurity), SessionError> {
+        let links = self.link_security(role)?;
+        if links == LinkSecurity::Insecure {
+            eprintln!(
+                "{who}: warning: --insecure: links leave loopback without TLS, mutual \
+                 authentication and the access control; anyone who can reach them can put \
+                 setpoints, motor commands or e-stops"
+            );
+        }
+        Ok((self.open(role)?, links))
+    }
+
     /// Opens a session with [`Self::to_config`] (synchronous; do not call it from inside
     /// a tokio current-thread runtime).
     pub fn open(&self, role: Role) -> Result<zenoh::Session, SessionError> {
@@ -522,6 +596,75 @@ impl ZenohArgs {
                 (None, None) => SessionError::Open(e.to_string()),
             })
     }
+}
+
+/// Where a configuration's links can be reached from.
+enum Exposure {
+    /// Loopback and unix sockets only, no multicast scouting.
+    Local,
+    /// The first endpoint (or scouting) that leaves loopback, and what protection is
+    /// missing (`None`: TLS everywhere, mutual authentication, the ACL on).
+    Exposed {
+        endpoint: String,
+        missing: Option<String>,
+    },
+}
+
+fn exposure(config: &zenoh::Config) -> Exposure {
+    let mut endpoints = endpoint_strings(config, "listen/endpoints");
+    endpoints.extend(endpoint_strings(config, "connect/endpoints"));
+    let multicast = get_json(config, "scouting/multicast/enabled") == serde_json::json!(true);
+    let first_off = endpoints.iter().find(|e| !is_local_endpoint(e)).cloned();
+    let endpoint = match (first_off, multicast) {
+        (Some(endpoint), _) => endpoint,
+        (None, true) => String::from("multicast scouting"),
+        (None, false) => return Exposure::Local,
+    };
+    let mut missing = Vec::new();
+    if let Some(plain) = endpoints.iter().find(|e| !e.starts_with("tls/")) {
+        missing.push(format!("{plain} is not TLS"));
+    }
+    if multicast {
+        missing.push(String::from(
+            "multicast scouting is on (it joins strangers' sessions)",
+        ));
+    }
+    if get_json(config, "transport/link/tls/enable_mtls") != serde_json::json!(true) {
+        missing.push(String::from(
+            "TLS without mutual authentication (transport/link/tls/enable_mtls)",
+        ));
+    }
+    let acl = get_json(config, "access_control");
+    if acl["enabled"] != serde_json::json!(true) || acl["default_permission"] != "deny" {
+        missing.push(String::from(
+            "no deny-by-default access control (access_control.enabled, default_permission \"deny\")",
+        ));
+    }
+    Exposure::Exposed {
+        endpoint,
+        missing: (!missing.is_empty()).then(|| missing.join(", ")),
+    }
+}
+
+/// Whether a zenoh endpoint (`proto/address[?metadata][#config]`) stays on this machine:
+/// a unix socket, or a loopback address (`127.0.0.0/8`, `::1`, `localhost`). Anything
+/// else, the unspecified `0.0.0.0` and `[::]` and host names included, leaves it.
+pub fn is_local_endpoint(endpoint: &str) -> bool {
+    let Some((proto, rest)) = endpoint.split_once('/') else {
+        return false;
+    };
+    if proto.starts_with("unixsock") {
+        return true;
+    }
+    let address = rest.split(['?', '#']).next().unwrap_or_default();
+    let host = match address.strip_prefix('[') {
+        Some(v6) => v6.split(']').next().unwrap_or_default(),
+        None => address.rsplit_once(':').map_or(address, |(host, _)| host),
+    };
+    host.eq_ignore_ascii_case("localhost")
+        || host
+            .parse::<std::net::IpAddr>()
+            .is_ok_and(|ip| ip.is_loopback())
 }
 
 /// The file fields of zenoh's `transport/link/tls` section, with their configuration keys.

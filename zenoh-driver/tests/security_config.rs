@@ -528,3 +528,110 @@ fn a_broken_policy_fails_to_load_naming_the_file() {
         "{text}"
     );
 }
+
+#[test]
+fn endpoints_on_loopback_and_unix_sockets_are_local_and_every_other_one_is_not() {
+    use zenoh_driver::session::is_local_endpoint;
+    for local in [
+        "tcp/127.0.0.1:7448",
+        "tcp/127.3.2.1:0",
+        "tls/localhost:7448",
+        "tcp/[::1]:7448",
+        "udp/127.0.0.1:7448#iface=lo",
+        "unixsock-stream//tmp/rehabexos.sock",
+    ] {
+        assert!(is_local_endpoint(local), "{local}");
+    }
+    for off in [
+        "tcp/10.213.0.1:7448",
+        "tcp/0.0.0.0:7448",
+        "tcp/[::]:7448",
+        "tls/plant.local:7448",
+        "tcp/192.168.1.2:0",
+        "garbage",
+    ] {
+        assert!(!is_local_endpoint(off), "{off}");
+    }
+}
+
+#[test]
+fn plain_tcp_off_loopback_is_refused_naming_what_is_missing_unless_insecure() {
+    use zenoh_driver::LinkSecurity;
+    let plain = ZenohArgs {
+        listen: vec![String::from("tcp/10.213.0.1:7448")],
+        ..ZenohArgs::default()
+    };
+    let err = plain.to_config(Role::Hub).unwrap_err();
+    let text = err.to_string();
+    assert!(matches!(err, SessionError::Exposed { .. }), "{text}");
+    for what in [
+        "tcp/10.213.0.1:7448 leaves loopback",
+        "tcp/10.213.0.1:7448 is not TLS",
+        "enable_mtls",
+        "access control",
+        "--insecure",
+    ] {
+        assert!(text.contains(what), "{what}: {text}");
+    }
+    let insecure = ZenohArgs {
+        insecure: true,
+        ..plain.clone()
+    };
+    assert_eq!(
+        insecure.link_security(Role::Hub).unwrap(),
+        LinkSecurity::Insecure
+    );
+    // A member connecting to such a hub, and multicast scouting, leave loopback too.
+    let member = ZenohArgs {
+        connect: vec![String::from("tcp/10.213.0.1:7448")],
+        ..ZenohArgs::default()
+    };
+    assert!(member.to_config(Role::Member).is_err());
+    let scouting = ZenohArgs {
+        multicast_scouting: true,
+        ..ZenohArgs::default()
+    };
+    let text = scouting.to_config(Role::Member).unwrap_err().to_string();
+    assert!(text.contains("multicast scouting"), "{text}");
+    // The defaults stay on loopback.
+    assert_eq!(
+        ZenohArgs::default().link_security(Role::Hub).unwrap(),
+        LinkSecurity::Loopback
+    );
+    assert_eq!(
+        ZenohArgs::default().link_security(Role::Tool).unwrap(),
+        LinkSecurity::Loopback
+    );
+}
+
+#[test]
+fn the_role_files_off_loopback_are_secured_and_a_weakened_one_is_refused() {
+    use zenoh_driver::LinkSecurity;
+    let s = Scratch::new("exposure");
+    let mut a = s.args("supervisor");
+    a.listen = vec![String::from("tls/10.213.0.2:7449")];
+    a.connect = vec![String::from("tls/10.213.0.1:7448")];
+    assert_eq!(
+        a.link_security(Role::Member).unwrap(),
+        LinkSecurity::Secured
+    );
+    // --tls-ca replaces the file's CA.
+    a.tls_ca = Some(s.dir.join("certs/other.pem"));
+    let c = a.to_config(Role::Member).unwrap();
+    assert_eq!(
+        get(&c, "transport/link/tls/root_ca_certificate"),
+        json!(s.dir.join("certs/other.pem").to_string_lossy())
+    );
+    // A plain endpoint beside the TLS ones is named.
+    let mut mixed = a.clone();
+    mixed.listen.push(String::from("tcp/10.213.0.2:7450"));
+    let text = mixed.to_config(Role::Member).unwrap_err().to_string();
+    assert!(text.contains("tcp/10.213.0.2:7450 is not TLS"), "{text}");
+    // Without the ACL.
+    s.edit("supervisor", "enabled: true,", "enabled: false,");
+    let text = a.to_config(Role::Member).unwrap_err().to_string();
+    assert!(
+        text.contains("no deny-by-default access control") && !text.contains("is not TLS"),
+        "{text}"
+    );
+}

@@ -66,9 +66,9 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     args.realtime
         .apply_for(&format!("joint-agent {joint}"))
         .context("--rt-priority")?;
-    let session = args
+    let (session, links) = args
         .zenoh
-        .open(Role::Member)
+        .open_reporting(Role::Member, &format!("joint-agent {joint}"))
         .context("opening the zenoh session")?;
     let done = Arc::new(AtomicBool::new(false));
     let blackbox =
@@ -79,7 +79,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         }
         None => (None, None, None, None),
     };
-    let node = AgentNode::new(
+    let mut node = AgentNode::new(
         core,
         NodeConfig {
             keys: keys.clone(),
@@ -92,6 +92,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
             recorder,
         },
     );
+    node.set_links(links);
 
     let stop = Arc::new(AtomicBool::new(false));
     {

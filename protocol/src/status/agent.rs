@@ -142,6 +142,9 @@ pub struct AgentStatus {
     pub loop_timing: LoopTiming,
     /// Garbage on the agent's keys, per key.
     pub decode_errors: DecodeErrors,
+    /// How the process's links are protected (`None`: not said, e.g. in memory).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub links: Option<crate::status::LinkSecurity>,
 }
 
 /// Where the agent's `tau_s^D` comes from: `"supervisor"`, or `{"local": <profile>}`.
@@ -430,6 +433,7 @@ mod tests {
                 command: 3,
                 interaction: 4,
             },
+            links: None,
         }
     }
 

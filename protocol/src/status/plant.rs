@@ -167,6 +167,9 @@ pub struct PlantStatus {
     pub overruns: u64,
     /// Lockstep with `--supervisor-every N > 0` only: the supervisor's acknowledgements.
     pub supervisor: Option<SupervisorReport>,
+    /// How the process's links are protected (`None`: not said, e.g. in memory).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub links: Option<crate::status::LinkSecurity>,
 }
 
 /// The controller settings that are part of a scenario's definition, in the info answer.
@@ -336,6 +339,7 @@ mod tests {
                     malformed: 7,
                 },
             }),
+            links: Some(crate::status::LinkSecurity::Secured),
         }
     }
 
@@ -354,7 +358,7 @@ mod tests {
         r#""p999_us":null,"max_us":null},"overruns":10,"supervisor":{"every_ticks":4,"#,
         r#""alive":true,"lost_at_tick":null,"gated_ticks":125,"acknowledged":124,"#,
         r#""misses":1,"late":2,"duplicates":3,"ahead":4,"ahead_dropped":5,"ungated":6,"#,
-        r#""malformed":7}}"#
+        r#""malformed":7},"links":"secured"}"#
     );
 
     #[test]
@@ -370,6 +374,7 @@ mod tests {
         lockstep.tick_lateness_us = None;
         lockstep.supervisor = None;
         lockstep.ticks_per_s = None;
+        lockstep.links = None;
         let json = serde_json::to_string(&lockstep).unwrap();
         assert!(json.contains(r#""mode":"lockstep""#), "{json}");
         assert!(json.contains(r#""ticks_per_s":null"#), "{json}");

@@ -155,6 +155,9 @@ pub struct SupervisorStatus {
     /// By joint name.
     pub joints: BTreeMap<String, JointView>,
     pub counters: SupervisorCounters,
+    /// How the process's links are protected (`None`: not said, e.g. in memory).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub links: Option<crate::status::LinkSecurity>,
 }
 
 /// The answer on `<p>/supervisor/info`: the status document.
@@ -322,6 +325,7 @@ mod tests {
                 commands: 2,
                 ..SupervisorCounters::default()
             },
+            links: None,
         }
     }
 

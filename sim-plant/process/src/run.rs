@@ -86,14 +86,14 @@ pub(crate) fn run(args: &RunArgs) -> Result<()> {
     args.realtime
         .apply_for("sim-plant")
         .context("--rt-priority")?;
-    let session = args
+    let (session, links) = args
         .zenoh
-        .open(Role::Hub)
+        .open_reporting(Role::Hub, "sim-plant")
         .context("opening the zenoh session (is another plant already listening there?)")?;
     if args.timing == Pacing::RealTime && args.supervisor_every > 0 {
         eprintln!("sim-plant: --supervisor-every is ignored in real time");
     }
-    let node = PlantNode::new(PlantSettings {
+    let mut node = PlantNode::new(PlantSettings {
         keys,
         scenario,
         joints,
@@ -113,6 +113,7 @@ pub(crate) fn run(args: &RunArgs) -> Result<()> {
         wait_for_subscribers: true,
         trace: trace.is_some(),
     })?;
+    node.set_links(links);
     let mut options = RunOptions::new(args.timing, stop);
     options.stamp_transit = args.zenoh.stamp_transit;
     options.delivery = match (args.command_delivery, args.timing) {

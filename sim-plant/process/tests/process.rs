@@ -12,6 +12,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
+use protocol::status::LinkSecurity;
 use protocol::status::plant::{PlantInfo, PlantStatus, RunState, RunSummary, StopReason};
 use protocol::{JointId, Keys, MotorCommand, Pacing, SensorSample, SupervisorTick};
 use zenoh::Wait;
@@ -229,6 +230,7 @@ fn lockstep_with_an_agent_steps_every_tick_without_a_miss() {
     assert_eq!(info.joints.first().map(String::as_str), Some("J1"));
     assert_eq!(info.mode, Pacing::Lockstep);
     assert_eq!(info.ticks_planned, 200);
+    assert_eq!(info.status.links, Some(LinkSecurity::Loopback));
     let first_status = status
         .recv_timeout(Duration::from_secs(10))
         .unwrap()
@@ -606,4 +608,65 @@ fn measure_lockstep_rate_and_real_time_pacing() {
         println!("{}", stderr.lines().last().unwrap_or_default());
         session.close().wait().unwrap();
     }
+}
+
+/// Off loopback without TLS and the access control the plant refuses to start, naming
+/// what is missing; with `--insecure` it starts, warns, and its status says so.
+#[test]
+fn off_loopback_without_tls_the_plant_refuses_to_start_and_with_insecure_says_so() {
+    let port = free_port();
+    let prefix = unique("exposed");
+    // 0.0.0.0 is every address of the machine, loopback among them.
+    let exposed = |extra: &[&str]| {
+        let mut command = Command::new(env!("CARGO_BIN_EXE_sim-plant"));
+        command
+            .args(["run", "--scenario", "fig7", "--timing", "lockstep"])
+            .args(["-l", &format!("tcp/0.0.0.0:{port}"), "--prefix", &prefix])
+            .args(extra)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        command.spawn().unwrap()
+    };
+    let (ok, _, stderr) = wait_child(exposed(&["--wait-for-agents-ms", "300"]));
+    assert!(!ok, "started off loopback without TLS: {stderr}");
+    let refused = format!("tcp/0.0.0.0:{port} leaves loopback");
+    for what in [
+        refused.as_str(),
+        "is not TLS",
+        "access control",
+        "--insecure",
+    ] {
+        assert!(stderr.contains(what), "{what}: {stderr}");
+    }
+
+    let child = exposed(&["--wait-for-agents-ms", "30000", "--insecure"]);
+    let session = member_session(port, &prefix);
+    let keys = Keys::new(&prefix).unwrap();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let info: PlantInfo = loop {
+        let replies = session
+            .get(keys.plant_info())
+            .timeout(Duration::from_millis(500))
+            .wait()
+            .unwrap();
+        if let Ok(Some(reply)) = replies.recv_timeout(Duration::from_millis(600))
+            && let Ok(sample) = reply.result()
+        {
+            break serde_json::from_slice(&sample.payload().to_bytes()).unwrap();
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the insecure plant never answered"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert_eq!(info.status.links, Some(LinkSecurity::Insecure));
+    session.close().wait().unwrap();
+    let mut child = child;
+    child.kill().unwrap();
+    let (_, _, stderr) = wait_child(child);
+    assert!(
+        stderr.contains("warning: --insecure"),
+        "no warning on the console: {stderr}"
+    );
 }

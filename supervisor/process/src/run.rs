@@ -91,7 +91,7 @@ pub(crate) fn run(args: &RunArgs) -> anyhow::Result<()> {
     );
 
     let keys = args.zenoh.keys()?;
-    let node = SupervisorNode::new(
+    let mut node = SupervisorNode::new(
         core,
         NodeSettings {
             keys: keys.clone(),
@@ -106,10 +106,11 @@ pub(crate) fn run(args: &RunArgs) -> anyhow::Result<()> {
     args.realtime
         .apply_for("supervisor")
         .context("--rt-priority")?;
-    let session = args
+    let (session, links) = args
         .zenoh
-        .open(Role::Member)
+        .open_reporting(Role::Member, "supervisor")
         .context("opening the zenoh session")?;
+    node.set_links(links);
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = Arc::clone(&stop);
