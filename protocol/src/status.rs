@@ -14,11 +14,11 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum LinkSecurity {
-    /// Every endpoint on loopback (or a unix socket) and no multicast scouting: nothing
-    /// off this machine can reach the process.
+    /// Without TLS and the access control, but every endpoint on loopback (or a unix
+    /// socket) and no multicast scouting: nothing off this machine can reach the process.
     Loopback,
-    /// Endpoints off loopback, every one TLS with mutual authentication, and the
-    /// deny-by-default access control on.
+    /// Every endpoint TLS with mutual authentication, and the deny-by-default access
+    /// control on (on loopback or off it).
     Secured,
     /// Endpoints off loopback without that, started with `--insecure`: anyone who can
     /// reach them can put setpoints, motor commands or e-stops.

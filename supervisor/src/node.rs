@@ -308,7 +308,7 @@ impl SupervisorNode {
 
     /// An info query: the status.
     pub fn on_info_query(&mut self, id: QueryId, out: &mut dyn Outbox) {
-        if let Some(bytes) = self.json(&self.core.status()) {
+        if let Some(bytes) = self.json(&self.status()) {
             out.reply(id, &bytes);
         }
     }
@@ -320,7 +320,7 @@ impl SupervisorNode {
 
     /// Publishes the status now (the last one, when the run ends).
     pub fn publish_status(&mut self, out: &mut dyn Outbox) {
-        if let Some(bytes) = self.json(&self.core.status()) {
+        if let Some(bytes) = self.json(&self.status()) {
             out.publish(self.status_publication(), &bytes);
         }
     }

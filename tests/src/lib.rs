@@ -9,6 +9,8 @@
 //! - [`faults`]: fault injection for the multi-process tests (seeded kill points, a
 //!   probe that times detections, floods, the motor-limit check over a trace).
 //! - [`bench`]: the pure parts of `exo-lab bench-loop` (`/proc` parsing, the report).
+//! - [`deploy`]: `exo-lab deploy`: a deployment file's files checked, its certificates
+//!   made, its systemd units and command lines.
 //! - [`floor`]: the pure parts of the topology floor of `exo-lab bench-loop` (the loop's
 //!   shape in raw UDP: datagrams, the tally of replies with late and missed, documents).
 //! - [`launch`]: tracking statistics and the live view of `exo-lab launch`.
@@ -23,6 +25,7 @@
 //! - [`system`]: the whole supervised system (plant, agents, supervisor) as processes.
 
 pub mod bench;
+pub mod deploy;
 pub mod faults;
 pub mod floor;
 pub mod ident;

@@ -11,6 +11,7 @@
 //!   the one module with `unsafe` code.
 
 pub mod context;
+pub mod deployment;
 pub mod flags;
 pub mod qos;
 pub mod realtime;

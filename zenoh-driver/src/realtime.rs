@@ -15,7 +15,7 @@
 // The scheduler is reached through libc's system calls; each use says why it is sound.
 #![allow(unsafe_code)]
 
-/// The `--rt-priority` flag every control binary takes.
+/// The real-time flags every control binary takes: `--rt-priority`, `--mlockall`, `--cpus`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::Args)]
 pub struct RealtimeArgs {
     /// Run every thread of this process under SCHED_FIFO at this priority (1-99). Needs
@@ -32,6 +32,63 @@ pub struct RealtimeArgs {
     /// RLIMIT_MEMLOCK; refused with the reason otherwise.
     #[arg(long)]
     pub mlockall: bool,
+    /// Run every thread of this process on these CPUs only, e.g. `2-3` or `1,3` (the
+    /// threads already running are moved too; later ones inherit it).
+    #[arg(long, value_name = "LIST")]
+    pub cpus: Option<CpuList>,
+}
+
+/// A set of CPUs (0-63), written as a Linux CPU list: `0-2,5`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CpuList(u64);
+
+impl CpuList {
+    pub fn contains(self, cpu: u32) -> bool {
+        cpu < 64 && self.0 & (1 << cpu) != 0
+    }
+
+    pub fn cpus(self) -> impl Iterator<Item = u32> {
+        (0..64).filter(move |&cpu| self.contains(cpu))
+    }
+}
+
+impl std::str::FromStr for CpuList {
+    type Err = String;
+
+    fn from_str(text: &str) -> Result<Self, String> {
+        let mut mask = 0u64;
+        for part in text.split(',') {
+            let cpu = |s: &str| -> Result<u32, String> {
+                let n: u32 = s
+                    .trim()
+                    .parse()
+                    .map_err(|_| format!("{s:?} is not a CPU number"))?;
+                if n < 64 {
+                    Ok(n)
+                } else {
+                    Err(format!("CPU {n} is beyond 63"))
+                }
+            };
+            let (first, last) = match part.split_once('-') {
+                Some((a, b)) => (cpu(a)?, cpu(b)?),
+                None => (cpu(part)?, cpu(part)?),
+            };
+            if first > last {
+                return Err(format!("{part:?}: the range runs backwards"));
+            }
+            for n in first..=last {
+                mask |= 1 << n;
+            }
+        }
+        Ok(CpuList(mask))
+    }
+}
+
+impl std::fmt::Display for CpuList {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let words: Vec<String> = self.cpus().map(|c| c.to_string()).collect();
+        f.write_str(&words.join(","))
+    }
 }
 
 impl RealtimeArgs {
@@ -41,6 +98,9 @@ impl RealtimeArgs {
     pub fn apply(&self) -> Result<Option<(u8, usize)>, RealtimeError> {
         if self.mlockall {
             lock_memory()?;
+        }
+        if let Some(cpus) = self.cpus {
+            set_affinity(cpus)?;
         }
         self.rt_priority
             .map(|priority| set_fifo(priority).map(|threads| (priority, threads)))
@@ -58,6 +118,9 @@ impl RealtimeArgs {
         if self.mlockall {
             args.push("--mlockall".to_owned());
         }
+        if let Some(cpus) = self.cpus {
+            args.extend(["--cpus".to_owned(), cpus.to_string()]);
+        }
         args
     }
 
@@ -70,6 +133,9 @@ impl RealtimeArgs {
         }
         if self.mlockall {
             eprintln!("{who}: memory locked (mlockall, current and future pages)");
+        }
+        if let Some(cpus) = self.cpus {
+            eprintln!("{who}: on CPUs {cpus}");
         }
         Ok(())
     }
@@ -99,6 +165,13 @@ pub enum RealtimeError {
     },
     #[error("listing this process's threads in /proc/self/task: {0}")]
     Threads(std::io::Error),
+    #[error(
+        "--cpus {cpus}: {source} (a CPU this machine does not have, or outside the process's cpuset?)"
+    )]
+    Affinity {
+        cpus: CpuList,
+        source: std::io::Error,
+    },
     #[error("real-time scheduling (--rt-priority) is only implemented on Linux")]
     Unsupported,
     #[error(
@@ -189,6 +262,45 @@ pub fn set_fifo(priority: u8) -> Result<usize, RealtimeError> {
 
 #[cfg(not(target_os = "linux"))]
 pub fn set_fifo(_priority: u8) -> Result<usize, RealtimeError> {
+    Err(RealtimeError::Unsupported)
+}
+
+/// Puts every thread of this process on `cpus` only; returns how many were moved.
+#[cfg(target_os = "linux")]
+pub fn set_affinity(cpus: CpuList) -> Result<usize, RealtimeError> {
+    // SAFETY: a zeroed cpu_set_t is the empty set; CPU_SET writes within it (cpu < 64).
+    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    for cpu in cpus.cpus() {
+        // SAFETY: as above.
+        unsafe { libc::CPU_SET(cpu as usize, &mut set) };
+    }
+    let size = std::mem::size_of::<libc::cpu_set_t>();
+    let tasks = std::fs::read_dir("/proc/self/task").map_err(RealtimeError::Threads)?;
+    let mut moved = 0;
+    for entry in tasks {
+        let entry = entry.map_err(RealtimeError::Threads)?;
+        let Some(tid) = entry
+            .file_name()
+            .to_str()
+            .and_then(|n| n.parse::<i32>().ok())
+        else {
+            continue;
+        };
+        // SAFETY: sched_setaffinity reads `size` bytes of `set`; `tid` is our thread.
+        if unsafe { libc::sched_setaffinity(tid, size, &set) } != 0 {
+            let source = std::io::Error::last_os_error();
+            if source.raw_os_error() == Some(libc::ESRCH) {
+                continue;
+            }
+            return Err(RealtimeError::Affinity { cpus, source });
+        }
+        moved += 1;
+    }
+    Ok(moved)
+}
+
+#[cfg(not(target_os = "linux"))]
+pub fn set_affinity(_cpus: CpuList) -> Result<usize, RealtimeError> {
     Err(RealtimeError::Unsupported)
 }
 
@@ -291,13 +403,54 @@ mod tests {
         let rt = RealtimeArgs {
             rt_priority: Some(20),
             mlockall: false,
+            cpus: None,
         };
         assert_eq!(rt.child_args(), ["--rt-priority", "20"]);
-        let locked = Cli::try_parse_from(["x", "--mlockall", "--rt-priority", "5"])
-            .unwrap()
-            .rt;
+        let locked =
+            Cli::try_parse_from(["x", "--mlockall", "--rt-priority", "5", "--cpus", "0-1"])
+                .unwrap()
+                .rt;
         assert!(locked.mlockall);
-        assert_eq!(locked.child_args(), ["--rt-priority", "5", "--mlockall"]);
+        assert_eq!(
+            locked.child_args(),
+            ["--rt-priority", "5", "--mlockall", "--cpus", "0,1"]
+        );
+        assert!(Cli::try_parse_from(["x", "--cpus", "3-1"]).is_err());
+    }
+
+    #[test]
+    fn cpu_lists_parse_as_linux_writes_them_and_bad_ones_are_named() {
+        let list: CpuList = "0-2,5".parse().unwrap();
+        assert_eq!(list.cpus().collect::<Vec<_>>(), [0, 1, 2, 5]);
+        assert_eq!(list.to_string(), "0,1,2,5");
+        assert_eq!(
+            "7".parse::<CpuList>().unwrap().cpus().collect::<Vec<_>>(),
+            [7]
+        );
+        for (bad, says) in [
+            ("1-x", "\"x\""),
+            ("64", "beyond 63"),
+            ("3-1", "backwards"),
+            ("", "\"\""),
+        ] {
+            let err = bad.parse::<CpuList>().unwrap_err();
+            assert!(err.contains(says), "{bad}: {err}");
+        }
+    }
+
+    #[test]
+    #[cfg(target_os = "linux")]
+    fn the_process_can_be_put_on_the_cpus_it_already_has() {
+        // SAFETY: sched_getcpu has no preconditions.
+        let cpu = unsafe { libc::sched_getcpu() };
+        let all: CpuList = format!(
+            "0-{}",
+            std::thread::available_parallelism().map_or(1, |n| n.get()) - 1
+        )
+        .parse()
+        .unwrap();
+        assert!(cpu >= 0 && all.contains(cpu as u32));
+        assert!(set_affinity(all).unwrap() >= 1);
     }
 
     #[test]

@@ -209,6 +209,16 @@ pub struct ZenohArgs {
     /// status says `"links":"insecure"`.
     #[arg(long)]
     pub insecure: bool,
+
+    /// Deployment file (TOML, docs/deployment.md): this process's endpoints, identity,
+    /// timing and real-time flags come from it; flags given here still win. Needs
+    /// --node.
+    #[arg(long, value_name = "FILE", requires = "node")]
+    pub deployment: Option<PathBuf>,
+
+    /// This machine's node in the --deployment file.
+    #[arg(long, value_name = "NAME", requires = "deployment")]
+    pub node: Option<String>,
 }
 
 impl Default for ZenohArgs {
@@ -227,6 +237,8 @@ impl Default for ZenohArgs {
             stamp_transit: false,
             tls_ca: None,
             insecure: false,
+            deployment: None,
+            node: None,
         }
     }
 }
@@ -419,10 +431,12 @@ impl ZenohArgs {
     /// refusals as [`Self::to_config`].
     pub fn link_security(&self, role: Role) -> Result<LinkSecurity, SessionError> {
         let config = self.to_config(role)?;
-        Ok(match exposure(&config) {
-            Exposure::Local => LinkSecurity::Loopback,
-            Exposure::Exposed { missing: None, .. } => LinkSecurity::Secured,
-            Exposure::Exposed { .. } => LinkSecurity::Insecure,
+        Ok(if missing_protection(&config).is_empty() {
+            LinkSecurity::Secured
+        } else if matches!(exposure(&config), Exposure::Local) {
+            LinkSecurity::Loopback
+        } else {
+            LinkSecurity::Insecure
         })
     }
 
@@ -620,6 +634,19 @@ fn exposure(config: &zenoh::Config) -> Exposure {
         (None, true) => String::from("multicast scouting"),
         (None, false) => return Exposure::Local,
     };
+    let missing = missing_protection(config);
+    Exposure::Exposed {
+        endpoint,
+        missing: (!missing.is_empty()).then(|| missing.join(", ")),
+    }
+}
+
+/// What a configuration lacks of TLS everywhere, mutual authentication, no multicast
+/// scouting and the deny-by-default access control; empty when it has it all.
+fn missing_protection(config: &zenoh::Config) -> Vec<String> {
+    let mut endpoints = endpoint_strings(config, "listen/endpoints");
+    endpoints.extend(endpoint_strings(config, "connect/endpoints"));
+    let multicast = get_json(config, "scouting/multicast/enabled") == serde_json::json!(true);
     let mut missing = Vec::new();
     if let Some(plain) = endpoints.iter().find(|e| !e.starts_with("tls/")) {
         missing.push(format!("{plain} is not TLS"));
@@ -640,10 +667,7 @@ fn exposure(config: &zenoh::Config) -> Exposure {
             "no deny-by-default access control (access_control.enabled, default_permission \"deny\")",
         ));
     }
-    Exposure::Exposed {
-        endpoint,
-        missing: (!missing.is_empty()).then(|| missing.join(", ")),
-    }
+    missing
 }
 
 /// Whether a zenoh endpoint (`proto/address[?metadata][#config]`) stays on this machine:

@@ -54,7 +54,18 @@ fn design(args: &ParamArgs) -> anyhow::Result<()> {
 
 fn main() -> ExitCode {
     zenoh_driver::init_zenoh_log();
-    let cli = Cli::parse();
+    // `--deployment FILE --node NAME`: the flags the deployment gives this process.
+    let argv = match zenoh_driver::deployment::expand_args(
+        std::env::args_os(),
+        zenoh_driver::deployment::Program::JointAgent,
+    ) {
+        Ok(argv) => argv,
+        Err(error) => {
+            eprintln!("joint-agent: {error}");
+            return ExitCode::FAILURE;
+        }
+    };
+    let cli = Cli::parse_from(argv);
     let result = match &cli.command {
         Command::Design(args) => design(args),
         Command::Run(args) => run::run(args),

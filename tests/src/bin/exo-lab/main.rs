@@ -21,6 +21,7 @@ use protocol::SystemConfig;
 use rehabexos_tests::study::{RunSpec, ScenarioFigures, ScenarioReport, States, TraceRow, run};
 
 mod bench_cmd;
+mod deploy_cmd;
 mod deployment_cmd;
 mod floor_cmd;
 mod foxglove_cmd;
@@ -128,6 +129,10 @@ enum Command {
     /// A fault-injecting TCP relay (delay, jitter, loss as stalls, partition), controlled
     /// by lines on stdin; for the network-fault tests.
     Relay(relay_cmd::RelayArgs),
+    /// A deployment file: check it and the files it names, show each process's command
+    /// line, write systemd units, make the certificates.
+    #[command(subcommand)]
+    Deploy(deploy_cmd::DeployCommand),
     /// Record a running system into one MCAP file (Foxglove, Lichtblick and the mcap
     /// tools open it): every key under the prefix, the arm's transforms and URDF, events.
     Record(foxglove_cmd::RecordArgs),
@@ -311,6 +316,7 @@ fn main() -> ExitCode {
         Command::Identify(args) => identify(args),
         Command::BenchLoop(args) => bench_cmd::bench_loop(args),
         Command::Relay(args) => relay_cmd::relay(args),
+        Command::Deploy(command) => deploy_cmd::deploy(command),
         Command::Record(args) => foxglove_cmd::record(args),
         Command::View(args) => foxglove_cmd::view(args),
         Command::Play(args) => foxglove_cmd::play(args),
