@@ -625,8 +625,7 @@ enum Exposure {
 }
 
 fn exposure(config: &zenoh::Config) -> Exposure {
-    let mut endpoints = endpoint_strings(config, "listen/endpoints");
-    endpoints.extend(endpoint_strings(config, "connect/endpoints"));
+    let endpoints = mode_endpoints(config);
     let multicast = get_json(config, "scouting/multicast/enabled") == serde_json::json!(true);
     let first_off = endpoints.iter().find(|e| !is_local_endpoint(e)).cloned();
     let endpoint = match (first_off, multicast) {
@@ -644,8 +643,7 @@ fn exposure(config: &zenoh::Config) -> Exposure {
 /// What a configuration lacks of TLS everywhere, mutual authentication, no multicast
 /// scouting and the deny-by-default access control; empty when it has it all.
 fn missing_protection(config: &zenoh::Config) -> Vec<String> {
-    let mut endpoints = endpoint_strings(config, "listen/endpoints");
-    endpoints.extend(endpoint_strings(config, "connect/endpoints"));
+    let endpoints = mode_endpoints(config);
     let multicast = get_json(config, "scouting/multicast/enabled") == serde_json::json!(true);
     let mut missing = Vec::new();
     if let Some(plain) = endpoints.iter().find(|e| !e.starts_with("tls/")) {
@@ -668,6 +666,30 @@ fn missing_protection(config: &zenoh::Config) -> Vec<String> {
         ));
     }
     missing
+}
+
+/// The endpoints a configuration listens on and connects to in its mode: zenoh's
+/// defaults are per mode (`{router: [...], peer: [...], client: []}`), and a client
+/// listens on none of them.
+fn mode_endpoints(config: &zenoh::Config) -> Vec<String> {
+    let mode = get_string(config, "mode").unwrap_or_else(|| String::from("peer"));
+    let mut out = Vec::new();
+    for key in ["listen/endpoints", "connect/endpoints"] {
+        let value = get_json(config, key);
+        let value = match &value {
+            serde_json::Value::Object(by_mode) => by_mode.get(&mode).cloned().unwrap_or_default(),
+            _ => value,
+        };
+        if key == "listen/endpoints" && mode == ZenohMode::Client.as_str() {
+            continue;
+        }
+        if let serde_json::Value::Array(items) = value {
+            out.extend(items.iter().filter_map(|v| v.as_str().map(str::to_owned)));
+        } else if let serde_json::Value::String(one) = value {
+            out.push(one);
+        }
+    }
+    out
 }
 
 /// Whether a zenoh endpoint (`proto/address[?metadata][#config]`) stays on this machine:

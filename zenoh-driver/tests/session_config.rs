@@ -69,13 +69,13 @@ fn a_tool_is_a_client_of_the_hub_unless_it_listens_or_asks_for_peer_mode() {
         strings(get(&c, "connect/endpoints")),
         [DEFAULT_HUB_ENDPOINT]
     );
-    let c = args(&["-e", "tcp/10.0.0.1:7448"])
+    let c = args(&["-e", "tcp/10.0.0.1:7448", "--insecure"])
         .to_config(Role::Tool)
         .unwrap();
     assert_eq!(get(&c, "mode"), "client");
     assert_eq!(strings(get(&c, "connect/endpoints")), ["tcp/10.0.0.1:7448"]);
     // Listening only makes sense as a peer member of the mesh.
-    let c = args(&["-l", "tcp/10.0.0.2:0"])
+    let c = args(&["-l", "tcp/10.0.0.2:0", "--insecure"])
         .to_config(Role::Tool)
         .unwrap();
     assert_eq!(get(&c, "mode"), "peer");
@@ -117,6 +117,7 @@ fn flags_replace_defaults() {
         "lab/rx",
         "--joint",
         "J1",
+        "--insecure",
     ]);
     let c = a.to_config(Role::Member).unwrap();
     assert_eq!(get(&c, "mode"), "router");
@@ -174,6 +175,15 @@ fn a_config_file_is_authoritative_except_for_flags() {
     // Our queue default is not forced onto a file.
     assert_eq!(get(&c, "transport/link/tx/queue/size/real_time"), 2);
 
+    // A peer with this file listens on zenoh's own default, every address
+    // (`tcp/[::]:0`): refused off loopback without TLS, unless --insecure.
+    let exposed = args(&["--zenoh-config", file, "--mode", "peer"])
+        .to_config(Role::Member)
+        .unwrap_err();
+    assert!(
+        exposed.to_string().contains("tcp/[::]:0 leaves loopback"),
+        "{exposed}"
+    );
     let c = args(&[
         "--zenoh-config",
         file,
@@ -181,6 +191,7 @@ fn a_config_file_is_authoritative_except_for_flags() {
         "peer",
         "-e",
         "tcp/127.0.0.1:19001",
+        "--insecure",
     ])
     .to_config(Role::Member)
     .unwrap();
