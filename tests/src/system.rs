@@ -87,6 +87,8 @@ pub struct Node {
     /// `-e ENDPOINT` instead of the placement's hub (not for the plant): e.g. a
     /// fault-injecting relay in front of the hub.
     pub connect: Option<String>,
+    /// The node's name in the placement's deployment file ([`Placement::deployment`]).
+    pub name: Option<String>,
 }
 
 impl Node {
@@ -96,6 +98,7 @@ impl Node {
             netns: Some(netns.to_owned()),
             listen: Some(listen.to_owned()),
             connect: None,
+            name: None,
         }
     }
 
@@ -132,6 +135,10 @@ pub struct Placement {
     pub supervisor: Node,
     /// The agents' nodes by joint name; a joint not in the map runs on the default node.
     pub agents: BTreeMap<String, Node>,
+    /// A deployment file that gives every process its session flags (`--deployment FILE
+    /// --node NAME`, each [`Node::name`]) instead of `hub`, `prefix` and the nodes'
+    /// endpoints; the processes' run flags stay on their command lines.
+    pub deployment: Option<PathBuf>,
     /// Where [`System::operator`] runs its supervisor commands.
     pub operator: Node,
 }
@@ -148,6 +155,7 @@ impl Placement {
             supervisor: Node::default(),
             agents: BTreeMap::new(),
             operator: Node::default(),
+            deployment: None,
         }
     }
 
@@ -223,9 +231,11 @@ impl System {
         // A client of the hub, as the operator tools are by default: no `-l`, so it does
         // not join the mesh (which stalls the real-time loops on two cores).
         let mut cmd = node.command(&binary("supervisor"));
-        cmd.args(args)
-            .args(["-e", &self.hub, "--prefix", &self.prefix]);
-        insecure_off_loopback(&mut cmd, &self.hub, None);
+        cmd.args(args);
+        if !deployment_args(&mut cmd, &self.placement, node) {
+            cmd.args(["-e", &self.hub, "--prefix", &self.prefix]);
+            insecure_off_loopback(&mut cmd, &self.hub, None);
+        }
         let out = cmd.output();
         match out {
             Ok(o) => (
@@ -241,6 +251,9 @@ impl System {
 /// The Zenoh flags every process of `placement` takes: the hub (`-l` for the plant,
 /// `-e` for the others) and the prefix.
 fn zenoh_args(cmd: &mut Command, placement: &Placement, node: &Node, listen: bool) {
+    if deployment_args(cmd, placement, node) {
+        return;
+    }
     let hub = match (&node.connect, listen) {
         (Some(connect), false) => connect,
         _ => &placement.hub,
@@ -252,6 +265,18 @@ fn zenoh_args(cmd: &mut Command, placement: &Placement, node: &Node, listen: boo
         &placement.prefix,
     ]);
     insecure_off_loopback(cmd, hub, node.listen.as_deref());
+}
+
+/// `--deployment FILE --node NAME` when the placement has a deployment file.
+fn deployment_args(cmd: &mut Command, placement: &Placement, node: &Node) -> bool {
+    let Some(file) = &placement.deployment else {
+        return false;
+    };
+    cmd.arg("--deployment").arg(file);
+    if let Some(name) = &node.name {
+        cmd.args(["--node", name]);
+    }
+    true
 }
 
 /// `--insecure` for a process of a test placement whose plain TCP endpoints leave

@@ -13,14 +13,24 @@
 //!
 //! Each node has only its loopback and its `eth0` in 10.213.0.0/24, and no route
 //! elsewhere: the processes can reach each other only over the veth links, not over
-//! loopback nor through the test's own namespace. The plant listens on
-//! `tcp/10.213.0.1:7448`; every other process connects to it and listens on its own
-//! node's address (`-l tcp/<node>:0`), so gossip builds the direct mesh; multicast
-//! scouting is off (the default). Checked: every process exits cleanly, the plant runs
-//! every tick with no miss (before the last, see [`run_checked`]), the supervisor stays
-//! running, no agent latches a fault, `ss` in the nodes shows the direct TCP links
-//! between node addresses and nothing else, the transparency figures of `supervised.rs`
-//! hold, and the trajectory is the one the same run gives on loopback.
+//! loopback nor through the test's own namespace.
+//!
+//! The system is deployed as an operator would (docs/deployment.md): one deployment file
+//! for the six nodes, `exo-lab deploy check`, `deploy certs`, `deploy units`, and every
+//! process started with `--deployment FILE --node NAME` (its run flags beside), so
+//! every link is TLS with mutual authentication and the access control. The plant
+//! listens on `tls/10.213.0.1:7448`; every other process connects to it and listens on
+//! its own node's address and port, so gossip builds the direct mesh. A seventh
+//! namespace, an intruder at 10.213.0.50 on the same switch, meanwhile puts setpoints
+//! and e-stops and asks the operator queryable for an e-stop, over plain TCP and with a
+//! certificate of another CA claiming the supervisor's name: none of it may arrive.
+//!
+//! Checked: every process exits cleanly, the plant runs every tick with no miss (before
+//! the last, see [`run_checked`]), the supervisor stays running, no agent latches a
+//! fault (an e-stop that arrived would latch one), `ss` in the nodes shows the direct
+//! links between node addresses and nothing else, the transparency figures of
+//! `supervised.rs` hold, and the trajectory is the one the same run gives on loopback
+//! (an intruder's setpoint that arrived would move it).
 //!
 //! Needs root (`ip netns add`). If the namespaces cannot be made, the test fails with
 //! the reason; built with `REHABEXOS_SKIP_NETNS=1` where they cannot be made
@@ -161,6 +171,142 @@ fn run_checked<T>(
     (trace, wall, seen)
 }
 
+/// The deployment file of the six nodes (the intruder is not in it): fixed ports, the
+/// shipped role files, certificates in `dir/certs`, lockstep.
+fn write_deployment(net: &Net, dir: &std::path::Path) -> PathBuf {
+    let security = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/security");
+    let mut text = format!(
+        "timing = \"lockstep\"\nscenario = \"arm-hold\"\nsecurity_dir = \"{}\"\n\
+         certs_dir = \"certs\"\n",
+        security.display()
+    );
+    for node in net.nodes.iter().filter(|n| n.name != "intruder") {
+        text.push_str(&format!(
+            "\n[[nodes]]\nname = \"{}\"\naddress = \"{}\"\n",
+            node.name, node.addr
+        ));
+    }
+    let processes = [
+        ("plant", "plant", None, HUB_PORT),
+        ("supervisor", "supervisor", None, 7449),
+        ("agent", "j1", Some("J1"), 7451),
+        ("agent", "j2", Some("J2"), 7452),
+        ("agent", "j3", Some("J3"), 7453),
+        ("agent", "j4", Some("J4"), 7454),
+    ];
+    for (run, node, joint, port) in processes {
+        text.push_str(&format!(
+            "\n[[processes]]\nrun = \"{run}\"\nnode = \"{node}\"\nport = {port}\n"
+        ));
+        if let Some(joint) = joint {
+            text.push_str(&format!("joint = \"{joint}\"\n"));
+        }
+    }
+    let file = dir.join("deployment.toml");
+    std::fs::write(&file, text).unwrap();
+    file
+}
+
+/// `exo-lab deploy check` (naming the missing CA), `deploy certs`, `deploy check` again
+/// (clean), `deploy units` (one per process): the operator's path.
+fn deploy_as_an_operator(file: &std::path::Path, dir: &std::path::Path) {
+    let exo_lab = |args: &[&str]| {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_exo-lab"))
+            .args(args)
+            .output()
+            .unwrap();
+        (
+            out.status.success(),
+            String::from_utf8_lossy(&out.stdout).into_owned(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    };
+    let file = file.to_str().unwrap();
+    let (ok, out, _) = exo_lab(&["deploy", "check", file]);
+    assert!(!ok && out.contains("ca.pem"), "{out}");
+    let (ok, out, err) = exo_lab(&["deploy", "certs", file]);
+    assert!(ok, "{out}\n{err}");
+    let (ok, out, err) = exo_lab(&["deploy", "check", file]);
+    assert!(ok, "{out}\n{err}");
+    let units = dir.join("units");
+    let (ok, out, err) = exo_lab(&["deploy", "units", file, "--out", units.to_str().unwrap()]);
+    assert!(ok, "{out}\n{err}");
+    assert_eq!(out.lines().count(), 6, "{out}");
+}
+
+/// The intruder's attempts, in its namespace: plain TCP against the plant's TLS port,
+/// and TLS with a certificate of another CA in the supervisor's name.
+fn intrude(
+    net: &Net,
+    dir: &std::path::Path,
+    hub: &str,
+) -> Vec<(&'static str, rehabexos_tests::procs::Proc)> {
+    let intruder = net.node("intruder");
+    // Another CA's certificates, made the same way.
+    let other = dir.join("other");
+    std::fs::create_dir_all(&other).unwrap();
+    let stranger = std::fs::read_to_string(dir.join("deployment.toml"))
+        .unwrap()
+        .replace("certs_dir = \"certs\"", "certs_dir = \"other-certs\"");
+    std::fs::write(other.join("deployment.toml"), stranger).unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_exo-lab"))
+        .args(["deploy", "certs"])
+        .arg(other.join("deployment.toml"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let certs = other.join("other-certs");
+    let security = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/security");
+    let plain_hub = hub.replacen("tls/", "tcp/", 1);
+    let intrude = |extra: Vec<String>| {
+        let mut cmd = std::process::Command::new("ip");
+        cmd.args(["netns", "exec", &intruder.netns])
+            .arg(env!("CARGO_BIN_EXE_exo-lab"))
+            .args(["intrude", "--duration", "2"])
+            .args(extra);
+        cmd
+    };
+    let s = |v: &str| v.to_owned();
+    let plain = intrude(vec![
+        s("-e"),
+        plain_hub,
+        s("-l"),
+        format!("tcp/{}:7460", intruder.addr),
+        s("--insecure"),
+    ]);
+    let forged = intrude(vec![
+        s("-c"),
+        security
+            .join("supervisor.json5")
+            .to_string_lossy()
+            .into_owned(),
+        s("--tls-ca"),
+        certs.join("ca.pem").to_string_lossy().into_owned(),
+        s("--tls-cert"),
+        certs.join("supervisor.pem").to_string_lossy().into_owned(),
+        s("--tls-key"),
+        certs.join("supervisor.key").to_string_lossy().into_owned(),
+        s("-e"),
+        hub.to_owned(),
+        s("-l"),
+        format!("tls/{}:7461", intruder.addr),
+    ]);
+    vec![
+        (
+            "plain TCP",
+            rehabexos_tests::procs::Proc::spawn("intruder (plain TCP)", plain),
+        ),
+        (
+            "another CA",
+            rehabexos_tests::procs::Proc::spawn("intruder (another CA)", forged),
+        ),
+    ]
+}
+
 /// The ticks at which the trace shows `joint`'s command held from the tick before, which
 /// is what a miss does (a running regulator fed a noisy sensor never repeats a nonzero
 /// torque exactly).
@@ -186,6 +332,7 @@ fn supervised_arm_runs_across_network_namespaces() {
         ("j2", 12),
         ("j3", 13),
         ("j4", 14),
+        ("intruder", 50),
     ];
     // Outlives every system below: the processes are killed before their namespaces go.
     let net = net_or_panic(&nodes);
@@ -207,37 +354,67 @@ fn supervised_arm_runs_across_network_namespaces() {
     spec.trace_csv = Some(csv("netns.csv"));
 
     let plant = net.node("plant");
-    let hub = format!("tcp/{}:{HUB_PORT}", plant.addr);
+    let hub = format!("tls/{}:{HUB_PORT}", plant.addr);
+    let file = write_deployment(&net, &dir);
+    deploy_as_an_operator(&file, &dir);
+    let on = |name: &str| Node {
+        netns: Some(net.node(name).netns.clone()),
+        name: Some(name.to_owned()),
+        ..Node::default()
+    };
     let agents: BTreeMap<String, Node> = spec
         .joints
         .iter()
-        .map(|j| (j.clone(), net.member(&j.to_lowercase())))
+        .map(|j| (j.clone(), on(&j.to_lowercase())))
         .collect();
     let placement = Placement {
-        hub,
-        prefix: format!("rxnet{}", std::process::id()),
-        plant: Node {
-            netns: Some(plant.netns.clone()),
-            ..Node::default()
-        },
-        supervisor: net.member("supervisor"),
+        hub: hub.clone(),
+        prefix: protocol::DEFAULT_PREFIX.to_owned(),
+        plant: on("plant"),
+        supervisor: on("supervisor"),
         agents,
-        operator: net.member("supervisor"),
+        operator: on("supervisor"),
+        deployment: Some(file.clone()),
     };
 
     // The pairs that must talk directly: the plant with everyone (samples, commands,
     // ticks), the supervisor with every agent (setpoints, states).
     let mut expected = BTreeSet::new();
-    for node in nodes.iter().map(|n| n.0).filter(|n| *n != "plant") {
+    for node in nodes
+        .iter()
+        .map(|n| n.0)
+        .filter(|n| *n != "plant" && *n != "intruder")
+    {
         expected.insert(pair("plant", node));
         if node != "supervisor" {
             expected.insert(pair("supervisor", node));
         }
     }
 
-    let (trace, netns_wall, links) = run_checked("namespaces", &spec, placement, || {
-        watch_links(&net, &expected, Duration::from_secs(30))
-    });
+    let (trace, netns_wall, (links, intrusions)) =
+        run_checked("namespaces", &spec, placement, || {
+            let intruders = intrude(&net, &dir, &hub);
+            let links = watch_links(&net, &expected, Duration::from_secs(30));
+            let intrusions: Vec<String> = intruders
+                .into_iter()
+                .map(|(how, proc)| {
+                    let (status, out, err) = proc.wait(Duration::from_secs(60));
+                    assert!(
+                        status.is_some_and(|s| s.success()),
+                        "the intruder ({how}) failed: {out}\n{err}"
+                    );
+                    format!("{how}: {}", out.trim())
+                })
+                .collect();
+            (links, intrusions)
+        });
+    for intrusion in &intrusions {
+        eprintln!("intruder {intrusion}");
+        assert!(
+            intrusion.contains(r#""operator_replies":0"#),
+            "the operator queryable answered an intruder: {intrusion}"
+        );
+    }
     let pairs: Vec<String> = links
         .pairs
         .iter()
@@ -249,6 +426,12 @@ fn supervised_arm_runs_across_network_namespaces() {
         "connections not between node addresses: {:?}",
         links.foreign
     );
+    let intruder_links: Vec<_> = links
+        .pairs
+        .iter()
+        .filter(|(a, b)| a == "intruder" || b == "intruder")
+        .collect();
+    eprintln!("TCP connections of the intruder seen (TLS refuses them): {intruder_links:?}");
     let missing: Vec<_> = expected.difference(&links.pairs).collect();
     assert!(missing.is_empty(), "no direct link between {missing:?}");
 

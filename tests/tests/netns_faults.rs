@@ -179,6 +179,7 @@ fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
         supervisor: net.member("supervisor"),
         agents,
         operator: net.member("supervisor"),
+        deployment: None,
     };
     let run_start = Instant::now();
     let mut system = System::start_at(&spec, placement);

@@ -480,6 +480,11 @@ impl Deployment {
         {
             push(&mut flags, "-e", hub);
         }
+        if !process.run.is_control() {
+            // A station is a client of the hub: it does not join the mesh (a peer joining
+            // makes every member handshake with it, which stalls the real-time loops).
+            push(&mut flags, "--mode", String::from("client"));
+        }
         if process.run.is_control() {
             push(&mut flags, "--timing", self.file.timing.as_str().to_owned());
             match process.run {

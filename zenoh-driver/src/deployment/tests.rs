@@ -110,6 +110,7 @@ fn the_example_fits_together_and_each_process_gets_its_flags() {
         !line.contains("-l ") && !line.contains("--timing"),
         "{line}"
     );
+    assert!(line.contains("--mode client"), "{line}");
     assert_eq!(
         d.identities().into_iter().collect::<Vec<_>>(),
         ["agent-J1", "agent-J2", "agent-J3", "plant", "supervisor"]

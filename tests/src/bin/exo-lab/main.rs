@@ -25,6 +25,7 @@ mod deploy_cmd;
 mod deployment_cmd;
 mod floor_cmd;
 mod foxglove_cmd;
+mod intrude_cmd;
 mod launch_cmd;
 mod relay_cmd;
 
@@ -158,6 +159,10 @@ enum Command {
     /// The topology floor's supervisor-like process (started by topology-floor).
     #[command(hide = true)]
     UdpSupervisor(floor_cmd::UdpSupervisorArgs),
+    /// A stranger putting setpoints and e-stops onto a system (the network-namespace
+    /// test's intruder).
+    #[command(hide = true)]
+    Intrude(intrude_cmd::IntrudeArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -326,6 +331,7 @@ fn main() -> ExitCode {
         Command::TopologyFloor(args) => floor_cmd::topology_floor_cmd(args),
         Command::UdpAgent(args) => floor_cmd::udp_agent(args),
         Command::UdpSupervisor(args) => floor_cmd::udp_supervisor(args),
+        Command::Intrude(args) => intrude_cmd::intrude(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
