@@ -182,3 +182,46 @@ fn the_arm_runs_secured_from_one_deployment_file_after_deploy_check_and_certs() 
     assert!(status.contains(r#""links":"secured""#), "{status}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `exo-lab launch --secure`: the local system with certificates made on the spot, every
+/// process on TLS with mutual authentication and the ACL (the supervisor says so), and
+/// the certificates gone with the run.
+#[test]
+fn launch_secure_runs_the_system_on_certificates_made_on_the_spot() {
+    let port = zenoh_driver::free_loopback_port().unwrap().to_string();
+    let out = Command::new(env!("CARGO_BIN_EXE_exo-lab"))
+        .args([
+            "launch",
+            "arm-hold",
+            "--duration",
+            "2",
+            "--secure",
+            "--json",
+        ])
+        .args(["--hub-port", &port, "--every", "100"])
+        .output()
+        .expect("running exo-lab launch");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let report: rehabexos_tests::launch::LaunchReport =
+        serde_json::from_str(stdout.trim()).unwrap_or_else(|e| panic!("{e}: {stdout}\n{stderr}"));
+    let sup = report
+        .summaries
+        .supervisor
+        .unwrap_or_else(|| panic!("no supervisor summary: {stdout}\n{stderr}"));
+    assert_eq!(sup.links, Some(LinkSecurity::Secured), "{stdout}");
+    let made = stderr
+        .lines()
+        .find_map(|l| {
+            l.split(" in ")
+                .nth(1)
+                .filter(|_| l.contains("certificates for"))
+        })
+        .unwrap_or_else(|| panic!("no certificates said: {stderr}"));
+    assert!(
+        !Path::new(made.trim()).exists(),
+        "the run's certificates outlived it: {made}"
+    );
+    let run = report.summaries.plant.expect("the plant's summary");
+    assert!(run.ticks > 0, "{stdout}");
+}

@@ -480,10 +480,10 @@ impl Deployment {
         {
             push(&mut flags, "-e", hub);
         }
-        if !process.run.is_control() {
-            // A station is a client of the hub: it does not join the mesh (a peer joining
-            // makes every member handshake with it, which stalls the real-time loops).
-            push(&mut flags, "--mode", String::from("client"));
+        if let (Some(node), false) = (node, process.run.is_control()) {
+            // A station's tools are peers on their node's address, any free port: through
+            // TLS and the access control a client of the hub got no answer (zenoh 1.10.2).
+            push(&mut flags, "-l", tls_endpoint(node.address, 0));
         }
         if process.run.is_control() {
             push(&mut flags, "--timing", self.file.timing.as_str().to_owned());

@@ -107,10 +107,9 @@ fn the_example_fits_together_and_each_process_gets_its_flags() {
         "{line}"
     );
     assert!(
-        !line.contains("-l ") && !line.contains("--timing"),
+        line.contains("-l tls/10.213.0.20:0") && !line.contains("--timing"),
         "{line}"
     );
-    assert!(line.contains("--mode client"), "{line}");
     assert_eq!(
         d.identities().into_iter().collect::<Vec<_>>(),
         ["agent-J1", "agent-J2", "agent-J3", "plant", "supervisor"]
@@ -255,7 +254,7 @@ fn expand_args_inserts_the_processes_flags_and_explicit_ones_win() {
     .unwrap_err()
     .to_string();
     assert!(err.contains("--joint"), "{err}");
-    // A tool on the station: the operator's identity, the hub, no listening.
+    // A tool on the station: the operator's identity, the hub, its node's address.
     let out = expand_args(
         os(&[
             "supervisor",
@@ -276,7 +275,7 @@ fn expand_args_inserts_the_processes_flags_and_explicit_ones_win() {
         out.iter().any(|w| w.ends_with("certs/supervisor.pem")),
         "{out:?}"
     );
-    assert!(!out.iter().any(|w| w == "-l" || w == "--timing"), "{out:?}");
+    assert!(!out.iter().any(|w| w == "--timing"), "{out:?}");
     // No --node, or a node without that process.
     let err = expand_args(
         os(&["sim-plant", "run", "--deployment", &file]),

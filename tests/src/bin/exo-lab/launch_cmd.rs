@@ -1,7 +1,7 @@
 //! The `launch` subcommand of exo-lab: the real processes of a scenario on this machine.
 
 use std::io::{BufRead, BufReader, Read};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -59,9 +59,109 @@ pub struct LaunchArgs {
     /// Serve a Foxglove live view of the run on HOST:PORT (default 127.0.0.1:8765).
     #[arg(long, value_name = "HOST:PORT", num_args = 0..=1, default_missing_value = crate::foxglove_cmd::DEFAULT_VIEW)]
     pub view: Option<String>,
+    /// Secure the run as a deployment is: certificates made on the spot (a CA and one
+    /// per identity, in a temporary directory), every link TLS with mutual
+    /// authentication and the access control of config/security/.
+    #[arg(long)]
+    pub secure: bool,
     /// SCHED_FIFO at this priority for every process (their own `--rt-priority`).
     #[command(flatten)]
     pub realtime: zenoh_driver::realtime::RealtimeArgs,
+}
+
+/// The session flags of `launch --secure`: a deployment of the run on loopback, made
+/// with its certificates in a temporary directory that goes with it.
+struct Secured {
+    deployment: zenoh_driver::deployment::Deployment,
+    dir: PathBuf,
+}
+
+impl Secured {
+    fn make(hub_port: u16) -> anyhow::Result<Secured> {
+        let dir = std::env::temp_dir().join(format!("rehabexos-launch-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        let security = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/security");
+        let mut text = format!(
+            "security_dir = {:?}\ncerts_dir = \"certs\"\n\n[[nodes]]\nname = \"local\"\n\
+             address = \"127.0.0.1\"\n\n[[processes]]\nrun = \"plant\"\nnode = \"local\"\n\
+             port = {hub_port}\n\n[[processes]]\nrun = \"supervisor\"\nnode = \"local\"\n\
+             port = {}\n\n[[processes]]\nrun = \"monitor\"\nnode = \"local\"\n",
+            security.to_string_lossy(),
+            zenoh_driver::free_loopback_port()?
+        );
+        for joint in ["J1", "J2", "J3", "J4"] {
+            text.push_str(&format!(
+                "\n[[processes]]\nrun = \"agent\"\njoint = \"{joint}\"\nnode = \"local\"\nport = {}\n",
+                zenoh_driver::free_loopback_port()?
+            ));
+        }
+        let path = dir.join("deployment.toml");
+        std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
+        let deployment = zenoh_driver::deployment::Deployment::load(&path)?;
+        let made = rehabexos_tests::deploy::make_certs(
+            &deployment,
+            &deployment.certs_dir(),
+            std::time::SystemTime::now(),
+        )?;
+        eprintln!(
+            "[launch] secured: TLS with mutual authentication and the access control; \
+             certificates for {} in {}",
+            made.identities.join(", "),
+            made.dir.display()
+        );
+        Ok(Secured { deployment, dir })
+    }
+
+    /// The session flags of `kind` (and `joint`): the role file, the CA, the identity
+    /// and the endpoints, as the deployment gives them.
+    fn session_flags(
+        &self,
+        kind: zenoh_driver::deployment::ProcessKind,
+        joint: Option<&str>,
+    ) -> anyhow::Result<Vec<String>> {
+        let process = self.deployment.process("local", kind, joint)?;
+        let session = [
+            "--prefix",
+            "-c",
+            "--tls-ca",
+            "--tls-cert",
+            "--tls-key",
+            "-l",
+            "-e",
+        ];
+        let mut words = Vec::new();
+        for (flag, value) in self.deployment.flags(process).pairs {
+            if session.contains(&flag) {
+                words.extend([flag.to_owned(), value]);
+            }
+        }
+        Ok(words)
+    }
+
+    /// The monitor's session, for the launcher's own view of the run.
+    fn monitor_args(&self) -> anyhow::Result<ZenohArgs> {
+        let process = self.deployment.process(
+            "local",
+            zenoh_driver::deployment::ProcessKind::Monitor,
+            None,
+        )?;
+        let certs = self.deployment.certs_dir();
+        let identity = process.identity();
+        Ok(ZenohArgs {
+            zenoh_config: Some(self.deployment.security_dir().join("monitor.json5")),
+            tls_ca: Some(certs.join("ca.pem")),
+            tls_cert: Some(certs.join(format!("{identity}.pem"))),
+            tls_key: Some(certs.join(format!("{identity}.key"))),
+            connect: self.deployment.hub_endpoint().into_iter().collect(),
+            ..ZenohArgs::default()
+        })
+    }
+}
+
+impl Drop for Secured {
+    fn drop(&mut self) {
+        std::fs::remove_dir_all(&self.dir).ok();
+    }
 }
 
 pub(crate) struct Running {
@@ -215,7 +315,23 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
         .map(|j| j.parse::<JointId>())
         .collect::<Result<_, _>>()
         .context("scenario joint names")?;
-    let hub = format!("tcp/127.0.0.1:{}", args.hub_port);
+    let secured = if args.secure {
+        Some(Secured::make(args.hub_port)?)
+    } else {
+        None
+    };
+    let hub = match &secured {
+        Some(s) => s.deployment.hub_endpoint().unwrap_or_default(),
+        None => format!("tcp/127.0.0.1:{}", args.hub_port),
+    };
+    use zenoh_driver::deployment::ProcessKind;
+    let session_args = |kind: ProcessKind, joint: Option<&str>| -> anyhow::Result<Vec<String>> {
+        match &secured {
+            Some(s) => s.session_flags(kind, joint),
+            None if kind == ProcessKind::Plant => Ok(vec![String::from("-l"), hub.clone()]),
+            None => Ok(vec![String::from("-e"), hub.clone()]),
+        }
+    };
     eprintln!(
         "[launch] scenario {} ({}), {} s, joints {}, hub {hub}",
         scenario.name,
@@ -267,14 +383,19 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
         "--period",
         &args.period.to_string(),
     ]);
-    plant.args(["--duration", &duration_s.to_string(), "-l", &hub]);
+    plant.args(["--duration", &duration_s.to_string()]);
+    plant.args(session_args(ProcessKind::Plant, None)?);
     if let Some(c) = &args.config {
         plant.arg("--config").arg(c);
     }
     plant.args(&rt_args);
     procs.push(spawn("sim-plant", plant, false)?);
     let bridge = BridgeChild(if args.record.is_some() || args.view.is_some() {
-        Some(start_bridge(args, &hub, args.view.as_deref())?)
+        let monitor = match &secured {
+            Some(s) => s.session_flags(ProcessKind::Monitor, None)?,
+            None => vec![String::from("-e"), hub.clone()],
+        };
+        Some(start_bridge(args, &monitor, args.view.as_deref())?)
     } else {
         None
     });
@@ -282,7 +403,8 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
         let mut supervisor = Command::new(bin);
         supervisor.args(["run", "--timing", "realtime", "--summary"]);
         supervisor.args(["--plant-period", &args.period.to_string()]);
-        supervisor.args(["--duration", &(duration_s + 15.0).to_string(), "-e", &hub]);
+        supervisor.args(["--duration", &(duration_s + 15.0).to_string()]);
+        supervisor.args(session_args(ProcessKind::Supervisor, None)?);
         if let Some(c) = &args.config {
             supervisor.arg("--config").arg(c);
         }
@@ -313,7 +435,8 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
             agent.args(["--jl", &jl.to_string()]);
         }
         // The agents outlive the plant a little, so the plant ends the run.
-        agent.args(["--duration", &(duration_s + 15.0).to_string(), "-e", &hub]);
+        agent.args(["--duration", &(duration_s + 15.0).to_string()]);
+        agent.args(session_args(ProcessKind::Agent, Some(&j.to_string()))?);
         if let Some(c) = &args.config {
             agent.arg("--config").arg(c);
         }
@@ -321,9 +444,12 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
         procs.push(spawn(&j.to_string(), agent, false)?);
     }
 
-    let zargs = ZenohArgs {
-        connect: vec![hub.clone()],
-        ..ZenohArgs::default()
+    let zargs = match &secured {
+        Some(s) => s.monitor_args()?,
+        None => ZenohArgs {
+            connect: vec![hub.clone()],
+            ..ZenohArgs::default()
+        },
     };
     let keys = zargs.keys()?;
     let session = zargs
@@ -516,7 +642,12 @@ impl Drop for BridgeChild {
 /// Starts the recorder (or the live view) as a child `exo-lab record` (`view`), a client
 /// of the plant's hub at a lower priority, once the hub listens; waits until it is
 /// subscribed, so that it sees the run from its first tick.
-fn start_bridge(args: &LaunchArgs, hub: &str, listen: Option<&str>) -> anyhow::Result<Running> {
+/// The bridge's session flags are `session` (`-e HUB`, or a secured run's monitor flags).
+fn start_bridge(
+    args: &LaunchArgs,
+    session: &[String],
+    listen: Option<&str>,
+) -> anyhow::Result<Running> {
     let addr = format!("127.0.0.1:{}", args.hub_port);
     let deadline = Instant::now() + Duration::from_secs(20);
     while std::net::TcpStream::connect(&addr).is_err() {
@@ -546,7 +677,7 @@ fn start_bridge(args: &LaunchArgs, hub: &str, listen: Option<&str>) -> anyhow::R
             ("view", "[view] subscribed")
         }
     };
-    cmd.args(["-e", hub]);
+    cmd.args(session);
     if args.record.is_some() {
         // A peer of the mesh, not a client of the plant: what the agents send after the
         // plant has stopped still reaches it. At the processes' own priority: a record
