@@ -18,6 +18,8 @@
 //!   real time, with per-joint link delays and losses scripted tick by tick).
 //! - [`netns`]: network namespaces as compute nodes (root only).
 //! - [`procs`]: the real binaries, started on free loopback ports for multi-process tests.
+//! - [`soak`]: `exo-lab soak`: the multi-process tests' filter, nextest's result lines,
+//!   pass rates.
 //! - [`relay`]: a fault-injecting TCP relay (delay, jitter, loss as stalls, partition).
 //! - [`reproduce`]: the paper reproduced, tuned and stretched: `exo-lab reproduce`.
 //! - [`study`]: one scenario run on the real plant and agent nodes in lockstep, with what
@@ -36,5 +38,6 @@ pub mod nodes;
 pub mod procs;
 pub mod relay;
 pub mod reproduce;
+pub mod soak;
 pub mod study;
 pub mod system;

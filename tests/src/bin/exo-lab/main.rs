@@ -28,6 +28,7 @@ mod foxglove_cmd;
 mod intrude_cmd;
 mod launch_cmd;
 mod relay_cmd;
+mod soak_cmd;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -130,6 +131,9 @@ enum Command {
     /// A fault-injecting TCP relay (delay, jitter, loss as stalls, partition), controlled
     /// by lines on stdin; for the network-fault tests.
     Relay(relay_cmd::RelayArgs),
+    /// Run the multi-process test families N times beside K busy loops and print each
+    /// test's pass rate.
+    Soak(soak_cmd::SoakArgs),
     /// A deployment file: check it and the files it names, show each process's command
     /// line, write systemd units, make the certificates.
     #[command(subcommand)]
@@ -322,6 +326,7 @@ fn main() -> ExitCode {
         Command::BenchLoop(args) => bench_cmd::bench_loop(args),
         Command::Relay(args) => relay_cmd::relay(args),
         Command::Deploy(command) => deploy_cmd::deploy(command),
+        Command::Soak(args) => soak_cmd::soak(args),
         Command::Record(args) => foxglove_cmd::record(args),
         Command::View(args) => foxglove_cmd::view(args),
         Command::Play(args) => foxglove_cmd::play(args),
