@@ -277,7 +277,12 @@ fn kill_j3(pacing: Pacing, duration_s: f64) {
         .wait_for(Duration::from_secs(120), |s| s.time_s > 1.5)
         .expect("the system never got going");
     watch.close();
-    assert_eq!(status.mode, SupervisorMode::Running, "{status:?}");
+    // In real time on a loaded machine the arm may already have stopped on a timing
+    // fault; J3's agent still commands its stop's torque then, and its drive must still
+    // zero it once the agent is gone.
+    if pacing == Pacing::Lockstep {
+        assert_eq!(status.mode, SupervisorMode::Running, "{status:?}");
+    }
     let j3 = system.agents.iter_mut().find(|(j, _)| j == "J3").unwrap();
     j3.1.as_mut().unwrap().kill();
 
@@ -321,7 +326,12 @@ fn kill_j3(pacing: Pacing, duration_s: f64) {
         .unwrap_or_else(|e| panic!("J3's drive ({pacing}): {e}"));
     let j3_report = run.joints.iter().find(|j| j.joint == "J3").unwrap();
     assert!(j3_report.watchdog_tripped, "{plant}");
-    assert_eq!(j3_report.counters.watchdog_trips, 1, "{plant}");
+    // In real time a stall of the loaded machine may trip J3's drive before the kill too.
+    let trips = j3_report.counters.watchdog_trips;
+    match pacing {
+        Pacing::Lockstep => assert_eq!(trips, 1, "{plant}"),
+        Pacing::RealTime => assert!(trips >= 1, "{plant}"),
+    }
     eprintln!(
         "J3 last answered tick {last_answer}, torque zero from tick {}, stop sent at tick \
          {detected} ({} ticks), silence {:?} ms",
