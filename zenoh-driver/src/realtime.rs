@@ -230,16 +230,7 @@ pub fn set_fifo(priority: u8) -> Result<usize, RealtimeError> {
     let mut moved = 1;
     // SAFETY: gettid has no preconditions.
     let me = unsafe { libc::gettid() };
-    let tasks = std::fs::read_dir("/proc/self/task").map_err(RealtimeError::Threads)?;
-    for entry in tasks {
-        let entry = entry.map_err(RealtimeError::Threads)?;
-        let Some(tid) = entry
-            .file_name()
-            .to_str()
-            .and_then(|n| n.parse::<i32>().ok())
-        else {
-            continue;
-        };
+    for tid in thread_ids()? {
         if tid == me {
             continue;
         }
@@ -265,6 +256,19 @@ pub fn set_fifo(_priority: u8) -> Result<usize, RealtimeError> {
     Err(RealtimeError::Unsupported)
 }
 
+/// The ids of this process's threads now (`/proc/self/task`).
+#[cfg(target_os = "linux")]
+fn thread_ids() -> Result<Vec<i32>, RealtimeError> {
+    let mut ids = Vec::new();
+    for entry in std::fs::read_dir("/proc/self/task").map_err(RealtimeError::Threads)? {
+        let entry = entry.map_err(RealtimeError::Threads)?;
+        if let Some(tid) = entry.file_name().to_str().and_then(|n| n.parse().ok()) {
+            ids.push(tid);
+        }
+    }
+    Ok(ids)
+}
+
 /// Puts every thread of this process on `cpus` only; returns how many were moved.
 #[cfg(target_os = "linux")]
 pub fn set_affinity(cpus: CpuList) -> Result<usize, RealtimeError> {
@@ -275,17 +279,8 @@ pub fn set_affinity(cpus: CpuList) -> Result<usize, RealtimeError> {
         unsafe { libc::CPU_SET(cpu as usize, &mut set) };
     }
     let size = std::mem::size_of::<libc::cpu_set_t>();
-    let tasks = std::fs::read_dir("/proc/self/task").map_err(RealtimeError::Threads)?;
     let mut moved = 0;
-    for entry in tasks {
-        let entry = entry.map_err(RealtimeError::Threads)?;
-        let Some(tid) = entry
-            .file_name()
-            .to_str()
-            .and_then(|n| n.parse::<i32>().ok())
-        else {
-            continue;
-        };
+    for tid in thread_ids()? {
         // SAFETY: sched_setaffinity reads `size` bytes of `set`; `tid` is our thread.
         if unsafe { libc::sched_setaffinity(tid, size, &set) } != 0 {
             let source = std::io::Error::last_os_error();
