@@ -60,26 +60,37 @@ pub struct SoakTally {
     pub load: u32,
     /// By test: (passed, failed).
     pub tests: BTreeMap<String, (u32, u32)>,
+    /// By test: the runs (1-based) it failed in, whose logs the soak kept.
+    #[serde(default)]
+    pub failed_in: BTreeMap<String, Vec<u32>>,
 }
 
 impl SoakTally {
-    /// Books one run's output; a test's last result in it counts (nextest prints a
-    /// failure again in its final summary).
-    pub fn book(&mut self, output: &str) {
+    /// Books one run's output and returns the tests that failed in it; a test fails a
+    /// run if any of its result lines in it is a failure (nextest prints a failure again
+    /// in its final summary).
+    pub fn book(&mut self, output: &str) -> Vec<String> {
         let mut seen: BTreeMap<String, bool> = BTreeMap::new();
         for (passed, name) in output.lines().filter_map(result_line) {
             let entry = seen.entry(name).or_insert(passed);
             *entry = *entry && passed;
         }
+        self.runs += 1;
+        let mut failed = Vec::new();
         for (name, passed) in seen {
-            let counts = self.tests.entry(name).or_insert((0, 0));
+            let counts = self.tests.entry(name.clone()).or_insert((0, 0));
             if passed {
                 counts.0 += 1;
             } else {
                 counts.1 += 1;
+                self.failed_in
+                    .entry(name.clone())
+                    .or_default()
+                    .push(self.runs);
+                failed.push(name);
             }
         }
-        self.runs += 1;
+        failed
     }
 
     /// The table: each test with its passes out of its runs, failures first.
@@ -93,7 +104,12 @@ impl SoakTally {
             rows.len()
         );
         for (name, (passed, failed)) in rows {
-            text.push_str(&format!("{passed:>4}/{:<4} {name}\n", passed + failed));
+            text.push_str(&format!("{passed:>4}/{:<4} {name}", passed + failed));
+            if let Some(runs) = self.failed_in.get(name) {
+                let runs: Vec<String> = runs.iter().map(u32::to_string).collect();
+                text.push_str(&format!("  (failed in run {})", runs.join(", ")));
+            }
+            text.push('\n');
         }
         text
     }
@@ -133,8 +149,12 @@ mod tests {
             load: 2,
             ..SoakTally::default()
         };
-        tally.book(run1);
-        tally.book(run2);
+        assert_eq!(
+            tally.book(run1),
+            ["rehabexos-tests::faults kill", "rehabexos-tests::netns arm"]
+        );
+        assert!(tally.book(run2).is_empty());
+        assert_eq!(tally.failed_in["rehabexos-tests::faults kill"], [1]);
         assert_eq!(tally.runs, 2);
         assert_eq!(tally.tests["rehabexos-tests::supervised killing"], (2, 0));
         assert_eq!(tally.tests["rehabexos-tests::faults kill"], (1, 1));
@@ -144,6 +164,16 @@ mod tests {
             table.starts_with("soak: 2 run(s) at load 2 (3 tests)\n   1/2"),
             "{table}"
         );
+        assert!(
+            table.contains("1/2    rehabexos-tests::faults kill  (failed in run 1)\n"),
+            "{table}"
+        );
+        // A tally read back from its JSON goes on counting (a soak resumed).
+        let json = serde_json::to_string(&tally).unwrap();
+        let mut resumed: SoakTally = serde_json::from_str(&json).unwrap();
+        assert_eq!(resumed, tally);
+        resumed.book(run1);
+        assert_eq!(resumed.failed_in["rehabexos-tests::faults kill"], [1, 3]);
         assert!(result_line("   Compiling x").is_none());
     }
 }

@@ -23,6 +23,12 @@ pub struct SoakArgs {
     /// Write the tally as JSON here, after every run.
     #[arg(long, value_name = "FILE")]
     json: Option<PathBuf>,
+    /// Go on from the tally in `--json` (the runs add up; the load must be the same).
+    #[arg(long, requires = "json")]
+    resume: bool,
+    /// Where the whole output of each run with a failure is kept, as `run-N.log`.
+    #[arg(long, value_name = "DIR", default_value = "target/soak")]
+    logs: PathBuf,
 }
 
 /// Busy loops that end with the soak (killed on drop).
@@ -73,12 +79,37 @@ pub fn soak(args: &SoakArgs) -> anyhow::Result<()> {
                 .context("starting a busy loop")?,
         );
     }
-    let mut tally = SoakTally {
-        load: args.load,
-        ..SoakTally::default()
+    let mut tally = match (&args.json, args.resume) {
+        (Some(path), true) if path.exists() => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            let tally: SoakTally = serde_json::from_str(&text)
+                .with_context(|| format!("{} is not a soak tally", path.display()))?;
+            if tally.load != args.load {
+                bail!(
+                    "{} was soaked at load {}, not {}: resume it at its own load",
+                    path.display(),
+                    tally.load,
+                    args.load
+                );
+            }
+            tally
+        }
+        _ => SoakTally {
+            load: args.load,
+            ..SoakTally::default()
+        },
     };
-    for run in 1..=args.runs {
+    let logs = workspace.join(&args.logs);
+    std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
+    let first = tally.runs + 1;
+    for run in first..first + args.runs {
         let started = Instant::now();
+        // Each run's temporary files (the tests' traces, the agents' black boxes) in a
+        // directory of its own: kept beside the log of a run with a failure, removed
+        // otherwise, so fifty runs do not fill the disk.
+        let tmp = logs.join(format!("run-{run}-tmp"));
+        std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
         let out = Command::new("cargo")
             .args([
                 "nextest",
@@ -90,6 +121,7 @@ pub fn soak(args: &SoakArgs) -> anyhow::Result<()> {
             ])
             // Binaries the tests start are the ones just built.
             .env("REHABEXOS_NO_BUILD", "1")
+            .env("TMPDIR", &tmp)
             .current_dir(&workspace)
             .output()
             .context("running cargo nextest")?;
@@ -98,7 +130,18 @@ pub fn soak(args: &SoakArgs) -> anyhow::Result<()> {
             String::from_utf8_lossy(&out.stdout),
             String::from_utf8_lossy(&out.stderr)
         );
-        tally.book(&text);
+        let failed_now = tally.book(&text);
+        if !failed_now.is_empty() || !out.status.success() {
+            let path = logs.join(format!("run-{run}.log"));
+            std::fs::write(&path, &text).with_context(|| format!("writing {}", path.display()))?;
+            eprintln!(
+                "[soak] run {run} failed {failed_now:?}: {} and {}",
+                path.display(),
+                tmp.display()
+            );
+        } else {
+            std::fs::remove_dir_all(&tmp).with_context(|| format!("removing {}", tmp.display()))?;
+        }
         let failed: Vec<&String> = tally
             .tests
             .iter()
@@ -107,7 +150,7 @@ pub fn soak(args: &SoakArgs) -> anyhow::Result<()> {
             .collect();
         eprintln!(
             "[soak] run {run}/{}: {:.0} s, {} tests, failed so far: {failed:?}",
-            args.runs,
+            first + args.runs - 1,
             started.elapsed().as_secs_f64(),
             tally.tests.len()
         );
