@@ -152,17 +152,33 @@ pub enum Notice {
     /// The supervisor's token came back after a loss.
     SupervisorBack { tick: u64 },
     /// The drive's watchdog zeroed a joint's torque: no fresh command for its ticks.
+    /// Said at most once a second of plant time per joint (a starved agent trips its
+    /// drive again and again, and a console line each would flood the log); the trips
+    /// in between are counted in `unsaid_trips` and in the status.
     WatchdogTripped {
         joint: JointId,
         tick: u64,
         quiet_ticks: u64,
+        /// Trips of this joint since the last one said.
+        unsaid_trips: u64,
     },
-    /// A fresh command re-armed a joint's drive after a trip.
+    /// A fresh command re-armed a joint's drive after a trip that was said.
     WatchdogRearmed {
         joint: JointId,
         tick: u64,
         quiet_ticks: u64,
     },
+}
+
+/// The console's record of one joint's watchdog trips ([`Notice::WatchdogTripped`]).
+#[derive(Debug, Clone, Copy, Default)]
+struct WatchdogSaid {
+    /// The tick of the last trip said.
+    last_tick: Option<u64>,
+    /// Trips since then, not said.
+    unsaid_trips: u64,
+    /// The latest trip was said (so its re-arm is said too).
+    trip_said: bool,
 }
 
 impl Notice {
@@ -232,11 +248,18 @@ impl fmt::Display for Notice {
                 joint,
                 tick,
                 quiet_ticks,
-            } => write!(
-                f,
-                "drive watchdog: no fresh command for {joint} in {quiet_ticks} ticks: its \
-                 torque is zero from tick {tick}"
-            ),
+                unsaid_trips,
+            } => {
+                write!(
+                    f,
+                    "drive watchdog: no fresh command for {joint} in {quiet_ticks} ticks: its \
+                     torque is zero from tick {tick}"
+                )?;
+                if *unsaid_trips > 0 {
+                    write!(f, " ({unsaid_trips} more trips since the last said)")?;
+                }
+                Ok(())
+            }
             Notice::WatchdogRearmed {
                 joint,
                 tick,
@@ -304,6 +327,8 @@ pub struct PlantNode {
     handle_sensors: Vec<HandleSensor>,
     /// Agents holding their token, by [`JointId::index`].
     alive: Vec<bool>,
+    /// Per joint (by index): what the console was last told of its drive's watchdog.
+    watchdog_said: Vec<WatchdogSaid>,
     /// Per joint: something subscribes to its sensor key (as the driver last said).
     subscribed: Vec<bool>,
     /// Tick 0 waits for a subscriber on every sensor key ([`Input::Matching`]).
@@ -421,6 +446,7 @@ impl PlantNode {
             publications,
             handle_sensors,
             alive: vec![false; usize::from(JointId::MAX)],
+            watchdog_said: vec![WatchdogSaid::default(); usize::from(JointId::MAX)],
             subscribed: vec![!wait_for_subscribers; n],
             wait_for_subscribers,
             latency: LatencyHistogram::new(),
@@ -912,19 +938,43 @@ impl PlantNode {
             self.fail(RunError::Step(error));
             return;
         }
+        let ticks_per_second = (1.0 / self.period_s).round().max(1.0) as u64;
         for (joint, change) in self.gate.watchdog_changes() {
-            self.notices.push(match change {
-                WatchdogChange::Tripped { quiet_ticks } => Notice::WatchdogTripped {
-                    joint,
-                    tick,
-                    quiet_ticks,
-                },
-                WatchdogChange::Rearmed { quiet_ticks } => Notice::WatchdogRearmed {
-                    joint,
-                    tick,
-                    quiet_ticks,
-                },
-            });
+            let Some(said) = self.watchdog_said.get_mut(joint.index()) else {
+                continue;
+            };
+            match change {
+                WatchdogChange::Tripped { quiet_ticks } => {
+                    if said
+                        .last_tick
+                        .is_none_or(|last| tick.saturating_sub(last) >= ticks_per_second)
+                    {
+                        self.notices.push(Notice::WatchdogTripped {
+                            joint,
+                            tick,
+                            quiet_ticks,
+                            unsaid_trips: said.unsaid_trips,
+                        });
+                        *said = WatchdogSaid {
+                            last_tick: Some(tick),
+                            unsaid_trips: 0,
+                            trip_said: true,
+                        };
+                    } else {
+                        said.unsaid_trips += 1;
+                        said.trip_said = false;
+                    }
+                }
+                WatchdogChange::Rearmed { quiet_ticks } => {
+                    if std::mem::take(&mut said.trip_said) {
+                        self.notices.push(Notice::WatchdogRearmed {
+                            joint,
+                            tick,
+                            quiet_ticks,
+                        });
+                    }
+                }
+            }
         }
         self.stepped += 1;
         self.trace_pending = self.trace;

@@ -768,7 +768,8 @@ fn lockstep_a_dead_agents_joint_is_zeroed_by_the_drive_watchdog() {
         [&Notice::WatchdogTripped {
             joint: victim,
             tick: 14,
-            quiet_ticks: 10
+            quiet_ticks: 10,
+            unsaid_trips: 0,
         }]
     );
     assert!(trips[0].is_warning());
@@ -811,7 +812,8 @@ fn real_time_a_stalled_agents_joint_is_zeroed_and_rearmed_by_its_next_command() 
     assert!(notices.contains(&Notice::WatchdogTripped {
         joint: j1,
         tick: 6,
-        quiet_ticks: 4
+        quiet_ticks: 4,
+        unsaid_trips: 0,
     }));
     assert!(notices.contains(&Notice::WatchdogRearmed {
         joint: j1,
@@ -819,4 +821,55 @@ fn real_time_a_stalled_agents_joint_is_zeroed_and_rearmed_by_its_next_command() 
         quiet_ticks: 17
     }));
     assert!(!h.node.status(start + 30 * MS).joints[0].watchdog_tripped);
+}
+
+/// A drive tripping again and again (an agent starved in bursts) is said on the console
+/// at most once a second of plant time, with the trips in between counted in the line
+/// and every trip in the status.
+#[test]
+fn real_time_repeated_watchdog_trips_are_said_once_a_second_and_all_counted() {
+    let ticks = 1100u64;
+    let mut s = settings("fig7", Pacing::RealTime, ticks);
+    s.drive_watchdog_ticks = 4;
+    let mut h = Harness::new(s);
+    let j1 = h.joints()[0];
+    let start = 3 * MS;
+    h.agents(start, true);
+    let mut notices = Vec::new();
+    for tick in 0..ticks {
+        // Answers 4 ticks of every 10, then is quiet for 6: a trip every 10 ticks.
+        if tick % 10 < 4 {
+            h.command(start + tick * MS + 200_000, j1, tick, -2.0, start);
+        }
+        h.wake_until(start + (tick + 1) * MS);
+        notices.extend(h.node.drain_notices());
+    }
+    let trips = h.node.status(start + ticks * MS).joints[0]
+        .counters
+        .watchdog_trips;
+    assert!(trips >= 100, "{trips} trips");
+    let said: Vec<(u64, u64)> = notices
+        .iter()
+        .filter_map(|n| match n {
+            Notice::WatchdogTripped {
+                tick, unsaid_trips, ..
+            } => Some((*tick, *unsaid_trips)),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(said.len(), 2, "{said:?}");
+    assert_eq!(said[0].1, 0);
+    assert!(said[1].0 - said[0].0 >= 1000, "{said:?}");
+    // Every trip is either said or counted in the next line said (the last ones after
+    // it are in the status only).
+    let after_last = (ticks - said[1].0) / 10;
+    assert!(
+        (trips - 2 - said[1].1).abs_diff(after_last) <= 1,
+        "{trips} trips, said {said:?}"
+    );
+    let rearms = notices
+        .iter()
+        .filter(|n| matches!(n, Notice::WatchdogRearmed { .. }))
+        .count();
+    assert_eq!(rearms, 2, "a re-arm is said only after a trip that was said");
 }

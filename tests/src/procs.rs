@@ -109,9 +109,78 @@ pub fn free_port() -> u16 {
 }
 
 /// A child process that is killed if the test ends before it does.
+///
+/// Its stdout and stderr are read as it runs, by a thread each: a child that prints
+/// more than a pipe holds (64 KiB) while nobody reads would otherwise block in its
+/// write, and a process blocked there (a plant warning about every late command under
+/// load, say) looks like a hung process to the test. A test that panics prints the end
+/// of each of its children's stderr, so a failure shows what the processes said.
 pub struct Proc {
     pub name: String,
     child: Option<Child>,
+    stdout: Drained,
+    stderr: Drained,
+}
+
+/// What a child wrote to one of its pipes, read into memory by a thread.
+struct Drained {
+    text: std::sync::Arc<std::sync::Mutex<Vec<u8>>>,
+    reader: Option<std::thread::JoinHandle<()>>,
+}
+
+/// How long [`Proc::wait`] waits for the pipes to close after the child exited (a
+/// grandchild holding them open must not hang the test).
+const PIPE_GRACE: Duration = Duration::from_secs(2);
+
+/// How many lines of a child's stderr a panicking test prints.
+const STDERR_TAIL_LINES: usize = 40;
+
+impl Drained {
+    fn start(name: &str, pipe: Option<impl Read + Send + 'static>) -> Drained {
+        let text = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let reader = pipe.and_then(|mut pipe| {
+            let sink = std::sync::Arc::clone(&text);
+            std::thread::Builder::new()
+                .name(format!("{name}-pipe"))
+                .spawn(move || {
+                    let mut chunk = [0u8; 8192];
+                    loop {
+                        match pipe.read(&mut chunk) {
+                            Ok(0) | Err(_) => break,
+                            Ok(n) => {
+                                if let Ok(mut text) = sink.lock() {
+                                    text.extend_from_slice(&chunk[..n]);
+                                }
+                            }
+                        }
+                    }
+                })
+                .ok()
+        });
+        Drained { text, reader }
+    }
+
+    /// Everything read so far.
+    fn snapshot(&self) -> String {
+        self.text
+            .lock()
+            .map(|t| String::from_utf8_lossy(&t).into_owned())
+            .unwrap_or_default()
+    }
+
+    /// Everything, once the pipe has closed (or [`PIPE_GRACE`] has passed).
+    fn finish(&mut self) -> String {
+        if let Some(reader) = self.reader.take() {
+            let give_up = Instant::now() + PIPE_GRACE;
+            while !reader.is_finished() && Instant::now() < give_up {
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            if reader.is_finished() {
+                let _ = reader.join();
+            }
+        }
+        self.snapshot()
+    }
 }
 
 impl Proc {
@@ -119,12 +188,16 @@ impl Proc {
         cmd.stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped());
-        let child = cmd
+        let mut child = cmd
             .spawn()
             .unwrap_or_else(|e| panic!("cannot start {name}: {e}"));
+        let stdout = Drained::start(name, child.stdout.take());
+        let stderr = Drained::start(name, child.stderr.take());
         Proc {
             name: name.to_owned(),
             child: Some(child),
+            stdout,
+            stderr,
         }
     }
 
@@ -158,20 +231,19 @@ impl Proc {
                 }
             }
         };
-        let mut out = String::new();
-        let mut err = String::new();
-        if let Some(mut s) = child.stdout.take() {
-            let _ = s.read_to_string(&mut out);
-        }
-        if let Some(mut s) = child.stderr.take() {
-            let _ = s.read_to_string(&mut err);
-        }
+        let out = self.stdout.finish();
+        let err = self.stderr.finish();
         (status, out, err)
     }
 
     /// The process id, while it has not been waited for.
     pub fn id(&self) -> Option<u32> {
         self.child.as_ref().map(Child::id)
+    }
+
+    /// What the process has written to stderr so far.
+    pub fn stderr_so_far(&self) -> String {
+        self.stderr.snapshot()
     }
 
     /// Sends SIGTERM-equivalent (kill) right away.
@@ -185,7 +257,22 @@ impl Proc {
 
 impl Drop for Proc {
     fn drop(&mut self) {
+        let running = self.child.is_some();
         self.kill();
+        // A failing test shows what its processes said (the test's own output is
+        // printed by the test runner only on failure).
+        if running && std::thread::panicking() {
+            let err = self.stderr.finish();
+            let lines: Vec<&str> = err.lines().collect();
+            let tail = &lines[lines.len().saturating_sub(STDERR_TAIL_LINES)..];
+            eprintln!(
+                "--- {} (killed at the test's panic): last {} of {} stderr lines\n{}",
+                self.name,
+                tail.len(),
+                lines.len(),
+                tail.join("\n")
+            );
+        }
     }
 }
 
