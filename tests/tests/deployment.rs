@@ -222,6 +222,9 @@ fn launch_secure_runs_the_system_on_certificates_made_on_the_spot() {
         !Path::new(made.trim()).exists(),
         "the run's certificates outlived it: {made}"
     );
-    let run = report.summaries.plant.expect("the plant's summary");
+    let run = report
+        .summaries
+        .plant
+        .unwrap_or_else(|| panic!("no plant summary: {stdout}\n{stderr}"));
     assert!(run.ticks > 0, "{stdout}");
 }
