@@ -871,5 +871,8 @@ fn real_time_repeated_watchdog_trips_are_said_once_a_second_and_all_counted() {
         .iter()
         .filter(|n| matches!(n, Notice::WatchdogRearmed { .. }))
         .count();
-    assert_eq!(rearms, 2, "a re-arm is said only after a trip that was said");
+    assert_eq!(
+        rearms, 2,
+        "a re-arm is said only after a trip that was said"
+    );
 }

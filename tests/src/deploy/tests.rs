@@ -120,7 +120,16 @@ fn certificates_made_in_rust_pass_the_check_and_missing_ones_are_named() {
         ]
     );
     let after = check(&d, &config(), now);
-    assert_eq!(after, CheckReport::default());
+    // A real-time deployment (the default timing) is told that its TLS links do not
+    // hold yet; in lockstep nothing is said.
+    let real_time_only = CheckReport {
+        problems: Vec::new(),
+        warnings: vec![REAL_TIME_TLS_WARNING.to_owned()],
+    };
+    assert_eq!(after, real_time_only);
+    let mut lockstep = d.clone();
+    lockstep.file.timing = protocol::Pacing::Lockstep;
+    assert_eq!(check(&lockstep, &config(), now), CheckReport::default());
     // Keys are private to their owner.
     use std::os::unix::fs::PermissionsExt;
     for file in ["ca.key", "agent-J1.key"] {
@@ -138,7 +147,7 @@ fn certificates_made_in_rust_pass_the_check_and_missing_ones_are_named() {
         std::fs::read(d.certs_dir().join("plant.pem")).unwrap(),
         j1_before
     );
-    assert_eq!(check(&d, &config(), now), CheckReport::default());
+    assert_eq!(check(&d, &config(), now), real_time_only);
     // Near the end of their validity they are reported; past it they are problems.
     let late = now + Duration::from_secs(u64::from(d.file.cert_days) * 86_400 - 86_400);
     let report = check(&d, &config(), late);

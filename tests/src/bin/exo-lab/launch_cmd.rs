@@ -109,6 +109,11 @@ impl Secured {
             made.identities.join(", "),
             made.dir.display()
         );
+        eprintln!(
+            "[launch] warning: in real time zenoh 1.10.2's TLS links fail within seconds \
+             under the loop's traffic, and the safety rules then stop the arm \
+             (docs/security.md, known limit)"
+        );
         Ok(Secured { deployment, dir })
     }
 
