@@ -13,7 +13,7 @@ use std::time::Duration;
 
 use protocol::Pacing;
 use protocol::status::agent::AgentSummary;
-use protocol::status::supervisor::SupervisorStatus;
+use protocol::status::supervisor::{SupervisorMode, SupervisorStatus};
 use serde::de::DeserializeOwned;
 
 use crate::procs::{Proc, binary, free_port};
@@ -518,6 +518,23 @@ impl StatusWatch {
         drop(self.subscriber);
         let _ = self.session.close().wait();
     }
+}
+
+/// The operator's reset (`supervisor reset`), then the supervisor's statuses until it
+/// runs again, at most 20 s; panics (naming `phase`) if it is refused or does not.
+pub fn reset_until_running(system: &System, watch: &StatusWatch, phase: &str) {
+    let (ok, out, err) = system.operator(&["reset"]);
+    assert!(ok, "{phase}: reset refused: {out} {err}");
+    let last = std::cell::RefCell::new(None);
+    let running = watch.wait_for(Duration::from_secs(20), |s| {
+        *last.borrow_mut() = Some(s.clone());
+        s.mode == SupervisorMode::Running
+    });
+    assert!(
+        running.is_some(),
+        "{phase}: the reset ({out}) did not bring the arm back; the supervisor's last status: {:?}",
+        last.borrow()
+    );
 }
 
 /// The rows of a trace grouped by joint, in tick order.

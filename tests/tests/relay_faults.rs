@@ -28,7 +28,7 @@ use rehabexos_tests::faults::{
 };
 use rehabexos_tests::relay::{Impairment, Relay};
 use rehabexos_tests::system::{
-    Node, Placement, StatusWatch, System, SystemSpec, by_joint, read_trace,
+    Node, Placement, StatusWatch, System, SystemSpec, by_joint, read_trace, reset_until_running,
 };
 
 /// J1's latched faults as the supervisor's status shows them ("" before any report).
@@ -52,21 +52,6 @@ fn torque_off_after(probe: &Probe, joint: JointId, since: Instant) -> Option<Ins
                 && matches!(e.seen, Seen::Motor(c) if c.joint == joint && c.tau_m_nm == 0.0)
         })
         .map(|e| e.at)
-}
-
-fn reset(system: &System, watch: &StatusWatch, phase: &str) {
-    let (ok, out, err) = system.operator(&["reset"]);
-    assert!(ok, "{phase}: reset refused: {out} {err}");
-    let last = std::cell::RefCell::new(None);
-    let running = watch.wait_for(Duration::from_secs(20), |s| {
-        *last.borrow_mut() = Some(s.clone());
-        s.mode == SupervisorMode::Running
-    });
-    assert!(
-        running.is_some(),
-        "{phase}: the reset ({out}) did not bring the arm back; the supervisor's last status: {:?}",
-        last.borrow()
-    );
 }
 
 #[test]
@@ -94,7 +79,7 @@ fn delay_and_partition_on_the_control_link_raise_faults_and_keep_the_torque_safe
         .expect("the system never got going");
     eprintln!("clean: {} {:?}", up.mode.name(), up.causes);
     if up.mode != SupervisorMode::Running {
-        reset(&system, &watch, "start");
+        reset_until_running(&system, &watch, "start");
     }
     let stats = relay.stats();
     assert!(
@@ -132,7 +117,7 @@ fn delay_and_partition_on_the_control_link_raise_faults_and_keep_the_torque_safe
             "the small delay stopped the arm for {causes:?}"
         );
         std::thread::sleep(Duration::from_millis(300));
-        reset(&system, &watch, "small delay");
+        reset_until_running(&system, &watch, "small delay");
     }
 
     // 2. Delay beyond the sensor deadline.
@@ -157,7 +142,7 @@ fn delay_and_partition_on_the_control_link_raise_faults_and_keep_the_torque_safe
     assert!(late_ms <= SENSOR_TIMEOUT_MS + MARGIN_MS, "{late_ms} ms");
     relay.set(Impairment::default());
     std::thread::sleep(Duration::from_millis(300));
-    reset(&system, &watch, "delay");
+    reset_until_running(&system, &watch, "delay");
 
     // 3. Partition.
     std::thread::sleep(Duration::from_millis(500));

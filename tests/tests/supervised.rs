@@ -10,10 +10,10 @@ use std::time::Duration;
 use protocol::status::plant::RunSummary;
 use protocol::status::supervisor::{StopCause, SupervisorMode, SupervisorSummary};
 use protocol::{ContactPoint, Direction, ExerciseSpec, Faults, HandleReference, Pacing};
-use rehabexos_tests::faults::check_drive_watchdog;
+use rehabexos_tests::faults::{Probe, check_drive_watchdog};
 use rehabexos_tests::system::{
     PlantRow, StatusWatch, System, SystemSpec, Transparency, agent_summary, by_joint, finish,
-    read_trace, typed,
+    read_trace, reset_until_running, typed,
 };
 
 fn temp_csv(name: &str) -> std::path::PathBuf {
@@ -271,18 +271,24 @@ fn kill_j3(pacing: Pacing, duration_s: f64) {
     let mut spec = SystemSpec::new("arm-hold", pacing, duration_s);
     spec.trace_csv = Some(temp_csv(&format!("kill-{pacing}")));
     let mut system = System::start(&spec);
+    // The agents' state reports: when each survivor's protective stop reached it.
+    let probe = Probe::open(&system).unwrap();
     // Let it run past the start-up ramp, well before the end.
     let watch = StatusWatch::open(&system).unwrap();
     let status = watch
         .wait_for(Duration::from_secs(120), |s| s.time_s > 1.5)
         .expect("the system never got going");
-    watch.close();
     // In real time on a loaded machine the arm may already have stopped on a timing
-    // fault; J3's agent still commands its stop's torque then, and its drive must still
-    // zero it once the agent is gone.
+    // fault (J3 then possibly torque-off, with nothing for its drive to zero): the
+    // operator's reset brings it back first. It may stop again before the kill; J3's
+    // agent then still commands its stop's torque, which its drive must zero.
     if pacing == Pacing::Lockstep {
         assert_eq!(status.mode, SupervisorMode::Running, "{status:?}");
+    } else if status.mode != SupervisorMode::Running {
+        eprintln!("stopped before the kill ({:?}): reset", status.causes);
+        reset_until_running(&system, &watch, "before the kill");
     }
+    watch.close();
     let j3 = system.agents.iter_mut().find(|(j, _)| j == "J3").unwrap();
     j3.1.as_mut().unwrap().kill();
 
@@ -346,6 +352,8 @@ fn kill_j3(pacing: Pacing, duration_s: f64) {
             "detected at tick {detected}, J3's last answer at {last_answer}"
         );
     }
+    let events = probe.events();
+    probe.close();
     for (name, p) in system.agents.iter_mut().filter(|(j, _)| j != "J3") {
         let (summary, _) = finish(p.take().unwrap(), Duration::from_secs(30));
         let counts = agent_summary(&summary).core.faults;
@@ -353,9 +361,18 @@ fn kill_j3(pacing: Pacing, duration_s: f64) {
             counts.get("ProtectiveStop").copied().unwrap_or(0) >= 1,
             "{name}: {summary}"
         );
-        // Gravity held, then the torque off: the agents' own 2 s timer.
+        // Gravity held, then the torque off: the agent's own 2 s timer, from when the stop
+        // reached it (on a loaded machine well after the supervisor sent it at
+        // `stopped`): its first state report with the stop latched, at most
+        // `state_every` samples after.
+        let joint: protocol::JointId = name.parse().unwrap();
+        let stop_seen = rehabexos_tests::faults::states(&events, joint)
+            .into_iter()
+            .find(|(_, s)| s.faults_latched.contains(Faults::PROTECTIVE_STOP))
+            .map(|(_, s)| s.sensor_tick)
+            .unwrap_or_else(|| panic!("{name} never reported its protective stop"));
         let rows = &joints[name.as_str()];
-        let off_from = stopped + 2000 + 2 * u64::from(spec.state_every) + 10;
+        let off_from = stop_seen.max(stopped) + 2000 + 2 * u64::from(spec.state_every) + 10;
         for r in rows.iter().filter(|r| r.tick > off_from) {
             assert_eq!(r.tau_m_cmd_nm, 0.0, "{name} tick {}", r.tick);
         }
