@@ -938,13 +938,14 @@ impl PlantNode {
             self.fail(RunError::Step(error));
             return;
         }
-        let ticks_per_second = (1.0 / self.period_s).round().max(1.0) as u64;
         for (joint, change) in self.gate.watchdog_changes() {
             let Some(said) = self.watchdog_said.get_mut(joint.index()) else {
                 continue;
             };
             match change {
                 WatchdogChange::Tripped { quiet_ticks } => {
+                    // Only on a trip: nothing is computed on a step without one.
+                    let ticks_per_second = (1.0 / self.period_s).round().max(1.0) as u64;
                     if said
                         .last_tick
                         .is_none_or(|last| tick.saturating_sub(last) >= ticks_per_second)

@@ -241,11 +241,6 @@ impl Proc {
         self.child.as_ref().map(Child::id)
     }
 
-    /// What the process has written to stderr so far.
-    pub fn stderr_so_far(&self) -> String {
-        self.stderr.snapshot()
-    }
-
     /// Sends SIGTERM-equivalent (kill) right away.
     pub fn kill(&mut self) {
         if let Some(child) = self.child.as_mut() {
