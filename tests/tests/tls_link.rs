@@ -56,15 +56,37 @@ fn tls_session(certs: &Path, name: &str, listen: bool, endpoint: &str) -> zenoh:
         ("mode", r#""peer""#.to_owned()),
         ("scouting/multicast/enabled", "false".to_owned()),
         ("scouting/gossip/enabled", "false".to_owned()),
-        ("listen/endpoints", if listen { endpoints.clone() } else { "[]".to_owned() }),
-        ("connect/endpoints", if listen { "[]".to_owned() } else { endpoints }),
+        (
+            "listen/endpoints",
+            if listen {
+                endpoints.clone()
+            } else {
+                "[]".to_owned()
+            },
+        ),
+        (
+            "connect/endpoints",
+            if listen { "[]".to_owned() } else { endpoints },
+        ),
         ("transport/link/protocols", r#"["tls"]"#.to_owned()),
         ("transport/link/tls/root_ca_certificate", file("ca.pem")),
         ("transport/link/tls/enable_mtls", "true".to_owned()),
-        ("transport/link/tls/listen_certificate", file(&format!("{name}.pem"))),
-        ("transport/link/tls/listen_private_key", file(&format!("{name}.key"))),
-        ("transport/link/tls/connect_certificate", file(&format!("{name}.pem"))),
-        ("transport/link/tls/connect_private_key", file(&format!("{name}.key"))),
+        (
+            "transport/link/tls/listen_certificate",
+            file(&format!("{name}.pem")),
+        ),
+        (
+            "transport/link/tls/listen_private_key",
+            file(&format!("{name}.key")),
+        ),
+        (
+            "transport/link/tls/connect_certificate",
+            file(&format!("{name}.pem")),
+        ),
+        (
+            "transport/link/tls/connect_private_key",
+            file(&format!("{name}.key")),
+        ),
     ];
     for (key, value) in settings {
         config
@@ -139,7 +161,10 @@ fn a_tls_link_carries_traffic_both_ways_at_once_without_losing_a_message() {
 
     let give_up = Instant::now() + Duration::from_secs(20);
     while left.info().peers_zid().wait().next().is_none() {
-        assert!(Instant::now() < give_up, "the two sessions never connected over {endpoint}");
+        assert!(
+            Instant::now() < give_up,
+            "the two sessions never connected over {endpoint}"
+        );
         std::thread::sleep(Duration::from_millis(20));
     }
     let (at_left, _left_sub) = subscribe(&left, "tls-link-test/to-left");
@@ -179,7 +204,12 @@ fn a_tls_link_carries_traffic_both_ways_at_once_without_losing_a_message() {
             sent,
             "{side} received fewer messages than were sent to it"
         );
-        assert!(sent > 1_000, "only {sent} messages sent to {side} in {PUBLISH_FOR:?}");
+        assert!(
+            sent > 1_000,
+            "only {sent} messages sent to {side} in {PUBLISH_FOR:?}"
+        );
     }
-    eprintln!("sent {sent_to_right} to the right and {sent_to_left} to the left; all arrived, in order");
+    eprintln!(
+        "sent {sent_to_right} to the right and {sent_to_left} to the left; all arrived, in order"
+    );
 }
