@@ -48,11 +48,6 @@ pub struct CheckReport {
     pub warnings: Vec<String>,
 }
 
-/// What `check` says of a real-time deployment: its secured links do not hold yet.
-pub const REAL_TIME_TLS_WARNING: &str = "timing = \"realtime\": zenoh 1.10.2's TLS links \
-     fail under the control loop's two-way traffic within seconds, and the safety rules \
-     then stop the arm (docs/security.md, known limit); secured lockstep runs are unaffected";
-
 /// Everything wrong with `deployment` and the files it names, at time `now`.
 pub fn check(
     deployment: &Deployment,
@@ -66,9 +61,6 @@ pub fn check(
     check_scenario(deployment, config, &mut report);
     check_roles(deployment, &mut report);
     check_certs(deployment, now, &mut report);
-    if deployment.file.timing == protocol::Pacing::RealTime {
-        report.warnings.push(REAL_TIME_TLS_WARNING.to_owned());
-    }
     report
 }
 

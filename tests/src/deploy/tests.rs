@@ -119,14 +119,8 @@ fn certificates_made_in_rust_pass_the_check_and_missing_ones_are_named() {
             "supervisor"
         ]
     );
-    let after = check(&d, &config(), now);
-    // A real-time deployment (the default timing) is told that its TLS links do not
-    // hold yet; in lockstep nothing is said.
-    let real_time_only = CheckReport {
-        problems: Vec::new(),
-        warnings: vec![REAL_TIME_TLS_WARNING.to_owned()],
-    };
-    assert_eq!(after, real_time_only);
+    // Nothing to say of a sound deployment, in either pacing.
+    assert_eq!(check(&d, &config(), now), CheckReport::default());
     let mut lockstep = d.clone();
     lockstep.file.timing = protocol::Pacing::Lockstep;
     assert_eq!(check(&lockstep, &config(), now), CheckReport::default());
@@ -147,7 +141,7 @@ fn certificates_made_in_rust_pass_the_check_and_missing_ones_are_named() {
         std::fs::read(d.certs_dir().join("plant.pem")).unwrap(),
         j1_before
     );
-    assert_eq!(check(&d, &config(), now), real_time_only);
+    assert_eq!(check(&d, &config(), now), CheckReport::default());
     // Near the end of their validity they are reported; past it they are problems.
     let late = now + Duration::from_secs(u64::from(d.file.cert_days) * 86_400 - 86_400);
     let report = check(&d, &config(), late);

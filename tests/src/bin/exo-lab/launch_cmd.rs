@@ -109,11 +109,6 @@ impl Secured {
             made.identities.join(", "),
             made.dir.display()
         );
-        eprintln!(
-            "[launch] warning: in real time zenoh 1.10.2's TLS links fail within seconds \
-             under the loop's traffic, and the safety rules then stop the arm \
-             (docs/security.md, known limit)"
-        );
         Ok(Secured { deployment, dir })
     }
 
@@ -395,6 +390,22 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
     }
     plant.args(&rt_args);
     procs.push(spawn("sim-plant", plant, false)?);
+    // The launcher's own session is a member of the mesh: it joins before the other
+    // members start, as they join before the plant's first tick. A member joining a
+    // running loop makes every process set up a link and take its declarations at once,
+    // which starves the loop (over TLS, stopped the arm in most runs).
+    let zargs = match &secured {
+        Some(s) => s.monitor_args()?,
+        None => ZenohArgs {
+            connect: vec![hub.clone()],
+            ..ZenohArgs::default()
+        },
+    };
+    let keys = zargs.keys()?;
+    let session = zargs
+        .open(Role::Member)
+        .context("opening the launcher's zenoh session")?;
+    wait_for_link(&session, &hub, Duration::from_secs(20))?;
     let bridge = BridgeChild(if args.record.is_some() || args.view.is_some() {
         let monitor = match &secured {
             Some(s) => s.session_flags(ProcessKind::Monitor, None)?,
@@ -449,17 +460,6 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
         procs.push(spawn(&j.to_string(), agent, false)?);
     }
 
-    let zargs = match &secured {
-        Some(s) => s.monitor_args()?,
-        None => ZenohArgs {
-            connect: vec![hub.clone()],
-            ..ZenohArgs::default()
-        },
-    };
-    let keys = zargs.keys()?;
-    let session = zargs
-        .open(Role::Member)
-        .context("opening the launcher's zenoh session")?;
     let states = session
         .declare_subscriber(keys.every_joint(JointLeaf::State))
         .with(zenoh::handlers::FifoChannel::new(4096))
@@ -715,4 +715,17 @@ fn start_bridge(
         std::thread::sleep(Duration::from_millis(10));
     }
     Ok(child)
+}
+
+/// Waits until `session` is linked to another session (the plant, the only one running),
+/// at most `timeout`.
+fn wait_for_link(session: &zenoh::Session, hub: &str, timeout: Duration) -> anyhow::Result<()> {
+    let give_up = Instant::now() + timeout;
+    while session.info().peers_zid().wait().next().is_none() {
+        if Instant::now() >= give_up {
+            anyhow::bail!("the launcher's session found no plant at {hub} within {timeout:?}");
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    Ok(())
 }
