@@ -103,14 +103,6 @@ pub const DEFAULT_LEASE_MS: u64 = 2000;
 /// Depth of the RealTime transmit queue set by default, in batches (zenoh: 2, max 16).
 pub const DEFAULT_REAL_TIME_QUEUE_BATCHES: u32 = 8;
 
-/// Longest a member's `open` waits for its links to the members gossip tells it of,
-/// milliseconds (zenoh's `scouting/delay`, 500 by default). A member announces itself
-/// after `open`, and the plant starts on the announcements; a link still being made
-/// then (TLS handshakes of seven sessions on two cores took longer than 500 ms) stalls
-/// the running loop for tens of milliseconds. `open` returns as soon as the links are
-/// up, so this is a bound, not a wait.
-pub const MESH_WAIT_MS: u64 = 5000;
-
 /// First and largest delay between a member's attempts to connect, milliseconds.
 pub const CONNECT_RETRY_INIT_MS: u64 = 100;
 pub const CONNECT_RETRY_MAX_MS: u64 = 1000;
@@ -410,7 +402,6 @@ impl ZenohArgs {
                 "transport/link/tx/queue/size/real_time",
                 DEFAULT_REAL_TIME_QUEUE_BATCHES.to_string(),
             )?;
-            set(&mut config, "scouting/delay", MESH_WAIT_MS.to_string())?;
             set(
                 &mut config,
                 "connect/retry",
