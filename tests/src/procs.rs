@@ -101,6 +101,27 @@ pub fn binary(name: &str) -> PathBuf {
     try_binary(name).unwrap_or_else(|e| panic!("{e}"))
 }
 
+/// Makes a CA and certificates into `out` with the shipped `config/security/gen-certs.sh`
+/// (needs bash and openssl, as a deployment does), with `envs` set for it (`NAMES`,
+/// `CA_CN`, ...); a failure says what the script printed.
+pub fn gen_certs(out: &std::path::Path, envs: &[(&str, &str)]) -> Result<(), String> {
+    let script =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/security/gen-certs.sh");
+    let mut cmd = Command::new("bash");
+    cmd.arg(&script).arg(out).envs(envs.iter().copied());
+    let output = cmd
+        .output()
+        .map_err(|e| format!("cannot run bash {}: {e}", script.display()))?;
+    if output.status.success() {
+        Ok(())
+    } else {
+        Err(format!(
+            "gen-certs.sh failed (is openssl installed?): {}",
+            String::from_utf8_lossy(&output.stderr)
+        ))
+    }
+}
+
 /// A free TCP port on loopback for a child to listen on, below the kernel's ephemeral
 /// range so no other process is handed it meanwhile (0 if none is free).
 pub fn free_port() -> u16 {

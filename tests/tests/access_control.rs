@@ -50,20 +50,7 @@ struct Deployment {
 }
 
 fn gen_certs(out: &Path, envs: &[(&str, &str)]) {
-    let mut cmd = Command::new("bash");
-    cmd.arg(repo().join("config/security/gen-certs.sh"))
-        .arg(out);
-    for (k, v) in envs {
-        cmd.env(k, v);
-    }
-    let o = cmd
-        .output()
-        .expect("cannot run bash config/security/gen-certs.sh");
-    assert!(
-        o.status.success(),
-        "gen-certs.sh failed (is openssl installed?): {}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    rehabexos_tests::procs::gen_certs(out, envs).unwrap_or_else(|e| panic!("{e}"));
 }
 
 impl Deployment {

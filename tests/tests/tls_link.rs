@@ -14,8 +14,7 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
@@ -27,24 +26,6 @@ use zenoh::qos::CongestionControl;
 const PUBLISH_FOR: Duration = Duration::from_secs(4);
 /// How long the last messages may take to arrive after the publishers stop.
 const DRAIN_FOR: Duration = Duration::from_secs(10);
-
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn gen_certs(out: &Path) {
-    let o = Command::new("bash")
-        .arg(repo().join("config/security/gen-certs.sh"))
-        .arg(out)
-        .env("NAMES", "left right")
-        .output()
-        .expect("cannot run bash config/security/gen-certs.sh");
-    assert!(
-        o.status.success(),
-        "gen-certs.sh failed (is openssl installed?): {}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-}
 
 /// A peer session on TLS only, with mutual authentication, listening or connecting on
 /// `endpoint`; no scouting, so the two sessions meet only over that one link.
@@ -153,7 +134,8 @@ fn a_tls_link_carries_traffic_both_ways_at_once_without_losing_a_message() {
     let dir = std::env::temp_dir().join(format!("rehabexos-tls-link-{}", std::process::id()));
     std::fs::remove_dir_all(&dir).ok();
     std::fs::create_dir_all(&dir).unwrap();
-    gen_certs(&dir);
+    rehabexos_tests::procs::gen_certs(&dir, &[("NAMES", "left right")])
+        .unwrap_or_else(|e| panic!("{e}"));
     let port = zenoh_driver::free_loopback_port().unwrap();
     let endpoint = format!("tls/127.0.0.1:{port}");
     let left = tls_session(&dir, "left", true, &endpoint);
