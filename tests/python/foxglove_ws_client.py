@@ -27,14 +27,19 @@ It prints ONE JSON document on stdout:
      "advertised": [topics advertised at the end, sorted],
      "missing": [requested topics not advertised at the end of the 5 s wait; one advertised
                  later is still subscribed and counted, but stays missing],
-     "topics": {requested topic: {"count": n, "rate_hz": float, "first": JSON | null,
+     "topics": {requested topic: {"count": n, "rate_hz": float, "arrival_rate_hz": float,
+                                  "first": JSON | null,
                                   "schema_name": str | null, "encoding": str | null,
                                   "decode_errors": n}},
      "status": [the text of the server's "status" messages, at most 20],
      ["error": "text", only when something went wrong]}
 
-- "rate_hz": (count - 1) / seconds from the first to the last frame of that topic (local
-  arrival times), 0 with fewer than 2 frames. (count - 1 intervals span that time.)
+- "rate_hz": (count - 1) / seconds from the first to the last frame of that topic by the
+  frames' own timestamps (the server's log time): the rate the view served, whatever
+  this client's own speed. 0 with fewer than 2 frames (count - 1 intervals span that
+  time).
+- "arrival_rate_hz": the same by local arrival times: what this client kept up with (on
+  a loaded machine, it falls behind before the server does).
 - "first": the first payload, decoded as JSON when the channel's encoding is "json" (null
   otherwise, or when it is not JSON).
 - "decode_errors": payloads of a "json" channel that are not UTF-8 JSON.
@@ -116,6 +121,8 @@ class Session:
                 "decode_errors": 0,
                 "_first_at": None,
                 "_last_at": None,
+                "_first_stamp_ns": None,
+                "_last_stamp_ns": None,
             }
             for topic in self.requested
         }
@@ -184,7 +191,7 @@ class Session:
         if len(data) < MESSAGE_DATA_HEADER.size:
             self.errors.append(f"a message data frame has only {len(data)} bytes")
             return
-        _, subscription_id, _timestamp_ns = MESSAGE_DATA_HEADER.unpack_from(data)
+        _, subscription_id, timestamp_ns = MESSAGE_DATA_HEADER.unpack_from(data)
         topic = self.subscriptions.get(subscription_id)
         if topic is None:
             return  # not one of ours
@@ -194,6 +201,9 @@ class Session:
         if entry["_first_at"] is None:
             entry["_first_at"] = now
         entry["_last_at"] = now
+        if entry["_first_stamp_ns"] is None:
+            entry["_first_stamp_ns"] = timestamp_ns
+        entry["_last_stamp_ns"] = timestamp_ns
         if entry["encoding"] == "json":
             payload = data[MESSAGE_DATA_HEADER.size :]
             try:
@@ -217,9 +227,13 @@ class Session:
         for topic, entry in self.topics.items():
             count = entry["count"]
             span = (entry["_last_at"] - entry["_first_at"]) if count >= 2 else 0.0
+            stamped_span = (
+                (entry["_last_stamp_ns"] - entry["_first_stamp_ns"]) * 1e-9 if count >= 2 else 0.0
+            )
             topics[topic] = {
                 "count": count,
-                "rate_hz": round((count - 1) / span, 3) if span > 0 else 0.0,
+                "rate_hz": round((count - 1) / stamped_span, 3) if stamped_span > 0 else 0.0,
+                "arrival_rate_hz": round((count - 1) / span, 3) if span > 0 else 0.0,
                 "first": entry["first"],
                 "schema_name": entry["schema_name"],
                 "encoding": entry["encoding"],

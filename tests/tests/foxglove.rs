@@ -360,7 +360,10 @@ fn a_launch_record_reads_in_the_reference_reader_with_every_message_counted() {
 #[derive(Debug, Deserialize)]
 struct TopicSeen {
     count: u64,
+    /// By the frames' timestamps: what the view served.
     rate_hz: f64,
+    /// By the client's arrival times: what the client kept up with.
+    arrival_rate_hz: f64,
     first: Option<serde_json::Value>,
     schema_name: Option<String>,
 }
@@ -452,12 +455,17 @@ fn the_live_view_serves_the_joint_signals_and_a_recorder_stopped_by_ctrl_c_leave
         seen.advertised
     );
     let sensor = &seen.topics["/rehabexos/J1/sensor"];
+    eprintln!(
+        "J1 sensor: served at {} Hz, read at {} Hz ({} samples)",
+        sensor.rate_hz, sensor.arrival_rate_hz, sensor.count
+    );
     // The plant samples every joint at 1 kHz.
     assert!(
         sensor.rate_hz > 500.0 && sensor.rate_hz < 1500.0,
-        "J1 sensor at {} Hz ({} samples)",
+        "J1 sensor served at {} Hz ({} samples; the client read them at {} Hz)",
         sensor.rate_hz,
-        sensor.count
+        sensor.count,
+        sensor.arrival_rate_hz
     );
     assert_eq!(
         sensor.schema_name.as_deref(),
