@@ -15,8 +15,8 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::path::Path;
-use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use zenoh::Wait;
@@ -81,8 +81,8 @@ fn tls_session(certs: &Path, name: &str, listen: bool, endpoint: &str) -> zenoh:
 #[derive(Default)]
 struct Received {
     count: AtomicU64,
-    /// `expected << 32 | got` of the first message out of order, plus one; 0 if none.
-    first_gap: AtomicU64,
+    /// `(expected, got)` of the first message out of order.
+    first_gap: Mutex<Option<(u64, u64)>>,
 }
 
 fn subscribe(session: &zenoh::Session, key: &'static str) -> (Arc<Received>, impl Sized) {
@@ -95,12 +95,11 @@ fn subscribe(session: &zenoh::Session, key: &'static str) -> (Arc<Received>, imp
             let got = u64::from_le_bytes(bytes[..8].try_into().unwrap());
             let expected = counter.count.fetch_add(1, Ordering::SeqCst);
             if got != expected {
-                let _ = counter.first_gap.compare_exchange(
-                    0,
-                    (expected << 32 | got) + 1,
-                    Ordering::SeqCst,
-                    Ordering::SeqCst,
-                );
+                counter
+                    .first_gap
+                    .lock()
+                    .unwrap()
+                    .get_or_insert((expected, got));
             }
         })
         .wait()
@@ -173,14 +172,9 @@ fn a_tls_link_carries_traffic_both_ways_at_once_without_losing_a_message() {
         ("right", &at_right, sent_to_right),
         ("left", &at_left, sent_to_left),
     ] {
-        let gap = received.first_gap.load(Ordering::SeqCst);
-        assert_eq!(
-            gap,
-            0,
-            "{side} got message {} where {} was due: the link lost messages",
-            (gap - 1) & 0xffff_ffff,
-            (gap - 1) >> 32
-        );
+        if let Some((expected, got)) = *received.first_gap.lock().unwrap() {
+            panic!("{side} got message {got} where {expected} was due: the link lost messages");
+        }
         assert_eq!(
             received.count.load(Ordering::SeqCst),
             sent,

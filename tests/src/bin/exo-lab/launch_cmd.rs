@@ -393,7 +393,8 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
     // The launcher's own session is a member of the mesh: it joins before the other
     // members start, as they join before the plant's first tick. A member joining a
     // running loop makes every process set up a link and take its declarations at once,
-    // which starves the loop (over TLS, stopped the arm in most runs).
+    // which starves the loop (secured, the arm stopped in 7 of 12 starts that way, 3 of
+    // 12 with this order: docs/findings.md).
     let zargs = match &secured {
         Some(s) => s.monitor_args()?,
         None => ZenohArgs {
