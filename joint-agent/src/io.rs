@@ -6,8 +6,9 @@
 //! What the loop requires of the drive behind this seam: a **command timeout of its
 //! own**. A drive that receives no fresh motor command for its watchdog time (sim-plant's
 //! default: 10 periods, `--drive-watchdog-periods`) puts the joint's torque to zero and
-//! says so, whatever the agent does; a dead or stalled agent must never leave its last
-//! torque on the patient's arm. sim-plant's `TickGate` is the reference behaviour.
+//! says so, whatever the agent does, and only a command answering a sample taken after
+//! that brings torque back; a dead or stalled agent must never leave its last torque, or
+//! put one computed before its stall, on the patient's arm. sim-plant's `TickGate` is the reference behaviour.
 
 use std::time::Duration;
 

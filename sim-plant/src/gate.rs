@@ -27,9 +27,11 @@
 //! quiet tick; at [`TickGate::with_watchdog`]'s count the joint's torque is zero from that
 //! step on, and it stays zero until a fresh command arrives. A dead or stalled agent's
 //! joint therefore holds its last torque for at most that many periods, by ticks in both
-//! modes. The first fresh command re-arms the drive: the agent's own rules already make
-//! the first command after a gap a torque-off (`StaleSensor`), so the drive does not need
-//! a reset of its own.
+//! modes. The first fresh command that answers a sample sent after the trip re-arms the
+//! drive: the agent's own rules already make its first command after a gap a torque-off
+//! (`StaleSensor`), so the drive does not need a reset of its own. A command the agent
+//! computed before the trip (queued behind its stall) does not re-arm it: it would bring
+//! back the torque of a loop that has since been open.
 
 use protocol::{JointId, MotorCommand, Pacing};
 
@@ -94,6 +96,9 @@ struct Slot {
     quiet_ticks: u64,
     /// The watchdog holds the joint's torque at zero.
     tripped: bool,
+    /// While tripped: the first tick whose sample went out after the trip. Only an
+    /// answer to it or a later one re-arms the drive.
+    rearm_from_tick: u64,
     /// What the watchdog did at the last close.
     change: Option<WatchdogChange>,
     counters: JointCounters,
@@ -194,6 +199,14 @@ impl TickGate {
         let slot = &mut self.slots[i];
         slot.counters.commands += 1;
         let tick = command.sensor_tick;
+        if slot.tripped && tick < slot.rearm_from_tick {
+            // Computed before the trip: the watchdog keeps the torque at zero.
+            slot.counters.stale += 1;
+            if mode == Pacing::Lockstep {
+                slot.counters.late += 1;
+            }
+            return Verdict::Stale { applied: false };
+        }
         match tick {
             _ if tick == next_tick && is_open => {
                 if slot.answered && command.seq > slot.held_seq {
@@ -308,6 +321,7 @@ impl TickGate {
                 slot.quiet_ticks = slot.quiet_ticks.saturating_add(1);
                 if !slot.tripped && slot.quiet_ticks >= watchdog_ticks {
                     slot.tripped = true;
+                    slot.rearm_from_tick = self.next_tick;
                     slot.counters.watchdog_trips += 1;
                     slot.change = Some(WatchdogChange::Tripped {
                         quiet_ticks: slot.quiet_ticks,
@@ -606,6 +620,52 @@ mod tests {
             // J1 answered every tick: never tripped.
             assert_eq!(gate.joint_counters(joint("J1")).unwrap().watchdog_trips, 0);
         }
+    }
+
+    #[test]
+    fn an_answer_computed_before_the_trip_does_not_rearm_the_drive() {
+        let mut gate = two_joints(Pacing::RealTime).with_watchdog(3);
+        gate.open(0);
+        gate.offer(&command("J1", 0, 1.0));
+        gate.offer(&command("J3", 0, 20.0));
+        gate.close();
+        // J3's agent stalls: its answers to ticks 1 and 2 are queued somewhere.
+        for tick in 1..4 {
+            gate.open(tick);
+            gate.offer(&command("J1", tick, 1.0));
+            gate.close();
+        }
+        assert!(
+            gate.watchdog_tripped(joint("J3")),
+            "tripped at tick 3's close"
+        );
+        // They arrive after the trip, within the stale window, newer than the held one.
+        gate.open(4);
+        for tick in [1, 2] {
+            assert_eq!(
+                gate.offer(&command("J3", tick, 25.0)),
+                Verdict::Stale { applied: false },
+                "tick {tick}"
+            );
+        }
+        gate.offer(&command("J1", 4, 1.0));
+        assert_eq!(
+            gate.close(),
+            [1.0, 0.0],
+            "the old torque does not come back"
+        );
+        assert!(gate.watchdog_tripped(joint("J3")));
+        // An answer to a sample sent after the trip re-arms it, even a late one.
+        gate.open(5);
+        assert_eq!(
+            gate.offer(&command("J3", 4, 0.0)),
+            Verdict::Stale { applied: true }
+        );
+        gate.offer(&command("J1", 5, 1.0));
+        assert_eq!(gate.close(), [1.0, 0.0]);
+        assert!(!gate.watchdog_tripped(joint("J3")));
+        let counters = gate.joint_counters(joint("J3")).unwrap();
+        assert_eq!((counters.stale, counters.watchdog_trips), (3, 1));
     }
 
     #[test]
