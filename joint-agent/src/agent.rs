@@ -18,7 +18,7 @@
 //!
 //! | fault | raised when | effect | cleared by a reset when |
 //! |---|---|---|---|
-//! | `StaleSensor` | a tick gap larger than `sensor_timeout_periods` between two samples (so also after the agent itself stalled while the plant ran on); in real time also no sample for that long on the wall clock (`on_tick`); in lockstep no sample for `lockstep_timeout_ms` | torque off | a fresh sample arrived |
+//! | `StaleSensor` | a tick gap larger than `sensor_timeout_periods` between two samples (so also after the agent itself stalled while the plant ran on); in real time also no sample for that long on the wall clock (`on_tick`, and the step on the sample that ends the silence); in lockstep no sample for `lockstep_timeout_ms` | torque off | a fresh sample arrived |
 //! | `SensorOutOfRange` | `|tau_s| >= sensor_range_nm` (the hub is on its stop) | torque off | the last sample is in range |
 //! | `SensorNotFinite` | a sensor field is NaN or infinite (also when the wire decoder rejected a sample for it) | torque off | the last sample is finite |
 //! | `EStop` | an `EStop` command | torque off at once | always (the operator's reset is the cause going away) |
@@ -726,6 +726,7 @@ impl AgentCore {
 
         // Timing and sensor staleness.
         let mut tick_gap_stale = false;
+        let mut wall_gap_stale = false;
         let mut missed_periods = 0u64;
         if let Some(last) = previous {
             let tick_gap = sample.tick.saturating_sub(last.tick);
@@ -735,14 +736,19 @@ impl AgentCore {
             tick_gap_stale = tick_gap > u64::from(self.params.sensor_timeout_periods);
             // Judged here in real time too: an agent that was itself stalled (descheduled,
             // stopped) while the plant ran on wakes to a backlog before `on_tick` can judge
-            // the wall clock, and must not step on. A stall of the whole machine, the plant
-            // included, lets no plant time pass unobserved: that is `on_tick`'s to judge.
+            // the wall clock, and must not step on.
             if self.params.timing == Pacing::RealTime {
-                self.timing
-                    .record_interval(now_ns.saturating_sub(self.last_sample_ns));
+                let interval_ns = now_ns.saturating_sub(self.last_sample_ns);
+                self.timing.record_interval(interval_ns);
+                // And the wall clock's silence before this sample, which `on_tick` judges
+                // only if it runs first: after a stall of the whole machine, the plant
+                // included, the first sample may be stepped before it. A plant that then
+                // catches up steps its missed ticks back to back, so the agent's answers
+                // would land many plant ticks late, beyond what its design tolerates.
+                wall_gap_stale = interval_ns > self.periods_ns(self.params.sensor_timeout_periods);
             }
         }
-        if tick_gap_stale {
+        if tick_gap_stale || wall_gap_stale {
             self.raise(Faults::STALE_SENSOR);
         } else {
             // A sample arrived in time: the condition is gone (the latch stays until a reset).
@@ -1613,9 +1619,28 @@ mod tests {
         assert_eq!(cmd.tau_m_nm, 0.0);
         assert!(core.faults_latched().contains(Faults::STALE_SENSOR));
 
-        // The whole machine stalled, the plant too (its next tick is the next one): no
-        // plant time passed unobserved, so the sample steps; the wall clock is `on_tick`'s.
+        // The whole machine stalled, the plant too (its next tick is the next one), and
+        // the sample is stepped before `on_tick` runs: the wall clock's silence is judged
+        // at the step, so the torque goes off all the same.
         let mut core = core_with(local("const:10"));
+        run(&mut core, 0, 10, 0.0);
+        let cmd = core.on_sensor(&sample(10, 0.0), 500 * MS).unwrap();
+        assert_eq!(cmd.tau_m_nm, 0.0);
+        assert!(core.faults_latched().contains(Faults::STALE_SENSOR));
+        assert_eq!(core.mode(), AgentMode::TorqueOff);
+        // Wall-clock silence: 5 periods are tolerated (as by `on_tick`), longer is not.
+        let mut core = core_with(local("const:10"));
+        run(&mut core, 0, 10, 0.0);
+        let cmd = core.on_sensor(&sample(10, 0.0), 14 * MS).unwrap();
+        assert!(cmd.tau_m_nm != 0.0);
+        let cmd = core.on_sensor(&sample(11, 0.0), 19 * MS + 1).unwrap();
+        assert_eq!(cmd.tau_m_nm, 0.0);
+        assert!(core.faults_latched().contains(Faults::STALE_SENSOR));
+        // In lockstep the wall clock between samples is not a fault (a slow machine).
+        let mut core = core_with(|p| {
+            p.timing = Pacing::Lockstep;
+            p.setpoint = SetpointSource::Local(SetpointProfile::Constant { value_nm: 10.0 });
+        });
         run(&mut core, 0, 10, 0.0);
         let cmd = core.on_sensor(&sample(10, 0.0), 500 * MS).unwrap();
         assert!(cmd.tau_m_nm != 0.0);
