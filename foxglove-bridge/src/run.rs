@@ -34,6 +34,11 @@ const DRAIN_EVERY: Duration = Duration::from_millis(10);
 /// The most inputs handled between two looks at the stop conditions: about 1 s of the
 /// four-joint arm.
 const DRAIN_BATCH: usize = 20_000;
+/// Messages the live view queues per viewer before it drops the oldest (the SDK's default
+/// is 1024, about 0.8 s of one joint's samples and state: a viewer or the server's task
+/// descheduled that long on a loaded machine lost samples). About 1.6 s of everything
+/// the four-joint arm publishes, a few MiB per viewer.
+const VIEW_BACKLOG: usize = 1 << 15;
 /// The URDF is republished this often, so a viewer that connects later gets it.
 const URDF_EVERY: Duration = Duration::from_secs(2);
 
@@ -223,6 +228,7 @@ impl Sinks {
             Some((host, port)) => Some(
                 foxglove::WebSocketServer::new()
                     .name("rehabexos-control")
+                    .message_backlog_size(VIEW_BACKLOG)
                     .context(&ctx)
                     .bind(host.clone(), *port)
                     .start_blocking()

@@ -30,7 +30,7 @@ It prints ONE JSON document on stdout:
      "topics": {requested topic: {"count": n, "rate_hz": float, "arrival_rate_hz": float,
                                   "first": JSON | null,
                                   "schema_name": str | null, "encoding": str | null,
-                                  "decode_errors": n}},
+                                  "decode_errors": n, "seq_breaks": n, "seq_span": n}},
      "status": [the text of the server's "status" messages, at most 20],
      ["error": "text", only when something went wrong]}
 
@@ -43,6 +43,9 @@ It prints ONE JSON document on stdout:
 - "first": the first payload, decoded as JSON when the channel's encoding is "json" (null
   otherwise, or when it is not JSON).
 - "decode_errors": payloads of a "json" channel that are not UTF-8 JSON.
+- "seq_breaks": frames whose payload's "seq" is not the previous frame's plus one (a
+  message lost, repeated or reordered between the publisher and this client); "seq_span":
+  the last "seq" minus the first. Both 0 for a topic without a numeric "seq".
 
 Exit status: 0 when it connected, got serverInfo, negotiated a subprotocol, every
 requested topic was advertised and nothing else went wrong (the server closing the
@@ -123,6 +126,9 @@ class Session:
                 "_last_at": None,
                 "_first_stamp_ns": None,
                 "_last_stamp_ns": None,
+                "seq_breaks": 0,
+                "_first_seq": None,
+                "_last_seq": None,
             }
             for topic in self.requested
         }
@@ -211,6 +217,13 @@ class Session:
             except ValueError:
                 entry["decode_errors"] += 1
             else:
+                seq = decoded.get("seq") if isinstance(decoded, dict) else None
+                if isinstance(seq, int) and not isinstance(seq, bool):
+                    if entry["_last_seq"] is None:
+                        entry["_first_seq"] = seq
+                    elif seq != entry["_last_seq"] + 1:
+                        entry["seq_breaks"] += 1
+                    entry["_last_seq"] = seq
                 if entry["count"] == 1:
                     entry["first"] = decoded
 
@@ -238,6 +251,10 @@ class Session:
                 "schema_name": entry["schema_name"],
                 "encoding": entry["encoding"],
                 "decode_errors": entry["decode_errors"],
+                "seq_breaks": entry["seq_breaks"],
+                "seq_span": (
+                    entry["_last_seq"] - entry["_first_seq"] if entry["_first_seq"] is not None else 0
+                ),
             }
         missing = self.missing
         if missing is None:  # the wait never finished: judge by what is advertised now

@@ -366,6 +366,10 @@ struct TopicSeen {
     arrival_rate_hz: f64,
     first: Option<serde_json::Value>,
     schema_name: Option<String>,
+    /// Frames whose payload's `seq` does not follow the previous frame's.
+    seq_breaks: u64,
+    /// The last `seq` minus the first.
+    seq_span: u64,
 }
 
 /// `foxglove_ws_client.py`'s document.
@@ -456,16 +460,29 @@ fn the_live_view_serves_the_joint_signals_and_a_recorder_stopped_by_ctrl_c_leave
     );
     let sensor = &seen.topics["/rehabexos/J1/sensor"];
     eprintln!(
-        "J1 sensor: served at {} Hz, read at {} Hz ({} samples)",
-        sensor.rate_hz, sensor.arrival_rate_hz, sensor.count
+        "J1 sensor: served at {} Hz, read at {} Hz ({} samples, {} sequence breaks)",
+        sensor.rate_hz, sensor.arrival_rate_hz, sensor.count, sensor.seq_breaks
     );
-    // The plant samples every joint at 1 kHz.
+    // The view serves every sample the plant sent while the client read, in order: a
+    // gap would be a sample lost in the bridge or its server. How fast the plant ran is
+    // not this test's: on a loaded machine it falls behind the wall clock for seconds
+    // (and catches up later), so the rate is only bounded by the plant's 1 kHz.
     assert!(
-        sensor.rate_hz > 500.0 && sensor.rate_hz < 1500.0,
-        "J1 sensor served at {} Hz ({} samples; the client read them at {} Hz)",
-        sensor.rate_hz,
+        sensor.count > 300,
+        "J1: only {} samples in 3 s of the live view",
+        sensor.count
+    );
+    assert_eq!(
+        (sensor.seq_breaks, sensor.seq_span),
+        (0, sensor.count - 1),
+        "J1 samples lost or out of order in the live view ({} served at {} Hz)",
         sensor.count,
-        sensor.arrival_rate_hz
+        sensor.rate_hz
+    );
+    assert!(
+        sensor.rate_hz < 1500.0,
+        "J1 sensor served at {} Hz, above the plant's 1 kHz",
+        sensor.rate_hz
     );
     assert_eq!(
         sensor.schema_name.as_deref(),
