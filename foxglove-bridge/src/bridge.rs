@@ -158,6 +158,10 @@ impl Tally {
     }
 }
 
+/// How far back the clock must step for the bridge to follow it (smaller steps are
+/// inputs stamped out of order, [`Bridge::log_time`]).
+pub const CLOCK_STEP_NS: u64 = 1_000_000_000;
+
 /// The bridge node.
 #[derive(Debug)]
 pub struct Bridge {
@@ -166,6 +170,8 @@ pub struct Bridge {
     angles_changed: bool,
     tf_every_ns: u64,
     last_tf_ns: Option<u64>,
+    /// The latest log time handed out ([`Bridge::log_time`]).
+    last_log_ns: Option<u64>,
     faults_latched: BTreeMap<String, Vec<String>>,
     agent_mode: BTreeMap<String, String>,
     supervisor_mode: Option<String>,
@@ -183,6 +189,7 @@ impl Bridge {
             angles_changed: false,
             tf_every_ns,
             last_tf_ns: None,
+            last_log_ns: None,
             faults_latched: BTreeMap::new(),
             agent_mode: BTreeMap::new(),
             supervisor_mode: None,
@@ -195,8 +202,23 @@ impl Bridge {
         &self.tally
     }
 
+    /// The log time of what an input at `now_ns` gives: never before the last one. Two
+    /// of Zenoh's threads can stamp samples microseconds apart and hand them over in the
+    /// other order, and a transform or an event drawn from the second would go back in
+    /// time on its channel. A clock stepped back by more than [`CLOCK_STEP_NS`] (NTP) is
+    /// taken as the new time.
+    fn log_time(&mut self, now_ns: u64) -> u64 {
+        let t = match self.last_log_ns {
+            Some(last) if now_ns < last && last - now_ns < CLOCK_STEP_NS => last,
+            _ => now_ns,
+        };
+        self.last_log_ns = Some(t);
+        t
+    }
+
     /// One sample received at `now_ns` (Unix time).
     pub fn on_sample(&mut self, key: &str, payload: &[u8], now_ns: u64, out: &mut Vec<Output>) {
+        let now_ns = self.log_time(now_ns);
         let converted = match catalog::convert(key, payload) {
             Ok(c) => c,
             Err(e) => {
@@ -238,6 +260,7 @@ impl Bridge {
 
     /// A liveliness token appeared (`alive`) or went at `now_ns`.
     pub fn on_liveliness(&mut self, key: &str, alive: bool, now_ns: u64, out: &mut Vec<Output>) {
+        let now_ns = self.log_time(now_ns);
         let process = key.rsplit('/').next().unwrap_or(key).to_owned();
         let (level, text) = if alive {
             (Level::Info, format!("{process} is up"))

@@ -226,6 +226,59 @@ fn transforms_follow_the_measured_angle_at_most_at_their_rate() {
     assert!(!out.iter().any(|o| matches!(o, Output::Transforms { .. })));
 }
 
+/// Every log time an output carries.
+fn log_times(out: &[Output]) -> Vec<u64> {
+    out.iter()
+        .map(|o| match o {
+            Output::Message { log_time_ns, .. }
+            | Output::Transforms { log_time_ns, .. }
+            | Output::Tracking { log_time_ns, .. } => *log_time_ns,
+            Output::Event(e) => e.time_ns,
+        })
+        .collect()
+}
+
+#[test]
+fn log_times_never_go_back_unless_the_clock_stepped() {
+    let arm = crate::pose::ArmPose::from_urdf_str(ARM).unwrap();
+    let mut b = Bridge::new(Some(arm), 0);
+    let mut out = Vec::new();
+    let t0 = 5_000_000_000;
+    b.on_sample(
+        "rehabexos/J1/state",
+        &state(1, 0.1, Faults::NONE),
+        t0,
+        &mut out,
+    );
+    // Stamped 3 us earlier on another thread, handed over later: a transform, a
+    // message and a fault event, none before t0.
+    let latched = Faults::STALE_SENSOR;
+    b.on_sample(
+        "rehabexos/J1/state",
+        &state(2, 0.2, latched),
+        t0 - 3_000,
+        &mut out,
+    );
+    b.on_liveliness("rehabexos/alive/J2", false, t0 - 1_000, &mut out);
+    let times = log_times(&out);
+    assert!(times.len() >= 5, "{out:?}");
+    assert!(times.windows(2).all(|w| w[0] <= w[1]), "{times:?}");
+    assert!(times.iter().all(|&t| t == t0), "{times:?}");
+    assert!(out.iter().any(|o| matches!(o, Output::Transforms { .. })));
+    // A clock stepped back 2 s is followed (and new transforms are drawn at once).
+    out.clear();
+    let stepped = t0 - 2_000_000_000;
+    b.on_sample(
+        "rehabexos/J1/state",
+        &state(3, 0.3, latched),
+        stepped,
+        &mut out,
+    );
+    assert_eq!(log_times(&out).first(), Some(&stepped));
+    assert!(log_times(&out).iter().all(|&t| t == stepped));
+    assert!(out.iter().any(|o| matches!(o, Output::Transforms { .. })));
+}
+
 #[test]
 fn a_state_report_gives_its_joint_tracking() {
     let mut b = Bridge::new(None, 0);
