@@ -537,6 +537,14 @@ impl AgentCore {
         self.period_ns().saturating_mul(u64::from(periods))
     }
 
+    /// The longest wall-clock silence between sensor samples before `StaleSensor`.
+    fn sensor_silence_limit_ns(&self) -> u64 {
+        match self.params.timing {
+            Pacing::RealTime => self.periods_ns(self.params.sensor_timeout_periods),
+            Pacing::Lockstep => self.lockstep_timeout_ns(),
+        }
+    }
+
     /// Whether [`Self::on_sensor`] would take this sample as the next one (this joint's,
     /// newer than the last), without taking it.
     pub fn is_next_sample(&self, sample: &SensorSample) -> bool {
@@ -745,7 +753,7 @@ impl AgentCore {
                 // included, the first sample may be stepped before it. A plant that then
                 // catches up steps its missed ticks back to back, so the agent's answers
                 // would land many plant ticks late, beyond what its design tolerates.
-                wall_gap_stale = interval_ns > self.periods_ns(self.params.sensor_timeout_periods);
+                wall_gap_stale = interval_ns > self.sensor_silence_limit_ns();
             }
         }
         if tick_gap_stale || wall_gap_stale {
@@ -1127,11 +1135,7 @@ impl AgentCore {
         // Nothing measured yet, nothing commanded: waiting for the plant is not a fault.
         self.last_sample?;
         let age_ns = now_ns.saturating_sub(self.last_sample_ns);
-        let limit_ns = match self.params.timing {
-            Pacing::RealTime => self.periods_ns(self.params.sensor_timeout_periods),
-            Pacing::Lockstep => self.lockstep_timeout_ns(),
-        };
-        if age_ns > limit_ns && !self.active.contains(Faults::STALE_SENSOR) {
+        if age_ns > self.sensor_silence_limit_ns() && !self.active.contains(Faults::STALE_SENSOR) {
             self.raise(Faults::STALE_SENSOR);
         }
         if self.params.setpoint == SetpointSource::Supervisor {
