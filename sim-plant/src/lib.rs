@@ -82,7 +82,7 @@ pub use error::PlantError;
 pub use gate::{DRIVE_WATCHDOG_TICKS, JointCounters, TickGate, Verdict, WatchdogChange};
 pub use handle::{HANDLE_SENSOR_NOISE_NM, HandleSensor};
 pub use latency::{LatencyHistogram, LatencySummary};
-pub use node::{Notice, PlantNode, PlantSettings, RunError};
+pub use node::{Notice, PlantNode, PlantSettings, RunError, START_SETTLE_MS};
 pub use pacing::planned_ticks;
 pub use params::{
     EncoderParams, FlexibleJointParams, FrictionParams, JointStopParams, ParamMismatch,

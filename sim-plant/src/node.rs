@@ -7,7 +7,9 @@
 //!
 //! A run: waiting for every joint's agent (its token `<prefix>/alive/<J>`, and, when the
 //! driver reports them, a subscriber on its sensor key) and, with the supervisor in the
-//! gate, the supervisor's token, for at most `wait_for_agents_ms`; then tick by tick:
+//! gate, the supervisor's token, for at most `wait_for_agents_ms`; in real time, until
+//! they have all been there for `start_settle_ms` (their own start-up, links and first
+//! routes finishes before the first tick rather than starving it); then tick by tick:
 //! publish each joint's samples of tick `n`, collect the commands answering it in the
 //! [`TickGate`] (and the supervisor's [`SupervisorGate`]), step to `n + 1` with the torque
 //! each joint holds. Lockstep steps once every living joint has answered (and the
@@ -50,6 +52,12 @@ use crate::status::{StatusInputs, StopReason, build_status};
 use crate::supervisor_gate::{Liveness, SupervisorGate};
 use crate::trace::{self, TraceRow};
 
+/// Real time: how long every agent (and the supervisor) must have been there before
+/// tick 0, by default. Measured on a 2-core machine, a secured start's links, routes and
+/// handshakes starved the plant's first ticks for up to 0.1 s after the last token; 250
+/// ms was enough there (docs/findings.md), this leaves room for a slower machine.
+pub const START_SETTLE_MS: u64 = 500;
+
 /// How often the info answer is refreshed when the status is not published.
 const INFO_REFRESH_NS: u64 = 100_000_000;
 
@@ -79,6 +87,10 @@ pub struct PlantSettings {
     pub drive_watchdog_ticks: u64,
     /// How long to wait for the agents (and the supervisor) before tick 0.
     pub wait_for_agents_ms: u64,
+    /// Real time: how long every agent (and the supervisor) must have been there before
+    /// tick 0 ([`crate::START_SETTLE_MS`] in the process; 0: at once). Lockstep: ignored,
+    /// its ticks wait for every command anyway.
+    pub start_settle_ms: u64,
     /// `--supervisor-every` (lockstep only; ignored in real time).
     pub supervisor_every: u64,
     /// Ground truth every N ticks (0: never).
@@ -130,6 +142,8 @@ pub enum RunError {
 /// [`Notice::is_warning`]).
 #[derive(Debug, Clone, PartialEq)]
 pub enum Notice {
+    /// Every agent (and the supervisor) is there: tick 0 follows after the start settle.
+    Settling { settle_ms: u64 },
     /// Every agent is there: tick 0 is out.
     Started {
         scenario: &'static str,
@@ -186,6 +200,7 @@ impl Notice {
         !matches!(
             self,
             Notice::Started { .. }
+                | Notice::Settling { .. }
                 | Notice::SupervisorLeft { .. }
                 | Notice::SupervisorBack { .. }
                 | Notice::WatchdogRearmed { .. }
@@ -196,6 +211,11 @@ impl Notice {
 impl fmt::Display for Notice {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
+            Notice::Settling { settle_ms } => write!(
+                f,
+                "every joint's agent is here: tick 0 in {settle_ms} ms, once the processes' \
+                 start-up has settled"
+            ),
             Notice::Started {
                 scenario,
                 mode,
@@ -316,6 +336,10 @@ pub struct PlantNode {
     limit: StopReason,
     lockstep_timeout_ms: u64,
     wait_for_agents_ms: u64,
+    /// Real time: how long everyone must be there before tick 0 (0 in lockstep).
+    start_settle_ns: u64,
+    /// Since when every agent (and the supervisor) has been there, while waiting.
+    present_since_ns: Option<u64>,
     truth_every: u64,
     publish_status: bool,
     refresh_every_ns: u64,
@@ -385,6 +409,7 @@ impl PlantNode {
             lockstep_timeout_ms,
             drive_watchdog_ticks,
             wait_for_agents_ms,
+            start_settle_ms,
             supervisor_every,
             truth_every,
             status_hz,
@@ -439,6 +464,11 @@ impl PlantNode {
             limit,
             lockstep_timeout_ms,
             wait_for_agents_ms,
+            start_settle_ns: match pacing {
+                Pacing::RealTime => ms_to_ns(start_settle_ms),
+                Pacing::Lockstep => 0,
+            },
+            present_since_ns: None,
             truth_every,
             publish_status,
             refresh_every_ns,
@@ -761,7 +791,7 @@ impl PlantNode {
         match self.phase {
             Phase::Waiting { deadline_ns } => {
                 self.try_start(now_ns, out);
-                if self.is_waiting() && now_ns >= deadline_ns {
+                if self.is_waiting() && self.present_since_ns.is_none() && now_ns >= deadline_ns {
                     let error = self.no_agents_error();
                     self.fail(error);
                 } else if self.is_waiting() {
@@ -814,6 +844,26 @@ impl PlantNode {
         let subscribers = self.subscribed.iter().all(|&s| s);
         let no_supervisor = self.supervisor.is_enabled() && !self.supervisor.is_alive();
         if !(tokens && subscribers && !no_supervisor) {
+            // Someone left while settling: the settle starts again when all are back.
+            if self.present_since_ns.take().is_some() {
+                self.state = RunState::WaitingForAgents;
+            }
+            return;
+        }
+        let since_ns = match self.present_since_ns {
+            Some(since_ns) => since_ns,
+            None => {
+                self.present_since_ns = Some(now_ns);
+                if self.start_settle_ns > 0 {
+                    self.state = RunState::Settling;
+                    self.notices.push(Notice::Settling {
+                        settle_ms: self.start_settle_ns / 1_000_000,
+                    });
+                }
+                now_ns
+            }
+        };
+        if now_ns < since_ns.saturating_add(self.start_settle_ns) {
             return;
         }
         self.phase = Phase::Running;
@@ -1212,7 +1262,14 @@ impl Node for PlantNode {
     fn next_wake_ns(&self) -> Option<u64> {
         match self.phase {
             Phase::Created => Some(0),
-            Phase::Waiting { deadline_ns } => Some(deadline_ns.min(self.next_refresh_ns)),
+            // While settling the wait's deadline no longer applies (a past one would
+            // ask for a wake-up at once, again and again).
+            Phase::Waiting { deadline_ns } => Some(match self.present_since_ns {
+                Some(since_ns) => self
+                    .next_refresh_ns
+                    .min(since_ns.saturating_add(self.start_settle_ns)),
+                None => deadline_ns.min(self.next_refresh_ns),
+            }),
             Phase::Running => self.samples_due_ns.or(Some(match self.mode {
                 Pacing::Lockstep => self.tick_deadline_ns.min(self.next_refresh_ns),
                 Pacing::RealTime => self.real_time_deadline_ns(self.stepped + 1),

@@ -39,6 +39,7 @@ fn settings(name: &str, pacing: Pacing, ticks: u64) -> PlantSettings {
         lockstep_timeout_ms: 1000,
         drive_watchdog_ticks: sim_plant::DRIVE_WATCHDOG_TICKS,
         wait_for_agents_ms: 10_000,
+        start_settle_ms: 0,
         supervisor_every: 0,
         truth_every: 1,
         status_hz: 0.0,
@@ -558,6 +559,54 @@ fn waiting_for_agents_counts_early_commands_and_starts_on_every_token_and_subscr
         started.to_string(),
         "arm-hold in lockstep mode: 10 ticks of 0.001 s for J1, J2, J3, J4"
     );
+}
+
+#[test]
+fn real_time_tick_0_waits_until_everyone_has_been_there_for_the_settle_time() {
+    let mut s = settings("arm-hold", Pacing::RealTime, 10);
+    s.start_settle_ms = 500;
+    s.wait_for_agents_ms = 300;
+    let mut h = Harness::new(s);
+    let joints = h.joints();
+    h.wake(0);
+    h.agents(100 * MS, true);
+    assert!(h.node.is_waiting());
+    assert_eq!(h.node.state(), RunState::Settling);
+    assert!(h.take_sensors().is_empty(), "no sample while settling");
+    let notices: Vec<String> = h.node.drain_notices().map(|n| n.to_string()).collect();
+    assert_eq!(
+        notices,
+        ["every joint's agent is here: tick 0 in 500 ms, once the processes' start-up has settled"]
+    );
+    // An agent that leaves while settling restarts the settle when it is back; the
+    // wait for the agents (300 ms) does not fail a run whose agents are all there.
+    h.token(200 * MS, &h.keys.alive_agent(joints[2]), false);
+    assert_eq!(h.node.state(), RunState::WaitingForAgents);
+    h.token(250 * MS, &h.keys.alive_agent(joints[2]), true);
+    let last = h.wake_until(750 * MS - 1);
+    assert!(h.node.is_waiting(), "woken last at {last}");
+    assert!(h.node.take_error().is_none());
+    assert!(h.take_sensors().is_empty());
+    assert_eq!(h.node.next_wake_ns(), Some(750 * MS));
+    h.wake(750 * MS);
+    assert!(h.node.is_running());
+    let samples = h.take_sensors();
+    assert_eq!(samples.len(), joints.len());
+    assert!(
+        samples
+            .iter()
+            .all(|s| (s.tick, s.timestamp_ns) == (0, 750 * MS))
+    );
+}
+
+#[test]
+fn lockstep_ignores_the_start_settle() {
+    let mut s = settings("arm-hold", Pacing::Lockstep, 10);
+    s.start_settle_ms = 500;
+    let mut h = Harness::new(s);
+    h.agents(MS, true);
+    assert!(h.node.is_running());
+    assert_eq!(h.take_sensors().len(), 4);
 }
 
 #[test]

@@ -93,6 +93,8 @@ fn plant_node(
         lockstep_timeout_ms: 5000,
         drive_watchdog_ticks: sim_plant::DRIVE_WATCHDOG_TICKS,
         wait_for_agents_ms: 30_000,
+        // In memory nothing starts up beside the first ticks.
+        start_settle_ms: 0,
         supervisor_every,
         truth_every: 1,
         status_hz: 10.0,

@@ -564,6 +564,8 @@ pub fn run(spec: &RunSpec, config: &SystemConfig) -> Result<RunResult, RunError>
         lockstep_timeout_ms: 5000,
         drive_watchdog_ticks: sim_plant::DRIVE_WATCHDOG_TICKS,
         wait_for_agents_ms: 30_000,
+        // In memory nothing starts up beside the first ticks.
+        start_settle_ms: 0,
         supervisor_every: 0,
         truth_every: u64::from(exact.is_some()),
         status_hz: 10.0,

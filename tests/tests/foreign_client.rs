@@ -231,6 +231,7 @@ fn python_client_sees_status_info_and_liveliness_of_plant_and_agent() {
     assert!(
         [
             RunState::WaitingForAgents,
+            RunState::Settling,
             RunState::Running,
             RunState::Finished
         ]

@@ -19,6 +19,9 @@ use crate::latency::LatencySummary;
 #[serde(rename_all = "kebab-case")]
 pub enum RunState {
     WaitingForAgents,
+    /// Real time: every agent (and the supervisor) is there; tick 0 follows once they
+    /// have been for the plant's start settle time.
+    Settling,
     Running,
     Finished,
 }
@@ -463,6 +466,7 @@ mod tests {
         }
         for (state, name) in [
             (RunState::WaitingForAgents, "waiting-for-agents"),
+            (RunState::Settling, "settling"),
             (RunState::Running, "running"),
             (RunState::Finished, "finished"),
         ] {

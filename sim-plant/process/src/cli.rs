@@ -75,6 +75,15 @@ pub(crate) struct RunArgs {
         default_value_t = 10_000
     )]
     pub(crate) wait_for_agents_ms: u64,
+    /// Real time: how long every joint's agent (and the supervisor) must have been there
+    /// before tick 0, so that the processes' own start-up (links, routes, TLS handshakes)
+    /// is over before the first tick instead of starving it. Lockstep: ignored.
+    #[arg(
+        long = "start-settle-ms",
+        value_name = "MS",
+        default_value_t = sim_plant::START_SETTLE_MS
+    )]
+    pub(crate) start_settle_ms: u64,
     /// Lockstep: put the supervisor's outer loop in the gate. The plant steps past a tick
     /// n with n % N == 0 only after the supervisor's SupervisorTick { tick: n } on
     /// <prefix>/supervisor/tick (or at --lockstep-timeout-ms, counting a supervisor

@@ -104,6 +104,7 @@ pub(crate) fn run(args: &RunArgs) -> Result<()> {
         lockstep_timeout_ms: args.lockstep_timeout_ms,
         drive_watchdog_ticks: args.drive_watchdog_ticks,
         wait_for_agents_ms: args.wait_for_agents_ms,
+        start_settle_ms: args.start_settle_ms,
         supervisor_every: args.supervisor_every,
         truth_every: args.truth_every,
         status_hz: args.status_hz,
