@@ -48,6 +48,10 @@ pub struct LinkFault {
     pub until_ns: u64,
     /// Added to the link's latency.
     pub extra_latency_ns: u64,
+    /// A further latency per message, drawn uniformly from `[0, jitter_ns]` (the
+    /// driver's seeded generator): a loaded relay or machine. The link stays in order,
+    /// so a message held long holds the ones behind it, which then come out together.
+    pub jitter_ns: u64,
     /// Of the messages published in the window, only the first, the `n + 1`-th, the
     /// `2n + 1`-th, ... are delivered and the others are lost (0 or 1: none lost).
     pub deliver_every: u64,
@@ -427,6 +431,7 @@ impl InMemoryDriver {
     fn judge_faults(&mut self, from: NodeIndex, to: NodeIndex, key: &str) -> Option<u64> {
         let now = self.now_ns;
         let mut extra_ns = 0u64;
+        let mut jitter_ns = 0u64;
         let mut delivered = true;
         for scripted in &mut self.faults {
             let fault = scripted.fault;
@@ -444,6 +449,12 @@ impl InMemoryDriver {
                 delivered = false;
             }
             extra_ns = extra_ns.saturating_add(fault.extra_latency_ns);
+            jitter_ns = jitter_ns.saturating_add(fault.jitter_ns);
+        }
+        if delivered && jitter_ns > 0 {
+            // Drawn only for jittered links, so the other runs' draws stay as they were.
+            let drawn = (self.draw() * jitter_ns as f64) as u64;
+            extra_ns = extra_ns.saturating_add(drawn);
         }
         delivered.then_some(extra_ns)
     }
@@ -820,6 +831,7 @@ mod tests {
                 from_ns: 2 * PERIOD_NS,
                 until_ns: 5 * PERIOD_NS,
                 extra_latency_ns: 3 * PERIOD_NS + 500_000,
+                jitter_ns: 0,
                 deliver_every: 0,
             },
         );
@@ -853,6 +865,7 @@ mod tests {
                 from_ns: 10 * PERIOD_NS,
                 until_ns: 20 * PERIOD_NS,
                 extra_latency_ns: 0,
+                jitter_ns: 0,
                 deliver_every: 3,
             },
         );

@@ -180,8 +180,13 @@ pub struct JointLinkFault {
     pub until_tick: u64,
     /// Extra ticks a sample takes to reach the agent.
     pub sample_delay_ticks: u64,
+    /// A further delay per sample, drawn uniformly from `[0, sample_jitter_ns]` (seeded):
+    /// a loaded relay; the link stays in order, so late samples come out together.
+    pub sample_jitter_ns: u64,
     /// Extra ticks a command takes to reach the plant.
     pub command_delay_ticks: u64,
+    /// A further delay per command, drawn as [`JointLinkFault::sample_jitter_ns`].
+    pub command_jitter_ns: u64,
     /// Of the samples sent in the range, only every n-th reaches the agent (the first,
     /// the `n + 1`-th, ...), the others are lost (0 or 1: none lost).
     pub sample_every_ticks: u64,
@@ -518,26 +523,38 @@ impl Arm {
             ));
         }
         let (joint, agent) = self.agent_index(fault.joint)?;
-        let window = |extra_latency_ns, deliver_every| LinkFault {
+        let window = |extra_latency_ns, jitter_ns, deliver_every| LinkFault {
             from_ns: ticks_ns(fault.from_tick),
             until_ns: ticks_ns(fault.until_tick),
             extra_latency_ns,
+            jitter_ns,
             deliver_every,
         };
-        if fault.sample_delay_ticks > 0 || fault.sample_every_ticks > 1 {
+        if fault.sample_delay_ticks > 0
+            || fault.sample_jitter_ns > 0
+            || fault.sample_every_ticks > 1
+        {
             self.driver.fault_link(
                 self.plant,
                 agent,
                 &self.keys.sensor(joint),
-                window(ticks_ns(fault.sample_delay_ticks), fault.sample_every_ticks),
+                window(
+                    ticks_ns(fault.sample_delay_ticks),
+                    fault.sample_jitter_ns,
+                    fault.sample_every_ticks,
+                ),
             );
         }
-        if fault.command_delay_ticks > 0 {
+        if fault.command_delay_ticks > 0 || fault.command_jitter_ns > 0 {
             self.driver.fault_link(
                 agent,
                 self.plant,
                 &self.keys.command(joint),
-                window(ticks_ns(fault.command_delay_ticks), 0),
+                window(
+                    ticks_ns(fault.command_delay_ticks),
+                    fault.command_jitter_ns,
+                    0,
+                ),
             );
         }
         Ok(())

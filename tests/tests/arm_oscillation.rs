@@ -90,7 +90,9 @@ impl Timeline {
                 from_tick: 5100,
                 until_tick: 5450,
                 sample_delay_ticks: 30,
+                sample_jitter_ns: 0,
                 command_delay_ticks: 30,
+                command_jitter_ns: 0,
                 sample_every_ticks: 1,
             })
             .unwrap();
@@ -101,7 +103,9 @@ impl Timeline {
                 from_tick: 5560,
                 until_tick: 8000,
                 sample_delay_ticks: 10_000,
+                sample_jitter_ns: 0,
                 command_delay_ticks: 0,
+                command_jitter_ns: 0,
                 sample_every_ticks: 1,
             })
             .unwrap();

@@ -124,7 +124,9 @@ fn a_loop_delay_and_a_delayed_sensor_link_hold_each_command_back_that_many_ticks
         from_tick: 1000,
         until_tick: 2000,
         sample_delay_ticks: 3,
+        sample_jitter_ns: 0,
         command_delay_ticks: 0,
+        command_jitter_ns: 0,
         sample_every_ticks: 1,
     })
     .unwrap();

@@ -1,8 +1,8 @@
-//! Lost sensor samples on the supervised arm: the real nodes (plant, four agents,
+//! Lost and late sensor samples on the supervised arm: the real nodes (plant, four agents,
 //! supervisor) in real time on the in-memory driver's simulated clock, deterministic
 //! (`rehabexos_tests::nodes::Arm`): a joint whose agent sees only every `k`-th sample, the
 //! others lost on its sensor link (a loaded machine, a slow link), with 0-2 periods of
-//! loop delay on top.
+//! loop delay on top; and J1's links jittered as a loaded relay delays them.
 //!
 //! Found (netns_faults under a full suite's load: J1, behind its relay, oscillated from
 //! start-up until it left its 120 Nm sensor range): an agent that took a gap of `k`
@@ -49,7 +49,9 @@ fn lossy_run(joints: &[usize], every: u64, delay_periods: u64) -> Arm {
             from_tick: FROM,
             until_tick: UNTIL,
             sample_delay_ticks: 0,
+            sample_jitter_ns: 0,
             command_delay_ticks: 0,
+            command_jitter_ns: 0,
             sample_every_ticks: every,
         })
         .unwrap();
@@ -166,6 +168,83 @@ fn every_joint_seeing_every_second_sample_stays_steady() {
     }
 }
 
+/// J1's sensor and command links as a loaded relay makes them from `FROM` to `to`: each
+/// sample and each command takes up to `jitter_ns` more, drawn at random (seeded); the
+/// links stay in order, so late ones come out together and the agent steps on the newest.
+fn jittered_j1(config: &SystemConfig, jitter_ns: u64, to: u64) -> Arm {
+    let options = ArmOptions {
+        record: true,
+        ..ArmOptions::real_time()
+    };
+    let mut arm = Arm::with_options(config, "arm-hold", 1, to as f64 / 1000.0, &options).unwrap();
+    arm.fault_link(&JointLinkFault {
+        joint: 0,
+        from_tick: FROM,
+        until_tick: to,
+        sample_delay_ticks: 0,
+        sample_jitter_ns: jitter_ns,
+        command_delay_ticks: 0,
+        command_jitter_ns: jitter_ns,
+        sample_every_ticks: 0,
+    })
+    .unwrap();
+    // A run that stops (a latched fault) ends early; what it recorded is what is judged.
+    let _ = arm.run_to_tick(to);
+    arm
+}
+
+/// Up to 3 ms of jitter both ways costs J1 little: the shipped design's margin at work.
+#[test]
+fn j1_with_its_samples_and_commands_jittered_by_3_ms_stays_steady() {
+    const TO: u64 = 4000;
+    let arm = jittered_j1(&SystemConfig::embedded().unwrap(), 3_000_000, TO);
+    let run = record(&arm);
+    assert_eq!(run.out_of_range_tick, vec![None; 4]);
+    assert_undisturbed(&arm, "J1 jittered by 3 ms");
+    // The jitter reached the agent: bunched samples, of which it stepped on the newest.
+    let samples = arm.agent(0).unwrap().core().counters().samples;
+    assert!(
+        (FROM + 500..TO - 200).contains(&samples),
+        "J1 stepped {samples} of {TO} samples"
+    );
+    let p2p = worst_p2p_nm(run, 0);
+    eprintln!(
+        "J1 jittered by up to 3 ms both ways: {samples} samples stepped, worst p2p {p2p:.2} Nm"
+    );
+    assert!(p2p < 5.0, "J1 jittered: {p2p:.1} Nm peak to peak");
+}
+
+/// Found, not fixed: the relayed-delay test's failures at load 2 (J1 diverging at its
+/// torsion mode, about 18 Hz, until `SensorOutOfRange`; its samples 1-5 ms old at its
+/// step, about 60 % of them stepped on). Up to 6 ms of jitter both ways does the same
+/// here with the shipped tuning (`q1` 500); with `q1` 50 the same links leave J1 within a
+/// few Nm. A law that falls back to a tuning of that kind while the samples come late is
+/// the remedy this pins (docs/findings.md).
+#[test]
+fn j1_jittered_by_6_ms_diverges_with_the_shipped_tuning_and_holds_with_a_slower_one() {
+    const TO: u64 = 5000;
+    let shipped = jittered_j1(&SystemConfig::embedded().unwrap(), 6_000_000, TO);
+    let run = record(&shipped);
+    let diverged_at = run.out_of_range_tick[0];
+    eprintln!("q1 500, J1 jittered by 6 ms: out of its sensor range at tick {diverged_at:?}");
+    assert!(
+        diverged_at.is_some_and(|t| t > FROM),
+        "the shipped tuning no longer diverges under 6 ms of jitter: {diverged_at:?}"
+    );
+    let mut config = SystemConfig::embedded().unwrap();
+    config.actuators.get_mut("ag1").unwrap().tuning.q1 = 50.0;
+    let slower = jittered_j1(&config, 6_000_000, TO);
+    let run = record(&slower);
+    assert_eq!(run.out_of_range_tick, vec![None; 4]);
+    assert_undisturbed(&slower, "q1 50, J1 jittered by 6 ms");
+    let p2p = worst_p2p_nm(run, 0);
+    eprintln!("q1 50, J1 jittered by 6 ms: worst p2p {p2p:.2} Nm");
+    assert!(
+        p2p < 10.0,
+        "q1 50, J1 jittered by 6 ms: {p2p:.1} Nm peak to peak"
+    );
+}
+
 #[test]
 fn j4_seeing_every_third_sample_cycles_but_stays_bounded() {
     // Found, not fixed (the module documentation): J4 alone sees every third sample,
@@ -185,7 +264,9 @@ fn j4_seeing_every_third_sample_cycles_but_stays_bounded() {
         from_tick: FROM,
         until_tick: TO,
         sample_delay_ticks: 0,
+        sample_jitter_ns: 0,
         command_delay_ticks: 0,
+        command_jitter_ns: 0,
         sample_every_ticks: 3,
     })
     .unwrap();
