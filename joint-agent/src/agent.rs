@@ -47,7 +47,7 @@
 use protocol::FrictionConfig;
 use protocol::status::agent::{
     AgentCoreSummary, AgentCounters, AgentInfo, AgentLimits, AgentSafety, AgentStatus, AgentTuning,
-    DecodeErrors, SetpointSourceDoc,
+    DecodeErrors, DelayMargins, FallbackInfo, LateSampleStatus, SetpointSourceDoc,
 };
 use protocol::{
     ActuatorConfig, Command, Faults, InteractionSample, JointId, JointState, MotorCommand, Pacing,
@@ -59,9 +59,10 @@ use std::collections::BTreeMap;
 use thiserror::Error;
 
 use crate::design::{DesignError, Law};
+use crate::fallback::{FallbackRule, LateSampleMonitor, LawInForce, MonitorState};
 use crate::model::{FrictionModel, JointModel, Tuning};
-use crate::regulator::{Regulator, StepInput, TorqueLimits};
-use crate::retune::{self, Candidate, DesignInputs, TuneRules};
+use crate::regulator::{LawGains, Regulator, StepInput, TorqueLimits};
+use crate::retune::{self, Candidate, DesignInputs, FallbackLaw, TuneRules};
 use crate::setpoint::SetpointProfile;
 use crate::shaping::{self, LinkAccelerationEstimator, Shaping};
 use crate::timing::TimingStats;
@@ -150,6 +151,9 @@ pub struct AgentParams {
     pub link_acceleration_bandwidth_hz: f64,
     /// The design's weights (`None`: the law's, from the actuator's configuration).
     pub tuning: Option<Tuning>,
+    /// Fall back to the actuator's `late_sample_fallback` law while samples come late
+    /// (where it has one).
+    pub late_sample_fallback: bool,
 }
 
 impl AgentParams {
@@ -181,6 +185,7 @@ impl AgentParams {
             shaping: Shaping::Simple,
             link_acceleration_bandwidth_hz: shaping::DEFAULT_BANDWIDTH_HZ,
             tuning: None,
+            late_sample_fallback: true,
         }
     }
 }
@@ -197,6 +202,13 @@ pub enum AgentError {
         joint: JointId,
         law: &'static str,
         design: &'static str,
+        #[source]
+        source: DesignError,
+    },
+    #[error("late_sample_fallback: the fallback law (q1 {q1}) does not design for {joint}")]
+    Fallback {
+        joint: JointId,
+        q1: f64,
         #[source]
         source: DesignError,
     },
@@ -344,6 +356,10 @@ pub struct AgentCore {
     /// Simulation studies only: the states the next step uses instead of the filter's
     /// ([`AgentCore::use_exact_states`]).
     exact_states: Option<[f64; 4]>,
+    /// The law of the design in force (the regulator runs it or the fallback's).
+    nominal_gains: LawGains,
+    /// The fallback law and the rule that puts it in force (None: no fallback).
+    fallback: Option<(FallbackLaw, LateSampleMonitor)>,
 }
 
 fn positive_periods(flag: &str, periods: u32) -> Result<u32, ValueError> {
@@ -408,6 +424,20 @@ impl AgentCore {
             friction,
         };
         let built = retune::build(&inputs).map_err(rejected)?;
+        let fallback = match (&actuator.late_sample_fallback, params.late_sample_fallback) {
+            (Some(config), true) => {
+                let rule = FallbackRule::from_config(config, params.sensor_timeout_periods)?;
+                let law = retune::build_fallback(&inputs, config.q1).map_err(|source| {
+                    AgentError::Fallback {
+                        joint,
+                        q1: config.q1,
+                        source,
+                    }
+                })?;
+                Some((law, LateSampleMonitor::new(rule)))
+            }
+            _ => None,
+        };
         let rules = params.tune_rules();
         // Shown, not enforced at start-up (the configured design is the commissioned one);
         // a retune must keep the configured minimum.
@@ -448,6 +478,8 @@ impl AgentCore {
         Ok(Self {
             params,
             sensor_range_nm: actuator.sensor_range_nm,
+            nominal_gains: *built.regulator.gains(),
+            fallback,
             regulator: built.regulator,
             inputs,
             margins,
@@ -820,6 +852,9 @@ impl AgentCore {
             self.regulator
                 .predict_missed(u32::try_from(periods).unwrap_or(u32::MAX));
         }
+        if previous.is_some() {
+            self.observe_gaps(missed_periods, t_s);
+        }
         let mode = self.mode();
         let exact_states = self.exact_states.take();
         let mut limited = Faults::NONE;
@@ -874,6 +909,40 @@ impl AgentCore {
             self.active.insert(Faults::PROTECTIVE_STOP);
         }
         Ok(self.command(now_ns))
+    }
+
+    /// Feeds the fallback rule the gap before this sample and puts the law it asks for in
+    /// force, bumplessly (the fade of a retune).
+    fn observe_gaps(&mut self, missed_periods: u64, t_s: f64) {
+        let Some((law, monitor)) = &mut self.fallback else {
+            return;
+        };
+        let (in_force, switched) = monitor.observe(missed_periods, t_s);
+        if switched {
+            let gains = match in_force {
+                LawInForce::Nominal => self.nominal_gains,
+                LawInForce::Fallback => law.gains,
+            };
+            self.regulator
+                .switch_law(gains, self.params.retune_transfer_s);
+        }
+    }
+
+    /// Which law is in force (nominal when the agent has no fallback).
+    pub fn law_in_force(&self) -> LawInForce {
+        self.fallback
+            .as_ref()
+            .map_or(LawInForce::Nominal, |(_, m)| m.state().law)
+    }
+
+    /// The fallback law and its rule's state, where the agent has one.
+    pub fn fallback(&self) -> Option<(&FallbackLaw, MonitorState)> {
+        self.fallback.as_ref().map(|(law, m)| (law, m.state()))
+    }
+
+    /// The `q1` of the fallback law (a retune designs the fallback again with it).
+    pub fn fallback_q1(&self) -> Option<f64> {
+        self.fallback.as_ref().map(|(law, _)| law.tuning.q1)
     }
 
     /// The handle sensor's reading if one is fresh for the sample of `tick`: within
@@ -1228,6 +1297,14 @@ impl AgentCore {
             loop_timing: s.timing,
             decode_errors: DecodeErrors::default(),
             links: None,
+            late_samples: self.fallback.as_ref().map(|(_, monitor)| {
+                let m = monitor.state();
+                LateSampleStatus {
+                    law: m.law.name().to_owned(),
+                    missed_per_sample: m.missed_per_sample,
+                    switches: m.switches,
+                }
+            }),
         }
     }
 
@@ -1252,8 +1329,17 @@ impl AgentCore {
             inputs,
             built,
             margins,
+            fallback,
         } = candidate;
         let mut regulator = built.regulator;
+        self.nominal_gains = *regulator.gains();
+        if let (Some((law, monitor)), Some(new_law)) = (&mut self.fallback, fallback) {
+            *law = new_law;
+            if monitor.state().law == LawInForce::Fallback {
+                // Retuned while falling back: the new fallback law takes over.
+                regulator.set_gains(law.gains);
+            }
+        }
         regulator.take_over(&self.regulator, self.params.retune_transfer_s);
         self.regulator = regulator;
         self.inputs = inputs;
@@ -1297,6 +1383,24 @@ impl AgentCore {
             link_acceleration_bandwidth_hz: self.params.link_acceleration_bandwidth_hz,
             tuning: self.tuning(),
             retune_transfer_s: self.params.retune_transfer_s,
+            late_sample_fallback: self.fallback.as_ref().map(|(law, monitor)| FallbackInfo {
+                q1: law.tuning.q1,
+                gains: law.gains_doc.clone(),
+                delay_margin_periods: law.margins.map(|m| DelayMargins {
+                    free_link_periods: m.free_link_periods,
+                    clamped_link_periods: m.clamped_link_periods,
+                }),
+                rule: {
+                    let r = monitor.rule();
+                    protocol::LateSampleFallbackConfig {
+                        q1: law.tuning.q1,
+                        enter_missed_per_sample: r.enter_missed_per_sample,
+                        leave_missed_per_sample: r.leave_missed_per_sample,
+                        hold_s: r.hold_s,
+                        smoothing_samples: r.smoothing_samples,
+                    }
+                },
+            }),
             status,
         }
     }
@@ -2038,8 +2142,13 @@ mod tests {
             q1: Some(q1),
             ..retune::TuneChange::default()
         };
-        retune::design_candidate(core.design_inputs(), &change, &core.params().tune_rules())
-            .unwrap()
+        retune::design_candidate(
+            core.design_inputs(),
+            &change,
+            &core.params().tune_rules(),
+            core.fallback_q1(),
+        )
+        .unwrap()
     }
 
     #[test]
@@ -2182,5 +2291,149 @@ mod tests {
         assert_ne!(on.regulator().transfer_nm(), 0.0);
         assert_eq!(core.retuned_count(), 1);
         assert_eq!(core.design_inputs().tuning.q1, 2000.0);
+    }
+
+    /// The paper's setpoint on the rig's model, real time, the plant stepping every tick
+    /// with the last command held and the agent seeing only the ticks `seen` lets
+    /// through: the commands it sent, by tick (NaN where it saw nothing).
+    fn gappy(core: &mut AgentCore, steps: u64, seen: impl Fn(u64) -> bool) -> Vec<f64> {
+        let model =
+            JointModel::from_actuator(SystemConfig::embedded().unwrap().actuator("ag1").unwrap())
+                .unwrap();
+        let (ad, bd) = crate::design::zoh(&model.a(), &model.b(), 1e-3);
+        let bd = bd.column(0).into_owned();
+        let mut e = nalgebra::DVector::from_column_slice(&[0.0, 0.0]);
+        let mut tau_m = 0.0;
+        let mut out = Vec::new();
+        for tick in 0..steps {
+            if seen(tick) {
+                tau_m = core
+                    .on_sensor(&sample(tick, e[0]), tick * MS)
+                    .unwrap()
+                    .tau_m_nm;
+                out.push(tau_m);
+            } else {
+                out.push(f64::NAN);
+            }
+            e = &ad * &e + &bd * tau_m;
+        }
+        out
+    }
+
+    fn paper_core(fallback: bool) -> AgentCore {
+        core_with(|p| {
+            p.setpoint = SetpointSource::Local("paper".parse().unwrap());
+            p.late_sample_fallback = fallback;
+        })
+    }
+
+    #[test]
+    fn bunched_samples_switch_to_the_fallback_law_bumplessly_and_back_after_the_hold() {
+        // Every other sample lost from tick 1000 to 1600, then all of them again.
+        let seen = |tick: u64| !(1000..1600).contains(&tick) || tick.is_multiple_of(2);
+        let mut core = paper_core(true);
+        let nominal = *core.regulator().gains();
+        let fallback_gains = core.fallback().unwrap().0.gains;
+        assert_ne!(nominal, fallback_gains);
+        let mut switches = Vec::new();
+        let mut commands = Vec::new();
+        let mut law = LawInForce::Nominal;
+        let model =
+            JointModel::from_actuator(SystemConfig::embedded().unwrap().actuator("ag1").unwrap())
+                .unwrap();
+        let (ad, bd) = crate::design::zoh(&model.a(), &model.b(), 1e-3);
+        let bd = bd.column(0).into_owned();
+        let mut e = nalgebra::DVector::from_column_slice(&[0.0, 0.0]);
+        let mut tau_m = 0.0;
+        for tick in 0..4000u64 {
+            if seen(tick) {
+                tau_m = core
+                    .on_sensor(&sample(tick, e[0]), tick * MS)
+                    .unwrap()
+                    .tau_m_nm;
+                commands.push((tick, tau_m));
+                if core.law_in_force() != law {
+                    law = core.law_in_force();
+                    switches.push((tick, law));
+                }
+            }
+            e = &ad * &e + &bd * tau_m;
+        }
+        eprintln!("switches: {switches:?}");
+        assert_eq!(switches.len(), 2, "{switches:?}");
+        let (entered, left) = (switches[0], switches[1]);
+        assert_eq!(entered.1, LawInForce::Fallback);
+        // 17 samples of one missed period each take the mean over 0.15.
+        assert_eq!(entered.0, 1000 + 2 * 17);
+        assert_eq!(left.1, LawInForce::Nominal);
+        // Back once the mean is under 0.03 and a second has passed since the switch.
+        assert!(left.0 >= entered.0 + 1000, "{switches:?}");
+        assert!(left.0 < entered.0 + 1100, "{switches:?}");
+        assert_eq!(*core.regulator().gains(), nominal);
+        let status = core.status().late_samples.unwrap();
+        assert_eq!((status.law.as_str(), status.switches), ("nominal", 2));
+
+        // Up to the switch, and at the switch itself, the commands are those of the agent
+        // without a fallback: the first step of the new law commands the old one's torque.
+        let without = gappy(&mut paper_core(false), 4000, seen);
+        for &(tick, cmd) in commands.iter().take_while(|(t, _)| *t <= entered.0) {
+            assert_eq!(cmd, without[tick as usize], "tick {tick}");
+        }
+        // Then the fade: no step of the command larger than the largest one without gaps.
+        let clean = gappy(&mut paper_core(true), 4000, |_| true);
+        let largest_clean_step = clean
+            .windows(2)
+            .skip(100)
+            .map(|w| (w[1] - w[0]).abs())
+            .fold(0.0, f64::max);
+        let largest_step = commands
+            .windows(2)
+            .filter(|w| w[0].0 > 1600 && w[1].0 == w[0].0 + 1)
+            .map(|w| (w[1].1 - w[0].1).abs())
+            .fold(0.0, f64::max);
+        eprintln!(
+            "largest command step after the gaps {largest_step:.4} Nm, without gaps {largest_clean_step:.4} Nm"
+        );
+        assert!(largest_step < 1.5 * largest_clean_step);
+    }
+
+    #[test]
+    fn without_the_fallback_or_without_gaps_the_law_never_changes() {
+        let lossy = |tick: u64| tick.is_multiple_of(2);
+        let mut off = paper_core(false);
+        gappy(&mut off, 3000, lossy);
+        assert_eq!(off.law_in_force(), LawInForce::Nominal);
+        assert!(off.status().late_samples.is_none());
+        assert!(off.info(off.status()).late_sample_fallback.is_none());
+        let mut clean = paper_core(true);
+        gappy(&mut clean, 3000, |_| true);
+        let status = clean.status().late_samples.unwrap();
+        assert_eq!((status.law.as_str(), status.switches), ("nominal", 0));
+        assert_eq!(status.missed_per_sample, 0.0);
+        let info = clean.info(clean.status()).late_sample_fallback.unwrap();
+        assert_eq!(info.q1, 50.0);
+        assert!(info.delay_margin_periods.is_some());
+    }
+
+    #[test]
+    fn a_retune_while_falling_back_puts_the_new_fallback_law_in_force() {
+        let mut core = paper_core(true);
+        gappy(&mut core, 1500, |tick| tick.is_multiple_of(2));
+        assert_eq!(core.law_in_force(), LawInForce::Fallback);
+        let c = candidate(&core, 2000.0);
+        let (new_nominal, new_fallback) = (
+            *c.built.regulator.gains(),
+            c.fallback.as_ref().unwrap().gains,
+        );
+        core.install(c);
+        assert_eq!(core.design_inputs().tuning.q1, 2000.0);
+        assert_eq!(core.fallback().unwrap().0.tuning.q1, 50.0);
+        assert_eq!(*core.regulator().gains(), new_fallback);
+        // Fresh samples: back to the new nominal law.
+        for tick in 1500..4000 {
+            core.on_sensor(&sample(tick, 0.0), tick * MS).unwrap();
+        }
+        assert_eq!(core.law_in_force(), LawInForce::Nominal);
+        assert_eq!(*core.regulator().gains(), new_nominal);
     }
 }

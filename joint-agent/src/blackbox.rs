@@ -124,6 +124,8 @@ pub const FLAG_ACCEPTED: u8 = 1;
 pub const FLAG_ANSWERED: u8 = 2;
 /// Record flag: a setpoint carried `tau_s^D'` (in `values[2]`).
 pub const FLAG_RATE_PRESENT: u8 = 4;
+/// Record flag: the fallback law was in force after the event (`crate::fallback`).
+pub const FLAG_FALLBACK_LAW: u8 = 8;
 
 /// Mode codes of a record.
 pub const fn mode_code(mode: AgentMode) -> u8 {
@@ -206,6 +208,9 @@ impl Record {
         }
         if answered {
             flags |= FLAG_ANSWERED;
+        }
+        if out.law == crate::fallback::LawInForce::Fallback {
+            flags |= FLAG_FALLBACK_LAW;
         }
         let (kind, joint, code, seq, timestamp_ns, tick, values) = match *event {
             Event::Sensor(s) => (
@@ -715,4 +720,10 @@ const EMPTY_SNAPSHOT: CoreSnapshot = CoreSnapshot {
     tau_s_d_nm: 0.0,
     link_acceleration: (0.0, 0.0, 0.0, false),
     interaction: None,
+    late_samples: crate::fallback::MonitorState {
+        law: crate::fallback::LawInForce::Nominal,
+        missed_per_sample: 0.0,
+        switched_at_s: 0.0,
+        switches: 0,
+    },
 };

@@ -20,6 +20,8 @@
 //! - [`agent`]: the agent's core: the regulator inside its local safety rules (stale
 //!   sensor and setpoint, range, NaN, e-stop, protective stop, latched faults, reset),
 //!   driven by events with the time passed in.
+//! - [`fallback`]: when the agent falls back to a slower law (its samples come late and
+//!   bunched) and when it returns.
 //! - [`cadence`]: when the agent publishes its state (every N samples in real time, on
 //!   plant ticks that are multiples of N in lockstep).
 //! - [`timing`]: loop timing statistics (jitter histogram, late and missed samples).
@@ -36,6 +38,7 @@ pub mod analysis;
 pub mod blackbox;
 pub mod cadence;
 pub mod design;
+pub mod fallback;
 pub mod freshness;
 pub mod io;
 pub mod model;
@@ -55,6 +58,7 @@ pub use design::{
     ContinuousDesign, DesignError, DiscreteDesign, ExogenousGains, FeedForward, Law, LawSpec,
     PaperGains, design_continuous, design_discrete,
 };
+pub use fallback::LawInForce;
 pub use io::{IoError, JointIo};
 pub use model::{FrictionModel, JointModel, Tuning};
 pub use regulator::{Regulator, RegulatorState, StepInput, StepOutput, TorqueLimits};

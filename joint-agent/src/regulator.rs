@@ -259,7 +259,32 @@ impl Regulator {
     /// step; the fading offset is an input it absorbs. A torque-off step cancels the fade
     /// (the torque comes back through the rate limit from zero).
     pub fn take_over(&mut self, old: &Regulator, transfer_s: f64) {
-        let mut state = old.state;
+        self.state = old.state;
+        self.state.transfer = self.transfer_from(&old.gains, &old.state.transfer, transfer_s);
+    }
+
+    /// Changes the law to `gains` between two steps, bumplessly as in
+    /// [`Regulator::take_over`]: for the fallback law, which shares this regulator's
+    /// filter. A torque-off step cancels the fade as it does a retune's.
+    pub fn switch_law(&mut self, gains: LawGains, transfer_s: f64) {
+        self.state.transfer = self.transfer_from(&self.gains, &self.state.transfer, transfer_s);
+        self.gains = gains;
+    }
+
+    /// Puts a law in force with no transfer (a replay restoring a checkpoint whose own
+    /// transfer state it also restores).
+    pub fn set_gains(&mut self, gains: LawGains) {
+        self.gains = gains;
+    }
+
+    /// The fade from `old_gains` (with its own fade `old_transfer` still to carry) to this
+    /// regulator's law over `transfer_s`.
+    fn transfer_from(
+        &self,
+        old_gains: &LawGains,
+        old_transfer: &Transfer,
+        transfer_s: f64,
+    ) -> Transfer {
         let steps = if transfer_s.is_finite() && transfer_s > 0.0 {
             (transfer_s / self.period_s)
                 .round()
@@ -267,15 +292,14 @@ impl Regulator {
         } else {
             0.0
         };
-        state.transfer = Transfer {
-            old_gains: (steps > 0.0).then_some(old.gains),
-            carried_nm: old.state.transfer.current_nm(),
+        Transfer {
+            old_gains: (steps > 0.0).then_some(*old_gains),
+            carried_nm: old_transfer.current_nm(),
             offset_nm: 0.0,
             step: 0,
             // Whole steps, at most u32::MAX (clamped above).
             steps: steps as u32,
-        };
-        self.state = state;
+        }
     }
 
     /// The bumpless-transfer offset the next step adds (zero when none is in progress).

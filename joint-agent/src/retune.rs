@@ -26,7 +26,7 @@ use crate::agent::DesignKind;
 use crate::analysis::{StateSource, closed_loop_radius, delay_margin_periods, environments};
 use crate::design::{DesignError, Law, design_continuous, design_discrete};
 use crate::model::{FrictionModel, JointModel, Tuning};
-use crate::regulator::{Regulator, TorqueLimits};
+use crate::regulator::{LawGains, Regulator, TorqueLimits};
 use crate::report::DesignReport;
 
 /// Everything a regulator is designed from (what a retune keeps, and the tuning it
@@ -185,6 +185,8 @@ pub enum TuneRejection {
     Value(#[from] ValueError),
     #[error("design failed: {0}")]
     Design(#[from] DesignError),
+    #[error("the fallback law's design failed with this tuning: {0}")]
+    Fallback(DesignError),
     #[error(
         "the loop against the {environment} is unstable without delay (spectral radius {radius:.6})"
     )]
@@ -245,20 +247,60 @@ pub fn check_margins(
     })
 }
 
+/// The law the agent falls back to while its samples come late
+/// ([`crate::fallback`]): the design of the same inputs with `q1` replaced, so its
+/// filter is the nominal one's and only the law's gains differ.
+#[derive(Debug, Clone)]
+pub struct FallbackLaw {
+    pub gains: LawGains,
+    /// The tuning it was designed with (the nominal one's, `q1` replaced).
+    pub tuning: Tuning,
+    /// `K` and `Kw`, as the info shows them.
+    pub gains_doc: Value,
+    /// Its delay margins against the free and the clamped link (None: unstable in one
+    /// of them, shown as null).
+    pub margins: Option<Margins>,
+}
+
+/// Designs the fallback law of `inputs` with `q1`. Its sampled loop must be stable
+/// against the free link, as the nominal design's must; its margins are shown.
+pub fn build_fallback(inputs: &DesignInputs, q1: f64) -> Result<FallbackLaw, DesignError> {
+    let tuning = Tuning::new(q1, inputs.tuning.q2, inputs.tuning.w_nm2, inputs.tuning.v)?;
+    let fallback_inputs = DesignInputs { tuning, ..*inputs };
+    let built = build(&fallback_inputs)?;
+    let shown = TuneRules {
+        min_delay_margin_periods: 0,
+        ..TuneRules::default()
+    };
+    let margins = check_margins(&built.regulator, &inputs.model, &shown).ok();
+    let gains = *built.regulator.gains();
+    Ok(FallbackLaw {
+        gains,
+        tuning,
+        gains_doc: json!({ "K": gains.k, "Kw": gains.kw }),
+        margins,
+    })
+}
+
 /// A validated design, ready to be installed.
 #[derive(Debug, Clone)]
 pub struct Candidate {
     pub inputs: DesignInputs,
     pub built: Built,
     pub margins: Margins,
+    /// The fallback law designed beside it (None: the agent has none).
+    pub fallback: Option<FallbackLaw>,
 }
 
-/// Designs and validates the regulator for `current` with `change` applied. Pure: the
-/// caller decides where it runs (never on the control thread) and what to do with it.
+/// Designs and validates the regulator for `current` with `change` applied, and beside
+/// it the fallback law with `fallback_q1` (a retune changes the nominal law; the
+/// fallback keeps its `q1` and follows the filter's `V/W`). Pure: the caller decides
+/// where it runs (never on the control thread) and what to do with it.
 pub fn design_candidate(
     current: &DesignInputs,
     change: &TuneChange,
     rules: &TuneRules,
+    fallback_q1: Option<f64>,
 ) -> Result<Candidate, TuneRejection> {
     if change.q1.is_none() && change.q2.is_none() && change.v_over_w.is_none() {
         return Err(TuneRejection::NothingToChange);
@@ -267,10 +309,15 @@ pub fn design_candidate(
     let inputs = DesignInputs { tuning, ..*current };
     let built = build(&inputs)?;
     let margins = check_margins(&built.regulator, &inputs.model, rules)?;
+    let fallback = fallback_q1
+        .map(|q1| build_fallback(&inputs, q1))
+        .transpose()
+        .map_err(TuneRejection::Fallback)?;
     Ok(Candidate {
         inputs,
         built,
         margins,
+        fallback,
     })
 }
 
@@ -326,7 +373,7 @@ mod tests {
             q1: Some(2000.0),
             ..TuneChange::default()
         };
-        let c = design_candidate(&current, &change, &TuneRules::default()).unwrap();
+        let c = design_candidate(&current, &change, &TuneRules::default(), None).unwrap();
         assert_eq!(c.inputs.tuning.q1, 2000.0);
         assert_eq!(c.inputs.tuning.q2, current.tuning.q2);
         assert_eq!(c.inputs.tuning.v, current.tuning.v);
@@ -352,7 +399,7 @@ mod tests {
             v_over_w: Some(5e4),
             ..TuneChange::default()
         };
-        let c = design_candidate(&current, &change, &TuneRules::default()).unwrap();
+        let c = design_candidate(&current, &change, &TuneRules::default(), None).unwrap();
         assert_eq!(c.inputs.tuning.w_nm2, current.tuning.w_nm2);
         assert!((c.inputs.tuning.v - 5e4 * current.tuning.w_nm2).abs() < 1e-9);
     }
@@ -362,14 +409,14 @@ mod tests {
         let current = inputs();
         let rules = TuneRules::default();
         assert_eq!(
-            design_candidate(&current, &TuneChange::default(), &rules).unwrap_err(),
+            design_candidate(&current, &TuneChange::default(), &rules, None).unwrap_err(),
             TuneRejection::NothingToChange
         );
         let bad = TuneChange {
             q2: Some(-1.0),
             ..TuneChange::default()
         };
-        let err = design_candidate(&current, &bad, &rules).unwrap_err();
+        let err = design_candidate(&current, &bad, &rules, None).unwrap_err();
         assert!(
             matches!(&err, TuneRejection::Value(v) if v.field == "q2"),
             "{err}"
@@ -378,7 +425,7 @@ mod tests {
             v_over_w: Some(f64::NAN),
             ..TuneChange::default()
         };
-        let err = design_candidate(&current, &bad, &rules).unwrap_err();
+        let err = design_candidate(&current, &bad, &rules, None).unwrap_err();
         assert!(
             matches!(&err, TuneRejection::Value(v) if v.field == "v_over_w"),
             "{err}"
@@ -389,7 +436,7 @@ mod tests {
             v_over_w: Some(1e9),
             ..TuneChange::default()
         };
-        let err = design_candidate(&current, &fast, &rules).unwrap_err();
+        let err = design_candidate(&current, &fast, &rules, None).unwrap_err();
         eprintln!("V/W = 1e9: {err}");
         assert_eq!(
             err,
@@ -406,7 +453,7 @@ mod tests {
             v_over_w: Some(1e4),
             ..TuneChange::default()
         };
-        let err = design_candidate(&current, &slow, &rules).unwrap_err();
+        let err = design_candidate(&current, &slow, &rules, None).unwrap_err();
         eprintln!("V/W = 1e4: {err}");
         assert!(
             matches!(err, TuneRejection::Unstable { environment: "clamped link", radius } if radius > 1.0),
@@ -437,7 +484,7 @@ mod tests {
                 q2: Some(q2),
                 v_over_w: None,
             };
-            let c = design_candidate(&current, &change, &TuneRules::default()).unwrap();
+            let c = design_candidate(&current, &change, &TuneRules::default(), None).unwrap();
             assert!(
                 c.margins.free_link_periods >= 3 && c.margins.clamped_link_periods >= 1,
                 "q1 {q1} q2 {q2}: {:?}",
@@ -453,7 +500,7 @@ mod tests {
             q1: Some(2000.0),
             ..TuneChange::default()
         };
-        let accepted = design_candidate(&current, &change, &TuneRules::default()).unwrap();
+        let accepted = design_candidate(&current, &change, &TuneRules::default(), None).unwrap();
         let worst = accepted
             .margins
             .free_link_periods
@@ -462,7 +509,7 @@ mod tests {
             min_delay_margin_periods: worst + 1,
             ..TuneRules::default()
         };
-        let err = design_candidate(&current, &change, &strict).unwrap_err();
+        let err = design_candidate(&current, &change, &strict, None).unwrap_err();
         assert!(
             matches!(err, TuneRejection::DelayMargin { periods, required, .. } if periods == worst && required == worst + 1),
             "{err}"

@@ -7,9 +7,11 @@
 use joint_agent::blackbox::format::{
     self, BlackBoxFile, CHECKPOINT_SIZE, FormatError, Identity, RECORD_SIZE, ReplayParams,
 };
-use joint_agent::blackbox::{Dump, DumpReason, Event, Kind, Record, Recorder, replay, show};
+use joint_agent::blackbox::{
+    Dump, DumpReason, Event, FLAG_FALLBACK_LAW, Kind, Record, Recorder, replay, show,
+};
 use joint_agent::retune::{TuneChange, design_candidate};
-use joint_agent::{AgentCore, AgentParams, SetpointSource};
+use joint_agent::{AgentCore, AgentParams, LawInForce, SetpointSource};
 use proptest::prelude::*;
 use protocol::Pacing;
 use protocol::{Command, Faults, JointId, SensorSample, Setpoint, SupervisorCommand, SystemConfig};
@@ -116,12 +118,19 @@ impl Rig {
 
     /// One plant tick: setpoints every 4 ticks (while `supervisor`), the sample, a tick.
     fn tick(&mut self, tick: u64, supervisor: bool) {
+        self.tick_seen(tick, supervisor, true);
+    }
+
+    /// One plant tick whose sample reaches the agent only if `seen`.
+    fn tick_seen(&mut self, tick: u64, supervisor: bool, seen: bool) {
         self.poll();
         let now = tick * MS + 250;
         if supervisor && tick.is_multiple_of(4) {
             self.handle(Event::Setpoint(setpoint(tick / 4 + 1, tick)), now);
         }
-        self.handle(Event::Sensor(sample(tick)), now + 10);
+        if seen {
+            self.handle(Event::Sensor(sample(tick)), now + 10);
+        }
         self.handle(Event::Tick, now + 20);
     }
 
@@ -145,6 +154,7 @@ impl Rig {
             self.core.design_inputs(),
             &change,
             &self.core.params().tune_rules(),
+            self.core.fallback_q1(),
         )
         .unwrap();
         self.core.install(c);
@@ -358,6 +368,75 @@ fn a_nan_sample_an_e_stop_a_reset_and_a_retune_replay_bit_for_bit() {
     assert_eq!(read.checkpoints_before_index.len(), file.checkpoints.len());
 }
 
+/// The late-sample fallback's state is in the checkpoints and its law in the records'
+/// flags: a window that contains the switch to the fallback law and one that starts
+/// on it and contains the switch back replay exactly.
+#[test]
+fn the_fallback_law_and_its_switches_replay_bit_for_bit() {
+    let mut rig = Rig::new(1000);
+    let lossy = |tick: u64| !(1000..1800).contains(&tick) || tick.is_multiple_of(2);
+    let run = |rig: &mut Rig, ticks: std::ops::Range<u64>| {
+        for tick in ticks {
+            rig.tick_seen(tick, true, lossy(tick));
+        }
+        rig.recorder.request();
+        rig.drain();
+    };
+    run(&mut rig, 0..1500);
+    run(&mut rig, 1500..2600);
+    assert_eq!(rig.core.law_in_force(), LawInForce::Nominal);
+    assert_eq!(rig.core.fallback().unwrap().1.switches, 2);
+    let fallback_records = |file: &BlackBoxFile| {
+        file.records
+            .iter()
+            .filter(|r| r.flags & FLAG_FALLBACK_LAW != 0)
+            .count()
+    };
+    let (entry, exit) = (&rig.dumps[0].1, &rig.dumps[1].1);
+    assert_eq!(
+        entry.checkpoints[0].snapshot.late_samples.law,
+        LawInForce::Nominal
+    );
+    assert!(fallback_records(entry) > 100);
+    assert!(entry.records.first().unwrap().flags & FLAG_FALLBACK_LAW == 0);
+    let on_fallback = |c: &&joint_agent::blackbox::Checkpoint| {
+        let late = &c.snapshot.late_samples;
+        (late.law, late.switches) == (LawInForce::Fallback, 1)
+    };
+    let c = *exit.checkpoints.iter().find(on_fallback).unwrap();
+    assert_eq!(
+        format::decode_checkpoint(&format::encode_checkpoint(&c)).unwrap(),
+        c
+    );
+    assert!(exit.records.last().unwrap().flags & FLAG_FALLBACK_LAW == 0);
+    for file in [entry, exit] {
+        let report = assert_replays(file);
+        let start = file
+            .checkpoints
+            .iter()
+            .find(|c| c.before_index == report.started_at_index)
+            .unwrap();
+        // The exit's window starts on the fallback law.
+        assert_eq!(
+            start.snapshot.late_samples.law == LawInForce::Fallback,
+            std::ptr::eq(file, exit)
+        );
+        eprintln!(
+            "fallback: replayed {} records from checkpoint {}, ticks {:?}",
+            report.records_replayed, report.started_at_index, report.ticks
+        );
+    }
+    // An agent run without the fallback replays without it (the identity says so).
+    let mut params = params();
+    params.late_sample_fallback = false;
+    let mut plain = Rig::with_params(1000, params);
+    run(&mut plain, 0..1500);
+    let file = &plain.dumps[0].1;
+    assert!(!file.identity.params.late_sample_fallback);
+    assert_eq!(fallback_records(file), 0);
+    assert_replays(file);
+}
+
 #[test]
 fn a_window_after_a_retune_starts_from_the_retuned_design() {
     let mut rig = Rig::new(1000);
@@ -502,9 +581,9 @@ fn the_header_has_pinned_bytes_and_the_sizes_are_the_documented_ones() {
         .collect();
     let expected = concat!(
         "5258424c4b424f58", // "RXBLKBOX"
-        "0100",             // version 1
+        "0200",             // version 2
         "9800",             // record size 152
-        "d302",             // checkpoint size 723
+        "ec02",             // checkpoint size 748
         "01",               // joint J1
         "02",               // reason: request
         "40420f0000000000", // period_ns
@@ -552,10 +631,26 @@ fn bad_files_are_rejected_with_clear_errors() {
         Err(FormatError::BadMagic { .. })
     ));
     let mut wrong_version = good.clone();
-    wrong_version[8] = 2;
+    wrong_version[8] = 1;
     let e = format::decode(&wrong_version).unwrap_err();
-    assert_eq!(e, FormatError::UnsupportedVersion { found: 2 });
-    assert!(e.to_string().contains("version 2 is not supported"), "{e}");
+    assert_eq!(e, FormatError::UnsupportedVersion { found: 1 });
+    assert!(
+        e.to_string()
+            .contains("version 1 is not supported (this build reads version 2)"),
+        "{e}"
+    );
+    // A checkpoint whose fallback law is neither nominal nor fallback.
+    let c = rig.dumps[0].1.checkpoints[0];
+    let mut bytes = format::encode_checkpoint(&c);
+    bytes[CHECKPOINT_SIZE - 25] = 2;
+    assert!(matches!(
+        format::decode_checkpoint(&bytes),
+        Err(FormatError::BadField {
+            field: "late_samples_law",
+            value: 2,
+            ..
+        })
+    ));
     let mut trailing = good.clone();
     trailing.push(0);
     let e = format::decode(&trailing).unwrap_err();
@@ -591,7 +686,7 @@ fn arb_f64() -> impl Strategy<Value = f64> {
 
 prop_compose! {
     fn arb_record()(
-        kind in 1u8..=7, flags in 0u8..8, mode in 0u8..4, joint in 0u8..=32,
+        kind in 1u8..=7, flags in 0u8..16, mode in 0u8..4, joint in 0u8..=32,
         command in 1u32..=3,
         ints in proptest::array::uniform6(any::<u64>()),
         values in proptest::array::uniform4(arb_f64()),

@@ -78,6 +78,88 @@ pub struct ActuatorConfig {
     pub lqg_hi_tuning: Option<TuningConfig>,
     /// Friction model the controller may cancel (law 5); absent: none is known.
     pub friction: Option<FrictionConfig>,
+    /// The slower law the agent falls back to while its samples come late; absent: the
+    /// agent runs its design whatever the gaps.
+    #[serde(default)]
+    pub late_sample_fallback: Option<LateSampleFallbackConfig>,
+}
+
+/// The law an agent falls back to while its sensor samples come late and bunched, and
+/// when (`docs/control.md`, "The fallback law"). The fallback law is the design in force
+/// with `q1` replaced: the same filter, so the switch keeps the estimate.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LateSampleFallbackConfig {
+    /// The fallback law's weight on `(tau_s - tau_s^D)^2`.
+    pub q1: f64,
+    /// Fall back when the mean number of periods missed before a stepped sample rises
+    /// above this.
+    #[serde(default = "LateSampleFallbackConfig::default_enter")]
+    pub enter_missed_per_sample: f64,
+    /// Return when it falls below this (and the fallback has run `hold_s`).
+    #[serde(default = "LateSampleFallbackConfig::default_leave")]
+    pub leave_missed_per_sample: f64,
+    /// The shortest time the fallback law stays in force, s of plant time.
+    #[serde(default = "LateSampleFallbackConfig::default_hold_s")]
+    pub hold_s: f64,
+    /// The mean is an exponential average over about this many samples.
+    #[serde(default = "LateSampleFallbackConfig::default_smoothing")]
+    pub smoothing_samples: u32,
+}
+
+impl LateSampleFallbackConfig {
+    const fn default_enter() -> f64 {
+        0.15
+    }
+    const fn default_leave() -> f64 {
+        0.03
+    }
+    const fn default_hold_s() -> f64 {
+        1.0
+    }
+    const fn default_smoothing() -> u32 {
+        100
+    }
+
+    /// The default rule with the fallback law's `q1`.
+    pub const fn with_q1(q1: f64) -> Self {
+        Self {
+            q1,
+            enter_missed_per_sample: Self::default_enter(),
+            leave_missed_per_sample: Self::default_leave(),
+            hold_s: Self::default_hold_s(),
+            smoothing_samples: Self::default_smoothing(),
+        }
+    }
+
+    /// Every field checked, named under `late_sample_fallback`.
+    pub fn validate(&self) -> Result<(), ValueError> {
+        validate::positive("late_sample_fallback.q1", self.q1)?;
+        validate::positive(
+            "late_sample_fallback.enter_missed_per_sample",
+            self.enter_missed_per_sample,
+        )?;
+        validate::non_negative(
+            "late_sample_fallback.leave_missed_per_sample",
+            self.leave_missed_per_sample,
+        )?;
+        if self.leave_missed_per_sample >= self.enter_missed_per_sample {
+            return Err(ValueError::new(
+                "late_sample_fallback.leave_missed_per_sample",
+                self.leave_missed_per_sample,
+                "must be below enter_missed_per_sample",
+            ));
+        }
+        validate::non_negative("late_sample_fallback.hold_s", self.hold_s)?;
+        if self.smoothing_samples == 0 {
+            return Err(ValueError::new(
+                "late_sample_fallback.smoothing_samples",
+                0.0,
+                "must be at least 1",
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// The supervisor's safety envelope of one joint. The angle limits must lie inside the
@@ -344,6 +426,9 @@ impl ActuatorConfig {
         }
         if let Some(friction) = &self.friction {
             friction.validate()?;
+        }
+        if let Some(fallback) = &self.late_sample_fallback {
+            fallback.validate()?;
         }
         Ok(())
     }

@@ -46,7 +46,8 @@ pub use agent_to_plant::MotorCommand;
 pub use agent_to_supervisor::{JointState, LoopTiming};
 pub use config::{
     ActuatorConfig, ArmSide, ConfigError, EnvelopeConfig, ExoskeletonConfig, FrictionConfig,
-    JointConfig, Provenance, Shaping, SupervisorConfig, SystemConfig, TuningConfig,
+    JointConfig, LateSampleFallbackConfig, Provenance, Shaping, SupervisorConfig, SystemConfig,
+    TuningConfig,
 };
 pub use faults::Faults;
 pub use joint::{JointId, JointIdError};

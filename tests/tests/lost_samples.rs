@@ -168,10 +168,11 @@ fn every_joint_seeing_every_second_sample_stays_steady() {
     }
 }
 
-/// J1's sensor and command links as a loaded relay makes them from `FROM` to `to`: each
-/// sample and each command takes up to `jitter_ns` more, drawn at random (seeded); the
-/// links stay in order, so late ones come out together and the agent steps on the newest.
-fn jittered_j1(config: &SystemConfig, jitter_ns: u64, to: u64) -> Arm {
+/// J1's sensor and command links as a loaded relay makes them from `FROM` to `until`:
+/// each sample and each command takes up to `jitter_ns` more, drawn at random (seeded);
+/// the links stay in order, so late ones come out together and the agent steps on the
+/// newest. The run goes on to `to`.
+fn jittered_j1(config: &SystemConfig, jitter_ns: u64, until: u64, to: u64) -> Arm {
     let options = ArmOptions {
         record: true,
         ..ArmOptions::real_time()
@@ -180,7 +181,7 @@ fn jittered_j1(config: &SystemConfig, jitter_ns: u64, to: u64) -> Arm {
     arm.fault_link(&JointLinkFault {
         joint: 0,
         from_tick: FROM,
-        until_tick: to,
+        until_tick: until,
         sample_delay_ticks: 0,
         sample_jitter_ns: jitter_ns,
         command_delay_ticks: 0,
@@ -197,7 +198,7 @@ fn jittered_j1(config: &SystemConfig, jitter_ns: u64, to: u64) -> Arm {
 #[test]
 fn j1_with_its_samples_and_commands_jittered_by_3_ms_stays_steady() {
     const TO: u64 = 4000;
-    let arm = jittered_j1(&SystemConfig::embedded().unwrap(), 3_000_000, TO);
+    let arm = jittered_j1(&SystemConfig::embedded().unwrap(), 3_000_000, TO, TO);
     let run = record(&arm);
     assert_eq!(run.out_of_range_tick, vec![None; 4]);
     assert_undisturbed(&arm, "J1 jittered by 3 ms");
@@ -214,35 +215,64 @@ fn j1_with_its_samples_and_commands_jittered_by_3_ms_stays_steady() {
     assert!(p2p < 5.0, "J1 jittered: {p2p:.1} Nm peak to peak");
 }
 
-/// Found, not fixed: the relayed-delay test's failures at load 2 (J1 diverging at its
-/// torsion mode, about 18 Hz, until `SensorOutOfRange`; its samples 1-5 ms old at its
-/// step, about 60 % of them stepped on). Up to 6 ms of jitter both ways does the same
-/// here with the shipped tuning (`q1` 500); with `q1` 50 the same links leave J1 within a
-/// few Nm. A law that falls back to a tuning of that kind while the samples come late is
-/// the remedy this pins (docs/findings.md).
+/// The relayed-delay test's failures at load 2 (J1 diverging at its torsion mode, about
+/// 18 Hz, until `SensorOutOfRange`; its samples 1-5 ms old at its step, about 60 % of
+/// them stepped on). Up to 6 ms of jitter both ways does the same here with the design
+/// alone (`q1` 500). With the shipped configuration the agent falls back to its slower
+/// law (`q1` 50) while the samples come bunched, holds J1 within a few Nm, and returns
+/// to the design once they come on time again.
 #[test]
-fn j1_jittered_by_6_ms_diverges_with_the_shipped_tuning_and_holds_with_a_slower_one() {
-    const TO: u64 = 5000;
-    let shipped = jittered_j1(&SystemConfig::embedded().unwrap(), 6_000_000, TO);
-    let run = record(&shipped);
+fn j1_jittered_by_6_ms_falls_back_to_the_slower_law_holds_and_returns() {
+    const UNTIL: u64 = 5000;
+    const TO: u64 = 8000;
+    let mut alone = SystemConfig::embedded().unwrap();
+    for actuator in alone.actuators.values_mut() {
+        actuator.late_sample_fallback = None;
+    }
+    let design_alone = jittered_j1(&alone, 6_000_000, UNTIL, UNTIL);
+    let run = record(&design_alone);
     let diverged_at = run.out_of_range_tick[0];
-    eprintln!("q1 500, J1 jittered by 6 ms: out of its sensor range at tick {diverged_at:?}");
+    eprintln!("q1 500 alone, J1 jittered by 6 ms: out of its sensor range at tick {diverged_at:?}");
     assert!(
         diverged_at.is_some_and(|t| t > FROM),
-        "the shipped tuning no longer diverges under 6 ms of jitter: {diverged_at:?}"
+        "the design alone no longer diverges under 6 ms of jitter: {diverged_at:?}"
     );
-    let mut config = SystemConfig::embedded().unwrap();
-    config.actuators.get_mut("ag1").unwrap().tuning.q1 = 50.0;
-    let slower = jittered_j1(&config, 6_000_000, TO);
-    let run = record(&slower);
+
+    let shipped = jittered_j1(&SystemConfig::embedded().unwrap(), 6_000_000, UNTIL, TO);
+    let run = record(&shipped);
     assert_eq!(run.out_of_range_tick, vec![None; 4]);
-    assert_undisturbed(&slower, "q1 50, J1 jittered by 6 ms");
-    let p2p = worst_p2p_nm(run, 0);
-    eprintln!("q1 50, J1 jittered by 6 ms: worst p2p {p2p:.2} Nm");
-    assert!(
-        p2p < 10.0,
-        "q1 50, J1 jittered by 6 ms: {p2p:.1} Nm peak to peak"
+    assert_undisturbed(&shipped, "shipped, J1 jittered by 6 ms");
+    let p2p = (FROM..UNTIL)
+        .step_by(500)
+        .map(|t| run.tau_s_p2p_nm(0, t, t + 500))
+        .fold(0.0, f64::max);
+    let after = (UNTIL + 1500..TO)
+        .step_by(500)
+        .map(|t| run.tau_s_p2p_nm(0, t, t + 500))
+        .fold(0.0, f64::max);
+    let j1 = shipped.agent(0).unwrap().core();
+    let late = j1.status().late_samples.unwrap();
+    eprintln!(
+        "shipped, J1 jittered by 6 ms: worst p2p {p2p:.2} Nm; after the jitter {after:.2} Nm; {late:?}"
     );
+    assert!(p2p < 10.0, "J1 jittered by 6 ms: {p2p:.1} Nm peak to peak");
+    assert!(
+        after < 5.0,
+        "J1 after the jitter: {after:.1} Nm peak to peak"
+    );
+    // One switch to the fallback law during the jitter and one back after it.
+    assert_eq!((late.law.as_str(), late.switches), ("nominal", 2));
+    // The other joints saw no gaps.
+    for i in 1..4 {
+        let other = shipped
+            .agent(i)
+            .unwrap()
+            .core()
+            .status()
+            .late_samples
+            .unwrap();
+        assert_eq!(other.switches, 0, "agent {i}");
+    }
 }
 
 #[test]

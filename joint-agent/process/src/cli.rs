@@ -195,6 +195,10 @@ pub struct RunArgs {
     /// Bandwidth of the link-acceleration estimate the acceleration shaping uses, Hz.
     #[arg(long, default_value_t = joint_agent::shaping::DEFAULT_BANDWIDTH_HZ, allow_hyphen_values = true)]
     pub link_acceleration_bandwidth_hz: f64,
+    /// Run the design in force whatever the sample gaps, ignoring the actuator's
+    /// `late_sample_fallback` law (docs/control.md, "The fallback law").
+    #[arg(long)]
+    pub no_late_sample_fallback: bool,
     /// Publish the binary JointState every N samples (real time, counted from the start);
     /// in lockstep after every sample whose plant tick is a multiple of N, so every agent
     /// reports the ticks the supervisor waits for.
@@ -408,6 +412,7 @@ impl RunArgs {
                 .unwrap_or(Shaping::Simple),
             link_acceleration_bandwidth_hz: self.link_acceleration_bandwidth_hz,
             tuning: None,
+            late_sample_fallback: !self.no_late_sample_fallback,
         }
     }
 

@@ -11,6 +11,7 @@
 use protocol::{Faults, SensorSample};
 
 use super::{AgentCore, HeldInteraction, HeldSetpoint, Stop};
+use crate::fallback::{LawInForce, MonitorState};
 use crate::model::Tuning;
 use crate::regulator::RegulatorState;
 use protocol::status::agent::AgentCounters;
@@ -79,6 +80,9 @@ pub struct CoreSnapshot {
     /// The link-acceleration filter: angle, velocity, acceleration, initialised.
     pub link_acceleration: (f64, f64, f64, bool),
     pub interaction: Option<HeldInteractionState>,
+    /// The late-sample rule and the law it put in force (default: nominal, no gaps seen;
+    /// also for an agent without a fallback).
+    pub late_samples: MonitorState,
 }
 
 impl AgentCore {
@@ -124,14 +128,26 @@ impl AgentCore {
                 tau_l_nm: i.tau_l_nm,
                 received_ns: i.received_ns,
             }),
+            late_samples: self
+                .fallback
+                .as_ref()
+                .map_or_else(MonitorState::default, |(_, m)| m.state()),
         }
     }
 
     /// Puts the evolving state back. The regulator in force must have been designed from
     /// `snapshot.tuning` (the replay installs that design first; see
-    /// `crate::blackbox::replay`): only its state is restored here, not its gains.
+    /// `crate::blackbox::replay`): only its state is restored here, and which of its two
+    /// laws (nominal, fallback) is in force.
     pub fn restore(&mut self, snapshot: &CoreSnapshot) {
         self.regulator.restore(snapshot.regulator);
+        if let Some((law, monitor)) = &mut self.fallback {
+            monitor.restore(snapshot.late_samples);
+            self.regulator.set_gains(match snapshot.late_samples.law {
+                LawInForce::Nominal => self.nominal_gains,
+                LawInForce::Fallback => law.gains,
+            });
+        }
         self.retuned_count = snapshot.retuned_count;
         self.retuned_after_tick = snapshot.retuned_after_tick;
         self.last_sample = snapshot.last_sample;
@@ -185,6 +201,8 @@ pub struct CoreOutputs {
     pub tau_g_nm: f64,
     pub active: Faults,
     pub latched: Faults,
+    /// The law in force after the event.
+    pub law: LawInForce,
 }
 
 impl AgentCore {
@@ -199,6 +217,7 @@ impl AgentCore {
             tau_g_nm: self.tau_g_nm,
             active: self.active,
             latched: self.latched,
+            law: self.law_in_force(),
         }
     }
 }

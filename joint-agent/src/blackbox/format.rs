@@ -14,6 +14,7 @@ use crate::agent::{
     HeldSetpointState, SetpointSource, StopState, counters_from_array, counters_to_array,
 };
 use crate::design::{ExogenousGains, Law};
+use crate::fallback::{LawInForce, MonitorState};
 use crate::model::Tuning;
 use crate::regulator::{LawGains, RegulatorState, Transfer};
 use crate::setpoint::SetpointProfile;
@@ -22,11 +23,11 @@ use protocol::Pacing;
 /// The first 8 bytes of every black-box file.
 pub const MAGIC: [u8; 8] = *b"RXBLKBOX";
 /// The format version this code writes and reads.
-pub const VERSION: u16 = 1;
+pub const VERSION: u16 = 2;
 /// Bytes of one record.
 pub const RECORD_SIZE: usize = 152;
 /// Bytes of one checkpoint.
-pub const CHECKPOINT_SIZE: usize = 723;
+pub const CHECKPOINT_SIZE: usize = 748;
 /// Bytes of the fixed part of the header (before the identity JSON).
 pub const FIXED_HEADER_SIZE: usize = 44;
 
@@ -104,6 +105,8 @@ pub struct ReplayParams {
     /// The design's weights where they are not the law's configured ones.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tuning: Option<crate::Tuning>,
+    /// Whether the actuator's late-sample fallback was used.
+    pub late_sample_fallback: bool,
 }
 
 impl ReplayParams {
@@ -128,6 +131,7 @@ impl ReplayParams {
             shaping: p.shaping,
             link_acceleration_bandwidth_hz: p.link_acceleration_bandwidth_hz,
             tuning: p.tuning,
+            late_sample_fallback: p.late_sample_fallback,
         }
     }
 
@@ -170,6 +174,7 @@ impl ReplayParams {
             shaping: self.shaping,
             link_acceleration_bandwidth_hz: self.link_acceleration_bandwidth_hz,
             tuning: self.tuning,
+            late_sample_fallback: self.late_sample_fallback,
         })
     }
 }
@@ -275,7 +280,7 @@ fn put_record(out: &mut Out, r: &Record) {
     out.u32(r.faults_latched);
 }
 
-/// The 723 bytes of a checkpoint.
+/// The 748 bytes of a checkpoint.
 pub fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
     let mut out = Out(Vec::with_capacity(CHECKPOINT_SIZE));
     put_checkpoint(&mut out, c);
@@ -376,6 +381,14 @@ fn put_checkpoint(out: &mut Out, c: &Checkpoint) {
     out.u64(hi.map_or(0, |x| x.tick));
     out.f64(hi.map_or(0.0, |x| x.tau_l_nm));
     out.u64(hi.map_or(0, |x| x.received_ns));
+    let late = &s.late_samples;
+    out.u8(match late.law {
+        LawInForce::Nominal => 0,
+        LawInForce::Fallback => 1,
+    });
+    out.f64(late.missed_per_sample);
+    out.f64(late.switched_at_s);
+    out.u64(late.switches);
 }
 
 /// The header fields a writer gives.
@@ -569,7 +582,7 @@ fn get_record(b: &mut In<'_>, position: u64) -> Result<Record, FormatError> {
     let kind =
         Kind::from_code(kind_code).ok_or_else(|| bad(W, position, "kind", u64::from(kind_code)))?;
     let flags = b.u8(W)?;
-    if flags & !0b111 != 0 {
+    if flags & !0b1111 != 0 {
         return Err(bad(W, position, "flags", u64::from(flags)));
     }
     let mode = b.u8(W)?;
@@ -631,7 +644,7 @@ fn opt_u64(b: &mut In<'_>, index: u64, field: &'static str) -> Result<Option<u64
     Ok(present.then_some(v))
 }
 
-/// Decodes one checkpoint (723 bytes).
+/// Decodes one checkpoint (748 bytes).
 pub fn decode_checkpoint(bytes: &[u8]) -> Result<Checkpoint, FormatError> {
     if bytes.len() != CHECKPOINT_SIZE {
         return Err(FormatError::WrongSize {
@@ -794,6 +807,20 @@ fn get_checkpoint(b: &mut In<'_>) -> Result<Checkpoint, FormatError> {
                     received_ns: b.u64(W)?,
                 };
                 present.then_some(held)
+            },
+            late_samples: {
+                let code = b.u8(W)?;
+                let law = match code {
+                    0 => LawInForce::Nominal,
+                    1 => LawInForce::Fallback,
+                    _ => return Err(bad(W, i, "late_samples_law", u64::from(code))),
+                };
+                MonitorState {
+                    law,
+                    missed_per_sample: b.f64(W)?,
+                    switched_at_s: b.f64(W)?,
+                    switches: b.u64(W)?,
+                }
             },
         },
     })

@@ -142,10 +142,16 @@ fn candidate(core: &AgentCore, tuning: Tuning) -> Result<Candidate, String> {
     let margins =
         retune::check_margins(&built.regulator, &inputs.model, &core.params().tune_rules())
             .map_err(|e| e.to_string())?;
+    let fallback = core
+        .fallback_q1()
+        .map(|q1| retune::build_fallback(&inputs, q1))
+        .transpose()
+        .map_err(|e| format!("the fallback law: {e}"))?;
     Ok(Candidate {
         inputs,
         built,
         margins,
+        fallback,
     })
 }
 

@@ -10,12 +10,14 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
 use super::format::{BlackBoxFile, ReplayParams};
-use super::{FLAG_ACCEPTED, FLAG_ANSWERED, FLAG_RATE_PRESENT, Kind, Record, mode_of};
+use super::{
+    FLAG_ACCEPTED, FLAG_ANSWERED, FLAG_FALLBACK_LAW, FLAG_RATE_PRESENT, Kind, Record, mode_of,
+};
 
 /// The CSV header of [`csv`].
 pub const CSV_COLUMNS: &str = "index,kind,accepted,answered,mode,input_joint,command,now_ns,seq,\
 timestamp_ns,tick,in0,in1,in2,in3,tau_m_nm,command_seq,tau_s_hat_nm,tau_s_dot_hat_nm_per_s,\
-disturbance_hat_nm,disturbance_rate_hat_nm_per_s,tau_l_d_nm,tau_g_nm,faults_active,faults_latched";
+disturbance_hat_nm,disturbance_rate_hat_nm_per_s,tau_l_d_nm,tau_g_nm,faults_active,faults_latched,law";
 
 fn names(bits: u32) -> String {
     Faults::from_bits_retain(bits)
@@ -116,7 +118,7 @@ fn csv_row(out: &mut String, r: &Record) {
     let mode = mode_of(r.mode).map_or("?", |m| m.name());
     let _ = writeln!(
         out,
-        "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+        "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
         r.index,
         r.kind.name(),
         u8::from(r.flags & FLAG_ACCEPTED != 0),
@@ -146,6 +148,11 @@ fn csv_row(out: &mut String, r: &Record) {
         r.tau_g_nm,
         names(r.faults_active),
         names(r.faults_latched),
+        if r.flags & FLAG_FALLBACK_LAW != 0 {
+            "fallback"
+        } else {
+            "nominal"
+        },
     );
 }
 

@@ -20,6 +20,8 @@ pub struct TuneDesk {
     gains_in_force: Value,
     tuning: AgentTuning,
     rules: TuneRules,
+    /// The fallback law's `q1`, designed again with each retune.
+    fallback_q1: Option<f64>,
 }
 
 impl TuneDesk {
@@ -31,6 +33,7 @@ impl TuneDesk {
             gains_in_force: core.gains_in_force().clone(),
             tuning: core.tuning(),
             rules: core.params().tune_rules(),
+            fallback_q1: core.fallback_q1(),
         }
     }
 
@@ -66,6 +69,7 @@ impl TuneDesk {
             &self.in_force,
             &TuneChange::from_request(&request),
             &self.rules,
+            self.fallback_q1,
         )
         .map_err(|e| e.to_string())
     }

@@ -145,6 +145,33 @@ pub struct AgentStatus {
     /// How the process's links are protected (`None`: not said, e.g. in memory).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub links: Option<crate::status::LinkSecurity>,
+    /// The late-sample fallback (`None`: the agent has none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub late_samples: Option<LateSampleStatus>,
+}
+
+/// The late-sample fallback's state, in the status.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LateSampleStatus {
+    /// The law in force: `nominal` or `fallback`.
+    pub law: String,
+    /// The mean number of periods missed before a stepped sample (what the rule judges).
+    pub missed_per_sample: f64,
+    /// Switches so far, either way.
+    pub switches: u64,
+}
+
+/// The fallback law of the info.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FallbackInfo {
+    /// Its weight on `(tau_s - tau_s^D)^2` (the rest of the tuning is the one in force).
+    pub q1: f64,
+    /// Its `K` and `Kw` (the filter, `L`, is the nominal design's).
+    pub gains: Value,
+    /// Its delay margins (null: unstable against one of the links).
+    pub delay_margin_periods: Option<DelayMargins>,
+    /// The switching rule, as configured.
+    pub rule: crate::config::LateSampleFallbackConfig,
 }
 
 /// Where the agent's `tau_s^D` comes from: `"supervisor"`, or `{"local": <profile>}`.
@@ -221,6 +248,9 @@ pub struct AgentInfo {
     pub link_acceleration_bandwidth_hz: f64,
     pub tuning: AgentTuning,
     pub retune_transfer_s: f64,
+    /// The law it falls back to while samples come late (`None`: none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub late_sample_fallback: Option<FallbackInfo>,
     pub status: AgentStatus,
 }
 
@@ -434,6 +464,11 @@ mod tests {
                 interaction: 4,
             },
             links: None,
+            late_samples: Some(LateSampleStatus {
+                law: "nominal".into(),
+                missed_per_sample: 0.01,
+                switches: 0,
+            }),
         }
     }
 
@@ -469,6 +504,7 @@ mod tests {
                 "faults_active",
                 "faults_latched",
                 "joint",
+                "late_samples",
                 "law",
                 "link_acceleration_rad_per_s2",
                 "loop_timing",
@@ -490,6 +526,10 @@ mod tests {
                 "theta_l_rad",
                 "timing_mode",
             ]
+        );
+        assert_eq!(
+            keys(&value["late_samples"]),
+            ["law", "missed_per_sample", "switches"]
         );
         assert_eq!(
             keys(&value["counters"]),
@@ -578,6 +618,15 @@ mod tests {
             link_acceleration_bandwidth_hz: 10.0,
             tuning: tuning(),
             retune_transfer_s: 0.5,
+            late_sample_fallback: Some(FallbackInfo {
+                q1: 50.0,
+                gains: serde_json::json!({"K": [1.0], "Kw": [3.0]}),
+                delay_margin_periods: Some(DelayMargins {
+                    free_link_periods: 6,
+                    clamped_link_periods: 9,
+                }),
+                rule: crate::config::LateSampleFallbackConfig::with_q1(50.0),
+            }),
             status: status(),
         };
         let value = serde_json::to_value(&info).unwrap();
@@ -591,6 +640,7 @@ mod tests {
                 "friction_model",
                 "gains_in_force",
                 "joint",
+                "late_sample_fallback",
                 "law",
                 "limits",
                 "link_acceleration_bandwidth_hz",
