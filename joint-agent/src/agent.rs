@@ -427,13 +427,12 @@ impl AgentCore {
         let fallback = match (&actuator.late_sample_fallback, params.late_sample_fallback) {
             (Some(config), true) => {
                 let rule = FallbackRule::from_config(config, params.sensor_timeout_periods)?;
-                let law = retune::build_fallback(&inputs, config.q1).map_err(|source| {
-                    AgentError::Fallback {
+                let law = retune::build_fallback(&inputs, built.regulator.gains(), config.q1)
+                    .map_err(|source| AgentError::Fallback {
                         joint,
                         q1: config.q1,
                         source,
-                    }
-                })?;
+                    })?;
                 Some((law, LateSampleMonitor::new(rule)))
             }
             _ => None,

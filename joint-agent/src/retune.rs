@@ -247,6 +247,14 @@ pub fn check_margins(
     })
 }
 
+/// `tau_s / tau_s^D` at rest under a law: the motor holds the sensor's torque
+/// (`u = -tau_s`), the filter's disturbance settles to `tau_s` (the link at rest carries
+/// it) and the rates to zero, so `-tau_s = -(k1 + kw_d) tau_s - kw_sp tau_s^D`. 1 is
+/// exact; the paper's JTF1 at `q1` 500 holds 0.991.
+pub fn static_tracking_ratio(gains: &LawGains) -> f64 {
+    gains.kw.setpoint / (1.0 - gains.k[0] - gains.kw.disturbance)
+}
+
 /// The law the agent falls back to while its samples come late
 /// ([`crate::fallback`]): the design of the same inputs with `q1` replaced, so its
 /// filter is the nominal one's and only the law's gains differ.
@@ -264,16 +272,34 @@ pub struct FallbackLaw {
 
 /// Designs the fallback law of `inputs` with `q1`. Its sampled loop must be stable
 /// against the free link, as the nominal design's must; its margins are shown.
-pub fn build_fallback(inputs: &DesignInputs, q1: f64) -> Result<FallbackLaw, DesignError> {
+///
+/// Its set-point gain is then chosen so that it holds the nominal law's static accuracy
+/// ([`static_tracking_ratio`]): the LQ law trades a static error against motor torque,
+/// a smaller `q1` a larger one (arm-hold: about 10x at `q1` 50), and a law that falls
+/// back only for bandwidth should not also give that up. A retune keeps the two matched.
+pub fn build_fallback(
+    inputs: &DesignInputs,
+    nominal: &LawGains,
+    q1: f64,
+) -> Result<FallbackLaw, DesignError> {
     let tuning = Tuning::new(q1, inputs.tuning.q2, inputs.tuning.w_nm2, inputs.tuning.v)?;
     let fallback_inputs = DesignInputs { tuning, ..*inputs };
     let built = build(&fallback_inputs)?;
+    let mut gains = *built.regulator.gains();
+    let ratio = static_tracking_ratio(nominal);
+    gains.kw.setpoint = ratio * (1.0 - gains.k[0] - gains.kw.disturbance);
+    if !gains.kw.setpoint.is_finite() {
+        return Err(DesignError::NotFinite {
+            what: "fallback set-point gain",
+        });
+    }
+    let mut regulator = built.regulator;
+    regulator.set_gains(gains);
     let shown = TuneRules {
         min_delay_margin_periods: 0,
         ..TuneRules::default()
     };
-    let margins = check_margins(&built.regulator, &inputs.model, &shown).ok();
-    let gains = *built.regulator.gains();
+    let margins = check_margins(&regulator, &inputs.model, &shown).ok();
     Ok(FallbackLaw {
         gains,
         tuning,
@@ -310,7 +336,7 @@ pub fn design_candidate(
     let built = build(&inputs)?;
     let margins = check_margins(&built.regulator, &inputs.model, rules)?;
     let fallback = fallback_q1
-        .map(|q1| build_fallback(&inputs, q1))
+        .map(|q1| build_fallback(&inputs, built.regulator.gains(), q1))
         .transpose()
         .map_err(TuneRejection::Fallback)?;
     Ok(Candidate {
@@ -390,6 +416,46 @@ mod tests {
         assert!(c.margins.free_link_periods >= 1 && c.margins.clamped_link_periods >= 1);
         // What is built is what the agent builds from the same inputs.
         assert_eq!(c.built.gains, build(&c.inputs).unwrap().gains);
+    }
+
+    #[test]
+    fn the_fallback_law_holds_the_nominal_static_accuracy() {
+        let current = inputs();
+        let nominal = build(&current).unwrap();
+        let nominal_gains = *nominal.regulator.gains();
+        let ratio = static_tracking_ratio(&nominal_gains);
+        // The paper's JTF1 at q1 500 (docs/control.md): k1 -18.3, k3 -2.81, k4 3.62.
+        assert!((ratio - 0.991).abs() < 0.002, "{ratio}");
+        let fallback = build_fallback(&current, &nominal_gains, 50.0).unwrap();
+        assert!(
+            (static_tracking_ratio(&fallback.gains) - ratio).abs() < 1e-12,
+            "{} vs {ratio}",
+            static_tracking_ratio(&fallback.gains)
+        );
+        // The LQ design at q1 50 alone would hold about ten times the static error.
+        let tuning = Tuning::new(
+            50.0,
+            current.tuning.q2,
+            current.tuning.w_nm2,
+            current.tuning.v,
+        );
+        let slow = build(&DesignInputs {
+            tuning: tuning.unwrap(),
+            ..current
+        })
+        .unwrap();
+        let slow_error = 1.0 - static_tracking_ratio(slow.regulator.gains());
+        assert!(
+            slow_error > 5.0 * (1.0 - ratio),
+            "{slow_error} vs {}",
+            1.0 - ratio
+        );
+        // Only the set-point gain differs from that design.
+        assert_eq!(fallback.gains.k, slow.regulator.gains().k);
+        assert_eq!(
+            fallback.gains.kw.disturbance,
+            slow.regulator.gains().kw.disturbance
+        );
     }
 
     #[test]

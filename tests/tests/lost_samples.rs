@@ -11,15 +11,14 @@
 //! estimates came out `k` times wrong. The agent now predicts the estimate through the
 //! ticks it did not see with the torque the plant held (`Regulator::predict_missed`).
 //!
-//! Found, not fixed: the gains stay those designed for one period, and a joint that sees
-//! only every third sample runs them with the torque held three periods. J4 then builds
-//! a bounded cycle (1 period of delay on every joint): with J4 alone lossy, 10 Nm peak to
-//! peak 4-5 s after the loss starts, 31 Nm the second after, then 82-90 Nm, never near its
-//! range and nothing trips; it drags J2 to 22-25 Nm and J1 to 4-9 Nm, J3 stays within
-//! 4 Nm (`j4_seeing_every_third_sample_cycles_but_stays_bounded`; with every joint lossy,
-//! over 13 s: J4 79-93, J2 30-36, J1 up to 13 Nm). Every second sample is fine on every
-//! joint. A design for the period actually seen (a gain table over 1-5 periods) would be
-//! the remedy.
+//! Found: the gains stay those designed for one period, and a joint that sees only every
+//! third sample runs them with the torque held three periods. With the design alone J4
+//! builds a cycle that grows to 80-100 Nm peak to peak over 5-9 s (every 4th sample: into
+//! its torque limit; every 5th: out of its sensor range), dragging J2 and J1 with it. The
+//! agents now watch how many periods their samples miss and fall back to a slower law
+//! while the gaps last (`joint_agent::fallback`), a law that keeps the nominal one's static
+//! accuracy: within a few Nm at every `k` up to 5, no torque limit reached, the static
+//! transparency error back to its no-loss value within a second up to `k` = 4.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -225,12 +224,8 @@ fn j1_with_its_samples_and_commands_jittered_by_3_ms_stays_steady() {
 fn j1_jittered_by_6_ms_falls_back_to_the_slower_law_holds_and_returns() {
     const UNTIL: u64 = 5000;
     const TO: u64 = 8000;
-    let mut alone = SystemConfig::embedded().unwrap();
-    for actuator in alone.actuators.values_mut() {
-        actuator.late_sample_fallback = None;
-    }
-    let design_alone = jittered_j1(&alone, 6_000_000, UNTIL, UNTIL);
-    let run = record(&design_alone);
+    let alone = jittered_j1(&design_alone(), 6_000_000, UNTIL, UNTIL);
+    let run = record(&alone);
     let diverged_at = run.out_of_range_tick[0];
     eprintln!("q1 500 alone, J1 jittered by 6 ms: out of its sensor range at tick {diverged_at:?}");
     assert!(
@@ -275,41 +270,151 @@ fn j1_jittered_by_6_ms_falls_back_to_the_slower_law_holds_and_returns() {
     }
 }
 
-#[test]
-fn j4_seeing_every_third_sample_cycles_but_stays_bounded() {
-    // Found, not fixed (the module documentation): J4 alone sees every third sample,
-    // every joint with 1 period of loop delay, for 9 s.
-    const TO: u64 = 10_000;
-    let config = SystemConfig::embedded().unwrap();
+/// `config`'s arm in arm-hold to `to`, every joint with one period of loop delay, the
+/// joints in `joints` seeing every `every`-th sample from `FROM` on.
+fn lossy_arm(config: &SystemConfig, joints: &[usize], every: u64, to: u64) -> Arm {
     let options = ArmOptions {
         record: true,
         ..ArmOptions::real_time()
     };
-    let mut arm = Arm::with_options(&config, "arm-hold", 1, 10.0, &options).unwrap();
+    let mut arm = Arm::with_options(config, "arm-hold", 1, to as f64 / 1000.0, &options).unwrap();
     for joint in 0..arm.agents.len() {
         arm.delay_commands(joint, 1).unwrap();
     }
-    arm.fault_link(&JointLinkFault {
-        joint: 3,
-        from_tick: FROM,
-        until_tick: TO,
-        sample_delay_ticks: 0,
-        sample_jitter_ns: 0,
-        command_delay_ticks: 0,
-        command_jitter_ns: 0,
-        sample_every_ticks: 3,
-    })
-    .unwrap();
-    arm.run_to_tick(TO).unwrap();
-    let run = record(&arm);
-    for (j, name) in run.joints.iter().enumerate() {
-        let windows: Vec<String> = (FROM..TO)
-            .step_by(1000)
-            .map(|t| format!("{:.1}", run.tau_s_p2p_nm(j, t, t + 1000)))
-            .collect();
-        eprintln!("{name}: p2p per 1 s window: {}", windows.join(" "));
+    for &joint in joints {
+        arm.fault_link(&JointLinkFault {
+            joint,
+            from_tick: FROM,
+            until_tick: to,
+            sample_delay_ticks: 0,
+            sample_jitter_ns: 0,
+            command_delay_ticks: 0,
+            command_jitter_ns: 0,
+            sample_every_ticks: every,
+        })
+        .unwrap();
     }
-    // Bounded: no joint reaches its sensor range and nothing trips.
+    // A run that stops (a latched fault) ends early; what it recorded is what is judged.
+    let _ = arm.run_to_tick(to);
+    arm
+}
+
+/// The config with no agent falling back: the design alone.
+fn design_alone() -> SystemConfig {
+    let mut config = SystemConfig::embedded().unwrap();
+    for actuator in config.actuators.values_mut() {
+        actuator.late_sample_fallback = None;
+    }
+    config
+}
+
+/// The mean and the rms of the true `tau_l` of `joint` over ticks `[from, to)`:
+/// arm-hold's transparency error (the exercise asks for none), static and in all.
+fn tau_l_mean_rms_nm(run: &ArmRecord, joint: usize, from: u64, to: u64) -> (f64, f64) {
+    let tau_l: Vec<f64> = run.rows[joint]
+        .iter()
+        .filter(|r| r.tick >= from && r.tick < to)
+        .map(|r| r.tau_l_nm)
+        .collect();
+    let n = tau_l.len().max(1) as f64;
+    let mean = tau_l.iter().sum::<f64>() / n;
+    let rms = (tau_l.iter().map(|t| t * t).sum::<f64>() / n).sqrt();
+    (mean, rms)
+}
+
+/// The largest peak-to-peak `tau_s` of `joint` over the 1 s windows of `[from, to)`.
+fn worst_1s_p2p_nm(run: &ArmRecord, joint: usize, from: u64, to: u64) -> f64 {
+    (from..to)
+        .step_by(1000)
+        .map(|t| run.tau_s_p2p_nm(joint, t, t + 1000))
+        .fold(0.0, f64::max)
+}
+
+/// J4 alone sees every third sample, every joint with one period of loop delay. With
+/// the design alone (gains for one period, the torque held three) J4 builds a cycle that
+/// grows to 80-100 Nm peak to peak over 5-9 s; the shipped agent falls back to its slower
+/// law within a second of the loss and holds J4 within a few Nm, no torque limit reached.
+#[test]
+fn j4_seeing_every_third_sample_falls_back_and_stays_within_a_few_nm() {
+    const TO: u64 = 10_000;
+    const SHIPPED_TO: u64 = 6000;
+    let alone = lossy_arm(&design_alone(), &[3], 3, TO);
+    let run = record(&alone);
+    let grown = worst_1s_p2p_nm(run, 3, TO - 2000, TO);
+    eprintln!("design alone, J4 every 3rd sample: worst p2p over the last 2 s {grown:.1} Nm");
+    assert!(
+        grown > 30.0,
+        "the design alone no longer cycles with J4 seeing every 3rd sample: {grown:.1} Nm"
+    );
+
+    let shipped = lossy_arm(&SystemConfig::embedded().unwrap(), &[3], 3, SHIPPED_TO);
+    let run = record(&shipped);
     assert_eq!(run.out_of_range_tick, vec![None; 4]);
-    assert_undisturbed(&arm, "J4 every 3rd sample");
+    assert_undisturbed(&shipped, "shipped, J4 every 3rd sample");
+    for (j, name) in run.joints.iter().enumerate() {
+        let p2p = worst_1s_p2p_nm(run, j, FROM + 1000, SHIPPED_TO);
+        eprintln!("shipped, J4 every 3rd sample: {name} worst p2p per 1 s {p2p:.2} Nm");
+        assert!(p2p < 5.0, "{name}: {p2p:.1} Nm peak to peak");
+        let limited = shipped
+            .agent(j)
+            .unwrap()
+            .core()
+            .counters()
+            .torque_limited_steps;
+        assert_eq!(limited, 0, "{name} reached its torque limit");
+    }
+    let j4 = shipped
+        .agent(3)
+        .unwrap()
+        .core()
+        .status()
+        .late_samples
+        .unwrap();
+    assert_eq!((j4.law.as_str(), j4.switches), ("fallback", 1), "{j4:?}");
+}
+
+/// Every joint seeing only every `k`-th sample (2-5) with one period of delay. The design
+/// alone holds `k` = 2 and 3 but not 4 (J4 cycles into its torque limit) or 5 (J4 leaves
+/// its sensor range). The shipped agents fall back and stay within a few Nm at every
+/// `k`, no torque limit reached, and from a second into the loss every joint's static
+/// transparency error (the mean true `tau_l`) is its no-loss one: the fallback law holds
+/// the nominal law's static accuracy, up to `k` = 4. At `k` = 5 it does not quite: J4's
+/// static error doubles, and every joint's `tau_l` rms grows to 2-6 times the no-loss one.
+#[test]
+fn every_joint_seeing_every_kth_sample_with_a_period_of_delay_settles() {
+    const TO: u64 = 5000;
+    const SETTLED: u64 = FROM + 1000;
+    let config = SystemConfig::embedded().unwrap();
+    let clean = lossy_arm(&config, &[], 1, TO);
+    let clean_tau_l: Vec<(f64, f64)> = (0..4)
+        .map(|j| tau_l_mean_rms_nm(record(&clean), j, SETTLED, TO))
+        .collect();
+    eprintln!("no loss: tau_l (mean, rms) {clean_tau_l:.2?} Nm");
+    for every in [2, 3, 4, 5] {
+        let arm = lossy_arm(&config, &[0, 1, 2, 3], every, TO);
+        let run = record(&arm);
+        let what = format!("every joint every {every}th sample");
+        assert_eq!(run.out_of_range_tick, vec![None; 4], "{what}");
+        assert_undisturbed(&arm, &what);
+        for (j, name) in run.joints.iter().enumerate() {
+            let p2p = worst_1s_p2p_nm(run, j, SETTLED, TO);
+            let (mean, rms) = tau_l_mean_rms_nm(run, j, SETTLED, TO);
+            let (clean_mean, clean_rms) = clean_tau_l[j];
+            let limited = arm.agent(j).unwrap().core().counters().torque_limited_steps;
+            eprintln!(
+                "{what}: {name} worst p2p per 1 s {p2p:.2} Nm, tau_l mean {mean:.2} rms {rms:.2} Nm \
+                 (no loss {clean_mean:.2}, {clean_rms:.2})"
+            );
+            assert!(p2p < 5.0, "{what}: {name} {p2p:.1} Nm peak to peak");
+            assert_eq!(limited, 0, "{what}: {name} reached its torque limit");
+            // Every 5th sample is short of the goal: J4's static error 0.41 Nm against
+            // 0.17 without loss, the others within 0.06 Nm (a gain set designed for the
+            // gap would be the next step). The bound there guards what is reached.
+            let tolerance_nm = if every < 5 { 0.1 } else { 0.3 };
+            assert!(
+                (mean - clean_mean).abs() < tolerance_nm,
+                "{what}: {name} static tau_l error {mean:.2} Nm, {clean_mean:.2} without loss"
+            );
+        }
+    }
 }

@@ -144,7 +144,7 @@ fn candidate(core: &AgentCore, tuning: Tuning) -> Result<Candidate, String> {
             .map_err(|e| e.to_string())?;
     let fallback = core
         .fallback_q1()
-        .map(|q1| retune::build_fallback(&inputs, q1))
+        .map(|q1| retune::build_fallback(&inputs, built.regulator.gains(), q1))
         .transpose()
         .map_err(|e| format!("the fallback law: {e}"))?;
     Ok(Candidate {
