@@ -2296,6 +2296,16 @@ mod tests {
     /// with the last command held and the agent seeing only the ticks `seen` lets
     /// through: the commands it sent, by tick (NaN where it saw nothing).
     fn gappy(core: &mut AgentCore, steps: u64, seen: impl Fn(u64) -> bool) -> Vec<f64> {
+        gappy_watched(core, steps, seen, |_, _, _| {})
+    }
+
+    /// [`gappy`], with `watch(core, tick, command)` called after each step the agent made.
+    fn gappy_watched(
+        core: &mut AgentCore,
+        steps: u64,
+        seen: impl Fn(u64) -> bool,
+        mut watch: impl FnMut(&AgentCore, u64, f64),
+    ) -> Vec<f64> {
         let model =
             JointModel::from_actuator(SystemConfig::embedded().unwrap().actuator("ag1").unwrap())
                 .unwrap();
@@ -2310,6 +2320,7 @@ mod tests {
                     .on_sensor(&sample(tick, e[0]), tick * MS)
                     .unwrap()
                     .tau_m_nm;
+                watch(core, tick, tau_m);
                 out.push(tau_m);
             } else {
                 out.push(f64::NAN);
@@ -2337,27 +2348,13 @@ mod tests {
         let mut switches = Vec::new();
         let mut commands = Vec::new();
         let mut law = LawInForce::Nominal;
-        let model =
-            JointModel::from_actuator(SystemConfig::embedded().unwrap().actuator("ag1").unwrap())
-                .unwrap();
-        let (ad, bd) = crate::design::zoh(&model.a(), &model.b(), 1e-3);
-        let bd = bd.column(0).into_owned();
-        let mut e = nalgebra::DVector::from_column_slice(&[0.0, 0.0]);
-        let mut tau_m = 0.0;
-        for tick in 0..4000u64 {
-            if seen(tick) {
-                tau_m = core
-                    .on_sensor(&sample(tick, e[0]), tick * MS)
-                    .unwrap()
-                    .tau_m_nm;
-                commands.push((tick, tau_m));
-                if core.law_in_force() != law {
-                    law = core.law_in_force();
-                    switches.push((tick, law));
-                }
+        gappy_watched(&mut core, 4000, seen, |core, tick, tau_m| {
+            commands.push((tick, tau_m));
+            if core.law_in_force() != law {
+                law = core.law_in_force();
+                switches.push((tick, law));
             }
-            e = &ad * &e + &bd * tau_m;
-        }
+        });
         eprintln!("switches: {switches:?}");
         assert_eq!(switches.len(), 2, "{switches:?}");
         let (entered, left) = (switches[0], switches[1]);

@@ -34,27 +34,7 @@ const UNTIL: u64 = 4000;
 /// `FROM` to `UNTIL`, every joint with `delay_periods` of loop delay.
 fn lossy_run(joints: &[usize], every: u64, delay_periods: u64) -> Arm {
     let config = SystemConfig::embedded().unwrap();
-    let options = ArmOptions {
-        record: true,
-        ..ArmOptions::real_time()
-    };
-    let mut arm = Arm::with_options(&config, "arm-hold", 1, 4.0, &options).unwrap();
-    for joint in 0..arm.agents.len() {
-        arm.delay_commands(joint, delay_periods).unwrap();
-    }
-    for &joint in joints {
-        arm.fault_link(&JointLinkFault {
-            joint,
-            from_tick: FROM,
-            until_tick: UNTIL,
-            sample_delay_ticks: 0,
-            sample_jitter_ns: 0,
-            command_delay_ticks: 0,
-            command_jitter_ns: 0,
-            sample_every_ticks: every,
-        })
-        .unwrap();
-    }
+    let mut arm = lossy_set_up(&config, joints, every, delay_periods, UNTIL);
     arm.run_to_tick(UNTIL).unwrap();
     // The set-up: of the 3000 samples each lossy joint was sent in the stretch, all but
     // every `every`-th were lost, and nothing else.
@@ -68,6 +48,41 @@ fn lossy_run(joints: &[usize], every: u64, delay_periods: u64) -> Arm {
         lost_per_joint * joints.len() as u64,
         "every {every}, joints {joints:?}"
     );
+    arm
+}
+
+/// `config`'s arm in arm-hold, recorded, planned to `until`: every joint with
+/// `delay_periods` of loop delay, the joints in `joints` seeing every `every`-th sample
+/// from `FROM` to `until`. Not run yet.
+fn lossy_set_up(
+    config: &SystemConfig,
+    joints: &[usize],
+    every: u64,
+    delay_periods: u64,
+    until: u64,
+) -> Arm {
+    let options = ArmOptions {
+        record: true,
+        ..ArmOptions::real_time()
+    };
+    let mut arm =
+        Arm::with_options(config, "arm-hold", 1, until as f64 / 1000.0, &options).unwrap();
+    for joint in 0..arm.agents.len() {
+        arm.delay_commands(joint, delay_periods).unwrap();
+    }
+    for &joint in joints {
+        arm.fault_link(&JointLinkFault {
+            joint,
+            from_tick: FROM,
+            until_tick: until,
+            sample_delay_ticks: 0,
+            sample_jitter_ns: 0,
+            command_delay_ticks: 0,
+            command_jitter_ns: 0,
+            sample_every_ticks: every,
+        })
+        .unwrap();
+    }
     arm
 }
 
@@ -273,27 +288,7 @@ fn j1_jittered_by_6_ms_falls_back_to_the_slower_law_holds_and_returns() {
 /// `config`'s arm in arm-hold to `to`, every joint with one period of loop delay, the
 /// joints in `joints` seeing every `every`-th sample from `FROM` on.
 fn lossy_arm(config: &SystemConfig, joints: &[usize], every: u64, to: u64) -> Arm {
-    let options = ArmOptions {
-        record: true,
-        ..ArmOptions::real_time()
-    };
-    let mut arm = Arm::with_options(config, "arm-hold", 1, to as f64 / 1000.0, &options).unwrap();
-    for joint in 0..arm.agents.len() {
-        arm.delay_commands(joint, 1).unwrap();
-    }
-    for &joint in joints {
-        arm.fault_link(&JointLinkFault {
-            joint,
-            from_tick: FROM,
-            until_tick: to,
-            sample_delay_ticks: 0,
-            sample_jitter_ns: 0,
-            command_delay_ticks: 0,
-            command_jitter_ns: 0,
-            sample_every_ticks: every,
-        })
-        .unwrap();
-    }
+    let mut arm = lossy_set_up(config, joints, every, 1, to);
     // A run that stops (a latched fault) ends early; what it recorded is what is judged.
     let _ = arm.run_to_tick(to);
     arm
