@@ -4,7 +4,8 @@
 //! |---|---|---|---|---|
 //! | [`Traffic::Control`] real time: sensor samples, motor commands, setpoints | RealTime | Drop | no | the loop must never block on the network; a late sample is worthless and the receiver counts the gap (seq) |
 //! | [`Traffic::Control`] lockstep | RealTime | Block | no | the plant waits for every command anyway; a dropped sample would break bit-for-bit repeatability |
-//! | [`Traffic::SafetyCommand`]: e-stop, reset, protective stop | InteractiveHigh | Block | yes | must not be lost; one below RealTime so a blocking put cannot stall the Drop control queue (zenoh #2584) |
+//! | [`Traffic::SafetyCommand`] real time: e-stop, reset, protective stop | InteractiveHigh | Block | yes | must not be lost; one below RealTime so a blocking put cannot stall the Drop control queue (zenoh #2584) |
+//! | [`Traffic::SafetyCommand`] lockstep | RealTime | Block | yes | in the control traffic's own queue, so a stop reaches an agent before the setpoints and samples that follow it (a lower priority may be overtaken by them, and the stop would land ticks late) |
 //! | [`Traffic::Telemetry`]: joint state, JSON status | DataLow | Drop | no | for people and logs; may batch and be lost under load |
 //! | [`Traffic::Truth`] real time / lockstep | Data | Drop / Block | no | evaluation data: complete in lockstep, never slows a real-time plant |
 //!
@@ -43,6 +44,16 @@ const fn congestion_control(pacing: Pacing) -> CongestionControl {
     }
 }
 
+/// Zenoh sends a higher priority first and keeps order only within one, so in lockstep,
+/// where the ticks follow causally from the setpoints, a stop shares the control queue;
+/// in real time it stays below it, where a blocking put must not stall the Drop queue.
+const fn safety_priority(pacing: Pacing) -> Priority {
+    match pacing {
+        Pacing::RealTime => Priority::InteractiveHigh,
+        Pacing::Lockstep => Priority::RealTime,
+    }
+}
+
 /// The QoS of `traffic` under `pacing` (see the table in the module documentation).
 pub const fn publisher_qos(traffic: Traffic, pacing: Pacing) -> PublisherQos {
     match traffic {
@@ -52,7 +63,7 @@ pub const fn publisher_qos(traffic: Traffic, pacing: Pacing) -> PublisherQos {
             express: false,
         },
         Traffic::SafetyCommand => PublisherQos {
-            priority: Priority::InteractiveHigh,
+            priority: safety_priority(pacing),
             congestion_control: CongestionControl::Block,
             express: true,
         },
@@ -92,9 +103,14 @@ pub fn json_encoding() -> Encoding {
 /// not; unset or anything else keeps the table above.
 pub const CONTROL_EXPRESS_ENV: &str = "REHABEXOS_CONTROL_EXPRESS";
 
-/// `qos` with the [`CONTROL_EXPRESS_ENV`] override applied (`value`: the variable's).
-pub fn with_express_override(qos: PublisherQos, value: Option<&str>) -> PublisherQos {
-    if qos.priority != Priority::RealTime {
+/// `qos` of `traffic` with the [`CONTROL_EXPRESS_ENV`] override applied (`value`: the
+/// variable's): only control traffic is touched.
+pub fn with_express_override(
+    traffic: Traffic,
+    qos: PublisherQos,
+    value: Option<&str>,
+) -> PublisherQos {
+    if traffic != Traffic::Control {
         return qos;
     }
     let express = match value {
@@ -105,14 +121,20 @@ pub fn with_express_override(qos: PublisherQos, value: Option<&str>) -> Publishe
     PublisherQos { express, ..qos }
 }
 
-/// Declares a publisher on `key` with this QoS and encoding.
+/// Declares a publisher on `key` with the QoS of `traffic` under `pacing` and this
+/// encoding.
 pub fn declare_publisher(
     session: &Session,
     key: String,
-    qos: PublisherQos,
+    traffic: Traffic,
+    pacing: Pacing,
     encoding: Encoding,
 ) -> zenoh::Result<Publisher<'static>> {
-    let qos = with_express_override(qos, std::env::var(CONTROL_EXPRESS_ENV).ok().as_deref());
+    let qos = with_express_override(
+        traffic,
+        publisher_qos(traffic, pacing),
+        std::env::var(CONTROL_EXPRESS_ENV).ok().as_deref(),
+    );
     session
         .declare_publisher(key)
         .priority(qos.priority)
@@ -128,17 +150,45 @@ mod tests {
 
     #[test]
     fn the_express_override_touches_only_control_traffic() {
-        let control = publisher_qos(Traffic::Control, Pacing::RealTime);
-        let safety = publisher_qos(Traffic::SafetyCommand, Pacing::RealTime);
-        assert!(!control.express, "control traffic is batched by default");
-        assert!(with_express_override(control, Some("1")).express);
-        assert!(!with_express_override(control, Some("0")).express);
-        assert!(!with_express_override(control, Some("yes")).express);
-        assert!(!with_express_override(control, None).express);
-        assert!(with_express_override(safety, Some("0")).express);
+        for pacing in [Pacing::RealTime, Pacing::Lockstep] {
+            let control = publisher_qos(Traffic::Control, pacing);
+            let safety = publisher_qos(Traffic::SafetyCommand, pacing);
+            let c = Traffic::Control;
+            assert!(!control.express, "control traffic is batched by default");
+            assert!(with_express_override(c, control, Some("1")).express);
+            assert!(!with_express_override(c, control, Some("0")).express);
+            assert!(!with_express_override(c, control, Some("yes")).express);
+            assert!(!with_express_override(c, control, None).express);
+            assert!(with_express_override(Traffic::SafetyCommand, safety, Some("0")).express);
+            assert_eq!(
+                with_express_override(c, control, Some("1")).priority,
+                Priority::RealTime
+            );
+        }
+    }
+
+    /// In lockstep a stop must not be overtaken by the setpoints sent after it (zenoh
+    /// orders messages only within a priority); in real time it stays below the Drop
+    /// control queue.
+    #[test]
+    fn in_lockstep_a_stop_shares_the_control_queue() {
+        let lockstep = |t| publisher_qos(t, Pacing::Lockstep);
         assert_eq!(
-            with_express_override(control, Some("1")).priority,
-            Priority::RealTime
+            lockstep(Traffic::SafetyCommand).priority,
+            lockstep(Traffic::Control).priority
+        );
+        assert_eq!(
+            lockstep(Traffic::SafetyCommand).congestion_control,
+            CongestionControl::Block
+        );
+        let real_time = |t| publisher_qos(t, Pacing::RealTime);
+        assert_eq!(
+            real_time(Traffic::SafetyCommand).priority,
+            Priority::InteractiveHigh
+        );
+        assert_eq!(
+            real_time(Traffic::Control).congestion_control,
+            CongestionControl::Drop
         );
     }
 }

@@ -53,7 +53,7 @@ use zenoh::query::{Query, Queryable};
 use zenoh::sample::{Sample, SampleKind};
 
 use crate::context::{ZenohContext, ZenohError};
-use crate::qos::{declare_publisher, json_encoding, publisher_qos, wire_encoding};
+use crate::qos::{declare_publisher, json_encoding, wire_encoding};
 use crate::spin::SpinMargin;
 
 /// How messages reach the node (module documentation).
@@ -567,7 +567,8 @@ pub fn run_node_with<N: Node + Send + 'static>(
             declare_publisher(
                 session,
                 publication.key.clone(),
-                publisher_qos(publication.traffic, options.pacing),
+                publication.traffic,
+                options.pacing,
                 encoding,
             )
             .context_zenoh(format!("declaring the publisher on {}", publication.key))?,

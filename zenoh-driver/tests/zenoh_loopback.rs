@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 use protocol::Pacing;
 use protocol::{JointId, Keys, SensorSample, decode, encode};
 use zenoh::Wait;
-use zenoh_driver::qos::{Traffic, declare_publisher, publisher_qos, wire_encoding};
+use zenoh_driver::qos::{Traffic, declare_publisher, wire_encoding};
 use zenoh_driver::{Role, ZenohArgs};
 
 const DEADLINE: Duration = Duration::from_secs(15);
@@ -61,7 +61,8 @@ fn pass_one_sample(from: &zenoh::Session, to: &zenoh::Session, keys: &Keys) -> S
     let publisher = declare_publisher(
         from,
         keys.sensor(joint),
-        publisher_qos(Traffic::Control, Pacing::RealTime),
+        Traffic::Control,
+        Pacing::RealTime,
         wire_encoding(),
     )
     .unwrap();
@@ -144,4 +145,77 @@ fn liveliness_tokens_are_found_under_the_prefix_wildcard() {
         std::thread::sleep(Duration::from_millis(50));
     }
     panic!("liveliness token not found within {DEADLINE:?}");
+}
+
+/// Sends `rounds` of one stop then three control messages from `from` to `to` with the
+/// QoS of `pacing`; returns what arrived, in order: `(is_stop, round)`.
+fn stop_then_control(
+    from: &zenoh::Session,
+    to: &zenoh::Session,
+    keys: &Keys,
+    pacing: Pacing,
+    rounds: u64,
+) -> Vec<(bool, u64)> {
+    use std::sync::{Arc, Mutex};
+    let joint = JointId::new(1).unwrap();
+    let arrived = Arc::new(Mutex::new(Vec::new()));
+    let sink = Arc::clone(&arrived);
+    let stop_key = keys.supervisor_command();
+    let _subscriber = to
+        .declare_subscriber(keys.everything())
+        .callback(move |s| {
+            let is_stop = s.key_expr().as_str() == stop_key;
+            let msg: SensorSample = decode(&s.payload().to_bytes()).unwrap();
+            sink.lock().unwrap().push((is_stop, msg.seq));
+        })
+        .wait()
+        .unwrap();
+    let publish = |key, traffic| declare_publisher(from, key, traffic, pacing, wire_encoding());
+    let stop = publish(keys.supervisor_command(), Traffic::SafetyCommand).unwrap();
+    let control = publish(keys.setpoint(joint), Traffic::Control).unwrap();
+    // Wait for the route: round 0 until both kinds arrive.
+    let start = Instant::now();
+    loop {
+        stop.put(encode(&sample(0)).unwrap()).wait().unwrap();
+        control.put(encode(&sample(0)).unwrap()).wait().unwrap();
+        std::thread::sleep(Duration::from_millis(20));
+        let got = arrived.lock().unwrap().clone();
+        if got.iter().any(|a| a.0) && got.iter().any(|a| !a.0) {
+            break;
+        }
+        assert!(start.elapsed() < DEADLINE, "no route within {DEADLINE:?}");
+    }
+    std::thread::sleep(Duration::from_millis(100));
+    arrived.lock().unwrap().clear();
+    for round in 1..=rounds {
+        stop.put(encode(&sample(round)).unwrap()).wait().unwrap();
+        for _ in 0..3 {
+            control.put(encode(&sample(round)).unwrap()).wait().unwrap();
+        }
+    }
+    let start = Instant::now();
+    while arrived.lock().unwrap().len() < 4 * rounds as usize && start.elapsed() < DEADLINE {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    arrived.lock().unwrap().clone()
+}
+
+/// In lockstep a supervisor's stop and the setpoints it sends after it reach an agent in
+/// that order (zenoh orders messages only within one priority), so the stop takes effect
+/// at a known tick however loaded the machine.
+#[test]
+fn in_lockstep_a_stop_is_never_overtaken_by_the_control_traffic_after_it() {
+    let prefix = unique_prefix("stop-order");
+    let port = free_port();
+    let hub = hub_args(port, &prefix).open(Role::Hub).unwrap();
+    let member = member_args(port, &prefix).open(Role::Member).unwrap();
+    let keys = hub_args(port, &prefix).keys().unwrap();
+    let rounds = 2000;
+    let got = stop_then_control(&hub, &member, &keys, Pacing::Lockstep, rounds);
+    assert_eq!(got.len(), 4 * rounds as usize, "lockstep loses nothing");
+    let expected: Vec<(bool, u64)> = (1..=rounds)
+        .flat_map(|r| [(true, r), (false, r), (false, r), (false, r)])
+        .collect();
+    let first_out_of_order = got.iter().zip(&expected).position(|(a, b)| a != b);
+    assert_eq!(first_out_of_order, None, "{:?}", &got[..got.len().min(40)]);
 }

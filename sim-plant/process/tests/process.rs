@@ -17,7 +17,7 @@ use protocol::status::plant::{PlantInfo, PlantStatus, RunState, RunSummary, Stop
 use protocol::{JointId, Keys, MotorCommand, Pacing, SensorSample, SupervisorTick};
 use zenoh::Wait;
 use zenoh_driver::qos::{declare_publisher, wire_encoding};
-use zenoh_driver::{Role, Traffic, ZenohArgs, publisher_qos};
+use zenoh_driver::{Role, Traffic, ZenohArgs};
 
 const CHILD_TIMEOUT: Duration = Duration::from_secs(120);
 
@@ -138,7 +138,8 @@ fn fake_agent(
     let publisher = declare_publisher(
         session,
         keys.command(j1),
-        publisher_qos(Traffic::Control, Pacing::Lockstep),
+        Traffic::Control,
+        Pacing::Lockstep,
         wire_encoding(),
     )
     .unwrap();

@@ -36,9 +36,9 @@ use rehabexos_tests::floor::TopologyFloor;
 use rehabexos_tests::procs::try_binary;
 use sim_plant::{LatencyHistogram, LatencySummary};
 use zenoh::Wait;
+use zenoh_driver::Traffic;
 use zenoh_driver::session::{Role, ZenohArgs};
 use zenoh_driver::spin::SpinMargin;
-use zenoh_driver::{Traffic, publisher_qos};
 
 use crate::floor_cmd::{FloorSpec, topology_floor};
 use crate::launch_cmd::{Running, TRANSPORT_LOG_FILTER, spawn, spawn_marked, terminate, wait_all};
@@ -301,7 +301,8 @@ fn echo_publisher(
         EchoQos::Project => zenoh_driver::qos::declare_publisher(
             session,
             key,
-            publisher_qos(Traffic::Control, Pacing::RealTime),
+            Traffic::Control,
+            Pacing::RealTime,
             zenoh_driver::qos::wire_encoding(),
         ),
     }
