@@ -36,6 +36,7 @@ fn regulator_step(bencher: divan::Bencher) {
             motor_velocity_rad_per_s: 0.1,
             tau_s_d_nm: 5.0,
             tau_s_d_rate_nm_per_s: 0.0,
+            deflection_rad: None,
         };
         black_box(reg.step(black_box(&input)))
     });

@@ -60,7 +60,7 @@ use thiserror::Error;
 
 use crate::design::{DesignError, Law};
 use crate::fallback::{FallbackRule, LateSampleMonitor, LawInForce, MonitorState};
-use crate::model::{FrictionModel, JointModel, Tuning};
+use crate::model::{Filter, FrictionModel, JointModel, Tuning};
 use crate::regulator::{LawGains, Regulator, StepInput, TorqueLimits};
 use crate::retune::{self, Candidate, DesignInputs, FallbackLaw, TuneRules};
 use crate::setpoint::SetpointProfile;
@@ -154,6 +154,9 @@ pub struct AgentParams {
     /// Fall back to the actuator's `late_sample_fallback` law while samples come late
     /// (where it has one).
     pub late_sample_fallback: bool,
+    /// What the Kalman filter reads: the sensor alone (the paper's) or the encoders'
+    /// deflection too.
+    pub filter: Filter,
 }
 
 impl AgentParams {
@@ -186,6 +189,7 @@ impl AgentParams {
             link_acceleration_bandwidth_hz: shaping::DEFAULT_BANDWIDTH_HZ,
             tuning: None,
             late_sample_fallback: true,
+            filter: Filter::Torque,
         }
     }
 }
@@ -399,7 +403,8 @@ impl AgentCore {
         let model = JointModel::from_actuator(actuator).map_err(|e| rejected(e.into()))?;
         let tuning = match params.tuning {
             Some(tuning) => tuning,
-            None => Tuning::for_law(actuator, params.law).map_err(|e| rejected(e.into()))?,
+            None => Tuning::for_law_and_filter(actuator, params.law, params.filter)
+                .map_err(|e| rejected(e.into()))?,
         };
         let limits = TorqueLimits::new(
             actuator.motor_torque_max_nm,
@@ -422,6 +427,7 @@ impl AgentCore {
             period_s: params.period_s,
             limits,
             friction,
+            measurement: params.filter.measurement(actuator)?,
         };
         let built = retune::build(&inputs).map_err(rejected)?;
         let fallback = match (&actuator.late_sample_fallback, params.late_sample_fallback) {
@@ -859,7 +865,10 @@ impl AgentCore {
         let mut limited = Faults::NONE;
         match mode {
             AgentMode::Idle | AgentMode::TorqueOff => {
-                self.regulator.step_torque_off(sample.tau_s_nm);
+                self.regulator.step_torque_off(
+                    sample.tau_s_nm,
+                    Some(sample.theta_l_rad - sample.theta_m_rad),
+                );
                 self.tau_m_nm = 0.0;
                 if mode == AgentMode::Idle {
                     self.tau_l_d_nm = 0.0;
@@ -887,6 +896,7 @@ impl AgentCore {
                     motor_velocity_rad_per_s: sample.theta_m_dot_rad_per_s,
                     tau_s_d_nm: self.tau_s_d_nm,
                     tau_s_d_rate_nm_per_s: rate,
+                    deflection_rad: Some(sample.theta_l_rad - sample.theta_m_rad),
                 };
                 let out = match exact_states {
                     Some(x) => self.regulator.step_exact(&x, &input),

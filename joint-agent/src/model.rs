@@ -85,6 +85,113 @@ impl JointModel {
     }
 }
 
+/// What the Kalman filter reads (docs/control.md, "The deflection filter"). The joint's
+/// torque sensor is its spring, so the motor and link encoders read the same `tau_s` a
+/// second way, `k (theta_l - theta_m)`, with their quantisation as the noise; the filter
+/// then takes the variance-weighted mean of the two readings, which is the optimal update
+/// for two independent readings of one state.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Measurement {
+    /// The torque sensor alone: the paper's filter.
+    Torque,
+    /// The torque sensor and the deflection the encoders read.
+    TorqueAndDeflection {
+        /// The stiffness the deflection is read through (identified on the rig).
+        stiffness_nm_per_rad: f64,
+        /// Variance of the deflection reading, Nm^2: `k^2 (q_m^2 + q_l^2) / 12` for
+        /// encoder steps `q_m` (motor, at the output) and `q_l` (link).
+        variance_nm2: f64,
+    },
+}
+
+impl Measurement {
+    /// The deflection reading through `stiffness_nm_per_rad` of encoders whose counts
+    /// are `motor_step_rad` and `link_step_rad` at the output.
+    pub fn deflection(
+        stiffness_nm_per_rad: f64,
+        motor_step_rad: f64,
+        link_step_rad: f64,
+    ) -> Result<Self, ValueError> {
+        let k = validate::positive("deflection stiffness_nm_per_rad", stiffness_nm_per_rad)?;
+        let qm = validate::positive("motor encoder step", motor_step_rad)?;
+        let ql = validate::positive("link encoder step", link_step_rad)?;
+        Ok(Self::TorqueAndDeflection {
+            stiffness_nm_per_rad: k,
+            variance_nm2: k * k * (qm * qm + ql * ql) / 12.0,
+        })
+    }
+
+    /// The variance of the reading the filter takes, for a torque sensor of variance
+    /// `w_nm2`: `W`, or with the deflection `1 / (1/W + 1/W_d)`.
+    pub fn filter_variance_nm2(&self, w_nm2: f64) -> f64 {
+        match *self {
+            Self::Torque => w_nm2,
+            Self::TorqueAndDeflection { variance_nm2, .. } => {
+                w_nm2 * variance_nm2 / (w_nm2 + variance_nm2)
+            }
+        }
+    }
+
+    /// Weight of the deflection in the fused reading, `W / (W + W_d)` (0: torque only).
+    pub fn deflection_weight(&self, w_nm2: f64) -> f64 {
+        match *self {
+            Self::Torque => 0.0,
+            Self::TorqueAndDeflection { variance_nm2, .. } => w_nm2 / (w_nm2 + variance_nm2),
+        }
+    }
+
+    /// The short name `--filter` takes and the info shows.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Torque => "torque",
+            Self::TorqueAndDeflection { .. } => "deflection",
+        }
+    }
+}
+
+/// Which filter an agent runs (`joint-agent run --filter`); the actuator's configuration
+/// gives the numbers ([`Filter::measurement`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Filter {
+    /// The torque sensor alone (the paper's; the default).
+    #[default]
+    Torque,
+    /// The torque sensor and the encoders' deflection.
+    Deflection,
+}
+
+impl Filter {
+    pub fn parse(name: &str) -> Option<Self> {
+        match name {
+            "torque" => Some(Self::Torque),
+            "deflection" => Some(Self::Deflection),
+            _ => None,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Torque => "torque",
+            Self::Deflection => "deflection",
+        }
+    }
+
+    /// The measurement on actuator `a`: the deflection through its `k_nm_per_rad`, read
+    /// by its motor encoder and its (ASSUMED) link encoder.
+    pub fn measurement(self, a: &ActuatorConfig) -> Result<Measurement, ValueError> {
+        match self {
+            Self::Torque => Ok(Measurement::Torque),
+            Self::Deflection => Measurement::deflection(
+                a.k_nm_per_rad,
+                a.motor_encoder_step_rad(),
+                a.link_encoder_step_rad(),
+            ),
+        }
+    }
+}
+
 /// The two LQ weights and the two Kalman variances (docs/control.md sections 3-4).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Tuning {
@@ -139,6 +246,27 @@ impl Tuning {
             t.disturbance_variance_nm2_per_s,
         )
     }
+
+    /// [`Tuning::for_law`] for a filter that reads as `filter` says: with the deflection,
+    /// the table's `deflection_disturbance_variance_nm2_per_s` where it has one.
+    pub fn for_law_and_filter(
+        a: &ActuatorConfig,
+        law: crate::Law,
+        filter: Filter,
+    ) -> Result<Self, ValueError> {
+        let tuning = Self::for_law(a, law)?;
+        let table = match law {
+            crate::Law::LqgHi => a.lqg_hi_tuning.as_ref(),
+            _ => Some(&a.tuning),
+        };
+        match (
+            filter,
+            table.and_then(|t| t.deflection_disturbance_variance_nm2_per_s),
+        ) {
+            (Filter::Deflection, Some(v)) => Self::new(tuning.q1, tuning.q2, tuning.w_nm2, v),
+            _ => Ok(tuning),
+        }
+    }
 }
 
 /// Smoothed Coulomb friction on the motor side (paper eq. 5):
@@ -178,6 +306,60 @@ impl FrictionModel {
 mod tests {
     use super::*;
     use protocol::SystemConfig;
+
+    /// AG1's encoders (5000 pulses behind 100:1, the link encoder at the same resolution
+    /// at the output) read the deflection to 0.079 Nm a count, a variance of 1.04e-3 Nm^2
+    /// for the pair: the fused reading weighs it 0.991 against the sensor's 0.12 Nm^2.
+    #[test]
+    fn the_deflection_reading_is_the_pair_of_encoders_quantisation_through_k() {
+        let cfg = SystemConfig::embedded().unwrap();
+        let a = cfg.actuator("ag1").unwrap();
+        assert_eq!(Filter::Torque.measurement(a).unwrap(), Measurement::Torque);
+        let m = Filter::Deflection.measurement(a).unwrap();
+        let q = std::f64::consts::TAU / 500_000.0;
+        let want = 6300.0f64.powi(2) * 2.0 * q * q / 12.0;
+        let Measurement::TorqueAndDeflection {
+            stiffness_nm_per_rad,
+            variance_nm2,
+        } = m
+        else {
+            panic!("{m:?}")
+        };
+        assert_eq!(stiffness_nm_per_rad, 6300.0);
+        assert!((variance_nm2 / want - 1.0).abs() < 1e-12, "{variance_nm2}");
+        assert!((variance_nm2 - 1.044e-3).abs() < 1e-6, "{variance_nm2}");
+        let w = a.sensor_noise_variance_nm2;
+        let fused = m.filter_variance_nm2(w);
+        assert!((1.0 / fused - (1.0 / w + 1.0 / variance_nm2)).abs() < 1e-9);
+        assert!((m.deflection_weight(w) - w / (w + variance_nm2)).abs() < 1e-15);
+        assert!(m.deflection_weight(w) > 0.99);
+        assert_eq!(Measurement::Torque.filter_variance_nm2(w), w);
+        assert_eq!(Measurement::Torque.deflection_weight(w), 0.0);
+        // A coarser link encoder weighs less.
+        let mut coarse = a.clone();
+        coarse.link_encoder_counts_per_rev = Some(65_536);
+        let c = Filter::Deflection.measurement(&coarse).unwrap();
+        assert!(c.deflection_weight(w) < m.deflection_weight(w));
+        assert!(Measurement::deflection(0.0, q, q).is_err());
+        assert!(Measurement::deflection(6300.0, f64::NAN, q).is_err());
+        assert_eq!(Filter::parse("deflection"), Some(Filter::Deflection));
+        assert_eq!(Filter::parse("torque"), Some(Filter::Torque));
+        assert_eq!(Filter::parse("encoders"), None);
+    }
+
+    /// With the deflection filter, a table's own `V` replaces the law's; without one, or
+    /// on the sensor alone, the law's `V` stays.
+    #[test]
+    fn the_deflection_filter_takes_its_own_disturbance_variance_where_configured() {
+        let cfg = SystemConfig::embedded().unwrap();
+        let a = cfg.actuator("ag1").unwrap();
+        let hi = |f| Tuning::for_law_and_filter(a, crate::Law::LqgHi, f).unwrap();
+        assert_eq!(hi(Filter::Torque).v, 1.0e4);
+        assert_eq!(hi(Filter::Deflection).v, 1.0e3);
+        assert_eq!(hi(Filter::Deflection).q1, hi(Filter::Torque).q1);
+        let jtf1 = |f| Tuning::for_law_and_filter(a, crate::Law::Jtf1, f).unwrap();
+        assert_eq!(jtf1(Filter::Deflection), jtf1(Filter::Torque));
+    }
 
     #[test]
     fn ag1_natural_frequency_is_17_1_hz() {

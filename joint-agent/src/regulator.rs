@@ -18,7 +18,7 @@ use protocol::validate::{self, ValueError};
 use serde::{Deserialize, Serialize};
 
 use crate::design::{ContinuousDesign, DiscreteDesign, ExogenousGains, ObserverModel};
-use crate::model::FrictionModel;
+use crate::model::{FrictionModel, Measurement};
 
 /// Motor-torque limits enforced inside the step.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -50,6 +50,9 @@ pub struct StepInput {
     pub tau_s_d_nm: f64,
     /// Its derivative, where known (zero otherwise).
     pub tau_s_d_rate_nm_per_s: f64,
+    /// The joint's deflection `theta_l - theta_m` the encoders read, where known (a
+    /// regulator with the deflection filter fuses it with the sensor).
+    pub deflection_rad: Option<f64>,
 }
 
 /// What one step produced.
@@ -115,10 +118,19 @@ pub struct LawGains {
     pub kw: ExogenousGains,
 }
 
+/// How a regulator with the deflection filter fuses the encoders' reading with the
+/// sensor's: `y = (1 - weight) tau_s,measured + weight k (theta_l - theta_m)`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct DeflectionFusion {
+    stiffness_nm_per_rad: f64,
+    weight: f64,
+}
+
 /// A ready-to-run LQG regulator.
 #[derive(Debug, Clone)]
 pub struct Regulator {
     gains: LawGains,
+    deflection: Option<DeflectionFusion>,
     phi: Matrix4<f64>,
     gamma: Vector4<f64>,
     m: Vector4<f64>,
@@ -173,6 +185,7 @@ impl Regulator {
             gamma: pad_vector(design.gamma.as_slice()),
             m: pad_vector(&design.m),
             lx: Vector4::zeros(),
+            deflection: None,
             period_s: design.period_s,
             limits,
             friction,
@@ -203,6 +216,7 @@ impl Regulator {
             gamma: pad_vector(gamma.as_slice()),
             m: Vector4::zeros(),
             lx: pad_vector(&lx),
+            deflection: None,
             period_s,
             limits,
             friction,
@@ -212,6 +226,40 @@ impl Regulator {
 
     pub fn period_s(&self) -> f64 {
         self.period_s
+    }
+
+    /// Reads the deflection too, as `measurement` says, with a torque sensor of variance
+    /// `w_nm2` (the filter's gain must come from a design for the fused variance,
+    /// [`Measurement::filter_variance_nm2`]).
+    pub fn with_measurement(mut self, measurement: &Measurement, w_nm2: f64) -> Self {
+        self.deflection = match *measurement {
+            Measurement::Torque => None,
+            Measurement::TorqueAndDeflection {
+                stiffness_nm_per_rad,
+                ..
+            } => Some(DeflectionFusion {
+                stiffness_nm_per_rad,
+                weight: measurement.deflection_weight(w_nm2),
+            }),
+        };
+        self
+    }
+
+    /// The weight of the deflection in the fused reading (0: the sensor alone).
+    pub fn deflection_weight(&self) -> f64 {
+        self.deflection.map_or(0.0, |d| d.weight)
+    }
+
+    /// The reading the filter takes: the sensor's, or its fusion with the deflection (the
+    /// sensor alone when the deflection is missing or not finite).
+    #[inline]
+    fn reading_nm(&self, tau_s_measured_nm: f64, deflection_rad: Option<f64>) -> f64 {
+        match (self.deflection, deflection_rad) {
+            (Some(d), Some(delta)) if delta.is_finite() => {
+                (1.0 - d.weight) * tau_s_measured_nm + d.weight * d.stiffness_nm_per_rad * delta
+            }
+            _ => tau_s_measured_nm,
+        }
     }
     pub fn gains(&self) -> &LawGains {
         &self.gains
@@ -392,7 +440,7 @@ impl Regulator {
     /// One control period with the Kalman filter.
     #[inline]
     pub fn step(&mut self, input: &StepInput) -> StepOutput {
-        self.observe(input.tau_s_measured_nm);
+        self.observe(self.reading_nm(input.tau_s_measured_nm, input.deflection_rad));
         let xh = self.state.x_hat;
         self.act(&xh, input)
     }
@@ -401,8 +449,8 @@ impl Regulator {
     /// sensor (so the estimate is current when the torque comes back), and it is told that
     /// exactly zero was applied, which is what the drive does with the torque off.
     #[inline]
-    pub fn step_torque_off(&mut self, tau_s_measured_nm: f64) {
-        self.observe(tau_s_measured_nm);
+    pub fn step_torque_off(&mut self, tau_s_measured_nm: f64, deflection_rad: Option<f64>) {
+        self.observe(self.reading_nm(tau_s_measured_nm, deflection_rad));
         self.set_torque_off();
     }
 
@@ -477,6 +525,38 @@ mod tests {
         let d = design_discrete(&model, &tuning, &Law::Jtf1.spec(), 1e-3).unwrap();
         let limits = TorqueLimits::new(200.0, 20000.0).unwrap();
         (Regulator::from_discrete(&d, limits, None), model)
+    }
+
+    /// With the deflection filter the estimate takes the weighted mean of the sensor and
+    /// `k (theta_l - theta_m)`; without the deflection (or with a non-finite one), the
+    /// sensor alone; on the sensor-only filter the deflection is ignored.
+    #[test]
+    fn the_deflection_filter_fuses_the_encoders_reading_with_the_sensors() {
+        let (plain, _) = ag1_regulator();
+        let w = 0.12;
+        let m = Measurement::deflection(6300.0, 1e-5, 1e-5).unwrap();
+        let fused = plain.clone().with_measurement(&m, w);
+        let weight = m.deflection_weight(w);
+        assert_eq!(fused.deflection_weight(), weight);
+        assert_eq!(plain.deflection_weight(), 0.0);
+        let delta = 2.0 / 6300.0;
+        let read = fused.reading_nm(3.0, Some(delta));
+        assert!((read - ((1.0 - weight) * 3.0 + weight * 2.0)).abs() < 1e-12);
+        assert_eq!(fused.reading_nm(3.0, None), 3.0);
+        assert_eq!(fused.reading_nm(3.0, Some(f64::NAN)), 3.0);
+        assert_eq!(plain.reading_nm(3.0, Some(delta)), 3.0);
+        // Stepped on it, the estimate moves towards the fused reading, not the sensor's.
+        let step = |mut reg: Regulator| {
+            reg.initialise(0.0);
+            reg.step(&StepInput {
+                tau_s_measured_nm: 3.0,
+                deflection_rad: Some(delta),
+                ..StepInput::default()
+            });
+            reg.tau_s_hat_nm()
+        };
+        let (on_fused, on_plain) = (step(fused), step(plain));
+        assert!(on_fused < on_plain, "{on_fused} {on_plain}");
     }
 
     /// On a trajectory of the observer's own model (the torque held at 10 Nm, the sensor

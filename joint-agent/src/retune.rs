@@ -25,7 +25,7 @@ use thiserror::Error;
 use crate::agent::DesignKind;
 use crate::analysis::{StateSource, closed_loop_radius, delay_margin_periods, environments};
 use crate::design::{DesignError, Law, design_continuous, design_discrete};
-use crate::model::{FrictionModel, JointModel, Tuning};
+use crate::model::{FrictionModel, JointModel, Measurement, Tuning};
 use crate::regulator::{LawGains, Regulator, TorqueLimits};
 use crate::report::DesignReport;
 
@@ -40,6 +40,8 @@ pub struct DesignInputs {
     pub period_s: f64,
     pub limits: TorqueLimits,
     pub friction: Option<FrictionModel>,
+    /// What the filter reads: the sensor alone, or the deflection too.
+    pub measurement: Measurement,
 }
 
 /// A regulator built from [`DesignInputs`], with what the agent shows about it.
@@ -60,8 +62,15 @@ pub struct Built {
 /// long period although each design on its own passed.
 pub fn build(inputs: &DesignInputs) -> Result<Built, DesignError> {
     let spec = inputs.law.spec();
-    let continuous = design_continuous(&inputs.model, &inputs.tuning, &spec);
-    let discrete = design_discrete(&inputs.model, &inputs.tuning, &spec, inputs.period_s);
+    // The filter reading the deflection too is the paper's filter on the fused reading,
+    // whose variance is smaller than the sensor's; the LQ law does not see W.
+    let w_nm2 = inputs.tuning.w_nm2;
+    let filter_tuning = Tuning {
+        w_nm2: inputs.measurement.filter_variance_nm2(w_nm2),
+        ..inputs.tuning
+    };
+    let continuous = design_continuous(&inputs.model, &filter_tuning, &spec);
+    let discrete = design_discrete(&inputs.model, &filter_tuning, &spec, inputs.period_s);
     let (regulator, gains) = match inputs.design {
         DesignKind::Discrete => {
             let d = discrete.as_ref().map_err(Clone::clone)?;
@@ -72,7 +81,8 @@ pub fn build(inputs: &DesignInputs) -> Result<Built, DesignError> {
                 "L": d.m,
             });
             (
-                Regulator::from_discrete(d, inputs.limits, inputs.friction),
+                Regulator::from_discrete(d, inputs.limits, inputs.friction)
+                    .with_measurement(&inputs.measurement, w_nm2),
                 gains,
             )
         }
@@ -83,7 +93,8 @@ pub fn build(inputs: &DesignInputs) -> Result<Built, DesignError> {
                 inputs.period_s,
                 inputs.limits,
                 inputs.friction,
-            )?;
+            )?
+            .with_measurement(&inputs.measurement, w_nm2);
             let gains = json!({
                 "paper": c.paper_gains(),
                 "K": c.k,
@@ -93,6 +104,11 @@ pub fn build(inputs: &DesignInputs) -> Result<Built, DesignError> {
             (reg, gains)
         }
     };
+    let mut gains = gains;
+    gains["filter"] = json!({
+        "measurement": inputs.measurement,
+        "deflection_weight": regulator.deflection_weight(),
+    });
     let radius = closed_loop_radius(&regulator, &inputs.model, 0, StateSource::Estimated);
     // Written so that a NaN radius is rejected too.
     if radius.is_nan() || radius >= 1.0 {
@@ -389,6 +405,7 @@ mod tests {
             period_s: 1e-3,
             limits: TorqueLimits::new(200.0, 20000.0).unwrap(),
             friction: None,
+            measurement: Measurement::Torque,
         }
     }
 

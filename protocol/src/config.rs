@@ -32,6 +32,10 @@ pub struct TuningConfig {
     pub q2: f64,
     /// Variance `V` of the Wiener-process model of the lumped disturbance, Nm^2/s.
     pub disturbance_variance_nm2_per_s: f64,
+    /// `V` when the filter reads the encoders' deflection too (`--filter deflection`);
+    /// absent: `disturbance_variance_nm2_per_s`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub deflection_disturbance_variance_nm2_per_s: Option<f64>,
 }
 
 /// Smoothed Coulomb friction on the motor side, the shape identified on the rig (eq. 5):
@@ -71,6 +75,11 @@ pub struct ActuatorConfig {
     pub motor_speed_max_rad_per_s: f64,
     /// Encoder resolution on the motor side.
     pub encoder_pulses_per_rev: u32,
+    /// Counts per output revolution of the link-angle encoder. ASSUMED wherever it is
+    /// used: the paper names no link encoder. Absent: the motor encoder's counts at the
+    /// output (`encoder_pulses_per_rev * gear_ratio`).
+    #[serde(default)]
+    pub link_encoder_counts_per_rev: Option<u32>,
     pub tuning: TuningConfig,
     /// The tuning of the `lqg-hi` law (the paper's law with weights chosen by
     /// `exo-lab reproduce`'s study); absent: the actuator cannot run `lqg-hi`.
@@ -381,6 +390,12 @@ impl TuningConfig {
             &format!("{table}.disturbance_variance_nm2_per_s"),
             self.disturbance_variance_nm2_per_s,
         )?;
+        if let Some(v) = self.deflection_disturbance_variance_nm2_per_s {
+            validate::positive(
+                &format!("{table}.deflection_disturbance_variance_nm2_per_s"),
+                v,
+            )?;
+        }
         Ok(())
     }
 }
@@ -398,6 +413,27 @@ impl FrictionConfig {
 }
 
 impl ActuatorConfig {
+    /// One motor-encoder count as an output angle: `2 pi / (pulses * gear)`.
+    pub fn motor_encoder_step_rad(&self) -> f64 {
+        std::f64::consts::TAU / (f64::from(self.encoder_pulses_per_rev) * self.gear_ratio)
+    }
+
+    /// Counts per output revolution of the link encoder (the configured, ASSUMED, one, or
+    /// the motor encoder's at the output; saturating rather than wrapping for absurd gear
+    /// ratios).
+    pub fn link_encoder_counts(&self) -> u32 {
+        self.link_encoder_counts_per_rev.unwrap_or_else(|| {
+            (f64::from(self.encoder_pulses_per_rev) * self.gear_ratio)
+                .round()
+                .clamp(1.0, f64::from(u32::MAX)) as u32
+        })
+    }
+
+    /// One link-encoder count.
+    pub fn link_encoder_step_rad(&self) -> f64 {
+        std::f64::consts::TAU / f64::from(self.link_encoder_counts())
+    }
+
     /// Every field checked; the first bad one is reported by its key.
     pub fn validate(&self) -> Result<(), ValueError> {
         validate::positive("jm_kg_m2", self.jm_kg_m2)?;
@@ -416,6 +452,13 @@ impl ActuatorConfig {
         if self.encoder_pulses_per_rev == 0 {
             return Err(ValueError::new(
                 "encoder_pulses_per_rev",
+                0.0,
+                "must be at least 1",
+            ));
+        }
+        if self.link_encoder_counts_per_rev == Some(0) {
+            return Err(ValueError::new(
+                "link_encoder_counts_per_rev",
                 0.0,
                 "must be at least 1",
             ));
@@ -699,6 +742,37 @@ mod tests {
             .to_string();
         assert!(err.contains("[actuators.ag1]"), "{err}");
         assert!(err.contains("k_nm_per_rad = -6300"), "{err}");
+    }
+
+    /// The deflection filter's settings are checked like the rest: a link encoder of no
+    /// counts and a negative `V` are refused by name; absent, the link encoder is the
+    /// motor's at the output.
+    #[test]
+    fn the_deflection_filters_settings_are_validated() {
+        let config = SystemConfig::embedded().unwrap();
+        let ag1 = config.actuator("ag1").unwrap();
+        assert_eq!(ag1.link_encoder_counts_per_rev, None);
+        assert_eq!(ag1.link_encoder_counts(), 500_000);
+        let with_counts = EMBEDDED_CONFIG_TOML.replacen(
+            "encoder_pulses_per_rev = 5000",
+            "encoder_pulses_per_rev = 5000\nlink_encoder_counts_per_rev = 0",
+            1,
+        );
+        let err = SystemConfig::from_toml_str(&with_counts, "test")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("link_encoder_counts_per_rev"), "{err}");
+        let negative = EMBEDDED_CONFIG_TOML.replace(
+            "deflection_disturbance_variance_nm2_per_s = 1.0e3",
+            "deflection_disturbance_variance_nm2_per_s = -1.0",
+        );
+        let err = SystemConfig::from_toml_str(&negative, "test")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("lqg_hi_tuning.deflection_disturbance_variance_nm2_per_s"),
+            "{err}"
+        );
     }
 
     #[test]

@@ -263,11 +263,8 @@ impl FlexibleJointParams {
             curve.coulomb_nm *= mismatch.identified_friction_scale;
             curve
         });
-        // Motor counts per output revolution, as the link resolution; saturates rather
-        // than wrapping for absurd gear ratios (validation then still sees a number).
-        let link_counts = (f64::from(config.encoder_pulses_per_rev) * config.gear_ratio)
-            .round()
-            .clamp(1.0, f64::from(u32::MAX)) as u32;
+        // The configured (ASSUMED) link encoder, or the motor's counts at the output.
+        let link_counts = config.link_encoder_counts();
         let params = Self {
             jm_kg_m2: config.jm_kg_m2 * mismatch.jm_scale,
             k_nm_per_rad: config.k_nm_per_rad * mismatch.k_scale,

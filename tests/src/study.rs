@@ -13,7 +13,7 @@ use joint_agent::node::{AgentNode, COMMAND, NodeConfig, SENSOR};
 use joint_agent::setpoint::SetpointProfile;
 use joint_agent::shaping::Shaping;
 use joint_agent::{
-    AgentCore, AgentError, AgentParams, DesignKind, Law, Regulator, SetpointSource, Tuning,
+    AgentCore, AgentError, AgentParams, DesignKind, Filter, Law, Regulator, SetpointSource, Tuning,
 };
 use protocol::node::{
     Declarations, Input, Node, Outbox, PublicationId, QueryId, QueryableId, SubscriptionId,
@@ -69,6 +69,11 @@ pub struct RunSpec {
     /// Noise of the handle's force sensor as an interaction torque, Nm rms (ASSUMED;
     /// the interaction loop reads it).
     pub handle_sensor_noise_nm: f64,
+    /// What the agent's filter reads: the sensor alone or the deflection too.
+    pub filter: Filter,
+    /// The link encoder's counts per revolution, for the plant and the agent alike
+    /// (ASSUMED; `None`: the actuator's configuration).
+    pub link_encoder_counts_per_rev: Option<u32>,
 }
 
 pub use sim_plant::HANDLE_SENSOR_NOISE_NM;
@@ -94,6 +99,8 @@ impl RunSpec {
             metrics_from_s: 2.0,
             shaping: Shaping::Simple,
             handle_sensor_noise_nm: HANDLE_SENSOR_NOISE_NM,
+            filter: Filter::Torque,
+            link_encoder_counts_per_rev: None,
         }
     }
 }
@@ -232,7 +239,7 @@ fn tuning(spec: &RunSpec, actuator: &protocol::ActuatorConfig) -> Result<Option<
     if spec.q1.is_none() && spec.q2.is_none() && spec.v.is_none() {
         return Ok(None);
     }
-    let base = Tuning::for_law(actuator, spec.law)?;
+    let base = Tuning::for_law_and_filter(actuator, spec.law, spec.filter)?;
     Ok(Some(Tuning::new(
         spec.q1.unwrap_or(base.q1),
         spec.q2.unwrap_or(base.q2),
@@ -258,6 +265,7 @@ fn agent_params(
         setpoint,
         shaping: spec.shaping,
         tuning: tuning(spec, actuator)?,
+        filter: spec.filter,
         ..AgentParams::new(joint)
     })
 }
@@ -499,6 +507,19 @@ impl Node for StudyAgent {
 /// Runs a scenario in lockstep on the real nodes and measures it.
 pub fn run(spec: &RunSpec, config: &SystemConfig) -> Result<RunResult, RunError> {
     protocol::validate::positive("period", spec.period_s)?;
+    let with_link_encoder;
+    let config = match spec.link_encoder_counts_per_rev {
+        None => config,
+        Some(counts) => {
+            let mut changed = config.clone();
+            for actuator in changed.actuators.values_mut() {
+                actuator.link_encoder_counts_per_rev = Some(counts);
+                actuator.validate()?;
+            }
+            with_link_encoder = changed;
+            &with_link_encoder
+        }
+    };
     spec.shaping.validate()?;
     let options = ScenarioOptions {
         seed: spec.seed,

@@ -199,6 +199,12 @@ pub struct RunArgs {
     /// `late_sample_fallback` law (docs/control.md, "The fallback law").
     #[arg(long)]
     pub no_late_sample_fallback: bool,
+    /// What the Kalman filter reads: torque (the sensor alone, the paper's) or
+    /// deflection (the sensor and the encoders' deflection through the stiffness; the
+    /// link encoder is the actuator's `link_encoder_counts_per_rev`, ASSUMED; see
+    /// docs/control.md, "The deflection filter").
+    #[arg(long, default_value = "torque", value_parser = parse_filter)]
+    pub filter: joint_agent::Filter,
     /// Publish the binary JointState every N samples (real time, counted from the start);
     /// in lockstep after every sample whose plant tick is a multiple of N, so every agent
     /// reports the ticks the supervisor waits for.
@@ -413,6 +419,7 @@ impl RunArgs {
             link_acceleration_bandwidth_hz: self.link_acceleration_bandwidth_hz,
             tuning: None,
             late_sample_fallback: !self.no_late_sample_fallback,
+            filter: self.filter,
         }
     }
 
@@ -431,6 +438,11 @@ impl RunArgs {
         }
         Ok(())
     }
+}
+
+fn parse_filter(name: &str) -> Result<joint_agent::Filter, String> {
+    joint_agent::Filter::parse(name)
+        .ok_or_else(|| format!("unknown filter {name:?}: torque or deflection"))
 }
 
 #[cfg(test)]

@@ -107,6 +107,9 @@ pub struct ReplayParams {
     pub tuning: Option<crate::Tuning>,
     /// Whether the actuator's late-sample fallback was used.
     pub late_sample_fallback: bool,
+    /// What the filter read (files from before the deflection filter: the sensor alone).
+    #[serde(default)]
+    pub filter: crate::Filter,
 }
 
 impl ReplayParams {
@@ -132,6 +135,7 @@ impl ReplayParams {
             link_acceleration_bandwidth_hz: p.link_acceleration_bandwidth_hz,
             tuning: p.tuning,
             late_sample_fallback: p.late_sample_fallback,
+            filter: p.filter,
         }
     }
 
@@ -175,6 +179,7 @@ impl ReplayParams {
             link_acceleration_bandwidth_hz: self.link_acceleration_bandwidth_hz,
             tuning: self.tuning,
             late_sample_fallback: self.late_sample_fallback,
+            filter: self.filter,
         })
     }
 }

@@ -93,6 +93,14 @@ struct ScenarioArgs {
     /// Scale of the plant's stiffness against the controller's belief.
     #[arg(long, default_value_t = 1.0)]
     k_scale: f64,
+    /// What the agent's Kalman filter reads: torque (the paper's) or deflection (the
+    /// encoders' deflection too).
+    #[arg(long, default_value = "torque", value_parser = parse_filter)]
+    filter: joint_agent::Filter,
+    /// Counts per revolution of the link encoder, plant and agent (ASSUMED; default: the
+    /// actuator's configuration).
+    #[arg(long)]
+    link_encoder_counts: Option<u32>,
     /// Transport delay, in periods.
     #[arg(long, default_value_t = 0)]
     delay: usize,
@@ -276,6 +284,8 @@ fn scenario(args: &ScenarioArgs) -> anyhow::Result<()> {
     spec.v = args.v;
     spec.jl_scale = args.jl_scale;
     spec.k_scale = args.k_scale;
+    spec.filter = args.filter;
+    spec.link_encoder_counts_per_rev = args.link_encoder_counts;
     spec.delay_periods = args.delay;
     spec.duration_s = args.duration;
     let result = run(&spec, &config).with_context(|| format!("scenario {}", args.name))?;
@@ -345,4 +355,9 @@ fn main() -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+fn parse_filter(name: &str) -> Result<joint_agent::Filter, String> {
+    joint_agent::Filter::parse(name)
+        .ok_or_else(|| format!("unknown filter {name:?}: torque or deflection"))
 }

@@ -1,0 +1,141 @@
+//! The Kalman filter that reads the encoders' deflection beside the torque sensor
+//! (`--filter deflection`, docs/control.md "The deflection filter"), on the paper's
+//! figures: the real plant and agent nodes on the in-memory driver. The link encoder is
+//! ASSUMED (the paper names none): by default it has the motor encoder's resolution at
+//! the output, and its resolution is swept here.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use joint_agent::retune::{TuneRules, check_margins};
+use joint_agent::{Filter, JointModel, Law};
+use protocol::SystemConfig;
+use rehabexos_tests::study::{Metrics, RunSpec, regulator, run};
+
+fn config() -> SystemConfig {
+    SystemConfig::embedded().unwrap()
+}
+
+fn figures(scenario: &str, law: Law, filter: Filter, tweak: impl Fn(&mut RunSpec)) -> Metrics {
+    let mut spec = RunSpec::new(scenario, law);
+    spec.filter = filter;
+    tweak(&mut spec);
+    run(&spec, &config()).unwrap().metrics
+}
+
+/// `lqg-hi` on the deflection filter against the paper's JTF1 on the torque sensor, with
+/// estimated states: at least 2x smaller `max |e|` on Fig. 7 and on Fig. 8, at most 10 %
+/// more peak motor torque, a delay margin of at least one period against the free and
+/// the clamped link, and the same figures with one period of transport delay.
+#[test]
+fn the_deflection_filter_halves_jtf1s_error_on_fig7_and_fig8() {
+    let config = config();
+    let ag1 = config.actuator("ag1").unwrap();
+    for scenario in ["fig7", "fig8"] {
+        let paper = figures(scenario, Law::Jtf1, Filter::Torque, |_| {});
+        let better = figures(scenario, Law::LqgHi, Filter::Deflection, |_| {});
+        let delayed = figures(scenario, Law::LqgHi, Filter::Deflection, |s| {
+            s.delay_periods = 1;
+        });
+        let ratio = paper.max_abs_error_nm / better.max_abs_error_nm;
+        let torque = better.peak_motor_torque_nm / paper.peak_motor_torque_nm;
+        eprintln!(
+            "{scenario}: JTF1 torque-only {:.3} Nm, lqg-hi deflection {:.3} Nm ({ratio:.2}x), \
+             one period of delay {:.3} Nm; peak tau_m {:.1} against {:.1} Nm ({torque:.3})",
+            paper.max_abs_error_nm,
+            better.max_abs_error_nm,
+            delayed.max_abs_error_nm,
+            better.peak_motor_torque_nm,
+            paper.peak_motor_torque_nm,
+        );
+        assert!(!better.diverged && !delayed.diverged, "{scenario}");
+        assert!(
+            ratio >= 2.0,
+            "{scenario}: only {ratio:.2}x better than JTF1"
+        );
+        assert!(torque <= 1.10, "{scenario}: peak motor torque x{torque:.3}");
+        assert!(
+            paper.max_abs_error_nm / delayed.max_abs_error_nm >= 2.0,
+            "{scenario} with one period of delay: {:.3} Nm",
+            delayed.max_abs_error_nm
+        );
+    }
+    let mut spec = RunSpec::new("fig7", Law::LqgHi);
+    spec.filter = Filter::Deflection;
+    let reg = regulator(&spec, ag1, false).unwrap();
+    assert!(reg.deflection_weight() > 0.9, "{}", reg.deflection_weight());
+    let rules = TuneRules {
+        min_delay_margin_periods: 1,
+        ..TuneRules::default()
+    };
+    let model = JointModel::from_actuator(ag1).unwrap();
+    let margins = check_margins(&reg, &model, &rules).unwrap();
+    eprintln!("delay margins: {margins:?}");
+}
+
+/// The deflection is read through the stiffness the agent believes, so a stiffness
+/// error biases the estimate by that fraction of `tau_s`: at 5 % the deflection filter
+/// is no better than the torque sensor alone on Fig. 7 (the stiffness must be
+/// identified on the rig first, `exo-lab identify`), and the loop stays stable.
+#[test]
+fn a_five_percent_stiffness_error_costs_the_deflection_filter_its_advantage() {
+    let paper = figures("fig7", Law::Jtf1, Filter::Torque, |_| {});
+    let exact = figures("fig7", Law::LqgHi, Filter::Deflection, |_| {});
+    for k_scale in [0.95, 0.98, 1.02, 1.05] {
+        let m = figures("fig7", Law::LqgHi, Filter::Deflection, |s| {
+            s.k_scale = k_scale
+        });
+        eprintln!(
+            "fig7, plant stiffness x{k_scale}: {:.3} Nm (exact stiffness {:.3}, JTF1 torque-only {:.3})",
+            m.max_abs_error_nm, exact.max_abs_error_nm, paper.max_abs_error_nm
+        );
+        assert!(!m.diverged, "k x{k_scale}");
+        // The bias grows with the error: any stiffness error costs accuracy.
+        assert!(m.max_abs_error_nm > exact.max_abs_error_nm, "k x{k_scale}");
+        if (k_scale - 1.0f64).abs() > 0.04 {
+            assert!(
+                m.max_abs_error_nm > 0.9 * paper.max_abs_error_nm,
+                "k x{k_scale}: {:.3} Nm, JTF1 {:.3}",
+                m.max_abs_error_nm,
+                paper.max_abs_error_nm
+            );
+        }
+    }
+}
+
+/// The link encoder is ASSUMED: swept over its resolution, the deflection filter's gain
+/// follows the encoders' quantisation, and a coarse one makes it no better than the
+/// sensor alone.
+#[test]
+fn the_link_encoders_resolution_sets_what_the_deflection_buys() {
+    let config = config();
+    let ag1 = config.actuator("ag1").unwrap();
+    let mut weights = Vec::new();
+    for counts in [4_000_000u32, 500_000, 131_072, 65_536] {
+        let mut spec = RunSpec::new("fig8", Law::LqgHi);
+        spec.filter = Filter::Deflection;
+        spec.link_encoder_counts_per_rev = Some(counts);
+        let mut actuator = ag1.clone();
+        actuator.link_encoder_counts_per_rev = Some(counts);
+        let weight = regulator(&spec, &actuator, true)
+            .unwrap()
+            .deflection_weight();
+        let m = run(&spec, &config).unwrap().metrics;
+        eprintln!(
+            "link encoder {counts} counts/rev: deflection weight {weight:.4}, fig8 max |e| {:.3} Nm, rms {:.3} Nm",
+            m.max_abs_error_nm, m.rms_error_nm
+        );
+        assert!(!m.diverged, "{counts}");
+        weights.push((weight, m.max_abs_error_nm));
+    }
+    assert!(
+        weights.windows(2).all(|w| w[0].0 > w[1].0),
+        "a coarser encoder must weigh less: {weights:?}"
+    );
+    let paper = figures("fig8", Law::Jtf1, Filter::Torque, |_| {});
+    let coarsest = weights.last().unwrap().1;
+    assert!(
+        coarsest > 0.5 * paper.max_abs_error_nm,
+        "65536 counts: {coarsest:.3} Nm against JTF1's {:.3}",
+        paper.max_abs_error_nm
+    );
+}
