@@ -467,9 +467,10 @@ fn the_live_view_serves_the_joint_signals_and_a_recorder_stopped_by_ctrl_c_leave
     // gap would be a sample lost in the bridge or its server. How fast the plant ran is
     // not this test's: on a loaded machine it falls behind the wall clock for seconds
     // (and catches up later), so the rate is only bounded by the plant's 1 kHz.
+    // On failure, everything the client saw and what the launch's processes said.
     assert!(
         sensor.count > 300,
-        "J1: only {} samples in 3 s of the live view",
+        "J1: only {} samples in 3 s of the live view\nclient: {out}\n{err}\nlaunch:\n{sys_err}",
         sensor.count
     );
     assert_eq!(
