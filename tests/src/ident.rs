@@ -394,6 +394,55 @@ pub fn identify_recording(
     Ok((frf, id))
 }
 
+/// The stiffness the deflection filter reads the encoders through, identified as the rig
+/// would: the least-squares slope of the torque sensor on the encoders' deflection
+/// `theta_l - theta_m`, through the origin (the sensor is zeroed with the joint
+/// unloaded). The sensor's noise averages out; its calibration sets the scale, as it does
+/// for the sensor's own reading.
+pub fn stiffness_from_deflection(
+    tau_s_nm: &[f64],
+    deflection_rad: &[f64],
+) -> Result<f64, IdentError> {
+    const NEEDED: usize = 100;
+    if tau_s_nm.len() != deflection_rad.len() {
+        return Err(IdentError::LengthMismatch {
+            u: deflection_rad.len(),
+            y: tau_s_nm.len(),
+        });
+    }
+    if tau_s_nm.len() < NEEDED {
+        return Err(IdentError::TooShort {
+            needed: NEEDED,
+            got: tau_s_nm.len(),
+        });
+    }
+    let (mut sxy, mut sxx) = (0.0, 0.0);
+    for (index, (&y, &x)) in tau_s_nm.iter().zip(deflection_rad).enumerate() {
+        if !y.is_finite() {
+            return Err(IdentError::NotFinite {
+                index,
+                what: "tau_s_nm",
+            });
+        }
+        if !x.is_finite() {
+            return Err(IdentError::NotFinite {
+                index,
+                what: "deflection_rad",
+            });
+        }
+        sxy += x * y;
+        sxx += x * x;
+    }
+    let k = sxy / sxx;
+    if !(k.is_finite() && k > 0.0) {
+        return Err(IdentError::NotPositive {
+            what: "the stiffness fitted to the deflection (is the joint loaded?)",
+            value: k,
+        });
+    }
+    Ok(k)
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
@@ -497,5 +546,43 @@ mod tests {
                 what: "tau_s"
             }
         );
+    }
+
+    /// The slope through the origin of the sensor on the deflection; refused, by name,
+    /// for records it cannot fit.
+    #[test]
+    fn the_stiffness_is_the_sensors_slope_on_the_deflection() {
+        let deflection: Vec<f64> = (0..200).map(|i| 1e-3 * (i as f64 * 0.1).sin()).collect();
+        let noise = |i: usize| if i % 2 == 0 { 0.3 } else { -0.3 };
+        let tau: Vec<f64> = deflection
+            .iter()
+            .enumerate()
+            .map(|(i, d)| 6615.0 * d + noise(i))
+            .collect();
+        let k = stiffness_from_deflection(&tau, &deflection).unwrap();
+        assert!((k / 6615.0 - 1.0).abs() < 1e-2, "{k}");
+        let exact: Vec<f64> = deflection.iter().map(|d| 6300.0 * d).collect();
+        let k = stiffness_from_deflection(&exact, &deflection).unwrap();
+        assert!((k - 6300.0).abs() < 1e-9, "{k}");
+        assert!(matches!(
+            stiffness_from_deflection(&tau[..50], &deflection[..50]),
+            Err(IdentError::TooShort { .. })
+        ));
+        assert!(matches!(
+            stiffness_from_deflection(&tau, &deflection[..150]),
+            Err(IdentError::LengthMismatch { .. })
+        ));
+        let mut bad = deflection.clone();
+        bad[7] = f64::NAN;
+        assert_eq!(
+            stiffness_from_deflection(&tau, &bad),
+            Err(IdentError::NotFinite {
+                index: 7,
+                what: "deflection_rad"
+            })
+        );
+        let unloaded = vec![0.0; 200];
+        let err = stiffness_from_deflection(&tau, &unloaded).unwrap_err();
+        assert!(err.to_string().contains("is the joint loaded"), "{err}");
     }
 }

@@ -9,7 +9,9 @@
 use joint_agent::retune::{TuneRules, check_margins};
 use joint_agent::{Filter, JointModel, Law};
 use protocol::SystemConfig;
+use rehabexos_tests::ident::stiffness_from_deflection;
 use rehabexos_tests::study::{Metrics, RunSpec, regulator, run};
+use sim_plant::scenario::{Scenario, ScenarioOptions};
 
 fn config() -> SystemConfig {
     SystemConfig::embedded().unwrap()
@@ -138,4 +140,55 @@ fn the_link_encoders_resolution_sets_what_the_deflection_buys() {
         "65536 counts: {coarsest:.3} Nm against JTF1's {:.3}",
         paper.max_abs_error_nm
     );
+}
+
+/// Identified as the rig would, from the sensor and the encoders (Fig. 8's plant, a
+/// person on the handle, the motor driven by a 0.2 Hz sine, its stiffness 5 % above the
+/// configuration's), the stiffness comes within 0.1 %; designed with it, the deflection
+/// filter wins its accuracy back on that plant.
+#[test]
+fn the_stiffness_identified_from_the_encoders_gives_the_accuracy_back() {
+    let config = config();
+    let options = ScenarioOptions {
+        k_scale: 1.05,
+        ..ScenarioOptions::default()
+    };
+    let mut scenario = Scenario::build("fig8", &config, &options).unwrap();
+    let (mut tau_s, mut deflection) = (Vec::new(), Vec::new());
+    for i in 0..5000 {
+        let t_s = i as f64 * 1e-3;
+        let tau_m_nm = 20.0 * (0.4 * std::f64::consts::PI * t_s).sin();
+        let step = scenario.plant.step(&[tau_m_nm], 1e-3).unwrap();
+        let s = &step.sensors[0];
+        tau_s.push(s.tau_s_nm);
+        deflection.push(s.theta_l_rad - s.theta_m_rad);
+    }
+    let k = stiffness_from_deflection(&tau_s, &deflection).unwrap();
+    let truth = 1.05 * config.actuator("ag1").unwrap().k_nm_per_rad;
+    eprintln!(
+        "identified k {k:.1} Nm/rad, the plant's {truth:.1} ({:+.4} %)",
+        100.0 * (k / truth - 1.0)
+    );
+    assert!((k / truth - 1.0).abs() < 1e-3, "{k} against {truth}");
+
+    let mut identified = config.clone();
+    identified.actuators.get_mut("ag1").unwrap().k_nm_per_rad = k;
+    let on_plant = |config: &SystemConfig, k_scale: f64| {
+        let mut spec = RunSpec::new("fig7", Law::LqgHi);
+        spec.filter = Filter::Deflection;
+        spec.k_scale = k_scale;
+        run(&spec, config).unwrap().metrics
+    };
+    let before = on_plant(&config, 1.05);
+    // The same plant (k_scale is relative to the configuration's stiffness).
+    let after = on_plant(&identified, truth / k);
+    let nominal = figures("fig7", Law::LqgHi, Filter::Deflection, |_| {});
+    eprintln!(
+        "fig7 on the stiffer plant: {:.3} Nm with the configured k, {:.3} Nm with the \
+         identified one ({:.3} Nm when the configuration is right)",
+        before.max_abs_error_nm, after.max_abs_error_nm, nominal.max_abs_error_nm
+    );
+    assert!(!after.diverged);
+    assert!(after.max_abs_error_nm < 0.5 * before.max_abs_error_nm);
+    assert!(after.max_abs_error_nm < 1.2 * nominal.max_abs_error_nm);
 }
