@@ -553,7 +553,7 @@ mod tests {
     #[test]
     fn the_stiffness_is_the_sensors_slope_on_the_deflection() {
         let deflection: Vec<f64> = (0..200).map(|i| 1e-3 * (i as f64 * 0.1).sin()).collect();
-        let noise = |i: usize| if i % 2 == 0 { 0.3 } else { -0.3 };
+        let noise = |i: usize| if i.is_multiple_of(2) { 0.3 } else { -0.3 };
         let tau: Vec<f64> = deflection
             .iter()
             .enumerate()
