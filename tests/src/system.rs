@@ -522,7 +522,12 @@ impl StatusWatch {
 
 /// The operator's reset (`supervisor reset`), then the supervisor's statuses until it
 /// runs again, at most 20 s; panics (naming `phase`) if it is refused or does not.
-pub fn reset_until_running(system: &System, watch: &StatusWatch, phase: &str) {
+/// Returns the first status that shows the arm running again.
+pub fn reset_until_running(
+    system: &System,
+    watch: &StatusWatch,
+    phase: &str,
+) -> protocol::status::supervisor::SupervisorStatus {
     let (ok, out, err) = system.operator(&["reset"]);
     assert!(ok, "{phase}: reset refused: {out} {err}");
     let last = std::cell::RefCell::new(None);
@@ -530,11 +535,12 @@ pub fn reset_until_running(system: &System, watch: &StatusWatch, phase: &str) {
         *last.borrow_mut() = Some(s.clone());
         s.mode == SupervisorMode::Running
     });
-    assert!(
-        running.is_some(),
-        "{phase}: the reset ({out}) did not bring the arm back; the supervisor's last status: {:?}",
-        last.borrow()
-    );
+    running.unwrap_or_else(|| {
+        panic!(
+            "{phase}: the reset ({out}) did not bring the arm back; the supervisor's last status: {:?}",
+            last.borrow()
+        )
+    })
 }
 
 /// The rows of a trace grouped by joint, in tick order.

@@ -282,11 +282,16 @@ fn kill_j3(pacing: Pacing, duration_s: f64) {
     // fault (J3 then possibly torque-off, with nothing for its drive to zero): the
     // operator's reset brings it back first. It may stop again before the kill; J3's
     // agent then still commands its stop's torque, which its drive must zero.
+    // The plant tick from which the arm ran into the kill: a stop before a reset is not
+    // the one this test judges (the supervisor's detections and the agents' reports
+    // keep it).
+    let mut running_from_tick = 0;
     if pacing == Pacing::Lockstep {
         assert_eq!(status.mode, SupervisorMode::Running, "{status:?}");
     } else if status.mode != SupervisorMode::Running {
         eprintln!("stopped before the kill ({:?}): reset", status.causes);
-        reset_until_running(&system, &watch, "before the kill");
+        let running = reset_until_running(&system, &watch, "before the kill");
+        running_from_tick = (running.time_s * 1000.0).floor() as u64;
     }
     watch.close();
     let j3 = system.agents.iter_mut().find(|(j, _)| j == "J3").unwrap();
@@ -306,13 +311,14 @@ fn kill_j3(pacing: Pacing, duration_s: f64) {
     // be a timing fault of a survivor, so there J3's loss need only be among them.
     let first = status
         .detections
-        .first()
-        .unwrap_or_else(|| panic!("no detection: {sup}"));
+        .iter()
+        .find(|d| d.tick >= running_from_tick)
+        .unwrap_or_else(|| panic!("no detection from tick {running_from_tick}: {sup}"));
     let detection = status
         .detections
         .iter()
         .find(
-            |d| matches!(&d.cause, StopCause::JointLost { joint, .. } if joint.to_string() == "J3"),
+            |d| d.tick >= running_from_tick && matches!(&d.cause, StopCause::JointLost { joint, .. } if joint.to_string() == "J3"),
         )
         .unwrap_or_else(|| panic!("J3's loss not detected: {sup}"));
     if pacing == Pacing::Lockstep {
@@ -368,7 +374,10 @@ fn kill_j3(pacing: Pacing, duration_s: f64) {
         let joint: protocol::JointId = name.parse().unwrap();
         let stop_seen = rehabexos_tests::faults::states(&events, joint)
             .into_iter()
-            .find(|(_, s)| s.faults_latched.contains(Faults::PROTECTIVE_STOP))
+            .find(|(_, s)| {
+                s.sensor_tick >= running_from_tick
+                    && s.faults_latched.contains(Faults::PROTECTIVE_STOP)
+            })
             .map(|(_, s)| s.sensor_tick)
             .unwrap_or_else(|| panic!("{name} never reported its protective stop"));
         let rows = &joints[name.as_str()];
