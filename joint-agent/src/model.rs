@@ -150,6 +150,12 @@ impl Measurement {
     }
 }
 
+/// The least weight the deflection may have in the fused reading. Below it the reading
+/// is nearly the sensor's, and the deflection filter's `V`, chosen for a quiet reading,
+/// makes a filter too slow for it: with a link encoder of 16 384 counts/rev (weight 0.20)
+/// Fig. 7 left the sensor's range although the linear checks passed.
+pub const MIN_DEFLECTION_WEIGHT: f64 = 0.9;
+
 /// Which filter an agent runs (`joint-agent run --filter`); the actuator's configuration
 /// gives the numbers ([`Filter::measurement`]).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -179,15 +185,29 @@ impl Filter {
     }
 
     /// The measurement on actuator `a`: the deflection through its `k_nm_per_rad`, read
-    /// by its motor encoder and its (ASSUMED) link encoder.
+    /// by its motor encoder and its (ASSUMED) link encoder. Refused, naming the link
+    /// encoder, where the deflection would weigh less than [`MIN_DEFLECTION_WEIGHT`].
     pub fn measurement(self, a: &ActuatorConfig) -> Result<Measurement, ValueError> {
         match self {
             Self::Torque => Ok(Measurement::Torque),
-            Self::Deflection => Measurement::deflection(
-                a.k_nm_per_rad,
-                a.motor_encoder_step_rad(),
-                a.link_encoder_step_rad(),
-            ),
+            Self::Deflection => {
+                let m = Measurement::deflection(
+                    a.k_nm_per_rad,
+                    a.motor_encoder_step_rad(),
+                    a.link_encoder_step_rad(),
+                )?;
+                let weight = m.deflection_weight(a.sensor_noise_variance_nm2);
+                if weight < MIN_DEFLECTION_WEIGHT {
+                    return Err(ValueError::new(
+                        "link_encoder_counts_per_rev",
+                        f64::from(a.link_encoder_counts()),
+                        "is too coarse for the deflection filter: the deflection would \
+                         weigh under 0.9 against the torque sensor; \
+                         use --filter torque",
+                    ));
+                }
+                Ok(m)
+            }
         }
     }
 }
@@ -335,11 +355,20 @@ mod tests {
         assert!(m.deflection_weight(w) > 0.99);
         assert_eq!(Measurement::Torque.filter_variance_nm2(w), w);
         assert_eq!(Measurement::Torque.deflection_weight(w), 0.0);
-        // A coarser link encoder weighs less.
+        // A coarser link encoder weighs less; too coarse, it is refused by name.
         let mut coarse = a.clone();
-        coarse.link_encoder_counts_per_rev = Some(65_536);
+        coarse.link_encoder_counts_per_rev = Some(131_072);
         let c = Filter::Deflection.measurement(&coarse).unwrap();
         assert!(c.deflection_weight(w) < m.deflection_weight(w));
+        coarse.link_encoder_counts_per_rev = Some(65_536);
+        let err = Filter::Deflection
+            .measurement(&coarse)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("link_encoder_counts_per_rev") && err.contains("too coarse"),
+            "{err}"
+        );
         assert!(Measurement::deflection(0.0, q, q).is_err());
         assert!(Measurement::deflection(6300.0, f64::NAN, q).is_err());
         assert_eq!(Filter::parse("deflection"), Some(Filter::Deflection));

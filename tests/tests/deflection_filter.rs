@@ -9,9 +9,8 @@
 use joint_agent::retune::{TuneRules, check_margins};
 use joint_agent::{Filter, JointModel, Law};
 use protocol::SystemConfig;
-use rehabexos_tests::ident::stiffness_from_deflection;
+use rehabexos_tests::reproduce::studies::identify_stiffness;
 use rehabexos_tests::study::{Metrics, RunSpec, regulator, run};
-use sim_plant::scenario::{Scenario, ScenarioOptions};
 
 fn config() -> SystemConfig {
     SystemConfig::embedded().unwrap()
@@ -105,41 +104,45 @@ fn a_five_percent_stiffness_error_costs_the_deflection_filter_its_advantage() {
 }
 
 /// The link encoder is ASSUMED: swept over its resolution, the deflection filter's gain
-/// follows the encoders' quantisation, and a coarse one makes it no better than the
-/// sensor alone.
+/// follows the encoders' quantisation; one too coarse for it (the deflection would weigh
+/// under 0.9) is refused by name, by the agent as by a study.
 #[test]
 fn the_link_encoders_resolution_sets_what_the_deflection_buys() {
     let config = config();
     let ag1 = config.actuator("ag1").unwrap();
-    let mut weights = Vec::new();
-    for counts in [4_000_000u32, 500_000, 131_072, 65_536] {
+    let spec = |counts| {
         let mut spec = RunSpec::new("fig8", Law::LqgHi);
         spec.filter = Filter::Deflection;
         spec.link_encoder_counts_per_rev = Some(counts);
+        spec
+    };
+    let mut weights = Vec::new();
+    for counts in [4_000_000u32, 500_000, 131_072] {
         let mut actuator = ag1.clone();
         actuator.link_encoder_counts_per_rev = Some(counts);
-        let weight = regulator(&spec, &actuator, true)
+        let weight = regulator(&spec(counts), &actuator, true)
             .unwrap()
             .deflection_weight();
-        let m = run(&spec, &config).unwrap().metrics;
+        let m = run(&spec(counts), &config).unwrap().metrics;
         eprintln!(
             "link encoder {counts} counts/rev: deflection weight {weight:.4}, fig8 max |e| {:.3} Nm, rms {:.3} Nm",
             m.max_abs_error_nm, m.rms_error_nm
         );
         assert!(!m.diverged, "{counts}");
-        weights.push((weight, m.max_abs_error_nm));
+        weights.push(weight);
     }
     assert!(
-        weights.windows(2).all(|w| w[0].0 > w[1].0),
+        weights.windows(2).all(|w| w[0] > w[1]),
         "a coarser encoder must weigh less: {weights:?}"
     );
-    let paper = figures("fig8", Law::Jtf1, Filter::Torque, |_| {});
-    let coarsest = weights.last().unwrap().1;
-    assert!(
-        coarsest > 0.5 * paper.max_abs_error_nm,
-        "65536 counts: {coarsest:.3} Nm against JTF1's {:.3}",
-        paper.max_abs_error_nm
-    );
+    for counts in [65_536u32, 16_384] {
+        let err = run(&spec(counts), &config).unwrap_err().to_string();
+        eprintln!("link encoder {counts} counts/rev: {err}");
+        assert!(
+            err.contains("link_encoder_counts_per_rev") && err.contains("too coarse"),
+            "{err}"
+        );
+    }
 }
 
 /// Identified as the rig would, from the sensor and the encoders (Fig. 8's plant, a
@@ -149,22 +152,7 @@ fn the_link_encoders_resolution_sets_what_the_deflection_buys() {
 #[test]
 fn the_stiffness_identified_from_the_encoders_gives_the_accuracy_back() {
     let config = config();
-    let options = ScenarioOptions {
-        k_scale: 1.05,
-        ..ScenarioOptions::default()
-    };
-    let mut scenario = Scenario::build("fig8", &config, &options).unwrap();
-    let (mut tau_s, mut deflection) = (Vec::new(), Vec::new());
-    for i in 0..5000 {
-        let t_s = i as f64 * 1e-3;
-        let tau_m_nm = 20.0 * (0.4 * std::f64::consts::PI * t_s).sin();
-        let step = scenario.plant.step(&[tau_m_nm], 1e-3).unwrap();
-        let s = &step.sensors[0];
-        tau_s.push(s.tau_s_nm);
-        deflection.push(s.theta_l_rad - s.theta_m_rad);
-    }
-    let k = stiffness_from_deflection(&tau_s, &deflection).unwrap();
-    let truth = 1.05 * config.actuator("ag1").unwrap().k_nm_per_rad;
+    let (k, truth) = identify_stiffness(&config, 1.05).unwrap();
     eprintln!(
         "identified k {k:.1} Nm/rad, the plant's {truth:.1} ({:+.4} %)",
         100.0 * (k / truth - 1.0)

@@ -74,7 +74,23 @@ struct Way {
 }
 
 #[derive(Debug, Deserialize)]
+struct FilterCase {
+    law: String,
+    filter: String,
+    delay_periods: usize,
+    fig7: RunFigures,
+}
+
+#[derive(Debug, Deserialize)]
+struct Deflection {
+    cases: Vec<FilterCase>,
+    fig7_factor: f64,
+    fig8_factor: f64,
+}
+
+#[derive(Debug, Deserialize)]
 struct Metrics {
+    deflection: Deflection,
     identification: IdentificationFigures,
     /// By law name.
     fig7: BTreeMap<String, ExactEstimated>,
@@ -102,6 +118,7 @@ fn reproduce_writes_the_report_and_its_figures_come_from_the_runs() {
         "delay-margin",
         "robustness",
         "beyond",
+        "deflection",
     ] {
         assert!(
             stderr.contains(&format!("{study}: done")),
@@ -123,6 +140,8 @@ fn reproduce_writes_the_report_and_its_figures_come_from_the_runs() {
         "delay_fig8.png",
         "robustness_jl.png",
         "robustness_k.png",
+        "deflection_fig7_error.png",
+        "deflection_stiffness.png",
     ] {
         let bytes = std::fs::read(dir.join(png)).unwrap();
         assert_eq!(&bytes[1..4], b"PNG", "{png}");
@@ -172,6 +191,25 @@ fn reproduce_writes_the_report_and_its_figures_come_from_the_runs() {
             );
         }
     }
+    // The deflection filter's section: its case is this run, and its factors are
+    // computed from its cases.
+    let mut spec = RunSpec::new("fig7", Law::LqgHi);
+    spec.filter = joint_agent::Filter::Deflection;
+    let r = run(&spec, &config).unwrap();
+    let d = &m.deflection;
+    let case = d
+        .cases
+        .iter()
+        .find(|c| c.law == "lqg-hi" && c.filter == "deflection" && c.delay_periods == 0)
+        .unwrap();
+    assert_eq!(case.fig7.max_abs_error_nm, r.metrics.max_abs_error_nm);
+    let jtf1 = d.cases.iter().find(|c| c.law == "jtf1").unwrap();
+    assert_eq!(
+        d.fig7_factor,
+        jtf1.fig7.max_abs_error_nm / case.fig7.max_abs_error_nm
+    );
+    assert!(d.fig7_factor >= 2.0 && d.fig8_factor >= 2.0, "{d:?}");
+    assert!(report.contains("## The deflection filter"));
     let r = run(&RunSpec::new("fig8", Law::Jtf1), &config).unwrap();
     assert_eq!(m.fig8.jtf1.max_abs_error_nm, r.metrics.max_abs_error_nm);
     // The improved design the report judges is the configured one.

@@ -32,6 +32,7 @@ pub struct Report {
     pub robustness: Vec<Robustness>,
     pub beyond: Beyond,
     pub three_ways: Vec<studies::ThreeWays>,
+    pub deflection: studies::DeflectionStudy,
     pub seconds: Vec<(&'static str, f64)>,
 }
 
@@ -68,7 +69,11 @@ pub fn run_all(config: &SystemConfig, progress: &mut dyn FnMut(&str)) -> anyhow:
     let three_ways = timed("three-ways", &mut seconds, progress, || {
         studies::three_ways(config)
     })?;
+    let deflection = timed("deflection", &mut seconds, progress, || {
+        studies::deflection(config)
+    })?;
     Ok(Report {
+        deflection,
         identification,
         jm_kg_m2,
         fig7,
@@ -122,6 +127,7 @@ pub fn metrics(r: &Report) -> Value {
         "robustness": r.robustness,
         "beyond": r.beyond,
         "three_ways": r.three_ways,
+        "deflection": r.deflection,
         "study_seconds": r.seconds.iter().map(|(n, s)| ((*n).to_owned(), json!(s))).collect::<serde_json::Map<_, _>>(),
     })
 }
@@ -433,6 +439,42 @@ pub fn plots(r: &Report, dir: &Path) -> anyhow::Result<()> {
             log,
         ),
         &robustness(&|x| &x.k_scale),
+    )?;
+    // The deflection filter.
+    png(
+        "deflection_fig7_error.png",
+        &chart(
+            "Fig. 7: tracking error, JTF1 on the sensor against lqg-hi on the deflection filter",
+            "time (s)",
+            "error (Nm)",
+            lin,
+            lin,
+        ),
+        &r.deflection
+            .traces
+            .iter()
+            .map(|(name, res)| {
+                Series::new(
+                    *name,
+                    decimate(res.trace.iter().map(|t| (t.time_s, t.error_nm)), 5),
+                )
+            })
+            .collect::<Vec<_>>(),
+    )?;
+    png(
+        "deflection_stiffness.png",
+        &chart(
+            "Deflection filter, Fig. 7: max |e| against the plant's stiffness error",
+            "plant k / configured k",
+            "max |e| (Nm)",
+            lin,
+            lin,
+        ),
+        &[sweep_series(
+            "lqg-hi, deflection filter",
+            &r.deflection.stiffness,
+            |p| p.max_abs_error_nm,
+        )],
     )?;
     Ok(())
 }
@@ -903,6 +945,99 @@ pub fn markdown(r: &Report) -> String {
              interaction loop on a force sensor buys far more. The paper gives no \
              figure for either refinement."
         );
+    }
+    let _ = writeln!(s);
+    let d = &r.deflection;
+    let _ = writeln!(s, "## The deflection filter: the encoders read tau_s too\n");
+    let _ = writeln!(
+        s,
+        "The joint's torque sensor is its spring, so the motor and link encoders read the \
+         same `tau_s` as `k (theta_l - theta_m)`, with their quantisation as the noise. \
+         The filter takes the variance-weighted mean of the two readings \
+         (`--filter deflection`; docs/control.md). The motor encoder is the paper's; the \
+         link encoder is **ASSUMED** (the paper names none; by default the motor \
+         encoder's resolution at the output). `lqg-hi` weights with its deflection `V`, \
+         estimated states:\n"
+    );
+    let _ = writeln!(
+        s,
+        "| design | Fig. 7 max abs e (Nm) | Fig. 8 max abs e (Nm) | peak tau_m Fig. 7 / Fig. 8 (Nm) |\n|---|---|---|---|"
+    );
+    for c in &d.cases {
+        let _ = writeln!(
+            s,
+            "| {} (`{}`, filter `{}`, delay {}) | {} | {} | {:.1} / {:.1} |",
+            c.name,
+            c.law,
+            c.filter,
+            c.delay_periods,
+            f(c.fig7.max_abs_error_nm, 3),
+            f(c.fig8.max_abs_error_nm, 3),
+            c.fig7.peak_motor_torque_nm,
+            c.fig8.peak_motor_torque_nm
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\nAgainst the paper's JTF1: **{:.2}x** on Fig. 7 and **{:.2}x** on Fig. 8, peak \
+         motor torque x{:.3} and x{:.3}, delay margins (free, clamped link) {}.\n",
+        d.fig7_factor,
+        d.fig8_factor,
+        d.fig7_peak_ratio,
+        d.fig8_peak_ratio,
+        d.delay_margins_periods
+            .map_or(String::from("none"), |[a, b]| format!(
+                "{a} and {b} periods"
+            )),
+    );
+    let _ = writeln!(
+        s,
+        "**The stiffness.** The deflection is read through the agent's `k`, so an error \
+         in it biases the estimate by that fraction of `tau_s` (Fig. 7, plant stiffness \
+         scaled, `deflection_stiffness.png`):\n"
+    );
+    let _ = writeln!(s, "| plant k / configured k | max abs e (Nm) |\n|---|---|");
+    for p in &d.stiffness {
+        let _ = writeln!(s, "| {} | {} |", p.value, f(p.max_abs_error_nm, 3));
+    }
+    let id = &d.identification;
+    let _ = writeln!(
+        s,
+        "\nIdentified from the sensor and the encoders as the rig would (5 s of Fig. 8's \
+         plant driven by a sine, the least-squares slope of the sensor on the deflection) \
+         on a plant x{}: {:.1} against {:.1} Nm/rad ({:+.3} %); Fig. 7 {} Nm with the \
+         configured `k`, {} Nm with the identified one.\n",
+        id.k_scale,
+        id.k_identified_nm_per_rad,
+        id.k_true_nm_per_rad,
+        id.error_pct,
+        f(id.fig7_configured_k.max_abs_error_nm, 3),
+        f(id.fig7_identified_k.max_abs_error_nm, 3),
+    );
+    let _ = writeln!(
+        s,
+        "**The link encoder (ASSUMED)**, Fig. 8:\n\n| counts/rev | deflection weight | max abs e (Nm) |\n|---|---|---|"
+    );
+    for p in &d.link_encoder {
+        match (&p.fig8, p.deflection_weight, &p.refused) {
+            (Some(m), Some(w), _) => {
+                let _ = writeln!(
+                    s,
+                    "| {} | {:.4} | {} |",
+                    p.counts_per_rev,
+                    w,
+                    f(m.max_abs_error_nm, 3)
+                );
+            }
+            (_, _, refused) => {
+                let _ = writeln!(
+                    s,
+                    "| {} | refused: {} | |",
+                    p.counts_per_rev,
+                    refused.as_deref().unwrap_or("")
+                );
+            }
+        }
     }
     let _ = writeln!(s);
     s

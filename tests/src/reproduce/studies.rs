@@ -8,7 +8,7 @@ use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use joint_agent::analysis::{StateSource, closed_loop_radius, delay_margin_periods};
-use joint_agent::{DesignKind, JointModel, Law, Tuning, design_discrete};
+use joint_agent::{DesignKind, Filter, JointModel, Law, Tuning, design_discrete};
 use protocol::SystemConfig;
 use serde::Serialize;
 
@@ -752,4 +752,218 @@ pub fn three_ways(config: &SystemConfig) -> anyhow::Result<Vec<ThreeWays>> {
             metrics: r.metrics,
         })
         .collect())
+}
+
+/// The link encoder's resolutions the deflection study sweeps (ASSUMED sensor).
+pub const LINK_ENCODER_COUNTS: [u32; 5] = [4_000_000, 500_000, 131_072, 65_536, 16_384];
+
+/// The plant's stiffness against the configuration's, swept by the deflection study.
+pub const STIFFNESS_SCALES: [f64; 5] = [0.95, 0.98, 1.0, 1.02, 1.05];
+
+/// One case of the deflection study on one figure.
+#[derive(Debug, Clone, Serialize)]
+pub struct FilterCase {
+    pub name: &'static str,
+    pub law: &'static str,
+    pub filter: &'static str,
+    pub delay_periods: usize,
+    pub fig7: Metrics,
+    pub fig8: Metrics,
+}
+
+/// One link-encoder resolution: the deflection's weight in the fused reading and Fig. 8,
+/// or why the agent refuses it.
+#[derive(Debug, Clone, Serialize)]
+pub struct LinkEncoderPoint {
+    pub counts_per_rev: u32,
+    pub deflection_weight: Option<f64>,
+    pub fig8: Option<Metrics>,
+    pub refused: Option<String>,
+}
+
+/// The stiffness identified from the sensor and the encoders on a plant `k_scale` off the
+/// configuration, and Fig. 7 with the configured and with the identified stiffness.
+#[derive(Debug, Clone, Serialize)]
+pub struct StiffnessIdentification {
+    pub k_scale: f64,
+    pub k_true_nm_per_rad: f64,
+    pub k_identified_nm_per_rad: f64,
+    pub error_pct: f64,
+    pub fig7_configured_k: Metrics,
+    pub fig7_identified_k: Metrics,
+}
+
+/// The deflection filter (docs/control.md, "The deflection filter"): `lqg-hi` reading
+/// the encoders' deflection beside the sensor, against the paper's JTF1 on the sensor.
+#[derive(Debug, Clone, Serialize)]
+pub struct DeflectionStudy {
+    pub cases: Vec<FilterCase>,
+    /// `lqg-hi` on the deflection filter against JTF1 on the sensor, `max |e|`.
+    pub fig7_factor: f64,
+    pub fig8_factor: f64,
+    pub fig7_peak_ratio: f64,
+    pub fig8_peak_ratio: f64,
+    /// Its delay margins, free and clamped link, periods.
+    pub delay_margins_periods: Option<[usize; 2]>,
+    /// Fig. 7 with the plant's stiffness scaled (value: the scale).
+    pub stiffness: Vec<SweepPoint>,
+    pub identification: StiffnessIdentification,
+    pub link_encoder: Vec<LinkEncoderPoint>,
+    /// Fig. 7 error traces of JTF1 on the sensor and `lqg-hi` on the deflection filter.
+    #[serde(skip)]
+    pub traces: Vec<(&'static str, RunResult)>,
+}
+
+/// Records `tau_s` and the encoders' deflection for 5 s on Fig. 8's plant (a person on
+/// the handle) with its stiffness `k_scale` off the configuration, the motor driven by a
+/// 20 Nm sine at 0.2 Hz, and fits the stiffness as the rig would. Returns the identified
+/// and the plant's stiffness.
+pub fn identify_stiffness(config: &SystemConfig, k_scale: f64) -> anyhow::Result<(f64, f64)> {
+    let options = sim_plant::ScenarioOptions {
+        k_scale,
+        ..sim_plant::ScenarioOptions::default()
+    };
+    let mut scenario = sim_plant::Scenario::build("fig8", config, &options)?;
+    let (mut tau_s, mut deflection) = (Vec::new(), Vec::new());
+    for i in 0..5000 {
+        let t_s = i as f64 * 1e-3;
+        let tau_m_nm = 20.0 * (0.4 * std::f64::consts::PI * t_s).sin();
+        let step = scenario.plant.step(&[tau_m_nm], 1e-3)?;
+        let s = step
+            .sensors
+            .first()
+            .ok_or_else(|| anyhow::anyhow!("fig8 has no sensor"))?;
+        tau_s.push(s.tau_s_nm);
+        deflection.push(s.theta_l_rad - s.theta_m_rad);
+    }
+    let k = crate::ident::stiffness_from_deflection(&tau_s, &deflection)?;
+    let truth = k_scale * config.actuator("ag1")?.k_nm_per_rad;
+    Ok((k, truth))
+}
+
+pub fn deflection(config: &SystemConfig) -> anyhow::Result<DeflectionStudy> {
+    let ag1 = config.actuator("ag1")?;
+    let case = |law: Law, filter: Filter, delay: usize| {
+        ["fig7", "fig8"].map(|scenario| {
+            let mut s = RunSpec::new(scenario, law);
+            s.filter = filter;
+            s.delay_periods = delay;
+            s
+        })
+    };
+    let kinds: [(&'static str, Law, Filter, usize); 4] = [
+        ("the paper's", Law::Jtf1, Filter::Torque, 0),
+        ("lqg-hi on the sensor", Law::LqgHi, Filter::Torque, 0),
+        (
+            "lqg-hi on the deflection filter",
+            Law::LqgHi,
+            Filter::Deflection,
+            0,
+        ),
+        (
+            "the same, one period of delay",
+            Law::LqgHi,
+            Filter::Deflection,
+            1,
+        ),
+    ];
+    let mut specs: Vec<RunSpec> = kinds
+        .iter()
+        .flat_map(|&(_, law, filter, delay)| case(law, filter, delay))
+        .collect();
+    let stiffness_from = specs.len();
+    for k_scale in STIFFNESS_SCALES {
+        let mut s = RunSpec::new("fig7", Law::LqgHi);
+        s.filter = Filter::Deflection;
+        s.k_scale = k_scale;
+        specs.push(s);
+    }
+    let results = ok(run_many(&specs, config, &|i| i == 0 || i == 4))?;
+    let cases: Vec<FilterCase> = kinds
+        .iter()
+        .enumerate()
+        .map(|(i, &(name, law, filter, delay))| FilterCase {
+            name,
+            law: law.name(),
+            filter: filter.name(),
+            delay_periods: delay,
+            fig7: results[2 * i].metrics,
+            fig8: results[2 * i + 1].metrics,
+        })
+        .collect();
+    let (paper, better) = (&cases[0], &cases[2]);
+    let stiffness = STIFFNESS_SCALES
+        .iter()
+        .zip(&results[stiffness_from..])
+        .map(|(&k, r)| SweepPoint::new(k, &r.metrics))
+        .collect();
+    let mut spec = RunSpec::new("fig7", Law::LqgHi);
+    spec.filter = Filter::Deflection;
+    let reg = regulator(&spec, ag1, false)?;
+    let model = JointModel::from_actuator(ag1)?;
+    let rules = joint_agent::retune::TuneRules {
+        min_delay_margin_periods: 0,
+        ..joint_agent::retune::TuneRules::default()
+    };
+    let delay_margins_periods = joint_agent::retune::check_margins(&reg, &model, &rules)
+        .ok()
+        .map(|m| [m.free_link_periods, m.clamped_link_periods]);
+
+    let k_scale = 1.05;
+    let (k, truth) = identify_stiffness(config, k_scale)?;
+    let mut identified = config.clone();
+    if let Some(a) = identified.actuators.get_mut("ag1") {
+        a.k_nm_per_rad = k;
+    }
+    let mut on_plant = spec.clone();
+    on_plant.k_scale = k_scale;
+    let configured_k = run(&on_plant, config)?.metrics;
+    on_plant.k_scale = truth / k;
+    let identified_k = run(&on_plant, &identified)?.metrics;
+
+    let mut link_encoder = Vec::new();
+    for counts in LINK_ENCODER_COUNTS {
+        let mut actuator = ag1.clone();
+        actuator.link_encoder_counts_per_rev = Some(counts);
+        let mut s = RunSpec::new("fig8", Law::LqgHi);
+        s.filter = Filter::Deflection;
+        s.link_encoder_counts_per_rev = Some(counts);
+        link_encoder.push(match regulator(&s, &actuator, true) {
+            Ok(reg) => LinkEncoderPoint {
+                counts_per_rev: counts,
+                deflection_weight: Some(reg.deflection_weight()),
+                fig8: Some(run(&s, config)?.metrics),
+                refused: None,
+            },
+            Err(e) => LinkEncoderPoint {
+                counts_per_rev: counts,
+                deflection_weight: None,
+                fig8: None,
+                refused: Some(e.to_string()),
+            },
+        });
+    }
+    let mut traces = Vec::new();
+    let mut results = results;
+    traces.push(("lqg-hi, deflection filter", results.swap_remove(4)));
+    traces.push(("JTF1, torque sensor (the paper's)", results.swap_remove(0)));
+    Ok(DeflectionStudy {
+        fig7_factor: paper.fig7.max_abs_error_nm / better.fig7.max_abs_error_nm,
+        fig8_factor: paper.fig8.max_abs_error_nm / better.fig8.max_abs_error_nm,
+        fig7_peak_ratio: better.fig7.peak_motor_torque_nm / paper.fig7.peak_motor_torque_nm,
+        fig8_peak_ratio: better.fig8.peak_motor_torque_nm / paper.fig8.peak_motor_torque_nm,
+        cases,
+        delay_margins_periods,
+        stiffness,
+        identification: StiffnessIdentification {
+            k_scale,
+            k_true_nm_per_rad: truth,
+            k_identified_nm_per_rad: k,
+            error_pct: 100.0 * (k / truth - 1.0),
+            fig7_configured_k: configured_k,
+            fig7_identified_k: identified_k,
+        },
+        link_encoder,
+        traces,
+    })
 }
