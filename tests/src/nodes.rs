@@ -6,7 +6,7 @@
 
 use joint_agent::node::{AgentNode, NodeConfig};
 use joint_agent::shaping::Shaping;
-use joint_agent::{AgentCore, AgentError, AgentMode, AgentParams, Law, SetpointSource};
+use joint_agent::{AgentCore, AgentError, AgentMode, AgentParams, Filter, Law, SetpointSource};
 use protocol::node::Traffic;
 use protocol::status::plant::PlantStatus;
 use protocol::status::supervisor::OperatorReply;
@@ -132,6 +132,9 @@ pub struct ArmOptions {
     /// Per actuated joint, the friction compensation (`None`, or a joint not listed: the
     /// scenario's choice; only on the joints whose actuator has a friction model).
     pub friction_model: Vec<Option<bool>>,
+    /// Per actuated joint, what its Kalman filter reads (`None`, or a joint not listed:
+    /// the sensor alone, `joint-agent run`'s default).
+    pub filter: Vec<Option<Filter>>,
     /// Keep every joint's row on every tick ([`Arm::record`]).
     pub record: bool,
 }
@@ -142,6 +145,7 @@ impl ArmOptions {
             pacing: Pacing::Lockstep,
             design_jl_kg_m2: Vec::new(),
             friction_model: Vec::new(),
+            filter: Vec::new(),
             record: false,
         }
     }
@@ -392,6 +396,7 @@ impl Arm {
                 sensor_timeout_periods: 20,
                 setpoint_timeout_periods: 20,
                 lockstep_timeout_ms: 5000,
+                filter: options.filter.get(i).copied().flatten().unwrap_or_default(),
                 ..AgentParams::new(joint)
             };
             let node_config = match pacing {

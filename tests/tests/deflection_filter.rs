@@ -180,3 +180,69 @@ fn the_stiffness_identified_from_the_encoders_gives_the_accuracy_back() {
     assert!(after.max_abs_error_nm < 0.5 * before.max_abs_error_nm);
     assert!(after.max_abs_error_nm < 1.2 * nominal.max_abs_error_nm);
 }
+
+/// The arm's transparency (arm-hold and arm-wall, lockstep, the user's true torque
+/// `tau_l` from 2 s on) with each AG1 joint's filter reading the deflection too (JTF1
+/// weights), against the sensor alone. On the held arm the deflection lowers the
+/// largest and the rms `tau_l` of every AG1 joint; the mean, a static error that
+/// scales with the joint's gravity, stays, so the rms falls by far less than 1.5x
+/// (docs/findings.md).
+#[test]
+fn on_the_arm_the_deflection_filter_lowers_what_the_user_feels() {
+    use rehabexos_tests::nodes::{Arm, ArmOptions};
+    let config = config();
+    let ticks = 6000;
+    let run = |scenario: &str, filter: Option<Filter>| {
+        // J3 is AG2 (assumed values): its own choice below.
+        let options = ArmOptions {
+            record: true,
+            filter: vec![filter, filter, None, filter],
+            ..ArmOptions::lockstep()
+        };
+        let mut arm =
+            Arm::with_options(&config, scenario, 1, ticks as f64 / 1000.0, &options).unwrap();
+        arm.run_to_tick(ticks).unwrap();
+        let record = arm.record().unwrap();
+        (0..4)
+            .map(|j| {
+                let tau_l: Vec<f64> = record.rows[j]
+                    .iter()
+                    .filter(|r| r.tick >= 2000)
+                    .map(|r| r.tau_l_nm)
+                    .collect();
+                let n = tau_l.len() as f64;
+                let mean = tau_l.iter().sum::<f64>() / n;
+                let rms = (tau_l.iter().map(|t| t * t).sum::<f64>() / n).sqrt();
+                let max = tau_l.iter().fold(0.0f64, |m, t| m.max(t.abs()));
+                let tau_g = record.rows[j]
+                    .iter()
+                    .filter(|r| r.tick >= 2000)
+                    .map(|r| r.tau_g_nm)
+                    .sum::<f64>()
+                    / n;
+                (mean, rms, max, tau_g)
+            })
+            .collect::<Vec<_>>()
+    };
+    for scenario in ["arm-hold", "arm-wall"] {
+        let sensor = run(scenario, None);
+        let deflection = run(scenario, Some(Filter::Deflection));
+        for j in 0..4 {
+            eprintln!(
+                "{scenario} J{}: tau_g {:.2} Nm, tau_l mean/rms/max sensor {:.3}/{:.3}/{:.3}, deflection {:.3}/{:.3}/{:.3} Nm",
+                j + 1,
+                sensor[j].3,
+                sensor[j].0,
+                sensor[j].1,
+                sensor[j].2,
+                deflection[j].0,
+                deflection[j].1,
+                deflection[j].2
+            );
+            if scenario == "arm-hold" && j != 2 {
+                assert!(deflection[j].1 < sensor[j].1, "{scenario} J{} rms", j + 1);
+                assert!(deflection[j].2 < sensor[j].2, "{scenario} J{} max", j + 1);
+            }
+        }
+    }
+}
