@@ -60,7 +60,7 @@ use thiserror::Error;
 
 use crate::design::{DesignError, Law};
 use crate::fallback::{FallbackRule, LateSampleMonitor, LawInForce, MonitorState};
-use crate::model::{Filter, FrictionModel, JointModel, Tuning};
+use crate::model::{Filter, FrictionModel, JointModel, SetpointGain, Tuning};
 use crate::regulator::{LawGains, Regulator, StepInput, TorqueLimits};
 use crate::retune::{self, Candidate, DesignInputs, FallbackLaw, TuneRules};
 use crate::setpoint::SetpointProfile;
@@ -157,6 +157,8 @@ pub struct AgentParams {
     /// What the Kalman filter reads: the sensor alone (the paper's) or the encoders'
     /// deflection too.
     pub filter: Filter,
+    /// The law's set-point gain: the design's (the paper's) or for a unit static ratio.
+    pub setpoint_gain: SetpointGain,
 }
 
 impl AgentParams {
@@ -190,6 +192,7 @@ impl AgentParams {
             tuning: None,
             late_sample_fallback: true,
             filter: Filter::Torque,
+            setpoint_gain: SetpointGain::Design,
         }
     }
 }
@@ -428,6 +431,7 @@ impl AgentCore {
             limits,
             friction,
             measurement: params.filter.measurement(actuator)?,
+            setpoint_gain: params.setpoint_gain,
         };
         let built = retune::build(&inputs).map_err(rejected)?;
         let fallback = match (&actuator.late_sample_fallback, params.late_sample_fallback) {

@@ -60,5 +60,5 @@ pub use design::{
 };
 pub use fallback::LawInForce;
 pub use io::{IoError, JointIo};
-pub use model::{Filter, FrictionModel, JointModel, Measurement, Tuning};
+pub use model::{Filter, FrictionModel, JointModel, Measurement, SetpointGain, Tuning};
 pub use regulator::{Regulator, RegulatorState, StepInput, StepOutput, TorqueLimits};

@@ -150,6 +150,36 @@ impl Measurement {
     }
 }
 
+/// How the law's set-point gain is chosen (`joint-agent run --setpoint-gain`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SetpointGain {
+    /// The design's own (the paper's): the LQ feed-forward, which at rest tracks slightly
+    /// under `tau_s^D` (`kw_sp / (1 - k1 - kw_d)`, 0.991 for the rig's design).
+    #[default]
+    Design,
+    /// Scaled for a unit static ratio, `kw_sp = 1 - k1 - kw_d`: at rest `tau_s` is
+    /// `tau_s^D` on the model. A feed-forward gain: the loop's poles and margins stay.
+    UnitStatic,
+}
+
+impl SetpointGain {
+    pub fn parse(name: &str) -> Option<Self> {
+        match name {
+            "design" => Some(Self::Design),
+            "unit-static" => Some(Self::UnitStatic),
+            _ => None,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Design => "design",
+            Self::UnitStatic => "unit-static",
+        }
+    }
+}
+
 /// The least weight the deflection may have in the fused reading. Below it the reading
 /// is nearly the sensor's, and the deflection filter's `V`, chosen for a quiet reading,
 /// makes a filter too slow for it: with a link encoder of 16 384 counts/rev (weight 0.20)

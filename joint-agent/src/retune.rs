@@ -25,7 +25,7 @@ use thiserror::Error;
 use crate::agent::DesignKind;
 use crate::analysis::{StateSource, closed_loop_radius, delay_margin_periods, environments};
 use crate::design::{DesignError, Law, design_continuous, design_discrete};
-use crate::model::{FrictionModel, JointModel, Measurement, Tuning};
+use crate::model::{FrictionModel, JointModel, Measurement, SetpointGain, Tuning};
 use crate::regulator::{LawGains, Regulator, TorqueLimits};
 use crate::report::DesignReport;
 
@@ -42,6 +42,8 @@ pub struct DesignInputs {
     pub friction: Option<FrictionModel>,
     /// What the filter reads: the sensor alone, or the deflection too.
     pub measurement: Measurement,
+    /// The set-point gain: the design's, or scaled for a unit static ratio.
+    pub setpoint_gain: SetpointGain,
 }
 
 /// A regulator built from [`DesignInputs`], with what the agent shows about it.
@@ -104,7 +106,21 @@ pub fn build(inputs: &DesignInputs) -> Result<Built, DesignError> {
             (reg, gains)
         }
     };
+    let mut regulator = regulator;
     let mut gains = gains;
+    if inputs.setpoint_gain == SetpointGain::UnitStatic {
+        let mut law = *regulator.gains();
+        law.kw.setpoint = 1.0 - law.k[0] - law.kw.disturbance;
+        if !law.kw.setpoint.is_finite() {
+            return Err(DesignError::NotFinite {
+                what: "unit-static set-point gain",
+            });
+        }
+        regulator.set_gains(law);
+        gains["Kw"] = json!(law.kw);
+        gains["paper"] = json!(crate::design::PaperGains::from_gains(law.k, law.kw));
+    }
+    gains["setpoint_gain"] = json!(inputs.setpoint_gain);
     gains["filter"] = json!({
         "measurement": inputs.measurement,
         "deflection_weight": regulator.deflection_weight(),
@@ -406,6 +422,7 @@ mod tests {
             limits: TorqueLimits::new(200.0, 20000.0).unwrap(),
             friction: None,
             measurement: Measurement::Torque,
+            setpoint_gain: SetpointGain::Design,
         }
     }
 
@@ -433,6 +450,36 @@ mod tests {
         assert!(c.margins.free_link_periods >= 1 && c.margins.clamped_link_periods >= 1);
         // What is built is what the agent builds from the same inputs.
         assert_eq!(c.built.gains, build(&c.inputs).unwrap().gains);
+    }
+
+    /// The unit-static set-point gain tracks `tau_s^D` exactly at rest on the model and,
+    /// a feed-forward gain, leaves the loop's spectral radius and delay margins as they
+    /// were; the fallback law designed beside it holds the same unit ratio.
+    #[test]
+    fn the_unit_static_gain_tracks_exactly_at_rest_and_keeps_the_margins() {
+        let design = inputs();
+        let unit = DesignInputs {
+            setpoint_gain: SetpointGain::UnitStatic,
+            ..design
+        };
+        let (a, b) = (build(&design).unwrap(), build(&unit).unwrap());
+        let ratio = |built: &Built| static_tracking_ratio(built.regulator.gains());
+        assert!(ratio(&a) < 0.995, "{}", ratio(&a));
+        assert!((ratio(&b) - 1.0).abs() < 1e-12, "{}", ratio(&b));
+        assert_eq!(a.closed_loop_radius, b.closed_loop_radius);
+        assert_eq!(a.regulator.gains().k, b.regulator.gains().k);
+        let rules = TuneRules::default();
+        assert_eq!(
+            check_margins(&a.regulator, &design.model, &rules).unwrap(),
+            check_margins(&b.regulator, &unit.model, &rules).unwrap()
+        );
+        assert_eq!(b.gains["setpoint_gain"], "unit-static");
+        assert_eq!(
+            b.gains["Kw"]["setpoint"].as_f64(),
+            Some(b.regulator.gains().kw.setpoint)
+        );
+        let fallback = build_fallback(&unit, b.regulator.gains(), 50.0).unwrap();
+        assert!((static_tracking_ratio(&fallback.gains) - 1.0).abs() < 1e-12);
     }
 
     #[test]

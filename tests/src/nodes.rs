@@ -6,7 +6,9 @@
 
 use joint_agent::node::{AgentNode, NodeConfig};
 use joint_agent::shaping::Shaping;
-use joint_agent::{AgentCore, AgentError, AgentMode, AgentParams, Filter, Law, SetpointSource};
+use joint_agent::{
+    AgentCore, AgentError, AgentMode, AgentParams, Filter, Law, SetpointGain, SetpointSource,
+};
 use protocol::node::Traffic;
 use protocol::status::plant::PlantStatus;
 use protocol::status::supervisor::OperatorReply;
@@ -135,6 +137,8 @@ pub struct ArmOptions {
     /// Per actuated joint, what its Kalman filter reads (`None`, or a joint not listed:
     /// the sensor alone, `joint-agent run`'s default).
     pub filter: Vec<Option<Filter>>,
+    /// Every agent's set-point gain (`joint-agent run`'s default: the design's).
+    pub setpoint_gain: SetpointGain,
     /// Keep every joint's row on every tick ([`Arm::record`]).
     pub record: bool,
 }
@@ -146,6 +150,7 @@ impl ArmOptions {
             design_jl_kg_m2: Vec::new(),
             friction_model: Vec::new(),
             filter: Vec::new(),
+            setpoint_gain: SetpointGain::Design,
             record: false,
         }
     }
@@ -397,6 +402,7 @@ impl Arm {
                 setpoint_timeout_periods: 20,
                 lockstep_timeout_ms: 5000,
                 filter: options.filter.get(i).copied().flatten().unwrap_or_default(),
+                setpoint_gain: options.setpoint_gain,
                 ..AgentParams::new(joint)
             };
             let node_config = match pacing {

@@ -13,7 +13,8 @@ use joint_agent::node::{AgentNode, COMMAND, NodeConfig, SENSOR};
 use joint_agent::setpoint::SetpointProfile;
 use joint_agent::shaping::Shaping;
 use joint_agent::{
-    AgentCore, AgentError, AgentParams, DesignKind, Filter, Law, Regulator, SetpointSource, Tuning,
+    AgentCore, AgentError, AgentParams, DesignKind, Filter, Law, Regulator, SetpointGain,
+    SetpointSource, Tuning,
 };
 use protocol::node::{
     Declarations, Input, Node, Outbox, PublicationId, QueryId, QueryableId, SubscriptionId,
@@ -74,6 +75,8 @@ pub struct RunSpec {
     /// The link encoder's counts per revolution, for the plant and the agent alike
     /// (ASSUMED; `None`: the actuator's configuration).
     pub link_encoder_counts_per_rev: Option<u32>,
+    /// The law's set-point gain.
+    pub setpoint_gain: SetpointGain,
 }
 
 pub use sim_plant::HANDLE_SENSOR_NOISE_NM;
@@ -101,6 +104,7 @@ impl RunSpec {
             handle_sensor_noise_nm: HANDLE_SENSOR_NOISE_NM,
             filter: Filter::Torque,
             link_encoder_counts_per_rev: None,
+            setpoint_gain: SetpointGain::Design,
         }
     }
 }
@@ -266,6 +270,7 @@ fn agent_params(
         shaping: spec.shaping,
         tuning: tuning(spec, actuator)?,
         filter: spec.filter,
+        setpoint_gain: spec.setpoint_gain,
         ..AgentParams::new(joint)
     })
 }

@@ -182,21 +182,22 @@ fn the_stiffness_identified_from_the_encoders_gives_the_accuracy_back() {
 }
 
 /// The arm's transparency (arm-hold and arm-wall, lockstep, the user's true torque
-/// `tau_l` from 2 s on) with each AG1 joint's filter reading the deflection too (JTF1
-/// weights), against the sensor alone. On the held arm the deflection lowers the
-/// largest and the rms `tau_l` of every AG1 joint; the mean, a static error that
-/// scales with the joint's gravity, stays, so the rms falls by far less than 1.5x
-/// (docs/findings.md).
+/// `tau_l` from 2 s on): today's designs (the sensor alone, the design's set-point gain)
+/// against the deflection filter on the AG1 joints with the unit-static set-point gain
+/// on every joint. The rms `tau_l` is at least 1.5x lower on every joint of the held
+/// arm; of the arm at its wall on every joint but J4, which the user pushes against the
+/// wall (20 Nm, the exercise's, not the loop's).
 #[test]
-fn on_the_arm_the_deflection_filter_lowers_what_the_user_feels() {
+fn on_the_arm_the_deflection_filter_and_a_unit_static_gain_lower_what_the_user_feels() {
+    use joint_agent::SetpointGain;
     use rehabexos_tests::nodes::{Arm, ArmOptions};
     let config = config();
     let ticks = 6000;
-    let run = |scenario: &str, filter: Option<Filter>| {
-        // J3 is AG2 (assumed values): its own choice below.
+    let run = |scenario: &str, filter: Vec<Option<Filter>>, setpoint_gain| {
         let options = ArmOptions {
             record: true,
-            filter: vec![filter, filter, None, filter],
+            filter,
+            setpoint_gain,
             ..ArmOptions::lockstep()
         };
         let mut arm =
@@ -205,43 +206,36 @@ fn on_the_arm_the_deflection_filter_lowers_what_the_user_feels() {
         let record = arm.record().unwrap();
         (0..4)
             .map(|j| {
-                let tau_l: Vec<f64> = record.rows[j]
-                    .iter()
-                    .filter(|r| r.tick >= 2000)
-                    .map(|r| r.tau_l_nm)
-                    .collect();
-                let n = tau_l.len() as f64;
-                let mean = tau_l.iter().sum::<f64>() / n;
-                let rms = (tau_l.iter().map(|t| t * t).sum::<f64>() / n).sqrt();
-                let max = tau_l.iter().fold(0.0f64, |m, t| m.max(t.abs()));
-                let tau_g = record.rows[j]
-                    .iter()
-                    .filter(|r| r.tick >= 2000)
-                    .map(|r| r.tau_g_nm)
-                    .sum::<f64>()
-                    / n;
+                let rows: Vec<_> = record.rows[j].iter().filter(|r| r.tick >= 2000).collect();
+                let n = rows.len() as f64;
+                let mean = rows.iter().map(|r| r.tau_l_nm).sum::<f64>() / n;
+                let rms = (rows.iter().map(|r| r.tau_l_nm.powi(2)).sum::<f64>() / n).sqrt();
+                let max = rows.iter().fold(0.0f64, |m, r| m.max(r.tau_l_nm.abs()));
+                let tau_g = rows.iter().map(|r| r.tau_g_nm).sum::<f64>() / n;
                 (mean, rms, max, tau_g)
             })
             .collect::<Vec<_>>()
     };
+    let d = Some(Filter::Deflection);
     for scenario in ["arm-hold", "arm-wall"] {
-        let sensor = run(scenario, None);
-        let deflection = run(scenario, Some(Filter::Deflection));
+        let today = run(scenario, Vec::new(), SetpointGain::Design);
+        let unit = run(scenario, Vec::new(), SetpointGain::UnitStatic);
+        let better = run(scenario, vec![d, d, d, d], SetpointGain::UnitStatic);
         for j in 0..4 {
+            let line =
+                |(mean, rms, max, _): (f64, f64, f64, f64)| format!("{mean:.3}/{rms:.3}/{max:.3}");
+            let ratio = today[j].1 / better[j].1;
             eprintln!(
-                "{scenario} J{}: tau_g {:.2} Nm, tau_l mean/rms/max sensor {:.3}/{:.3}/{:.3}, deflection {:.3}/{:.3}/{:.3} Nm",
+                "{scenario} J{} (tau_g {:.2} Nm): tau_l mean/rms/max today {}, unit-static {}, \
+                 deflection and unit-static {} Nm: rms {ratio:.2}x lower",
                 j + 1,
-                sensor[j].3,
-                sensor[j].0,
-                sensor[j].1,
-                sensor[j].2,
-                deflection[j].0,
-                deflection[j].1,
-                deflection[j].2
+                today[j].3,
+                line(today[j]),
+                line(unit[j]),
+                line(better[j]),
             );
-            if scenario == "arm-hold" && j != 2 {
-                assert!(deflection[j].1 < sensor[j].1, "{scenario} J{} rms", j + 1);
-                assert!(deflection[j].2 < sensor[j].2, "{scenario} J{} max", j + 1);
+            if scenario == "arm-hold" || j != 3 {
+                assert!(ratio >= 1.5, "{scenario} J{}: only {ratio:.2}x", j + 1);
             }
         }
     }

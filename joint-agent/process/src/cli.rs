@@ -205,6 +205,11 @@ pub struct RunArgs {
     /// docs/control.md, "The deflection filter").
     #[arg(long, default_value = "torque", value_parser = parse_filter)]
     pub filter: joint_agent::Filter,
+    /// The law's set-point gain: design (the LQ feed-forward, the paper's) or
+    /// unit-static (scaled so that at rest tau_s is tau_s^D on the model; a feed-forward
+    /// gain, the loop's margins stay; docs/control.md).
+    #[arg(long, default_value = "design", value_parser = parse_setpoint_gain)]
+    pub setpoint_gain: joint_agent::SetpointGain,
     /// Publish the binary JointState every N samples (real time, counted from the start);
     /// in lockstep after every sample whose plant tick is a multiple of N, so every agent
     /// reports the ticks the supervisor waits for.
@@ -420,6 +425,7 @@ impl RunArgs {
             tuning: None,
             late_sample_fallback: !self.no_late_sample_fallback,
             filter: self.filter,
+            setpoint_gain: self.setpoint_gain,
         }
     }
 
@@ -438,6 +444,11 @@ impl RunArgs {
         }
         Ok(())
     }
+}
+
+fn parse_setpoint_gain(name: &str) -> Result<joint_agent::SetpointGain, String> {
+    joint_agent::SetpointGain::parse(name)
+        .ok_or_else(|| format!("unknown set-point gain {name:?}: design or unit-static"))
 }
 
 fn parse_filter(name: &str) -> Result<joint_agent::Filter, String> {

@@ -110,6 +110,9 @@ pub struct ReplayParams {
     /// What the filter read (files from before the deflection filter: the sensor alone).
     #[serde(default)]
     pub filter: crate::Filter,
+    /// The set-point gain (older files: the design's).
+    #[serde(default)]
+    pub setpoint_gain: crate::SetpointGain,
 }
 
 impl ReplayParams {
@@ -136,6 +139,7 @@ impl ReplayParams {
             tuning: p.tuning,
             late_sample_fallback: p.late_sample_fallback,
             filter: p.filter,
+            setpoint_gain: p.setpoint_gain,
         }
     }
 
@@ -180,6 +184,7 @@ impl ReplayParams {
             tuning: self.tuning,
             late_sample_fallback: self.late_sample_fallback,
             filter: self.filter,
+            setpoint_gain: self.setpoint_gain,
         })
     }
 }

@@ -101,6 +101,9 @@ struct ScenarioArgs {
     /// actuator's configuration).
     #[arg(long)]
     link_encoder_counts: Option<u32>,
+    /// The law's set-point gain: design (the paper's) or unit-static.
+    #[arg(long, default_value = "design", value_parser = parse_setpoint_gain)]
+    setpoint_gain: joint_agent::SetpointGain,
     /// Transport delay, in periods.
     #[arg(long, default_value_t = 0)]
     delay: usize,
@@ -286,6 +289,7 @@ fn scenario(args: &ScenarioArgs) -> anyhow::Result<()> {
     spec.k_scale = args.k_scale;
     spec.filter = args.filter;
     spec.link_encoder_counts_per_rev = args.link_encoder_counts;
+    spec.setpoint_gain = args.setpoint_gain;
     spec.delay_periods = args.delay;
     spec.duration_s = args.duration;
     let result = run(&spec, &config).with_context(|| format!("scenario {}", args.name))?;
@@ -360,4 +364,9 @@ fn main() -> ExitCode {
 fn parse_filter(name: &str) -> Result<joint_agent::Filter, String> {
     joint_agent::Filter::parse(name)
         .ok_or_else(|| format!("unknown filter {name:?}: torque or deflection"))
+}
+
+fn parse_setpoint_gain(name: &str) -> Result<joint_agent::SetpointGain, String> {
+    joint_agent::SetpointGain::parse(name)
+        .ok_or_else(|| format!("unknown set-point gain {name:?}: design or unit-static"))
 }
