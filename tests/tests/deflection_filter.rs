@@ -190,49 +190,30 @@ fn the_stiffness_identified_from_the_encoders_gives_the_accuracy_back() {
 #[test]
 fn on_the_arm_the_deflection_filter_and_a_unit_static_gain_lower_what_the_user_feels() {
     use joint_agent::SetpointGain;
-    use rehabexos_tests::nodes::{Arm, ArmOptions};
+    use rehabexos_tests::reproduce::studies::arm_transparency;
     let config = config();
-    let ticks = 6000;
-    let run = |scenario: &str, filter: Vec<Option<Filter>>, setpoint_gain| {
-        let options = ArmOptions {
-            record: true,
-            filter,
-            setpoint_gain,
-            ..ArmOptions::lockstep()
-        };
-        let mut arm =
-            Arm::with_options(&config, scenario, 1, ticks as f64 / 1000.0, &options).unwrap();
-        arm.run_to_tick(ticks).unwrap();
-        let record = arm.record().unwrap();
-        (0..4)
-            .map(|j| {
-                let rows: Vec<_> = record.rows[j].iter().filter(|r| r.tick >= 2000).collect();
-                let n = rows.len() as f64;
-                let mean = rows.iter().map(|r| r.tau_l_nm).sum::<f64>() / n;
-                let rms = (rows.iter().map(|r| r.tau_l_nm.powi(2)).sum::<f64>() / n).sqrt();
-                let max = rows.iter().fold(0.0f64, |m, r| m.max(r.tau_l_nm.abs()));
-                let tau_g = rows.iter().map(|r| r.tau_g_nm).sum::<f64>() / n;
-                (mean, rms, max, tau_g)
-            })
-            .collect::<Vec<_>>()
-    };
     let d = Some(Filter::Deflection);
     for scenario in ["arm-hold", "arm-wall"] {
-        let today = run(scenario, Vec::new(), SetpointGain::Design);
-        let unit = run(scenario, Vec::new(), SetpointGain::UnitStatic);
-        let better = run(scenario, vec![d, d, d, d], SetpointGain::UnitStatic);
+        let run = |filter, gain| arm_transparency(&config, scenario, filter, gain).unwrap();
+        let today = run(Vec::new(), SetpointGain::Design);
+        let unit = run(Vec::new(), SetpointGain::UnitStatic);
+        let better = run(vec![d; 4], SetpointGain::UnitStatic);
         for j in 0..4 {
-            let line =
-                |(mean, rms, max, _): (f64, f64, f64, f64)| format!("{mean:.3}/{rms:.3}/{max:.3}");
-            let ratio = today[j].1 / better[j].1;
+            let line = |t: &rehabexos_tests::reproduce::studies::JointTransparency| {
+                format!(
+                    "{:.3}/{:.3}/{:.3}",
+                    t.mean_tau_l_nm, t.rms_tau_l_nm, t.max_tau_l_nm
+                )
+            };
+            let ratio = today[j].rms_tau_l_nm / better[j].rms_tau_l_nm;
             eprintln!(
                 "{scenario} J{} (tau_g {:.2} Nm): tau_l mean/rms/max today {}, unit-static {}, \
                  deflection and unit-static {} Nm: rms {ratio:.2}x lower",
                 j + 1,
-                today[j].3,
-                line(today[j]),
-                line(unit[j]),
-                line(better[j]),
+                today[j].mean_tau_g_nm,
+                line(&today[j]),
+                line(&unit[j]),
+                line(&better[j]),
             );
             if scenario == "arm-hold" || j != 3 {
                 assert!(ratio >= 1.5, "{scenario} J{}: only {ratio:.2}x", j + 1);

@@ -119,6 +119,7 @@ fn reproduce_writes_the_report_and_its_figures_come_from_the_runs() {
         "robustness",
         "beyond",
         "deflection",
+        "transparency",
     ] {
         assert!(
             stderr.contains(&format!("{study}: done")),
@@ -210,6 +211,7 @@ fn reproduce_writes_the_report_and_its_figures_come_from_the_runs() {
     );
     assert!(d.fig7_factor >= 2.0 && d.fig8_factor >= 2.0, "{d:?}");
     assert!(report.contains("## The deflection filter"));
+    assert!(report.contains("## The arm's transparency"));
     let r = run(&RunSpec::new("fig8", Law::Jtf1), &config).unwrap();
     assert_eq!(m.fig8.jtf1.max_abs_error_nm, r.metrics.max_abs_error_nm);
     // The improved design the report judges is the configured one.

@@ -33,6 +33,7 @@ pub struct Report {
     pub beyond: Beyond,
     pub three_ways: Vec<studies::ThreeWays>,
     pub deflection: studies::DeflectionStudy,
+    pub transparency: studies::TransparencyStudy,
     pub seconds: Vec<(&'static str, f64)>,
 }
 
@@ -72,8 +73,12 @@ pub fn run_all(config: &SystemConfig, progress: &mut dyn FnMut(&str)) -> anyhow:
     let deflection = timed("deflection", &mut seconds, progress, || {
         studies::deflection(config)
     })?;
+    let transparency = timed("transparency", &mut seconds, progress, || {
+        studies::transparency(config)
+    })?;
     Ok(Report {
         deflection,
+        transparency,
         identification,
         jm_kg_m2,
         fig7,
@@ -128,6 +133,7 @@ pub fn metrics(r: &Report) -> Value {
         "beyond": r.beyond,
         "three_ways": r.three_ways,
         "deflection": r.deflection,
+        "transparency": r.transparency,
         "study_seconds": r.seconds.iter().map(|(n, s)| ((*n).to_owned(), json!(s))).collect::<serde_json::Map<_, _>>(),
     })
 }
@@ -945,6 +951,25 @@ pub fn markdown(r: &Report) -> String {
              interaction loop on a force sensor buys far more. The paper gives no \
              figure for either refinement."
         );
+    }
+    let _ = writeln!(s);
+    let _ = writeln!(s, "## The arm's transparency\n");
+    let _ = writeln!(
+        s,
+        "What the user feels on the arm: the rms of the true `tau_l` from 2 s on (lockstep, \
+         6 s), each joint, with today's designs (the sensor alone, the LQ set-point gain), \
+         with the set-point gain scaled for a unit static ratio (`--setpoint-gain \
+         unit-static`), and with that gain and the deflection filter on every joint. J3's \
+         actuator and every link encoder are ASSUMED; on arm-wall J4's `tau_l` is the \
+         user's push against the wall.\n"
+    );
+    let _ = writeln!(
+        s,
+        "| scenario | design | J1 (Nm) | J2 (Nm) | J3 (Nm) | J4 (Nm) |\n|---|---|---|---|---|---|"
+    );
+    for (scenario, name, joints) in &r.transparency.runs {
+        let cells: Vec<String> = joints.iter().map(|j| f(j.rms_tau_l_nm, 3)).collect();
+        let _ = writeln!(s, "| {scenario} | {name} | {} |", cells.join(" | "));
     }
     let _ = writeln!(s);
     let d = &r.deflection;

@@ -967,3 +967,93 @@ pub fn deflection(config: &SystemConfig) -> anyhow::Result<DeflectionStudy> {
         traces,
     })
 }
+
+/// One joint's user torque on the arm: the mean, rms and largest true `tau_l` from 2 s on,
+/// and the mean gravity it carries.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct JointTransparency {
+    pub mean_tau_l_nm: f64,
+    pub rms_tau_l_nm: f64,
+    pub max_tau_l_nm: f64,
+    pub mean_tau_g_nm: f64,
+}
+
+/// Every joint's [`JointTransparency`] on `scenario` (arm-hold, arm-wall), lockstep, for
+/// 6 s, each joint's filter as `filter` lists (command order J1..J4) and every agent on
+/// `setpoint_gain`.
+pub fn arm_transparency(
+    config: &SystemConfig,
+    scenario: &str,
+    filter: Vec<Option<Filter>>,
+    setpoint_gain: joint_agent::SetpointGain,
+) -> anyhow::Result<Vec<JointTransparency>> {
+    use crate::nodes::{Arm, ArmOptions};
+    let ticks = 6000;
+    let options = ArmOptions {
+        record: true,
+        filter,
+        setpoint_gain,
+        ..ArmOptions::lockstep()
+    };
+    let mut arm = Arm::with_options(config, scenario, 1, ticks as f64 / 1000.0, &options)?;
+    arm.run_to_tick(ticks)?;
+    let record = arm
+        .record()
+        .ok_or_else(|| anyhow::anyhow!("the arm kept no record"))?;
+    Ok(record
+        .rows
+        .iter()
+        .map(|rows| {
+            let rows: Vec<_> = rows.iter().filter(|r| r.tick >= 2000).collect();
+            let n = rows.len().max(1) as f64;
+            JointTransparency {
+                mean_tau_l_nm: rows.iter().map(|r| r.tau_l_nm).sum::<f64>() / n,
+                rms_tau_l_nm: (rows.iter().map(|r| r.tau_l_nm.powi(2)).sum::<f64>() / n).sqrt(),
+                max_tau_l_nm: rows.iter().fold(0.0f64, |m, r| m.max(r.tau_l_nm.abs())),
+                mean_tau_g_nm: rows.iter().map(|r| r.tau_g_nm).sum::<f64>() / n,
+            }
+        })
+        .collect())
+}
+
+/// The arm's transparency with today's designs, the unit-static set-point gain, and that
+/// gain with the deflection filter on every joint.
+#[derive(Debug, Clone, Serialize)]
+pub struct TransparencyStudy {
+    /// (scenario, design name, per joint).
+    pub runs: Vec<(String, &'static str, Vec<JointTransparency>)>,
+}
+
+pub const TRANSPARENCY_DESIGNS: [&str; 3] = [
+    "today's designs",
+    "unit-static set-point gain",
+    "unit-static and the deflection filter",
+];
+
+pub fn transparency(config: &SystemConfig) -> anyhow::Result<TransparencyStudy> {
+    use joint_agent::SetpointGain;
+    let d = Some(Filter::Deflection);
+    let mut runs = Vec::new();
+    for scenario in ["arm-hold", "arm-wall"] {
+        for (name, filter, gain) in [
+            (TRANSPARENCY_DESIGNS[0], Vec::new(), SetpointGain::Design),
+            (
+                TRANSPARENCY_DESIGNS[1],
+                Vec::new(),
+                SetpointGain::UnitStatic,
+            ),
+            (
+                TRANSPARENCY_DESIGNS[2],
+                vec![d; 4],
+                SetpointGain::UnitStatic,
+            ),
+        ] {
+            runs.push((
+                scenario.to_owned(),
+                name,
+                arm_transparency(config, scenario, filter, gain)?,
+            ));
+        }
+    }
+    Ok(TransparencyStudy { runs })
+}
