@@ -50,8 +50,8 @@ use protocol::status::agent::{
     DecodeErrors, DelayMargins, FallbackInfo, LateSampleStatus, SetpointSourceDoc,
 };
 use protocol::{
-    ActuatorConfig, Command, Faults, InteractionSample, JointId, JointState, MotorCommand, Pacing,
-    SensorSample, Setpoint, SupervisorCommand,
+    ActuatorConfig, Command, Faults, GainScheduleConfig, InteractionSample, JointId, JointState,
+    MotorCommand, Pacing, SensorSample, Setpoint, SupervisorCommand,
 };
 use serde::Serialize;
 use serde_json::{Value, json};
@@ -63,6 +63,7 @@ use crate::fallback::{FallbackRule, LateSampleMonitor, LawInForce, MonitorState}
 use crate::model::{Filter, FrictionModel, JointModel, SetpointGain, Tuning};
 use crate::regulator::{LawGains, Regulator, StepInput, TorqueLimits};
 use crate::retune::{self, Candidate, DesignInputs, FallbackLaw, TuneRules};
+use crate::schedule::{GainSchedule, ScheduleError};
 use crate::setpoint::SetpointProfile;
 use crate::shaping::{self, LinkAccelerationEstimator, Shaping};
 use crate::timing::TimingStats;
@@ -159,6 +160,9 @@ pub struct AgentParams {
     pub filter: Filter,
     /// The law's set-point gain: the design's (the paper's) or for a unit static ratio.
     pub setpoint_gain: SetpointGain,
+    /// Schedule the design over the link inertia the supervisor's setpoints carry, with
+    /// this table (None: the one design, the paper's way).
+    pub gain_schedule: Option<GainScheduleConfig>,
 }
 
 impl AgentParams {
@@ -193,6 +197,7 @@ impl AgentParams {
             late_sample_fallback: true,
             filter: Filter::Torque,
             setpoint_gain: SetpointGain::Design,
+            gain_schedule: None,
         }
     }
 }
@@ -218,6 +223,12 @@ pub enum AgentError {
         q1: f64,
         #[source]
         source: DesignError,
+    },
+    #[error("--gain-schedule for {joint}: {source}")]
+    Schedule {
+        joint: JointId,
+        #[source]
+        source: ScheduleError,
     },
 }
 
@@ -367,6 +378,8 @@ pub struct AgentCore {
     nominal_gains: LawGains,
     /// The fallback law and the rule that puts it in force (None: no fallback).
     fallback: Option<(FallbackLaw, LateSampleMonitor)>,
+    /// The designs over the link inertia (None: the one design).
+    schedule: Option<GainSchedule>,
 }
 
 fn positive_periods(flag: &str, periods: u32) -> Result<u32, ValueError> {
@@ -448,6 +461,18 @@ impl AgentCore {
             _ => None,
         };
         let rules = params.tune_rules();
+        let schedule = params
+            .gain_schedule
+            .map(|config| {
+                GainSchedule::design(
+                    &inputs,
+                    &config,
+                    fallback.as_ref().map(|(law, _)| law.tuning.q1),
+                    &rules,
+                )
+            })
+            .transpose()
+            .map_err(|source| AgentError::Schedule { joint, source })?;
         // Shown, not enforced at start-up (the configured design is the commissioned one);
         // a retune must keep the configured minimum.
         let shown = TuneRules {
@@ -489,6 +514,7 @@ impl AgentCore {
             sensor_range_nm: actuator.sensor_range_nm,
             nominal_gains: *built.regulator.gains(),
             fallback,
+            schedule,
             regulator: built.regulator,
             inputs,
             margins,
@@ -1101,7 +1127,48 @@ impl AgentCore {
         });
         // Fresh again: the condition is gone; a latched StaleSetpoint still needs a reset.
         self.active.remove(Faults::STALE_SETPOINT);
+        if let Some(jl) = setpoint.link_inertia_kg_m2 {
+            self.schedule_for(jl);
+        }
         Ok(())
+    }
+
+    /// The supervisor reports the link inertia `jl_kg_m2`: the schedule's rule may put
+    /// another of its designs in force, bumplessly (the fade of a retune), with the law
+    /// (nominal or fallback) that is in force now.
+    fn schedule_for(&mut self, jl_kg_m2: f64) {
+        let tick = self.last_sample.map_or(0, |s| s.tick);
+        let Some(schedule) = &mut self.schedule else {
+            return;
+        };
+        // The inertia of the design in force (the configured one until a point engages).
+        let from_kg_m2 = schedule
+            .point_in_force()
+            .map_or(self.inputs.model.jl_kg_m2(), |p| p.link_inertia_kg_m2);
+        let Some(point) = schedule.select(jl_kg_m2, tick) else {
+            return;
+        };
+        let Some(point) = schedule.points().get(point) else {
+            return;
+        };
+        let mut regulator = point.regulator.clone();
+        self.nominal_gains = point.nominal;
+        if let Some((law, monitor)) = &mut self.fallback {
+            if let Some(gains) = point.fallback {
+                law.gains = gains;
+            }
+            if monitor.state().law == LawInForce::Fallback {
+                regulator.set_gains(law.gains);
+            }
+        }
+        regulator.take_over(&self.regulator, self.params.retune_transfer_s);
+        regulator.rescale_link_inertia(point.link_inertia_kg_m2 / from_kg_m2);
+        self.regulator = regulator;
+    }
+
+    /// The gain schedule, where the agent has one.
+    pub fn schedule(&self) -> Option<&GainSchedule> {
+        self.schedule.as_ref()
     }
 
     /// A supervisor command. An e-stop returns the zero command to send at once.
@@ -1318,6 +1385,7 @@ impl AgentCore {
                     switches: m.switches,
                 }
             }),
+            gain_schedule: self.schedule.as_ref().map(GainSchedule::status),
         }
     }
 
@@ -1396,6 +1464,7 @@ impl AgentCore {
             link_acceleration_bandwidth_hz: self.params.link_acceleration_bandwidth_hz,
             tuning: self.tuning(),
             retune_transfer_s: self.params.retune_transfer_s,
+            gain_schedule: self.schedule.as_ref().map(GainSchedule::info),
             late_sample_fallback: self.fallback.as_ref().map(|(law, monitor)| FallbackInfo {
                 q1: law.tuning.q1,
                 gains: law.gains_doc.clone(),
@@ -1492,6 +1561,7 @@ mod tests {
             tau_l_d_nm,
             tau_g_nm,
             tau_s_d_dot_nm_per_s: None,
+            link_inertia_kg_m2: None,
         }
     }
 
@@ -2445,5 +2515,134 @@ mod tests {
         }
         assert_eq!(core.law_in_force(), LawInForce::Nominal);
         assert_eq!(*core.regulator().gains(), new_nominal);
+    }
+
+    fn scheduled_core() -> AgentCore {
+        let cfg = SystemConfig::embedded().unwrap();
+        core_with(|p| p.gain_schedule = cfg.joints["J1"].gain_schedule)
+    }
+
+    /// Steps `core` on the ag1 joint model for `steps` ticks, a setpoint every 4th tick
+    /// carrying `inertia(tick)`; returns the commands.
+    fn scheduled_run(core: &mut AgentCore, steps: u64, inertia: impl Fn(u64) -> f64) -> Vec<f64> {
+        let model =
+            JointModel::from_actuator(SystemConfig::embedded().unwrap().actuator("ag1").unwrap())
+                .unwrap();
+        let (ad, bd) = crate::design::zoh(&model.a(), &model.b(), 1e-3);
+        let bd = bd.column(0).into_owned();
+        let mut e = nalgebra::DVector::from_column_slice(&[0.0, 0.0]);
+        let mut out = Vec::new();
+        for tick in 0..steps {
+            if tick.is_multiple_of(4) {
+                let sp = Setpoint {
+                    link_inertia_kg_m2: Some(inertia(tick)),
+                    ..setpoint(tick / 4 + 1, 5.0, 0.0)
+                };
+                core.on_setpoint(&sp, tick * MS).unwrap();
+            }
+            let tau_m = core
+                .on_sensor(&sample(tick, e[0]), tick * MS)
+                .unwrap()
+                .tau_m_nm;
+            out.push(tau_m);
+            e = &ad * &e + &bd * tau_m;
+        }
+        out
+    }
+
+    #[test]
+    fn a_scheduled_agent_follows_the_reported_inertia_bumplessly_and_keeps_tracking() {
+        let mut core = scheduled_core();
+        let schedule = core.schedule().unwrap().clone();
+        let points = schedule.points().len();
+        // The inertia sweeps from below the table to its top and back over 4 s.
+        let sweep = |tick: u64| {
+            let u = (tick as f64 / 4000.0 * std::f64::consts::TAU).sin().abs();
+            0.3 * (1.8_f64 / 0.3).powf(u)
+        };
+        let commands = scheduled_run(&mut core, 4000, sweep);
+        let status = core.status().gain_schedule.unwrap();
+        eprintln!("status {status:?}");
+        // Up through every point and back down.
+        assert!(status.switches >= 2 * (points as u64 - 1), "{status:?}");
+        let gains_now = *core.regulator().gains();
+        let point = core.schedule().unwrap().point_in_force().unwrap();
+        assert_eq!(gains_now, point.nominal);
+        // Bumpless: no command step larger than the largest of the unscheduled agent on
+        // the same setpoints after its start (the sensor is noiseless here; the link
+        // accelerates, so without re-expressing the disturbance estimate for the new
+        // inertia each switch stepped the command by 3-7 Nm).
+        let fixed = scheduled_run(&mut core_with(|_| ()), 4000, sweep);
+        let largest = |c: &[f64]| {
+            c.windows(2)
+                .skip(200)
+                .map(|w| (w[1] - w[0]).abs())
+                .fold(0.0, f64::max)
+        };
+        eprintln!(
+            "largest command step: scheduled {:.4} Nm, fixed {:.4} Nm",
+            largest(&commands),
+            largest(&fixed)
+        );
+        assert!(largest(&commands) < 1.5 * largest(&fixed).max(0.05));
+        // And it tracks: the sensor torque (the state) settles on the setpoint's.
+        let tail = &commands[3500..];
+        let spread = tail.iter().fold(0.0_f64, |m, c| m.max((c - tail[0]).abs()));
+        assert!(spread < 0.5, "commands vary by {spread} Nm at the end");
+        // Where the supervisor sends no inertia, the schedule holds its point.
+        let before = core.status().gain_schedule.unwrap();
+        core.on_setpoint(&setpoint(5000, 5.0, 0.0), 4000 * MS)
+            .unwrap();
+        assert_eq!(core.status().gain_schedule.unwrap(), before);
+        // Snapshot and restore bring back the point and its regulator.
+        let snap = core.snapshot();
+        let mut other = scheduled_core();
+        other.restore(&snap);
+        assert_eq!(
+            other.schedule().unwrap().state(),
+            core.schedule().unwrap().state()
+        );
+        assert_eq!(*other.regulator().gains(), *core.regulator().gains());
+        assert_eq!(other.regulator().state(), core.regulator().state());
+    }
+
+    #[test]
+    fn a_scheduled_agent_refuses_a_live_retune_and_shows_its_table() {
+        let core = scheduled_core();
+        let desk = crate::node::TuneDesk::new(&core);
+        let request = protocol::TuneRequest {
+            seq: 1,
+            timestamp_ns: 0,
+            joint: j("J1"),
+            q1: Some(800.0),
+            q2: None,
+            v_over_w: None,
+        };
+        let err = desk
+            .design(Some(&protocol::encode(&request).unwrap()))
+            .unwrap_err();
+        assert!(err.contains("--gain-schedule"), "{err}");
+        let info = core.info(core.status());
+        let table = info.gain_schedule.unwrap();
+        assert_eq!(table.points.len(), 4);
+        assert!(
+            table
+                .points
+                .iter()
+                .all(|p| p.closed_loop_spectral_radius < 1.0)
+        );
+        assert!(table.dwell_periods >= 1);
+        // Without a table in the configuration, the flag's table is refused at once.
+        let bad = protocol::GainScheduleConfig {
+            link_inertia_min_kg_m2: 0.02,
+            link_inertia_max_kg_m2: 50.0,
+            points: 2,
+            hysteresis: 0.2,
+        };
+        let cfg = SystemConfig::embedded().unwrap();
+        let mut p = AgentParams::new(j("J1"));
+        p.gain_schedule = Some(bad);
+        let err = AgentCore::new(cfg.joint_actuator("J1").unwrap(), p).unwrap_err();
+        assert!(err.to_string().contains("--gain-schedule for J1"), "{err}");
     }
 }

@@ -126,6 +126,8 @@ pub const FLAG_ANSWERED: u8 = 2;
 pub const FLAG_RATE_PRESENT: u8 = 4;
 /// Record flag: the fallback law was in force after the event (`crate::fallback`).
 pub const FLAG_FALLBACK_LAW: u8 = 8;
+/// Record flag: a setpoint carried the link inertia (in `values[3]`).
+pub const FLAG_INERTIA_PRESENT: u8 = 16;
 
 /// Mode codes of a record.
 pub const fn mode_code(mode: AgentMode) -> u8 {
@@ -161,7 +163,7 @@ pub const fn command_code(command: Command) -> u32 {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Record {
     pub kind: Kind,
-    /// [`FLAG_ACCEPTED`] | [`FLAG_ANSWERED`] | [`FLAG_RATE_PRESENT`].
+    /// [`FLAG_ACCEPTED`] | [`FLAG_ANSWERED`] | [`FLAG_RATE_PRESENT`] | [`FLAG_INERTIA_PRESENT`].
     pub flags: u8,
     /// Mode after the event ([`mode_code`]).
     pub mode: u8,
@@ -232,6 +234,9 @@ impl Record {
                 if sp.tau_s_d_dot_nm_per_s.is_some() {
                     flags |= FLAG_RATE_PRESENT;
                 }
+                if sp.link_inertia_kg_m2.is_some() {
+                    flags |= FLAG_INERTIA_PRESENT;
+                }
                 (
                     Kind::Setpoint,
                     sp.joint.number(),
@@ -243,7 +248,7 @@ impl Record {
                         sp.tau_l_d_nm,
                         sp.tau_g_nm,
                         sp.tau_s_d_dot_nm_per_s.unwrap_or(0.0),
-                        0.0,
+                        sp.link_inertia_kg_m2.unwrap_or(0.0),
                     ],
                 )
             }
@@ -725,5 +730,12 @@ const EMPTY_SNAPSHOT: CoreSnapshot = CoreSnapshot {
         missed_per_sample: 0.0,
         switched_at_s: 0.0,
         switches: 0,
+    },
+    schedule: crate::schedule::ScheduleState {
+        engaged: false,
+        point: 0,
+        switched_at_tick: 0,
+        switches: 0,
+        link_inertia_kg_m2: 0.0,
     },
 };

@@ -22,6 +22,8 @@
 //!   driven by events with the time passed in.
 //! - [`fallback`]: when the agent falls back to a slower law (its samples come late and
 //!   bunched) and when it returns.
+//! - [`schedule`]: gain scheduling on the link inertia: a checked table of designs over
+//!   the joint's inertia range and the rule that picks one from the supervisor's `M_ii(q)`.
 //! - [`cadence`]: when the agent publishes its state (every N samples in real time, on
 //!   plant ticks that are multiples of N in lockstep).
 //! - [`timing`]: loop timing statistics (jitter histogram, late and missed samples).
@@ -47,6 +49,7 @@ pub mod regulator;
 pub mod report;
 pub mod retune;
 pub mod riccati;
+pub mod schedule;
 pub mod setpoint;
 pub mod shaping;
 pub mod timing;

@@ -130,6 +130,8 @@ struct DeflectionFusion {
 #[derive(Debug, Clone)]
 pub struct Regulator {
     gains: LawGains,
+    /// Whether the estimate's fourth state is the disturbance's rate (else unused).
+    disturbance_rate: bool,
     deflection: Option<DeflectionFusion>,
     phi: Matrix4<f64>,
     gamma: Vector4<f64>,
@@ -185,6 +187,7 @@ impl Regulator {
             gamma: pad_vector(design.gamma.as_slice()),
             m: pad_vector(&design.m),
             lx: Vector4::zeros(),
+            disturbance_rate: design.phi.nrows() > 3,
             deflection: None,
             period_s: design.period_s,
             limits,
@@ -216,6 +219,7 @@ impl Regulator {
             gamma: pad_vector(gamma.as_slice()),
             m: Vector4::zeros(),
             lx: pad_vector(&lx),
+            disturbance_rate: n > 3,
             deflection: None,
             period_s,
             limits,
@@ -317,6 +321,35 @@ impl Regulator {
     pub fn switch_law(&mut self, gains: LawGains, transfer_s: f64) {
         self.state.transfer = self.transfer_from(&self.gains, &self.state.transfer, transfer_s);
         self.gains = gains;
+    }
+
+    /// Re-expresses the estimate for a model whose link inertia is `ratio` times the
+    /// old one's (a gain schedule's switch, after [`Regulator::take_over`]). The filter
+    /// sees the link through `(k / J_l) (d - tau_s)` in `tau_s''` (docs/control.md
+    /// eq. 3), so the same physical state has `d - tau_s` scaled by `ratio` (and its
+    /// rate likewise): without it the new filter's first prediction differs from the old
+    /// one's wherever the link accelerates, and the command steps by a few Nm.
+    pub fn rescale_link_inertia(&mut self, ratio: f64) {
+        if !(ratio.is_finite() && ratio > 0.0) {
+            return;
+        }
+        let x = &mut self.state.x_hat;
+        x[2] = x[0] + ratio * (x[2] - x[0]);
+        if self.disturbance_rate {
+            x[3] = x[1] + ratio * (x[3] - x[1]);
+        }
+        // The fade's old law, written for the new coordinates, so that it still gives
+        // the old law's torque: with `d_old = tau_s + (d - tau_s) / ratio`,
+        // `k1 tau_s + kd d_old = (k1 + kd (1 - 1/ratio)) tau_s + (kd / ratio) d`.
+        if let Some(old) = &mut self.state.transfer.old_gains {
+            let inverse = 1.0 / ratio;
+            old.k[0] += old.kw.disturbance * (1.0 - inverse);
+            old.kw.disturbance *= inverse;
+            if self.disturbance_rate {
+                old.k[1] += old.kw.disturbance_rate * (1.0 - inverse);
+                old.kw.disturbance_rate *= inverse;
+            }
+        }
     }
 
     /// Puts a law in force with no transfer (a replay restoring a checkpoint whose own

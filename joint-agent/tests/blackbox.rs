@@ -8,7 +8,8 @@ use joint_agent::blackbox::format::{
     self, BlackBoxFile, CHECKPOINT_SIZE, FormatError, Identity, RECORD_SIZE, ReplayParams,
 };
 use joint_agent::blackbox::{
-    Dump, DumpReason, Event, FLAG_FALLBACK_LAW, Kind, Record, Recorder, replay, show,
+    Dump, DumpReason, Event, FLAG_FALLBACK_LAW, FLAG_INERTIA_PRESENT, Kind, Record, Recorder,
+    replay, show,
 };
 use joint_agent::retune::{TuneChange, design_candidate};
 use joint_agent::{AgentCore, AgentParams, LawInForce, SetpointSource};
@@ -71,6 +72,10 @@ fn setpoint(seq: u64, tick: u64) -> Setpoint {
         tau_l_d_nm: 5.0 * (1.3 * t).sin(),
         tau_g_nm: 2.0,
         tau_s_d_dot_nm_per_s: seq.is_multiple_of(2).then_some(1.25),
+        // Sweeps 0.4..1.8 kg m^2 every 3 s (a scheduling agent switches on it); every
+        // 5th setpoint carries none.
+        link_inertia_kg_m2: (!seq.is_multiple_of(5))
+            .then(|| 0.4 * (1.8_f64 / 0.4).powf((t * std::f64::consts::PI / 3.0).sin().abs())),
     }
 }
 
@@ -438,6 +443,49 @@ fn the_fallback_law_and_its_switches_replay_bit_for_bit() {
 }
 
 #[test]
+fn the_gain_schedule_and_its_switches_replay_bit_for_bit() {
+    let mut params = params();
+    params.gain_schedule = SystemConfig::embedded().unwrap().joints["J1"].gain_schedule;
+    let mut rig = Rig::with_params(1500, params);
+    for tick in 0..2000 {
+        rig.tick(tick, true);
+    }
+    rig.recorder.request();
+    rig.drain();
+    for tick in 2000..4000 {
+        rig.tick(tick, true);
+    }
+    rig.recorder.request();
+    rig.drain();
+    let switches = rig.core.schedule().unwrap().state().switches;
+    assert!(switches >= 4, "{switches} switches");
+    for (_, file) in &rig.dumps {
+        assert!(file.identity.params.gain_schedule.is_some());
+        let inertia_records = file
+            .records
+            .iter()
+            .filter(|r| r.flags & FLAG_INERTIA_PRESENT != 0)
+            .count();
+        assert!(inertia_records > 100, "{inertia_records}");
+        // The window starts on an engaged point, after switches.
+        let c = file.checkpoints[0];
+        assert!(c.snapshot.schedule.engaged);
+        assert_eq!(
+            format::decode_checkpoint(&format::encode_checkpoint(&c)).unwrap(),
+            c
+        );
+        let report = assert_replays(file);
+        eprintln!(
+            "gain schedule: replayed {} records from checkpoint {}, ticks {:?}",
+            report.records_replayed, report.started_at_index, report.ticks
+        );
+    }
+    let last = rig.dumps[1].1.checkpoints.last().unwrap().snapshot.schedule;
+    let first = rig.dumps[1].1.checkpoints[0].snapshot.schedule;
+    assert!(last.switches > first.switches, "{first:?} {last:?}");
+}
+
+#[test]
 fn a_window_after_a_retune_starts_from_the_retuned_design() {
     let mut rig = Rig::new(1000);
     for tick in 0..100 {
@@ -581,9 +629,9 @@ fn the_header_has_pinned_bytes_and_the_sizes_are_the_documented_ones() {
         .collect();
     let expected = concat!(
         "5258424c4b424f58", // "RXBLKBOX"
-        "0200",             // version 2
+        "0300",             // version 3
         "9800",             // record size 152
-        "ec02",             // checkpoint size 748
+        "0903",             // checkpoint size 777
         "01",               // joint J1
         "02",               // reason: request
         "40420f0000000000", // period_ns
@@ -636,18 +684,29 @@ fn bad_files_are_rejected_with_clear_errors() {
     assert_eq!(e, FormatError::UnsupportedVersion { found: 1 });
     assert!(
         e.to_string()
-            .contains("version 1 is not supported (this build reads version 2)"),
+            .contains("version 1 is not supported (this build reads version 3)"),
         "{e}"
     );
     // A checkpoint whose fallback law is neither nominal nor fallback.
     let c = rig.dumps[0].1.checkpoints[0];
     let mut bytes = format::encode_checkpoint(&c);
-    bytes[CHECKPOINT_SIZE - 25] = 2;
+    bytes[CHECKPOINT_SIZE - 29 - 25] = 2;
     assert!(matches!(
         format::decode_checkpoint(&bytes),
         Err(FormatError::BadField {
             field: "late_samples_law",
             value: 2,
+            ..
+        })
+    ));
+    // A gain schedule engaged neither yes nor no.
+    let mut bytes = format::encode_checkpoint(&c);
+    bytes[CHECKPOINT_SIZE - 29] = 7;
+    assert!(matches!(
+        format::decode_checkpoint(&bytes),
+        Err(FormatError::BadField {
+            field: "schedule_engaged",
+            value: 7,
             ..
         })
     ));

@@ -88,6 +88,7 @@ fn the_control_step_does_not_allocate() {
                         tau_l_d_nm: 5.0,
                         tau_g_nm: 2.0,
                         tau_s_d_dot_nm_per_s: None,
+                        link_inertia_kg_m2: None,
                     };
                     let ok = core.on_setpoint(&sp, now).is_ok();
                     recorder.record(&core, now, Event::Setpoint(sp), ok, false);
@@ -183,6 +184,7 @@ fn the_node_step_does_not_allocate() {
                     tau_l_d_nm: 5.0,
                     tau_g_nm: 2.0,
                     tau_s_d_dot_nm_per_s: None,
+                    link_inertia_kg_m2: None,
                 };
                 let sample = SensorSample {
                     joint: j1,

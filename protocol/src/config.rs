@@ -212,6 +212,61 @@ pub struct JointConfig {
     /// when absent), e.g. `shaping = { kind = "interaction-loop", k_tau_l = 1.0 }`.
     #[serde(default)]
     pub shaping: Option<Shaping>,
+    /// The table of designs this joint's agent schedules over the link inertia the
+    /// supervisor reports, when it runs with `--gain-schedule` (`docs/control.md`, "Gain
+    /// scheduling on the pose").
+    #[serde(default)]
+    pub gain_schedule: Option<GainScheduleConfig>,
+}
+
+/// A joint's gain schedule: designs at `points` link inertias spaced evenly in
+/// `log(J_l)` from `link_inertia_min_kg_m2` to `link_inertia_max_kg_m2` (the range
+/// `M_ii(q)` spans over the joint's poses), each checked as a live retune is.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
+#[serde(deny_unknown_fields)]
+pub struct GainScheduleConfig {
+    pub link_inertia_min_kg_m2: f64,
+    pub link_inertia_max_kg_m2: f64,
+    /// At least 2.
+    pub points: u32,
+    /// How far past the midpoint between two points the inertia must go before the
+    /// next point takes over, as a fraction of the spacing in `log(J_l)` (0 to 0.5).
+    #[serde(default = "GainScheduleConfig::default_hysteresis")]
+    pub hysteresis: f64,
+}
+
+impl GainScheduleConfig {
+    const fn default_hysteresis() -> f64 {
+        0.2
+    }
+
+    pub fn validate(&self) -> Result<(), ValueError> {
+        validate::positive("link_inertia_min_kg_m2", self.link_inertia_min_kg_m2)?;
+        validate::positive("link_inertia_max_kg_m2", self.link_inertia_max_kg_m2)?;
+        if self.link_inertia_max_kg_m2 <= self.link_inertia_min_kg_m2 {
+            return Err(ValueError::new(
+                "link_inertia_max_kg_m2",
+                self.link_inertia_max_kg_m2,
+                "must be greater than link_inertia_min_kg_m2",
+            ));
+        }
+        if !(2..=64).contains(&self.points) {
+            return Err(ValueError::new(
+                "points",
+                f64::from(self.points),
+                "must be 2 to 64",
+            ));
+        }
+        if !(0.0..0.5).contains(&self.hysteresis) {
+            return Err(ValueError::new(
+                "hysteresis",
+                self.hysteresis,
+                "must be at least 0 and less than 0.5",
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// The paper's three ways to set a joint's desired sensor torque (section III); the law
@@ -614,6 +669,13 @@ impl SystemConfig {
                 validate::positive("design_jl_kg_m2", jl).map_err(|source| ConfigError::Value {
                     origin: origin.to_owned(),
                     context: format!("[joints.{joint}]"),
+                    source,
+                })?;
+            }
+            if let Some(schedule) = &config.gain_schedule {
+                schedule.validate().map_err(|source| ConfigError::Value {
+                    origin: origin.to_owned(),
+                    context: format!("[joints.{joint}].gain_schedule"),
                     source,
                 })?;
             }

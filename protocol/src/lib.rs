@@ -46,8 +46,8 @@ pub use agent_to_plant::MotorCommand;
 pub use agent_to_supervisor::{JointState, LoopTiming};
 pub use config::{
     ActuatorConfig, ArmSide, ConfigError, EnvelopeConfig, ExoskeletonConfig, FrictionConfig,
-    JointConfig, LateSampleFallbackConfig, Provenance, Shaping, SupervisorConfig, SystemConfig,
-    TuningConfig,
+    GainScheduleConfig, JointConfig, LateSampleFallbackConfig, Provenance, Shaping,
+    SupervisorConfig, SystemConfig, TuningConfig,
 };
 pub use faults::Faults;
 pub use joint::{JointId, JointIdError};

@@ -29,6 +29,10 @@ pub struct Setpoint {
     /// Known derivative of `tau_s^D`, fed forward by the regulator variant that uses it;
     /// `None` when the supervisor does not know it.
     pub tau_s_d_dot_nm_per_s: Option<f64>,
+    /// The link inertia the joint sees in the arm's present pose, `M_ii(q)` of the
+    /// supervisor's mass model, kg m^2 (an agent with a gain schedule designs for it);
+    /// `None` when the supervisor has no model of it.
+    pub link_inertia_kg_m2: Option<f64>,
 }
 
 impl Setpoint {
@@ -47,8 +51,17 @@ impl Setpoint {
                     "tau_s_d_dot_nm_per_s",
                     self.tau_s_d_dot_nm_per_s.unwrap_or(0.0),
                 ),
+                ("link_inertia_kg_m2", self.link_inertia_kg_m2.unwrap_or(1.0)),
             ],
-        )
+        )?;
+        match self.link_inertia_kg_m2 {
+            Some(value) if value <= 0.0 => Err(WireError::NotPositive {
+                kind: MessageKind::Setpoint,
+                field: "link_inertia_kg_m2",
+                value,
+            }),
+            _ => Ok(()),
+        }
     }
 }
 

@@ -2,7 +2,7 @@
 //! message body in [postcard](https://docs.rs/postcard).
 //!
 //! ```text
-//! byte 0    format version (FORMAT_VERSION, currently 1)
+//! byte 0    format version (FORMAT_VERSION, currently 2)
 //! byte 1    message kind   (MessageKind as u8)
 //! bytes 2.. postcard body of the message struct, fields in declaration order
 //! ```
@@ -45,8 +45,9 @@ use crate::plant_truth::JointTruth;
 use crate::supervisor_to_agent::{Setpoint, SupervisorCommand};
 use crate::supervisor_to_plant::SupervisorTick;
 
-/// The wire format version this build writes and the only one it reads.
-pub const FORMAT_VERSION: u8 = 1;
+/// The wire format version this build writes and the only one it reads. Version 2 added
+/// [`Setpoint::link_inertia_kg_m2`].
+pub const FORMAT_VERSION: u8 = 2;
 
 /// Length of the envelope (version byte and kind byte).
 pub const HEADER_LEN: usize = 2;

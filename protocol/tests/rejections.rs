@@ -151,14 +151,14 @@ fn trailing_bytes_are_rejected() {
 #[test]
 fn other_versions_are_rejected_by_number() {
     for (kind, mut bytes) in all_fixtures() {
-        for version in [0u8, 2, 255] {
+        for version in [0u8, 1, 3, 255] {
             bytes[0] = version;
             let err = decode_as(kind, &bytes).unwrap_err();
             assert_eq!(
                 err,
                 WireError::UnsupportedVersion {
                     got: version,
-                    expected: 1
+                    expected: 2
                 }
             );
             assert!(err.to_string().contains(&format!("version {version}")));
@@ -260,6 +260,7 @@ fn non_finite_floats_are_rejected_by_field() {
             ("tau_s_d_dot_nm_per_s", |m, v| {
                 m.tau_s_d_dot_nm_per_s = Some(v)
             }),
+            ("link_inertia_kg_m2", |m, v| m.link_inertia_kg_m2 = Some(v)),
         ],
     );
     check_non_finite(
@@ -415,6 +416,38 @@ fn operator_request_with_non_finite_stiffness_is_rejected_by_name() {
     }
     let err = encode(&msg).unwrap_err().to_string();
     assert!(err.contains("stiffness_nm_per_rad"), "{err}");
+}
+
+/// A setpoint's link inertia must be greater than zero (NaN and infinities are refused
+/// as for every float, above); absent, it is valid.
+#[test]
+fn setpoint_with_a_non_positive_inertia_is_rejected_by_field() {
+    let good = encode(&setpoint()).unwrap();
+    for bad in [0.0, -0.0, -0.5] {
+        let mut bytes = good.clone();
+        patch_f64(&mut bytes, 1.5, bad);
+        let err = decode::<Setpoint>(&bytes).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                WireError::NotPositive {
+                    kind: MessageKind::Setpoint,
+                    field: "link_inertia_kg_m2",
+                    ..
+                }
+            ),
+            "{bad}: {err:?}"
+        );
+        let msg = Setpoint {
+            link_inertia_kg_m2: Some(bad),
+            ..setpoint()
+        };
+        assert_eq!(encode(&msg).unwrap_err().to_string(), err.to_string());
+    }
+    assert_eq!(
+        decode::<Setpoint>(&encode(&setpoint_without_derivative()).unwrap()),
+        Ok(setpoint_without_derivative())
+    );
 }
 
 /// A tune request carries weights and a bandwidth: NaN, infinite, zero and negative

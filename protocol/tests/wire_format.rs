@@ -31,15 +31,15 @@ fn check_pin<T: WireMessage + PartialEq + std::fmt::Debug>(msg: &T, expected: &[
 }
 
 #[test]
-fn version_is_one() {
-    assert_eq!(FORMAT_VERSION, 1);
+fn version_is_two() {
+    assert_eq!(FORMAT_VERSION, 2);
 }
 
 #[test]
 fn sensor_sample_bytes() {
     #[rustfmt::skip]
     let expected = [
-        0x01, 0x01,                                     // version 1, SensorSample
+        0x02, 0x01,                                     // version 2, SensorSample
         0x03,                                           // joint J3
         0xac, 0x02,                                     // seq 300
         0x80, 0x94, 0xeb, 0xdc, 0x03,                   // timestamp_ns 1e9
@@ -56,7 +56,7 @@ fn sensor_sample_bytes() {
 fn interaction_sample_bytes() {
     #[rustfmt::skip]
     let expected = [
-        0x01, 0x0a,                                     // version 1, InteractionSample
+        0x02, 0x0a,                                     // version 2, InteractionSample
         0x01,                                           // joint J1
         0xac, 0x02,                                     // seq 300
         0x80, 0x94, 0xeb, 0xdc, 0x03,                   // timestamp_ns 1e9
@@ -70,7 +70,7 @@ fn interaction_sample_bytes() {
 fn motor_command_bytes() {
     #[rustfmt::skip]
     let expected = [
-        0x01, 0x02,                                     // version 1, MotorCommand
+        0x02, 0x02,                                     // version 2, MotorCommand
         0x03,                                           // joint J3
         0xab, 0x02,                                     // seq 299
         0x90, 0xb5, 0xfa, 0xdc, 0x03,                   // timestamp_ns 1_000_250_000
@@ -86,7 +86,7 @@ fn motor_command_bytes() {
 fn setpoint_bytes() {
     #[rustfmt::skip]
     let expected = [
-        0x01, 0x03,                                     // version 1, Setpoint
+        0x02, 0x03,                                     // version 2, Setpoint
         0x01,                                           // joint J1
         0x07,                                           // seq 7
         0x80, 0x92, 0xf4, 0x01,                         // timestamp_ns 4_000_000
@@ -94,15 +94,18 @@ fn setpoint_bytes() {
         0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x08, 0xc0, // tau_g_nm -3.0
         0x01,                                           // tau_s_d_dot_nm_per_s: Some
         0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0xe0, 0x3f, //   0.5
+        0x01,                                           // link_inertia_kg_m2: Some
+        0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0xf8, 0x3f, //   1.5
     ];
     check_pin(&setpoint(), &expected);
 
     #[rustfmt::skip]
     let expected_none = [
-        0x01, 0x03, 0x01, 0x07, 0x80, 0x92, 0xf4, 0x01,
+        0x02, 0x03, 0x01, 0x07, 0x80, 0x92, 0xf4, 0x01,
         0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x34, 0x40,
         0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x08, 0xc0,
         0x00,                                           // tau_s_d_dot_nm_per_s: None
+        0x00,                                           // link_inertia_kg_m2: None
     ];
     check_pin(&setpoint_without_derivative(), &expected_none);
 }
@@ -111,7 +114,7 @@ fn setpoint_bytes() {
 fn supervisor_command_bytes() {
     #[rustfmt::skip]
     let all_joints_estop = [
-        0x01, 0x04, // version 1, SupervisorCommand
+        0x02, 0x04, // version 2, SupervisorCommand
         0x00,       // joint: None (every joint)
         0x01,       // seq 1
         0x05,       // timestamp_ns 5
@@ -121,7 +124,7 @@ fn supervisor_command_bytes() {
 
     #[rustfmt::skip]
     let j4_protective_stop = [
-        0x01, 0x04,
+        0x02, 0x04,
         0x01, 0x04, // joint: Some(J4)
         0x02,       // seq 2
         0x06,       // timestamp_ns 6
@@ -134,14 +137,14 @@ fn supervisor_command_bytes() {
         command: protocol::Command::Reset,
         ..supervisor_command()
     };
-    check_pin(&reset, &[0x01, 0x04, 0x00, 0x01, 0x05, 0x01]);
+    check_pin(&reset, &[0x02, 0x04, 0x00, 0x01, 0x05, 0x01]);
 }
 
 #[test]
 fn joint_state_bytes() {
     #[rustfmt::skip]
     let expected = [
-        0x01, 0x05,                                     // version 1, JointState
+        0x02, 0x05,                                     // version 2, JointState
         0x02,                                           // joint J2
         0x0a,                                           // seq 10
         0x14,                                           // timestamp_ns 20
@@ -170,7 +173,7 @@ fn joint_state_bytes() {
 fn joint_truth_bytes() {
     #[rustfmt::skip]
     let expected = [
-        0x01, 0x06,                                     // version 1, JointTruth
+        0x02, 0x06,                                     // version 2, JointTruth
         0x04,                                           // joint J4
         0x01,                                           // seq 1
         0x02,                                           // timestamp_ns 2
@@ -192,7 +195,7 @@ fn joint_truth_bytes() {
 fn supervisor_tick_bytes() {
     #[rustfmt::skip]
     let expected = [
-        0x01, 0x07, // version 1, SupervisorTick
+        0x02, 0x07, // version 2, SupervisorTick
         0x03,       // seq 3
         0x07,       // timestamp_ns 7
         0xac, 0x02, // tick 300
@@ -204,7 +207,7 @@ fn supervisor_tick_bytes() {
 fn operator_request_bytes() {
     #[rustfmt::skip]
     let estop = [
-        0x01, 0x08, // version 1, OperatorRequest
+        0x02, 0x08, // version 2, OperatorRequest
         0x01,       // seq 1
         0x02,       // timestamp_ns 2
         0x00,       // OperatorAction::EStop
@@ -213,7 +216,7 @@ fn operator_request_bytes() {
 
     #[rustfmt::skip]
     let joint_resist = [
-        0x01, 0x08,
+        0x02, 0x08,
         0x04,       // seq 4
         0x05,       // timestamp_ns 5
         0x02,       // OperatorAction::SetExercise
@@ -229,7 +232,7 @@ fn operator_request_bytes() {
 
     #[rustfmt::skip]
     let cuff = [
-        0x01, 0x08,
+        0x02, 0x08,
         0x06,       // seq 6
         0x07,       // timestamp_ns 7
         0x02,       // OperatorAction::SetExercise
@@ -266,7 +269,7 @@ fn operator_request_bytes() {
 fn tune_request_bytes() {
     #[rustfmt::skip]
     let expected = [
-        0x01, 0x09,                                     // version 1, TuneRequest
+        0x02, 0x09,                                     // version 2, TuneRequest
         0x03,                                           // seq 3
         0x80, 0x94, 0xeb, 0xdc, 0x03,                   // timestamp_ns 1e9
         0x01,                                           // joint J1

@@ -784,6 +784,9 @@ impl SupervisorCore {
             return &self.setpoints;
         };
         self.last_tau_g.copy_from_slice(&tau_g);
+        // The pose's inertias ride on the setpoints; without them a scheduling agent
+        // keeps the design it has.
+        let link_inertias = self.model.link_inertias_kg_m2(&self.q).ok();
         self.estimate_force();
         // The exercise's tau_l^D, blended with what it replaces.
         self.tau_new.iter_mut().for_each(|v| *v = 0.0);
@@ -862,6 +865,10 @@ impl SupervisorCore {
                 tau_l_d_nm: clamped.tau_l_d_nm,
                 tau_g_nm: clamped.tau_g_nm,
                 tau_s_d_dot_nm_per_s: None,
+                link_inertia_kg_m2: link_inertias
+                    .as_ref()
+                    .and_then(|m| m.get(i).copied())
+                    .filter(|m| m.is_finite() && *m > 0.0),
             });
         }
         self.counters.setpoints += self.setpoints.len() as u64;

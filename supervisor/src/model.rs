@@ -181,6 +181,15 @@ impl ExoModel {
         Ok(self.model_index.iter().map(|&i| tau[i]).collect())
     }
 
+    /// `M_ii(q)` of each actuated joint, in `joints` order: the link inertia it drives in
+    /// this pose with every other joint held, kg m^2 (an agent's gain schedule designs
+    /// for it).
+    pub fn link_inertias_kg_m2(&self, q_rad: &[f64]) -> Result<Vec<f64>, ModelError> {
+        let q = self.full_configuration(q_rad)?;
+        let m = self.arm.mass_matrix(&q);
+        Ok(self.model_index.iter().map(|&i| m[(i, i)]).collect())
+    }
+
     /// Position of a contact frame's origin in the base frame, m.
     pub fn point_m(&self, q_rad: &[f64], frame: &str) -> Result<Vector3<f64>, ModelError> {
         let q = self.full_configuration(q_rad)?;

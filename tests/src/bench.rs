@@ -165,6 +165,7 @@ pub fn bench_config(base: &SystemConfig, joints: usize) -> Result<SystemConfig, 
                     envelope: None,
                     law: None,
                     shaping: None,
+                    gain_schedule: None,
                 },
             )
         })

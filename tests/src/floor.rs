@@ -201,6 +201,7 @@ pub fn topology_payload_bytes() -> Result<TopologyBytes, FloorError> {
         tau_l_d_nm: 1.5,
         tau_g_nm: -7.25,
         tau_s_d_dot_nm_per_s: None,
+        link_inertia_kg_m2: None,
     };
     let state = JointState {
         joint,

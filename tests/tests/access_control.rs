@@ -399,6 +399,7 @@ fn a_monitor_reads_everything_but_cannot_command_the_system() {
         tau_l_d_nm: 30.0,
         tau_g_nm: 0.0,
         tau_s_d_dot_nm_per_s: None,
+        link_inertia_kg_m2: None,
     })
     .unwrap();
     let forged_command = protocol::encode(&MotorCommand {

@@ -42,6 +42,7 @@ fn examples() -> Vec<(MessageKind, Vec<u8>)> {
                 tau_l_d_nm: 0.5,
                 tau_g_nm: 3.0,
                 tau_s_d_dot_nm_per_s: Some(0.25),
+                link_inertia_kg_m2: None,
             })
             .unwrap(),
         ),

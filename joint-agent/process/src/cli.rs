@@ -210,6 +210,12 @@ pub struct RunArgs {
     /// gain, the loop's margins stay; docs/control.md).
     #[arg(long, default_value = "design", value_parser = parse_setpoint_gain)]
     pub setpoint_gain: joint_agent::SetpointGain,
+    /// Schedule the design over the link inertia the supervisor sends with each setpoint
+    /// (`M_ii(q)`), with the joint's `gain_schedule` table of the configuration: designs
+    /// checked at start-up, switched bumplessly (docs/control.md, "Gain scheduling on
+    /// the pose"). Live retunes are then refused.
+    #[arg(long)]
+    pub gain_schedule: bool,
     /// Publish the binary JointState every N samples (real time, counted from the start);
     /// in lockstep after every sample whose plant tick is a multiple of N, so every agent
     /// reports the ticks the supervisor waits for.
@@ -270,7 +276,20 @@ impl RunArgs {
             None => None,
         };
         let configured_shaping = config.joints.get(&joint_name).and_then(|j| j.shaping);
-        let params = self.params(configured_law, configured_shaping);
+        let mut params = self.params(configured_law, configured_shaping);
+        if self.gain_schedule {
+            params.gain_schedule = Some(
+                config
+                    .joints
+                    .get(&joint_name)
+                    .and_then(|j| j.gain_schedule)
+                    .ok_or_else(|| {
+                        anyhow::anyhow!(
+                            "--gain-schedule: the configuration has no joints.{joint_name}.gain_schedule table"
+                        )
+                    })?,
+            );
+        }
         let core = AgentCore::new(actuator, params)?;
         let info = core.info(core.status());
         let gains = GainsShown::of(&info.gains_in_force)
@@ -307,6 +326,29 @@ impl RunArgs {
                 StepOn::ControlThread | StepOn::Auto => "control",
             },
         );
+        if let Some(schedule) = &info.gain_schedule {
+            let points: Vec<String> = schedule
+                .points
+                .iter()
+                .map(|p| {
+                    format!(
+                        "{:.3} kg m^2 (radius {:.4}, delay margin {}/{} periods, {}/{} at its neighbours)",
+                        p.link_inertia_kg_m2,
+                        p.closed_loop_spectral_radius,
+                        p.delay_margin_periods.free_link_periods,
+                        p.delay_margin_periods.clamped_link_periods,
+                        p.neighbour_delay_margin_periods.free_link_periods,
+                        p.neighbour_delay_margin_periods.clamped_link_periods,
+                    )
+                })
+                .collect();
+            eprintln!(
+                "joint-agent {joint}: gain schedule over the link inertia, {} designs, dwell {} periods: {}",
+                points.len(),
+                schedule.dwell_periods,
+                points.join(", ")
+            );
+        }
         Ok((core, actuator.clone()))
     }
 }
@@ -426,6 +468,7 @@ impl RunArgs {
             late_sample_fallback: !self.no_late_sample_fallback,
             filter: self.filter,
             setpoint_gain: self.setpoint_gain,
+            gain_schedule: None,
         }
     }
 

@@ -365,6 +365,7 @@ impl Sim {
                     tau_l_d_nm,
                     tau_g_nm,
                     tau_s_d_dot_nm_per_s: None,
+                    link_inertia_kg_m2: None,
                 };
                 self.core.on_setpoint(&setpoint, self.now_ns).unwrap();
             }
@@ -377,6 +378,7 @@ impl Sim {
                     tau_l_d_nm: f64::NAN,
                     tau_g_nm: 1.0,
                     tau_s_d_dot_nm_per_s: None,
+                    link_inertia_kg_m2: None,
                 };
                 assert!(self.core.on_setpoint(&setpoint, self.now_ns).is_err());
             }

@@ -14,6 +14,7 @@ use super::{AgentCore, HeldInteraction, HeldSetpoint, Stop};
 use crate::fallback::{LawInForce, MonitorState};
 use crate::model::Tuning;
 use crate::regulator::RegulatorState;
+use crate::schedule::{GainSchedule, ScheduleState};
 use protocol::status::agent::AgentCounters;
 
 /// The number of named faults whose occurrences are counted.
@@ -83,6 +84,9 @@ pub struct CoreSnapshot {
     /// The late-sample rule and the law it put in force (default: nominal, no gaps seen;
     /// also for an agent without a fallback).
     pub late_samples: MonitorState,
+    /// The gain schedule's point and switches (default: none engaged; also for an agent
+    /// without a schedule).
+    pub schedule: ScheduleState,
 }
 
 impl AgentCore {
@@ -132,6 +136,10 @@ impl AgentCore {
                 .fallback
                 .as_ref()
                 .map_or_else(MonitorState::default, |(_, m)| m.state()),
+            schedule: self
+                .schedule
+                .as_ref()
+                .map_or_else(ScheduleState::default, GainSchedule::state),
         }
     }
 
@@ -140,6 +148,18 @@ impl AgentCore {
     /// `crate::blackbox::replay`): only its state is restored here, and which of its two
     /// laws (nominal, fallback) is in force.
     pub fn restore(&mut self, snapshot: &CoreSnapshot) {
+        // The schedule's point in force first: its regulator (filter and law) is the one
+        // whose state comes back.
+        if let Some(schedule) = &mut self.schedule {
+            schedule.restore(snapshot.schedule);
+            if let Some(point) = schedule.point_in_force() {
+                self.regulator = point.regulator.clone();
+                self.nominal_gains = point.nominal;
+                if let (Some((law, _)), Some(gains)) = (&mut self.fallback, point.fallback) {
+                    law.gains = gains;
+                }
+            }
+        }
         self.regulator.restore(snapshot.regulator);
         if let Some((law, monitor)) = &mut self.fallback {
             monitor.restore(snapshot.late_samples);

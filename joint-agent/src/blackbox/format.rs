@@ -17,17 +17,18 @@ use crate::design::{ExogenousGains, Law};
 use crate::fallback::{LawInForce, MonitorState};
 use crate::model::Tuning;
 use crate::regulator::{LawGains, RegulatorState, Transfer};
+use crate::schedule::ScheduleState;
 use crate::setpoint::SetpointProfile;
 use protocol::Pacing;
 
 /// The first 8 bytes of every black-box file.
 pub const MAGIC: [u8; 8] = *b"RXBLKBOX";
 /// The format version this code writes and reads.
-pub const VERSION: u16 = 2;
+pub const VERSION: u16 = 3;
 /// Bytes of one record.
 pub const RECORD_SIZE: usize = 152;
 /// Bytes of one checkpoint.
-pub const CHECKPOINT_SIZE: usize = 748;
+pub const CHECKPOINT_SIZE: usize = 777;
 /// Bytes of the fixed part of the header (before the identity JSON).
 pub const FIXED_HEADER_SIZE: usize = 44;
 
@@ -113,6 +114,9 @@ pub struct ReplayParams {
     /// The set-point gain (older files: the design's).
     #[serde(default)]
     pub setpoint_gain: crate::SetpointGain,
+    /// The gain schedule's table (None: one design).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gain_schedule: Option<protocol::GainScheduleConfig>,
 }
 
 impl ReplayParams {
@@ -140,6 +144,7 @@ impl ReplayParams {
             late_sample_fallback: p.late_sample_fallback,
             filter: p.filter,
             setpoint_gain: p.setpoint_gain,
+            gain_schedule: p.gain_schedule,
         }
     }
 
@@ -185,6 +190,7 @@ impl ReplayParams {
             late_sample_fallback: self.late_sample_fallback,
             filter: self.filter,
             setpoint_gain: self.setpoint_gain,
+            gain_schedule: self.gain_schedule,
         })
     }
 }
@@ -290,7 +296,7 @@ fn put_record(out: &mut Out, r: &Record) {
     out.u32(r.faults_latched);
 }
 
-/// The 748 bytes of a checkpoint.
+/// The 777 bytes of a checkpoint.
 pub fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
     let mut out = Out(Vec::with_capacity(CHECKPOINT_SIZE));
     put_checkpoint(&mut out, c);
@@ -399,6 +405,12 @@ fn put_checkpoint(out: &mut Out, c: &Checkpoint) {
     out.f64(late.missed_per_sample);
     out.f64(late.switched_at_s);
     out.u64(late.switches);
+    let schedule = &s.schedule;
+    out.u8(u8::from(schedule.engaged));
+    out.u32(schedule.point);
+    out.u64(schedule.switched_at_tick);
+    out.u64(schedule.switches);
+    out.f64(schedule.link_inertia_kg_m2);
 }
 
 /// The header fields a writer gives.
@@ -592,7 +604,7 @@ fn get_record(b: &mut In<'_>, position: u64) -> Result<Record, FormatError> {
     let kind =
         Kind::from_code(kind_code).ok_or_else(|| bad(W, position, "kind", u64::from(kind_code)))?;
     let flags = b.u8(W)?;
-    if flags & !0b1111 != 0 {
+    if flags & !0b1_1111 != 0 {
         return Err(bad(W, position, "flags", u64::from(flags)));
     }
     let mode = b.u8(W)?;
@@ -654,7 +666,7 @@ fn opt_u64(b: &mut In<'_>, index: u64, field: &'static str) -> Result<Option<u64
     Ok(present.then_some(v))
 }
 
-/// Decodes one checkpoint (748 bytes).
+/// Decodes one checkpoint (777 bytes).
 pub fn decode_checkpoint(bytes: &[u8]) -> Result<Checkpoint, FormatError> {
     if bytes.len() != CHECKPOINT_SIZE {
         return Err(FormatError::WrongSize {
@@ -831,6 +843,13 @@ fn get_checkpoint(b: &mut In<'_>) -> Result<Checkpoint, FormatError> {
                     switched_at_s: b.f64(W)?,
                     switches: b.u64(W)?,
                 }
+            },
+            schedule: ScheduleState {
+                engaged: flag(b.u8(W)?, W, i, "schedule_engaged")?,
+                point: b.u32(W)?,
+                switched_at_tick: b.u64(W)?,
+                switches: b.u64(W)?,
+                link_inertia_kg_m2: b.f64(W)?,
             },
         },
     })

@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use super::format::BlackBoxFile;
-use super::{Event, FLAG_RATE_PRESENT, Kind, Record};
+use super::{Event, FLAG_INERTIA_PRESENT, FLAG_RATE_PRESENT, Kind, Record};
 use crate::agent::{AgentCore, AgentError};
 use crate::model::Tuning;
 use crate::retune::{self, Candidate};
@@ -93,6 +93,7 @@ pub fn event_of(r: &Record) -> Result<Event, ReplayError> {
             tau_l_d_nm: r.values[0],
             tau_g_nm: r.values[1],
             tau_s_d_dot_nm_per_s: (r.flags & FLAG_RATE_PRESENT != 0).then_some(r.values[2]),
+            link_inertia_kg_m2: (r.flags & FLAG_INERTIA_PRESENT != 0).then_some(r.values[3]),
         }),
         Kind::Command => Event::Command(SupervisorCommand {
             joint: if r.joint == 0 {

@@ -11,7 +11,8 @@ use serde_json::Value;
 
 use super::format::{BlackBoxFile, ReplayParams};
 use super::{
-    FLAG_ACCEPTED, FLAG_ANSWERED, FLAG_FALLBACK_LAW, FLAG_RATE_PRESENT, Kind, Record, mode_of,
+    FLAG_ACCEPTED, FLAG_ANSWERED, FLAG_FALLBACK_LAW, FLAG_INERTIA_PRESENT, FLAG_RATE_PRESENT, Kind,
+    Record, mode_of,
 };
 
 /// The CSV header of [`csv`].
@@ -137,7 +138,11 @@ fn csv_row(out: &mut String, r: &Record) {
         } else {
             r.values[2].to_string()
         },
-        r.values[3],
+        if r.kind == Kind::Setpoint && r.flags & FLAG_INERTIA_PRESENT == 0 {
+            String::new()
+        } else {
+            r.values[3].to_string()
+        },
         r.tau_m_nm,
         r.command_seq,
         r.x_hat[0],
@@ -234,6 +239,9 @@ pub struct SetpointInputs {
     pub tau_l_d_nm: f64,
     /// Present when the setpoint carried the rate.
     pub tau_s_d_dot_nm_per_s: Option<f64>,
+    /// Present when the setpoint carried the pose's link inertia.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub link_inertia_kg_m2: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -290,6 +298,7 @@ pub fn record_view(r: &Record) -> RecordView {
             tau_l_d_nm: v0,
             tau_g_nm: v1,
             tau_s_d_dot_nm_per_s: (r.flags & FLAG_RATE_PRESENT != 0).then_some(v2),
+            link_inertia_kg_m2: (r.flags & FLAG_INERTIA_PRESENT != 0).then_some(v3),
         }),
         Kind::Command => RecordInputs::Command(CommandInputs {
             command: command_name(r.code).to_owned(),

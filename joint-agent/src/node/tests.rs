@@ -75,6 +75,7 @@ fn setpoint(seq: u64, tau_l_d_nm: f64) -> Setpoint {
         tau_l_d_nm,
         tau_g_nm: 0.0,
         tau_s_d_dot_nm_per_s: None,
+        link_inertia_kg_m2: None,
     }
 }
 

@@ -22,6 +22,9 @@ pub struct TuneDesk {
     rules: TuneRules,
     /// The fallback law's `q1`, designed again with each retune.
     fallback_q1: Option<f64>,
+    /// The agent schedules its designs over the link inertia: a retune would need the
+    /// whole table designed again, which is refused.
+    scheduled: bool,
 }
 
 impl TuneDesk {
@@ -34,6 +37,7 @@ impl TuneDesk {
             tuning: core.tuning(),
             rules: core.params().tune_rules(),
             fallback_q1: core.fallback_q1(),
+            scheduled: core.schedule().is_some(),
         }
     }
 
@@ -64,6 +68,12 @@ impl TuneDesk {
                 "request for joint {}, this agent is {}",
                 request.joint, self.joint
             ));
+        }
+        if self.scheduled {
+            return Err(
+                "this agent schedules its gains over the link inertia (--gain-schedule): its table of designs is checked at start-up, not retuned live; restart it with the new tuning in its configuration"
+                    .into(),
+            );
         }
         design_candidate(
             &self.in_force,

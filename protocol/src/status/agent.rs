@@ -148,6 +148,45 @@ pub struct AgentStatus {
     /// The late-sample fallback (`None`: the agent has none).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub late_samples: Option<LateSampleStatus>,
+    /// The gain schedule (`None`: the agent runs one design).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gain_schedule: Option<GainScheduleStatus>,
+}
+
+/// The gain schedule's state, in the status.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct GainScheduleStatus {
+    /// The point in force (`None`: none yet, the configured design runs until the first
+    /// setpoint that carries an inertia).
+    pub point: Option<u32>,
+    /// The link inertia the point in force is designed for, kg m^2.
+    pub design_link_inertia_kg_m2: Option<f64>,
+    /// The last inertia the supervisor sent, kg m^2.
+    pub reported_link_inertia_kg_m2: Option<f64>,
+    /// Switches between points so far.
+    pub switches: u64,
+}
+
+/// One design of the gain schedule, in the info.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SchedulePointInfo {
+    pub link_inertia_kg_m2: f64,
+    /// `K` of the point's nominal law.
+    pub k: [f64; 2],
+    pub closed_loop_spectral_radius: f64,
+    /// Its delay margins at its own inertia, periods.
+    pub delay_margin_periods: DelayMargins,
+    /// The smaller delay margins at its neighbours' inertias, periods.
+    pub neighbour_delay_margin_periods: DelayMargins,
+}
+
+/// The gain schedule of the info.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GainScheduleInfo {
+    pub config: crate::config::GainScheduleConfig,
+    /// The certified dwell: the fewest periods a point holds before the next switch.
+    pub dwell_periods: u32,
+    pub points: Vec<SchedulePointInfo>,
 }
 
 /// The late-sample fallback's state, in the status.
@@ -251,6 +290,9 @@ pub struct AgentInfo {
     /// The law it falls back to while samples come late (`None`: none).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub late_sample_fallback: Option<FallbackInfo>,
+    /// The designs it schedules over the link inertia (`None`: one design).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gain_schedule: Option<GainScheduleInfo>,
     pub status: AgentStatus,
 }
 
@@ -469,6 +511,12 @@ mod tests {
                 missed_per_sample: 0.01,
                 switches: 0,
             }),
+            gain_schedule: Some(GainScheduleStatus {
+                point: Some(2),
+                design_link_inertia_kg_m2: Some(0.5),
+                reported_link_inertia_kg_m2: Some(0.55),
+                switches: 3,
+            }),
         }
     }
 
@@ -503,6 +551,7 @@ mod tests {
                 "fault_counts",
                 "faults_active",
                 "faults_latched",
+                "gain_schedule",
                 "joint",
                 "late_samples",
                 "law",
@@ -627,6 +676,28 @@ mod tests {
                 }),
                 rule: crate::config::LateSampleFallbackConfig::with_q1(50.0),
             }),
+            gain_schedule: Some(GainScheduleInfo {
+                config: crate::config::GainScheduleConfig {
+                    link_inertia_min_kg_m2: 0.17,
+                    link_inertia_max_kg_m2: 1.71,
+                    points: 7,
+                    hysteresis: 0.2,
+                },
+                dwell_periods: 40,
+                points: vec![SchedulePointInfo {
+                    link_inertia_kg_m2: 0.17,
+                    k: [-4.0, -0.2],
+                    closed_loop_spectral_radius: 0.92,
+                    delay_margin_periods: DelayMargins {
+                        free_link_periods: 6,
+                        clamped_link_periods: 9,
+                    },
+                    neighbour_delay_margin_periods: DelayMargins {
+                        free_link_periods: 5,
+                        clamped_link_periods: 8,
+                    },
+                }],
+            }),
             status: status(),
         };
         let value = serde_json::to_value(&info).unwrap();
@@ -638,6 +709,7 @@ mod tests {
                 "design",
                 "design_report",
                 "friction_model",
+                "gain_schedule",
                 "gains_in_force",
                 "joint",
                 "late_sample_fallback",

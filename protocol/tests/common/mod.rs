@@ -56,12 +56,14 @@ pub fn setpoint() -> Setpoint {
         tau_l_d_nm: 20.0,
         tau_g_nm: -3.0,
         tau_s_d_dot_nm_per_s: Some(0.5),
+        link_inertia_kg_m2: Some(1.5),
     }
 }
 
 pub fn setpoint_without_derivative() -> Setpoint {
     Setpoint {
         tau_s_d_dot_nm_per_s: None,
+        link_inertia_kg_m2: None,
         ..setpoint()
     }
 }
@@ -223,15 +225,25 @@ pub fn any_setpoint() -> impl Strategy<Value = Setpoint> {
         finite(),
         finite(),
         proptest::option::of(finite()),
+        proptest::option::of(1e-6..1e3f64),
     )
         .prop_map(
-            |(joint, seq, timestamp_ns, tau_l_d_nm, tau_g_nm, tau_s_d_dot_nm_per_s)| Setpoint {
+            |(
                 joint,
                 seq,
                 timestamp_ns,
                 tau_l_d_nm,
                 tau_g_nm,
                 tau_s_d_dot_nm_per_s,
+                link_inertia_kg_m2,
+            )| Setpoint {
+                joint,
+                seq,
+                timestamp_ns,
+                tau_l_d_nm,
+                tau_g_nm,
+                tau_s_d_dot_nm_per_s,
+                link_inertia_kg_m2,
             },
         )
 }

@@ -66,6 +66,7 @@ pub fn intrude(args: &IntrudeArgs) -> anyhow::Result<()> {
                 tau_l_d_nm: 40.0,
                 tau_g_nm: 0.0,
                 tau_s_d_dot_nm_per_s: None,
+                link_inertia_kg_m2: None,
             };
             let bytes = protocol::encode(&setpoint).context("encoding a setpoint")?;
             match session.put(keys.setpoint(joint), bytes).wait() {
