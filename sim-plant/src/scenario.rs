@@ -24,6 +24,10 @@
 //!   2 s ramp-in) and holds J5 at 0. Under the supervisor's transparent exercise
 //!   (`tau_l^D = 0`, `tau_s^D = tau_g(q)`) the true interaction torque (truth `tau_l_nm`)
 //!   on every joint should stay near zero: the user moves the arm without carrying it.
+//! - `arm-sweep`, the **moving-arm test**, 12 s: as `arm-hold`, but the user swings
+//!   every actuated joint through a large part of its range (0.4-0.6 rad at
+//!   0.07-0.13 Hz, [`ARM_SWEEP_SWINGS`]), so the inertia each joint sees, `M_ii(q)`,
+//!   changes as it would in an exercise (J1's by about 2x): the test of gain scheduling.
 //! - `arm-wall`, the **range-of-motion wall test**, 8 s: the same start, the other joints
 //!   held, and the user pushes J4 (elbow) from 0.9 rad to 2.4 rad along a smooth 4 s ramp
 //!   starting at 1 s ([`RampGrip`]), then holds. The supervisor's J4 envelope ends at
@@ -47,13 +51,14 @@ use crate::plant::{Plant, PlantOptions};
 use crate::script::{HumanGrip, LinkScript, Motion, Profile, RampGrip};
 
 /// Names accepted by [`Scenario::build`].
-pub const SCENARIO_NAMES: [&str; 9] = [
+pub const SCENARIO_NAMES: [&str; 10] = [
     "fig7",
     "fig8",
     "rig-clamped",
     "rig-free",
     "rig-pulse",
     "arm-hold",
+    "arm-sweep",
     "arm-wall",
     "arm-force",
     "bench",
@@ -89,6 +94,12 @@ pub const ARM_WRIST_GRIP_DAMPING_NMS_PER_RAD: f64 = 0.2;
 /// different per joint so the joints' motions are not in phase.
 pub const ARM_HOLD_PUSHES: [(f64, f64); 4] =
     [(0.15, 0.15), (0.10, 0.12), (0.20, 0.18), (0.15, 0.10)];
+
+/// `arm-sweep`'s swings of J1..J4: (amplitude rad, frequency Hz) about the start pose.
+/// ASSUMED: a therapist moving the arm through a large part of every joint's envelope,
+/// inside each joint's angle limits and under each joint's speed limit (the fastest, J2,
+/// peaks at 0.31 rad/s).
+pub const ARM_SWEEP_SWINGS: [(f64, f64); 4] = [(0.4, 0.07), (0.5, 0.1), (0.5, 0.13), (0.6, 0.09)];
 
 /// `arm-hold`'s ramp-in of the pushes, s (the hand starts from rest).
 pub const ARM_HOLD_RAMP_S: f64 = 2.0;
@@ -323,6 +334,27 @@ impl Scenario {
                     plant,
                     layout,
                     10.0,
+                    supervised,
+                )
+            }
+            "arm-sweep" => {
+                let mut scripts = arm_hold_scripts();
+                for (script, &(amplitude_rad, frequency_hz)) in
+                    scripts.iter_mut().zip(&ARM_SWEEP_SWINGS)
+                {
+                    if let LinkScript::Grip(grip) = script {
+                        grip.amplitude_rad = amplitude_rad;
+                        grip.frequency_hz = frequency_hz;
+                        grip.ramp_s = ARM_HOLD_RAMP_S;
+                    }
+                }
+                let (plant, layout) = arm(config, &mismatch, plant_options, scripts)?;
+                (
+                    "arm-sweep",
+                    "moving-arm test: from the mid-range pose a user holds every joint (300 Nm/rad grip) and swings J1..J4 by 0.4-0.6 rad at 0.07-0.13 Hz, so each joint's link inertia M_ii(q) changes along the way; under the transparent exercise the true interaction torque should stay near zero",
+                    plant,
+                    layout,
+                    12.0,
                     supervised,
                 )
             }
@@ -603,7 +635,7 @@ mod tests {
     #[test]
     fn arm_scenarios_run_the_four_actuated_joints_under_the_supervisor() {
         let config = SystemConfig::embedded().unwrap();
-        for name in ["arm-hold", "arm-wall"] {
+        for name in ["arm-hold", "arm-sweep", "arm-wall"] {
             let s = Scenario::build(name, &config, &ScenarioOptions::default()).unwrap();
             assert_eq!(s.joints, ["J1", "J2", "J3", "J4"], "{name}");
             assert_eq!(s.actuators, ["ag1", "ag1", "ag2", "ag1"], "{name}");

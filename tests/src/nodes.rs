@@ -139,6 +139,9 @@ pub struct ArmOptions {
     pub filter: Vec<Option<Filter>>,
     /// Every agent's set-point gain (`joint-agent run`'s default: the design's).
     pub setpoint_gain: SetpointGain,
+    /// Every agent with a `gain_schedule` table in the configuration schedules its
+    /// design over the supervisor's `M_ii(q)` (`joint-agent run --gain-schedule`).
+    pub gain_schedule: bool,
     /// Keep every joint's row on every tick ([`Arm::record`]).
     pub record: bool,
 }
@@ -151,6 +154,7 @@ impl ArmOptions {
             friction_model: Vec::new(),
             filter: Vec::new(),
             setpoint_gain: SetpointGain::Design,
+            gain_schedule: false,
             record: false,
         }
     }
@@ -403,6 +407,9 @@ impl Arm {
                 lockstep_timeout_ms: 5000,
                 filter: options.filter.get(i).copied().flatten().unwrap_or_default(),
                 setpoint_gain: options.setpoint_gain,
+                gain_schedule: configured
+                    .and_then(|j| j.gain_schedule)
+                    .filter(|_| options.gain_schedule),
                 ..AgentParams::new(joint)
             };
             let node_config = match pacing {
