@@ -215,7 +215,7 @@ fn python_client_sees_status_info_and_liveliness_of_plant_and_agent() {
     for key in [keys.sensor(j1), keys.command(j1)] {
         assert_eq!(
             encoding(&key),
-            "application/octet-stream;rehabexos-wire-v1",
+            "application/octet-stream;rehabexos-wire-v2",
             "{key}{context}"
         );
     }

@@ -120,6 +120,7 @@ fn reproduce_writes_the_report_and_its_figures_come_from_the_runs() {
         "beyond",
         "deflection",
         "transparency",
+        "gain-schedule",
     ] {
         assert!(
             stderr.contains(&format!("{study}: done")),
@@ -143,6 +144,8 @@ fn reproduce_writes_the_report_and_its_figures_come_from_the_runs() {
         "robustness_k.png",
         "deflection_fig7_error.png",
         "deflection_stiffness.png",
+        "schedule_j1_inertia.png",
+        "schedule_j1_tau_l.png",
     ] {
         let bytes = std::fs::read(dir.join(png)).unwrap();
         assert_eq!(&bytes[1..4], b"PNG", "{png}");
@@ -212,6 +215,20 @@ fn reproduce_writes_the_report_and_its_figures_come_from_the_runs() {
     assert!(d.fig7_factor >= 2.0 && d.fig8_factor >= 2.0, "{d:?}");
     assert!(report.contains("## The deflection filter"));
     assert!(report.contains("## The arm's transparency"));
+    // The gain schedule's section: its scheduled lockstep run is this one.
+    assert!(report.contains("## Gain scheduling on the pose"));
+    let scheduled = rehabexos_tests::reproduce::studies::schedule_run(
+        &config,
+        protocol::Pacing::Lockstep,
+        true,
+        0,
+    )
+    .unwrap();
+    let j1 = format!("{:.3}", scheduled.joints[0].rms_tau_l_nm);
+    assert!(
+        report.contains(&format!("| lockstep | scheduled | {j1} |")),
+        "report lacks the scheduled J1 rms tau_l {j1}"
+    );
     let r = run(&RunSpec::new("fig8", Law::Jtf1), &config).unwrap();
     assert_eq!(m.fig8.jtf1.max_abs_error_nm, r.metrics.max_abs_error_nm);
     // The improved design the report judges is the configured one.

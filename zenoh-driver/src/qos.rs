@@ -85,13 +85,13 @@ pub const fn publisher_qos(traffic: Traffic, pacing: Pacing) -> PublisherQos {
 pub const SENSOR_QUEUE_DEPTH: usize = 64;
 
 /// Encoding announced with postcard wire messages: `application/octet-stream` with the
-/// schema `rehabexos-wire-v1`, so tools can tell them from other binary payloads.
+/// schema `rehabexos-wire-v2`, so tools can tell them from other binary payloads.
 pub fn wire_encoding() -> Encoding {
     Encoding::APPLICATION_OCTET_STREAM.with_schema(WIRE_SCHEMA)
 }
 
 /// The schema part of [`wire_encoding`].
-pub const WIRE_SCHEMA: &str = "rehabexos-wire-v1";
+pub const WIRE_SCHEMA: &str = "rehabexos-wire-v2";
 
 /// Encoding of the JSON status and queryable replies, so the REST plugin shows text.
 pub fn json_encoding() -> Encoding {
@@ -147,6 +147,14 @@ pub fn declare_publisher(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_announced_schema_names_the_wire_format_version() {
+        assert_eq!(
+            WIRE_SCHEMA,
+            format!("rehabexos-wire-v{}", protocol::wire::FORMAT_VERSION)
+        );
+    }
 
     #[test]
     fn the_express_override_touches_only_control_traffic() {

@@ -34,6 +34,7 @@ pub struct Report {
     pub three_ways: Vec<studies::ThreeWays>,
     pub deflection: studies::DeflectionStudy,
     pub transparency: studies::TransparencyStudy,
+    pub gain_schedule: studies::GainScheduleStudy,
     pub seconds: Vec<(&'static str, f64)>,
 }
 
@@ -76,9 +77,13 @@ pub fn run_all(config: &SystemConfig, progress: &mut dyn FnMut(&str)) -> anyhow:
     let transparency = timed("transparency", &mut seconds, progress, || {
         studies::transparency(config)
     })?;
+    let gain_schedule = timed("gain-schedule", &mut seconds, progress, || {
+        studies::gain_schedule(config)
+    })?;
     Ok(Report {
         deflection,
         transparency,
+        gain_schedule,
         identification,
         jm_kg_m2,
         fig7,
@@ -134,6 +139,7 @@ pub fn metrics(r: &Report) -> Value {
         "three_ways": r.three_ways,
         "deflection": r.deflection,
         "transparency": r.transparency,
+        "gain_schedule": r.gain_schedule,
         "study_seconds": r.seconds.iter().map(|(n, s)| ((*n).to_owned(), json!(s))).collect::<serde_json::Map<_, _>>(),
     })
 }
@@ -482,7 +488,110 @@ pub fn plots(r: &Report, dir: &Path) -> anyhow::Result<()> {
             |p| p.max_abs_error_nm,
         )],
     )?;
+    // Gain scheduling: J1's inertia and the design in force; its tau_l, fixed and scheduled.
+    if let Some((_, fixed, scheduled)) = r.gain_schedule.runs.first() {
+        png(
+            "schedule_j1_inertia.png",
+            &chart(
+                "arm-sweep, J1: M_11(q) and the scheduled design's inertia",
+                "time (s)",
+                "link inertia (kg m^2)",
+                lin,
+                lin,
+            ),
+            &[
+                Series::new(
+                    "M_11(q)",
+                    scheduled.j1_trace.iter().map(|t| (t.0, t.1)).collect(),
+                ),
+                Series::new(
+                    "design in force",
+                    scheduled
+                        .j1_trace
+                        .iter()
+                        .filter(|t| t.2 > 0.0)
+                        .map(|t| (t.0, t.2))
+                        .collect(),
+                ),
+            ],
+        )?;
+        png(
+            "schedule_j1_tau_l.png",
+            &chart(
+                "arm-sweep, J1: the user's true tau_l",
+                "time (s)",
+                "tau_l (Nm)",
+                lin,
+                lin,
+            ),
+            &[
+                Series::new(
+                    "fixed design (0.5 kg m^2)",
+                    fixed.j1_trace.iter().map(|t| (t.0, t.3)).collect(),
+                ),
+                Series::new(
+                    "scheduled",
+                    scheduled.j1_trace.iter().map(|t| (t.0, t.3)).collect(),
+                ),
+            ],
+        )?;
+    }
     Ok(())
+}
+
+fn schedule_section(s: &mut String, study: &studies::GainScheduleStudy) {
+    let _ = writeln!(s, "## Gain scheduling on the pose\n");
+    let _ = writeln!(
+        s,
+        "`arm-sweep`: the user swings every joint by 0.4-0.6 rad, so each joint's link \
+         inertia `M_ii(q)` moves; the transparent exercise, 12 s, figures from 2 s. The \
+         fixed designs (today's, J1 designed for 0.5 kg m^2) against `--gain-schedule` \
+         (J1: 4 designs over 0.5-1.71 kg m^2, J2: 3 over 0.717-1.588; J3 and J4 have no \
+         table). The user's rms true `tau_l` per joint, and what each schedule did:\n"
+    );
+    let _ = writeln!(
+        s,
+        "| case | design | J1 (Nm) | J2 (Nm) | J3 (Nm) | J4 (Nm) |\n|---|---|---|---|---|---|"
+    );
+    for (case, fixed, scheduled) in &study.runs {
+        for (name, run) in [("fixed", fixed), ("scheduled", scheduled)] {
+            let cells: Vec<String> = run.joints.iter().map(|j| f(j.rms_tau_l_nm, 3)).collect();
+            let _ = writeln!(s, "| {case} | {name} | {} |", cells.join(" | "));
+        }
+    }
+    if let Some((case, _, scheduled)) = study.runs.first() {
+        let _ = writeln!(s, "\nThe schedules ({case}):\n");
+        let _ = writeln!(
+            s,
+            "| joint | M_ii range (kg m^2) | designs put in force (kg m^2) | switches | torque-limited steps | faults |\n|---|---|---|---|---|---|"
+        );
+        for (j, run) in scheduled.joints.iter().enumerate() {
+            let points: Vec<String> = run.points_used_kg_m2.iter().map(|p| f(*p, 3)).collect();
+            let _ = writeln!(
+                s,
+                "| J{} | {:.3}-{:.3} | {} | {} | {} | {} |",
+                j + 1,
+                run.inertia_range_kg_m2.0,
+                run.inertia_range_kg_m2.1,
+                if points.is_empty() {
+                    String::from("(no table)")
+                } else {
+                    points.join(", ")
+                },
+                run.switches,
+                run.torque_limited_steps,
+                if run.faults_latched.is_empty() {
+                    String::from("none")
+                } else {
+                    run.faults_latched.join(", ")
+                },
+            );
+        }
+    }
+    let _ = writeln!(
+        s,
+        "\n![J1 inertia](schedule_j1_inertia.png)\n![J1 tau_l](schedule_j1_tau_l.png)\n"
+    );
 }
 
 fn f(v: f64, digits: usize) -> String {
@@ -972,6 +1081,7 @@ pub fn markdown(r: &Report) -> String {
         let _ = writeln!(s, "| {scenario} | {name} | {} |", cells.join(" | "));
     }
     let _ = writeln!(s);
+    schedule_section(&mut s, &r.gain_schedule);
     let d = &r.deflection;
     let _ = writeln!(s, "## The deflection filter: the encoders read tau_s too\n");
     let _ = writeln!(

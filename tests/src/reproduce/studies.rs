@@ -1057,3 +1057,160 @@ pub fn transparency(config: &SystemConfig) -> anyhow::Result<TransparencyStudy> 
     }
     Ok(TransparencyStudy { runs })
 }
+
+/// One joint on the moving arm: the user's true `tau_l` from 2 s on, the inertia range
+/// it met, and what its schedule did.
+#[derive(Debug, Clone, Serialize)]
+pub struct JointScheduleRun {
+    pub rms_tau_l_nm: f64,
+    pub max_tau_l_nm: f64,
+    /// Smallest and largest `M_ii(q)` over the run, kg m^2.
+    pub inertia_range_kg_m2: (f64, f64),
+    pub switches: u64,
+    /// The design inertias the schedule put in force, in the order first seen.
+    pub points_used_kg_m2: Vec<f64>,
+    pub torque_limited_steps: u64,
+    pub out_of_range: bool,
+    /// Faults latched at the end (names).
+    pub faults_latched: Vec<String>,
+}
+
+/// A run of `arm-sweep`, and J1's trace every 10 ms: (time s, `M_11(q)`, the design
+/// inertia in force (0: the fixed design), true `tau_l`).
+#[derive(Debug, Clone, Serialize)]
+pub struct ScheduleRun {
+    pub joints: Vec<JointScheduleRun>,
+    #[serde(skip)]
+    pub j1_trace: Vec<(f64, f64, f64, f64)>,
+}
+
+/// Ticks of an `arm-sweep` run, and where its figures start (after the ramp-in).
+pub const SCHEDULE_TICKS: u64 = 12_000;
+pub const SCHEDULE_FROM_TICK: u64 = 2000;
+
+/// `arm-sweep` (the user swings every joint through its range) for 12 s, in `pacing`
+/// with `delay_periods` of loop delay on every joint, the agents with a table scheduling
+/// over it when `scheduled`.
+pub fn schedule_run(
+    config: &SystemConfig,
+    pacing: protocol::Pacing,
+    scheduled: bool,
+    delay_periods: u64,
+) -> anyhow::Result<ScheduleRun> {
+    use crate::nodes::{Arm, ArmOptions};
+    use anyhow::Context;
+    let options = ArmOptions {
+        pacing,
+        record: true,
+        gain_schedule: scheduled,
+        ..ArmOptions::lockstep()
+    };
+    let mut arm = Arm::with_options(
+        config,
+        "arm-sweep",
+        3,
+        SCHEDULE_TICKS as f64 / 1000.0,
+        &options,
+    )?;
+    let joints = 4;
+    if delay_periods > 0 {
+        for joint in 0..joints {
+            arm.delay_commands(joint, delay_periods)?;
+        }
+    }
+    let design_in_force = |arm: &Arm, joint: usize| {
+        arm.agent(joint)
+            .and_then(|a| a.core().status().gain_schedule)
+            .and_then(|s| s.design_link_inertia_kg_m2)
+    };
+    let mut points: Vec<Vec<f64>> = vec![Vec::new(); joints];
+    let mut j1_design = Vec::new();
+    for chunk in 1..=SCHEDULE_TICKS / 10 {
+        arm.run_to_tick(chunk * 10)?;
+        for (joint, seen) in points.iter_mut().enumerate() {
+            if let Some(jl) = design_in_force(&arm, joint)
+                && !seen.contains(&jl)
+            {
+                seen.push(jl);
+            }
+        }
+        j1_design.push(design_in_force(&arm, 0).unwrap_or(0.0));
+    }
+    let ids: Vec<protocol::JointId> = ["J1", "J2", "J3", "J4"]
+        .iter()
+        .map(|j| j.parse())
+        .collect::<Result<_, _>>()?;
+    let passive = config
+        .supervisor
+        .as_ref()
+        .map(|s| s.passive_joint_angles_rad.clone())
+        .context("the configuration has no [supervisor]")?;
+    let model = supervisor::ExoModel::load_side(None, config.exoskeleton.side, &ids, &passive)
+        .map_err(|e| anyhow::anyhow!("the arm model: {e}"))?;
+    let record = arm.record().context("the arm kept no record")?;
+    let n_ticks = record.rows.iter().map(Vec::len).min().unwrap_or(0);
+    let mut inertia = vec![(f64::INFINITY, 0.0_f64); joints];
+    let mut j1_trace = Vec::new();
+    for tick in (0..n_ticks).step_by(10) {
+        let q: Vec<f64> = record.rows.iter().map(|r| r[tick].theta_l_rad).collect();
+        let m = model
+            .link_inertias_kg_m2(&q)
+            .map_err(|e| anyhow::anyhow!("M(q): {e}"))?;
+        if tick as u64 >= SCHEDULE_FROM_TICK {
+            for (range, mi) in inertia.iter_mut().zip(&m) {
+                *range = (range.0.min(*mi), range.1.max(*mi));
+            }
+        }
+        j1_trace.push((
+            tick as f64 * 1e-3,
+            m[0],
+            j1_design.get(tick / 10).copied().unwrap_or(0.0),
+            record.rows[0][tick].tau_l_nm,
+        ));
+    }
+    let joints = (0..joints)
+        .map(|j| {
+            let rows: Vec<_> = record.rows[j]
+                .iter()
+                .filter(|r| r.tick >= SCHEDULE_FROM_TICK)
+                .collect();
+            let n = rows.len().max(1) as f64;
+            let core = arm.agent(j).context("an agent")?.core();
+            Ok(JointScheduleRun {
+                rms_tau_l_nm: (rows.iter().map(|r| r.tau_l_nm.powi(2)).sum::<f64>() / n).sqrt(),
+                max_tau_l_nm: rows.iter().fold(0.0, |m, r| m.max(r.tau_l_nm.abs())),
+                inertia_range_kg_m2: inertia[j],
+                switches: core.status().gain_schedule.map_or(0, |s| s.switches),
+                points_used_kg_m2: points[j].clone(),
+                torque_limited_steps: core.counters().torque_limited_steps,
+                out_of_range: record.out_of_range_tick[j].is_some(),
+                faults_latched: core.faults_latched().names().map(str::to_owned).collect(),
+            })
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    Ok(ScheduleRun { joints, j1_trace })
+}
+
+/// The moving arm with the fixed designs and scheduled: lockstep, and real time with one
+/// period of loop delay.
+#[derive(Debug, Clone, Serialize)]
+pub struct GainScheduleStudy {
+    /// (case, fixed designs, scheduled).
+    pub runs: Vec<(String, ScheduleRun, ScheduleRun)>,
+}
+
+pub fn gain_schedule(config: &SystemConfig) -> anyhow::Result<GainScheduleStudy> {
+    use protocol::Pacing;
+    let mut runs = Vec::new();
+    for (name, pacing, delay) in [
+        ("lockstep", Pacing::Lockstep, 0),
+        ("real time, 1 period of delay", Pacing::RealTime, 1),
+    ] {
+        runs.push((
+            name.to_owned(),
+            schedule_run(config, pacing, false, delay)?,
+            schedule_run(config, pacing, true, delay)?,
+        ));
+    }
+    Ok(GainScheduleStudy { runs })
+}

@@ -26,7 +26,7 @@ const SHUTDOWN_TICKS: u64 = 10;
 #[derive(Debug, clap::Args)]
 pub struct LaunchArgs {
     /// Scenario the plant runs: fig7, fig8, rig-clamped, rig-free, rig-pulse, arm-hold,
-    /// arm-wall (the arm's agents wait for a supervisor's setpoints).
+    /// arm-sweep, arm-wall (the arm's agents wait for a supervisor's setpoints).
     pub name: String,
     /// Run length, s (default: the scenario's).
     #[arg(long)]
@@ -64,6 +64,10 @@ pub struct LaunchArgs {
     /// authentication and the access control of config/security/.
     #[arg(long)]
     pub secure: bool,
+    /// Every agent whose joint has a `gain_schedule` table schedules its design over the
+    /// supervisor's `M_ii(q)` (`joint-agent run --gain-schedule`).
+    #[arg(long)]
+    pub gain_schedule: bool,
     /// SCHED_FIFO at this priority for every process (their own `--rt-priority`).
     #[command(flatten)]
     pub realtime: zenoh_driver::realtime::RealtimeArgs,
@@ -450,6 +454,13 @@ pub fn launch(args: &LaunchArgs) -> anyhow::Result<()> {
         }
         if let Some(jl) = scenario.controller.design_jl_kg_m2 {
             agent.args(["--jl", &jl.to_string()]);
+        }
+        let has_schedule = config
+            .joints
+            .get(&j.to_string())
+            .is_some_and(|c| c.gain_schedule.is_some());
+        if args.gain_schedule && has_schedule {
+            agent.arg("--gain-schedule");
         }
         // The agents outlive the plant a little, so the plant ends the run.
         agent.args(["--duration", &(duration_s + 15.0).to_string()]);
