@@ -66,12 +66,16 @@ fn the_control_step_does_not_allocate() {
     let j1: JointId = "J1".parse().unwrap();
     let cfg = SystemConfig::embedded().unwrap();
     let actuator = cfg.joint_actuator("J1").unwrap();
-    for source in [
-        SetpointSource::Supervisor,
-        SetpointSource::Local(SetpointProfile::PAPER),
+    // The supervisor's setpoints also carry the pose's inertia, swept over J1's table, for
+    // an agent that schedules over it (its switches are on the control path).
+    for (source, scheduled) in [
+        (SetpointSource::Supervisor, false),
+        (SetpointSource::Local(SetpointProfile::PAPER), false),
+        (SetpointSource::Supervisor, true),
     ] {
         let mut params = AgentParams::new(j1);
         params.setpoint = source;
+        params.gain_schedule = cfg.joints["J1"].gain_schedule.filter(|_| scheduled);
         let mut core = AgentCore::new(actuator, params).unwrap();
         // Allocated here, before the loop, as `joint-agent run` does at start-up.
         let mut recorder = Recorder::new(1.0, 1000.0, 8).unwrap();
@@ -88,7 +92,9 @@ fn the_control_step_does_not_allocate() {
                         tau_l_d_nm: 5.0,
                         tau_g_nm: 2.0,
                         tau_s_d_dot_nm_per_s: None,
-                        link_inertia_kg_m2: None,
+                        link_inertia_kg_m2: Some(
+                            0.4 * 4.5_f64.powf((tick as f64 * 0.003).sin().abs()),
+                        ),
                     };
                     let ok = core.on_setpoint(&sp, now).is_ok();
                     recorder.record(&core, now, Event::Setpoint(sp), ok, false);
@@ -121,7 +127,11 @@ fn the_control_step_does_not_allocate() {
                 std::hint::black_box(core.state());
             }
         });
-        assert_eq!(allocations, 0, "{source:?}");
+        assert_eq!(allocations, 0, "{source:?}, scheduled {scheduled}");
+        if scheduled {
+            let switches = core.schedule().unwrap().state().switches;
+            assert!(switches >= 4, "{switches} switches");
+        }
         assert!(recorder.counters().records > 3000);
         // The request (both sources) and the stale setpoint's fault (supervisor only).
         let expected = if source == SetpointSource::Supervisor {
