@@ -964,6 +964,10 @@ impl AgentCore {
             };
             self.regulator
                 .switch_law(gains, self.params.retune_transfer_s);
+            // A filter that fuses the deflection reads the sensor alone while the
+            // samples come late (docs/control.md, "The fallback law").
+            self.regulator
+                .set_sensor_only(in_force == LawInForce::Fallback);
         }
     }
 
@@ -1159,6 +1163,7 @@ impl AgentCore {
             }
             if monitor.state().law == LawInForce::Fallback {
                 regulator.set_gains(law.gains);
+                regulator.set_sensor_only(true);
             }
         }
         regulator.take_over(&self.regulator, self.params.retune_transfer_s);
@@ -1419,6 +1424,7 @@ impl AgentCore {
             if monitor.state().law == LawInForce::Fallback {
                 // Retuned while falling back: the new fallback law takes over.
                 regulator.set_gains(law.gains);
+                regulator.set_sensor_only(true);
             }
         }
         regulator.take_over(&self.regulator, self.params.retune_transfer_s);

@@ -132,6 +132,11 @@ pub struct Regulator {
     gains: LawGains,
     /// Whether the estimate's fourth state is the disturbance's rate (else unused).
     disturbance_rate: bool,
+    /// The gain of the sensor-only filter of the same model, for a regulator that fuses
+    /// the deflection: its fallback law reads the sensor alone while samples are lost.
+    sensor_only_m: Option<Vector4<f64>>,
+    /// Reading the sensor alone through `sensor_only_m` (the fallback law is in force).
+    sensor_only: bool,
     deflection: Option<DeflectionFusion>,
     phi: Matrix4<f64>,
     gamma: Vector4<f64>,
@@ -188,6 +193,8 @@ impl Regulator {
             m: pad_vector(&design.m),
             lx: Vector4::zeros(),
             disturbance_rate: design.phi.nrows() > 3,
+            sensor_only_m: None,
+            sensor_only: false,
             deflection: None,
             period_s: design.period_s,
             limits,
@@ -220,6 +227,8 @@ impl Regulator {
             m: Vector4::zeros(),
             lx: pad_vector(&lx),
             disturbance_rate: n > 3,
+            sensor_only_m: None,
+            sensor_only: false,
             deflection: None,
             period_s,
             limits,
@@ -251,13 +260,43 @@ impl Regulator {
 
     /// The weight of the deflection in the fused reading (0: the sensor alone).
     pub fn deflection_weight(&self) -> f64 {
+        if self.sensor_only {
+            return 0.0;
+        }
         self.deflection.map_or(0.0, |d| d.weight)
+    }
+
+    /// Gives a regulator that fuses the deflection the filter gain of `sensor_only`, the
+    /// same model's sensor-only design, to read the sensor alone through while its
+    /// fallback law is in force ([`Regulator::set_sensor_only`]): with the deflection
+    /// weighed 100x the sensor, a filter fed one sample in four swung the held arm's
+    /// joints 16-18 Nm peak to peak.
+    pub fn with_sensor_only_filter(mut self, sensor_only: &Regulator) -> Self {
+        if self.deflection.is_some() {
+            self.sensor_only_m = Some(sensor_only.m);
+        }
+        self
+    }
+
+    /// Reads the sensor alone (`true`) or as designed; without a sensor-only filter
+    /// (the sensor alone is the design) nothing changes. The estimate carries over: both
+    /// filters are of the same model.
+    pub fn set_sensor_only(&mut self, on: bool) {
+        self.sensor_only = on && self.sensor_only_m.is_some();
+    }
+
+    /// Whether the filter reads the sensor alone in place of its fused design.
+    pub fn is_sensor_only(&self) -> bool {
+        self.sensor_only
     }
 
     /// The reading the filter takes: the sensor's, or its fusion with the deflection (the
     /// sensor alone when the deflection is missing or not finite).
     #[inline]
     fn reading_nm(&self, tau_s_measured_nm: f64, deflection_rad: Option<f64>) -> f64 {
+        if self.sensor_only {
+            return tau_s_measured_nm;
+        }
         match (self.deflection, deflection_rad) {
             (Some(d), Some(delta)) if delta.is_finite() => {
                 (1.0 - d.weight) * tau_s_measured_nm + d.weight * d.stiffness_nm_per_rad * delta
@@ -521,7 +560,11 @@ impl Regulator {
     fn observe(&mut self, y: f64) {
         let x = Vector4::from(self.state.x_hat);
         let x_prior = self.phi * x + self.gamma * self.state.tau_m_observer_nm;
-        let x_post = x_prior + self.m * (y - x_prior[0]) + self.lx * (y - x[0]);
+        let m = match (self.sensor_only, self.sensor_only_m) {
+            (true, Some(m)) => m,
+            _ => self.m,
+        };
+        let x_post = x_prior + m * (y - x_prior[0]) + self.lx * (y - x[0]);
         // A non-finite measurement must not poison the estimate: keep the prediction.
         let x_new = if x_post.iter().all(|v| v.is_finite()) {
             x_post
@@ -743,5 +786,42 @@ mod tests {
         let reg = Regulator::from_continuous_naive(&c, 1e-3, limits, None).unwrap();
         assert_eq!(reg.gains().k, c.k);
         assert!(Regulator::from_continuous_naive(&c, -1.0, limits, None).is_err());
+    }
+
+    #[test]
+    fn the_sensor_only_filter_reads_the_sensor_alone_and_only_where_the_design_fuses() {
+        let (plain, _) = ag1_regulator();
+        let mut torque_only = plain.clone().with_sensor_only_filter(&plain);
+        torque_only.set_sensor_only(true);
+        assert!(
+            !torque_only.is_sensor_only(),
+            "a sensor-only design has nothing to switch"
+        );
+        let measurement = Measurement::TorqueAndDeflection {
+            stiffness_nm_per_rad: 10_000.0,
+            variance_nm2: 1e-3,
+        };
+        let mut fused = plain
+            .clone()
+            .with_measurement(&measurement, 0.12)
+            .with_sensor_only_filter(&plain);
+        assert!(fused.deflection_weight() > 0.9);
+        let mut reference = plain.clone();
+        fused.set_sensor_only(true);
+        assert!(fused.is_sensor_only());
+        assert_eq!(fused.deflection_weight(), 0.0);
+        // Sensor-only, the fused regulator steps as the sensor-only design does, whatever
+        // the deflection says.
+        for i in 0..50 {
+            let input = StepInput {
+                tau_s_measured_nm: (i as f64 * 0.1).sin(),
+                deflection_rad: Some(0.01),
+                tau_s_d_nm: 2.0,
+                ..StepInput::default()
+            };
+            assert_eq!(fused.step(&input), reference.step(&input));
+        }
+        fused.set_sensor_only(false);
+        assert!(!fused.is_sensor_only());
     }
 }

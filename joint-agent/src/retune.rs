@@ -82,11 +82,19 @@ pub fn build(inputs: &DesignInputs) -> Result<Built, DesignError> {
                 "Kw": d.kw,
                 "L": d.m,
             });
-            (
-                Regulator::from_discrete(d, inputs.limits, inputs.friction)
-                    .with_measurement(&inputs.measurement, w_nm2),
-                gains,
-            )
+            let mut regulator = Regulator::from_discrete(d, inputs.limits, inputs.friction)
+                .with_measurement(&inputs.measurement, w_nm2);
+            if inputs.measurement != Measurement::Torque {
+                // The same model's sensor-only filter, for the fallback law.
+                let sensor_only =
+                    design_discrete(&inputs.model, &inputs.tuning, &spec, inputs.period_s)?;
+                regulator = regulator.with_sensor_only_filter(&Regulator::from_discrete(
+                    &sensor_only,
+                    inputs.limits,
+                    inputs.friction,
+                ));
+            }
+            (regulator, gains)
         }
         DesignKind::Continuous => {
             let c = continuous.as_ref().map_err(Clone::clone)?;

@@ -413,3 +413,58 @@ fn every_joint_seeing_every_kth_sample_with_a_period_of_delay_settles() {
         }
     }
 }
+
+/// The deflection filter weighs the encoders' reading about 100x the sensor's; fed one
+/// sample in four it swung the held arm's J1 and J2 16-18 Nm peak to peak. Its agents now
+/// read the sensor alone while their fallback law is in force: every joint on the
+/// deflection filter (and the unit-static set-point gain) seeing every `k`-th sample
+/// (2-5) with one period of delay stays within a few Nm, no torque limit reached, the
+/// sensor-only filter in force while the loss lasts, the fused one before it.
+#[test]
+fn the_deflection_filter_reads_the_sensor_alone_while_samples_are_lost() {
+    const TO: u64 = 5000;
+    let config = SystemConfig::embedded().unwrap();
+    for every in [2, 3, 4, 5] {
+        let options = ArmOptions {
+            record: true,
+            filter: vec![Some(joint_agent::Filter::Deflection); 4],
+            setpoint_gain: joint_agent::SetpointGain::UnitStatic,
+            ..ArmOptions::real_time()
+        };
+        let mut arm =
+            Arm::with_options(&config, "arm-hold", 1, TO as f64 / 1000.0, &options).unwrap();
+        for joint in 0..4 {
+            arm.delay_commands(joint, 1).unwrap();
+            arm.fault_link(&JointLinkFault {
+                joint,
+                from_tick: FROM,
+                until_tick: TO,
+                sample_delay_ticks: 0,
+                sample_jitter_ns: 0,
+                command_delay_ticks: 0,
+                command_jitter_ns: 0,
+                sample_every_ticks: every,
+            })
+            .unwrap();
+        }
+        arm.run_to_tick(FROM - 10).unwrap();
+        for j in 0..4 {
+            let regulator = arm.agent(j).unwrap().core().regulator();
+            assert!(!regulator.is_sensor_only() && regulator.deflection_weight() > 0.9);
+        }
+        let _ = arm.run_to_tick(TO);
+        let run = record(&arm);
+        let what = format!("deflection filter, every joint every {every}th sample");
+        assert_eq!(run.out_of_range_tick, vec![None; 4], "{what}");
+        assert_undisturbed(&arm, &what);
+        for (j, name) in run.joints.iter().enumerate() {
+            let p2p = worst_1s_p2p_nm(run, j, FROM + 1000, TO);
+            let core = arm.agent(j).unwrap().core();
+            eprintln!("{what}: {name} worst p2p per 1 s {p2p:.2} Nm");
+            assert!(p2p < 5.0, "{what}: {name} {p2p:.1} Nm peak to peak");
+            assert_eq!(core.counters().torque_limited_steps, 0, "{what}: {name}");
+            assert!(core.regulator().is_sensor_only(), "{what}: {name}");
+            assert_eq!(core.regulator().deflection_weight(), 0.0);
+        }
+    }
+}

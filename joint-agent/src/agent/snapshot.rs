@@ -167,6 +167,8 @@ impl AgentCore {
                 LawInForce::Nominal => self.nominal_gains,
                 LawInForce::Fallback => law.gains,
             });
+            self.regulator
+                .set_sensor_only(snapshot.late_samples.law == LawInForce::Fallback);
         }
         self.retuned_count = snapshot.retuned_count;
         self.retuned_after_tick = snapshot.retuned_after_tick;
