@@ -37,7 +37,7 @@
 //! - [`script`]: what acts on each link ([`LinkScript`]: free, clamped, prescribed motion,
 //!   torque profiles, a person's compliant grip, a push into a wall) and known contact
 //!   forces.
-//! - [`scenario`]: named scenarios (the rig's fig7, fig8, ...; the arm's arm-hold, arm-wall)
+//! - [`scenario`]: named scenarios (the rig's fig7, fig8, ...; the arm's arm-hold, arm-sweep, arm-wall)
 //!   shared by exo-lab and the plant process.
 //! - [`plant`]: the [`Plant`] itself, its RK4 integration under a zero-order hold, and the
 //!   [`PlantSample`] of sensor readings and ground truth each step produces.

@@ -307,7 +307,7 @@ fn ticks_ns(ticks: u64) -> u64 {
 }
 
 impl Arm {
-    /// `name` (arm-hold, arm-wall) for `duration_s`, seed `seed`, in lockstep, the agents
+    /// `name` (arm-hold, arm-sweep, arm-wall) for `duration_s`, seed `seed`, in lockstep, the agents
     /// with the friction model where their actuator has one (as `exo-lab launch` starts
     /// them).
     pub fn new(

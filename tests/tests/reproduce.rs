@@ -91,6 +91,8 @@ struct Deflection {
 #[derive(Debug, Deserialize)]
 struct Metrics {
     deflection: Deflection,
+    /// The library's own document (it reads back as what it wrote).
+    lost_samples: rehabexos_tests::reproduce::lossy::LostSamplesStudy,
     identification: IdentificationFigures,
     /// By law name.
     fig7: BTreeMap<String, ExactEstimated>,
@@ -121,6 +123,7 @@ fn reproduce_writes_the_report_and_its_figures_come_from_the_runs() {
         "deflection",
         "transparency",
         "gain-schedule",
+        "lost-samples",
     ] {
         assert!(
             stderr.contains(&format!("{study}: done")),
@@ -146,6 +149,7 @@ fn reproduce_writes_the_report_and_its_figures_come_from_the_runs() {
         "deflection_stiffness.png",
         "schedule_j1_inertia.png",
         "schedule_j1_tau_l.png",
+        "lost_samples_j4.png",
     ] {
         let bytes = std::fs::read(dir.join(png)).unwrap();
         assert_eq!(&bytes[1..4], b"PNG", "{png}");
@@ -215,6 +219,25 @@ fn reproduce_writes_the_report_and_its_figures_come_from_the_runs() {
     assert!(d.fig7_factor >= 2.0 && d.fig8_factor >= 2.0, "{d:?}");
     assert!(report.contains("## The deflection filter"));
     assert!(report.contains("## The arm's transparency"));
+    // The lost samples' section: with the fallback no joint leaves its range or reaches
+    // its torque limit at any k; the design alone does at every 5th sample.
+    assert!(report.contains("## Lost samples and delay"));
+    let lossy = &m.lost_samples.cases;
+    assert_eq!(lossy.len(), 5);
+    for case in lossy {
+        for j in &case.with_fallback {
+            assert!(
+                j.out_of_range_tick.is_none() && j.torque_limited_steps == 0,
+                "{case:?}"
+            );
+        }
+    }
+    assert!(
+        lossy[4]
+            .design_alone
+            .iter()
+            .any(|j| j.out_of_range_tick.is_some())
+    );
     // The gain schedule's section: its scheduled lockstep run is this one.
     assert!(report.contains("## Gain scheduling on the pose"));
     let scheduled = rehabexos_tests::reproduce::studies::schedule_run(

@@ -26,7 +26,8 @@ pub(crate) enum CommandDelivery {
 /// The flags of `sim-plant run`.
 #[derive(Debug, Args)]
 pub(crate) struct RunArgs {
-    /// Scenario (fig7, fig8, rig-clamped, rig-free, rig-pulse, arm-hold, arm-wall).
+    /// Scenario (fig7, fig8, rig-clamped, rig-free, rig-pulse, arm-hold, arm-sweep, arm-wall,
+    /// arm-force, bench).
     #[arg(long)]
     pub(crate) scenario: String,
     /// System configuration (TOML); default: the embedded config/rehabexos.toml.

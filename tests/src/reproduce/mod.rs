@@ -5,6 +5,7 @@
 //! computed by this run.
 
 pub mod identification;
+pub mod lossy;
 pub mod plot;
 pub mod studies;
 
@@ -35,6 +36,7 @@ pub struct Report {
     pub deflection: studies::DeflectionStudy,
     pub transparency: studies::TransparencyStudy,
     pub gain_schedule: studies::GainScheduleStudy,
+    pub lost_samples: lossy::LostSamplesStudy,
     pub seconds: Vec<(&'static str, f64)>,
 }
 
@@ -80,7 +82,11 @@ pub fn run_all(config: &SystemConfig, progress: &mut dyn FnMut(&str)) -> anyhow:
     let gain_schedule = timed("gain-schedule", &mut seconds, progress, || {
         studies::gain_schedule(config)
     })?;
+    let lost_samples = timed("lost-samples", &mut seconds, progress, || {
+        lossy::lost_samples(config)
+    })?;
     Ok(Report {
+        lost_samples,
         deflection,
         transparency,
         gain_schedule,
@@ -140,6 +146,7 @@ pub fn metrics(r: &Report) -> Value {
         "deflection": r.deflection,
         "transparency": r.transparency,
         "gain_schedule": r.gain_schedule,
+        "lost_samples": r.lost_samples,
         "study_seconds": r.seconds.iter().map(|(n, s)| ((*n).to_owned(), json!(s))).collect::<serde_json::Map<_, _>>(),
     })
 }
@@ -488,6 +495,36 @@ pub fn plots(r: &Report, dir: &Path) -> anyhow::Result<()> {
             |p| p.max_abs_error_nm,
         )],
     )?;
+    // Lost samples: J4 at every 4th sample, the design alone and with the fallback law.
+    png(
+        "lost_samples_j4.png",
+        &chart(
+            "arm-hold, every joint sees every 4th sample from 1 s, one period of delay: J4's tau_s",
+            "time (s)",
+            "tau_s (Nm)",
+            lin,
+            lin,
+        ),
+        &[
+            Series::new(
+                "the design alone",
+                r.lost_samples
+                    .j4_every_4th
+                    .iter()
+                    .filter(|t| t.1.is_finite())
+                    .map(|t| (t.0, t.1))
+                    .collect(),
+            ),
+            Series::new(
+                "with the fallback law (shipped)",
+                r.lost_samples
+                    .j4_every_4th
+                    .iter()
+                    .map(|t| (t.0, t.2))
+                    .collect(),
+            ),
+        ],
+    )?;
     // Gain scheduling: J1's inertia and the design in force; its tau_l, fixed and scheduled.
     if let Some((_, fixed, scheduled)) = r.gain_schedule.runs.first() {
         png(
@@ -537,6 +574,70 @@ pub fn plots(r: &Report, dir: &Path) -> anyhow::Result<()> {
         )?;
     }
     Ok(())
+}
+
+fn lost_samples_section(s: &mut String, study: &lossy::LostSamplesStudy) {
+    let _ = writeln!(s, "## Lost samples and delay\n");
+    let _ = writeln!(
+        s,
+        "`arm-hold` in real time, one period of loop delay on every joint, every joint \
+         seeing only every k-th sensor sample from 1 s on; figures from 2 s to 5 s. The \
+         paper's design alone (gains for one period, the torque held k) against the \
+         shipped agents, which fall back to a slower law (`q1` 50, the same filter and \
+         static accuracy) while their samples come late. Per joint: the worst 1 s \
+         peak-to-peak `tau_s` and the mean true `tau_l` (the static transparency error); \
+         *out of range* where `|tau_s|` reached the sensor's range (the run stops), \
+         *limited* where the motor torque reached its limit.\n"
+    );
+    let _ = writeln!(
+        s,
+        "| k | design | J1 p2p / mean tau_l (Nm) | J2 | J3 | J4 |\n|---|---|---|---|---|---|"
+    );
+    let cell = |j: &lossy::LossyJoint| {
+        let mut c = format!("{} / {}", f(j.worst_1s_p2p_nm, 2), f(j.mean_tau_l_nm, 2));
+        if j.out_of_range_tick.is_some() {
+            c.push_str(" out of range");
+        }
+        if j.torque_limited_steps > 0 {
+            c.push_str(" limited");
+        }
+        c
+    };
+    for case in &study.cases {
+        for (name, joints) in [
+            ("design alone", &case.design_alone),
+            ("with the fallback", &case.with_fallback),
+        ] {
+            let cells: Vec<String> = joints.iter().map(cell).collect();
+            let _ = writeln!(s, "| {} | {name} | {} |", case.every, cells.join(" | "));
+        }
+    }
+    // Against the no-loss run (the goal: every joint back at its no-loss error within
+    // 1 s of the loss): how far the static error moved, and the rms's growth.
+    if let Some(clean) = study.cases.iter().find(|c| c.every == 1) {
+        let _ = writeln!(
+            s,
+            "\nWith the fallback, against no loss (every joint): the largest change of the \
+             mean `tau_l`, and the largest ratio of the rms `tau_l`:\n\n| k | mean change (Nm) | rms ratio |\n|---|---|---|"
+        );
+        for case in study.cases.iter().filter(|c| c.every > 1) {
+            let pairs = || case.with_fallback.iter().zip(&clean.with_fallback);
+            let mean_change = pairs()
+                .map(|(l, c)| (l.mean_tau_l_nm - c.mean_tau_l_nm).abs())
+                .fold(0.0, f64::max);
+            let rms_ratio = pairs()
+                .map(|(l, c)| l.rms_tau_l_nm / c.rms_tau_l_nm)
+                .fold(0.0, f64::max);
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} |",
+                case.every,
+                f(mean_change, 2),
+                f(rms_ratio, 2)
+            );
+        }
+    }
+    let _ = writeln!(s, "\n![J4](lost_samples_j4.png)\n");
 }
 
 fn schedule_section(s: &mut String, study: &studies::GainScheduleStudy) {
@@ -1082,6 +1183,7 @@ pub fn markdown(r: &Report) -> String {
     }
     let _ = writeln!(s);
     schedule_section(&mut s, &r.gain_schedule);
+    lost_samples_section(&mut s, &r.lost_samples);
     let d = &r.deflection;
     let _ = writeln!(s, "## The deflection filter: the encoders read tau_s too\n");
     let _ = writeln!(
