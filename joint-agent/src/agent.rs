@@ -2208,11 +2208,7 @@ mod tests {
         at: u64,
         mut retune: impl FnMut(&mut AgentCore),
     ) -> Vec<f64> {
-        let model =
-            JointModel::from_actuator(SystemConfig::embedded().unwrap().actuator("ag1").unwrap())
-                .unwrap();
-        let (ad, bd) = crate::design::zoh(&model.a(), &model.b(), 1e-3);
-        let bd = bd.column(0).into_owned();
+        let (ad, bd) = ag1_sampled_plant();
         let mut e = nalgebra::DVector::from_column_slice(&[0.0, 0.0]);
         let mut out = Vec::new();
         for tick in 0..steps {
@@ -2396,11 +2392,7 @@ mod tests {
         seen: impl Fn(u64) -> bool,
         mut watch: impl FnMut(&AgentCore, u64, f64),
     ) -> Vec<f64> {
-        let model =
-            JointModel::from_actuator(SystemConfig::embedded().unwrap().actuator("ag1").unwrap())
-                .unwrap();
-        let (ad, bd) = crate::design::zoh(&model.a(), &model.b(), 1e-3);
-        let bd = bd.column(0).into_owned();
+        let (ad, bd) = ag1_sampled_plant();
         let mut e = nalgebra::DVector::from_column_slice(&[0.0, 0.0]);
         let mut tau_m = 0.0;
         let mut out = Vec::new();
@@ -2523,6 +2515,15 @@ mod tests {
         assert_eq!(*core.regulator().gains(), new_nominal);
     }
 
+    /// The ag1 joint `e = [tau_s, tau_s']` sampled at 1 kHz: `e+ = ad e + bd tau_m`.
+    fn ag1_sampled_plant() -> (nalgebra::DMatrix<f64>, nalgebra::DVector<f64>) {
+        let model =
+            JointModel::from_actuator(SystemConfig::embedded().unwrap().actuator("ag1").unwrap())
+                .unwrap();
+        let (ad, bd) = crate::design::zoh(&model.a(), &model.b(), 1e-3);
+        (ad, bd.column(0).into_owned())
+    }
+
     fn scheduled_core() -> AgentCore {
         let cfg = SystemConfig::embedded().unwrap();
         core_with(|p| p.gain_schedule = cfg.joints["J1"].gain_schedule)
@@ -2531,11 +2532,7 @@ mod tests {
     /// Steps `core` on the ag1 joint model for `steps` ticks, a setpoint every 4th tick
     /// carrying `inertia(tick)`; returns the commands.
     fn scheduled_run(core: &mut AgentCore, steps: u64, inertia: impl Fn(u64) -> f64) -> Vec<f64> {
-        let model =
-            JointModel::from_actuator(SystemConfig::embedded().unwrap().actuator("ag1").unwrap())
-                .unwrap();
-        let (ad, bd) = crate::design::zoh(&model.a(), &model.b(), 1e-3);
-        let bd = bd.column(0).into_owned();
+        let (ad, bd) = ag1_sampled_plant();
         let mut e = nalgebra::DVector::from_column_slice(&[0.0, 0.0]);
         let mut out = Vec::new();
         for tick in 0..steps {

@@ -317,16 +317,7 @@ impl Scenario {
                 )
             }
             "arm-hold" => {
-                let mut scripts = arm_hold_scripts();
-                for (script, &(amplitude_rad, frequency_hz)) in
-                    scripts.iter_mut().zip(&ARM_HOLD_PUSHES)
-                {
-                    if let LinkScript::Grip(grip) = script {
-                        grip.amplitude_rad = amplitude_rad;
-                        grip.frequency_hz = frequency_hz;
-                        grip.ramp_s = ARM_HOLD_RAMP_S;
-                    }
-                }
+                let scripts = arm_pushed_scripts(&ARM_HOLD_PUSHES);
                 let (plant, layout) = arm(config, &mismatch, plant_options, scripts)?;
                 (
                     "arm-hold",
@@ -338,16 +329,7 @@ impl Scenario {
                 )
             }
             "arm-sweep" => {
-                let mut scripts = arm_hold_scripts();
-                for (script, &(amplitude_rad, frequency_hz)) in
-                    scripts.iter_mut().zip(&ARM_SWEEP_SWINGS)
-                {
-                    if let LinkScript::Grip(grip) = script {
-                        grip.amplitude_rad = amplitude_rad;
-                        grip.frequency_hz = frequency_hz;
-                        grip.ramp_s = ARM_HOLD_RAMP_S;
-                    }
-                }
+                let scripts = arm_pushed_scripts(&ARM_SWEEP_SWINGS);
                 let (plant, layout) = arm(config, &mismatch, plant_options, scripts)?;
                 (
                     "arm-sweep",
@@ -518,6 +500,20 @@ fn arm_hold_scripts() -> [LinkScript; 5] {
             ARM_WRIST_GRIP_DAMPING_NMS_PER_RAD,
         ),
     ]
+}
+
+/// [`arm_hold_scripts`] with the user pushing J1..J4 about the pose by `pushes`
+/// ((amplitude rad, frequency Hz) per joint), ramped in over [`ARM_HOLD_RAMP_S`].
+fn arm_pushed_scripts(pushes: &[(f64, f64); 4]) -> [LinkScript; 5] {
+    let mut scripts = arm_hold_scripts();
+    for (script, &(amplitude_rad, frequency_hz)) in scripts.iter_mut().zip(pushes) {
+        if let LinkScript::Grip(grip) = script {
+            grip.amplitude_rad = amplitude_rad;
+            grip.frequency_hz = frequency_hz;
+            grip.ramp_s = ARM_HOLD_RAMP_S;
+        }
+    }
+    scripts
 }
 
 /// The exoskeleton on the URDF arm with `scripts` on its joints, at rest at the start

@@ -26,8 +26,9 @@ use joint_agent::AgentMode;
 use protocol::SystemConfig;
 use protocol::status::supervisor::SupervisorMode;
 use rehabexos_tests::nodes::{Arm, ArmOptions, ArmRecord, JointLinkFault};
+use rehabexos_tests::reproduce::lossy;
 
-const FROM: u64 = 1000;
+const FROM: u64 = lossy::LOSS_FROM_TICK;
 const UNTIL: u64 = 4000;
 
 /// Four seconds of arm-hold, the joints in `joints` seeing every `every`-th sample from
@@ -65,25 +66,7 @@ fn lossy_set_up(
         record: true,
         ..ArmOptions::real_time()
     };
-    let mut arm =
-        Arm::with_options(config, "arm-hold", 1, until as f64 / 1000.0, &options).unwrap();
-    for joint in 0..arm.agents.len() {
-        arm.delay_commands(joint, delay_periods).unwrap();
-    }
-    for &joint in joints {
-        arm.fault_link(&JointLinkFault {
-            joint,
-            from_tick: FROM,
-            until_tick: until,
-            sample_delay_ticks: 0,
-            sample_jitter_ns: 0,
-            command_delay_ticks: 0,
-            command_jitter_ns: 0,
-            sample_every_ticks: every,
-        })
-        .unwrap();
-    }
-    arm
+    lossy::lossy_set_up(config, &options, joints, every, delay_periods, until).unwrap()
 }
 
 fn record(arm: &Arm) -> &ArmRecord {
@@ -431,22 +414,7 @@ fn the_deflection_filter_reads_the_sensor_alone_while_samples_are_lost() {
             setpoint_gain: joint_agent::SetpointGain::UnitStatic,
             ..ArmOptions::real_time()
         };
-        let mut arm =
-            Arm::with_options(&config, "arm-hold", 1, TO as f64 / 1000.0, &options).unwrap();
-        for joint in 0..4 {
-            arm.delay_commands(joint, 1).unwrap();
-            arm.fault_link(&JointLinkFault {
-                joint,
-                from_tick: FROM,
-                until_tick: TO,
-                sample_delay_ticks: 0,
-                sample_jitter_ns: 0,
-                command_delay_ticks: 0,
-                command_jitter_ns: 0,
-                sample_every_ticks: every,
-            })
-            .unwrap();
-        }
+        let mut arm = lossy::lossy_set_up(&config, &options, &[0, 1, 2, 3], every, 1, TO).unwrap();
         arm.run_to_tick(FROM - 10).unwrap();
         for j in 0..4 {
             let regulator = arm.agent(j).unwrap().core().regulator();

@@ -47,33 +47,42 @@ pub struct LostSamplesStudy {
     pub j4_every_4th: Vec<(f64, f64, f64)>,
 }
 
+/// `config`'s arm in arm-hold with `options`, planned to `until`: every joint with
+/// `delay_periods` of loop delay, the joints in `joints` seeing every `every`-th sample
+/// from [`LOSS_FROM_TICK`] to `until` (1: none lost). Not run yet.
+pub fn lossy_set_up(
+    config: &SystemConfig,
+    options: &ArmOptions,
+    joints: &[usize],
+    every: u64,
+    delay_periods: u64,
+    until: u64,
+) -> anyhow::Result<Arm> {
+    let mut arm = Arm::with_options(config, "arm-hold", 1, until as f64 / 1000.0, options)?;
+    for joint in 0..arm.agents.len() {
+        arm.delay_commands(joint, delay_periods)?;
+    }
+    for &joint in joints.iter().filter(|_| every > 1) {
+        arm.fault_link(&JointLinkFault {
+            joint,
+            from_tick: LOSS_FROM_TICK,
+            until_tick: until,
+            sample_delay_ticks: 0,
+            sample_jitter_ns: 0,
+            command_delay_ticks: 0,
+            command_jitter_ns: 0,
+            sample_every_ticks: every,
+        })?;
+    }
+    Ok(arm)
+}
+
 fn lossy_run(config: &SystemConfig, every: u64) -> anyhow::Result<Arm> {
     let options = ArmOptions {
         record: true,
         ..ArmOptions::real_time()
     };
-    let mut arm = Arm::with_options(
-        config,
-        "arm-hold",
-        1,
-        LOSS_TO_TICK as f64 / 1000.0,
-        &options,
-    )?;
-    for joint in 0..arm.agents.len() {
-        arm.delay_commands(joint, 1)?;
-        if every > 1 {
-            arm.fault_link(&JointLinkFault {
-                joint,
-                from_tick: LOSS_FROM_TICK,
-                until_tick: LOSS_TO_TICK,
-                sample_delay_ticks: 0,
-                sample_jitter_ns: 0,
-                command_delay_ticks: 0,
-                command_jitter_ns: 0,
-                sample_every_ticks: every,
-            })?;
-        }
-    }
+    let mut arm = lossy_set_up(config, &options, &[0, 1, 2, 3], every, 1, LOSS_TO_TICK)?;
     // A run that stops (a latched fault: the design alone leaves the sensor's range at
     // every 5th sample) ends early; what it recorded is what is judged.
     let _ = arm.run_to_tick(LOSS_TO_TICK);
