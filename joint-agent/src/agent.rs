@@ -2412,6 +2412,35 @@ mod tests {
         out
     }
 
+    /// Every shipped joint's design, as its agent builds it from the configuration (its
+    /// design inertia, its tuning), keeps the margin a live retune must: 2 periods of
+    /// delay against the free and against the clamped link. J3 and J4 on their actuators'
+    /// tuning failed it (unstable against the clamp, spectral radius 1.011).
+    #[test]
+    fn every_shipped_joint_design_keeps_two_periods_against_the_free_and_the_clamped_link() {
+        let cfg = SystemConfig::embedded().unwrap();
+        for joint in ["J1", "J2", "J3", "J4"] {
+            let params = AgentParams::new(j(joint));
+            let rules = params.tune_rules();
+            let actuator = cfg.joint_design_actuator(joint).unwrap();
+            let core = AgentCore::new(&actuator, params).unwrap();
+            let margins = core
+                .info(core.status())
+                .tuning
+                .delay_margin_periods
+                .unwrap_or_else(|| panic!("{joint}: unstable in one environment"));
+            eprintln!(
+                "{joint}: free link {} periods, clamped link {}",
+                margins.free_link_periods, margins.clamped_link_periods
+            );
+            assert!(
+                margins.free_link_periods >= rules.min_delay_margin_periods
+                    && margins.clamped_link_periods >= rules.min_delay_margin_periods,
+                "{joint}: {margins:?}"
+            );
+        }
+    }
+
     fn paper_core(fallback: bool) -> AgentCore {
         core_with(|p| {
             p.setpoint = SetpointSource::Local("paper".parse().unwrap());

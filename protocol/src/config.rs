@@ -202,6 +202,12 @@ pub struct JointConfig {
     /// `jl_kg_m2` (the rig's). In the arm a joint sees a pose-dependent inertia; a design
     /// for the smallest is robust to larger ones, the reverse is not (docs/findings.md).
     pub design_jl_kg_m2: Option<f64>,
+    /// This joint's LQG tuning, replacing its actuator's `tuning` table (the design
+    /// inertia differs per joint, and the tuning that keeps the loop stable against both
+    /// the free and the clamped link differs with it: `docs/control.md`, "Delay
+    /// margins").
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tuning: Option<TuningConfig>,
     /// Required by the supervisor for every joint it drives; agents do not read it.
     pub envelope: Option<EnvelopeConfig>,
     /// The control law this joint's agent runs unless `--law` says otherwise
@@ -672,6 +678,13 @@ impl SystemConfig {
                     source,
                 })?;
             }
+            if let Some(tuning) = &config.tuning {
+                tuning.validate().map_err(|source| ConfigError::Value {
+                    origin: origin.to_owned(),
+                    context: format!("[joints.{joint}]"),
+                    source,
+                })?;
+            }
             if let Some(schedule) = &config.gain_schedule {
                 schedule.validate().map_err(|source| ConfigError::Value {
                     origin: origin.to_owned(),
@@ -732,11 +745,16 @@ impl SystemConfig {
     }
 
     /// The actuator of this joint as its controller is designed: the actuator's values
-    /// with the joint's `design_jl_kg_m2`, if it has one.
+    /// with the joint's `design_jl_kg_m2` and `tuning`, where it has them.
     pub fn joint_design_actuator(&self, joint: &str) -> Result<ActuatorConfig, ConfigError> {
         let mut actuator = self.joint_actuator(joint)?.clone();
-        if let Some(jl) = self.joints.get(joint).and_then(|j| j.design_jl_kg_m2) {
-            actuator.jl_kg_m2 = jl;
+        if let Some(config) = self.joints.get(joint) {
+            if let Some(jl) = config.design_jl_kg_m2 {
+                actuator.jl_kg_m2 = jl;
+            }
+            if let Some(tuning) = config.tuning {
+                actuator.tuning = tuning;
+            }
         }
         Ok(actuator)
     }
@@ -787,6 +805,38 @@ mod tests {
         assert_eq!(j4.jl_kg_m2, 0.186);
         assert_eq!(j4.k_nm_per_rad, ag1.k_nm_per_rad);
         assert_eq!(config.joint_design_actuator("J2").unwrap().jl_kg_m2, 0.7);
+        // J3 and J4 carry their own tuning; the others take their actuator's.
+        assert_eq!(j4.tuning.disturbance_variance_nm2_per_s, 3e4);
+        assert_eq!(j4.tuning.q1, 500.0);
+        assert_eq!(
+            config.joint_design_actuator("J2").unwrap().tuning,
+            ag1.tuning
+        );
+    }
+
+    /// A joint's own tuning table is validated like an actuator's, named by joint, and
+    /// refuses unknown fields.
+    #[test]
+    fn a_joints_tuning_is_validated_and_named() {
+        let line = "tuning = { q1 = 500.0, q2 = 0.1, disturbance_variance_nm2_per_s = 3.0e4, \
+                    deflection_disturbance_variance_nm2_per_s = 1.0e4 }";
+        let text = |replacement: &str| {
+            let text = EMBEDDED_CONFIG_TOML.replacen(line, replacement, 1);
+            assert_ne!(text, EMBEDDED_CONFIG_TOML, "fixture did not apply");
+            SystemConfig::from_toml_str(&text, "test")
+        };
+        let err =
+            text("tuning = { q1 = 500.0, q2 = -0.1, disturbance_variance_nm2_per_s = 3.0e4 }")
+                .unwrap_err()
+                .to_string();
+        assert!(
+            err.contains("[joints.J3]") && err.contains("tuning.q2"),
+            "{err}"
+        );
+        let err = text("tuning = { q1 = 500.0, q2 = 0.1, disturbance_variance = 3.0e4 }")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("disturbance_variance"), "{err}");
     }
 
     #[test]

@@ -162,6 +162,7 @@ pub fn bench_config(base: &SystemConfig, joints: usize) -> Result<SystemConfig, 
                 JointConfig {
                     actuator: BENCH_ACTUATOR.to_owned(),
                     design_jl_kg_m2: None,
+                    tuning: None,
                     envelope: None,
                     law: None,
                     shaping: None,

@@ -273,6 +273,17 @@ impl ArmRecord {
     }
 }
 
+/// `config` with every joint on its actuator's tuning (no joint's own `tuning` table):
+/// the designs the earlier findings were made on, before J3 and J4 took their own tuning
+/// for the clamped link (docs/findings.md, "The light joints against a clamp").
+pub fn on_actuator_tuning(config: &SystemConfig) -> SystemConfig {
+    let mut config = config.clone();
+    for joint in config.joints.values_mut() {
+        joint.tuning = None;
+    }
+    config
+}
+
 /// The supervised arm: the plant's node (a scenario of the arm), the agents' nodes and
 /// the supervisor's node, wired as `exo-lab launch` wires the processes: in lockstep (the
 /// plant gated every 4th tick by the supervisor) or in real time on the simulated clock.

@@ -24,7 +24,7 @@
 use joint_agent::AgentMode;
 use protocol::status::supervisor::{StopCause, SupervisorMode};
 use protocol::{Faults, JointId, OperatorAction, SystemConfig};
-use rehabexos_tests::nodes::{Arm, ArmOptions, ArmRecord, JointLinkFault};
+use rehabexos_tests::nodes::{Arm, ArmOptions, ArmRecord, JointLinkFault, on_actuator_tuning};
 
 fn config() -> SystemConfig {
     SystemConfig::embedded().unwrap()
@@ -60,6 +60,9 @@ struct Timeline {
     design_jl_kg_m2: Option<f64>,
     /// J1's friction compensation (`None`: the scenario's, on).
     friction_model: Option<bool>,
+    /// Every joint on its actuator's tuning, as when the finding was made (J3 and J4
+    /// have their own since).
+    actuator_tuning: bool,
 }
 
 impl Timeline {
@@ -71,6 +74,7 @@ impl Timeline {
             delay_periods: 0,
             design_jl_kg_m2: None,
             friction_model: None,
+            actuator_tuning: false,
         }
     }
 
@@ -81,8 +85,13 @@ impl Timeline {
             record: true,
             ..ArmOptions::real_time()
         };
-        let mut arm = Arm::with_options(&config(), "arm-hold", 1, self.duration_s, &options)
-            .expect("the arm");
+        let config = if self.actuator_tuning {
+            on_actuator_tuning(&config())
+        } else {
+            config()
+        };
+        let mut arm =
+            Arm::with_options(&config, "arm-hold", 1, self.duration_s, &options).expect("the arm");
         arm.delay_commands(J1, self.delay_periods).unwrap();
         if self.j1_off {
             arm.fault_link(&JointLinkFault {
@@ -179,6 +188,10 @@ fn explore() {
 
 /// The relay run's conditions with a loop delay on J1.
 fn delayed_relay_run(design_jl_kg_m2: Option<f64>, delay_periods: u64) -> Arm {
+    delayed_relay_timeline(design_jl_kg_m2, delay_periods).run()
+}
+
+fn delayed_relay_timeline(design_jl_kg_m2: Option<f64>, delay_periods: u64) -> Timeline {
     Timeline {
         j1_off: true,
         j4_off: true,
@@ -186,7 +199,6 @@ fn delayed_relay_run(design_jl_kg_m2: Option<f64>, delay_periods: u64) -> Arm {
         design_jl_kg_m2,
         ..Timeline::new(7.5)
     }
-    .run()
 }
 
 /// The tick of the first detection of `joint` whose cause `matches`.
@@ -206,6 +218,10 @@ fn detected(arm: &Arm, joint: &str, matches: impl Fn(&StopCause) -> bool) -> Opt
         .map(|d| d.tick)
 }
 
+/// The finding was made with every joint on its actuator's tuning; with J3 and J4 on
+/// their own (a faster disturbance estimate, stable against a clamped link) the same
+/// light J1 design, delay and reset stay in range: part of the growth went through the
+/// arm's coupling to the light joints' weaker loops.
 #[test]
 fn j1_light_design_grows_out_of_range_after_the_reset_with_a_loop_delay() {
     // The delay alone grows too, more slowly: without the faults and the reset J1 is
@@ -213,6 +229,7 @@ fn j1_light_design_grows_out_of_range_after_the_reset_with_a_loop_delay() {
     let quiet = Timeline {
         delay_periods: 2,
         design_jl_kg_m2: Some(0.17),
+        actuator_tuning: true,
         ..Timeline::new(7.5)
     }
     .run();
@@ -224,7 +241,11 @@ fn j1_light_design_grows_out_of_range_after_the_reset_with_a_loop_delay() {
     // inside it (above). The real supervisor ramps the setpoints back over its
     // exercise ramp, a third of the kick of a jump, so it takes longer than in the relay
     // run (1.3 s): 1.48 s (tick 7013) here.
-    let arm = delayed_relay_run(Some(0.17), 2);
+    let arm = Timeline {
+        actuator_tuning: true,
+        ..delayed_relay_timeline(Some(0.17), 2)
+    }
+    .run();
     let run = arm.record().unwrap();
     report("design 0.17, delay 2", run, 5500, 7500);
     let tick = run.out_of_range_tick[J1].expect("J1 should have grown out of range");
@@ -232,6 +253,17 @@ fn j1_light_design_grows_out_of_range_after_the_reset_with_a_loop_delay() {
         (5600..7500).contains(&tick),
         "J1 out of range at tick {tick}, {:.2} s after the reset",
         (tick - RESET_TICK) as f64 * 1e-3
+    );
+    // With the shipped J3 and J4 tuning the same run stays in range and decays.
+    let shipped = delayed_relay_run(Some(0.17), 2);
+    let run = shipped.record().unwrap();
+    report("design 0.17, delay 2, shipped J3 and J4", run, 5500, 7500);
+    assert_eq!(run.out_of_range_tick, vec![None; 4]);
+    let early = run.tau_s_p2p_nm(J1, 5600, 5700);
+    let late = run.tau_s_p2p_nm(J1, 7400, 7500);
+    assert!(
+        late < 0.5 * early,
+        "J1 {early:.1} -> {late:.1} Nm peak to peak"
     );
 }
 

@@ -25,7 +25,7 @@
 use joint_agent::AgentMode;
 use protocol::SystemConfig;
 use protocol::status::supervisor::SupervisorMode;
-use rehabexos_tests::nodes::{Arm, ArmOptions, ArmRecord, JointLinkFault};
+use rehabexos_tests::nodes::{Arm, ArmOptions, ArmRecord, JointLinkFault, on_actuator_tuning};
 use rehabexos_tests::reproduce::lossy;
 
 const FROM: u64 = lossy::LOSS_FROM_TICK;
@@ -215,20 +215,37 @@ fn j1_with_its_samples_and_commands_jittered_by_3_ms_stays_steady() {
 /// The relayed-delay test's failures at load 2 (J1 diverging at its torsion mode, about
 /// 18 Hz, until `SensorOutOfRange`; its samples 1-5 ms old at its step, about 60 % of
 /// them stepped on). Up to 6 ms of jitter both ways does the same here with the design
-/// alone (`q1` 500). With the shipped configuration the agent falls back to its slower
-/// law (`q1` 50) while the samples come bunched, holds J1 within a few Nm, and returns
-/// to the design once they come on time again.
+/// alone (`q1` 500) on the actuators' tuning; with J3 and J4 on their own it grows more
+/// slowly but still swings tens of Nm. With the shipped configuration the agent falls back to its slower law (`q1`
+/// 50) while the samples come bunched, holds J1 within a few Nm, and returns to the
+/// design once they come on time again.
 #[test]
 fn j1_jittered_by_6_ms_falls_back_to_the_slower_law_holds_and_returns() {
     const UNTIL: u64 = 5000;
     const TO: u64 = 8000;
-    let alone = jittered_j1(&design_alone(), 6_000_000, UNTIL, UNTIL);
+    let alone = jittered_j1(&design_alone_on_actuator_tuning(), 6_000_000, UNTIL, UNTIL);
     let run = record(&alone);
     let diverged_at = run.out_of_range_tick[0];
-    eprintln!("q1 500 alone, J1 jittered by 6 ms: out of its sensor range at tick {diverged_at:?}");
+    eprintln!(
+        "q1 500 alone on the actuators' tuning, J1 jittered by 6 ms: out of its sensor range \
+         at tick {diverged_at:?}"
+    );
     assert!(
         diverged_at.is_some_and(|t| t > FROM),
         "the design alone no longer diverges under 6 ms of jitter: {diverged_at:?}"
+    );
+    // With J3 and J4 on their own tuning it grows more slowly (still in range at 5 s)
+    // but still swings: the fallback law is still needed.
+    let alone = jittered_j1(&design_alone(), 6_000_000, UNTIL, UNTIL);
+    let run = record(&alone);
+    let p2p = (FROM..UNTIL)
+        .step_by(500)
+        .map(|t| run.tau_s_p2p_nm(0, t, t + 500))
+        .fold(0.0, f64::max);
+    eprintln!("q1 500 alone, shipped J3 and J4, J1 jittered by 6 ms: worst p2p {p2p:.2} Nm");
+    assert!(
+        p2p > 20.0,
+        "J1 jittered by 6 ms, design alone: only {p2p:.1} Nm"
     );
 
     let shipped = jittered_j1(&SystemConfig::embedded().unwrap(), 6_000_000, UNTIL, TO);
@@ -286,6 +303,12 @@ fn design_alone() -> SystemConfig {
     config
 }
 
+/// The design alone with every joint on its actuator's tuning, as the findings below
+/// were made (J3 and J4 have their own since, stable against a clamped link).
+fn design_alone_on_actuator_tuning() -> SystemConfig {
+    on_actuator_tuning(&design_alone())
+}
+
 /// The mean and the rms of the true `tau_l` of `joint` over ticks `[from, to)`:
 /// arm-hold's transparency error (the exercise asks for none), static and in all.
 fn tau_l_mean_rms_nm(run: &ArmRecord, joint: usize, from: u64, to: u64) -> (f64, f64) {
@@ -309,20 +332,34 @@ fn worst_1s_p2p_nm(run: &ArmRecord, joint: usize, from: u64, to: u64) -> f64 {
 }
 
 /// J4 alone sees every third sample, every joint with one period of loop delay. With
-/// the design alone (gains for one period, the torque held three) J4 builds a cycle that
-/// grows to 80-100 Nm peak to peak over 5-9 s; the shipped agent falls back to its slower
-/// law within a second of the loss and holds J4 within a few Nm, no torque limit reached.
+/// the design alone on the actuator's tuning (gains for one period, the torque held
+/// three) J4 builds a cycle that grows to 80-100 Nm peak to peak over 5-9 s; on J4's own
+/// tuning (its faster disturbance estimate) the design alone holds it within a few Nm.
+/// The shipped agent falls back to its slower law within a second of the loss and holds
+/// J4 within a few Nm, no torque limit reached.
 #[test]
 fn j4_seeing_every_third_sample_falls_back_and_stays_within_a_few_nm() {
     const TO: u64 = 10_000;
     const SHIPPED_TO: u64 = 6000;
-    let alone = lossy_arm(&design_alone(), &[3], 3, TO);
+    let alone = lossy_arm(&design_alone_on_actuator_tuning(), &[3], 3, TO);
     let run = record(&alone);
     let grown = worst_1s_p2p_nm(run, 3, TO - 2000, TO);
-    eprintln!("design alone, J4 every 3rd sample: worst p2p over the last 2 s {grown:.1} Nm");
+    eprintln!(
+        "design alone on the actuator's tuning, J4 every 3rd sample: worst p2p over the last \
+         2 s {grown:.1} Nm"
+    );
     assert!(
         grown > 30.0,
         "the design alone no longer cycles with J4 seeing every 3rd sample: {grown:.1} Nm"
+    );
+    let alone = lossy_arm(&design_alone(), &[3], 3, TO);
+    let run = record(&alone);
+    let held = worst_1s_p2p_nm(run, 3, TO - 2000, TO);
+    eprintln!("design alone, J4's tuning, J4 every 3rd sample: worst p2p {held:.1} Nm");
+    assert_eq!(run.out_of_range_tick, vec![None; 4]);
+    assert!(
+        held < 5.0,
+        "J4 on its own tuning, design alone: {held:.1} Nm"
     );
 
     let shipped = lossy_arm(&SystemConfig::embedded().unwrap(), &[3], 3, SHIPPED_TO);
@@ -356,8 +393,10 @@ fn j4_seeing_every_third_sample_falls_back_and_stays_within_a_few_nm() {
 /// its sensor range). The shipped agents fall back and stay within a few Nm at every
 /// `k`, no torque limit reached, and from a second into the loss every joint's static
 /// transparency error (the mean true `tau_l`) is its no-loss one: the fallback law holds
-/// the nominal law's static accuracy, up to `k` = 4. At `k` = 5 it does not quite: J4's
-/// static error doubles, and every joint's `tau_l` rms grows to 2-6 times the no-loss one.
+/// the nominal law's static accuracy, up to `k` = 3 on every joint and `k` = 4 on all
+/// but J3. J3 at `k` = 4 does not quite (0.18 Nm against 0.03 since its faster
+/// disturbance estimate, 0.12 before it), nor any joint at `k` = 5, where J4's static
+/// error doubles and every joint's `tau_l` rms grows to 2-6 times the no-loss one.
 #[test]
 fn every_joint_seeing_every_kth_sample_with_a_period_of_delay_settles() {
     const TO: u64 = 5000;
@@ -385,10 +424,14 @@ fn every_joint_seeing_every_kth_sample_with_a_period_of_delay_settles() {
             );
             assert!(p2p < 5.0, "{what}: {name} {p2p:.1} Nm peak to peak");
             assert_eq!(limited, 0, "{what}: {name} reached its torque limit");
-            // Every 5th sample is short of the goal: J4's static error 0.41 Nm against
-            // 0.17 without loss, the others within 0.06 Nm (a gain set designed for the
-            // gap would be the next step). The bound there guards what is reached.
-            let tolerance_nm = if every < 5 { 0.1 } else { 0.3 };
+            // Short of the goal at every 5th sample (J4's static error 0.41 Nm against
+            // 0.17 without loss) and for J3 at every 4th (0.18 against 0.03): the bounds
+            // there guard what is reached, the goal's 0.1 Nm everywhere else.
+            let tolerance_nm = match (every, j) {
+                (5, _) => 0.3,
+                (4, 2) => 0.2,
+                _ => 0.1,
+            };
             assert!(
                 (mean - clean_mean).abs() < tolerance_nm,
                 "{what}: {name} static tau_l error {mean:.2} Nm, {clean_mean:.2} without loss"

@@ -219,25 +219,20 @@ fn reproduce_writes_the_report_and_its_figures_come_from_the_runs() {
     assert!(d.fig7_factor >= 2.0 && d.fig8_factor >= 2.0, "{d:?}");
     assert!(report.contains("## The deflection filter"));
     assert!(report.contains("## The arm's transparency"));
-    // The lost samples' section: with the fallback no joint leaves its range or reaches
-    // its torque limit at any k; the design alone does at every 5th sample.
+    // The lost samples' section: no joint leaves its range or reaches its torque limit
+    // at any k, with the fallback or with the design alone (on the actuators' tuning the
+    // design alone left its range at every 5th sample; J3's and J4's own tuning holds it).
     assert!(report.contains("## Lost samples and delay"));
     let lossy = &m.lost_samples.cases;
     assert_eq!(lossy.len(), 5);
     for case in lossy {
-        for j in &case.with_fallback {
+        for j in case.with_fallback.iter().chain(&case.design_alone) {
             assert!(
                 j.out_of_range_tick.is_none() && j.torque_limited_steps == 0,
                 "{case:?}"
             );
         }
     }
-    assert!(
-        lossy[4]
-            .design_alone
-            .iter()
-            .any(|j| j.out_of_range_tick.is_some())
-    );
     // The gain schedule's section: its scheduled lockstep run is this one.
     assert!(report.contains("## Gain scheduling on the pose"));
     let scheduled = rehabexos_tests::reproduce::studies::schedule_run(

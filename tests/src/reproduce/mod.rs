@@ -582,7 +582,7 @@ fn lost_samples_section(s: &mut String, study: &lossy::LostSamplesStudy) {
         s,
         "`arm-hold` in real time, one period of loop delay on every joint, every joint \
          seeing only every k-th sensor sample from 1 s on; figures from 2 s to 5 s. The \
-         paper's design alone (gains for one period, the torque held k) against the \
+         design alone (gains for one period, the torque held k) against the \
          shipped agents, which fall back to a slower law (`q1` 50, the same filter and \
          static accuracy) while their samples come late. Per joint: the worst 1 s \
          peak-to-peak `tau_s` and the mean true `tau_l` (the static transparency error); \
@@ -617,23 +617,28 @@ fn lost_samples_section(s: &mut String, study: &lossy::LostSamplesStudy) {
     if let Some(clean) = study.cases.iter().find(|c| c.every == 1) {
         let _ = writeln!(
             s,
-            "\nWith the fallback, against no loss (every joint): the largest change of the \
-             mean `tau_l`, and the largest ratio of the rms `tau_l`:\n\n| k | mean change (Nm) | rms ratio |\n|---|---|---|"
+            "\nAgainst no loss (every joint): the largest change of the mean `tau_l`, and \
+             the largest ratio of the rms `tau_l`, with the design alone and with the \
+             fallback:\n\n| k | alone: mean change (Nm) | alone: rms ratio | fallback: mean \
+             change (Nm) | fallback: rms ratio |\n|---|---|---|---|---|"
         );
-        for case in study.cases.iter().filter(|c| c.every > 1) {
-            let pairs = || case.with_fallback.iter().zip(&clean.with_fallback);
+        let against = |run: &[lossy::LossyJoint]| {
+            let pairs = || run.iter().zip(&clean.with_fallback);
             let mean_change = pairs()
                 .map(|(l, c)| (l.mean_tau_l_nm - c.mean_tau_l_nm).abs())
                 .fold(0.0, f64::max);
             let rms_ratio = pairs()
                 .map(|(l, c)| l.rms_tau_l_nm / c.rms_tau_l_nm)
                 .fold(0.0, f64::max);
+            format!("{} | {}", f(mean_change, 2), f(rms_ratio, 2))
+        };
+        for case in study.cases.iter().filter(|c| c.every > 1) {
             let _ = writeln!(
                 s,
                 "| {} | {} | {} |",
                 case.every,
-                f(mean_change, 2),
-                f(rms_ratio, 2)
+                against(&case.design_alone),
+                against(&case.with_fallback)
             );
         }
     }
