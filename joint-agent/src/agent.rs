@@ -60,7 +60,7 @@ use thiserror::Error;
 
 use crate::design::{DesignError, Law};
 use crate::fallback::{FallbackRule, LateSampleMonitor, LawInForce, MonitorState};
-use crate::model::{Filter, FrictionModel, JointModel, SetpointGain, Tuning};
+use crate::model::{Filter, FrictionModel, JointModel, Measurement, SetpointGain, Tuning};
 use crate::regulator::{LawGains, Regulator, StepInput, TorqueLimits};
 use crate::retune::{self, Candidate, DesignInputs, FallbackLaw, TuneRules};
 use crate::schedule::{GainSchedule, ScheduleError};
@@ -449,7 +449,15 @@ impl AgentCore {
         let built = retune::build(&inputs).map_err(rejected)?;
         let fallback = match (&actuator.late_sample_fallback, params.late_sample_fallback) {
             (Some(config), true) => {
-                let rule = FallbackRule::from_config(config, params.sensor_timeout_periods)?;
+                let mut rule = FallbackRule::from_config(config, params.sensor_timeout_periods)?;
+                if inputs.measurement != Measurement::Torque {
+                    // A filter that fuses the deflection falls back at any missed samples,
+                    // regular or not: its fallback pair is the sensor-only filter and the
+                    // slower law (the nominal law on the sensor-only filter swung J1
+                    // 5.9 Nm at every 4th sample, the pair 2.5).
+                    rule.enter_gap_change_per_sample = 0.0;
+                    rule.leave_gap_change_per_sample = 0.0;
+                }
                 let law = retune::build_fallback(&inputs, built.regulator.gains(), config.q1)
                     .map_err(|source| AgentError::Fallback {
                         joint,
@@ -964,11 +972,11 @@ impl AgentCore {
             };
             self.regulator
                 .switch_law(gains, self.params.retune_transfer_s);
-            // A filter that fuses the deflection reads the sensor alone while the
-            // samples come late (docs/control.md, "The fallback law").
-            self.regulator
-                .set_sensor_only(in_force == LawInForce::Fallback);
         }
+        // A filter that fuses the deflection reads the sensor alone while samples are
+        // missed, regular or not (docs/control.md, "The fallback law").
+        self.regulator
+            .set_sensor_only(monitor.state().samples_missed);
     }
 
     /// Which law is in force (nominal when the agent has no fallback).
@@ -1163,8 +1171,8 @@ impl AgentCore {
             }
             if monitor.state().law == LawInForce::Fallback {
                 regulator.set_gains(law.gains);
-                regulator.set_sensor_only(true);
             }
+            regulator.set_sensor_only(monitor.state().samples_missed);
         }
         regulator.take_over(&self.regulator, self.params.retune_transfer_s);
         regulator.rescale_link_inertia(point.link_inertia_kg_m2 / from_kg_m2);
@@ -1387,6 +1395,8 @@ impl AgentCore {
                 LateSampleStatus {
                     law: m.law.name().to_owned(),
                     missed_per_sample: m.missed_per_sample,
+                    gap_change_per_sample: m.gap_change_per_sample,
+                    samples_missed: m.samples_missed,
                     switches: m.switches,
                 }
             }),
@@ -1424,8 +1434,8 @@ impl AgentCore {
             if monitor.state().law == LawInForce::Fallback {
                 // Retuned while falling back: the new fallback law takes over.
                 regulator.set_gains(law.gains);
-                regulator.set_sensor_only(true);
             }
+            regulator.set_sensor_only(monitor.state().samples_missed);
         }
         regulator.take_over(&self.regulator, self.params.retune_transfer_s);
         self.regulator = regulator;
@@ -1486,6 +1496,8 @@ impl AgentCore {
                         leave_missed_per_sample: r.leave_missed_per_sample,
                         hold_s: r.hold_s,
                         smoothing_samples: r.smoothing_samples,
+                        enter_gap_change_per_sample: r.enter_gap_change_per_sample,
+                        leave_gap_change_per_sample: r.leave_gap_change_per_sample,
                     }
                 },
             }),
@@ -2450,8 +2462,9 @@ mod tests {
 
     #[test]
     fn bunched_samples_switch_to_the_fallback_law_bumplessly_and_back_after_the_hold() {
-        // Every other sample lost from tick 1000 to 1600, then all of them again.
-        let seen = |tick: u64| !(1000..1600).contains(&tick) || tick.is_multiple_of(2);
+        // Samples bunched from tick 1000 to 1600 (two seen, two lost: gaps of 0 and 2
+        // periods in turn), then all of them again.
+        let seen = |tick: u64| !(1000..1600).contains(&tick) || tick % 4 < 2;
         let mut core = paper_core(true);
         let nominal = *core.regulator().gains();
         let fallback_gains = core.fallback().unwrap().0.gains;
@@ -2470,8 +2483,11 @@ mod tests {
         assert_eq!(switches.len(), 2, "{switches:?}");
         let (entered, left) = (switches[0], switches[1]);
         assert_eq!(entered.1, LawInForce::Fallback);
-        // 17 samples of one missed period each take the mean over 0.15.
-        assert_eq!(entered.0, 1000 + 2 * 17);
+        // About 17 samples of one missed period on average take the mean over 0.15.
+        assert!(
+            (1000 + 2 * 15..=1000 + 2 * 20).contains(&entered.0),
+            "{switches:?}"
+        );
         assert_eq!(left.1, LawInForce::Nominal);
         // Back once the mean is under 0.03 and a second has passed since the switch.
         assert!(left.0 >= entered.0 + 1000, "{switches:?}");
@@ -2525,7 +2541,7 @@ mod tests {
     #[test]
     fn a_retune_while_falling_back_puts_the_new_fallback_law_in_force() {
         let mut core = paper_core(true);
-        gappy(&mut core, 1500, |tick| tick.is_multiple_of(2));
+        gappy(&mut core, 1500, |tick| tick % 4 < 2);
         assert_eq!(core.law_in_force(), LawInForce::Fallback);
         let c = candidate(&core, 2000.0);
         let (new_nominal, new_fallback) = (

@@ -728,6 +728,9 @@ const EMPTY_SNAPSHOT: CoreSnapshot = CoreSnapshot {
     late_samples: crate::fallback::MonitorState {
         law: crate::fallback::LawInForce::Nominal,
         missed_per_sample: 0.0,
+        gap_change_per_sample: 0.0,
+        last_missed_periods: 0,
+        samples_missed: false,
         switched_at_s: 0.0,
         switches: 0,
     },

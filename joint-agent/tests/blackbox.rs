@@ -379,7 +379,8 @@ fn a_nan_sample_an_e_stop_a_reset_and_a_retune_replay_bit_for_bit() {
 #[test]
 fn the_fallback_law_and_its_switches_replay_bit_for_bit() {
     let mut rig = Rig::new(1000);
-    let lossy = |tick: u64| !(1000..1800).contains(&tick) || tick.is_multiple_of(2);
+    // Bunched from tick 1000 to 1800: two samples seen, two lost.
+    let lossy = |tick: u64| !(1000..1800).contains(&tick) || tick % 4 < 2;
     let run = |rig: &mut Rig, ticks: std::ops::Range<u64>| {
         for tick in ticks {
             rig.tick_seen(tick, true, lossy(tick));
@@ -629,9 +630,9 @@ fn the_header_has_pinned_bytes_and_the_sizes_are_the_documented_ones() {
         .collect();
     let expected = concat!(
         "5258424c4b424f58", // "RXBLKBOX"
-        "0300",             // version 3
+        "0400",             // version 4
         "9800",             // record size 152
-        "0903",             // checkpoint size 777
+        "1603",             // checkpoint size 790
         "01",               // joint J1
         "02",               // reason: request
         "40420f0000000000", // period_ns
@@ -684,18 +685,29 @@ fn bad_files_are_rejected_with_clear_errors() {
     assert_eq!(e, FormatError::UnsupportedVersion { found: 1 });
     assert!(
         e.to_string()
-            .contains("version 1 is not supported (this build reads version 3)"),
+            .contains("version 1 is not supported (this build reads version 4)"),
         "{e}"
     );
     // A checkpoint whose fallback law is neither nominal nor fallback.
     let c = rig.dumps[0].1.checkpoints[0];
     let mut bytes = format::encode_checkpoint(&c);
-    bytes[CHECKPOINT_SIZE - 29 - 25] = 2;
+    bytes[CHECKPOINT_SIZE - 29 - 38] = 2;
     assert!(matches!(
         format::decode_checkpoint(&bytes),
         Err(FormatError::BadField {
             field: "late_samples_law",
             value: 2,
+            ..
+        })
+    ));
+    // Samples missed neither yes nor no (after the law, two means and the last gap).
+    let mut bytes = format::encode_checkpoint(&c);
+    bytes[CHECKPOINT_SIZE - 29 - 38 + 1 + 8 + 8 + 4] = 5;
+    assert!(matches!(
+        format::decode_checkpoint(&bytes),
+        Err(FormatError::BadField {
+            field: "late_samples_missed",
+            value: 5,
             ..
         })
     ));

@@ -114,6 +114,14 @@ pub struct LateSampleFallbackConfig {
     /// The mean is an exponential average over about this many samples.
     #[serde(default = "LateSampleFallbackConfig::default_smoothing")]
     pub smoothing_samples: u32,
+    /// Fall back only while the gaps also vary: the mean change from one gap to the next
+    /// above this, periods (regular gaps, every `k`-th sample, the design holds better
+    /// than the fallback law does).
+    #[serde(default = "LateSampleFallbackConfig::default_enter")]
+    pub enter_gap_change_per_sample: f64,
+    /// Return when that mean falls below this (and the fallback has run `hold_s`).
+    #[serde(default = "LateSampleFallbackConfig::default_leave")]
+    pub leave_gap_change_per_sample: f64,
 }
 
 impl LateSampleFallbackConfig {
@@ -138,6 +146,8 @@ impl LateSampleFallbackConfig {
             leave_missed_per_sample: Self::default_leave(),
             hold_s: Self::default_hold_s(),
             smoothing_samples: Self::default_smoothing(),
+            enter_gap_change_per_sample: Self::default_enter(),
+            leave_gap_change_per_sample: Self::default_leave(),
         }
     }
 
@@ -157,6 +167,21 @@ impl LateSampleFallbackConfig {
                 "late_sample_fallback.leave_missed_per_sample",
                 self.leave_missed_per_sample,
                 "must be below enter_missed_per_sample",
+            ));
+        }
+        validate::non_negative(
+            "late_sample_fallback.enter_gap_change_per_sample",
+            self.enter_gap_change_per_sample,
+        )?;
+        validate::non_negative(
+            "late_sample_fallback.leave_gap_change_per_sample",
+            self.leave_gap_change_per_sample,
+        )?;
+        if self.leave_gap_change_per_sample > self.enter_gap_change_per_sample {
+            return Err(ValueError::new(
+                "late_sample_fallback.leave_gap_change_per_sample",
+                self.leave_gap_change_per_sample,
+                "must not be above enter_gap_change_per_sample",
             ));
         }
         validate::non_negative("late_sample_fallback.hold_s", self.hold_s)?;

@@ -335,10 +335,10 @@ fn worst_1s_p2p_nm(run: &ArmRecord, joint: usize, from: u64, to: u64) -> f64 {
 /// the design alone on the actuator's tuning (gains for one period, the torque held
 /// three) J4 builds a cycle that grows to 80-100 Nm peak to peak over 5-9 s; on J4's own
 /// tuning (its faster disturbance estimate) the design alone holds it within a few Nm.
-/// The shipped agent falls back to its slower law within a second of the loss and holds
-/// J4 within a few Nm, no torque limit reached.
+/// The shipped agent keeps that design (the gaps are regular: it falls back only while
+/// they vary) and holds J4 within a few Nm, no torque limit reached.
 #[test]
-fn j4_seeing_every_third_sample_falls_back_and_stays_within_a_few_nm() {
+fn j4_seeing_every_third_sample_keeps_its_design_and_stays_within_a_few_nm() {
     const TO: u64 = 10_000;
     const SHIPPED_TO: u64 = 6000;
     let alone = lossy_arm(&design_alone_on_actuator_tuning(), &[3], 3, TO);
@@ -385,18 +385,19 @@ fn j4_seeing_every_third_sample_falls_back_and_stays_within_a_few_nm() {
         .status()
         .late_samples
         .unwrap();
-    assert_eq!((j4.law.as_str(), j4.switches), ("fallback", 1), "{j4:?}");
+    // Regular gaps: the agent keeps its design, which holds them better than the
+    // fallback law does.
+    assert_eq!((j4.law.as_str(), j4.switches), ("nominal", 0), "{j4:?}");
 }
 
-/// Every joint seeing only every `k`-th sample (2-5) with one period of delay. The design
-/// alone holds `k` = 2 and 3 but not 4 (J4 cycles into its torque limit) or 5 (J4 leaves
-/// its sensor range). The shipped agents fall back and stay within a few Nm at every
-/// `k`, no torque limit reached, and from a second into the loss every joint's static
-/// transparency error (the mean true `tau_l`) is its no-loss one: the fallback law holds
-/// the nominal law's static accuracy, up to `k` = 3 on every joint and `k` = 4 on all
-/// but J3. J3 at `k` = 4 does not quite (0.18 Nm against 0.03 since its faster
-/// disturbance estimate, 0.12 before it), nor any joint at `k` = 5, where J4's static
-/// error doubles and every joint's `tau_l` rms grows to 2-6 times the no-loss one.
+/// Every joint seeing only every `k`-th sample (2-5) with one period of delay. On the
+/// actuators' tuning the design alone held `k` = 2 and 3 but not 4 (J4 cycled into its
+/// torque limit) or 5 (J4 left its sensor range); with J3's and J4's own tuning it holds
+/// every `k`, and the shipped agents keep it (the gaps are regular, so no joint falls
+/// back). Every joint stays within a few Nm, reaches no torque limit, and from a second
+/// into the loss its static transparency error (the mean true `tau_l`) is within 0.1 Nm
+/// of its no-loss one. Its rms is not: it grows to up to 3.2 times the no-loss rms at
+/// every 5th sample (J3), short of the goal; the bound below guards what is reached.
 #[test]
 fn every_joint_seeing_every_kth_sample_with_a_period_of_delay_settles() {
     const TO: u64 = 5000;
@@ -424,18 +425,16 @@ fn every_joint_seeing_every_kth_sample_with_a_period_of_delay_settles() {
             );
             assert!(p2p < 5.0, "{what}: {name} {p2p:.1} Nm peak to peak");
             assert_eq!(limited, 0, "{what}: {name} reached its torque limit");
-            // Short of the goal at every 5th sample (J4's static error 0.41 Nm against
-            // 0.17 without loss) and for J3 at every 4th (0.18 against 0.03): the bounds
-            // there guard what is reached, the goal's 0.1 Nm everywhere else.
-            let tolerance_nm = match (every, j) {
-                (5, _) => 0.3,
-                (4, 2) => 0.2,
-                _ => 0.1,
-            };
             assert!(
-                (mean - clean_mean).abs() < tolerance_nm,
+                (mean - clean_mean).abs() < 0.1,
                 "{what}: {name} static tau_l error {mean:.2} Nm, {clean_mean:.2} without loss"
             );
+            assert!(
+                rms < 3.5 * clean_rms,
+                "{what}: {name} tau_l rms {rms:.2} Nm, {clean_rms:.2} without loss"
+            );
+            let late = arm.agent(j).unwrap().core().status().late_samples.unwrap();
+            assert_eq!(late.switches, 0, "{what}: {name} fell back on regular gaps");
         }
     }
 }

@@ -168,7 +168,7 @@ impl AgentCore {
                 LawInForce::Fallback => law.gains,
             });
             self.regulator
-                .set_sensor_only(snapshot.late_samples.law == LawInForce::Fallback);
+                .set_sensor_only(snapshot.late_samples.samples_missed);
         }
         self.retuned_count = snapshot.retuned_count;
         self.retuned_after_tick = snapshot.retuned_after_tick;

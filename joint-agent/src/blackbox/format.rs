@@ -24,11 +24,11 @@ use protocol::Pacing;
 /// The first 8 bytes of every black-box file.
 pub const MAGIC: [u8; 8] = *b"RXBLKBOX";
 /// The format version this code writes and reads.
-pub const VERSION: u16 = 3;
+pub const VERSION: u16 = 4;
 /// Bytes of one record.
 pub const RECORD_SIZE: usize = 152;
 /// Bytes of one checkpoint.
-pub const CHECKPOINT_SIZE: usize = 777;
+pub const CHECKPOINT_SIZE: usize = 790;
 /// Bytes of the fixed part of the header (before the identity JSON).
 pub const FIXED_HEADER_SIZE: usize = 44;
 
@@ -296,7 +296,7 @@ fn put_record(out: &mut Out, r: &Record) {
     out.u32(r.faults_latched);
 }
 
-/// The 777 bytes of a checkpoint.
+/// The 790 bytes of a checkpoint.
 pub fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
     let mut out = Out(Vec::with_capacity(CHECKPOINT_SIZE));
     put_checkpoint(&mut out, c);
@@ -403,6 +403,9 @@ fn put_checkpoint(out: &mut Out, c: &Checkpoint) {
         LawInForce::Fallback => 1,
     });
     out.f64(late.missed_per_sample);
+    out.f64(late.gap_change_per_sample);
+    out.u32(late.last_missed_periods);
+    out.u8(u8::from(late.samples_missed));
     out.f64(late.switched_at_s);
     out.u64(late.switches);
     let schedule = &s.schedule;
@@ -666,7 +669,7 @@ fn opt_u64(b: &mut In<'_>, index: u64, field: &'static str) -> Result<Option<u64
     Ok(present.then_some(v))
 }
 
-/// Decodes one checkpoint (777 bytes).
+/// Decodes one checkpoint (790 bytes).
 pub fn decode_checkpoint(bytes: &[u8]) -> Result<Checkpoint, FormatError> {
     if bytes.len() != CHECKPOINT_SIZE {
         return Err(FormatError::WrongSize {
@@ -840,6 +843,9 @@ fn get_checkpoint(b: &mut In<'_>) -> Result<Checkpoint, FormatError> {
                 MonitorState {
                     law,
                     missed_per_sample: b.f64(W)?,
+                    gap_change_per_sample: b.f64(W)?,
+                    last_missed_periods: b.u32(W)?,
+                    samples_missed: flag(b.u8(W)?, W, i, "late_samples_missed")?,
                     switched_at_s: b.f64(W)?,
                     switches: b.u64(W)?,
                 }

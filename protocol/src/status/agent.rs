@@ -196,6 +196,12 @@ pub struct LateSampleStatus {
     pub law: String,
     /// The mean number of periods missed before a stepped sample (what the rule judges).
     pub missed_per_sample: f64,
+    /// The mean change of the gap from one stepped sample to the next, periods: the
+    /// fallback law needs the gaps to vary as well.
+    pub gap_change_per_sample: f64,
+    /// Samples are being missed (a filter that fuses the deflection reads the sensor
+    /// alone).
+    pub samples_missed: bool,
     /// Switches so far, either way.
     pub switches: u64,
 }
@@ -509,6 +515,8 @@ mod tests {
             late_samples: Some(LateSampleStatus {
                 law: "nominal".into(),
                 missed_per_sample: 0.01,
+                gap_change_per_sample: 0.02,
+                samples_missed: false,
                 switches: 0,
             }),
             gain_schedule: Some(GainScheduleStatus {
@@ -578,7 +586,13 @@ mod tests {
         );
         assert_eq!(
             keys(&value["late_samples"]),
-            ["law", "missed_per_sample", "switches"]
+            [
+                "gap_change_per_sample",
+                "law",
+                "missed_per_sample",
+                "samples_missed",
+                "switches"
+            ]
         );
         assert_eq!(
             keys(&value["counters"]),

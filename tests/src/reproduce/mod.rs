@@ -584,7 +584,8 @@ fn lost_samples_section(s: &mut String, study: &lossy::LostSamplesStudy) {
          seeing only every k-th sensor sample from 1 s on; figures from 2 s to 5 s. The \
          design alone (gains for one period, the torque held k) against the \
          shipped agents, which fall back to a slower law (`q1` 50, the same filter and \
-         static accuracy) while their samples come late. Per joint: the worst 1 s \
+         static accuracy) while their samples come late and the gaps vary (with these \
+         regular gaps they keep the design). Per joint: the worst 1 s \
          peak-to-peak `tau_s` and the mean true `tau_l` (the static transparency error); \
          *out of range* where `|tau_s|` reached the sensor's range (the run stops), \
          *limited* where the motor torque reached its limit.\n"
