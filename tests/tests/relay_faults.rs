@@ -54,6 +54,42 @@ fn torque_off_after(probe: &Probe, joint: JointId, since: Instant) -> Option<Ins
         .map(|e| e.at)
 }
 
+/// Puts `impairment` on J1's link at a moment when J1 is commanding torque, and returns
+/// that moment. A loaded machine can stall J1 past its sensor deadline by itself; J1 then
+/// latches a timing fault, zeroes its torque once (only the transition is sent) and sends
+/// nothing more, so an impairment applied after that could show no zero of its own. Such
+/// an attempt is healed, the system reset, and the impairment applied again (3 attempts).
+fn impair_while_j1_commands(
+    relay: &Relay,
+    impairment: Impairment,
+    probe: &Probe,
+    system: &System,
+    watch: &StatusWatch,
+    phase: &str,
+) -> Instant {
+    let j1: JointId = "J1".parse().unwrap();
+    for attempt in 1..=3 {
+        let at = Instant::now();
+        relay.set(impairment);
+        // What J1 sent before `at` reaches the probe directly, not through the relay.
+        std::thread::sleep(Duration::from_millis(5));
+        let commanding = motor_commands(&probe.events(), j1)
+            .iter()
+            .rev()
+            .find(|(seen_at, _)| *seen_at <= at)
+            .is_some_and(|(_, c)| c.tau_m_nm != 0.0);
+        if commanding {
+            return at;
+        }
+        relay.set(Impairment::default());
+        eprintln!("{phase}: J1's torque was already off (attempt {attempt}): reset, again");
+        std::thread::sleep(Duration::from_millis(300));
+        reset_until_running(system, watch, phase);
+        std::thread::sleep(Duration::from_millis(500));
+    }
+    panic!("{phase}: J1's torque was off before each of 3 attempts");
+}
+
 #[test]
 fn delay_and_partition_on_the_control_link_raise_faults_and_keep_the_torque_safe() {
     let j1: JointId = "J1".parse().unwrap();
@@ -121,11 +157,17 @@ fn delay_and_partition_on_the_control_link_raise_faults_and_keep_the_torque_safe
     }
 
     // 2. Delay beyond the sensor deadline.
-    let late_at = Instant::now();
-    relay.set(Impairment {
-        delay: Duration::from_millis(30),
-        ..Impairment::default()
-    });
+    let late_at = impair_while_j1_commands(
+        &relay,
+        Impairment {
+            delay: Duration::from_millis(30),
+            ..Impairment::default()
+        },
+        &probe,
+        &system,
+        &watch,
+        "delay",
+    );
     let off = torque_off_after(&probe, j1, late_at);
     let stopped = watch.wait_for(Duration::from_secs(10), |s| {
         j1_latched(s).contains("StaleSensor")
@@ -146,11 +188,17 @@ fn delay_and_partition_on_the_control_link_raise_faults_and_keep_the_torque_safe
 
     // 3. Partition.
     std::thread::sleep(Duration::from_millis(500));
-    let cut_at = Instant::now();
-    relay.set(Impairment {
-        partitioned: true,
-        ..Impairment::default()
-    });
+    let cut_at = impair_while_j1_commands(
+        &relay,
+        Impairment {
+            partitioned: true,
+            ..Impairment::default()
+        },
+        &probe,
+        &system,
+        &watch,
+        "partition",
+    );
     let off = torque_off_after(&probe, j1, cut_at);
     let cut = watch.wait_for(Duration::from_secs(10), |s| {
         j1_latched(s).contains("StaleSensor")
