@@ -471,9 +471,12 @@ pub fn read_trace(path: &Path) -> Result<Vec<PlantRow>, String> {
 /// one Zenoh subscriber (loopback placements only): much lighter than starting an
 /// operator CLI per poll, which on two cores slowed the very runs the tests time.
 pub struct StatusWatch {
-    session: zenoh::Session,
+    // Dropped before the session (fields drop in order): a test that panics without
+    // reading has a full queue, and zenoh's callback blocked on it would hold the
+    // session's close.
     subscriber:
         zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    session: zenoh::Session,
 }
 
 impl StatusWatch {
@@ -486,8 +489,8 @@ impl StatusWatch {
             .wait()
             .map_err(|e| e.to_string())?;
         Ok(StatusWatch {
-            session,
             subscriber,
+            session,
         })
     }
 
