@@ -12,8 +12,8 @@ use std::time::{Duration, Instant};
 
 use joint_agent::blackbox::replay::ReplayReport;
 use joint_agent::blackbox::show::FileSummary;
-use protocol::SystemConfig;
-use protocol::status::agent::DumpOutcome;
+use protocol::status::agent::{AgentStatus, DumpOutcome};
+use protocol::{JointId, SystemConfig};
 use rehabexos_tests::procs::{Proc, binary, free_port};
 
 // What this test reads is typed where it is written: `joint-agent dump`'s answer
@@ -98,8 +98,41 @@ fn an_agent_dumps_on_request_and_on_a_fault_and_its_replay_matches_both_exactly(
         .arg(&dir);
     let mut agent = Proc::spawn("joint-agent", agent);
 
-    // Ask for a dump while the loop runs.
-    std::thread::sleep(Duration::from_secs(2));
+    // Ask for a dump while the loop runs, once it has run 1.5 s of plant time, so the
+    // 2 s box holds more than 1000 samples. In lockstep a loaded machine runs the plant
+    // slower than the wall clock (one run had stepped 372 ticks 2 s after the start).
+    {
+        use zenoh::Wait;
+        let zargs = zenoh_driver::ZenohArgs {
+            connect: vec![hub.clone()],
+            prefix: prefix.clone(),
+            ..zenoh_driver::ZenohArgs::default()
+        };
+        let keys = zargs.keys().unwrap();
+        let session = zargs.open(zenoh_driver::Role::Member).unwrap();
+        let j1: JointId = "J1".parse().unwrap();
+        let statuses = session
+            .declare_subscriber(keys.status(j1))
+            .with(zenoh::handlers::RingChannel::new(4))
+            .wait()
+            .unwrap();
+        let give_up = Instant::now() + Duration::from_secs(90);
+        let mut tick = None;
+        while !tick.is_some_and(|t| t >= 1500) {
+            assert!(
+                Instant::now() < give_up,
+                "J1 had not stepped 1500 ticks in 90 s: last status at tick {tick:?}"
+            );
+            if let Ok(Some(sample)) = statuses.recv_timeout(Duration::from_millis(200)) {
+                let text = sample.payload().try_to_string().unwrap().to_string();
+                let status: AgentStatus = serde_json::from_str(&text)
+                    .unwrap_or_else(|e| panic!("J1's status does not read: {e}\n{text}"));
+                tick = Some(status.sensor_tick);
+            }
+        }
+        drop(statuses);
+        let _ = session.close().wait();
+    }
     let asked = Command::new(binary("joint-agent"))
         .args(["dump", "--joint", "J1", "--timeout-ms", "15000"])
         .args(["-e", &hub, "-l", "tcp/127.0.0.1:0", "--prefix", &prefix])

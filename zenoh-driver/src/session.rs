@@ -820,7 +820,16 @@ pub fn token_gone_within(
 /// meant to take it binds it, the kernel may hand it to any other process's outgoing
 /// connection or `:0` listener (every Zenoh member listens on `:0`): on a busy machine
 /// the hub then cannot bind. Ports below the range are never handed out that way.
+///
+/// A port is handed out at most once per process: several ports asked for in a row (one
+/// per process of a deployment) are all free now, and they must also differ, though
+/// none is bound until the processes start.
 pub fn free_loopback_port() -> std::io::Result<u16> {
+    static HANDED_OUT: std::sync::Mutex<std::collections::BTreeSet<u16>> =
+        std::sync::Mutex::new(std::collections::BTreeSet::new());
+    let mut handed_out = HANDED_OUT
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     let low = std::fs::read_to_string("/proc/sys/net/ipv4/ip_local_port_range")
         .ok()
         .and_then(|text| text.split_whitespace().next()?.parse::<u16>().ok())
@@ -838,7 +847,8 @@ pub fn free_loopback_port() -> std::io::Result<u16> {
         x ^= x >> 7;
         x ^= x << 17;
         let port = first + u16::try_from(x % span).unwrap_or(0);
-        if std::net::TcpListener::bind(("127.0.0.1", port)).is_ok() {
+        if !handed_out.contains(&port) && std::net::TcpListener::bind(("127.0.0.1", port)).is_ok() {
+            handed_out.insert(port);
             return Ok(port);
         }
     }

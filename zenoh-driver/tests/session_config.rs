@@ -271,6 +271,18 @@ fn free_loopback_port_is_bindable_and_below_the_ephemeral_range() {
     }
 }
 
+/// A deployment asks for a port per process before any binds: they must all differ. The
+/// draws are random, so 2000 of them in a range of about 22 000 would repeat one almost
+/// surely if repeats were allowed (none repeating has a chance of about e^-88).
+#[test]
+fn free_loopback_port_never_hands_out_a_port_twice() {
+    let mut seen = std::collections::BTreeSet::new();
+    for _ in 0..2000 {
+        let port = zenoh_driver::free_loopback_port().unwrap();
+        assert!(seen.insert(port), "port {port} handed out twice");
+    }
+}
+
 #[test]
 fn lowlatency_turns_qos_off_and_stamp_transit_is_parsed() {
     let plain = args(&[]).to_config(Role::Member).unwrap();
