@@ -118,7 +118,7 @@ fn an_agent_dumps_on_request_and_on_a_fault_and_its_replay_matches_both_exactly(
             .unwrap();
         let give_up = Instant::now() + Duration::from_secs(90);
         let mut tick = None;
-        while !tick.is_some_and(|t| t >= 1500) {
+        while tick.is_none_or(|t| t < 1500) {
             assert!(
                 Instant::now() < give_up,
                 "J1 had not stepped 1500 ticks in 90 s: last status at tick {tick:?}"
