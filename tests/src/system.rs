@@ -179,17 +179,7 @@ pub struct System {
 impl System {
     /// A session of a test tool on this system: connected to its hub, with its keys.
     pub fn open_session(&self) -> Result<(protocol::Keys, zenoh::Session), String> {
-        let zargs = zenoh_driver::ZenohArgs {
-            connect: vec![self.hub.clone()],
-            prefix: self.prefix.clone(),
-            insecure: !zenoh_driver::session::is_local_endpoint(&self.hub),
-            ..zenoh_driver::ZenohArgs::default()
-        };
-        let keys = zargs.keys().map_err(|e| e.to_string())?;
-        let session = zargs
-            .open(zenoh_driver::Role::Member)
-            .map_err(|e| e.to_string())?;
-        Ok((keys, session))
+        open_member_session(&self.hub, &self.prefix)
     }
 
     /// [`System::start_at`] on loopback ([`Placement::loopback`]).
@@ -465,6 +455,25 @@ pub fn read_trace(path: &Path) -> Result<Vec<PlantRow>, String> {
             })
         })
         .collect()
+}
+
+/// A plain member session of the test process on the system at `hub` under `prefix`,
+/// and the system's keys (insecure off loopback: the tests' namespaces run plain TCP).
+pub fn open_member_session(
+    hub: &str,
+    prefix: &str,
+) -> Result<(protocol::Keys, zenoh::Session), String> {
+    let zargs = zenoh_driver::ZenohArgs {
+        connect: vec![hub.to_owned()],
+        prefix: prefix.to_owned(),
+        insecure: !zenoh_driver::session::is_local_endpoint(hub),
+        ..zenoh_driver::ZenohArgs::default()
+    };
+    let keys = zargs.keys().map_err(|e| e.to_string())?;
+    let session = zargs
+        .open(zenoh_driver::Role::Member)
+        .map_err(|e| e.to_string())?;
+    Ok((keys, session))
 }
 
 /// The supervisor's status ([`SupervisorStatus`]), watched from the test process with

@@ -15,6 +15,7 @@ use joint_agent::blackbox::show::FileSummary;
 use protocol::status::agent::{AgentStatus, DumpOutcome};
 use protocol::{JointId, SystemConfig};
 use rehabexos_tests::procs::{Proc, binary, free_port};
+use rehabexos_tests::system::open_member_session;
 
 // What this test reads is typed where it is written: `joint-agent dump`'s answer
 // (`protocol::status::agent::DumpOutcome`), the file's header
@@ -103,13 +104,7 @@ fn an_agent_dumps_on_request_and_on_a_fault_and_its_replay_matches_both_exactly(
     // slower than the wall clock (one run had stepped 372 ticks 2 s after the start).
     {
         use zenoh::Wait;
-        let zargs = zenoh_driver::ZenohArgs {
-            connect: vec![hub.clone()],
-            prefix: prefix.clone(),
-            ..zenoh_driver::ZenohArgs::default()
-        };
-        let keys = zargs.keys().unwrap();
-        let session = zargs.open(zenoh_driver::Role::Member).unwrap();
+        let (keys, session) = open_member_session(&hub, &prefix).unwrap();
         let j1: JointId = "J1".parse().unwrap();
         let statuses = session
             .declare_subscriber(keys.status(j1))

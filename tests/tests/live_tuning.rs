@@ -14,7 +14,7 @@ use protocol::status::agent::{AgentInfo, TuneReply};
 use protocol::status::plant::RunSummary;
 use protocol::{Faults, SystemConfig};
 use rehabexos_tests::procs::{Proc, binary, free_port};
-use rehabexos_tests::system::{agent_summary, finish, read_trace, typed};
+use rehabexos_tests::system::{agent_summary, finish, open_member_session, read_trace, typed};
 use zenoh::Wait;
 
 /// The agent's info, asked from the test process (one Zenoh session, reused): `None`
@@ -89,13 +89,7 @@ fn retune_mid_run_is_bumpless_and_a_refused_one_changes_nothing() {
         .args(["--max-samples", &ticks.to_string()]);
     let agent = Proc::spawn("joint-agent", agent);
 
-    let zargs = zenoh_driver::ZenohArgs {
-        connect: vec![hub.clone()],
-        prefix: prefix.clone(),
-        ..zenoh_driver::ZenohArgs::default()
-    };
-    let keys = zargs.keys().unwrap();
-    let session = zargs.open(zenoh_driver::Role::Member).unwrap();
+    let (keys, session) = open_member_session(&hub, &prefix).unwrap();
     let info_key = keys.info("J1".parse().unwrap());
     // Running, and past the start-up (tick 1000).
     let give_up = Instant::now() + Duration::from_secs(120);
