@@ -2,18 +2,22 @@
 //! in lockstep over Zenoh on a free loopback port. Mid-run the operator's
 //! `joint-agent tune` retunes q1; the answer, the agent's info queryable and the plant's
 //! trace must agree that the new gains are in force from a known tick on, that the motor
-//! torque did not jump at the swap, and that refused requests (a q1 that breaks the
-//! delay-margin rule, a q2 of zero) leave the gains in force with the reason.
+//! torque did not jump at the swap (the run equals the same run without the retune, in
+//! memory, up to the swap, and its first command after it is the old law's), and that
+//! refused requests (a q1 that breaks the delay-margin rule, a q2 of zero) leave the
+//! gains in force with the reason.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::process::Command;
 use std::time::{Duration, Instant};
 
+use joint_agent::Law;
 use protocol::status::agent::{AgentInfo, TuneReply};
 use protocol::status::plant::RunSummary;
 use protocol::{Faults, SystemConfig};
 use rehabexos_tests::procs::{Proc, binary, free_port};
+use rehabexos_tests::study::{RunSpec, run};
 use rehabexos_tests::system::{agent_summary, finish, open_member_session, read_trace, typed};
 use zenoh::Wait;
 
@@ -158,19 +162,46 @@ fn retune_mid_run_is_bumpless_and_a_refused_one_changes_nothing() {
 
     let (plant_summary, plant_err) = finish(plant, Duration::from_secs(300));
     let (agent_line, _) = finish(agent, Duration::from_secs(30));
-    let run: RunSummary = typed("the plant's summary", &plant_summary);
-    assert_eq!(run.ticks, ticks, "{plant_summary} {plant_err}");
+    let plant_run: RunSummary = typed("the plant's summary", &plant_summary);
+    assert_eq!(plant_run.ticks, ticks, "{plant_summary} {plant_err}");
     let agent = agent_summary(&agent_line);
     assert_eq!(agent.core.faults_latched, Faults::NONE, "{agent_line}");
     assert!(still_running, "the run ended before the requests were done");
 
-    // The trace: no jump in tau_m at the swap. The new regulator answered sample
-    // swap_tick + 1 first; the plant holds each command from its tick on.
+    // The trace against the same run without the retune, in memory (the distributed
+    // lockstep loop equals it bit for bit, `distributed.rs`): identical up to the swap;
+    // the first command after it is the old law's own next one on the same estimate
+    // (bumpless: whatever step the old law would have made, no more); from there the
+    // new law is in force.
+    // The new regulator answered sample swap_tick + 1 first; the plant holds each
+    // command from its tick on.
+    let mut spec = RunSpec::new("fig8", Law::Jtf1);
+    spec.friction_model = Some(true);
+    spec.setpoint = Some(String::from("paper"));
+    spec.duration_s = Some(duration_s);
+    let reference: Vec<f64> = run(&spec, &config)
+        .unwrap()
+        .trace
+        .iter()
+        .map(|r| r.tau_m_nm)
+        .collect();
     let rows = read_trace(&csv).unwrap();
     let tau: Vec<f64> = rows.iter().map(|r| r.tau_m_cmd_nm).collect();
+    assert_eq!(tau.len(), reference.len());
     let s = usize::try_from(swap_tick).unwrap() + 1;
+    for i in 0..s {
+        assert_eq!(
+            tau[i].to_bits(),
+            reference[i].to_bits(),
+            "tick {i}, before the swap: tau_m {} vs {} without the retune",
+            tau[i],
+            reference[i]
+        );
+    }
     let step_at_swap = (tau[s] - tau[s - 1]).abs();
-    let largest_before = tau[s - 1000..s]
+    let old_law_step = (reference[s] - reference[s - 1]).abs();
+    let departed = (s + 1..s + 300).find(|&i| (tau[i] - reference[i]).abs() > 1e-6);
+    let largest_old_law_step = reference[1000..]
         .windows(2)
         .map(|w| (w[1] - w[0]).abs())
         .fold(0.0, f64::max);
@@ -179,15 +210,18 @@ fn retune_mid_run_is_bumpless_and_a_refused_one_changes_nothing() {
         .map(|w| (w[1] - w[0]).abs())
         .fold(0.0, f64::max);
     eprintln!(
-        "tau_m step at the swap (tick {s}): {step_at_swap:.4} Nm; largest step over the second \
-         before: {largest_before:.4} Nm; largest over the 0.3 s after: {largest_transfer:.4} Nm; \
-         rate limit {max_step_nm} Nm per tick"
+        "tau_m step at the swap (tick {s}): {step_at_swap:.4} Nm, the old law's own step there \
+         {old_law_step:.4} Nm; the new law departs at tick {departed:?}; largest step over the \
+         0.3 s after {largest_transfer:.4} Nm, of the old law over the run \
+         {largest_old_law_step:.4} Nm; rate limit {max_step_nm} Nm per tick"
     );
-    assert!(step_at_swap <= max_step_nm);
     assert!(
-        step_at_swap <= largest_before,
-        "{step_at_swap} > {largest_before}"
+        (tau[s] - reference[s]).abs() < 1e-9,
+        "the first command after the swap {} is not the old law's {}",
+        tau[s],
+        reference[s]
     );
+    assert!(departed.is_some(), "the new law never took over");
     assert!(largest_transfer <= max_step_nm);
     std::fs::remove_dir_all(&dir).ok();
 }
