@@ -24,6 +24,8 @@
 //!   bunched) and when it returns.
 //! - [`schedule`]: gain scheduling on the link inertia: a checked table of designs over
 //!   the joint's inertia range and the rule that picks one from the supervisor's `M_ii(q)`.
+//! - [`sensor_value`]: what each of the joint's sensors (torque sensor, motor and link
+//!   encoders) adds to the Kalman estimate, as its steady-state spread.
 //! - [`cadence`]: when the agent publishes its state (every N samples in real time, on
 //!   plant ticks that are multiples of N in lockstep).
 //! - [`timing`]: loop timing statistics (jitter histogram, late and missed samples).
@@ -50,6 +52,7 @@ pub mod report;
 pub mod retune;
 pub mod riccati;
 pub mod schedule;
+pub mod sensor_value;
 pub mod setpoint;
 pub mod shaping;
 pub mod timing;

@@ -82,10 +82,19 @@ struct FilterCase {
 }
 
 #[derive(Debug, Deserialize)]
+struct SensorValuePoint {
+    motor_counts_per_rev: Option<f64>,
+    link_counts_per_rev: Option<f64>,
+    motor_disturbance_nm2_per_s: f64,
+    spread: joint_agent::sensor_value::EstimateSpread,
+}
+
+#[derive(Debug, Deserialize)]
 struct Deflection {
     cases: Vec<FilterCase>,
     fig7_factor: f64,
     fig8_factor: f64,
+    sensor_value: Vec<SensorValuePoint>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -218,6 +227,40 @@ fn reproduce_writes_the_report_and_its_figures_come_from_the_runs() {
     );
     assert!(d.fig7_factor >= 2.0 && d.fig8_factor >= 2.0, "{d:?}");
     assert!(report.contains("## The deflection filter"));
+    // What each reading adds: the rig's motor encoder alone narrows the torque estimate
+    // by under 2 % at every motor-side disturbance shown; with the link encoder beside it
+    // (the deflection) by more than 5x.
+    let ag1 = config.actuator("ag1").unwrap();
+    let rig_counts = f64::from(ag1.encoder_pulses_per_rev) * ag1.gear_ratio;
+    let sensor_alone = d
+        .sensor_value
+        .iter()
+        .find(|p| p.motor_counts_per_rev.is_none())
+        .unwrap();
+    let rig_motor: Vec<_> = d
+        .sensor_value
+        .iter()
+        .filter(|p| p.motor_counts_per_rev == Some(rig_counts) && p.link_counts_per_rev.is_none())
+        .collect();
+    assert_eq!(rig_motor.len(), 3, "{:?}", d.sensor_value);
+    for p in &rig_motor {
+        let ratio = p.spread.tau_s_nm / sensor_alone.spread.tau_s_nm;
+        assert!(
+            (0.98..=1.001).contains(&ratio),
+            "{p:?} against {sensor_alone:?}"
+        );
+        assert!(p.motor_disturbance_nm2_per_s > 0.0);
+    }
+    let both = d
+        .sensor_value
+        .iter()
+        .find(|p| p.link_counts_per_rev.is_some())
+        .unwrap();
+    assert!(
+        both.spread.tau_s_nm < 0.2 * sensor_alone.spread.tau_s_nm,
+        "{both:?}"
+    );
+    assert!(report.contains("**What each reading adds to the estimate**"));
     assert!(report.contains("## The arm's transparency"));
     // The lost samples' section: no joint leaves its range or reaches its torque limit
     // at any k, with the fallback or with the design alone (on the actuators' tuning the

@@ -1282,6 +1282,31 @@ pub fn markdown(r: &Report) -> String {
             }
         }
     }
+    let _ = writeln!(
+        s,
+        "\n**What each reading adds to the estimate** (`joint_agent::sensor_value`): the \
+         steady-state spread (a-posteriori standard deviation) of the Kalman estimate, \
+         AG1 on the rig's link, the tuning's `V` on the link side. With an encoder the \
+         joint is modelled whole, the motor side's own disturbance a random walk beside \
+         the link side's, so the motor encoder reads the motor side's dynamics under the \
+         commanded torque. What the friction model leaves on the motor side is not \
+         measured (ASSUMED, shown over a span):\n"
+    );
+    let _ = writeln!(
+        s,
+        "| readings | motor-side V (Nm^2/s) | tau_s (Nm) | tau_s' (Nm/s) | lumped disturbance (Nm) |\n|---|---|---|---|---|"
+    );
+    for p in &d.sensor_value {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {:.4} | {:.1} | {:.3} |",
+            p.sensors,
+            p.motor_disturbance_nm2_per_s,
+            p.spread.tau_s_nm,
+            p.spread.tau_s_rate_nm_per_s,
+            p.spread.lumped_disturbance_nm
+        );
+    }
     let _ = writeln!(s);
     s
 }

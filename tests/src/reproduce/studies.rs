@@ -781,6 +781,86 @@ pub struct LinkEncoderPoint {
     pub refused: Option<String>,
 }
 
+/// One set of readings and the steady-state spread of the estimate it gives (AG1 on the
+/// rig's link, its tuning's `V` on the link side).
+#[derive(Debug, Clone, Serialize)]
+pub struct SensorValuePoint {
+    pub sensors: String,
+    pub motor_counts_per_rev: Option<f64>,
+    pub link_counts_per_rev: Option<f64>,
+    /// The motor side's disturbance intensity assumed, Nm^2/s.
+    pub motor_disturbance_nm2_per_s: f64,
+    pub spread: joint_agent::sensor_value::EstimateSpread,
+}
+
+/// The motor side's disturbance intensities the sensor-value table is shown for: what
+/// the friction model leaves is not measured, so a span (ASSUMED).
+pub const MOTOR_DISTURBANCE_NM2_PER_S: [f64; 3] = [0.01, 1.0, 100.0];
+
+/// The sensor-value table: the torque sensor alone; with the rig's motor encoder (the
+/// motor side's dynamics under the commanded torque) over the motor side's disturbance
+/// and over finer encoders; with an ASSUMED link encoder; with both (the deflection).
+pub fn sensor_value(ag1: &protocol::ActuatorConfig) -> anyhow::Result<Vec<SensorValuePoint>> {
+    use joint_agent::sensor_value::{NoiseModel, Sensors, estimate_spread};
+    let model = JointModel::from_actuator(ag1)?;
+    let rig_counts = f64::from(ag1.encoder_pulses_per_rev) * ag1.gear_ratio;
+    let link_counts = f64::from(ag1.link_encoder_counts());
+    let mut cases: Vec<(String, Option<f64>, Option<f64>, f64)> = vec![(
+        String::from("torque sensor alone (the paper's)"),
+        None,
+        None,
+        1.0,
+    )];
+    for vd in MOTOR_DISTURBANCE_NM2_PER_S {
+        cases.push((
+            String::from("+ motor encoder (the rig's)"),
+            Some(rig_counts),
+            None,
+            vd,
+        ));
+    }
+    for finer in [10.0, 100.0, 1000.0] {
+        cases.push((
+            format!("+ motor encoder {finer}x finer (ASSUMED)"),
+            Some(rig_counts * finer),
+            None,
+            1.0,
+        ));
+    }
+    cases.push((
+        String::from("+ both encoders (the deflection; link encoder ASSUMED)"),
+        Some(rig_counts),
+        Some(link_counts),
+        1.0,
+    ));
+    cases
+        .into_iter()
+        .map(|(sensors, motor, link, vd)| {
+            let noise = NoiseModel {
+                sensor_variance_nm2: ag1.sensor_noise_variance_nm2,
+                link_disturbance_nm2_per_s: ag1.tuning.disturbance_variance_nm2_per_s,
+                motor_disturbance_nm2_per_s: vd,
+                period_s: 1e-3,
+            };
+            let spread = estimate_spread(
+                &model,
+                &noise,
+                &Sensors {
+                    motor_counts_per_rev: motor,
+                    link_counts_per_rev: link,
+                },
+            )?;
+            Ok(SensorValuePoint {
+                sensors,
+                motor_counts_per_rev: motor,
+                link_counts_per_rev: link,
+                motor_disturbance_nm2_per_s: vd,
+                spread,
+            })
+        })
+        .collect()
+}
+
 /// The stiffness identified from the sensor and the encoders on a plant `k_scale` off the
 /// configuration, and Fig. 7 with the configured and with the identified stiffness.
 #[derive(Debug, Clone, Serialize)]
@@ -809,6 +889,8 @@ pub struct DeflectionStudy {
     pub stiffness: Vec<SweepPoint>,
     pub identification: StiffnessIdentification,
     pub link_encoder: Vec<LinkEncoderPoint>,
+    /// What each reading adds to the estimate (`joint_agent::sensor_value`).
+    pub sensor_value: Vec<SensorValuePoint>,
     /// Fig. 7 error traces of JTF1 on the sensor and `lqg-hi` on the deflection filter.
     #[serde(skip)]
     pub traces: Vec<(&'static str, RunResult)>,
@@ -964,6 +1046,7 @@ pub fn deflection(config: &SystemConfig) -> anyhow::Result<DeflectionStudy> {
             fig7_identified_k: identified_k,
         },
         link_encoder,
+        sensor_value: sensor_value(ag1)?,
         traces,
     })
 }
