@@ -221,6 +221,9 @@ pub struct ArmRow {
     pub tau_m_applied_nm: f64,
     /// The agent's mode when the plant stepped from this tick.
     pub mode: AgentMode,
+    /// The interaction torque the exercise asked of the joint at the agent's last step
+    /// (`tau_l^D`: zero where the arm is to be transparent, a wall's push at a wall).
+    pub tau_l_d_nm: f64,
 }
 
 /// Every joint on every tick of a recorded run ([`ArmOptions::record`]).
@@ -248,7 +251,7 @@ impl ArmRecord {
         if hi >= lo { hi - lo } else { 0.0 }
     }
 
-    fn push(&mut self, row: &TraceRow, joint: usize, mode: AgentMode) {
+    fn push(&mut self, row: &TraceRow, joint: usize, mode: AgentMode, tau_l_d_nm: f64) {
         let (Some(rows), Some(first), Some(&range)) = (
             self.rows.get_mut(joint),
             self.out_of_range_tick.get_mut(joint),
@@ -266,6 +269,7 @@ impl ArmRecord {
             tau_m_cmd_nm: row.tau_m_cmd_nm,
             tau_m_applied_nm: row.tau_m_applied_nm,
             mode,
+            tau_l_d_nm,
         });
         if first.is_none() && row.tau_s_true_nm.abs() >= range {
             *first = Some(row.tick);
@@ -629,7 +633,8 @@ impl Arm {
         }
     }
 
-    /// The trace rows of the step the plant just took, with each agent's mode.
+    /// The trace rows of the step the plant just took, with each agent's mode and desired
+    /// interaction torque.
     fn take_rows(&mut self) {
         let rows: Vec<TraceRow> = match self
             .driver
@@ -639,12 +644,17 @@ impl Arm {
             Some(rows) => rows.collect(),
             None => return,
         };
-        let modes: Vec<AgentMode> = (0..self.agents.len())
-            .map(|i| self.agent(i).map_or(AgentMode::Idle, |a| a.core().mode()))
+        let agents: Vec<(AgentMode, f64)> = (0..self.agents.len())
+            .map(|i| {
+                self.agent(i).map_or((AgentMode::Idle, 0.0), |a| {
+                    (a.core().mode(), a.core().tau_l_d_nm())
+                })
+            })
             .collect();
         if let Some(record) = &mut self.record {
             for (i, row) in rows.iter().enumerate() {
-                record.push(row, i, modes.get(i).copied().unwrap_or(AgentMode::Idle));
+                let (mode, tau_l_d_nm) = agents.get(i).copied().unwrap_or((AgentMode::Idle, 0.0));
+                record.push(row, i, mode, tau_l_d_nm);
             }
         }
     }

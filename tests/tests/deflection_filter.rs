@@ -181,12 +181,11 @@ fn the_stiffness_identified_from_the_encoders_gives_the_accuracy_back() {
     assert!(after.max_abs_error_nm < 1.2 * nominal.max_abs_error_nm);
 }
 
-/// The arm's transparency (arm-hold and arm-wall, lockstep, the user's true torque
-/// `tau_l` from 2 s on): today's designs (the sensor alone, the design's set-point gain)
-/// against the deflection filter on the AG1 joints with the unit-static set-point gain
-/// on every joint. The rms `tau_l` is at least 1.5x lower on every joint of the held
-/// arm; of the arm at its wall on every joint but J4, which the user pushes against the
-/// wall (20 Nm, the exercise's, not the loop's).
+/// The arm's transparency (arm-hold and arm-wall, lockstep, from 2 s on): the rms of the
+/// user's true torque against what the exercise asks, `tau_l - tau_l^D` (zero asked on
+/// the held arm; J4's wall pushes back at the wall). Today's designs (the sensor alone,
+/// the design's set-point gain) against the deflection filter with the unit-static
+/// set-point gain on every joint: at least 1.5x lower on every joint of both.
 #[test]
 fn on_the_arm_the_deflection_filter_and_a_unit_static_gain_lower_what_the_user_feels() {
     use joint_agent::SetpointGain;
@@ -205,18 +204,26 @@ fn on_the_arm_the_deflection_filter_and_a_unit_static_gain_lower_what_the_user_f
                     t.mean_tau_l_nm, t.rms_tau_l_nm, t.max_tau_l_nm
                 )
             };
-            let ratio = today[j].rms_tau_l_nm / better[j].rms_tau_l_nm;
+            let ratio = today[j].rms_error_nm / better[j].rms_error_nm;
             eprintln!(
                 "{scenario} J{} (tau_g {:.2} Nm): tau_l mean/rms/max today {}, unit-static {}, \
-                 deflection and unit-static {} Nm: rms {ratio:.2}x lower",
+                 deflection and unit-static {} Nm; rms tau_l - tau_l^D {:.3} / {:.3} / {:.3} \
+                 Nm: {ratio:.2}x lower",
                 j + 1,
                 today[j].mean_tau_g_nm,
                 line(&today[j]),
                 line(&unit[j]),
                 line(&better[j]),
+                today[j].rms_error_nm,
+                unit[j].rms_error_nm,
+                better[j].rms_error_nm,
             );
-            if scenario == "arm-hold" || j != 3 {
-                assert!(ratio >= 1.5, "{scenario} J{}: only {ratio:.2}x", j + 1);
+            assert!(ratio >= 1.5, "{scenario} J{}: only {ratio:.2}x", j + 1);
+            if scenario == "arm-hold" {
+                // Nothing asked: the error is what the user feels.
+                for t in [&today[j], &unit[j], &better[j]] {
+                    assert_eq!(t.rms_error_nm, t.rms_tau_l_nm, "{scenario} J{}", j + 1);
+                }
             }
         }
     }

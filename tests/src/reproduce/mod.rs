@@ -1172,19 +1172,42 @@ pub fn markdown(r: &Report) -> String {
     let _ = writeln!(s, "## The arm's transparency\n");
     let _ = writeln!(
         s,
-        "What the user feels on the arm: the rms of the true `tau_l` from 2 s on (lockstep, \
-         6 s), each joint, with today's designs (the sensor alone, the LQ set-point gain), \
-         with the set-point gain scaled for a unit static ratio (`--setpoint-gain \
-         unit-static`), and with that gain and the deflection filter on every joint. J3's \
-         actuator and every link encoder are ASSUMED; on arm-wall J4's `tau_l` is the \
-         user's push against the wall.\n"
+        "What the user feels on the arm against what the exercise asks: the rms of the \
+         true `tau_l - tau_l^D` from 2 s on (lockstep, 6 s), each joint, with today's \
+         designs (the sensor alone, the LQ set-point gain), with the set-point gain scaled \
+         for a unit static ratio (`--setpoint-gain unit-static`, the rig's sensors), and \
+         with that gain and the deflection filter on every joint (a link encoder, \
+         ASSUMED). J3's actuator is ASSUMED. The exercise asks nothing of the held arm, \
+         so there the error is the rms `tau_l`; on arm-wall J4's wall pushes back, and \
+         the rms `tau_l` (in brackets) is mostly the user's push against it. The factor \
+         is today's error over each design's.\n"
     );
     let _ = writeln!(
         s,
         "| scenario | design | J1 (Nm) | J2 (Nm) | J3 (Nm) | J4 (Nm) |\n|---|---|---|---|---|---|"
     );
-    for (scenario, name, joints) in &r.transparency.runs {
-        let cells: Vec<String> = joints.iter().map(|j| f(j.rms_tau_l_nm, 3)).collect();
+    let runs = &r.transparency.runs;
+    for (scenario, name, joints) in runs {
+        let today = runs
+            .iter()
+            .find(|(s, n, _)| s == scenario && *n == studies::TRANSPARENCY_DESIGNS[0])
+            .map(|(_, _, j)| j);
+        let cells: Vec<String> = joints
+            .iter()
+            .enumerate()
+            .map(|(i, j)| {
+                let factor = today
+                    .and_then(|t| t.get(i))
+                    .map(|t| format!(", {:.2}x", t.rms_error_nm / j.rms_error_nm))
+                    .unwrap_or_default();
+                let tau_l = if (j.rms_tau_l_nm - j.rms_error_nm).abs() > 1e-3 {
+                    format!(" [{}]", f(j.rms_tau_l_nm, 3))
+                } else {
+                    String::new()
+                };
+                format!("{}{tau_l}{factor}", f(j.rms_error_nm, 3))
+            })
+            .collect();
         let _ = writeln!(s, "| {scenario} | {name} | {} |", cells.join(" | "));
     }
     let _ = writeln!(s);

@@ -1059,6 +1059,9 @@ pub struct JointTransparency {
     pub rms_tau_l_nm: f64,
     pub max_tau_l_nm: f64,
     pub mean_tau_g_nm: f64,
+    /// The rms of `tau_l - tau_l^D`, the exercise's desired interaction torque (the same
+    /// as `rms_tau_l_nm` where the arm is to be transparent).
+    pub rms_error_nm: f64,
 }
 
 /// Every joint's [`JointTransparency`] on `scenario` (arm-hold, arm-wall), lockstep, for
@@ -1094,6 +1097,12 @@ pub fn arm_transparency(
                 rms_tau_l_nm: (rows.iter().map(|r| r.tau_l_nm.powi(2)).sum::<f64>() / n).sqrt(),
                 max_tau_l_nm: rows.iter().fold(0.0f64, |m, r| m.max(r.tau_l_nm.abs())),
                 mean_tau_g_nm: rows.iter().map(|r| r.tau_g_nm).sum::<f64>() / n,
+                rms_error_nm: (rows
+                    .iter()
+                    .map(|r| (r.tau_l_nm - r.tau_l_d_nm).powi(2))
+                    .sum::<f64>()
+                    / n)
+                    .sqrt(),
             }
         })
         .collect())
