@@ -19,7 +19,7 @@ use joint_agent::{
 use protocol::node::{
     Declarations, Input, Node, Outbox, PublicationId, QueryId, QueryableId, SubscriptionId,
 };
-use protocol::{JointId, JointTruth, Keys, MotorCommand, Pacing, SystemConfig};
+use protocol::{JointId, JointTruth, Keys, MotorCommand, Pacing, SensorSample, SystemConfig};
 use serde::{Deserialize, Serialize};
 use sim_plant::node::{PlantNode, PlantSettings};
 use sim_plant::{JointDrive, Scenario, ScenarioOptions};
@@ -77,6 +77,10 @@ pub struct RunSpec {
     pub link_encoder_counts_per_rev: Option<u32>,
     /// The law's set-point gain.
     pub setpoint_gain: SetpointGain,
+    /// The link angle the agent reads is derived as `theta_m + tau_s / k` from the motor
+    /// encoder and the torque sensor (no link encoder), as a drive without one would
+    /// report it; `false`: the (ASSUMED) link encoder's.
+    pub derived_link_angle: bool,
 }
 
 pub use sim_plant::HANDLE_SENSOR_NOISE_NM;
@@ -105,6 +109,7 @@ impl RunSpec {
             filter: Filter::Torque,
             link_encoder_counts_per_rev: None,
             setpoint_gain: SetpointGain::Design,
+            derived_link_angle: false,
         }
     }
 }
@@ -320,6 +325,9 @@ struct AgentStep {
 /// would apply it. Each step's figures are kept for the trace.
 struct StudyAgent {
     agent: AgentNode,
+    /// With [`RunSpec::derived_link_angle`]: the stiffness the link angle is derived
+    /// through (the agent's configured one).
+    derive_link_angle_k: Option<f64>,
     exact: Option<(TrueParameters, SubscriptionId)>,
     truth_key: String,
     held_sensor: Option<(String, Vec<u8>)>,
@@ -339,6 +347,7 @@ impl StudyAgent {
         let truth_subscription = SubscriptionId(agent.declarations().subscriptions.len());
         Self {
             agent,
+            derive_link_angle_k: None,
             exact: exact.map(|p| (p, truth_subscription)),
             truth_key,
             held_sensor: None,
@@ -369,6 +378,42 @@ impl StudyAgent {
     }
 
     fn deliver(&mut self, now_ns: u64, input: Input<'_>, out: &mut dyn Outbox) {
+        let derived: Vec<u8>;
+        let input = match (input, self.derive_link_angle_k) {
+            (
+                Input::Message {
+                    subscription: SENSOR,
+                    key,
+                    payload,
+                },
+                Some(k),
+            ) => {
+                let rewritten = protocol::decode::<SensorSample>(payload).and_then(|mut s| {
+                    s.theta_l_rad = s.theta_m_rad + s.tau_s_nm / k;
+                    protocol::encode(&s)
+                });
+                match rewritten {
+                    Ok(bytes) => {
+                        derived = bytes;
+                        Input::Message {
+                            subscription: SENSOR,
+                            key,
+                            payload: &derived,
+                        }
+                    }
+                    Err(e) => {
+                        self.error
+                            .get_or_insert_with(|| format!("deriving the link angle: {e}"));
+                        Input::Message {
+                            subscription: SENSOR,
+                            key,
+                            payload,
+                        }
+                    }
+                }
+            }
+            (input, _) => input,
+        };
         let mut delayed = DelayedOutbox {
             out,
             in_flight: self.in_flight.as_mut(),
@@ -624,7 +669,11 @@ pub fn run(spec: &RunSpec, config: &SystemConfig) -> Result<RunResult, RunError>
     let plant = driver.add("sim-plant", Box::new(plant));
     let agent = driver.add(
         &format!("joint-agent {joint}"),
-        Box::new(StudyAgent::new(agent, exact, truth_key, spec.delay_periods)),
+        Box::new({
+            let mut study = StudyAgent::new(agent, exact, truth_key, spec.delay_periods);
+            study.derive_link_angle_k = spec.derived_link_angle.then_some(actuator.k_nm_per_rad);
+            study
+        }),
     );
     let sensor_range = actuator.sensor_range_nm;
     let mut trace = Vec::with_capacity(ticks as usize);

@@ -78,6 +78,7 @@ struct FilterCase {
     law: String,
     filter: String,
     delay_periods: usize,
+    derived_link_angle: bool,
     fig7: RunFigures,
 }
 
@@ -217,7 +218,12 @@ fn reproduce_writes_the_report_and_its_figures_come_from_the_runs() {
     let case = d
         .cases
         .iter()
-        .find(|c| c.law == "lqg-hi" && c.filter == "deflection" && c.delay_periods == 0)
+        .find(|c| {
+            c.law == "lqg-hi"
+                && c.filter == "deflection"
+                && c.delay_periods == 0
+                && !c.derived_link_angle
+        })
         .unwrap();
     assert_eq!(case.fig7.max_abs_error_nm, r.metrics.max_abs_error_nm);
     let jtf1 = d.cases.iter().find(|c| c.law == "jtf1").unwrap();

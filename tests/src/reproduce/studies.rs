@@ -767,6 +767,8 @@ pub struct FilterCase {
     pub law: &'static str,
     pub filter: &'static str,
     pub delay_periods: usize,
+    /// The link angle derived from the motor encoder and the sensor (no link encoder).
+    pub derived_link_angle: bool,
     pub fig7: Metrics,
     pub fig8: Metrics,
 }
@@ -925,33 +927,43 @@ pub fn identify_stiffness(config: &SystemConfig, k_scale: f64) -> anyhow::Result
 
 pub fn deflection(config: &SystemConfig) -> anyhow::Result<DeflectionStudy> {
     let ag1 = config.actuator("ag1")?;
-    let case = |law: Law, filter: Filter, delay: usize| {
+    let case = |law: Law, filter: Filter, delay: usize, derived: bool| {
         ["fig7", "fig8"].map(|scenario| {
             let mut s = RunSpec::new(scenario, law);
             s.filter = filter;
             s.delay_periods = delay;
+            s.derived_link_angle = derived;
             s
         })
     };
-    let kinds: [(&'static str, Law, Filter, usize); 4] = [
-        ("the paper's", Law::Jtf1, Filter::Torque, 0),
-        ("lqg-hi on the sensor", Law::LqgHi, Filter::Torque, 0),
+    let kinds: [(&'static str, Law, Filter, usize, bool); 5] = [
+        ("the paper's", Law::Jtf1, Filter::Torque, 0, false),
+        ("lqg-hi on the sensor", Law::LqgHi, Filter::Torque, 0, false),
         (
             "lqg-hi on the deflection filter",
             Law::LqgHi,
             Filter::Deflection,
             0,
+            false,
         ),
         (
             "the same, one period of delay",
             Law::LqgHi,
             Filter::Deflection,
             1,
+            false,
+        ),
+        (
+            "the same, the link angle derived as theta_m + tau_s/k (no link encoder)",
+            Law::LqgHi,
+            Filter::Deflection,
+            0,
+            true,
         ),
     ];
     let mut specs: Vec<RunSpec> = kinds
         .iter()
-        .flat_map(|&(_, law, filter, delay)| case(law, filter, delay))
+        .flat_map(|&(_, law, filter, delay, derived)| case(law, filter, delay, derived))
         .collect();
     let stiffness_from = specs.len();
     for k_scale in STIFFNESS_SCALES {
@@ -964,11 +976,12 @@ pub fn deflection(config: &SystemConfig) -> anyhow::Result<DeflectionStudy> {
     let cases: Vec<FilterCase> = kinds
         .iter()
         .enumerate()
-        .map(|(i, &(name, law, filter, delay))| FilterCase {
+        .map(|(i, &(name, law, filter, delay, derived))| FilterCase {
             name,
             law: law.name(),
             filter: filter.name(),
             delay_periods: delay,
+            derived_link_angle: derived,
             fig7: results[2 * i].metrics,
             fig8: results[2 * i + 1].metrics,
         })
