@@ -10,7 +10,11 @@
 //! encoder reads the motor side's dynamics under the commanded torque. Angles are kept
 //! as `k theta` (Nm) so the covariance is well scaled. Readings are per-sample variances
 //! (the sensor's `W`, an encoder's quantum squared over 12), as the rig delivers them;
-//! the process noise is the filter's own disturbance model.
+//! the process noise is the filter's own disturbance model. The agent's design reads `W`
+//! as an intensity (`W / T` per sample, `design::design_discrete`); scaling every
+//! variance by one factor leaves the gains alone, so its filter is the one here with
+//! `V T` for `V`, and the spreads are then what that filter achieves on the rig's
+//! per-sample noise.
 
 use nalgebra::DMatrix;
 use thiserror::Error;
@@ -69,6 +73,8 @@ pub enum SpreadError {
     Value(#[from] ValueError),
     #[error("the steady-state filter: {0}")]
     Riccati(#[from] RiccatiError),
+    #[error("the steady-state filter's covariance gives a variance of {variance}")]
+    NotACovariance { variance: f64 },
 }
 
 /// The steady-state spread of the estimate with `sensors` (docs/control.md, "The motor
@@ -122,10 +128,17 @@ fn posterior(
     Ok(&prior - gain * c * &prior)
 }
 
-/// Standard deviation of `row x` under covariance `p`.
-fn spread_of(p: &DMatrix<f64>, row: &[f64]) -> f64 {
+/// Standard deviation of `row x` under covariance `p`. Rounding may leave a variance a
+/// hair below zero; more than that is a covariance that is not one.
+fn spread_of(p: &DMatrix<f64>, row: &[f64]) -> Result<f64, SpreadError> {
     let v = DMatrix::from_row_slice(1, row.len(), row);
-    (&v * p * v.transpose())[(0, 0)].max(0.0).sqrt()
+    let variance = (&v * p * v.transpose())[(0, 0)];
+    let scale = p.amax() * v.norm_squared();
+    if variance.is_finite() && variance >= -1e-12 * scale {
+        Ok(variance.max(0.0).sqrt())
+    } else {
+        Err(SpreadError::NotACovariance { variance })
+    }
 }
 
 fn torque_only(model: &JointModel, noise: &NoiseModel) -> Result<EstimateSpread, SpreadError> {
@@ -138,9 +151,9 @@ fn torque_only(model: &JointModel, noise: &NoiseModel) -> Result<EstimateSpread,
     let r = DMatrix::from_element(1, 1, noise.sensor_variance_nm2);
     let p = posterior(&phi, &qd, &obs.c, &r)?;
     Ok(EstimateSpread {
-        tau_s_nm: spread_of(&p, &[1.0, 0.0, 0.0]),
-        tau_s_rate_nm_per_s: spread_of(&p, &[0.0, 1.0, 0.0]),
-        lumped_disturbance_nm: spread_of(&p, &[0.0, 0.0, 1.0]),
+        tau_s_nm: spread_of(&p, &[1.0, 0.0, 0.0])?,
+        tau_s_rate_nm_per_s: spread_of(&p, &[0.0, 1.0, 0.0])?,
+        lumped_disturbance_nm: spread_of(&p, &[0.0, 0.0, 1.0])?,
         link_disturbance_nm: None,
     })
 }
@@ -187,10 +200,10 @@ fn with_encoders(
     let r = DMatrix::from_diagonal(&nalgebra::DVector::from_vec(variances));
     let p = posterior(&phi, &qd, &cm, &r)?;
     Ok(EstimateSpread {
-        tau_s_nm: spread_of(&p, &[-1.0, 0.0, 1.0, 0.0, 0.0, 0.0]),
-        tau_s_rate_nm_per_s: spread_of(&p, &[0.0, -1.0, 0.0, 1.0, 0.0, 0.0]),
-        lumped_disturbance_nm: spread_of(&p, &[0.0, 0.0, 0.0, 0.0, 1.0, -jl / jm]),
-        link_disturbance_nm: Some(spread_of(&p, &[0.0, 0.0, 0.0, 0.0, 1.0, 0.0])),
+        tau_s_nm: spread_of(&p, &[-1.0, 0.0, 1.0, 0.0, 0.0, 0.0])?,
+        tau_s_rate_nm_per_s: spread_of(&p, &[0.0, -1.0, 0.0, 1.0, 0.0, 0.0])?,
+        lumped_disturbance_nm: spread_of(&p, &[0.0, 0.0, 0.0, 0.0, 1.0, -jl / jm])?,
+        link_disturbance_nm: Some(spread_of(&p, &[0.0, 0.0, 0.0, 0.0, 1.0, 0.0])?),
     })
 }
 
@@ -202,20 +215,28 @@ mod tests {
 
     const RIG_COUNTS: f64 = 5000.0 * 100.0;
 
-    fn rig() -> (JointModel, NoiseModel) {
+    /// The rig's joint and sensor; `v` on the link side, `vd` on the motor side.
+    fn rig(v: f64, vd: f64) -> (JointModel, NoiseModel) {
         (
             JointModel::new(2.5, 0.7, 6300.0, 11.8).unwrap(),
             NoiseModel {
                 sensor_variance_nm2: 0.12,
-                link_disturbance_nm2_per_s: 1e4,
-                motor_disturbance_nm2_per_s: 1.0,
+                link_disturbance_nm2_per_s: v,
+                motor_disturbance_nm2_per_s: vd,
                 period_s: 1e-3,
             },
         )
     }
 
-    fn spread(motor: Option<f64>, link: Option<f64>) -> EstimateSpread {
-        let (model, noise) = rig();
+    /// The agent's filter (its `V` 1e4 read as the design reads `W`: `V T` here) and the
+    /// same `V` read per sample.
+    const AGENT_V: f64 = 1e4 * 1e-3;
+    const PER_SAMPLE_V: f64 = 1e4;
+    /// Encoders that tell nothing: one count is 18 degrees, 2000 Nm through `k`.
+    const COARSE: f64 = 20.0;
+
+    fn spread(v: f64, vd: f64, motor: Option<f64>, link: Option<f64>) -> EstimateSpread {
+        let (model, noise) = rig(v, vd);
         estimate_spread(
             &model,
             &noise,
@@ -229,40 +250,61 @@ mod tests {
 
     #[test]
     fn the_whole_joint_read_coarsely_is_the_torque_only_filter() {
-        // Encoders too coarse to tell anything: the six-state model's torque estimate
-        // must come back to the three-state filter's (two models, one joint).
-        let alone = spread(None, None);
-        let coarse = spread(Some(0.5), Some(0.5));
-        eprintln!("{alone:?}\n{coarse:?}");
-        assert!((coarse.tau_s_nm / alone.tau_s_nm - 1.0).abs() < 1e-3);
-        assert!((coarse.tau_s_rate_nm_per_s / alone.tau_s_rate_nm_per_s - 1.0).abs() < 1e-3);
-        assert!((coarse.lumped_disturbance_nm / alone.lumped_disturbance_nm - 1.0).abs() < 1e-3);
+        // Encoders too coarse to tell anything: the six-state model's estimate must come
+        // back to the three-state filter's (two models, one joint), including where the
+        // motor side's walk dominates the lumped disturbance ((Jl/Jm)^2 V_d against V).
+        for (v, vd) in [
+            (AGENT_V, 1.0),
+            (PER_SAMPLE_V, 1.0),
+            (AGENT_V, 1e3),
+            (PER_SAMPLE_V, 1e6),
+        ] {
+            let alone = spread(v, vd, None, None);
+            let coarse = spread(v, vd, Some(COARSE), Some(COARSE));
+            eprintln!("V {v} V_d {vd}: {alone:?}\n{coarse:?}");
+            for (a, b) in [
+                (alone.tau_s_nm, coarse.tau_s_nm),
+                (alone.tau_s_rate_nm_per_s, coarse.tau_s_rate_nm_per_s),
+                (alone.lumped_disturbance_nm, coarse.lumped_disturbance_nm),
+            ] {
+                assert!((b / a - 1.0).abs() < 1e-6, "V {v} V_d {vd}: {a} vs {b}");
+            }
+        }
+        // And the motor side's walk does reach the three-state model.
+        assert!(
+            spread(AGENT_V, 1e3, None, None).tau_s_nm
+                > 1.2 * spread(AGENT_V, 1.0, None, None).tau_s_nm
+        );
     }
 
     #[test]
     fn the_rig_motor_encoder_adds_little_and_a_link_encoder_much() {
-        let alone = spread(None, None);
-        let motor = spread(Some(RIG_COUNTS), None);
-        let perfect_motor = spread(Some(RIG_COUNTS * 1e6), None);
-        let both = spread(Some(RIG_COUNTS), Some(RIG_COUNTS));
-        eprintln!("alone {alone:?}\nmotor {motor:?}\nperfect {perfect_motor:?}\nboth {both:?}");
-        // The motor side moves too little at the filter's bandwidth for the rig's
-        // encoder to see it: under 2 % on tau_s.
-        assert!(motor.tau_s_nm <= alone.tau_s_nm * 1.0001);
-        assert!(motor.tau_s_nm > 0.98 * alone.tau_s_nm);
-        // The model does see the motor side's dynamics: a fine enough encoder would.
-        assert!(perfect_motor.tau_s_nm < 0.5 * alone.tau_s_nm);
-        // Both encoders read the deflection: tau_s to a fraction (the deflection filter).
-        assert!(both.tau_s_nm < 0.2 * alone.tau_s_nm);
+        for (v, at_most) in [(AGENT_V, 0.10), (PER_SAMPLE_V, 0.02)] {
+            let alone = spread(v, 1.0, None, None);
+            let motor = spread(v, 1.0, Some(RIG_COUNTS), None);
+            let perfect_motor = spread(v, 1.0, Some(RIG_COUNTS * 1e6), None);
+            let both = spread(v, 1.0, Some(RIG_COUNTS), Some(RIG_COUNTS));
+            eprintln!(
+                "V {v}: alone {alone:?}\nmotor {motor:?}\nperfect {perfect_motor:?}\nboth {both:?}"
+            );
+            // The motor side moves too little at the filter's bandwidth for the rig's
+            // encoder to see much of it.
+            assert!(motor.tau_s_nm <= alone.tau_s_nm);
+            assert!(motor.tau_s_nm > (1.0 - at_most) * alone.tau_s_nm, "V {v}");
+            // The model does see the motor side's dynamics: a fine enough encoder would.
+            assert!(perfect_motor.tau_s_nm < 0.7 * alone.tau_s_nm, "V {v}");
+            // Both encoders read the deflection: tau_s to a fraction (the deflection filter).
+            assert!(both.tau_s_nm < 0.2 * alone.tau_s_nm, "V {v}");
+        }
     }
 
     #[test]
     fn bad_inputs_are_named() {
-        let (model, mut noise) = rig();
+        let (model, mut noise) = rig(AGENT_V, 1.0);
         noise.sensor_variance_nm2 = f64::NAN;
         let e = estimate_spread(&model, &noise, &Sensors::TORQUE_ONLY).unwrap_err();
         assert!(e.to_string().contains("sensor variance"), "{e}");
-        let (_, noise) = rig();
+        let (_, noise) = rig(AGENT_V, 1.0);
         let sensors = Sensors {
             motor_counts_per_rev: Some(0.0),
             link_counts_per_rev: None,

@@ -86,8 +86,10 @@ struct FilterCase {
 struct SensorValuePoint {
     motor_counts_per_rev: Option<f64>,
     link_counts_per_rev: Option<f64>,
-    motor_disturbance_nm2_per_s: f64,
-    spread: joint_agent::sensor_value::EstimateSpread,
+    agent_filter: joint_agent::sensor_value::EstimateSpread,
+    per_sample_v: joint_agent::sensor_value::EstimateSpread,
+    alone_agent_filter: joint_agent::sensor_value::EstimateSpread,
+    alone_per_sample_v: joint_agent::sensor_value::EstimateSpread,
 }
 
 #[derive(Debug, Deserialize)]
@@ -233,16 +235,11 @@ fn reproduce_writes_the_report_and_its_figures_come_from_the_runs() {
     );
     assert!(d.fig7_factor >= 2.0 && d.fig8_factor >= 2.0, "{d:?}");
     assert!(report.contains("## The deflection filter"));
-    // What each reading adds: the rig's motor encoder alone narrows the torque estimate
-    // by under 2 % at every motor-side disturbance shown; with the link encoder beside it
-    // (the deflection) by more than 5x.
+    // What each reading adds: the rig's motor encoder alone narrows the agent's torque
+    // estimate by under 10 % at every motor-side disturbance shown (a faster filter's by
+    // under 2 %); with the link encoder beside it (the deflection) by more than 5x.
     let ag1 = config.actuator("ag1").unwrap();
     let rig_counts = f64::from(ag1.encoder_pulses_per_rev) * ag1.gear_ratio;
-    let sensor_alone = d
-        .sensor_value
-        .iter()
-        .find(|p| p.motor_counts_per_rev.is_none())
-        .unwrap();
     let rig_motor: Vec<_> = d
         .sensor_value
         .iter()
@@ -250,12 +247,10 @@ fn reproduce_writes_the_report_and_its_figures_come_from_the_runs() {
         .collect();
     assert_eq!(rig_motor.len(), 3, "{:?}", d.sensor_value);
     for p in &rig_motor {
-        let ratio = p.spread.tau_s_nm / sensor_alone.spread.tau_s_nm;
-        assert!(
-            (0.98..=1.001).contains(&ratio),
-            "{p:?} against {sensor_alone:?}"
-        );
-        assert!(p.motor_disturbance_nm2_per_s > 0.0);
+        let agent = p.agent_filter.tau_s_nm / p.alone_agent_filter.tau_s_nm;
+        let faster = p.per_sample_v.tau_s_nm / p.alone_per_sample_v.tau_s_nm;
+        assert!((0.90..=1.0).contains(&agent), "{p:?}");
+        assert!((0.98..=1.0).contains(&faster), "{p:?}");
     }
     let both = d
         .sensor_value
@@ -263,7 +258,11 @@ fn reproduce_writes_the_report_and_its_figures_come_from_the_runs() {
         .find(|p| p.link_counts_per_rev.is_some())
         .unwrap();
     assert!(
-        both.spread.tau_s_nm < 0.2 * sensor_alone.spread.tau_s_nm,
+        both.agent_filter.tau_s_nm < 0.2 * both.alone_agent_filter.tau_s_nm,
+        "{both:?}"
+    );
+    assert!(
+        both.per_sample_v.tau_s_nm < 0.2 * both.alone_per_sample_v.tau_s_nm,
         "{both:?}"
     );
     assert!(report.contains("**What each reading adds to the estimate**"));

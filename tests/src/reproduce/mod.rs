@@ -1308,28 +1308,43 @@ pub fn markdown(r: &Report) -> String {
     let _ = writeln!(
         s,
         "\n**What each reading adds to the estimate** (`joint_agent::sensor_value`): the \
-         steady-state spread (a-posteriori standard deviation) of the Kalman estimate, \
-         AG1 on the rig's link, the tuning's `V` on the link side. With an encoder the \
-         joint is modelled whole, the motor side's own disturbance a random walk beside \
-         the link side's, so the motor encoder reads the motor side's dynamics under the \
-         commanded torque. What the friction model leaves on the motor side is not \
-         measured (ASSUMED, shown over a span):\n"
+         steady-state spread (a-posteriori standard deviation) of the torque estimate, \
+         AG1 on the rig's link with the rig's per-sample noise, for the agent's filter \
+         (the tuning's `V` as its design reads it, `V T` per sample) and for a faster one \
+         (that `V` per sample). With an encoder the joint is modelled whole, the motor \
+         side's own disturbance a random walk beside the link side's, so the motor \
+         encoder reads the motor side's dynamics under the commanded torque. What the \
+         friction model leaves on the motor side is not measured (ASSUMED, shown over a \
+         span):\n"
     );
     let _ = writeln!(
         s,
-        "| readings | motor-side V (Nm^2/s) | tau_s (Nm) | tau_s' (Nm/s) | lumped disturbance (Nm) |\n|---|---|---|---|---|"
+        "| readings | motor-side V (Nm^2/s) | tau_s, the agent's filter (Nm) | tau_s, V per sample (Nm) |\n|---|---|---|---|"
     );
     for p in &d.sensor_value {
+        let with_encoder = p.motor_counts_per_rev.is_some() || p.link_counts_per_rev.is_some();
+        let ratio = |x: f64, alone: f64| {
+            if with_encoder {
+                format!(" ({:.2}x)", alone / x)
+            } else {
+                String::new()
+            }
+        };
         let _ = writeln!(
             s,
-            "| {} | {} | {:.4} | {:.1} | {:.3} |",
+            "| {} | {} | {:.4}{} | {:.4}{} |",
             p.sensors,
             p.motor_disturbance_nm2_per_s,
-            p.spread.tau_s_nm,
-            p.spread.tau_s_rate_nm_per_s,
-            p.spread.lumped_disturbance_nm
+            p.agent_filter.tau_s_nm,
+            ratio(p.agent_filter.tau_s_nm, p.alone_agent_filter.tau_s_nm),
+            p.per_sample_v.tau_s_nm,
+            ratio(p.per_sample_v.tau_s_nm, p.alone_per_sample_v.tau_s_nm),
         );
     }
+    let _ = writeln!(
+        s,
+        "\nThe factor is against the torque sensor alone under the same disturbances.\n"
+    );
     let _ = writeln!(s);
     s
 }

@@ -784,7 +784,9 @@ pub struct LinkEncoderPoint {
 }
 
 /// One set of readings and the steady-state spread of the estimate it gives (AG1 on the
-/// rig's link, its tuning's `V` on the link side).
+/// rig's link and the rig's per-sample noise): with the agent's filter (its tuning's `V`
+/// read as its design reads `W`, `V T` per sample) and with that `V` per sample (a
+/// faster filter).
 #[derive(Debug, Clone, Serialize)]
 pub struct SensorValuePoint {
     pub sensors: String,
@@ -792,7 +794,12 @@ pub struct SensorValuePoint {
     pub link_counts_per_rev: Option<f64>,
     /// The motor side's disturbance intensity assumed, Nm^2/s.
     pub motor_disturbance_nm2_per_s: f64,
-    pub spread: joint_agent::sensor_value::EstimateSpread,
+    pub agent_filter: joint_agent::sensor_value::EstimateSpread,
+    pub per_sample_v: joint_agent::sensor_value::EstimateSpread,
+    /// The torque sensor alone under the same disturbances, each way (the baseline of
+    /// this row's ratio).
+    pub alone_agent_filter: joint_agent::sensor_value::EstimateSpread,
+    pub alone_per_sample_v: joint_agent::sensor_value::EstimateSpread,
 }
 
 /// The motor side's disturbance intensities the sensor-value table is shown for: what
@@ -838,26 +845,30 @@ pub fn sensor_value(ag1: &protocol::ActuatorConfig) -> anyhow::Result<Vec<Sensor
     cases
         .into_iter()
         .map(|(sensors, motor, link, vd)| {
-            let noise = NoiseModel {
-                sensor_variance_nm2: ag1.sensor_noise_variance_nm2,
-                link_disturbance_nm2_per_s: ag1.tuning.disturbance_variance_nm2_per_s,
-                motor_disturbance_nm2_per_s: vd,
-                period_s: 1e-3,
+            let period_s = 1e-3;
+            let readings = Sensors {
+                motor_counts_per_rev: motor,
+                link_counts_per_rev: link,
             };
-            let spread = estimate_spread(
-                &model,
-                &noise,
-                &Sensors {
-                    motor_counts_per_rev: motor,
-                    link_counts_per_rev: link,
-                },
-            )?;
+            let with_v = |v: f64, readings: &Sensors| {
+                let noise = NoiseModel {
+                    sensor_variance_nm2: ag1.sensor_noise_variance_nm2,
+                    link_disturbance_nm2_per_s: v,
+                    motor_disturbance_nm2_per_s: vd,
+                    period_s,
+                };
+                estimate_spread(&model, &noise, readings)
+            };
+            let v = ag1.tuning.disturbance_variance_nm2_per_s;
             Ok(SensorValuePoint {
                 sensors,
                 motor_counts_per_rev: motor,
                 link_counts_per_rev: link,
                 motor_disturbance_nm2_per_s: vd,
-                spread,
+                agent_filter: with_v(v * period_s, &readings)?,
+                per_sample_v: with_v(v, &readings)?,
+                alone_agent_filter: with_v(v * period_s, &Sensors::TORQUE_ONLY)?,
+                alone_per_sample_v: with_v(v, &Sensors::TORQUE_ONLY)?,
             })
         })
         .collect()
