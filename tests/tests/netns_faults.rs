@@ -23,7 +23,8 @@
 //! Throughout, every joint's motor torque stays within its bound in the plant's trace (the rate
 //! limit, per agent command, is checked where a probe can see the commands: relay_faults).
 //! Real time on a loaded two-core machine: only faults, stops and limits are asserted;
-//! the figures are printed.
+//! the figures are printed. Where SCHED_FIFO is permitted every process runs under it,
+//! as deployed, so that what is measured is the network's faults, not the scheduler's.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -43,6 +44,9 @@ use rehabexos_tests::system::{
 };
 
 const HUB_PORT: u16 = 7448;
+/// SCHED_FIFO priority of the system's processes and the relay, where permitted (within
+/// the build probe's 7).
+const RT_PRIORITY: u8 = 5;
 
 /// The supervisor's status, asked through the operator CLI on the supervisor's node; the
 /// CLI's error (or its output, when no line of it is a status) when there is none.
@@ -154,12 +158,33 @@ fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
     let plant = net.node("plant");
     let hub = format!("tcp/{}:{HUB_PORT}", plant.addr);
 
+    // Every process of the system, and the relay that stands in for J1's network, runs
+    // under SCHED_FIFO as a deployment runs them (`rt_priority`), where the machine
+    // permits it: beside other work at normal priority (the tests' own, the soak's busy
+    // loops) a starved plant stalls every joint's samples past the sensor timeout, a
+    // stop this test would take for the network's doing (docs/findings.md). Starvation
+    // itself is the overload tests'.
+    let rt_priority = cfg!(rehabexos_sched_fifo).then_some(RT_PRIORITY.to_string());
+    if let Some(priority) = &rt_priority {
+        spec.process_args = vec!["--rt-priority".to_owned(), priority.clone()];
+    }
     let j1 = net.node("j1");
     let mut relay_cmd = Command::new("ip");
+    relay_cmd.args(["netns", "exec", &j1.netns]);
+    if let Some(priority) = &rt_priority {
+        relay_cmd.args(["chrt", "-f", priority]);
+    }
     relay_cmd
-        .args(["netns", "exec", &j1.netns, env!("CARGO_BIN_EXE_exo-lab")])
+        .arg(env!("CARGO_BIN_EXE_exo-lab"))
         .args(["relay", "--listen", "127.0.0.1:0", "--upstream"])
         .arg(format!("{}:{HUB_PORT}", plant.addr));
+    eprintln!(
+        "real-time priority: {}",
+        rt_priority.as_deref().map_or_else(
+            || String::from("none (SCHED_FIFO not permitted here)"),
+            |p| format!("SCHED_FIFO {p} for every process and the relay")
+        )
+    );
     let mut relay = RelayProcess::spawn(relay_cmd, Duration::from_secs(10)).unwrap();
     eprintln!("relay in {}'s node on {}", j1.name, relay.listen);
 
