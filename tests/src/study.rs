@@ -343,11 +343,12 @@ impl StudyAgent {
         exact: Option<TrueParameters>,
         truth_key: String,
         delay_periods: usize,
+        derive_link_angle_k: Option<f64>,
     ) -> Self {
         let truth_subscription = SubscriptionId(agent.declarations().subscriptions.len());
         Self {
             agent,
-            derive_link_angle_k: None,
+            derive_link_angle_k,
             exact: exact.map(|p| (p, truth_subscription)),
             truth_key,
             held_sensor: None,
@@ -377,41 +378,42 @@ impl StudyAgent {
         ]
     }
 
+    /// With [`RunSpec::derived_link_angle`], a sensor sample re-encoded with its link
+    /// angle derived from the motor encoder and the sensor; `None`: deliver it as it is.
+    fn derived_sample(&mut self, payload: &[u8]) -> Option<Vec<u8>> {
+        let k = self.derive_link_angle_k?;
+        let rewritten = protocol::decode::<SensorSample>(payload).and_then(|mut s| {
+            s.theta_l_rad = s.theta_m_rad + s.tau_s_nm / k;
+            protocol::encode(&s)
+        });
+        rewritten
+            .map_err(|e| {
+                self.error
+                    .get_or_insert_with(|| format!("deriving the link angle: {e}"));
+            })
+            .ok()
+    }
+
     fn deliver(&mut self, now_ns: u64, input: Input<'_>, out: &mut dyn Outbox) {
-        let derived: Vec<u8>;
-        let input = match (input, self.derive_link_angle_k) {
+        let derived = match input {
+            Input::Message {
+                subscription: SENSOR,
+                payload,
+                ..
+            } => self.derived_sample(payload),
+            _ => None,
+        };
+        let input = match (input, &derived) {
             (
                 Input::Message {
-                    subscription: SENSOR,
-                    key,
-                    payload,
+                    subscription, key, ..
                 },
-                Some(k),
-            ) => {
-                let rewritten = protocol::decode::<SensorSample>(payload).and_then(|mut s| {
-                    s.theta_l_rad = s.theta_m_rad + s.tau_s_nm / k;
-                    protocol::encode(&s)
-                });
-                match rewritten {
-                    Ok(bytes) => {
-                        derived = bytes;
-                        Input::Message {
-                            subscription: SENSOR,
-                            key,
-                            payload: &derived,
-                        }
-                    }
-                    Err(e) => {
-                        self.error
-                            .get_or_insert_with(|| format!("deriving the link angle: {e}"));
-                        Input::Message {
-                            subscription: SENSOR,
-                            key,
-                            payload,
-                        }
-                    }
-                }
-            }
+                Some(bytes),
+            ) => Input::Message {
+                subscription,
+                key,
+                payload: bytes,
+            },
             (input, _) => input,
         };
         let mut delayed = DelayedOutbox {
@@ -669,11 +671,13 @@ pub fn run(spec: &RunSpec, config: &SystemConfig) -> Result<RunResult, RunError>
     let plant = driver.add("sim-plant", Box::new(plant));
     let agent = driver.add(
         &format!("joint-agent {joint}"),
-        Box::new({
-            let mut study = StudyAgent::new(agent, exact, truth_key, spec.delay_periods);
-            study.derive_link_angle_k = spec.derived_link_angle.then_some(actuator.k_nm_per_rad);
-            study
-        }),
+        Box::new(StudyAgent::new(
+            agent,
+            exact,
+            truth_key,
+            spec.delay_periods,
+            spec.derived_link_angle.then_some(actuator.k_nm_per_rad),
+        )),
     );
     let sensor_range = actuator.sensor_range_nm;
     let mut trace = Vec::with_capacity(ticks as usize);
