@@ -11,6 +11,8 @@
 //! - [`bench`]: the pure parts of `exo-lab bench-loop` (`/proc` parsing, the report).
 //! - [`deploy`]: `exo-lab deploy`: a deployment file's files checked, its certificates
 //!   made, its systemd units and command lines.
+//! - [`freeze`]: a monitor of the machine's own stalls (a host's steal), so a real-time
+//!   test can tell a deadline the machine missed from one the system missed.
 //! - [`floor`]: the pure parts of the topology floor of `exo-lab bench-loop` (the loop's
 //!   shape in raw UDP: datagrams, the tally of replies with late and missed, documents).
 //! - [`launch`]: tracking statistics and the live view of `exo-lab launch`.
@@ -30,6 +32,7 @@ pub mod bench;
 pub mod deploy;
 pub mod faults;
 pub mod floor;
+pub mod freeze;
 pub mod ident;
 pub mod in_memory;
 pub mod launch;

@@ -54,7 +54,7 @@ pub fn result_line(line: &str) -> Option<(bool, String)> {
 }
 
 /// Pass counts per test over the runs.
-#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct SoakTally {
     pub runs: u32,
     pub load: u32,
@@ -63,6 +63,11 @@ pub struct SoakTally {
     /// By test: the runs (1-based) it failed in, whose logs the soak kept.
     #[serde(default)]
     pub failed_in: BTreeMap<String, Vec<u32>>,
+    /// The host's steal of the machine's CPUs during each run, s (all CPUs together;
+    /// empty for runs booked before it was recorded): a failing run beside a large steal
+    /// points at the host (docs/findings.md).
+    #[serde(default)]
+    pub steal_s: Vec<f64>,
 }
 
 impl SoakTally {
@@ -110,6 +115,13 @@ impl SoakTally {
                 text.push_str(&format!("  (failed in run {})", runs.join(", ")));
             }
             text.push('\n');
+        }
+        if !self.steal_s.is_empty() {
+            let runs: Vec<String> = self.steal_s.iter().map(|s| format!("{s:.2}")).collect();
+            text.push_str(&format!(
+                "the host's steal in each run recorded, s: {}\n",
+                runs.join(" ")
+            ));
         }
         text
     }
@@ -159,7 +171,12 @@ mod tests {
         assert_eq!(tally.tests["rehabexos-tests::supervised killing"], (2, 0));
         assert_eq!(tally.tests["rehabexos-tests::faults kill"], (1, 1));
         assert_eq!(tally.tests["rehabexos-tests::netns arm"], (1, 1));
+        tally.steal_s = vec![0.5, 0.04];
         let table = tally.table();
+        assert!(
+            table.ends_with("the host's steal in each run recorded, s: 0.50 0.04\n"),
+            "{table}"
+        );
         assert!(
             table.starts_with("soak: 2 run(s) at load 2 (3 tests)\n   1/2"),
             "{table}"

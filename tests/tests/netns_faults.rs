@@ -10,7 +10,11 @@
 //! analysis of J1's regulator say:
 //! 1. **small delay** (0.25 ms each way + 0.25 ms jitter, well inside the analysed
 //!    margin): the loop keeps running, no fault; J1's tracking error is printed beside
-//!    the clean phase's.
+//!    the clean phase's. The test's own monitor thread, above the system's priority,
+//!    records the machine's stalls ([`rehabexos_tests::freeze`]): a stop in this phase
+//!    while the machine itself stalled for half the sensor timeout or more (a shared
+//!    host's steal) runs the phase again, at most three times; a stop without such a
+//!    stall fails the test.
 //! 2. **loss** (TCP: a lost segment stalls the stream for the retransmission, 200 ms):
 //!    the first stall is a sensor gap longer than `sensor_timeout_periods`, so J1 latches
 //!    `StaleSensor` and the supervisor stops the arm. Then the faults are cleared and the
@@ -37,6 +41,7 @@ use protocol::SystemConfig;
 use protocol::status::plant::RunSummary;
 use protocol::status::supervisor::{DetectionRecord, StopCause, SupervisorMode, SupervisorStatus};
 use rehabexos_tests::faults::{MotorLimits, check_motor_limits, check_torque_magnitude};
+use rehabexos_tests::freeze::FreezeMonitor;
 use rehabexos_tests::netns::{ip, net_or_panic};
 use rehabexos_tests::relay::RelayProcess;
 use rehabexos_tests::system::{
@@ -47,6 +52,11 @@ const HUB_PORT: u16 = 7448;
 /// SCHED_FIFO priority of the system's processes and the relay, where permitted (within
 /// the build probe's 7).
 const RT_PRIORITY: u8 = 5;
+/// Times the small-delay phase is run when the machine stalled in it.
+const SMALL_DELAY_ATTEMPTS: usize = 3;
+/// A stall of the freeze monitor this long is the machine's (a host's steal): half the
+/// agents' sensor timeout (`joint-agent run --sensor-timeout-periods`, 20 ms at 1 kHz).
+const MACHINE_STALL: Duration = Duration::from_millis(10);
 
 /// The supervisor's status, asked through the operator CLI on the supervisor's node; the
 /// CLI's error (or its output, when no line of it is a status) when there is none.
@@ -186,6 +196,8 @@ fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
         )
     );
     let mut relay = RelayProcess::spawn(relay_cmd, Duration::from_secs(10)).unwrap();
+    // Above the system's priority, so that only the machine itself can hold it up.
+    let freeze = FreezeMonitor::start(rt_priority.is_some().then_some(RT_PRIORITY + 1)).unwrap();
     eprintln!("relay in {}'s node on {}", j1.name, relay.listen);
 
     let mut agents: BTreeMap<String, Node> = spec
@@ -273,26 +285,54 @@ fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
         "J1's agent has a link to the plant that bypasses the relay:\n{ss}"
     );
 
-    // 1. Small delay.
-    std::thread::sleep(Duration::from_secs(2));
-    let s = status(&system);
-    let small_from = t(time_s(&s));
-    relay.control("delay_ms=0.25 jitter_ms=0.25").unwrap();
-    std::thread::sleep(Duration::from_secs(3));
-    let s = status(&system);
-    let small_to = t(time_s(&s));
-    eprintln!(
-        "small delay: supervisor {:?}, J1 latched {:?}",
-        s.as_ref().map(|s| (s.mode.name(), &s.causes)),
-        s.as_ref().map(j1_latched).unwrap_or_default()
-    );
-    let small_ok = s.is_ok_and(|s| s.mode == SupervisorMode::Running);
-    relay.control("clear").unwrap();
+    // 1. Small delay. A stop in it while the machine itself stalled (the monitor above
+    // the system's priority late by MACHINE_STALL or more: the host descheduled the
+    // virtual machine) is the machine's: the phase runs again after a reset. The test
+    // passes only on an attempt in which the arm did not stop.
+    let mut small = None;
+    let mut small_failure = None;
+    for attempt in 1..=SMALL_DELAY_ATTEMPTS {
+        let began = Instant::now();
+        std::thread::sleep(Duration::from_secs(2));
+        let s = status(&system);
+        let from = t(time_s(&s));
+        relay.control("delay_ms=0.25 jitter_ms=0.25").unwrap();
+        std::thread::sleep(Duration::from_secs(3));
+        let s = status(&system);
+        let to = t(time_s(&s));
+        relay.control("clear").unwrap();
+        let stall = freeze.worst_between(began, Instant::now());
+        let stall_text = stall.map_or_else(|| String::from("none over 2 ms"), |s| s.to_string());
+        eprintln!(
+            "small delay, attempt {attempt}: supervisor {:?}, J1 latched {:?}; the machine's \
+             longest stall {stall_text}",
+            s.as_ref().map(|s| (s.mode.name(), &s.causes)),
+            s.as_ref().map(j1_latched).unwrap_or_default()
+        );
+        if s.as_ref().is_ok_and(|s| s.mode == SupervisorMode::Running) {
+            small = Some((from, to));
+            break;
+        }
+        clear_and_reset(&system, &mut relay, "small delay");
+        if stall.is_none_or(|stall| stall.late < MACHINE_STALL) {
+            small_failure = Some(format!(
+                "the small delay stopped the arm (attempt {attempt}) with the machine's \
+                 longest stall {stall_text}: {s:?}"
+            ));
+            break;
+        }
+    }
+    let small_failure = small_failure.or_else(|| {
+        small.is_none().then(|| {
+            format!(
+                "the small delay stopped the arm in all {SMALL_DELAY_ATTEMPTS} attempts, each \
+                 time with the machine stalled for {MACHINE_STALL:?} or more: this machine \
+                 cannot judge it"
+            )
+        })
+    });
 
     // 2. Loss: stalls of a retransmission.
-    if !small_ok {
-        clear_and_reset(&system, &mut relay, "small delay");
-    }
     relay.control("loss=0.02 stall_ms=200").unwrap();
     let lossy = wait_status(&system, Duration::from_secs(10), |s| {
         j1_latched(s).contains("StaleSensor")
@@ -372,12 +412,25 @@ fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
     eprintln!("loss phase relay stats: {loss_stats:?}");
     let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
     let joints = by_joint(&trace);
+    if let Some((small_from, small_to)) = small {
+        eprintln!(
+            "J1 tracking error rms: clean {:.3} Nm, small delay {:.3} Nm",
+            rms_error(&joints["J1"], clean_from, small_from),
+            rms_error(&joints["J1"], small_from + 100, small_to)
+        );
+    }
+    let (worst_stall, stalls) = freeze.worst();
     eprintln!(
-        "J1 tracking error rms: clean {:.3} Nm, small delay {:.3} Nm",
-        rms_error(&joints["J1"], clean_from, small_from),
-        rms_error(&joints["J1"], small_from + 100, small_to)
+        "the machine's stalls over 2 ms (monitor at {}): {stalls}, the longest {}",
+        freeze.priority.map_or_else(
+            || String::from("ordinary priority"),
+            |p| format!("SCHED_FIFO {p}")
+        ),
+        worst_stall.map_or_else(|| String::from("-"), |s| s.to_string())
     );
-    assert!(small_ok, "the small delay stopped the arm");
+    if let Some(failure) = small_failure {
+        panic!("{failure}");
+    }
     // The torque bound on every tick of the trace. The rate limit holds per agent
     // command, which the trace cannot show in real time: the plant applies the newest
     // command each tick, so two commands within one tick appear as one double step

@@ -199,17 +199,16 @@ pub fn lock_memory() -> Result<(), RealtimeError> {
     Err(RealtimeError::Unsupported)
 }
 
-/// Puts every thread of this process under `SCHED_FIFO` at `priority`; returns how many
-/// threads were moved. A thread that exits meanwhile is skipped.
+/// Puts the calling thread alone under `SCHED_FIFO` at `priority` (a monitor thread
+/// beside ordinary ones; threads it creates later inherit it).
 #[cfg(target_os = "linux")]
-pub fn set_fifo(priority: u8) -> Result<usize, RealtimeError> {
+pub fn set_thread_fifo(priority: u8) -> Result<(), RealtimeError> {
     if !(1..=99).contains(&priority) {
         return Err(RealtimeError::OutOfRange { priority });
     }
     let param = libc::sched_param {
         sched_priority: i32::from(priority),
     };
-    // The calling thread first: if this is refused, nothing has changed.
     // SAFETY: sched_setscheduler reads `param` only; 0 is the calling thread.
     if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
         let source = std::io::Error::last_os_error();
@@ -227,6 +226,23 @@ pub fn set_fifo(priority: u8) -> Result<usize, RealtimeError> {
             }
         });
     }
+    Ok(())
+}
+
+#[cfg(not(target_os = "linux"))]
+pub fn set_thread_fifo(_priority: u8) -> Result<(), RealtimeError> {
+    Err(RealtimeError::Unsupported)
+}
+
+/// Puts every thread of this process under `SCHED_FIFO` at `priority`; returns how many
+/// threads were moved. A thread that exits meanwhile is skipped.
+#[cfg(target_os = "linux")]
+pub fn set_fifo(priority: u8) -> Result<usize, RealtimeError> {
+    // The calling thread first: if this is refused, nothing has changed.
+    set_thread_fifo(priority)?;
+    let param = libc::sched_param {
+        sched_priority: i32::from(priority),
+    };
     let mut moved = 1;
     // SAFETY: gettid has no preconditions.
     let me = unsafe { libc::gettid() };
@@ -269,15 +285,42 @@ fn thread_ids() -> Result<Vec<i32>, RealtimeError> {
     Ok(ids)
 }
 
-/// Puts every thread of this process on `cpus` only; returns how many were moved.
+/// `cpus` as the kernel's CPU set.
 #[cfg(target_os = "linux")]
-pub fn set_affinity(cpus: CpuList) -> Result<usize, RealtimeError> {
+fn cpu_set(cpus: CpuList) -> libc::cpu_set_t {
     // SAFETY: a zeroed cpu_set_t is the empty set; CPU_SET writes within it (cpu < 64).
     let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
     for cpu in cpus.cpus() {
         // SAFETY: as above.
         unsafe { libc::CPU_SET(cpu as usize, &mut set) };
     }
+    set
+}
+
+/// Puts the calling thread alone on `cpus` (a monitor pinned to one CPU).
+#[cfg(target_os = "linux")]
+pub fn set_thread_affinity(cpus: CpuList) -> Result<(), RealtimeError> {
+    let set = cpu_set(cpus);
+    let size = std::mem::size_of::<libc::cpu_set_t>();
+    // SAFETY: sched_setaffinity reads `size` bytes of `set`; 0 is the calling thread.
+    if unsafe { libc::sched_setaffinity(0, size, &set) } != 0 {
+        return Err(RealtimeError::Affinity {
+            cpus,
+            source: std::io::Error::last_os_error(),
+        });
+    }
+    Ok(())
+}
+
+#[cfg(not(target_os = "linux"))]
+pub fn set_thread_affinity(_cpus: CpuList) -> Result<(), RealtimeError> {
+    Err(RealtimeError::Unsupported)
+}
+
+/// Puts every thread of this process on `cpus` only; returns how many were moved.
+#[cfg(target_os = "linux")]
+pub fn set_affinity(cpus: CpuList) -> Result<usize, RealtimeError> {
+    let set = cpu_set(cpus);
     let size = std::mem::size_of::<libc::cpu_set_t>();
     let mut moved = 0;
     for tid in thread_ids()? {

@@ -108,6 +108,7 @@ pub fn soak(args: &SoakArgs) -> anyhow::Result<()> {
         // Each run's temporary files (the tests' traces, the agents' black boxes) in a
         // directory of its own: kept beside the log of a run with a failure, removed
         // otherwise, so fifty runs do not fill the disk.
+        let steal_before = rehabexos_tests::freeze::total_steal();
         let tmp = logs.join(format!("run-{run}-tmp"));
         std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
         let out = Command::new("cargo")
@@ -131,6 +132,12 @@ pub fn soak(args: &SoakArgs) -> anyhow::Result<()> {
             String::from_utf8_lossy(&out.stderr)
         );
         let failed_now = tally.book(&text);
+        let steal = steal_before
+            .zip(rehabexos_tests::freeze::total_steal())
+            .map(|(before, after)| after.saturating_sub(before).as_secs_f64());
+        if let Some(steal) = steal {
+            tally.steal_s.push(steal);
+        }
         if !failed_now.is_empty() || !out.status.success() {
             let path = logs.join(format!("run-{run}.log"));
             std::fs::write(&path, &text).with_context(|| format!("writing {}", path.display()))?;
@@ -149,10 +156,12 @@ pub fn soak(args: &SoakArgs) -> anyhow::Result<()> {
             .map(|(name, _)| name)
             .collect();
         eprintln!(
-            "[soak] run {run}/{}: {:.0} s, {} tests, failed so far: {failed:?}",
+            "[soak] run {run}/{}: {:.0} s, {} tests, the host's steal {}, failed so far: \
+             {failed:?}",
             first + args.runs - 1,
             started.elapsed().as_secs_f64(),
-            tally.tests.len()
+            tally.tests.len(),
+            steal.map_or_else(|| String::from("unknown"), |s| format!("{s:.2} s"))
         );
         if let Some(path) = &args.json {
             std::fs::write(path, serde_json::to_string_pretty(&tally)?)
