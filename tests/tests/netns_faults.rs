@@ -291,11 +291,14 @@ fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
     // passes only on an attempt in which the arm did not stop.
     let mut small = None;
     let mut small_failure = None;
+    // The clean phase ends where the first attempt's delay begins.
+    let mut clean_to = None;
     for attempt in 1..=SMALL_DELAY_ATTEMPTS {
         let began = Instant::now();
         std::thread::sleep(Duration::from_secs(2));
         let s = status(&system);
         let from = t(time_s(&s));
+        clean_to.get_or_insert(from);
         relay.control("delay_ms=0.25 jitter_ms=0.25").unwrap();
         std::thread::sleep(Duration::from_secs(3));
         let s = status(&system);
@@ -412,10 +415,10 @@ fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
     eprintln!("loss phase relay stats: {loss_stats:?}");
     let trace = read_trace(spec.trace_csv.as_ref().unwrap()).unwrap();
     let joints = by_joint(&trace);
-    if let Some((small_from, small_to)) = small {
+    if let (Some((small_from, small_to)), Some(clean_to)) = (small, clean_to) {
         eprintln!(
             "J1 tracking error rms: clean {:.3} Nm, small delay {:.3} Nm",
-            rms_error(&joints["J1"], clean_from, small_from),
+            rms_error(&joints["J1"], clean_from, clean_to),
             rms_error(&joints["J1"], small_from + 100, small_to)
         );
     }
