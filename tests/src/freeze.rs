@@ -116,36 +116,27 @@ impl StallLog {
     }
 }
 
-/// CPU `cpu`'s steal in a `/proc/stat` text (the eighth number of its `cpuN` line), in
-/// its USER_HZ ticks.
-pub fn steal_ticks(proc_stat: &str, cpu: u32) -> Option<u64> {
-    let name = format!("cpu{cpu}");
-    let line = proc_stat
+/// The steal on the line named `line` of a `/proc/stat` text (`cpu` for every CPU
+/// together, `cpuN` for one; the line's eighth number), in USER_HZ ticks.
+pub fn steal_ticks(proc_stat: &str, line: &str) -> Option<u64> {
+    let fields = proc_stat
         .lines()
-        .find(|l| l.split_whitespace().next() == Some(name.as_str()))?;
-    line.split_whitespace().nth(8)?.parse().ok()
+        .find(|l| l.split_whitespace().next() == Some(line))?;
+    fields.split_whitespace().nth(8)?.parse().ok()
 }
 
-/// The steal of every CPU together (the `cpu` line), in USER_HZ ticks.
-pub fn total_steal_ticks(proc_stat: &str) -> Option<u64> {
-    let line = proc_stat
-        .lines()
-        .find(|l| l.split_whitespace().next() == Some("cpu"))?;
-    line.split_whitespace().nth(8)?.parse().ok()
+fn read_steal_ticks(line: &str) -> Option<u64> {
+    steal_ticks(&std::fs::read_to_string("/proc/stat").ok()?, line)
+}
+
+fn ticks_to_duration(ticks: u64) -> Duration {
+    STAT_TICK * u32::try_from(ticks).unwrap_or(u32::MAX)
 }
 
 /// The host's steal of this machine's CPUs since it booted, all of them together (`None`
 /// without `/proc/stat`): for a run's share, the difference of two readings.
 pub fn total_steal() -> Option<Duration> {
-    let text = std::fs::read_to_string("/proc/stat").ok()?;
-    let ticks = total_steal_ticks(&text)?;
-    Some(STAT_TICK * u32::try_from(ticks).ok()?)
-}
-
-fn read_steal_ticks(cpu: u32) -> Option<u64> {
-    std::fs::read_to_string("/proc/stat")
-        .ok()
-        .and_then(|text| steal_ticks(&text, cpu))
+    read_steal_ticks("cpu").map(ticks_to_duration)
 }
 
 /// The CPUs this process may run on (`Cpus_allowed_list` of `/proc/self/status`).
@@ -259,7 +250,8 @@ fn pin_and_schedule(cpu: u32, priority: Option<u8>) -> Result<(), String> {
 
 /// The monitor's loop on `cpu`.
 fn watch(cpu: u32, log: &Mutex<StallLog>, wakes: &AtomicU64, stop: &AtomicBool) {
-    let mut steal_before = read_steal_ticks(cpu);
+    let line = format!("cpu{cpu}");
+    let mut steal_before = read_steal_ticks(&line);
     let mut since_stat = 0;
     // The stall whose steal is still to be read again: (its start, the reading before it,
     // wake-ups since).
@@ -271,7 +263,7 @@ fn watch(cpu: u32, log: &Mutex<StallLog>, wakes: &AtomicU64, stop: &AtomicBool) 
         wakes.fetch_add(1, Ordering::Relaxed);
         since_stat += 1;
         if late >= RECORDED_FROM {
-            let steal_now = read_steal_ticks(cpu);
+            let steal_now = read_steal_ticks(&line);
             if let Ok(mut log) = log.lock() {
                 log.push(Stall {
                     cpu,
@@ -292,7 +284,7 @@ fn watch(cpu: u32, log: &Mutex<StallLog>, wakes: &AtomicU64, stop: &AtomicBool) 
                 continue;
             }
             settling = None;
-            let steal_now = read_steal_ticks(cpu);
+            let steal_now = read_steal_ticks(&line);
             if let Ok(mut log) = log.lock() {
                 log.settle_steal(cpu, stall_at, steal_between(before, steal_now));
             }
@@ -301,7 +293,7 @@ fn watch(cpu: u32, log: &Mutex<StallLog>, wakes: &AtomicU64, stop: &AtomicBool) 
             continue;
         }
         if since_stat >= STAT_EVERY {
-            steal_before = read_steal_ticks(cpu);
+            steal_before = read_steal_ticks(&line);
             since_stat = 0;
         }
     }
@@ -310,7 +302,7 @@ fn watch(cpu: u32, log: &Mutex<StallLog>, wakes: &AtomicU64, stop: &AtomicBool) 
 /// The steal between two readings of `/proc/stat`.
 fn steal_between(before: Option<u64>, after: Option<u64>) -> Option<Duration> {
     let (before, after) = before.zip(after)?;
-    Some(STAT_TICK * u32::try_from(after.saturating_sub(before)).unwrap_or(u32::MAX))
+    Some(ticks_to_duration(after.saturating_sub(before)))
 }
 
 #[cfg(test)]
@@ -325,10 +317,10 @@ mod tests {
         let text = "cpu  6230143 12033 1020532 1183260 7705 0 145422 8393 0 0\n\
                     cpu0 3091939 6125 504422 624632 2654 0 71414 4157 0 0\n\
                     intr 1 2 3\n";
-        assert_eq!(total_steal_ticks(text), Some(8393));
-        assert_eq!(steal_ticks(text, 0), Some(4157));
-        assert_eq!(steal_ticks(text, 1), None);
-        assert_eq!(steal_ticks("cpu0 1 2 3\n", 0), None);
+        assert_eq!(steal_ticks(text, "cpu"), Some(8393));
+        assert_eq!(steal_ticks(text, "cpu0"), Some(4157));
+        assert_eq!(steal_ticks(text, "cpu1"), None);
+        assert_eq!(steal_ticks("cpu0 1 2 3\n", "cpu0"), None);
     }
 
     #[test]
