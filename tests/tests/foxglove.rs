@@ -631,8 +631,19 @@ fn play_refuses_to_command_a_live_system() {
     let (status, _, err) = live.wait(Duration::from_secs(240));
     assert!(status.is_some_and(|s| s.success()), "{err}");
     let text = refused.to_string();
+    // It names what it saw alive: whichever of the system's processes it heard of first
+    // (under load the supervisor's token has come before the plant's).
+    let PlayError::SystemAlive { prefix, alive } = refused else {
+        unreachable!("the loop breaks on SystemAlive only")
+    };
+    assert_eq!(prefix, "rehabexos", "{text}");
+    let processes = ["plant", "supervisor", "J1", "J2", "J3", "J4"];
     assert!(
-        text.contains("a system is alive under \"rehabexos\"") && text.contains("plant"),
+        !alive.is_empty() && alive.split(", ").all(|name| processes.contains(&name)),
+        "{text}"
+    );
+    assert!(
+        text.contains("a system is alive under \"rehabexos\""),
         "{text}"
     );
 }
