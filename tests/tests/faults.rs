@@ -15,7 +15,8 @@
 //!   go and stops the arm; every agent's sensor goes stale after
 //!   `sensor_timeout_periods` and it switches its torque off. The restarted plant's
 //!   samples are accepted but nothing moves (every agent latched `StaleSensor`) until the
-//!   reset, which brings the arm back.
+//!   reset, which brings the arm back. This run is in real time, and its processes run
+//!   under SCHED_FIFO where the machine permits it, as a deployment runs them.
 //!
 //! In every run the motor torque stays within its limits over the whole trace (and the
 //! rate limit, except the immediate switch to zero). Kill points come from a seeded
@@ -41,6 +42,10 @@ use rehabexos_tests::system::{
     PlantRow, StatusWatch, System, SystemSpec, agent_command, by_joint, finish, plant_command,
     read_trace, supervisor_command, typed,
 };
+
+/// The real-time priority of the real-time kill test's processes, where SCHED_FIFO is
+/// permitted (the build's probe asks for up to 7).
+const RT_PRIORITY: u8 = 5;
 
 fn temp_dir(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("rehabexos-faults-{name}-{}", std::process::id()));
@@ -406,6 +411,22 @@ fn the_plant_killed_and_restarted_stays_off_until_reset() {
     let dir = temp_dir("plant");
     let mut spec = SystemSpec::new("arm-hold", Pacing::RealTime, 30.0);
     spec.trace_csv = Some(dir.join("plant-1.csv"));
+    // Real time under SCHED_FIFO, as a deployment runs it (`rt_priority`), where the
+    // machine permits it; the restarted plant inherits it from the spec. At normal
+    // priority beside busy loops the restarted plant ran 21 ms late at the 99th
+    // percentile, past the 20-period sensor timeout, and an agent refused the reset for
+    // a stale sensor (docs/findings.md). Starvation itself is the overload tests'.
+    if cfg!(rehabexos_sched_fifo) {
+        spec.process_args = vec!["--rt-priority".to_owned(), RT_PRIORITY.to_string()];
+    }
+    eprintln!(
+        "real-time priority: {}",
+        if cfg!(rehabexos_sched_fifo) {
+            format!("SCHED_FIFO {RT_PRIORITY} for every process")
+        } else {
+            String::from("none (SCHED_FIFO not permitted here)")
+        }
+    );
     let kill_after = Duration::from_secs_f64(rng.uniform(2.0, 3.5));
     let mut system = System::start(&spec);
     let probe = Probe::open(&system).unwrap();
@@ -557,6 +578,14 @@ fn the_plant_killed_and_restarted_stays_off_until_reset() {
         last.borrow()
     );
     let run2: RunSummary = typed("the restarted plant's summary", &plant2);
+    let lateness = run2.tick_lateness_us.as_ref();
+    eprintln!(
+        "restarted plant: tick lateness p99 {:?} us, max {:?} us, {} overruns in {} ticks",
+        lateness.and_then(|l| l.p99_us),
+        lateness.and_then(|l| l.max_us),
+        run2.overruns,
+        run2.ticks
+    );
     assert_eq!(run2.ticks, restart_spec.ticks(), "{plant2}");
     // The torque bound on the restarted plant's trace; the rate limit was checked on
     // each agent's command stream above (in real time the plant's trace can show two

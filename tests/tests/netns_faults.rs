@@ -228,6 +228,14 @@ fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
         Some(s) if s.mode != SupervisorMode::Running => {
             let causes = &s.causes;
             eprintln!("stopped at start-up: {} {causes:?}", s.mode.name());
+            // What the machine did meanwhile: a stop at start-up is tolerated, so this
+            // line is the record of a host stall under it.
+            eprintln!(
+                "the machine's longest stall since the start: {}",
+                freeze
+                    .worst_between(run_start, Instant::now())
+                    .map_or_else(|| String::from("none of 2 ms or more"), |s| s.to_string())
+            );
             assert!(
                 causes
                     .iter()
