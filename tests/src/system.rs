@@ -67,6 +67,17 @@ impl SystemSpec {
         }
     }
 
+    /// Every process of the run under SCHED_FIFO at `priority` (`--rt-priority`), as a
+    /// deployment runs them, where this machine permits it (the build's probe, which asks
+    /// for up to 7); the priority in force, `None` where it is not permitted.
+    pub fn rt_priority_where_permitted(&mut self, priority: u8) -> Option<u8> {
+        if !cfg!(rehabexos_sched_fifo) {
+            return None;
+        }
+        self.process_args = vec!["--rt-priority".to_owned(), priority.to_string()];
+        Some(priority)
+    }
+
     /// Plant ticks of the run at 1 kHz.
     pub fn ticks(&self) -> u64 {
         (self.duration_s * 1000.0).round() as u64

@@ -44,7 +44,7 @@ use rehabexos_tests::system::{
 };
 
 /// The real-time priority of the real-time kill test's processes, where SCHED_FIFO is
-/// permitted (the build's probe asks for up to 7).
+/// permitted.
 const RT_PRIORITY: u8 = 5;
 
 fn temp_dir(name: &str) -> PathBuf {
@@ -416,16 +416,13 @@ fn the_plant_killed_and_restarted_stays_off_until_reset() {
     // priority beside busy loops the restarted plant ran 21 ms late at the 99th
     // percentile, past the 20-period sensor timeout, and an agent refused the reset for
     // a stale sensor (docs/findings.md). Starvation itself is the overload tests'.
-    if cfg!(rehabexos_sched_fifo) {
-        spec.process_args = vec!["--rt-priority".to_owned(), RT_PRIORITY.to_string()];
-    }
+    let rt_priority = spec.rt_priority_where_permitted(RT_PRIORITY);
     eprintln!(
         "real-time priority: {}",
-        if cfg!(rehabexos_sched_fifo) {
-            format!("SCHED_FIFO {RT_PRIORITY} for every process")
-        } else {
-            String::from("none (SCHED_FIFO not permitted here)")
-        }
+        rt_priority.map_or_else(
+            || String::from("none (SCHED_FIFO not permitted here)"),
+            |p| format!("SCHED_FIFO {p} for every process")
+        )
     );
     let kill_after = Duration::from_secs_f64(rng.uniform(2.0, 3.5));
     let mut system = System::start(&spec);

@@ -174,10 +174,9 @@ fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
     // loops) a starved plant stalls every joint's samples past the sensor timeout, a
     // stop this test would take for the network's doing (docs/findings.md). Starvation
     // itself is the overload tests'.
-    let rt_priority = cfg!(rehabexos_sched_fifo).then_some(RT_PRIORITY.to_string());
-    if let Some(priority) = &rt_priority {
-        spec.process_args = vec!["--rt-priority".to_owned(), priority.clone()];
-    }
+    let rt_priority = spec
+        .rt_priority_where_permitted(RT_PRIORITY)
+        .map(|p| p.to_string());
     let j1 = net.node("j1");
     let mut relay_cmd = Command::new("ip");
     relay_cmd.args(["netns", "exec", &j1.netns]);
@@ -229,7 +228,7 @@ fn network_faults_between_nodes_raise_faults_and_keep_the_torque_safe() {
             let causes = &s.causes;
             eprintln!("stopped at start-up: {} {causes:?}", s.mode.name());
             // What the machine did meanwhile: a stop at start-up is tolerated, so this
-            // line is the record of a host stall under it.
+            // line is the record of a machine stall under it.
             eprintln!(
                 "the machine's longest stall since the start: {}",
                 freeze
